@@ -1,0 +1,230 @@
+"""Vehicle, fault and simulation parameters as frozen dataclasses (Table 1 is the default vehicle).
+
+Every field carries its unit in its name. Derived quantities (b1..b4 of eq. (5)) are computed
+from the fields, never stored twice. Values are validated once, in ``__post_init__``; a
+``ValueError`` names the field and the allowed range. Nothing here reads files or the clock,
+except :func:`load_toml`, which reads the file it is given.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+
+def _check_finite(obj: object) -> None:
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{f.name} must be a finite number, got {value!r}")
+
+
+def _check_positive(obj: object, *names: str) -> None:
+    for name in names:
+        if not getattr(obj, name) > 0.0:
+            raise ValueError(f"{name} must be > 0, got {getattr(obj, name)!r}")
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """The CVPP quadcopter: Table 1 of the paper, plus the few things a SITL needs beyond it."""
+
+    mass_kg: float = 1.0
+    gravity_m_s2: float = 10.0
+    inertia_x_kg_m2: float = 0.125
+    inertia_y_kg_m2: float = 0.125
+    inertia_z_kg_m2: float = 0.25
+    arm_length_m: float = 1.0  # l: half the diagonal wheelbase
+    k1_force: float = 2.86e-5  # f = k1 ω² α  [N / (rad/s)² / rad]
+    k2_torque: float = 1e-8  # τ = k2 ω² + k3 ω² α² + k4 ω α, eq. (4)
+    k3_torque: float = 6.56e-7
+    k4_torque: float = 2.29e-5
+    pitch_limit_rad: float = 0.3142  # α_sat
+    pitch_rate_limit_rad_s: float = 11.62  # d_α
+    omega_max_rad_s: float = 1047.19  # ω_max
+    omega_rate_limit_rad_s2: float = 6047.0  # d_ω
+    drag_linear_n_s2_m2: float = 0.01  # k_β (Table 1 writes N·s/m; the law is quadratic, eq. (1))
+    drag_rotational_n_m_s2: float = 0.05  # k_γ
+    # Beyond Table 1:
+    servo_cutoff_hz: float = 10.0  # first-order pitch-servo lag of the paper's §5; 0 = ideal servo
+    ground_friction: float = 0.6  # Coulomb friction coefficient of the landing gear on the ground
+
+    def __post_init__(self) -> None:
+        _check_finite(self)
+        _check_positive(
+            self, "mass_kg", "gravity_m_s2", "inertia_x_kg_m2", "inertia_y_kg_m2",
+            "inertia_z_kg_m2", "arm_length_m", "k1_force", "pitch_limit_rad",
+            "pitch_rate_limit_rad_s", "omega_max_rad_s", "omega_rate_limit_rad_s2",
+        )
+        for name in ("k2_torque", "k3_torque", "k4_torque", "drag_linear_n_s2_m2",
+                     "drag_rotational_n_m_s2", "servo_cutoff_hz", "ground_friction"):
+            if getattr(self, name) < 0.0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.pitch_limit_rad >= math.pi / 2:
+            raise ValueError(f"pitch_limit_rad must be < pi/2, got {self.pitch_limit_rad!r}")
+
+    @property
+    def weight_n(self) -> float:
+        return self.mass_kg * self.gravity_m_s2
+
+    def b1(self, omega0_rad_s: float) -> float:
+        """b1 = k1 ω0², thrust per radian of pitch [N/rad], eq. (5)."""
+        return self.k1_force * omega0_rad_s**2
+
+    def b2(self, omega0_rad_s: float) -> float:
+        return self.k2_torque * omega0_rad_s**2
+
+    def b3(self, omega0_rad_s: float) -> float:
+        return self.k3_torque * omega0_rad_s**2
+
+    def b4(self, omega0_rad_s: float) -> float:
+        return self.k4_torque * omega0_rad_s
+
+    def hover_pitch_rad(self, omega0_rad_s: float) -> float:
+        """Collective pitch at which four healthy propellers carry the weight."""
+        return self.weight_n / (4.0 * self.b1(omega0_rad_s))
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """One propeller's pitch servo stuck.
+
+    ``prop`` is 1..4 (the paper's numbering, "plus" layout). ``angle_rad`` is the stuck pitch c;
+    ``None`` means frozen at whatever angle the servo has when the fault occurs.
+    """
+
+    prop: int
+    angle_rad: float | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.prop, int) or isinstance(self.prop, bool) or not 1 <= self.prop <= 4:
+            raise ValueError(f"stuck propeller must be 1, 2, 3 or 4, got {self.prop!r}")
+        if self.angle_rad is not None and not math.isfinite(self.angle_rad):
+            raise ValueError(f"stuck angle must be a finite number, got {self.angle_rad!r}")
+
+    def check_angle(self, vehicle: VehicleParams) -> None:
+        """Raise ValueError unless the stuck angle lies within ±α_sat."""
+        lim = vehicle.pitch_limit_rad
+        if self.angle_rad is not None and not -lim <= self.angle_rad <= lim:
+            raise ValueError(
+                f"stuck angle must lie within ±{lim:g} rad (the pitch limit α_sat), "
+                f"got {self.angle_rad:g}"
+            )
+
+
+@dataclass(frozen=True)
+class NoiseParams:
+    """Measurement noise on the state the controller sees (NOTES item 6).
+
+    The paper's "20 dB SNR on all states" is made numeric as follows: each state channel gets
+    white Gaussian noise of standard deviation ``σ = A · 10^(−snr_db/20)``, where A is the
+    reference RMS amplitude of that channel's signal, a documented constant per state group
+    (below). At 20 dB, σ = A/10: 0.1 m on position, 0.1 m/s on velocity, 0.01 rad on attitude
+    angles, 0.02 rad/s on body rates. ``snr_db = inf`` (the default) turns noise off.
+    """
+
+    snr_db: float = math.inf
+    position_ref_rms_m: float = 1.0
+    velocity_ref_rms_m_s: float = 1.0
+    angle_ref_rms_rad: float = 0.1
+    rate_ref_rms_rad_s: float = 0.2
+
+    def __post_init__(self) -> None:
+        if math.isnan(self.snr_db) or self.snr_db <= -60.0:
+            raise ValueError(f"snr_db must be a number above -60 dB or inf, got {self.snr_db!r}")
+        for f in fields(self):
+            if f.name != "snr_db":
+                v = getattr(self, f.name)
+                if not (math.isfinite(v) and v >= 0.0):
+                    raise ValueError(f"{f.name} must be a finite number >= 0, got {v!r}")
+
+    @property
+    def enabled(self) -> bool:
+        return math.isfinite(self.snr_db)
+
+    @property
+    def scale(self) -> float:
+        """10^(−SNR/20): the ratio of noise std to the reference amplitude (0 when off)."""
+        return 0.0 if not self.enabled else 10.0 ** (-self.snr_db / 20.0)
+
+
+@dataclass(frozen=True)
+class WindParams:
+    """Mean wind plus gusts (a first-order Gauss-Markov process per world axis), z-up world."""
+
+    mean_east_m_s: float = 0.0  # world x
+    mean_north_m_s: float = 0.0  # world y
+    mean_up_m_s: float = 0.0  # world z
+    gust_std_m_s: float = 0.0
+    gust_time_constant_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        _check_finite(self)
+        if self.gust_std_m_s < 0.0:
+            raise ValueError(f"gust_std_m_s must be >= 0, got {self.gust_std_m_s!r}")
+        _check_positive(self, "gust_time_constant_s")
+
+    @property
+    def enabled(self) -> bool:
+        return self.gust_std_m_s > 0.0 or any(
+            v != 0.0 for v in (self.mean_east_m_s, self.mean_north_m_s, self.mean_up_m_s)
+        )
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Simulation settings: rates as integer dividers of the physics rate, ground, realism."""
+
+    physics_hz: int = 1000
+    control_hz: int = 500
+    ground_enabled: bool = True
+    noise: NoiseParams = field(default_factory=NoiseParams)
+    wind: WindParams = field(default_factory=WindParams)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.physics_hz, int) or self.physics_hz <= 0 or 1_000_000 % self.physics_hz:
+            raise ValueError(
+                f"physics_hz must be a positive integer dividing 1000000, got {self.physics_hz!r}"
+            )
+        if not isinstance(self.control_hz, int) or self.control_hz <= 0 or self.physics_hz % self.control_hz:
+            raise ValueError(
+                f"control_hz must be a positive integer dividing physics_hz={self.physics_hz}, "
+                f"got {self.control_hz!r}"
+            )
+
+    @property
+    def dt_us(self) -> int:
+        return 1_000_000 // self.physics_hz
+
+    @property
+    def dt_s(self) -> float:
+        return self.dt_us * 1e-6
+
+    @property
+    def control_divider(self) -> int:
+        return self.physics_hz // self.control_hz
+
+
+def replace(obj, **changes):
+    """dataclasses.replace, re-validated (frozen dataclasses validate in __post_init__)."""
+    return dataclasses.replace(obj, **changes)
+
+
+def load_toml(path: str | Path) -> VehicleParams:
+    """Read a vehicle override file: a ``[vehicle]`` table of VehicleParams fields.
+
+    Unknown keys are an error, so a typo cannot silently fall back to a default.
+    """
+    data = tomllib.loads(Path(path).read_text())
+    unknown_tables = set(data) - {"vehicle"}
+    if unknown_tables:
+        raise ValueError(f"{path}: unknown table(s) {sorted(unknown_tables)}; expected [vehicle]")
+    table = data.get("vehicle", {})
+    names = {f.name for f in fields(VehicleParams)}
+    unknown = set(table) - names
+    if unknown:
+        raise ValueError(f"{path}: unknown vehicle key(s) {sorted(unknown)}")
+    return VehicleParams(**{k: float(v) for k, v in table.items()})

@@ -1,0 +1,451 @@
+"""The CVPP quadcopter plant: rigid body, VPP forces, servos, central motor, stuck fault, ground.
+
+Frames and units (NOTES "Conventions"): world frame x East, y North, z Up; body frame FLU
+(x forward, y left, z up); SI units, radians. "Plus" layout: propeller 1 on +x, 2 on −y, 3 on −x,
+4 on +y, so that u2 = f3 − f1 drives q and u3 = f4 − f2 drives p (eq. (3)); u4 = −τ1 + τ2 − τ3 + τ4.
+
+Physics per step (one fixed pipeline, as ArduPilot's SIM_Multicopter):
+
+1. actuators: each pitch servo is a first-order lag (``servo_cutoff_hz``) towards its saturated
+   command, with rate limit d_α, integrated exactly over the step; a stuck servo keeps its angle.
+   The central motor slews towards its command at most d_ω, within [0, ω_max].
+2. rigid body: eqs (1)-(2) with the rigid-body gyroscopic terms I·ω̇ = τ − ω × (I·ω) (NOTES item 1;
+   the paper's sign is wrong), quadratic drag on the air-relative velocity, attitude as a unit
+   quaternion, integrated by classic RK4 with the actuator outputs interpolated linearly across
+   the step.
+3. ground contact (optional): the ground is z = 0. The vehicle never sinks below it; while it rests
+   there its tilt and roll/pitch rates are taken out (the landing gear holds it level), and
+   Coulomb friction removes up to μ·N·dt/m of horizontal speed (and the matching yaw rate), so it
+   rests exactly, without jitter, and slides no further than friction allows.
+
+The state of one vehicle is a float64 vector of ``NX`` entries (slices below). The inputs are a
+vector of ``NU`` entries. The numeric kernels are compiled with numba: the scalar step and the
+batch step run the same compiled function per vehicle, so they agree bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from .params import FaultSpec, SimParams, VehicleParams
+
+# --- state vector layout -------------------------------------------------------------------
+POS = slice(0, 3)  # position, world [m]
+VEL = slice(3, 6)  # velocity, world [m/s]
+QUAT = slice(6, 10)  # attitude quaternion (w, x, y, z), body FLU -> world
+RATES = slice(10, 13)  # body rates p, q, r [rad/s]
+PITCH = slice(13, 17)  # actual pitch angles α1..α4 [rad]
+OMEGA0 = 17  # central motor speed ω0 [rad/s]
+ON_GROUND = 18  # 1.0 while resting on the ground, else 0.0 (an output, not a dynamic state)
+NX = 19
+
+# --- input vector layout -------------------------------------------------------------------
+U_PITCH_CMD = slice(0, 4)  # commanded pitch angles [rad]
+U_OMEGA0_CMD = 4  # commanded motor speed [rad/s]
+U_WIND = slice(5, 8)  # wind velocity, world [m/s]
+U_FORCE = slice(8, 11)  # external force, world [N]
+U_TORQUE = slice(11, 14)  # external torque, body [N·m]
+U_STUCK = 14  # stuck propeller index 0..3, or −1 for none
+NU = 15
+
+# --- packed vehicle parameters (order of _PARAM_FIELDS) --------------------------------------
+_PARAM_FIELDS = (
+    "mass_kg", "gravity_m_s2", "inertia_x_kg_m2", "inertia_y_kg_m2", "inertia_z_kg_m2",
+    "arm_length_m", "k1_force", "k2_torque", "k3_torque", "k4_torque", "pitch_limit_rad",
+    "pitch_rate_limit_rad_s", "omega_max_rad_s", "omega_rate_limit_rad_s2",
+    "drag_linear_n_s2_m2", "drag_rotational_n_m_s2", "servo_cutoff_hz", "ground_friction",
+)
+(P_M, P_G, P_IX, P_IY, P_IZ, P_L, P_K1, P_K2, P_K3, P_K4, P_ASAT, P_DA, P_WMAX, P_DW,
+ P_KB, P_KG, P_FC, P_MU) = range(len(_PARAM_FIELDS))
+P_GROUND = len(_PARAM_FIELDS)  # 1.0 = ground contact on
+NP = P_GROUND + 1
+NWORK = 77  # scratch floats per step (actuators and RK4 stages)
+
+# Propeller geometry as data ("plus" layout): position (x, y) in the body frame per unit arm
+# length, and the sign with which its reaction torque enters u4.
+PROP_XY = np.array([[1.0, 0.0], [0.0, -1.0], [-1.0, 0.0], [0.0, 1.0]])
+PROP_YAW_SIGN = np.array([-1.0, 1.0, -1.0, 1.0])
+
+
+def pack_params(vehicle: VehicleParams, sim: SimParams | None = None) -> np.ndarray:
+    """Pack the vehicle (and the ground switch) into the kernel's parameter vector, shape (NP,)."""
+    ground = True if sim is None else sim.ground_enabled
+    values = [float(getattr(vehicle, name)) for name in _PARAM_FIELDS]
+    return np.array([*values, 1.0 if ground else 0.0])
+
+
+@numba.njit(cache=True, fastmath=False)
+def _rigid_derivative(x, alpha, omega0, u, p, out):
+    """Derivative of the 13 rigid-body states x = (pos, vel, quat, rates) into ``out``.
+
+    ``alpha`` (4,) actual pitch angles [rad] and ``omega0`` [rad/s] are the actuator outputs.
+    """
+    m = p[P_M]
+    ix = p[P_IX]
+    iy = p[P_IY]
+    iz = p[P_IZ]
+    arm = p[P_L]
+    w2 = omega0 * omega0
+    b1 = p[P_K1] * w2  # eq. (5)
+    b3 = p[P_K3] * w2
+    b4 = p[P_K4] * omega0
+    f1 = b1 * alpha[0]
+    f2 = b1 * alpha[1]
+    f3 = b1 * alpha[2]
+    f4 = b1 * alpha[3]
+    # eq. (5): τi = b2 + b3 αi² + b4 αi; the b2 terms cancel in u4 (NOTES item 4).
+    t1 = b3 * alpha[0] * alpha[0] + b4 * alpha[0]
+    t2 = b3 * alpha[1] * alpha[1] + b4 * alpha[1]
+    t3 = b3 * alpha[2] * alpha[2] + b4 * alpha[2]
+    t4 = b3 * alpha[3] * alpha[3] + b4 * alpha[3]
+    u1 = f1 + f2 + f3 + f4  # eq. (3)
+    u2 = f3 - f1
+    u3 = f4 - f2
+    u4 = -t1 + t2 - t3 + t4
+
+    qw = x[6]
+    qx = x[7]
+    qy = x[8]
+    qz = x[9]
+    # Third column of the body-to-world rotation: thrust direction in the world frame.
+    r13 = 2.0 * (qx * qz + qw * qy)
+    r23 = 2.0 * (qy * qz - qw * qx)
+    r33 = 1.0 - 2.0 * (qx * qx + qy * qy)
+
+    kb = p[P_KB]
+    ax = x[3] - u[5]
+    ay = x[4] - u[6]
+    az = x[5] - u[7]
+    out[0] = x[3]
+    out[1] = x[4]
+    out[2] = x[5]
+    out[3] = (r13 * u1 - kb * ax * abs(ax) + u[8]) / m  # eq. (1)
+    out[4] = (r23 * u1 - kb * ay * abs(ay) + u[9]) / m
+    out[5] = (r33 * u1 - kb * az * abs(az) + u[10]) / m - p[P_G]
+
+    pr = x[10]
+    qr = x[11]
+    rr = x[12]
+    out[6] = 0.5 * (-qx * pr - qy * qr - qz * rr)  # q̇ = ½ q ⊗ (0, ω)
+    out[7] = 0.5 * (qw * pr + qy * rr - qz * qr)
+    out[8] = 0.5 * (qw * qr + qz * pr - qx * rr)
+    out[9] = 0.5 * (qw * rr + qx * qr - qy * pr)
+
+    kg = p[P_KG]
+    # eq. (2) with rigid-body gyroscopic terms (NOTES item 1) and k_γ for k_y (NOTES item 2).
+    out[10] = ((iy - iz) * qr * rr + arm * u3 - kg * pr * abs(pr) + u[11]) / ix
+    out[11] = ((iz - ix) * rr * pr + arm * u2 - kg * qr * abs(qr) + u[12]) / iy
+    out[12] = ((ix - iy) * pr * qr + arm * u4 - kg * rr * abs(rr) + u[13]) / iz
+
+
+@numba.njit(cache=True)
+def _clip(v, lo, hi):
+    return lo if v < lo else (hi if v > hi else v)
+
+
+@numba.njit(cache=True)
+def _step_one(s, u, p, dt, out, work):
+    """Advance one vehicle's state ``s`` (NX,) by ``dt`` seconds under inputs ``u`` (NU,).
+
+    ``work`` is scratch space of ``NWORK`` floats (kept by the caller so the step allocates
+    nothing).
+    """
+    # 1. actuators, exact over the step (lag), then the rate limit on the step's change.
+    asat = p[P_ASAT]
+    da_max = p[P_DA] * dt
+    fc = p[P_FC]
+    decay = math.exp(-2.0 * math.pi * fc * dt) if fc > 0.0 else 0.0
+    stuck = int(u[U_STUCK])
+    a0 = work[0:4]
+    a1 = work[4:8]
+    for i in range(4):
+        a0[i] = s[13 + i]
+        if i == stuck:
+            a1[i] = a0[i]
+            continue
+        target = _clip(u[i], -asat, asat)
+        lagged = target + (a0[i] - target) * decay
+        a1[i] = a0[i] + _clip(lagged - a0[i], -da_max, da_max)
+    w0 = s[OMEGA0]
+    w_target = _clip(u[U_OMEGA0_CMD], 0.0, p[P_WMAX])
+    w1 = w0 + _clip(w_target - w0, -p[P_DW] * dt, p[P_DW] * dt)
+
+    # 2. rigid body, RK4 with the actuator outputs interpolated across the step.
+    x = s[:13]
+    amid = work[8:12]
+    k1 = work[12:25]
+    k2 = work[25:38]
+    k3 = work[38:51]
+    k4 = work[51:64]
+    xt = work[64:77]
+    for i in range(4):
+        amid[i] = 0.5 * (a0[i] + a1[i])
+    wmid = 0.5 * (w0 + w1)
+    _rigid_derivative(x, a0, w0, u, p, k1)
+    for j in range(13):
+        xt[j] = x[j] + 0.5 * dt * k1[j]
+    _rigid_derivative(xt, amid, wmid, u, p, k2)
+    for j in range(13):
+        xt[j] = x[j] + 0.5 * dt * k2[j]
+    _rigid_derivative(xt, amid, wmid, u, p, k3)
+    for j in range(13):
+        xt[j] = x[j] + dt * k3[j]
+    _rigid_derivative(xt, a1, w1, u, p, k4)
+    for j in range(13):
+        out[j] = x[j] + dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+    qn = math.sqrt(out[6] ** 2 + out[7] ** 2 + out[8] ** 2 + out[9] ** 2)
+    for j in range(6, 10):
+        out[j] /= qn
+    for i in range(4):
+        out[13 + i] = a1[i]
+    out[OMEGA0] = w1
+    out[ON_GROUND] = 0.0
+
+    # 3. ground contact.
+    if p[P_GROUND] > 0.0 and out[2] <= 0.0:
+        _ground_contact(out, a1, w1, u, p, dt)
+
+
+@numba.njit(cache=True)
+def _ground_contact(out, alpha, omega0, u, p, dt):
+    """Project the state onto the ground z = 0 with Coulomb friction (see module docstring)."""
+    out[2] = 0.0
+    if out[5] < 0.0:
+        out[5] = 0.0
+    # Level the attitude, keeping the heading: yaw of the current quaternion about world z.
+    qw = out[6]
+    qx = out[7]
+    qy = out[8]
+    qz = out[9]
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    out[6] = math.cos(0.5 * yaw)
+    out[7] = 0.0
+    out[8] = 0.0
+    out[9] = math.sin(0.5 * yaw)
+    out[10] = 0.0
+    out[11] = 0.0
+    # Normal force: weight not carried by thrust (thrust is vertical once level).
+    b1 = p[P_K1] * omega0 * omega0
+    thrust = b1 * (alpha[0] + alpha[1] + alpha[2] + alpha[3]) + u[10]
+    normal = p[P_M] * p[P_G] - thrust
+    if normal <= 0.0:
+        return  # thrust carries the weight: lifting off, no friction
+    out[ON_GROUND] = 1.0
+    dv = p[P_MU] * normal / p[P_M] * dt  # speed friction can take out this step
+    speed = math.sqrt(out[3] ** 2 + out[4] ** 2)
+    if speed <= dv:
+        out[3] = 0.0
+        out[4] = 0.0
+    else:
+        out[3] -= dv * out[3] / speed
+        out[4] -= dv * out[4] / speed
+    # Yaw: friction at the feet (arm length from the centre) opposes the yaw rate.
+    dr = p[P_MU] * normal * p[P_L] / p[P_IZ] * dt
+    if abs(out[12]) <= dr:
+        out[12] = 0.0
+    else:
+        out[12] -= math.copysign(dr, out[12])
+
+
+@numba.njit(cache=True)
+def step_kernel(s, u, p, dt, out, work):
+    """Scalar step: one vehicle, ``s`` and ``out`` of shape (NX,), ``u`` of shape (NU,)."""
+    _step_one(s, u, p, dt, out, work)
+
+
+@numba.njit(cache=True)
+def step_batch_kernel(states, inputs, p, dt, out, work):
+    """Batch step: N vehicles, ``states``/``out`` (N, NX), ``inputs`` (N, NU), shared params."""
+    for n in range(states.shape[0]):
+        _step_one(states[n], inputs[n], p, dt, out[n], work)
+
+
+@numba.njit(cache=True)
+def rigid_derivative(x, alpha, omega0, u, p):
+    """Derivative of the 13 rigid states, returned as a new array (for analysis and tests)."""
+    out = np.empty(13)
+    _rigid_derivative(x, alpha, omega0, u, p, out)
+    return out
+
+
+# --- attitude helpers (pure numpy) -----------------------------------------------------------
+
+def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of R = Rz(ψ) Ry(θ) Rx(φ), body FLU -> world."""
+    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
+    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+    return np.array([
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ])
+
+
+def euler_from_quat(q: np.ndarray) -> np.ndarray:
+    """(φ, θ, ψ) [rad] of a quaternion (w, x, y, z) or an array (..., 4) of them.
+
+    At θ = ±90° (gimbal lock) φ and ψ are not separable; the split returned there is arbitrary
+    but the rotation it describes is right. The plant itself never uses Euler angles.
+    """
+    q = np.asarray(q, dtype=float)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def rotation_from_quat(q: np.ndarray) -> np.ndarray:
+    """Body-to-world rotation matrix (3, 3) of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+# --- the Python-facing plant ------------------------------------------------------------------
+
+def initial_state(
+    vehicle: VehicleParams,
+    *,
+    pos_m=(0.0, 0.0, 0.0),
+    vel_m_s=(0.0, 0.0, 0.0),
+    euler_rad=(0.0, 0.0, 0.0),
+    rates_rad_s=(0.0, 0.0, 0.0),
+    pitch_rad=None,
+    omega0_rad_s: float = 0.0,
+) -> np.ndarray:
+    """A state vector (NX,). Default: at rest on the ground at the origin, motor stopped."""
+    s = np.zeros(NX)
+    s[POS] = pos_m
+    s[VEL] = vel_m_s
+    s[QUAT] = quat_from_euler(*euler_rad)
+    s[RATES] = rates_rad_s
+    s[PITCH] = 0.0 if pitch_rad is None else pitch_rad
+    s[OMEGA0] = omega0_rad_s
+    return s
+
+
+@dataclass
+class Disturbance:
+    """External inputs for one step: wind velocity (world), force (world) and torque (body)."""
+
+    wind_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    force_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    torque_n_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+class Plant:
+    """One vehicle: state, fault and the scalar RK4 step at the physics rate.
+
+    The plant holds no clock: ``now_us`` advances by ``dt_us`` per :meth:`step`, and the caller
+    sets commands and disturbances before each step.
+    """
+
+    def __init__(self, vehicle: VehicleParams | None = None, sim: SimParams | None = None,
+                 state: np.ndarray | None = None):
+        self.vehicle = vehicle or VehicleParams()
+        self.sim = sim or SimParams()
+        self.params = pack_params(self.vehicle, self.sim)
+        self.dt_us = self.sim.dt_us
+        self.dt_s = self.sim.dt_s
+        self.now_us = 0
+        self.state = initial_state(self.vehicle) if state is None else np.array(state, float)
+        self.inputs = np.zeros(NU)
+        self.inputs[U_STUCK] = -1.0
+        self.fault: FaultSpec | None = None
+        self._next = np.empty(NX)
+        self._work = np.empty(NWORK)
+
+    # commands ---------------------------------------------------------------------------
+    def command(self, pitch_cmd_rad, omega0_cmd_rad_s: float) -> None:
+        """Set the servo and motor commands held until the next call."""
+        self.inputs[U_PITCH_CMD] = pitch_cmd_rad
+        self.inputs[U_OMEGA0_CMD] = omega0_cmd_rad_s
+
+    def disturb(self, wind_m_s=(0.0, 0.0, 0.0), force_n=(0.0, 0.0, 0.0),
+                torque_n_m=(0.0, 0.0, 0.0)) -> None:
+        self.inputs[U_WIND] = wind_m_s
+        self.inputs[U_FORCE] = force_n
+        self.inputs[U_TORQUE] = torque_n_m
+
+    def set_fault(self, fault: FaultSpec | None) -> None:
+        """Stick one propeller's pitch (at ``fault.angle_rad``, or where it is now), or clear."""
+        if fault is None:
+            self.fault = None
+            self.inputs[U_STUCK] = -1.0
+            return
+        fault.check_angle(self.vehicle)
+        i = fault.prop - 1
+        if fault.angle_rad is not None:
+            self.state[13 + i] = fault.angle_rad
+        else:
+            fault = FaultSpec(fault.prop, float(self.state[13 + i]))
+        self.fault = fault
+        self.inputs[U_STUCK] = float(i)
+
+    # stepping ---------------------------------------------------------------------------
+    def step(self) -> np.ndarray:
+        """Advance one physics step; returns the new state (a view, do not keep it)."""
+        step_kernel(self.state, self.inputs, self.params, self.dt_s, self._next, self._work)
+        self.state, self._next = self._next, self.state
+        self.now_us += self.dt_us
+        return self.state
+
+    # outputs ----------------------------------------------------------------------------
+    @property
+    def on_ground(self) -> bool:
+        return self.state[ON_GROUND] > 0.5
+
+    def euler_rad(self) -> np.ndarray:
+        return euler_from_quat(self.state[QUAT])
+
+
+class BatchPlant:
+    """N vehicles stepped together; the same compiled step as :class:`Plant`, per vehicle.
+
+    ``states`` (N, NX) and ``inputs`` (N, NU) are public arrays: set ``inputs[:, U_PITCH_CMD]``
+    etc. before each :meth:`step`.
+    """
+
+    def __init__(self, states: np.ndarray, vehicle: VehicleParams | None = None,
+                 sim: SimParams | None = None):
+        self.vehicle = vehicle or VehicleParams()
+        self.sim = sim or SimParams()
+        self.params = pack_params(self.vehicle, self.sim)
+        self.dt_s = self.sim.dt_s
+        self.dt_us = self.sim.dt_us
+        self.now_us = 0
+        self.states = np.ascontiguousarray(states, dtype=float)
+        if self.states.ndim != 2 or self.states.shape[1] != NX:
+            raise ValueError(f"states must have shape (N, {NX}), got {self.states.shape}")
+        self.inputs = np.zeros((self.states.shape[0], NU))
+        self.inputs[:, U_STUCK] = -1.0
+        self._next = np.empty_like(self.states)
+        self._work = np.empty(NWORK)
+
+    def set_fault(self, fault: FaultSpec | None) -> None:
+        """The same fault on every vehicle (see :meth:`Plant.set_fault`)."""
+        if fault is None:
+            self.inputs[:, U_STUCK] = -1.0
+            return
+        fault.check_angle(self.vehicle)
+        i = fault.prop - 1
+        if fault.angle_rad is not None:
+            self.states[:, 13 + i] = fault.angle_rad
+        self.inputs[:, U_STUCK] = float(i)
+
+    def step(self) -> np.ndarray:
+        step_batch_kernel(self.states, self.inputs, self.params, self.dt_s, self._next,
+                          self._work)
+        self.states, self._next = self._next, self.states
+        self.now_us += self.dt_us
+        return self.states
