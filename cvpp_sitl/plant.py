@@ -424,7 +424,7 @@ class BatchPlant:
         self.dt_s = self.sim.dt_s
         self.dt_us = self.sim.dt_us
         self.now_us = 0
-        self.states = np.ascontiguousarray(states, dtype=float)
+        self.states = np.array(states, dtype=float, order="C")  # a copy: the caller keeps theirs
         if self.states.ndim != 2 or self.states.shape[1] != NX:
             raise ValueError(f"states must have shape (N, {NX}), got {self.states.shape}")
         self.inputs = np.zeros((self.states.shape[0], NU))

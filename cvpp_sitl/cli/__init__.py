@@ -1,0 +1,84 @@
+"""Command-line front end: ``cvpp-sitl SUBCOMMAND ...`` (argparse only; logic lives in the library).
+
+Each subcommand lives in its own module here with ``add_parser(subparsers)``, which registers the
+parser and sets ``func`` (Namespace -> exit code). Bad user input raises :class:`UsageError` (or
+``ValueError`` from the library's validation) and becomes one line on stderr with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import math
+import sys
+
+
+class UsageError(Exception):
+    """Bad user input: reported as one line on stderr, exit code 2."""
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite float (rejects nan, inf)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def omega0_arg(text: str) -> float | str:
+    """argparse type for ``--omega0``: a finite speed in rad/s, or ``auto``."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    return finite_float(text)
+
+
+def prop_arg(text: str) -> int:
+    """argparse type for ``--stuck-prop``: 1, 2, 3 or 4."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"propeller must be 1, 2, 3 or 4, got {text!r}") from None
+    if not 1 <= value <= 4:
+        raise argparse.ArgumentTypeError(f"propeller must be 1, 2, 3 or 4, got {value}")
+    return value
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with exit code 2 and a one-line message (argparse's default prints usage too)."""
+
+    def error(self, message: str) -> None:  # noqa: D401 - argparse API
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+# Subcommand modules, in the order `--help` lists them.
+SUBCOMMANDS = ("analyze",)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .. import __version__
+
+    parser = _Parser(prog="cvpp-sitl", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"cvpp-sitl {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name in SUBCOMMANDS:
+        importlib.import_module(f"{__name__}.{name}").add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (UsageError, ValueError) as exc:
+        print(f"cvpp-sitl {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
