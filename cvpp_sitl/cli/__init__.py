@@ -54,7 +54,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 # Subcommand modules, in the order `--help` lists them.
-SUBCOMMANDS = ("analyze",)
+SUBCOMMANDS = ("bench",)
 
 
 def build_parser() -> argparse.ArgumentParser:
