@@ -629,12 +629,11 @@ class _SpeedProfile:
         s1 = self.v0 * self.t1 + 0.5 * self.a1 * self.t1 * self.t1
         if t_s < self.t1 + self.t2:
             return s1 + self.v_peak * (t_s - self.t1), self.v_peak
-        tb = t_s - self.t1 - self.t2
+        tb = t_s - self.t1 - self.t2  # time since braking began
         if tb < self.t3:
             s2 = s1 + self.v_peak * self.t2
-            return min(self.length_m, s2 + self.v_peak * tb - 0.5 * self.a3 * tb * tb), (
-                self.v_peak - self.a3 * tb
-            )
+            s = s2 + self.v_peak * tb - 0.5 * self.a3 * tb * tb
+            return min(self.length_m, s), self.v_peak - self.a3 * tb
         return self.length_m, 0.0
 
 
@@ -750,14 +749,12 @@ class _Descend:
     def step(self, ex: MissionExecutor, now_us: int, view: VehicleView):
         cfg = ex.config
         t_s = (now_us - self.t0_us) * 1e-6
-        t_acc = cfg.land_speed_m_s / cfg.accel_m_s2
+        v_land, accel = cfg.land_speed_m_s, cfg.accel_m_s2
+        t_acc = v_land / accel  # accelerate to the land speed, then keep it
         if t_s < t_acc:
-            s, v = 0.5 * cfg.accel_m_s2 * t_s * t_s, cfg.accel_m_s2 * t_s
+            s, v = 0.5 * accel * t_s * t_s, accel * t_s
         else:
-            s, v = (
-                0.5 * cfg.land_speed_m_s * t_acc + cfg.land_speed_m_s * (t_s - t_acc),
-                (cfg.land_speed_m_s),
-            )
+            s, v = 0.5 * v_land * t_acc + v_land * (t_s - t_acc), v_land
         z = max(self.start_enu_m[2] - s, view.pos_enu_m[2] - cfg.land_lead_m)
         pos = np.array([self.start_enu_m[0], self.start_enu_m[1], z])
         vel = np.array([0.0, 0.0, -v])
@@ -780,6 +777,9 @@ class _Descend:
 
 class MissionExecutor:
     """Fly mission items: a pure state machine, time and vehicle state come in as arguments.
+
+    ``items`` are the mission without home (``Mission.items``: consecutive seq, from 1), ``home``
+    is the origin of the local ENU frame and the RTL destination.
 
     Call :meth:`update` at the control rate with the simulated time; it returns the
     :class:`Setpoint` and queues :class:`MissionEvent` s, read them with :meth:`pop_events`.
@@ -805,6 +805,11 @@ class MissionExecutor:
         start_seq: int | None = None,
     ) -> None:
         self.items: tuple[MissionItem, ...] = tuple(items)
+        if self.items and self.items[0].seq == 0:
+            raise ValueError(
+                "mission item seq 0 is home in ArduPilot's numbering; pass the items without it "
+                "(Mission.from_wire_items(items).items)"
+            )
         for a, b in zip(self.items, self.items[1:], strict=False):
             if b.seq != a.seq + 1:
                 raise ValueError(
@@ -911,7 +916,7 @@ class MissionExecutor:
             pos, vel, phase, done = stage.step(self, now_us, view)
             self._ref_pos, self._ref_vel = pos, vel
             if not done:
-                return Setpoint(pos, vel, None, phase, self.current_seq, self._landed)
+                return Setpoint(pos.copy(), vel.copy(), None, phase, self.current_seq, self._landed)
             self._ref_vel = np.zeros(3)
             if isinstance(stage, _Descend):
                 self._landed = True

@@ -690,3 +690,32 @@ def test_planned_path_of_square_and_rtl():
                               rtl_altitude_m=6.0)  # fmt: skip
     assert_allclose(path, [[0, 0, 0], [0, 0, 3], [5, 0, 3], [5, 0, 6], [0, 0, 6], [0, 0, 0]],
                     atol=1e-4)  # fmt: skip
+
+
+def test_executor_refuses_the_home_item():
+    with pytest.raises(ValueError, match="seq 0 is home"):
+        MissionExecutor(Mission(items=square_items(), home=HOME).to_wire_items(), HOME)
+
+
+@given(
+    st.floats(0.0, 100.0),  # length [m]
+    st.floats(0.0, 6.0),  # initial speed [m/s]
+    st.floats(0.1, 5.0),  # speed limit [m/s]
+    st.floats(0.2, 3.0),  # acceleration [m/s^2]
+)
+def test_speed_profile_properties(length, v0, v_max, accel):
+    from cvpp_sitl.mission import _SpeedProfile
+
+    profile = _SpeedProfile.plan(length, v0, v_max, accel)
+    t = np.linspace(0.0, profile.duration_s, 400)
+    s, v = np.array([profile.sample(ti) for ti in t]).T
+    assert profile.sample(profile.duration_s + 1.0) == (length, 0.0)
+    assert np.all(np.diff(s) >= -1e-9) and s.max() <= length + 1e-9
+    assert np.all(v >= -1e-9) and v.max() <= max(v0, v_max) + 1e-9
+    dt = t[1] - t[0]
+    if v0 * v0 < 2.0 * accel * length:  # it can stop in time: the acceleration limit holds
+        assert np.all(np.abs(np.diff(v)) <= accel * dt + 1e-9)
+    if length > 1e-6:
+        assert s[-1] == pytest.approx(length, abs=1e-6)
+        # Position is the integral of speed (trapezoid rule: off by < one step at the corners).
+        assert np.trapezoid(v, t) == pytest.approx(length, abs=2.0 * v.max() * dt + 1e-9)
