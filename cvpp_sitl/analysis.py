@@ -83,13 +83,16 @@ def _c_lower_rad(vehicle: VehicleParams) -> float:
 
 
 def _check_c(vehicle: VehicleParams, c_rad) -> float:
-    c = _finite("stuck angle", c_rad)
     lo, hi = _c_lower_rad(vehicle), vehicle.pitch_limit_rad
+    try:
+        c = float(c_rad)
+    except (TypeError, ValueError):
+        c = math.nan
     tol = _REL_TOL * hi
-    if not lo - tol <= c <= hi + tol:
+    if not lo - tol <= c <= hi + tol:  # also catches nan
         raise ValueError(
-            f"stuck angle must lie within [{lo:.6g}, {hi:.6g}] rad (c_min of eq. (17) to "
-            f"α_sat), got {c:g}"
+            f"stuck angle must be a finite number within [{lo:.6g}, {hi:.6g}] rad (c_min of "
+            f"eq. (17) to alpha_sat), got {c_rad!r}"
         )
     return min(max(c, lo), hi)
 
@@ -102,7 +105,10 @@ def omega0_interval_rad_s(vehicle: VehicleParams, c_rad: float) -> tuple[float, 
 
 
 def omega0_zero_spin_rad_s(vehicle: VehicleParams, c_rad: float) -> float:
-    """Motor speed with r* = 0, eq. (20): √(mg/(4 k1 c)) [rad/s]; nan when c <= 0."""
+    """Motor speed with r* = 0, eq. (20): √(mg/(4 k1 c)) [rad/s]; nan when c <= 0.
+
+    Not checked against the admissible intervals (see :func:`zero_spin_achievable`).
+    """
     c = _finite("stuck angle", c_rad)
     if c <= 0.0:
         return math.nan
@@ -120,12 +126,15 @@ def zero_spin_achievable(vehicle: VehicleParams, c_rad: float) -> bool:
 
 
 def _check_omega0(vehicle: VehicleParams, c: float, omega0_rad_s) -> float:
-    w = _finite("omega0", omega0_rad_s)
     lo, hi = omega0_interval_rad_s(vehicle, c)
-    if not lo * (1 - _REL_TOL) <= w <= hi * (1 + _REL_TOL):
+    try:
+        w = float(omega0_rad_s)
+    except (TypeError, ValueError):
+        w = math.nan
+    if not lo * (1 - _REL_TOL) <= w <= hi * (1 + _REL_TOL):  # also catches nan
         raise ValueError(
-            f"omega0 must lie within [{lo:.6g}, {hi:.6g}] rad/s for stuck angle {c:g} rad "
-            f"(eq. (16)), got {w:g}"
+            f"omega0 must be a finite number within [{lo:.6g}, {hi:.6g}] rad/s for stuck angle "
+            f"{c:g} rad (eq. (16)), got {omega0_rad_s!r}"
         )
     return min(max(w, lo), hi)
 
@@ -806,3 +815,50 @@ def _replace_g(vehicle: VehicleParams) -> VehicleParams:
     from .params import replace
 
     return replace(vehicle, gravity_m_s2=9.81)
+
+
+def linear_report(vehicle: VehicleParams, eq: Equilibrium,
+                  psis_rad=(0.0, 0.7, 1.9, -2.6)) -> dict:
+    """Controllability of the closed forms and of the plant's Jacobian at several ψ*, in brief.
+
+    Keys: controllability_rank (closed forms of eq. (23); min over ψ*), uncontrollable_states
+    (of the closed forms), controllability_rank_plant_jacobian, plant_uncontrollable_functional
+    (coefficients of the conserved combination, normalised on ψ, |coef| > 1e-6),
+    yaw_rate_mode_eigenvalue_1_s (−2 k_γ |r*|/Iz, the r-mode of the plant's Jacobian),
+    yaw_rate_mode_pbh_margin (smallest singular value of the scaled [A − λI, B] there; 0 means
+    uncontrollable), max_rstar_term (largest entry that eq. (23) drops), max_jacobian_residual
+    (max |A_num − A − rstar_terms|, the finite-difference error).
+    """
+    ranks_paper, ranks_num, residual, states_paper = [], [], 0.0, None
+    functional = None
+    margin = math.nan
+    lam = -2.0 * vehicle.drag_rotational_n_m_s2 * abs(eq.r_star_rad_s) / vehicle.inertia_z_kg_m2
+    for psi in psis_rad:
+        a_p, b_p = jacobians_paper(vehicle, eq, psi)
+        a_n, b_n = jacobians_numeric(vehicle, eq, psi)
+        ranks_paper.append(controllable_dimension(a_p, b_p))
+        ranks_num.append(controllable_dimension(a_n, b_n))
+        residual = max(residual, float(np.abs(a_n - a_p - rstar_terms(vehicle, eq)).max()),
+                       float(np.abs(b_n - b_p).max()))
+        if states_paper is None:
+            states_paper = dominant_states(uncontrollable_functionals(a_p, b_p))
+            f = uncontrollable_functionals(a_n, b_n)
+            if f.shape[0] == 1:
+                v = f[0] / STATE_SCALE
+                v = v / v[state_index["psi"]]
+                functional = {n: float(c) for n, c in zip(STATE_NAMES, v, strict=True)
+                              if abs(c) > 1e-6}
+            a_s, b_s = _scaled(a_n, b_n)
+            margin = float(np.linalg.svd(np.hstack([a_s - lam * np.eye(12), b_s]),
+                                         compute_uv=False)[-1])
+    return {
+        "controllability_rank": min(ranks_paper),
+        "uncontrollable_states": states_paper,
+        "controllability_rank_plant_jacobian": max(ranks_num),
+        "plant_uncontrollable_functional": functional,
+        "yaw_rate_mode_eigenvalue_1_s": lam,
+        "yaw_rate_mode_pbh_margin": margin,
+        "max_rstar_term": float(np.abs(rstar_terms(vehicle, eq)).max()),
+        "max_jacobian_residual": residual,
+        "rank_rel_tol": RANK_REL_TOL,
+    }
