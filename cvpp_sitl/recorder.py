@@ -138,6 +138,16 @@ class TopicSpec:
         return tuple(out)
 
     @functools.cached_property
+    def int_positions(self) -> tuple[int, ...]:
+        """Indices of the integer-typed scalars in a CDR value tuple."""
+        out, i = [], 0
+        for f in self.fields:
+            if f.type in _INTEGER_TYPES:
+                out.extend(range(i, i + f.count))
+            i += f.count
+        return tuple(out)
+
+    @functools.cached_property
     def layout(self) -> CdrLayout:
         """CDR layout of the payload (after the 4-byte encapsulation header)."""
         return cdr_layout(self.fields)
@@ -789,6 +799,18 @@ class McapFile:
 # --------------------------------------------------------------------------------------------
 
 
+def default_log_path(directory: str | os.PathLike = "logs", prefix: str = "cvpp-sitl") -> Path:
+    """``DIRECTORY/PREFIX-YYYYmmdd-HHMMSS.mcap`` from the UTC wall clock; ``-2``, ``-3``, ...
+    appended if that file exists already."""
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
+    base = Path(directory) / f"{prefix}-{stamp}"
+    path, n = base.with_suffix(".mcap"), 1
+    while path.exists():
+        n += 1
+        path = base.with_name(f"{base.name}-{n}.mcap")
+    return path
+
+
 class Topic:
     """Handle of a registered topic, returned by :meth:`Recorder.topic`; pass it to ``write``."""
 
@@ -887,6 +909,24 @@ class Recorder:
             ``time_base`` are added.
         flush_interval_us: simulated time between chunk flushes [us] (crash loss bound).
         compression: chunk compression, ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
+
+    Typical use in the loop (``now_us`` is the loop's simulated clock and never decreases)::
+
+        rec = Recorder(default_log_path(), {"seed": seed, "params": params_dict,
+                                            "command_line": " ".join(sys.argv)})
+        rec.attach("mission.plan", plan_bytes, "application/json")
+        state = rec.topic("/plant/state")        # once; keep the handle
+        ...
+        rec.write(state, now_us, (*pos, *vel, *quat, *euler, *rates, *pitch, omega0,
+                                  stuck_angle, on_ground, stuck_prop))   # every physics step
+        rec.write_pose(now_us, pos, quat, lat, lon, alt)               # ~50 Hz, for Foxglove
+        rec.write_raw_mavlink("out", link.url, now_us, frame, msg.to_dict())
+        ...
+        rec.close()
+
+    Costs on this 2-core VM (``bench_recorder``): about 1 us per message for a tuple of Python
+    numbers, about 4 us for a numpy array whose integer fields are floats, 4-5 us for a JSON
+    message.
     """
 
     def __init__(
@@ -996,8 +1036,12 @@ class Recorder:
             try:
                 buf += pack(t, t, _CDR_LE, *values)
             except (struct.error, TypeError):
-                # slow path (dict, integers given as floats, ...); raises ValueError if wrong
-                buf += pack(t, t, _CDR_LE, *self._coerce(topic, values))
+                # slower path (a numpy array with integer fields as floats, a dict, ...)
+                coerced = self._coerce(topic, values)  # raises ValueError if wrong
+                try:
+                    buf += pack(t, t, _CDR_LE, *coerced)
+                except (struct.error, TypeError) as exc:
+                    raise ValueError(f"{topic.name}: values do not fit the schema: {exc}") from None
         else:
             data = encode_json(values)
             buf += _MSG_HEADER.pack(OP_MESSAGE, _MSG_FIXED + len(data), topic.channel_id, 0, t, t)
@@ -1007,8 +1051,22 @@ class Recorder:
             self._flush(now_us)
 
     def _coerce(self, topic: Topic, values: Any) -> list:
-        """Slow path: dicts by field name, and integer fields given as floats."""
+        """Values as ``pack`` wants them: integer fields given as floats (a numpy array) become
+        ints (a couple of microseconds); dicts by field name are flattened (slow)."""
         spec = topic.spec
+        if not isinstance(values, Mapping):
+            quick = values.tolist() if hasattr(values, "tolist") else list(values)
+            if len(quick) == len(spec.flat_names):
+                try:
+                    for i in spec.int_positions:
+                        v = quick[i]
+                        if int(v) != v:
+                            break
+                        quick[i] = int(v)
+                    else:
+                        return quick
+                except (TypeError, ValueError, OverflowError):
+                    pass
         if isinstance(values, Mapping):
             flat: list = []
             missing = [f.name for f in spec.fields if f.name not in values]

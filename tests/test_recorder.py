@@ -684,3 +684,12 @@ def test_bench_recorder_prints_cost() -> None:
     state_only = recmod.bench_recorder(n=20_000, mix=False)
     print(f"recorder: {mix:.2f} us/msg (topic mix), {state_only:.2f} us/msg (/plant/state)")
     assert mix > 0 and state_only > 0
+
+
+def test_default_log_path_is_new_each_time(tmp_path: Path) -> None:
+    first = recmod.default_log_path(tmp_path / "logs")
+    assert first.parent == tmp_path / "logs" and first.suffix == ".mcap"
+    first.parent.mkdir()
+    first.write_bytes(b"")
+    second = recmod.default_log_path(tmp_path / "logs")
+    assert second != first and not second.exists()
