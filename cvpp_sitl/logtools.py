@@ -884,7 +884,7 @@ def recover(
         raise LogError("recover writes a new file: choose an --out other than the input")
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        f = rec.McapFile(out)
+        f = rec.McapFile(out, compression="zstd")  # offline: the smaller file wins
         _copy(s, f, chunk_interval_us)
         f.finish()
     except OSError as exc:

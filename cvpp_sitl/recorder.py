@@ -24,7 +24,7 @@ Design, and why
   index. The tests read every file back with ``mcap.reader.make_reader`` and check CRCs with
   ``mcap.stream_reader.StreamReader``.
 * **Flush policy.** Messages accumulate in the current chunk. The first write at or after
-  ``next_flush_us`` closes the chunk (zstd-compressed by default, with message indexes) and hands
+  ``next_flush_us`` closes the chunk (lz4-compressed by default, with message indexes) and hands
   it to the OS with one ``os.write`` on an unbuffered descriptor; ``next_flush_us`` then moves to
   ``now_us + flush_interval_us``. So the file on disk always ends at a record boundary that
   covers everything logged up to less than ``flush_interval_us`` (100 ms) of simulated time ago,
@@ -576,7 +576,7 @@ class McapFile:
     writes the chunk and clears both *in place* (so callers may keep references to them).
     """
 
-    def __init__(self, path: str | os.PathLike, compression: str = "zstd") -> None:
+    def __init__(self, path: str | os.PathLike, compression: str = "lz4") -> None:
         if compression not in _COMPRESSION_NAMES:
             raise ValueError(f"compression must be one of {sorted(_COMPRESSION_NAMES)}")
         self.compression = compression
@@ -908,7 +908,9 @@ class Recorder:
             strings are stored as JSON. ``cvpp_sitl_version``, ``wall_clock_start_utc`` and
             ``time_base`` are added.
         flush_interval_us: simulated time between chunk flushes [us] (crash loss bound).
-        compression: chunk compression, ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
+        compression: chunk compression, ``"lz4"`` (default), ``"zstd"`` or ``"none"``. On
+            plant-state data lz4 saves about 25 % of the file for 0.15 us per message, zstd
+            about 35 % for 0.45 us; the loop's budget at 50x real time favours lz4.
 
     Typical use in the loop (``now_us`` is the loop's simulated clock and never decreases)::
 
@@ -934,7 +936,7 @@ class Recorder:
         path: str | os.PathLike,
         metadata: Mapping[str, Any] | None = None,
         flush_interval_us: int = 100_000,
-        compression: str = "zstd",
+        compression: str = "lz4",
     ) -> None:
         if not isinstance(flush_interval_us, int) or flush_interval_us <= 0:
             raise ValueError(

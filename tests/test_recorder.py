@@ -175,7 +175,7 @@ def test_mcap_library_reads_file_and_summary(written: tuple[Path, dict[str, list
 def test_indexes_point_at_the_right_records(written: tuple[Path, dict[str, list]]) -> None:
     """Chunk indexes and message indexes (what Foxglove's indexed reader seeks with) address
     the records they describe."""
-    import zstandard
+    import lz4.frame
 
     path, _ = written
     data = path.read_bytes()
@@ -188,8 +188,8 @@ def test_indexes_point_at_the_right_records(written: tuple[Path, dict[str, list]
         with path.open("rb") as f:
             f.seek(ci.chunk_start_offset)
             chunk = next(iter(StreamReader(f, skip_magic=True, emit_chunks=True).records))
-        assert chunk.compression == ci.compression == "zstd"
-        raw = zstandard.ZstdDecompressor().decompress(chunk.data, chunk.uncompressed_size)
+        assert chunk.compression == ci.compression == "lz4"
+        raw = lz4.frame.decompress(chunk.data)
         assert len(raw) == ci.uncompressed_size
         for channel_id, offset in ci.message_index_offsets.items():
             opcode, _, ch, records_len = struct.unpack_from("<BQHI", data, offset)
@@ -693,3 +693,17 @@ def test_default_log_path_is_new_each_time(tmp_path: Path) -> None:
     first.write_bytes(b"")
     second = recmod.default_log_path(tmp_path / "logs")
     assert second != first and not second.exists()
+
+
+@pytest.mark.parametrize("compression", ["none", "lz4", "zstd"])
+def test_every_compression_reads_back_in_mcap(tmp_path: Path, compression: str) -> None:
+    path = tmp_path / f"{compression}.mcap"
+    with Recorder(path, compression=compression, flush_interval_us=50_000) as rec:
+        _write_state_steps(rec, 0, 400)
+    with path.open("rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        times = [m.log_time for _, _, m in reader.iter_messages(topics=["/plant/state"])]
+        assert {c.compression for c in reader.get_summary().chunk_indexes} == {
+            "" if compression == "none" else compression
+        }
+    assert times == [k * 1_000_000 for k in range(400)]
