@@ -54,7 +54,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 # Subcommand modules, in the order `--help` lists them.
-SUBCOMMANDS = ("bench",)
+SUBCOMMANDS = ("analyze", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -78,6 +78,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `cvpp-sitl analyze | head`: the reader left, nothing to report
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":
