@@ -33,9 +33,11 @@ Design, and why
   attachment and metadata indexes) and the footer: a complete, indexed file.
 * **No writer thread.** A chunk is roughly 30-60 KB per 100 ms of simulated time; ``os.write``
   of that into the page cache costs some tens of microseconds, amortised well below 1 us per
-  message. A background thread would not help under the GIL: it only runs at the interpreter's
-  5 ms switch interval while the loop is busy, which at 50x real time is 250 ms of simulated time
-  and would break the 100 ms crash guarantee. The loop therefore never waits on the disk itself,
+  message. A background thread does not help under the GIL: while the loop is busy the thread
+  gets the interpreter only at the 5 ms switch interval. Measured here: a busy loop handing a
+  40 KB chunk every 2 ms of wall time (100 ms of simulated time at 50x) to a writer thread saw
+  the queue grow, with a median 0.6 s of wall time (30 s simulated) between hand-off and write,
+  which breaks the 100 ms crash guarantee. The loop therefore never waits on the disk itself,
   only on the kernel's page cache.
 * **Failure.** Any ``OSError`` (unwritable path, full disk, I/O error) logs one warning on the
   ``cvpp_sitl.recorder`` logger, sets :attr:`Recorder.error`, and turns every later call into a
@@ -49,6 +51,7 @@ from __future__ import annotations
 
 import base64
 import datetime as _dt
+import errno
 import functools
 import itertools
 import json
@@ -677,6 +680,8 @@ class McapFile:
         view = memoryview(data)
         while view:
             n = os.write(self._fd, view)  # type: ignore[arg-type]
+            if n <= 0:
+                raise OSError(errno.ENOSPC, "the file accepts no more data")
             view = view[n:]
         self._crc = zlib.crc32(data, self._crc)
         self._pos += len(data)
@@ -976,6 +981,11 @@ class Recorder:
         """True while the recorder is writing (not closed, no I/O error)."""
         return not self._closed
 
+    @property
+    def bytes_written(self) -> int:
+        """Bytes handed to the OS so far (the file's size once flushed)."""
+        return self._file._pos if self._file is not None else 0
+
     def _fail(self, exc: OSError) -> None:
         reason = exc.strerror or str(exc)
         if exc.filename and Path(exc.filename) != self.path:
@@ -1264,6 +1274,7 @@ class NullRecorder:
     path = None
     error: str | None = None
     ok = False
+    bytes_written = 0
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         self._topics: dict[str, Topic] = {}
