@@ -1,0 +1,433 @@
+"""The vehicle's MAVLink parameters: a table of definitions (data) and a validated store.
+
+:data:`PARAM_TABLE` is the complete list, in the index order clients see over the parameter
+protocol. Each entry names its MAVLink type (``REAL32`` or ``INT32``), default, inclusive range,
+unit and meaning; entries marked ``reboot_required`` (the vehicle's physical parameters of Table 1,
+the control rate, the system id) only take effect when the vehicle is rebuilt: their
+descriptions say so.
+
+:class:`ParamStore` holds the current values: REAL32 values as Python floats (exact doubles; the
+wire carries float32, and a float32 that rounds to the stored value counts as "unchanged"), INT32
+values as Python ints. :meth:`ParamStore.set` refuses non-finite, out-of-range, non-integer (for
+INT32) and unknown values with a :class:`ParamError` whose message is a sentence a user can act
+on. Every accepted change is queued as ``(name, value)``; the runtime drains the queue with
+:meth:`ParamStore.drain_changes` and applies what it can.
+
+Persistence: :meth:`ParamStore.save` writes a plain text file, one ``NAME VALUE`` per line with
+``#`` comments (the format MAVProxy's ``param load`` reads); :meth:`ParamStore.load` reads it back
+(also ``NAME,VALUE``). Only values that differ from the defaults need to be in a file; unknown
+names and invalid values are an error naming the line.
+
+Conventions chosen here (documented per entry too):
+
+- ``SIM_NOISE_SNR`` is the paper's measurement-noise SNR in dB; 0 turns noise off (the physics
+  default), any value in (0, 120] turns it on.
+- ``SIM_OMEGA0`` 0 means "choose ω0 automatically"; ``CTL_OMEGA0_AUTO`` = 1 lets the controller
+  retune ω0 toward the zero-spin value after a fault (NOTES item 7).
+- ``SIM_WIND_DIR`` is in degrees, the direction the wind blows FROM, clockwise from North
+  (ArduPilot's convention, what a MAVProxy user expects); the runtime converts it once.
+- Speeds, altitudes and radii of the WPNAV/LAND/RTL family are in ArduPilot's cm and cm/s, as
+  MAVProxy and QGroundControl display them; convert with the ``cm_to_m`` helper below.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, fields
+from enum import IntEnum
+from pathlib import Path
+
+from .params import VehicleParams
+
+__all__ = [
+    "ParamType",
+    "ParamDef",
+    "ParamError",
+    "ParamStore",
+    "PARAM_TABLE",
+    "VEHICLE_PARAM_FIELDS",
+    "MAX_NAME_LEN",
+    "vehicle_params",
+    "float32",
+    "cm_to_m",
+]
+
+MAX_NAME_LEN = 16  # PARAM_VALUE.param_id is char[16]
+
+
+class ParamType(IntEnum):
+    """The two MAV_PARAM_TYPE values this vehicle uses."""
+
+    INT32 = 6  # MAV_PARAM_TYPE_INT32
+    REAL32 = 9  # MAV_PARAM_TYPE_REAL32
+
+
+def float32(value: float) -> float:
+    """Round a Python float to the nearest IEEE single (what a PARAM_VALUE carries)."""
+    return struct.unpack("<f", struct.pack("<f", value))[0]
+
+
+@dataclass(frozen=True)
+class ParamDef:
+    """One parameter: MAVLink name, type, default, inclusive range, unit and meaning."""
+
+    name: str
+    type: ParamType
+    default: float
+    min: float
+    max: float
+    unit: str
+    description: str
+    reboot_required: bool = False
+    choices: tuple[int, ...] | None = None  # INT32 only: the allowed values, if not a range
+
+    def __post_init__(self) -> None:
+        if not (1 <= len(self.name) <= MAX_NAME_LEN) or not self.name.isascii():
+            raise ValueError(f"parameter name {self.name!r} must be 1..{MAX_NAME_LEN} ASCII chars")
+        if self.name != self.name.upper() or " " in self.name:
+            raise ValueError(f"parameter name {self.name!r} must be upper case without spaces")
+        for key in ("default", "min", "max"):
+            if not math.isfinite(getattr(self, key)):
+                raise ValueError(f"{self.name}: {key} must be finite")
+        if not self.min <= self.default <= self.max:
+            raise ValueError(
+                f"{self.name}: default {self.default} outside [{self.min}, {self.max}]"
+            )
+        if self.type is ParamType.INT32:
+            for key in ("default", "min", "max"):
+                value = getattr(self, key)
+                if value != int(value) or not -(2**31) <= value < 2**31:
+                    raise ValueError(f"{self.name}: INT32 {key} must be an int32, got {value}")
+            if self.choices is not None and int(self.default) not in self.choices:
+                raise ValueError(f"{self.name}: default {self.default} not in {self.choices}")
+        elif self.choices is not None:
+            raise ValueError(f"{self.name}: choices are for INT32 parameters only")
+
+    def full_description(self) -> str:
+        text = self.description
+        if self.reboot_required:
+            text += " (reboot required)"
+        return text
+
+
+class ParamError(ValueError):
+    """A parameter value or name was refused; the message says why in one sentence."""
+
+
+_D = VehicleParams()  # Table 1: the defaults of the VEH_* parameters come from here, not copies
+
+# (parameter name, VehicleParams field): the vehicle parameters that map 1:1 onto Table 1.
+VEHICLE_PARAM_FIELDS: tuple[tuple[str, str], ...] = (
+    ("VEH_MASS", "mass_kg"),
+    ("VEH_GRAVITY", "gravity_m_s2"),
+    ("VEH_IXX", "inertia_x_kg_m2"),
+    ("VEH_IYY", "inertia_y_kg_m2"),
+    ("VEH_IZZ", "inertia_z_kg_m2"),
+    ("VEH_ARM_LEN", "arm_length_m"),
+    ("VEH_K1", "k1_force"),
+    ("VEH_K2", "k2_torque"),
+    ("VEH_K3", "k3_torque"),
+    ("VEH_K4", "k4_torque"),
+    ("VEH_PITCH_LIM", "pitch_limit_rad"),
+    ("VEH_PITCH_RATE", "pitch_rate_limit_rad_s"),
+    ("VEH_OMEGA_MAX", "omega_max_rad_s"),
+    ("VEH_OMEGA_RATE", "omega_rate_limit_rad_s2"),
+    ("VEH_DRAG_LIN", "drag_linear_n_s2_m2"),
+    ("VEH_DRAG_ROT", "drag_rotational_n_m_s2"),
+    ("SIM_SERVO_HZ", "servo_cutoff_hz"),
+    ("VEH_GND_FRIC", "ground_friction"),
+)
+
+_R, _I = ParamType.REAL32, ParamType.INT32
+
+
+def _veh(name: str, lo: float, hi: float, unit: str, what: str) -> ParamDef:
+    field = dict(VEHICLE_PARAM_FIELDS)[name]
+    return ParamDef(name, _R, getattr(_D, field), lo, hi, unit,
+                    f"{what} (VehicleParams.{field})", reboot_required=True)
+
+
+PARAM_TABLE: tuple[ParamDef, ...] = (
+    # --- system ---------------------------------------------------------------------------
+    ParamDef("SYSID_THISMAV", _I, 1, 1, 255, "", "MAVLink system id of this vehicle",
+             reboot_required=True),
+    ParamDef("SYS_FAILURE_EN", _I, 0, 0, 1, "",
+             "1 allows failure injection by MAV_CMD_INJECT_FAILURE (as PX4); 0 refuses it"),
+    ParamDef("ARMING_CHECK", _I, 1, 0, 65535, "",
+             "Pre-arm checks: 0 skips them, any other value runs all of them (ArduPilot)"),
+    ParamDef("FS_GCS_ENABLE", _I, 0, 0, 5, "",
+             "Ground-station loss failsafe: 0 off, 1 RTL, 5 LAND (other values act as 1)"),
+    ParamDef("FS_GCS_TIMEOUT", _R, 5.0, 2.0, 120.0, "s",
+             "Time without a ground-station HEARTBEAT before the GCS failsafe triggers"),
+    ParamDef("DISARM_DELAY", _I, 10, 0, 127, "s",
+             "Auto-disarm after this long landed while armed; 0 disables auto-disarm"),
+    # --- navigation (ArduPilot units: cm, cm/s) --------------------------------------------
+    ParamDef("WPNAV_SPEED", _R, 200.0, 20.0, 2000.0, "cm/s", "Horizontal speed between waypoints"),
+    ParamDef("WPNAV_SPEED_UP", _R, 250.0, 10.0, 1000.0, "cm/s", "Climb speed in missions/guided"),
+    ParamDef("WPNAV_SPEED_DN", _R, 150.0, 10.0, 500.0, "cm/s", "Descent speed in missions/guided"),
+    ParamDef("WPNAV_RADIUS", _R, 100.0, 5.0, 1000.0, "cm",
+             "Distance at which a waypoint counts as reached"),
+    ParamDef("LAND_SPEED", _R, 50.0, 30.0, 200.0, "cm/s", "Descent speed of the final landing"),
+    ParamDef("RTL_ALT", _R, 1500.0, 0.0, 30000.0, "cm",
+             "Altitude above home for the return leg of RTL; 0 returns at the current altitude"),
+    # --- simulation (ArduPilot SIM_* style) ------------------------------------------------
+    ParamDef("SIM_STUCK_PROP", _I, 0, 0, 4, "",
+             "Propeller whose pitch servo is stuck, 1..4 (paper numbering); 0 = none"),
+    ParamDef("SIM_STUCK_ANGLE", _R, 0.0, -_D.pitch_limit_rad, _D.pitch_limit_rad, "rad",
+             "Pitch angle c at which the stuck propeller is held, within +-alpha_sat"),
+    ParamDef("SIM_OMEGA0", _R, 0.0, 0.0, _D.omega_max_rad_s, "rad/s",
+             "Common propeller spin rate omega0; 0 = choose automatically"),
+    ParamDef("SIM_NOISE_SNR", _R, 0.0, 0.0, 120.0, "dB",
+             "Measurement noise as signal-to-noise ratio (paper: 20 dB); 0 = noise off"),
+    ParamDef("SIM_WIND_SPD", _R, 0.0, 0.0, 30.0, "m/s", "Mean horizontal wind speed"),
+    ParamDef("SIM_WIND_DIR", _R, 0.0, 0.0, 360.0, "deg",
+             "Direction the mean wind blows FROM, clockwise from North (ArduPilot convention)"),
+    ParamDef("SIM_GUST_STD", _R, 0.0, 0.0, 20.0, "m/s",
+             "Standard deviation of gusts per world axis (Gauss-Markov); 0 = no gusts"),
+    ParamDef("SIM_GUST_TAU", _R, 2.0, 0.1, 60.0, "s", "Correlation time of the gusts"),
+    ParamDef("SIM_SPEEDUP", _R, 1.0, 0.0, 1000.0, "",
+             "Simulated seconds per wall-clock second; 0 = as fast as possible"),
+    _veh("SIM_SERVO_HZ", 0.0, 1000.0, "Hz", "Pitch-servo first-order cutoff; 0 = ideal servo"),
+    ParamDef("SIM_GROUND", _I, 1, 0, 1, "", "1 = ground contact at z = 0; 0 = no ground",
+             reboot_required=True),
+    # --- controller ------------------------------------------------------------------------
+    ParamDef("CTL_RATE_HZ", _I, 500, 50, 1000, "Hz",
+             "Onboard controller rate; must divide the physics rate", reboot_required=True,
+             choices=(50, 100, 125, 200, 250, 500, 1000)),
+    ParamDef("CTL_OMEGA0_AUTO", _I, 1, 0, 1, "",
+             "1 = after a fault, retune omega0 toward the zero-spin value (eq. (20)) if "
+             "achievable; 0 = hold omega0 (the paper's assumption)"),
+    # --- vehicle (Table 1) -----------------------------------------------------------------
+    _veh("VEH_MASS", 0.05, 100.0, "kg", "Vehicle mass m"),
+    _veh("VEH_GRAVITY", 1.0, 20.0, "m/s/s", "Gravitational acceleration g"),
+    _veh("VEH_IXX", 1e-5, 100.0, "kg.m.m", "Moment of inertia about body x"),
+    _veh("VEH_IYY", 1e-5, 100.0, "kg.m.m", "Moment of inertia about body y"),
+    _veh("VEH_IZZ", 1e-5, 100.0, "kg.m.m", "Moment of inertia about body z"),
+    _veh("VEH_ARM_LEN", 0.01, 10.0, "m", "Arm length l (centre to propeller)"),
+    _veh("VEH_K1", 1e-9, 1e-2, "N/(rad/s)^2/rad", "Thrust coefficient k1"),
+    _veh("VEH_K2", 0.0, 1e-3, "N.m/(rad/s)^2", "Torque coefficient k2"),
+    _veh("VEH_K3", 0.0, 1e-3, "N.m/(rad/s)^2/rad^2", "Torque coefficient k3"),
+    _veh("VEH_K4", 0.0, 1e-1, "N.m/(rad/s)/rad", "Torque coefficient k4"),
+    _veh("VEH_PITCH_LIM", 0.01, 1.5, "rad", "Propeller pitch limit alpha_sat"),
+    _veh("VEH_PITCH_RATE", 0.1, 1000.0, "rad/s", "Propeller pitch rate limit d_alpha"),
+    _veh("VEH_OMEGA_MAX", 10.0, 10000.0, "rad/s", "Maximum spin rate omega_max"),
+    _veh("VEH_OMEGA_RATE", 1.0, 1e6, "rad/s/s", "Spin acceleration limit d_omega"),
+    _veh("VEH_DRAG_LIN", 0.0, 10.0, "N.s^2/m^2", "Translational drag coefficient k_beta"),
+    _veh("VEH_DRAG_ROT", 0.0, 10.0, "N.m.s^2", "Rotational drag coefficient k_gamma"),
+    _veh("VEH_GND_FRIC", 0.0, 2.0, "", "Coulomb friction coefficient of the landing gear"),
+)
+
+
+def _check_table(table: tuple[ParamDef, ...]) -> None:
+    names = [d.name for d in table]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise ValueError(f"duplicate parameter names {dupes}")
+
+
+_check_table(PARAM_TABLE)
+
+
+class ParamStore:
+    """Current values of a parameter table, validated, with a change queue and persistence.
+
+    ``overrides`` (name -> value) replace defaults at construction; they are validated like
+    :meth:`set` but queue no change notification. Iteration yields the names in index order.
+    """
+
+    def __init__(
+        self,
+        table: Iterable[ParamDef] = PARAM_TABLE,
+        overrides: Mapping[str, float] | None = None,
+    ) -> None:
+        self._defs: tuple[ParamDef, ...] = tuple(table)
+        _check_table(self._defs)
+        self._index = {d.name: i for i, d in enumerate(self._defs)}
+        self._values: list[float | int] = [self._coerce_default(d) for d in self._defs]
+        self._changes: list[tuple[str, float | int]] = []
+        for name, value in (overrides or {}).items():
+            self._values[self._index_or_raise(name)] = self.validate(name, value)
+
+    @staticmethod
+    def _coerce_default(d: ParamDef) -> float | int:
+        return int(d.default) if d.type is ParamType.INT32 else float(d.default)
+
+    # --- lookup ---------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self._defs)
+
+    def __iter__(self) -> Iterator[str]:
+        return (d.name for d in self._defs)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._index
+
+    def _index_or_raise(self, name: str) -> int:
+        try:
+            return self._index[name]
+        except (KeyError, TypeError):
+            raise ParamError(f"unknown parameter {name!r}") from None
+
+    def index_of(self, name: str) -> int:
+        """Index of ``name`` in the table (the PARAM_VALUE.param_index); ParamError if unknown."""
+        return self._index_or_raise(name)
+
+    def definition(self, name_or_index: str | int) -> ParamDef:
+        """The definition by name or by index; ParamError if there is none."""
+        if isinstance(name_or_index, int):
+            if not 0 <= name_or_index < len(self._defs):
+                raise ParamError(f"no parameter with index {name_or_index}")
+            return self._defs[name_or_index]
+        return self._defs[self._index_or_raise(name_or_index)]
+
+    @property
+    def definitions(self) -> tuple[ParamDef, ...]:
+        return self._defs
+
+    def get(self, name: str) -> float | int:
+        """Current value: int for INT32, float for REAL32. ParamError if unknown."""
+        return self._values[self._index_or_raise(name)]
+
+    def wire_value(self, name: str) -> float:
+        """The value as a PARAM_VALUE float: INT32 as a plain C cast (ArduPilot style)."""
+        return float32(float(self.get(name)))
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {d.name: v for d, v in zip(self._defs, self._values, strict=True)}
+
+    # --- validation and change ------------------------------------------------------------
+    def validate(self, name: str, value: object) -> float | int:
+        """The value ``name`` would hold after ``set(name, value)``; ParamError if refused."""
+        d = self.definition(name)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ParamError(f"{name} needs a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ParamError(f"{name} must be a finite number, got {value!r}")
+        unit = f" {d.unit}" if d.unit else ""
+        if d.type is ParamType.INT32:
+            if value != int(value):
+                raise ParamError(f"{name} is an integer parameter, got {value!r}")
+            ivalue = int(value)
+            if d.choices is not None and ivalue not in d.choices:
+                allowed = ", ".join(str(c) for c in d.choices)
+                raise ParamError(f"{name} must be one of {allowed}, got {ivalue}")
+            if not d.min <= ivalue <= d.max:
+                raise ParamError(
+                    f"{name} must be in [{int(d.min)}, {int(d.max)}]{unit}, got {ivalue}"
+                )
+            return ivalue
+        fvalue = float(value)
+        # A float32 on the wire that rounds to a bound counts as that bound.
+        for bound in (d.min, d.max):
+            if fvalue != bound and float32(fvalue) == float32(bound):
+                fvalue = bound
+        if not d.min <= fvalue <= d.max:
+            raise ParamError(f"{name} must be in [{d.min:g}, {d.max:g}]{unit}, got {fvalue:g}")
+        return fvalue
+
+    def set(self, name: str, value: object) -> bool:
+        """Validate and store; queue ``(name, value)`` if the value changed.
+
+        Returns True if the stored value changed. A REAL32 value that equals the current one in
+        float32 (a GCS echoing what it read) is no change and keeps the exact stored value.
+        Raises :class:`ParamError` (a ValueError) with the reason if refused.
+        """
+        i = self._index_or_raise(name)
+        new = self.validate(name, value)
+        old = self._values[i]
+        if new == old:
+            return False
+        if self._defs[i].type is ParamType.REAL32 and float32(new) == float32(old):
+            return False
+        self._values[i] = new
+        self._changes.append((name, new))
+        return True
+
+    def drain_changes(self) -> list[tuple[str, float | int]]:
+        """All accepted changes since the last call, oldest first, and clear the queue."""
+        changes, self._changes = self._changes, []
+        return changes
+
+    def reset_defaults(self) -> list[str]:
+        """Set every parameter back to its default (queueing changes); returns changed names."""
+        changed = []
+        for d in self._defs:
+            if self.set(d.name, self._coerce_default(d)):
+                changed.append(d.name)
+        return changed
+
+    def non_default(self) -> dict[str, float | int]:
+        """The parameters whose value differs from the default."""
+        return {
+            d.name: v
+            for d, v in zip(self._defs, self._values, strict=True)
+            if v != self._coerce_default(d)
+        }
+
+    # --- persistence ----------------------------------------------------------------------
+    def save(self, path: str | os.PathLike, *, only_changed: bool = False) -> None:
+        """Write ``NAME VALUE`` lines (all parameters, or only non-defaults), atomically."""
+        path = Path(path)
+        values = self.non_default() if only_changed else self.as_dict()
+        lines = ["# cvpp-sitl parameters: NAME VALUE per line (MAVProxy param format)"]
+        for name, value in values.items():
+            text = str(value) if isinstance(value, int) else repr(float(value))
+            lines.append(f"{name} {text}")
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("\n".join(lines) + "\n")
+        os.replace(tmp, path)
+
+    @staticmethod
+    def read_file(path: str | os.PathLike) -> dict[str, float]:
+        """Parse a parameter file into name -> value without applying it (ValueError if bad)."""
+        result: dict[str, float] = {}
+        text = Path(path).read_text()
+        for lineno, raw in enumerate(text.splitlines(), start=1):
+            line = raw.split("#", 1)[0].strip()
+            if not line:
+                continue
+            parts = line.replace(",", " ").split()
+            if len(parts) != 2:
+                raise ValueError(f"{path}:{lineno}: expected 'NAME VALUE', got {raw.strip()!r}")
+            name, text_value = parts
+            try:
+                value = float(text_value)
+            except ValueError:
+                raise ValueError(f"{path}:{lineno}: {text_value!r} is not a number") from None
+            result[name.upper()] = value
+        return result
+
+    def load(self, path: str | os.PathLike) -> list[str]:
+        """Apply a parameter file; all or nothing. Returns the names whose value changed.
+
+        Raises ValueError naming the file and parameter for unknown names or refused values
+        (nothing is applied then).
+        """
+        values = self.read_file(path)
+        checked = {}
+        for name, value in values.items():
+            if name not in self._index:
+                raise ValueError(f"{path}: unknown parameter {name}")
+            try:
+                checked[name] = self.validate(name, value)
+            except ParamError as err:
+                raise ValueError(f"{path}: {err}") from None
+        return [name for name, value in checked.items() if self.set(name, value)]
+
+
+def vehicle_params(store: ParamStore, base: VehicleParams | None = None) -> VehicleParams:
+    """The VehicleParams the VEH_* (and SIM_SERVO_HZ) parameters describe (ValueError if bad)."""
+    base = base or VehicleParams()
+    values = {f.name: getattr(base, f.name) for f in fields(base)}
+    for pname, field in VEHICLE_PARAM_FIELDS:
+        if pname in store:
+            values[field] = float(store.get(pname))
+    return VehicleParams(**values)
+
+
+def cm_to_m(value_cm: float) -> float:
+    """ArduPilot cm (or cm/s) parameter -> m (or m/s)."""
+    return value_cm / 100.0
