@@ -84,6 +84,13 @@ def batch_vehicle_s_per_s(sizes=(1, 100, 1000), sim_s: float = 0.5, repeats: int
     return result
 
 
+def recorder_us_per_msg() -> float:
+    """Flight recorder cost per message, a realistic topic mix, open and close included [µs]."""
+    from .recorder import bench_recorder
+
+    return _best_of(3, lambda: bench_recorder(n=50_000))
+
+
 def machine() -> dict:
     return {
         "python": platform.python_version(),
@@ -122,4 +129,5 @@ def default_sections() -> list[tuple[str, Callable[[], object]]]:
     return [
         ("plant_step_us", plant_step_us),
         ("batch_vehicle_s_per_s", batch_vehicle_s_per_s),
+        ("recorder_us_per_msg", recorder_us_per_msg),
     ]
