@@ -1,0 +1,159 @@
+"""Commander: flight modes, arming rules, GUIDED/AUTO/RTL/LAND references, auto-disarm, failsafe."""
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from pymavlink.dialects.v20 import common as mavlink
+
+from cvpp_sitl.commander import (
+    ACCEPTED,
+    DENIED,
+    FAILED,
+    GROUND_IDLE_DEPTH_M,
+    Commander,
+    CommanderConfig,
+)
+from cvpp_sitl.dialect import CopterMode
+from cvpp_sitl.frames import PX4_DEFAULT_HOME
+from cvpp_sitl.link import commands as lc
+from cvpp_sitl.mission import MissionItem, Phase, VehicleView
+
+ORIGIN = lc.Origin(link_id=0, sysid=255, compid=190)
+GROUND = VehicleView(np.zeros(3), np.zeros(3), True)
+
+
+def air(x=0.0, y=0.0, z=5.0):
+    return VehicleView(np.array([x, y, z]), np.zeros(3), False)
+
+
+def cmd(cls, *args, **kw):
+    return cls(*args, origin=ORIGIN, **kw)
+
+
+def armed_in(mode, view=GROUND, **config):
+    c = Commander(PX4_DEFAULT_HOME, CommanderConfig(**config))
+    c.handle(cmd(lc.SetMode, CopterMode.GUIDED), 0, view)
+    assert c.handle(cmd(lc.Arm), 0, view).result == ACCEPTED
+    if mode != CopterMode.GUIDED:
+        c.handle(cmd(lc.SetMode, mode), 0, view)
+    return c
+
+
+def square_items():
+    wp = [MissionItem(seq=1, command=mavlink.MAV_CMD_NAV_TAKEOFF, z=5.0)]
+    for i, (lat, lon) in enumerate([(47.3978, 8.5456), (47.3978, 8.5457)], start=2):
+        wp.append(MissionItem(seq=i, command=mavlink.MAV_CMD_NAV_WAYPOINT, x=lat, y=lon, z=5.0))
+    wp.append(MissionItem(seq=4, command=mavlink.MAV_CMD_NAV_LAND))
+    return tuple(wp)
+
+
+def test_disarmed_gives_no_reference_and_arming_rules_follow_arducopter():
+    c = Commander(PX4_DEFAULT_HOME)
+    assert c.update(0, GROUND) is None
+    c.mission = square_items()
+    c.handle(cmd(lc.SetMode, CopterMode.AUTO), 0, GROUND)
+    d = c.handle(cmd(lc.Arm), 0, GROUND)
+    assert d.result == DENIED and "not armable" in d.text
+    assert c.handle(cmd(lc.Arm, force=True), 0, GROUND).result == ACCEPTED
+    c2 = Commander(PX4_DEFAULT_HOME)
+    d = c2.handle(cmd(lc.Arm), 0, GROUND, prearm_failure="estimator not settled")
+    assert d.result == DENIED and "PreArm: estimator not settled" == d.text
+    assert not c2.armed
+
+
+def test_guided_takeoff_needs_arming_and_guided():
+    c = Commander(PX4_DEFAULT_HOME)
+    assert c.handle(cmd(lc.Takeoff, 5.0), 0, GROUND).result == FAILED
+    c = armed_in(CopterMode.LOITER)
+    assert c.handle(cmd(lc.Takeoff, 5.0), 0, GROUND).result == FAILED
+    c = armed_in(CopterMode.GUIDED)
+    assert c.update(0, GROUND).pos_enu_m[2] == -GROUND_IDLE_DEPTH_M  # idle, pressed down
+    assert c.handle(cmd(lc.Takeoff, 5.0), 0, GROUND).result == ACCEPTED
+    sp = c.update(1000, GROUND)
+    assert_allclose(sp.pos_enu_m, [0, 0, 5.0])
+    assert sp.phase == Phase.TAKEOFF
+
+
+def test_disarm_in_the_air_needs_force():
+    c = armed_in(CopterMode.GUIDED)
+    assert c.handle(cmd(lc.Disarm), 0, air()).result == DENIED and c.armed
+    assert c.handle(cmd(lc.Disarm, force=True), 0, air()).result == ACCEPTED and not c.armed
+
+
+def test_auto_waits_on_the_ground_for_mission_start():
+    c = armed_in(CopterMode.GUIDED)
+    assert c.handle(cmd(lc.SetMode, CopterMode.AUTO), 0, GROUND).result == DENIED  # no mission
+    c.handle(cmd(lc.MissionUploaded, items=square_items()), 0, GROUND)
+    assert c.handle(cmd(lc.SetMode, CopterMode.AUTO), 0, GROUND).result == ACCEPTED
+    assert c.update(10_000, GROUND).phase == Phase.IDLE
+    assert c.handle(cmd(lc.MissionStart), 20_000, GROUND).result == ACCEPTED
+    sp = c.update(30_000, GROUND)
+    assert sp.phase == Phase.TAKEOFF and c.mission_active and c.mission_seq == 1
+
+
+def test_mission_start_switches_to_auto_and_needs_arming():
+    c = Commander(PX4_DEFAULT_HOME)
+    c.handle(cmd(lc.MissionUploaded, items=square_items()), 0, GROUND)
+    assert c.handle(cmd(lc.MissionStart), 0, GROUND).result == DENIED
+    c.handle(cmd(lc.Arm), 0, GROUND)
+    assert c.handle(cmd(lc.MissionStart), 0, GROUND).result == ACCEPTED
+    assert c.mode == CopterMode.AUTO
+
+
+def test_guided_velocity_target_integrates_and_times_out():
+    c = armed_in(CopterMode.GUIDED, view=air())
+    c.handle(cmd(lc.PositionTarget, vel_enu_m_s=(1.0, 0.0, 0.0)), 0, air())
+    sp = c.update(1_000_000, air())
+    assert_allclose(sp.pos_enu_m, [1.0, 0, 5.0])
+    assert_allclose(sp.vel_enu_m_s, [1.0, 0, 0])
+    sp = c.update(4_000_000, air())  # 4 s without a refresh: stop where 3 s would have led
+    assert_allclose(sp.vel_enu_m_s, 0.0)
+    assert_allclose(sp.pos_enu_m, [3.0, 0, 5.0])
+    assert any("timed out" in t for _, t in c.pop_texts())
+
+
+def test_setpoints_outside_guided_are_refused():
+    c = armed_in(CopterMode.LOITER, view=air())
+    assert c.handle(cmd(lc.PositionTarget, pos_enu_m=(1, 2, 3)), 0, air()).result == DENIED
+    assert_allclose(c.update(0, air(0, 0, 5)).pos_enu_m, [0, 0, 5])
+
+
+def test_rtl_and_land_use_the_executor():
+    c = armed_in(CopterMode.GUIDED, view=air(20, 0, 5))
+    c.handle(cmd(lc.ReturnToLaunch), 0, air(20, 0, 5))
+    assert c.mode == CopterMode.RTL
+    c.update(1_000_000, air(20, 0, 5))  # the executor starts from where the vehicle is
+    sp = c.update(3_000_000, air(20, 0, 5))
+    assert sp.phase == Phase.RTL and sp.pos_enu_m[2] > 5.0  # climbing to RTL_ALT first
+    c.handle(cmd(lc.Land), 2_000_000, air(20, 0, 5))
+    sp = c.update(3_000_000, air(20, 0, 5))
+    assert sp.phase == Phase.LAND
+    assert_allclose(sp.pos_enu_m[:2], [20, 0], atol=1e-6)
+
+
+def test_landing_disarms_and_idle_arming_times_out():
+    c = armed_in(CopterMode.LAND, view=air(0, 0, 0.2))
+    t = 0
+    for _ in range(400):
+        t += 20_000
+        if c.update(t, GROUND) is None:
+            break
+    assert not c.armed
+    c = armed_in(CopterMode.GUIDED, disarm_delay_s=2.0)
+    assert c.update(1_000_000, GROUND) is not None
+    assert c.update(2_100_000, GROUND) is None and not c.armed
+
+
+def test_gcs_failsafe_switches_to_rtl_in_simulated_time():
+    c = armed_in(CopterMode.GUIDED, view=air(), fs_gcs_enable=1, fs_gcs_timeout_s=5.0)
+    c.update(4_000_000, air(), last_gcs_heartbeat_us=0)
+    assert c.mode == CopterMode.GUIDED and not c.failsafe
+    c.update(5_100_000, air(), last_gcs_heartbeat_us=0)
+    assert c.mode == CopterMode.RTL and c.failsafe
+    c.update(5_200_000, air(), last_gcs_heartbeat_us=5_150_000)
+    assert not c.failsafe
+    off = armed_in(CopterMode.GUIDED, view=air())  # default: off, as ArduPilot
+    off.update(100_000_000, air(), last_gcs_heartbeat_us=0)
+    assert off.mode == CopterMode.GUIDED and not off.failsafe
+    with pytest.raises(ValueError, match="fs_gcs_enable"):
+        CommanderConfig(fs_gcs_enable=3)
