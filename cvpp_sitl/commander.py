@@ -121,8 +121,7 @@ class Commander:
         self._armed_on_ground_since_us: int | None = None
         self._events: list[MissionEvent] = []
         self._texts: list[tuple[int, str]] = []
-        self._last_view: VehicleView | None = None
-        self._last_now_us = 0
+        self.yaw_rad = 0.0  # the vehicle's heading ψ, kept current by the caller [rad]
 
     # --- queries -----------------------------------------------------------------------------
     def flying(self, view: VehicleView) -> bool:
@@ -152,7 +151,6 @@ class Commander:
 
         ``prearm_failure`` is the first failed pre-arm check (None when all pass).
         """
-        self._last_view = view
         handler = getattr(self, f"_on_{type(cmd).__name__}", None)
         if handler is None:
             return None
@@ -335,7 +333,6 @@ class Commander:
     def update(self, now_us: int, view: VehicleView,
                last_gcs_heartbeat_us: int | None = None) -> Setpoint | None:
         """The reference for this control step, or None when disarmed (motor off)."""
-        self._last_now_us = now_us
         self._check_gcs_failsafe(now_us, view, last_gcs_heartbeat_us)
         if not self.armed:
             return None
@@ -391,10 +388,10 @@ class Commander:
         else:
             pos = g.pos_enu_m
         yaw = g.yaw_rad
-        if g.yaw_rate_rad_s is not None:
-            base = view_yaw = g.yaw_rad if g.yaw_rad is not None else 0.0
-            yaw = base + g.yaw_rate_rad_s * dt_s
-            del view_yaw
+        if g.yaw_rate_rad_s is not None:  # integrate from the heading the target was given at
+            if g.yaw_rad is None:
+                g.yaw_rad = self.yaw_rad
+            yaw = g.yaw_rad + g.yaw_rate_rad_s * dt_s
         phase = Phase.TAKEOFF if view.on_ground or pos[2] > view.pos_enu_m[2] + 0.5 else Phase.WAYPOINT
         return Setpoint(np.array(pos, float), g.vel_enu_m_s.copy(), yaw, phase, None)
 
