@@ -1,0 +1,321 @@
+"""One simulated CVPP vehicle: plant, sensors and estimator, controller, commander, recorder.
+
+This is the onboard side of the emulator, without any MAVLink or sockets: the real-time runtime
+(``cvpp-sitl run``) feeds it decoded link commands and reads :meth:`SimVehicle.snapshot` for
+telemetry; the headless tools drive it with the same commands. Per control period
+(``SimParams.control_hz``):
+
+1. the estimator samples the sensors from the plant and filters;
+2. the commander (at ``reference_hz``; its setpoint extrapolated along its velocity between
+   updates) gives the reference from the flight mode: mission executor, GUIDED target, hold;
+3. the controller computes the pitch and motor commands;
+4. the plant runs the physics steps of the period, with wind and kicks.
+
+The recorder gets the plant and actuator state every physics step, every controller output,
+estimate and setpoint, the pose, mission events, faults and texts.
+
+Pure in the sense of the design: time advances only by stepping (``now_us``), randomness comes
+from the seeded generator given at construction.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from . import analysis
+from . import plant as pl
+from .commander import Commander, CommanderConfig, Decision
+from .controller import O_LAW, O_PITCH, O_W0, BatchController, ControllerConfig
+from .dialect import LandedState
+from .disturbance import Kick, WindModel, kicks_at
+from .estimator import E_ON_GROUND, E_POS, E_VEL, Estimator, EstimatorConfig
+from .flight import _state_row  # the /plant/state row kernel
+from .frames import PX4_DEFAULT_HOME, Home, enu_to_geodetic
+from .link import commands as lc
+from .link.snapshot import VehicleSnapshot
+from .mission import ExecutorConfig, MissionEvent, Phase, Setpoint, VehicleView
+from .params import FaultSpec, SimParams, VehicleParams
+
+
+@dataclass(frozen=True)
+class VehicleOptions:
+    """Run options of one vehicle beyond the physical parameters."""
+
+    omega0: float | str = 707.7  # fixed central-motor speed [rad/s], or "auto"
+    reference_hz: int = 50  # commander / mission executor rate (divides control_hz)
+    pose_hz: int = 50  # Foxglove pose topics
+    r_star_hz: int = 10  # /analysis/r_star
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("reference_hz", "pose_hz", "r_star_hz"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v > 0):
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+
+
+def r_star_for(vehicle: VehicleParams, fault: FaultSpec | None, omega0_rad_s: float) -> float:
+    """Predicted self-spin rate of eq. (14) [rad/s]; 0 when healthy, nan without equilibrium."""
+    if fault is None or fault.angle_rad is None:
+        return 0.0
+    try:
+        return analysis.equilibrium(vehicle, fault.prop, fault.angle_rad,
+                                    omega0_rad_s).r_star_rad_s
+    except ValueError:
+        return math.nan
+
+
+class SimVehicle:
+    """The vehicle: call :meth:`control_step` repeatedly; commands go through :meth:`handle`."""
+
+    def __init__(
+        self,
+        vehicle: VehicleParams | None = None,
+        sim: SimParams | None = None,
+        *,
+        home: Home = PX4_DEFAULT_HOME,
+        options: VehicleOptions | None = None,
+        gains=None,
+        controller_config: ControllerConfig | None = None,
+        estimator_config: EstimatorConfig | None = None,
+        commander_config: CommanderConfig | None = None,
+        executor_config: ExecutorConfig | None = None,
+        kicks: tuple[Kick, ...] = (),
+        recorder=None,
+    ):
+        self.vehicle = vehicle or VehicleParams()
+        self.sim = sim or SimParams(control_hz=250)
+        self.options = options or VehicleOptions()
+        self.home = home
+        if self.sim.control_hz % self.options.reference_hz:
+            raise ValueError(f"reference_hz={self.options.reference_hz} must divide "
+                             f"control_hz={self.sim.control_hz}")
+        if gains is None:
+            from .synthesis import default_gains  # offline design, once, before flight
+
+            gains = default_gains(self.vehicle)
+        self.gains = gains
+        self.rng = np.random.default_rng(self.options.seed)
+        self.plant = pl.Plant(self.vehicle, self.sim)
+        hz = self.sim.control_hz
+        self.ctl = BatchController(self.vehicle, gains, controller_config, n=1,
+                                   omega0=self.options.omega0, control_hz=hz)
+        self.est = Estimator(self.vehicle, self.sim.noise, n=1, control_hz=hz, rng=self.rng,
+                             config=estimator_config)
+        self.est.reset(self.plant.state[None])
+        self.commander = Commander(home, commander_config, executor_config)
+        self.wind = WindModel(self.sim.wind, self.sim.dt_s) if self.sim.wind.enabled else None
+        self.kicks = tuple(kicks)
+        self.recorder = recorder
+        self.setpoint: Setpoint | None = None
+        self._sp_us = 0
+        self._k = 0  # control steps done
+        self._ref_div = hz // self.options.reference_hz
+        self._pose_div = max(1, hz // self.options.pose_hz)
+        self._rstar_div = max(1, hz // self.options.r_star_hz)
+        self._pos_ref = np.zeros((1, 3))
+        self._vel_ref = np.zeros((1, 3))
+        self._yaw_ref = np.full(1, math.nan)
+        self._armed = np.zeros(1, dtype=np.bool_)
+        self._row = np.zeros(23)
+        self._events: list[MissionEvent] = []
+        self.last_gcs_heartbeat_us: int | None = None
+        if recorder is not None:
+            self._t_state = recorder.topic("/plant/state")
+            self._t_ctl = recorder.topic("/controller/output")
+            self._t_est = recorder.topic("/estimator/state")
+            self._t_sp = recorder.topic("/setpoint")
+            self._t_rstar = recorder.topic("/analysis/r_star")
+            self._t_event = recorder.topic("/mission/event")
+            self._t_fault = recorder.topic("/fault")
+
+    # --- time and state ----------------------------------------------------------------------
+    @property
+    def now_us(self) -> int:
+        return self.plant.now_us
+
+    @property
+    def estimate(self) -> np.ndarray:
+        return self.est.est[0]
+
+    def view(self) -> VehicleView:
+        e = self.est.est[0]
+        return VehicleView(e[E_POS], e[E_VEL], bool(e[E_ON_GROUND] > 0.5))
+
+    # --- commands ----------------------------------------------------------------------------
+    def prearm_failure(self) -> str | None:
+        """The first failed pre-arm check, or None."""
+        if not np.all(np.isfinite(self.plant.state)):
+            return "plant state is not finite"
+        if not np.all(np.isfinite(self.est.est)):
+            return "estimator not healthy"
+        f = self.plant.fault
+        if f is not None:
+            w = self.ctl.omega0_target_rad_s
+            lo, hi = analysis.omega0_interval_rad_s(self.vehicle, f.angle_rad)
+            if not lo <= w <= hi:
+                return (f"omega0 {w:.1f} rad/s cannot balance propeller {f.prop} stuck at "
+                        f"{f.angle_rad:.3f} rad (needs {lo:.1f}..{hi:.1f} rad/s)")
+        return None
+
+    def handle(self, cmd: lc.Command) -> Decision | None:
+        """The commander's decision on a link command (None: not a flight command)."""
+        return self.commander.handle(cmd, self.now_us, self.view(), self.prearm_failure())
+
+    def set_fault(self, fault: FaultSpec | None, source: str = "") -> FaultSpec | None:
+        """Stick a propeller's pitch (or clear with None); returns the fault with its angle.
+
+        Plant, estimator and controller learn the fault at once (the controller knows it, as in
+        the paper); the recorder gets a /fault event.
+        """
+        self.plant.set_fault(fault)
+        resolved = self.plant.fault
+        self.ctl.set_fault(resolved)
+        self.est.set_fault(resolved)
+        if self.recorder is not None:
+            if resolved is None:
+                self.recorder.write(self._t_fault, self.now_us,
+                                    {"event": "clear", "source": source})
+            else:
+                self.recorder.write(self._t_fault, self.now_us, {
+                    "event": "inject", "prop": resolved.prop,
+                    "angle_rad": float(resolved.angle_rad), "source": source})
+        return resolved
+
+    def set_omega0(self, omega0: float | str) -> None:
+        self.ctl.set_omega0(omega0)
+
+    def pop_events(self) -> list[MissionEvent]:
+        events, self._events = self._events, []
+        return events
+
+    def pop_texts(self) -> list[tuple[int, str]]:
+        return self.commander.pop_texts()
+
+    # --- the loop ----------------------------------------------------------------------------
+    def control_step(self) -> None:
+        """One control period: estimate, reference, control, physics steps."""
+        now_us = self.plant.now_us
+        rec = self.recorder
+        e = self.est.update(now_us, self.plant.state.reshape(1, pl.NX))
+        if self._k % self._ref_div == 0:
+            self.commander.yaw_rad = float(self.est.euler[0, 2])
+            sp = self.commander.update(now_us, self.view(), self.last_gcs_heartbeat_us)
+            self._armed[0] = sp is not None
+            self.setpoint = sp
+            self._sp_us = now_us
+            for ev in self.commander.pop_events():
+                self._events.append(ev)
+                if rec is not None:
+                    rec.write(self._t_event, now_us, {
+                        "event": str(ev.kind), **({} if ev.seq is None else {"seq": ev.seq})})
+        sp = self.setpoint
+        if sp is None:
+            self._pos_ref[0] = e[0, E_POS]
+            self._vel_ref[0] = 0.0
+            self._yaw_ref[0] = math.nan
+        else:
+            age_s = (now_us - self._sp_us) * 1e-6
+            self._pos_ref[0] = sp.pos_enu_m + age_s * sp.vel_enu_m_s
+            self._vel_ref[0] = sp.vel_enu_m_s
+            self._yaw_ref[0] = math.nan if sp.yaw_rad is None else sp.yaw_rad
+        o = self.ctl.update(now_us, e, self._pos_ref, self._vel_ref, self._yaw_ref, self._armed)
+        pitch_cmd = o[0, O_PITCH:O_PITCH + 4]
+        self.est.command(pitch_cmd)
+        self.plant.command(pitch_cmd, o[0, O_W0])
+        if rec is not None:
+            self._record_control(now_us, o, e)
+        self._physics(rec)
+        self._k += 1
+
+    def _physics(self, rec) -> None:
+        plant = self.plant
+        f = plant.fault
+        stuck_prop = 0 if f is None else f.prop
+        stuck_angle = math.nan if f is None else float(f.angle_rad)
+        for _ in range(self.sim.control_divider):
+            if self.wind is not None or self.kicks:
+                wind = self.wind.step(self.rng) if self.wind is not None else (0.0, 0.0, 0.0)
+                force, torque = kicks_at(self.kicks, plant.now_us)
+                plant.disturb(wind, force, torque)
+            s = plant.step()
+            if rec is not None:
+                _state_row(s, stuck_angle, self._row)
+                vals = self._row.tolist()
+                vals.append(stuck_prop)
+                rec.write(self._t_state, plant.now_us, vals)
+
+    def _record_control(self, now_us: int, o: np.ndarray, e: np.ndarray) -> None:
+        rec = self.recorder
+        vals = o[0, 0:12].tolist()
+        vals.append(int(o[0, O_LAW]))
+        rec.write(self._t_ctl, now_us, vals)
+        rec.write(self._t_est, now_us, (*e[0, 0:6].tolist(), *self.est.euler[0].tolist(),
+                                        *e[0, 10:13].tolist()))
+        yaw = self._yaw_ref[0]
+        rec.write(self._t_sp, now_us, (*self._pos_ref[0].tolist(), *self._vel_ref[0].tolist(),
+                                       float(yaw)))
+        s = self.plant.state
+        if self._k % self._rstar_div == 0:
+            f = self.ctl.fault
+            w0 = self.ctl.omega0_target_rad_s
+            rec.write(self._t_rstar, now_us, (r_star_for(self.vehicle, f, w0), float(s[12]),
+                                              math.nan if f is None else float(f.angle_rad), w0))
+        if self._k % self._pose_div == 0:
+            geo = (enu_to_geodetic(self.home, s[0:3]) if self._k % (10 * self._pose_div) == 0
+                   else (None, None, None))
+            rec.write_pose(now_us, s[0:3], s[6:10], *geo)
+
+    # --- telemetry ---------------------------------------------------------------------------
+    def landed_state(self) -> LandedState:
+        if self.plant.on_ground:
+            return LandedState.ON_GROUND
+        phase = None if self.setpoint is None else self.setpoint.phase
+        if phase == Phase.TAKEOFF:
+            return LandedState.TAKEOFF
+        if phase == Phase.LAND:
+            return LandedState.LANDING
+        return LandedState.IN_AIR
+
+    def snapshot(self, **extra) -> VehicleSnapshot:
+        """The vehicle now, for the MAVLink endpoint (paper frame, SI units)."""
+        s = self.plant.state
+        f = self.ctl.fault
+        w0_target = self.ctl.omega0_target_rad_s
+        cmd = self.plant.inputs[pl.U_PITCH_CMD]
+        return VehicleSnapshot(
+            now_us=self.now_us,
+            home=self.home,
+            armed=self.commander.armed,
+            custom_mode=self.commander.mode,
+            failsafe=self.commander.failsafe,
+            landed_state=self.landed_state(),
+            pos_enu_m=tuple(s[0:3]),
+            vel_enu_m_s=tuple(s[3:6]),
+            euler_rad=tuple(pl.euler_from_quat(s[pl.QUAT])),
+            quat_wxyz=tuple(s[pl.QUAT]),
+            body_rates_flu_rad_s=tuple(s[pl.RATES]),
+            pitch_rad=tuple(s[pl.PITCH]),
+            pitch_cmd_rad=tuple(cmd),
+            pitch_limit_rad=self.vehicle.pitch_limit_rad,
+            omega0_rad_s=float(s[pl.OMEGA0]),
+            omega0_target_rad_s=w0_target,
+            stuck_prop=0 if f is None else f.prop,
+            stuck_angle_rad=0.0 if f is None else float(f.angle_rad),
+            r_star_rad_s=r_star_for(self.vehicle, f, w0_target),
+            c_dagger_rad=analysis.c_dagger_rad(self.vehicle),
+            fault_law_active=f is not None,
+            zero_spin_achievable=(f is not None
+                                  and analysis.zero_spin_achievable(self.vehicle, f.angle_rad)),
+            omega0_auto=self.ctl.omega0_mode == "auto",
+            mission_seq=self.commander.mission_seq,
+            mission_total=len(self.commander.mission),
+            mission_active=self.commander.mission_active,
+            prearm_ok=self.prearm_failure() is None,
+            throttle_pct=float(np.clip(100.0 * np.mean(np.abs(cmd))
+                                       / self.vehicle.pitch_limit_rad, 0.0, 100.0)),
+            **extra,
+        )
+
