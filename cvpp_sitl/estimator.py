@@ -1,0 +1,379 @@
+"""Sensors, measurement noise and the state estimate the controller flies on.
+
+Sensors (one sample per control update, from the plant's true state):
+
+* position [m] and velocity [m/s], world ENU, each axis + N(0, σ²);
+* attitude: the true quaternion times a small random body rotation exp(½ n), n ~ N(0, σ_θ² I)
+  (for small angles the same as σ_θ on each Euler angle, and defined at any attitude);
+* body rates p, q, r [rad/s] + N(0, σ²);
+* central motor speed ω0 (an RPM sensor, exact) and the touchdown switch (the plant's
+  ON_GROUND flag, exact).
+
+σ per group comes from :class:`~cvpp_sitl.params.NoiseParams`: σ = A·10^(−SNR/20) (NOTES item 6;
+at the paper's 20 dB: 0.1 m, 0.1 m/s, 0.01 rad, 0.02 rad/s). No noise: the estimate *is* the
+measurement, i.e. the truth.
+
+Filter: a steady-state Kalman filter per axis on (position, velocity) and per body axis on
+(attitude angle, body rate), both measured. The prediction uses the model's own accelerations:
+thrust along body z and the rotor moments from the commanded pitch through a copy of the servo
+model (first-order lag, rate limit, saturation, the stuck propeller at c) and the measured ω0,
+plus gravity, drag and the gyroscopic terms; on the ground the prediction is zero acceleration.
+The attitude update is multiplicative: q ← q ⊗ exp(½ ρ) with ρ the Kalman correction of the
+rotation-vector error between measurement and prediction. Gains are computed once (Riccati
+recursion in numpy at construction); the per-update work is one numba kernel for all N vehicles.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numba
+import numpy as np
+
+from . import plant as pl
+from .params import FaultSpec, NoiseParams, VehicleParams
+
+# Estimate layout (what the controller reads).
+E_POS = slice(0, 3)  # position, world ENU [m]
+E_VEL = slice(3, 6)  # velocity, world ENU [m/s]
+E_QUAT = slice(6, 10)  # attitude quaternion (w, x, y, z), body FLU -> world
+E_RATES = slice(10, 13)  # body rates p, q, r [rad/s]
+E_OMEGA0 = 13  # central motor speed [rad/s]
+E_ON_GROUND = 14  # touchdown switch, 1.0 on the ground
+NE = 15
+
+_OMEGA0 = pl.OMEGA0
+_ON_GROUND = pl.ON_GROUND
+
+# Internal filter state per vehicle: the estimate, then the servo model's pitch (4).
+F_PITCH = NE
+NF = NE + 4
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Process noise of the Kalman filters (how much the model's prediction is trusted)."""
+
+    accel_noise_m_s2: float = 0.2  # translational model error (wind, drag, thrust) [m/s²]
+    angular_accel_noise_rad_s2: float = 3.0  # rotational model error [rad/s²]
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
+                raise ValueError(f"estimator {f.name} must be a finite number > 0, got {v!r}")
+
+
+def steady_state_gain(dt_s: float, accel_std: float, pos_std: float,
+                      vel_std: float) -> np.ndarray:
+    """Steady-state Kalman gain (2, 2) of x' = v, v' = a + w, measuring both x and v.
+
+    Discrete white-noise acceleration model: Q = σ_a² G Gᵀ, G = (dt²/2, dt). With no
+    measurement noise the gain is the identity (the estimate is the measurement).
+    """
+    if pos_std == 0.0 and vel_std == 0.0:
+        return np.eye(2)
+    F = np.array([[1.0, dt_s], [0.0, 1.0]])
+    G = np.array([[0.5 * dt_s * dt_s], [dt_s]])
+    Q = accel_std**2 * (G @ G.T)
+    R = np.diag([max(pos_std, 1e-12) ** 2, max(vel_std, 1e-12) ** 2])
+    P = np.diag([pos_std**2 + 1e-12, vel_std**2 + 1e-12])
+    K = np.eye(2)
+    for _ in range(100_000):
+        Pm = F @ P @ F.T + Q
+        K_new = Pm @ np.linalg.inv(Pm + R)
+        P = (np.eye(2) - K_new) @ Pm
+        if np.max(np.abs(K_new - K)) < 1e-13:
+            K = K_new
+            break
+        K = K_new
+    return K
+
+
+# Kernel parameters.
+(P_M, P_G, P_IX, P_IY, P_IZ, P_L, P_K1, P_K3, P_K4, P_ASAT, P_DA, P_FC, P_KB, P_KG,
+ P_SP, P_SV, P_SA, P_SR) = range(18)
+NPE = 18
+
+
+@numba.njit(cache=True)
+def _clip(v, lo, hi):
+    return lo if v < lo else (hi if v > hi else v)
+
+
+@numba.njit(cache=True)
+def _qmul(a0, a1, a2, a3, b0, b1, b2, b3):
+    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
+            a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
+            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
+            a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
+
+
+@numba.njit(cache=True)
+def _qexp(r0, r1, r2):
+    """exp(½ ρ): the unit quaternion of rotation vector ρ."""
+    ang = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    if ang < 1e-12:
+        return 1.0, 0.5 * r0, 0.5 * r1, 0.5 * r2
+    s = math.sin(0.5 * ang) / ang
+    return math.cos(0.5 * ang), s * r0, s * r1, s * r2
+
+
+@numba.njit(cache=True)
+def _qlog(q0, q1, q2, q3):
+    """Rotation vector of a unit quaternion (shortest rotation)."""
+    if q0 < 0.0:
+        q0, q1, q2, q3 = -q0, -q1, -q2, -q3
+    vn = math.sqrt(q1 * q1 + q2 * q2 + q3 * q3)
+    if vn < 1e-12:
+        return 2.0 * q1, 2.0 * q2, 2.0 * q3
+    k = 2.0 * math.atan2(vn, q0) / vn
+    return k * q1, k * q2, k * q3
+
+
+@numba.njit(cache=True)
+def measure_kernel(truth, noise, p, meas):
+    """Noisy measurements (N, NE) from the plant states (N, NX) and unit normals (N, 12)."""
+    for n in range(truth.shape[0]):
+        t = truth[n]
+        z = noise[n]
+        m = meas[n]
+        for j in range(3):
+            m[j] = t[j] + p[P_SP] * z[j]
+            m[3 + j] = t[3 + j] + p[P_SV] * z[3 + j]
+            m[10 + j] = t[10 + j] + p[P_SR] * z[9 + j]
+        e0, e1, e2, e3 = _qexp(p[P_SA] * z[6], p[P_SA] * z[7], p[P_SA] * z[8])
+        a0, a1, a2, a3 = _qmul(t[6], t[7], t[8], t[9], e0, e1, e2, e3)
+        m[6] = a0
+        m[7] = a1
+        m[8] = a2
+        m[9] = a3
+        m[E_OMEGA0] = t[_OMEGA0]
+        m[E_ON_GROUND] = t[_ON_GROUND]
+
+
+@numba.njit(cache=True)
+def filter_kernel(meas, fs, cmd, p, kt, ka, stuck, c_stuck, dt, est, euler):
+    """Predict with the model over ``dt``, correct with ``meas``; writes est (N, NE), euler (N, 3).
+
+    fs (N, NF) filter state (estimate + servo model), cmd (N, 4) pitch commands held over the
+    last interval, kt / ka (2, 2) translational / rotational Kalman gains.
+    """
+    m_kg = p[P_M]
+    g = p[P_G]
+    ix = p[P_IX]
+    iy = p[P_IY]
+    iz = p[P_IZ]
+    arm = p[P_L]
+    asat = p[P_ASAT]
+    fc = p[P_FC]
+    decay = math.exp(-2.0 * math.pi * fc * dt) if fc > 0.0 else 0.0
+    dmax = p[P_DA] * dt
+    for n in range(meas.shape[0]):
+        z = meas[n]
+        f = fs[n]
+        on_ground = z[E_ON_GROUND] > 0.5
+        w0 = z[E_OMEGA0]
+        b1 = p[P_K1] * w0 * w0
+        b3 = p[P_K3] * w0 * w0
+        b4 = p[P_K4] * w0
+        # servo model over the last interval (average pitch used for the prediction)
+        f1 = 0.0
+        f2 = 0.0
+        f3 = 0.0
+        f4 = 0.0
+        u4 = 0.0
+        for i in range(4):
+            a_old = f[F_PITCH + i]
+            if i == stuck:
+                a_new = c_stuck
+            else:
+                target = _clip(cmd[n, i], -asat, asat)
+                lagged = target + (a_old - target) * decay
+                a_new = a_old + _clip(lagged - a_old, -dmax, dmax)
+            f[F_PITCH + i] = a_new
+            a = 0.5 * (a_old + a_new)
+            fi = b1 * a
+            if i == 0:
+                f1 = fi
+            elif i == 1:
+                f2 = fi
+            elif i == 2:
+                f3 = fi
+            else:
+                f4 = fi
+            ti = b3 * a * a + b4 * a
+            u4 += ti if (i == 1 or i == 3) else -ti
+        thrust = f1 + f2 + f3 + f4
+        qw, qx, qy, qz = f[6], f[7], f[8], f[9]
+        pr, qr, rr = f[10], f[11], f[12]
+        if on_ground:
+            acc0 = 0.0
+            acc1 = 0.0
+            acc2 = 0.0
+            dp = 0.0
+            dq = 0.0
+            dr = 0.0
+        else:
+            r13 = 2.0 * (qx * qz + qw * qy)
+            r23 = 2.0 * (qy * qz - qw * qx)
+            r33 = 1.0 - 2.0 * (qx * qx + qy * qy)
+            kb = p[P_KB]
+            acc0 = (r13 * thrust - kb * f[3] * abs(f[3])) / m_kg
+            acc1 = (r23 * thrust - kb * f[4] * abs(f[4])) / m_kg
+            acc2 = (r33 * thrust - kb * f[5] * abs(f[5])) / m_kg - g
+            kg = p[P_KG]
+            dp = ((iy - iz) * qr * rr + arm * (f4 - f2) - kg * pr * abs(pr)) / ix
+            dq = ((iz - ix) * rr * pr + arm * (f3 - f1) - kg * qr * abs(qr)) / iy
+            dr = ((ix - iy) * pr * qr + arm * u4 - kg * rr * abs(rr)) / iz
+        # -- translation: predict, then correct (per axis, 2x2 gain kt).
+        acc = (acc0, acc1, acc2)
+        for j in range(3):
+            x = f[j] + f[3 + j] * dt + 0.5 * acc[j] * dt * dt
+            v = f[3 + j] + acc[j] * dt
+            ex = z[j] - x
+            ev = z[3 + j] - v
+            f[j] = x + kt[0, 0] * ex + kt[0, 1] * ev
+            f[3 + j] = v + kt[1, 0] * ex + kt[1, 1] * ev
+        # -- rotation: predict with the mid-interval rates, correct multiplicatively.
+        wm0 = pr + 0.5 * dp * dt
+        wm1 = qr + 0.5 * dq * dt
+        wm2 = rr + 0.5 * dr * dt
+        d0, d1, d2, d3 = _qexp(wm0 * dt, wm1 * dt, wm2 * dt)
+        qw, qx, qy, qz = _qmul(qw, qx, qy, qz, d0, d1, d2, d3)
+        pr += dp * dt
+        qr += dq * dt
+        rr += dr * dt
+        # error rotation q⁻¹ ⊗ z_q (body frame)
+        e0, e1, e2, e3 = _qmul(qw, -qx, -qy, -qz, z[6], z[7], z[8], z[9])
+        r0, r1, r2 = _qlog(e0, e1, e2, e3)
+        w_err0 = z[10] - pr
+        w_err1 = z[11] - qr
+        w_err2 = z[12] - rr
+        c0, c1, c2, c3 = _qexp(ka[0, 0] * r0 + ka[0, 1] * w_err0,
+                               ka[0, 0] * r1 + ka[0, 1] * w_err1,
+                               ka[0, 0] * r2 + ka[0, 1] * w_err2)
+        qw, qx, qy, qz = _qmul(qw, qx, qy, qz, c0, c1, c2, c3)
+        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        f[6] = qw / qn
+        f[7] = qx / qn
+        f[8] = qy / qn
+        f[9] = qz / qn
+        f[10] = pr + ka[1, 0] * r0 + ka[1, 1] * w_err0
+        f[11] = qr + ka[1, 0] * r1 + ka[1, 1] * w_err1
+        f[12] = rr + ka[1, 0] * r2 + ka[1, 1] * w_err2
+        f[E_OMEGA0] = w0
+        f[E_ON_GROUND] = z[E_ON_GROUND]
+        e = est[n]
+        for j in range(NE):
+            e[j] = f[j]
+        # Euler angles (φ, θ, ψ) of the estimate, for logs and telemetry.
+        qw, qx, qy, qz = f[6], f[7], f[8], f[9]
+        euler[n, 0] = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
+        euler[n, 1] = math.asin(_clip(2.0 * (qw * qy - qz * qx), -1.0, 1.0))
+        euler[n, 2] = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+
+
+class Estimator:
+    """Sensors and filter for N vehicles (N = 1 for a single flight).
+
+    Per control update: :meth:`update` (sample the sensors from the plant states and filter),
+    then, once the controller has run, :meth:`command` (the pitch commands the prediction of
+    the next update integrates). Noise comes from ``rng`` (drawn in blocks; a given seed gives
+    the same noise sequence whatever N's timing).
+    """
+
+    def __init__(self, vehicle: VehicleParams, noise: NoiseParams | None = None, *,
+                 n: int = 1, control_hz: int = 250, rng: np.random.Generator | None = None,
+                 config: EstimatorConfig | None = None, block: int = 256):
+        self.vehicle = vehicle
+        self.noise = noise or NoiseParams()
+        self.config = config or EstimatorConfig()
+        self.n = n
+        self.dt_s = 1.0 / control_hz
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        sc = self.noise.scale
+        self.sigma = {
+            "pos_m": self.noise.position_ref_rms_m * sc,
+            "vel_m_s": self.noise.velocity_ref_rms_m_s * sc,
+            "angle_rad": self.noise.angle_ref_rms_rad * sc,
+            "rate_rad_s": self.noise.rate_ref_rms_rad_s * sc,
+        }
+        p = np.zeros(NPE)
+        v = vehicle
+        p[P_M], p[P_G] = v.mass_kg, v.gravity_m_s2
+        p[P_IX], p[P_IY], p[P_IZ] = v.inertia_x_kg_m2, v.inertia_y_kg_m2, v.inertia_z_kg_m2
+        p[P_L], p[P_K1], p[P_K3], p[P_K4] = v.arm_length_m, v.k1_force, v.k3_torque, v.k4_torque
+        p[P_ASAT], p[P_DA], p[P_FC] = v.pitch_limit_rad, v.pitch_rate_limit_rad_s, v.servo_cutoff_hz
+        p[P_KB], p[P_KG] = v.drag_linear_n_s2_m2, v.drag_rotational_n_m_s2
+        p[P_SP], p[P_SV] = self.sigma["pos_m"], self.sigma["vel_m_s"]
+        p[P_SA], p[P_SR] = self.sigma["angle_rad"], self.sigma["rate_rad_s"]
+        self._p = p
+        self.gain_translation = steady_state_gain(
+            self.dt_s, self.config.accel_noise_m_s2, self.sigma["pos_m"], self.sigma["vel_m_s"])
+        self.gain_rotation = steady_state_gain(
+            self.dt_s, self.config.angular_accel_noise_rad_s2, self.sigma["angle_rad"],
+            self.sigma["rate_rad_s"])
+        self.est = np.zeros((n, NE))
+        self.euler = np.zeros((n, 3))
+        self.meas = np.zeros((n, NE))
+        self._fs = np.zeros((n, NF))
+        self._cmd = np.zeros((n, 4))
+        self._block = block
+        self._noise = np.zeros((block, n, 12))
+        self._k = block
+        self._last_us: int | None = None
+        self._stuck = -1
+        self._c = 0.0
+        # Compile (or load from numba's cache) the kernels now, not in the first update.
+        dummy = np.zeros((1, pl.NX))
+        dummy[0, 6] = 1.0
+        m1 = np.zeros((1, NE))
+        measure_kernel(dummy, np.zeros((1, 12)), self._p, m1)
+        f1 = np.zeros((1, NF))
+        f1[0, 6] = 1.0
+        filter_kernel(m1, f1, np.zeros((1, 4)), self._p, self.gain_translation,
+                      self.gain_rotation, -1, 0.0, self.dt_s, np.zeros((1, NE)), np.zeros((1, 3)))
+
+    def set_fault(self, fault: FaultSpec | None) -> None:
+        """The servo model holds the stuck propeller at its angle (known, as in the paper)."""
+        if fault is None:
+            self._stuck, self._c = -1, 0.0
+        else:
+            if fault.angle_rad is None:
+                raise ValueError("the estimator needs the stuck angle (FaultSpec.angle_rad)")
+            self._stuck, self._c = fault.prop - 1, float(fault.angle_rad)
+
+    def reset(self, plant_states: np.ndarray) -> None:
+        """Start the filter at the given plant states (N, NX) (as a converged filter would be)."""
+        s = np.atleast_2d(plant_states)
+        self._fs[:, 0:13] = s[:, 0:13]
+        self._fs[:, E_OMEGA0] = s[:, pl.OMEGA0]
+        self._fs[:, E_ON_GROUND] = s[:, pl.ON_GROUND]
+        self._fs[:, F_PITCH:F_PITCH + 4] = s[:, pl.PITCH]
+        self._cmd[:] = s[:, pl.PITCH]
+        self.est[:] = self._fs[:, :NE]
+        self._last_us = None
+
+    def command(self, pitch_cmd_rad: np.ndarray) -> None:
+        """The pitch commands (N, 4) [rad] sent to the servos after this update."""
+        self._cmd[:] = pitch_cmd_rad
+
+    def update(self, now_us: int, plant_states: np.ndarray) -> np.ndarray:
+        """Sample the sensors from the true states (N, NX) and filter; returns est (N, NE)."""
+        if self._last_us is None:
+            dt = self.dt_s
+        else:
+            dt = min(max((now_us - self._last_us) * 1e-6, 0.0), 0.1)
+        self._last_us = now_us
+        if self._k >= self._block:
+            if self.noise.enabled:
+                self.rng.standard_normal(out=self._noise)
+            self._k = 0
+        z = self._noise[self._k]
+        self._k += 1
+        measure_kernel(plant_states, z, self._p, self.meas)
+        filter_kernel(self.meas, self._fs, self._cmd, self._p, self.gain_translation,
+                      self.gain_rotation, self._stuck, self._c, dt, self.est, self.euler)
+        return self.est

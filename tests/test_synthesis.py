@@ -1,0 +1,144 @@
+"""Offline H∞ design: γ finite, stable loops on the design model and the plant linearisation."""
+
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from cvpp_sitl import analysis
+from cvpp_sitl import synthesis as sy
+from cvpp_sitl.controller import FAULT_STATES, HEALTHY_STATES, allocation_matrix
+from cvpp_sitl.params import VehicleParams
+
+V = VehicleParams()
+
+
+@pytest.fixture(scope="module")
+def design():
+    return sy.design(V)
+
+
+def test_gamma_is_finite_and_achieved(design):
+    for res in (design.healthy, design.fault):
+        assert 0.0 < res.gamma_min < res.gamma < math.inf
+        assert res.gamma == pytest.approx(design.weights.gamma_margin * res.gamma_min)
+        # ‖T_zw‖∞ of the closed loop (slycot AB13DD) stays below the γ the gain was made for,
+        # and cannot beat the optimum.
+        assert res.gamma_min * (1 - 1e-3) <= res.hinf_norm <= res.gamma * (1 + 1e-6)
+        assert np.all(np.isfinite(res.K))
+        assert np.max(res.poles.real) < 0.0
+
+
+def test_gamma_below_optimum_is_infeasible(design):
+    assert sy._riccati(design.fault_model, 0.98 * design.fault.gamma_min) is None
+    assert sy._riccati(design.fault_model, 1.02 * design.fault.gamma_min) is not None
+
+
+def test_shapes_and_state_conventions(design):
+    g = design.gains
+    assert g.k_healthy.shape == (4, len(HEALTHY_STATES))
+    assert g.k_fault.shape == (3, len(FAULT_STATES))
+    # The yaw channel does not set γ, so the shared 13-state block of both laws is the same
+    # design: switching laws at a fault changes only yaw and allocation.
+    assert design.healthy.gamma_min == pytest.approx(design.fault.gamma_min, rel=1e-3)
+    assert_allclose(g.k_healthy[:3, :13], g.k_fault, rtol=1e-3, atol=1e-6)
+    # Yaw is decoupled at hover: the yaw moment uses only ψ and r.
+    assert_allclose(g.k_healthy[3, :13], 0.0, atol=1e-6)
+    assert g.k_healthy[3, 13] > 0 and g.k_healthy[3, 14] > 0
+    # Restoring signs: a positive altitude error lowers the thrust; a positive roll raises
+    # the moment against it.
+    assert g.k_fault[0, FAULT_STATES.index("e_z")] > 0
+    assert g.k_fault[1, FAULT_STATES.index("phi")] > 0
+    assert g.k_fault[2, FAULT_STATES.index("theta")] > 0
+
+
+def test_hinfsyn_with_measurement_noise_channel_agrees(design):
+    # NOTES item 5: the output-feedback synthesis is well posed once D21 != 0; as the noise
+    # weight shrinks its γ approaches the state-feedback optimum from above.
+    gam, poles = sy.hinfsyn_cross_check(design.fault_model, noise=1e-3)
+    assert design.fault.gamma_min * (1 - 1e-3) <= gam <= 1.05 * design.fault.gamma_min
+    assert np.max(poles.real) < 0.0
+
+
+@pytest.mark.parametrize("prop", [1, 2, 3, 4])
+@pytest.mark.parametrize("omega0", [700.0, 850.0, 1047.19])
+def test_force_units_make_the_plant_independent_of_omega0_and_prop(prop, omega0):
+    # Issue 3's hint: B scales with b1 = k1 ω0² while A does not, so in force units (pitch =
+    # allocation · v) the linearised input matrix is the same for every ω0 and stuck propeller.
+    c = 0.1
+    lin = sy.linearise_plant(V, prop, c, omega0)
+    force_B = lin.B @ allocation_matrix(prop, V.b1(omega0))[list(lin.free)]
+    P = analysis.state_index
+    expected = np.zeros((12, 3))
+    expected[P["w"], 0] = 1.0 / V.mass_kg
+    expected[P["p"], 1] = V.arm_length_m / V.inertia_x_kg_m2
+    expected[P["q"], 2] = V.arm_length_m / V.inertia_y_kg_m2
+    rows = [P[n] for n in ("x", "y", "z", "phi", "theta", "p", "q", "u", "v", "w")]
+    assert_allclose(force_B[rows], expected[rows], atol=1e-5)
+
+
+def test_linearisation_matches_the_design_model_at_zero_spin():
+    # At ω0* of eq. (20) r* = 0: the plant's exact linearisation is the design model (heading
+    # frame E block g θ, −g φ), and the yaw modes are exactly uncontrollable: rank 10 (§4.2).
+    c = 0.18
+    w = analysis.omega0_zero_spin_rad_s(V, c)
+    lin = sy.linearise_plant(V, 1, c, w)
+    assert lin.r_star_rad_s == pytest.approx(0.0, abs=1e-9)
+    P = analysis.state_index
+    assert lin.A[P["u"], P["theta"]] == pytest.approx(V.gravity_m_s2, rel=1e-6)
+    assert lin.A[P["v"], P["phi"]] == pytest.approx(-V.gravity_m_s2, rel=1e-6)
+    assert sy.controllable_rank(V, 1, c, w) == 10
+
+
+CASES = [
+    (1, 0.18, 707.7),  # experiment 1
+    (1, 0.05, 996.9),  # experiment 2
+    (2, 0.18, 707.7),
+    (3, 0.25, 707.7),
+    (4, 0.1, 900.0),
+]
+
+
+@pytest.mark.parametrize("servo_lag", [False, True])
+@pytest.mark.parametrize("prop,c,omega0", CASES)
+def test_fault_loop_on_the_plant_linearisation_is_stable(design, prop, c, omega0, servo_lag):
+    # The true linearisation along the spinning trajectory (gyroscopic, kinematic and Coriolis
+    # r* terms, rotational drag) closed with the force-unit gain, the allocation at this ω0 and
+    # the 10 Hz servo lag: every mode is stable except ψ, which is exactly 0 (uncontrollable, and
+    # fed back by nothing); the yaw-rate mode is the drag decay −2 k_γ |r*| / Iz.
+    A, names = sy.closed_loop(V, design.gains, prop, c, omega0, servo_lag=servo_lag)
+    ev, psi_mode = sy.split_poles(A, names)
+    assert psi_mode == 0.0
+    r_star = analysis.equilibrium(V, prop, c, omega0).r_star_rad_s
+    r_mode = -2.0 * V.drag_rotational_n_m_s2 * abs(r_star) / V.inertia_z_kg_m2
+    k = int(np.argmin(np.abs(ev - r_mode)))
+    assert ev[k] == pytest.approx(r_mode, abs=1e-3)
+    others = np.delete(ev, k)
+    assert np.max(others.real) < -0.25
+    # Well damped: every fast oscillatory mode has damping ratio >= 0.5 (slow modes written in
+    # the heading frame pick up ±j r* from the frame's rotation, which is not a lack of damping).
+    osc = others[(np.abs(others.imag) > 1e-6) & (np.abs(others) > 3.0)]
+    assert np.min(-osc.real / np.abs(osc)) > 0.5
+
+
+@pytest.mark.parametrize("servo_lag", [False, True])
+def test_healthy_loop_on_the_plant_linearisation_is_stable(design, servo_lag):
+    A, _ = sy.closed_loop(V, design.gains, None, 0.0, 707.7, servo_lag=servo_lag)
+    ev = np.linalg.eigvals(A)
+    assert np.max(ev.real) < -0.25  # yaw is controlled too
+
+
+def test_gains_depend_only_on_the_vehicle(design):
+    heavy = VehicleParams(mass_kg=1.5)
+    other = sy.design(heavy).gains
+    assert not np.allclose(other.k_fault, design.gains.k_fault)
+    assert sy.default_gains(V) is sy.default_gains(V)  # memoised per vehicle
+    assert_allclose(sy.default_gains(V).k_fault, design.gains.k_fault)
+
+
+def test_bad_weights_are_rejected():
+    with pytest.raises(ValueError, match="gamma_margin"):
+        sy.DesignWeights(gamma_margin=1.0)
+    with pytest.raises(ValueError, match="pos_xy_m"):
+        sy.DesignWeights(pos_xy_m=-1.0)
