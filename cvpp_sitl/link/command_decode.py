@@ -1,0 +1,219 @@
+"""COMMAND_LONG / COMMAND_INT argument decoding: flight modes, failures, speeds, positions.
+
+Pure functions from MAVLink command parameters to typed values, each raising :class:`Refused`
+(with the MAV_RESULT and a sentence) for what cannot be honoured. The endpoint turns the values
+into :mod:`~cvpp_sitl.link.commands` objects.
+
+Flight modes (DO_SET_MODE and SET_MODE):
+
+- ArduPilot encoding (what MAVProxy, MAVSDK and QGroundControl send to an ArduPilot vehicle):
+  param1 has MAV_MODE_FLAG_CUSTOM_MODE_ENABLED (tested by mask: MAVSDK sends 129 once it has seen
+  the vehicle armed, and the armed bit is never read as a request to arm), param2 is the
+  ArduCopter mode number, param3 is 0.
+- PX4 encoding: param3 (PX4 sub mode) non-zero, param2 the PX4 main mode; and for the SET_MODE
+  message, a custom_mode above 0xFFFF (PX4 packs main << 16 | sub << 24). Mapped onto the nearest
+  ArduCopter mode (:data:`PX4_MAIN_MODES`, :data:`PX4_AUTO_SUB_MODES`). A PX4 request with sub
+  mode 0 cannot be told from ArduPilot's encoding and is read as ArduPilot's.
+
+Failure injection (MAV_CMD_INJECT_FAILURE, 420): param1 unit, param2 type, param3 instance.
+Only FAILURE_UNIT_SYSTEM_SERVO with FAILURE_TYPE_STUCK (pitch servo stuck) and FAILURE_TYPE_OK
+(clear) are supported, else UNSUPPORTED. Instance 1..4 is the propeller (paper numbering);
+instance 0 means propeller 1 for STUCK (the paper's case) and every propeller for OK. param4, a
+reserved field, may carry the stuck angle [rad] as an extension: 0 or NaN = frozen where the servo
+is, otherwise it must lie within +-``pitch_limit_rad``. The SYS_FAILURE_EN gate is the endpoint's.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from ..dialect import CopterMode, MavResult
+from ..dialect import mavlink as mav
+from .commands import SpeedType
+
+__all__ = [
+    "Refused",
+    "CommandArgs",
+    "decode_do_set_mode",
+    "decode_set_mode_message",
+    "decode_fault",
+    "PX4_MAIN_MODES",
+    "PX4_AUTO_SUB_MODES",
+    "MAX_TAKEOFF_ALT_M",
+    "MAX_SPEED_M_S",
+]
+
+MAX_TAKEOFF_ALT_M = 1000.0
+MAX_SPEED_M_S = 50.0
+FORCE_ARM_MAGIC = 2989  # MAV_CMD_COMPONENT_ARM_DISARM param2: arm despite pre-arm checks
+FORCE_DISARM_MAGIC = 21196  # param2: disarm in flight
+
+# PX4 main modes (px4_custom_mode.h) -> nearest ArduCopter mode; AUTO (4) looks at the sub mode.
+PX4_AUTO = 4
+PX4_MAIN_MODES: dict[int, CopterMode] = {
+    1: CopterMode.STABILIZE,  # MANUAL
+    2: CopterMode.LOITER,  # ALTCTL: the closest hold mode we have
+    3: CopterMode.LOITER,  # POSCTL
+    5: CopterMode.STABILIZE,  # ACRO
+    6: CopterMode.GUIDED,  # OFFBOARD
+    7: CopterMode.STABILIZE,  # STABILIZED
+    8: CopterMode.STABILIZE,  # RATTITUDE (legacy)
+}
+PX4_AUTO_SUB_MODES: dict[int, CopterMode] = {
+    1: CopterMode.LOITER,  # READY
+    2: CopterMode.GUIDED,  # TAKEOFF (the climb itself comes with NAV_TAKEOFF)
+    3: CopterMode.LOITER,  # LOITER
+    4: CopterMode.AUTO,  # MISSION
+    5: CopterMode.RTL,  # RTL
+    6: CopterMode.LAND,  # LAND
+    7: CopterMode.RTL,  # RTGS (reserved)
+    9: CopterMode.LAND,  # PRECLAND
+}
+
+
+class Refused(Exception):
+    """A command that cannot be executed: the COMMAND_ACK result and a reason sentence."""
+
+    def __init__(self, result: MavResult, text: str) -> None:
+        super().__init__(text)
+        self.result = result
+
+
+@dataclass(frozen=True)
+class CommandArgs:
+    """COMMAND_LONG and COMMAND_INT seen the same way.
+
+    ``p`` are param1..param7 as floats; for COMMAND_INT, ``p[4]``/``p[5]`` are x/y as floats
+    and ``x_int``/``y_int`` keep the integers (latitude/longitude * 1e7 in global frames).
+    ``frame`` is None for COMMAND_LONG.
+    """
+
+    command: int
+    p: tuple[float, float, float, float, float, float, float]
+    frame: int | None = None
+    x_int: int | None = None
+    y_int: int | None = None
+    confirmation: int = 0
+
+    @classmethod
+    def from_msg(cls, msg) -> CommandArgs:
+        if msg.get_type() == "COMMAND_INT":
+            return cls(
+                command=msg.command,
+                p=(msg.param1, msg.param2, msg.param3, msg.param4,
+                   float(msg.x), float(msg.y), msg.z),
+                frame=msg.frame,
+                x_int=msg.x,
+                y_int=msg.y,
+            )
+        return cls(
+            command=msg.command,
+            p=(msg.param1, msg.param2, msg.param3, msg.param4,
+               msg.param5, msg.param6, msg.param7),
+            confirmation=msg.confirmation,
+        )
+
+    @property
+    def is_int(self) -> bool:
+        return self.frame is not None
+
+
+def finite(name: str, value: float) -> float:
+    if not math.isfinite(value):
+        raise Refused(MavResult.DENIED, f"{name} must be finite, got {value!r}")
+    return value
+
+
+def integer(name: str, value: float, lo: int, hi: int) -> int:
+    """An integral float within [lo, hi] as int; Refused(DENIED) otherwise."""
+    finite(name, value)
+    if value != int(value) or not lo <= value <= hi:
+        raise Refused(MavResult.DENIED, f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
+    return int(value)
+
+
+def _ardupilot_mode(number: int) -> CopterMode:
+    try:
+        return CopterMode(number)
+    except ValueError:
+        names = ", ".join(f"{m.name} {m.value}" for m in CopterMode)
+        raise Refused(MavResult.DENIED, f"mode {number} is not available ({names})") from None
+
+
+def _px4_mode(main: int, sub: int) -> CopterMode:
+    mode = PX4_AUTO_SUB_MODES.get(sub) if main == PX4_AUTO else PX4_MAIN_MODES.get(main)
+    if mode is None:
+        raise Refused(MavResult.DENIED, f"PX4 mode {main}/{sub} has no equivalent here")
+    return mode
+
+
+def decode_do_set_mode(p1: float, p2: float, p3: float) -> CopterMode:
+    """MAV_CMD_DO_SET_MODE param1..3 -> the requested mode (ArduPilot or PX4 encoding)."""
+    base = integer("base mode param1", p1, 0, 255)
+    if not base & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        raise Refused(MavResult.DENIED,
+                      "DO_SET_MODE needs MAV_MODE_FLAG_CUSTOM_MODE_ENABLED in param1")
+    main = integer("custom mode param2", p2, 0, 2**31 - 1)
+    sub = 0 if math.isnan(p3) else integer("sub mode param3", p3, 0, 255)
+    if sub:
+        return _px4_mode(main, sub)
+    return _ardupilot_mode(main)
+
+
+def decode_set_mode_message(base_mode: int, custom_mode: int) -> CopterMode:
+    """SET_MODE message -> the requested mode (ArduPilot number, or PX4 packed above 0xFFFF)."""
+    if not base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        raise Refused(MavResult.DENIED, "SET_MODE needs MAV_MODE_FLAG_CUSTOM_MODE_ENABLED")
+    if custom_mode > 0xFFFF:
+        return _px4_mode((custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF)
+    return _ardupilot_mode(custom_mode)
+
+
+@dataclass(frozen=True)
+class FaultRequest:
+    """Decoded MAV_CMD_INJECT_FAILURE: ``stuck`` True = inject, False = clear."""
+
+    stuck: bool
+    prop: int | None
+    angle_rad: float | None
+
+
+def decode_fault(p: tuple[float, ...], pitch_limit_rad: float) -> FaultRequest:
+    """MAV_CMD_INJECT_FAILURE params -> what to do; Refused (UNSUPPORTED / DENIED)."""
+    unit = integer("failure unit param1", p[0], 0, 255)
+    ftype = integer("failure type param2", p[1], 0, 255)
+    if unit != mav.FAILURE_UNIT_SYSTEM_SERVO:
+        raise Refused(MavResult.UNSUPPORTED,
+                      f"failure unit {unit} is not supported (only SYSTEM_SERVO 102)")
+    if ftype not in (mav.FAILURE_TYPE_STUCK, mav.FAILURE_TYPE_OK):
+        raise Refused(MavResult.UNSUPPORTED,
+                      f"failure type {ftype} is not supported (only OK 0 and STUCK 2)")
+    instance = integer("failure instance param3", p[2], 0, 4)
+    if ftype == mav.FAILURE_TYPE_OK:
+        return FaultRequest(stuck=False, prop=instance or None, angle_rad=None)
+    angle = p[3]
+    if math.isnan(angle) or angle == 0.0:
+        angle_rad = None
+    else:
+        finite("stuck angle param4", angle)
+        if not -pitch_limit_rad <= angle <= pitch_limit_rad:
+            raise Refused(MavResult.DENIED,
+                          f"stuck angle {angle:g} rad is outside +-{pitch_limit_rad:g} rad")
+        angle_rad = float(angle)
+    return FaultRequest(stuck=True, prop=instance or 1, angle_rad=angle_rad)
+
+
+def decode_speed(p1: float, p2: float) -> tuple[SpeedType, float | None] | None:
+    """DO_CHANGE_SPEED -> (type, speed or None = default); None = "no change" (param2 -1)."""
+    stype = SpeedType.GROUNDSPEED if math.isnan(p1) else SpeedType(
+        integer("speed type param1", p1, 0, 3))
+    if math.isnan(p2) or p2 == -1.0:
+        return None
+    if p2 == -2.0:
+        return stype, None
+    finite("speed param2", p2)
+    if not 0.0 < p2 <= MAX_SPEED_M_S:
+        raise Refused(MavResult.DENIED,
+                      f"speed must be in (0, {MAX_SPEED_M_S:g}] m/s (or -1, -2), got {p2:g}")
+    return stype, float(p2)

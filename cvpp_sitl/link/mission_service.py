@@ -1,0 +1,475 @@
+"""The MAVLink mission protocol: upload, download, clear, set current, guided goto items.
+
+Numbering follows ArduPilot: wire seq 0 is home, the mission proper is seq 1..n. An upload's row
+0 is stored for the round trip but never executed; on download seq 0 is the current home.
+
+Upload (GCS -> vehicle): MISSION_COUNT, then the vehicle asks for each item in turn with
+MISSION_REQUEST_INT (MISSION_REQUEST once the sender has answered with the deprecated float
+MISSION_ITEM) and checks it on arrival. A missing item is asked for again every ``retry_us`` of
+simulated time; after ``max_retries`` unanswered requests the upload is dropped with MISSION_ACK
+OPERATION_CANCELLED. The upload is atomic: the stored mission changes only when the last item has
+arrived and every item was valid; then MISSION_ACK ACCEPTED goes out and the vehicle gets one
+:class:`~cvpp_sitl.link.commands.MissionUploaded`. Anything else (a bad item, a timeout, a cancel)
+leaves the previous mission in place.
+
+- Duplicates of items already received are ignored (the retry timer covers losses); an item from
+  beyond the expected seq is answered with MISSION_ACK INVALID_SEQUENCE and the upload goes on.
+- Item checks, with the MISSION_ACK result sent on failure: unsupported command -> UNSUPPORTED;
+  frame not GLOBAL/GLOBAL_RELATIVE_ALT(_INT) (or MISSION for commands without a position) ->
+  UNSUPPORTED_FRAME; infinite param1..4 -> INVALID_PARAM1..4 (NaN is MAVLink's "default" and is
+  kept); non-finite x/y/z -> INVALID_PARAM5_X / INVALID_PARAM6_Y / INVALID_PARAM7; any other
+  value :class:`cvpp_sitl.mission.MissionItem` refuses -> INVALID. A STATUSTEXT gives the reason.
+- ``count`` above ``capacity`` (home included) -> NO_SPACE. ``count`` 0 clears the mission.
+- Fence and rally (mission_type 1, 2) are not supported: an upload gets MISSION_ACK UNSUPPORTED,
+  a download gets MISSION_COUNT 0, a clear is ACCEPTED (there is nothing to clear).
+- A second uploader while an upload runs gets MISSION_ACK DENIED; the same sender restarting
+  (a new MISSION_COUNT) restarts the upload.
+
+Download (vehicle -> GCS) is stateless: MISSION_REQUEST_LIST -> MISSION_COUNT, each
+MISSION_REQUEST(_INT) -> MISSION_ITEM(_INT); the final MISSION_ACK is optional (MAVProxy sends
+none).
+
+Guided goto: a MISSION_ITEM(_INT) with ``current = 2`` outside an upload is ArduPilot's "fly to
+this point in GUIDED" (QGroundControl's and MAVProxy's ``guided`` command): it becomes a
+:class:`~cvpp_sitl.link.commands.Reposition` whose MISSION_ACK follows the vehicle's decision.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+from .. import frames
+from ..dialect import MissionResult, Severity
+from ..dialect import mavlink as mav
+from ..mission import SUPPORTED_COMMANDS, MissionItem
+from .commands import (
+    Command,
+    MissionCleared,
+    MissionSetCurrent,
+    MissionUploaded,
+    Origin,
+    ReplyKind,
+    Reposition,
+)
+from .setpoints import SetpointError, geodetic_target
+from .snapshot import VehicleSnapshot
+
+__all__ = ["MissionService", "RawItem", "MissionTimeouts"]
+
+SendFn = Callable[[int | None, mav.MAVLink_message], None]
+TextFn = Callable[[int | None, Severity, str], None]
+
+_GLOBAL_FRAMES = frozenset(
+    {
+        mav.MAV_FRAME_GLOBAL,
+        mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+        mav.MAV_FRAME_GLOBAL_INT,
+        mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        mav.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+        mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+    }
+)
+_RELATIVE_FRAMES = frozenset(
+    {mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
+)
+_EXECUTABLE_FRAMES = frozenset(
+    {
+        mav.MAV_FRAME_GLOBAL,
+        mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+        mav.MAV_FRAME_GLOBAL_INT,
+        mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        mav.MAV_FRAME_MISSION,
+    }
+)
+# MISSION_ITEM_INT x/y of local frames are metres * 1e4 (MAVLink spec).
+_LOCAL_FRAMES = frozenset(
+    {
+        mav.MAV_FRAME_LOCAL_NED,
+        mav.MAV_FRAME_LOCAL_ENU,
+        mav.MAV_FRAME_LOCAL_OFFSET_NED,
+        mav.MAV_FRAME_BODY_NED,
+        mav.MAV_FRAME_BODY_OFFSET_NED,
+        mav.MAV_FRAME_BODY_FRD,
+        mav.MAV_FRAME_LOCAL_FRD,
+        mav.MAV_FRAME_LOCAL_FLU,
+    }
+)
+_INVALID_PARAM = (
+    MissionResult.INVALID_PARAM1,
+    MissionResult.INVALID_PARAM2,
+    MissionResult.INVALID_PARAM3,
+    MissionResult.INVALID_PARAM4,
+    MissionResult.INVALID_PARAM5_X,
+    MissionResult.INVALID_PARAM6_Y,
+    MissionResult.INVALID_PARAM7,
+)
+_INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
+_GUIDED_GOTO = 2  # MISSION_ITEM.current = 2: ArduPilot's guided-mode target
+
+
+def _xy_scale(frame: int) -> float:
+    """Factor from the float wire value to the int wire value of x/y in this frame."""
+    if frame in _GLOBAL_FRAMES:
+        return 1e7
+    if frame in _LOCAL_FRAMES:
+        return 1e4
+    return 1.0
+
+
+@dataclass(frozen=True)
+class RawItem:
+    """One item as received, for the exact round trip. ``x``/``y`` hold the wire numbers: int32
+    (degrees * 1e7, metres * 1e4, or a plain param) if ``is_int``, else MISSION_ITEM floats."""
+
+    seq: int
+    frame: int
+    command: int
+    current: int
+    autocontinue: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: float
+    y: float
+    z: float
+    is_int: bool
+
+    @classmethod
+    def from_msg(cls, msg) -> RawItem:
+        return cls(
+            seq=msg.seq, frame=msg.frame, command=msg.command, current=msg.current,
+            autocontinue=msg.autocontinue, param1=msg.param1, param2=msg.param2,
+            param3=msg.param3, param4=msg.param4, x=msg.x, y=msg.y, z=msg.z,
+            is_int=msg.get_type() == "MISSION_ITEM_INT",
+        )
+
+    def x_float(self) -> float:
+        return self.x / _xy_scale(self.frame) if self.is_int else float(self.x)
+
+    def y_float(self) -> float:
+        return self.y / _xy_scale(self.frame) if self.is_int else float(self.y)
+
+    def _as_int(self, value: float) -> int:
+        if self.is_int:
+            return int(value)
+        scaled = value * _xy_scale(self.frame)
+        if not math.isfinite(scaled):
+            return 0
+        return int(min(max(round(scaled), _INT32_MIN), _INT32_MAX))
+
+    def to_msg(self, int_form: bool, target: tuple[int, int]) -> mav.MAVLink_message:
+        """MISSION_ITEM_INT (``int_form``) or MISSION_ITEM addressed to ``target``."""
+        common = dict(
+            target_system=target[0], target_component=target[1], seq=self.seq,
+            frame=self.frame, command=self.command, current=self.current,
+            autocontinue=self.autocontinue, param1=self.param1, param2=self.param2,
+            param3=self.param3, param4=self.param4, z=self.z,
+            mission_type=mav.MAV_MISSION_TYPE_MISSION,
+        )
+        if int_form:
+            return mav.MAVLink_mission_item_int_message(
+                x=self._as_int(self.x), y=self._as_int(self.y), **common
+            )
+        return mav.MAVLink_mission_item_message(x=self.x_float(), y=self.y_float(), **common)
+
+
+class ItemError(Exception):
+    """An item refused: the MISSION_ACK result and a sentence for the STATUSTEXT."""
+
+    def __init__(self, result: MissionResult, text: str) -> None:
+        super().__init__(text)
+        self.result = result
+
+
+def to_mission_item(raw: RawItem) -> MissionItem:
+    """Check a received item and convert it for the executor (x, y in degrees); ItemError."""
+    if raw.command not in SUPPORTED_COMMANDS:
+        raise ItemError(MissionResult.UNSUPPORTED, f"item {raw.seq}: command {raw.command} "
+                        "is not supported")
+    if raw.frame not in _EXECUTABLE_FRAMES:
+        raise ItemError(MissionResult.UNSUPPORTED_FRAME, f"item {raw.seq}: frame {raw.frame} "
+                        "is not supported")
+    numbers = (raw.param1, raw.param2, raw.param3, raw.param4,
+               raw.x_float(), raw.y_float(), float(raw.z))
+    for i, value in enumerate(numbers):
+        bad = math.isinf(value) if i < 4 else not math.isfinite(value)
+        if bad:
+            raise ItemError(_INVALID_PARAM[i], f"item {raw.seq}: param{i + 1} is {value!r}")
+    try:
+        return MissionItem(
+            seq=raw.seq, frame=raw.frame, command=raw.command, current=raw.current == 1,
+            autocontinue=raw.autocontinue != 0,
+            param1=numbers[0], param2=numbers[1], param3=numbers[2], param4=numbers[3],
+            x=numbers[4], y=numbers[5], z=numbers[6],
+        )
+    except ValueError as err:
+        raise ItemError(MissionResult.INVALID, f"item {raw.seq}: {err}") from None
+
+
+@dataclass(frozen=True)
+class MissionTimeouts:
+    """Simulated-time timers of the upload: re-request interval and retries before giving up."""
+
+    retry_us: int = 1_000_000
+    max_retries: int = 5
+
+    def __post_init__(self) -> None:
+        if self.retry_us <= 0 or self.max_retries < 0:
+            raise ValueError(f"bad mission timeouts {self}")
+
+
+@dataclass
+class _Upload:
+    link_id: int
+    sysid: int
+    compid: int
+    count: int
+    items: list[RawItem]
+    started_us: int
+    last_request_us: int
+    retries: int = 0
+    use_int: bool = True
+
+    @property
+    def next_seq(self) -> int:
+        return len(self.items)
+
+    def sender(self) -> tuple[int, int, int]:
+        return (self.link_id, self.sysid, self.compid)
+
+
+class MissionService:
+    """Stored mission (wire items 0..n) and the upload state machine."""
+
+    def __init__(
+        self,
+        send: SendFn,
+        text: TextFn,
+        capacity: int = 500,
+        timeouts: MissionTimeouts | None = None,
+    ) -> None:
+        if capacity < 1:
+            raise ValueError(f"mission capacity must be >= 1, got {capacity}")
+        self._send = send
+        self._text = text
+        self.capacity = capacity
+        self.timeouts = timeouts or MissionTimeouts()
+        self._items: list[RawItem] = []  # wire items, seq 0 = home row; empty = no mission
+        self._upload: _Upload | None = None
+        self._last_done: tuple[tuple[int, int, int], int] | None = None  # (sender, count)
+        self.requests_sent: list[tuple[int, int]] = []  # (now_us, seq) of the current upload
+
+    # --- state ----------------------------------------------------------------------------
+    @property
+    def count(self) -> int:
+        """Wire count as a download reports it: home plus the items (1 = home only)."""
+        return max(1, len(self._items))
+
+    @property
+    def total(self) -> int:
+        """Mission items excluding home (MISSION_CURRENT.total)."""
+        return max(0, len(self._items) - 1)
+
+    @property
+    def raw_items(self) -> tuple[RawItem, ...]:
+        return tuple(self._items)
+
+    @property
+    def uploading(self) -> bool:
+        return self._upload is not None
+
+    # --- helpers --------------------------------------------------------------------------
+    def _ack(self, link_id: int, sysid: int, compid: int, result: MissionResult,
+             mission_type: int = mav.MAV_MISSION_TYPE_MISSION) -> None:
+        self._send(link_id, mav.MAVLink_mission_ack_message(
+            target_system=sysid, target_component=compid, type=int(result),
+            mission_type=mission_type,
+        ))
+
+    def _request(self, up: _Upload, now_us: int) -> None:
+        cls = (mav.MAVLink_mission_request_int_message if up.use_int
+               else mav.MAVLink_mission_request_message)
+        self._send(up.link_id, cls(
+            target_system=up.sysid, target_component=up.compid, seq=up.next_seq,
+            mission_type=mav.MAV_MISSION_TYPE_MISSION,
+        ))
+        up.last_request_us = now_us
+        self.requests_sent.append((now_us, up.next_seq))
+
+    def _abort(self, result: MissionResult | None, reason: str) -> None:
+        up = self._upload
+        self._upload = None
+        if up is None:
+            return
+        if result is not None:
+            self._ack(up.link_id, up.sysid, up.compid, result)
+        self._text(up.link_id, Severity.WARNING, f"Mission upload failed: {reason}; "
+                   "previous mission kept")
+
+    # --- handlers -------------------------------------------------------------------------
+    def on_count(self, msg, origin: Origin, now_us: int) -> list[Command]:
+        link, sysid, compid = origin.link_id, origin.sysid, origin.compid
+        mtype = msg.mission_type
+        if mtype != mav.MAV_MISSION_TYPE_MISSION:
+            result = MissionResult.ACCEPTED if msg.count == 0 else MissionResult.UNSUPPORTED
+            self._ack(link, sysid, compid, result, mtype)
+            return []
+        up = self._upload
+        if up is not None and up.sender() != (link, sysid, compid):
+            self._ack(link, sysid, compid, MissionResult.DENIED)
+            return []
+        self._upload = None
+        if msg.count == 0:
+            self._items = []
+            self._ack(link, sysid, compid, MissionResult.ACCEPTED)
+            return [MissionCleared(origin=origin)]
+        if msg.count > self.capacity:
+            self._ack(link, sysid, compid, MissionResult.NO_SPACE)
+            self._text(link, Severity.WARNING,
+                       f"Mission of {msg.count} items exceeds capacity {self.capacity}")
+            return []
+        self.requests_sent = []
+        self._upload = _Upload(link, sysid, compid, msg.count, [], now_us, now_us)
+        self._request(self._upload, now_us)
+        return []
+
+    def on_item(self, msg, origin: Origin, now_us: int,
+                snap: VehicleSnapshot | None) -> list[Command]:
+        link, sysid, compid = origin.link_id, origin.sysid, origin.compid
+        if msg.mission_type != mav.MAV_MISSION_TYPE_MISSION:
+            self._ack(link, sysid, compid, MissionResult.UNSUPPORTED, msg.mission_type)
+            return []
+        up = self._upload
+        if up is None or up.sender() != (link, sysid, compid):
+            if msg.current == _GUIDED_GOTO:
+                return self._guided_goto(msg, origin, snap)
+            if self._last_done == ((link, sysid, compid), msg.seq + 1):
+                self._ack(link, sysid, compid, MissionResult.ACCEPTED)  # our ACK was lost
+            return []
+        if msg.seq < up.next_seq:
+            return []  # duplicate: already stored
+        if msg.seq > up.next_seq:
+            self._ack(link, sysid, compid, MissionResult.INVALID_SEQUENCE)
+            return []
+        raw = RawItem.from_msg(msg)
+        up.use_int = raw.is_int
+        if raw.seq > 0:
+            try:
+                to_mission_item(raw)
+            except ItemError as err:
+                self._abort(err.result, str(err))
+                return []
+        up.items.append(raw)
+        up.retries = 0
+        if up.next_seq < up.count:
+            self._request(up, now_us)
+            return []
+        # complete and valid: swap atomically
+        self._upload = None
+        self._items = up.items
+        self._last_done = (up.sender(), up.count)
+        self._ack(link, sysid, compid, MissionResult.ACCEPTED)
+        items = tuple(to_mission_item(r) for r in up.items[1:])
+        return [MissionUploaded(items=items, origin=origin)]
+
+    def on_ack(self, msg, origin: Origin) -> None:
+        """A MISSION_ACK from the GCS: end of a download, or the uploader giving up."""
+        up = self._upload
+        if up is not None and up.sender() == (origin.link_id, origin.sysid, origin.compid):
+            if msg.type != MissionResult.ACCEPTED:
+                self._abort(None, "cancelled by the ground station")
+
+    def on_request_list(self, msg, origin: Origin) -> None:
+        mtype = msg.mission_type
+        count = self.count if mtype == mav.MAV_MISSION_TYPE_MISSION else 0
+        self._send(origin.link_id, mav.MAVLink_mission_count_message(
+            target_system=origin.sysid, target_component=origin.compid, count=count,
+            mission_type=mtype,
+        ))
+
+    def home_item(self, snap: VehicleSnapshot | None) -> RawItem:
+        """Wire item 0: the current home (or the uploaded row 0 while home is not set)."""
+        if snap is not None and snap.home_set:
+            home = snap.home
+            return RawItem(0, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_WAYPOINT, 0, 1,
+                           0.0, 0.0, 0.0, 0.0, frames.deg_to_e7(home.lat_deg),
+                           frames.deg_to_e7(home.lon_deg), home.alt_amsl_m, True)
+        if self._items:
+            return self._items[0]
+        return RawItem(0, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_WAYPOINT, 0, 1,
+                       0.0, 0.0, 0.0, 0.0, 0, 0, 0.0, True)
+
+    def on_request(self, msg, origin: Origin, snap: VehicleSnapshot | None) -> None:
+        """MISSION_REQUEST_INT / MISSION_REQUEST: send the item (int form for _INT)."""
+        if msg.mission_type != mav.MAV_MISSION_TYPE_MISSION or msg.seq >= self.count:
+            self._ack(origin.link_id, origin.sysid, origin.compid,
+                      MissionResult.INVALID_SEQUENCE, msg.mission_type)
+            return
+        raw = self.home_item(snap) if msg.seq == 0 else self._items[msg.seq]
+        raw = replace(raw, current=0)
+        int_form = msg.get_type() == "MISSION_REQUEST_INT"
+        self._send(origin.link_id, raw.to_msg(int_form, (origin.sysid, origin.compid)))
+
+    def on_clear_all(self, msg, origin: Origin) -> list[Command]:
+        mtype = msg.mission_type
+        out: list[Command] = []
+        if mtype in (mav.MAV_MISSION_TYPE_MISSION, mav.MAV_MISSION_TYPE_ALL):
+            if self._upload is not None:
+                self._abort(MissionResult.OPERATION_CANCELLED, "mission cleared")
+            self._items = []
+            out.append(MissionCleared(origin=origin))
+        self._ack(origin.link_id, origin.sysid, origin.compid, MissionResult.ACCEPTED, mtype)
+        return out
+
+    def check_set_current(self, seq: int) -> str | None:
+        """None if ``seq`` can become the current item, else the reason."""
+        if self.total == 0:
+            return "no mission on the vehicle"
+        if not 1 <= seq <= self.total:
+            return f"item {seq} does not exist (mission has items 1..{self.total})"
+        return None
+
+    def on_set_current(self, msg, origin: Origin) -> list[Command]:
+        reason = self.check_set_current(msg.seq)
+        if reason is not None:
+            self._text(origin.link_id, Severity.WARNING, f"MISSION_SET_CURRENT refused: {reason}")
+            return []
+        return [MissionSetCurrent(seq=msg.seq, origin=origin)]
+
+    def _guided_goto(self, msg, origin: Origin, snap: VehicleSnapshot | None) -> list[Command]:
+        raw = RawItem.from_msg(msg)
+        link, sysid, compid = origin.link_id, origin.sysid, origin.compid
+        if snap is None:
+            self._ack(link, sysid, compid, MissionResult.ERROR)
+            return []
+        if raw.frame not in (mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT,
+                             mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                             mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            self._ack(link, sysid, compid, MissionResult.UNSUPPORTED_FRAME)
+            return []
+        lat, lon, alt = raw.x_float(), raw.y_float(), float(raw.z)
+        try:
+            pos, alt_rel = geodetic_target(snap.home, lat, lon, alt, raw.frame in _RELATIVE_FRAMES)
+        except SetpointError as err:
+            self._ack(link, sysid, compid, MissionResult.INVALID)
+            self._text(link, Severity.WARNING, f"Guided target refused: {err}")
+            return []
+        goto_origin = replace(origin, reply=ReplyKind.MISSION_ACK)
+        return [Reposition(lat_deg=lat, lon_deg=lon, alt_m=alt_rel, pos_enu_m=pos,
+                           change_mode=True, origin=goto_origin)]
+
+    # --- timers ---------------------------------------------------------------------------
+    def poll(self, now_us: int) -> None:
+        """Re-request a missing item after ``retry_us``; give up after ``max_retries``."""
+        up = self._upload
+        if up is None or now_us - up.last_request_us < self.timeouts.retry_us:
+            return
+        if up.retries >= self.timeouts.max_retries:
+            self._abort(MissionResult.OPERATION_CANCELLED,
+                        f"no item {up.next_seq} after {up.retries + 1} requests")
+            return
+        up.retries += 1
+        self._request(up, now_us)

@@ -1,0 +1,142 @@
+"""VehicleSnapshot: what the MAVLink endpoint needs to know about the vehicle at one instant.
+
+The runtime builds one per telemetry poll from the plant, controller and executor. Everything is
+in the paper's frame and SI units (world ENU z up around home, body FLU, radians); the endpoint
+converts to NED/FRD/geodetic through :mod:`cvpp_sitl.frames` only. Derived values (lat/lon/alt,
+ground speed, climb rate, heading) are computed from the stored fields, never stored twice.
+
+A snapshot of a diverged simulation may hold NaN or infinities: the telemetry encoders clamp and
+sanitise, so a bad state never crashes the link.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+from .. import frames
+from ..dialect import CopterMode, LandedState
+from ..frames import Home
+
+__all__ = ["VehicleSnapshot", "Vec3", "Vec4"]
+
+Vec3 = tuple[float, float, float]
+Vec4 = tuple[float, float, float, float]
+
+
+def _tuple(value, n: int, name: str) -> tuple[float, ...]:
+    try:
+        out = tuple(float(v) for v in value)
+    except TypeError:
+        raise ValueError(f"{name} must be a sequence of {n} numbers, got {value!r}") from None
+    if len(out) != n:
+        raise ValueError(f"{name} must have {n} elements, got {len(out)}")
+    return out
+
+
+@dataclass(frozen=True)
+class VehicleSnapshot:
+    """The vehicle at ``now_us`` (simulated time), paper frame, SI units.
+
+    Frames: ``pos_enu_m``/``vel_enu_m_s`` world ENU around ``home``; ``euler_rad`` (roll phi,
+    pitch theta, yaw psi) with R = Rz(psi) Ry(theta) Rx(phi), body FLU -> ENU;
+    ``quat_wxyz`` the same attitude, scalar first; ``body_rates_flu_rad_s`` (p, q, r).
+    ``pitch_rad``/``pitch_cmd_rad`` the four propellers' actual and commanded pitch, paper
+    numbering; ``pitch_limit_rad`` alpha_sat (maps to PWM 1000..2000 in SERVO_OUTPUT_RAW).
+    ``yaw_rate_rad_s``-style quantities are z-up (counter-clockwise positive).
+    """
+
+    now_us: int
+    home: Home = frames.PX4_DEFAULT_HOME
+    home_set: bool = True
+    armed: bool = False
+    custom_mode: CopterMode = CopterMode.STABILIZE
+    failsafe: bool = False  # HEARTBEAT.system_status CRITICAL while True
+    landed_state: LandedState = LandedState.ON_GROUND
+    pos_enu_m: Vec3 = (0.0, 0.0, 0.0)
+    vel_enu_m_s: Vec3 = (0.0, 0.0, 0.0)
+    euler_rad: Vec3 = (0.0, 0.0, 0.0)
+    quat_wxyz: Vec4 = (1.0, 0.0, 0.0, 0.0)
+    body_rates_flu_rad_s: Vec3 = (0.0, 0.0, 0.0)
+    pitch_rad: Vec4 = (0.0, 0.0, 0.0, 0.0)
+    pitch_cmd_rad: Vec4 = (0.0, 0.0, 0.0, 0.0)
+    pitch_limit_rad: float = 0.3142
+    omega0_rad_s: float = 0.0
+    omega0_target_rad_s: float = 0.0
+    stuck_prop: int = 0  # 0 = healthy, 1..4 = that propeller's pitch is stuck
+    stuck_angle_rad: float = 0.0
+    r_star_rad_s: float = 0.0  # predicted self-spin rate, eq. (14), z up
+    c_dagger_rad: float = 0.0  # eq. (22)
+    fault_law_active: bool = False
+    zero_spin_achievable: bool = False
+    omega0_auto: bool = False
+    battery_voltage_v: float = 12.6
+    battery_remaining_pct: float = 100.0
+    battery_current_a: float | None = None
+    mission_seq: int = 0  # wire seq of the current item (1..n; 0 = none)
+    mission_total: int = 0  # items 1..n on the vehicle (home excluded)
+    mission_active: bool = False  # the executor is running the mission (AUTO, armed)
+    mission_finished: bool = False
+    prearm_ok: bool = True
+    gps_ok: bool = True
+    throttle_pct: float = 0.0
+    time_unix_us: int = 0  # 0 = unknown (no clock in the core); SYSTEM_TIME sends it as is
+
+    def __post_init__(self) -> None:
+        if isinstance(self.now_us, bool) or not isinstance(self.now_us, int) or self.now_us < 0:
+            raise ValueError(f"now_us must be a non-negative int, got {self.now_us!r}")
+        for name, n in (
+            ("pos_enu_m", 3), ("vel_enu_m_s", 3), ("euler_rad", 3), ("body_rates_flu_rad_s", 3),
+            ("quat_wxyz", 4), ("pitch_rad", 4), ("pitch_cmd_rad", 4),
+        ):
+            object.__setattr__(self, name, _tuple(getattr(self, name), n, name))
+        if not isinstance(self.home, Home):
+            raise ValueError(f"home must be a frames.Home, got {self.home!r}")
+        if self.stuck_prop not in (0, 1, 2, 3, 4):
+            raise ValueError(f"stuck_prop must be 0..4, got {self.stuck_prop!r}")
+        object.__setattr__(self, "custom_mode", CopterMode(self.custom_mode))
+        object.__setattr__(self, "landed_state", LandedState(self.landed_state))
+
+    # --- derived quantities (frames does the geodesy) -------------------------------------
+    @cached_property
+    def geodetic(self) -> tuple[float, float, float]:
+        """(lat_deg, lon_deg, alt_amsl_m) of ``pos_enu_m`` around ``home`` (NaN if not finite)."""
+        if not all(math.isfinite(v) for v in self.pos_enu_m):
+            return (math.nan, math.nan, math.nan)
+        return frames.enu_to_geodetic(self.home, self.pos_enu_m)
+
+    @property
+    def lat_deg(self) -> float:
+        return self.geodetic[0]
+
+    @property
+    def lon_deg(self) -> float:
+        return self.geodetic[1]
+
+    @property
+    def alt_amsl_m(self) -> float:
+        return self.geodetic[2]
+
+    @property
+    def alt_rel_m(self) -> float:
+        """Altitude above home [m] (the geodetic altitude minus home's)."""
+        return self.geodetic[2] - self.home.alt_amsl_m
+
+    @property
+    def groundspeed_m_s(self) -> float:
+        return math.hypot(self.vel_enu_m_s[0], self.vel_enu_m_s[1])
+
+    @property
+    def climb_rate_m_s(self) -> float:
+        """Vertical speed, up positive [m/s]."""
+        return self.vel_enu_m_s[2]
+
+    @property
+    def on_ground(self) -> bool:
+        return self.landed_state == LandedState.ON_GROUND
+
+    @property
+    def yaw_rad(self) -> float:
+        """The paper's yaw psi [rad]."""
+        return self.euler_rad[2]

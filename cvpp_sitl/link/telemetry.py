@@ -1,0 +1,518 @@
+"""Telemetry: VehicleSnapshot -> MAVLink messages, the stream table and its rate scheduler.
+
+Every encoder is a pure function of one snapshot; NED/FRD and geodetic values come from
+:mod:`cvpp_sitl.frames`. Encoders never raise on a bad snapshot: non-finite or out-of-range values
+are clamped to what the wire field can hold (floats to +-FLT_MAX, NaN position to 0), so a
+diverged simulation still produces telemetry.
+
+Default rates (Hz of simulated time) and the REQUEST_DATA_STREAM group (ArduPilot's mapping) of
+each streamed message, the table :data:`STREAMS`:
+
+==================== ======= ==================
+message              rate    group
+==================== ======= ==================
+HEARTBEAT            1       (none)
+SYS_STATUS           2       EXTENDED_STATUS
+GPS_RAW_INT          2       EXTENDED_STATUS
+MISSION_CURRENT      1       EXTENDED_STATUS
+EXTENDED_SYS_STATE   1       EXTENDED_STATUS
+SERVO_OUTPUT_RAW     4       RC_CHANNELS
+GLOBAL_POSITION_INT  5       POSITION
+LOCAL_POSITION_NED   5       POSITION
+ATTITUDE             10      EXTRA1
+ATTITUDE_QUATERNION  10      EXTRA1
+VFR_HUD              4       EXTRA2
+BATTERY_STATUS       1       EXTRA3
+SYSTEM_TIME          1       EXTRA3
+CVPP_STATUS          4       EXTRA3
+HOME_POSITION        0.5     (none; only once home is set)
+==================== ======= ==================
+
+Rates are global (all links get the same stream); SET_MESSAGE_INTERVAL and REQUEST_DATA_STREAM
+from any client change them for everyone, last request wins. A message is sent at most once per
+poll, so a rate above the runtime's poll rate is capped by it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from .. import frames
+from ..dialect import CopterMode, CvppStatusFlags
+from ..dialect import mavlink as mav
+from .snapshot import VehicleSnapshot
+
+__all__ = [
+    "StreamDef",
+    "STREAMS",
+    "STREAMS_BY_ID",
+    "StreamScheduler",
+    "heartbeat",
+    "base_mode",
+    "system_status",
+    "encode",
+    "SENSORS_PRESENT",
+]
+
+FLT_MAX = 3.4028234663852886e38
+UINT16_MAX = 65535
+INT16_MIN, INT16_MAX = -32768, 32767
+INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
+
+# ArduCopter modes that run position control (HEARTBEAT base_mode GUIDED_ENABLED).
+_GUIDED_MODES = frozenset(
+    {CopterMode.AUTO, CopterMode.GUIDED, CopterMode.LOITER, CopterMode.RTL, CopterMode.BRAKE}
+)
+
+SENSORS_PRESENT = (
+    mav.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mav.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mav.MAV_SYS_STATUS_SENSOR_GPS
+    | mav.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | mav.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mav.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | mav.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | mav.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | mav.MAV_SYS_STATUS_AHRS
+    | mav.MAV_SYS_STATUS_SENSOR_BATTERY
+    | mav.MAV_SYS_STATUS_PREARM_CHECK
+)
+
+
+# --- wire-safe conversions ------------------------------------------------------------------
+def _f32(x: float) -> float:
+    """A value a float32 field can hold: finite values clamped to +-FLT_MAX, NaN/inf kept."""
+    x = float(x)
+    if math.isfinite(x) and abs(x) > FLT_MAX:
+        return math.copysign(FLT_MAX, x)
+    return x
+
+
+def _fin(x: float, default: float = 0.0) -> float:
+    """``x`` if finite, else ``default`` (for fields where NaN means nothing to a client)."""
+    x = float(x)
+    return x if math.isfinite(x) else default
+
+
+def _int(x: float, lo: int, hi: int, default: int = 0) -> int:
+    """Round and clamp to [lo, hi]; non-finite gives ``default``."""
+    x = float(x)
+    if not math.isfinite(x):
+        return default
+    return int(min(max(round(x), lo), hi))
+
+
+def _time_boot_ms(now_us: int) -> int:
+    return (now_us // 1000) % 2**32
+
+
+def _e7(angle_deg: float) -> int:
+    return _int(angle_deg * 1e7, INT32_MIN, INT32_MAX)
+
+
+def _mm(length_m: float) -> int:
+    return _int(length_m * 1000.0, INT32_MIN, INT32_MAX)
+
+
+def _psi(snap: VehicleSnapshot) -> float:
+    return _fin(snap.euler_rad[2])
+
+
+# --- the encoders ---------------------------------------------------------------------------
+def base_mode(snap: VehicleSnapshot) -> int:
+    """HEARTBEAT.base_mode as ArduCopter sets it (CLIENTS.md)."""
+    mode = (
+        mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+        | mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+    )
+    if snap.custom_mode in _GUIDED_MODES:
+        mode |= mav.MAV_MODE_FLAG_GUIDED_ENABLED
+    if snap.armed:
+        mode |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+    return mode
+
+
+def system_status(snap: VehicleSnapshot) -> int:
+    """STANDBY on the ground disarmed, ACTIVE armed or airborne, CRITICAL in failsafe."""
+    if snap.failsafe:
+        return mav.MAV_STATE_CRITICAL
+    if snap.armed or not snap.on_ground:
+        return mav.MAV_STATE_ACTIVE
+    return mav.MAV_STATE_STANDBY
+
+
+def heartbeat(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    return mav.MAVLink_heartbeat_message(
+        type=mav.MAV_TYPE_QUADROTOR,
+        autopilot=mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        base_mode=base_mode(snap),
+        custom_mode=int(snap.custom_mode),
+        system_status=system_status(snap),
+        mavlink_version=3,
+    )
+
+
+def _sys_status(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    health = SENSORS_PRESENT | mav.MAV_SYS_STATUS_GEOFENCE  # no fence: healthy, never breached
+    if not snap.gps_ok:
+        health &= ~mav.MAV_SYS_STATUS_SENSOR_GPS
+    if not snap.prearm_ok:
+        health &= ~mav.MAV_SYS_STATUS_PREARM_CHECK
+    if snap.fault_law_active:
+        health &= ~mav.MAV_SYS_STATUS_SENSOR_YAW_POSITION  # yaw is not controllable (sec. 4.2)
+    current = snap.battery_current_a
+    return mav.MAVLink_sys_status_message(
+        onboard_control_sensors_present=SENSORS_PRESENT,
+        onboard_control_sensors_enabled=SENSORS_PRESENT,
+        onboard_control_sensors_health=health,
+        load=100,
+        voltage_battery=_int(snap.battery_voltage_v * 1000.0, 0, UINT16_MAX - 1, UINT16_MAX),
+        current_battery=-1 if current is None else _int(current * 100.0, -1, INT16_MAX, -1),
+        battery_remaining=_int(snap.battery_remaining_pct, 0, 100, -1),
+        drop_rate_comm=0,
+        errors_comm=0,
+        errors_count1=0,
+        errors_count2=0,
+        errors_count3=0,
+        errors_count4=0,
+    )
+
+
+def _course_cdeg(snap: VehicleSnapshot) -> int:
+    ve, vn = _fin(snap.vel_enu_m_s[0]), _fin(snap.vel_enu_m_s[1])
+    if math.hypot(ve, vn) < 0.1:
+        return UINT16_MAX  # unknown: not moving
+    return frames.heading_cdeg(math.atan2(vn, ve))  # direction of travel as a paper yaw
+
+
+def _gps_raw_int(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    lat, lon, alt = snap.geodetic
+    ok = snap.gps_ok and math.isfinite(lat)
+    return mav.MAVLink_gps_raw_int_message(
+        time_usec=snap.now_us,
+        fix_type=mav.GPS_FIX_TYPE_3D_FIX if ok else mav.GPS_FIX_TYPE_NO_FIX,
+        lat=_e7(lat),
+        lon=_e7(lon),
+        alt=_mm(alt),
+        eph=80,  # HDOP 0.8
+        epv=120,  # VDOP 1.2
+        vel=_int(snap.groundspeed_m_s * 100.0, 0, UINT16_MAX - 1),
+        cog=_course_cdeg(snap),
+        satellites_visible=12 if ok else 0,
+        alt_ellipsoid=_mm(alt),
+        h_acc=300,
+        v_acc=500,
+        vel_acc=100,
+        hdg_acc=0,
+        yaw=0,  # no GPS yaw
+    )
+
+
+def _global_position_int(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    lat, lon, alt = snap.geodetic
+    vel_ned = frames.enu_to_ned([_fin(v) for v in snap.vel_enu_m_s])
+    return mav.MAVLink_global_position_int_message(
+        time_boot_ms=_time_boot_ms(snap.now_us),
+        lat=_e7(lat),
+        lon=_e7(lon),
+        alt=_mm(alt),
+        relative_alt=_mm(snap.alt_rel_m),
+        vx=_int(vel_ned[0] * 100.0, INT16_MIN, INT16_MAX),
+        vy=_int(vel_ned[1] * 100.0, INT16_MIN, INT16_MAX),
+        vz=_int(vel_ned[2] * 100.0, INT16_MIN, INT16_MAX),
+        hdg=frames.heading_cdeg(_psi(snap)),
+    )
+
+
+def _local_position_ned(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    pos = frames.enu_to_ned([_f32(v) for v in snap.pos_enu_m])
+    vel = frames.enu_to_ned([_f32(v) for v in snap.vel_enu_m_s])
+    return mav.MAVLink_local_position_ned_message(
+        time_boot_ms=_time_boot_ms(snap.now_us),
+        x=_f32(pos[0]), y=_f32(pos[1]), z=_f32(pos[2]),
+        vx=_f32(vel[0]), vy=_f32(vel[1]), vz=_f32(vel[2]),
+    )
+
+
+def _attitude_ned(snap: VehicleSnapshot) -> tuple[tuple[float, float, float], list[float]]:
+    roll, pitch, yaw = frames.euler_paper_to_mavlink(*(_fin(v) for v in snap.euler_rad))
+    rates = frames.body_rates_flu_to_frd([_f32(v) for v in snap.body_rates_flu_rad_s])
+    return (float(roll), float(pitch), float(yaw)), [_f32(v) for v in rates]
+
+
+def _attitude(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    (roll, pitch, yaw), rates = _attitude_ned(snap)
+    return mav.MAVLink_attitude_message(
+        time_boot_ms=_time_boot_ms(snap.now_us),
+        roll=roll, pitch=pitch, yaw=yaw,
+        rollspeed=rates[0], pitchspeed=rates[1], yawspeed=rates[2],
+    )
+
+
+def _attitude_quaternion(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    q = [_fin(v) for v in snap.quat_wxyz]
+    if math.fsum(v * v for v in q) == 0.0:
+        q = [1.0, 0.0, 0.0, 0.0]
+    q_ned = frames.quat_paper_to_mavlink(q)
+    _, rates = _attitude_ned(snap)
+    return mav.MAVLink_attitude_quaternion_message(
+        time_boot_ms=_time_boot_ms(snap.now_us),
+        q1=float(q_ned[0]), q2=float(q_ned[1]), q3=float(q_ned[2]), q4=float(q_ned[3]),
+        rollspeed=rates[0], pitchspeed=rates[1], yawspeed=rates[2],
+        repr_offset_q=[0.0, 0.0, 0.0, 0.0],  # not used
+    )
+
+
+def _vfr_hud(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    speed = _f32(snap.groundspeed_m_s)
+    return mav.MAVLink_vfr_hud_message(
+        airspeed=speed,  # no airspeed sensor: ground speed, as ArduCopter without one
+        groundspeed=speed,
+        heading=frames.vfr_hud_heading_deg(_psi(snap)),
+        throttle=_int(snap.throttle_pct, 0, 100),
+        alt=_f32(snap.alt_amsl_m),
+        climb=_f32(snap.climb_rate_m_s),
+    )
+
+
+def _extended_sys_state(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    return mav.MAVLink_extended_sys_state_message(
+        vtol_state=mav.MAV_VTOL_STATE_UNDEFINED, landed_state=int(snap.landed_state)
+    )
+
+
+def home_position(snap: VehicleSnapshot) -> mav.MAVLink_message | None:
+    """HOME_POSITION, or None while home is not set. Home is the ENU origin: local x=y=z=0."""
+    if not snap.home_set:
+        return None
+    home = snap.home
+    return mav.MAVLink_home_position_message(
+        latitude=_e7(home.lat_deg),
+        longitude=_e7(home.lon_deg),
+        altitude=_mm(home.alt_amsl_m),
+        x=0.0, y=0.0, z=0.0,
+        q=[1.0, 0.0, 0.0, 0.0],
+        approach_x=0.0, approach_y=0.0, approach_z=0.0,
+        time_usec=snap.now_us,
+    )
+
+
+def _battery_status(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    voltage_mv = _int(snap.battery_voltage_v * 1000.0, 0, UINT16_MAX - 1, UINT16_MAX)
+    current = snap.battery_current_a
+    return mav.MAVLink_battery_status_message(
+        id=0,
+        battery_function=mav.MAV_BATTERY_FUNCTION_ALL,
+        type=mav.MAV_BATTERY_TYPE_LIPO,
+        temperature=INT16_MAX,  # unknown
+        voltages=[voltage_mv] + [UINT16_MAX] * 9,  # cells unknown: total in cell 0
+        current_battery=-1 if current is None else _int(current * 100.0, -1, INT16_MAX, -1),
+        current_consumed=-1,
+        energy_consumed=-1,
+        battery_remaining=_int(snap.battery_remaining_pct, 0, 100, -1),
+        time_remaining=0,
+        charge_state=mav.MAV_BATTERY_CHARGE_STATE_OK,
+        voltages_ext=[0, 0, 0, 0],
+        mode=0,
+        fault_bitmask=0,
+    )
+
+
+def mission_current(snap: VehicleSnapshot, seq: int | None = None) -> mav.MAVLink_message:
+    """MISSION_CURRENT with the snapshot's mission state (``seq`` overrides the snapshot's)."""
+    total = snap.mission_total
+    if total <= 0:
+        state = mav.MISSION_STATE_NO_MISSION
+    elif snap.mission_finished:
+        state = mav.MISSION_STATE_COMPLETE
+    elif snap.mission_active:
+        state = mav.MISSION_STATE_ACTIVE
+    elif snap.mission_seq > 1:
+        state = mav.MISSION_STATE_PAUSED
+    else:
+        state = mav.MISSION_STATE_NOT_STARTED
+    return mav.MAVLink_mission_current_message(
+        seq=_int(snap.mission_seq if seq is None else seq, 0, UINT16_MAX),
+        total=UINT16_MAX if total <= 0 else _int(total, 0, UINT16_MAX - 1),
+        mission_state=state,
+        mission_mode=1 if snap.custom_mode == CopterMode.AUTO else 2,
+    )
+
+
+def pitch_to_pwm(pitch_rad: float, limit_rad: float) -> int:
+    """Servo PWM [us]: 1000..2000 for -alpha_sat..+alpha_sat (1500 = zero pitch)."""
+    if not (math.isfinite(limit_rad) and limit_rad > 0.0):
+        return 1500
+    return _int(1500.0 + 500.0 * _fin(pitch_rad) / limit_rad, 1000, 2000, 1500)
+
+
+def _servo_output_raw(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    pwm = [pitch_to_pwm(a, snap.pitch_limit_rad) for a in snap.pitch_cmd_rad]
+    return mav.MAVLink_servo_output_raw_message(
+        time_usec=snap.now_us % 2**32,
+        port=0,
+        servo1_raw=pwm[0], servo2_raw=pwm[1], servo3_raw=pwm[2], servo4_raw=pwm[3],
+        servo5_raw=0, servo6_raw=0, servo7_raw=0, servo8_raw=0,
+    )
+
+
+def cvpp_flags(snap: VehicleSnapshot) -> CvppStatusFlags:
+    flags = CvppStatusFlags(0)
+    if snap.stuck_prop:
+        flags |= CvppStatusFlags.FAULT_PRESENT
+    if snap.fault_law_active:
+        flags |= CvppStatusFlags.FAULT_LAW_ACTIVE
+    if snap.zero_spin_achievable:
+        flags |= CvppStatusFlags.ZERO_SPIN_ACHIEVABLE
+    if snap.omega0_auto:
+        flags |= CvppStatusFlags.OMEGA0_AUTO
+    limit = snap.pitch_limit_rad
+    if any(abs(_fin(a)) >= 0.999 * limit for a in snap.pitch_cmd_rad):
+        flags |= CvppStatusFlags.PITCH_SATURATED
+    return flags
+
+
+def _cvpp_status(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    return mav.MAVLink_cvpp_status_message(
+        time_boot_ms=_time_boot_ms(snap.now_us),
+        stuck_angle_rad=_f32(snap.stuck_angle_rad) if snap.stuck_prop else 0.0,
+        omega0_rad_s=_f32(snap.omega0_rad_s),
+        omega0_target_rad_s=_f32(snap.omega0_target_rad_s),
+        r_star_rad_s=_f32(snap.r_star_rad_s),
+        r_rad_s=_f32(snap.body_rates_flu_rad_s[2]),
+        c_dagger_rad=_f32(snap.c_dagger_rad),
+        flags=int(cvpp_flags(snap)),
+        stuck_prop=snap.stuck_prop,
+    )
+
+
+def _system_time(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    return mav.MAVLink_system_time_message(
+        time_unix_usec=max(0, int(snap.time_unix_us)), time_boot_ms=_time_boot_ms(snap.now_us)
+    )
+
+
+# --- the stream table -----------------------------------------------------------------------
+@dataclass(frozen=True)
+class StreamDef:
+    """A streamable message: id, default interval [us of sim time], data-stream group, encoder."""
+
+    msg_id: int
+    name: str
+    default_interval_us: int
+    group: int | None
+    encode: Callable[[VehicleSnapshot], mav.MAVLink_message | None]
+
+
+STREAMS: tuple[StreamDef, ...] = (
+    StreamDef(mav.MAVLINK_MSG_ID_HEARTBEAT, "HEARTBEAT", 1_000_000, None, heartbeat),
+    StreamDef(mav.MAVLINK_MSG_ID_SYS_STATUS, "SYS_STATUS", 500_000,
+              mav.MAV_DATA_STREAM_EXTENDED_STATUS, _sys_status),
+    StreamDef(mav.MAVLINK_MSG_ID_GPS_RAW_INT, "GPS_RAW_INT", 500_000,
+              mav.MAV_DATA_STREAM_EXTENDED_STATUS, _gps_raw_int),
+    StreamDef(mav.MAVLINK_MSG_ID_MISSION_CURRENT, "MISSION_CURRENT", 1_000_000,
+              mav.MAV_DATA_STREAM_EXTENDED_STATUS, mission_current),
+    StreamDef(mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, "EXTENDED_SYS_STATE", 1_000_000,
+              mav.MAV_DATA_STREAM_EXTENDED_STATUS, _extended_sys_state),
+    StreamDef(mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, "SERVO_OUTPUT_RAW", 250_000,
+              mav.MAV_DATA_STREAM_RC_CHANNELS, _servo_output_raw),
+    StreamDef(mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, "GLOBAL_POSITION_INT", 200_000,
+              mav.MAV_DATA_STREAM_POSITION, _global_position_int),
+    StreamDef(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED", 200_000,
+              mav.MAV_DATA_STREAM_POSITION, _local_position_ned),
+    StreamDef(mav.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE", 100_000,
+              mav.MAV_DATA_STREAM_EXTRA1, _attitude),
+    StreamDef(mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, "ATTITUDE_QUATERNION", 100_000,
+              mav.MAV_DATA_STREAM_EXTRA1, _attitude_quaternion),
+    StreamDef(mav.MAVLINK_MSG_ID_VFR_HUD, "VFR_HUD", 250_000,
+              mav.MAV_DATA_STREAM_EXTRA2, _vfr_hud),
+    StreamDef(mav.MAVLINK_MSG_ID_BATTERY_STATUS, "BATTERY_STATUS", 1_000_000,
+              mav.MAV_DATA_STREAM_EXTRA3, _battery_status),
+    StreamDef(mav.MAVLINK_MSG_ID_SYSTEM_TIME, "SYSTEM_TIME", 1_000_000,
+              mav.MAV_DATA_STREAM_EXTRA3, _system_time),
+    StreamDef(mav.MAVLINK_MSG_ID_CVPP_STATUS, "CVPP_STATUS", 250_000,
+              mav.MAV_DATA_STREAM_EXTRA3, _cvpp_status),
+    StreamDef(mav.MAVLINK_MSG_ID_HOME_POSITION, "HOME_POSITION", 2_000_000, None, home_position),
+)
+STREAMS_BY_ID: dict[int, StreamDef] = {s.msg_id: s for s in STREAMS}
+
+
+def encode(msg_id: int, snap: VehicleSnapshot) -> mav.MAVLink_message | None:
+    """The message ``msg_id`` for ``snap`` (None if not streamable or not available now)."""
+    spec = STREAMS_BY_ID.get(msg_id)
+    return None if spec is None else spec.encode(snap)
+
+
+DISABLED = -1  # interval meaning "not streamed"
+
+
+class StreamScheduler:
+    """Per-message intervals in simulated microseconds and the next due time of each.
+
+    Intervals start at the defaults of :data:`STREAMS`. A due message is sent and its next time
+    is advanced by one interval (so the average rate is exact when polled faster than the rate);
+    after a gap of more than one interval it restarts from the current time (no bursts).
+    """
+
+    def __init__(self, streams: tuple[StreamDef, ...] = STREAMS) -> None:
+        self._defs = {s.msg_id: s for s in streams}
+        self._interval = {s.msg_id: s.default_interval_us for s in streams}
+        self._next: dict[int, int | None] = {s.msg_id: None for s in streams}
+
+    def knows(self, msg_id: int) -> bool:
+        return msg_id in self._defs
+
+    def interval_us(self, msg_id: int) -> int:
+        """Current interval [us], or -1 when disabled. KeyError if not streamable."""
+        return self._interval[msg_id]
+
+    def set_interval(self, msg_id: int, interval_us: int | None) -> bool:
+        """Set one message's interval: >0 us, -1 disable, None or 0 the default.
+
+        Returns False (and changes nothing) if the message is not streamable.
+        """
+        if msg_id not in self._defs:
+            return False
+        if interval_us is None or interval_us == 0:
+            interval_us = self._defs[msg_id].default_interval_us
+        self._interval[msg_id] = DISABLED if interval_us < 0 else int(interval_us)
+        self._next[msg_id] = None  # restart from the next poll
+        return True
+
+    def set_group_rate(self, group: int, rate_hz: int) -> int:
+        """REQUEST_DATA_STREAM: set every message of ``group`` (ALL = every grouped message).
+
+        ``rate_hz`` 0 stops the group. Returns how many messages were changed.
+        """
+        changed = 0
+        for msg_id, spec in self._defs.items():
+            if spec.group is None:
+                continue
+            if group != mav.MAV_DATA_STREAM_ALL and spec.group != group:
+                continue
+            interval = DISABLED if rate_hz <= 0 else max(1, round(1_000_000 / rate_hz))
+            self.set_interval(msg_id, interval)
+            changed += 1
+        return changed
+
+    def due(self, now_us: int) -> list[int]:
+        """Message ids due at ``now_us``, in table order; advances their schedule."""
+        out = []
+        for msg_id, interval in self._interval.items():
+            if interval == DISABLED:
+                continue
+            nxt = self._next[msg_id]
+            if nxt is None or now_us >= nxt:
+                out.append(msg_id)
+                nxt = now_us + interval if nxt is None else nxt + interval
+                if nxt <= now_us:
+                    nxt = now_us + interval
+                self._next[msg_id] = nxt
+        return out
+
