@@ -1,0 +1,404 @@
+"""Headless flight: plant, sensors, estimator, controller, executor and recorder in lockstep.
+
+One loop in simulated time, as fast as the machine allows (``cvpp-sitl fly``). The onboard side
+is :class:`cvpp_sitl.vehicle.SimVehicle`, the very object the real-time emulator runs (same
+controller, estimator, commander and mission executor). Per control period (``SimParams.
+control_hz``, an integer divider of the physics rate): the estimator samples the sensors from the
+plant and filters, the commander's mission executor (at ``executor_hz``, its setpoint
+extrapolated along its velocity in between) gives the reference, the controller computes the
+commands, and the plant runs the physics steps of the period. The recorder gets the plant and
+actuator state every physics step, every controller output, estimate and setpoint, the mission
+events and the fault; the caller adds the run's options as metadata.
+
+The vehicle starts disarmed at rest on the ground at home; ``fly`` uploads the mission, arms and
+starts it at t = 0, as a ground station would; the commander disarms after the landing. A fault
+is present from the start (the paper's experiments) or injected at ``fault_at_s``. ``hover_s`` > 0
+inserts a hover hold of that length after the take-off (a LOITER_TIME item): the hover yaw rate
+is measured there (mean of the true body rate r over the last ``yaw_window_s`` of the hold) and
+compared with r* of eq. (14).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from . import analysis
+from . import plant as pl
+from .controller import ControllerConfig, ControllerGains
+from .estimator import EstimatorConfig
+from .frames import PX4_DEFAULT_HOME, Home
+from .mission import (
+    EventKind,
+    ExecutorConfig,
+    Mission,
+    MissionItem,
+    Phase,
+    path_distance_m,
+    planned_path_enu_m,
+)
+from .params import FaultSpec, SimParams, VehicleParams
+
+
+@dataclass(frozen=True)
+class FlightOptions:
+    """What shapes a headless flight besides the vehicle and :class:`SimParams`."""
+
+    omega0: float | str = 707.7  # rad/s, or "auto"
+    fault: FaultSpec | None = None  # stuck propeller; angle None = frozen where it is
+    fault_at_s: float | None = None  # None: from the start (paper); else injection time [s]
+    hover_s: float = 60.0  # hover hold after take-off [s]; 0 = none
+    yaw_window_s: float = 10.0  # the hover yaw rate is the mean over this end of the hold
+    fault_window_s: float = 5.0  # altitude loss measured over this long after injection
+    executor_hz: int = 50
+    max_time_s: float = 600.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.fault is not None and self.fault.angle_rad is None and self.fault_at_s is None:
+            raise ValueError(
+                "a fault from the start needs its angle (--stuck-angle); an angle-less fault "
+                "freezes the servo where it is, which needs an injection time (--fault-at-s)"
+            )
+        for name in ("hover_s", "max_time_s", "yaw_window_s", "fault_window_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if self.fault_at_s is not None and not (math.isfinite(self.fault_at_s)
+                                                and self.fault_at_s >= 0.0):
+            raise ValueError(f"fault_at_s must be a finite time >= 0 s, got {self.fault_at_s!r}")
+        if not (isinstance(self.executor_hz, int) and self.executor_hz > 0):
+            raise ValueError(f"executor_hz must be a positive integer, got {self.executor_hz!r}")
+
+
+@dataclass
+class FlightResult:
+    """Figures of one flight (JSON-ready via :meth:`summary`) and a 50 Hz trace for plots."""
+
+    mission_complete: bool
+    landed: bool
+    sim_time_s: float
+    wall_time_s: float
+    tracking_rmse_m: float
+    max_tracking_error_m: float
+    max_path_deviation_m: float
+    landing_error_m: float
+    hover_yaw_rate_rad_s: float | None
+    r_star_rad_s: float | None
+    fault_altitude_loss_m: float | None
+    options: dict
+    trace: dict[str, np.ndarray] = field(repr=False)
+    path_enu_m: np.ndarray = field(repr=False)
+    log_path: str | None = None
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0 else math.inf
+
+    def summary(self) -> dict:
+        def num(v):
+            return None if v is None or not math.isfinite(v) else round(float(v), 6)
+
+        return {
+            "mission_complete": self.mission_complete,
+            "landed": self.landed,
+            "sim_time_s": num(self.sim_time_s),
+            "wall_time_s": num(self.wall_time_s),
+            "realtime_factor": num(self.realtime_factor),
+            "tracking_rmse_m": num(self.tracking_rmse_m),
+            "max_tracking_error_m": num(self.max_tracking_error_m),
+            "max_path_deviation_m": num(self.max_path_deviation_m),
+            "landing_error_m": num(self.landing_error_m),
+            "hover_yaw_rate_rad_s": num(self.hover_yaw_rate_rad_s),
+            "r_star_rad_s": num(self.r_star_rad_s),
+            "fault_altitude_loss_m": num(self.fault_altitude_loss_m),
+            "log_path": self.log_path,
+            **self.options,
+        }
+
+
+def with_hover_hold(items: tuple[MissionItem, ...], hover_s: float) -> tuple[tuple, int | None]:
+    """Insert a LOITER_TIME of ``hover_s`` after the first TAKEOFF; returns (items, its seq)."""
+    if hover_s <= 0.0:
+        return items, None
+    out: list[MissionItem] = []
+    hold_seq = None
+    for item in items:
+        out.append(dataclasses.replace(item, seq=len(out) + 1))
+        if hold_seq is None and item.command == mavlink.MAV_CMD_NAV_TAKEOFF:
+            hold_seq = len(out) + 1
+            out.append(MissionItem(seq=hold_seq, frame=mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                                   command=mavlink.MAV_CMD_NAV_LOITER_TIME, param1=hover_s,
+                                   x=0.0, y=0.0, z=0.0))
+    return tuple(out), hold_seq
+
+
+_OMEGA0 = pl.OMEGA0
+_ON_GROUND = pl.ON_GROUND
+
+
+@numba.njit(cache=True)
+def _state_row(s, stuck_angle, row):
+    """/plant/state values (all but the trailing stuck_prop) of one plant state into ``row``."""
+    for j in range(10):
+        row[j] = s[j]
+    qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+    row[10] = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
+    v = 2.0 * (qw * qy - qz * qx)
+    row[11] = math.asin(-1.0 if v < -1.0 else (1.0 if v > 1.0 else v))
+    row[12] = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    for j in range(3):
+        row[13 + j] = s[10 + j]
+    for j in range(4):
+        row[16 + j] = s[13 + j]
+    row[20] = s[_OMEGA0]
+    row[21] = stuck_angle
+    row[22] = s[_ON_GROUND]
+
+
+def _r_star(vehicle: VehicleParams, fault: FaultSpec | None, omega0: float) -> float | None:
+    if fault is None or fault.angle_rad is None:
+        return None
+    try:
+        return analysis.equilibrium(vehicle, fault.prop, fault.angle_rad, omega0).r_star_rad_s
+    except ValueError:
+        return math.nan  # no equilibrium at this ω0 (outside eq. (16))
+
+
+def fly(
+    mission: Mission,
+    *,
+    vehicle: VehicleParams | None = None,
+    sim: SimParams | None = None,
+    options: FlightOptions | None = None,
+    gains: ControllerGains | None = None,
+    controller_config: ControllerConfig | None = None,
+    estimator_config: EstimatorConfig | None = None,
+    executor_config: ExecutorConfig | None = None,
+    recorder=None,
+    home: Home | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> FlightResult:
+    """Fly ``mission`` headless and return its figures. ``recorder``: a Recorder or None.
+
+    The onboard side is :class:`cvpp_sitl.vehicle.SimVehicle`, the same object the real-time
+    emulator runs: the mission is uploaded, the vehicle armed and the mission started through
+    the commander's own commands, as a ground station would. ``gains`` default to
+    :func:`cvpp_sitl.synthesis.default_gains` for the vehicle (computed once, offline);
+    ``progress`` is called with the simulated time [s] about once per second.
+    """
+    from .link import commands as lc
+    from .vehicle import SimVehicle, VehicleOptions  # imports this module: import late
+
+    vehicle = vehicle or VehicleParams()
+    sim = sim or SimParams(control_hz=250)
+    opt = options or FlightOptions()
+    if opt.fault is not None:
+        opt.fault.check_angle(vehicle)
+    if sim.control_hz % opt.executor_hz:
+        raise ValueError(f"executor_hz={opt.executor_hz} must divide control_hz={sim.control_hz}")
+    if gains is None:
+        from .synthesis import default_gains  # offline design (python-control), not the loop
+
+        gains = default_gains(vehicle)
+    home = home or mission.home or PX4_DEFAULT_HOME
+    items, hold_seq = with_hover_hold(mission.items, opt.hover_s)
+    exec_cfg = executor_config or ExecutorConfig()
+    path = planned_path_enu_m(items, home, (0.0, 0.0, 0.0), exec_cfg.rtl_altitude_m)
+    veh = SimVehicle(
+        vehicle, sim, home=home,
+        options=VehicleOptions(omega0=opt.omega0, reference_hz=opt.executor_hz, seed=opt.seed),
+        gains=gains, controller_config=controller_config, estimator_config=estimator_config,
+        executor_config=exec_cfg, recorder=recorder,
+    )
+    origin = lc.Origin(link_id=0, sysid=255, compid=190)
+    veh.handle(lc.MissionUploaded(items=items, origin=origin))
+    if opt.fault is not None and opt.fault_at_s is None:
+        veh.set_fault(opt.fault, source="fly")
+    for cmd in (lc.Arm(origin=origin), lc.MissionStart(origin=origin)):
+        decision = veh.handle(cmd)
+        if decision is None or decision.result != 0:  # MAV_RESULT_ACCEPTED
+            text = getattr(decision, "text", None) or "refused"
+            raise ValueError(f"the vehicle refused {type(cmd).__name__}: {text}")
+    fault_at_us = None if opt.fault_at_s is None else round(opt.fault_at_s * 1e6)
+    plant = veh.plant
+    control_hz = sim.control_hz
+    trace_div = control_hz // opt.executor_hz
+    max_steps = round(opt.max_time_s * control_hz)
+    mission_complete = False
+    disarmed_at_us = None
+    tr_t, tr_state, tr_ref, tr_phase, tr_seq = [], [], [], [], []
+    fault_z0 = None
+    fault_zmin = math.inf
+    next_progress_us = 1_000_000
+    t_wall0 = time.perf_counter()
+    for k in range(max_steps):
+        now_us = plant.now_us
+        if fault_at_us is not None and fault_z0 is None and now_us >= fault_at_us:
+            veh.set_fault(opt.fault, source="fly")
+            fault_z0 = float(plant.state[2])
+        veh.control_step()
+        for ev in veh.pop_events():
+            if ev.kind == EventKind.MISSION_COMPLETE:
+                mission_complete = True
+        if k % trace_div == 0:
+            s = plant.state.copy()
+            sp = veh.setpoint
+            tr_t.append(now_us)
+            tr_state.append(s)
+            tr_ref.append(s[0:3] if sp is None else sp.pos_enu_m)
+            tr_phase.append(Phase.IDLE if sp is None else sp.phase)
+            tr_seq.append(None if sp is None else sp.seq)
+        if fault_z0 is not None and plant.now_us - fault_at_us <= opt.fault_window_s * 1e6:
+            fault_zmin = min(fault_zmin, float(plant.state[2]))
+        if disarmed_at_us is None and not veh.commander.armed:
+            disarmed_at_us = plant.now_us
+        if disarmed_at_us is not None and plant.now_us - disarmed_at_us >= 1_000_000:
+            break
+        if progress is not None and plant.now_us >= next_progress_us:
+            progress(plant.now_us * 1e-6)
+            next_progress_us += 1_000_000
+    wall = time.perf_counter() - t_wall0
+    if recorder is not None:
+        recorder.flush()
+
+    # -- figures ----------------------------------------------------------------------------
+    t = np.array(tr_t) * 1e-6
+    states = np.array(tr_state)
+    pos = states[:, pl.POS]
+    rates = states[:, pl.RATES]
+    phase = np.array([str(p) for p in tr_phase])
+    seq = np.array([-1 if q is None else q for q in tr_seq])
+    dist = path_distance_m(pos, path)
+    on_square = phase == str(Phase.WAYPOINT)
+    airborne = pos[:, 2] > 0.3
+    tracking_rmse = float(np.sqrt(np.mean(dist[on_square] ** 2))) if on_square.any() else math.nan
+    max_track = float(np.max(dist[on_square])) if on_square.any() else math.nan
+    max_dev = float(np.max(dist[airborne])) if airborne.any() else math.nan
+    landing_error = float(np.linalg.norm(plant.state[0:2] - path[-1, 0:2]))
+    hover_r = None
+    if hold_seq is not None:
+        in_hold = (seq == hold_seq) & (phase == str(Phase.LOITER))
+        if in_hold.any():
+            t_end = t[in_hold][-1]
+            window = in_hold & (t >= t_end - opt.yaw_window_s)
+            hover_r = float(np.mean(rates[window, 2]))
+    ctl = veh.ctl
+    w0_final = ctl.omega0_target_rad_s
+    r_star = _r_star(vehicle, ctl.fault, w0_final)
+    fault_loss = None if fault_z0 is None else max(0.0, fault_z0 - fault_zmin)
+    f = ctl.fault
+    options = {
+        "omega0": opt.omega0,
+        "omega0_rad_s": round(w0_final, 6),
+        "stuck_prop": None if f is None else f.prop,
+        "stuck_angle_rad": None if f is None else round(float(f.angle_rad), 9),
+        "fault_at_s": opt.fault_at_s,
+        "noise_snr_db": sim.noise.snr_db if sim.noise.enabled else None,
+        "servo_cutoff_hz": vehicle.servo_cutoff_hz,
+        "control_hz": control_hz,
+        "physics_hz": sim.physics_hz,
+        "hover_s": opt.hover_s,
+        "seed": opt.seed,
+    }
+    trace = {
+        "t_s": t, "pos_enu_m": pos, "ref_enu_m": np.array(tr_ref),
+        "euler_rad": pl.euler_from_quat(states[:, pl.QUAT]), "rates_rad_s": rates,
+        "pitch_rad": states[:, pl.PITCH], "omega0_rad_s": states[:, pl.OMEGA0], "phase": phase,
+        "path_distance_m": dist,
+    }
+    return FlightResult(
+        mission_complete=mission_complete,
+        landed=bool(plant.on_ground and not veh.commander.armed),
+        sim_time_s=plant.now_us * 1e-6,
+        wall_time_s=wall,
+        tracking_rmse_m=tracking_rmse,
+        max_tracking_error_m=max_track,
+        max_path_deviation_m=max_dev,
+        landing_error_m=landing_error,
+        hover_yaw_rate_rad_s=hover_r,
+        r_star_rad_s=r_star,
+        fault_altitude_loss_m=fault_loss,
+        options=options,
+        trace=trace,
+        path_enu_m=path,
+        log_path=None if recorder is None or getattr(recorder, "path", None) is None
+        else str(recorder.path),
+    )
+
+
+def square_realtime_factor(recorder: bool = True, path: str | None = None) -> float:
+    """Realtime factor of the headless square mission (experiment 1, no hover hold), for bench.
+
+    With ``recorder`` the full MCAP log goes to ``path`` (a temporary file if None).
+    """
+    import tempfile
+    from pathlib import Path
+
+    from .mission import load_mission
+    from .recorder import Recorder
+
+    here = Path(__file__).resolve().parent.parent / "missions" / "square.plan"
+    mission = load_mission(here)
+    opt = FlightOptions(fault=FaultSpec(1, 0.18), hover_s=0.0)
+    if not recorder:
+        return fly(mission, options=opt).realtime_factor
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = Recorder(path or Path(tmp) / "bench.mcap", {"bench": "square"})
+        try:
+            return fly(mission, options=opt, recorder=rec).realtime_factor
+        finally:
+            rec.close()
+
+
+def plot_flight(result: FlightResult, path: str) -> None:
+    """Fig. 5 (track against the reference square) and Fig. 6 (states over time) in one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tr = result.trace
+    t = tr["t_s"]
+    fig = plt.figure(figsize=(13, 8))
+    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
+    ax3.plot(*result.path_enu_m.T, "r-", lw=1.5, label="reference path")
+    ax3.plot(*tr["pos_enu_m"].T, "b:", lw=1.2, label="flown (true)")
+    ax3.set_xlabel("x East [m]")
+    ax3.set_ylabel("y North [m]")
+    ax3.set_zlabel("z Up [m]")
+    o = result.options
+    fault = ("healthy" if o["stuck_prop"] is None
+             else f"prop {o['stuck_prop']} stuck at {o['stuck_angle_rad']:.3g} rad")
+    ax3.set_title(f"Fig. 5: track, {fault}, ω0 {o['omega0_rad_s']:.1f} rad/s\n"
+                  f"RMSE {result.tracking_rmse_m:.3f} m, max {result.max_tracking_error_m:.3f} m")
+    ax3.legend(loc="upper left")
+    rows = [
+        ("position [m]", tr["pos_enu_m"], ("x", "y", "z"), tr["ref_enu_m"]),
+        ("attitude [rad]", tr["euler_rad"], ("φ", "θ", "ψ"), None),
+        ("body rates [rad/s]", tr["rates_rad_s"], ("p", "q", "r"), None),
+        ("pitch angles [rad]", tr["pitch_rad"], ("α1", "α2", "α3", "α4"), None),
+    ]
+    for i, (label, data, names, ref) in enumerate(rows):
+        ax = fig.add_subplot(len(rows), 2, 2 * i + 2)
+        for j, name in enumerate(names):
+            (line,) = ax.plot(t, data[:, j], lw=1, label=name)
+            if ref is not None:
+                ax.plot(t, ref[:, j], "--", lw=0.8, color=line.get_color())
+        if label.startswith("body") and result.r_star_rad_s is not None:
+            ax.axhline(result.r_star_rad_s, color="k", ls=":", lw=0.8, label="r* (eq. 14)")
+        ax.set_ylabel(label)
+        ax.legend(loc="upper right", fontsize=7, ncol=5)
+        ax.grid(alpha=0.3)
+    ax.set_xlabel("simulated time [s]")
+    fig.suptitle("Fig. 6: states over time (dashed: setpoint)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

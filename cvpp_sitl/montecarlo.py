@@ -1,0 +1,243 @@
+"""Experiment 2 of the paper: recovery from random initial attitudes, all trials in one batch.
+
+Each trial starts in free air at the target (0, 0, 0) at rest, yaw 0, with roll φ0 and pitch θ0
+drawn uniformly from ±``max_angle_rad`` (1.57 rad), propeller ``prop`` stuck at ``c`` (0.05 rad),
+the motor at ω0 (996.9 rad/s) and the other servos at the trim u_F* of §3.1. The N trials run
+through :class:`~cvpp_sitl.plant.BatchPlant`, one :class:`~cvpp_sitl.estimator.Estimator` and one
+:class:`~cvpp_sitl.controller.BatchController` for all N at once, in simulated time.
+
+The paper's criterion ("sufficiently close to the target after 5 s", NOTES item 6) is made numeric
+by :class:`SuccessCriterion`: at t = ``settle_s`` the tilt (angle between body z and world z),
+the roll/pitch rates and the distance to the target must all be below their bounds. The yaw angle
+and yaw rate are not part of it: they are the uncontrollable modes (r tends to r*, which is not 0
+for c = 0.05 rad < c†).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from . import analysis
+from . import plant as pl
+from .controller import O_PITCH, O_W0, BatchController, ControllerConfig, ControllerGains
+from .estimator import Estimator
+from .params import FaultSpec, NoiseParams, SimParams, VehicleParams
+
+
+@dataclass(frozen=True)
+class SuccessCriterion:
+    """A trial succeeds when, at t = ``settle_s``, every figure is within its bound."""
+
+    settle_s: float = 5.0  # evaluated this long after the start [s]
+    tilt_rad: float = 0.05  # angle between body z and world z [rad]
+    rate_rad_s: float = 0.1  # |p| and |q| [rad/s]
+    position_m: float = 0.5  # distance to the target [m]
+
+    def __post_init__(self) -> None:
+        for name, v in asdict(self).items():
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"criterion {name} must be a finite number > 0, got {v!r}")
+
+    def text(self) -> str:
+        return (f"at t = {self.settle_s:g} s: tilt < {self.tilt_rad:g} rad, |p|, |q| < "
+                f"{self.rate_rad_s:g} rad/s, distance to target < {self.position_m:g} m")
+
+
+@dataclass(frozen=True)
+class MonteCarloOptions:
+    trials: int = 100
+    seed: int = 0
+    prop: int = 1
+    stuck_angle_rad: float = 0.05
+    omega0_rad_s: float = 996.9
+    max_angle_rad: float = 1.57
+    criterion: SuccessCriterion = SuccessCriterion()
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.trials, int) and 1 <= self.trials <= 100_000):
+            raise ValueError(f"trials must be an integer in 1..100000, got {self.trials!r}")
+        if not (math.isfinite(self.max_angle_rad) and 0.0 <= self.max_angle_rad < math.pi):
+            raise ValueError(f"max_angle_rad must be in [0, pi), got {self.max_angle_rad!r}")
+        FaultSpec(self.prop, self.stuck_angle_rad)
+
+
+@dataclass
+class MonteCarloResult:
+    trials: int
+    successes: int
+    roll0_rad: np.ndarray
+    pitch0_rad: np.ndarray
+    success: np.ndarray  # (N,) bool
+    final_tilt_rad: np.ndarray
+    final_rate_rad_s: np.ndarray  # max(|p|, |q|)
+    final_distance_m: np.ndarray
+    wall_time_s: float
+    sim_time_s: float
+    options: MonteCarloOptions
+    noise_snr_db: float | None
+    r_star_rad_s: float
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.trials
+
+    def summary(self) -> dict:
+        o = self.options
+        fails = [
+            {"roll0_rad": round(float(r), 4), "pitch0_rad": round(float(p), 4),
+             "tilt_rad": round(float(t), 4), "distance_m": round(float(d), 4)}
+            for r, p, t, d, ok in zip(self.roll0_rad, self.pitch0_rad, self.final_tilt_rad,
+                                      self.final_distance_m, self.success, strict=True)
+            if not ok
+        ]
+        return {
+            "trials": self.trials,
+            "successes": self.successes,
+            "success_rate": self.success_rate,
+            "criterion": {**asdict(o.criterion), "text": o.criterion.text()},
+            "wall_time_s": round(self.wall_time_s, 4),
+            "sim_time_s": self.sim_time_s,
+            "seed": o.seed,
+            "stuck_prop": o.prop,
+            "stuck_angle_rad": o.stuck_angle_rad,
+            "omega0_rad_s": o.omega0_rad_s,
+            "max_angle_rad": o.max_angle_rad,
+            "noise_snr_db": self.noise_snr_db,
+            "r_star_rad_s": round(self.r_star_rad_s, 6),
+            "failures": fails,
+        }
+
+
+def initial_states(vehicle: VehicleParams, opt: MonteCarloOptions,
+                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(states (N, NX), roll0 (N,), pitch0 (N,)) of the trials."""
+    n = opt.trials
+    roll = rng.uniform(-opt.max_angle_rad, opt.max_angle_rad, n)
+    pitch = rng.uniform(-opt.max_angle_rad, opt.max_angle_rad, n)
+    eq = analysis.equilibrium(vehicle, opt.prop, opt.stuck_angle_rad, opt.omega0_rad_s)
+    states = np.empty((n, pl.NX))
+    for i in range(n):
+        states[i] = pl.initial_state(vehicle, euler_rad=(roll[i], pitch[i], 0.0),
+                                     pitch_rad=eq.alpha_star_rad,
+                                     omega0_rad_s=opt.omega0_rad_s)
+    return states, roll, pitch
+
+
+def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | None = None,
+        noise: NoiseParams | None = None, control_hz: int = 250,
+        gains: ControllerGains | None = None, controller_config: ControllerConfig | None = None,
+        progress: Callable[[int, int], None] | None = None) -> MonteCarloResult:
+    """Run all trials at once; ``progress(done_steps, total_steps)`` is called now and then."""
+    opt = options or MonteCarloOptions()
+    vehicle = vehicle or VehicleParams()
+    noise = noise or NoiseParams()
+    sim = SimParams(control_hz=control_hz, ground_enabled=False, noise=noise)
+    if gains is None:
+        from .synthesis import default_gains  # offline, before the loop
+
+        gains = default_gains(vehicle)
+    rng = np.random.default_rng(opt.seed)
+    states, roll0, pitch0 = initial_states(vehicle, opt, rng)
+    n = opt.trials
+    fault = FaultSpec(opt.prop, opt.stuck_angle_rad)
+    plant = pl.BatchPlant(states, vehicle, sim)
+    plant.set_fault(fault)
+    ctl = BatchController(vehicle, gains, controller_config, n=n, fault=fault,
+                          omega0=opt.omega0_rad_s, control_hz=control_hz)
+    est = Estimator(vehicle, noise, n=n, control_hz=control_hz, rng=rng)
+    est.set_fault(fault)
+    est.reset(plant.states)
+    target = np.zeros((n, 3))
+    zero = np.zeros((n, 3))
+    yaw = np.full(n, math.nan)
+    armed = np.ones(n, dtype=np.bool_)
+    div = sim.control_divider
+    ticks = round(opt.criterion.settle_s * control_hz)
+    t0 = time.perf_counter()
+    for k in range(ticks):
+        now_us = plant.now_us
+        e = est.update(now_us, plant.states)
+        out = ctl.update(now_us, e, target, zero, yaw, armed)
+        pitch = out[:, O_PITCH:O_PITCH + 4]
+        est.command(pitch)
+        plant.inputs[:, pl.U_PITCH_CMD] = pitch
+        plant.inputs[:, pl.U_OMEGA0_CMD] = out[:, O_W0]
+        for _ in range(div):
+            plant.step()
+        if progress is not None and (k % 25 == 0 or k == ticks - 1):
+            progress(k + 1, ticks)
+    wall = time.perf_counter() - t0
+    s = plant.states
+    q = s[:, pl.QUAT]
+    cos_tilt = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)
+    tilt = np.arccos(np.clip(cos_tilt, -1.0, 1.0))
+    rate = np.max(np.abs(s[:, 10:12]), axis=1)
+    dist = np.linalg.norm(s[:, pl.POS], axis=1)
+    c = opt.criterion
+    ok = (tilt < c.tilt_rad) & (rate < c.rate_rad_s) & (dist < c.position_m)
+    ok &= np.all(np.isfinite(s), axis=1)
+    r_star = analysis.equilibrium(vehicle, opt.prop, opt.stuck_angle_rad,
+                                  opt.omega0_rad_s).r_star_rad_s
+    return MonteCarloResult(
+        trials=n, successes=int(ok.sum()), roll0_rad=roll0, pitch0_rad=pitch0, success=ok,
+        final_tilt_rad=tilt, final_rate_rad_s=rate, final_distance_m=dist, wall_time_s=wall,
+        sim_time_s=plant.now_us * 1e-6, options=opt,
+        noise_snr_db=noise.snr_db if noise.enabled else None, r_star_rad_s=r_star,
+    )
+
+
+def tqdm_progress(total_label: str = "trials") -> tuple[Callable[[int, int], None], Callable]:
+    """A (progress, close) pair drawing a tqdm bar on stderr when it is a terminal."""
+    if not sys.stderr.isatty():
+        return (lambda done, total: None), (lambda: None)
+    from tqdm import tqdm
+
+    bar = None
+
+    def progress(done: int, total: int) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=total, unit="tick", desc=f"simulating all {total_label}",
+                       file=sys.stderr, leave=False)
+        bar.update(done - bar.n)
+
+    def close() -> None:
+        if bar is not None:
+            bar.close()
+
+    return progress, close
+
+
+def plot(result: MonteCarloResult, path: str) -> None:
+    """Fig. 7: initial pitch (x) and roll (y); black circle = recovered, red cross = not."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 6))
+    ok = result.success
+    ax.scatter(result.pitch0_rad[ok], result.roll0_rad[ok], facecolors="none",
+               edgecolors="k", label=f"stable ({ok.sum()})")
+    ax.scatter(result.pitch0_rad[~ok], result.roll0_rad[~ok], marker="x", color="r",
+               label=f"unstable ({(~ok).sum()})")
+    lim = result.options.max_angle_rad * 1.05
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_xlabel("initial pitch θ0 [rad]")
+    ax.set_ylabel("initial roll φ0 [rad]")
+    o = result.options
+    ax.set_title(f"Fig. 7: {result.trials} trials, prop {o.prop} stuck at {o.stuck_angle_rad:g} "
+                 f"rad, ω0 {o.omega0_rad_s:g} rad/s\nsuccess {100 * result.success_rate:.0f} %: "
+                 f"{o.criterion.text()}", fontsize=8)
+    ax.legend(loc="upper right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,122 @@
+"""Headless flights on the nonlinear plant (short forms of the paper's experiment 1), sim time."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cvpp_sitl import analysis
+from cvpp_sitl.flight import FlightOptions, fly, plot_flight, with_hover_hold
+from cvpp_sitl.mission import load_mission
+from cvpp_sitl.params import FaultSpec, NoiseParams, SimParams, VehicleParams
+
+ROOT = Path(__file__).resolve().parent.parent
+SQUARE = load_mission(ROOT / "missions" / "square.plan")
+V = VehicleParams()  # 10 Hz servo lag by default (the paper's §5)
+EXP1 = FaultSpec(1, 0.18)
+W0 = 707.7
+
+
+def test_experiment_1_square_without_noise(tmp_path):
+    from mcap.reader import make_reader
+
+    from cvpp_sitl.recorder import Recorder
+
+    log = tmp_path / "exp1.mcap"
+    rec = Recorder(log, {"test": "exp1"})
+    res = fly(SQUARE, vehicle=V, sim=SimParams(control_hz=250),
+              options=FlightOptions(omega0=W0, fault=EXP1, hover_s=0.0), recorder=rec)
+    rec.close()
+    assert res.mission_complete and res.landed
+    assert res.landing_error_m <= 0.5
+    assert res.tracking_rmse_m <= 0.25
+    assert res.max_tracking_error_m <= 0.75
+    assert res.options["servo_cutoff_hz"] == 10.0 and res.options["noise_snr_db"] is None
+    # The log: the plant state every physics step, controller output every control step.
+    counts: dict[str, int] = {}
+    with open(log, "rb") as f:
+        for _, channel, _ in make_reader(f).iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    steps = round(res.sim_time_s * 1000)
+    assert counts["/plant/state"] == steps
+    assert counts["/controller/output"] == steps // 4
+    assert counts["/setpoint"] == steps // 4 and counts["/estimator/state"] == steps // 4
+    assert counts["/fault"] == 1 and counts["/mission/event"] >= 8
+
+
+def test_experiment_1_square_with_20_db_noise():
+    res = fly(SQUARE, vehicle=V, sim=SimParams(control_hz=250, noise=NoiseParams(snr_db=20.0)),
+              options=FlightOptions(omega0=W0, fault=EXP1, hover_s=0.0, seed=5))
+    assert res.mission_complete and res.landed
+    assert res.max_path_deviation_m <= 1.5
+    assert res.options["noise_snr_db"] == 20.0
+
+
+def test_hover_yaw_rate_settles_at_r_star():
+    # 60 s hover hold after take-off; the yaw rate is uncontrolled and settles slowly.
+    res = fly(SQUARE, vehicle=V, options=FlightOptions(omega0=W0, fault=EXP1, hover_s=60.0))
+    r_star = analysis.equilibrium(V, 1, 0.18, W0).r_star_rad_s
+    assert res.r_star_rad_s == pytest.approx(r_star)
+    assert abs(r_star) > 0.1  # a real spin: the test can fail
+    assert res.hover_yaw_rate_rad_s == pytest.approx(r_star, abs=0.05 * abs(r_star) + 0.01)
+    assert res.mission_complete
+
+
+@pytest.mark.parametrize("angle", [0.25, None])
+def test_fault_injected_mid_flight_at_5_m(angle):
+    # Healthy take-off, hold at 5 m, propeller 3 sticks at t = 8 s (at 0.25 rad, or frozen where
+    # it is): the controller switches law, loses < 1 m and flies on.
+    opt = FlightOptions(omega0=W0, fault=FaultSpec(3, angle), fault_at_s=8.0, hover_s=10.0)
+    res = fly(SQUARE, vehicle=V, options=opt)
+    assert res.trace["pos_enu_m"][np.searchsorted(res.trace["t_s"], 8.0), 2] == pytest.approx(
+        5.0, abs=0.1)
+    assert res.fault_altitude_loss_m is not None and res.fault_altitude_loss_m <= 1.0
+    assert res.mission_complete and res.landed
+    assert res.max_tracking_error_m <= 0.75
+    assert res.options["stuck_prop"] == 3
+    if angle is not None:
+        assert res.options["stuck_angle_rad"] == angle
+
+
+def test_auto_omega0_brings_the_hover_spin_to_zero():
+    c = 0.18
+    assert c >= analysis.c_dagger_rad(V)
+    res = fly(SQUARE, vehicle=V, options=FlightOptions(omega0="auto", fault=FaultSpec(1, c),
+                                                       hover_s=60.0))
+    assert res.options["omega0_rad_s"] == pytest.approx(analysis.omega0_zero_spin_rad_s(V, c))
+    assert res.r_star_rad_s == pytest.approx(0.0, abs=1e-9)
+    assert abs(res.hover_yaw_rate_rad_s) <= 0.01
+    assert res.mission_complete and res.landed
+
+
+def test_healthy_square_and_plot(tmp_path):
+    res = fly(SQUARE, vehicle=V, options=FlightOptions(omega0=W0, hover_s=0.0))
+    assert res.mission_complete and res.landed and res.tracking_rmse_m <= 0.25
+    assert res.r_star_rad_s is None and res.options["stuck_prop"] is None
+    png = tmp_path / "fly.png"
+    plot_flight(res, str(png))
+    assert png.stat().st_size > 10_000
+    s = res.summary()
+    for key in ("mission_complete", "landed", "sim_time_s", "wall_time_s", "realtime_factor",
+                "tracking_rmse_m", "max_tracking_error_m", "hover_yaw_rate_rad_s",
+                "r_star_rad_s", "noise_snr_db", "servo_cutoff_hz", "omega0", "stuck_prop"):
+        assert key in s
+    assert all(not isinstance(v, float) or math.isfinite(v) for v in s.values())
+
+
+def test_hover_hold_is_inserted_after_takeoff():
+    items, seq = with_hover_hold(SQUARE.items, 30.0)
+    assert seq == 2 and len(items) == len(SQUARE.items) + 1
+    assert [i.seq for i in items] == list(range(1, len(items) + 1))
+    assert items[1].command == 19 and items[1].param1 == 30.0  # NAV_LOITER_TIME
+    assert with_hover_hold(SQUARE.items, 0.0) == (SQUARE.items, None)
+
+
+def test_bad_options_are_refused():
+    with pytest.raises(ValueError, match="stuck-angle"):
+        FlightOptions(fault=FaultSpec(1, None))
+    with pytest.raises(ValueError, match="hover_s"):
+        FlightOptions(hover_s=-1.0)
+    with pytest.raises(ValueError, match="stuck angle"):
+        fly(SQUARE, options=FlightOptions(fault=FaultSpec(1, 0.5)))

@@ -1,0 +1,69 @@
+"""Experiment 2: recovery from random attitudes, all trials through the batch plant at once."""
+
+import numpy as np
+import pytest
+
+from cvpp_sitl import montecarlo as mc
+from cvpp_sitl.params import NoiseParams
+
+
+@pytest.fixture(scope="module")
+def result():
+    return mc.run(mc.MonteCarloOptions(trials=100, seed=0))
+
+
+def test_experiment_2_success_rate(result):
+    # The paper reports 95 % over 100 trials; the criterion is numeric (NOTES item 6).
+    assert result.trials == 100
+    assert result.success_rate >= 0.95
+    o = result.options
+    assert (o.prop, o.stuck_angle_rad, o.omega0_rad_s, o.max_angle_rad) == (1, 0.05, 996.9, 1.57)
+    assert result.sim_time_s == pytest.approx(o.criterion.settle_s)
+
+
+def test_initial_attitudes_cover_the_range(result):
+    for a in (result.roll0_rad, result.pitch0_rad):
+        assert np.all(np.abs(a) <= 1.57)
+        assert a.min() < -1.2 and a.max() > 1.2  # large angles of both signs are tried
+
+
+def test_summary_prints_the_criterion(result):
+    s = result.summary()
+    assert s["criterion"]["tilt_rad"] == 0.05 and "t = 5 s" in s["criterion"]["text"]
+    assert {"trials", "successes", "success_rate", "wall_time_s"} <= set(s)
+    assert len(s["failures"]) == result.trials - result.successes
+
+
+def test_same_seed_same_result(result):
+    again = mc.run(mc.MonteCarloOptions(trials=100, seed=0))
+    assert np.array_equal(again.roll0_rad, result.roll0_rad)
+    assert np.array_equal(again.success, result.success)
+    assert np.array_equal(again.final_distance_m, result.final_distance_m)
+
+
+def test_criterion_can_fail():
+    # An impossibly tight criterion fails every trial: the check is not a tautology.
+    tight = mc.SuccessCriterion(settle_s=0.5, tilt_rad=1e-4, rate_rad_s=1e-4, position_m=1e-4)
+    res = mc.run(mc.MonteCarloOptions(trials=20, seed=1, criterion=tight))
+    assert res.successes == 0
+
+
+def test_with_paper_noise_most_trials_recover():
+    res = mc.run(mc.MonteCarloOptions(trials=50, seed=2), noise=NoiseParams(snr_db=20.0))
+    assert res.success_rate >= 0.9
+    assert res.noise_snr_db == 20.0
+
+
+def test_bad_options():
+    with pytest.raises(ValueError, match="trials"):
+        mc.MonteCarloOptions(trials=0)
+    with pytest.raises(ValueError, match="tilt_rad"):
+        mc.SuccessCriterion(tilt_rad=0.0)
+    with pytest.raises(ValueError, match="propeller"):
+        mc.MonteCarloOptions(prop=5)
+
+
+def test_fig7_plot(result, tmp_path):
+    png = tmp_path / "fig7.png"
+    mc.plot(result, str(png))
+    assert png.stat().st_size > 10_000
