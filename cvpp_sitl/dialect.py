@@ -139,6 +139,105 @@ def parse_datagram(data: bytes) -> tuple[list[mavlink.MAVLink_message], int]:
     return messages, errors
 
 
+_V1_MAGIC, _V2_MAGIC = 0xFE, 0xFD
+_V1_OVERHEAD, _V2_OVERHEAD, _SIGNATURE_LEN = 8, 12, 13
+
+
+class StreamFramer:
+    """Cuts a byte stream (TCP) into whole MAVLink frames, one "datagram" each.
+
+    Frames are found by magic byte and length; the CRC (with the dialect's CRC_EXTRA) is checked
+    so that junk that happens to start with a magic byte costs one byte of resync instead of
+    swallowing the frames behind it. Frames of message ids this dialect does not know cannot be
+    checked and are passed on by length. ``max_buffer`` bounds the bytes kept while waiting.
+    """
+
+    def __init__(self, max_buffer: int = 1 << 16) -> None:
+        self._buf = bytearray()
+        self._max = max_buffer
+        self.junk_bytes = 0
+
+    def feed(self, data: bytes) -> list[bytes]:
+        self._buf.extend(data)
+        frames: list[bytes] = []
+        buf = self._buf
+        i = 0
+        while True:
+            # skip to the next magic byte
+            while i < len(buf) and buf[i] not in (_V1_MAGIC, _V2_MAGIC):
+                i += 1
+                self.junk_bytes += 1
+            if len(buf) - i < 3:
+                break
+            length = _frame_length(buf, i)
+            if len(buf) - i < length:
+                # incomplete: wait, unless a checked whole frame starts further on (then the
+                # bytes from here to it were junk that merely began with a magic byte)
+                j = _next_checked_frame(buf, i + 1)
+                if j is None:
+                    break
+                self.junk_bytes += j - i
+                i = j
+                continue
+            frame = bytes(buf[i:i + length])
+            if _crc_ok(frame):
+                frames.append(frame)
+                i += length
+            else:
+                i += 1
+                self.junk_bytes += 1
+        del buf[:i]
+        if len(buf) > self._max:  # a stalled partial frame: drop it
+            self.junk_bytes += len(buf)
+            buf.clear()
+        return frames
+
+
+def _frame_length(buf: bytearray, i: int) -> int:
+    """Total length of the frame whose magic byte is at ``buf[i]`` (needs 3 bytes)."""
+    if buf[i] == _V2_MAGIC:
+        length = buf[i + 1] + _V2_OVERHEAD
+        if buf[i + 2] & mavlink.MAVLINK_IFLAG_SIGNED:
+            length += _SIGNATURE_LEN
+        return length
+    return buf[i + 1] + _V1_OVERHEAD
+
+
+def _next_checked_frame(buf: bytearray, start: int) -> int | None:
+    """Index of the first complete frame of a known id with a good CRC at or after ``start``."""
+    for j in range(start, len(buf) - 2):
+        if buf[j] not in (_V1_MAGIC, _V2_MAGIC):
+            continue
+        length = _frame_length(buf, j)
+        if len(buf) - j < length:
+            continue
+        frame = bytes(buf[j:j + length])
+        if _known_id(frame) and _crc_ok(frame):
+            return j
+    return None
+
+
+def _msg_id(frame: bytes) -> int:
+    if frame[0] == _V2_MAGIC:
+        return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+    return frame[5]
+
+
+def _known_id(frame: bytes) -> bool:
+    return _msg_id(frame) in mavlink.mavlink_map
+
+
+def _crc_ok(frame: bytes) -> bool:
+    """True if the frame's CRC matches (or its message id is unknown here)."""
+    payload_end = (10 if frame[0] == _V2_MAGIC else 6) + frame[1]
+    cls = mavlink.mavlink_map.get(_msg_id(frame))
+    if cls is None:
+        return True
+    crc = mavlink.x25crc(frame[1:payload_end])
+    crc.accumulate(bytes([cls.crc_extra]))
+    return crc.crc == (frame[payload_end] | (frame[payload_end + 1] << 8))
+
+
 class Packer:
     """Frames outgoing messages as MAVLink 2 with one source address and sequence counter."""
 

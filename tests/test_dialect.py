@@ -161,3 +161,27 @@ def test_non_finite_floats_survive_the_codec(value):
     msg = mavlink.MAVLink_command_long_message(1, 1, 400, 0, value, 0, 0, 0, 0, 0, 0)
     got, _ = parse_datagram(Packer(255, 190).pack(msg))
     assert math.isnan(got[0].param1) if math.isnan(value) else got[0].param1 == value
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    n=st.integers(1, 8),
+    cuts=st.lists(st.integers(1, 40), min_size=1, max_size=50),
+    junk=st.lists(st.binary(max_size=6).filter(lambda b: 0xFD not in b and 0xFE not in b),
+                  min_size=9, max_size=9),
+)
+def test_stream_framer_recovers_frames_from_any_chunking(n, cuts, junk):
+    from cvpp_sitl.dialect import StreamFramer
+
+    packer = Packer(255, 190)
+    frames = [packer.pack(mavlink.MAVLink_command_long_message(1, 1, i, 0, *[float(i)] * 7))
+              for i in range(n)]
+    stream = b"".join(junk[i] + f for i, f in enumerate(frames)) + junk[n]
+    framer = StreamFramer()
+    out, pos, k = [], 0, 0
+    while pos < len(stream):
+        step = cuts[k % len(cuts)]
+        out.extend(framer.feed(stream[pos:pos + step]))
+        pos += step
+        k += 1
+    assert out == frames

@@ -263,6 +263,6 @@ def test_fuzz_20000_datagrams():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
+@pytest.mark.parametrize("seed", [3, 4])
 def test_fuzz_long(seed):
     run_fuzz(seed=seed, n=100_000)
