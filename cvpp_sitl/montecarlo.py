@@ -77,8 +77,9 @@ class MonteCarloResult:
     final_tilt_rad: np.ndarray
     final_rate_rad_s: np.ndarray  # max(|p|, |q|)
     final_distance_m: np.ndarray
-    wall_time_s: float
+    wall_time_s: float  # the batched simulation loop
     sim_time_s: float
+    setup_wall_time_s: float  # initial states, gains (synthesis), kernels (numba cache)
     options: MonteCarloOptions
     noise_snr_db: float | None
     r_star_rad_s: float
@@ -102,6 +103,7 @@ class MonteCarloResult:
             "success_rate": self.success_rate,
             "criterion": {**asdict(o.criterion), "text": o.criterion.text()},
             "wall_time_s": round(self.wall_time_s, 4),
+            "setup_wall_time_s": round(self.setup_wall_time_s, 4),
             "sim_time_s": self.sim_time_s,
             "seed": o.seed,
             "stuck_prop": o.prop,
@@ -134,6 +136,7 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
         gains: ControllerGains | None = None, controller_config: ControllerConfig | None = None,
         progress: Callable[[int, int], None] | None = None) -> MonteCarloResult:
     """Run all trials at once; ``progress(done_steps, total_steps)`` is called now and then."""
+    t_setup = time.perf_counter()
     opt = options or MonteCarloOptions()
     vehicle = vehicle or VehicleParams()
     noise = noise or NoiseParams()
@@ -160,6 +163,7 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
     div = sim.control_divider
     ticks = round(opt.criterion.settle_s * control_hz)
     t0 = time.perf_counter()
+    setup = t0 - t_setup
     for k in range(ticks):
         now_us = plant.now_us
         e = est.update(now_us, plant.states)
@@ -187,7 +191,7 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
     return MonteCarloResult(
         trials=n, successes=int(ok.sum()), roll0_rad=roll0, pitch0_rad=pitch0, success=ok,
         final_tilt_rad=tilt, final_rate_rad_s=rate, final_distance_m=dist, wall_time_s=wall,
-        sim_time_s=plant.now_us * 1e-6, options=opt,
+        sim_time_s=plant.now_us * 1e-6, setup_wall_time_s=setup, options=opt,
         noise_snr_db=noise.snr_db if noise.enabled else None, r_star_rad_s=r_star,
     )
 
@@ -236,7 +240,7 @@ def plot(result: MonteCarloResult, path: str) -> None:
     ax.set_title(f"Fig. 7: {result.trials} trials, prop {o.prop} stuck at {o.stuck_angle_rad:g} "
                  f"rad, ω0 {o.omega0_rad_s:g} rad/s\nsuccess {100 * result.success_rate:.0f} %: "
                  f"{o.criterion.text()}", fontsize=8)
-    ax.legend(loc="upper right")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -440,6 +440,35 @@ def closed_loop(vehicle: VehicleParams, gains: ControllerGains, prop: int | None
     return Acl, state_names + [f"alpha{i + 1}" for i in lin.free]
 
 
+def heading_coordinates(psi_rad: float) -> np.ndarray:
+    """L(ψ) (10, 12): the law's non-integrator states (e_x … q of FAULT_STATES) from the paper's
+    12-state deviation x̄ = [x, y, z, φ, θ, ψ, p, q, r, u, v, w] (x, y, u, v rotated by −ψ)."""
+    c, s = math.cos(psi_rad), math.sin(psi_rad)
+    L = np.zeros((10, 12))
+    for row, (a, b) in ((0, ("x", "y")), (3, ("u", "v"))):
+        L[row, _P[a]], L[row, _P[b]] = c, s
+        L[row + 1, _P[a]], L[row + 1, _P[b]] = -s, c
+    for row, name in ((2, "z"), (5, "w"), (6, "phi"), (7, "theta"), (8, "p"), (9, "q")):
+        L[row, _P[name]] = 1.0
+    return L
+
+
+def paper_form_gain(vehicle: VehicleParams, gains: ControllerGains, prop: int, c_rad: float,
+                    omega0_rad_s: float, psi_rad: float = 0.0) -> np.ndarray:
+    """The fault law's proportional part as the paper writes it: ū_F = −K̃ x̃_c (3, 10) [rad].
+
+    x̃_c are the first ten coordinates T⁻¹(ψ*) x̄ of eq. (26) (analysis.kalman_T), ū_F the pitch
+    deviations of the free propellers. K̃ = G⁻¹/b1 · K_force · L(ψ) · T(ψ)[:, :10]; it does not
+    depend on ψ (the test checks), which is the paper's point that one constant gain on
+    T⁻¹(ψ) x̄ serves the whole spinning trajectory. The integral part has no counterpart in (27).
+    """
+    eq = analysis.equilibrium(vehicle, prop, c_rad, omega0_rad_s)
+    free = [i - 1 for i in analysis.free_props(prop)]
+    alloc = allocation_matrix(prop, eq.b1)[free]
+    T = analysis.kalman_T(vehicle, eq, psi_rad)
+    return alloc @ gains.k_fault[:, 3:] @ heading_coordinates(psi_rad) @ T[:, :10]
+
+
 def controllable_rank(vehicle: VehicleParams, prop: int, c_rad: float,
                       omega0_rad_s: float) -> int:
     """Rank of the controllability matrix of the plant's linearisation (the paper's 10, §4.2)."""

@@ -120,3 +120,54 @@ def test_bad_options_are_refused():
         FlightOptions(hover_s=-1.0)
     with pytest.raises(ValueError, match="stuck angle"):
         fly(SQUARE, options=FlightOptions(fault=FaultSpec(1, 0.5)))
+
+
+def cli(argv: list[str]) -> int:
+    """Run one of this module's subcommands through argparse, as ``cvpp-sitl`` does."""
+    import importlib
+
+    from cvpp_sitl.cli import _Parser
+
+    parser = _Parser(prog="cvpp-sitl")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    importlib.import_module(f"cvpp_sitl.cli.{argv[0]}").add_parser(sub)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def test_fly_cli_json_and_log(tmp_path, capsys):
+    import json
+
+    from mcap.reader import make_reader
+
+    log = tmp_path / "run.mcap"
+    rc = cli(["fly", str(ROOT / "missions" / "square.waypoints"), "--stuck-prop", "1",
+              "--stuck-angle", "0.18", "--omega0", "707.7", "--hover-s", "0", "--log", str(log),
+              "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("mission_complete", "landed", "sim_time_s", "wall_time_s", "realtime_factor",
+                "tracking_rmse_m", "max_tracking_error_m", "hover_yaw_rate_rad_s",
+                "r_star_rad_s", "noise_snr_db", "servo_cutoff_hz", "omega0", "stuck_prop",
+                "stuck_angle_rad"):
+        assert key in out
+    assert out["mission_complete"] and out["landed"] and out["log_path"] == str(log)
+    with open(log, "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        attachments = [a.name for a in reader.iter_attachments()]
+    assert json.loads(meta["cvpp_sitl"]["options"])["fault"] == {"prop": 1, "angle_rad": 0.18}
+    assert meta["cvpp_sitl"]["command"] == "fly"
+    assert attachments == ["square.waypoints"]
+
+
+def test_fly_cli_refuses_bad_input():
+    from cvpp_sitl.cli import UsageError
+
+    with pytest.raises(UsageError, match="stuck-prop"):
+        cli(["fly", str(ROOT / "missions" / "square.plan"), "--stuck-angle", "0.1", "--no-log"])
+    with pytest.raises(ValueError, match="pitch limit"):
+        cli(["fly", str(ROOT / "missions" / "square.plan"), "--stuck-prop", "2",
+             "--stuck-angle", "0.5", "--no-log"])
+    with pytest.raises(ValueError, match="cannot read"):
+        cli(["fly", "no-such-mission.plan", "--no-log"])

@@ -67,3 +67,16 @@ def test_fig7_plot(result, tmp_path):
     png = tmp_path / "fig7.png"
     mc.plot(result, str(png))
     assert png.stat().st_size > 10_000
+
+
+def test_montecarlo_cli_json(capsys):
+    import json
+
+    from test_flight import cli
+
+    assert cli(["montecarlo", "--trials", "20", "--seed", "4", "--position-bound", "0.3",
+                "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["trials"] == 20 and 0.0 <= out["success_rate"] <= 1.0
+    assert out["criterion"]["position_m"] == 0.3
+    assert {"successes", "wall_time_s", "criterion"} <= set(out)

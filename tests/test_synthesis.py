@@ -142,3 +142,42 @@ def test_bad_weights_are_rejected():
         sy.DesignWeights(gamma_margin=1.0)
     with pytest.raises(ValueError, match="pos_xy_m"):
         sy.DesignWeights(pos_xy_m=-1.0)
+
+
+def test_paper_form_gain_is_independent_of_psi(design):
+    # ū_F = −K̃ T⁻¹(ψ*) x̄ (eq. (27)'s state feedback): the same K̃ at every ψ* (NOTES item 5).
+    k0 = sy.paper_form_gain(V, design.gains, 1, 0.18, 707.7, 0.0)
+    assert k0.shape == (3, 10) and np.all(np.isfinite(k0))
+    for psi in (0.7, 2.0, -2.9):
+        assert_allclose(sy.paper_form_gain(V, design.gains, 1, 0.18, 707.7, psi), k0,
+                        rtol=1e-9, atol=1e-9)
+    # ... and it reproduces the onboard law on any state: −K̃ x̃_c = Δα_free of the law.
+    rng = np.random.default_rng(0)
+    eq = analysis.equilibrium(V, 1, 0.18, 707.7)
+    psi = 0.9
+    xbar = rng.normal(size=12)
+    xt = np.linalg.solve(analysis.kalman_T(V, eq, psi), xbar)
+    alloc = allocation_matrix(1, eq.b1)[[1, 2, 3]]
+    law = alloc @ design.gains.k_fault[:, 3:] @ sy.heading_coordinates(psi) @ xbar
+    assert_allclose(sy.paper_form_gain(V, design.gains, 1, 0.18, 707.7, psi) @ xt[:10], law,
+                    rtol=1e-9, atol=1e-12)
+
+
+def test_design_cli_prints_weights_gamma_and_poles(capsys):
+    import json
+
+    from test_flight import cli
+
+    assert cli(["design", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["weights"]["gamma_margin"] == 1.2
+    for law in ("healthy", "fault"):
+        assert 0 < out[law]["gamma_min"] < out[law]["gamma"]
+        assert all(re < 0 for re, _ in out[law]["poles"])
+    check = out["check"]
+    assert check["psi_mode"] == 0.0
+    assert max(re for re, _ in check["fault_loop_poles_with_servo_lag"]) < 0
+    assert len(check["paper_form_gain_rad"]) == 3
+    assert cli(["design"]) == 0
+    text = capsys.readouterr().out
+    assert "gamma_min" in text and "poles" in text

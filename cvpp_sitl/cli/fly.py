@@ -1,0 +1,183 @@
+"""``cvpp-sitl fly MISSION``: fly a mission headless, as fast as the machine allows.
+
+The same onboard side as ``cvpp-sitl run`` (controller, estimator, commander, mission executor),
+without MAVLink. Defaults: experiment 1's ω0 = 707.7 rad/s, the 10 Hz servo lag, no measurement
+noise (``--noise`` = the paper's 20 dB), a 60 s hover hold after take-off to measure the
+self-spin rate, and a flight log under ``logs/``. ``--json`` prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as _dt
+import json
+import math
+import sys
+from pathlib import Path
+
+from . import UsageError, finite_float, omega0_arg, prop_arg
+
+
+def snr_arg(text: str) -> float:
+    """argparse type for ``--snr-db``: a number of dB, or ``inf`` (no noise)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a number of dB or 'inf', got {text!r}") from None
+    if math.isnan(value):
+        raise argparse.ArgumentTypeError("expected a number of dB or 'inf', got nan")
+    return value
+
+
+def add_common_vehicle_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by ``fly`` and ``montecarlo``: noise, servo lag, rates, vehicle file."""
+    p.add_argument("--snr-db", type=snr_arg, default=math.inf, metavar="DB",
+                   help="measurement noise as SNR in dB (σ = A·10^(−SNR/20) per state group, "
+                        "NoiseParams); default inf = no noise")
+    p.add_argument("--noise", action="store_true", help="the paper's 20 dB noise (--snr-db 20)")
+    p.add_argument("--servo-hz", type=finite_float, default=None, metavar="HZ",
+                   help="pitch-servo lag cut-off [Hz] (default: the vehicle's, 10; 0 = ideal)")
+    p.add_argument("--control-hz", type=int, choices=(250, 500), default=250,
+                   help="controller rate (default 250 Hz; physics runs at 1000 Hz)")
+    p.add_argument("--vehicle", metavar="TOML", help="vehicle override file ([vehicle] table)")
+
+
+def build_vehicle_and_noise(args):
+    from ..params import NoiseParams, VehicleParams, load_toml, replace
+
+    vehicle = load_toml(args.vehicle) if args.vehicle else VehicleParams()
+    if args.servo_hz is not None:
+        vehicle = replace(vehicle, servo_cutoff_hz=args.servo_hz)
+    snr = 20.0 if args.noise else args.snr_db
+    return vehicle, NoiseParams(snr_db=snr)
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "fly", help="fly a mission headless, as fast as the machine allows",
+        description=__doc__.splitlines()[0],
+    )
+    p.add_argument("mission", help="QGC .plan or QGC WPL 110 mission file")
+    p.add_argument("--stuck-prop", type=prop_arg, metavar="N", help="stuck propeller 1..4")
+    p.add_argument("--stuck-angle", type=finite_float, metavar="RAD",
+                   help="stuck pitch c [rad]; may be left out with --fault-at-s (frozen where "
+                        "it is)")
+    p.add_argument("--fault-at-s", type=finite_float, metavar="S",
+                   help="inject the fault at this simulated time (default: from the start)")
+    p.add_argument("--omega0", type=omega0_arg, default=707.7, metavar="RAD_S|auto",
+                   help="central motor speed [rad/s] (default 707.7), or 'auto' (minimise |r*|)")
+    p.add_argument("--hover-s", type=finite_float, default=60.0, metavar="S",
+                   help="hover hold after take-off, where the yaw rate is measured (default 60; "
+                        "0 = none)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--max-time-s", type=finite_float, default=600.0, metavar="S",
+                   help="give up after this much simulated time (default 600)")
+    add_common_vehicle_options(p)
+    p.add_argument("--log", metavar="PATH",
+                   help="MCAP flight log (default: a new file under logs/)")
+    p.add_argument("--no-log", action="store_true", help="do not write a flight log")
+    p.add_argument("--plot", metavar="PNG", help="draw Fig. 5 (track) and Fig. 6 (states)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.set_defaults(func=run)
+    return p
+
+
+def default_log_path(prefix: str = "fly") -> Path:
+    """A new file under ./logs/ named by the UTC time (never overwrites)."""
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
+    base = Path("logs") / f"{prefix}-{stamp}"
+    path = base.with_suffix(".mcap")
+    n = 1
+    while path.exists():
+        path = Path(f"{base}-{n}.mcap")
+        n += 1
+    return path
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..flight import FlightOptions, fly, plot_flight
+    from ..mission import load_mission
+    from ..params import FaultSpec, SimParams
+
+    if args.stuck_angle is not None and args.stuck_prop is None:
+        raise UsageError("--stuck-angle needs --stuck-prop (which propeller is stuck)")
+    if args.fault_at_s is not None and args.stuck_prop is None:
+        raise UsageError("--fault-at-s needs --stuck-prop (which propeller to stick)")
+    if args.log and args.no_log:
+        raise UsageError("--log and --no-log exclude each other")
+    mission = load_mission(args.mission)
+    vehicle, noise = build_vehicle_and_noise(args)
+    fault = None if args.stuck_prop is None else FaultSpec(args.stuck_prop, args.stuck_angle)
+    options = FlightOptions(omega0=args.omega0, fault=fault, fault_at_s=args.fault_at_s,
+                            hover_s=args.hover_s, max_time_s=args.max_time_s, seed=args.seed)
+    sim = SimParams(control_hz=args.control_hz, noise=noise)
+    if fault is not None:
+        fault.check_angle(vehicle)
+    recorder = None
+    if not args.no_log:
+        from ..recorder import Recorder
+
+        path = Path(args.log) if args.log else default_log_path("fly")
+        recorder = Recorder(path, {
+            "command": "fly",
+            "argv": sys.argv,
+            "mission": str(args.mission),
+            "options": {k: getattr(options, k) if not isinstance(getattr(options, k), FaultSpec)
+                        else dataclasses.asdict(getattr(options, k))
+                        for k in ("omega0", "fault", "fault_at_s", "hover_s", "seed")},
+            "vehicle": dataclasses.asdict(vehicle),
+            "noise": dataclasses.asdict(noise),
+            "physics_hz": sim.physics_hz,
+            "control_hz": sim.control_hz,
+        })
+        try:
+            recorder.attach(Path(args.mission).name, Path(args.mission).read_bytes(),
+                            "application/json" if str(args.mission).endswith(".plan")
+                            else "text/plain")
+        except OSError:
+            pass
+    try:
+        result = fly(mission, vehicle=vehicle, sim=sim, options=options, recorder=recorder)
+    finally:
+        if recorder is not None:
+            recorder.close()
+    if recorder is not None and recorder.error:
+        print(f"cvpp-sitl fly: warning: {recorder.error}", file=sys.stderr)
+    if args.plot:
+        plot_flight(result, args.plot)
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(format_text(summary))
+    return 0
+
+
+def format_text(s: dict) -> str:
+    def f(v, fmt):
+        return "n/a" if v is None else format(v, fmt)
+
+    fault = ("healthy" if s["stuck_prop"] is None else
+             f"propeller {s['stuck_prop']} stuck at {s['stuck_angle_rad']:.4f} rad"
+             + ("" if s["fault_at_s"] is None else f" from t = {s['fault_at_s']:g} s"))
+    noise = "no noise" if s["noise_snr_db"] is None else f"{s['noise_snr_db']:g} dB SNR noise"
+    lines = [
+        f"{fault}; omega0 {s['omega0']} -> {s['omega0_rad_s']:.1f} rad/s; {noise}; "
+        f"servo lag {s['servo_cutoff_hz']:g} Hz; control {s['control_hz']} Hz",
+        f"mission complete     {s['mission_complete']}   landed {s['landed']} "
+        f"({f(s['landing_error_m'], '.3f')} m from the landing point)",
+        f"tracking on the legs RMSE {f(s['tracking_rmse_m'], '.3f')} m, "
+        f"max {f(s['max_tracking_error_m'], '.3f')} m; whole flight max "
+        f"{f(s['max_path_deviation_m'], '.3f')} m",
+        f"hover yaw rate       {f(s['hover_yaw_rate_rad_s'], '+.4f')} rad/s   "
+        f"predicted r* {f(s['r_star_rad_s'], '+.4f')} rad/s (eq. (14))",
+    ]
+    if s["fault_altitude_loss_m"] is not None:
+        lines.append(f"altitude lost at the fault {s['fault_altitude_loss_m']:.3f} m")
+    lines.append(f"simulated {s['sim_time_s']:.1f} s in {s['wall_time_s']:.2f} s wall "
+                 f"({s['realtime_factor']:.0f}x real time)")
+    if s["log_path"]:
+        lines.append(f"log                  {s['log_path']}")
+    return "\n".join(lines)

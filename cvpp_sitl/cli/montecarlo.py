@@ -1,0 +1,82 @@
+"""``cvpp-sitl montecarlo``: the paper's experiment 2, all trials in one batch.
+
+Defaults: 100 trials, roll and pitch uniform in ±1.57 rad, propeller 1 stuck at 0.05 rad,
+ω0 = 996.9 rad/s, free air, 10 Hz servo lag, no noise. The success criterion is numeric (NOTES
+item 6), printed with every result and set by the ``--*-bound`` options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from . import finite_float, prop_arg
+from .fly import add_common_vehicle_options, build_vehicle_and_noise
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "montecarlo", help="experiment 2: recovery from random initial attitudes (Fig. 7)",
+        description=__doc__.splitlines()[0],
+    )
+    p.add_argument("--trials", type=int, default=100, help="number of trials (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the initial angles and noise")
+    p.add_argument("--stuck-prop", type=prop_arg, default=1, metavar="N",
+                   help="stuck propeller (default 1)")
+    p.add_argument("--stuck-angle", type=finite_float, default=0.05, metavar="RAD",
+                   help="stuck pitch c [rad] (default 0.05)")
+    p.add_argument("--omega0", type=finite_float, default=996.9, metavar="RAD_S",
+                   help="central motor speed [rad/s] (default 996.9)")
+    p.add_argument("--max-angle", type=finite_float, default=1.57, metavar="RAD",
+                   help="initial roll and pitch are uniform in ±this (default 1.57)")
+    p.add_argument("--settle-s", type=finite_float, default=5.0, metavar="S",
+                   help="criterion: evaluated at this time (default 5)")
+    p.add_argument("--tilt-bound", type=finite_float, default=0.05, metavar="RAD",
+                   help="criterion: tilt of body z from vertical below this (default 0.05)")
+    p.add_argument("--rate-bound", type=finite_float, default=0.1, metavar="RAD_S",
+                   help="criterion: |p| and |q| below this (default 0.1)")
+    p.add_argument("--position-bound", type=finite_float, default=0.5, metavar="M",
+                   help="criterion: distance to the target below this (default 0.5)")
+    add_common_vehicle_options(p)
+    p.add_argument("--plot", metavar="PNG", help="draw Fig. 7")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from .. import montecarlo as mc
+    from ..params import FaultSpec
+
+    criterion = mc.SuccessCriterion(settle_s=args.settle_s, tilt_rad=args.tilt_bound,
+                                    rate_rad_s=args.rate_bound, position_m=args.position_bound)
+    opt = mc.MonteCarloOptions(trials=args.trials, seed=args.seed, prop=args.stuck_prop,
+                               stuck_angle_rad=args.stuck_angle, omega0_rad_s=args.omega0,
+                               max_angle_rad=args.max_angle, criterion=criterion)
+    vehicle, noise = build_vehicle_and_noise(args)
+    FaultSpec(opt.prop, opt.stuck_angle_rad).check_angle(vehicle)
+    progress, close = mc.tqdm_progress()
+    try:
+        result = mc.run(opt, vehicle=vehicle, noise=noise, control_hz=args.control_hz,
+                        progress=progress)
+    finally:
+        close()
+    if args.plot:
+        mc.plot(result, args.plot)
+    s = result.summary()
+    if args.json:
+        print(json.dumps(s, indent=2))
+        return 0
+    noise_text = "no noise" if s["noise_snr_db"] is None else f"{s['noise_snr_db']:g} dB noise"
+    print(f"{s['trials']} trials: propeller {s['stuck_prop']} stuck at "
+          f"{s['stuck_angle_rad']:g} rad, omega0 {s['omega0_rad_s']:g} rad/s, initial roll and "
+          f"pitch uniform in +-{s['max_angle_rad']:g} rad, free air, {noise_text}")
+    print(f"criterion: {s['criterion']['text']}")
+    print(f"success {s['successes']}/{s['trials']} = {100 * s['success_rate']:.1f} %   "
+          f"(paper: 95 %)")
+    for fail in s["failures"][:10]:
+        print(f"  not recovered: roll0 {fail['roll0_rad']:+.3f} pitch0 {fail['pitch0_rad']:+.3f}"
+              f" -> tilt {fail['tilt_rad']:.3f} rad, {fail['distance_m']:.3f} m")
+    print(f"wall time {s['wall_time_s']:.2f} s for all trials in one batch "
+          f"(+{s['setup_wall_time_s']:.2f} s setup: gains, kernels)")
+    return 0
