@@ -367,8 +367,9 @@ def plot_flight(result: FlightResult, path: str) -> None:
 
     tr = result.trace
     t = tr["t_s"]
-    fig = plt.figure(figsize=(13, 8))
-    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
+    fig = plt.figure(figsize=(14, 8))
+    grid = fig.add_gridspec(4, 2, width_ratios=(1.0, 1.0), wspace=0.3)
+    ax3 = fig.add_subplot(grid[:, 0], projection="3d")
     ax3.plot(*result.path_enu_m.T, "r-", lw=1.5, label="reference path")
     ax3.plot(*tr["pos_enu_m"].T, "b:", lw=1.2, label="flown (true)")
     ax3.set_xlabel("x East [m]")
@@ -387,7 +388,7 @@ def plot_flight(result: FlightResult, path: str) -> None:
         ("pitch angles [rad]", tr["pitch_rad"], ("α1", "α2", "α3", "α4"), None),
     ]
     for i, (label, data, names, ref) in enumerate(rows):
-        ax = fig.add_subplot(len(rows), 2, 2 * i + 2)
+        ax = fig.add_subplot(grid[i, 1])
         for j, name in enumerate(names):
             (line,) = ax.plot(t, data[:, j], lw=1, label=name)
             if ref is not None:
@@ -399,6 +400,6 @@ def plot_flight(result: FlightResult, path: str) -> None:
         ax.grid(alpha=0.3)
     ax.set_xlabel("simulated time [s]")
     fig.suptitle("Fig. 6: states over time (dashed: setpoint)")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.02, right=0.97, top=0.92, bottom=0.07, hspace=0.3)
     fig.savefig(path, dpi=110)
     plt.close(fig)
