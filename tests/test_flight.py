@@ -43,6 +43,7 @@ def test_experiment_1_square_without_noise(tmp_path):
     assert counts["/controller/output"] == steps // 4
     assert counts["/setpoint"] == steps // 4 and counts["/estimator/state"] == steps // 4
     assert counts["/fault"] == 1 and counts["/mission/event"] >= 8
+    assert counts["/mission/items"] == 1
 
 
 def test_experiment_1_square_with_20_db_noise():
