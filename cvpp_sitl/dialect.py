@@ -179,7 +179,7 @@ class StreamFramer:
                 self.junk_bytes += j - i
                 i = j
                 continue
-            frame = bytes(buf[i:i + length])
+            frame = bytes(buf[i : i + length])
             if _crc_ok(frame):
                 frames.append(frame)
                 i += length
@@ -211,7 +211,7 @@ def _next_checked_frame(buf: bytearray, start: int) -> int | None:
         length = _frame_length(buf, j)
         if len(buf) - j < length:
             continue
-        frame = bytes(buf[j:j + length])
+        frame = bytes(buf[j : j + length])
         if _known_id(frame) and _crc_ok(frame):
             return j
     return None

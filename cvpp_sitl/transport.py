@@ -86,8 +86,10 @@ def _valid_host(host: str) -> bool:
     except ValueError:
         pass
     labels = host.split(".")
-    return all(label and len(label) <= 63 and label.replace("-", "").isalnum()
-               for label in labels) and not host[0].isdigit()
+    return (
+        all(label and len(label) <= 63 and label.replace("-", "").isalnum() for label in labels)
+        and not host[0].isdigit()
+    )
 
 
 def _is_loopback(host: str) -> bool:
@@ -298,8 +300,9 @@ class Transport:
     """All the vehicle's sockets. ``recv_all()`` -> [(link_id, bytes)]; ``send(link_id, bytes)``
     with ``link_id`` None for every link; ``close()`` (or use as a context manager)."""
 
-    def __init__(self, urls: Iterable[str | LinkUrl], *, max_peers: int = 16,
-                 max_tcp_backlog: int = 1 << 20) -> None:
+    def __init__(
+        self, urls: Iterable[str | LinkUrl], *, max_peers: int = 16, max_tcp_backlog: int = 1 << 20
+    ) -> None:
         parsed = [u if isinstance(u, LinkUrl) else parse_url(u) for u in urls]
         self.max_peers = max_peers
         self.max_tcp_backlog = max_tcp_backlog
@@ -313,8 +316,11 @@ class Transport:
                     ep = _TcpServer(self, url) if url.kind == "tcpin" else _Udp(self, url)
                 except OSError as err:
                     reason = errno.errorcode.get(err.errno or 0, "")
-                    raise OSError(err.errno, f"cannot open {url}: {err.strerror or err}"
-                                  + (f" ({reason})" if reason else "")) from None
+                    raise OSError(
+                        err.errno,
+                        f"cannot open {url}: {err.strerror or err}"
+                        + (f" ({reason})" if reason else ""),
+                    ) from None
                 self._endpoints.append(ep)
         except BaseException:
             self.close()

@@ -60,14 +60,23 @@ def test_cvpp_status_id_is_free_in_pymavlink_all_dialect():
 
 def test_flags_enum_mirrors_xml():
     xml = mavlink.enums["CVPP_STATUS_FLAGS"]
-    entries = {e.name.removeprefix("CVPP_STATUS_FLAGS_"): v for v, e in xml.items()
-               if not e.name.endswith("ENUM_END")}
+    entries = {
+        e.name.removeprefix("CVPP_STATUS_FLAGS_"): v
+        for v, e in xml.items()
+        if not e.name.endswith("ENUM_END")
+    }
     assert entries == {f.name: f.value for f in CvppStatusFlags}
 
 
 def test_mode_and_result_numbers_are_ardupilot_and_mavlink_ones():
     assert {m.name: m.value for m in CopterMode} == {
-        "STABILIZE": 0, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17,
+        "STABILIZE": 0,
+        "AUTO": 3,
+        "GUIDED": 4,
+        "LOITER": 5,
+        "RTL": 6,
+        "LAND": 9,
+        "BRAKE": 17,
     }
     assert MavResult.UNSUPPORTED == 3 and MavResult.DENIED == 2
     assert MissionResult.INVALID_SEQUENCE == 13 and MissionResult.NO_SPACE == 4
@@ -96,8 +105,14 @@ def test_cvpp_status_round_trip(t, floats, flags, prop):
     back = got[0]
     assert back.get_msgId() == CVPP_STATUS_ID
     assert back.time_boot_ms == t and back.flags == flags and back.stuck_prop == prop
-    names = ["stuck_angle_rad", "omega0_rad_s", "omega0_target_rad_s", "r_star_rad_s",
-             "r_rad_s", "c_dagger_rad"]
+    names = [
+        "stuck_angle_rad",
+        "omega0_rad_s",
+        "omega0_target_rad_s",
+        "r_star_rad_s",
+        "r_rad_s",
+        "c_dagger_rad",
+    ]
     assert [getattr(back, n) for n in names] == [_f32(v) for v in floats]
 
 
@@ -110,8 +125,7 @@ def _frame(seq: int = 0) -> bytes:
 
 def test_packer_sequence_increments_and_wraps():
     packer = Packer(1, 1)
-    seqs = [packer.pack(mavlink.MAVLink_heartbeat_message(2, 3, 0, 0, 3, 3))[4]
-            for _ in range(258)]
+    seqs = [packer.pack(mavlink.MAVLink_heartbeat_message(2, 3, 0, 0, 3, 3))[4] for _ in range(258)]
     assert seqs[:3] == [0, 1, 2] and seqs[255] == 255 and seqs[256] == 0
 
 
@@ -167,21 +181,26 @@ def test_non_finite_floats_survive_the_codec(value):
 @given(
     n=st.integers(1, 8),
     cuts=st.lists(st.integers(1, 40), min_size=1, max_size=50),
-    junk=st.lists(st.binary(max_size=6).filter(lambda b: 0xFD not in b and 0xFE not in b),
-                  min_size=9, max_size=9),
+    junk=st.lists(
+        st.binary(max_size=6).filter(lambda b: 0xFD not in b and 0xFE not in b),
+        min_size=9,
+        max_size=9,
+    ),
 )
 def test_stream_framer_recovers_frames_from_any_chunking(n, cuts, junk):
     from cvpp_sitl.dialect import StreamFramer
 
     packer = Packer(255, 190)
-    frames = [packer.pack(mavlink.MAVLink_command_long_message(1, 1, i, 0, *[float(i)] * 7))
-              for i in range(n)]
+    frames = [
+        packer.pack(mavlink.MAVLink_command_long_message(1, 1, i, 0, *[float(i)] * 7))
+        for i in range(n)
+    ]
     stream = b"".join(junk[i] + f for i, f in enumerate(frames)) + junk[n]
     framer = StreamFramer()
     out, pos, k = [], 0, 0
     while pos < len(stream):
         step = cuts[k % len(cuts)]
-        out.extend(framer.feed(stream[pos:pos + step]))
+        out.extend(framer.feed(stream[pos : pos + step]))
         pos += step
         k += 1
     assert out == frames

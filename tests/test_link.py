@@ -60,11 +60,24 @@ def test_heartbeat_identity_and_base_mode():
     ep, gcs = make()
     gcs.poll(VehicleSnapshot(now_us=0))
     gcs.now_us = 2 * SECOND
-    gcs.poll(VehicleSnapshot(now_us=2 * SECOND, armed=True, custom_mode=CopterMode.GUIDED,
-                             landed_state=LandedState.IN_AIR))
+    gcs.poll(
+        VehicleSnapshot(
+            now_us=2 * SECOND,
+            armed=True,
+            custom_mode=CopterMode.GUIDED,
+            landed_state=LandedState.IN_AIR,
+        )
+    )
     gcs.now_us = 4 * SECOND
-    gcs.poll(VehicleSnapshot(now_us=4 * SECOND, armed=True, custom_mode=CopterMode.LAND,
-                             failsafe=True, landed_state=LandedState.IN_AIR))
+    gcs.poll(
+        VehicleSnapshot(
+            now_us=4 * SECOND,
+            armed=True,
+            custom_mode=CopterMode.LAND,
+            failsafe=True,
+            landed_state=LandedState.IN_AIR,
+        )
+    )
     hbs = gcs.take("HEARTBEAT")
     assert len(hbs) == 2
     for hb in hbs:
@@ -100,8 +113,9 @@ def test_sys_status_health_bits():
         assert ok.onboard_control_sensors_health & bit
     assert ok.onboard_control_sensors_health & mav.MAV_SYS_STATUS_GEOFENCE
     gcs.now_us = 2 * SECOND
-    gcs.poll(VehicleSnapshot(now_us=gcs.now_us, prearm_ok=False, gps_ok=False,
-                             fault_law_active=True))
+    gcs.poll(
+        VehicleSnapshot(now_us=gcs.now_us, prearm_ok=False, gps_ok=False, fault_law_active=True)
+    )
     (bad,) = gcs.take("SYS_STATUS")
     assert not bad.onboard_control_sensors_health & mav.MAV_SYS_STATUS_SENSOR_GPS
     assert not bad.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK
@@ -119,11 +133,14 @@ def test_autopilot_version_capabilities(request_kind):
     (ack,) = gcs.acks()
     assert ack.result == MavResult.ACCEPTED
     (av,) = gcs.take("AUTOPILOT_VERSION")
-    for bit in (mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT, mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
-                mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2,
-                mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED,
-                mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT,
-                mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST):
+    for bit in (
+        mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT,
+        mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
+        mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2,
+        mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED,
+        mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT,
+        mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST,
+    ):
         assert av.capabilities & bit
     assert not av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
     assert not av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_FTP
@@ -148,11 +165,23 @@ def _rates(gcs: FakeGcs, seconds: int, step_us: int = 10_000) -> dict[str, float
 def test_default_stream_rates():
     ep, gcs = make()
     rates = _rates(gcs, 10)
-    expected = {"HEARTBEAT": 1, "SYS_STATUS": 2, "GPS_RAW_INT": 2, "MISSION_CURRENT": 1,
-                "EXTENDED_SYS_STATE": 1, "SERVO_OUTPUT_RAW": 4, "GLOBAL_POSITION_INT": 5,
-                "LOCAL_POSITION_NED": 5, "ATTITUDE": 10, "ATTITUDE_QUATERNION": 10,
-                "VFR_HUD": 4, "BATTERY_STATUS": 1, "SYSTEM_TIME": 1, "CVPP_STATUS": 4,
-                "HOME_POSITION": 0.5}
+    expected = {
+        "HEARTBEAT": 1,
+        "SYS_STATUS": 2,
+        "GPS_RAW_INT": 2,
+        "MISSION_CURRENT": 1,
+        "EXTENDED_SYS_STATE": 1,
+        "SERVO_OUTPUT_RAW": 4,
+        "GLOBAL_POSITION_INT": 5,
+        "LOCAL_POSITION_NED": 5,
+        "ATTITUDE": 10,
+        "ATTITUDE_QUATERNION": 10,
+        "VFR_HUD": 4,
+        "BATTERY_STATUS": 1,
+        "SYSTEM_TIME": 1,
+        "CVPP_STATUS": 4,
+        "HOME_POSITION": 0.5,
+    }
     for name, hz in expected.items():
         assert rates.get(name, 0) == pytest.approx(hz, abs=0.11), name
 
@@ -214,8 +243,13 @@ def test_home_position_waits_for_home_and_can_be_requested():
 
 def _climb(t_us: int) -> VehicleSnapshot:
     t = t_us / SECOND
-    return VehicleSnapshot(now_us=t_us, armed=True, landed_state=LandedState.IN_AIR,
-                           pos_enu_m=(3.0, 4.0, 2.0 * t), vel_enu_m_s=(0.0, 0.0, 2.0))
+    return VehicleSnapshot(
+        now_us=t_us,
+        armed=True,
+        landed_state=LandedState.IN_AIR,
+        pos_enu_m=(3.0, 4.0, 2.0 * t),
+        vel_enu_m_s=(0.0, 0.0, 2.0),
+    )
 
 
 def test_climbing_vehicle_has_decreasing_ned_z_and_increasing_relative_alt():
@@ -241,17 +275,20 @@ def test_climbing_vehicle_has_decreasing_ned_z_and_increasing_relative_alt():
 
 def test_attitude_is_converted_by_frames():
     ep, gcs = make()
-    snap = VehicleSnapshot(now_us=SECOND, euler_rad=(0.1, 0.2, 0.3),
-                           body_rates_flu_rad_s=(0.01, 0.02, 0.03),
-                           quat_wxyz=tuple(frames.matrix_to_quat(
-                               frames.euler_to_matrix(0.1, 0.2, 0.3))))
+    snap = VehicleSnapshot(
+        now_us=SECOND,
+        euler_rad=(0.1, 0.2, 0.3),
+        body_rates_flu_rad_s=(0.01, 0.02, 0.03),
+        quat_wxyz=tuple(frames.matrix_to_quat(frames.euler_to_matrix(0.1, 0.2, 0.3))),
+    )
     gcs.now_us = SECOND
     gcs.poll(snap)
     (att,) = gcs.take("ATTITUDE")
     roll, pitch, yaw = frames.euler_paper_to_mavlink(0.1, 0.2, 0.3)
     np.testing.assert_allclose([att.roll, att.pitch, att.yaw], [roll, pitch, yaw], atol=1e-6)
-    np.testing.assert_allclose([att.rollspeed, att.pitchspeed, att.yawspeed],
-                               [0.01, -0.02, -0.03], atol=1e-7)
+    np.testing.assert_allclose(
+        [att.rollspeed, att.pitchspeed, att.yawspeed], [0.01, -0.02, -0.03], atol=1e-7
+    )
     (aq,) = gcs.take("ATTITUDE_QUATERNION")
     rot = frames.quat_to_matrix([aq.q1, aq.q2, aq.q3, aq.q4])
     np.testing.assert_allclose(frames.matrix_to_euler(rot), [roll, pitch, yaw], atol=1e-6)
@@ -262,16 +299,28 @@ def test_attitude_is_converted_by_frames():
 def test_servo_output_and_cvpp_status():
     ep, gcs = make()
     lim = 0.3142
-    snap = VehicleSnapshot(now_us=SECOND, pitch_cmd_rad=(-lim, 0.0, lim / 2, lim),
-                           pitch_limit_rad=lim, stuck_prop=2, stuck_angle_rad=0.1,
-                           omega0_rad_s=600.0, omega0_target_rad_s=620.0,
-                           r_star_rad_s=-0.12, c_dagger_rad=0.05, fault_law_active=True,
-                           body_rates_flu_rad_s=(0.0, 0.0, -0.11))
+    snap = VehicleSnapshot(
+        now_us=SECOND,
+        pitch_cmd_rad=(-lim, 0.0, lim / 2, lim),
+        pitch_limit_rad=lim,
+        stuck_prop=2,
+        stuck_angle_rad=0.1,
+        omega0_rad_s=600.0,
+        omega0_target_rad_s=620.0,
+        r_star_rad_s=-0.12,
+        c_dagger_rad=0.05,
+        fault_law_active=True,
+        body_rates_flu_rad_s=(0.0, 0.0, -0.11),
+    )
     gcs.now_us = SECOND
     gcs.poll(snap)
     (servo,) = gcs.take("SERVO_OUTPUT_RAW")
     assert [servo.servo1_raw, servo.servo2_raw, servo.servo3_raw, servo.servo4_raw] == [
-        1000, 1500, 1750, 2000]
+        1000,
+        1500,
+        1750,
+        2000,
+    ]
     (st,) = gcs.take("CVPP_STATUS")
     assert st.stuck_prop == 2 and st.stuck_angle_rad == pytest.approx(0.1)
     assert st.r_star_rad_s == pytest.approx(-0.12) and st.r_rad_s == pytest.approx(-0.11)
@@ -282,10 +331,18 @@ def test_servo_output_and_cvpp_status():
 def test_diverged_snapshot_still_streams():
     ep, gcs = make()
     nan, inf = math.nan, math.inf
-    snap = VehicleSnapshot(now_us=SECOND, pos_enu_m=(nan, inf, -inf), vel_enu_m_s=(1e40, nan, 0),
-                           euler_rad=(nan, nan, nan), quat_wxyz=(nan, 0, 0, 0),
-                           body_rates_flu_rad_s=(inf, 0, 0), pitch_cmd_rad=(nan, inf, 0, 0),
-                           battery_voltage_v=nan, throttle_pct=inf, omega0_rad_s=1e300)
+    snap = VehicleSnapshot(
+        now_us=SECOND,
+        pos_enu_m=(nan, inf, -inf),
+        vel_enu_m_s=(1e40, nan, 0),
+        euler_rad=(nan, nan, nan),
+        quat_wxyz=(nan, 0, 0, 0),
+        body_rates_flu_rad_s=(inf, 0, 0),
+        pitch_cmd_rad=(nan, inf, 0, 0),
+        battery_voltage_v=nan,
+        throttle_pct=inf,
+        omega0_rad_s=1e300,
+    )
     gcs.now_us = SECOND
     gcs.poll(snap)
     assert gcs.count("GLOBAL_POSITION_INT") == 1 and gcs.count("ATTITUDE") == 1
@@ -386,8 +443,9 @@ def test_confirmation_retransmission_does_not_execute_twice():
     assert [a.result for a in gcs.acks()] == [MavResult.ACCEPTED]
     # long after, a retransmission is a new request
     gcs.now_us += 10 * SECOND
-    assert len(gcs.command_long(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5.0,
-                                confirmation=1)) == 1
+    assert (
+        len(gcs.command_long(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5.0, confirmation=1)) == 1
+    )
     # confirmation 0 is always a new request
     assert len(gcs.command_long(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5.0)) == 1
 
@@ -504,20 +562,36 @@ def test_inject_failure_gated_by_sys_failure_en():
 def test_reposition_command_int_and_long():
     ep, gcs = make()
     lat, lon = HOME.lat_deg + 1e-4, HOME.lon_deg
-    (cmd,) = gcs.command_int(mav.MAV_CMD_DO_REPOSITION, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                             p1=3.0, p2=1, p4=90.0, x=frames.deg_to_e7(lat),
-                             y=frames.deg_to_e7(lon), z=10.0)
+    (cmd,) = gcs.command_int(
+        mav.MAV_CMD_DO_REPOSITION,
+        mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        p1=3.0,
+        p2=1,
+        p4=90.0,
+        x=frames.deg_to_e7(lat),
+        y=frames.deg_to_e7(lon),
+        z=10.0,
+    )
     assert isinstance(cmd, Reposition) and cmd.change_mode and cmd.speed_m_s == 3.0
     assert cmd.alt_m == pytest.approx(10.0)
     assert cmd.pos_enu_m[1] == pytest.approx(11.1, abs=0.1) and abs(cmd.pos_enu_m[0]) < 0.01
     assert cmd.pos_enu_m[2] == pytest.approx(10.0, abs=0.01)
     assert cmd.yaw_rad == pytest.approx(0.0, abs=1e-9)  # heading 90 deg = East = psi 0
-    (cmd,) = gcs.command_long(mav.MAV_CMD_DO_REPOSITION, -1, 0, 0, math.nan, lat, lon,
-                              HOME.alt_amsl_m + 5)
+    (cmd,) = gcs.command_long(
+        mav.MAV_CMD_DO_REPOSITION, -1, 0, 0, math.nan, lat, lon, HOME.alt_amsl_m + 5
+    )
     assert cmd.alt_m == pytest.approx(5.0) and cmd.yaw_rad is None and cmd.speed_m_s is None
     assert gcs.command_long(mav.MAV_CMD_DO_REPOSITION, -1, 0, 0, 0, 95.0, lon, 5) == []
-    assert gcs.command_int(mav.MAV_CMD_DO_REPOSITION, mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
-                           x=frames.deg_to_e7(lat), y=frames.deg_to_e7(lon), z=5) == []
+    assert (
+        gcs.command_int(
+            mav.MAV_CMD_DO_REPOSITION,
+            mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+            x=frames.deg_to_e7(lat),
+            y=frames.deg_to_e7(lon),
+            z=5,
+        )
+        == []
+    )
     assert [a.result for a in gcs.acks()] == [MavResult.DENIED] * 2
 
 
@@ -526,10 +600,12 @@ def test_reposition_command_int_and_long():
 # --------------------------------------------------------------------------------------------
 
 
-def _local(frame: int, mask: int, x=0.0, y=0.0, z=0.0, vx=0.0, vy=0.0, vz=0.0,
-           yaw=0.0, yaw_rate=0.0):
+def _local(
+    frame: int, mask: int, x=0.0, y=0.0, z=0.0, vx=0.0, vy=0.0, vz=0.0, yaw=0.0, yaw_rate=0.0
+):
     return mav.MAVLink_set_position_target_local_ned_message(
-        0, 1, 1, frame, mask, x, y, z, vx, vy, vz, 0, 0, 0, yaw, yaw_rate)
+        0, 1, 1, frame, mask, x, y, z, vx, vy, vz, 0, 0, 0, yaw, yaw_rate
+    )
 
 
 POS_YAW = 0x09F8  # MAVSDK offboard position + yaw
@@ -566,9 +642,16 @@ def test_local_ned_position_and_yaw_as_mavsdk_sends_them():
 def test_type_mask_combinations(mask, has):
     ep, gcs = make()
     (sp,) = gcs.send(_local(mav.MAV_FRAME_LOCAL_NED, mask, 1, 2, -3, 0.5, 0.1, -0.2, 0.3, 0.4))
-    got = {name for name, value in (("pos", sp.pos_enu_m), ("vel", sp.vel_enu_m_s),
-                                    ("yaw", sp.yaw_rad), ("yaw_rate", sp.yaw_rate_rad_s))
-           if value is not None}
+    got = {
+        name
+        for name, value in (
+            ("pos", sp.pos_enu_m),
+            ("vel", sp.vel_enu_m_s),
+            ("yaw", sp.yaw_rad),
+            ("yaw_rate", sp.yaw_rate_rad_s),
+        )
+        if value is not None
+    }
     assert got == has
     if sp.vel_enu_m_s is not None:
         np.testing.assert_allclose(sp.vel_enu_m_s, (0.1, 0.5, 0.2), rtol=1e-6)
@@ -599,11 +682,13 @@ def test_setpoint_frames_offset_and_body():
     gcs.poll(here)
     (sp,) = gcs.send(_local(mav.MAV_FRAME_LOCAL_OFFSET_NED, POS, x=1.0, y=0.0, z=-1.0))
     np.testing.assert_allclose(sp.pos_enu_m, (1.0, 3.0, 6.0))
-    (sp,) = gcs.send(_local(mav.MAV_FRAME_BODY_OFFSET_NED, POS_YAW, x=2.0, y=0.0, z=0.0,
-                            yaw=math.radians(10)))
+    (sp,) = gcs.send(
+        _local(mav.MAV_FRAME_BODY_OFFSET_NED, POS_YAW, x=2.0, y=0.0, z=0.0, yaw=math.radians(10))
+    )
     # 2 m forward along the nose (psi = 30 deg from East, counter-clockwise)
-    np.testing.assert_allclose(sp.pos_enu_m, (1 + 2 * math.cos(psi), 2 + 2 * math.sin(psi), 5),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        sp.pos_enu_m, (1 + 2 * math.cos(psi), 2 + 2 * math.sin(psi), 5), atol=1e-9
+    )
     assert sp.yaw_rad == pytest.approx(psi - math.radians(10))  # 10 deg clockwise of the nose
     (sp,) = gcs.send(_local(mav.MAV_FRAME_BODY_NED, VEL, vx=0.0, vy=1.0, vz=0.0))
     # 1 m/s to the right of the nose
@@ -616,8 +701,23 @@ def test_setpoint_frames_offset_and_body():
 
 def _global(frame: int, mask: int, lat: float, lon: float, alt: float, yaw=0.0):
     return mav.MAVLink_set_position_target_global_int_message(
-        0, 1, 1, frame, mask, frames.deg_to_e7(lat), frames.deg_to_e7(lon), alt,
-        0, 0, 0, 0, 0, 0, yaw, 0)
+        0,
+        1,
+        1,
+        frame,
+        mask,
+        frames.deg_to_e7(lat),
+        frames.deg_to_e7(lon),
+        alt,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+        yaw,
+        0,
+    )
 
 
 def test_global_int_setpoints():
@@ -689,8 +789,7 @@ def test_ftp_is_nakked_at_once():
     ts, tc = gcs.target
     name = b"@PARAM/param.pck"
     payload = bytes([7, 0, 0, 4, len(name), 0, 0, 0, 0, 0, 0, 0]) + name
-    gcs.send(mav.MAVLink_file_transfer_protocol_message(0, ts, tc, list(payload.ljust(251,
-                                                                                   b"\0"))))
+    gcs.send(mav.MAVLink_file_transfer_protocol_message(0, ts, tc, list(payload.ljust(251, b"\0"))))
     (reply,) = gcs.take("FILE_TRANSFER_PROTOCOL")
     body = bytes(reply.payload)
     assert (reply.target_system, reply.target_component) == (255, 190)
@@ -724,9 +823,10 @@ def test_mission_events_and_runtime_announcements():
 
 def test_on_message_hook_sees_both_directions():
     seen = []
-    ep = MavlinkEndpoint(ParamStore(),
-                         on_message=lambda d, link, t, raw, msg: seen.append(
-                             (d, link, t, msg.get_type(), raw[:1])))
+    ep = MavlinkEndpoint(
+        ParamStore(),
+        on_message=lambda d, link, t, raw, msg: seen.append((d, link, t, msg.get_type(), raw[:1])),
+    )
     gcs = FakeGcs(ep, link_id=3)
     gcs.now_us = 77
     gcs.command_long(31999)
@@ -748,7 +848,18 @@ def test_relative_yaw_needs_a_valid_vehicle_yaw():
     ep, gcs = make()
     gcs.poll(VehicleSnapshot(now_us=0, euler_rad=(0.0, 0.0, math.nan)))
     flags = mav.MAV_DO_REPOSITION_FLAGS_RELATIVE_YAW
-    assert gcs.command_long(mav.MAV_CMD_DO_REPOSITION, -1, flags, 0, 10.0, HOME.lat_deg,
-                            HOME.lon_deg, HOME.alt_amsl_m + 5) == []
+    assert (
+        gcs.command_long(
+            mav.MAV_CMD_DO_REPOSITION,
+            -1,
+            flags,
+            0,
+            10.0,
+            HOME.lat_deg,
+            HOME.lon_deg,
+            HOME.alt_amsl_m + 5,
+        )
+        == []
+    )
     assert gcs.acks()[0].result == MavResult.TEMPORARILY_REJECTED
     assert gcs.send(_local(mav.MAV_FRAME_BODY_OFFSET_NED, POS_VEL & ~0x0400, 1, 0, 0)) == []

@@ -28,8 +28,12 @@ from cvpp_sitl.paramstore import ParamStore
 
 HOME = frames.PX4_DEFAULT_HOME
 SECOND = 1_000_000
-WP, TAKEOFF, LAND, RTL = (mav.MAV_CMD_NAV_WAYPOINT, mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_CMD_NAV_LAND,
-                          mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+WP, TAKEOFF, LAND, RTL = (
+    mav.MAV_CMD_NAV_WAYPOINT,
+    mav.MAV_CMD_NAV_TAKEOFF,
+    mav.MAV_CMD_NAV_LAND,
+    mav.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+)
 REL = mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 
 
@@ -49,11 +53,30 @@ def make_dropping(drop_to_vehicle=None, drop_to_gcs=None, **kw):
     return ep, gcs
 
 
-def item_int(seq, command=WP, frame=REL, lat=HOME.lat_deg, lon=HOME.lon_deg, alt=10.0,
-             p=(0.0, 0.0, 0.0, 0.0), current=0):
+def item_int(
+    seq,
+    command=WP,
+    frame=REL,
+    lat=HOME.lat_deg,
+    lon=HOME.lon_deg,
+    alt=10.0,
+    p=(0.0, 0.0, 0.0, 0.0),
+    current=0,
+):
     return mav.MAVLink_mission_item_int_message(
-        1, 1, seq, frame, command, current, 1, *p, frames.deg_to_e7(lat), frames.deg_to_e7(lon),
-        alt, mav.MAV_MISSION_TYPE_MISSION)
+        1,
+        1,
+        seq,
+        frame,
+        command,
+        current,
+        1,
+        *p,
+        frames.deg_to_e7(lat),
+        frames.deg_to_e7(lon),
+        alt,
+        mav.MAV_MISSION_TYPE_MISSION,
+    )
 
 
 def square(n_side: int = 4, alt: float = 10.0) -> list:
@@ -63,15 +86,23 @@ def square(n_side: int = 4, alt: float = 10.0) -> list:
     items.append(item_int(1, TAKEOFF, alt=alt))
     corners = [(0, 0), (d, 0), (d, d), (0, d)][:n_side]
     for i, (dn, de) in enumerate(corners):
-        items.append(item_int(2 + i, lat=HOME.lat_deg + dn, lon=HOME.lon_deg + de, alt=alt,
-                              p=(1.0, 0.5, 0.0, math.nan)))
+        items.append(
+            item_int(
+                2 + i,
+                lat=HOME.lat_deg + dn,
+                lon=HOME.lon_deg + de,
+                alt=alt,
+                p=(1.0, 0.5, 0.0, math.nan),
+            )
+        )
     items.append(item_int(len(items), RTL, frame=mav.MAV_FRAME_MISSION, lat=0, lon=0, alt=0))
     return items
 
 
 def _fields(m) -> tuple:
     return (m.seq, m.frame, m.command, m.autocontinue, m.x, m.y, m.z) + tuple(
-        "nan" if math.isnan(v) else v for v in (m.param1, m.param2, m.param3, m.param4))
+        "nan" if math.isnan(v) else v for v in (m.param1, m.param2, m.param3, m.param4)
+    )
 
 
 def test_upload_download_round_trip_int():
@@ -96,9 +127,25 @@ def test_upload_download_round_trip_int():
 def test_upload_with_float_mission_items_and_download_both_ways():
     ep, gcs = make()
     lat = HOME.lat_deg + 1e-4
-    items = [mav.MAVLink_mission_item_message(1, 1, seq, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, WP,
-                                              0, 1, 0, 0, 0, 0, lat, HOME.lon_deg, 5.0 + seq)
-             for seq in range(3)]
+    items = [
+        mav.MAVLink_mission_item_message(
+            1,
+            1,
+            seq,
+            mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+            WP,
+            0,
+            1,
+            0,
+            0,
+            0,
+            0,
+            lat,
+            HOME.lon_deg,
+            5.0 + seq,
+        )
+        for seq in range(3)
+    ]
     ack = gcs.upload(items)
     assert ack.type == MissionResult.ACCEPTED
     # after a float item the vehicle asks with the deprecated MISSION_REQUEST
@@ -212,9 +259,25 @@ def test_bad_items_end_the_upload_with_the_right_code_and_keep_the_old_mission(b
 
 def test_nan_lat_in_a_float_item_is_invalid_param5():
     ep, gcs = make()
-    items = [mav.MAVLink_mission_item_message(1, 1, s, 3, WP, 0, 1, 0, 0, 0, 0,
-                                              math.nan if s == 1 else HOME.lat_deg,
-                                              HOME.lon_deg, 5.0) for s in range(2)]
+    items = [
+        mav.MAVLink_mission_item_message(
+            1,
+            1,
+            s,
+            3,
+            WP,
+            0,
+            1,
+            0,
+            0,
+            0,
+            0,
+            math.nan if s == 1 else HOME.lat_deg,
+            HOME.lon_deg,
+            5.0,
+        )
+        for s in range(2)
+    ]
     assert gcs.upload(items).type == MissionResult.INVALID_PARAM5_X
 
 
@@ -297,8 +360,12 @@ def test_executor_events_reach_the_gcs_as_mission_messages():
     assert gcs.take("MISSION_ITEM_REACHED")[0].seq == 2
     current = gcs.take("MISSION_CURRENT")[-1]
     assert current.seq == 3
-    gcs.advance(SECOND, snap_at=lambda t: VehicleSnapshot(now_us=t, mission_seq=3,
-                                                           mission_total=6, mission_active=True))
+    gcs.advance(
+        SECOND,
+        snap_at=lambda t: VehicleSnapshot(
+            now_us=t, mission_seq=3, mission_total=6, mission_active=True
+        ),
+    )
     streamed = gcs.take("MISSION_CURRENT")[-1]
     assert (streamed.seq, streamed.total, streamed.mission_state) == (3, 6, 3)
 
@@ -309,8 +376,12 @@ def test_executor_events_reach_the_gcs_as_mission_messages():
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 12),
-       loss_up=st.floats(0.0, 0.4), loss_down=st.floats(0.0, 0.4))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(1, 12),
+    loss_up=st.floats(0.0, 0.4),
+    loss_down=st.floats(0.0, 0.4),
+)
 def test_upload_with_random_drops_never_skips_or_repeats(seed, n, loss_up, loss_down):
     rng = random.Random(seed)
     ep, gcs = make_dropping(
@@ -319,7 +390,8 @@ def test_upload_with_random_drops_never_skips_or_repeats(seed, n, loss_up, loss_
         mission_timeouts=MissionTimeouts(retry_us=200_000, max_retries=50),
     )
     items = [item_int(0, frame=mav.MAV_FRAME_GLOBAL, alt=HOME.alt_amsl_m)] + [
-        item_int(s, lat=HOME.lat_deg + s * 1e-5, alt=float(s)) for s in range(1, n + 1)]
+        item_int(s, lat=HOME.lat_deg + s * 1e-5, alt=float(s)) for s in range(1, n + 1)
+    ]
     ack = gcs.upload(items, max_time_us=200 * SECOND, step_us=50_000)
     assert ack is not None and ack.type == MissionResult.ACCEPTED
     # the vehicle asked for 0, 1, 2, ... in order: repeats of the same seq (retries) only

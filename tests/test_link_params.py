@@ -75,8 +75,9 @@ def test_param_set_accepted_is_echoed_to_every_link_and_reported():
     peers: list[FakeGcs] = []
     a = FakeGcs(ep, link_id=0, peers=peers)
     b = FakeGcs(ep, link_id=1, peers=peers)
-    (cmd,) = a.send(mav.MAVLink_param_set_message(1, 1, b"SIM_STUCK_PROP", 3.0,
-                                                  mav.MAV_PARAM_TYPE_INT32))
+    (cmd,) = a.send(
+        mav.MAVLink_param_set_message(1, 1, b"SIM_STUCK_PROP", 3.0, mav.MAV_PARAM_TYPE_INT32)
+    )
     assert isinstance(cmd, ParamChanged) and cmd.name == "SIM_STUCK_PROP" and cmd.value == 3
     assert ep.params.get("SIM_STUCK_PROP") == 3
     assert ep.params.drain_changes() == [("SIM_STUCK_PROP", 3)]

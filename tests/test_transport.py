@@ -163,8 +163,9 @@ def test_tcpin_splits_the_stream_into_frames():
 def test_tcpin_serves_several_clients():
     with Transport(["tcpin:127.0.0.1:0"]) as t:
         port = _port(t)
-        clients = [socket.create_connection(("127.0.0.1", port), timeout=DEADLINE_S)
-                   for _ in range(3)]
+        clients = [
+            socket.create_connection(("127.0.0.1", port), timeout=DEADLINE_S) for _ in range(3)
+        ]
         try:
             for i, c in enumerate(clients):
                 c.sendall(_frame(i))
@@ -213,7 +214,7 @@ def test_stream_framer_resyncs_and_bounds_its_buffer():
     stream = b"".join(frames)
     out = []
     for i in range(0, len(stream), 7):  # byte-wise chunks
-        out.extend(f.feed(stream[i:i + 7]))
+        out.extend(f.feed(stream[i : i + 7]))
     assert out == frames
     bad = bytearray(_frame(9))
     bad[-1] ^= 0xFF  # bad CRC: skipped, the next frame still comes out

@@ -101,16 +101,22 @@ class CommandArgs:
         if msg.get_type() == "COMMAND_INT":
             return cls(
                 command=msg.command,
-                p=(msg.param1, msg.param2, msg.param3, msg.param4,
-                   float(msg.x), float(msg.y), msg.z),
+                p=(
+                    msg.param1,
+                    msg.param2,
+                    msg.param3,
+                    msg.param4,
+                    float(msg.x),
+                    float(msg.y),
+                    msg.z,
+                ),
                 frame=msg.frame,
                 x_int=msg.x,
                 y_int=msg.y,
             )
         return cls(
             command=msg.command,
-            p=(msg.param1, msg.param2, msg.param3, msg.param4,
-               msg.param5, msg.param6, msg.param7),
+            p=(msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7),
             confirmation=msg.confirmation,
         )
 
@@ -152,8 +158,9 @@ def decode_do_set_mode(p1: float, p2: float, p3: float) -> CopterMode:
     """MAV_CMD_DO_SET_MODE param1..3 -> the requested mode (ArduPilot or PX4 encoding)."""
     base = integer("base mode param1", p1, 0, 255)
     if not base & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-        raise Refused(MavResult.DENIED,
-                      "DO_SET_MODE needs MAV_MODE_FLAG_CUSTOM_MODE_ENABLED in param1")
+        raise Refused(
+            MavResult.DENIED, "DO_SET_MODE needs MAV_MODE_FLAG_CUSTOM_MODE_ENABLED in param1"
+        )
     main = integer("custom mode param2", p2, 0, 2**31 - 1)
     sub = 0 if math.isnan(p3) else integer("sub mode param3", p3, 0, 255)
     if sub:
@@ -184,11 +191,13 @@ def decode_fault(p: tuple[float, ...], pitch_limit_rad: float) -> FaultRequest:
     unit = integer("failure unit param1", p[0], 0, 255)
     ftype = integer("failure type param2", p[1], 0, 255)
     if unit != mav.FAILURE_UNIT_SYSTEM_SERVO:
-        raise Refused(MavResult.UNSUPPORTED,
-                      f"failure unit {unit} is not supported (only SYSTEM_SERVO 102)")
+        raise Refused(
+            MavResult.UNSUPPORTED, f"failure unit {unit} is not supported (only SYSTEM_SERVO 102)"
+        )
     if ftype not in (mav.FAILURE_TYPE_STUCK, mav.FAILURE_TYPE_OK):
-        raise Refused(MavResult.UNSUPPORTED,
-                      f"failure type {ftype} is not supported (only OK 0 and STUCK 2)")
+        raise Refused(
+            MavResult.UNSUPPORTED, f"failure type {ftype} is not supported (only OK 0 and STUCK 2)"
+        )
     instance = integer("failure instance param3", p[2], 0, 4)
     if ftype == mav.FAILURE_TYPE_OK:
         return FaultRequest(stuck=False, prop=instance or None, angle_rad=None)
@@ -198,22 +207,27 @@ def decode_fault(p: tuple[float, ...], pitch_limit_rad: float) -> FaultRequest:
     else:
         finite("stuck angle param4", angle)
         if not -pitch_limit_rad <= angle <= pitch_limit_rad:
-            raise Refused(MavResult.DENIED,
-                          f"stuck angle {angle:g} rad is outside +-{pitch_limit_rad:g} rad")
+            raise Refused(
+                MavResult.DENIED, f"stuck angle {angle:g} rad is outside +-{pitch_limit_rad:g} rad"
+            )
         angle_rad = float(angle)
     return FaultRequest(stuck=True, prop=instance or 1, angle_rad=angle_rad)
 
 
 def decode_speed(p1: float, p2: float) -> tuple[SpeedType, float | None] | None:
     """DO_CHANGE_SPEED -> (type, speed or None = default); None = "no change" (param2 -1)."""
-    stype = SpeedType.GROUNDSPEED if math.isnan(p1) else SpeedType(
-        integer("speed type param1", p1, 0, 3))
+    stype = (
+        SpeedType.GROUNDSPEED
+        if math.isnan(p1)
+        else SpeedType(integer("speed type param1", p1, 0, 3))
+    )
     if math.isnan(p2) or p2 == -1.0:
         return None
     if p2 == -2.0:
         return stype, None
     finite("speed param2", p2)
     if not 0.0 < p2 <= MAX_SPEED_M_S:
-        raise Refused(MavResult.DENIED,
-                      f"speed must be in (0, {MAX_SPEED_M_S:g}] m/s (or -1, -2), got {p2:g}")
+        raise Refused(
+            MavResult.DENIED, f"speed must be in (0, {MAX_SPEED_M_S:g}] m/s (or -1, -2), got {p2:g}"
+        )
     return stype, float(p2)

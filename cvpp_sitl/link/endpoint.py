@@ -121,10 +121,19 @@ def _sw_version(major: int, minor: int, patch: int) -> int:
 FLIGHT_SW_VERSION = _sw_version(4, 5, 0)
 _OWN_VERSION = _sw_version(*(int(p) for p in __version__.split(".")[:3]))
 
-_MISSION_MESSAGES = frozenset({
-    "MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT", "MISSION_REQUEST", "MISSION_REQUEST_INT",
-    "MISSION_REQUEST_LIST", "MISSION_ACK", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
-})
+_MISSION_MESSAGES = frozenset(
+    {
+        "MISSION_COUNT",
+        "MISSION_ITEM",
+        "MISSION_ITEM_INT",
+        "MISSION_REQUEST",
+        "MISSION_REQUEST_INT",
+        "MISSION_REQUEST_LIST",
+        "MISSION_ACK",
+        "MISSION_CLEAR_ALL",
+        "MISSION_SET_CURRENT",
+    }
+)
 _STATUSTEXT_LEN = 50
 _INT32_MAX = 2**31 - 1
 _WARN_INTERVAL_US = 1_000_000  # rate limit of repeated warnings (e.g. bad setpoints at 20 Hz)
@@ -207,8 +216,7 @@ class MavlinkEndpoint:
         self.last_gcs_heartbeat_us: int | None = None
         self.gcs_heartbeats: dict[tuple[int, int, int], int] = {}  # (link, sys, comp) -> now_us
         self.param_service = ParamService(params, self._send, self._text, burst=param_burst)
-        self.mission = MissionService(self._send, self._text, mission_capacity,
-                                      mission_timeouts)
+        self.mission = MissionService(self._send, self._text, mission_capacity, mission_timeouts)
         self._handlers: dict[str, Callable] = {
             "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command,
@@ -317,17 +325,23 @@ class MavlinkEndpoint:
             self._command_ack(origin, result)
             self._remember(key, result)
         elif origin.reply == ReplyKind.MISSION_ACK:
-            self._send(origin.link_id, mav.MAVLink_mission_ack_message(
-                target_system=origin.sysid, target_component=origin.compid,
-                type=int(_mission_result(result)), mission_type=mav.MAV_MISSION_TYPE_MISSION,
-            ))
+            self._send(
+                origin.link_id,
+                mav.MAVLink_mission_ack_message(
+                    target_system=origin.sysid,
+                    target_component=origin.compid,
+                    type=int(_mission_result(result)),
+                    mission_type=mav.MAV_MISSION_TYPE_MISSION,
+                ),
+            )
         if text:
             sev = Severity.INFO if result == MavResult.ACCEPTED else Severity.WARNING
             self._text(None, sev, text)
         return True
 
-    def poll(self, snapshot: VehicleSnapshot, now_us: int | None = None
-             ) -> list[tuple[int | None, bytes]]:
+    def poll(
+        self, snapshot: VehicleSnapshot, now_us: int | None = None
+    ) -> list[tuple[int | None, bytes]]:
         """Everything due at ``now_us`` (default ``snapshot.now_us``): queued replies, one-shot
         requests, telemetry streams, parameter lists, mission retries. Clears the queue."""
         now = snapshot.now_us if now_us is None else now_us
@@ -390,10 +404,14 @@ class MavlinkEndpoint:
             self._send(link_id, mav.MAVLink_statustext_message(severity=int(severity), text=raw))
             return
         self._statustext_id = self._statustext_id % 65535 + 1
-        chunks = [raw[i:i + _STATUSTEXT_LEN] for i in range(0, len(raw), _STATUSTEXT_LEN)]
+        chunks = [raw[i : i + _STATUSTEXT_LEN] for i in range(0, len(raw), _STATUSTEXT_LEN)]
         for n, chunk in enumerate(chunks):
-            self._send(link_id, mav.MAVLink_statustext_message(
-                severity=int(severity), text=chunk, id=self._statustext_id, chunk_seq=n))
+            self._send(
+                link_id,
+                mav.MAVLink_statustext_message(
+                    severity=int(severity), text=chunk, id=self._statustext_id, chunk_seq=n
+                ),
+            )
 
     def _warn_limited(self, key: str, link_id: int | None, text: str) -> None:
         last = self._warned.get(key)
@@ -417,11 +435,18 @@ class MavlinkEndpoint:
             return False
         return True
 
-    def _origin(self, msg, link_id: int, now_us: int, reply: ReplyKind = ReplyKind.NONE,
-                command: int = 0) -> Origin:
-        return Origin(link_id=link_id, sysid=msg.get_srcSystem(),
-                      compid=msg.get_srcComponent(), reply=reply, command=command,
-                      token=next(self._tokens), now_us=now_us)
+    def _origin(
+        self, msg, link_id: int, now_us: int, reply: ReplyKind = ReplyKind.NONE, command: int = 0
+    ) -> Origin:
+        return Origin(
+            link_id=link_id,
+            sysid=msg.get_srcSystem(),
+            compid=msg.get_srcComponent(),
+            reply=reply,
+            command=command,
+            token=next(self._tokens),
+            now_us=now_us,
+        )
 
     def _release(self, produced: Iterable[Command]) -> list[Command]:
         """Last-line finite check, then register the commands that wait for complete()."""
@@ -439,10 +464,17 @@ class MavlinkEndpoint:
         return out
 
     def _command_ack(self, origin: Origin, result: MavResult) -> None:
-        self._send(origin.link_id, mav.MAVLink_command_ack_message(
-            command=origin.command, result=int(result), progress=0, result_param2=0,
-            target_system=origin.sysid, target_component=origin.compid,
-        ))
+        self._send(
+            origin.link_id,
+            mav.MAVLink_command_ack_message(
+                command=origin.command,
+                result=int(result),
+                progress=0,
+                result_param2=0,
+                target_system=origin.sysid,
+                target_component=origin.compid,
+            ),
+        )
 
     def _remember(self, key: tuple[int, int, int, int], result: MavResult) -> None:
         self._recent[key] = (result, self._now_us)
@@ -479,8 +511,11 @@ class MavlinkEndpoint:
         except Refused as refusal:
             self._command_ack(origin, refusal.result)
             self._remember(key, refusal.result)
-            self._warn_limited(f"cmd{args.command}:{refusal}", link_id,
-                               f"Command {args.command} refused: {refusal}")
+            self._warn_limited(
+                f"cmd{args.command}:{refusal}",
+                link_id,
+                f"Command {args.command} refused: {refusal}",
+            )
             return []
         if isinstance(reply, Command):
             return [reply]
@@ -493,8 +528,9 @@ class MavlinkEndpoint:
         return notes
 
     def _on_set_mode(self, msg, link_id: int, now_us: int):
-        origin = self._origin(msg, link_id, now_us, ReplyKind.COMMAND_ACK,
-                              mav.MAVLINK_MSG_ID_SET_MODE)
+        origin = self._origin(
+            msg, link_id, now_us, ReplyKind.COMMAND_ACK, mav.MAVLINK_MSG_ID_SET_MODE
+        )
         try:
             mode = decode_set_mode_message(msg.base_mode, msg.custom_mode)
         except Refused as refusal:
@@ -544,15 +580,22 @@ class MavlinkEndpoint:
             self._warn_limited(kind, link_id, "Setpoint refused: no vehicle state yet")
             return []
         try:
-            decode = decode_local_ned if kind == "SET_POSITION_TARGET_LOCAL_NED" else \
-                decode_global_int
+            decode = (
+                decode_local_ned if kind == "SET_POSITION_TARGET_LOCAL_NED" else decode_global_int
+            )
             sp = decode(msg, snap)
         except SetpointError as err:
             self._warn_limited(f"{kind}:{err}", link_id, f"Setpoint refused: {err}")
             return []
-        return [PositionTarget(pos_enu_m=sp.pos_enu_m, vel_enu_m_s=sp.vel_enu_m_s,
-                               yaw_rad=sp.yaw_rad, yaw_rate_rad_s=sp.yaw_rate_rad_s,
-                               origin=self._origin(msg, link_id, now_us))]
+        return [
+            PositionTarget(
+                pos_enu_m=sp.pos_enu_m,
+                vel_enu_m_s=sp.vel_enu_m_s,
+                yaw_rad=sp.yaw_rad,
+                yaw_rate_rad_s=sp.yaw_rate_rad_s,
+                origin=self._origin(msg, link_id, now_us),
+            )
+        ]
 
     def _on_request_data_stream(self, msg, link_id: int, now_us: int):
         rate = msg.req_message_rate if msg.start_stop else 0
@@ -573,14 +616,32 @@ class MavlinkEndpoint:
         else:
             err = _FTP_ERR_FILE_NOT_FOUND if opcode in _FTP_PATH_OPS else _FTP_ERR_INVALID_SESSION
             reply_op, size, data = _FTP_NAK, 1, bytes([err])
-        header = bytes([
-            (seq + 1) & 0xFF, ((seq + 1) >> 8) & 0xFF, session, reply_op, size, opcode, 0, 0,
-            0, 0, 0, 0,
-        ])
+        header = bytes(
+            [
+                (seq + 1) & 0xFF,
+                ((seq + 1) >> 8) & 0xFF,
+                session,
+                reply_op,
+                size,
+                opcode,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            ]
+        )
         body = (header + data).ljust(251, b"\x00")
-        self._send(link_id, mav.MAVLink_file_transfer_protocol_message(
-            target_network=0, target_system=msg.get_srcSystem(),
-            target_component=msg.get_srcComponent(), payload=list(body)))
+        self._send(
+            link_id,
+            mav.MAVLink_file_transfer_protocol_message(
+                target_network=0,
+                target_system=msg.get_srcSystem(),
+                target_component=msg.get_srcComponent(),
+                payload=list(body),
+            ),
+        )
 
     # ======================================================================================
     # commands: (CommandArgs, Origin) -> Command | MavResult | (MavResult, [Command])
@@ -604,9 +665,11 @@ class MavlinkEndpoint:
 
     def _relative_alt(self, a: CommandArgs, alt: float) -> float:
         """An altitude of a command as metres above home, by COMMAND_INT frame."""
-        if a.frame is None or a.frame in (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                                          mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                                          mav.MAV_FRAME_MISSION):
+        if a.frame is None or a.frame in (
+            mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+            mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            mav.MAV_FRAME_MISSION,
+        ):
             return alt
         if a.frame in (mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT):
             return alt - self._need_snapshot().home.alt_amsl_m
@@ -615,9 +678,10 @@ class MavlinkEndpoint:
     def _cmd_takeoff(self, a: CommandArgs, o: Origin):
         alt = self._relative_alt(a, finite("altitude param7", a.p[6]))
         if not 0.0 < alt <= MAX_TAKEOFF_ALT_M:
-            raise Refused(MavResult.DENIED,
-                          f"takeoff altitude must be in (0, {MAX_TAKEOFF_ALT_M:g}] m above home, "
-                          f"got {alt:g}")
+            raise Refused(
+                MavResult.DENIED,
+                f"takeoff altitude must be in (0, {MAX_TAKEOFF_ALT_M:g}] m above home, got {alt:g}",
+            )
         return Takeoff(alt_m=float(alt), origin=o)
 
     def _cmd_mission_start(self, a: CommandArgs, o: Origin):
@@ -649,8 +713,10 @@ class MavlinkEndpoint:
         if a.is_int:
             if a.frame in (mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT):
                 relative = False
-            elif a.frame in (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                             mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            elif a.frame in (
+                mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            ):
                 relative = True
             else:
                 raise Refused(MavResult.DENIED, f"DO_REPOSITION frame {a.frame} not supported")
@@ -667,16 +733,23 @@ class MavlinkEndpoint:
             pos, alt_rel = geodetic_target(snap.home, lat, lon, alt, relative)
         except SetpointError as err:
             raise Refused(MavResult.DENIED, str(err)) from None
-        return Reposition(lat_deg=float(lat), lon_deg=float(lon), alt_m=float(alt_rel),
-                          pos_enu_m=pos, speed_m_s=speed, yaw_rad=yaw,
-                          change_mode=bool(flags & mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE),
-                          origin=o)
+        return Reposition(
+            lat_deg=float(lat),
+            lon_deg=float(lon),
+            alt_m=float(alt_rel),
+            pos_enu_m=pos,
+            speed_m_s=speed,
+            yaw_rad=yaw,
+            change_mode=bool(flags & mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE),
+            origin=o,
+        )
 
     def _cmd_inject_failure(self, a: CommandArgs, o: Origin):
         if "SYS_FAILURE_EN" not in self.params or self.params.get("SYS_FAILURE_EN") != 1:
             raise Refused(MavResult.DENIED, "failure injection is off: set SYS_FAILURE_EN to 1")
-        limit = float(self.params.get("VEH_PITCH_LIM")) if "VEH_PITCH_LIM" in self.params \
-            else 0.3142
+        limit = (
+            float(self.params.get("VEH_PITCH_LIM")) if "VEH_PITCH_LIM" in self.params else 0.3142
+        )
         req = decode_fault(a.p, limit)
         if req.stuck:
             return InjectFault(prop=req.prop, angle_rad=req.angle_rad, origin=o)
@@ -738,8 +811,10 @@ class MavlinkEndpoint:
         msg_id = integer("message id param1", a.p[0], 0, 2**24 - 1)
         interval = self.streams.interval_us(msg_id) if self.streams.knows(msg_id) else 0
         self._command_ack(o, MavResult.ACCEPTED)
-        self._send(o.link_id, mav.MAVLink_message_interval_message(
-            message_id=msg_id & 0xFFFF, interval_us=interval))
+        self._send(
+            o.link_id,
+            mav.MAVLink_message_interval_message(message_id=msg_id & 0xFFFF, interval_us=interval),
+        )
         return _ALREADY_ACKED
 
     def _cmd_preflight_storage(self, a: CommandArgs, o: Origin):
@@ -773,4 +848,3 @@ def _mission_result(result: MavResult) -> MissionResult:
     if result == MavResult.UNSUPPORTED:
         return MissionResult.UNSUPPORTED
     return MissionResult.ERROR
-

@@ -86,8 +86,12 @@ class FakeGcs:
         snap = snap if snap is not None else VehicleSnapshot(now_us=self.now_us)
         self._deliver(self.ep.poll(snap, self.now_us))
 
-    def advance(self, dt_us: int, step_us: int = 10_000,
-                snap_at: Callable[[int], VehicleSnapshot] | None = None) -> None:
+    def advance(
+        self,
+        dt_us: int,
+        step_us: int = 10_000,
+        snap_at: Callable[[int], VehicleSnapshot] | None = None,
+    ) -> None:
         """Move the clock by ``dt_us``, polling every ``step_us`` (snapshots from ``snap_at``)."""
         end = self.now_us + dt_us
         while self.now_us < end:
@@ -127,18 +131,34 @@ class FakeGcs:
     def target(self) -> tuple[int, int]:
         return (self.ep.sysid, self.ep.compid)
 
-    def command_long(self, command: int, *params: float, confirmation: int = 0,
-                     target: tuple[int, int] | None = None) -> list[Command]:
+    def command_long(
+        self,
+        command: int,
+        *params: float,
+        confirmation: int = 0,
+        target: tuple[int, int] | None = None,
+    ) -> list[Command]:
         p = list(params) + [0.0] * (7 - len(params))
         ts, tc = target or self.target
         return self.send(mav.MAVLink_command_long_message(ts, tc, command, confirmation, *p))
 
-    def command_int(self, command: int, frame: int, p1: float = 0.0, p2: float = 0.0,
-                    p3: float = 0.0, p4: float = 0.0, x: int = 0, y: int = 0, z: float = 0.0,
-                    target: tuple[int, int] | None = None) -> list[Command]:
+    def command_int(
+        self,
+        command: int,
+        frame: int,
+        p1: float = 0.0,
+        p2: float = 0.0,
+        p3: float = 0.0,
+        p4: float = 0.0,
+        x: int = 0,
+        y: int = 0,
+        z: float = 0.0,
+        target: tuple[int, int] | None = None,
+    ) -> list[Command]:
         ts, tc = target or self.target
-        return self.send(mav.MAVLink_command_int_message(
-            ts, tc, frame, command, 0, 0, p1, p2, p3, p4, x, y, z))
+        return self.send(
+            mav.MAVLink_command_int_message(ts, tc, frame, command, 0, 0, p1, p2, p3, p4, x, y, z)
+        )
 
     def acks(self, command: int | None = None) -> list[mav.MAVLink_message]:
         """Take the COMMAND_ACKs (all, or of one command)."""
@@ -150,11 +170,19 @@ class FakeGcs:
         return [m for m in got if m.command == command]
 
     def heartbeat(self) -> list[Command]:
-        return self.send(mav.MAVLink_heartbeat_message(
-            mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3))
+        return self.send(
+            mav.MAVLink_heartbeat_message(
+                mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3
+            )
+        )
 
-    def upload(self, items: Sequence[mav.MAVLink_message], max_time_us: int = 60_000_000,
-               step_us: int = 10_000, count: int | None = None) -> mav.MAVLink_message | None:
+    def upload(
+        self,
+        items: Sequence[mav.MAVLink_message],
+        max_time_us: int = 60_000_000,
+        step_us: int = 10_000,
+        count: int | None = None,
+    ) -> mav.MAVLink_message | None:
         """Upload mission items (MISSION_ITEM_INT or MISSION_ITEM messages) answering requests.
 
         Returns the MISSION_ACK the vehicle sent (None if none came within ``max_time_us``).
@@ -180,8 +208,9 @@ class FakeGcs:
                 return None
             self.advance(step_us, step_us)
 
-    def download(self, int_form: bool = True, max_time_us: int = 10_000_000
-                 ) -> list[mav.MAVLink_message] | None:
+    def download(
+        self, int_form: bool = True, max_time_us: int = 10_000_000
+    ) -> list[mav.MAVLink_message] | None:
         """Download the mission (MISSION_REQUEST_LIST, then each item); None on a timeout."""
         ts, tc = self.target
         self.send(mav.MAVLink_mission_request_list_message(ts, tc, mav.MAV_MISSION_TYPE_MISSION))
@@ -190,14 +219,20 @@ class FakeGcs:
             return None
         items = []
         kind = "MISSION_ITEM_INT" if int_form else "MISSION_ITEM"
-        req = (mav.MAVLink_mission_request_int_message if int_form
-               else mav.MAVLink_mission_request_message)
+        req = (
+            mav.MAVLink_mission_request_int_message
+            if int_form
+            else mav.MAVLink_mission_request_message
+        )
         for seq in range(counts[-1].count):
             self.send(req(ts, tc, seq, mav.MAV_MISSION_TYPE_MISSION))
             got = self.take(kind)
             if not got:
                 return None
             items.append(got[-1])
-        self.send(mav.MAVLink_mission_ack_message(ts, tc, mav.MAV_MISSION_ACCEPTED,
-                                                  mav.MAV_MISSION_TYPE_MISSION))
+        self.send(
+            mav.MAVLink_mission_ack_message(
+                ts, tc, mav.MAV_MISSION_ACCEPTED, mav.MAV_MISSION_TYPE_MISSION
+            )
+        )
         return items

@@ -140,9 +140,18 @@ class RawItem:
     @classmethod
     def from_msg(cls, msg) -> RawItem:
         return cls(
-            seq=msg.seq, frame=msg.frame, command=msg.command, current=msg.current,
-            autocontinue=msg.autocontinue, param1=msg.param1, param2=msg.param2,
-            param3=msg.param3, param4=msg.param4, x=msg.x, y=msg.y, z=msg.z,
+            seq=msg.seq,
+            frame=msg.frame,
+            command=msg.command,
+            current=msg.current,
+            autocontinue=msg.autocontinue,
+            param1=msg.param1,
+            param2=msg.param2,
+            param3=msg.param3,
+            param4=msg.param4,
+            x=msg.x,
+            y=msg.y,
+            z=msg.z,
             is_int=msg.get_type() == "MISSION_ITEM_INT",
         )
 
@@ -163,10 +172,18 @@ class RawItem:
     def to_msg(self, int_form: bool, target: tuple[int, int]) -> mav.MAVLink_message:
         """MISSION_ITEM_INT (``int_form``) or MISSION_ITEM addressed to ``target``."""
         common = dict(
-            target_system=target[0], target_component=target[1], seq=self.seq,
-            frame=self.frame, command=self.command, current=self.current,
-            autocontinue=self.autocontinue, param1=self.param1, param2=self.param2,
-            param3=self.param3, param4=self.param4, z=self.z,
+            target_system=target[0],
+            target_component=target[1],
+            seq=self.seq,
+            frame=self.frame,
+            command=self.command,
+            current=self.current,
+            autocontinue=self.autocontinue,
+            param1=self.param1,
+            param2=self.param2,
+            param3=self.param3,
+            param4=self.param4,
+            z=self.z,
             mission_type=mav.MAV_MISSION_TYPE_MISSION,
         )
         if int_form:
@@ -187,23 +204,40 @@ class ItemError(Exception):
 def to_mission_item(raw: RawItem) -> MissionItem:
     """Check a received item and convert it for the executor (x, y in degrees); ItemError."""
     if raw.command not in SUPPORTED_COMMANDS:
-        raise ItemError(MissionResult.UNSUPPORTED, f"item {raw.seq}: command {raw.command} "
-                        "is not supported")
+        raise ItemError(
+            MissionResult.UNSUPPORTED, f"item {raw.seq}: command {raw.command} is not supported"
+        )
     if raw.frame not in _EXECUTABLE_FRAMES:
-        raise ItemError(MissionResult.UNSUPPORTED_FRAME, f"item {raw.seq}: frame {raw.frame} "
-                        "is not supported")
-    numbers = (raw.param1, raw.param2, raw.param3, raw.param4,
-               raw.x_float(), raw.y_float(), float(raw.z))
+        raise ItemError(
+            MissionResult.UNSUPPORTED_FRAME, f"item {raw.seq}: frame {raw.frame} is not supported"
+        )
+    numbers = (
+        raw.param1,
+        raw.param2,
+        raw.param3,
+        raw.param4,
+        raw.x_float(),
+        raw.y_float(),
+        float(raw.z),
+    )
     for i, value in enumerate(numbers):
         bad = math.isinf(value) if i < 4 else not math.isfinite(value)
         if bad:
             raise ItemError(_INVALID_PARAM[i], f"item {raw.seq}: param{i + 1} is {value!r}")
     try:
         return MissionItem(
-            seq=raw.seq, frame=raw.frame, command=raw.command, current=raw.current == 1,
+            seq=raw.seq,
+            frame=raw.frame,
+            command=raw.command,
+            current=raw.current == 1,
             autocontinue=raw.autocontinue != 0,
-            param1=numbers[0], param2=numbers[1], param3=numbers[2], param4=numbers[3],
-            x=numbers[4], y=numbers[5], z=numbers[6],
+            param1=numbers[0],
+            param2=numbers[1],
+            param3=numbers[2],
+            param4=numbers[3],
+            x=numbers[4],
+            y=numbers[5],
+            z=numbers[6],
         )
     except ValueError as err:
         raise ItemError(MissionResult.INVALID, f"item {raw.seq}: {err}") from None
@@ -282,20 +316,39 @@ class MissionService:
         return self._upload is not None
 
     # --- helpers --------------------------------------------------------------------------
-    def _ack(self, link_id: int, sysid: int, compid: int, result: MissionResult,
-             mission_type: int = mav.MAV_MISSION_TYPE_MISSION) -> None:
-        self._send(link_id, mav.MAVLink_mission_ack_message(
-            target_system=sysid, target_component=compid, type=int(result),
-            mission_type=mission_type,
-        ))
+    def _ack(
+        self,
+        link_id: int,
+        sysid: int,
+        compid: int,
+        result: MissionResult,
+        mission_type: int = mav.MAV_MISSION_TYPE_MISSION,
+    ) -> None:
+        self._send(
+            link_id,
+            mav.MAVLink_mission_ack_message(
+                target_system=sysid,
+                target_component=compid,
+                type=int(result),
+                mission_type=mission_type,
+            ),
+        )
 
     def _request(self, up: _Upload, now_us: int) -> None:
-        cls = (mav.MAVLink_mission_request_int_message if up.use_int
-               else mav.MAVLink_mission_request_message)
-        self._send(up.link_id, cls(
-            target_system=up.sysid, target_component=up.compid, seq=up.next_seq,
-            mission_type=mav.MAV_MISSION_TYPE_MISSION,
-        ))
+        cls = (
+            mav.MAVLink_mission_request_int_message
+            if up.use_int
+            else mav.MAVLink_mission_request_message
+        )
+        self._send(
+            up.link_id,
+            cls(
+                target_system=up.sysid,
+                target_component=up.compid,
+                seq=up.next_seq,
+                mission_type=mav.MAV_MISSION_TYPE_MISSION,
+            ),
+        )
         up.last_request_us = now_us
         self.requests_sent.append((now_us, up.next_seq))
 
@@ -306,8 +359,9 @@ class MissionService:
             return
         if result is not None:
             self._ack(up.link_id, up.sysid, up.compid, result)
-        self._text(up.link_id, Severity.WARNING, f"Mission upload failed: {reason}; "
-                   "previous mission kept")
+        self._text(
+            up.link_id, Severity.WARNING, f"Mission upload failed: {reason}; previous mission kept"
+        )
 
     # --- handlers -------------------------------------------------------------------------
     def on_count(self, msg, origin: Origin, now_us: int) -> list[Command]:
@@ -328,16 +382,20 @@ class MissionService:
             return [MissionCleared(origin=origin)]
         if msg.count > self.capacity:
             self._ack(link, sysid, compid, MissionResult.NO_SPACE)
-            self._text(link, Severity.WARNING,
-                       f"Mission of {msg.count} items exceeds capacity {self.capacity}")
+            self._text(
+                link,
+                Severity.WARNING,
+                f"Mission of {msg.count} items exceeds capacity {self.capacity}",
+            )
             return []
         self.requests_sent = []
         self._upload = _Upload(link, sysid, compid, msg.count, [], now_us, now_us)
         self._request(self._upload, now_us)
         return []
 
-    def on_item(self, msg, origin: Origin, now_us: int,
-                snap: VehicleSnapshot | None) -> list[Command]:
+    def on_item(
+        self, msg, origin: Origin, now_us: int, snap: VehicleSnapshot | None
+    ) -> list[Command]:
         link, sysid, compid = origin.link_id, origin.sysid, origin.compid
         if msg.mission_type != mav.MAV_MISSION_TYPE_MISSION:
             self._ack(link, sysid, compid, MissionResult.UNSUPPORTED, msg.mission_type)
@@ -385,28 +443,63 @@ class MissionService:
     def on_request_list(self, msg, origin: Origin) -> None:
         mtype = msg.mission_type
         count = self.count if mtype == mav.MAV_MISSION_TYPE_MISSION else 0
-        self._send(origin.link_id, mav.MAVLink_mission_count_message(
-            target_system=origin.sysid, target_component=origin.compid, count=count,
-            mission_type=mtype,
-        ))
+        self._send(
+            origin.link_id,
+            mav.MAVLink_mission_count_message(
+                target_system=origin.sysid,
+                target_component=origin.compid,
+                count=count,
+                mission_type=mtype,
+            ),
+        )
 
     def home_item(self, snap: VehicleSnapshot | None) -> RawItem:
         """Wire item 0: the current home (or the uploaded row 0 while home is not set)."""
         if snap is not None and snap.home_set:
             home = snap.home
-            return RawItem(0, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_WAYPOINT, 0, 1,
-                           0.0, 0.0, 0.0, 0.0, frames.deg_to_e7(home.lat_deg),
-                           frames.deg_to_e7(home.lon_deg), home.alt_amsl_m, True)
+            return RawItem(
+                0,
+                mav.MAV_FRAME_GLOBAL,
+                mav.MAV_CMD_NAV_WAYPOINT,
+                0,
+                1,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                frames.deg_to_e7(home.lat_deg),
+                frames.deg_to_e7(home.lon_deg),
+                home.alt_amsl_m,
+                True,
+            )
         if self._items:
             return self._items[0]
-        return RawItem(0, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_WAYPOINT, 0, 1,
-                       0.0, 0.0, 0.0, 0.0, 0, 0, 0.0, True)
+        return RawItem(
+            0,
+            mav.MAV_FRAME_GLOBAL,
+            mav.MAV_CMD_NAV_WAYPOINT,
+            0,
+            1,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0,
+            0,
+            0.0,
+            True,
+        )
 
     def on_request(self, msg, origin: Origin, snap: VehicleSnapshot | None) -> None:
         """MISSION_REQUEST_INT / MISSION_REQUEST: send the item (int form for _INT)."""
         if msg.mission_type != mav.MAV_MISSION_TYPE_MISSION or msg.seq >= self.count:
-            self._ack(origin.link_id, origin.sysid, origin.compid,
-                      MissionResult.INVALID_SEQUENCE, msg.mission_type)
+            self._ack(
+                origin.link_id,
+                origin.sysid,
+                origin.compid,
+                MissionResult.INVALID_SEQUENCE,
+                msg.mission_type,
+            )
             return
         raw = self.home_item(snap) if msg.seq == 0 else self._items[msg.seq]
         raw = replace(raw, current=0)
@@ -445,9 +538,12 @@ class MissionService:
         if snap is None:
             self._ack(link, sysid, compid, MissionResult.ERROR)
             return []
-        if raw.frame not in (mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT,
-                             mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                             mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+        if raw.frame not in (
+            mav.MAV_FRAME_GLOBAL,
+            mav.MAV_FRAME_GLOBAL_INT,
+            mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+            mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        ):
             self._ack(link, sysid, compid, MissionResult.UNSUPPORTED_FRAME)
             return []
         lat, lon, alt = raw.x_float(), raw.y_float(), float(raw.z)
@@ -458,8 +554,16 @@ class MissionService:
             self._text(link, Severity.WARNING, f"Guided target refused: {err}")
             return []
         goto_origin = replace(origin, reply=ReplyKind.MISSION_ACK)
-        return [Reposition(lat_deg=lat, lon_deg=lon, alt_m=alt_rel, pos_enu_m=pos,
-                           change_mode=True, origin=goto_origin)]
+        return [
+            Reposition(
+                lat_deg=lat,
+                lon_deg=lon,
+                alt_m=alt_rel,
+                pos_enu_m=pos,
+                change_mode=True,
+                origin=goto_origin,
+            )
+        ]
 
     # --- timers ---------------------------------------------------------------------------
     def poll(self, now_us: int) -> None:
@@ -468,8 +572,10 @@ class MissionService:
         if up is None or now_us - up.last_request_us < self.timeouts.retry_us:
             return
         if up.retries >= self.timeouts.max_retries:
-            self._abort(MissionResult.OPERATION_CANCELLED,
-                        f"no item {up.next_seq} after {up.retries + 1} requests")
+            self._abort(
+                MissionResult.OPERATION_CANCELLED,
+                f"no item {up.next_seq} after {up.retries + 1} requests",
+            )
             return
         up.retries += 1
         self._request(up, now_us)

@@ -238,7 +238,10 @@ def decode_global_int(msg, snap: VehicleSnapshot) -> Setpoint:
     pos = vel = None
     if use_pos:
         pos, _ = geodetic_target(
-            snap.home, frames.e7_to_deg(msg.lat_int), frames.e7_to_deg(msg.lon_int), msg.alt,
+            snap.home,
+            frames.e7_to_deg(msg.lat_int),
+            frames.e7_to_deg(msg.lon_int),
+            msg.alt,
             relative,
         )
     if use_vel:

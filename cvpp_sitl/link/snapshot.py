@@ -87,8 +87,13 @@ class VehicleSnapshot:
         if isinstance(self.now_us, bool) or not isinstance(self.now_us, int) or self.now_us < 0:
             raise ValueError(f"now_us must be a non-negative int, got {self.now_us!r}")
         for name, n in (
-            ("pos_enu_m", 3), ("vel_enu_m_s", 3), ("euler_rad", 3), ("body_rates_flu_rad_s", 3),
-            ("quat_wxyz", 4), ("pitch_rad", 4), ("pitch_cmd_rad", 4),
+            ("pos_enu_m", 3),
+            ("vel_enu_m_s", 3),
+            ("euler_rad", 3),
+            ("body_rates_flu_rad_s", 3),
+            ("quat_wxyz", 4),
+            ("pitch_rad", 4),
+            ("pitch_cmd_rad", 4),
         ):
             object.__setattr__(self, name, _tuple(getattr(self, name), n, name))
         if not isinstance(self.home, Home):

@@ -235,8 +235,12 @@ def _local_position_ned(snap: VehicleSnapshot) -> mav.MAVLink_message:
     vel = frames.enu_to_ned([_f32(v) for v in snap.vel_enu_m_s])
     return mav.MAVLink_local_position_ned_message(
         time_boot_ms=_time_boot_ms(snap.now_us),
-        x=_f32(pos[0]), y=_f32(pos[1]), z=_f32(pos[2]),
-        vx=_f32(vel[0]), vy=_f32(vel[1]), vz=_f32(vel[2]),
+        x=_f32(pos[0]),
+        y=_f32(pos[1]),
+        z=_f32(pos[2]),
+        vx=_f32(vel[0]),
+        vy=_f32(vel[1]),
+        vz=_f32(vel[2]),
     )
 
 
@@ -250,8 +254,12 @@ def _attitude(snap: VehicleSnapshot) -> mav.MAVLink_message:
     (roll, pitch, yaw), rates = _attitude_ned(snap)
     return mav.MAVLink_attitude_message(
         time_boot_ms=_time_boot_ms(snap.now_us),
-        roll=roll, pitch=pitch, yaw=yaw,
-        rollspeed=rates[0], pitchspeed=rates[1], yawspeed=rates[2],
+        roll=roll,
+        pitch=pitch,
+        yaw=yaw,
+        rollspeed=rates[0],
+        pitchspeed=rates[1],
+        yawspeed=rates[2],
     )
 
 
@@ -263,8 +271,13 @@ def _attitude_quaternion(snap: VehicleSnapshot) -> mav.MAVLink_message:
     _, rates = _attitude_ned(snap)
     return mav.MAVLink_attitude_quaternion_message(
         time_boot_ms=_time_boot_ms(snap.now_us),
-        q1=float(q_ned[0]), q2=float(q_ned[1]), q3=float(q_ned[2]), q4=float(q_ned[3]),
-        rollspeed=rates[0], pitchspeed=rates[1], yawspeed=rates[2],
+        q1=float(q_ned[0]),
+        q2=float(q_ned[1]),
+        q3=float(q_ned[2]),
+        q4=float(q_ned[3]),
+        rollspeed=rates[0],
+        pitchspeed=rates[1],
+        yawspeed=rates[2],
         repr_offset_q=[0.0, 0.0, 0.0, 0.0],  # not used
     )
 
@@ -296,9 +309,13 @@ def home_position(snap: VehicleSnapshot) -> mav.MAVLink_message | None:
         latitude=_e7(home.lat_deg),
         longitude=_e7(home.lon_deg),
         altitude=_mm(home.alt_amsl_m),
-        x=0.0, y=0.0, z=0.0,
+        x=0.0,
+        y=0.0,
+        z=0.0,
         q=[1.0, 0.0, 0.0, 0.0],
-        approach_x=0.0, approach_y=0.0, approach_z=0.0,
+        approach_x=0.0,
+        approach_y=0.0,
+        approach_z=0.0,
         time_usec=snap.now_us,
     )
 
@@ -357,8 +374,14 @@ def _servo_output_raw(snap: VehicleSnapshot) -> mav.MAVLink_message:
     return mav.MAVLink_servo_output_raw_message(
         time_usec=snap.now_us % 2**32,
         port=0,
-        servo1_raw=pwm[0], servo2_raw=pwm[1], servo3_raw=pwm[2], servo4_raw=pwm[3],
-        servo5_raw=0, servo6_raw=0, servo7_raw=0, servo8_raw=0,
+        servo1_raw=pwm[0],
+        servo2_raw=pwm[1],
+        servo3_raw=pwm[2],
+        servo4_raw=pwm[3],
+        servo5_raw=0,
+        servo6_raw=0,
+        servo7_raw=0,
+        servo8_raw=0,
     )
 
 
@@ -412,32 +435,87 @@ class StreamDef:
 
 STREAMS: tuple[StreamDef, ...] = (
     StreamDef(mav.MAVLINK_MSG_ID_HEARTBEAT, "HEARTBEAT", 1_000_000, None, heartbeat),
-    StreamDef(mav.MAVLINK_MSG_ID_SYS_STATUS, "SYS_STATUS", 500_000,
-              mav.MAV_DATA_STREAM_EXTENDED_STATUS, _sys_status),
-    StreamDef(mav.MAVLINK_MSG_ID_GPS_RAW_INT, "GPS_RAW_INT", 500_000,
-              mav.MAV_DATA_STREAM_EXTENDED_STATUS, _gps_raw_int),
-    StreamDef(mav.MAVLINK_MSG_ID_MISSION_CURRENT, "MISSION_CURRENT", 1_000_000,
-              mav.MAV_DATA_STREAM_EXTENDED_STATUS, mission_current),
-    StreamDef(mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, "EXTENDED_SYS_STATE", 1_000_000,
-              mav.MAV_DATA_STREAM_EXTENDED_STATUS, _extended_sys_state),
-    StreamDef(mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, "SERVO_OUTPUT_RAW", 250_000,
-              mav.MAV_DATA_STREAM_RC_CHANNELS, _servo_output_raw),
-    StreamDef(mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, "GLOBAL_POSITION_INT", 200_000,
-              mav.MAV_DATA_STREAM_POSITION, _global_position_int),
-    StreamDef(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED", 200_000,
-              mav.MAV_DATA_STREAM_POSITION, _local_position_ned),
-    StreamDef(mav.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE", 100_000,
-              mav.MAV_DATA_STREAM_EXTRA1, _attitude),
-    StreamDef(mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, "ATTITUDE_QUATERNION", 100_000,
-              mav.MAV_DATA_STREAM_EXTRA1, _attitude_quaternion),
-    StreamDef(mav.MAVLINK_MSG_ID_VFR_HUD, "VFR_HUD", 250_000,
-              mav.MAV_DATA_STREAM_EXTRA2, _vfr_hud),
-    StreamDef(mav.MAVLINK_MSG_ID_BATTERY_STATUS, "BATTERY_STATUS", 1_000_000,
-              mav.MAV_DATA_STREAM_EXTRA3, _battery_status),
-    StreamDef(mav.MAVLINK_MSG_ID_SYSTEM_TIME, "SYSTEM_TIME", 1_000_000,
-              mav.MAV_DATA_STREAM_EXTRA3, _system_time),
-    StreamDef(mav.MAVLINK_MSG_ID_CVPP_STATUS, "CVPP_STATUS", 250_000,
-              mav.MAV_DATA_STREAM_EXTRA3, _cvpp_status),
+    StreamDef(
+        mav.MAVLINK_MSG_ID_SYS_STATUS,
+        "SYS_STATUS",
+        500_000,
+        mav.MAV_DATA_STREAM_EXTENDED_STATUS,
+        _sys_status,
+    ),
+    StreamDef(
+        mav.MAVLINK_MSG_ID_GPS_RAW_INT,
+        "GPS_RAW_INT",
+        500_000,
+        mav.MAV_DATA_STREAM_EXTENDED_STATUS,
+        _gps_raw_int,
+    ),
+    StreamDef(
+        mav.MAVLINK_MSG_ID_MISSION_CURRENT,
+        "MISSION_CURRENT",
+        1_000_000,
+        mav.MAV_DATA_STREAM_EXTENDED_STATUS,
+        mission_current,
+    ),
+    StreamDef(
+        mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+        "EXTENDED_SYS_STATE",
+        1_000_000,
+        mav.MAV_DATA_STREAM_EXTENDED_STATUS,
+        _extended_sys_state,
+    ),
+    StreamDef(
+        mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+        "SERVO_OUTPUT_RAW",
+        250_000,
+        mav.MAV_DATA_STREAM_RC_CHANNELS,
+        _servo_output_raw,
+    ),
+    StreamDef(
+        mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        "GLOBAL_POSITION_INT",
+        200_000,
+        mav.MAV_DATA_STREAM_POSITION,
+        _global_position_int,
+    ),
+    StreamDef(
+        mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+        "LOCAL_POSITION_NED",
+        200_000,
+        mav.MAV_DATA_STREAM_POSITION,
+        _local_position_ned,
+    ),
+    StreamDef(
+        mav.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE", 100_000, mav.MAV_DATA_STREAM_EXTRA1, _attitude
+    ),
+    StreamDef(
+        mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+        "ATTITUDE_QUATERNION",
+        100_000,
+        mav.MAV_DATA_STREAM_EXTRA1,
+        _attitude_quaternion,
+    ),
+    StreamDef(mav.MAVLINK_MSG_ID_VFR_HUD, "VFR_HUD", 250_000, mav.MAV_DATA_STREAM_EXTRA2, _vfr_hud),
+    StreamDef(
+        mav.MAVLINK_MSG_ID_BATTERY_STATUS,
+        "BATTERY_STATUS",
+        1_000_000,
+        mav.MAV_DATA_STREAM_EXTRA3,
+        _battery_status,
+    ),
+    StreamDef(
+        mav.MAVLINK_MSG_ID_SYSTEM_TIME,
+        "SYSTEM_TIME",
+        1_000_000,
+        mav.MAV_DATA_STREAM_EXTRA3,
+        _system_time,
+    ),
+    StreamDef(
+        mav.MAVLINK_MSG_ID_CVPP_STATUS,
+        "CVPP_STATUS",
+        250_000,
+        mav.MAV_DATA_STREAM_EXTRA3,
+        _cvpp_status,
+    ),
     StreamDef(mav.MAVLINK_MSG_ID_HOME_POSITION, "HOME_POSITION", 2_000_000, None, home_position),
 )
 STREAMS_BY_ID: dict[int, StreamDef] = {s.msg_id: s for s in STREAMS}
@@ -515,4 +593,3 @@ class StreamScheduler:
                     nxt = now_us + interval
                 self._next[msg_id] = nxt
         return out
-
