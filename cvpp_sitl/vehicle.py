@@ -21,7 +21,7 @@ from the seeded generator given at construction.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from . import analysis
@@ -36,7 +36,7 @@ from .frames import PX4_DEFAULT_HOME, Home, enu_to_geodetic
 from .link import commands as lc
 from .link.snapshot import VehicleSnapshot
 from .mission import ExecutorConfig, MissionEvent, Phase, Setpoint, VehicleView
-from .params import FaultSpec, SimParams, VehicleParams
+from .params import FaultSpec, SimParams, VehicleParams, WindParams
 
 
 @dataclass(frozen=True)
@@ -186,6 +186,13 @@ class SimVehicle:
 
     def set_omega0(self, omega0: float | str) -> None:
         self.ctl.set_omega0(omega0)
+
+    def set_wind(self, wind: WindParams) -> None:
+        """Change the wind (mean and gusts) from the next physics step on."""
+        self.sim = replace(self.sim, wind=wind)
+        self.wind = WindModel(wind, self.sim.dt_s) if wind.enabled else None
+        if self.wind is None:
+            self.plant.disturb()
 
     def pop_events(self) -> list[MissionEvent]:
         events, self._events = self._events, []

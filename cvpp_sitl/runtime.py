@@ -1,0 +1,429 @@
+"""The real-time emulator loop: vehicle, MAVLink endpoint, sockets and recorder in lockstep.
+
+One loop in simulated time (``now_us``), one control period (``SimParams.control_hz``) per
+iteration:
+
+1. serve the network: every datagram that arrived goes through the sans-I/O endpoint; the
+   commands it yields are decided by the vehicle (or here, for faults, parameters, storage and
+   reboot) and completed, so each COMMAND_LONG gets its one COMMAND_ACK at once;
+2. one control period of the vehicle (estimator, commander, controller, physics steps);
+3. parameter changes, mission events and announcements go to the endpoint;
+4. telemetry at ``telemetry_hz`` of simulated time (streams, retries), plus a HEARTBEAT at least
+   once a second of wall time whatever the speedup (clients drop a silent vehicle);
+5. pacing: wait for the next period's absolute deadline at ``speedup`` (0 = as fast as
+   possible), serving the network while waiting, so that replies never wait for a deadline.
+
+Every protocol timer runs on simulated time inside the endpoint and the commander; the wall
+clock appears only in pacing, in the wall-clock heartbeat and in the recorder's metadata.
+SIGINT and SIGTERM end the loop cleanly: the recorder finishes a complete, indexed file.
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import signal
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from . import __version__
+from .commander import ACCEPTED, DENIED, FAILED, CommanderConfig, Decision
+from .dialect import MavResult, Severity
+from .frames import PX4_DEFAULT_HOME, Home
+from .link import MavlinkEndpoint
+from .link import commands as lc
+from .mission import ExecutorConfig, EventKind
+from .pacing import Pacer
+from .params import FaultSpec, NoiseParams, SimParams, WindParams
+from .paramstore import ParamStore, cm_to_m, vehicle_params
+from .transport import Transport
+from .vehicle import SimVehicle, VehicleOptions
+
+#: PX4 SITL's two default outputs: the ground station (QGroundControl listens on 14550) and the
+#: offboard API port (MAVSDK listens on 14540).
+DEFAULT_LINKS = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Options of ``cvpp-sitl run`` (the command-line contract), validated."""
+
+    links: tuple[str, ...] = DEFAULT_LINKS
+    speedup: float = 1.0  # simulated seconds per wall second; 0 = as fast as possible
+    seed: int = 0
+    log_path: str | None = None  # None: no log; see cli/run.py for the default under logs/
+    home: Home = PX4_DEFAULT_HOME
+    fault: FaultSpec | None = None
+    omega0: float | str | None = None  # None: the SIM_OMEGA0 parameter decides
+    duration_s: float | None = None  # stop after this much simulated time
+    params_file: str | None = None  # load at start, save on MAV_CMD_PREFLIGHT_STORAGE
+    sysid: int = 1
+    telemetry_hz: int = 50
+    command_line: tuple[str, ...] = ()
+    params: dict = field(default_factory=dict)  # name -> value overrides
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.speedup) and self.speedup >= 0.0):
+            raise ValueError(f"--speedup must be a finite number >= 0 (0 = as fast as possible),"
+                             f" got {self.speedup!r}")
+        if self.duration_s is not None and not (math.isfinite(self.duration_s)
+                                                and self.duration_s > 0.0):
+            raise ValueError(f"--duration-s must be a finite number > 0, got {self.duration_s!r}")
+        if not self.links:
+            raise ValueError("at least one --link is needed")
+
+
+def _sim_params(store: ParamStore, base: SimParams | None = None) -> SimParams:
+    """SimParams from the SIM_* / CTL_* parameters."""
+    base = base or SimParams()
+    snr = float(store.get("SIM_NOISE_SNR"))
+    speed = float(store.get("SIM_WIND_SPD"))
+    from_rad = math.radians(float(store.get("SIM_WIND_DIR")))  # blowing FROM, cw from North
+    wind = WindParams(mean_east_m_s=-speed * math.sin(from_rad),
+                      mean_north_m_s=-speed * math.cos(from_rad),
+                      gust_std_m_s=float(store.get("SIM_GUST_STD")),
+                      gust_time_constant_s=float(store.get("SIM_GUST_TAU")))
+    return replace(base, control_hz=int(store.get("CTL_RATE_HZ")),
+                   ground_enabled=bool(store.get("SIM_GROUND")),
+                   noise=NoiseParams(snr_db=snr if snr > 0.0 else math.inf), wind=wind)
+
+
+def _omega0_setting(store: ParamStore) -> float | str:
+    w = float(store.get("SIM_OMEGA0"))
+    return "auto" if w == 0.0 else w
+
+
+def _executor_config(store: ParamStore) -> ExecutorConfig:
+    return ExecutorConfig(
+        cruise_speed_m_s=cm_to_m(store.get("WPNAV_SPEED")),
+        climb_speed_m_s=cm_to_m(store.get("WPNAV_SPEED_UP")),
+        descent_speed_m_s=cm_to_m(store.get("WPNAV_SPEED_DN")),
+        land_speed_m_s=cm_to_m(store.get("LAND_SPEED")),
+        acceptance_radius_m=cm_to_m(store.get("WPNAV_RADIUS")),
+        rtl_altitude_m=cm_to_m(store.get("RTL_ALT")),
+    )
+
+
+def _commander_config(store: ParamStore) -> CommanderConfig:
+    return CommanderConfig(
+        disarm_delay_s=max(float(store.get("DISARM_DELAY")), 0.1),
+        fs_gcs_enable=int(store.get("FS_GCS_ENABLE")) if store.get("FS_GCS_ENABLE") in (0, 1, 5)
+        else 1,
+        fs_gcs_timeout_s=float(store.get("FS_GCS_TIMEOUT")),
+    )
+
+
+class Runtime:
+    """One emulated vehicle on its MAVLink links. ``run()`` until stopped or ``duration_s``."""
+
+    def __init__(self, config: RunConfig, *, recorder=None,
+                 clock: Callable[[], float] = time.monotonic, out=sys.stdout):
+        self.config = config
+        self.clock = clock
+        self.out = out
+        self.params = ParamStore()
+        if config.params_file and Path(config.params_file).exists():
+            self.params.load(config.params_file)
+        for name, value in config.params.items():
+            self.params.set(name, value)
+        if config.fault is not None:
+            self.params.set("SIM_STUCK_PROP", config.fault.prop)
+            if config.fault.angle_rad is not None:
+                self.params.set("SIM_STUCK_ANGLE", config.fault.angle_rad)
+        if config.omega0 is not None:
+            self.params.set("SIM_OMEGA0", 0.0 if config.omega0 == "auto" else config.omega0)
+        self.params.set("SYSID_THISMAV", config.sysid)
+        self.params.drain_changes()  # start-up values, not changes
+        self.recorder = recorder
+        self.stop_requested = False
+        self.endpoint = MavlinkEndpoint(self.params, sysid=config.sysid, compid=1,
+                                        on_message=self._on_message if recorder else None)
+        self.vehicle = self._build_vehicle()
+        self.transport: Transport | None = None
+        self.pacer = Pacer(config.speedup, clock=clock)
+        self._poll_div = max(1, self.vehicle.sim.control_hz // config.telemetry_hz)
+        self._k = 0
+        self._last_wall_heartbeat = -math.inf
+        self._sim_at_wall_heartbeat_us = 0
+        self.stats = {"commands": 0, "datagrams": 0}
+        if recorder is not None:
+            self._t_params = recorder.topic("/params")
+            recorder.write(self._t_params, 0, {"event": "initial",
+                                               "values": self.params.as_dict()})
+
+    # --- construction ------------------------------------------------------------------------
+    def _build_vehicle(self) -> SimVehicle:
+        p = self.params
+        vehicle = SimVehicle(
+            vehicle_params(p), _sim_params(p), home=self.config.home,
+            options=VehicleOptions(omega0=_omega0_setting(p), seed=self.config.seed),
+            commander_config=_commander_config(p), executor_config=_executor_config(p),
+            recorder=self.recorder,
+        )
+        prop = int(p.get("SIM_STUCK_PROP"))
+        if prop:
+            vehicle.set_fault(FaultSpec(prop, float(p.get("SIM_STUCK_ANGLE"))), source="params")
+        return vehicle
+
+    def connection_help(self) -> str:
+        """The connection strings for the usual clients, for the start-up banner."""
+        lines = [f"cvpp-sitl {__version__}: vehicle sysid {self.config.sysid} on "
+                 + ", ".join(self.config.links)]
+        for url in self.config.links:
+            kind, host, port = url.split(":")
+            if kind == "udpout":
+                lines.append(f"  {url}: QGroundControl listens here by default on UDP {port}; "
+                             f"MAVProxy: mavproxy.py --master=udpin:{host}:{port}; "
+                             f"MAVSDK: udpin://{host}:{port}; "
+                             f"pymavlink: mavutil.mavlink_connection('udpin:{host}:{port}')")
+            elif kind in ("udpin", "udp"):
+                lines.append(f"  {url}: clients send to it: mavproxy.py --master=udpout:{host}:"
+                             f"{port}; MAVSDK: udpout://{host}:{port}")
+            else:
+                lines.append(f"  {url}: mavproxy.py --master=tcp:{host}:{port}; "
+                             f"MAVSDK: tcpout://{host}:{port}")
+        return "\n".join(lines)
+
+    # --- the loop ----------------------------------------------------------------------------
+    def open(self) -> None:
+        self.transport = Transport(self.config.links)
+
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+            self.transport = None
+        if self.recorder is not None:
+            self.recorder.close()
+
+    def request_stop(self, *_args) -> None:
+        self.stop_requested = True
+
+    def run(self, install_signals: bool = True) -> dict:
+        """Run until SIGINT/SIGTERM, :meth:`request_stop` or the configured duration."""
+        if self.transport is None:
+            self.open()
+        old = {}
+        if install_signals:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old[sig] = signal.signal(sig, self.request_stop)
+        try:
+            self.endpoint.heartbeat()
+            self._send(self.endpoint.flush())
+            self._last_wall_heartbeat = self.clock()
+            end_us = (None if self.config.duration_s is None
+                      else round(self.config.duration_s * 1e6))
+            self.pacer.start(self.vehicle.now_us)
+            while not self.stop_requested:
+                if end_us is not None and self.vehicle.now_us >= end_us:
+                    break
+                self.step()
+                self.pacer.wait(self.vehicle.now_us, self._serve_while_waiting)
+        finally:
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
+            self.close()
+        return self.summary()
+
+    def step(self) -> None:
+        """One control period of everything (also usable without sockets, in tests)."""
+        self._serve_network()
+        v = self.vehicle
+        v.last_gcs_heartbeat_us = self.endpoint.last_gcs_heartbeat_us
+        v.control_step()
+        self._apply_param_changes()
+        ep = self.endpoint
+        for event in v.pop_events():
+            if event.kind == EventKind.ITEM_REACHED and event.seq is not None:
+                ep.mission_item_reached(event.seq)
+            elif event.kind == EventKind.CURRENT_CHANGED and event.seq is not None:
+                ep.set_mission_current(event.seq)
+        for severity, text in v.pop_texts():
+            ep.statustext(severity, text)
+        if self._k % self._poll_div == 0:
+            self._send(ep.poll(v.snapshot(), v.now_us))
+        else:
+            self._send(ep.flush())
+        self._wall_heartbeat()
+        self._k += 1
+
+    def _wall_heartbeat(self) -> None:
+        """A HEARTBEAT per wall second when simulated time runs slower than the wall clock."""
+        now = self.clock()
+        if now - self._last_wall_heartbeat < 1.0:
+            return
+        sim_elapsed_us = self.vehicle.now_us - self._sim_at_wall_heartbeat_us
+        if sim_elapsed_us < 1_000_000:  # the 1 Hz (simulated) stream did not cover it
+            self.endpoint.heartbeat()
+            self._send(self.endpoint.flush())
+        self._last_wall_heartbeat = now
+        self._sim_at_wall_heartbeat_us = self.vehicle.now_us
+
+    def _serve_while_waiting(self, timeout_s: float) -> None:
+        if self.transport is None:
+            time.sleep(timeout_s)
+            return
+        fds = self.transport.fileno_list()
+        try:
+            readable, _, _ = select.select(fds, [], [], max(0.0, timeout_s))
+        except InterruptedError:
+            return
+        if readable:
+            self._serve_network()
+
+    def _serve_network(self) -> None:
+        if self.transport is None:
+            return
+        for link_id, data in self.transport.recv_all():
+            self.feed(data, link_id)
+
+    def feed(self, datagram: bytes, link_id: int) -> None:
+        """Handle one datagram from ``link_id`` now and send what it causes."""
+        self.stats["datagrams"] += 1
+        ep = self.endpoint
+        for cmd in ep.receive(datagram, link_id, self.vehicle.now_us):
+            self.stats["commands"] += 1
+            decision = self._decide(cmd)
+            if cmd.needs_completion:
+                if decision is None:
+                    decision = Decision(MavResult.UNSUPPORTED)
+                ep.complete(cmd, int(decision.result), decision.text)
+            elif decision is not None and decision.text:
+                ep.statustext(Severity.WARNING, decision.text, link_id)
+        for severity, text in self.vehicle.pop_texts():
+            ep.statustext(severity, text)
+        self._apply_param_changes()
+        self._send(ep.flush())
+
+    def _send(self, out) -> None:
+        if self.transport is None:
+            return
+        for link_id, data in out:
+            self.transport.send(link_id, data)
+
+    # --- decisions outside the commander -----------------------------------------------------
+    def _decide(self, cmd: lc.Command) -> Decision | None:
+        if isinstance(cmd, lc.InjectFault):
+            return self._inject(cmd)
+        if isinstance(cmd, lc.ClearFault):
+            return self._clear(cmd)
+        if isinstance(cmd, lc.ParamStorage):
+            return self._storage(cmd)
+        if isinstance(cmd, lc.Reboot):
+            if self.vehicle.commander.armed:
+                return Decision(DENIED, "Reboot: disarm first")
+            self.vehicle = self._build_vehicle()
+            return Decision(ACCEPTED, "Rebooted: vehicle state reset")
+        if isinstance(cmd, lc.ParamChanged):
+            if self.recorder is not None:
+                self.recorder.write(self._t_params, self.vehicle.now_us,
+                                    {"event": "set", "name": cmd.name, "value": cmd.value,
+                                     "link": cmd.origin.link_id})
+            return None
+        return self.vehicle.handle(cmd)
+
+    def _inject(self, cmd: lc.InjectFault) -> Decision:
+        try:
+            fault = self.vehicle.set_fault(FaultSpec(cmd.prop, cmd.angle_rad), source="mavlink")
+        except ValueError as err:
+            return Decision(DENIED, f"Fault: {err}")
+        self._sync_fault_params(fault)
+        self.endpoint.statustext(
+            Severity.CRITICAL, f"Fault: propeller {fault.prop} pitch stuck at "
+            f"{fault.angle_rad:.3f} rad")
+        return Decision(ACCEPTED)
+
+    def _clear(self, cmd: lc.ClearFault) -> Decision:
+        current = self.vehicle.plant.fault
+        if current is None or (cmd.prop is not None and cmd.prop != current.prop):
+            return Decision(ACCEPTED)
+        self.vehicle.set_fault(None, source="mavlink")
+        self._sync_fault_params(None)
+        self.endpoint.statustext(Severity.INFO, f"Fault cleared: propeller {current.prop}")
+        return Decision(ACCEPTED)
+
+    def _sync_fault_params(self, fault: FaultSpec | None) -> None:
+        """Keep SIM_STUCK_PROP / SIM_STUCK_ANGLE equal to the fault in force."""
+        self.params.set("SIM_STUCK_PROP", 0 if fault is None else fault.prop)
+        if fault is not None:
+            self.params.set("SIM_STUCK_ANGLE", float(fault.angle_rad))
+        for name in ("SIM_STUCK_PROP", "SIM_STUCK_ANGLE"):
+            self.endpoint.announce_param(name)
+        self._apply_param_changes(from_fault=True)
+
+    def _storage(self, cmd: lc.ParamStorage) -> Decision:
+        path = self.config.params_file
+        if cmd.action == lc.StorageAction.RESET:
+            self.params.reset_defaults()
+            return Decision(ACCEPTED, "Parameters reset to defaults")
+        if path is None:
+            return Decision(FAILED, "No parameter file: start with --params FILE to persist")
+        try:
+            if cmd.action == lc.StorageAction.WRITE:
+                self.params.save(path)
+                return Decision(ACCEPTED, f"Parameters saved to {path}")
+            self.params.load(path)
+            return Decision(ACCEPTED, f"Parameters loaded from {path}")
+        except (OSError, ValueError) as err:
+            return Decision(FAILED, f"Parameter storage: {err}")
+
+    # --- parameters --------------------------------------------------------------------------
+    def _apply_param_changes(self, from_fault: bool = False) -> None:
+        changes = self.params.drain_changes()
+        if not changes:
+            return
+        names = {name for name, _ in changes}
+        v = self.vehicle
+        if self.recorder is not None:
+            for name, value in changes:
+                self.recorder.write(self._t_params, v.now_us,
+                                    {"event": "change", "name": name, "value": value})
+        if not from_fault and names & {"SIM_STUCK_PROP", "SIM_STUCK_ANGLE"}:
+            prop = int(self.params.get("SIM_STUCK_PROP"))
+            try:
+                fault = None if prop == 0 else FaultSpec(prop, float(
+                    self.params.get("SIM_STUCK_ANGLE")))
+                v.set_fault(fault, source="params")
+                self.endpoint.statustext(
+                    Severity.CRITICAL if fault else Severity.INFO,
+                    f"Fault: propeller {prop} pitch stuck at {fault.angle_rad:.3f} rad"
+                    if fault else "Fault cleared")
+            except ValueError as err:
+                self.endpoint.statustext(Severity.WARNING, f"Fault not applied: {err}")
+        if "SIM_OMEGA0" in names:
+            v.set_omega0(_omega0_setting(self.params))
+        if names & {"WPNAV_SPEED", "WPNAV_SPEED_UP", "WPNAV_SPEED_DN", "LAND_SPEED",
+                    "WPNAV_RADIUS", "RTL_ALT"}:
+            v.commander.executor_config = _executor_config(self.params)
+        if names & {"DISARM_DELAY", "FS_GCS_ENABLE", "FS_GCS_TIMEOUT"}:
+            v.commander.config = _commander_config(self.params)
+        if names & {"SIM_WIND_SPD", "SIM_WIND_DIR", "SIM_GUST_STD", "SIM_GUST_TAU"}:
+            v.set_wind(_sim_params(self.params).wind)
+        if "SIM_SPEEDUP" in names:
+            speedup = float(self.params.get("SIM_SPEEDUP"))
+            self.pacer = Pacer(speedup, clock=self.clock)
+            self.pacer.start(v.now_us)
+        reboot = [n for n in names if self.params.definition(n).reboot_required]
+        if reboot:
+            self.endpoint.statustext(Severity.NOTICE,
+                                     f"{', '.join(sorted(reboot))}: takes effect after reboot")
+
+    # --- recorder ----------------------------------------------------------------------------
+    def _on_message(self, direction, link_id, now_us, raw, msg) -> None:
+        try:
+            decoded = msg.to_dict()
+        except Exception:  # noqa: BLE001 - a message pymavlink cannot render is still logged
+            decoded = None
+        self.recorder.write_raw_mavlink(direction, "all" if link_id is None else str(link_id),
+                                        now_us, raw, decoded)
+
+    def summary(self) -> dict:
+        return {
+            "sim_time_s": self.vehicle.now_us * 1e-6,
+            "overruns": self.pacer.stats.overruns,
+            "reanchors": self.pacer.stats.reanchors,
+            "max_lag_s": self.pacer.stats.max_lag_s,
+            **self.stats,
+        }
