@@ -29,8 +29,9 @@ The law (see docs/controller.md for the derivation and the numbers)
    within ±α_sat), then collective thrust (clipped to the interval all servos allow), then the
    healthy yaw moment. The trim α* is the healthy hover (all mg/(4 b1)) or u_F* of §3.1 for the
    stuck propeller (opposite propeller c, the other pair mg/(2 b1) − c, analysis.py). The
-   position integrators stop while any of this clipping is active, while an error is clipped,
-   and below ``airborne_altitude_m`` (on the ground).
+   position integrators stop while any of this clipping is active, while a servo is rate-limited
+   (the estimator's servo model), while an error is clipped, and below ``airborne_altitude_m``
+   (on the ground).
 5. **Arming, spin-up, ω0.** Disarmed: motor 0, pitches 0. Armed on the ground: the motor ramps
    to ω0 first with zero pitch, the law takes over once ω0 is within ``spinup_fraction``. ω0 is
    fixed, or ``"auto"``: with a stuck propeller, the admissible ω0 that minimises |r*| (eq. (20)
@@ -53,7 +54,7 @@ from dataclasses import dataclass, fields
 import numba
 import numpy as np
 
-from .estimator import E_OMEGA0, E_ON_GROUND, E_QUAT, E_RATES, NE
+from .estimator import E_OMEGA0, E_ON_GROUND, E_QUAT, E_RATES, E_SERVO_LIMITED, NE
 from .params import FaultSpec, VehicleParams
 
 # --------------------------------------------------------------------------------------------
@@ -203,6 +204,7 @@ LAW_HEALTHY, LAW_FAULT = 0, 1
 E_QUAT0 = E_QUAT.start
 E_RATES0 = E_RATES.start
 E_ONGROUND = E_ON_GROUND
+E_SLIM = E_SERVO_LIMITED
 
 
 def pack_config(vehicle: VehicleParams, config: ControllerConfig) -> np.ndarray:
@@ -546,6 +548,8 @@ def control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, st, cfg, kh, kf, alloc
         o[O_U + 1] = v1
         o[O_U + 2] = v2
         o[O_U + 3] = v3
+        if e[E_SLIM] > 0.5:
+            sat = True  # a servo is rate-limited (d_α): the pitch lags its command
         o[O_SAT] = 1.0 if sat else 0.0
         # -- integrators (anti-windup: frozen while saturated, clipped or on the ground).
         if airborne and not sat and not clipped:

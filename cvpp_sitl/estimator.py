@@ -9,6 +9,9 @@ Sensors (one sample per control update, from the plant's true state):
 * central motor speed ω0 (an RPM sensor, exact) and the touchdown switch (the plant's
   ON_GROUND flag, exact).
 
+The estimate also says whether the servo model hit the pitch-rate limit d_α in the last interval
+(``E_SERVO_LIMITED``), which the controller uses for anti-windup.
+
 σ per group comes from :class:`~cvpp_sitl.params.NoiseParams`: σ = A·10^(−SNR/20) (NOTES item 6;
 at the paper's 20 dB: 0.1 m, 0.1 m/s, 0.01 rad, 0.02 rad/s). No noise: the estimate *is* the
 measurement, i.e. the truth.
@@ -41,7 +44,8 @@ E_QUAT = slice(6, 10)  # attitude quaternion (w, x, y, z), body FLU -> world
 E_RATES = slice(10, 13)  # body rates p, q, r [rad/s]
 E_OMEGA0 = 13  # central motor speed [rad/s]
 E_ON_GROUND = 14  # touchdown switch, 1.0 on the ground
-NE = 15
+E_SERVO_LIMITED = 15  # 1.0 when the servo model hit the rate limit in the last interval
+NE = 16
 
 _OMEGA0 = pl.OMEGA0
 _ON_GROUND = pl.ON_GROUND
@@ -184,6 +188,7 @@ def filter_kernel(meas, fs, cmd, p, kt, ka, stuck, c_stuck, dt, est, euler):
         f3 = 0.0
         f4 = 0.0
         u4 = 0.0
+        limited = 0.0
         for i in range(4):
             a_old = f[F_PITCH + i]
             if i == stuck:
@@ -191,6 +196,8 @@ def filter_kernel(meas, fs, cmd, p, kt, ka, stuck, c_stuck, dt, est, euler):
             else:
                 target = _clip(cmd[n, i], -asat, asat)
                 lagged = target + (a_old - target) * decay
+                if abs(lagged - a_old) > dmax:
+                    limited = 1.0
                 a_new = a_old + _clip(lagged - a_old, -dmax, dmax)
             f[F_PITCH + i] = a_new
             a = 0.5 * (a_old + a_new)
@@ -265,6 +272,7 @@ def filter_kernel(meas, fs, cmd, p, kt, ka, stuck, c_stuck, dt, est, euler):
         f[12] = rr + ka[1, 0] * r2 + ka[1, 1] * w_err2
         f[E_OMEGA0] = w0
         f[E_ON_GROUND] = z[E_ON_GROUND]
+        f[E_SERVO_LIMITED] = limited
         e = est[n]
         for j in range(NE):
             e[j] = f[j]

@@ -277,3 +277,29 @@ def test_estimate_beats_the_raw_measurements_with_noise():
     assert_allclose(m[:3], 0.1, rtol=0.15)  # σ = 1 m · 10^(−20/20) on position (NoiseParams)
     assert np.all(s < 0.5 * m)
     assert np.all(rms(rate_est) < rms(rate_meas))
+
+
+def test_rate_limited_servo_freezes_the_integrators():
+    from cvpp_sitl.estimator import E_SERVO_LIMITED
+
+    e = estimate(pos=(0.1, 0, 5))
+    e[E_SERVO_LIMITED] = 1.0
+    ctl = Controller(V, G, omega0=W0)
+    for k in range(100):
+        out = ctl.update(k * 4000, e, (0, 0, 5), (0, 0, 0), None, True)
+        assert out.saturated
+    assert_allclose(ctl.batch.state[0, S_INT:S_INT + 3], 0.0)
+
+
+def test_servo_model_reports_the_rate_limit():
+    p = _hover_plant()
+    est = Estimator(V, NoiseParams(), control_hz=250)
+    est.set_fault(FaultSpec(1, 0.18))
+    est.reset(p.state[None])
+    from cvpp_sitl.estimator import E_SERVO_LIMITED
+
+    e = est.update(4000, p.state[None])
+    assert e[0, E_SERVO_LIMITED] == 0.0
+    est.command(np.array([[0.18, -0.3, 0.3, -0.3]]))  # a 0.5 rad step: 63 rad/s > d_α
+    e = est.update(8000, p.state[None])
+    assert e[0, E_SERVO_LIMITED] == 1.0
