@@ -863,3 +863,14 @@ def test_relative_yaw_needs_a_valid_vehicle_yaw():
     )
     assert gcs.acks()[0].result == MavResult.TEMPORARILY_REJECTED
     assert gcs.send(_local(mav.MAV_FRAME_BODY_OFFSET_NED, POS_VEL & ~0x0400, 1, 0, 0)) == []
+
+
+def test_a_failing_hook_does_not_break_the_link():
+    def broken(*args):
+        raise RuntimeError("disk full")
+
+    ep = MavlinkEndpoint(ParamStore(), on_message=broken)
+    gcs = FakeGcs(ep)
+    gcs.command_long(31999)
+    assert [a.result for a in gcs.acks()] == [MavResult.UNSUPPORTED]
+    assert ep.stats.hook_errors == 2 and ep.stats.handler_errors == 0

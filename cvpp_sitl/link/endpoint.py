@@ -155,6 +155,7 @@ class EndpointStats:
     rx_ignored: int = 0  # not addressed to us, or our own
     handler_errors: int = 0  # exceptions inside a handler (bugs), logged
     nonfinite_dropped: int = 0  # commands dropped by the last-line finite check (bugs)
+    hook_errors: int = 0  # exceptions raised by the on_message hook
     tx_messages: int = 0
     commands_out: int = 0
 
@@ -178,8 +179,9 @@ class MavlinkEndpoint:
     ``params`` is shared with the runtime (the endpoint reads SYS_FAILURE_EN and VEH_PITCH_LIM and
     serves the parameter protocol from it). ``on_message(direction, link_id, now_us, raw, msg)``
     is called for every message received (``"in"``) and sent (``"out"``; ``link_id`` None =
-    every link). Timers: ``mission_timeouts`` (upload retries), ``command_retry_window_us``
-    (how long an answered command is remembered for confirmation retransmissions).
+    every link); an exception in it is counted in ``stats.hook_errors`` and logged once.
+    Timers: ``mission_timeouts`` (upload retries), ``command_retry_window_us`` (how long an
+    answered command is remembered for confirmation retransmissions).
     """
 
     def __init__(
@@ -291,7 +293,7 @@ class MavlinkEndpoint:
         for msg in messages:
             self.stats.rx_messages += 1
             if self.on_message is not None:
-                self.on_message("in", link_id, now_us, bytes(msg.get_msgbuf()), msg)
+                self._hook("in", link_id, now_us, bytes(msg.get_msgbuf()), msg)
             if not self._accepts(msg):
                 self.stats.rx_ignored += 1
                 continue
@@ -396,7 +398,15 @@ class MavlinkEndpoint:
         self._outbox.append((link_id, data))
         self.stats.tx_messages += 1
         if self.on_message is not None:
-            self.on_message("out", link_id, self._now_us, data, msg)
+            self._hook("out", link_id, self._now_us, data, msg)
+
+    def _hook(self, direction: str, link_id: int | None, now_us: int, raw: bytes, msg) -> None:
+        try:
+            self.on_message(direction, link_id, now_us, raw, msg)
+        except Exception:  # noqa: BLE001 - a failing recorder must not take the link down
+            self.stats.hook_errors += 1
+            if self.stats.hook_errors == 1:
+                log.exception("on_message hook failed (further failures are only counted)")
 
     def _text(self, link_id: int | None, severity: Severity, text: str) -> None:
         raw = text.encode("ascii", "replace")
