@@ -169,10 +169,13 @@ class Runtime:
         return vehicle
 
     def connection_help(self) -> str:
-        """The connection strings for the usual clients, for the start-up banner."""
-        lines = [f"cvpp-sitl {__version__}: vehicle sysid {self.config.sysid} on "
-                 + ", ".join(self.config.links)]
-        for url in self.config.links:
+        """The connection strings for the usual clients, for the start-up banner.
+
+        After :meth:`open` the ports are the bound ones (a URL may give port 0).
+        """
+        urls = self.bound_links()
+        lines = [f"cvpp-sitl {__version__}: vehicle sysid {self.config.sysid} on " + ", ".join(urls)]
+        for url in urls:
             kind, host, port = url.split(":")
             if kind == "udpout":
                 lines.append(f"  {url}: QGroundControl listens here by default on UDP {port}; "
@@ -181,11 +184,23 @@ class Runtime:
                              f"pymavlink: mavutil.mavlink_connection('udpin:{host}:{port}')")
             elif kind in ("udpin", "udp"):
                 lines.append(f"  {url}: clients send to it: mavproxy.py --master=udpout:{host}:"
-                             f"{port}; MAVSDK: udpout://{host}:{port}")
+                             f"{port}; MAVSDK: udpout://{host}:{port}; "
+                             f"pymavlink: mavutil.mavlink_connection('udpout:{host}:{port}')")
             else:
                 lines.append(f"  {url}: mavproxy.py --master=tcp:{host}:{port}; "
-                             f"MAVSDK: tcpout://{host}:{port}")
+                             f"MAVSDK: tcpout://{host}:{port}; "
+                             f"pymavlink: mavutil.mavlink_connection('tcp:{host}:{port}')")
         return "\n".join(lines)
+
+    def bound_links(self) -> list[str]:
+        """The link URLs with the ports actually bound (after :meth:`open`)."""
+        if self.transport is None:
+            return list(self.config.links)
+        out = []
+        for cfg, (url, addr) in zip(self.config.links, self.transport.local_addresses(),
+                                    strict=True):
+            out.append(cfg if url.kind == "udpout" else f"{url.kind}:{addr[0]}:{addr[1]}")
+        return out
 
     # --- the loop ----------------------------------------------------------------------------
     def open(self) -> None:

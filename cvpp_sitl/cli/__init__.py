@@ -54,7 +54,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 # Subcommand modules, in the order `--help` lists them.
-SUBCOMMANDS = ("analyze", "design", "fly", "montecarlo", "log", "bench")
+SUBCOMMANDS = ("run", "fly", "analyze", "design", "montecarlo", "log", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
