@@ -31,8 +31,13 @@ TARGETS = {
 
 
 def _best_of(repeats: int, fn: Callable[[], float]) -> float:
-    """Smallest of ``repeats`` timings: the VM's clock stalls add, they never subtract."""
+    """Smallest of ``repeats`` timings: the VM's clock stalls add time, never subtract it."""
     return min(fn() for _ in range(repeats))
+
+
+def _best_rate(repeats: int, fn: Callable[[], float]) -> float:
+    """Largest of ``repeats`` rates (the same reasoning as :func:`_best_of`)."""
+    return max(fn() for _ in range(repeats))
 
 
 def _spinning_state(vehicle: VehicleParams, omega0: float, c: float) -> np.ndarray:
@@ -73,7 +78,7 @@ def batch_vehicle_s_per_s(sizes=(1, 100, 1000), sim_s: float = 0.5, repeats: int
         b.step()
         steps = max(round(sim_s / sim.dt_s), 100_000 // n)  # enough work to time small N
 
-        def once() -> float:
+        def once(b=b, steps=steps) -> float:
             t0 = time.perf_counter()
             for _ in range(steps):
                 b.step()
@@ -89,6 +94,14 @@ def recorder_us_per_msg() -> float:
     from .recorder import bench_recorder
 
     return _best_of(3, lambda: bench_recorder(n=50_000))
+
+
+def fly_realtime_factor(recorder: bool = True) -> float:
+    """Realtime factor of the headless square mission (experiment 1), recorder on or off."""
+    from .flight import square_realtime_factor
+
+    square_realtime_factor(recorder)  # first flight of the process loads numba's cache
+    return _best_rate(3, lambda: square_realtime_factor(recorder))
 
 
 def machine() -> dict:
@@ -130,4 +143,6 @@ def default_sections() -> list[tuple[str, Callable[[], object]]]:
         ("plant_step_us", plant_step_us),
         ("batch_vehicle_s_per_s", batch_vehicle_s_per_s),
         ("recorder_us_per_msg", recorder_us_per_msg),
+        ("fly_realtime_factor", fly_realtime_factor),
+        ("fly_realtime_factor_no_recorder", lambda: fly_realtime_factor(recorder=False)),
     ]

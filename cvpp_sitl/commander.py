@@ -392,7 +392,8 @@ class Commander:
             if g.yaw_rad is None:
                 g.yaw_rad = self.yaw_rad
             yaw = g.yaw_rad + g.yaw_rate_rad_s * dt_s
-        phase = Phase.TAKEOFF if view.on_ground or pos[2] > view.pos_enu_m[2] + 0.5 else Phase.WAYPOINT
+        climbing = view.on_ground or pos[2] > view.pos_enu_m[2] + 0.5
+        phase = Phase.TAKEOFF if climbing else Phase.WAYPOINT
         return Setpoint(np.array(pos, float), g.vel_enu_m_s.copy(), yaw, phase, None)
 
     def _check_gcs_failsafe(self, now_us: int, view: VehicleView,

@@ -37,7 +37,7 @@ class WindModel:
 
 @dataclass(frozen=True)
 class Kick:
-    """A rectangular force (world, N) and torque (body, N·m) pulse over [start_us, start_us+duration_us)."""
+    """A rectangular pulse: force (world, N), torque (body, N·m), over [start, start+duration)."""
 
     start_us: int
     duration_us: int

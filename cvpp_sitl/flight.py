@@ -26,7 +26,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -138,29 +137,6 @@ def with_hover_hold(items: tuple[MissionItem, ...], hover_s: float) -> tuple[tup
                                    command=mavlink.MAV_CMD_NAV_LOITER_TIME, param1=hover_s,
                                    x=0.0, y=0.0, z=0.0))
     return tuple(out), hold_seq
-
-
-_OMEGA0 = pl.OMEGA0
-_ON_GROUND = pl.ON_GROUND
-
-
-@numba.njit(cache=True)
-def _state_row(s, stuck_angle, row):
-    """/plant/state values (all but the trailing stuck_prop) of one plant state into ``row``."""
-    for j in range(10):
-        row[j] = s[j]
-    qw, qx, qy, qz = s[6], s[7], s[8], s[9]
-    row[10] = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
-    v = 2.0 * (qw * qy - qz * qx)
-    row[11] = math.asin(-1.0 if v < -1.0 else (1.0 if v > 1.0 else v))
-    row[12] = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-    for j in range(3):
-        row[13 + j] = s[10 + j]
-    for j in range(4):
-        row[16 + j] = s[13 + j]
-    row[20] = s[_OMEGA0]
-    row[21] = stuck_angle
-    row[22] = s[_ON_GROUND]
 
 
 def _r_star(vehicle: VehicleParams, fault: FaultSpec | None, omega0: float) -> float | None:

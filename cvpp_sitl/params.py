@@ -185,11 +185,13 @@ class SimParams:
     wind: WindParams = field(default_factory=WindParams)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.physics_hz, int) or self.physics_hz <= 0 or 1_000_000 % self.physics_hz:
+        hz = self.physics_hz
+        if not isinstance(hz, int) or hz <= 0 or 1_000_000 % hz:
             raise ValueError(
                 f"physics_hz must be a positive integer dividing 1000000, got {self.physics_hz!r}"
             )
-        if not isinstance(self.control_hz, int) or self.control_hz <= 0 or self.physics_hz % self.control_hz:
+        ctl = self.control_hz
+        if not isinstance(ctl, int) or ctl <= 0 or self.physics_hz % ctl:
             raise ValueError(
                 f"control_hz must be a positive integer dividing physics_hz={self.physics_hz}, "
                 f"got {self.control_hz!r}"

@@ -35,7 +35,7 @@ from .dialect import MavResult, Severity
 from .frames import PX4_DEFAULT_HOME, Home
 from .link import MavlinkEndpoint
 from .link import commands as lc
-from .mission import ExecutorConfig, EventKind
+from .mission import EventKind, ExecutorConfig
 from .pacing import Pacer
 from .params import FaultSpec, NoiseParams, SimParams, WindParams
 from .paramstore import ParamStore, cm_to_m, vehicle_params
@@ -174,7 +174,8 @@ class Runtime:
         After :meth:`open` the ports are the bound ones (a URL may give port 0).
         """
         urls = self.bound_links()
-        lines = [f"cvpp-sitl {__version__}: vehicle sysid {self.config.sysid} on " + ", ".join(urls)]
+        lines = [f"cvpp-sitl {__version__}: vehicle sysid {self.config.sysid} on "
+                 + ", ".join(urls)]
         for url in urls:
             kind, host, port = url.split(":")
             if kind == "udpout":

@@ -23,7 +23,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+import numba
 import numpy as np
+
 from . import analysis
 from . import plant as pl
 from .commander import Commander, CommanderConfig, Decision
@@ -31,7 +33,6 @@ from .controller import O_LAW, O_PITCH, O_W0, BatchController, ControllerConfig
 from .dialect import LandedState
 from .disturbance import Kick, WindModel, kicks_at
 from .estimator import E_ON_GROUND, E_POS, E_VEL, Estimator, EstimatorConfig
-from .flight import _state_row  # the /plant/state row kernel
 from .frames import PX4_DEFAULT_HOME, Home, enu_to_geodetic
 from .link import commands as lc
 from .link.snapshot import VehicleSnapshot
@@ -249,7 +250,7 @@ class SimVehicle:
                 plant.disturb(wind, force, torque)
             s = plant.step()
             if rec is not None:
-                _state_row(s, stuck_angle, self._row)
+                state_row(s, stuck_angle, self._row)
                 vals = self._row.tolist()
                 vals.append(stuck_prop)
                 rec.write(self._t_state, plant.now_us, vals)
@@ -326,3 +327,21 @@ class SimVehicle:
             **extra,
         )
 
+
+@numba.njit(cache=True)
+def state_row(s, stuck_angle, row):
+    """/plant/state values (all but the trailing stuck_prop) of one plant state into ``row``."""
+    for j in range(10):
+        row[j] = s[j]
+    qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+    row[10] = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
+    v = 2.0 * (qw * qy - qz * qx)
+    row[11] = math.asin(-1.0 if v < -1.0 else (1.0 if v > 1.0 else v))
+    row[12] = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    for j in range(3):
+        row[13 + j] = s[10 + j]
+    for j in range(4):
+        row[16 + j] = s[13 + j]
+    row[20] = s[pl.OMEGA0]
+    row[21] = stuck_angle
+    row[22] = s[pl.ON_GROUND]
