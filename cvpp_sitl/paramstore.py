@@ -319,7 +319,7 @@ PARAM_TABLE: tuple[ParamDef, ...] = (
     ParamDef(
         "CTL_RATE_HZ",
         _I,
-        500,
+        250,
         50,
         1000,
         "Hz",
