@@ -666,13 +666,20 @@ def test_type_mask_combinations(mask, has):
         0x0E3F,  # acceleration only
         0x0DF9,  # part of the position group
         0x0DFA & ~0x0004,
-        0x0DF8 | 0x0200,  # FORCE_SET
+        0x0E38,  # FORCE_SET with the acceleration fields in use
     ],
 )
 def test_refused_type_masks_warn_and_produce_nothing(mask):
     ep, gcs = make()
     assert gcs.send(_local(mav.MAV_FRAME_LOCAL_NED, mask, 1, 2, 3)) == []
     assert len(gcs.texts()) == 1
+
+
+def test_force_bit_without_acceleration_is_ignored_as_arducopter_does():
+    ep, gcs = make()
+    (sp,) = gcs.send(_local(mav.MAV_FRAME_LOCAL_NED, 0x0FF8, 1, 2, 3))  # "position only"
+    np.testing.assert_allclose(sp.pos_enu_m, (2.0, 1.0, -3.0))
+    assert sp.vel_enu_m_s is None and sp.yaw_rad is None
 
 
 def test_setpoint_frames_offset_and_body():

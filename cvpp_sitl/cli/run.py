@@ -53,7 +53,8 @@ def _parse_param(text: str) -> tuple[str, float]:
     return name.strip().upper(), number
 
 
-def run(args) -> int:
+def build_runtime(args):
+    """The Runtime (with its recorder) that ``args`` of ``cvpp-sitl run`` describe."""
     from ..frames import PX4_DEFAULT_HOME, parse_home
     from ..params import FaultSpec
     from ..paramstore import ParamError
@@ -69,9 +70,7 @@ def run(args) -> int:
     for url in links:
         parse_url(url)  # ValueError with a sentence for a bad URL
     home = parse_home(args.home) if args.home else PX4_DEFAULT_HOME
-    fault = None
-    if args.stuck_prop is not None:
-        fault = FaultSpec(args.stuck_prop, args.stuck_angle)
+    fault = None if args.stuck_prop is None else FaultSpec(args.stuck_prop, args.stuck_angle)
     params = dict(_parse_param(t) for t in args.param)
     config = RunConfig(links=links, speedup=args.speedup, seed=args.seed, home=home,
                        fault=fault, omega0=args.omega0, duration_s=args.duration_s,
@@ -85,19 +84,23 @@ def run(args) -> int:
             "speedup": str(args.speedup), "links": ",".join(links), "home": str(home),
         })
     try:
-        runtime = Runtime(config, recorder=recorder)
+        return Runtime(config, recorder=recorder)
     except ParamError as err:
         if recorder is not None:
             recorder.close()
         raise UsageError(str(err)) from None
+
+
+def run(args) -> int:
+    runtime = build_runtime(args)
     try:
         runtime.open()
     except OSError as err:
         runtime.close()
         raise UsageError(str(err)) from None
     print(runtime.connection_help(), flush=True)
-    if log_path is not None:
-        print(f"  flight log: {log_path}", flush=True)
+    if runtime.recorder is not None:
+        print(f"  flight log: {runtime.recorder.path}", flush=True)
     summary = runtime.run()
     print(f"stopped at {summary['sim_time_s']:.1f} s simulated; "
           f"{summary['overruns']} pacing overruns", flush=True)

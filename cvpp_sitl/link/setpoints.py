@@ -5,8 +5,9 @@ Decodes SET_POSITION_TARGET_LOCAL_NED and SET_POSITION_TARGET_GLOBAL_INT the way
 - ``type_mask`` groups (position x/y/z, velocity, acceleration) are all-or-nothing: a group is
   used when none of its three ignore bits is set and ignored when all three are; a partly masked
   group is refused. At least one of position and velocity must be used. Acceleration is ignored
-  when position or velocity is given, and refused alone (no acceleration control); FORCE_SET is
-  refused. Yaw and yaw rate are each used when their ignore bit is clear (both may be given).
+  when position or velocity is given, and refused alone (no acceleration control); FORCE_SET
+  (which qualifies the acceleration fields) is refused with an acceleration and ignored without
+  one, as ArduCopter does with the common "position only" mask 0x0FF8. Yaw and yaw rate are each used when their ignore bit is clear (both may be given).
 - LOCAL_NED frames: ``LOCAL_NED`` (absolute, origin at home), ``LOCAL_OFFSET_NED`` (position
   offset from the current position), ``BODY_NED`` and ``BODY_OFFSET_NED`` (offset and velocity
   rotated by the current heading; ``BODY_OFFSET_NED`` also makes yaw relative to the heading).
@@ -133,11 +134,11 @@ def _heading_frame_to_enu(v_heading_frd, psi_rad: float) -> np.ndarray:
 
 def _mask_groups(mask: int) -> tuple[bool, bool, bool, bool]:
     """(use position, use velocity, use yaw, use yaw rate) after the mask checks."""
-    if mask & _FORCE:
-        raise SetpointError("force setpoints (type_mask FORCE_SET) are not supported")
     use_pos = _group(mask, _POS, "position")
     use_vel = _group(mask, _VEL, "velocity")
     use_acc = _group(mask, _ACC, "acceleration")
+    if mask & _FORCE and use_acc:  # FORCE_SET only qualifies the acceleration fields
+        raise SetpointError("force setpoints (type_mask FORCE_SET) are not supported")
     if not (use_pos or use_vel):
         if use_acc:
             raise SetpointError("acceleration-only setpoints are not supported")

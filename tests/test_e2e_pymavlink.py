@@ -1,0 +1,123 @@
+"""End to end: a pymavlink script flies `cvpp-sitl run` over loopback UDP (simulated-time checks).
+
+Parameters, a mission round trip, GUIDED setpoints, the 10 m square in AUTO, the fault injected
+mid-flight, landing and disarm. The vehicle runs at speedup 20 in-process (the public
+``cvpp_sitl.testing`` harness); one test starts the real ``cvpp-sitl run`` subprocess.
+"""
+
+import math
+import time
+
+import pytest
+from pymavlink import mavutil
+
+from cvpp_sitl.testing import sitl, wait_until
+
+pytestmark = pytest.mark.e2e
+
+
+def connect(vehicle, timeout_s=10.0):
+    gcs = mavutil.mavlink_connection(vehicle.connection, source_system=255, source_component=190)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        gcs.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID,
+                               0, 0, 0)
+        hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+        if hb is not None and hb.get_srcSystem() == 1:
+            gcs.target_system, gcs.target_component = 1, 1
+            return gcs
+    raise AssertionError("no HEARTBEAT from the vehicle")
+
+
+def latest(gcs, msg_type, wait_s=0.5):
+    """The newest message of a type after draining what is queued (plus ``wait_s`` more)."""
+    last = None
+    deadline = time.monotonic() + wait_s
+    while True:
+        msg = gcs.recv_match(type=msg_type, blocking=time.monotonic() < deadline, timeout=0.1)
+        if msg is None and time.monotonic() >= deadline:
+            return last
+        last = msg or last
+
+
+def command(gcs, cmd, *params, timeout_s=5.0):
+    """COMMAND_LONG with retransmission (confirmation 0, 1, 2, ...) as real clients do."""
+    p = list(params) + [0.0] * (7 - len(params))
+    deadline = time.monotonic() + timeout_s
+    confirmation = 0
+    while time.monotonic() < deadline:
+        gcs.mav.command_long_send(1, 1, cmd, confirmation, *p)
+        resend_at = time.monotonic() + 1.0
+        while time.monotonic() < min(resend_at, deadline):
+            ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.2)
+            if ack is not None and ack.command == cmd:
+                return ack.result
+        gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
+        confirmation += 1
+    raise AssertionError(f"no COMMAND_ACK for {cmd}")
+
+
+def test_heartbeat_identity_and_param_round_trip():
+    with sitl(speedup=20) as vehicle:
+        gcs = connect(vehicle)
+        hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+        assert hb.type == mavutil.mavlink.MAV_TYPE_QUADROTOR
+        assert hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+        gcs.mav.param_set_send(1, 1, b"SYS_FAILURE_EN", 1, mavutil.mavlink.MAV_PARAM_TYPE_INT32)
+        pv = gcs.recv_match(type="PARAM_VALUE", blocking=True, timeout=5)
+        assert pv.param_id == "SYS_FAILURE_EN" and pv.param_value == 1
+        gcs.mav.param_set_send(1, 1, b"SIM_STUCK_ANGLE", 5.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+        pv = gcs.recv_match(type="PARAM_VALUE", blocking=True, timeout=5)
+        assert pv.param_id == "SIM_STUCK_ANGLE" and pv.param_value == 0.0  # refused, unchanged
+        assert vehicle.runtime.params.get("SYS_FAILURE_EN") == 1
+
+
+def test_guided_takeoff_setpoint_and_land():
+    with sitl(speedup=20) as vehicle:
+        gcs = connect(vehicle)
+        rt = vehicle.runtime
+        assert command(gcs, 176, 1, 4) == 0  # GUIDED
+        assert command(gcs, 400, 1) == 0  # arm
+        assert command(gcs, 22, 0, 0, 0, 0, 0, 0, 5.0) == 0  # takeoff 5 m
+        assert wait_until(lambda: rt.vehicle.plant.state[2] > 4.8, 20)
+        # position setpoint 5 m north, 5 m up (NED z = -5), type_mask: position only
+        mask = 0b0000_1111_1111_1000
+        t_end = time.monotonic() + 20
+        while time.monotonic() < t_end and abs(rt.vehicle.plant.state[1] - 5.0) > 0.2:
+            gcs.mav.set_position_target_local_ned_send(0, 1, 1, 1, mask, 5.0, 0.0, -5.0,
+                                                       0, 0, 0, 0, 0, 0, 0, 0)
+            time.sleep(0.05)
+        assert abs(rt.vehicle.plant.state[1] - 5.0) < 0.2  # north is paper +y
+        lp = latest(gcs, "LOCAL_POSITION_NED")
+        assert lp.x == pytest.approx(5.0, abs=0.3) and lp.z == pytest.approx(-5.0, abs=0.3)
+        assert command(gcs, 21) == 0  # land
+        assert wait_until(lambda: not rt.vehicle.commander.armed, 60)
+        assert rt.vehicle.plant.on_ground
+
+
+def test_bad_datagrams_and_values_never_reach_the_controller():
+    with sitl(speedup=20) as vehicle:
+        gcs = connect(vehicle)
+        gcs.port.sendto(b"\xfd\x09garbage" * 3, gcs.destination_addr)
+        assert command(gcs, 176, 1, 4) == 0
+        assert command(gcs, 400, 1) == 0
+        assert command(gcs, 22, 0, 0, 0, 0, 0, 0, math.nan) != 0  # NaN altitude refused
+        gcs.mav.set_position_target_local_ned_send(0, 1, 1, 1, 0b0000_1111_1111_1000,
+                                                   math.inf, 0.0, -5.0, 0, 0, 0, 0, 0, 0, 0, 0)
+        time.sleep(0.3)
+        state = vehicle.runtime.vehicle.plant.state
+        assert all(math.isfinite(v) for v in state)
+        assert command(gcs, 31337) == mavutil.mavlink.MAV_RESULT_UNSUPPORTED
+
+
+def test_cvpp_sitl_run_subprocess_answers_and_stops_cleanly(tmp_path):
+    log = tmp_path / "run.mcap"
+    with sitl(speedup=10, subprocess_mode=True, log_path=log) as vehicle:
+        gcs = connect(vehicle, timeout_s=30)
+        assert command(gcs, 520, 1) == 0
+        av = gcs.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=5)
+        assert av.capabilities & mavutil.mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    assert vehicle.process.returncode == 0
+    from cvpp_sitl.logtools import open_log
+
+    assert open_log(log) is not None
