@@ -116,6 +116,26 @@ def _commander_config(store: ParamStore) -> CommanderConfig:
     )
 
 
+def config_metadata(config: RunConfig) -> dict[str, str]:
+    """The run's options as MCAP metadata (strings), enough to rebuild it for --resimulate."""
+    fault = config.fault
+    return {
+        "links": ",".join(config.links),
+        "speedup": repr(config.speedup),
+        "seed": str(config.seed),
+        "home": f"{config.home.lat_deg!r},{config.home.lon_deg!r},{config.home.alt_amsl_m!r}",
+        "stuck_prop": "" if fault is None else str(fault.prop),
+        "stuck_angle_rad": "" if fault is None or fault.angle_rad is None
+        else repr(fault.angle_rad),
+        "omega0": "" if config.omega0 is None else str(config.omega0),
+        "duration_s": "" if config.duration_s is None else repr(config.duration_s),
+        "sysid": str(config.sysid),
+        "telemetry_hz": str(config.telemetry_hz),
+        "params_file": config.params_file or "",
+        "command_line": " ".join(config.command_line),
+    }
+
+
 class Runtime:
     """One emulated vehicle on its MAVLink links. ``run()`` until stopped or ``duration_s``."""
 
@@ -149,8 +169,13 @@ class Runtime:
         self._last_wall_heartbeat = -math.inf
         self._sim_at_wall_heartbeat_us = 0
         self.stats = {"commands": 0, "datagrams": 0}
+        self._timing_div = max(1, self.vehicle.sim.control_hz)  # loop timing once per sim second
+        self._timing_wall0 = self.clock()
+        self._timing_sim0_us = 0
         if recorder is not None:
             self._t_params = recorder.topic("/params")
+            self._t_timing = recorder.topic("/loop/timing")
+            recorder.add_metadata("run_config", config_metadata(config))
             recorder.write(self._t_params, 0, {"event": "initial",
                                                "values": self.params.as_dict()})
 
@@ -264,6 +289,22 @@ class Runtime:
             self._send(ep.flush())
         self._wall_heartbeat()
         self._k += 1
+        if self.recorder is not None and self._k % self._timing_div == 0:
+            self._record_timing()
+
+    def _record_timing(self) -> None:
+        """/loop/timing: wall cost per control period, lag behind the deadline, realtime factor."""
+        now = self.clock()
+        wall = now - self._timing_wall0
+        sim_s = (self.vehicle.now_us - self._timing_sim0_us) * 1e-6
+        lag_us = 0.0
+        if self.pacer.speedup > 0.0:
+            lag_us = max(0.0, (now - self.pacer.deadline(self.vehicle.now_us)) * 1e6)
+        self.recorder.write(self._t_timing, self.vehicle.now_us, (
+            wall / self._timing_div * 1e6, lag_us, sim_s / wall if wall > 0 else math.inf,
+            self.pacer.stats.overruns))
+        self._timing_wall0 = now
+        self._timing_sim0_us = self.vehicle.now_us
 
     def _wall_heartbeat(self) -> None:
         """A HEARTBEAT per wall second when simulated time runs slower than the wall clock."""
