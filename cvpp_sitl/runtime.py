@@ -26,16 +26,17 @@ import signal
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from . import __version__
 from .commander import ACCEPTED, DENIED, FAILED, CommanderConfig, Decision
-from .dialect import MavResult, Severity
+from .dialect import MavResult, Packer, Severity, parse_datagram
+from .dialect import mavlink as mav
 from .frames import PX4_DEFAULT_HOME, Home
 from .link import MavlinkEndpoint
 from .link import commands as lc
-from .mission import EventKind, ExecutorConfig
+from .mission import EventKind, ExecutorConfig, Mission, MissionItem, load_mission
 from .pacing import Pacer
 from .params import FaultSpec, NoiseParams, SimParams, WindParams
 from .paramstore import ParamStore, cm_to_m, vehicle_params
@@ -64,8 +65,19 @@ class RunConfig:
     telemetry_hz: int = 50
     command_line: tuple[str, ...] = ()
     params: dict = field(default_factory=dict)  # name -> value overrides
+    # Inputs fixed in simulated time (replay --resimulate and determinism tests, like ArduPilot
+    # SITL scripts): a mission preloaded at start as if uploaded, and an automatic arm + mission
+    # start at a simulated time. See Runtime._preload_mission and Runtime._auto_start.
+    mission: str | None = None  # mission file (QGC .plan or WPL 110), --mission
+    auto_start_s: float | None = None  # simulated time of arm + MISSION_START, --auto-start-s
 
     def __post_init__(self) -> None:
+        if self.auto_start_s is not None:
+            if not (math.isfinite(self.auto_start_s) and self.auto_start_s >= 0.0):
+                raise ValueError(f"--auto-start-s must be a finite number >= 0, got "
+                                 f"{self.auto_start_s!r}")
+            if self.mission is None:
+                raise ValueError("--auto-start-s starts the preloaded mission: give --mission FILE")
         if not (math.isfinite(self.speedup) and self.speedup >= 0.0):
             raise ValueError(f"--speedup must be a finite number >= 0 (0 = as fast as possible),"
                              f" got {self.speedup!r}")
@@ -116,8 +128,11 @@ def _commander_config(store: ParamStore) -> CommanderConfig:
     )
 
 
-def config_metadata(config: RunConfig) -> dict[str, str]:
-    """The run's options as MCAP metadata (strings), enough to rebuild it for --resimulate."""
+def config_metadata(config: RunConfig, mission_text: str = "") -> dict[str, str]:
+    """The run's options as MCAP metadata (strings), enough to rebuild it for --resimulate.
+
+    ``mission_text`` is the content of ``config.mission`` as loaded (the file may change later).
+    """
     fault = config.fault
     return {
         "links": ",".join(config.links),
@@ -133,6 +148,9 @@ def config_metadata(config: RunConfig) -> dict[str, str]:
         "telemetry_hz": str(config.telemetry_hz),
         "params_file": config.params_file or "",
         "command_line": " ".join(config.command_line),
+        "mission": config.mission or "",
+        "mission_text": mission_text,
+        "auto_start_s": "" if config.auto_start_s is None else repr(config.auto_start_s),
     }
 
 
@@ -172,12 +190,20 @@ class Runtime:
         self._timing_div = max(1, self.vehicle.sim.control_hz)  # loop timing once per sim second
         self._timing_wall0 = self.clock()
         self._timing_sim0_us = 0
+        mission, mission_text = None, ""
+        if config.mission is not None:
+            mission = load_mission(config.mission)  # ValueError with a sentence
+            mission_text = Path(config.mission).read_text(encoding="utf-8")
+        self._auto_start_us = (None if config.auto_start_s is None
+                               else round(config.auto_start_s * 1e6))
         if recorder is not None:
             self._t_params = recorder.topic("/params")
             self._t_timing = recorder.topic("/loop/timing")
-            recorder.add_metadata("run_config", config_metadata(config))
+            recorder.add_metadata("run_config", config_metadata(config, mission_text))
             recorder.write(self._t_params, 0, {"event": "initial",
                                                "values": self.params.as_dict()})
+        if mission is not None:
+            self._preload_mission(mission, config.mission, mission_text)
 
     # --- construction ------------------------------------------------------------------------
     def _build_vehicle(self) -> SimVehicle:
@@ -271,6 +297,8 @@ class Runtime:
     def step(self) -> None:
         """One control period of everything (also usable without sockets, in tests)."""
         self._serve_network()
+        if self._auto_start_us is not None and self.vehicle.now_us >= self._auto_start_us:
+            self._auto_start()
         v = self.vehicle
         v.last_gcs_heartbeat_us = self.endpoint.last_gcs_heartbeat_us
         v.control_step()
@@ -359,6 +387,69 @@ class Runtime:
             return
         for link_id, data in out:
             self.transport.send(link_id, data)
+
+    # --- inputs fixed in simulated time (--mission, --auto-start-s) ---------------------------
+    def _preload_mission(self, mission: Mission, source: str, text: str) -> None:
+        """``--mission``: store ``mission`` as if a ground station had uploaded it at start.
+
+        The upload runs through the endpoint's own mission protocol (the same item checks, and
+        ground stations download it as usual) from a local sender on no link (link id -1). Those
+        messages never cross a link: they are neither sent nor logged on /mavlink/*, so a
+        resimulation, which preloads the same mission text, does not see them twice. The mission
+        goes on /mission/items and, as a file, into the log as an attachment.
+        """
+        ep = self.endpoint
+        items = mission.to_wire_items()
+        target = (self.config.sysid, 1)
+        packer = Packer(255, 190)
+        queue = [mav.MAVLink_mission_count_message(*target, len(items),
+                                                   mav.MAV_MISSION_TYPE_MISSION)]
+        commands, texts = [], []
+        hook, ep.on_message = ep.on_message, None
+        try:
+            while queue:
+                commands += ep.receive(packer.pack(queue.pop(0)), -1, self.vehicle.now_us)
+                for _link, data in ep.flush():
+                    for msg in parse_datagram(data)[0]:
+                        kind = msg.get_type()
+                        if kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST") and (
+                                msg.seq < len(items)):
+                            queue.append(_mission_item_int(items[msg.seq], target))
+                        elif kind == "STATUSTEXT":
+                            texts.append(msg.text)
+        finally:
+            ep.on_message = hook
+        uploaded = [c for c in commands if isinstance(c, lc.MissionUploaded)]
+        if not uploaded:
+            raise ValueError(f"{source}: the vehicle refused the mission"
+                             + (f": {'; '.join(texts)}" if texts else ""))
+        self.vehicle.handle(uploaded[-1])
+        if self.recorder is not None:
+            self.recorder.write(self.recorder.topic("/mission/items"), self.vehicle.now_us, {
+                "source": source, "items": [
+                    {k: (None if isinstance(v, float) and math.isnan(v) else v)
+                     for k, v in asdict(item).items()} for item in mission.items]})
+            self.recorder.attach(Path(source).name, text.encode(), "application/json"
+                                 if text.lstrip().startswith("{") else "text/plain")
+
+    def _auto_start(self) -> None:
+        """``--auto-start-s``: arm and start the preloaded mission, as a script would.
+
+        Decided by the vehicle's commander like MAV_CMD_COMPONENT_ARM_DISARM and
+        MAV_CMD_MISSION_START from a ground station, before this period's control step; the
+        outcome goes out as a STATUSTEXT. Nothing crosses a link, so nothing is on /mavlink/in.
+        """
+        self._auto_start_us = None
+        now_us = self.vehicle.now_us
+        origin = lc.Origin(link_id=-1, sysid=self.config.sysid, compid=1, now_us=now_us)
+        for cmd in (lc.Arm(origin=origin), lc.MissionStart(origin=origin)):
+            decision = self.vehicle.handle(cmd)
+            if decision is None or decision.result != ACCEPTED:
+                reason = (decision.text if decision is not None else "") or "refused"
+                self.endpoint.statustext(Severity.WARNING, f"Auto start: {reason}")
+                return
+        self.endpoint.statustext(Severity.INFO, f"Auto start: mission started at "
+                                                f"{now_us * 1e-6:.3f} s")
 
     # --- decisions outside the commander -----------------------------------------------------
     def _decide(self, cmd: lc.Command) -> Decision | None:
@@ -484,3 +575,18 @@ class Runtime:
             "max_lag_s": self.pacer.stats.max_lag_s,
             **self.stats,
         }
+
+
+_GLOBAL_FRAMES = frozenset({mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                            mav.MAV_FRAME_GLOBAL_INT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                            mav.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+                            mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT})
+
+
+def _mission_item_int(item: MissionItem, target: tuple[int, int]) -> mav.MAVLink_message:
+    """MISSION_ITEM_INT of a mission item, as a ground station uploads it (1e7 degrees)."""
+    scale = 1e7 if item.frame in _GLOBAL_FRAMES else 1.0
+    return mav.MAVLink_mission_item_int_message(
+        *target, item.seq, item.frame, item.command, int(item.current), int(item.autocontinue),
+        item.param1, item.param2, item.param3, item.param4, round(item.x * scale),
+        round(item.y * scale), item.z, mav.MAV_MISSION_TYPE_MISSION)
