@@ -37,6 +37,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--param", action="append", metavar="NAME=VALUE", default=[],
                    help="set a parameter at start (repeatable), e.g. SYS_FAILURE_EN=1")
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
+    p.add_argument("--mission", metavar="FILE",
+                   help="QGC .plan or QGC WPL 110 mission, loaded at start as if a ground station "
+                        "had uploaded it (ground stations download it as usual)")
+    p.add_argument("--auto-start-s", type=finite_float, metavar="S",
+                   help="arm and start the --mission at this simulated time, as a script would "
+                        "(inputs fixed in simulated time: the flight is the same at any speedup)")
     p.set_defaults(func=run)
 
 
@@ -57,7 +63,6 @@ def build_runtime(args):
     """The Runtime (with its recorder) that ``args`` of ``cvpp-sitl run`` describe."""
     from ..frames import PX4_DEFAULT_HOME, parse_home
     from ..params import FaultSpec
-    from ..paramstore import ParamError
     from ..recorder import Recorder, default_log_path
     from ..runtime import DEFAULT_LINKS, RunConfig, Runtime
     from ..transport import parse_url
@@ -72,10 +77,17 @@ def build_runtime(args):
     home = parse_home(args.home) if args.home else PX4_DEFAULT_HOME
     fault = None if args.stuck_prop is None else FaultSpec(args.stuck_prop, args.stuck_angle)
     params = dict(_parse_param(t) for t in args.param)
+    if args.auto_start_s is not None and args.mission is None:
+        raise UsageError("--auto-start-s starts the preloaded mission: give --mission FILE")
+    if args.mission is not None:
+        from ..mission import load_mission
+
+        load_mission(args.mission)  # a bad file is a one-line error before anything starts
     config = RunConfig(links=links, speedup=args.speedup, seed=args.seed, home=home,
                        fault=fault, omega0=args.omega0, duration_s=args.duration_s,
                        params_file=args.params, sysid=args.sysid, params=params,
-                       command_line=tuple(sys.argv))
+                       command_line=tuple(sys.argv), mission=args.mission,
+                       auto_start_s=args.auto_start_s)
     log_path = None if (args.log or "").lower() == "none" else (args.log or default_log_path())
     recorder = None
     if log_path is not None:
@@ -85,7 +97,7 @@ def build_runtime(args):
         })
     try:
         return Runtime(config, recorder=recorder)
-    except ParamError as err:
+    except ValueError as err:  # a ParamError, or a mission the vehicle refuses
         if recorder is not None:
             recorder.close()
         raise UsageError(str(err)) from None
