@@ -20,6 +20,7 @@ SIGINT and SIGTERM end the loop cleanly: the recorder finishes a complete, index
 
 from __future__ import annotations
 
+import logging
 import math
 import select
 import signal
@@ -45,6 +46,8 @@ from .vehicle import SimVehicle, VehicleOptions
 
 #: PX4 SITL's two default outputs: the ground station (QGroundControl listens on 14550) and the
 #: offboard API port (MAVSDK listens on 14540).
+log = logging.getLogger(__name__)
+
 DEFAULT_LINKS = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540")
 
 
@@ -370,7 +373,12 @@ class Runtime:
         ep = self.endpoint
         for cmd in ep.receive(datagram, link_id, self.vehicle.now_us):
             self.stats["commands"] += 1
-            decision = self._decide(cmd)
+            try:
+                decision = self._decide(cmd)
+            except Exception as exc:  # noqa: BLE001 - a bug must not take the vehicle down
+                self.stats["command_errors"] = self.stats.get("command_errors", 0) + 1
+                log.exception("deciding on %s failed", type(cmd).__name__)
+                decision = Decision(FAILED, f"{type(cmd).__name__} failed: {exc}")
             if cmd.needs_completion:
                 if decision is None:
                     decision = Decision(MavResult.UNSUPPORTED)

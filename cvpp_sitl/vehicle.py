@@ -68,6 +68,13 @@ def r_star_for(vehicle: VehicleParams, fault: FaultSpec | None, omega0_rad_s: fl
         return math.nan
 
 
+def _zero_spin(vehicle: VehicleParams, c_rad: float) -> bool:
+    try:
+        return analysis.zero_spin_achievable(vehicle, c_rad)
+    except ValueError:  # c outside [c_min, α_sat]: no equilibrium at all
+        return False
+
+
 class SimVehicle:
     """The vehicle: call :meth:`control_step` repeatedly; commands go through :meth:`handle`."""
 
@@ -155,7 +162,10 @@ class SimVehicle:
         f = self.plant.fault
         if f is not None:
             w = self.ctl.omega0_target_rad_s
-            lo, hi = analysis.omega0_interval_rad_s(self.vehicle, f.angle_rad)
+            try:
+                lo, hi = analysis.omega0_interval_rad_s(self.vehicle, f.angle_rad)
+            except ValueError as err:  # c below c_min (eq. (17)): no speed balances it
+                return f"propeller {f.prop} stuck at {f.angle_rad:.3f} rad: {err}"
             if not lo <= w <= hi:
                 return (f"omega0 {w:.1f} rad/s cannot balance propeller {f.prop} stuck at "
                         f"{f.angle_rad:.3f} rad (needs {lo:.1f}..{hi:.1f} rad/s)")
@@ -315,8 +325,7 @@ class SimVehicle:
             r_star_rad_s=r_star_for(self.vehicle, f, w0_target),
             c_dagger_rad=analysis.c_dagger_rad(self.vehicle),
             fault_law_active=f is not None,
-            zero_spin_achievable=(f is not None
-                                  and analysis.zero_spin_achievable(self.vehicle, f.angle_rad)),
+            zero_spin_achievable=f is not None and _zero_spin(self.vehicle, f.angle_rad),
             omega0_auto=self.ctl.omega0_mode == "auto",
             mission_seq=self.commander.mission_seq,
             mission_total=len(self.commander.mission),
