@@ -8,10 +8,16 @@ README quotes them from ``cvpp-sitl bench``.
 
 from __future__ import annotations
 
+import math
 import os
 import platform
+import socket
+import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -104,6 +110,143 @@ def fly_realtime_factor(recorder: bool = True) -> float:
     return _best_rate(3, lambda: square_realtime_factor(recorder))
 
 
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def first_heartbeat_s(repeats: int = 3) -> float:
+    """Wall time from launching ``cvpp-sitl run`` (a new process) to its first HEARTBEAT [s].
+
+    Median of ``repeats`` launches; each listens where the vehicle's udpout link points.
+    """
+    from .dialect import parse_datagram
+    from .testing import stop_process
+
+    samples = []
+    for _ in range(repeats):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.bind(("127.0.0.1", 0))
+            sock.settimeout(0.05)
+            port = sock.getsockname()[1]
+            t0 = time.perf_counter()
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "cvpp_sitl", "run", "--link", f"udpout:127.0.0.1:{port}",
+                 "--log", "none"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            try:
+                got = None
+                while got is None and time.perf_counter() - t0 < 60:
+                    try:
+                        data = sock.recv(65535)
+                    except TimeoutError:
+                        continue
+                    msgs, _ = parse_datagram(data)
+                    if any(m.get_type() == "HEARTBEAT" for m in msgs):
+                        got = time.perf_counter() - t0
+            finally:
+                stop_process(proc)
+            samples.append(math.inf if got is None else got)
+    return statistics.median(samples)
+
+
+def command_ack_latency_ms(n: int = 300) -> dict:
+    """COMMAND_LONG -> COMMAND_ACK wall latency on loopback at speedup 1 [ms]: p50, p99.
+
+    The vehicle runs as a ``cvpp-sitl run`` subprocess; the client sends one command at a time
+    (MAV_CMD_GET_MESSAGE_INTERVAL, answered by the endpoint) and waits for its ACK.
+    """
+    from .dialect import Packer, parse_datagram
+    from .dialect import mavlink as mav
+    from .testing import sitl
+
+    lat = []
+    with sitl(speedup=1.0, subprocess_mode=True) as vehicle, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.settimeout(0.5)
+        addr = ("127.0.0.1", vehicle.port)
+        packer = Packer(255, 190)
+        sock.sendto(packer.pack(mav.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)), addr)
+        time.sleep(0.5)
+        for _ in range(n):
+            frame = packer.pack(mav.MAVLink_command_long_message(
+                1, 1, mav.MAV_CMD_GET_MESSAGE_INTERVAL, 0, mav.MAVLINK_MSG_ID_ATTITUDE,
+                0, 0, 0, 0, 0, 0))
+            t0 = time.perf_counter()
+            sock.sendto(frame, addr)
+            while time.perf_counter() - t0 < 2.0:
+                try:
+                    data = sock.recv(65535)
+                except TimeoutError:
+                    continue
+                msgs, _ = parse_datagram(data)
+                if any(m.get_type() == "COMMAND_ACK" for m in msgs):
+                    lat.append((time.perf_counter() - t0) * 1e3)
+                    break
+            time.sleep(0.005)
+    lat.sort()
+    lost = n - len(lat)
+
+    def pct(p: float) -> float:
+        return lat[min(len(lat) - 1, int(p / 100 * len(lat)))] if lat else math.inf
+
+    return {"p50": pct(50), "p99": pct(99), "n": n, "lost": lost}
+
+
+def square_speedup20_wall_fraction() -> float:
+    """Wall time over simulated time of the 10 m square flown over MAVLink at --speedup 20.
+
+    A pymavlink client uploads missions/square.plan to a ``cvpp-sitl run`` subprocess, arms and
+    starts it, and waits for the disarm after landing; simulated time from SYSTEM_TIME's
+    time_boot_ms. Target: at most 1/15.
+    """
+    from pymavlink import mavutil
+
+    from .dialect import mavlink as mav
+    from .mission import load_mission
+    from .testing import sitl
+
+    mission = load_mission(Path(__file__).resolve().parent.parent / "missions" / "square.plan")
+    with sitl(speedup=20.0, subprocess_mode=True) as vehicle:
+        gcs = mavutil.mavlink_connection(vehicle.connection, source_system=255,
+                                         source_component=190)
+        for _ in range(100):
+            gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
+            if gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2):
+                break
+        wire = mission.to_wire_items()
+        gcs.mav.mission_count_send(1, 1, len(wire), 0)
+        while True:
+            msg = gcs.recv_match(type=["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"],
+                                 blocking=True, timeout=5)
+            if msg is None or msg.get_type() == "MISSION_ACK":
+                break
+            it = wire[msg.seq]
+            gcs.mav.send(mav.MAVLink_mission_item_int_message(
+                1, 1, it.seq, it.frame, it.command, 0, 1, it.param1, it.param2, it.param3,
+                it.param4, round(it.x * 1e7), round(it.y * 1e7), it.z, 0))
+
+        def boot_ms() -> int:
+            m = gcs.recv_match(type="SYSTEM_TIME", blocking=True, timeout=5)
+            return m.time_boot_ms
+
+        gcs.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        gcs.mav.command_long_send(1, 1, mav.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0)
+        t0_wall, t0_sim = time.perf_counter(), boot_ms()
+        armed_seen = False
+        while time.perf_counter() - t0_wall < 120:
+            hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+            gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
+            if hb is None or hb.get_srcSystem() != 1:
+                continue
+            armed = bool(hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+            armed_seen |= armed
+            if armed_seen and not armed:
+                break
+        wall, sim_s = time.perf_counter() - t0_wall, (boot_ms() - t0_sim) * 1e-3
+    return wall / sim_s if sim_s > 0 else math.inf
+
+
 def machine() -> dict:
     return {
         "python": platform.python_version(),
@@ -133,6 +276,10 @@ def run_all(sections: list[tuple[str, Callable[[], object]]] | None = None) -> d
     report: dict = {}
     for key, fn in sections:
         report[key] = fn()
+    if "command_ack_ms" in report:  # the contract's flat keys
+        ack = report.pop("command_ack_ms")
+        report["command_ack_p50_ms"], report["command_ack_p99_ms"] = ack["p50"], ack["p99"]
+        report["command_ack_samples"], report["command_ack_lost"] = ack["n"], ack["lost"]
     report["targets"] = check_targets(report)
     report["machine"] = machine()
     return report
@@ -145,4 +292,7 @@ def default_sections() -> list[tuple[str, Callable[[], object]]]:
         ("recorder_us_per_msg", recorder_us_per_msg),
         ("fly_realtime_factor", fly_realtime_factor),
         ("fly_realtime_factor_no_recorder", lambda: fly_realtime_factor(recorder=False)),
+        ("first_heartbeat_s", first_heartbeat_s),
+        ("command_ack_ms", command_ack_latency_ms),
+        ("square_speedup20_wall_fraction", square_speedup20_wall_fraction),
     ]

@@ -160,11 +160,10 @@ def config_metadata(config: RunConfig, mission_text: str = "") -> dict[str, str]
 class Runtime:
     """One emulated vehicle on its MAVLink links. ``run()`` until stopped or ``duration_s``."""
 
-    def __init__(self, config: RunConfig, *, recorder=None,
-                 clock: Callable[[], float] = time.monotonic, out=sys.stdout):
+    def __init__(self, config: RunConfig, *, recorder=None, transport: Transport | None = None,
+                 clock: Callable[[], float] = time.monotonic):
         self.config = config
         self.clock = clock
-        self.out = out
         self.params = ParamStore()
         if config.params_file and Path(config.params_file).exists():
             self.params.load(config.params_file)
@@ -183,7 +182,7 @@ class Runtime:
         self.endpoint = MavlinkEndpoint(self.params, sysid=config.sysid, compid=1,
                                         on_message=self._on_message if recorder else None)
         self.vehicle = self._build_vehicle()
-        self.transport: Transport | None = None
+        self.transport: Transport | None = transport
         self.pacer = Pacer(config.speedup, clock=clock)
         self._poll_div = max(1, self.vehicle.sim.control_hz // config.telemetry_hz)
         self._k = 0
@@ -259,7 +258,9 @@ class Runtime:
 
     # --- the loop ----------------------------------------------------------------------------
     def open(self) -> None:
-        self.transport = Transport(self.config.links)
+        """Open the sockets of the configured links (unless given at construction)."""
+        if self.transport is None:
+            self.transport = Transport(self.config.links)
 
     def close(self) -> None:
         if self.transport is not None:

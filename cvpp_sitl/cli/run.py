@@ -59,8 +59,11 @@ def _parse_param(text: str) -> tuple[str, float]:
     return name.strip().upper(), number
 
 
-def build_runtime(args):
-    """The Runtime (with its recorder) that ``args`` of ``cvpp-sitl run`` describe."""
+def build_runtime(args, transport=None):
+    """The Runtime (with its recorder) that ``args`` of ``cvpp-sitl run`` describe.
+
+    ``transport``: sockets already open (see :func:`run`), else the runtime opens its own.
+    """
     from ..frames import PX4_DEFAULT_HOME, parse_home
     from ..params import FaultSpec
     from ..recorder import Recorder, default_log_path
@@ -104,12 +107,23 @@ def build_runtime(args):
 
 
 def run(args) -> int:
-    runtime = build_runtime(args)
+    # Open the links first and heartbeat while the vehicle is built (the H∞ design and the
+    # compiled kernels take a second or more): ground stations see the vehicle at once.
+    from ..boot import BootHeartbeat
+    from ..runtime import DEFAULT_LINKS
+    from ..transport import Transport
+
+    links = tuple(args.link) if args.link else DEFAULT_LINKS
     try:
-        runtime.open()
+        transport = Transport(links)
     except OSError as err:
-        runtime.close()
         raise UsageError(str(err)) from None
+    try:
+        with BootHeartbeat(transport, sysid=args.sysid if 1 <= args.sysid <= 255 else 1):
+            runtime = build_runtime(args, transport=transport)
+    except BaseException:
+        transport.close()
+        raise
     print(runtime.connection_help(), flush=True)
     if runtime.recorder is not None:
         print(f"  flight log: {runtime.recorder.path}", flush=True)

@@ -1,0 +1,46 @@
+"""Heartbeats while the vehicle boots: the first HEARTBEAT goes out before the heavy start-up.
+
+Building the vehicle (the offline H∞ design with python-control, numba's compiled kernels) takes
+a second or more; ground stations should see the vehicle at once, as they see ArduPilot while it
+boots. :class:`BootHeartbeat` sends HEARTBEAT (system_status BOOT, the vehicle's identity) on
+every link from a background thread every ``period_s`` of wall time until stopped; the loop then
+takes over. It imports only the codec, so it can start first.
+"""
+
+from __future__ import annotations
+
+import threading
+
+from .dialect import Packer
+from .dialect import mavlink as mav
+
+
+class BootHeartbeat:
+    """Context manager: HEARTBEAT(BOOT) to every link of ``transport`` until the block ends."""
+
+    def __init__(self, transport, sysid: int = 1, period_s: float = 0.5):
+        self.transport = transport
+        self.period_s = period_s
+        self.sent = 0
+        self._packer = Packer(sysid, 1)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="boot-heartbeat", daemon=True)
+
+    def _run(self) -> None:
+        while True:
+            msg = mav.MAVLink_heartbeat_message(
+                type=mav.MAV_TYPE_QUADROTOR, autopilot=mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                base_mode=mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom_mode=0,
+                system_status=mav.MAV_STATE_BOOT, mavlink_version=3)
+            self.transport.send(None, self._packer.pack(msg))
+            self.sent += 1
+            if self._stop.wait(self.period_s):
+                return
+
+    def __enter__(self) -> BootHeartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
