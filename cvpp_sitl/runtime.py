@@ -24,7 +24,6 @@ import logging
 import math
 import select
 import signal
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace

@@ -21,7 +21,8 @@ never leaves one behind.
 
 In pytest, the ``sitl_vehicle`` fixture (:mod:`cvpp_sitl.pytest_plugin`, registered as a
 pytest plugin, so any test in an environment with cvpp-sitl installed can ask for it) does the
-same with defaults: speedup 20, in-process, flight log in the test's ``tmp_path``. ``vehicle.runtime`` (in-process only) gives access to the simulation itself, e.g.
+same with defaults: speedup 20, in-process, flight log in the test's ``tmp_path``.
+``vehicle.runtime`` (in-process only) gives access to the simulation itself, e.g.
 ``vehicle.runtime.vehicle.plant.state`` for assertions on the true state.
 """
 

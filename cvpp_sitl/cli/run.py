@@ -99,7 +99,7 @@ def build_runtime(args, transport=None):
             "speedup": str(args.speedup), "links": ",".join(links), "home": str(home),
         })
     try:
-        return Runtime(config, recorder=recorder)
+        return Runtime(config, recorder=recorder, transport=transport)
     except ValueError as err:  # a ParamError, or a mission the vehicle refuses
         if recorder is not None:
             recorder.close()

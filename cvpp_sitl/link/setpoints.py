@@ -7,7 +7,8 @@ Decodes SET_POSITION_TARGET_LOCAL_NED and SET_POSITION_TARGET_GLOBAL_INT the way
   group is refused. At least one of position and velocity must be used. Acceleration is ignored
   when position or velocity is given, and refused alone (no acceleration control); FORCE_SET
   (which qualifies the acceleration fields) is refused with an acceleration and ignored without
-  one, as ArduCopter does with the common "position only" mask 0x0FF8. Yaw and yaw rate are each used when their ignore bit is clear (both may be given).
+  one, as ArduCopter does with the common "position only" mask 0x0FF8. Yaw and yaw rate are
+  each used when their ignore bit is clear (both may be given).
 - LOCAL_NED frames: ``LOCAL_NED`` (absolute, origin at home), ``LOCAL_OFFSET_NED`` (position
   offset from the current position), ``BODY_NED`` and ``BODY_OFFSET_NED`` (offset and velocity
   rotated by the current heading; ``BODY_OFFSET_NED`` also makes yaw relative to the heading).
