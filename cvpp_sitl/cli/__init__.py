@@ -54,7 +54,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 # Subcommand modules, in the order `--help` lists them.
-SUBCOMMANDS = ("run", "fly", "analyze", "design", "montecarlo", "log", "bench")
+SUBCOMMANDS = ("run", "replay", "fly", "analyze", "design", "montecarlo", "log", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

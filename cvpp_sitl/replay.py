@@ -1,0 +1,710 @@
+"""Replay of a flight log: re-send its telemetry to ground stations, or re-run its simulation.
+
+Two jobs, both behind ``cvpp-sitl replay LOG.mcap``:
+
+1. **Telemetry replay** (:class:`TelemetryReplay`): the messages the vehicle sent
+   (``/mavlink/out``, the raw bytes) go out again over MAVLink links
+   (:class:`cvpp_sitl.transport.Transport`, the same URLs as ``run``), paced by
+   :class:`cvpp_sitl.pacing.Pacer` at ``speedup`` times the recorded simulated time, so a ground
+   station can watch a past flight. By default only what went to every link (telemetry streams,
+   heartbeats, STATUSTEXT) is replayed, not the replies that went to one client (PARAM_VALUE,
+   COMMAND_ACK, mission items: a watcher asked for none of them). The recorded HEARTBEAT comes
+   once per simulated second; when that is rarer than once per wall second (speedup below 1)
+   the latest recorded HEARTBEAT is sent again each wall second, because clients drop a silent
+   vehicle. Every frame gets a fresh, contiguous sequence number (and its CRC recomputed), so a
+   client's link-loss counter sees neither the skipped replies nor the repeated heartbeats;
+   ``resequence=False`` sends the recorded bytes untouched. What clients send is read and
+   ignored.
+
+2. **Resimulation** (:func:`resimulate`): the run is rebuilt from the log, the
+   :class:`~cvpp_sitl.runtime.RunConfig` from the ``run_config`` metadata and the parameters
+   from the first ``/params`` message (``{"event": "initial", ...}``), and a
+   :class:`~cvpp_sitl.runtime.Runtime` without sockets is stepped control period by control
+   period. Every recorded ``/mavlink/in`` message (raw bytes, link id) is fed at its recorded
+   simulated time, before the control period that starts then, which is where the real loop
+   feeds datagrams. The new run is recorded to a temporary MCAP file and its ``/plant/state``
+   stream (or other topics) is compared with the original byte for byte
+   (:func:`compare_logs`): identical, or the first divergence (simulated time, field, both
+   values).
+
+Limits of the resimulation, by construction: it reproduces what depends on simulated time and
+the inputs on ``/mavlink/in``, i.e. everything the vehicle computes; it cannot reproduce what
+depends on the wall clock (``/loop/timing``; the extra wall-clock heartbeats and hence the
+sequence numbers on ``/mavlink/out``). The log holds messages, not datagrams: a datagram that
+carried several messages is fed as one datagram per message (pymavlink, MAVProxy, QGC and
+MAVSDK send one per datagram). A parameter file (``--params``) is replaced by a temporary file
+holding the initial parameters, so MAV_CMD_PREFLIGHT_STORAGE neither reads nor overwrites the
+user's file.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import select
+import signal
+import struct
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pymavlink.generator.mavcrc import x25crc
+
+from . import __version__
+from . import logtools as lt
+from .dialect import mavlink as mav
+from .pacing import Pacer
+from .transport import Transport
+
+__all__ = [
+    "ReplayMessage",
+    "outbound_messages",
+    "ReplayStats",
+    "TelemetryReplay",
+    "Divergence",
+    "TopicComparison",
+    "compare_logs",
+    "ResimResult",
+    "run_config_from_metadata",
+    "resimulate",
+    "STATE_TOPICS",
+]
+
+#: Topics computed from simulated time and the recorded inputs only (no wall clock): what a
+#: resimulation reproduces, and what two runs with the same inputs have byte for byte.
+#: (/mission/items is deterministic too, but names the mission file, which a resimulation
+#: replaces by a temporary copy.)
+STATE_TOPICS = (
+    "/plant/state",
+    "/controller/output",
+    "/estimator/state",
+    "/setpoint",
+    "/analysis/r_star",
+    "/mission/event",
+    "/fault",
+    "/tf",
+    "/pose",
+    "/gps",
+)
+
+_HEARTBEAT_ID = 0
+
+
+# ============================================================================================
+# Telemetry replay
+# ============================================================================================
+
+
+@dataclass(frozen=True)
+class ReplayMessage:
+    """One recorded outbound frame: simulated time [us], link name ("all" or a link id), bytes."""
+
+    now_us: int
+    link: str
+    msg_id: int
+    raw: bytes
+
+
+def outbound_messages(path: str | Path, include_replies: bool = False) -> list[ReplayMessage]:
+    """The ``/mavlink/out`` frames of a log, in order.
+
+    ``include_replies`` False keeps the frames sent to every link (``link == "all"``); True keeps
+    the replies to single clients too. Raises :class:`cvpp_sitl.logtools.LogError` if the file
+    is not a flight log or holds no outbound MAVLink.
+    """
+    log = lt.open_log(path, ["/mavlink/out"])
+    out: list[ReplayMessage] = []
+    for now_us, value in log.json_messages("/mavlink/out"):
+        if not isinstance(value, dict) or "raw" not in value:
+            continue
+        link = str(value.get("link", "all"))
+        if not include_replies and link != "all":
+            continue
+        try:
+            raw = base64.b64decode(value["raw"], validate=True)
+        except (ValueError, TypeError):
+            continue
+        out.append(ReplayMessage(now_us, link, int(value.get("msg_id", -1)), raw))
+    if not out:
+        raise lt.LogError(f"{path} holds no outbound MAVLink (/mavlink/out) to replay")
+    return out
+
+
+def _crc_extra(msg_id: int) -> int | None:
+    cls = mav.mavlink_map.get(msg_id)
+    return None if cls is None else cls.crc_extra
+
+
+def with_sequence(raw: bytes, seq: int) -> bytes:
+    """``raw`` (one MAVLink 1 or 2 frame) with sequence number ``seq`` and its CRC recomputed.
+
+    Frames that cannot be rewritten (unknown message id, signed, not a whole frame) come back
+    unchanged.
+    """
+    if len(raw) >= 12 and raw[0] == 0xFD:  # MAVLink 2: magic len incompat compat seq sys comp id3
+        header, seq_at, msg_id = 10, 4, raw[7] | raw[8] << 8 | raw[9] << 16
+        if raw[2] & 0x01:  # signed: the signature covers the sequence number
+            return raw
+    elif len(raw) >= 8 and raw[0] == 0xFE:  # MAVLink 1: magic len seq sys comp id
+        header, seq_at, msg_id = 6, 2, raw[5]
+    else:
+        return raw
+    end = header + raw[1]
+    extra = _crc_extra(msg_id)
+    if extra is None or len(raw) < end + 2:
+        return raw
+    frame = bytearray(raw)
+    frame[seq_at] = seq & 0xFF
+    crc = x25crc(bytes(frame[1:end]))
+    crc.accumulate(bytes([extra]))
+    frame[end : end + 2] = struct.pack("<H", crc.crc)
+    return bytes(frame)
+
+
+@dataclass
+class ReplayStats:
+    """What a telemetry replay did. Times are simulated [s] (of the log)."""
+
+    messages: int = 0  # frames in the replay
+    sent: int = 0  # frames sent (to every link)
+    heartbeats_added: int = 0  # repeated HEARTBEATs, for clients at slow speedups
+    datagrams_ignored: int = 0  # what clients sent
+    start_s: float = 0.0
+    end_s: float = 0.0  # simulated time of the last frame sent
+    stopped: bool = False  # ended by a signal or request_stop(), not by the end of the log
+    overruns: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "messages": self.messages,
+            "sent": self.sent,
+            "heartbeats_added": self.heartbeats_added,
+            "datagrams_ignored": self.datagrams_ignored,
+            "start_s": self.start_s,
+            "end_s": self.end_s,
+            "stopped": self.stopped,
+            "pacing_overruns": self.overruns,
+        }
+
+
+class TelemetryReplay:
+    """Send recorded frames over MAVLink links at ``speedup`` x the recorded simulated time.
+
+    Lifecycle: construct -> :meth:`open` (binds the sockets; :meth:`bound_links` then gives the
+    ports) -> :meth:`run` (until the end of the log, SIGINT/SIGTERM or :meth:`request_stop`;
+    closes the sockets). ``speedup`` 0 sends as fast as possible. ``heartbeat_period_s`` is the
+    wall-clock period of the repeated HEARTBEAT.
+    """
+
+    def __init__(
+        self,
+        messages: Sequence[ReplayMessage],
+        links: Sequence[str],
+        speedup: float = 1.0,
+        *,
+        resequence: bool = True,
+        heartbeat_period_s: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not links:
+            raise ValueError("at least one --link is needed")
+        if not messages:
+            raise ValueError("nothing to replay: no messages")
+        self.messages = list(messages)
+        self.links = tuple(links)
+        self.pacer = Pacer(speedup, clock=clock)  # ValueError for a bad speedup
+        self.resequence = resequence
+        self.heartbeat_period_s = heartbeat_period_s
+        self.clock = clock
+        self.transport: Transport | None = None
+        self.stop_requested = False
+        self.stats = ReplayStats(messages=len(self.messages))
+        self._seq = 0
+        self._last_heartbeat: bytes | None = None
+        self._last_heartbeat_wall = -math.inf
+
+    def open(self) -> None:
+        """Open the sockets (OSError naming the URL if one cannot be opened)."""
+        self.transport = Transport(self.links)
+
+    def bound_links(self) -> list[str]:
+        """The link URLs with the ports actually bound (after :meth:`open`)."""
+        if self.transport is None:
+            return list(self.links)
+        return [
+            cfg if url.kind == "udpout" else f"{url.kind}:{addr[0]}:{addr[1]}"
+            for cfg, (url, addr) in zip(self.links, self.transport.local_addresses(), strict=True)
+        ]
+
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+            self.transport = None
+
+    def request_stop(self, *_args: object) -> None:
+        self.stop_requested = True
+
+    def run(self, install_signals: bool = True) -> ReplayStats:
+        """Replay everything (or until stopped); returns the statistics."""
+        if self.transport is None:
+            self.open()
+        old = {}
+        if install_signals:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old[sig] = signal.signal(sig, self.request_stop)
+        st = self.stats
+        try:
+            st.start_s = self.messages[0].now_us * 1e-6
+            self.pacer.start(self.messages[0].now_us)
+            for m in self.messages:
+                if self.stop_requested:
+                    break
+                self.pacer.wait(m.now_us, self._wait)
+                if self.stop_requested:
+                    break
+                self._send(m.raw)
+                st.end_s = m.now_us * 1e-6
+                if m.msg_id == _HEARTBEAT_ID:
+                    self._last_heartbeat = m.raw
+                    self._last_heartbeat_wall = self.clock()
+            st.stopped = self.stop_requested
+        finally:
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
+            st.overruns = self.pacer.stats.overruns
+            self.close()
+        return st
+
+    def _send(self, raw: bytes) -> None:
+        if self.resequence:
+            raw = with_sequence(raw, self._seq)
+            self._seq = (self._seq + 1) % 256
+        self.transport.send(None, raw)
+        self.stats.sent += 1
+
+    def _wait(self, timeout_s: float) -> None:
+        """Spend up to ``timeout_s`` waiting: drop what clients send, keep heartbeats going."""
+        now = self.clock()
+        due_hb = self._last_heartbeat_wall + self.heartbeat_period_s
+        timeout_s = max(0.0, min(timeout_s, 0.2, due_hb - now))  # 0.2 s: notice signals soon
+        try:
+            readable, _, _ = select.select(self.transport.fileno_list(), [], [], timeout_s)
+        except InterruptedError:
+            readable = []
+        if readable:
+            self.stats.datagrams_ignored += len(self.transport.recv_all())
+        now = self.clock()
+        if self._last_heartbeat is not None and now >= due_hb:
+            self._send(self._last_heartbeat)
+            self.stats.heartbeats_added += 1
+            self._last_heartbeat_wall = now
+
+
+# ============================================================================================
+# Comparison of two logs
+# ============================================================================================
+
+
+@dataclass(frozen=True)
+class Divergence:
+    """Where two message streams first differ.
+
+    ``index`` is the 0-based message index within the topic, ``now_us`` its simulated time,
+    ``field`` the first differing field (``pos_enu_m[2]``), ``"log_time"`` (the message times
+    differ) or ``"message count"`` (one stream is a prefix of the other; the values are then
+    the counts).
+    """
+
+    index: int
+    now_us: int
+    field: str
+    original: Any
+    other: Any
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "index": self.index,
+            "t_s": self.now_us * 1e-6,
+            "now_us": self.now_us,
+            "field": self.field,
+            "original": _jsonable(self.original),
+            "other": _jsonable(self.other),
+        }
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return repr(v)
+    if isinstance(v, bytes):
+        return v.hex()
+    if isinstance(v, tuple):
+        return [_jsonable(x) for x in v]
+    return v
+
+
+@dataclass(frozen=True)
+class TopicComparison:
+    """One topic of two logs, compared message by message (log time and data bytes)."""
+
+    topic: str
+    original_count: int
+    other_count: int
+    divergence: Divergence | None
+
+    @property
+    def identical(self) -> bool:
+        return self.divergence is None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "topic": self.topic,
+            "identical": self.identical,
+            "original_messages": self.original_count,
+            "other_messages": self.other_count,
+            "divergence": None if self.divergence is None else self.divergence.to_dict(),
+        }
+
+    def describe(self, names: tuple[str, str] = ("original", "resimulated")) -> str:
+        if self.divergence is None:
+            return f"{self.topic}: identical ({self.original_count} messages)"
+        d = self.divergence
+        if d.field == "message count":
+            return (
+                f"{self.topic}: the first {d.index} messages are identical, then the "
+                f"{names[0]} has {d.original} messages and the {names[1]} {d.other} "
+                f"(at t = {d.now_us * 1e-6:.6f} s)"
+            )
+        return (
+            f"{self.topic}: diverges at message {d.index}, t = {d.now_us * 1e-6:.6f} s: "
+            f"{d.field} = {_short(d.original)} ({names[0]}) vs {_short(d.other)} ({names[1]})"
+        )
+
+
+def _short(v: Any, limit: int = 160) -> str:
+    text = repr(v)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _flat(decoded: dict[str, Any]) -> list[tuple[str, Any]]:
+    out = []
+    for name, value in decoded.items():
+        if isinstance(value, tuple | list):
+            out.extend((f"{name}[{i}]", v) for i, v in enumerate(value))
+        else:
+            out.append((name, value))
+    return out
+
+
+def _first_field(log_a: lt.Log, cid_a: int, a: bytes, log_b: lt.Log, cid_b: int, b: bytes):
+    """(field, value in a, value in b) of the first difference between two message payloads."""
+    da, db = log_a.decode(cid_a, a), log_b.decode(cid_b, b)
+    if isinstance(da, dict) and isinstance(db, dict):
+        fa = _flat(da) if not _is_json(log_a, cid_a) else list(da.items())
+        fb = dict(_flat(db) if not _is_json(log_b, cid_b) else list(db.items()))
+        for name, va in fa:
+            if name not in fb:
+                return name, va, None
+            if repr(va) != repr(fb[name]):  # repr: tells -0.0 from 0.0, equal for NaN
+                return name, va, fb[name]
+        for name in fb:
+            if name not in da:
+                return name, None, fb[name]
+    for i, (x, y) in enumerate(zip(a, b, strict=False)):
+        if x != y:
+            return f"byte {i}", x, y
+    return "length", len(a), len(b)
+
+
+def _is_json(log: lt.Log, cid: int) -> bool:
+    return log.scan.channels[cid].message_encoding == "json"
+
+
+def _compare_topic(log_a: lt.Log, log_b: lt.Log, topic: str) -> TopicComparison:
+    cid_a = log_a.scan.topic_channels().get(topic)
+    cid_b = log_b.scan.topic_channels().get(topic)
+    rows_a = log_a.rows(cid_a) if cid_a is not None else []
+    rows_b = log_b.rows(cid_b) if cid_b is not None else []
+    for i, ((ta, a), (tb, b)) in enumerate(zip(rows_a, rows_b, strict=False)):
+        if ta != tb:
+            return TopicComparison(
+                topic,
+                len(rows_a),
+                len(rows_b),
+                Divergence(i, min(ta, tb) // 1000, "log_time", ta // 1000, tb // 1000),
+            )
+        if a != b:
+            name, va, vb = _first_field(log_a, cid_a, a, log_b, cid_b, b)
+            return TopicComparison(
+                topic, len(rows_a), len(rows_b), Divergence(i, ta // 1000, name, va, vb)
+            )
+    if len(rows_a) != len(rows_b):
+        n = min(len(rows_a), len(rows_b))
+        longer = rows_a if len(rows_a) > n else rows_b
+        return TopicComparison(
+            topic,
+            len(rows_a),
+            len(rows_b),
+            Divergence(n, longer[n][0] // 1000, "message count", len(rows_a), len(rows_b)),
+        )
+    return TopicComparison(topic, len(rows_a), len(rows_b), None)
+
+
+def compare_logs(
+    original: str | Path | lt.Log,
+    other: str | Path | lt.Log,
+    topics: Iterable[str] = ("/plant/state",),
+) -> list[TopicComparison]:
+    """Compare ``topics`` of two logs message by message (log time and data bytes, in order).
+
+    A topic missing from a log counts as an empty stream. Paths or :class:`~logtools.Log` objects.
+    """
+    topics = list(topics)
+    log_a = original if isinstance(original, lt.Log) else lt.open_log(original, topics)
+    log_b = other if isinstance(other, lt.Log) else lt.open_log(other, topics)
+    return [_compare_topic(log_a, log_b, t) for t in topics]
+
+
+# ============================================================================================
+# Resimulation
+# ============================================================================================
+
+
+@dataclass
+class ResimResult:
+    """Outcome of :func:`resimulate`. ``identical`` when every compared topic is identical."""
+
+    path: Path
+    comparisons: list[TopicComparison]
+    inbound_messages: int = 0  # /mavlink/in messages fed
+    late_inbound: int = 0  # fed later than their recorded time (not on a control period start)
+    sim_time_s: float = 0.0  # simulated time the resimulation reached
+    wall_s: float = 0.0
+    original_complete: bool = True  # the original file was closed cleanly
+    log_version: str = ""
+    out_path: Path | None = None  # the resimulated log, when kept
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def identical(self) -> bool:
+        return all(c.identical for c in self.comparisons)
+
+    def to_dict(self) -> dict[str, Any]:
+        first = self.comparisons[0]
+        return {
+            "log": str(self.path),
+            "identical": self.identical,
+            "topic": first.topic,
+            "messages": first.original_count,
+            "divergence": None if first.divergence is None else first.divergence.to_dict(),
+            "topics": {c.topic: c.to_dict() for c in self.comparisons},
+            "inbound_messages": self.inbound_messages,
+            "late_inbound_messages": self.late_inbound,
+            "sim_time_s": self.sim_time_s,
+            "wall_s": self.wall_s,
+            "realtime_factor": self.sim_time_s / self.wall_s if self.wall_s > 0 else None,
+            "original_complete": self.original_complete,
+            "log_version": self.log_version,
+            "version": __version__,
+            "resimulated_log": None if self.out_path is None else str(self.out_path),
+            "notes": list(self.notes),
+        }
+
+    def describe(self) -> str:
+        lines = [c.describe() for c in self.comparisons]
+        if len(self.comparisons) == 1 and self.identical:
+            lines = [f"identical ({self.comparisons[0].original_count} messages)"]
+        lines.append(
+            f"resimulated {self.sim_time_s:.3f} s with {self.inbound_messages} inbound MAVLink "
+            f"messages in {self.wall_s:.1f} s"
+        )
+        lines.extend(f"note: {n}" for n in self.notes)
+        return "\n".join(lines)
+
+
+def _meta(scan: lt.Scan, name: str) -> dict[str, str] | None:
+    found = [data for n, data in scan.metadata if n == name]
+    return found[-1] if found else None
+
+
+def run_config_from_metadata(meta: dict[str, str]):
+    """A :class:`~cvpp_sitl.runtime.RunConfig` from the ``run_config`` metadata record.
+
+    Keeps the recorded links (a resimulation opens no socket), the mission file path as
+    recorded (the caller replaces it by the recorded text) and no parameter overrides (the
+    caller sets the recorded initial values). ValueError naming the key if one is unreadable.
+    """
+    from .frames import Home
+    from .params import FaultSpec
+    from .runtime import DEFAULT_LINKS, RunConfig
+
+    def get(key: str, conv, default=None):
+        text = meta.get(key, "")
+        if text == "":
+            return default
+        try:
+            return conv(text)
+        except (TypeError, ValueError) as err:
+            raise ValueError(
+                f"run_config metadata: {key} = {text!r} is unreadable ({err})"
+            ) from None
+
+    def home(text: str) -> Home:
+        lat, lon, alt = (float(v) for v in text.split(","))
+        return Home(lat, lon, alt)
+
+    def omega0(text: str) -> float | str:
+        return "auto" if text == "auto" else float(text)
+
+    prop = get("stuck_prop", int)
+    fault = None if prop is None else FaultSpec(prop, get("stuck_angle_rad", float))
+    links = tuple(u for u in meta.get("links", "").split(",") if u) or DEFAULT_LINKS
+    return RunConfig(
+        links=links,
+        speedup=get("speedup", float, 1.0),
+        seed=get("seed", int, 0),
+        home=get("home", home) or RunConfig().home,
+        fault=fault,
+        omega0=get("omega0", omega0),
+        duration_s=get("duration_s", float),
+        params_file=meta.get("params_file") or None,
+        sysid=get("sysid", int, 1),
+        telemetry_hz=get("telemetry_hz", int, 50),
+        command_line=tuple(meta.get("command_line", "").split()),
+        mission=meta.get("mission") or None,
+        auto_start_s=get("auto_start_s", float),
+    )
+
+
+def resimulate(
+    path: str | Path,
+    *,
+    topics: Sequence[str] = ("/plant/state",),
+    out_path: str | Path | None = None,
+) -> ResimResult:
+    """Re-run the simulation of ``path`` from its recorded inputs and compare ``topics``.
+
+    See the module docstring. ``out_path`` keeps the resimulated log there (default: a
+    temporary file, deleted). Raises :class:`cvpp_sitl.logtools.LogError` (a ValueError) for a
+    file that is not a ``cvpp-sitl run`` log with what a resimulation needs.
+    """
+    from dataclasses import replace
+
+    from .paramstore import ParamStore
+    from .recorder import Recorder
+    from .runtime import Runtime
+
+    path = Path(path)
+    topics = list(topics)
+    if not topics:
+        raise ValueError("compare at least one topic")
+    original = lt.open_log(path, [*topics, "/mavlink/in", "/params"])
+    scan = original.scan
+    meta = _meta(scan, "run_config")
+    if meta is None:
+        raise lt.LogError(
+            f"{path} has no run_config metadata: only logs of `cvpp-sitl run` can be resimulated"
+        )
+    initial = next(
+        (
+            v["values"]
+            for _, v in original.json_messages("/params")
+            if isinstance(v, dict)
+            and v.get("event") == "initial"
+            and isinstance(v.get("values"), dict)
+        ),
+        None,
+    )
+    if initial is None:
+        raise lt.LogError(f"{path} has no initial parameters (first /params message)")
+    state_cid = scan.topic_channels().get(topics[0])
+    if state_cid is None or not original.rows(state_cid):
+        raise lt.LogError(f"{path} has no {topics[0]} messages to compare")
+    end_us = original.rows(state_cid)[-1][0] // 1000  # the last one (a reboot restarts time)
+    inbound = []
+    for now_us, v in original.json_messages("/mavlink/in"):
+        try:
+            raw = base64.b64decode(v["raw"], validate=True)
+            link = int(v["link"])
+        except (KeyError, TypeError, ValueError):
+            raise lt.LogError(
+                f"{path}: unreadable /mavlink/in message at {now_us * 1e-6:.6f} s"
+            ) from None
+        inbound.append((now_us, raw, link))
+
+    result = ResimResult(path=path, comparisons=[], original_complete=scan.complete)
+    result.log_version = (_meta(scan, "cvpp_sitl") or {}).get("cvpp_sitl_version", "")
+    if result.log_version and result.log_version != __version__:
+        result.notes.append(
+            f"log written by cvpp-sitl {result.log_version}, resimulated with {__version__}"
+        )
+    if not scan.complete:
+        result.notes.append(
+            f"the original log is incomplete ({scan.problem}); compared up to its last message"
+        )
+    config = run_config_from_metadata(meta)
+    wall0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="cvpp-resim-") as tmp:
+        changes: dict[str, Any] = {"speedup": 0.0, "duration_s": None, "params": dict(initial)}
+        if config.mission is not None:
+            mission_file = Path(tmp) / (Path(config.mission).name or "mission.plan")
+            mission_file.write_text(meta.get("mission_text", ""), encoding="utf-8")
+            changes["mission"] = str(mission_file)
+        if config.params_file is not None:
+            params_file = Path(tmp) / "params.parm"
+            store = ParamStore()
+            for name, value in initial.items():
+                store.set(name, value)
+            store.save(params_file)
+            changes["params_file"] = str(params_file)
+            result.notes.append(
+                "the parameter file was replaced by a temporary copy of the initial parameters"
+            )
+        config = replace(config, **changes)
+        out = Path(out_path) if out_path is not None else Path(tmp) / "resim.mcap"
+        recorder = Recorder(out, metadata={"command": "replay --resimulate", "source": str(path)})
+        try:
+            runtime = Runtime(config, recorder=recorder, clock=lambda: 0.0)
+        except ValueError as err:
+            recorder.close()
+            raise lt.LogError(f"{path}: cannot rebuild the run: {err}") from None
+        try:
+            restored = runtime.params.as_dict()
+            off = [n for n, v in initial.items() if n in restored and restored[n] != v]
+            if off:
+                result.notes.append("parameters not restored exactly: " + ", ".join(off[:10]))
+            # as Runtime.run() does before its loop
+            runtime.endpoint.heartbeat()
+            runtime.endpoint.flush()
+            for now_us, raw, link in inbound:
+                while runtime.vehicle.now_us < now_us:
+                    runtime.step()
+                if runtime.vehicle.now_us != now_us:
+                    result.late_inbound += 1
+                runtime.feed(raw, link)
+            while runtime.vehicle.now_us < end_us:
+                runtime.step()
+            result.inbound_messages = len(inbound)
+            result.sim_time_s = runtime.vehicle.now_us * 1e-6
+        finally:
+            runtime.close()
+        result.wall_s = time.perf_counter() - wall0
+        if recorder.error:
+            raise lt.LogError(f"resimulation log: {recorder.error}")
+        if result.late_inbound:
+            result.notes.append(
+                f"{result.late_inbound} inbound messages have times that are no "
+                "control period start; fed at the next one"
+            )
+        result.comparisons = compare_logs(original, lt.open_log(out, topics), topics)
+        if out_path is not None:
+            result.out_path = out
+    return result
+
+
+def format_json(obj: Any) -> str:
+    """One JSON line (``--json``)."""
+    return json.dumps(obj, separators=(", ", ": "), allow_nan=False, default=str)
