@@ -4,15 +4,15 @@ Building the vehicle (the offline H∞ design with python-control, numba's compi
 a second or more; ground stations should see the vehicle at once, as they see ArduPilot while it
 boots. :class:`BootHeartbeat` sends HEARTBEAT (system_status BOOT, the vehicle's identity) on
 every link from a background thread every ``period_s`` of wall time until stopped; the loop then
-takes over. It imports only the codec, so it can start first.
+takes over. It uses pymavlink's ``minimal`` dialect (HEARTBEAT has the same id and CRC in every
+dialect), which loads in a few milliseconds where the full codec takes a few hundred.
 """
 
 from __future__ import annotations
 
 import threading
 
-from .dialect import Packer
-from .dialect import mavlink as mav
+from pymavlink.dialects.v20 import minimal as mav
 
 
 class BootHeartbeat:
@@ -22,7 +22,7 @@ class BootHeartbeat:
         self.transport = transport
         self.period_s = period_s
         self.sent = 0
-        self._packer = Packer(sysid, 1)
+        self._mav = mav.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="boot-heartbeat", daemon=True)
 
@@ -32,7 +32,8 @@ class BootHeartbeat:
                 type=mav.MAV_TYPE_QUADROTOR, autopilot=mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
                 base_mode=mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom_mode=0,
                 system_status=mav.MAV_STATE_BOOT, mavlink_version=3)
-            self.transport.send(None, self._packer.pack(msg))
+            self.transport.send(None, bytes(msg.pack(self._mav)))
+            self._mav.seq = (self._mav.seq + 1) % 256
             self.sent += 1
             if self._stop.wait(self.period_s):
                 return

@@ -36,6 +36,7 @@ from .dialect import CopterMode
 from .frames import Home
 from .link import commands as lc
 from .mission import (
+    EventKind,
     ExecutorConfig,
     MissionEvent,
     MissionExecutor,
@@ -64,7 +65,7 @@ _HOLD_MODES = frozenset({CopterMode.LOITER, CopterMode.BRAKE, CopterMode.STABILI
 class CommanderConfig:
     """Settings of the mode logic (mirrored by parameters of the same meaning)."""
 
-    disarm_delay_s: float = 10.0  # DISARM_DELAY: armed on the ground without takeoff
+    disarm_delay_s: float = 10.0  # DISARM_DELAY: armed on the ground without takeoff; 0 = never
     guided_timeout_s: float = 3.0  # a GUIDED velocity target expires after this long
     takeoff_speed_m_s: float = 1.0  # GUIDED takeoff climb rate
     fs_gcs_enable: int = 0  # FS_GCS_ENABLE: 0 off, 1 RTL, 5 LAND
@@ -72,8 +73,11 @@ class CommanderConfig:
     airborne_altitude_m: float = 0.3  # above this (and off the ground) the vehicle is flying
 
     def __post_init__(self) -> None:
-        for name in ("disarm_delay_s", "guided_timeout_s", "takeoff_speed_m_s",
-                     "fs_gcs_timeout_s", "airborne_altitude_m"):
+        if not (math.isfinite(self.disarm_delay_s) and self.disarm_delay_s >= 0.0):
+            raise ValueError(f"disarm_delay_s must be a finite number >= 0 (0 = off), "
+                             f"got {self.disarm_delay_s!r}")
+        for name in ("guided_timeout_s", "takeoff_speed_m_s", "fs_gcs_timeout_s",
+                     "airborne_altitude_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
@@ -113,6 +117,7 @@ class Commander:
         self.failsafe = False
         self.mission: tuple[MissionItem, ...] = ()
         self.mission_seq = 0  # wire seq of the current mission item, 0 = none
+        self.mission_finished = False  # the mission ran to its end (MISSION_STATE_COMPLETE)
         self._executor: MissionExecutor | None = None  # AUTO, RTL and LAND
         self._executor_is_mission = False
         self._guided: _GuidedTarget | None = None
@@ -270,6 +275,7 @@ class Commander:
     def _on_MissionUploaded(self, cmd: lc.MissionUploaded, now_us, view, prearm_failure):
         self.mission = tuple(cmd.items)
         self.mission_seq = self.mission[0].seq if self.mission else 0
+        self.mission_finished = False
         if self.mission_active:  # ArduCopter: a new mission while in AUTO restarts it
             self._start_mission(now_us)
         return Decision(ACCEPTED)
@@ -277,6 +283,7 @@ class Commander:
     def _on_MissionCleared(self, cmd, now_us, view, prearm_failure):
         self.mission = ()
         self.mission_seq = 0
+        self.mission_finished = False
         if self.mission_active:
             self._enter_mode(CopterMode.LOITER, now_us, view)
         return Decision(ACCEPTED)
@@ -285,6 +292,7 @@ class Commander:
         if not self.mission:
             return Decision(DENIED, "Set current: no mission")
         self.mission_seq = self._clamp_seq(cmd.seq)
+        self.mission_finished = False
         if self.mission_active:
             self._executor.set_current(self.mission_seq, now_us)
         return Decision(ACCEPTED)
@@ -318,6 +326,7 @@ class Commander:
         self._executor = MissionExecutor(self.mission, self.home, self.executor_config,
                                          start_seq=start)
         self._executor_is_mission = True
+        self.mission_finished = False
         self._took_off = True
         self._armed_on_ground_since_us = None
 
@@ -342,8 +351,8 @@ class Commander:
         if sp.landed_request_disarm:
             self._disarm("Landed: disarming")
             return None
-        # Auto-disarm: armed on the ground, never taken off, for DISARM_DELAY.
-        if view.on_ground and not self._took_off:
+        # Auto-disarm: armed on the ground, never taken off, for DISARM_DELAY (0 = never).
+        if view.on_ground and not self._took_off and self.config.disarm_delay_s > 0.0:
             if self._armed_on_ground_since_us is None:
                 self._armed_on_ground_since_us = now_us
             elif now_us - self._armed_on_ground_since_us >= self.config.disarm_delay_s * 1e6:
@@ -359,6 +368,8 @@ class Commander:
             for event in self._executor.pop_events():
                 if self._executor_is_mission:
                     self._events.append(event)
+                    if event.kind == EventKind.MISSION_COMPLETE:
+                        self.mission_finished = True
             if self._executor_is_mission and self._executor.current_seq is not None:
                 self.mission_seq = self._executor.current_seq
             return sp

@@ -40,14 +40,10 @@ from .mission import EventKind, ExecutorConfig, Mission, MissionItem, load_missi
 from .pacing import Pacer
 from .params import FaultSpec, NoiseParams, SimParams, WindParams
 from .paramstore import ParamStore, cm_to_m, vehicle_params
-from .transport import Transport
+from .transport import DEFAULT_LINKS, Transport
 from .vehicle import SimVehicle, VehicleOptions
 
-#: PX4 SITL's two default outputs: the ground station (QGroundControl listens on 14550) and the
-#: offboard API port (MAVSDK listens on 14540).
 log = logging.getLogger(__name__)
-
-DEFAULT_LINKS = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540")
 
 
 @dataclass(frozen=True)
@@ -123,7 +119,7 @@ def _executor_config(store: ParamStore) -> ExecutorConfig:
 
 def _commander_config(store: ParamStore) -> CommanderConfig:
     return CommanderConfig(
-        disarm_delay_s=max(float(store.get("DISARM_DELAY")), 0.1),
+        disarm_delay_s=float(store.get("DISARM_DELAY")),
         fs_gcs_enable=int(store.get("FS_GCS_ENABLE")) if store.get("FS_GCS_ENABLE") in (0, 1, 5)
         else 1,
         fs_gcs_timeout_s=float(store.get("FS_GCS_TIMEOUT")),

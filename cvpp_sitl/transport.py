@@ -29,9 +29,11 @@ import socket
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-from .dialect import StreamFramer
+__all__ = ["DEFAULT_LINKS", "LinkUrl", "parse_url", "Transport", "TransportStats", "LinkInfo"]
 
-__all__ = ["LinkUrl", "parse_url", "Transport", "TransportStats", "LinkInfo"]
+#: PX4 SITL's two default outputs: the ground station (QGroundControl listens on 14550) and the
+#: offboard API port (MAVSDK listens on 14540).
+DEFAULT_LINKS = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540")
 
 _KINDS = {"udpout": "udpout", "udpin": "udpin", "udp": "udpin", "tcpin": "tcpin"}
 _MAX_DATAGRAM = 65535
@@ -121,11 +123,18 @@ class LinkInfo:
     remote: tuple[str, int]
 
 
+def _new_framer():
+    # The codec loads only when a TCP client connects: UDP-only start-up stays light.
+    from .dialect import StreamFramer
+
+    return StreamFramer()
+
+
 @dataclass
 class _TcpClient:
     sock: socket.socket
     info: LinkInfo
-    framer: StreamFramer = field(default_factory=StreamFramer)
+    framer: object = field(default_factory=_new_framer)  # dialect.StreamFramer
     out: bytearray = field(default_factory=bytearray)
 
 

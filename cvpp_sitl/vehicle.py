@@ -330,6 +330,7 @@ class SimVehicle:
             mission_seq=self.commander.mission_seq,
             mission_total=len(self.commander.mission),
             mission_active=self.commander.mission_active,
+            mission_finished=self.commander.mission_finished,
             prearm_ok=self.prearm_failure() is None,
             throttle_pct=float(np.clip(100.0 * np.mean(np.abs(cmd))
                                        / self.vehicle.pitch_limit_rad, 0.0, 100.0)),

@@ -273,14 +273,6 @@ def test_mission_raw_square_plan_upload_download_fly_and_track(tmp_path):
     assert pos[-1, 2] == pytest.approx(0.0, abs=0.05)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "vehicle never reports MISSION_CURRENT.mission_state = MISSION_STATE_COMPLETE "
-        "(VehicleSnapshot.mission_finished is never set), which MAVSDK 4's "
-        "MissionRaw.is_mission_finished() needs"
-    ),
-)
 def test_mission_raw_is_mission_finished_after_landing():
     with sitl(speedup=20, args=FLIGHT_ARGS) as vehicle, ground_station(vehicle) as gcs:
         rt, mission = vehicle.runtime, gcs.mission

@@ -57,19 +57,22 @@ class _Parser(argparse.ArgumentParser):
 SUBCOMMANDS = ("run", "replay", "fly", "analyze", "design", "montecarlo", "log", "bench")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The full parser, or (``only``) one with just that subcommand, which imports only its
+    module: ``cvpp-sitl run`` then starts without loading what the other subcommands need."""
     from .. import __version__
 
     parser = _Parser(prog="cvpp-sitl", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"cvpp-sitl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    for name in SUBCOMMANDS:
+    for name in SUBCOMMANDS if only is None else (only,):
         importlib.import_module(f"{__name__}.{name}").add_parser(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(only=argv[0] if argv and argv[0] in SUBCOMMANDS else None)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -67,8 +67,8 @@ def build_runtime(args, transport=None):
     from ..frames import PX4_DEFAULT_HOME, parse_home
     from ..params import FaultSpec
     from ..recorder import Recorder, default_log_path
-    from ..runtime import DEFAULT_LINKS, RunConfig, Runtime
-    from ..transport import parse_url
+    from ..runtime import RunConfig, Runtime
+    from ..transport import DEFAULT_LINKS, parse_url
 
     if (args.stuck_prop is None) != (args.stuck_angle is None):
         raise UsageError("--stuck-prop and --stuck-angle go together")
@@ -110,8 +110,7 @@ def run(args) -> int:
     # Open the links first and heartbeat while the vehicle is built (the H∞ design and the
     # compiled kernels take a second or more): ground stations see the vehicle at once.
     from ..boot import BootHeartbeat
-    from ..runtime import DEFAULT_LINKS
-    from ..transport import Transport
+    from ..transport import DEFAULT_LINKS, Transport
 
     links = tuple(args.link) if args.link else DEFAULT_LINKS
     try:
