@@ -29,7 +29,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from . import analysis
 from . import plant as pl
 from .controller import ControllerConfig, ControllerGains
 from .estimator import EstimatorConfig
@@ -44,6 +43,7 @@ from .mission import (
     planned_path_enu_m,
 )
 from .params import FaultSpec, SimParams, VehicleParams
+from .vehicle import SimVehicle, VehicleOptions, r_star_for
 
 
 @dataclass(frozen=True)
@@ -139,15 +139,6 @@ def with_hover_hold(items: tuple[MissionItem, ...], hover_s: float) -> tuple[tup
     return tuple(out), hold_seq
 
 
-def _r_star(vehicle: VehicleParams, fault: FaultSpec | None, omega0: float) -> float | None:
-    if fault is None or fault.angle_rad is None:
-        return None
-    try:
-        return analysis.equilibrium(vehicle, fault.prop, fault.angle_rad, omega0).r_star_rad_s
-    except ValueError:
-        return math.nan  # no equilibrium at this ω0 (outside eq. (16))
-
-
 def fly(
     mission: Mission,
     *,
@@ -171,7 +162,6 @@ def fly(
     ``progress`` is called with the simulated time [s] about once per second.
     """
     from .link import commands as lc
-    from .vehicle import SimVehicle, VehicleOptions  # imports this module: import late
 
     vehicle = vehicle or VehicleParams()
     sim = sim or SimParams(control_hz=250)
@@ -272,7 +262,7 @@ def fly(
             hover_r = float(np.mean(rates[window, 2]))
     ctl = veh.ctl
     w0_final = ctl.omega0_target_rad_s
-    r_star = _r_star(vehicle, ctl.fault, w0_final)
+    r_star = None if ctl.fault is None else r_star_for(vehicle, ctl.fault, w0_final)
     fault_loss = None if fault_z0 is None else max(0.0, fault_z0 - fault_zmin)
     f = ctl.fault
     options = {
