@@ -226,6 +226,7 @@ class TelemetryReplay:
         self._seq = 0
         self._last_heartbeat: bytes | None = None
         self._last_heartbeat_wall = -math.inf
+        self._next_poll = -math.inf
 
     def open(self) -> None:
         """Open the sockets (OSError naming the URL if one cannot be opened)."""
@@ -268,6 +269,8 @@ class TelemetryReplay:
                     break
                 self._send(m.raw)
                 st.end_s = m.now_us * 1e-6
+                if self.clock() >= self._next_poll:  # a busy replay never waits: still accept
+                    self._poll_clients()  # TCP clients and learn udpin peers
                 if m.msg_id == _HEARTBEAT_ID:
                     self._last_heartbeat = m.raw
                     self._last_heartbeat_wall = self.clock()
@@ -286,6 +289,11 @@ class TelemetryReplay:
         self.transport.send(None, raw)
         self.stats.sent += 1
 
+    def _poll_clients(self) -> None:
+        """Read (and ignore) what clients sent; accepts TCP clients, learns udpin peers."""
+        self.stats.datagrams_ignored += len(self.transport.recv_all())
+        self._next_poll = self.clock() + 0.05
+
     def _wait(self, timeout_s: float) -> None:
         """Spend up to ``timeout_s`` waiting: drop what clients send, keep heartbeats going."""
         now = self.clock()
@@ -296,7 +304,7 @@ class TelemetryReplay:
         except InterruptedError:
             readable = []
         if readable:
-            self.stats.datagrams_ignored += len(self.transport.recv_all())
+            self._poll_clients()
         now = self.clock()
         if self._last_heartbeat is not None and now >= due_hb:
             self._send(self._last_heartbeat)
