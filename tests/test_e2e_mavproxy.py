@@ -133,6 +133,7 @@ def test_mavproxy_flies_the_square_mission(tmp_path):
     # DISARM_DELAY 60 s: ArduCopter disarms after 10 s armed on the ground, which at speedup
     # 20 is half a second of wall time between "arm throttle" and "takeoff 5" -- less than a
     # loaded machine may take to read one line of MAVProxy output.
+    assert MISSION.is_file(), f"{MISSION} is missing"
     with sitl(speedup=20, args=["--param", "DISARM_DELAY=60"]) as vehicle:
         rt = vehicle.runtime
         probe = WireProbe(rt)
