@@ -116,15 +116,18 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def first_heartbeat_s(repeats: int = 3) -> float:
+def heartbeat_after_launch_s(repeats: int = 3) -> dict:
     """Wall time from launching ``cvpp-sitl run`` (a new process) to its first HEARTBEAT [s].
 
-    Median of ``repeats`` launches; each listens where the vehicle's udpout link points.
+    ``first``: the first HEARTBEAT of any kind (the boot heartbeat, system_status BOOT);
+    ``ready``: the first one from the running loop (STANDBY), i.e. when commands are served.
+    Medians of ``repeats`` launches; each listens where the vehicle's udpout link points.
     """
     from .dialect import parse_datagram
+    from .dialect import mavlink as mav
     from .testing import stop_process
 
-    samples = []
+    first, ready = [], []
     for _ in range(repeats):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
             sock.bind(("127.0.0.1", 0))
@@ -134,20 +137,26 @@ def first_heartbeat_s(repeats: int = 3) -> float:
             proc = subprocess.Popen(
                 [sys.executable, "-m", "cvpp_sitl", "run", "--link", f"udpout:127.0.0.1:{port}",
                  "--log", "none"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            t_first = t_ready = math.inf
             try:
-                got = None
-                while got is None and time.perf_counter() - t0 < 60:
+                while t_ready == math.inf and time.perf_counter() - t0 < 60:
                     try:
                         data = sock.recv(65535)
                     except TimeoutError:
                         continue
                     msgs, _ = parse_datagram(data)
-                    if any(m.get_type() == "HEARTBEAT" for m in msgs):
-                        got = time.perf_counter() - t0
+                    for m in msgs:
+                        if m.get_type() != "HEARTBEAT":
+                            continue
+                        now = time.perf_counter() - t0
+                        t_first = min(t_first, now)
+                        if m.system_status != mav.MAV_STATE_BOOT:
+                            t_ready = min(t_ready, now)
             finally:
                 stop_process(proc)
-            samples.append(math.inf if got is None else got)
-    return statistics.median(samples)
+            first.append(t_first)
+            ready.append(t_ready)
+    return {"first": statistics.median(first), "ready": statistics.median(ready)}
 
 
 def command_ack_latency_ms(n: int = 300) -> dict:
@@ -276,7 +285,10 @@ def run_all(sections: list[tuple[str, Callable[[], object]]] | None = None) -> d
     report: dict = {}
     for key, fn in sections:
         report[key] = fn()
-    if "command_ack_ms" in report:  # the contract's flat keys
+    if "heartbeat_after_launch_s" in report:  # the contract's flat keys
+        hb = report.pop("heartbeat_after_launch_s")
+        report["first_heartbeat_s"], report["ready_heartbeat_s"] = hb["first"], hb["ready"]
+    if "command_ack_ms" in report:
         ack = report.pop("command_ack_ms")
         report["command_ack_p50_ms"], report["command_ack_p99_ms"] = ack["p50"], ack["p99"]
         report["command_ack_samples"], report["command_ack_lost"] = ack["n"], ack["lost"]
@@ -292,7 +304,7 @@ def default_sections() -> list[tuple[str, Callable[[], object]]]:
         ("recorder_us_per_msg", recorder_us_per_msg),
         ("fly_realtime_factor", fly_realtime_factor),
         ("fly_realtime_factor_no_recorder", lambda: fly_realtime_factor(recorder=False)),
-        ("first_heartbeat_s", first_heartbeat_s),
+        ("heartbeat_after_launch_s", heartbeat_after_launch_s),
         ("command_ack_ms", command_ack_latency_ms),
         ("square_speedup20_wall_fraction", square_speedup20_wall_fraction),
     ]
