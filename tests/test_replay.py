@@ -286,11 +286,12 @@ def test_resimulate_of_a_tampered_command_diverges_where_it_should(flown_log, tm
     assert code == 1, out + err
     result = json.loads(out)
     assert result["identical"] is False
-    # the setpoint follows the changed command at the commander's next 50 Hz update (<= 20 ms)
+    # the setpoint follows the changed command at the commander's next 50 Hz update: in the
+    # control period the command was fed before (a commander period start), or within 20 ms
     sp = result["topics"]["/setpoint"]["divergence"]
     assert sp["field"] == "pos_enu_m[2]"
     assert (sp["original"], sp["other"]) == (TAKEOFF_ALT_M, TAKEOFF_ALT_M + 1.0)
-    assert t_cmd_us < sp["now_us"] <= t_cmd_us + 20_000
+    assert t_cmd_us <= sp["now_us"] < t_cmd_us + 20_000
     # the vehicle's state after that, during the climb (the first metres are flown with the
     # thrust saturated whatever the target, so the states part only as the climb tapers off)
     d = result["divergence"]
@@ -299,7 +300,7 @@ def test_resimulate_of_a_tampered_command_diverges_where_it_should(flown_log, tm
     assert d["original"] != d["other"]
     state = lt.open_log(flown_log, ["/plant/state"]).arrays("/plant/state")
     reached = state["now_us"][state["pos_enu_m"][:, 2] >= TAKEOFF_ALT_M - 0.3][0]
-    assert sp["now_us"] <= d["now_us"] < reached
+    assert sp["now_us"] < d["now_us"] < reached
     code, text, _ = run_cli("replay", tampered, "--resimulate")
     assert code == 1
     assert f"diverges at message {d['index']}, t = {d['now_us'] * 1e-6:.6f} s" in text
