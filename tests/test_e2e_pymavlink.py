@@ -121,3 +121,78 @@ def test_cvpp_sitl_run_subprocess_answers_and_stops_cleanly(tmp_path):
     from cvpp_sitl.logtools import open_log
 
     assert open_log(log) is not None
+
+
+def upload(gcs, wire_items):
+    """Plain MAVLink mission upload (MISSION_COUNT, answer each MISSION_REQUEST_INT)."""
+    gcs.mav.mission_count_send(1, 1, len(wire_items), mavutil.mavlink.MAV_MISSION_TYPE_MISSION)
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        msg = gcs.recv_match(type=["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"],
+                             blocking=True, timeout=1)
+        if msg is None:
+            continue
+        if msg.get_type() == "MISSION_ACK":
+            return msg.type
+        it = wire_items[msg.seq]
+        gcs.mav.mission_item_int_send(1, 1, it.seq, it.frame, it.command, 0,
+                                      int(it.autocontinue), it.param1, it.param2, it.param3,
+                                      it.param4, round(it.x * 1e7), round(it.y * 1e7), it.z,
+                                      mavutil.mavlink.MAV_MISSION_TYPE_MISSION)
+    raise AssertionError("upload did not finish")
+
+
+def download(gcs):
+    gcs.mav.mission_request_list_send(1, 1, mavutil.mavlink.MAV_MISSION_TYPE_MISSION)
+    count = gcs.recv_match(type="MISSION_COUNT", blocking=True, timeout=5).count
+    items = []
+    for seq in range(count):
+        gcs.mav.mission_request_int_send(1, 1, seq, mavutil.mavlink.MAV_MISSION_TYPE_MISSION)
+        items.append(gcs.recv_match(type="MISSION_ITEM_INT", blocking=True, timeout=5))
+    gcs.mav.mission_ack_send(1, 1, mavutil.mavlink.MAV_MISSION_ACCEPTED,
+                             mavutil.mavlink.MAV_MISSION_TYPE_MISSION)
+    return items
+
+
+def test_square_in_auto_with_the_fault_injected_mid_flight():
+    """Mission round trip, the 10 m square in AUTO, propeller 1 stuck over MAVLink at 5 m,
+    landing and disarm; the true track checked against the square (simulated-time samples)."""
+    import numpy as np
+
+    from cvpp_sitl.mission import load_mission, path_distance_m
+
+    mission = load_mission("missions/square.plan")
+    wire = mission.to_wire_items()
+    square = np.array([[0, 0], [0, 10], [10, 10], [10, 0], [0, 0]], float)
+    with sitl(speedup=20, args=["--param", "SYS_FAILURE_EN=1", "--param",
+                                "DISARM_DELAY=60"]) as vehicle:
+        gcs = connect(vehicle)
+        rt = vehicle.runtime
+        assert upload(gcs, wire) == mavutil.mavlink.MAV_MISSION_ACCEPTED
+        got = download(gcs)
+        assert [m.command for m in got[1:]] == [it.command for it in mission.items]
+        assert [m.x for m in got[1:]] == [round(it.x * 1e7) for it in mission.items]
+        samples = []
+        original = rt.vehicle.control_step
+
+        def sampled_step():  # runs in the vehicle's thread: one consistent state per sample
+            original()
+            samples.append((rt.vehicle.now_us, *rt.vehicle.plant.state[0:3]))
+
+        rt.vehicle.control_step = sampled_step
+        assert command(gcs, 400, 1) == 0  # arm
+        assert command(gcs, 300) == 0  # MISSION_START (switches to AUTO)
+        assert wait_until(lambda: samples and samples[-1][3] > 4.9
+                          and rt.vehicle.commander.mission_seq >= 3, 60)
+        t_fault_us = rt.vehicle.now_us
+        assert command(gcs, 420, 102, 2, 1) == 0  # INJECT_FAILURE servo stuck, propeller 1
+        assert rt.vehicle.plant.fault is not None and rt.vehicle.plant.fault.prop == 1
+        assert wait_until(lambda: not rt.vehicle.commander.armed, 90)
+        track = np.array(samples)
+    assert rt.vehicle.plant.on_ground
+    assert rt.vehicle.commander.mission_finished
+    after = track[track[:, 0] >= t_fault_us]
+    on_square = track[track[:, 3] > 4.0]
+    assert np.max(path_distance_m(on_square[:, 1:3], square)) < 1.0
+    assert 5.0 - np.min(after[after[:, 0] < t_fault_us + 5e6, 3]) < 1.0  # altitude lost < 1 m
+    assert np.linalg.norm(track[-1, 1:3]) < 0.5  # landed at home
