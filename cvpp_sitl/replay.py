@@ -63,6 +63,7 @@ from .transport import Transport
 __all__ = [
     "ReplayMessage",
     "outbound_messages",
+    "with_sequence",
     "ReplayStats",
     "TelemetryReplay",
     "Divergence",
@@ -71,6 +72,7 @@ __all__ = [
     "ResimResult",
     "run_config_from_metadata",
     "resimulate",
+    "format_json",
     "STATE_TOPICS",
 ]
 
