@@ -123,8 +123,8 @@ def heartbeat_after_launch_s(repeats: int = 3) -> dict:
     ``ready``: the first one from the running loop (STANDBY), i.e. when commands are served.
     Medians of ``repeats`` launches; each listens where the vehicle's udpout link points.
     """
-    from .dialect import parse_datagram
     from .dialect import mavlink as mav
+    from .dialect import parse_datagram
     from .testing import stop_process
 
     first, ready = [], []

@@ -185,11 +185,7 @@ def fly(
         executor_config=exec_cfg, recorder=recorder,
     )
     origin = lc.Origin(link_id=0, sysid=255, compid=190)
-    veh.handle(lc.MissionUploaded(items=items, origin=origin))
-    if recorder is not None:
-        recorder.write(recorder.topic("/mission/items"), 0, {"source": "fly", "items": [
-            {k: (None if isinstance(v, float) and math.isnan(v) else v)
-             for k, v in dataclasses.asdict(item).items()} for item in items]})
+    veh.handle(lc.MissionUploaded(items=items, origin=origin), source="fly")
     if opt.fault is not None and opt.fault_at_s is None:
         veh.set_fault(opt.fault, source="fly")
     for cmd in (lc.Arm(origin=origin), lc.MissionStart(origin=origin)):

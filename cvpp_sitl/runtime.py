@@ -26,7 +26,7 @@ import select
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from . import __version__
@@ -203,7 +203,8 @@ class Runtime:
             self._preload_mission(mission, config.mission, mission_text)
 
     # --- construction ------------------------------------------------------------------------
-    def _build_vehicle(self) -> SimVehicle:
+    def _build_vehicle(self, start_us: int = 0) -> SimVehicle:
+        """The vehicle the parameters describe, its clock starting at ``start_us``."""
         p = self.params
         vehicle = SimVehicle(
             vehicle_params(p), _sim_params(p), home=self.config.home,
@@ -211,6 +212,7 @@ class Runtime:
             commander_config=_commander_config(p), executor_config=_executor_config(p),
             recorder=self.recorder,
         )
+        vehicle.plant.now_us = start_us
         prop = int(p.get("SIM_STUCK_PROP"))
         if prop:
             vehicle.set_fault(FaultSpec(prop, float(p.get("SIM_STUCK_ANGLE"))), source="params")
@@ -427,12 +429,8 @@ class Runtime:
         if not uploaded:
             raise ValueError(f"{source}: the vehicle refused the mission"
                              + (f": {'; '.join(texts)}" if texts else ""))
-        self.vehicle.handle(uploaded[-1])
+        self.vehicle.handle(uploaded[-1], source=source)
         if self.recorder is not None:
-            self.recorder.write(self.recorder.topic("/mission/items"), self.vehicle.now_us, {
-                "source": source, "items": [
-                    {k: (None if isinstance(v, float) and math.isnan(v) else v)
-                     for k, v in asdict(item).items()} for item in mission.items]})
             self.recorder.attach(Path(source).name, text.encode(), "application/json"
                                  if text.lstrip().startswith("{") else "text/plain")
 
@@ -466,7 +464,8 @@ class Runtime:
         if isinstance(cmd, lc.Reboot):
             if self.vehicle.commander.armed:
                 return Decision(DENIED, "Reboot: disarm first")
-            self.vehicle = self._build_vehicle()
+            # Simulated (and log) time runs on across the reboot.
+            self.vehicle = self._build_vehicle(start_us=self.vehicle.now_us)
             return Decision(ACCEPTED, "Rebooted: vehicle state reset")
         if isinstance(cmd, lc.ParamChanged):
             if self.recorder is not None:

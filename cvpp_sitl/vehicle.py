@@ -21,7 +21,7 @@ from the seeded generator given at construction.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 
 import numba
 import numpy as np
@@ -171,9 +171,20 @@ class SimVehicle:
                         f"{f.angle_rad:.3f} rad (needs {lo:.1f}..{hi:.1f} rad/s)")
         return None
 
-    def handle(self, cmd: lc.Command) -> Decision | None:
-        """The commander's decision on a link command (None: not a flight command)."""
-        return self.commander.handle(cmd, self.now_us, self.view(), self.prearm_failure())
+    def handle(self, cmd: lc.Command, source: str = "mavlink") -> Decision | None:
+        """The commander's decision on a link command (None: not a flight command).
+
+        An accepted mission goes to the recorder's /mission/items, with ``source`` (who sent it:
+        "mavlink", "fly", the file a ``--mission`` came from).
+        """
+        decision = self.commander.handle(cmd, self.now_us, self.view(), self.prearm_failure())
+        if (isinstance(cmd, lc.MissionUploaded) and self.recorder is not None
+                and decision is not None and decision.result == 0):  # MAV_RESULT_ACCEPTED
+            self.recorder.write(self.recorder.topic("/mission/items"), self.now_us, {
+                "source": source, "link": cmd.origin.link_id, "items": [
+                    {k: (None if isinstance(v, float) and math.isnan(v) else v)
+                     for k, v in asdict(item).items()} for item in cmd.items]})
+        return decision
 
     def set_fault(self, fault: FaultSpec | None, source: str = "") -> FaultSpec | None:
         """Stick a propeller's pitch (or clear with None); returns the fault with its angle.

@@ -196,3 +196,22 @@ def test_square_in_auto_with_the_fault_injected_mid_flight():
     assert np.max(path_distance_m(on_square[:, 1:3], square)) < 1.0
     assert 5.0 - np.min(after[after[:, 0] < t_fault_us + 5e6, 3]) < 1.0  # altitude lost < 1 m
     assert np.linalg.norm(track[-1, 1:3]) < 0.5  # landed at home
+
+
+def test_reboot_keeps_simulated_time_running_and_logs_uploaded_missions(tmp_path):
+    from cvpp_sitl.logtools import read_log
+    from cvpp_sitl.mission import load_mission
+
+    log = tmp_path / "reboot.mcap"
+    with sitl(speedup=20, log_path=log) as vehicle:
+        gcs = connect(vehicle)
+        rt = vehicle.runtime
+        assert upload(gcs, load_mission("missions/square.plan").to_wire_items()) == 0
+        before_us = rt.vehicle.now_us
+        assert command(gcs, 246, 1) == 0  # MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN
+        assert rt.vehicle.now_us >= before_us
+        time.sleep(0.5)
+    times = [m.now_us for m in read_log(log, topics=["/plant/state"])]
+    assert times and all(b > a for a, b in zip(times, times[1:], strict=False))  # never back
+    items = [m.data for m in read_log(log, topics=["/mission/items"])]
+    assert items and len(items[0]["items"]) == 7 and items[0]["source"] == "mavlink"
