@@ -308,7 +308,8 @@ CATALOGUE: dict[str, TopicSpec] = {
             "the mission as loaded or uploaded (seq 0 = home, ArduPilot style)",
             _obj(
                 {
-                    "source": {**_STR, "description": "file path or 'upload'"},
+                    "source": {**_STR, "description": "file path, 'fly' or 'mavlink'"},
+                    "link": {**_INT, "description": "the link an upload came on"},
                     "items": {
                         "type": "array",
                         "items": _obj(
@@ -318,6 +319,23 @@ CATALOGUE: dict[str, TopicSpec] = {
                 },
                 ["items"],
                 extra=True,
+            ),
+        ),
+        _json(
+            "/montecarlo/trial",
+            "cvpp_sitl.MonteCarloTrial",
+            "experiment 2: one trial's initial attitude and outcome (cvpp-sitl montecarlo --log)",
+            _obj(
+                {
+                    "trial": _INT,
+                    "roll0_rad": _NUM,
+                    "pitch0_rad": _NUM,
+                    "success": {"type": "boolean"},
+                    "final_tilt_rad": _NUM,
+                    "final_rate_rad_s": _NUM,
+                    "final_distance_m": _NUM,
+                },
+                ["trial", "roll0_rad", "pitch0_rad", "success"],
             ),
         ),
         _json(

@@ -80,3 +80,19 @@ def test_montecarlo_cli_json(capsys):
     assert out["trials"] == 20 and 0.0 <= out["success_rate"] <= 1.0
     assert out["criterion"]["position_m"] == 0.3
     assert {"successes", "wall_time_s", "criterion"} <= set(out)
+
+
+def test_montecarlo_log_holds_every_trial_and_the_criterion(tmp_path, capsys):
+    from mcap.reader import make_reader
+
+    from cvpp_sitl.cli import main
+    from cvpp_sitl.logtools import read_log
+
+    log = tmp_path / "mc.mcap"
+    assert main(["montecarlo", "--trials", "8", "--seed", "3", "--log", str(log), "--json"]) == 0
+    trials = [m.data for m in read_log(log, topics=["/montecarlo/trial"])]
+    assert [t["trial"] for t in trials] == list(range(8))
+    assert all(abs(t["roll0_rad"]) <= 1.57 and abs(t["pitch0_rad"]) <= 1.57 for t in trials)
+    with open(log, "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert "tilt" in meta["montecarlo"]["criterion"]

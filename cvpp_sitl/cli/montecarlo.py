@@ -39,6 +39,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="criterion: distance to the target below this (default 0.5)")
     add_common_vehicle_options(p)
     p.add_argument("--plot", metavar="PNG", help="draw Fig. 7")
+    p.add_argument("--log", metavar="PATH",
+                   help="write an MCAP log: the options and criterion as metadata, one "
+                        "/montecarlo/trial message per trial (initial attitude, outcome)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=run)
     return p
@@ -64,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         mc.plot(result, args.plot)
     s = result.summary()
+    if args.log:
+        _write_log(args.log, result, s)
     if args.json:
         print(json.dumps(s, indent=2))
         return 0
@@ -80,3 +85,26 @@ def run(args: argparse.Namespace) -> int:
     print(f"wall time {s['wall_time_s']:.2f} s for all trials in one batch "
           f"(+{s['setup_wall_time_s']:.2f} s setup: gains, kernels)")
     return 0
+
+
+def _write_log(path: str, result, summary: dict) -> None:
+    """The montecarlo log: metadata (options, criterion, figures) and one message per trial."""
+    import sys
+
+    from ..recorder import Recorder
+
+    meta = {k: v for k, v in summary.items() if k != "failures"}
+    with Recorder(path, metadata={"command": "montecarlo",
+                                  "command_line": " ".join(sys.argv)}) as rec:
+        rec.add_metadata("montecarlo", meta)
+        topic = rec.topic("/montecarlo/trial")
+        t_us = round(result.sim_time_s * 1e6)
+        for i in range(result.trials):
+            rec.write(topic, t_us, {
+                "trial": i, "roll0_rad": float(result.roll0_rad[i]),
+                "pitch0_rad": float(result.pitch0_rad[i]), "success": bool(result.success[i]),
+                "final_tilt_rad": float(result.final_tilt_rad[i]),
+                "final_rate_rad_s": float(result.final_rate_rad_s[i]),
+                "final_distance_m": float(result.final_distance_m[i])})
+    if rec.error is not None:
+        raise ValueError(rec.error)
