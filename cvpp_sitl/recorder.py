@@ -362,8 +362,11 @@ CATALOGUE: dict[str, TopicSpec] = {
         _json(
             "/params",
             "cvpp_sitl.ParamChange",
-            "parameter changes (initial values and every PARAM_SET)",
-            _obj({"name": _STR, "value": _NUM, "source": _STR}, ["name", "value"], extra=True),
+            "parameters: all values at start ({event: initial, values}), then each change "
+            "({event: change|set, name, value}; 'set' names the link of a PARAM_SET)",
+            _obj({"event": {"enum": ["initial", "change", "set"]}, "values": {"type": "object"},
+                  "name": _STR, "value": _NUM, "link": _INT, "source": _STR}, ["event"],
+                 extra=True),
         ),
         _json(
             "/mavlink/in", "cvpp_sitl.MavlinkMessage", "every MAVLink message received", _MAVLINK

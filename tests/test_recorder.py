@@ -80,7 +80,10 @@ def written(tmp_path: Path) -> tuple[Path, dict[str, list]]:
                 "/mission/items": {"source": "x.plan", "items": [{"seq": 0, "command": 16}]},
                 "/mission/event": {"event": "reached", "seq": k, "text": "wp"},
                 "/fault": {"event": "inject", "prop": 1 + k % 4, "angle_rad": 0.1, "source": "t"},
-                "/params": {"name": "SIM_OMEGA0", "value": 700.0 + k, "source": "PARAM_SET"},
+                "/params": {"event": "change", "name": "SIM_OMEGA0", "value": 700.0 + k,
+                            "source": "PARAM_SET"},
+                "/montecarlo/trial": {"trial": k, "roll0_rad": 0.1, "pitch0_rad": -0.2,
+                                      "success": k % 20 != 0},
             }
             for name, value in jsons.items():
                 rec.write(rec.topic(name), now_us, value)
@@ -109,7 +112,7 @@ def test_round_trip_exact(written: tuple[Path, dict[str, list]]) -> None:
     for spec in CDR_TOPICS:
         back = [(t, flatten(spec, d)) for t, d in got[spec.name]]
         assert back == sent[spec.name], spec.name
-    for name in ("/mission/items", "/mission/event", "/fault", "/params"):
+    for name in ("/mission/items", "/mission/event", "/fault", "/params", "/montecarlo/trial"):
         assert got[name] == sent[name]
     for direction in ("in", "out"):
         msgs = got[f"/mavlink/{direction}"]
@@ -269,7 +272,8 @@ def test_schema_checker_can_fail() -> None:
     tf = CATALOGUE["/tf"]
     assert recmod.check_message(tf, {"timestamp": {"sec": 0, "nsec": 0}})  # incomplete
     params = CATALOGUE["/params"]
-    assert recmod.check_message(params, {"name": "X", "value": float("nan")})
+    assert recmod.check_message(params, {"event": "change", "name": "X", "value": float("nan")})
+    assert recmod.check_message(params, {"name": "X", "value": 1.0})  # event missing
     assert recmod.check_message(CATALOGUE["/plant/state"], (1.0, 2.0))
 
 
