@@ -13,11 +13,11 @@ import time
 import pytest
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
+from test_e2e_pymavlink import command, connect
 
 from cvpp_sitl import logtools
 from cvpp_sitl import recorder as recmod
 from cvpp_sitl.testing import sitl, wait_until
-from test_e2e_pymavlink import command, connect
 
 pytestmark = pytest.mark.e2e
 
