@@ -1,0 +1,106 @@
+"""The runtime without sockets: commands fed as datagrams, decisions, parameters, persistence."""
+
+import pytest
+
+from cvpp_sitl.dialect import Packer
+from cvpp_sitl.dialect import mavlink as mav
+from cvpp_sitl.runtime import RunConfig, Runtime
+
+GCS = Packer(255, 190)
+
+
+def feed(rt, msg):
+    rt.feed(GCS.pack(msg), link_id=0)
+
+
+def cmd_long(command, *p):
+    p = list(p) + [0.0] * (7 - len(p))
+    return mav.MAVLink_command_long_message(1, 1, command, 0, *p)
+
+
+@pytest.fixture
+def runtime():
+    # The sockets are never opened: feed() answers into the endpoint's queue.
+    return Runtime(RunConfig(links=("udpin:127.0.0.1:0",), speedup=0.0))
+
+
+def capture(rt):
+    sent = []
+    rt._send = lambda out: sent.extend(out)  # what would go to the sockets
+    return sent
+
+
+def results(sent, command):
+    out = []
+    for _link, data in sent:
+        for m in mav.MAVLink(None).parse_buffer(data) or []:
+            if m.get_type() == "COMMAND_ACK" and m.command == command:
+                out.append(m.result)
+    return out
+
+
+def test_parameters_persist_across_restarts_when_asked(tmp_path):
+    path = tmp_path / "vehicle.parm"
+    rt = Runtime(RunConfig(links=("udpin:127.0.0.1:0",), params_file=str(path)))
+    sent = capture(rt)
+    feed(rt, mav.MAVLink_param_set_message(1, 1, b"WPNAV_SPEED", 350.0,
+                                           mav.MAV_PARAM_TYPE_REAL32))
+    assert rt.params.get("WPNAV_SPEED") == 350.0
+    assert rt.vehicle.commander.executor_config.cruise_speed_m_s == pytest.approx(3.5)
+    assert not path.exists()
+    feed(rt, cmd_long(mav.MAV_CMD_PREFLIGHT_STORAGE, 1))  # write
+    assert results(sent, mav.MAV_CMD_PREFLIGHT_STORAGE) == [mav.MAV_RESULT_ACCEPTED]
+    again = Runtime(RunConfig(links=("udpin:127.0.0.1:0",), params_file=str(path)))
+    assert again.params.get("WPNAV_SPEED") == 350.0
+    assert again.vehicle.commander.executor_config.cruise_speed_m_s == pytest.approx(3.5)
+
+
+def test_storage_without_a_file_fails_with_a_reason(runtime):
+    sent = capture(runtime)
+    feed(runtime, cmd_long(mav.MAV_CMD_PREFLIGHT_STORAGE, 1))
+    assert results(sent, mav.MAV_CMD_PREFLIGHT_STORAGE) == [mav.MAV_RESULT_FAILED]
+
+
+def test_fault_injection_is_gated_and_mirrored_in_the_sim_parameters(runtime):
+    sent = capture(runtime)
+    inject = cmd_long(mav.MAV_CMD_INJECT_FAILURE, mav.FAILURE_UNIT_SYSTEM_SERVO,
+                      mav.FAILURE_TYPE_STUCK, 3, 0.15)
+    feed(runtime, inject)
+    assert results(sent, mav.MAV_CMD_INJECT_FAILURE) == [mav.MAV_RESULT_DENIED]
+    assert runtime.vehicle.plant.fault is None
+    runtime.params.set("SYS_FAILURE_EN", 1)
+    sent.clear()
+    feed(runtime, inject)  # a new request (confirmation 0), not a retransmission
+    assert results(sent, mav.MAV_CMD_INJECT_FAILURE) == [mav.MAV_RESULT_ACCEPTED]
+    fault = runtime.vehicle.plant.fault
+    assert fault.prop == 3 and fault.angle_rad == pytest.approx(0.15)
+    assert runtime.vehicle.ctl.fault == fault  # the controller knows it, as in the paper
+    assert runtime.params.get("SIM_STUCK_PROP") == 3
+    assert runtime.params.get("SIM_STUCK_ANGLE") == pytest.approx(0.15)
+    texts = [m.text for _l, d in sent for m in (mav.MAVLink(None).parse_buffer(d) or [])
+             if m.get_type() == "STATUSTEXT"]
+    assert any("propeller 3" in t for t in texts)
+    feed(runtime, cmd_long(mav.MAV_CMD_INJECT_FAILURE, 102, mav.FAILURE_TYPE_OK, 3))
+    assert runtime.vehicle.plant.fault is None and runtime.params.get("SIM_STUCK_PROP") == 0
+
+
+def test_the_fault_through_sim_parameters(runtime):
+    capture(runtime)
+    feed(runtime, mav.MAVLink_param_set_message(1, 1, b"SIM_STUCK_ANGLE", 0.2,
+                                                mav.MAV_PARAM_TYPE_REAL32))
+    feed(runtime, mav.MAVLink_param_set_message(1, 1, b"SIM_STUCK_PROP", 4,
+                                                mav.MAV_PARAM_TYPE_INT32))
+    fault = runtime.vehicle.plant.fault
+    assert fault is not None and fault.prop == 4 and fault.angle_rad == pytest.approx(0.2)
+    runtime.step()
+    assert runtime.vehicle.plant.state[13 + 3] == pytest.approx(0.2)
+
+
+def test_one_ack_per_command_even_for_unknown_and_refused(runtime):
+    sent = capture(runtime)
+    feed(runtime, cmd_long(31999))
+    feed(runtime, cmd_long(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5.0))  # not armed
+    feed(runtime, cmd_long(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0))  # already disarmed
+    assert results(sent, 31999) == [mav.MAV_RESULT_UNSUPPORTED]
+    assert results(sent, mav.MAV_CMD_NAV_TAKEOFF) == [mav.MAV_RESULT_FAILED]
+    assert results(sent, mav.MAV_CMD_COMPONENT_ARM_DISARM) == [mav.MAV_RESULT_ACCEPTED]
