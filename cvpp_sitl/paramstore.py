@@ -22,8 +22,8 @@ Conventions chosen here (documented per entry too):
 
 - ``SIM_NOISE_SNR`` is the paper's measurement-noise SNR in dB; 0 turns noise off (the physics
   default), any value in (0, 120] turns it on.
-- ``SIM_OMEGA0`` 0 means "choose ω0 automatically"; ``CTL_OMEGA0_AUTO`` = 1 lets the controller
-  retune ω0 toward the zero-spin value after a fault (NOTES item 7).
+- ``SIM_OMEGA0`` is the fixed ω0 (the paper's assumption); 0 means ``auto``: after a fault the
+  controller retunes ω0 toward the least spin, zero when c ≥ c† (eq. (20), NOTES item 7).
 - ``SIM_WIND_DIR`` is in degrees, the direction the wind blows FROM, clockwise from North
   (ArduPilot's convention, what a MAVProxy user expects); the runtime converts it once.
 - Speeds, altitudes and radii of the WPNAV/LAND/RTL family are in ArduPilot's cm and cm/s, as
@@ -260,11 +260,13 @@ PARAM_TABLE: tuple[ParamDef, ...] = (
     ParamDef(
         "SIM_OMEGA0",
         _R,
-        0.0,
+        707.7,
         0.0,
         _D.omega_max_rad_s,
         "rad/s",
-        "Common propeller spin rate omega0; 0 = choose automatically",
+        "Common propeller spin rate omega0, held fixed as in the paper (default: experiment "
+        "1's 707.7); 0 = auto: with a stuck propeller, move omega0 toward the least spin "
+        "(zero spin, eq. (20), when c >= c_dagger)",
     ),
     ParamDef(
         "SIM_NOISE_SNR",
@@ -326,16 +328,6 @@ PARAM_TABLE: tuple[ParamDef, ...] = (
         "Onboard controller rate; must divide the physics rate",
         reboot_required=True,
         choices=(50, 100, 125, 200, 250, 500, 1000),
-    ),
-    ParamDef(
-        "CTL_OMEGA0_AUTO",
-        _I,
-        1,
-        0,
-        1,
-        "",
-        "1 = after a fault, retune omega0 toward the zero-spin value (eq. (20)) if "
-        "achievable; 0 = hold omega0 (the paper's assumption)",
     ),
     # --- vehicle (Table 1) -----------------------------------------------------------------
     _veh("VEH_MASS", 0.05, 100.0, "kg", "Vehicle mass m"),

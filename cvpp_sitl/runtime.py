@@ -171,6 +171,7 @@ class Runtime:
         if config.omega0 is not None:
             self.params.set("SIM_OMEGA0", 0.0 if config.omega0 == "auto" else config.omega0)
         self.params.set("SYSID_THISMAV", config.sysid)
+        self.params.set("SIM_SPEEDUP", config.speedup)  # what clients read is what runs
         self.params.drain_changes()  # start-up values, not changes
         self.recorder = recorder
         self.stop_requested = False

@@ -48,7 +48,6 @@ REQUIRED = {
     "VEH_IYY",
     "VEH_IZZ",
     "CTL_RATE_HZ",
-    "CTL_OMEGA0_AUTO",
 }
 
 
