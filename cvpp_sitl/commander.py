@@ -49,16 +49,12 @@ from .mission import (
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 DENIED = mavlink.MAV_RESULT_DENIED
 FAILED = mavlink.MAV_RESULT_FAILED
-TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
 
 #: How far below the ground the reference sits while armed on the ground without a takeoff, so
 #: that the controller keeps the vehicle pressed down instead of hovering at z = 0 [m].
 GROUND_IDLE_DEPTH_M = 1.0
 #: Modes ArduCopter refuses to arm in.
 _NOT_ARMABLE = frozenset({CopterMode.AUTO, CopterMode.RTL, CopterMode.LAND})
-#: Modes that hold where they were entered.
-_HOLD_MODES = frozenset({CopterMode.LOITER, CopterMode.BRAKE, CopterMode.STABILIZE})
 
 
 @dataclass(frozen=True)
@@ -111,7 +107,9 @@ class Commander:
                  executor_config: ExecutorConfig | None = None):
         self.home = home
         self.config = config or CommanderConfig()
-        self.executor_config = executor_config or ExecutorConfig()
+        #: speeds from the parameters; ``executor_config`` is what flies now (DO_CHANGE_SPEED)
+        self.default_executor_config = executor_config or ExecutorConfig()
+        self.executor_config = self.default_executor_config
         self.armed = False
         self.mode = CopterMode.STABILIZE
         self.failsafe = False
@@ -127,6 +125,7 @@ class Commander:
         self._events: list[MissionEvent] = []
         self._texts: list[tuple[int, str]] = []
         self.yaw_rad = 0.0  # the vehicle's heading ψ, kept current by the caller [rad]
+        self._setpoint_warned = False
 
     # --- queries -----------------------------------------------------------------------------
     def flying(self, view: VehicleView) -> bool:
@@ -186,6 +185,8 @@ class Commander:
 
     def _on_SetMode(self, cmd: lc.SetMode, now_us, view, prearm_failure):
         mode = CopterMode(cmd.custom_mode)
+        if mode == self.mode:  # as ArduCopter: the mode in force is not restarted
+            return Decision(ACCEPTED)
         if mode == CopterMode.AUTO and not self.mission:
             return Decision(DENIED, "AUTO: no mission uploaded")
         self._enter_mode(mode, now_us, view)
@@ -227,7 +228,7 @@ class Commander:
 
     def _on_ChangeSpeed(self, cmd: lc.ChangeSpeed, now_us, view, prearm_failure):
         if cmd.speed_type in (lc.SpeedType.AIRSPEED, lc.SpeedType.GROUNDSPEED):
-            speed = (self.executor_config.cruise_speed_m_s if cmd.speed_m_s is None
+            speed = (self.default_executor_config.cruise_speed_m_s if cmd.speed_m_s is None
                      else cmd.speed_m_s)
             self.executor_config = replace(self.executor_config, cruise_speed_m_s=speed)
         elif cmd.speed_type == lc.SpeedType.CLIMB_SPEED and cmd.speed_m_s is not None:
@@ -253,18 +254,21 @@ class Commander:
 
     def _on_PositionTarget(self, cmd: lc.PositionTarget, now_us, view, prearm_failure):
         if self.mode != CopterMode.GUIDED or not self.armed:
-            self._say(mavlink.MAV_SEVERITY_WARNING,
-                      "Setpoint ignored: arm and switch to GUIDED first")
+            if not self._setpoint_warned:  # once per mode entry: clients stream at 20 Hz
+                self._setpoint_warned = True
+                self._say(mavlink.MAV_SEVERITY_WARNING,
+                          "Setpoint ignored: arm and switch to GUIDED first")
             return Decision(DENIED)
         velocity_only = cmd.pos_enu_m is None
         vel = np.zeros(3) if cmd.vel_enu_m_s is None else np.array(cmd.vel_enu_m_s, float)
-        if velocity_only:
-            base = self._guided.pos_enu_m if self._guided is not None else view.pos_enu_m
-            pos = np.array(base, float)
-        else:
-            pos = np.array(cmd.pos_enu_m, float)
+        prev_pos, prev_yaw = (self._extrapolate(self._guided, now_us) if self._guided is not None
+                              else (view.pos_enu_m, None))
+        # A streamed velocity target continues from where the reference has got to.
+        pos = np.array(prev_pos if velocity_only else cmd.pos_enu_m, float)
         if cmd.yaw_rad is None and cmd.yaw_rate_rad_s is None and self._guided is not None:
-            yaw, yaw_rate = self._guided.yaw_rad, self._guided.yaw_rate_rad_s
+            yaw, yaw_rate = prev_yaw, self._guided.yaw_rate_rad_s
+        elif cmd.yaw_rad is None and cmd.yaw_rate_rad_s is not None:
+            yaw, yaw_rate = prev_yaw, cmd.yaw_rate_rad_s
         else:
             yaw, yaw_rate = cmd.yaw_rad, cmd.yaw_rate_rad_s
         self._guided = _GuidedTarget(pos, vel, yaw, yaw_rate, now_us, velocity_only)
@@ -304,6 +308,8 @@ class Commander:
 
     def _enter_mode(self, mode: CopterMode, now_us: int, view: VehicleView) -> None:
         self.mode = mode
+        self._setpoint_warned = False
+        self.executor_config = self.default_executor_config  # DO_CHANGE_SPEED lasts a mode
         self._executor = None
         self._executor_is_mission = False
         self._guided = None
@@ -322,7 +328,9 @@ class Commander:
         self._executor_is_mission = False
 
     def _start_mission(self, now_us: int) -> None:
-        start = self.mission_seq or self.mission[0].seq
+        # A finished mission starts again from its first item (ArduPilot's resume()).
+        start = (self.mission[0].seq if self.mission_finished or not self.mission_seq
+                 else self.mission_seq)
         self._executor = MissionExecutor(self.mission, self.home, self.executor_config,
                                          start_seq=start)
         self._executor_is_mission = True
@@ -385,24 +393,29 @@ class Commander:
         pos[2] = -GROUND_IDLE_DEPTH_M
         return Setpoint(pos, np.zeros(3), None, Phase.IDLE, None)
 
+    def _extrapolate(self, g: _GuidedTarget, now_us: int) -> tuple[np.ndarray, float | None]:
+        """Where a GUIDED target's reference is at ``now_us``: position moved along a velocity
+        target (for at most ``guided_timeout_s``), heading turned by a yaw-rate target."""
+        dt_s = min((now_us - g.updated_us) * 1e-6, self.config.guided_timeout_s)
+        pos = g.pos_enu_m + g.vel_enu_m_s * dt_s if g.velocity_only else g.pos_enu_m
+        yaw = g.yaw_rad
+        if g.yaw_rate_rad_s is not None:
+            yaw = (self.yaw_rad if yaw is None else yaw) + g.yaw_rate_rad_s * dt_s
+        return pos, yaw
+
     def _guided_reference(self, now_us: int, view: VehicleView) -> Setpoint:
         g = self._guided
-        dt_s = (now_us - g.updated_us) * 1e-6
-        if g.velocity_only and np.any(g.vel_enu_m_s):
-            if dt_s > self.config.guided_timeout_s:  # stale velocity target: stop and hold
-                g.pos_enu_m = g.pos_enu_m + g.vel_enu_m_s * self.config.guided_timeout_s
-                g.vel_enu_m_s = np.zeros(3)
-                g.updated_us = now_us
-                self._say(mavlink.MAV_SEVERITY_WARNING, "GUIDED: velocity target timed out")
-                dt_s = 0.0
-            pos = g.pos_enu_m + g.vel_enu_m_s * dt_s
-        else:
-            pos = g.pos_enu_m
-        yaw = g.yaw_rad
-        if g.yaw_rate_rad_s is not None:  # integrate from the heading the target was given at
-            if g.yaw_rad is None:
-                g.yaw_rad = self.yaw_rad
-            yaw = g.yaw_rad + g.yaw_rate_rad_s * dt_s
+        if (g.velocity_only and np.any(g.vel_enu_m_s)
+                and now_us - g.updated_us > self.config.guided_timeout_s * 1e6):
+            # A velocity target not refreshed: stop where it led, as ArduCopter does.
+            g.pos_enu_m, g.yaw_rad = self._extrapolate(g, now_us)
+            g.vel_enu_m_s = np.zeros(3)
+            g.yaw_rate_rad_s = None
+            g.updated_us = now_us
+            self._say(mavlink.MAV_SEVERITY_WARNING, "GUIDED: velocity target timed out")
+        if g.yaw_rate_rad_s is not None and g.yaw_rad is None:
+            g.yaw_rad = self.yaw_rad  # integrate from the heading the target was given at
+        pos, yaw = self._extrapolate(g, now_us)
         climbing = view.on_ground or pos[2] > view.pos_enu_m[2] + 0.5
         phase = Phase.TAKEOFF if climbing else Phase.WAYPOINT
         return Setpoint(np.array(pos, float), g.vel_enu_m_s.copy(), yaw, phase, None)

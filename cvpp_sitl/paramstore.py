@@ -327,7 +327,7 @@ PARAM_TABLE: tuple[ParamDef, ...] = (
         "Hz",
         "Onboard controller rate; must divide the physics rate",
         reboot_required=True,
-        choices=(50, 100, 125, 200, 250, 500, 1000),
+        choices=(50, 100, 200, 250, 500, 1000),  # divisors of 1000 Hz that 50 Hz divides
     ),
     # --- vehicle (Table 1) -----------------------------------------------------------------
     _veh("VEH_MASS", 0.05, 100.0, "kg", "Vehicle mass m"),

@@ -633,7 +633,7 @@ def resimulate(
     state_cid = scan.topic_channels().get(topics[0])
     if state_cid is None or not original.rows(state_cid):
         raise lt.LogError(f"{path} has no {topics[0]} messages to compare")
-    end_us = original.rows(state_cid)[-1][0] // 1000  # the last one (a reboot restarts time)
+    end_us = original.rows(state_cid)[-1][0] // 1000  # the last one
     inbound = []
     for now_us, v in original.json_messages("/mavlink/in"):
         try:

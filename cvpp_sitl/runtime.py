@@ -187,6 +187,7 @@ class Runtime:
         self.stats = {"commands": 0, "datagrams": 0}
         self._timing_div = max(1, self.vehicle.sim.control_hz)  # loop timing once per sim second
         self._timing_wall0 = self.clock()
+        self._step_wall_s = 0.0  # wall time spent in step() since the last /loop/timing
         self._timing_sim0_us = 0
         mission, mission_text = None, ""
         if config.mission is not None:
@@ -230,7 +231,9 @@ class Runtime:
         for url in urls:
             kind, host, port = url.split(":")
             if kind == "udpout":
-                lines.append(f"  {url}: QGroundControl listens here by default on UDP {port}; "
+                qgc = ("QGroundControl listens here by default; " if port == "14550"
+                       else f"QGroundControl: add a UDP link on port {port}; ")
+                lines.append(f"  {url}: {qgc}"
                              f"MAVProxy: mavproxy.py --master=udpin:{host}:{port}; "
                              f"MAVSDK: udpin://{host}:{port}; "
                              f"pymavlink: mavutil.mavlink_connection('udpin:{host}:{port}')")
@@ -298,6 +301,7 @@ class Runtime:
 
     def step(self) -> None:
         """One control period of everything (also usable without sockets, in tests)."""
+        t0 = self.clock()
         self._serve_network()
         if self._auto_start_us is not None and self.vehicle.now_us >= self._auto_start_us:
             self._auto_start()
@@ -319,11 +323,13 @@ class Runtime:
             self._send(ep.flush())
         self._wall_heartbeat()
         self._k += 1
+        self._step_wall_s += self.clock() - t0
         if self.recorder is not None and self._k % self._timing_div == 0:
             self._record_timing()
 
     def _record_timing(self) -> None:
-        """/loop/timing: wall cost per control period, lag behind the deadline, realtime factor."""
+        """/loop/timing once per simulated second: the mean wall cost of one control period's
+        work (pacing waits excluded), the lag behind the deadline, the realtime factor."""
         now = self.clock()
         wall = now - self._timing_wall0
         sim_s = (self.vehicle.now_us - self._timing_sim0_us) * 1e-6
@@ -331,10 +337,11 @@ class Runtime:
         if self.pacer.speedup > 0.0:
             lag_us = max(0.0, (now - self.pacer.deadline(self.vehicle.now_us)) * 1e6)
         self.recorder.write(self._t_timing, self.vehicle.now_us, (
-            wall / self._timing_div * 1e6, lag_us, sim_s / wall if wall > 0 else math.inf,
-            self.pacer.stats.overruns))
+            self._step_wall_s / self._timing_div * 1e6, lag_us,
+            sim_s / wall if wall > 0 else math.inf, self.pacer.stats.overruns))
         self._timing_wall0 = now
         self._timing_sim0_us = self.vehicle.now_us
+        self._step_wall_s = 0.0
 
     def _wall_heartbeat(self) -> None:
         """A HEARTBEAT per wall second when simulated time runs slower than the wall clock."""
@@ -465,8 +472,14 @@ class Runtime:
         if isinstance(cmd, lc.Reboot):
             if self.vehicle.commander.armed:
                 return Decision(DENIED, "Reboot: disarm first")
-            # Simulated (and log) time runs on across the reboot.
-            self.vehicle = self._build_vehicle(start_us=self.vehicle.now_us)
+            old = self.vehicle
+            try:  # simulated (and log) time runs on across the reboot
+                self.vehicle = self._build_vehicle(start_us=old.now_us)
+            except ValueError as err:
+                return Decision(FAILED, f"Reboot: {err}")
+            # The mission is stored on the vehicle, as in ArduPilot (the endpoint still has it).
+            self.vehicle.commander.mission = old.commander.mission
+            self.vehicle.commander.mission_seq = old.commander.mission_seq
             return Decision(ACCEPTED, "Rebooted: vehicle state reset")
         if isinstance(cmd, lc.ParamChanged):
             if self.recorder is not None:
@@ -482,10 +495,16 @@ class Runtime:
         except ValueError as err:
             return Decision(DENIED, f"Fault: {err}")
         self._sync_fault_params(fault)
-        self.endpoint.statustext(
-            Severity.CRITICAL, f"Fault: propeller {fault.prop} pitch stuck at "
-            f"{fault.angle_rad:.3f} rad")
+        self._announce_fault(fault)
         return Decision(ACCEPTED)
+
+    def _announce_fault(self, fault: FaultSpec | None, cleared_prop: int | None = None) -> None:
+        if fault is None:
+            which = "" if cleared_prop is None else f": propeller {cleared_prop}"
+            self.endpoint.statustext(Severity.INFO, f"Fault cleared{which}")
+        else:
+            self.endpoint.statustext(Severity.CRITICAL, f"Fault: propeller {fault.prop} pitch "
+                                     f"stuck at {fault.angle_rad:.3f} rad")
 
     def _clear(self, cmd: lc.ClearFault) -> Decision:
         current = self.vehicle.plant.fault
@@ -493,7 +512,7 @@ class Runtime:
             return Decision(ACCEPTED)
         self.vehicle.set_fault(None, source="mavlink")
         self._sync_fault_params(None)
-        self.endpoint.statustext(Severity.INFO, f"Fault cleared: propeller {current.prop}")
+        self._announce_fault(None, cleared_prop=current.prop)
         return Decision(ACCEPTED)
 
     def _sync_fault_params(self, fault: FaultSpec | None) -> None:
@@ -537,18 +556,17 @@ class Runtime:
             try:
                 fault = None if prop == 0 else FaultSpec(prop, float(
                     self.params.get("SIM_STUCK_ANGLE")))
-                v.set_fault(fault, source="params")
-                self.endpoint.statustext(
-                    Severity.CRITICAL if fault else Severity.INFO,
-                    f"Fault: propeller {prop} pitch stuck at {fault.angle_rad:.3f} rad"
-                    if fault else "Fault cleared")
+                if fault != v.plant.fault:  # e.g. SIM_STUCK_ANGLE set while healthy: nothing
+                    v.set_fault(fault, source="params")
+                    self._announce_fault(fault)
             except ValueError as err:
                 self.endpoint.statustext(Severity.WARNING, f"Fault not applied: {err}")
         if "SIM_OMEGA0" in names:
             v.set_omega0(_omega0_setting(self.params))
         if names & {"WPNAV_SPEED", "WPNAV_SPEED_UP", "WPNAV_SPEED_DN", "LAND_SPEED",
                     "WPNAV_RADIUS", "RTL_ALT"}:
-            v.commander.executor_config = _executor_config(self.params)
+            v.commander.default_executor_config = v.commander.executor_config = _executor_config(
+                self.params)
         if names & {"DISARM_DELAY", "FS_GCS_ENABLE", "FS_GCS_TIMEOUT"}:
             v.commander.config = _commander_config(self.params)
         if names & {"SIM_WIND_SPD", "SIM_WIND_DIR", "SIM_GUST_STD", "SIM_GUST_TAU"}:

@@ -157,3 +157,53 @@ def test_gcs_failsafe_switches_to_rtl_in_simulated_time():
     assert off.mode == CopterMode.GUIDED and not off.failsafe
     with pytest.raises(ValueError, match="fs_gcs_enable"):
         CommanderConfig(fs_gcs_enable=3)
+
+
+def test_streamed_velocity_targets_keep_moving_the_reference():
+    # MAVSDK offboard and MAVProxy `velocity` stream velocity targets at 20 Hz.
+    c = armed_in(CopterMode.GUIDED, view=air())
+    t = 0
+    for _ in range(200):  # 10 s at 20 Hz, 1 m/s north
+        c.handle(cmd(lc.PositionTarget, vel_enu_m_s=(0.0, 1.0, 0.0)), t, air())
+        t += 50_000
+    sp = c.update(t, air())
+    assert sp.pos_enu_m[1] == pytest.approx(10.0, abs=0.06)
+    c.handle(cmd(lc.PositionTarget, vel_enu_m_s=(0.0, 0.0, 0.0)), t, air())  # stop: hold here
+    sp = c.update(t + 1_000_000, air())
+    assert sp.pos_enu_m[1] == pytest.approx(10.0, abs=0.06)
+    assert_allclose(sp.vel_enu_m_s, 0.0)
+
+
+def test_selecting_the_mode_in_force_does_not_restart_it():
+    c = armed_in(CopterMode.GUIDED)
+    c.handle(cmd(lc.Takeoff, 5.0), 0, GROUND)
+    assert c.handle(cmd(lc.SetMode, CopterMode.GUIDED), 10_000, air(z=1.2)).result == ACCEPTED
+    assert c.update(20_000, air(z=1.2)).pos_enu_m[2] == pytest.approx(5.0)  # still climbing
+
+
+def test_a_finished_mission_starts_again_from_its_first_item():
+    c = armed_in(CopterMode.GUIDED, view=air())
+    c.handle(cmd(lc.MissionUploaded, items=square_items()), 0, air())
+    c.mission_seq, c.mission_finished = 4, True  # as after the LAND item completed
+    c.handle(cmd(lc.MissionStart), 0, air())
+    c.update(10_000, air())
+    assert c.mission_seq <= 2  # from item 1 (its TAKEOFF completes at once in the air)
+
+
+def test_setpoints_outside_guided_warn_once_per_mode():
+    c = armed_in(CopterMode.LOITER, view=air())
+    for k in range(20):
+        c.handle(cmd(lc.PositionTarget, pos_enu_m=(1, 2, 3)), k * 50_000, air())
+    assert len([t for _, t in c.pop_texts() if "Setpoint ignored" in t]) == 1
+
+
+def test_change_speed_lasts_until_the_mode_changes_and_minus_2_restores_the_default():
+    c = armed_in(CopterMode.GUIDED, view=air())
+    default = c.executor_config.cruise_speed_m_s
+    c.handle(cmd(lc.ChangeSpeed, lc.SpeedType.GROUNDSPEED, 5.0), 0, air())
+    assert c.executor_config.cruise_speed_m_s == 5.0
+    c.handle(cmd(lc.ChangeSpeed, lc.SpeedType.GROUNDSPEED, None), 0, air())
+    assert c.executor_config.cruise_speed_m_s == default
+    c.handle(cmd(lc.ChangeSpeed, lc.SpeedType.GROUNDSPEED, 5.0), 0, air())
+    c.handle(cmd(lc.SetMode, CopterMode.LOITER), 0, air())
+    assert c.executor_config.cruise_speed_m_s == default

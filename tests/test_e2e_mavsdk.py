@@ -52,8 +52,8 @@ DEG_PER_M = 1.0 / 111_000.0  # latitude degrees per metre, close enough for tole
 WAIT_S = 60.0  # wall-time bound of one wait; the flights take a few seconds at speedup 20
 # DISARM_DELAY 10 s (the default) is 0.5 s of wall time at speedup 20: a stall of the shared VM
 # between MAVSDK's arm and its takeoff / mission start would let the vehicle disarm on the ground.
-# 127 s is the longest it accepts (0 does not disable it, see the report).
-FLIGHT_ARGS = ("--param", "DISARM_DELAY=127")
+# 0 turns the auto-disarm off.
+FLIGHT_ARGS = ("--param", "DISARM_DELAY=0")
 
 
 @contextlib.contextmanager

@@ -104,3 +104,21 @@ def test_one_ack_per_command_even_for_unknown_and_refused(runtime):
     assert results(sent, 31999) == [mav.MAV_RESULT_UNSUPPORTED]
     assert results(sent, mav.MAV_CMD_NAV_TAKEOFF) == [mav.MAV_RESULT_FAILED]
     assert results(sent, mav.MAV_CMD_COMPONENT_ARM_DISARM) == [mav.MAV_RESULT_ACCEPTED]
+
+
+def test_reboot_keeps_the_mission_and_refuses_while_armed(runtime):
+    from cvpp_sitl.link import commands as lc
+    from cvpp_sitl.mission import load_mission
+
+    sent = capture(runtime)
+    items = load_mission("missions/square.plan").items
+    runtime.vehicle.handle(lc.MissionUploaded(items=items, origin=lc.Origin(0, 255, 190)))
+    t_us = runtime.vehicle.now_us
+    feed(runtime, cmd_long(mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1))
+    assert results(sent, mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN) == [mav.MAV_RESULT_ACCEPTED]
+    assert runtime.vehicle.now_us == t_us and len(runtime.vehicle.commander.mission) == 7
+    feed(runtime, cmd_long(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    sent.clear()
+    feed(runtime, mav.MAVLink_command_long_message(
+        1, 1, mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0, 1, 0, 0, 0, 0, 0, 0))
+    assert results(sent, mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN) == [mav.MAV_RESULT_DENIED]

@@ -100,10 +100,12 @@ def build_runtime(args, transport=None):
         })
     try:
         return Runtime(config, recorder=recorder, transport=transport)
-    except ValueError as err:  # a ParamError, or a mission the vehicle refuses
+    except BaseException as err:  # Ctrl-C while booting too: leave a complete log behind
         if recorder is not None:
             recorder.close()
-        raise UsageError(str(err)) from None
+        if isinstance(err, ValueError):  # a ParamError, or a mission the vehicle refuses
+            raise UsageError(str(err)) from None
+        raise
 
 
 def run(args) -> int:
@@ -125,7 +127,10 @@ def run(args) -> int:
         raise
     print(runtime.connection_help(), flush=True)
     if runtime.recorder is not None:
-        print(f"  flight log: {runtime.recorder.path}", flush=True)
+        if runtime.recorder.error is None:
+            print(f"  flight log: {runtime.recorder.path}", flush=True)
+        else:
+            print(f"  no flight log: {runtime.recorder.error}", flush=True)
     summary = runtime.run()
     print(f"stopped at {summary['sim_time_s']:.1f} s simulated; "
           f"{summary['overruns']} pacing overruns", flush=True)
