@@ -125,6 +125,7 @@ class Commander:
         self._events: list[MissionEvent] = []
         self._texts: list[tuple[int, str]] = []
         self.yaw_rad = 0.0  # the vehicle's heading ψ, kept current by the caller [rad]
+        self.crashed = False  # set by crash(): a wreck does not arm (reboot to start over)
         self._setpoint_warned = False
 
     # --- queries -----------------------------------------------------------------------------
@@ -163,6 +164,8 @@ class Commander:
     def _on_Arm(self, cmd: lc.Arm, now_us, view, prearm_failure):
         if self.armed:
             return Decision(ACCEPTED)
+        if self.crashed:
+            return Decision(DENIED, "Arm: the vehicle crashed; reboot it first")
         if not cmd.force:
             if self.mode in _NOT_ARMABLE:
                 return Decision(DENIED, f"Arm: Mode not armable ({self.mode.name})")
@@ -337,6 +340,12 @@ class Commander:
         self.mission_finished = False
         self._took_off = True
         self._armed_on_ground_since_us = None
+
+    def crash(self, text: str) -> None:
+        """The plant reports a crash: disarm, announce it, and refuse to arm again."""
+        self.crashed = True
+        self._disarm(text)
+        self._texts[-1] = (mavlink.MAV_SEVERITY_EMERGENCY, text)
 
     def _disarm(self, text: str) -> None:
         self.armed = False

@@ -83,6 +83,7 @@ class FlightResult:
 
     mission_complete: bool
     landed: bool
+    crashed: bool
     sim_time_s: float
     wall_time_s: float
     tracking_rmse_m: float
@@ -108,6 +109,7 @@ class FlightResult:
         return {
             "mission_complete": self.mission_complete,
             "landed": self.landed,
+            "crashed": self.crashed,
             "sim_time_s": num(self.sim_time_s),
             "wall_time_s": num(self.wall_time_s),
             "realtime_factor": num(self.realtime_factor),
@@ -281,8 +283,9 @@ def fly(
         "path_distance_m": dist,
     }
     return FlightResult(
-        mission_complete=mission_complete,
-        landed=bool(plant.on_ground and not veh.commander.armed),
+        mission_complete=mission_complete and not plant.crashed,
+        landed=bool(plant.on_ground and not veh.commander.armed and not plant.crashed),
+        crashed=plant.crashed,
         sim_time_s=plant.now_us * 1e-6,
         wall_time_s=wall,
         tracking_rmse_m=tracking_rmse,

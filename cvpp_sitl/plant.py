@@ -16,7 +16,9 @@ Physics per step (one fixed pipeline, as ArduPilot's SIM_Multicopter):
 3. ground contact (optional): the ground is z = 0. The vehicle never sinks below it; while it rests
    there its tilt and roll/pitch rates are taken out (the landing gear holds it level), and
    Coulomb friction removes up to μ·N·dt/m of horizontal speed (and the matching yaw rate), so it
-   rests exactly, without jitter, and slides no further than friction allows.
+   rests exactly, without jitter, and slides no further than friction allows. Touching down
+   faster than ``crash_speed_m_s`` or tilted beyond ``crash_tilt_rad`` is a crash: the state
+   freezes there and ``CRASHED`` latches, so a bad flight cannot be mistaken for a landing.
 
 The state of one vehicle is a float64 vector of ``NX`` entries (slices below). The inputs are a
 vector of ``NU`` entries. The numeric kernels are compiled with numba: the scalar step and the
@@ -41,7 +43,8 @@ RATES = slice(10, 13)  # body rates p, q, r [rad/s]
 PITCH = slice(13, 17)  # actual pitch angles α1..α4 [rad]
 OMEGA0 = 17  # central motor speed ω0 [rad/s]
 ON_GROUND = 18  # 1.0 while resting on the ground, else 0.0 (an output, not a dynamic state)
-NX = 19
+CRASHED = 19  # 1.0 once the vehicle hit the ground too hard or too tilted (latched)
+NX = 20
 
 # --- input vector layout -------------------------------------------------------------------
 U_PITCH_CMD = slice(0, 4)  # commanded pitch angles [rad]
@@ -58,9 +61,10 @@ _PARAM_FIELDS = (
     "arm_length_m", "k1_force", "k2_torque", "k3_torque", "k4_torque", "pitch_limit_rad",
     "pitch_rate_limit_rad_s", "omega_max_rad_s", "omega_rate_limit_rad_s2",
     "drag_linear_n_s2_m2", "drag_rotational_n_m_s2", "servo_cutoff_hz", "ground_friction",
+    "crash_speed_m_s", "crash_tilt_rad",
 )
 (P_M, P_G, P_IX, P_IY, P_IZ, P_L, P_K1, P_K2, P_K3, P_K4, P_ASAT, P_DA, P_WMAX, P_DW,
- P_KB, P_KG, P_FC, P_MU) = range(len(_PARAM_FIELDS))
+ P_KB, P_KG, P_FC, P_MU, P_CRASH_V, P_CRASH_TILT) = range(len(_PARAM_FIELDS))
 P_GROUND = len(_PARAM_FIELDS)  # 1.0 = ground contact on
 NP = P_GROUND + 1
 NWORK = 77  # scratch floats per step (actuators and RK4 stages)
@@ -152,8 +156,12 @@ def _step_one(s, u, p, dt, out, work):
     """Advance one vehicle's state ``s`` (NX,) by ``dt`` seconds under inputs ``u`` (NU,).
 
     ``work`` is scratch space of ``NWORK`` floats (kept by the caller so the step allocates
-    nothing).
+    nothing). A crashed vehicle is a wreck: its state no longer changes.
     """
+    if s[CRASHED] > 0.5:
+        for j in range(NX):
+            out[j] = s[j]
+        return
     # 1. actuators, exact over the step (lag), then the rate limit on the step's change.
     asat = p[P_ASAT]
     da_max = p[P_DA] * dt
@@ -204,6 +212,7 @@ def _step_one(s, u, p, dt, out, work):
         out[13 + i] = a1[i]
     out[OMEGA0] = w1
     out[ON_GROUND] = 0.0
+    out[CRASHED] = 0.0
 
     # 3. ground contact.
     if p[P_GROUND] > 0.0 and out[2] <= 0.0:
@@ -212,7 +221,21 @@ def _step_one(s, u, p, dt, out, work):
 
 @numba.njit(cache=True)
 def _ground_contact(out, alpha, omega0, u, p, dt):
-    """Project the state onto the ground z = 0 with Coulomb friction (see module docstring)."""
+    """Project the state onto the ground z = 0 with Coulomb friction (see module docstring).
+
+    Touching down faster than ``crash_speed_m_s`` or tilted more than ``crash_tilt_rad`` is a
+    crash: the state freezes where it hit (CRASHED latches; the vehicle does not fly again).
+    """
+    cos_tilt = 1.0 - 2.0 * (out[7] * out[7] + out[8] * out[8])  # body z against world z
+    if out[5] < -p[P_CRASH_V] or cos_tilt < math.cos(p[P_CRASH_TILT]):
+        out[2] = 0.0
+        for j in range(3, 6):
+            out[j] = 0.0
+        for j in range(10, 13):
+            out[j] = 0.0
+        out[ON_GROUND] = 1.0
+        out[CRASHED] = 1.0
+        return
     out[2] = 0.0
     if out[5] < 0.0:
         out[5] = 0.0
@@ -403,7 +426,12 @@ class Plant:
     # outputs ----------------------------------------------------------------------------
     @property
     def on_ground(self) -> bool:
-        return self.state[ON_GROUND] > 0.5
+        return bool(self.state[ON_GROUND] > 0.5)
+
+    @property
+    def crashed(self) -> bool:
+        """True once the vehicle hit the ground too fast or too tilted (see _ground_contact)."""
+        return bool(self.state[CRASHED] > 0.5)
 
     def euler_rad(self) -> np.ndarray:
         return euler_from_quat(self.state[QUAT])

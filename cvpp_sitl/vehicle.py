@@ -130,6 +130,7 @@ class SimVehicle:
         self._row = np.zeros(23)
         self._events: list[MissionEvent] = []
         self.last_gcs_heartbeat_us: int | None = None
+        self._crash_reported = False
         if recorder is not None:
             self._t_state = recorder.topic("/plant/state")
             self._t_ctl = recorder.topic("/controller/output")
@@ -258,6 +259,9 @@ class SimVehicle:
             self._record_control(now_us, o, e)
         self._physics(rec)
         self._k += 1
+        if self.plant.crashed and not self._crash_reported:
+            self._crash_reported = True
+            self.commander.crash(f"Crash: hit the ground at {self.now_us * 1e-6:.2f} s")
 
     def _physics(self, rec) -> None:
         plant = self.plant

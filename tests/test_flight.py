@@ -172,3 +172,16 @@ def test_fly_cli_refuses_bad_input():
              "--stuck-angle", "0.5", "--no-log"])
     with pytest.raises(ValueError, match="cannot read"):
         cli(["fly", "no-such-mission.plan", "--no-log"])
+
+
+def test_a_flight_that_ends_in_the_ground_is_reported_as_a_crash():
+    # Propeller 1 stuck at 0.30 rad leaves the opposite propeller 0.014 rad of headroom; with the
+    # paper's 20 dB noise it cannot hold the attitude and flies into the ground.
+    from cvpp_sitl.mission import load_mission
+    from cvpp_sitl.params import NoiseParams
+
+    result = fly(load_mission("missions/square.plan"),
+                 sim=SimParams(control_hz=250, noise=NoiseParams(snr_db=20.0)),
+                 options=FlightOptions(fault=FaultSpec(1, 0.30), omega0=707.7))
+    assert result.crashed
+    assert not result.landed and not result.mission_complete

@@ -225,16 +225,40 @@ def test_rests_on_the_ground_without_jitter():
 
 
 def test_never_sinks_below_the_ground_and_lands_level():
-    s = pl.initial_state(V, pos_m=(0, 0, 2), euler_rad=(0.2, -0.1, 0.7), vel_m_s=(1, 0, -3))
+    s = pl.initial_state(V, pos_m=(0, 0, 0.2), euler_rad=(0.2, -0.1, 0.7), vel_m_s=(1, 0, -1))
     p = pl.Plant(V, SimParams(), s)
     lowest = math.inf
     for _ in range(3000):
         p.step()
         lowest = min(lowest, p.state[2])
     assert lowest == 0.0
-    assert p.on_ground
+    assert p.on_ground and not p.crashed
     assert_allclose(pl.euler_from_quat(p.state[pl.QUAT])[:2], 0.0, atol=1e-12)
     assert pl.euler_from_quat(p.state[pl.QUAT])[2] == pytest.approx(0.7)
+
+
+@pytest.mark.parametrize("start", [
+    {"pos_m": (0, 0, 2), "vel_m_s": (1, 0, -3)},  # hits at about 6.8 m/s
+    {"pos_m": (0, 0, 0.1), "euler_rad": (1.2, 0, 0)},  # on its side
+    {"pos_m": (0, 0, 0.1), "euler_rad": (3.1, 0, 0)},  # upside down
+])
+def test_hard_or_tilted_touchdown_is_a_crash_and_the_wreck_stays(start):
+    s = pl.initial_state(V, **start, omega0_rad_s=W0)
+    p = pl.Plant(V, SimParams(), s)
+    p.command([0.0] * 4, W0)
+    run(p, 1.0)
+    assert p.crashed and p.on_ground
+    wreck = p.state.copy()
+    p.command([0.3] * 4, W0)  # full thrust cannot lift a wreck
+    run(p, 1.0)
+    assert_array_equal(p.state, wreck)
+
+
+def test_a_normal_landing_is_no_crash():
+    s = pl.initial_state(V, pos_m=(0, 0, 0.3), vel_m_s=(0.3, 0, -0.5), euler_rad=(0.1, 0.1, 0))
+    p = pl.Plant(V, SimParams(), s)
+    run(p, 1.0)
+    assert p.on_ground and not p.crashed
 
 
 def test_slides_no_further_than_friction_allows():

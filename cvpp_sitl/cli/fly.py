@@ -166,7 +166,8 @@ def format_text(s: dict) -> str:
     lines = [
         f"{fault}; omega0 {s['omega0']} -> {s['omega0_rad_s']:.1f} rad/s; {noise}; "
         f"servo lag {s['servo_cutoff_hz']:g} Hz; control {s['control_hz']} Hz",
-        f"mission complete     {s['mission_complete']}   landed {s['landed']} "
+        f"mission complete     {s['mission_complete']}   landed {s['landed']}   "
+        f"crashed {s['crashed']} "
         f"({f(s['landing_error_m'], '.3f')} m from the landing point)",
         f"tracking on the legs RMSE {f(s['tracking_rmse_m'], '.3f')} m, "
         f"max {f(s['max_tracking_error_m'], '.3f')} m; whole flight max "
