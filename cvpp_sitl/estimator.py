@@ -301,13 +301,7 @@ class Estimator:
         self.n = n
         self.dt_s = 1.0 / control_hz
         self.rng = rng if rng is not None else np.random.default_rng(0)
-        sc = self.noise.scale
-        self.sigma = {
-            "pos_m": self.noise.position_ref_rms_m * sc,
-            "vel_m_s": self.noise.velocity_ref_rms_m_s * sc,
-            "angle_rad": self.noise.angle_ref_rms_rad * sc,
-            "rate_rad_s": self.noise.rate_ref_rms_rad_s * sc,
-        }
+        self.sigma = self.noise.sigma()
         p = np.zeros(NPE)
         v = vehicle
         p[P_M], p[P_G] = v.mass_kg, v.gravity_m_s2

@@ -252,12 +252,14 @@ def fly(
     max_dev = float(np.max(dist[airborne])) if airborne.any() else math.nan
     landing_error = float(np.linalg.norm(plant.state[0:2] - path[-1, 0:2]))
     hover_r = None
+    hover_w0 = None
     if hold_seq is not None:
         in_hold = (seq == hold_seq) & (phase == str(Phase.LOITER))
         if in_hold.any():
             t_end = t[in_hold][-1]
             window = in_hold & (t >= t_end - opt.yaw_window_s)
             hover_r = float(np.mean(rates[window, 2]))
+            hover_w0 = float(np.mean(states[window, pl.OMEGA0]))
     ctl = veh.ctl
     w0_final = ctl.omega0_target_rad_s
     r_star = None if ctl.fault is None else r_star_for(vehicle, ctl.fault, w0_final)
@@ -266,10 +268,15 @@ def fly(
     options = {
         "omega0": opt.omega0,
         "omega0_rad_s": round(w0_final, 6),
+        # the motor's actual speed where the hover yaw rate is measured: with "auto" the yaw-rate
+        # trim (beyond the paper, docs/controller.md) moves it off omega0_rad_s, the target r*
+        # is computed at
+        "hover_omega0_rad_s": None if hover_w0 is None else round(hover_w0, 6),
         "stuck_prop": None if f is None else f.prop,
         "stuck_angle_rad": None if f is None else round(float(f.angle_rad), 9),
         "fault_at_s": opt.fault_at_s,
         "noise_snr_db": sim.noise.snr_db if sim.noise.enabled else None,
+        "noise_sigma": sim.noise.sigma() if sim.noise.enabled else None,
         "servo_cutoff_hz": vehicle.servo_cutoff_hz,
         "control_hz": control_hz,
         "physics_hz": sim.physics_hz,

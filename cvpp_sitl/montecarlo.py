@@ -83,6 +83,7 @@ class MonteCarloResult:
     options: MonteCarloOptions
     noise_snr_db: float | None
     r_star_rad_s: float
+    noise_sigma: dict | None = None  # σ per state group (NoiseParams.sigma), None without noise
 
     @property
     def success_rate(self) -> float:
@@ -111,6 +112,7 @@ class MonteCarloResult:
             "omega0_rad_s": o.omega0_rad_s,
             "max_angle_rad": o.max_angle_rad,
             "noise_snr_db": self.noise_snr_db,
+            "noise_sigma": self.noise_sigma,
             "r_star_rad_s": round(self.r_star_rad_s, 6),
             "failures": fails,
         }
@@ -193,6 +195,7 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
         final_tilt_rad=tilt, final_rate_rad_s=rate, final_distance_m=dist, wall_time_s=wall,
         sim_time_s=plant.now_us * 1e-6, setup_wall_time_s=setup, options=opt,
         noise_snr_db=noise.snr_db if noise.enabled else None, r_star_rad_s=r_star,
+        noise_sigma=noise.sigma() if noise.enabled else None,
     )
 
 

@@ -153,6 +153,16 @@ class NoiseParams:
         """10^(−SNR/20): the ratio of noise std to the reference amplitude (0 when off)."""
         return 0.0 if not self.enabled else 10.0 ** (-self.snr_db / 20.0)
 
+    def sigma(self) -> dict[str, float]:
+        """The noise standard deviation per state group (printed with every noisy result)."""
+        sc = self.scale
+        return {
+            "pos_m": self.position_ref_rms_m * sc,
+            "vel_m_s": self.velocity_ref_rms_m_s * sc,
+            "angle_rad": self.angle_ref_rms_rad * sc,
+            "rate_rad_s": self.rate_ref_rms_rad_s * sc,
+        }
+
 
 @dataclass(frozen=True)
 class WindParams:
