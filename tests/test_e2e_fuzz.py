@@ -77,13 +77,23 @@ def test_20000_hostile_datagrams_leave_the_vehicle_flying_and_answering():
         except BlockingIOError:
             pass
         sock.settimeout(0.2)
-        t0_us = rt.vehicle.now_us
+        # Simulated times of our command's arrival and of its ACK, seen by the endpoint itself.
+        seen = {}
+
+        def hook(direction, link_id, now_us, raw, msg):
+            if direction == "in" and msg.get_srcSystem() == 77:
+                seen.setdefault("in", now_us)
+            elif (direction == "out" and msg.get_type() == "COMMAND_ACK"
+                  and msg.target_system == 77):
+                seen.setdefault("out", now_us)
+
+        rt.endpoint.on_message = hook
         sock.sendto(packer.pack(mav.MAVLink_command_long_message(
             1, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
             0, 0, 0, 0, 0, 0)), addr)
         ack = _wait_ack(sock, mav.MAV_CMD_REQUEST_MESSAGE, timeout_s=10)
         assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
-        assert rt.vehicle.now_us - t0_us < 1_000_000
+        assert seen["out"] - seen["in"] < 1_000_000  # answered within 1 s of simulated time
         assert rt.endpoint.stats.rx_datagrams == 20_001  # every one of them, and ours
         assert rt.endpoint.stats.handler_errors == 0
         assert np.all(np.isfinite(rt.vehicle.plant.state))
