@@ -15,9 +15,7 @@ from cvpp_sitl.controller import (
     O_PITCH,
     O_SAT,
     O_W0,
-    PHASE_DISARMED,
     PHASE_FLYING,
-    PHASE_SPINUP,
     S_INT,
     S_VS,
     BatchController,
@@ -180,10 +178,6 @@ def test_batch_equals_single():
     assert np.all(out[:, O_PHASE] == PHASE_FLYING)
     assert np.all(out[:, O_W0] > 0)
     assert set(np.unique(out[:, O_SAT])) <= {0.0, 1.0}
-
-
-def test_phase_constants_are_distinct():
-    assert len({PHASE_DISARMED, PHASE_SPINUP, PHASE_FLYING}) == 3
 
 
 def test_auto_omega0_targets():

@@ -32,6 +32,8 @@ def test_experiment_1_square_without_noise(tmp_path):
     assert res.landing_error_m <= 0.5
     assert res.tracking_rmse_m <= 0.25
     assert res.max_tracking_error_m <= 0.75
+    # Regression guards, well above what it achieves (0.010 / 0.043 m) but far below the limits.
+    assert res.tracking_rmse_m <= 0.03 and res.max_tracking_error_m <= 0.1
     assert res.options["servo_cutoff_hz"] == 10.0 and res.options["noise_snr_db"] is None
     # The log: the plant state every physics step, controller output every control step.
     counts: dict[str, int] = {}
@@ -49,8 +51,9 @@ def test_experiment_1_square_without_noise(tmp_path):
 def test_experiment_1_square_with_20_db_noise():
     res = fly(SQUARE, vehicle=V, sim=SimParams(control_hz=250, noise=NoiseParams(snr_db=20.0)),
               options=FlightOptions(omega0=W0, fault=EXP1, hover_s=0.0, seed=5))
-    assert res.mission_complete and res.landed
+    assert res.mission_complete and res.landed and not res.crashed
     assert res.max_path_deviation_m <= 1.5
+    assert res.max_path_deviation_m <= 0.15  # regression guard (0.057 m measured)
     assert res.options["noise_snr_db"] == 20.0
 
 

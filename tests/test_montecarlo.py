@@ -77,7 +77,7 @@ def test_montecarlo_cli_json(capsys):
     assert cli(["montecarlo", "--trials", "20", "--seed", "4", "--position-bound", "0.3",
                 "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["trials"] == 20 and 0.0 <= out["success_rate"] <= 1.0
+    assert out["trials"] == 20 and out["success_rate"] == out["successes"] / 20 >= 0.95
     assert out["criterion"]["position_m"] == 0.3
     assert {"successes", "wall_time_s", "criterion"} <= set(out)
 
