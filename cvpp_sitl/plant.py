@@ -2,7 +2,14 @@
 
 Frames and units (NOTES "Conventions"): world frame x East, y North, z Up; body frame FLU
 (x forward, y left, z up); SI units, radians. "Plus" layout: propeller 1 on +x, 2 on −y, 3 on −x,
-4 on +y, so that u2 = f3 − f1 drives q and u3 = f4 − f2 drives p (eq. (3)); u4 = −τ1 + τ2 − τ3 + τ4.
+4 on +y, so that u2 = f3 − f1 drives q and u3 = f4 − f2 drives p (eq. (3)); u4 = −τ1 + τ2 − τ3 + τ4
+is the yaw moment about body +z as eq. (3) defines it (propellers 1, 3 "clockwise" in the
+paper's sense; which way they turn seen from above only flips the sign of r*).
+
+The yaw moment is l·u4, as eq. (2) writes it and NOTES item 2 asks (u4*·l = k_γ r*|r*|). With
+τ_i of eq. (4) a torque [N·m] this carries an extra metre; with Table 1's l = 1 m the numbers are
+the paper's. A vehicle file with another arm length scales the yaw torque with l too: that is
+the paper's model, kept on purpose (see the issue notes), not an oversight.
 
 Physics per step (one fixed pipeline, as ArduPilot's SIM_Multicopter):
 

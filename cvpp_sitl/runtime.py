@@ -175,6 +175,9 @@ class Runtime:
         self.params.drain_changes()  # start-up values, not changes
         self.recorder = recorder
         self.stop_requested = False
+        #: called as hook(runtime) after every control period, in the loop's thread: where a
+        #: test samples a consistent true state (``runtime.vehicle.plant.state.copy()``)
+        self.step_hooks: list[Callable[[Runtime], None]] = []
         self.endpoint = MavlinkEndpoint(self.params, sysid=config.sysid, compid=1,
                                         on_message=self._on_message if recorder else None)
         self.vehicle = self._build_vehicle()
@@ -326,6 +329,8 @@ class Runtime:
         self._step_wall_s += self.clock() - t0
         if self.recorder is not None and self._k % self._timing_div == 0:
             self._record_timing()
+        for hook in self.step_hooks:
+            hook(self)
 
     def _record_timing(self) -> None:
         """/loop/timing once per simulated second: the mean wall cost of one control period's

@@ -22,8 +22,13 @@ never leaves one behind.
 In pytest, the ``sitl_vehicle`` fixture (:mod:`cvpp_sitl.pytest_plugin`, registered as a
 pytest plugin, so any test in an environment with cvpp-sitl installed can ask for it) does the
 same with defaults: speedup 20, in-process, flight log in the test's ``tmp_path``.
-``vehicle.runtime`` (in-process only) gives access to the simulation itself, e.g.
-``vehicle.runtime.vehicle.plant.state`` for assertions on the true state.
+``vehicle.runtime`` (in-process only) gives access to the simulation itself. It runs in another
+thread: sample the true state in a step hook, which runs in the loop's thread once per control
+period, and copy what you keep (the plant swaps its state buffers every physics step)::
+
+    track = []
+    vehicle.runtime.step_hooks.append(
+        lambda rt: track.append((rt.vehicle.now_us, *rt.vehicle.plant.state[0:3])))
 """
 
 from __future__ import annotations
@@ -109,6 +114,8 @@ def _inprocess_vehicle(extra: list[str], log_path) -> Iterator[SitlVehicle]:
         thread.join(timeout=30)
         if errors:
             raise errors[0]
+        if thread.is_alive():
+            raise RuntimeError("the vehicle's loop did not stop within 30 s of the request")
 
 
 @contextlib.contextmanager

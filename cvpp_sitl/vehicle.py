@@ -131,6 +131,8 @@ class SimVehicle:
         self._events: list[MissionEvent] = []
         self.last_gcs_heartbeat_us: int | None = None
         self._crash_reported = False
+        self._facts_key: tuple | None = None
+        self._facts: dict = {}
         if recorder is not None:
             self._t_state = recorder.topic("/plant/state")
             self._t_ctl = recorder.topic("/controller/output")
@@ -160,17 +162,33 @@ class SimVehicle:
             return "plant state is not finite"
         if not np.all(np.isfinite(self.est.est)):
             return "estimator not healthy"
+        return self._fault_facts()["prearm"]
+
+    def _fault_facts(self) -> dict:
+        """What the closed forms say about the fault in force at the ω0 target (r*, c†, zero
+        spin, whether the speed can balance it), cached: it changes only with them."""
         f = self.plant.fault
+        w = self.ctl.omega0_target_rad_s
+        key = (f, w)
+        if self._facts_key == key:
+            return self._facts
+        prearm = None
         if f is not None:
-            w = self.ctl.omega0_target_rad_s
             try:
                 lo, hi = analysis.omega0_interval_rad_s(self.vehicle, f.angle_rad)
+                if not lo <= w <= hi:
+                    prearm = (f"omega0 {w:.1f} rad/s cannot balance propeller {f.prop} stuck at "
+                              f"{f.angle_rad:.3f} rad (needs {lo:.1f}..{hi:.1f} rad/s)")
             except ValueError as err:  # c below c_min (eq. (17)): no speed balances it
-                return f"propeller {f.prop} stuck at {f.angle_rad:.3f} rad: {err}"
-            if not lo <= w <= hi:
-                return (f"omega0 {w:.1f} rad/s cannot balance propeller {f.prop} stuck at "
-                        f"{f.angle_rad:.3f} rad (needs {lo:.1f}..{hi:.1f} rad/s)")
-        return None
+                prearm = f"propeller {f.prop} stuck at {f.angle_rad:.3f} rad: {err}"
+        self._facts = {
+            "prearm": prearm,
+            "r_star_rad_s": r_star_for(self.vehicle, f, w),
+            "c_dagger_rad": analysis.c_dagger_rad(self.vehicle),
+            "zero_spin": f is not None and _zero_spin(self.vehicle, f.angle_rad),
+        }
+        self._facts_key = key
+        return self._facts
 
     def handle(self, cmd: lc.Command, source: str = "mavlink") -> Decision | None:
         """The commander's decision on a link command (None: not a flight command).
@@ -318,6 +336,7 @@ class SimVehicle:
         f = self.ctl.fault
         w0_target = self.ctl.omega0_target_rad_s
         cmd = self.plant.inputs[pl.U_PITCH_CMD]
+        facts = self._fault_facts()
         return VehicleSnapshot(
             now_us=self.now_us,
             home=self.home,
@@ -337,10 +356,10 @@ class SimVehicle:
             omega0_target_rad_s=w0_target,
             stuck_prop=0 if f is None else f.prop,
             stuck_angle_rad=0.0 if f is None else float(f.angle_rad),
-            r_star_rad_s=r_star_for(self.vehicle, f, w0_target),
-            c_dagger_rad=analysis.c_dagger_rad(self.vehicle),
+            r_star_rad_s=facts["r_star_rad_s"],
+            c_dagger_rad=facts["c_dagger_rad"],
             fault_law_active=f is not None,
-            zero_spin_achievable=f is not None and _zero_spin(self.vehicle, f.angle_rad),
+            zero_spin_achievable=facts["zero_spin"],
             omega0_auto=self.ctl.omega0_mode == "auto",
             mission_seq=self.commander.mission_seq,
             mission_total=len(self.commander.mission),

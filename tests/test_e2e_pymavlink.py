@@ -172,14 +172,9 @@ def test_square_in_auto_with_the_fault_injected_mid_flight():
         got = download(gcs)
         assert [m.command for m in got[1:]] == [it.command for it in mission.items]
         assert [m.x for m in got[1:]] == [round(it.x * 1e7) for it in mission.items]
-        samples = []
-        original = rt.vehicle.control_step
-
-        def sampled_step():  # runs in the vehicle's thread: one consistent state per sample
-            original()
-            samples.append((rt.vehicle.now_us, *rt.vehicle.plant.state[0:3]))
-
-        rt.vehicle.control_step = sampled_step
+        samples = []  # one consistent true state per control period, from the loop's thread
+        rt.step_hooks.append(
+            lambda rt: samples.append((rt.vehicle.now_us, *rt.vehicle.plant.state[0:3])))
         assert command(gcs, 400, 1) == 0  # arm
         assert command(gcs, 300) == 0  # MISSION_START (switches to AUTO)
         assert wait_until(lambda: samples and samples[-1][3] > 4.9
