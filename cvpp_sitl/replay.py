@@ -236,12 +236,7 @@ class TelemetryReplay:
 
     def bound_links(self) -> list[str]:
         """The link URLs with the ports actually bound (after :meth:`open`)."""
-        if self.transport is None:
-            return list(self.links)
-        return [
-            cfg if url.kind == "udpout" else f"{url.kind}:{addr[0]}:{addr[1]}"
-            for cfg, (url, addr) in zip(self.links, self.transport.local_addresses(), strict=True)
-        ]
+        return list(self.links) if self.transport is None else self.transport.bound_urls()
 
     def close(self) -> None:
         if self.transport is not None:

@@ -252,13 +252,7 @@ class Runtime:
 
     def bound_links(self) -> list[str]:
         """The link URLs with the ports actually bound (after :meth:`open`)."""
-        if self.transport is None:
-            return list(self.config.links)
-        out = []
-        for cfg, (url, addr) in zip(self.config.links, self.transport.local_addresses(),
-                                    strict=True):
-            out.append(cfg if url.kind == "udpout" else f"{url.kind}:{addr[0]}:{addr[1]}")
-        return out
+        return list(self.config.links) if self.transport is None else self.transport.bound_urls()
 
     # --- the loop ----------------------------------------------------------------------------
     def open(self) -> None:

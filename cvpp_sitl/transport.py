@@ -351,6 +351,11 @@ class Transport:
         """(URL, bound local address) of every socket (the real port when the URL gave 0)."""
         return [(ep.url, ep.sock.getsockname()) for ep in self._endpoints]
 
+    def bound_urls(self) -> list[str]:
+        """The link URLs with the ports actually bound (udpout URLs as given)."""
+        return [str(url) if url.kind == "udpout" else f"{url.kind}:{addr[0]}:{addr[1]}"
+                for url, addr in self.local_addresses()]
+
     def fileno_list(self) -> list[int]:
         """File descriptors worth waiting on with select() (listening and connected sockets)."""
         fds = []
