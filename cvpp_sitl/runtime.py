@@ -53,7 +53,6 @@ class RunConfig:
     links: tuple[str, ...] = DEFAULT_LINKS
     speedup: float = 1.0  # simulated seconds per wall second; 0 = as fast as possible
     seed: int = 0
-    log_path: str | None = None  # None: no log; see cli/run.py for the default under logs/
     home: Home = PX4_DEFAULT_HOME
     fault: FaultSpec | None = None
     omega0: float | str | None = None  # None: the SIM_OMEGA0 parameter decides

@@ -147,10 +147,6 @@ class SimVehicle:
     def now_us(self) -> int:
         return self.plant.now_us
 
-    @property
-    def estimate(self) -> np.ndarray:
-        return self.est.est[0]
-
     def view(self) -> VehicleView:
         e = self.est.est[0]
         return VehicleView(e[E_POS], e[E_VEL], bool(e[E_ON_GROUND] > 0.5))

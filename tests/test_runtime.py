@@ -122,3 +122,28 @@ def test_reboot_keeps_the_mission_and_refuses_while_armed(runtime):
     feed(runtime, mav.MAVLink_command_long_message(
         1, 1, mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0, 1, 0, 0, 0, 0, 0, 0))
     assert results(sent, mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN) == [mav.MAV_RESULT_DENIED]
+
+
+def test_gcs_failsafe_through_the_runtime_on_simulated_time():
+    from cvpp_sitl.dialect import CopterMode
+
+    rt = Runtime(RunConfig(links=("udpin:127.0.0.1:0",), speedup=0.0,
+                           params={"FS_GCS_ENABLE": 1, "FS_GCS_TIMEOUT": 3.0}))
+    sent = capture(rt)
+    heartbeat = mav.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)
+    feed(rt, heartbeat)
+    feed(rt, cmd_long(mav.MAV_CMD_DO_SET_MODE, 1, 4))
+    feed(rt, cmd_long(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    feed(rt, cmd_long(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5.0))
+    for k in range(2500):  # 10 s, a GCS heartbeat every simulated second
+        if k % 250 == 0:
+            feed(rt, heartbeat)
+        rt.step()
+    assert rt.vehicle.commander.mode == CopterMode.GUIDED and not rt.vehicle.commander.failsafe
+    assert rt.vehicle.plant.state[2] > 4.5
+    for _ in range(1000):  # 4 s of silence: past FS_GCS_TIMEOUT
+        rt.step()
+    assert rt.vehicle.commander.failsafe and rt.vehicle.commander.mode == CopterMode.RTL
+    texts = [m.text for _l, d in sent for m in (mav.MAVLink(None).parse_buffer(d) or [])
+             if m.get_type() == "STATUSTEXT"]
+    assert any("GCS failsafe" in t for t in texts)
