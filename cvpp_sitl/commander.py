@@ -98,6 +98,8 @@ class _GuidedTarget:
     yaw_rate_rad_s: float | None
     updated_us: int
     velocity_only: bool
+    speed_m_s: float | None = None  # horizontal speed to a position target (None: WPNAV_SPEED)
+    speed_z_m_s: float | None = None  # vertical speed (None: WPNAV_SPEED_UP / _DN)
 
 
 class Commander:
@@ -127,6 +129,10 @@ class Commander:
         self.yaw_rad = 0.0  # the vehicle's heading ψ, kept current by the caller [rad]
         self.crashed = False  # set by crash(): a wreck does not arm (reboot to start over)
         self._setpoint_warned = False
+        # GUIDED position targets are flown by a reference point (the carrot) that moves toward
+        # them at the mission speeds, as ArduCopter's guided mode flies at WPNAV_SPEED.
+        self._carrot: np.ndarray | None = None
+        self._carrot_us = 0
 
     # --- queries -----------------------------------------------------------------------------
     def flying(self, view: VehicleView) -> bool:
@@ -204,7 +210,9 @@ class Commander:
             return Decision(DENIED, f"Takeoff: altitude must be > 0 m, got {cmd.alt_m:g}")
         pos = view.pos_enu_m.copy()
         pos[2] = max(cmd.alt_m, pos[2]) if self.flying(view) else cmd.alt_m
-        self._guided = _GuidedTarget(pos, np.zeros(3), None, None, now_us, velocity_only=False)
+        self._guided = _GuidedTarget(pos, np.zeros(3), None, None, now_us, velocity_only=False,
+                                     speed_z_m_s=self.config.takeoff_speed_m_s)
+        self._carrot = None  # climb from where the vehicle is
         self._took_off = True
         self._armed_on_ground_since_us = None
         self._say(mavlink.MAV_SEVERITY_INFO, f"Takeoff to {pos[2]:.1f} m")
@@ -251,7 +259,7 @@ class Commander:
                 return Decision(DENIED, "Reposition: switch to GUIDED first")
             self._enter_mode(CopterMode.GUIDED, now_us, view)
         self._guided = _GuidedTarget(np.array(cmd.pos_enu_m, float), np.zeros(3), cmd.yaw_rad,
-                                     None, now_us, velocity_only=False)
+                                     None, now_us, velocity_only=False, speed_m_s=cmd.speed_m_s)
         self._took_off = True
         return Decision(ACCEPTED)
 
@@ -274,6 +282,9 @@ class Commander:
             yaw, yaw_rate = prev_yaw, cmd.yaw_rate_rad_s
         else:
             yaw, yaw_rate = cmd.yaw_rad, cmd.yaw_rate_rad_s
+        if velocity_only or self._carrot is None:  # a position target flies from here
+            self._carrot = np.array(prev_pos, float)
+            self._carrot_us = now_us
         self._guided = _GuidedTarget(pos, vel, yaw, yaw_rate, now_us, velocity_only)
         if pos[2] > self.config.airborne_altitude_m or vel[2] > 0.0:
             self._took_off = True
@@ -312,6 +323,7 @@ class Commander:
     def _enter_mode(self, mode: CopterMode, now_us: int, view: VehicleView) -> None:
         self.mode = mode
         self._setpoint_warned = False
+        self._carrot = None
         self.executor_config = self.default_executor_config  # DO_CHANGE_SPEED lasts a mode
         self._executor = None
         self._executor_is_mission = False
@@ -427,7 +439,34 @@ class Commander:
         pos, yaw = self._extrapolate(g, now_us)
         climbing = view.on_ground or pos[2] > view.pos_enu_m[2] + 0.5
         phase = Phase.TAKEOFF if climbing else Phase.WAYPOINT
-        return Setpoint(np.array(pos, float), g.vel_enu_m_s.copy(), yaw, phase, None)
+        if g.velocity_only:
+            return Setpoint(np.array(pos, float), g.vel_enu_m_s.copy(), yaw, phase, None)
+        ref, vel = self._advance_carrot(g, now_us, view)
+        return Setpoint(ref, vel, yaw, phase, None)
+
+    def _advance_carrot(self, g: _GuidedTarget, now_us: int, view: VehicleView):
+        """Move the reference point toward a position target at the target's (or the mission)
+        speeds; returns (reference position, velocity feed-forward)."""
+        if self._carrot is None:
+            self._carrot = view.pos_enu_m.copy()
+            self._carrot_us = now_us
+        dt = max(0.0, (now_us - self._carrot_us) * 1e-6)
+        self._carrot_us = now_us
+        cfg = self.executor_config
+        v_xy = g.speed_m_s or cfg.cruise_speed_m_s
+        delta = g.pos_enu_m - self._carrot
+        vel = np.zeros(3)
+        dist = float(np.hypot(delta[0], delta[1]))
+        if dist > 0.0:
+            step = min(dist, v_xy * dt)
+            self._carrot[:2] += delta[:2] / dist * step
+            if dist > v_xy * dt:
+                vel[:2] = delta[:2] / dist * v_xy
+        v_z = g.speed_z_m_s or (cfg.climb_speed_m_s if delta[2] > 0 else cfg.descent_speed_m_s)
+        self._carrot[2] += float(np.clip(delta[2], -v_z * dt, v_z * dt))
+        if abs(delta[2]) > v_z * dt:
+            vel[2] = np.sign(delta[2]) * v_z
+        return self._carrot.copy(), vel
 
     def _check_gcs_failsafe(self, now_us: int, view: VehicleView,
                             last_gcs_heartbeat_us: int | None) -> None:

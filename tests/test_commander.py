@@ -69,9 +69,14 @@ def test_guided_takeoff_needs_arming_and_guided():
     c = armed_in(CopterMode.GUIDED)
     assert c.update(0, GROUND).pos_enu_m[2] == -GROUND_IDLE_DEPTH_M  # idle, pressed down
     assert c.handle(cmd(lc.Takeoff, 5.0), 0, GROUND).result == ACCEPTED
-    sp = c.update(1000, GROUND)
-    assert_allclose(sp.pos_enu_m, [0, 0, 5.0])
+    c.update(0, GROUND)
+    sp = c.update(1_000_000, GROUND)  # climbs at the takeoff speed, 1 m/s
+    assert_allclose(sp.pos_enu_m, [0, 0, 1.0])
+    assert_allclose(sp.vel_enu_m_s, [0, 0, 1.0])
     assert sp.phase == Phase.TAKEOFF
+    for t in range(2, 8):
+        sp = c.update(t * 1_000_000, air(z=sp.pos_enu_m[2]))
+    assert_allclose(sp.pos_enu_m, [0, 0, 5.0])
 
 
 def test_disarm_in_the_air_needs_force():
@@ -177,8 +182,11 @@ def test_streamed_velocity_targets_keep_moving_the_reference():
 def test_selecting_the_mode_in_force_does_not_restart_it():
     c = armed_in(CopterMode.GUIDED)
     c.handle(cmd(lc.Takeoff, 5.0), 0, GROUND)
-    assert c.handle(cmd(lc.SetMode, CopterMode.GUIDED), 10_000, air(z=1.2)).result == ACCEPTED
-    assert c.update(20_000, air(z=1.2)).pos_enu_m[2] == pytest.approx(5.0)  # still climbing
+    c.update(0, GROUND)
+    z = c.update(1_200_000, air(z=1.2)).pos_enu_m[2]
+    assert c.handle(cmd(lc.SetMode, CopterMode.GUIDED), 1_200_000, air(z=1.2)).result == ACCEPTED
+    sp = c.update(2_200_000, air(z=2.2))
+    assert sp.pos_enu_m[2] == pytest.approx(z + 1.0) and sp.phase == Phase.TAKEOFF  # climbing
 
 
 def test_a_finished_mission_starts_again_from_its_first_item():

@@ -8,6 +8,7 @@ mid-flight, landing and disarm. The vehicle runs at speedup 20 in-process (the p
 import math
 import time
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 
@@ -210,3 +211,30 @@ def test_reboot_keeps_simulated_time_running_and_logs_uploaded_missions(tmp_path
     assert times and all(b > a for a, b in zip(times, times[1:], strict=False))  # never back
     items = [m.data for m in read_log(log, topics=["/mission/items"])]
     assert items and len(items[0]["items"]) == 7 and items[0]["source"] == "mavlink"
+
+
+def test_reposition_and_change_speed_with_the_sitl_vehicle_fixture(sitl_vehicle):
+    """The public pytest fixture; DO_REPOSITION (COMMAND_INT, global frame) and DO_CHANGE_SPEED
+    end to end: the vehicle goes to the new point at the new speed."""
+    from cvpp_sitl import frames
+
+    gcs = connect(sitl_vehicle)
+    rt = sitl_vehicle.runtime
+    peak = []
+    rt.step_hooks.append(lambda rt: peak.append(float(np.hypot(*rt.vehicle.plant.state[3:5]))))
+    assert command(gcs, 176, 1, 4) == 0
+    assert command(gcs, 400, 1) == 0
+    assert command(gcs, 22, 0, 0, 0, 0, 0, 0, 5.0) == 0
+    assert wait_until(lambda: rt.vehicle.plant.state[2] > 4.8, 30)
+    assert command(gcs, 178, 1, 1.0) == 0  # DO_CHANGE_SPEED: ground speed 1 m/s
+    lat, lon, _ = frames.enu_to_geodetic(frames.PX4_DEFAULT_HOME, (8.0, 0.0, 0.0))
+    peak.clear()
+    gcs.mav.command_int_send(1, 1, mavutil.mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 192, 0, 0,
+                             -1, 1, 0, math.nan, round(lat * 1e7), round(lon * 1e7), 6.0)
+    ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5,
+                         condition="COMMAND_ACK.command==192")
+    assert ack is not None and ack.result == 0
+    assert wait_until(lambda: abs(rt.vehicle.plant.state[0] - 8.0) < 0.2
+                      and abs(rt.vehicle.plant.state[2] - 6.0) < 0.2, 60)
+    # flew at about the commanded 1 m/s (the shaper alone would allow 3 m/s)
+    assert max(peak) < 2.0

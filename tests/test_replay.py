@@ -286,21 +286,19 @@ def test_resimulate_of_a_tampered_command_diverges_where_it_should(flown_log, tm
     assert code == 1, out + err
     result = json.loads(out)
     assert result["identical"] is False
-    # the setpoint follows the changed command at the commander's next 50 Hz update: in the
-    # control period the command was fed before (a commander period start), or within 20 ms
+    # GUIDED climbs with a reference point at the takeoff speed (1 m/s): both references rise
+    # alike until the original one stops at its altitude, where they part
     sp = result["topics"]["/setpoint"]["divergence"]
     assert sp["field"] == "pos_enu_m[2]"
-    assert (sp["original"], sp["other"]) == (TAKEOFF_ALT_M, TAKEOFF_ALT_M + 1.0)
-    assert t_cmd_us <= sp["now_us"] < t_cmd_us + 20_000
-    # the vehicle's state after that, during the climb (the first metres are flown with the
-    # thrust saturated whatever the target, so the states part only as the climb tapers off)
+    assert sp["original"] == pytest.approx(TAKEOFF_ALT_M, abs=1e-6)
+    assert sp["other"] >= sp["original"]
+    assert t_cmd_us <= sp["now_us"] < t_cmd_us + round((TAKEOFF_ALT_M + 1.0) * 1e6)
+    # the vehicle's state parts right after its references do (within a control period or two)
     d = result["divergence"]
     assert d == result["topics"]["/plant/state"]["divergence"]
     assert d["field"] in rec.CATALOGUE["/plant/state"].flat_names
     assert d["original"] != d["other"]
-    state = lt.open_log(flown_log, ["/plant/state"]).arrays("/plant/state")
-    reached = state["now_us"][state["pos_enu_m"][:, 2] >= TAKEOFF_ALT_M - 0.3][0]
-    assert sp["now_us"] < d["now_us"] < reached
+    assert sp["now_us"] < d["now_us"] < sp["now_us"] + 1_000_000
     code, text, _ = run_cli("replay", tampered, "--resimulate")
     assert code == 1
     assert f"diverges at message {d['index']}, t = {d['now_us'] * 1e-6:.6f} s" in text
