@@ -21,6 +21,7 @@ import time
 
 import pytest
 from pymavlink import mavutil
+from test_e2e_pymavlink import command, connect
 
 from cvpp_sitl import logtools as lt
 from cvpp_sitl import recorder as rec
@@ -34,32 +35,7 @@ pytestmark = pytest.mark.e2e
 TAKEOFF_ALT_M = 3.0
 
 
-# --- a scripted flight ------------------------------------------------------------------------
-def connect(vehicle, timeout_s=10.0):
-    gcs = mavutil.mavlink_connection(vehicle.connection, source_system=255, source_component=190)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        gcs.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-        hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
-        if hb is not None and hb.get_srcSystem() == 1:
-            return gcs
-    raise AssertionError("no HEARTBEAT from the vehicle")
-
-
-def command(gcs, cmd, *params, timeout_s=10.0):
-    """COMMAND_LONG with retransmission (confirmation 0, 1, ...); returns the ACK result."""
-    p = list(params) + [0.0] * (7 - len(params))
-    deadline = time.monotonic() + timeout_s
-    confirmation = 0
-    while time.monotonic() < deadline:
-        gcs.mav.command_long_send(1, 1, cmd, confirmation, *p)
-        resend_at = time.monotonic() + 1.0
-        while time.monotonic() < min(resend_at, deadline):
-            ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.2)
-            if ack is not None and ack.command == cmd:
-                return ack.result
-        confirmation += 1
-    raise AssertionError(f"no COMMAND_ACK for {cmd}")
+# --- a scripted flight (the pymavlink client helpers of the end-to-end tests) ---------------
 
 
 def fly_guided(log_path):
