@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Regenerate cvpp_sitl/_mavlink_cvpp.py from mavlink/cvpp.xml with pymavlink's mavgen.
+"""Regenerate cvpp_sitl/link/_mavlink_cvpp.py from mavlink/cvpp.xml with pymavlink's mavgen.
 
 The dialect XML includes ``common.xml``; mavgen resolves includes next to the including file, so
 the XML is copied into a temporary folder beside pymavlink's own copies of common.xml,
@@ -22,7 +22,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 DIALECT_XML = ROOT / "mavlink" / "cvpp.xml"
-MODULE_PATH = ROOT / "cvpp_sitl" / "_mavlink_cvpp.py"
+MODULE_PATH = ROOT / "cvpp_sitl" / "link" / "_mavlink_cvpp.py"
 # The files cvpp.xml pulls in, directly or through common.xml.
 INCLUDED_XML = ("common.xml", "standard.xml", "minimal.xml")
 

@@ -1,8 +1,9 @@
-"""Tests of cvpp_sitl.analysis and ``cvpp-sitl analyze``: closed forms against the plant itself.
+"""Tests of cvpp_sitl.model.analysis and ``cvpp-sitl analyze``: closed forms against the plant
+itself.
 
 Every closed form is compared with an independent numerical computation on the plant's own
-derivative (:func:`cvpp_sitl.plant.rigid_derivative`) or its simulation, for a fault on each of
-the four propellers.
+derivative (:func:`cvpp_sitl.model.plant.rigid_derivative`) or its simulation, for a fault on
+each of the four propellers.
 """
 
 from __future__ import annotations
@@ -17,9 +18,9 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.optimize import root
 
-from cvpp_sitl import analysis as an
-from cvpp_sitl import plant
-from cvpp_sitl.params import VehicleParams
+from cvpp_sitl.model import analysis as an
+from cvpp_sitl.model import plant
+from cvpp_sitl.model.params import VehicleParams
 
 V = VehicleParams()
 P = plant.pack_params(V)

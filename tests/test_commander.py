@@ -5,7 +5,8 @@ import pytest
 from numpy.testing import assert_allclose
 from pymavlink.dialects.v20 import common as mavlink
 
-from cvpp_sitl.commander import (
+from cvpp_sitl.autopilot import commands as lc
+from cvpp_sitl.autopilot.commander import (
     ACCEPTED,
     DENIED,
     FAILED,
@@ -13,10 +14,9 @@ from cvpp_sitl.commander import (
     Commander,
     CommanderConfig,
 )
-from cvpp_sitl.dialect import CopterMode
-from cvpp_sitl.frames import PX4_DEFAULT_HOME
-from cvpp_sitl.link import commands as lc
-from cvpp_sitl.mission import MissionItem, Phase, VehicleView
+from cvpp_sitl.autopilot.mission import MissionItem, Phase, VehicleView
+from cvpp_sitl.autopilot.vocabulary import CopterMode
+from cvpp_sitl.model.frames import PX4_DEFAULT_HOME
 
 ORIGIN = lc.Origin(link_id=0, sysid=255, compid=190)
 GROUND = VehicleView(np.zeros(3), np.zeros(3), True)

@@ -8,9 +8,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from cvpp_sitl import analysis
-from cvpp_sitl import plant as pl
-from cvpp_sitl.controller import (
+from cvpp_sitl.control.controller import (
     O_PHASE,
     O_PITCH,
     O_SAT,
@@ -25,9 +23,11 @@ from cvpp_sitl.controller import (
     allocation_matrix,
     auto_omega0_rad_s,
 )
-from cvpp_sitl.estimator import E_RATES, NE, Estimator, steady_state_gain
-from cvpp_sitl.params import FaultSpec, NoiseParams, VehicleParams
-from cvpp_sitl.synthesis import default_gains
+from cvpp_sitl.control.estimator import E_RATES, NE, Estimator, steady_state_gain
+from cvpp_sitl.control.synthesis import default_gains
+from cvpp_sitl.model import analysis
+from cvpp_sitl.model import plant as pl
+from cvpp_sitl.model.params import FaultSpec, NoiseParams, VehicleParams
 
 V = VehicleParams()
 G = default_gains(V)
@@ -211,7 +211,8 @@ def test_bad_input_is_rejected():
 
 
 def test_controller_does_not_import_python_control():
-    code = ("import sys, cvpp_sitl.controller, cvpp_sitl.estimator, cvpp_sitl.flight; "
+    code = ("import sys, cvpp_sitl.control.controller, cvpp_sitl.control.estimator, "
+            "cvpp_sitl.apps.flight; "
             "bad = [m for m in ('control', 'scipy', 'slycot') if m in sys.modules]; "
             "print(bad); sys.exit(1 if 'control' in bad or 'slycot' in bad else 0)")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
@@ -230,7 +231,7 @@ def test_kalman_gain_limits():
 def _hover_plant(c=0.18):
     eq = analysis.equilibrium(V, 1, c, W0)
     s = pl.initial_state(V, pos_m=(0, 0, 5), pitch_rad=eq.alpha_star_rad, omega0_rad_s=W0)
-    from cvpp_sitl.params import SimParams
+    from cvpp_sitl.model.params import SimParams
 
     p = pl.Plant(V, SimParams(control_hz=250, ground_enabled=False), s)
     p.set_fault(FaultSpec(1, c))
@@ -274,7 +275,7 @@ def test_estimate_beats_the_raw_measurements_with_noise():
 
 
 def test_rate_limited_servo_freezes_the_integrators():
-    from cvpp_sitl.estimator import E_SERVO_LIMITED
+    from cvpp_sitl.control.estimator import E_SERVO_LIMITED
 
     e = estimate(pos=(0.1, 0, 5))
     e[E_SERVO_LIMITED] = 1.0
@@ -290,7 +291,7 @@ def test_servo_model_reports_the_rate_limit():
     est = Estimator(V, NoiseParams(), control_hz=250)
     est.set_fault(FaultSpec(1, 0.18))
     est.reset(p.state[None])
-    from cvpp_sitl.estimator import E_SERVO_LIMITED
+    from cvpp_sitl.control.estimator import E_SERVO_LIMITED
 
     e = est.update(4000, p.state[None])
     assert e[0, E_SERVO_LIMITED] == 0.0

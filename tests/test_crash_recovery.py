@@ -42,11 +42,11 @@ import pytest
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
-from cvpp_sitl import logtools as lt
-from cvpp_sitl.dialect import Packer, parse_datagram
-from cvpp_sitl.dialect import mavlink as mav
-from cvpp_sitl.frames import PX4_DEFAULT_HOME
-from cvpp_sitl.mission import Mission, MissionItem, save_plan
+from cvpp_sitl.autopilot.mission import Mission, MissionItem, save_plan
+from cvpp_sitl.link.dialect import Packer, parse_datagram
+from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.logs import logtools as lt
+from cvpp_sitl.model.frames import PX4_DEFAULT_HOME
 
 pytestmark = pytest.mark.e2e
 

@@ -6,7 +6,7 @@ mission is preloaded (`--mission`) and armed and started at 1.0 s of simulated t
 (`--auto-start-s`), as ArduPilot SITL scripts do. Run A goes as fast as possible with no client;
 run B is paced at 20x while a scripted pymavlink client reads over loopback UDP: heartbeats,
 the whole parameter list, the mission download and the telemetry streams, through the flight.
-Their state topics (:data:`cvpp_sitl.replay.STATE_TOPICS`: plant, controller, estimator,
+Their state topics (:data:`cvpp_sitl.logs.replay.STATE_TOPICS`: plant, controller, estimator,
 setpoint, r*, mission events, faults, poses) must be byte-identical, and `replay --resimulate`
 of log B must reproduce it from the log.
 
@@ -32,13 +32,13 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from cvpp_sitl import logtools as lt
-from cvpp_sitl import replay as rp
+from cvpp_sitl.autopilot.mission import Mission, MissionItem, save_plan
 from cvpp_sitl.cli import build_parser
 from cvpp_sitl.cli.run import build_runtime
-from cvpp_sitl.dialect import mavlink as mav
-from cvpp_sitl.frames import PX4_DEFAULT_HOME, enu_to_geodetic
-from cvpp_sitl.mission import Mission, MissionItem, save_plan
+from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.logs import logtools as lt
+from cvpp_sitl.logs import replay as rp
+from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, enu_to_geodetic
 from cvpp_sitl.testing import sitl
 
 pytestmark = pytest.mark.e2e

@@ -11,10 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cvpp_sitl import _mavlink_cvpp
-from cvpp_sitl.dialect import (
+from cvpp_sitl.autopilot.vocabulary import CopterMode, LandedState, Result, Severity
+from cvpp_sitl.link import _mavlink_cvpp
+from cvpp_sitl.link.dialect import (
     CVPP_STATUS_ID,
-    CopterMode,
     CvppStatusFlags,
     MavResult,
     MissionResult,
@@ -80,6 +80,14 @@ def test_mode_and_result_numbers_are_ardupilot_and_mavlink_ones():
     }
     assert MavResult.UNSUPPORTED == 3 and MavResult.DENIED == 2
     assert MissionResult.INVALID_SEQUENCE == 13 and MissionResult.NO_SPACE == 4
+
+
+@pytest.mark.parametrize("enum, prefix", [
+    (LandedState, "MAV_LANDED_STATE_"), (Result, "MAV_RESULT_"), (Severity, "MAV_SEVERITY_")])
+def test_autopilot_vocabulary_maps_onto_mavlink_numbers(enum, prefix):
+    # The autopilot owns these enums; the link sends their values as MAVLink's numbers.
+    for member in enum:
+        assert getattr(mavlink, prefix + member.name) == member.value, member
 
 
 def _f32(x: float) -> float:
@@ -188,7 +196,7 @@ def test_non_finite_floats_survive_the_codec(value):
     ),
 )
 def test_stream_framer_recovers_frames_from_any_chunking(n, cuts, junk):
-    from cvpp_sitl.dialect import StreamFramer
+    from cvpp_sitl.link.dialect import StreamFramer
 
     packer = Packer(255, 190)
     frames = [

@@ -22,10 +22,10 @@ import pytest
 from pymavlink import mavutil
 from test_link_fuzz import datagrams
 
-from cvpp_sitl.controller import O_PITCH, O_W0
-from cvpp_sitl.dialect import Packer, parse_datagram
-from cvpp_sitl.dialect import mavlink as mav
-from cvpp_sitl.mission import load_mission
+from cvpp_sitl.autopilot.mission import load_mission
+from cvpp_sitl.control.controller import O_PITCH, O_W0
+from cvpp_sitl.link.dialect import Packer, parse_datagram
+from cvpp_sitl.link.dialect import mavlink as mav
 from cvpp_sitl.testing import sitl
 
 pytestmark = pytest.mark.e2e

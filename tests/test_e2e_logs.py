@@ -15,8 +15,8 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from test_e2e_pymavlink import command, connect
 
-from cvpp_sitl import logtools
-from cvpp_sitl import recorder as recmod
+from cvpp_sitl.logs import logtools
+from cvpp_sitl.logs import recorder as recmod
 from cvpp_sitl.testing import sitl, wait_until
 
 pytestmark = pytest.mark.e2e

@@ -7,7 +7,7 @@ types: ``mode GUIDED``, ``arm throttle``, ``takeoff 5``, ``wp load missions/squa
 20 ms of simulated time) and against what MAVProxy prints: parameters fetched by
 PARAM_REQUEST_LIST after the FTP NAK, every command ACCEPTED, the upload acknowledged, the track
 within 1 m of the square, the landing within 0.5 m of home, disarmed, and none of the cosmetic
-warnings of CLIENTS.md ("fence breach", "Arming checks disabled").
+warnings of docs/clients.md ("fence breach", "Arming checks disabled").
 """
 
 from __future__ import annotations
@@ -145,7 +145,7 @@ def test_mavproxy_flies_the_square_mission(tmp_path):
             # --- parameters: FTP first, NAKed, then PARAM_REQUEST_LIST -------------------
             m = mp.wait_for(r"Received (\d+) parameters", PARAMS_WALL_S)
             assert int(m.group(1)) == len(rt.params)
-            assert probe.ftp_in >= 1, "MAVProxy did not try FTP first (CLIENTS.md)"
+            assert probe.ftp_in >= 1, "MAVProxy did not try FTP first (docs/clients.md)"
             kinds = [k for k, _ in probe.events]
             assert "ftp_nak" in kinds and "param_list" in kinds, kinds
             assert kinds.index("ftp_nak") < kinds.index("param_list"), kinds
@@ -208,7 +208,7 @@ def test_mavproxy_flies_the_square_mission(tmp_path):
         probe.acks_out,
     )
     assert all(res == 0 for _, res in probe.ack_results), probe.ack_results
-    # the cosmetic warnings of CLIENTS.md, and no crash inside MAVProxy
+    # the cosmetic warnings of docs/clients.md, and no crash inside MAVProxy
     for bad in ("fence breach", "Arming checks disabled", "Vehicle is DISARMED", "Traceback"):
         assert bad not in text, f"MAVProxy printed {bad!r}:\n{text}"
 

@@ -40,7 +40,7 @@ except Exception as exc:  # noqa: BLE001 - ImportError, or the C library failing
         f"MAVSDK 4 native binding (import mavsdk) not importable: {exc!r}", allow_module_level=True
     )
 
-from cvpp_sitl.logtools import open_log
+from cvpp_sitl.logs.logtools import open_log
 from cvpp_sitl.testing import sitl, wait_until
 
 pytestmark = pytest.mark.e2e

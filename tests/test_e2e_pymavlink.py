@@ -119,7 +119,7 @@ def test_cvpp_sitl_run_subprocess_answers_and_stops_cleanly(tmp_path):
         av = gcs.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=5)
         assert av.capabilities & mavutil.mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
     assert vehicle.process.returncode == 0
-    from cvpp_sitl.logtools import open_log
+    from cvpp_sitl.logs.logtools import open_log
 
     assert open_log(log) is not None
 
@@ -160,7 +160,7 @@ def test_square_in_auto_with_the_fault_injected_mid_flight():
     landing and disarm; the true track checked against the square (simulated-time samples)."""
     import numpy as np
 
-    from cvpp_sitl.mission import load_mission, path_distance_m
+    from cvpp_sitl.autopilot.mission import load_mission, path_distance_m
 
     mission = load_mission("missions/square.plan")
     wire = mission.to_wire_items()
@@ -195,8 +195,8 @@ def test_square_in_auto_with_the_fault_injected_mid_flight():
 
 
 def test_reboot_keeps_simulated_time_running_and_logs_uploaded_missions(tmp_path):
-    from cvpp_sitl.logtools import read_log
-    from cvpp_sitl.mission import load_mission
+    from cvpp_sitl.autopilot.mission import load_mission
+    from cvpp_sitl.logs.logtools import read_log
 
     log = tmp_path / "reboot.mcap"
     with sitl(speedup=20, log_path=log) as vehicle:
@@ -216,7 +216,7 @@ def test_reboot_keeps_simulated_time_running_and_logs_uploaded_missions(tmp_path
 def test_reposition_and_change_speed_with_the_sitl_vehicle_fixture(sitl_vehicle):
     """The public pytest fixture; DO_REPOSITION (COMMAND_INT, global frame) and DO_CHANGE_SPEED
     end to end: the vehicle goes to the new point at the new speed."""
-    from cvpp_sitl import frames
+    from cvpp_sitl.model import frames
 
     gcs = connect(sitl_vehicle)
     rt = sitl_vehicle.runtime

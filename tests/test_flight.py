@@ -6,10 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cvpp_sitl import analysis
-from cvpp_sitl.flight import FlightOptions, fly, plot_flight, with_hover_hold
-from cvpp_sitl.mission import load_mission
-from cvpp_sitl.params import FaultSpec, NoiseParams, SimParams, VehicleParams
+from cvpp_sitl.apps.flight import FlightOptions, fly, plot_flight, with_hover_hold
+from cvpp_sitl.autopilot.mission import load_mission
+from cvpp_sitl.model import analysis
+from cvpp_sitl.model.params import FaultSpec, NoiseParams, SimParams, VehicleParams
 
 ROOT = Path(__file__).resolve().parent.parent
 SQUARE = load_mission(ROOT / "missions" / "square.plan")
@@ -21,7 +21,7 @@ W0 = 707.7
 def test_experiment_1_square_without_noise(tmp_path):
     from mcap.reader import make_reader
 
-    from cvpp_sitl.recorder import Recorder
+    from cvpp_sitl.logs.recorder import Recorder
 
     log = tmp_path / "exp1.mcap"
     rec = Recorder(log, {"test": "exp1"})
@@ -180,8 +180,8 @@ def test_fly_cli_refuses_bad_input():
 def test_a_flight_that_ends_in_the_ground_is_reported_as_a_crash():
     # Propeller 1 stuck at 0.30 rad leaves the opposite propeller 0.014 rad of headroom; with the
     # paper's 20 dB noise it cannot hold the attitude and flies into the ground.
-    from cvpp_sitl.mission import load_mission
-    from cvpp_sitl.params import NoiseParams
+    from cvpp_sitl.autopilot.mission import load_mission
+    from cvpp_sitl.model.params import NoiseParams
 
     result = fly(load_mission("missions/square.plan"),
                  sim=SimParams(control_hz=250, noise=NoiseParams(snr_db=20.0)),

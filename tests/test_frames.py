@@ -1,4 +1,5 @@
-"""Tests of cvpp_sitl.frames: each conversion both ways, against rotation matrices, physically."""
+"""Tests of cvpp_sitl.model.frames: each conversion both ways, against rotation matrices,
+physically."""
 
 from __future__ import annotations
 
@@ -10,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 
-from cvpp_sitl import frames
-from cvpp_sitl.frames import ENU_TO_NED, FRD_TO_FLU, PX4_DEFAULT_HOME, Home
+from cvpp_sitl.model import frames
+from cvpp_sitl.model.frames import ENU_TO_NED, FRD_TO_FLU, PX4_DEFAULT_HOME, Home
 
 angle = st.floats(-math.pi, math.pi, allow_nan=False)
 # Keep away from gimbal lock (pitch = +-pi/2), where Euler angles are not unique.

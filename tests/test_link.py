@@ -1,6 +1,6 @@
 """MavlinkEndpoint: identity, streams and rates, commands and their ACKs, setpoints, services.
 
-A fake ground station built on the generated codec (cvpp_sitl.link.fake_gcs) drives the endpoint
+A fake ground station built on the generated codec (cvpp_sitl.testing.fake_gcs) drives the endpoint
 in simulated time; no sockets.
 """
 
@@ -11,18 +11,13 @@ import math
 import numpy as np
 import pytest
 
-from cvpp_sitl import frames
-from cvpp_sitl.dialect import CopterMode, LandedState, MavResult, Packer, Severity
-from cvpp_sitl.dialect import mavlink as mav
-from cvpp_sitl.link import (
-    CAPABILITIES,
+from cvpp_sitl.autopilot.commands import (
     Arm,
     ChangeSpeed,
     ClearFault,
     Disarm,
     InjectFault,
     Land,
-    MavlinkEndpoint,
     MissionStart,
     ParamStorage,
     PositionTarget,
@@ -34,10 +29,15 @@ from cvpp_sitl.link import (
     SpeedType,
     StorageAction,
     Takeoff,
-    VehicleSnapshot,
 )
-from cvpp_sitl.link.fake_gcs import FakeGcs
-from cvpp_sitl.paramstore import ParamStore
+from cvpp_sitl.autopilot.paramstore import ParamStore
+from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
+from cvpp_sitl.autopilot.vocabulary import CopterMode, LandedState, Severity
+from cvpp_sitl.link import CAPABILITIES, MavlinkEndpoint
+from cvpp_sitl.link.dialect import MavResult, Packer
+from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.model import frames
+from cvpp_sitl.testing.fake_gcs import FakeGcs
 
 HOME = frames.PX4_DEFAULT_HOME
 SECOND = 1_000_000

@@ -12,10 +12,13 @@ from dataclasses import fields
 
 import pytest
 
-from cvpp_sitl.dialect import CopterMode, LandedState, MavResult, Packer, parse_datagram
-from cvpp_sitl.dialect import mavlink as mav
-from cvpp_sitl.link import MavlinkEndpoint, MissionTimeouts, MissionUploaded, VehicleSnapshot
-from cvpp_sitl.paramstore import ParamStore
+from cvpp_sitl.autopilot.commands import MissionUploaded
+from cvpp_sitl.autopilot.paramstore import ParamStore
+from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
+from cvpp_sitl.autopilot.vocabulary import CopterMode, LandedState
+from cvpp_sitl.link import MavlinkEndpoint, MissionTimeouts
+from cvpp_sitl.link.dialect import MavResult, Packer, parse_datagram
+from cvpp_sitl.link.dialect import mavlink as mav
 
 HANDLED = [
     mav.MAVLink_heartbeat_message,

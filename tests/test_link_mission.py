@@ -10,21 +10,20 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cvpp_sitl import frames
-from cvpp_sitl.dialect import MavResult, MissionResult
-from cvpp_sitl.dialect import mavlink as mav
-from cvpp_sitl.link import (
-    MavlinkEndpoint,
+from cvpp_sitl.autopilot.commands import (
     MissionCleared,
     MissionSetCurrent,
-    MissionTimeouts,
     MissionUploaded,
     ReplyKind,
     Reposition,
-    VehicleSnapshot,
 )
-from cvpp_sitl.link.fake_gcs import FakeGcs
-from cvpp_sitl.paramstore import ParamStore
+from cvpp_sitl.autopilot.paramstore import ParamStore
+from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
+from cvpp_sitl.link import MavlinkEndpoint, MissionTimeouts
+from cvpp_sitl.link.dialect import MavResult, MissionResult
+from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.model import frames
+from cvpp_sitl.testing.fake_gcs import FakeGcs
 
 HOME = frames.PX4_DEFAULT_HOME
 SECOND = 1_000_000

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import math
 
-from cvpp_sitl.dialect import mavlink as mav
-from cvpp_sitl.link import MavlinkEndpoint, ParamChanged
-from cvpp_sitl.link.fake_gcs import FakeGcs
-from cvpp_sitl.paramstore import ParamStore
+from cvpp_sitl.autopilot.commands import ParamChanged
+from cvpp_sitl.autopilot.paramstore import ParamStore
+from cvpp_sitl.link import MavlinkEndpoint
+from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.testing.fake_gcs import FakeGcs
 
 
 def make(burst: int = 5):

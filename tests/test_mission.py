@@ -1,4 +1,5 @@
-"""Tests of cvpp_sitl.mission: items, .plan / WPL files, the executor flown in simulated time."""
+"""Tests of cvpp_sitl.autopilot.mission: items, .plan / WPL files, the executor flown in simulated
+time."""
 
 from __future__ import annotations
 
@@ -12,9 +13,7 @@ from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 from pymavlink.dialects.v20 import common as mavlink
 
-from cvpp_sitl import frames
-from cvpp_sitl.frames import PX4_DEFAULT_HOME as HOME
-from cvpp_sitl.mission import (
+from cvpp_sitl.autopilot.mission import (
     EventKind,
     ExecutorConfig,
     Mission,
@@ -32,6 +31,8 @@ from cvpp_sitl.mission import (
     save_plan,
     save_wpl,
 )
+from cvpp_sitl.model import frames
+from cvpp_sitl.model.frames import PX4_DEFAULT_HOME as HOME
 
 MISSIONS = Path(__file__).resolve().parent.parent / "missions"
 REL = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
@@ -704,7 +705,7 @@ def test_executor_refuses_the_home_item():
     st.floats(0.2, 3.0),  # acceleration [m/s^2]
 )
 def test_speed_profile_properties(length, v0, v_max, accel):
-    from cvpp_sitl.mission import _SpeedProfile
+    from cvpp_sitl.autopilot.mission import _SpeedProfile
 
     profile = _SpeedProfile.plan(length, v0, v_max, accel)
     t = np.linspace(0.0, profile.duration_s, 400)

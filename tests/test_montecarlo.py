@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from cvpp_sitl import montecarlo as mc
-from cvpp_sitl.params import NoiseParams
+from cvpp_sitl.apps import montecarlo as mc
+from cvpp_sitl.model.params import NoiseParams
 
 
 @pytest.fixture(scope="module")
@@ -13,7 +13,7 @@ def result():
 
 
 def test_experiment_2_success_rate(result):
-    # The paper reports 95 % over 100 trials; the criterion is numeric (NOTES item 6).
+    # The paper reports 95 % over 100 trials; the criterion is numeric (paper-notes item 6).
     assert result.trials == 100
     assert result.success_rate >= 0.95
     o = result.options
@@ -86,7 +86,7 @@ def test_montecarlo_log_holds_every_trial_and_the_criterion(tmp_path, capsys):
     from mcap.reader import make_reader
 
     from cvpp_sitl.cli import main
-    from cvpp_sitl.logtools import read_log
+    from cvpp_sitl.logs.logtools import read_log
 
     log = tmp_path / "mc.mcap"
     assert main(["montecarlo", "--trials", "8", "--seed", "3", "--log", str(log), "--json"]) == 0

@@ -2,7 +2,7 @@
 
 import pytest
 
-from cvpp_sitl.pacing import Pacer
+from cvpp_sitl.sim.pacing import Pacer
 
 
 class FakeClock:

@@ -8,8 +8,7 @@ import re
 
 import pytest
 
-from cvpp_sitl.params import VehicleParams
-from cvpp_sitl.paramstore import (
+from cvpp_sitl.autopilot.paramstore import (
     MAX_NAME_LEN,
     PARAM_TABLE,
     VEHICLE_PARAM_FIELDS,
@@ -20,6 +19,7 @@ from cvpp_sitl.paramstore import (
     float32,
     vehicle_params,
 )
+from cvpp_sitl.model.params import VehicleParams
 
 REQUIRED = {
     "SYSID_THISMAV",

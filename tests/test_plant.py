@@ -8,9 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
 
-from cvpp_sitl import plant as pl
-from cvpp_sitl.disturbance import Kick, WindModel, kicks_at
-from cvpp_sitl.params import FaultSpec, SimParams, VehicleParams, WindParams
+from cvpp_sitl.model import plant as pl
+from cvpp_sitl.model.disturbance import Kick, WindModel, kicks_at
+from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams, WindParams
 
 V = VehicleParams()
 FREE_AIR = SimParams(ground_enabled=False)
@@ -39,7 +39,7 @@ def test_healthy_hover_is_an_equilibrium():
 
 
 def test_rigid_body_gyroscopic_terms_have_the_right_sign():
-    # NOTES item 1: I ω̇ = −ω × (I ω) + τ. No thrust, no drag: torque-free motion.
+    # paper-notes item 1: I ω̇ = −ω × (I ω) + τ. No thrust, no drag: torque-free motion.
     v = VehicleParams(drag_rotational_n_m_s2=0.0, drag_linear_n_s2_m2=0.0)
     p = pl.pack_params(v, FREE_AIR)
     w = np.array([0.3, -0.7, 1.1])

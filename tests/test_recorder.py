@@ -22,10 +22,10 @@ import pytest
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
-from cvpp_sitl import logtools
-from cvpp_sitl import recorder as recmod
 from cvpp_sitl.cli import log as clilog
-from cvpp_sitl.recorder import CATALOGUE, Field, NullRecorder, Recorder, TopicSpec
+from cvpp_sitl.logs import logtools
+from cvpp_sitl.logs import recorder as recmod
+from cvpp_sitl.logs.recorder import CATALOGUE, Field, NullRecorder, Recorder, TopicSpec
 
 CDR_TOPICS = [t for t in CATALOGUE.values() if t.encoding == "cdr"]
 HEARTBEAT = bytes.fromhex("fd0900000a010100000000000000020351040377b6")  # sysid 1 compid 1 seq 10
@@ -411,7 +411,7 @@ def test_every_truncation_point_scans_and_recovers_a_prefix(tmp_path: Path) -> N
 
 SIGKILL_WRITER = """
 import os, struct, sys, time
-from cvpp_sitl.recorder import Recorder
+from cvpp_sitl.logs.recorder import Recorder
 rec = Recorder(sys.argv[1], {"test": "sigkill"})
 fd = os.open(sys.argv[2], os.O_RDWR | os.O_CREAT, 0o644)
 state, event = rec.topic("/plant/state"), rec.topic("/mission/event")

@@ -23,11 +23,11 @@ import pytest
 from pymavlink import mavutil
 from test_e2e_pymavlink import command, connect
 
-from cvpp_sitl import logtools as lt
-from cvpp_sitl import recorder as rec
-from cvpp_sitl import replay as rp
 from cvpp_sitl.cli import main
-from cvpp_sitl.dialect import mavlink as mav
+from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.logs import logtools as lt
+from cvpp_sitl.logs import recorder as rec
+from cvpp_sitl.logs import replay as rp
 from cvpp_sitl.testing import sitl, wait_until
 
 pytestmark = pytest.mark.e2e

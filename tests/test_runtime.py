@@ -2,9 +2,9 @@
 
 import pytest
 
-from cvpp_sitl.dialect import Packer
-from cvpp_sitl.dialect import mavlink as mav
-from cvpp_sitl.runtime import RunConfig, Runtime
+from cvpp_sitl.link.dialect import Packer
+from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.sim.runtime import RunConfig, Runtime
 
 GCS = Packer(255, 190)
 
@@ -107,8 +107,8 @@ def test_one_ack_per_command_even_for_unknown_and_refused(runtime):
 
 
 def test_reboot_keeps_the_mission_and_refuses_while_armed(runtime):
-    from cvpp_sitl.link import commands as lc
-    from cvpp_sitl.mission import load_mission
+    from cvpp_sitl.autopilot import commands as lc
+    from cvpp_sitl.autopilot.mission import load_mission
 
     sent = capture(runtime)
     items = load_mission("missions/square.plan").items
@@ -125,7 +125,7 @@ def test_reboot_keeps_the_mission_and_refuses_while_armed(runtime):
 
 
 def test_gcs_failsafe_through_the_runtime_on_simulated_time():
-    from cvpp_sitl.dialect import CopterMode
+    from cvpp_sitl.autopilot.vocabulary import CopterMode
 
     rt = Runtime(RunConfig(links=("udpin:127.0.0.1:0",), speedup=0.0,
                            params={"FS_GCS_ENABLE": 1, "FS_GCS_TIMEOUT": 3.0}))

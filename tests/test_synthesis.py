@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from cvpp_sitl import analysis
-from cvpp_sitl import synthesis as sy
-from cvpp_sitl.controller import FAULT_STATES, HEALTHY_STATES, allocation_matrix
-from cvpp_sitl.params import VehicleParams
+from cvpp_sitl.control import synthesis as sy
+from cvpp_sitl.control.controller import FAULT_STATES, HEALTHY_STATES, allocation_matrix
+from cvpp_sitl.model import analysis
+from cvpp_sitl.model.params import VehicleParams
 
 V = VehicleParams()
 
@@ -54,7 +54,7 @@ def test_shapes_and_state_conventions(design):
 
 
 def test_hinfsyn_with_measurement_noise_channel_agrees(design):
-    # NOTES item 5: the output-feedback synthesis is well posed once D21 != 0; as the noise
+    # paper-notes item 5: the output-feedback synthesis is well posed once D21 != 0; as the noise
     # weight shrinks its γ approaches the state-feedback optimum from above.
     gam, poles = sy.hinfsyn_cross_check(design.fault_model, noise=1e-3)
     assert design.fault.gamma_min * (1 - 1e-3) <= gam <= 1.05 * design.fault.gamma_min
@@ -145,7 +145,7 @@ def test_bad_weights_are_rejected():
 
 
 def test_paper_form_gain_is_independent_of_psi(design):
-    # ū_F = −K̃ T⁻¹(ψ*) x̄ (eq. (27)'s state feedback): the same K̃ at every ψ* (NOTES item 5).
+    # ū_F = −K̃ T⁻¹(ψ*) x̄ (eq. (27)'s state feedback): the same K̃ at every ψ* (paper-notes item 5).
     k0 = sy.paper_form_gain(V, design.gains, 1, 0.18, 707.7, 0.0)
     assert k0.shape == (3, 10) and np.all(np.isfinite(k0))
     for psi in (0.7, 2.0, -2.9):

@@ -7,8 +7,8 @@ import time
 
 import pytest
 
-from cvpp_sitl.dialect import Packer, StreamFramer, mavlink, parse_datagram
-from cvpp_sitl.transport import LinkUrl, Transport, parse_url
+from cvpp_sitl.link.dialect import Packer, StreamFramer, mavlink, parse_datagram
+from cvpp_sitl.sim.transport import LinkUrl, Transport, parse_url
 
 DEADLINE_S = 5.0  # a generous bound for loopback delivery; never asserted as a timing
 
@@ -178,8 +178,9 @@ def test_tcpin_serves_several_clients():
 
 def test_an_endpoint_round_trip_over_udp():
     """The MAVLink endpoint behind a udpin transport answers a pymavlink-codec GCS."""
-    from cvpp_sitl.link import MavlinkEndpoint, VehicleSnapshot
-    from cvpp_sitl.paramstore import ParamStore
+    from cvpp_sitl.autopilot.paramstore import ParamStore
+    from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
+    from cvpp_sitl.link import MavlinkEndpoint
 
     ep = MavlinkEndpoint(ParamStore())
     with Transport(["udpin:127.0.0.1:0"]) as t:

@@ -3,6 +3,9 @@
 Each subcommand lives in its own module here with ``add_parser(subparsers)``, which registers the
 parser and sets ``func`` (Namespace -> exit code). Bad user input raises :class:`UsageError` (or
 ``ValueError`` from the library's validation) and becomes one line on stderr with exit code 2.
+
+May import: every layer but ``testing``; must not hold logic of its own (it parses options and
+calls library functions).
 """
 
 from __future__ import annotations
@@ -60,7 +63,7 @@ SUBCOMMANDS = ("run", "replay", "fly", "analyze", "design", "montecarlo", "log",
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The full parser, or (``only``) one with just that subcommand, which imports only its
     module: ``cvpp-sitl run`` then starts without loading what the other subcommands need."""
-    from .. import __version__
+    from cvpp_sitl import __version__
 
     parser = _Parser(prog="cvpp-sitl", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"cvpp-sitl {__version__}")

@@ -14,8 +14,8 @@ import math
 import sys
 import textwrap
 
-from .. import analysis
-from ..params import VehicleParams, load_toml
+from cvpp_sitl.model import analysis
+from cvpp_sitl.model.params import VehicleParams, load_toml
 
 DEFAULT_PROP = 1
 DEFAULT_STUCK_ANGLE_RAD = 0.18

@@ -14,7 +14,8 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from .. import bench
+    from cvpp_sitl.apps import bench
+
     from . import UsageError
 
     sections = bench.default_sections()

@@ -59,16 +59,16 @@ def _fmt_poles(ev: np.ndarray) -> str:
 
 
 def compute(vehicle, prop: int, c: float, omega0) -> dict:
-    from .. import analysis
-    from .. import synthesis as sy
-    from ..controller import (
+    from cvpp_sitl.control import synthesis as sy
+    from cvpp_sitl.control.controller import (
         FAULT_STATES,
         HEALTHY_INPUTS,
         HEALTHY_STATES,
         ControllerConfig,
         auto_omega0_rad_s,
     )
-    from ..params import FaultSpec
+    from cvpp_sitl.model import analysis
+    from cvpp_sitl.model.params import FaultSpec
 
     fault = FaultSpec(prop, c)
     fault.check_angle(vehicle)
@@ -123,7 +123,7 @@ def to_json(res: dict, prop: int, c: float) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..params import VehicleParams, load_toml
+    from cvpp_sitl.model.params import VehicleParams, load_toml
 
     vehicle = load_toml(args.vehicle) if args.vehicle else VehicleParams()
     res = compute(vehicle, args.stuck_prop, args.stuck_angle, args.omega0)

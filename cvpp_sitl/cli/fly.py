@@ -45,7 +45,7 @@ def add_common_vehicle_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_vehicle_and_noise(args):
-    from ..params import NoiseParams, VehicleParams, load_toml, replace
+    from cvpp_sitl.model.params import NoiseParams, VehicleParams, load_toml, replace
 
     vehicle = load_toml(args.vehicle) if args.vehicle else VehicleParams()
     if args.servo_hz is not None:
@@ -97,9 +97,9 @@ def default_log_path(prefix: str = "fly") -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..flight import FlightOptions, fly, plot_flight
-    from ..mission import load_mission
-    from ..params import FaultSpec, SimParams
+    from cvpp_sitl.apps.flight import FlightOptions, fly, plot_flight
+    from cvpp_sitl.autopilot.mission import load_mission
+    from cvpp_sitl.model.params import FaultSpec, SimParams
 
     if args.stuck_angle is not None and args.stuck_prop is None:
         raise UsageError("--stuck-angle needs --stuck-prop (which propeller is stuck)")
@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         fault.check_angle(vehicle)
     recorder = None
     if not args.no_log:
-        from ..recorder import Recorder
+        from cvpp_sitl.logs.recorder import Recorder
 
         path = Path(args.log) if args.log else default_log_path("fly")
         recorder = Recorder(path, {

@@ -1,6 +1,6 @@
 """``cvpp-sitl log info|plot|export|recover``: inspect and repair flight logs (argparse only).
 
-The work is done by :mod:`cvpp_sitl.logtools`; a missing, empty or non-MCAP file is one line on
+The work is done by :mod:`cvpp_sitl.logs.logtools`; a missing, empty or non-MCAP file is one line on
 stderr and exit code 2.
 """
 
@@ -10,7 +10,7 @@ import argparse
 import json
 import sys
 
-from .. import logtools
+from cvpp_sitl.logs import logtools
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:

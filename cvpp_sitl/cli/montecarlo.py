@@ -1,8 +1,8 @@
 """``cvpp-sitl montecarlo``: the paper's experiment 2, all trials in one batch.
 
 Defaults: 100 trials, roll and pitch uniform in ±1.57 rad, propeller 1 stuck at 0.05 rad,
-ω0 = 996.9 rad/s, free air, 10 Hz servo lag, no noise. The success criterion is numeric (NOTES
-item 6), printed with every result and set by the ``--*-bound`` options.
+ω0 = 996.9 rad/s, free air, 10 Hz servo lag, no noise. The success criterion is numeric
+(paper-notes item 6), printed with every result and set by the ``--*-bound`` options.
 """
 
 from __future__ import annotations
@@ -48,8 +48,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .. import montecarlo as mc
-    from ..params import FaultSpec
+    from cvpp_sitl.apps import montecarlo as mc
+    from cvpp_sitl.model.params import FaultSpec
 
     criterion = mc.SuccessCriterion(settle_s=args.settle_s, tilt_rad=args.tilt_bound,
                                     rate_rad_s=args.rate_bound, position_m=args.position_bound)
@@ -91,7 +91,7 @@ def _write_log(path: str, result, summary: dict) -> None:
     """The montecarlo log: metadata (options, criterion, figures) and one message per trial."""
     import sys
 
-    from ..recorder import Recorder
+    from cvpp_sitl.logs.recorder import Recorder
 
     meta = {k: v for k, v in summary.items() if k != "failures"}
     with Recorder(path, metadata={"command": "montecarlo",

@@ -1,6 +1,6 @@
 """``cvpp-sitl replay LOG.mcap``: re-send a flight's telemetry, or re-run it (``--resimulate``).
 
-The work is done by :mod:`cvpp_sitl.replay`. Exit codes: 0 (replayed; or resimulation
+The work is done by :mod:`cvpp_sitl.logs.replay`. Exit codes: 0 (replayed; or resimulation
 identical), 1 (resimulation diverges), 2 (bad input: one line on stderr).
 """
 
@@ -68,8 +68,8 @@ def add_parser(subparsers) -> None:
 
 
 def replay(args) -> int:
-    from .. import replay as rp
-    from ..logtools import LogError
+    from cvpp_sitl.logs import replay as rp
+    from cvpp_sitl.logs.logtools import LogError
 
     if args.resimulate:
         if args.link or args.all_links or args.keep_seq:
@@ -93,8 +93,8 @@ def replay(args) -> int:
 
 
 def _telemetry(args, rp, log_error) -> int:
-    from ..runtime import DEFAULT_LINKS
-    from ..transport import parse_url
+    from cvpp_sitl.sim.runtime import DEFAULT_LINKS
+    from cvpp_sitl.sim.transport import parse_url
 
     links = tuple(args.link) if args.link else DEFAULT_LINKS
     for url in links:

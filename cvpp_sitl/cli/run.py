@@ -64,11 +64,11 @@ def build_runtime(args, transport=None):
 
     ``transport``: sockets already open (see :func:`run`), else the runtime opens its own.
     """
-    from ..frames import PX4_DEFAULT_HOME, parse_home
-    from ..params import FaultSpec
-    from ..recorder import Recorder, default_log_path
-    from ..runtime import RunConfig, Runtime
-    from ..transport import DEFAULT_LINKS, parse_url
+    from cvpp_sitl.logs.recorder import Recorder, default_log_path
+    from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, parse_home
+    from cvpp_sitl.model.params import FaultSpec
+    from cvpp_sitl.sim.runtime import RunConfig, Runtime
+    from cvpp_sitl.sim.transport import DEFAULT_LINKS, parse_url
 
     if (args.stuck_prop is None) != (args.stuck_angle is None):
         raise UsageError("--stuck-prop and --stuck-angle go together")
@@ -83,7 +83,7 @@ def build_runtime(args, transport=None):
     if args.auto_start_s is not None and args.mission is None:
         raise UsageError("--auto-start-s starts the preloaded mission: give --mission FILE")
     if args.mission is not None:
-        from ..mission import load_mission
+        from cvpp_sitl.autopilot.mission import load_mission
 
         load_mission(args.mission)  # a bad file is a one-line error before anything starts
     config = RunConfig(links=links, speedup=args.speedup, seed=args.seed, home=home,
@@ -111,8 +111,8 @@ def build_runtime(args, transport=None):
 def run(args) -> int:
     # Open the links first and heartbeat while the vehicle is built (the H∞ design and the
     # compiled kernels take a second or more): ground stations see the vehicle at once.
-    from ..boot import BootHeartbeat
-    from ..transport import DEFAULT_LINKS, Transport
+    from cvpp_sitl.sim.boot import BootHeartbeat
+    from cvpp_sitl.sim.transport import DEFAULT_LINKS, Transport
 
     links = tuple(args.link) if args.link else DEFAULT_LINKS
     try:

@@ -1,67 +1,18 @@
-"""Sans-I/O MAVLink link layer of the vehicle: bytes in -> commands out, snapshot -> bytes out.
+"""The MAVLink edge of the vehicle, sans I/O: bytes in -> commands out, snapshot -> bytes out.
 
-The public surface: :class:`MavlinkEndpoint` (:mod:`.endpoint`), :class:`VehicleSnapshot`
-(:mod:`.snapshot`) and the command classes (:mod:`.commands`). The protocol services live in
-:mod:`.param_service`, :mod:`.mission_service`, :mod:`.telemetry`, :mod:`.setpoints` and
-:mod:`.command_decode`. Nothing here owns a socket or reads a clock.
+Owns: the endpoint (:mod:`.endpoint`: heartbeat, streams, commands with one ACK each, TIMESYNC,
+FTP NAK), the protocol services (:mod:`.param_service`, :mod:`.mission_service`,
+:mod:`.telemetry`, :mod:`.setpoints`, :mod:`.command_decode`) and our MAVLink dialect
+(:mod:`.dialect`, the generated ``_mavlink_cvpp``). It decodes MAVLink into the autopilot's
+vocabulary (``cvpp_sitl.autopilot.commands``, ``.snapshot``, ``.vocabulary``) and encodes the
+vehicle snapshot back into MAVLink; degrees, 1e7-scaled integers and NED/FRD exist only here and
+in ``model.frames``.
+
+May import: ``model``, ``control``, ``autopilot``. Must not import: ``sim``, ``logs``, ``apps``,
+``cli``, ``testing``; must not own a socket or read a clock (time comes in as ``now_us``).
 """
 
-from .commands import (
-    Arm,
-    ChangeSpeed,
-    ClearFault,
-    Command,
-    Disarm,
-    InjectFault,
-    Land,
-    MissionCleared,
-    MissionSetCurrent,
-    MissionStart,
-    MissionUploaded,
-    Origin,
-    ParamChanged,
-    ParamStorage,
-    PositionTarget,
-    Reboot,
-    ReplyKind,
-    Reposition,
-    ReturnToLaunch,
-    SetMode,
-    SpeedType,
-    StorageAction,
-    Takeoff,
-)
 from .endpoint import CAPABILITIES, EndpointStats, MavlinkEndpoint
 from .mission_service import MissionTimeouts
-from .snapshot import VehicleSnapshot
 
-__all__ = [
-    "MavlinkEndpoint",
-    "EndpointStats",
-    "CAPABILITIES",
-    "MissionTimeouts",
-    "VehicleSnapshot",
-    "Command",
-    "Origin",
-    "ReplyKind",
-    "Arm",
-    "Disarm",
-    "SetMode",
-    "Takeoff",
-    "Land",
-    "ReturnToLaunch",
-    "MissionStart",
-    "SpeedType",
-    "ChangeSpeed",
-    "Reposition",
-    "PositionTarget",
-    "InjectFault",
-    "ClearFault",
-    "MissionUploaded",
-    "MissionCleared",
-    "MissionSetCurrent",
-    "ParamChanged",
-    "StorageAction",
-    "ParamStorage",
-    "Reboot",
-]
+__all__ = ["MavlinkEndpoint", "EndpointStats", "CAPABILITIES", "MissionTimeouts"]

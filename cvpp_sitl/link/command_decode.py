@@ -2,7 +2,7 @@
 
 Pure functions from MAVLink command parameters to typed values, each raising :class:`Refused`
 (with the MAV_RESULT and a sentence) for what cannot be honoured. The endpoint turns the values
-into :mod:`~cvpp_sitl.link.commands` objects.
+into :mod:`~cvpp_sitl.autopilot.commands` objects.
 
 Flight modes (DO_SET_MODE and SET_MODE):
 
@@ -28,9 +28,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ..dialect import CopterMode, MavResult
-from ..dialect import mavlink as mav
-from .commands import SpeedType
+from cvpp_sitl.autopilot.commands import SpeedType
+from cvpp_sitl.autopilot.vocabulary import CopterMode
+
+from .dialect import MavResult
+from .dialect import mavlink as mav
 
 __all__ = [
     "Refused",

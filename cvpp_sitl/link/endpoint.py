@@ -25,7 +25,7 @@ a command answered within ``command_retry_window_us`` gets the same ACK again.
 Messages addressed to another system (``target_system`` not ours and not 0), or to another
 component of ours (except mission messages, which old GCSs address to component 190), are
 ignored, as are our own messages looped back. Each datagram is parsed with a fresh parser
-(:func:`cvpp_sitl.dialect.parse_datagram`): a bad datagram costs only itself. A handler that
+(:func:`cvpp_sitl.link.dialect.parse_datagram`): a bad datagram costs only itself. A handler that
 raises (a bug) is counted in ``stats.handler_errors`` and logged, never propagated.
 
 Outgoing messages share one sequence counter (not one per link); HEARTBEAT from compid 1 type
@@ -42,32 +42,8 @@ import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, fields
 
-from .. import __version__, frames
-from ..dialect import (
-    MavResult,
-    MissionResult,
-    Packer,
-    Severity,
-    parse_datagram,
-)
-from ..dialect import mavlink as mav
-from ..paramstore import ParamStore
-from . import telemetry
-from .command_decode import (
-    FORCE_ARM_MAGIC,
-    FORCE_DISARM_MAGIC,
-    MAX_SPEED_M_S,
-    MAX_TAKEOFF_ALT_M,
-    CommandArgs,
-    Refused,
-    decode_do_set_mode,
-    decode_fault,
-    decode_set_mode_message,
-    decode_speed,
-    finite,
-    integer,
-)
-from .commands import (
+from cvpp_sitl import __version__
+from cvpp_sitl.autopilot.commands import (
     Arm,
     ChangeSpeed,
     ClearFault,
@@ -89,10 +65,31 @@ from .commands import (
     StorageAction,
     Takeoff,
 )
+from cvpp_sitl.autopilot.paramstore import ParamStore
+from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
+from cvpp_sitl.autopilot.vocabulary import Severity
+from cvpp_sitl.model import frames
+
+from . import telemetry
+from .command_decode import (
+    FORCE_ARM_MAGIC,
+    FORCE_DISARM_MAGIC,
+    MAX_SPEED_M_S,
+    MAX_TAKEOFF_ALT_M,
+    CommandArgs,
+    Refused,
+    decode_do_set_mode,
+    decode_fault,
+    decode_set_mode_message,
+    decode_speed,
+    finite,
+    integer,
+)
+from .dialect import MavResult, MissionResult, Packer, parse_datagram
+from .dialect import mavlink as mav
 from .mission_service import MissionService, MissionTimeouts
 from .param_service import ParamService
 from .setpoints import SetpointError, decode_global_int, decode_local_ned, geodetic_target
-from .snapshot import VehicleSnapshot
 
 __all__ = ["MavlinkEndpoint", "EndpointStats", "CAPABILITIES", "FLIGHT_SW_VERSION"]
 
@@ -312,8 +309,8 @@ class MavlinkEndpoint:
     def complete(self, cmd: Command, result: int, text: str | None = None) -> bool:
         """Report the vehicle's decision on ``cmd``: exactly one ACK goes to its sender.
 
-        ``result`` is a MAV_RESULT (:class:`~cvpp_sitl.dialect.MavResult`); ``text`` goes out as
-        a STATUSTEXT (INFO if accepted, else WARNING). Returns False if ``cmd`` was already
+        ``result`` is a MAV_RESULT (:class:`~cvpp_sitl.link.dialect.MavResult`); ``text`` goes out
+        as a STATUSTEXT (INFO if accepted, else WARNING). Returns False if ``cmd`` was already
         completed. ValueError if ``cmd`` is a notification (``needs_completion`` False).
         """
         if not cmd.needs_completion:

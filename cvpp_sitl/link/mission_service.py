@@ -9,8 +9,8 @@ MISSION_ITEM) and checks it on arrival. A missing item is asked for again every 
 simulated time; after ``max_retries`` unanswered requests the upload is dropped with MISSION_ACK
 OPERATION_CANCELLED. The upload is atomic: the stored mission changes only when the last item has
 arrived and every item was valid; then MISSION_ACK ACCEPTED goes out and the vehicle gets one
-:class:`~cvpp_sitl.link.commands.MissionUploaded`. Anything else (a bad item, a timeout, a cancel)
-leaves the previous mission in place.
+:class:`~cvpp_sitl.autopilot.commands.MissionUploaded`. Anything else (a bad item, a timeout, a
+cancel) leaves the previous mission in place.
 
 - Duplicates of items already received are ignored (the retry timer covers losses); an item from
   beyond the expected seq is answered with MISSION_ACK INVALID_SEQUENCE and the upload goes on.
@@ -18,7 +18,8 @@ leaves the previous mission in place.
   frame not GLOBAL/GLOBAL_RELATIVE_ALT(_INT) (or MISSION for commands without a position) ->
   UNSUPPORTED_FRAME; infinite param1..4 -> INVALID_PARAM1..4 (NaN is MAVLink's "default" and is
   kept); non-finite x/y/z -> INVALID_PARAM5_X / INVALID_PARAM6_Y / INVALID_PARAM7; any other
-  value :class:`cvpp_sitl.mission.MissionItem` refuses -> INVALID. A STATUSTEXT gives the reason.
+  value :class:`cvpp_sitl.autopilot.mission.MissionItem` refuses -> INVALID. A STATUSTEXT gives the
+  reason.
 - ``count`` above ``capacity`` (home included) -> NO_SPACE. ``count`` 0 clears the mission.
 - Fence and rally (mission_type 1, 2) are not supported: an upload gets MISSION_ACK UNSUPPORTED,
   a download gets MISSION_COUNT 0, a clear is ACCEPTED (there is nothing to clear).
@@ -31,7 +32,7 @@ none).
 
 Guided goto: a MISSION_ITEM(_INT) with ``current = 2`` outside an upload is ArduPilot's "fly to
 this point in GUIDED" (QGroundControl's and MAVProxy's ``guided`` command): it becomes a
-:class:`~cvpp_sitl.link.commands.Reposition` whose MISSION_ACK follows the vehicle's decision.
+:class:`~cvpp_sitl.autopilot.commands.Reposition` whose MISSION_ACK follows the vehicle's decision.
 """
 
 from __future__ import annotations
@@ -40,11 +41,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
-from .. import frames
-from ..dialect import MissionResult, Severity
-from ..dialect import mavlink as mav
-from ..mission import SUPPORTED_COMMANDS, MissionItem
-from .commands import (
+from cvpp_sitl.autopilot.commands import (
     Command,
     MissionCleared,
     MissionSetCurrent,
@@ -53,8 +50,14 @@ from .commands import (
     ReplyKind,
     Reposition,
 )
+from cvpp_sitl.autopilot.mission import SUPPORTED_COMMANDS, MissionItem
+from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
+from cvpp_sitl.autopilot.vocabulary import Severity
+from cvpp_sitl.model import frames
+
+from .dialect import MissionResult
+from .dialect import mavlink as mav
 from .setpoints import SetpointError, geodetic_target
-from .snapshot import VehicleSnapshot
 
 __all__ = ["MissionService", "RawItem", "MissionTimeouts"]
 

@@ -1,11 +1,11 @@
-"""The MAVLink parameter protocol over a :class:`cvpp_sitl.paramstore.ParamStore`.
+"""The MAVLink parameter protocol over a :class:`cvpp_sitl.autopilot.paramstore.ParamStore`.
 
 - PARAM_REQUEST_LIST: every parameter, in index order, to the requesting link, a few per poll
   (``burst``) so a list never floods one datagram burst; a new request restarts the list.
 - PARAM_REQUEST_READ: by index (``param_index >= 0``) or by name (``-1``); unknown ones are
   ignored, as ArduPilot does (the client times out).
 - PARAM_SET: validated by the store. Accepted: PARAM_VALUE with the new value to every link (so
-  every ground station updates) and a :class:`~cvpp_sitl.link.commands.ParamChanged`. Refused:
+  every ground station updates) and a :class:`~cvpp_sitl.autopilot.commands.ParamChanged`. Refused:
   PARAM_VALUE with the unchanged value and a STATUSTEXT with the reason, both to the sender's link.
   The type field of PARAM_SET is not trusted: the table's type decides.
 
@@ -18,10 +18,11 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable
 
-from ..dialect import Severity
-from ..dialect import mavlink as mav
-from ..paramstore import ParamError, ParamStore
-from .commands import Origin, ParamChanged
+from cvpp_sitl.autopilot.commands import Origin, ParamChanged
+from cvpp_sitl.autopilot.paramstore import ParamError, ParamStore
+from cvpp_sitl.autopilot.vocabulary import Severity
+
+from .dialect import mavlink as mav
 
 __all__ = ["ParamService"]
 

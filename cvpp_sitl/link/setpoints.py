@@ -15,7 +15,7 @@ Decodes SET_POSITION_TARGET_LOCAL_NED and SET_POSITION_TARGET_GLOBAL_INT the way
 - GLOBAL_INT frames: ``GLOBAL_INT``/``GLOBAL`` (altitude AMSL), ``GLOBAL_RELATIVE_ALT_INT``/
   ``GLOBAL_RELATIVE_ALT`` (altitude above home); terrain frames are refused.
 
-Every conversion goes through :mod:`cvpp_sitl.frames`. Values are checked before anything is
+Every conversion goes through :mod:`cvpp_sitl.model.frames`. Values are checked before anything is
 returned: finite, within :data:`MAX_DISTANCE_M` of home, speeds within :data:`MAX_SPEED_M_S`,
 yaw rates within :data:`MAX_YAW_RATE_RAD_S`. A refusal raises :class:`SetpointError` whose message
 is one sentence for a STATUSTEXT.
@@ -28,9 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import frames
-from ..dialect import mavlink as mav
-from .snapshot import VehicleSnapshot
+from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
+from cvpp_sitl.model import frames
+
+from .dialect import mavlink as mav
 
 __all__ = [
     "SetpointError",

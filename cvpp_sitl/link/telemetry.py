@@ -1,8 +1,8 @@
 """Telemetry: VehicleSnapshot -> MAVLink messages, the stream table and its rate scheduler.
 
 Every encoder is a pure function of one snapshot; NED/FRD and geodetic values come from
-:mod:`cvpp_sitl.frames`. Encoders never raise on a bad snapshot: non-finite or out-of-range values
-are clamped to what the wire field can hold (floats to +-FLT_MAX, NaN position to 0), so a
+:mod:`cvpp_sitl.model.frames`. Encoders never raise on a bad snapshot: non-finite or out-of-range
+values are clamped to what the wire field can hold (floats to +-FLT_MAX, NaN position to 0), so a
 diverged simulation still produces telemetry.
 
 Default rates (Hz of simulated time) and the REQUEST_DATA_STREAM group (ArduPilot's mapping) of
@@ -39,10 +39,12 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from .. import frames
-from ..dialect import CopterMode, CvppStatusFlags
-from ..dialect import mavlink as mav
-from .snapshot import VehicleSnapshot
+from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
+from cvpp_sitl.autopilot.vocabulary import CopterMode
+from cvpp_sitl.model import frames
+
+from .dialect import CvppStatusFlags
+from .dialect import mavlink as mav
 
 __all__ = [
     "StreamDef",
@@ -125,7 +127,7 @@ def _psi(snap: VehicleSnapshot) -> float:
 
 # --- the encoders ---------------------------------------------------------------------------
 def base_mode(snap: VehicleSnapshot) -> int:
-    """HEARTBEAT.base_mode as ArduCopter sets it (CLIENTS.md)."""
+    """HEARTBEAT.base_mode as ArduCopter sets it (docs/clients.md)."""
     mode = (
         mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         | mav.MAV_MODE_FLAG_STABILIZE_ENABLED

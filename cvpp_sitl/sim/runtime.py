@@ -29,19 +29,27 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from . import __version__
-from .commander import ACCEPTED, DENIED, FAILED, CommanderConfig, Decision
-from .dialect import MavResult, Packer, Severity, parse_datagram
-from .dialect import mavlink as mav
-from .frames import PX4_DEFAULT_HOME, Home
-from .link import MavlinkEndpoint
-from .link import commands as lc
-from .mission import EventKind, ExecutorConfig, Mission, MissionItem, load_mission
+from cvpp_sitl import __version__
+from cvpp_sitl.autopilot import commands as lc
+from cvpp_sitl.autopilot.commander import ACCEPTED, DENIED, FAILED, CommanderConfig, Decision
+from cvpp_sitl.autopilot.mission import (
+    EventKind,
+    ExecutorConfig,
+    Mission,
+    MissionItem,
+    load_mission,
+)
+from cvpp_sitl.autopilot.paramstore import ParamStore, cm_to_m, vehicle_params
+from cvpp_sitl.autopilot.vehicle import SimVehicle, VehicleOptions
+from cvpp_sitl.autopilot.vocabulary import Severity
+from cvpp_sitl.link import MavlinkEndpoint
+from cvpp_sitl.link.dialect import MavResult, Packer, parse_datagram
+from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home
+from cvpp_sitl.model.params import FaultSpec, NoiseParams, SimParams, WindParams
+
 from .pacing import Pacer
-from .params import FaultSpec, NoiseParams, SimParams, WindParams
-from .paramstore import ParamStore, cm_to_m, vehicle_params
 from .transport import DEFAULT_LINKS, Transport
-from .vehicle import SimVehicle, VehicleOptions
 
 log = logging.getLogger(__name__)
 

@@ -2,8 +2,9 @@
 
 ``mavlink`` is the module mavgen generated from ``mavlink/cvpp.xml`` (committed as
 ``_mavlink_cvpp.py``; regenerate with ``scripts/gen_dialect.py``, never at import time). The
-enums below give names to the integers the link layer speaks, so that no magic number appears in
-the code: ArduCopter's custom-mode numbers, command results, mission results, landed states.
+enums below give names to the integers only the link layer speaks (command and mission results,
+CVPP_STATUS flags); the autopilot's own words (modes, landed states, severities) are in
+``cvpp_sitl.autopilot.vocabulary``.
 
 :func:`parse_datagram` decodes one datagram with a fresh parser, so that a malformed datagram
 costs only itself; :class:`Packer` frames outgoing messages with one sequence counter.
@@ -18,29 +19,15 @@ from . import _mavlink_cvpp as mavlink
 __all__ = [
     "mavlink",
     "CVPP_STATUS_ID",
-    "CopterMode",
     "CvppStatusFlags",
     "MavResult",
     "MissionResult",
-    "LandedState",
-    "Severity",
     "parse_datagram",
     "Packer",
 ]
 
 CVPP_STATUS_ID = mavlink.MAVLINK_MSG_ID_CVPP_STATUS  # 52900, see mavlink/cvpp.xml
 
-
-class CopterMode(IntEnum):
-    """ArduCopter flight-mode numbers (HEARTBEAT.custom_mode) this vehicle implements."""
-
-    STABILIZE = 0
-    AUTO = 3
-    GUIDED = 4
-    LOITER = 5
-    RTL = 6
-    LAND = 9
-    BRAKE = 17
 
 
 class CvppStatusFlags(IntFlag):
@@ -87,27 +74,6 @@ class MissionResult(IntEnum):
     OPERATION_CANCELLED = mavlink.MAV_MISSION_OPERATION_CANCELLED
 
 
-class LandedState(IntEnum):
-    """MAV_LANDED_STATE: EXTENDED_SYS_STATE.landed_state."""
-
-    UNDEFINED = mavlink.MAV_LANDED_STATE_UNDEFINED
-    ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
-    IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
-    TAKEOFF = mavlink.MAV_LANDED_STATE_TAKEOFF
-    LANDING = mavlink.MAV_LANDED_STATE_LANDING
-
-
-class Severity(IntEnum):
-    """MAV_SEVERITY of STATUSTEXT."""
-
-    EMERGENCY = mavlink.MAV_SEVERITY_EMERGENCY
-    ALERT = mavlink.MAV_SEVERITY_ALERT
-    CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
-    ERROR = mavlink.MAV_SEVERITY_ERROR
-    WARNING = mavlink.MAV_SEVERITY_WARNING
-    NOTICE = mavlink.MAV_SEVERITY_NOTICE
-    INFO = mavlink.MAV_SEVERITY_INFO
-    DEBUG = mavlink.MAV_SEVERITY_DEBUG
 
 
 def parse_datagram(data: bytes) -> tuple[list[mavlink.MAVLink_message], int]:

@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import ClassVar
 
-from ..dialect import CopterMode
-from ..mission import MissionItem
+from .mission import MissionItem
+from .vocabulary import CopterMode
 
 __all__ = [
     "ReplyKind",

@@ -15,11 +15,11 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-from ..dialect import Packer, parse_datagram
-from ..dialect import mavlink as mav
-from .commands import Command
-from .endpoint import MavlinkEndpoint
-from .snapshot import VehicleSnapshot
+from cvpp_sitl.autopilot.commands import Command
+from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
+from cvpp_sitl.link.dialect import Packer, parse_datagram
+from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.link.endpoint import MavlinkEndpoint
 
 __all__ = ["FakeGcs"]
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from .testing import SitlVehicle, sitl
+from . import SitlVehicle, sitl
 
 
 @pytest.fixture

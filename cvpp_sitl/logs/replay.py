@@ -4,8 +4,8 @@ Two jobs, both behind ``cvpp-sitl replay LOG.mcap``:
 
 1. **Telemetry replay** (:class:`TelemetryReplay`): the messages the vehicle sent
    (``/mavlink/out``, the raw bytes) go out again over MAVLink links
-   (:class:`cvpp_sitl.transport.Transport`, the same URLs as ``run``), paced by
-   :class:`cvpp_sitl.pacing.Pacer` at ``speedup`` times the recorded simulated time, so a ground
+   (:class:`cvpp_sitl.sim.transport.Transport`, the same URLs as ``run``), paced by
+   :class:`cvpp_sitl.sim.pacing.Pacer` at ``speedup`` times the recorded simulated time, so a ground
    station can watch a past flight. By default only what went to every link (telemetry streams,
    heartbeats, STATUSTEXT) is replayed, not the replies that went to one client (PARAM_VALUE,
    COMMAND_ACK, mission items: a watcher asked for none of them). The recorded HEARTBEAT comes
@@ -17,9 +17,9 @@ Two jobs, both behind ``cvpp-sitl replay LOG.mcap``:
    ignored.
 
 2. **Resimulation** (:func:`resimulate`): the run is rebuilt from the log, the
-   :class:`~cvpp_sitl.runtime.RunConfig` from the ``run_config`` metadata and the parameters
+   :class:`~cvpp_sitl.sim.runtime.RunConfig` from the ``run_config`` metadata and the parameters
    from the first ``/params`` message (``{"event": "initial", ...}``), and a
-   :class:`~cvpp_sitl.runtime.Runtime` without sockets is stepped control period by control
+   :class:`~cvpp_sitl.sim.runtime.Runtime` without sockets is stepped control period by control
    period. Every recorded ``/mavlink/in`` message (raw bytes, link id) is fed at its recorded
    simulated time, before the control period that starts then, which is where the real loop
    feeds datagrams. The new run is recorded to a temporary MCAP file and its ``/plant/state``
@@ -54,11 +54,12 @@ from typing import Any
 
 from pymavlink.generator.mavcrc import x25crc
 
-from . import __version__
+from cvpp_sitl import __version__
+from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.sim.pacing import Pacer
+from cvpp_sitl.sim.transport import Transport
+
 from . import logtools as lt
-from .dialect import mavlink as mav
-from .pacing import Pacer
-from .transport import Transport
 
 __all__ = [
     "ReplayMessage",
@@ -115,7 +116,7 @@ def outbound_messages(path: str | Path, include_replies: bool = False) -> list[R
     """The ``/mavlink/out`` frames of a log, in order.
 
     ``include_replies`` False keeps the frames sent to every link (``link == "all"``); True keeps
-    the replies to single clients too. Raises :class:`cvpp_sitl.logtools.LogError` if the file
+    the replies to single clients too. Raises :class:`cvpp_sitl.logs.logtools.LogError` if the file
     is not a flight log or holds no outbound MAVLink.
     """
     log = lt.open_log(path, ["/mavlink/out"])
@@ -536,15 +537,15 @@ def _meta(scan: lt.Scan, name: str) -> dict[str, str] | None:
 
 
 def run_config_from_metadata(meta: dict[str, str]):
-    """A :class:`~cvpp_sitl.runtime.RunConfig` from the ``run_config`` metadata record.
+    """A :class:`~cvpp_sitl.sim.runtime.RunConfig` from the ``run_config`` metadata record.
 
     Keeps the recorded links (a resimulation opens no socket), the mission file path as
     recorded (the caller replaces it by the recorded text) and no parameter overrides (the
     caller sets the recorded initial values). ValueError naming the key if one is unreadable.
     """
-    from .frames import Home
-    from .params import FaultSpec
-    from .runtime import DEFAULT_LINKS, RunConfig
+    from cvpp_sitl.model.frames import Home
+    from cvpp_sitl.model.params import FaultSpec
+    from cvpp_sitl.sim.runtime import DEFAULT_LINKS, RunConfig
 
     def get(key: str, conv, default=None):
         text = meta.get(key, "")
@@ -593,14 +594,15 @@ def resimulate(
     """Re-run the simulation of ``path`` from its recorded inputs and compare ``topics``.
 
     See the module docstring. ``out_path`` keeps the resimulated log there (default: a
-    temporary file, deleted). Raises :class:`cvpp_sitl.logtools.LogError` (a ValueError) for a
+    temporary file, deleted). Raises :class:`cvpp_sitl.logs.logtools.LogError` (a ValueError) for a
     file that is not a ``cvpp-sitl run`` log with what a resimulation needs.
     """
     from dataclasses import replace
 
-    from .paramstore import ParamStore
+    from cvpp_sitl.autopilot.paramstore import ParamStore
+    from cvpp_sitl.sim.runtime import Runtime
+
     from .recorder import Recorder
-    from .runtime import Runtime
 
     path = Path(path)
     topics = list(topics)

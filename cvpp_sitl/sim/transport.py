@@ -10,9 +10,9 @@ came on:
 - ``udpin:HOST:PORT`` (also ``udp:``) binds HOST:PORT; every address that sends to it becomes a
   link of its own (up to ``max_peers``), and replies go to that address.
 - ``tcpin:HOST:PORT`` listens on HOST:PORT; every accepted client is a link. TCP is a stream, so
-  each client's bytes are cut into whole MAVLink frames (:class:`cvpp_sitl.dialect.StreamFramer`)
-  and delivered one frame per "datagram". A client that disconnects or does not read (its send
-  buffer exceeds ``max_tcp_backlog``) is dropped.
+  each client's bytes are cut into whole MAVLink frames
+  (:class:`cvpp_sitl.link.dialect.StreamFramer`) and delivered one frame per "datagram". A client
+  that disconnects or does not read (its send buffer exceeds ``max_tcp_backlog``) is dropped.
 
 An empty HOST means 127.0.0.1: sockets bind to loopback unless the URL names another address
 (``0.0.0.0`` for every interface). Port 0 in udpin/tcpin binds an ephemeral port (see
@@ -125,7 +125,7 @@ class LinkInfo:
 
 def _new_framer():
     # The codec loads only when a TCP client connects: UDP-only start-up stays light.
-    from .dialect import StreamFramer
+    from cvpp_sitl.link.dialect import StreamFramer
 
     return StreamFramer()
 

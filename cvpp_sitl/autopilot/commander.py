@@ -1,8 +1,8 @@
 """Flight modes, arming and the reference the controller flies: the vehicle's decision maker.
 
-The commander turns link commands (``cvpp_sitl.link.commands``) into decisions (a MAV_RESULT and
-an optional sentence for the ground station) and, every control step, into the position
-reference the controller tracks (:class:`cvpp_sitl.mission.Setpoint`). It behaves like
+The commander turns link commands (``cvpp_sitl.autopilot.commands``) into decisions (a MAV_RESULT
+and an optional sentence for the ground station) and, every control step, into the position
+reference the controller tracks (:class:`cvpp_sitl.autopilot.mission.Setpoint`). It behaves like
 ArduCopter where the MAVLink clients rely on it:
 
 - STABILIZE is the landed default; with no pilot sticks it holds position if ever in the air.
@@ -20,8 +20,9 @@ ArduCopter where the MAVLink clients rely on it:
 - GCS failsafe (``fs_gcs_enable``, off by default as in ArduPilot): no GCS heartbeat for
   ``fs_gcs_timeout_s`` of simulated time while flying switches to RTL (1) or LAND (5).
 
-Pure: time (``now_us``) and the vehicle state (:class:`cvpp_sitl.mission.VehicleView`) come in
-as arguments. Frames: the paper's local ENU around home, metres, radians (ψ, counter-clockwise).
+Pure: time (``now_us``) and the vehicle state (:class:`cvpp_sitl.autopilot.mission.VehicleView`)
+come in as arguments. Frames: the paper's local ENU around home, metres, radians (ψ,
+counter-clockwise).
 """
 
 from __future__ import annotations
@@ -32,9 +33,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from .dialect import CopterMode
-from .frames import Home
-from .link import commands as lc
+from cvpp_sitl.model.frames import Home
+
+from . import commands as lc
 from .mission import (
     EventKind,
     ExecutorConfig,
@@ -45,10 +46,9 @@ from .mission import (
     Setpoint,
     VehicleView,
 )
+from .vocabulary import CopterMode, Result, Severity
 
-ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
-DENIED = mavlink.MAV_RESULT_DENIED
-FAILED = mavlink.MAV_RESULT_FAILED
+ACCEPTED, DENIED, FAILED = Result.ACCEPTED, Result.DENIED, Result.FAILED
 
 #: How far below the ground the reference sits while armed on the ground without a takeoff, so
 #: that the controller keeps the vehicle pressed down instead of hovering at z = 0 [m].
@@ -181,7 +181,7 @@ class Commander:
         self._took_off = self.flying(view)
         self._armed_on_ground_since_us = now_us if view.on_ground else None
         self._enter_mode(self.mode, now_us, view)
-        self._say(mavlink.MAV_SEVERITY_INFO, "Arming motors")
+        self._say(Severity.INFO, "Arming motors")
         return Decision(ACCEPTED)
 
     def _on_Disarm(self, cmd: lc.Disarm, now_us, view, prearm_failure):
@@ -215,7 +215,7 @@ class Commander:
         self._carrot = None  # climb from where the vehicle is
         self._took_off = True
         self._armed_on_ground_since_us = None
-        self._say(mavlink.MAV_SEVERITY_INFO, f"Takeoff to {pos[2]:.1f} m")
+        self._say(Severity.INFO, f"Takeoff to {pos[2]:.1f} m")
         return Decision(ACCEPTED)
 
     def _on_Land(self, cmd, now_us, view, prearm_failure):
@@ -267,7 +267,7 @@ class Commander:
         if self.mode != CopterMode.GUIDED or not self.armed:
             if not self._setpoint_warned:  # once per mode entry: clients stream at 20 Hz
                 self._setpoint_warned = True
-                self._say(mavlink.MAV_SEVERITY_WARNING,
+                self._say(Severity.WARNING,
                           "Setpoint ignored: arm and switch to GUIDED first")
             return Decision(DENIED)
         velocity_only = cmd.pos_enu_m is None
@@ -357,7 +357,7 @@ class Commander:
         """The plant reports a crash: disarm, announce it, and refuse to arm again."""
         self.crashed = True
         self._disarm(text)
-        self._texts[-1] = (mavlink.MAV_SEVERITY_EMERGENCY, text)
+        self._texts[-1] = (Severity.EMERGENCY, text)
 
     def _disarm(self, text: str) -> None:
         self.armed = False
@@ -365,7 +365,7 @@ class Commander:
         self._executor_is_mission = False
         self._guided = None
         self._armed_on_ground_since_us = None
-        self._say(mavlink.MAV_SEVERITY_INFO, text)
+        self._say(Severity.INFO, text)
 
     # --- every control step ------------------------------------------------------------------
     def update(self, now_us: int, view: VehicleView,
@@ -433,7 +433,7 @@ class Commander:
             g.vel_enu_m_s = np.zeros(3)
             g.yaw_rate_rad_s = None
             g.updated_us = now_us
-            self._say(mavlink.MAV_SEVERITY_WARNING, "GUIDED: velocity target timed out")
+            self._say(Severity.WARNING, "GUIDED: velocity target timed out")
         if g.yaw_rate_rad_s is not None and g.yaw_rad is None:
             g.yaw_rad = self.yaw_rad  # integrate from the heading the target was given at
         pos, yaw = self._extrapolate(g, now_us)
@@ -478,10 +478,10 @@ class Commander:
             if self.armed and self.flying(view) and self.mode not in (CopterMode.RTL,
                                                                       CopterMode.LAND):
                 mode = CopterMode.RTL if self.config.fs_gcs_enable == 1 else CopterMode.LAND
-                self._say(mavlink.MAV_SEVERITY_CRITICAL, f"GCS failsafe: {mode.name}")
+                self._say(Severity.CRITICAL, f"GCS failsafe: {mode.name}")
                 self._enter_mode(mode, now_us, view)
             else:
-                self._say(mavlink.MAV_SEVERITY_CRITICAL, "GCS failsafe")
+                self._say(Severity.CRITICAL, "GCS failsafe")
         elif not lost and self.failsafe:
             self.failsafe = False
-            self._say(mavlink.MAV_SEVERITY_INFO, "GCS failsafe cleared")
+            self._say(Severity.INFO, "GCS failsafe cleared")

@@ -3,7 +3,7 @@
 Log time is simulated time: a message written at ``now_us`` gets ``log_time = now_us * 1000`` ns.
 The wall-clock start time, package version and the caller's metadata (seed, parameters, command
 line) go into an MCAP Metadata record named ``cvpp_sitl``; the mission file goes in as an
-attachment. The reader side (info, export, plot, recover) lives in :mod:`cvpp_sitl.logtools`.
+attachment. The reader side (info, export, plot, recover) lives in :mod:`cvpp_sitl.logs.logtools`.
 
 Design, and why
 ---------------

@@ -23,7 +23,7 @@ Conventions chosen here (documented per entry too):
 - ``SIM_NOISE_SNR`` is the paper's measurement-noise SNR in dB; 0 turns noise off (the physics
   default), any value in (0, 120] turns it on.
 - ``SIM_OMEGA0`` is the fixed ω0 (the paper's assumption); 0 means ``auto``: after a fault the
-  controller retunes ω0 toward the least spin, zero when c ≥ c† (eq. (20), NOTES item 7).
+  controller retunes ω0 toward the least spin, zero when c ≥ c† (eq. (20), paper-notes item 7).
 - ``SIM_WIND_DIR`` is in degrees, the direction the wind blows FROM, clockwise from North
   (ArduPilot's convention, what a MAVProxy user expects); the runtime converts it once.
 - Speeds, altitudes and radii of the WPNAV/LAND/RTL family are in ArduPilot's cm and cm/s, as
@@ -40,7 +40,7 @@ from dataclasses import dataclass, fields
 from enum import IntEnum
 from pathlib import Path
 
-from .params import VehicleParams
+from cvpp_sitl.model.params import VehicleParams
 
 __all__ = [
     "ParamType",

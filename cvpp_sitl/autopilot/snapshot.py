@@ -2,8 +2,9 @@
 
 The runtime builds one per telemetry poll from the plant, controller and executor. Everything is
 in the paper's frame and SI units (world ENU z up around home, body FLU, radians); the endpoint
-converts to NED/FRD/geodetic through :mod:`cvpp_sitl.frames` only. Derived values (lat/lon/alt,
-ground speed, climb rate, heading) are computed from the stored fields, never stored twice.
+converts to NED/FRD/geodetic through :mod:`cvpp_sitl.model.frames` only. Derived values
+(lat/lon/alt, ground speed, climb rate, heading) are computed from the stored fields, never stored
+twice.
 
 A snapshot of a diverged simulation may hold NaN or infinities: the telemetry encoders clamp and
 sanitise, so a bad state never crashes the link.
@@ -15,9 +16,10 @@ import math
 from dataclasses import dataclass
 from functools import cached_property
 
-from .. import frames
-from ..dialect import CopterMode, LandedState
-from ..frames import Home
+from cvpp_sitl.model import frames
+from cvpp_sitl.model.frames import Home
+
+from .vocabulary import CopterMode, LandedState
 
 __all__ = ["VehicleSnapshot", "Vec3", "Vec4"]
 

@@ -3,7 +3,7 @@
 Works on complete files and on files a killed writer left without a summary: the scanner reads
 records in order and stops at the first incomplete or corrupt one, so everything before it is
 available. CDR topics are decoded from the ``ros2msg`` schema text stored in the file (flat
-structs of primitives and fixed-size arrays, the kind :mod:`cvpp_sitl.recorder` writes); JSON
+structs of primitives and fixed-size arrays, the kind :mod:`cvpp_sitl.logs.recorder` writes); JSON
 topics with ``json.loads``. Times are simulated: ``now_us = log_time_ns // 1000``.
 """
 
@@ -22,7 +22,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from cvpp_sitl import recorder as rec
+from . import recorder as rec
 
 _NP_TYPES = {
     "bool": "?",

@@ -12,8 +12,8 @@ Sensors (one sample per control update, from the plant's true state):
 The estimate also says whether the servo model hit the pitch-rate limit d_α in the last interval
 (``E_SERVO_LIMITED``), which the controller uses for anti-windup.
 
-σ per group comes from :class:`~cvpp_sitl.params.NoiseParams`: σ = A·10^(−SNR/20) (NOTES item 6;
-at the paper's 20 dB: 0.1 m, 0.1 m/s, 0.01 rad, 0.02 rad/s). No noise: the estimate *is* the
+σ per group comes from :class:`~cvpp_sitl.model.params.NoiseParams`: σ = A·10^(−SNR/20) (paper-notes
+item 6; at the paper's 20 dB: 0.1 m, 0.1 m/s, 0.01 rad, 0.02 rad/s). No noise: the estimate *is* the
 measurement, i.e. the truth.
 
 Filter: a steady-state Kalman filter per axis on (position, velocity) and per body axis on
@@ -34,8 +34,8 @@ from dataclasses import dataclass, fields
 import numba
 import numpy as np
 
-from . import plant as pl
-from .params import FaultSpec, NoiseParams, VehicleParams
+from cvpp_sitl.model import plant as pl
+from cvpp_sitl.model.params import FaultSpec, NoiseParams, VehicleParams
 
 # Estimate layout (what the controller reads).
 E_POS = slice(0, 3)  # position, world ENU [m]

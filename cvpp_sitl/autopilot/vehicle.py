@@ -26,18 +26,19 @@ from dataclasses import asdict, dataclass, replace
 import numba
 import numpy as np
 
-from . import analysis
-from . import plant as pl
+from cvpp_sitl.control.controller import O_LAW, O_PITCH, O_W0, BatchController, ControllerConfig
+from cvpp_sitl.control.estimator import E_ON_GROUND, E_POS, E_VEL, Estimator, EstimatorConfig
+from cvpp_sitl.model import analysis
+from cvpp_sitl.model import plant as pl
+from cvpp_sitl.model.disturbance import Kick, WindModel, kicks_at
+from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home, enu_to_geodetic
+from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams, WindParams
+
+from . import commands as lc
 from .commander import Commander, CommanderConfig, Decision
-from .controller import O_LAW, O_PITCH, O_W0, BatchController, ControllerConfig
-from .dialect import LandedState
-from .disturbance import Kick, WindModel, kicks_at
-from .estimator import E_ON_GROUND, E_POS, E_VEL, Estimator, EstimatorConfig
-from .frames import PX4_DEFAULT_HOME, Home, enu_to_geodetic
-from .link import commands as lc
-from .link.snapshot import VehicleSnapshot
 from .mission import ExecutorConfig, MissionEvent, Phase, Setpoint, VehicleView
-from .params import FaultSpec, SimParams, VehicleParams, WindParams
+from .snapshot import VehicleSnapshot
+from .vocabulary import LandedState
 
 
 @dataclass(frozen=True)
@@ -101,7 +102,9 @@ class SimVehicle:
             raise ValueError(f"reference_hz={self.options.reference_hz} must divide "
                              f"control_hz={self.sim.control_hz}")
         if gains is None:
-            from .synthesis import default_gains  # offline design, once, before flight
+            from cvpp_sitl.control.synthesis import (
+                default_gains,  # offline design, once, before flight
+            )
 
             gains = default_gains(self.vehicle)
         self.gains = gains

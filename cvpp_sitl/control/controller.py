@@ -2,9 +2,9 @@
 
 Runs at the control rate on the state estimate, on arrays of N vehicles at once (N = 1 for a
 single flight). It does not import python-control: the gains come in as plain numpy arrays
-(:class:`ControllerGains`, computed offline by :mod:`cvpp_sitl.synthesis`) and the per-update
-arithmetic is one compiled numba kernel (the same compiler the plant uses), with no allocation
-and no scipy per update. (Only :meth:`BatchController.set_fault` in ``auto`` mode asks
+(:class:`ControllerGains`, computed offline by :mod:`cvpp_sitl.control.synthesis`) and the
+per-update arithmetic is one compiled numba kernel (the same compiler the plant uses), with no
+allocation and no scipy per update. (Only :meth:`BatchController.set_fault` in ``auto`` mode asks
 analysis.py for the zero-spin ω0, once per fault.)
 
 The law (see docs/controller.md for the derivation and the numbers)
@@ -54,8 +54,9 @@ from dataclasses import dataclass, fields
 import numba
 import numpy as np
 
+from cvpp_sitl.model.params import FaultSpec, VehicleParams
+
 from .estimator import E_OMEGA0, E_ON_GROUND, E_QUAT, E_RATES, E_SERVO_LIMITED, NE
-from .params import FaultSpec, VehicleParams
 
 # --------------------------------------------------------------------------------------------
 # Gains and their state/input conventions (shared with synthesis.py)
@@ -72,7 +73,7 @@ HEALTHY_INPUTS = ("thrust_n", "roll_moment_n", "pitch_moment_n", "yaw_moment_n_m
 
 @dataclass(frozen=True)
 class ControllerGains:
-    """State-feedback gains in force units: v = −K x (see :mod:`cvpp_sitl.synthesis`)."""
+    """State-feedback gains in force units: v = −K x (see :mod:`cvpp_sitl.control.synthesis`)."""
 
     k_healthy: np.ndarray  # (4, 15)
     k_fault: np.ndarray  # (3, 13)
@@ -590,7 +591,9 @@ def auto_omega0_rad_s(vehicle: VehicleParams, fault: FaultSpec | None,
     """The ω0 the ``auto`` mode steers to (see the module docstring, item 5)."""
     if fault is None:
         return config.healthy_omega0_rad_s
-    from . import analysis  # closed forms; scipy only here, at fault time, not per update
+    from cvpp_sitl.model import (
+        analysis,  # closed forms; scipy only here, at fault time, not per update
+    )
 
     c = float(fault.angle_rad)
     w = analysis.omega0_min_abs_spin_rad_s(vehicle, c)
@@ -608,12 +611,12 @@ def auto_yaw_trim(vehicle: VehicleParams, fault: FaultSpec | None, config: Contr
 
     With c >= c† the zero-spin ω0* exists and u4*(ω0) changes sign there, so ω0 is a (slow) yaw
     input: Δω0 = −Iz λ r / (l ∂u4*/∂ω0) makes the yaw rate decay at λ (beyond the paper, which
-    holds ω0 fixed; NOTES item 7). It only speeds up the decay towards r* = 0, which the
+    holds ω0 fixed; paper-notes item 7). It only speeds up the decay towards r* = 0, which the
     quadratic drag alone makes very slow near r = 0.
     """
     if fault is None:
         return np.zeros(3)
-    from . import analysis
+    from cvpp_sitl.model import analysis
 
     c = float(fault.angle_rad)
     if not analysis.zero_spin_achievable(vehicle, c):
@@ -729,7 +732,7 @@ class BatchController:
                yaw_ref: np.ndarray, armed: np.ndarray) -> np.ndarray:
         """One control step for all vehicles; returns :attr:`out` (N, NO), overwritten each call.
 
-        est (N, NE) from :mod:`cvpp_sitl.estimator`; pos_ref, vel_ref (N, 3) world ENU [m],
+        est (N, NE) from :mod:`cvpp_sitl.control.estimator`; pos_ref, vel_ref (N, 3) world ENU [m],
         [m/s]; yaw_ref (N,) [rad], nan = hold; armed (N,) bool. The step length is the time since
         the previous update (the nominal control period on the first), capped at 0.1 s.
         """

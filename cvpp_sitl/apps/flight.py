@@ -1,8 +1,8 @@
 """Headless flight: plant, sensors, estimator, controller, executor and recorder in lockstep.
 
 One loop in simulated time, as fast as the machine allows (``cvpp-sitl fly``). The onboard side
-is :class:`cvpp_sitl.vehicle.SimVehicle`, the very object the real-time emulator runs (same
-controller, estimator, commander and mission executor). Per control period (``SimParams.
+is :class:`cvpp_sitl.autopilot.vehicle.SimVehicle`, the very object the real-time emulator runs
+(same controller, estimator, commander and mission executor). Per control period (``SimParams.
 control_hz``, an integer divider of the physics rate): the estimator samples the sensors from the
 plant and filters, the commander's mission executor (at ``executor_hz``, its setpoint
 extrapolated along its velocity in between) gives the reference, the controller computes the
@@ -29,11 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from . import plant as pl
-from .controller import ControllerConfig, ControllerGains
-from .estimator import EstimatorConfig
-from .frames import PX4_DEFAULT_HOME, Home
-from .mission import (
+from cvpp_sitl.autopilot.mission import (
     EventKind,
     ExecutorConfig,
     Mission,
@@ -42,8 +38,12 @@ from .mission import (
     path_distance_m,
     planned_path_enu_m,
 )
-from .params import FaultSpec, SimParams, VehicleParams
-from .vehicle import SimVehicle, VehicleOptions, r_star_for
+from cvpp_sitl.autopilot.vehicle import SimVehicle, VehicleOptions, r_star_for
+from cvpp_sitl.control.controller import ControllerConfig, ControllerGains
+from cvpp_sitl.control.estimator import EstimatorConfig
+from cvpp_sitl.model import plant as pl
+from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home
+from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams
 
 
 @dataclass(frozen=True)
@@ -157,13 +157,13 @@ def fly(
 ) -> FlightResult:
     """Fly ``mission`` headless and return its figures. ``recorder``: a Recorder or None.
 
-    The onboard side is :class:`cvpp_sitl.vehicle.SimVehicle`, the same object the real-time
-    emulator runs: the mission is uploaded, the vehicle armed and the mission started through
-    the commander's own commands, as a ground station would. ``gains`` default to
-    :func:`cvpp_sitl.synthesis.default_gains` for the vehicle (computed once, offline);
+    The onboard side is :class:`cvpp_sitl.autopilot.vehicle.SimVehicle`, the same object the
+    real-time emulator runs: the mission is uploaded, the vehicle armed and the mission started
+    through the commander's own commands, as a ground station would. ``gains`` default to
+    :func:`cvpp_sitl.control.synthesis.default_gains` for the vehicle (computed once, offline);
     ``progress`` is called with the simulated time [s] about once per second.
     """
-    from .link import commands as lc
+    from cvpp_sitl.autopilot import commands as lc
 
     vehicle = vehicle or VehicleParams()
     sim = sim or SimParams(control_hz=250)
@@ -173,7 +173,9 @@ def fly(
     if sim.control_hz % opt.executor_hz:
         raise ValueError(f"executor_hz={opt.executor_hz} must divide control_hz={sim.control_hz}")
     if gains is None:
-        from .synthesis import default_gains  # offline design (python-control), not the loop
+        from cvpp_sitl.control.synthesis import (
+            default_gains,  # offline design (python-control), not the loop
+        )
 
         gains = default_gains(vehicle)
     home = home or mission.home or PX4_DEFAULT_HOME
@@ -318,8 +320,8 @@ def square_realtime_factor(recorder: bool = True, path: str | None = None) -> fl
     import tempfile
     from pathlib import Path
 
-    from .mission import load_mission
-    from .recorder import Recorder
+    from cvpp_sitl.autopilot.mission import load_mission
+    from cvpp_sitl.logs.recorder import Recorder
 
     here = Path(__file__).resolve().parent.parent / "missions" / "square.plan"
     mission = load_mission(here)

@@ -1,25 +1,25 @@
 """The CVPP quadcopter plant: rigid body, VPP forces, servos, central motor, stuck fault, ground.
 
-Frames and units (NOTES "Conventions"): world frame x East, y North, z Up; body frame FLU
-(x forward, y left, z up); SI units, radians. "Plus" layout: propeller 1 on +x, 2 on −y, 3 on −x,
-4 on +y, so that u2 = f3 − f1 drives q and u3 = f4 − f2 drives p (eq. (3)); u4 = −τ1 + τ2 − τ3 + τ4
-is the yaw moment about body +z as eq. (3) defines it (propellers 1, 3 "clockwise" in the
-paper's sense; which way they turn seen from above only flips the sign of r*).
+Frames and units (docs/paper-notes.md, "Conventions"): world frame x East, y North, z Up; body
+frame FLU (x forward, y left, z up); SI units, radians. "Plus" layout: propeller 1 on +x, 2 on
+−y, 3 on −x, 4 on +y, so that u2 = f3 − f1 drives q and u3 = f4 − f2 drives p (eq. (3));
+u4 = −τ1 + τ2 − τ3 + τ4 is the yaw moment about body +z as eq. (3) defines it (propellers 1, 3
+"clockwise" in the paper's sense; which way they turn seen from above only flips the sign of r*).
 
-The yaw moment is l·u4, as eq. (2) writes it and NOTES item 2 asks (u4*·l = k_γ r*|r*|). With
-τ_i of eq. (4) a torque [N·m] this carries an extra metre; with Table 1's l = 1 m the numbers are
-the paper's. A vehicle file with another arm length scales the yaw torque with l too: that is
-the paper's model, kept on purpose (see the issue notes), not an oversight.
+The yaw moment is l·u4, as eq. (2) writes it (u4*·l = k_γ r*|r*|). With τ_i of eq. (4) a torque
+[N·m] this carries an extra metre (paper-notes item 2); with Table 1's l = 1 m the numbers are
+the paper's. A vehicle file with another arm length scales the yaw torque with l too: the
+paper's model, kept for now; the dimensionally right u4 is the planned default.
 
 Physics per step (one fixed pipeline, as ArduPilot's SIM_Multicopter):
 
 1. actuators: each pitch servo is a first-order lag (``servo_cutoff_hz``) towards its saturated
    command, with rate limit d_α, integrated exactly over the step; a stuck servo keeps its angle.
    The central motor slews towards its command at most d_ω, within [0, ω_max].
-2. rigid body: eqs (1)-(2) with the rigid-body gyroscopic terms I·ω̇ = τ − ω × (I·ω) (NOTES item 1;
-   the paper's sign is wrong), quadratic drag on the air-relative velocity, attitude as a unit
-   quaternion, integrated by classic RK4 with the actuator outputs interpolated linearly across
-   the step.
+2. rigid body: eqs (1)-(2) with the rigid-body gyroscopic terms I·ω̇ = τ − ω × (I·ω)
+   (paper-notes item 1; the paper's sign is wrong), quadratic drag on the air-relative velocity,
+   attitude as a unit quaternion, integrated by classic RK4 with the actuator outputs interpolated
+   linearly across the step.
 3. ground contact (optional): the ground is z = 0. The vehicle never sinks below it; while it rests
    there its tilt and roll/pitch rates are taken out (the landing gear holds it level), and
    Coulomb friction removes up to μ·N·dt/m of horizontal speed (and the matching yaw rate), so it
@@ -108,7 +108,7 @@ def _rigid_derivative(x, alpha, omega0, u, p, out):
     f2 = b1 * alpha[1]
     f3 = b1 * alpha[2]
     f4 = b1 * alpha[3]
-    # eq. (5): τi = b2 + b3 αi² + b4 αi; the b2 terms cancel in u4 (NOTES item 4).
+    # eq. (5): τi = b2 + b3 αi² + b4 αi; the b2 terms cancel in u4 (paper-notes item 4).
     t1 = b3 * alpha[0] * alpha[0] + b4 * alpha[0]
     t2 = b3 * alpha[1] * alpha[1] + b4 * alpha[1]
     t3 = b3 * alpha[2] * alpha[2] + b4 * alpha[2]
@@ -147,7 +147,7 @@ def _rigid_derivative(x, alpha, omega0, u, p, out):
     out[9] = 0.5 * (qw * rr + qx * qr - qy * pr)
 
     kg = p[P_KG]
-    # eq. (2) with rigid-body gyroscopic terms (NOTES item 1) and k_γ for k_y (NOTES item 2).
+    # eq. (2) with rigid-body gyroscopic terms (paper-notes item 1), k_γ for k_y (item 2).
     out[10] = ((iy - iz) * qr * rr + arm * u3 - kg * pr * abs(pr) + u[11]) / ix
     out[11] = ((iz - ix) * rr * pr + arm * u2 - kg * qr * abs(qr) + u[12]) / iy
     out[12] = ((ix - iy) * pr * qr + arm * u4 - kg * rr * abs(rr) + u[13]) / iz

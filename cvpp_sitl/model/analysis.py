@@ -11,7 +11,7 @@ Generalisation to any stuck propeller ("plus" layout 1:+x, 2:−y, 3:−x, 4:+y,
 u4 = −τ1 + τ2 − τ3 + τ4): with propeller i stuck at c, the opposite propeller takes c as well (so
 that u2 = 0 or u3 = 0), and the other pair carries mg/(2 b1) − c each (so that u1 = mg and the
 other moment is zero). A fault on 1 or 3 gives u4* of eq. (11); a fault on 2 or 4 flips its sign.
-The self-spin rate follows from ṙ = 0: u4*·l = k_γ·r*·|r*| (NOTES item 2).
+The self-spin rate follows from ṙ = 0: u4*·l = k_γ·r*·|r*| (paper-notes item 2).
 
 Note (used throughout): b3/b1 = k3/k1 does not depend on ω0, so eq. (11) factorises as
 u4* = ±2 (a − c) (k3 mg/(2 k1) + k4 ω0) with a = mg/(2 b1) − c, whose second factor is > 0; hence
@@ -187,7 +187,7 @@ def _u4(vehicle: VehicleParams, alpha: np.ndarray, omega0: float) -> float:
 
 
 def _spin_from_u4(vehicle: VehicleParams, u4):
-    """r* = sgn(u4*) √(|u4*| l / k_γ), from u4*·l = k_γ r*|r*| (eq. (12), NOTES item 2)."""
+    """r* = sgn(u4*) √(|u4*| l / k_γ), from u4*·l = k_γ r*|r*| (eq. (12), paper-notes item 2)."""
     u4 = np.asarray(u4, dtype=float)
     kg = vehicle.drag_rotational_n_m_s2
     if kg == 0.0:
@@ -319,9 +319,9 @@ def euler_vector_field(vehicle: VehicleParams, eq: Equilibrium, x12, alpha_free_
     ``x12`` (12,) is [x, y, z, φ, θ, ψ, p, q, r, u, v, w] (z-up world, FLU body rates);
     ``alpha_free_rad`` (3,) the pitch angles of the free propellers (increasing number); the
     stuck propeller holds c and the motor runs at ω0 of ``eq``. The Euler angles are converted
-    to the plant's quaternion, :func:`cvpp_sitl.plant.rigid_derivative` gives the accelerations,
-    and the Euler rates follow from the body rates by the kinematic rows of eq. (2) (the same
-    rates as mapping the plant's quaternion derivative back; the tests check that).
+    to the plant's quaternion, :func:`cvpp_sitl.model.plant.rigid_derivative` gives the
+    accelerations, and the Euler rates follow from the body rates by the kinematic rows of eq. (2)
+    (the same rates as mapping the plant's quaternion derivative back; the tests check that).
     """
     from . import plant
 
@@ -674,7 +674,7 @@ def simulate_spin_up(vehicle: VehicleParams, prop: int, c_rad: float, omega0_rad
     return np.arange(n_rec + 1) / record_hz, r
 
 
-# --- Fig. 3 and the paper's quoted figures (NOTES item 3) -----------------------------------------
+# --- Fig. 3 and the paper's quoted figures (paper-notes item 3) ----------------------------------
 
 PAPER_C_DAGGER_RAD = 0.05  # §3.2, eq. (22): "c† ≈ 0.05"
 PAPER_R_STAR_BOUND_RAD_S = 0.13  # §3.2 / Fig. 3: "r* within [−0.13, 0.13] rad/s"

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from cvpp_sitl.frames import Home, geodetic_to_enu
+from cvpp_sitl.model.frames import Home, geodetic_to_enu
 
 __all__ = [
     "MissionItem",

@@ -120,7 +120,7 @@ class FaultSpec:
 
 @dataclass(frozen=True)
 class NoiseParams:
-    """Measurement noise on the state the controller sees (NOTES item 6).
+    """Measurement noise on the state the controller sees (paper-notes item 6).
 
     The paper's "20 dB SNR on all states" is made numeric as follows: each state channel gets
     white Gaussian noise of standard deviation ``σ = A · 10^(−snr_db/20)``, where A is the

@@ -1,9 +1,10 @@
 """Offline H∞ state-feedback design of the healthy and stuck-propeller laws (python-control).
 
-Runs before flight, never in the loop: :func:`design` returns a :class:`~cvpp_sitl.controller.
-ControllerGains` of plain numpy arrays, which the onboard controller applies with numpy only.
+Runs before flight, never in the loop: :func:`design` returns a
+:class:`~cvpp_sitl.control.controller. ControllerGains` of plain numpy arrays, which the onboard
+controller applies with numpy only.
 
-Design model ("force units", NOTES item 5, Issue 3's hint)
+Design model ("force units", paper-notes item 5, Issue 3's hint)
 ----------------------------------------------------------
 Linearised about hover (eq. (23)) and written in the *heading frame* (world x, y rotated by
 −ψ, i.e. the paper's T(ψ) on positions and velocities, eq. (26)), the controllable dynamics do
@@ -25,7 +26,7 @@ The fault model has the 10 controllable states of eq. (25) (in physical coordina
 linear change of the paper's x̃_c) plus 3 integrators; yaw angle and yaw rate are the
 uncontrollable modes and are left out. The healthy model adds ψ and r with the yaw input.
 
-Synthesis (NOTES item 5)
+Synthesis (paper-notes item 5)
 ------------------------
 State feedback, u = −K x, for ẋ = A x + B1 w + B2 u, z = C1 x + D12 u, with C1 = [W_x; 0],
 D12 = [0; W_u] (so C1ᵀD12 = 0), B1 = B2·diag(d_u) plus horizontal force disturbances d_f. The
@@ -55,8 +56,10 @@ import control
 import numpy as np
 import scipy.linalg as sla
 
-from . import analysis
-from . import plant as pl
+from cvpp_sitl.model import analysis
+from cvpp_sitl.model import plant as pl
+from cvpp_sitl.model.params import VehicleParams
+
 from .controller import (
     FAULT_STATES,
     HEALTHY_INPUTS,
@@ -64,7 +67,6 @@ from .controller import (
     ControllerGains,
     allocation_matrix,
 )
-from .params import VehicleParams
 
 # --------------------------------------------------------------------------------------------
 # Weights
@@ -241,7 +243,7 @@ def hinf_state_feedback(model: DesignModel, gamma_margin: float = 1.2,
 
 
 def hinfsyn_cross_check(model: DesignModel, noise: float = 1e-3) -> tuple[float, np.ndarray]:
-    """``control.hinfsyn`` on the same problem with y = x + noise·n (D21 ≠ 0, NOTES item 5).
+    """``control.hinfsyn`` on the same problem with y = x + noise·n (D21 ≠ 0, paper-notes item 5).
 
     Returns (γ achieved by the output-feedback controller, closed-loop poles). As noise → 0 the
     γ approaches the state-feedback γ_min from above.

@@ -3,14 +3,15 @@
 Each trial starts in free air at the target (0, 0, 0) at rest, yaw 0, with roll φ0 and pitch θ0
 drawn uniformly from ±``max_angle_rad`` (1.57 rad), propeller ``prop`` stuck at ``c`` (0.05 rad),
 the motor at ω0 (996.9 rad/s) and the other servos at the trim u_F* of §3.1. The N trials run
-through :class:`~cvpp_sitl.plant.BatchPlant`, one :class:`~cvpp_sitl.estimator.Estimator` and one
-:class:`~cvpp_sitl.controller.BatchController` for all N at once, in simulated time.
+through :class:`~cvpp_sitl.model.plant.BatchPlant`, one
+:class:`~cvpp_sitl.control.estimator.Estimator` and one
+:class:`~cvpp_sitl.control.controller.BatchController` for all N at once, in simulated time.
 
-The paper's criterion ("sufficiently close to the target after 5 s", NOTES item 6) is made numeric
-by :class:`SuccessCriterion`: at t = ``settle_s`` the tilt (angle between body z and world z),
-the roll/pitch rates and the distance to the target must all be below their bounds. The yaw angle
-and yaw rate are not part of it: they are the uncontrollable modes (r tends to r*, which is not 0
-for c = 0.05 rad < c†).
+The paper's criterion ("sufficiently close to the target after 5 s", paper-notes item 6) is made
+numeric by :class:`SuccessCriterion`: at t = ``settle_s`` the tilt (angle between body z and world
+z), the roll/pitch rates and the distance to the target must all be below their bounds. The yaw
+angle and yaw rate are not part of it: they are the uncontrollable modes (r tends to r*, which is
+not 0 for c = 0.05 rad < c†).
 """
 
 from __future__ import annotations
@@ -23,11 +24,17 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from . import analysis
-from . import plant as pl
-from .controller import O_PITCH, O_W0, BatchController, ControllerConfig, ControllerGains
-from .estimator import Estimator
-from .params import FaultSpec, NoiseParams, SimParams, VehicleParams
+from cvpp_sitl.control.controller import (
+    O_PITCH,
+    O_W0,
+    BatchController,
+    ControllerConfig,
+    ControllerGains,
+)
+from cvpp_sitl.control.estimator import Estimator
+from cvpp_sitl.model import analysis
+from cvpp_sitl.model import plant as pl
+from cvpp_sitl.model.params import FaultSpec, NoiseParams, SimParams, VehicleParams
 
 
 @dataclass(frozen=True)
@@ -144,7 +151,7 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
     noise = noise or NoiseParams()
     sim = SimParams(control_hz=control_hz, ground_enabled=False, noise=noise)
     if gains is None:
-        from .synthesis import default_gains  # offline, before the loop
+        from cvpp_sitl.control.synthesis import default_gains  # offline, before the loop
 
         gains = default_gains(vehicle)
     rng = np.random.default_rng(opt.seed)

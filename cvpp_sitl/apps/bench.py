@@ -1,7 +1,7 @@
 """Benchmarks: every speed and latency figure the project quotes, measured side by side in one run.
 
 Each measurement is a function returning plain numbers; :func:`run_all` collects them under the
-stable keys of DESIGN.md's command-line contract, with the machine and options they ran with.
+stable keys of docs/design.md's command-line contract, with the machine and options they ran with.
 Tests never assert these figures (wall-clock time is not reproducible on a shared VM); the
 README quotes them from ``cvpp-sitl bench``.
 """
@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import plant as pl
-from .params import FaultSpec, SimParams, VehicleParams
+from cvpp_sitl.model import plant as pl
+from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams
 
 # Targets from the issues, printed beside the measurements.
 TARGETS = {
@@ -97,7 +97,7 @@ def batch_vehicle_s_per_s(sizes=(1, 100, 1000), sim_s: float = 0.5, repeats: int
 
 def recorder_us_per_msg() -> float:
     """Flight recorder cost per message, a realistic topic mix, open and close included [µs]."""
-    from .recorder import bench_recorder
+    from cvpp_sitl.logs.recorder import bench_recorder
 
     return _best_of(3, lambda: bench_recorder(n=50_000))
 
@@ -123,9 +123,10 @@ def heartbeat_after_launch_s(repeats: int = 3) -> dict:
     ``ready``: the first one from the running loop (STANDBY), i.e. when commands are served.
     Medians of ``repeats`` launches; each listens where the vehicle's udpout link points.
     """
-    from .dialect import mavlink as mav
-    from .dialect import parse_datagram
-    from .testing import stop_process
+    from cvpp_sitl.link.dialect import mavlink as mav
+    from cvpp_sitl.link.dialect import parse_datagram
+
+    from .process import stop_process
 
     first, ready = [], []
     for _ in range(repeats):
@@ -165,12 +166,13 @@ def command_ack_latency_ms(n: int = 300) -> dict:
     The vehicle runs as a ``cvpp-sitl run`` subprocess; the client sends one command at a time
     (MAV_CMD_GET_MESSAGE_INTERVAL, answered by the endpoint) and waits for its ACK.
     """
-    from .dialect import Packer, parse_datagram
-    from .dialect import mavlink as mav
-    from .testing import sitl
+    from cvpp_sitl.link.dialect import Packer, parse_datagram
+    from cvpp_sitl.link.dialect import mavlink as mav
+
+    from .process import vehicle_process
 
     lat = []
-    with sitl(speedup=1.0, subprocess_mode=True) as vehicle, \
+    with vehicle_process(["--speedup", "1.0", "--log", "none"]) as vehicle, \
             socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.settimeout(0.5)
         addr = ("127.0.0.1", vehicle.port)
@@ -211,13 +213,14 @@ def square_speedup20_wall_fraction() -> float:
     """
     from pymavlink import mavutil
 
-    from .dialect import mavlink as mav
-    from .mission import load_mission
-    from .testing import sitl
+    from cvpp_sitl.autopilot.mission import load_mission
+    from cvpp_sitl.link.dialect import mavlink as mav
+
+    from .process import vehicle_process
 
     mission = load_mission(Path(__file__).resolve().parent.parent / "missions" / "square.plan")
-    with sitl(speedup=20.0, subprocess_mode=True) as vehicle:
-        gcs = mavutil.mavlink_connection(vehicle.connection, source_system=255,
+    with vehicle_process(["--speedup", "20.0", "--log", "none"]) as vehicle:
+        gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{vehicle.port}", source_system=255,
                                          source_component=190)
         for _ in range(100):
             gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
@@ -280,7 +283,7 @@ def check_targets(report: dict) -> dict:
 
 
 def run_all(sections: list[tuple[str, Callable[[], object]]] | None = None) -> dict:
-    """Run every benchmark; returns the report dict (keys per DESIGN.md)."""
+    """Run every benchmark; returns the report dict (keys per docs/design.md)."""
     sections = sections or default_sections()
     report: dict = {}
     for key, fn in sections:

@@ -19,7 +19,7 @@ the one for MAVSDK (``udpout://127.0.0.1:PORT``). Extra ``cvpp-sitl run`` option
 simulated time); a subprocess is stopped with SIGINT, then SIGTERM, then SIGKILL, so a test
 never leaves one behind.
 
-In pytest, the ``sitl_vehicle`` fixture (:mod:`cvpp_sitl.pytest_plugin`, registered as a
+In pytest, the ``sitl_vehicle`` fixture (:mod:`cvpp_sitl.testing.pytest_plugin`, registered as a
 pytest plugin, so any test in an environment with cvpp-sitl installed can ask for it) does the
 same with defaults: speedup 20, in-process, flight log in the test's ``tmp_path``.
 ``vehicle.runtime`` (in-process only) gives access to the simulation itself. It runs in another
@@ -29,20 +29,26 @@ period, and copy what you keep (the plant swaps its state buffers every physics 
     track = []
     vehicle.runtime.step_hooks.append(
         lambda rt: track.append((rt.vehicle.now_us, *rt.vehicle.plant.state[0:3])))
+
+This package is the test aids' layer, above all others: it may import every layer (the harness
+builds a runtime from the command line's own parser), :mod:`.fake_gcs` (an in-memory ground
+station for the link layer's tests) and :mod:`.pytest_plugin` live here too. The product must not
+import it (``tests/test_layers.py`` checks).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-import re
-import signal
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+
+from cvpp_sitl.apps.process import stop_process, vehicle_process
+
+__all__ = ["SitlVehicle", "sitl", "stop_process", "wait_until"]
 
 
 @dataclass
@@ -53,14 +59,14 @@ class SitlVehicle:
     connection: str  # pymavlink / MAVProxy URL of the client side
     mavsdk_url: str
     log_path: str | None = None
-    runtime: object | None = None  # cvpp_sitl.runtime.Runtime when in-process
+    runtime: object | None = None  # cvpp_sitl.sim.runtime.Runtime when in-process
     process: subprocess.Popen | None = None
     output: list[str] = field(default_factory=list)  # subprocess stdout lines so far
 
 
 def _parse_args(args: Sequence[str]):
     """Parse extra ``cvpp-sitl run`` options with the real parser (in-process mode)."""
-    from .cli import build_parser
+    from cvpp_sitl.cli import build_parser
 
     return build_parser().parse_args(["run", *args])
 
@@ -76,7 +82,7 @@ def sitl(speedup: float = 20.0, *, args: Sequence[str] = (), subprocess_mode: bo
     is reachable for assertions).
     """
     extra = list(args)
-    extra += ["--link", "udpin:127.0.0.1:0", "--speedup", repr(float(speedup)),
+    extra += ["--speedup", repr(float(speedup)),
               "--log", "none" if log_path is None else str(log_path)]
     if duration_s is not None:
         extra += ["--duration-s", repr(float(duration_s))]
@@ -85,13 +91,13 @@ def sitl(speedup: float = 20.0, *, args: Sequence[str] = (), subprocess_mode: bo
             vehicle.log_path = None if log_path is None else str(log_path)
             yield vehicle
     else:
-        with _inprocess_vehicle(extra, log_path) as vehicle:
+        with _inprocess_vehicle([*extra, "--link", "udpin:127.0.0.1:0"], log_path) as vehicle:
             yield vehicle
 
 
 @contextlib.contextmanager
 def _inprocess_vehicle(extra: list[str], log_path) -> Iterator[SitlVehicle]:
-    from .cli.run import build_runtime
+    from cvpp_sitl.cli.run import build_runtime
 
     runtime = build_runtime(_parse_args(extra))
     runtime.open()
@@ -120,44 +126,9 @@ def _inprocess_vehicle(extra: list[str], log_path) -> Iterator[SitlVehicle]:
 
 @contextlib.contextmanager
 def _subprocess_vehicle(extra: list[str], startup_timeout_s: float) -> Iterator[SitlVehicle]:
-    cmd = [sys.executable, "-m", "cvpp_sitl", "run", *extra]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            bufsize=1, cwd=os.getcwd())
-    lines: list[str] = []
-    port_box: list[int] = []
-    ready = threading.Event()
-
-    def reader() -> None:
-        for line in proc.stdout:
-            lines.append(line.rstrip("\n"))
-            m = re.search(r"udpin:127\.0\.0\.1:(\d+)", line)
-            if m and not port_box:
-                port_box.append(int(m.group(1)))
-                ready.set()
-        ready.set()
-
-    threading.Thread(target=reader, daemon=True).start()
-    try:
-        if not ready.wait(startup_timeout_s) or not port_box:
-            raise RuntimeError("cvpp-sitl run did not start:\n" + "\n".join(lines))
-        port = port_box[0]
-        yield SitlVehicle(port, f"udpout:127.0.0.1:{port}", f"udpout://127.0.0.1:{port}",
-                          process=proc, output=lines)
-    finally:
-        stop_process(proc)
-
-
-def stop_process(proc: subprocess.Popen, grace_s: float = 10.0) -> int:
-    """Stop a vehicle subprocess: SIGINT, then SIGTERM, then SIGKILL; returns its exit code."""
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-        if proc.poll() is not None:
-            break
-        proc.send_signal(sig)
-        try:
-            proc.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            continue
-    return proc.wait()
+    with vehicle_process(extra, startup_timeout_s) as vp:
+        yield SitlVehicle(vp.port, f"udpout:127.0.0.1:{vp.port}", f"udpout://127.0.0.1:{vp.port}",
+                          process=vp.process, output=vp.output)
 
 
 def wait_until(predicate, timeout_s: float, interval_s: float = 0.05) -> bool:

@@ -1,0 +1,63 @@
+"""The words the autopilot speaks: flight modes, landed states, command results, text severities.
+
+The autopilot owns these enums; the link layer maps them onto the wire (``link.dialect`` and
+``link.telemetry``). Their values are chosen so that the mapping is the identity, and a test
+(``tests/test_dialect.py``) checks each one against pymavlink's numbers:
+
+- :class:`CopterMode`: ArduCopter's custom-mode numbers (HEARTBEAT.custom_mode, DO_SET_MODE);
+  the vehicle identifies as ArduCopter, so these are its own mode numbers.
+- :class:`LandedState`: MAV_LANDED_STATE's numbering.
+- :class:`Result`: the decision on a command; MAV_RESULT's numbering.
+- :class:`Severity`: the syslog levels of RFC 5424, which MAV_SEVERITY uses as well.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+__all__ = ["CopterMode", "LandedState", "Result", "Severity"]
+
+
+class CopterMode(IntEnum):
+    """ArduCopter flight-mode numbers this vehicle implements."""
+
+    STABILIZE = 0
+    AUTO = 3
+    GUIDED = 4
+    LOITER = 5
+    RTL = 6
+    LAND = 9
+    BRAKE = 17
+
+
+class LandedState(IntEnum):
+    """Where the vehicle is in its flight, as EXTENDED_SYS_STATE reports it."""
+
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+class Result(IntEnum):
+    """The vehicle's decision on a command (the COMMAND_ACK result)."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+
+
+class Severity(IntEnum):
+    """How urgent a text to the ground station is (syslog levels, RFC 5424)."""
+
+    EMERGENCY = 0
+    ALERT = 1
+    CRITICAL = 2
+    ERROR = 3
+    WARNING = 4
+    NOTICE = 5
+    INFO = 6
+    DEBUG = 7
