@@ -1,0 +1,158 @@
+"""The package's layers import one way: model <- control <- autopilot <- link <- sim <- logs <- apps
+<- cli <- testing.
+
+Every module's imports (module level and inside functions) are parsed with ``ast``; an import of
+a layer above the importing module's own fails the test with the file, the line and the import.
+Some third-party imports are kept out of the inner layers as well: MAVLink code out of the
+physics and the control law, sockets out of everything that must stay sans-I/O, python-control
+out of the onboard loop.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parent.parent / "cvpp_sitl"
+
+#: Layer order: a module may import its own layer and those before it.
+LAYERS = ("model", "control", "autopilot", "link", "sim", "logs", "apps", "cli", "testing")
+RANK = {name: i for i, name in enumerate(LAYERS)}
+
+#: Third-party modules a layer must not import (top-level name), and why.
+FORBIDDEN_THIRD_PARTY = {
+    "model": {"pymavlink": "the physics knows no MAVLink", "socket": "no I/O",
+              "select": "no I/O", "control": "python-control is offline design (control/)"},
+    "control": {"pymavlink": "the control law knows no MAVLink", "socket": "no I/O",
+                "select": "no I/O"},
+    "autopilot": {"socket": "no sockets in the autopilot", "select": "no sockets"},
+    "link": {"socket": "the link is sans-I/O", "select": "the link is sans-I/O"},
+}
+#: python-control (imported as ``control``) only in the offline synthesis module.
+PYTHON_CONTROL_ALLOWED = {"control/synthesis.py"}
+
+
+def _layer_of(rel: Path) -> str | None:
+    """The layer of a module path relative to the package (None: the package root)."""
+    return rel.parts[0] if len(rel.parts) > 1 else None
+
+
+def _imported_modules(tree: ast.AST, module: str, is_package: bool):
+    """(line, absolute module name, source text) of every import in ``tree``."""
+    package = module if is_package else module.rpartition(".")[0]
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield node.lineno, alias.name, f"import {alias.name}"
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - (node.level - 1)]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            text = f"from {'.' * node.level}{node.module or ''} import " + ", ".join(
+                a.name for a in node.names)
+            if node.module is None or target in ("cvpp_sitl",):
+                # "from . import plant" / "from cvpp_sitl import model": the names are modules
+                for alias in node.names:
+                    yield node.lineno, f"{target}.{alias.name}", text
+            else:
+                yield node.lineno, target, text
+
+
+def layer_violations(source: str, rel: Path) -> list[str]:
+    """Why the module at ``rel`` (relative to the package) breaks the layers; [] if it does not."""
+    layer = _layer_of(rel)
+    parts = ("cvpp_sitl", *rel.with_suffix("").parts)
+    is_package = parts[-1] == "__init__"
+    module = ".".join(parts[:-1] if is_package else parts)
+    out = []
+    for line, target, text in _imported_modules(ast.parse(source), module, is_package):
+        where = f"cvpp_sitl/{rel.as_posix()}:{line}: {text}"
+        top = target.split(".")[0]
+        if top == "cvpp_sitl":
+            sub = target.split(".")
+            other = sub[1] if len(sub) > 1 else None
+            if other not in RANK or layer is None:
+                continue  # the package root (__version__), or the root's own modules
+            if layer != "testing" and other == "testing":
+                out.append(f"{where}  (the product must not import the test aids in testing/)")
+            elif RANK[other] > RANK.get(layer, len(LAYERS)):
+                out.append(f"{where}  ({layer}/ must not import {other}/: imports run "
+                           f"{' <- '.join(LAYERS)})")
+            continue
+        if layer in FORBIDDEN_THIRD_PARTY and top in FORBIDDEN_THIRD_PARTY[layer]:
+            if top == "control" and rel.as_posix() in PYTHON_CONTROL_ALLOWED:
+                continue
+            out.append(f"{where}  ({layer}/ must not import {top}: "
+                       f"{FORBIDDEN_THIRD_PARTY[layer][top]})")
+        if (top == "control" and layer != "model" and layer in RANK
+                and rel.as_posix() not in PYTHON_CONTROL_ALLOWED
+                and layer in ("control", "autopilot", "link", "sim")):
+            out.append(f"{where}  (python-control is imported only by control/synthesis.py, "
+                       f"never by the loop)")
+    return out
+
+
+def _modules():
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE)
+        if rel.name.startswith("_mavlink"):
+            continue  # generated by mavgen
+        yield rel
+
+
+def test_every_layer_is_a_package_with_a_docstring():
+    for layer in (*LAYERS,):
+        init = PACKAGE / layer / "__init__.py"
+        assert init.is_file(), f"cvpp_sitl/{layer}/ is not a package"
+        doc = ast.get_docstring(ast.parse(init.read_text()))
+        assert doc and "must not" in doc.lower(), (
+            f"cvpp_sitl/{layer}/__init__.py must say what the layer owns and must not import")
+
+
+def test_no_module_outside_the_layers():
+    loose = [str(r) for r in _modules() if len(r.parts) == 1
+             and r.name not in ("__init__.py", "__main__.py")]
+    assert not loose, f"modules at the package root belong in a layer folder: {loose}"
+
+
+def test_imports_run_one_way():
+    problems = []
+    for rel in _modules():
+        problems += layer_violations((PACKAGE / rel).read_text(), rel)
+    assert not problems, "imports against the layers:\n" + "\n".join(problems)
+
+
+@pytest.mark.parametrize("rel, source", [
+    ("model/plant.py", "from cvpp_sitl.link import dialect\n"),
+    ("model/plant.py", "def f():\n    from ..sim import runtime\n"),
+    ("control/controller.py", "from ..autopilot import commander\n"),
+    ("autopilot/vehicle.py", "from cvpp_sitl.link.dialect import mavlink\n"),
+    ("autopilot/vehicle.py", "from ..logs import recorder\n"),
+    ("link/endpoint.py", "from cvpp_sitl.sim import transport\n"),
+    ("sim/runtime.py", "from cvpp_sitl.apps import flight\n"),
+    ("logs/replay.py", "from ..apps import bench\n"),
+    ("apps/bench.py", "from cvpp_sitl.testing import sitl\n"),
+    ("apps/flight.py", "from cvpp_sitl import cli\n"),
+    ("model/frames.py", "import pymavlink.mavutil\n"),
+    ("link/endpoint.py", "import socket\n"),
+    ("control/controller.py", "import control\n"),
+])
+def test_checker_catches_an_import_against_the_layers(rel, source):
+    assert layer_violations(source, Path(rel)), f"{rel}: {source!r} was not caught"
+
+
+@pytest.mark.parametrize("rel, source", [
+    ("control/controller.py", "from ..model import plant as pl\n"),
+    ("autopilot/vehicle.py", "from cvpp_sitl.control.estimator import Estimator\n"),
+    ("sim/runtime.py", "from cvpp_sitl import __version__\n"),
+    ("testing/__init__.py", "from cvpp_sitl.cli.run import build_runtime\n"),
+    ("control/synthesis.py", "import control\n"),
+    ("autopilot/mission.py", "from pymavlink.dialects.v20 import common as mavlink\n"),
+])
+def test_checker_allows_imports_down_the_layers(rel, source):
+    assert layer_violations(source, Path(rel)) == []
