@@ -28,6 +28,7 @@ from cvpp_sitl.control.synthesis import default_gains
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
 from cvpp_sitl.model.params import FaultSpec, NoiseParams, VehicleParams
+from cvpp_sitl.model.sensors import M_RATES, StateSensors
 
 V = VehicleParams()
 G = default_gains(V)
@@ -242,30 +243,33 @@ def _hover_plant(c=0.18):
 def test_estimate_is_truth_without_noise():
     p = _hover_plant()
     est = Estimator(V, NoiseParams(), control_hz=250)
+    sensors = StateSensors(NoiseParams())
     est.set_fault(FaultSpec(1, 0.18))
     est.reset(p.state[None])
     for k in range(50):
         for _ in range(4):
             p.step()
-        e = est.update((k + 1) * 4000, p.state[None])
+        e = est.update((k + 1) * 4000, sensors.sample(p.state[None]))
         assert_allclose(e[0, 0:13], p.state[0:13], atol=1e-12)
 
 
 def test_estimate_beats_the_raw_measurements_with_noise():
     p = _hover_plant()
     noise = NoiseParams(snr_db=20.0)
-    est = Estimator(V, noise, control_hz=250, rng=np.random.default_rng(7))
+    est = Estimator(V, noise, control_hz=250)
+    sensors = StateSensors(noise, rng=np.random.default_rng(7))
     est.set_fault(FaultSpec(1, 0.18))
     est.reset(p.state[None])
     meas_err, est_err, rate_meas, rate_est = [], [], [], []
     for k in range(1000):
         for _ in range(4):
             p.step()
-        e = est.update((k + 1) * 4000, p.state[None])
+        meas = sensors.sample(p.state[None])
+        e = est.update((k + 1) * 4000, meas)
         if k > 100:
-            meas_err.append(est.meas[0, 0:6] - p.state[0:6])
+            meas_err.append(meas[0, 0:6] - p.state[0:6])
             est_err.append(e[0, 0:6] - p.state[0:6])
-            rate_meas.append(est.meas[0, E_RATES] - p.state[pl.RATES])
+            rate_meas.append(meas[0, M_RATES] - p.state[pl.RATES])
             rate_est.append(e[0, E_RATES] - p.state[pl.RATES])
     rms = lambda a: np.sqrt(np.mean(np.square(a), axis=0))  # noqa: E731
     m, s = rms(meas_err), rms(est_err)
@@ -293,8 +297,9 @@ def test_servo_model_reports_the_rate_limit():
     est.reset(p.state[None])
     from cvpp_sitl.control.estimator import E_SERVO_LIMITED
 
-    e = est.update(4000, p.state[None])
+    sensors = StateSensors(NoiseParams())
+    e = est.update(4000, sensors.sample(p.state[None]))
     assert e[0, E_SERVO_LIMITED] == 0.0
     est.command(np.array([[0.18, -0.3, 0.3, -0.3]]))  # a 0.5 rad step: 63 rad/s > d_α
-    e = est.update(8000, p.state[None])
+    e = est.update(8000, sensors.sample(p.state[None]))
     assert e[0, E_SERVO_LIMITED] == 1.0

@@ -188,3 +188,12 @@ def test_a_flight_that_ends_in_the_ground_is_reported_as_a_crash():
                  options=FlightOptions(fault=FaultSpec(1, 0.30), omega0=707.7))
     assert result.crashed
     assert not result.landed and not result.mission_complete
+
+
+def test_the_square_the_tools_fly_is_the_repository_mission():
+    # bench and square_realtime_factor fly SQUARE_PLAN: it must be missions/square.plan (a
+    # package move once pointed it at a folder that does not exist).
+    from cvpp_sitl.apps.flight import SQUARE_PLAN
+
+    assert SQUARE_PLAN == ROOT / "missions" / "square.plan"
+    assert SQUARE_PLAN.is_file()

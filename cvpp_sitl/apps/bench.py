@@ -17,7 +17,6 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
@@ -216,9 +215,10 @@ def square_speedup20_wall_fraction() -> float:
     from cvpp_sitl.autopilot.mission import load_mission
     from cvpp_sitl.link.dialect import mavlink as mav
 
+    from .flight import SQUARE_PLAN
     from .process import vehicle_process
 
-    mission = load_mission(Path(__file__).resolve().parent.parent / "missions" / "square.plan")
+    mission = load_mission(SQUARE_PLAN)
     with vehicle_process(["--speedup", "20.0", "--log", "none"]) as vehicle:
         gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{vehicle.port}", source_system=255,
                                          source_component=190)

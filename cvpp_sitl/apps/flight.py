@@ -25,6 +25,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -44,6 +45,9 @@ from cvpp_sitl.control.estimator import EstimatorConfig
 from cvpp_sitl.model import plant as pl
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home
 from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams
+
+#: The paper's 10 m square (experiment 1), in the repository's missions/ folder.
+SQUARE_PLAN = Path(__file__).resolve().parents[2] / "missions" / "square.plan"
 
 
 @dataclass(frozen=True)
@@ -318,13 +322,11 @@ def square_realtime_factor(recorder: bool = True, path: str | None = None) -> fl
     With ``recorder`` the full MCAP log goes to ``path`` (a temporary file if None).
     """
     import tempfile
-    from pathlib import Path
 
     from cvpp_sitl.autopilot.mission import load_mission
     from cvpp_sitl.logs.recorder import Recorder
 
-    here = Path(__file__).resolve().parent.parent / "missions" / "square.plan"
-    mission = load_mission(here)
+    mission = load_mission(SQUARE_PLAN)
     opt = FlightOptions(fault=FaultSpec(1, 0.18), hover_s=0.0)
     if not recorder:
         return fly(mission, options=opt).realtime_factor

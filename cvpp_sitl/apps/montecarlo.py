@@ -35,6 +35,7 @@ from cvpp_sitl.control.estimator import Estimator
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
 from cvpp_sitl.model.params import FaultSpec, NoiseParams, SimParams, VehicleParams
+from cvpp_sitl.model.sensors import StateSensors
 
 
 @dataclass(frozen=True)
@@ -162,7 +163,8 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
     plant.set_fault(fault)
     ctl = BatchController(vehicle, gains, controller_config, n=n, fault=fault,
                           omega0=opt.omega0_rad_s, control_hz=control_hz)
-    est = Estimator(vehicle, noise, n=n, control_hz=control_hz, rng=rng)
+    sensors = StateSensors(noise, n=n, rng=rng)
+    est = Estimator(vehicle, noise, n=n, control_hz=control_hz)
     est.set_fault(fault)
     est.reset(plant.states)
     target = np.zeros((n, 3))
@@ -175,7 +177,7 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
     setup = t0 - t_setup
     for k in range(ticks):
         now_us = plant.now_us
-        e = est.update(now_us, plant.states)
+        e = est.update(now_us, sensors.sample(plant.states))
         out = ctl.update(now_us, e, target, zero, yaw, armed)
         pitch = out[:, O_PITCH:O_PITCH + 4]
         est.command(pitch)

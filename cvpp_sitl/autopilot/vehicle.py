@@ -5,7 +5,7 @@ This is the onboard side of the emulator, without any MAVLink or sockets: the re
 telemetry; the headless tools drive it with the same commands. Per control period
 (``SimParams.control_hz``):
 
-1. the estimator samples the sensors from the plant and filters;
+1. the sensors sample the plant, the estimator filters their measurements;
 2. the commander (at ``reference_hz``; its setpoint extrapolated along its velocity between
    updates) gives the reference from the flight mode: mission executor, GUIDED target, hold;
 3. the controller computes the pitch and motor commands;
@@ -33,6 +33,7 @@ from cvpp_sitl.model import plant as pl
 from cvpp_sitl.model.disturbance import Kick, WindModel, kicks_at
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home, enu_to_geodetic
 from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams, WindParams
+from cvpp_sitl.model.sensors import StateSensors
 
 from . import commands as lc
 from .commander import Commander, CommanderConfig, Decision
@@ -113,7 +114,8 @@ class SimVehicle:
         hz = self.sim.control_hz
         self.ctl = BatchController(self.vehicle, gains, controller_config, n=1,
                                    omega0=self.options.omega0, control_hz=hz)
-        self.est = Estimator(self.vehicle, self.sim.noise, n=1, control_hz=hz, rng=self.rng,
+        self.sensors = StateSensors(self.sim.noise, n=1, rng=self.rng)
+        self.est = Estimator(self.vehicle, self.sim.noise, n=1, control_hz=hz,
                              config=estimator_config)
         self.est.reset(self.plant.state[None])
         self.commander = Commander(home, commander_config, executor_config)
@@ -246,7 +248,7 @@ class SimVehicle:
         """One control period: estimate, reference, control, physics steps."""
         now_us = self.plant.now_us
         rec = self.recorder
-        e = self.est.update(now_us, self.plant.state.reshape(1, pl.NX))
+        e = self.est.update(now_us, self.sensors.sample(self.plant.state.reshape(1, pl.NX)))
         if self._k % self._ref_div == 0:
             self.commander.yaw_rad = float(self.est.euler[0, 2])
             sp = self.commander.update(now_us, self.view(), self.last_gcs_heartbeat_us)

@@ -1,20 +1,11 @@
-"""Sensors, measurement noise and the state estimate the controller flies on.
+"""The state estimate the controller flies on, from the sensors' measurements.
 
-Sensors (one sample per control update, from the plant's true state):
-
-* position [m] and velocity [m/s], world ENU, each axis + N(0, σ²);
-* attitude: the true quaternion times a small random body rotation exp(½ n), n ~ N(0, σ_θ² I)
-  (for small angles the same as σ_θ on each Euler angle, and defined at any attitude);
-* body rates p, q, r [rad/s] + N(0, σ²);
-* central motor speed ω0 (an RPM sensor, exact) and the touchdown switch (the plant's
-  ON_GROUND flag, exact).
-
-The estimate also says whether the servo model hit the pitch-rate limit d_α in the last interval
-(``E_SERVO_LIMITED``), which the controller uses for anti-windup.
-
-σ per group comes from :class:`~cvpp_sitl.model.params.NoiseParams`: σ = A·10^(−SNR/20) (paper-notes
-item 6; at the paper's 20 dB: 0.1 m, 0.1 m/s, 0.01 rad, 0.02 rad/s). No noise: the estimate *is* the
-measurement, i.e. the truth.
+The estimator sees only what a flight controller has: the measurements of
+:mod:`cvpp_sitl.model.sensors` (layout ``M_*`` there), the pitch commands it sent and the noise
+figures of its sensors (:class:`~cvpp_sitl.model.params.NoiseParams`, from which its gains
+follow), never the plant's state. The estimate also says whether the servo model hit the
+pitch-rate limit d_α in the last interval (``E_SERVO_LIMITED``), which the controller uses for
+anti-windup.
 
 Filter: a steady-state Kalman filter per axis on (position, velocity) and per body axis on
 (attitude angle, body rate), both measured. The prediction uses the model's own accelerations:
@@ -24,6 +15,7 @@ plus gravity, drag and the gyroscopic terms; on the ground the prediction is zer
 The attitude update is multiplicative: q ← q ⊗ exp(½ ρ) with ρ the Kalman correction of the
 rotation-vector error between measurement and prediction. Gains are computed once (Riccati
 recursion in numpy at construction); the per-update work is one numba kernel for all N vehicles.
+With no measurement noise the gains are the identity: the estimate is the measurement.
 """
 
 from __future__ import annotations
@@ -36,6 +28,8 @@ import numpy as np
 
 from cvpp_sitl.model import plant as pl
 from cvpp_sitl.model.params import FaultSpec, NoiseParams, VehicleParams
+from cvpp_sitl.model.quaternion import qexp, qlog, qmul
+from cvpp_sitl.model.sensors import M_OMEGA0, M_ON_GROUND, NM
 
 # Estimate layout (what the controller reads).
 E_POS = slice(0, 3)  # position, world ENU [m]
@@ -47,8 +41,6 @@ E_ON_GROUND = 14  # touchdown switch, 1.0 on the ground
 E_SERVO_LIMITED = 15  # 1.0 when the servo model hit the rate limit in the last interval
 NE = 16
 
-_OMEGA0 = pl.OMEGA0
-_ON_GROUND = pl.ON_GROUND
 
 # Internal filter state per vehicle: the estimate, then the servo model's pitch (4).
 F_PITCH = NE
@@ -96,65 +88,13 @@ def steady_state_gain(dt_s: float, accel_std: float, pos_std: float,
 
 
 # Kernel parameters.
-(P_M, P_G, P_IX, P_IY, P_IZ, P_L, P_K1, P_K3, P_K4, P_ASAT, P_DA, P_FC, P_KB, P_KG,
- P_SP, P_SV, P_SA, P_SR) = range(18)
-NPE = 18
+(P_M, P_G, P_IX, P_IY, P_IZ, P_L, P_K1, P_K3, P_K4, P_ASAT, P_DA, P_FC, P_KB, P_KG) = range(14)
+NPE = 14
 
 
 @numba.njit(cache=True)
 def _clip(v, lo, hi):
     return lo if v < lo else (hi if v > hi else v)
-
-
-@numba.njit(cache=True)
-def _qmul(a0, a1, a2, a3, b0, b1, b2, b3):
-    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
-            a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
-            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
-            a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
-
-
-@numba.njit(cache=True)
-def _qexp(r0, r1, r2):
-    """exp(½ ρ): the unit quaternion of rotation vector ρ."""
-    ang = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
-    if ang < 1e-12:
-        return 1.0, 0.5 * r0, 0.5 * r1, 0.5 * r2
-    s = math.sin(0.5 * ang) / ang
-    return math.cos(0.5 * ang), s * r0, s * r1, s * r2
-
-
-@numba.njit(cache=True)
-def _qlog(q0, q1, q2, q3):
-    """Rotation vector of a unit quaternion (shortest rotation)."""
-    if q0 < 0.0:
-        q0, q1, q2, q3 = -q0, -q1, -q2, -q3
-    vn = math.sqrt(q1 * q1 + q2 * q2 + q3 * q3)
-    if vn < 1e-12:
-        return 2.0 * q1, 2.0 * q2, 2.0 * q3
-    k = 2.0 * math.atan2(vn, q0) / vn
-    return k * q1, k * q2, k * q3
-
-
-@numba.njit(cache=True)
-def measure_kernel(truth, noise, p, meas):
-    """Noisy measurements (N, NE) from the plant states (N, NX) and unit normals (N, 12)."""
-    for n in range(truth.shape[0]):
-        t = truth[n]
-        z = noise[n]
-        m = meas[n]
-        for j in range(3):
-            m[j] = t[j] + p[P_SP] * z[j]
-            m[3 + j] = t[3 + j] + p[P_SV] * z[3 + j]
-            m[10 + j] = t[10 + j] + p[P_SR] * z[9 + j]
-        e0, e1, e2, e3 = _qexp(p[P_SA] * z[6], p[P_SA] * z[7], p[P_SA] * z[8])
-        a0, a1, a2, a3 = _qmul(t[6], t[7], t[8], t[9], e0, e1, e2, e3)
-        m[6] = a0
-        m[7] = a1
-        m[8] = a2
-        m[9] = a3
-        m[E_OMEGA0] = t[_OMEGA0]
-        m[E_ON_GROUND] = t[_ON_GROUND]
 
 
 @numba.njit(cache=True)
@@ -177,8 +117,8 @@ def filter_kernel(meas, fs, cmd, p, kt, ka, stuck, c_stuck, dt, est, euler):
     for n in range(meas.shape[0]):
         z = meas[n]
         f = fs[n]
-        on_ground = z[E_ON_GROUND] > 0.5
-        w0 = z[E_OMEGA0]
+        on_ground = z[M_ON_GROUND] > 0.5
+        w0 = z[M_OMEGA0]
         b1 = p[P_K1] * w0 * w0
         b3 = p[P_K3] * w0 * w0
         b4 = p[P_K4] * w0
@@ -247,21 +187,21 @@ def filter_kernel(meas, fs, cmd, p, kt, ka, stuck, c_stuck, dt, est, euler):
         wm0 = pr + 0.5 * dp * dt
         wm1 = qr + 0.5 * dq * dt
         wm2 = rr + 0.5 * dr * dt
-        d0, d1, d2, d3 = _qexp(wm0 * dt, wm1 * dt, wm2 * dt)
-        qw, qx, qy, qz = _qmul(qw, qx, qy, qz, d0, d1, d2, d3)
+        d0, d1, d2, d3 = qexp(wm0 * dt, wm1 * dt, wm2 * dt)
+        qw, qx, qy, qz = qmul(qw, qx, qy, qz, d0, d1, d2, d3)
         pr += dp * dt
         qr += dq * dt
         rr += dr * dt
         # error rotation q⁻¹ ⊗ z_q (body frame)
-        e0, e1, e2, e3 = _qmul(qw, -qx, -qy, -qz, z[6], z[7], z[8], z[9])
-        r0, r1, r2 = _qlog(e0, e1, e2, e3)
+        e0, e1, e2, e3 = qmul(qw, -qx, -qy, -qz, z[6], z[7], z[8], z[9])
+        r0, r1, r2 = qlog(e0, e1, e2, e3)
         w_err0 = z[10] - pr
         w_err1 = z[11] - qr
         w_err2 = z[12] - rr
-        c0, c1, c2, c3 = _qexp(ka[0, 0] * r0 + ka[0, 1] * w_err0,
+        c0, c1, c2, c3 = qexp(ka[0, 0] * r0 + ka[0, 1] * w_err0,
                                ka[0, 0] * r1 + ka[0, 1] * w_err1,
                                ka[0, 0] * r2 + ka[0, 1] * w_err2)
-        qw, qx, qy, qz = _qmul(qw, qx, qy, qz, c0, c1, c2, c3)
+        qw, qx, qy, qz = qmul(qw, qx, qy, qz, c0, c1, c2, c3)
         qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         f[6] = qw / qn
         f[7] = qx / qn
@@ -271,7 +211,7 @@ def filter_kernel(meas, fs, cmd, p, kt, ka, stuck, c_stuck, dt, est, euler):
         f[11] = qr + ka[1, 0] * r1 + ka[1, 1] * w_err1
         f[12] = rr + ka[1, 0] * r2 + ka[1, 1] * w_err2
         f[E_OMEGA0] = w0
-        f[E_ON_GROUND] = z[E_ON_GROUND]
+        f[E_ON_GROUND] = z[M_ON_GROUND]
         f[E_SERVO_LIMITED] = limited
         e = est[n]
         for j in range(NE):
@@ -284,23 +224,21 @@ def filter_kernel(meas, fs, cmd, p, kt, ka, stuck, c_stuck, dt, est, euler):
 
 
 class Estimator:
-    """Sensors and filter for N vehicles (N = 1 for a single flight).
+    """The filter for N vehicles (N = 1 for a single flight).
 
-    Per control update: :meth:`update` (sample the sensors from the plant states and filter),
-    then, once the controller has run, :meth:`command` (the pitch commands the prediction of
-    the next update integrates). Noise comes from ``rng`` (drawn in blocks; a given seed gives
-    the same noise sequence whatever N's timing).
+    Per control update: :meth:`update` with the sensors' measurements (N, NM), then, once the
+    controller has run, :meth:`command` (the pitch commands the prediction of the next update
+    integrates). ``noise`` is what the estimator knows of its sensors (their noise figures, for
+    the gains), not the noise itself.
     """
 
     def __init__(self, vehicle: VehicleParams, noise: NoiseParams | None = None, *,
-                 n: int = 1, control_hz: int = 250, rng: np.random.Generator | None = None,
-                 config: EstimatorConfig | None = None, block: int = 256):
+                 n: int = 1, control_hz: int = 250, config: EstimatorConfig | None = None):
         self.vehicle = vehicle
         self.noise = noise or NoiseParams()
         self.config = config or EstimatorConfig()
         self.n = n
         self.dt_s = 1.0 / control_hz
-        self.rng = rng if rng is not None else np.random.default_rng(0)
         self.sigma = self.noise.sigma()
         p = np.zeros(NPE)
         v = vehicle
@@ -309,8 +247,6 @@ class Estimator:
         p[P_L], p[P_K1], p[P_K3], p[P_K4] = v.arm_length_m, v.k1_force, v.k3_torque, v.k4_torque
         p[P_ASAT], p[P_DA], p[P_FC] = v.pitch_limit_rad, v.pitch_rate_limit_rad_s, v.servo_cutoff_hz
         p[P_KB], p[P_KG] = v.drag_linear_n_s2_m2, v.drag_rotational_n_m_s2
-        p[P_SP], p[P_SV] = self.sigma["pos_m"], self.sigma["vel_m_s"]
-        p[P_SA], p[P_SR] = self.sigma["angle_rad"], self.sigma["rate_rad_s"]
         self._p = p
         self.gain_translation = steady_state_gain(
             self.dt_s, self.config.accel_noise_m_s2, self.sigma["pos_m"], self.sigma["vel_m_s"])
@@ -319,20 +255,14 @@ class Estimator:
             self.sigma["rate_rad_s"])
         self.est = np.zeros((n, NE))
         self.euler = np.zeros((n, 3))
-        self.meas = np.zeros((n, NE))
         self._fs = np.zeros((n, NF))
         self._cmd = np.zeros((n, 4))
-        self._block = block
-        self._noise = np.zeros((block, n, 12))
-        self._k = block
         self._last_us: int | None = None
         self._stuck = -1
         self._c = 0.0
-        # Compile (or load from numba's cache) the kernels now, not in the first update.
-        dummy = np.zeros((1, pl.NX))
-        dummy[0, 6] = 1.0
-        m1 = np.zeros((1, NE))
-        measure_kernel(dummy, np.zeros((1, 12)), self._p, m1)
+        # Compile (or load from numba's cache) the kernel now, not in the first update.
+        m1 = np.zeros((1, NM))
+        m1[0, 6] = 1.0
         f1 = np.zeros((1, NF))
         f1[0, 6] = 1.0
         filter_kernel(m1, f1, np.zeros((1, 4)), self._p, self.gain_translation,
@@ -362,20 +292,13 @@ class Estimator:
         """The pitch commands (N, 4) [rad] sent to the servos after this update."""
         self._cmd[:] = pitch_cmd_rad
 
-    def update(self, now_us: int, plant_states: np.ndarray) -> np.ndarray:
-        """Sample the sensors from the true states (N, NX) and filter; returns est (N, NE)."""
+    def update(self, now_us: int, meas: np.ndarray) -> np.ndarray:
+        """Filter one measurement of each vehicle (N, NM); returns est (N, NE)."""
         if self._last_us is None:
             dt = self.dt_s
         else:
             dt = min(max((now_us - self._last_us) * 1e-6, 0.0), 0.1)
         self._last_us = now_us
-        if self._k >= self._block:
-            if self.noise.enabled:
-                self.rng.standard_normal(out=self._noise)
-            self._k = 0
-        z = self._noise[self._k]
-        self._k += 1
-        measure_kernel(plant_states, z, self._p, self.meas)
-        filter_kernel(self.meas, self._fs, self._cmd, self._p, self.gain_translation,
+        filter_kernel(meas, self._fs, self._cmd, self._p, self.gain_translation,
                       self.gain_rotation, self._stuck, self._c, dt, self.est, self.euler)
         return self.est
