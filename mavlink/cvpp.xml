@@ -1,6 +1,13 @@
 <?xml version="1.0"?>
 <!--
-  cvpp-sitl MAVLink dialect: common.xml plus one status message of the CVPP quadcopter.
+  cvpp-sitl MAVLink dialect: common.xml, a few of ArduPilot's own messages, and one status
+  message of the CVPP quadcopter.
+
+  The vehicle identifies as ArduCopter, and ground stations read some ArduPilot-only messages
+  from it (SIMSTATE, WIND, EKF_STATUS_REPORT with its EKF_STATUS_FLAGS). Those are defined below
+  exactly as in ardupilotmega.xml (same ids, fields and so CRC_EXTRA; tests/test_dialect.py
+  checks each against pymavlink's ardupilotmega), instead of including ardupilotmega.xml whole,
+  which would make the generated module more than 2 MiB for the three messages we send.
 
   Message id range: CVPP_STATUS uses 52900. MAVLink's all.xml lists 52100..59999 as the next range
   still to be allocated (csAirLink holds 52000..52099, Herelink/cubepilot 50000..50099, storm32
@@ -14,6 +21,45 @@
   <include>common.xml</include>
   <dialect>152</dialect>
   <enums>
+    <enum name="EKF_STATUS_FLAGS" bitmask="true">
+      <description>Flags in EKF_STATUS message.</description>
+      <entry value="1" name="EKF_ATTITUDE">
+        <description>Set if EKF's attitude estimate is good.</description>
+      </entry>
+      <entry value="2" name="EKF_VELOCITY_HORIZ">
+        <description>Set if EKF's horizontal velocity estimate is good.</description>
+      </entry>
+      <entry value="4" name="EKF_VELOCITY_VERT">
+        <description>Set if EKF's vertical velocity estimate is good.</description>
+      </entry>
+      <entry value="8" name="EKF_POS_HORIZ_REL">
+        <description>Set if EKF's horizontal position (relative) estimate is good.</description>
+      </entry>
+      <entry value="16" name="EKF_POS_HORIZ_ABS">
+        <description>Set if EKF's horizontal position (absolute) estimate is good.</description>
+      </entry>
+      <entry value="32" name="EKF_POS_VERT_ABS">
+        <description>Set if EKF's vertical position (absolute) estimate is good.</description>
+      </entry>
+      <entry value="64" name="EKF_POS_VERT_AGL">
+        <description>Set if EKF's vertical position (above ground) estimate is good.</description>
+      </entry>
+      <entry value="128" name="EKF_CONST_POS_MODE">
+        <description>EKF is in constant position mode and does not know it's absolute or relative position.</description>
+      </entry>
+      <entry value="256" name="EKF_PRED_POS_HORIZ_REL">
+        <description>Set if EKF's predicted horizontal position (relative) estimate is good.</description>
+      </entry>
+      <entry value="512" name="EKF_PRED_POS_HORIZ_ABS">
+        <description>Set if EKF's predicted horizontal position (absolute) estimate is good.</description>
+      </entry>
+      <entry value="32768" name="EKF_GPS_GLITCHING">
+        <description>Set if EKF believes the GPS input data is faulty.</description>
+      </entry>
+      <entry value="1024" name="EKF_UNINITIALIZED">
+        <description>Set if EKF has never been healthy.</description>
+      </entry>
+    </enum>
     <enum name="CVPP_STATUS_FLAGS" bitmask="true">
       <description>State bits of the CVPP vehicle's fault handling (CVPP_STATUS.flags).</description>
       <entry value="1" name="CVPP_STATUS_FLAGS_FAULT_PRESENT">
@@ -34,6 +80,39 @@
     </enum>
   </enums>
   <messages>
+    <message id="164" name="SIMSTATE">
+      <description>Status of simulation environment, if used.</description>
+      <field type="float" name="roll" units="rad">Roll angle.</field>
+      <field type="float" name="pitch" units="rad">Pitch angle.</field>
+      <field type="float" name="yaw" units="rad">Yaw angle.</field>
+      <field type="float" name="xacc" units="m/s/s">X acceleration.</field>
+      <field type="float" name="yacc" units="m/s/s">Y acceleration.</field>
+      <field type="float" name="zacc" units="m/s/s">Z acceleration.</field>
+      <field type="float" name="xgyro" units="rad/s">Angular speed around X axis.</field>
+      <field type="float" name="ygyro" units="rad/s">Angular speed around Y axis.</field>
+      <field type="float" name="zgyro" units="rad/s">Angular speed around Z axis.</field>
+      <field type="int32_t" name="lat" units="degE7">Latitude.</field>
+      <field type="int32_t" name="lng" units="degE7">Longitude.</field>
+    </message>
+    <message id="168" name="WIND">
+      <description>Wind estimation.</description>
+      <field type="float" name="direction" units="deg">Wind direction (that wind is coming from).</field>
+      <field type="float" name="speed" units="m/s">Wind speed in ground plane.</field>
+      <field type="float" name="speed_z" units="m/s">Vertical wind speed.</field>
+    </message>
+    <message id="193" name="EKF_STATUS_REPORT">
+      <description>EKF Status message including flags and variances.</description>
+      <field type="uint16_t" name="flags" enum="EKF_STATUS_FLAGS">Flags.</field>
+      <!-- supported flags see EKF_STATUS_FLAGS enum -->
+      <field type="float" name="velocity_variance">Velocity variance.</field>
+      <!-- below 0.5 is good, 0.5~0.79 is warning, 0.8 or higher is bad -->
+      <field type="float" name="pos_horiz_variance">Horizontal Position variance.</field>
+      <field type="float" name="pos_vert_variance">Vertical Position variance.</field>
+      <field type="float" name="compass_variance">Compass variance.</field>
+      <field type="float" name="terrain_alt_variance">Terrain Altitude variance.</field>
+      <extensions/>
+      <field type="float" name="airspeed_variance">Airspeed variance.</field>
+    </message>
     <message id="52900" name="CVPP_STATUS">
       <description>Fault and spin state of a centrally-powered variable-pitch-propeller quadcopter. Angles and rates in the paper's frame (z up): a positive yaw rate is counter-clockwise seen from above, the opposite sign of MAVLink's NED yawspeed.</description>
       <field type="uint32_t" name="time_boot_ms" units="ms">Timestamp (time since system boot, simulated time).</field>

@@ -58,6 +58,22 @@ def test_cvpp_status_id_is_free_in_pymavlink_all_dialect():
         assert mavlink.mavlink_map[msg_id].crc_extra == cls.crc_extra
 
 
+
+def test_ardupilot_messages_are_ardupilotmegas_own():
+    # The ArduPilot-only messages we define (mavlink/cvpp.xml) must be wire-identical to
+    # ardupilotmega.xml's, so that MAVProxy and QGroundControl decode them as ArduPilot's.
+    from pymavlink.dialects.v20 import ardupilotmega, common
+
+    ours = set(mavlink.mavlink_map) - set(common.mavlink_map) - {CVPP_STATUS_ID}
+    assert ours, "no ArduPilot messages in the dialect"
+    for msg_id in ours:
+        mine, theirs = mavlink.mavlink_map[msg_id], ardupilotmega.mavlink_map[msg_id]
+        assert (mine.msgname, mine.crc_extra, mine.fieldnames, mine.fieldtypes) == (
+            theirs.msgname, theirs.crc_extra, theirs.fieldnames, theirs.fieldtypes), mine.msgname
+    for name in ("EKF_STATUS_FLAGS",):
+        assert {k: e.name for k, e in mavlink.enums[name].items()} == {
+            k: e.name for k, e in ardupilotmega.enums[name].items()}
+
 def test_flags_enum_mirrors_xml():
     xml = mavlink.enums["CVPP_STATUS_FLAGS"]
     entries = {

@@ -358,6 +358,36 @@ class Enum(Dict[int, EnumEntry]):
 
 enums: Dict[str, Enum] = {}
 
+# EKF_STATUS_FLAGS
+enums["EKF_STATUS_FLAGS"] = Enum()
+enums["EKF_STATUS_FLAGS"].bitmask = True
+EKF_ATTITUDE = 1
+enums["EKF_STATUS_FLAGS"][1] = EnumEntry("EKF_ATTITUDE", """Set if EKF's attitude estimate is good.""")
+EKF_VELOCITY_HORIZ = 2
+enums["EKF_STATUS_FLAGS"][2] = EnumEntry("EKF_VELOCITY_HORIZ", """Set if EKF's horizontal velocity estimate is good.""")
+EKF_VELOCITY_VERT = 4
+enums["EKF_STATUS_FLAGS"][4] = EnumEntry("EKF_VELOCITY_VERT", """Set if EKF's vertical velocity estimate is good.""")
+EKF_POS_HORIZ_REL = 8
+enums["EKF_STATUS_FLAGS"][8] = EnumEntry("EKF_POS_HORIZ_REL", """Set if EKF's horizontal position (relative) estimate is good.""")
+EKF_POS_HORIZ_ABS = 16
+enums["EKF_STATUS_FLAGS"][16] = EnumEntry("EKF_POS_HORIZ_ABS", """Set if EKF's horizontal position (absolute) estimate is good.""")
+EKF_POS_VERT_ABS = 32
+enums["EKF_STATUS_FLAGS"][32] = EnumEntry("EKF_POS_VERT_ABS", """Set if EKF's vertical position (absolute) estimate is good.""")
+EKF_POS_VERT_AGL = 64
+enums["EKF_STATUS_FLAGS"][64] = EnumEntry("EKF_POS_VERT_AGL", """Set if EKF's vertical position (above ground) estimate is good.""")
+EKF_CONST_POS_MODE = 128
+enums["EKF_STATUS_FLAGS"][128] = EnumEntry("EKF_CONST_POS_MODE", """EKF is in constant position mode and does not know it's absolute or relative position.""")
+EKF_PRED_POS_HORIZ_REL = 256
+enums["EKF_STATUS_FLAGS"][256] = EnumEntry("EKF_PRED_POS_HORIZ_REL", """Set if EKF's predicted horizontal position (relative) estimate is good.""")
+EKF_PRED_POS_HORIZ_ABS = 512
+enums["EKF_STATUS_FLAGS"][512] = EnumEntry("EKF_PRED_POS_HORIZ_ABS", """Set if EKF's predicted horizontal position (absolute) estimate is good.""")
+EKF_UNINITIALIZED = 1024
+enums["EKF_STATUS_FLAGS"][1024] = EnumEntry("EKF_UNINITIALIZED", """Set if EKF has never been healthy.""")
+EKF_GPS_GLITCHING = 32768
+enums["EKF_STATUS_FLAGS"][32768] = EnumEntry("EKF_GPS_GLITCHING", """Set if EKF believes the GPS input data is faulty.""")
+EKF_STATUS_FLAGS_ENUM_END = 32769
+enums["EKF_STATUS_FLAGS"][32769] = EnumEntry("EKF_STATUS_FLAGS_ENUM_END", """""")
+
 # CVPP_STATUS_FLAGS
 enums["CVPP_STATUS_FLAGS"] = Enum()
 enums["CVPP_STATUS_FLAGS"].bitmask = True
@@ -6332,6 +6362,9 @@ enums["MAV_COMPONENT"][251] = EnumEntry("MAV_COMPONENT_ENUM_END", """""")
 # message IDs
 MAVLINK_MSG_ID_BAD_DATA = -1
 MAVLINK_MSG_ID_UNKNOWN = -2
+MAVLINK_MSG_ID_SIMSTATE = 164
+MAVLINK_MSG_ID_WIND = 168
+MAVLINK_MSG_ID_EKF_STATUS_REPORT = 193
 MAVLINK_MSG_ID_CVPP_STATUS = 52900
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
@@ -6543,6 +6576,138 @@ MAVLINK_MSG_ID_HYGROMETER_SENSOR = 12920
 MAVLINK_MSG_ID_GLOBAL_POSITION_INT = 33
 MAVLINK_MSG_ID_AUTOPILOT_VERSION = 148
 MAVLINK_MSG_ID_HEARTBEAT = 0
+
+
+class MAVLink_simstate_message(MAVLink_message):
+    """
+    Status of simulation environment, if used.
+    """
+
+    id = MAVLINK_MSG_ID_SIMSTATE
+    msgname = "SIMSTATE"
+    fieldnames = ["roll", "pitch", "yaw", "xacc", "yacc", "zacc", "xgyro", "ygyro", "zgyro", "lat", "lng"]
+    ordered_fieldnames = ["roll", "pitch", "yaw", "xacc", "yacc", "zacc", "xgyro", "ygyro", "zgyro", "lat", "lng"]
+    fieldtypes = ["float", "float", "float", "float", "float", "float", "float", "float", "float", "int32_t", "int32_t"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"roll": "rad", "pitch": "rad", "yaw": "rad", "xacc": "m/s/s", "yacc": "m/s/s", "zacc": "m/s/s", "xgyro": "rad/s", "ygyro": "rad/s", "zgyro": "rad/s", "lat": "degE7", "lng": "degE7"}
+    native_format = bytearray(b"<fffffffffii")
+    orders = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10]
+    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
+    crc_extra = 154
+    unpacker = struct.Struct("<fffffffffii")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, roll: float, pitch: float, yaw: float, xacc: float, yacc: float, zacc: float, xgyro: float, ygyro: float, zgyro: float, lat: int, lng: int):
+        MAVLink_message.__init__(self, MAVLink_simstate_message.id, MAVLink_simstate_message.msgname)
+        self._fieldnames = MAVLink_simstate_message.fieldnames
+        self._instance_field = MAVLink_simstate_message.instance_field
+        self._instance_offset = MAVLink_simstate_message.instance_offset
+        self.roll = roll
+        self.pitch = pitch
+        self.yaw = yaw
+        self.xacc = xacc
+        self.yacc = yacc
+        self.zacc = zacc
+        self.xgyro = xgyro
+        self.ygyro = ygyro
+        self.zgyro = zgyro
+        self.lat = lat
+        self.lng = lng
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.roll, self.pitch, self.yaw, self.xacc, self.yacc, self.zacc, self.xgyro, self.ygyro, self.zgyro, self.lat, self.lng), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_simstate_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_wind_message(MAVLink_message):
+    """
+    Wind estimation.
+    """
+
+    id = MAVLINK_MSG_ID_WIND
+    msgname = "WIND"
+    fieldnames = ["direction", "speed", "speed_z"]
+    ordered_fieldnames = ["direction", "speed", "speed_z"]
+    fieldtypes = ["float", "float", "float"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"direction": "deg", "speed": "m/s", "speed_z": "m/s"}
+    native_format = bytearray(b"<fff")
+    orders = [0, 1, 2]
+    lengths = [1, 1, 1]
+    array_lengths = [0, 0, 0]
+    crc_extra = 1
+    unpacker = struct.Struct("<fff")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, direction: float, speed: float, speed_z: float):
+        MAVLink_message.__init__(self, MAVLink_wind_message.id, MAVLink_wind_message.msgname)
+        self._fieldnames = MAVLink_wind_message.fieldnames
+        self._instance_field = MAVLink_wind_message.instance_field
+        self._instance_offset = MAVLink_wind_message.instance_offset
+        self.direction = direction
+        self.speed = speed
+        self.speed_z = speed_z
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.direction, self.speed, self.speed_z), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_wind_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_ekf_status_report_message(MAVLink_message):
+    """
+    EKF Status message including flags and variances.
+    """
+
+    id = MAVLINK_MSG_ID_EKF_STATUS_REPORT
+    msgname = "EKF_STATUS_REPORT"
+    fieldnames = ["flags", "velocity_variance", "pos_horiz_variance", "pos_vert_variance", "compass_variance", "terrain_alt_variance", "airspeed_variance"]
+    ordered_fieldnames = ["velocity_variance", "pos_horiz_variance", "pos_vert_variance", "compass_variance", "terrain_alt_variance", "flags", "airspeed_variance"]
+    fieldtypes = ["uint16_t", "float", "float", "float", "float", "float", "float"]
+    fielddisplays_by_name: Dict[str, str] = {"flags": "bitmask"}
+    fieldenums_by_name: Dict[str, str] = {"flags": "EKF_STATUS_FLAGS"}
+    fieldunits_by_name: Dict[str, str] = {}
+    native_format = bytearray(b"<fffffHf")
+    orders = [5, 0, 1, 2, 3, 4, 6]
+    lengths = [1, 1, 1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 0, 0, 0]
+    crc_extra = 71
+    unpacker = struct.Struct("<fffffHf")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, flags: int, velocity_variance: float, pos_horiz_variance: float, pos_vert_variance: float, compass_variance: float, terrain_alt_variance: float, airspeed_variance: float = 0):
+        MAVLink_message.__init__(self, MAVLink_ekf_status_report_message.id, MAVLink_ekf_status_report_message.msgname)
+        self._fieldnames = MAVLink_ekf_status_report_message.fieldnames
+        self._instance_field = MAVLink_ekf_status_report_message.instance_field
+        self._instance_offset = MAVLink_ekf_status_report_message.instance_offset
+        self.flags = flags
+        self.velocity_variance = velocity_variance
+        self.pos_horiz_variance = pos_horiz_variance
+        self.pos_vert_variance = pos_vert_variance
+        self.compass_variance = compass_variance
+        self.terrain_alt_variance = terrain_alt_variance
+        self.airspeed_variance = airspeed_variance
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.velocity_variance, self.pos_horiz_variance, self.pos_vert_variance, self.compass_variance, self.terrain_alt_variance, self.flags, self.airspeed_variance), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_ekf_status_report_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_cvpp_status_message(MAVLink_message):
@@ -16667,6 +16832,9 @@ setattr(MAVLink_heartbeat_message, "name", mavlink_msg_deprecated_name_property(
 
 
 mavlink_map: Dict[int, Type[MAVLink_message]] = {
+    MAVLINK_MSG_ID_SIMSTATE: MAVLink_simstate_message,
+    MAVLINK_MSG_ID_WIND: MAVLink_wind_message,
+    MAVLINK_MSG_ID_EKF_STATUS_REPORT: MAVLink_ekf_status_report_message,
     MAVLINK_MSG_ID_CVPP_STATUS: MAVLink_cvpp_status_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
@@ -17273,6 +17441,96 @@ class MAVLink(object):
         m._crc = crc
         m._header = MAVLink_header(msgId, incompat_flags, compat_flags, mlen, seq, srcSystem, srcComponent)
         return m
+
+    def simstate_encode(self, roll: float, pitch: float, yaw: float, xacc: float, yacc: float, zacc: float, xgyro: float, ygyro: float, zgyro: float, lat: int, lng: int) -> MAVLink_simstate_message:
+        """
+        Status of simulation environment, if used.
+
+        roll                      : Roll angle. [rad] (type:float)
+        pitch                     : Pitch angle. [rad] (type:float)
+        yaw                       : Yaw angle. [rad] (type:float)
+        xacc                      : X acceleration. [m/s/s] (type:float)
+        yacc                      : Y acceleration. [m/s/s] (type:float)
+        zacc                      : Z acceleration. [m/s/s] (type:float)
+        xgyro                     : Angular speed around X axis. [rad/s] (type:float)
+        ygyro                     : Angular speed around Y axis. [rad/s] (type:float)
+        zgyro                     : Angular speed around Z axis. [rad/s] (type:float)
+        lat                       : Latitude. [degE7] (type:int32_t)
+        lng                       : Longitude. [degE7] (type:int32_t)
+
+        """
+        return MAVLink_simstate_message(roll, pitch, yaw, xacc, yacc, zacc, xgyro, ygyro, zgyro, lat, lng)
+
+    def simstate_send(self, roll: float, pitch: float, yaw: float, xacc: float, yacc: float, zacc: float, xgyro: float, ygyro: float, zgyro: float, lat: int, lng: int, force_mavlink1: bool = False) -> None:
+        """
+        Status of simulation environment, if used.
+
+        roll                      : Roll angle. [rad] (type:float)
+        pitch                     : Pitch angle. [rad] (type:float)
+        yaw                       : Yaw angle. [rad] (type:float)
+        xacc                      : X acceleration. [m/s/s] (type:float)
+        yacc                      : Y acceleration. [m/s/s] (type:float)
+        zacc                      : Z acceleration. [m/s/s] (type:float)
+        xgyro                     : Angular speed around X axis. [rad/s] (type:float)
+        ygyro                     : Angular speed around Y axis. [rad/s] (type:float)
+        zgyro                     : Angular speed around Z axis. [rad/s] (type:float)
+        lat                       : Latitude. [degE7] (type:int32_t)
+        lng                       : Longitude. [degE7] (type:int32_t)
+
+        """
+        self.send(self.simstate_encode(roll, pitch, yaw, xacc, yacc, zacc, xgyro, ygyro, zgyro, lat, lng), force_mavlink1=force_mavlink1)
+
+    def wind_encode(self, direction: float, speed: float, speed_z: float) -> MAVLink_wind_message:
+        """
+        Wind estimation.
+
+        direction                 : Wind direction (that wind is coming from). [deg] (type:float)
+        speed                     : Wind speed in ground plane. [m/s] (type:float)
+        speed_z                   : Vertical wind speed. [m/s] (type:float)
+
+        """
+        return MAVLink_wind_message(direction, speed, speed_z)
+
+    def wind_send(self, direction: float, speed: float, speed_z: float, force_mavlink1: bool = False) -> None:
+        """
+        Wind estimation.
+
+        direction                 : Wind direction (that wind is coming from). [deg] (type:float)
+        speed                     : Wind speed in ground plane. [m/s] (type:float)
+        speed_z                   : Vertical wind speed. [m/s] (type:float)
+
+        """
+        self.send(self.wind_encode(direction, speed, speed_z), force_mavlink1=force_mavlink1)
+
+    def ekf_status_report_encode(self, flags: int, velocity_variance: float, pos_horiz_variance: float, pos_vert_variance: float, compass_variance: float, terrain_alt_variance: float, airspeed_variance: float = 0) -> MAVLink_ekf_status_report_message:
+        """
+        EKF Status message including flags and variances.
+
+        flags                     : Flags. (type:uint16_t, values:EKF_STATUS_FLAGS)
+        velocity_variance         : Velocity variance. (type:float)
+        pos_horiz_variance        : Horizontal Position variance. (type:float)
+        pos_vert_variance         : Vertical Position variance. (type:float)
+        compass_variance          : Compass variance. (type:float)
+        terrain_alt_variance        : Terrain Altitude variance. (type:float)
+        airspeed_variance         : Airspeed variance. (type:float)
+
+        """
+        return MAVLink_ekf_status_report_message(flags, velocity_variance, pos_horiz_variance, pos_vert_variance, compass_variance, terrain_alt_variance, airspeed_variance)
+
+    def ekf_status_report_send(self, flags: int, velocity_variance: float, pos_horiz_variance: float, pos_vert_variance: float, compass_variance: float, terrain_alt_variance: float, airspeed_variance: float = 0, force_mavlink1: bool = False) -> None:
+        """
+        EKF Status message including flags and variances.
+
+        flags                     : Flags. (type:uint16_t, values:EKF_STATUS_FLAGS)
+        velocity_variance         : Velocity variance. (type:float)
+        pos_horiz_variance        : Horizontal Position variance. (type:float)
+        pos_vert_variance         : Vertical Position variance. (type:float)
+        compass_variance          : Compass variance. (type:float)
+        terrain_alt_variance        : Terrain Altitude variance. (type:float)
+        airspeed_variance         : Airspeed variance. (type:float)
+
+        """
+        self.send(self.ekf_status_report_encode(flags, velocity_variance, pos_horiz_variance, pos_vert_variance, compass_variance, terrain_alt_variance, airspeed_variance), force_mavlink1=force_mavlink1)
 
     def cvpp_status_encode(self, time_boot_ms: int, stuck_angle_rad: float, omega0_rad_s: float, omega0_target_rad_s: float, r_star_rad_s: float, r_rad_s: float, c_dagger_rad: float, flags: int, stuck_prop: int) -> MAVLink_cvpp_status_message:
         """
