@@ -65,3 +65,22 @@ def test_speedup_zero_never_waits_and_bad_speedup_is_refused():
         Pacer(speedup=-1.0)
     with pytest.raises(ValueError, match="speedup"):
         Pacer(speedup=float("nan"))
+
+
+def test_a_far_deadline_is_waited_in_short_slices_and_stop_ends_it():
+    # PARAM_SET SIM_SPEEDUP=1e-30 once crashed the loop: the waiter (select) got a timeout of
+    # 1e24 s (OverflowError); 1e-6 froze it for an hour with no heartbeat or Ctrl-C.
+    from cvpp_sitl.sim.pacing import MAX_WAIT_S
+
+    clock = FakeClock()
+    p = Pacer(speedup=1e-30, clock=clock)
+    p.start(0)
+    asked = []
+
+    def waiter(timeout_s):
+        asked.append(timeout_s)
+        clock.t += timeout_s
+
+    p.wait(4000, waiter, stop=lambda: len(asked) >= 5)
+    assert len(asked) == 5
+    assert all(0.0 < t <= MAX_WAIT_S for t in asked)

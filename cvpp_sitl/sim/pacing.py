@@ -6,7 +6,10 @@ after its deadline by more than ``overrun_tolerance_s`` counts as an overrun. Af
 than ``reanchor_after_s`` (a suspended process, a VM clock stall) the schedule is re-anchored
 instead of racing to catch up. ``speedup = 0`` means as fast as possible: never wait.
 
-The clock and the wait are arguments, so tests can drive a Pacer with a fake clock.
+The clock and the wait are arguments, so tests can drive a Pacer with a fake clock. However
+far the deadline (a tiny speedup), the waiter is never asked to wait longer than
+``MAX_WAIT_S`` at a time, and a ``stop`` predicate ends the wait: the loop keeps serving its
+links, heartbeating and answering Ctrl-C.
 """
 
 from __future__ import annotations
@@ -14,6 +17,9 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+
+#: The longest single wait handed to the waiter [s]: well under the 1 s wall-clock heartbeat.
+MAX_WAIT_S = 0.25
 
 
 @dataclass
@@ -51,8 +57,10 @@ class Pacer:
         """Wall time at which ``sim_us`` is due (monotonic clock seconds)."""
         return self._t0 + (sim_us - self._sim0_us) * 1e-6 / self.speedup
 
-    def wait(self, sim_us: int, waiter: Callable[[float], None]) -> None:
-        """Return once ``sim_us`` is due, calling ``waiter(timeout_s)`` to spend the time.
+    def wait(self, sim_us: int, waiter: Callable[[float], None],
+             stop: Callable[[], bool] = lambda: False) -> None:
+        """Return once ``sim_us`` is due (or ``stop()`` is true), calling ``waiter(timeout_s)``
+        to spend the time, at most ``MAX_WAIT_S`` per call.
 
         ``waiter`` may return early (a socket became readable); it is then called again with
         the remaining time, so the caller can serve the network while waiting.
@@ -70,6 +78,6 @@ class Pacer:
                 self.stats.reanchors += 1
                 self.start(sim_us)
             return
-        while now < due:
-            waiter(due - now)
+        while now < due and not stop():
+            waiter(min(due - now, MAX_WAIT_S))
             now = self.clock()

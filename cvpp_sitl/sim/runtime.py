@@ -296,7 +296,8 @@ class Runtime:
                 if end_us is not None and self.vehicle.now_us >= end_us:
                     break
                 self.step()
-                self.pacer.wait(self.vehicle.now_us, self._serve_while_waiting)
+                self.pacer.wait(self.vehicle.now_us, self._serve_while_waiting,
+                                stop=lambda: self.stop_requested)
         finally:
             for sig, handler in old.items():
                 signal.signal(sig, handler)
@@ -372,6 +373,7 @@ class Runtime:
             return
         if readable:
             self._serve_network()
+        self._wall_heartbeat()  # a long wait (a small speedup) still heartbeats each wall second
 
     def _serve_network(self) -> None:
         if self.transport is None:
