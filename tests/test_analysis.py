@@ -85,14 +85,14 @@ def test_equilibrium_matches_root_finding_on_the_plant(prop, case):
 
 @pytest.mark.parametrize("case", CASES)
 def test_u4_and_r_star_match_eqs_13_and_14(case):
-    """Eq. (13) and (14) as printed (propeller 1), with l kept and the sign of eq. (12)."""
+    """Eq. (13) and (14) (propeller 1), u4 a torque (paper-notes item 2), sign of eq. (12)."""
     c, w = case
     k1, k3, k4, mg = V.k1_force, V.k3_torque, V.k4_torque, V.weight_n
     u4 = (k3 * mg**2 / (2 * k1**2 * w**2) + k4 * mg / (k1 * w)
           - (2 * mg * k3 / k1 + 4 * k4 * w) * c)
     eq = an.equilibrium(V, 1, c, w)
     assert_allclose(eq.u4_star_nm, u4, rtol=1e-12, atol=1e-15)
-    r = math.copysign(math.sqrt(abs(u4) * V.arm_length_m / V.drag_rotational_n_m_s2), u4)
+    r = math.copysign(math.sqrt(abs(u4) / V.drag_rotational_n_m_s2), u4)
     # atol: at zero spin the round-off of eq. (13) (1e-17 N m) becomes 1e-8 rad/s under the root
     assert_allclose(eq.r_star_rad_s, r, rtol=1e-12, atol=1e-7)
     # faults on 2 and 4 flip the sign, 3 is the same as 1
@@ -462,3 +462,31 @@ def test_cli_subprocess():
                           "nan"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2
     assert bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
+
+
+def test_yaw_moment_is_a_torque_checked_with_half_metre_arms():
+    """u4 is a torque: Iz ṙ = u4 + ... − k_γ r|r| (paper-notes item 2), so l does not enter r*.
+
+    Independent value, by hand from Table 1 for experiment 1 (c = 0.18 rad, ω0 = 707.7 rad/s):
+    b1 = k1 ω0² = 14.3240 N/rad, b3 = k3 ω0² = 0.328551, b4 = k4 ω0 = 0.0162063;
+    the free pair's pitch a = mg/(2 b1) − c = 0.169065 rad; τ(α) = b3 α² + b4 α gives
+    τ(c) = 0.0135622 and τ(a) = 0.0121308 N·m; u4* = 2 (τ(a) − τ(c)) = −0.0028628 N·m;
+    r* = −√(|u4*| / k_γ) = −0.2393 rad/s, whatever the arm length. The paper's printed l·u4
+    would give −√(l |u4*| / k_γ) = −0.1692 rad/s with l = 0.5 m.
+    """
+    from cvpp_sitl.model.params import replace
+
+    half = replace(V, arm_length_m=0.5)
+    eq = an.equilibrium(half, 1, 0.18, 707.7)
+    assert_allclose(eq.u4_star_nm, -0.0028628, atol=2e-7)
+    assert_allclose(eq.r_star_rad_s, -0.2393, atol=1e-4)
+    paper = replace(half, yaw_moment_paper_form=True)
+    assert_allclose(an.equilibrium(paper, 1, 0.18, 707.7).r_star_rad_s, -0.1692, atol=1e-4)
+    # the plant itself, open loop: spins up to that rate (tanh law, time constant 21 s)
+    for vehicle, expected in ((half, -0.2393), (paper, -0.1692)):
+        _, r = an.simulate_spin_up(vehicle, 1, 0.18, 707.7, 120.0)
+        assert_allclose(r[-1], expected, rtol=2e-3)
+    # the linear analysis uses the same yaw moment: Jacobian of the plant against eq. (23)
+    a_num, b_num = an.jacobians_numeric(half, eq)
+    _, b_closed = an.jacobians_paper(half, eq)
+    assert_allclose(b_num, b_closed, atol=1e-7)

@@ -610,7 +610,7 @@ def auto_yaw_trim(vehicle: VehicleParams, fault: FaultSpec | None, config: Contr
     """(gain, limit, floor) of the ``auto`` yaw-rate trim on ω0; gain 0 when not applicable.
 
     With c >= c† the zero-spin ω0* exists and u4*(ω0) changes sign there, so ω0 is a (slow) yaw
-    input: Δω0 = −Iz λ r / (l ∂u4*/∂ω0) makes the yaw rate decay at λ (beyond the paper, which
+    input: Δω0 = −Iz λ r / (∂u4*/∂ω0) makes the yaw rate decay at λ (beyond the paper, which
     holds ω0 fixed; paper-notes item 7). It only speeds up the decay towards r* = 0, which the
     quadratic drag alone makes very slow near r = 0.
     """
@@ -628,7 +628,7 @@ def auto_yaw_trim(vehicle: VehicleParams, fault: FaultSpec | None, config: Contr
     if du4 == 0.0:
         return np.zeros(3)
     gain = -vehicle.inertia_z_kg_m2 * config.auto_yaw_rate_gain_1_s / (
-        vehicle.arm_length_m * du4)
+        vehicle.yaw_moment_factor * du4)
     room = vehicle.pitch_limit_rad - config.auto_trim_margin_rad + c
     floor = math.sqrt(vehicle.weight_n / (2.0 * vehicle.k1_force * room)) if room > 0 else 0.0
     return np.array([gain, config.auto_yaw_trim_limit_rad_s, floor])

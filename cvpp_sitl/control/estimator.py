@@ -88,8 +88,9 @@ def steady_state_gain(dt_s: float, accel_std: float, pos_std: float,
 
 
 # Kernel parameters.
-(P_M, P_G, P_IX, P_IY, P_IZ, P_L, P_K1, P_K3, P_K4, P_ASAT, P_DA, P_FC, P_KB, P_KG) = range(14)
-NPE = 14
+(P_M, P_G, P_IX, P_IY, P_IZ, P_L, P_K1, P_K3, P_K4, P_ASAT, P_DA, P_FC, P_KB, P_KG,
+ P_YAWF) = range(15)
+NPE = 15
 
 
 @numba.njit(cache=True)
@@ -173,7 +174,7 @@ def filter_kernel(meas, fs, cmd, p, kt, ka, stuck, c_stuck, dt, est, euler):
             kg = p[P_KG]
             dp = ((iy - iz) * qr * rr + arm * (f4 - f2) - kg * pr * abs(pr)) / ix
             dq = ((iz - ix) * rr * pr + arm * (f3 - f1) - kg * qr * abs(qr)) / iy
-            dr = ((ix - iy) * pr * qr + arm * u4 - kg * rr * abs(rr)) / iz
+            dr = ((ix - iy) * pr * qr + p[P_YAWF] * u4 - kg * rr * abs(rr)) / iz
         # -- translation: predict, then correct (per axis, 2x2 gain kt).
         acc = (acc0, acc1, acc2)
         for j in range(3):
@@ -247,6 +248,7 @@ class Estimator:
         p[P_L], p[P_K1], p[P_K3], p[P_K4] = v.arm_length_m, v.k1_force, v.k3_torque, v.k4_torque
         p[P_ASAT], p[P_DA], p[P_FC] = v.pitch_limit_rad, v.pitch_rate_limit_rad_s, v.servo_cutoff_hz
         p[P_KB], p[P_KG] = v.drag_linear_n_s2_m2, v.drag_rotational_n_m_s2
+        p[P_YAWF] = v.yaw_moment_factor
         self._p = p
         self.gain_translation = steady_state_gain(
             self.dt_s, self.config.accel_noise_m_s2, self.sigma["pos_m"], self.sigma["vel_m_s"])

@@ -14,7 +14,7 @@ instead of pitch angles:
     v = [ΔT, Δτx/l, Δτy/l]  [N]      (healthy adds Δu4 [N·m], the yaw moment)
 
     i̇ = e,  ė = v_e,  v̇_x = g θ,  v̇_y = −g φ,  v̇_z = ΔT/m,
-    φ̇ = p,  θ̇ = q,  ṗ = l·(Δτx/l)/Ix,  q̇ = l·(Δτy/l)/Iy      (healthy: ψ̇ = r, ṙ = l·Δu4/Iz)
+    φ̇ = p,  θ̇ = q,  ṗ = l·(Δτx/l)/Ix,  q̇ = l·(Δτy/l)/Iy      (healthy: ψ̇ = r, ṙ = Δu4/Iz)
 
 with e the position error, v_e the velocity error, i the integral of e (integral action against
 steady disturbances such as wind), all in the heading frame. The pitch angles follow by the
@@ -153,7 +153,7 @@ def design_model(vehicle: VehicleParams, weights: DesignWeights, *, healthy: boo
     B2[ix["q"], 2] = arm / vehicle.inertia_y_kg_m2
     if healthy:
         A[ix["psi"], ix["r"]] = 1.0
-        B2[ix["r"], 3] = arm / vehicle.inertia_z_kg_m2
+        B2[ix["r"], 3] = vehicle.yaw_moment_factor / vehicle.inertia_z_kg_m2  # u4 a torque
     w = weights
     state_bounds = {
         "int_x": w.int_pos_m_s, "int_y": w.int_pos_m_s, "int_z": w.int_pos_m_s,

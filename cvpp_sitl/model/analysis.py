@@ -11,7 +11,8 @@ Generalisation to any stuck propeller ("plus" layout 1:+x, 2:−y, 3:−x, 4:+y,
 u4 = −τ1 + τ2 − τ3 + τ4): with propeller i stuck at c, the opposite propeller takes c as well (so
 that u2 = 0 or u3 = 0), and the other pair carries mg/(2 b1) − c each (so that u1 = mg and the
 other moment is zero). A fault on 1 or 3 gives u4* of eq. (11); a fault on 2 or 4 flips its sign.
-The self-spin rate follows from ṙ = 0: u4*·l = k_γ·r*·|r*| (paper-notes item 2).
+The self-spin rate follows from ṙ = 0: u4* = k_γ·r*·|r*| (eqs (12), (14) with u4 a torque,
+paper-notes item 2); ``VehicleParams.yaw_moment_paper_form`` gives the printed u4*·l instead.
 
 Note (used throughout): b3/b1 = k3/k1 does not depend on ω0, so eq. (11) factorises as
 u4* = ±2 (a − c) (k3 mg/(2 k1) + k4 ω0) with a = mg/(2 b1) − c, whose second factor is > 0; hence
@@ -187,12 +188,15 @@ def _u4(vehicle: VehicleParams, alpha: np.ndarray, omega0: float) -> float:
 
 
 def _spin_from_u4(vehicle: VehicleParams, u4):
-    """r* = sgn(u4*) √(|u4*| l / k_γ), from u4*·l = k_γ r*|r*| (eq. (12), paper-notes item 2)."""
+    """r* = sgn(u4*) √(|u4*| / k_γ), from u4* = k_γ r*|r*| (eqs (12), (14), paper-notes item 2).
+
+    In the paper's printed form (``yaw_moment_paper_form``) u4*·l = k_γ r*|r*| instead.
+    """
     u4 = np.asarray(u4, dtype=float)
     kg = vehicle.drag_rotational_n_m_s2
     if kg == 0.0:
         return np.where(u4 == 0.0, 0.0, np.copysign(np.inf, u4))
-    return np.sign(u4) * np.sqrt(np.abs(u4) * vehicle.arm_length_m / kg)
+    return np.sign(u4) * np.sqrt(np.abs(u4) * vehicle.yaw_moment_factor / kg)
 
 
 def equilibrium(vehicle: VehicleParams, prop: int, c_rad: float,
@@ -247,7 +251,7 @@ def u4_star_nm(vehicle: VehicleParams, prop: int, c_rad: float, omega0_rad_s):
 
 
 def r_star_rad_s(vehicle: VehicleParams, prop: int, c_rad: float, omega0_rad_s):
-    """Self-spin rate r* [rad/s] (eqs (12)/(14) with l); vectorised over ω0 (an array in, out).
+    """Self-spin rate r* [rad/s] (eqs (12)/(14), u4 a torque); vectorised over ω0 (array in, out).
 
     A scalar ω0 is checked against eq. (16) (ValueError outside); an array is not checked.
     """
@@ -397,7 +401,8 @@ def input_blocks(vehicle: VehicleParams, eq: Equilibrium) -> tuple[np.ndarray, n
         px, py = _PROP_XY[i - 1]
         q1[0, k] = b1 * arm * py / ix  # τx = l (f4 − f2)
         q1[1, k] = -b1 * arm * px / iy  # τy = l (f3 − f1)
-        q1[2, k] = _YAW_SIGN[i - 1] * eq.n[i - 1] * arm / iz  # yaw moment l·u4, n_i = dτ_i/dα_i
+        # yaw moment u4 (a torque; l·u4 in the paper's form), n_i = dτ_i/dα_i
+        q1[2, k] = _YAW_SIGN[i - 1] * eq.n[i - 1] * vehicle.yaw_moment_factor / iz
         q2[2, k] = b1 / vehicle.mass_kg
     return q1, q2
 
@@ -569,8 +574,9 @@ def uncontrollable_coefficients(vehicle: VehicleParams, eq: Equilibrium) -> tupl
 
     The last two rows of T⁻¹ (the uncontrollable coordinates, the corrected eq. (26)). They make
     the r-row of B vanish: k_w Q_c2[w] + k_p Q_c1[p] + k_q Q_c1[q] + Q_c1[r] = 0. For
-    propeller 1: k_w = −m l (n2 + n4)/(2 Iz b1), k_p = Ix (n2 − n4)/(2 Iz b1),
-    k_q = Iy (2 n3 + n2 + n4)/(2 Iz b1).
+    propeller 1: k_w = −m f (n2 + n4)/(2 Iz b1), k_p = f Ix (n2 − n4)/(2 Iz b1 l),
+    k_q = f Iy (2 n3 + n2 + n4)/(2 Iz b1 l), with f = 1 (u4 a torque), or f = l in the
+    paper's printed form (then k_w = −m l (n2 + n4)/(2 Iz b1), k_p = Ix (n2 − n4)/(2 Iz b1), ...).
     """
     q1, q2 = input_blocks(vehicle, eq)
     m = np.vstack([q2[2], q1[0], q1[1]]).T  # (3 free props) x (k_w, k_p, k_q)
@@ -644,7 +650,8 @@ def simulate_spin_up(vehicle: VehicleParams, prop: int, c_rad: float, omega0_rad
 
     The stuck propeller holds c, the three free servos are commanded (and start) at α*, the
     motor at ω0; the vehicle starts level at 100 m with yaw rate ``r0_rad_s``. Without feedback
-    r obeys Iz ṙ = l u4* − k_γ r|r| and settles to r*: from r = 0 as r* tanh(k_γ |r*| t / Iz).
+    r obeys Iz ṙ = u4* − k_γ r|r| (l·u4* in the paper's form) and settles to r*: from r = 0
+    as r* tanh(k_γ |r*| t / Iz).
     Both arrays have shape (duration_s·record_hz + 1,).
     """
     from . import plant

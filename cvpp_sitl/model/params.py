@@ -53,6 +53,9 @@ class VehicleParams:
     ground_friction: float = 0.6  # Coulomb friction coefficient of the landing gear on the ground
     crash_speed_m_s: float = 3.0  # touching down faster than this is a crash (landing: 0.5)
     crash_tilt_rad: float = 1.0  # touching down tilted more than this (57°) is a crash
+    # The yaw row of eq. (2) (paper-notes item 2): False (default) Iz·ṙ = u4 + ..., u4 the torque
+    # [N·m] of eq. (3); True the paper's printed l·u4 (an extra metre), for reproducing it.
+    yaw_moment_paper_form: bool = False
 
     def __post_init__(self) -> None:
         _check_finite(self)
@@ -68,6 +71,14 @@ class VehicleParams:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.pitch_limit_rad >= math.pi / 2:
             raise ValueError(f"pitch_limit_rad must be < pi/2, got {self.pitch_limit_rad!r}")
+        if not isinstance(self.yaw_moment_paper_form, bool):
+            raise ValueError(f"yaw_moment_paper_form must be true or false, got "
+                             f"{self.yaw_moment_paper_form!r}")
+
+    @property
+    def yaw_moment_factor(self) -> float:
+        """What multiplies u4 [N·m] in the yaw balance: 1, or l [m] in the paper's printed form."""
+        return self.arm_length_m if self.yaw_moment_paper_form else 1.0
 
     @property
     def weight_n(self) -> float:
@@ -242,4 +253,8 @@ def load_toml(path: str | Path) -> VehicleParams:
     unknown = set(table) - names
     if unknown:
         raise ValueError(f"{path}: unknown vehicle key(s) {sorted(unknown)}")
-    return VehicleParams(**{k: float(v) for k, v in table.items()})
+    bools = {f.name for f in fields(VehicleParams) if f.type in ("bool", bool)}
+    for k in bools & set(table):
+        if not isinstance(table[k], bool):
+            raise ValueError(f"{path}: vehicle key {k} must be true or false")
+    return VehicleParams(**{k: (v if k in bools else float(v)) for k, v in table.items()})

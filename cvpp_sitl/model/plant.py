@@ -6,10 +6,10 @@ frame FLU (x forward, y left, z up); SI units, radians. "Plus" layout: propeller
 u4 = −τ1 + τ2 − τ3 + τ4 is the yaw moment about body +z as eq. (3) defines it (propellers 1, 3
 "clockwise" in the paper's sense; which way they turn seen from above only flips the sign of r*).
 
-The yaw moment is l·u4, as eq. (2) writes it (u4*·l = k_γ r*|r*|). With τ_i of eq. (4) a torque
-[N·m] this carries an extra metre (paper-notes item 2); with Table 1's l = 1 m the numbers are
-the paper's. A vehicle file with another arm length scales the yaw torque with l too: the
-paper's model, kept for now; the dimensionally right u4 is the planned default.
+The yaw balance is Iz·ṙ = u4 + (Ix − Iy)·p·q − k_γ·r·|r| with u4 = Σ ±τ_i of eq. (3) a torque
+[N·m]. Eq. (2) prints l·u4 (paper-notes item 2: an extra metre, most likely copied from the roll
+and pitch rows); ``VehicleParams.yaw_moment_paper_form`` selects that printed form for
+reproducing the paper. With Table 1's l = 1 m both give the same numbers.
 
 Physics per step (one fixed pipeline, as ArduPilot's SIM_Multicopter):
 
@@ -73,7 +73,8 @@ _PARAM_FIELDS = (
 (P_M, P_G, P_IX, P_IY, P_IZ, P_L, P_K1, P_K2, P_K3, P_K4, P_ASAT, P_DA, P_WMAX, P_DW,
  P_KB, P_KG, P_FC, P_MU, P_CRASH_V, P_CRASH_TILT) = range(len(_PARAM_FIELDS))
 P_GROUND = len(_PARAM_FIELDS)  # 1.0 = ground contact on
-NP = P_GROUND + 1
+P_YAWF = P_GROUND + 1  # VehicleParams.yaw_moment_factor: 1, or l in the paper's form
+NP = P_YAWF + 1
 NWORK = 77  # scratch floats per step (actuators and RK4 stages)
 
 # Propeller geometry as data ("plus" layout): position (x, y) in the body frame per unit arm
@@ -86,7 +87,7 @@ def pack_params(vehicle: VehicleParams, sim: SimParams | None = None) -> np.ndar
     """Pack the vehicle (and the ground switch) into the kernel's parameter vector, shape (NP,)."""
     ground = True if sim is None else sim.ground_enabled
     values = [float(getattr(vehicle, name)) for name in _PARAM_FIELDS]
-    return np.array([*values, 1.0 if ground else 0.0])
+    return np.array([*values, 1.0 if ground else 0.0, vehicle.yaw_moment_factor])
 
 
 @numba.njit(cache=True, fastmath=False)
@@ -147,10 +148,11 @@ def _rigid_derivative(x, alpha, omega0, u, p, out):
     out[9] = 0.5 * (qw * rr + qx * qr - qy * pr)
 
     kg = p[P_KG]
-    # eq. (2) with rigid-body gyroscopic terms (paper-notes item 1), k_γ for k_y (item 2).
+    # eq. (2) with rigid-body gyroscopic terms (paper-notes item 1), k_γ for k_y and u4 a torque
+    # (item 2; P_YAWF = l restores the paper's printed l·u4).
     out[10] = ((iy - iz) * qr * rr + arm * u3 - kg * pr * abs(pr) + u[11]) / ix
     out[11] = ((iz - ix) * rr * pr + arm * u2 - kg * qr * abs(qr) + u[12]) / iy
-    out[12] = ((ix - iy) * pr * qr + arm * u4 - kg * rr * abs(rr) + u[13]) / iz
+    out[12] = ((ix - iy) * pr * qr + p[P_YAWF] * u4 - kg * rr * abs(rr) + u[13]) / iz
 
 
 @numba.njit(cache=True)
