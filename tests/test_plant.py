@@ -233,8 +233,56 @@ def test_never_sinks_below_the_ground_and_lands_level():
         lowest = min(lowest, p.state[2])
     assert lowest == 0.0
     assert p.on_ground and not p.crashed
-    assert_allclose(pl.euler_from_quat(p.state[pl.QUAT])[:2], 0.0, atol=1e-12)
-    assert pl.euler_from_quat(p.state[pl.QUAT])[2] == pytest.approx(0.7)
+    # the landing gear rocks it onto its feet (no snapping: see the next test)
+    assert_allclose(pl.euler_from_quat(p.state[pl.QUAT])[:2], 0.0, atol=1e-9)
+    assert pl.euler_from_quat(p.state[pl.QUAT])[2] == pytest.approx(0.7, abs=0.02)
+
+
+def _tilt_rad(state) -> float:
+    q = state[pl.QUAT]
+    return math.acos(min(1.0, 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2)))
+
+
+def test_a_tilted_touchdown_is_not_snapped_level():
+    # Regression: the ground contact used to set any tilt below 1 rad to level in the first step
+    # on the ground. Now the landing gear's moment rocks the vehicle onto its feet over tens of
+    # milliseconds: right after contact it is still tilted, and the tilt falls smoothly.
+    s = pl.initial_state(V, pos_m=(0, 0, 0.005), euler_rad=(0.3, 0, 0), vel_m_s=(0, 0, -0.5))
+    p = pl.Plant(V, SimParams(), s)
+    tilts = []
+    while len(tilts) < 400:
+        p.step()
+        if p.state[2] == 0.0:
+            tilts.append(_tilt_rad(p.state))
+    assert not p.crashed
+    assert tilts[0] > 0.29  # touching down, still tilted
+    steps = np.abs(np.diff(tilts))
+    assert steps.max() < 0.02  # no jump to level
+    assert 0.25 > tilts[40] > 0.2 and tilts[-1] < 1e-3  # on its feet within 0.4 s
+
+
+@pytest.mark.parametrize(("start", "why"), [
+    ({"pos_m": (0, 0, 0.02), "vel_m_s": (20, 0, -0.5), "euler_rad": (0.9, 0, 0)},
+     "20 m/s sideways, tilted 0.9 rad"),
+    ({"pos_m": (0, 0, 0.02), "vel_m_s": (3, 0, -0.3)}, "3 m/s sideways, level"),
+    ({"pos_m": (0, 0, 0.02), "vel_m_s": (0, 0, -0.3), "euler_rad": (0, 0.7, 0)},
+     "slow, tilted 40 degrees"),
+])
+def test_a_touchdown_at_speed_or_tilted_beyond_30_degrees_is_a_crash(start, why):
+    # Regression: only a vertical speed above 3 m/s or a tilt above 1 rad counted.
+    p = pl.Plant(V, SimParams(), pl.initial_state(V, **start))
+    run(p, 0.5)
+    assert p.crashed, why
+
+
+def test_a_vehicle_pushed_over_on_the_ground_tips_and_crashes():
+    # The gear holds at most N·l: a roll moment well above it tips the vehicle over.
+    p = pl.Plant(V, SimParams())
+    run(p, 0.1)
+    assert p.on_ground and not p.crashed
+    p.disturb(torque_n_m=(3.0 * V.weight_n * V.arm_length_m, 0.0, 0.0))
+    run(p, 1.0)
+    assert p.crashed
 
 
 @pytest.mark.parametrize("start", [
@@ -262,7 +310,7 @@ def test_a_normal_landing_is_no_crash():
 
 
 def test_slides_no_further_than_friction_allows():
-    v0 = 3.0
+    v0 = 1.5  # below crash_horizontal_speed_m_s
     v = VehicleParams(drag_linear_n_s2_m2=0.0)  # friction alone
     p = pl.Plant(v, SimParams(), pl.initial_state(v, vel_m_s=(v0, 0, 0)))
     run(p, 3.0)

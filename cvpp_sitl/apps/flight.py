@@ -101,6 +101,7 @@ class FlightResult:
     trace: dict[str, np.ndarray] = field(repr=False)
     path_enu_m: np.ndarray = field(repr=False)
     log_path: str | None = None
+    impact: dict | None = None  # how it hit the ground, when crashed (vehicle.Impact)
 
     @property
     def realtime_factor(self) -> float:
@@ -114,6 +115,7 @@ class FlightResult:
             "mission_complete": self.mission_complete,
             "landed": self.landed,
             "crashed": self.crashed,
+            "impact": self.impact,
             "sim_time_s": num(self.sim_time_s),
             "wall_time_s": num(self.wall_time_s),
             "realtime_factor": num(self.realtime_factor),
@@ -299,6 +301,8 @@ def fly(
         mission_complete=mission_complete and not plant.crashed,
         landed=bool(plant.on_ground and not veh.commander.armed and not plant.crashed),
         crashed=plant.crashed,
+        impact=None if veh.impact is None else {
+            k: round(v, 4) for k, v in dataclasses.asdict(veh.impact).items()},
         sim_time_s=plant.now_us * 1e-6,
         wall_time_s=wall,
         tracking_rmse_m=tracking_rmse,

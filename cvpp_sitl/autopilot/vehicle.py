@@ -77,6 +77,25 @@ def _zero_spin(vehicle: VehicleParams, c_rad: float) -> bool:
         return False
 
 
+@dataclass(frozen=True)
+class Impact:
+    """How the vehicle hit the ground when it crashed (the state just before the crash step)."""
+
+    down_speed_m_s: float
+    horizontal_speed_m_s: float
+    tilt_rad: float
+
+    @classmethod
+    def of(cls, s: np.ndarray) -> Impact:
+        cos_tilt = 1.0 - 2.0 * (s[7] ** 2 + s[8] ** 2)
+        return cls(float(-s[5]), float(math.hypot(s[3], s[4])),
+                   float(math.acos(min(1.0, max(-1.0, cos_tilt)))))
+
+    def text(self) -> str:
+        return (f"{self.down_speed_m_s:.1f} m/s down, {self.horizontal_speed_m_s:.1f} m/s "
+                f"sideways, tilted {math.degrees(self.tilt_rad):.0f} deg")
+
+
 class SimVehicle:
     """The vehicle: call :meth:`control_step` repeatedly; commands go through :meth:`handle`."""
 
@@ -136,6 +155,7 @@ class SimVehicle:
         self._events: list[MissionEvent] = []
         self.last_gcs_heartbeat_us: int | None = None
         self._crash_reported = False
+        self.impact: Impact | None = None  # how the plant hit the ground, once it crashed
         self._facts_key: tuple | None = None
         self._facts: dict = {}
         if recorder is not None:
@@ -280,7 +300,8 @@ class SimVehicle:
         self._k += 1
         if self.plant.crashed and not self._crash_reported:
             self._crash_reported = True
-            self.commander.crash(f"Crash: hit the ground at {self.now_us * 1e-6:.2f} s")
+            self.commander.crash(f"Crash: hit the ground at {self.now_us * 1e-6:.2f} s"
+                                 + ("" if self.impact is None else f" ({self.impact.text()})"))
 
     def _physics(self, rec) -> None:
         plant = self.plant
@@ -292,7 +313,10 @@ class SimVehicle:
                 wind = self.wind.step(self.rng) if self.wind is not None else (0.0, 0.0, 0.0)
                 force, torque = kicks_at(self.kicks, plant.now_us)
                 plant.disturb(wind, force, torque)
+            before = plant.state.copy() if plant.state[2] < 1.0 and not plant.crashed else None
             s = plant.step()
+            if before is not None and plant.crashed:
+                self.impact = Impact.of(before)
             if rec is not None:
                 state_row(s, stuck_angle, self._row)
                 vals = self._row.tolist()

@@ -168,7 +168,11 @@ def format_text(s: dict) -> str:
         f"servo lag {s['servo_cutoff_hz']:g} Hz; control {s['control_hz']} Hz",
         f"mission complete     {s['mission_complete']}   landed {s['landed']}   "
         f"crashed {s['crashed']} "
-        f"({f(s['landing_error_m'], '.3f')} m from the landing point)",
+        f"({f(s['landing_error_m'], '.3f')} m from the landing point)"
+        + ("" if not s.get("impact") else
+           f"; hit the ground at {s['impact']['down_speed_m_s']:.1f} m/s down, "
+           f"{s['impact']['horizontal_speed_m_s']:.1f} m/s sideways, tilted "
+           f"{s['impact']['tilt_rad']:.2f} rad"),
         f"tracking on the legs RMSE {f(s['tracking_rmse_m'], '.3f')} m, "
         f"max {f(s['max_tracking_error_m'], '.3f')} m; whole flight max "
         f"{f(s['max_path_deviation_m'], '.3f')} m",

@@ -51,8 +51,15 @@ class VehicleParams:
     # Beyond Table 1:
     servo_cutoff_hz: float = 10.0  # first-order pitch-servo lag of the paper's §5; 0 = ideal servo
     ground_friction: float = 0.6  # Coulomb friction coefficient of the landing gear on the ground
-    crash_speed_m_s: float = 3.0  # touching down faster than this is a crash (landing: 0.5)
-    crash_tilt_rad: float = 1.0  # touching down tilted more than this (57°) is a crash
+    # Crashes (ArduCopter-like limits, docs/design.md "Ground contact and crashes"): touching
+    # down faster than this vertically (2x ArduCopter's WPNAV_SPEED_DN of 1.5 m/s; LAND_SPEED is
+    # 0.5 m/s) ...
+    crash_speed_m_s: float = 3.0
+    # ... or horizontally (a skid faster than this catches a foot and flips the vehicle) ...
+    crash_horizontal_speed_m_s: float = 2.0
+    # ... or tilted more than this (30°: ArduCopter's default ANGLE_MAX, and the attitude error
+    # its crash check disarms on) is a crash.
+    crash_tilt_rad: float = 0.5236
     # The yaw row of eq. (2) (paper-notes item 2): False (default) Iz·ṙ = u4 + ..., u4 the torque
     # [N·m] of eq. (3); True the paper's printed l·u4 (an extra metre), for reproducing it.
     yaw_moment_paper_form: bool = False
@@ -63,7 +70,7 @@ class VehicleParams:
             self, "mass_kg", "gravity_m_s2", "inertia_x_kg_m2", "inertia_y_kg_m2",
             "inertia_z_kg_m2", "arm_length_m", "k1_force", "pitch_limit_rad",
             "pitch_rate_limit_rad_s", "omega_max_rad_s", "omega_rate_limit_rad_s2",
-            "crash_speed_m_s", "crash_tilt_rad",
+            "crash_speed_m_s", "crash_horizontal_speed_m_s", "crash_tilt_rad",
         )
         for name in ("k2_torque", "k3_torque", "k4_torque", "drag_linear_n_s2_m2",
                      "drag_rotational_n_m_s2", "servo_cutoff_hz", "ground_friction"):

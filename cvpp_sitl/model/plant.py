@@ -20,12 +20,17 @@ Physics per step (one fixed pipeline, as ArduPilot's SIM_Multicopter):
    (paper-notes item 1; the paper's sign is wrong), quadratic drag on the air-relative velocity,
    attitude as a unit quaternion, integrated by classic RK4 with the actuator outputs interpolated
    linearly across the step.
-3. ground contact (optional): the ground is z = 0. The vehicle never sinks below it; while it rests
-   there its tilt and roll/pitch rates are taken out (the landing gear holds it level), and
-   Coulomb friction removes up to μ·N·dt/m of horizontal speed (and the matching yaw rate), so it
-   rests exactly, without jitter, and slides no further than friction allows. Touching down
-   faster than ``crash_speed_m_s`` or tilted beyond ``crash_tilt_rad`` is a crash: the state
-   freezes there and ``CRASHED`` latches, so a bad flight cannot be mistaken for a landing.
+3. ground contact (optional): the ground is z = 0. The vehicle never sinks below it, and Coulomb
+   friction removes up to μ·N·dt/m of horizontal speed (and the matching yaw rate), so it rests
+   exactly, without jitter, and slides no further than friction allows. A tilted vehicle is not
+   snapped level: while it touches the ground the landing gear exerts a moment on it, a stiff
+   critically damped spring on the tilt (natural frequency ``GEAR_OMEGA_RAD_S``) bounded by what
+   the normal force N can give at the feet (N·l), inside the rigid-body derivative, so it rocks
+   onto its feet in a fraction of a second, and a vehicle pushed harder than N·l tips over.
+   A touchdown faster than ``crash_speed_m_s`` vertically or ``crash_horizontal_speed_m_s``
+   horizontally, or tilted beyond ``crash_tilt_rad`` (also later, tipping over on the ground), is
+   a crash: the state freezes there and ``CRASHED`` latches, so a bad flight cannot be mistaken
+   for a landing.
 
 The state of one vehicle is a float64 vector of ``NX`` entries (slices below). The inputs are a
 vector of ``NU`` entries. The numeric kernels are compiled with numba: the scalar step and the
@@ -68,14 +73,17 @@ _PARAM_FIELDS = (
     "arm_length_m", "k1_force", "k2_torque", "k3_torque", "k4_torque", "pitch_limit_rad",
     "pitch_rate_limit_rad_s", "omega_max_rad_s", "omega_rate_limit_rad_s2",
     "drag_linear_n_s2_m2", "drag_rotational_n_m_s2", "servo_cutoff_hz", "ground_friction",
-    "crash_speed_m_s", "crash_tilt_rad",
+    "crash_speed_m_s", "crash_tilt_rad", "crash_horizontal_speed_m_s",
 )
 (P_M, P_G, P_IX, P_IY, P_IZ, P_L, P_K1, P_K2, P_K3, P_K4, P_ASAT, P_DA, P_WMAX, P_DW,
- P_KB, P_KG, P_FC, P_MU, P_CRASH_V, P_CRASH_TILT) = range(len(_PARAM_FIELDS))
+ P_KB, P_KG, P_FC, P_MU, P_CRASH_V, P_CRASH_TILT, P_CRASH_VH) = range(len(_PARAM_FIELDS))
 P_GROUND = len(_PARAM_FIELDS)  # 1.0 = ground contact on
 P_YAWF = P_GROUND + 1  # VehicleParams.yaw_moment_factor: 1, or l in the paper's form
 NP = P_YAWF + 1
 NWORK = 77  # scratch floats per step (actuators and RK4 stages)
+
+# Landing gear on the ground: the tilt spring's natural frequency [rad/s] (critically damped).
+GEAR_OMEGA_RAD_S = 25.0
 
 # Propeller geometry as data ("plus" layout): position (x, y) in the body frame per unit arm
 # length, and the sign with which its reaction torque enters u4.
@@ -148,10 +156,27 @@ def _rigid_derivative(x, alpha, omega0, u, p, out):
     out[9] = 0.5 * (qw * rr + qx * qr - qy * pr)
 
     kg = p[P_KG]
+    # Landing gear (module docstring, item 3): on the ground, a damped spring on the tilt, at most
+    # what the normal force gives at the feet (N·l).
+    gx = 0.0
+    gy = 0.0
+    if p[P_GROUND] > 0.0 and x[2] <= 0.0:
+        normal = m * p[P_G] - r33 * u1 - u[10]
+        if normal > 0.0:
+            r31 = 2.0 * (qx * qz - qw * qy)  # world up in the body frame: (r31, r32, r33)
+            r32 = 2.0 * (qy * qz + qw * qx)
+            w2n = GEAR_OMEGA_RAD_S * GEAR_OMEGA_RAD_S
+            gx = -ix * (w2n * r32 + 2.0 * GEAR_OMEGA_RAD_S * pr)
+            gy = iy * (w2n * r31 - 2.0 * GEAR_OMEGA_RAD_S * qr)
+            gn = math.sqrt(gx * gx + gy * gy)
+            cap = normal * arm
+            if gn > cap:
+                gx *= cap / gn
+                gy *= cap / gn
     # eq. (2) with rigid-body gyroscopic terms (paper-notes item 1), k_γ for k_y and u4 a torque
     # (item 2; P_YAWF = l restores the paper's printed l·u4).
-    out[10] = ((iy - iz) * qr * rr + arm * u3 - kg * pr * abs(pr) + u[11]) / ix
-    out[11] = ((iz - ix) * rr * pr + arm * u2 - kg * qr * abs(qr) + u[12]) / iy
+    out[10] = ((iy - iz) * qr * rr + arm * u3 - kg * pr * abs(pr) + u[11] + gx) / ix
+    out[11] = ((iz - ix) * rr * pr + arm * u2 - kg * qr * abs(qr) + u[12] + gy) / iy
     out[12] = ((ix - iy) * pr * qr + p[P_YAWF] * u4 - kg * rr * abs(rr) + u[13]) / iz
 
 
@@ -230,13 +255,17 @@ def _step_one(s, u, p, dt, out, work):
 
 @numba.njit(cache=True)
 def _ground_contact(out, alpha, omega0, u, p, dt):
-    """Project the state onto the ground z = 0 with Coulomb friction (see module docstring).
+    """Keep the state on or above the ground z = 0, with Coulomb friction (module docstring).
 
-    Touching down faster than ``crash_speed_m_s`` or tilted more than ``crash_tilt_rad`` is a
-    crash: the state freezes where it hit (CRASHED latches; the vehicle does not fly again).
+    A touchdown faster than ``crash_speed_m_s`` (vertical) or ``crash_horizontal_speed_m_s``, or
+    tilted beyond ``crash_tilt_rad`` (also tipping over later), is a crash: the state freezes
+    where it hit (CRASHED latches; the vehicle does not fly again). The tilt is left to the
+    landing gear's moment in the derivative: nothing here levels the vehicle.
     """
     cos_tilt = 1.0 - 2.0 * (out[7] * out[7] + out[8] * out[8])  # body z against world z
-    if out[5] < -p[P_CRASH_V] or cos_tilt < math.cos(p[P_CRASH_TILT]):
+    speed_h = math.sqrt(out[3] * out[3] + out[4] * out[4])
+    if (out[5] < -p[P_CRASH_V] or speed_h > p[P_CRASH_VH]
+            or cos_tilt < math.cos(p[P_CRASH_TILT])):
         out[2] = 0.0
         for j in range(3, 6):
             out[j] = 0.0
@@ -248,21 +277,9 @@ def _ground_contact(out, alpha, omega0, u, p, dt):
     out[2] = 0.0
     if out[5] < 0.0:
         out[5] = 0.0
-    # Level the attitude, keeping the heading: yaw of the current quaternion about world z.
-    qw = out[6]
-    qx = out[7]
-    qy = out[8]
-    qz = out[9]
-    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-    out[6] = math.cos(0.5 * yaw)
-    out[7] = 0.0
-    out[8] = 0.0
-    out[9] = math.sin(0.5 * yaw)
-    out[10] = 0.0
-    out[11] = 0.0
-    # Normal force: weight not carried by thrust (thrust is vertical once level).
+    # Normal force: the weight the thrust's vertical part does not carry.
     b1 = p[P_K1] * omega0 * omega0
-    thrust = b1 * (alpha[0] + alpha[1] + alpha[2] + alpha[3]) + u[10]
+    thrust = b1 * (alpha[0] + alpha[1] + alpha[2] + alpha[3]) * cos_tilt + u[10]
     normal = p[P_M] * p[P_G] - thrust
     if normal <= 0.0:
         return  # thrust carries the weight: lifting off, no friction
