@@ -46,6 +46,17 @@ def test_experiment_1_square_without_noise(tmp_path):
     assert counts["/setpoint"] == steps // 4 and counts["/estimator/state"] == steps // 4
     assert counts["/fault"] == 1 and counts["/mission/event"] >= 8
     assert counts["/mission/items"] == 1
+    # Regression: log info printed 0.059 m (distance to the moving setpoint, whole log) where
+    # fly printed 0.010 m (horizontal distance to the path on the legs). One definition now
+    # (autopilot.tracking): log info reproduces fly's figures from the log, exactly.
+    from cvpp_sitl.logs.logtools import summarize
+
+    info = summarize(log)["tracking"]
+    for key, value in res.tracking.items():
+        assert info[key] == pytest.approx(value, rel=1e-12, abs=1e-15), key
+    assert res.tracking["tracking_rmse_3d_m"] >= res.tracking["tracking_rmse_m"]
+    assert res.summary()["tracking_rmse_3d_m"] == pytest.approx(res.tracking["tracking_rmse_3d_m"],
+                                                               abs=1e-6)
 
 
 def test_experiment_1_square_with_20_db_noise():

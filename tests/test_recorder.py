@@ -308,7 +308,7 @@ def test_write_accepts_dicts_numpy_and_float_integers(tmp_path: Path) -> None:
     )
     rec.write(timing, 1000, np.array([6.0, 1.0, 55.0, 4.0]))  # overruns as a float64
     setpoint = rec.topic("/setpoint")
-    rec.write(setpoint, 1000, np.arange(7.0))
+    rec.write(setpoint, 1000, np.arange(9.0))
     with pytest.raises(ValueError, match="expected 4 values"):
         rec.write(timing, 2000, (1.0, 2.0))
     with pytest.raises(ValueError, match="needs an integer"):
@@ -575,7 +575,7 @@ def _synthetic_flight(path: Path) -> None:
                 ),
             )
             if k % 2 == 0:
-                rec.write(sp, now_us, (x - 0.05, y, 2.0, 0, 0, 0, 0))
+                rec.write(sp, now_us, (x - 0.05, y, 2.0, 0, 0, 0, 0, 1, 1))
             if k % 100 == 0:
                 rec.write(rs, now_us, (0.1 * stuck, 0.1 * stuck, 0.18, 700.0))
             if k == 5000:
@@ -599,8 +599,9 @@ def test_info_summary_figures(tmp_path: Path) -> None:
     assert info["mission"]["item_count"] == 5 and info["mission"]["events"] == {"reached": 6}
     # the setpoint runs at 500 Hz and is held in between: the error is 5 cm plus up to one
     # control period of motion (1.5 mm/ms * 1 ms)
-    assert info["tracking"]["rmse_m"] == pytest.approx(0.05, abs=2e-3)
-    assert info["tracking"]["rmse_z_m"] == 0.0
+    assert info["setpoint_error"]["rmse_m"] == pytest.approx(0.05, abs=2e-3)
+    assert info["setpoint_error"]["rmse_z_m"] == 0.0
+    assert info["tracking"] is None  # no planned path in /mission/items
     assert info["yaw_rate"]["r_meas_mean_rad_s"] == pytest.approx(0.1)
     assert info["yaw_rate"]["r_star_rad_s"] == pytest.approx(0.1)
 
@@ -613,7 +614,7 @@ def test_cli_info_plot_export_recover(tmp_path: Path, capsys: pytest.CaptureFixt
     assert "/plant/state" in out and "1000.0 Hz" in out and "complete" in out
     assert cli(["log", "info", str(path), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
-    assert info["tracking"]["samples"] == 20_001 and info["needs_recovery"] is False
+    assert info["setpoint_error"]["samples"] == 20_001 and info["needs_recovery"] is False
 
     png = tmp_path / "plots" / "f.png"
     assert cli(["log", "plot", str(path), "--out", str(png)]) == 0

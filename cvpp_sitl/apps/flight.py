@@ -37,8 +37,8 @@ from cvpp_sitl.autopilot.mission import (
     MissionItem,
     Phase,
     path_distance_m,
-    planned_path_enu_m,
 )
+from cvpp_sitl.autopilot.tracking import phase_code, tracking_figures
 from cvpp_sitl.autopilot.vehicle import SimVehicle, VehicleOptions, r_star_for
 from cvpp_sitl.control.controller import ControllerConfig, ControllerGains
 from cvpp_sitl.control.estimator import EstimatorConfig
@@ -90,9 +90,7 @@ class FlightResult:
     crashed: bool
     sim_time_s: float
     wall_time_s: float
-    tracking_rmse_m: float
-    max_tracking_error_m: float
-    max_path_deviation_m: float
+    tracking: dict  # autopilot.tracking.tracking_figures: horizontal and 3-D, legs and flight
     landing_error_m: float
     hover_yaw_rate_rad_s: float | None
     r_star_rad_s: float | None
@@ -102,6 +100,18 @@ class FlightResult:
     path_enu_m: np.ndarray = field(repr=False)
     log_path: str | None = None
     impact: dict | None = None  # how it hit the ground, when crashed (vehicle.Impact)
+
+    @property
+    def tracking_rmse_m(self) -> float:
+        return self.tracking["tracking_rmse_m"]
+
+    @property
+    def max_tracking_error_m(self) -> float:
+        return self.tracking["max_tracking_error_m"]
+
+    @property
+    def max_path_deviation_m(self) -> float:
+        return self.tracking["max_path_deviation_m"]
 
     @property
     def realtime_factor(self) -> float:
@@ -119,9 +129,7 @@ class FlightResult:
             "sim_time_s": num(self.sim_time_s),
             "wall_time_s": num(self.wall_time_s),
             "realtime_factor": num(self.realtime_factor),
-            "tracking_rmse_m": num(self.tracking_rmse_m),
-            "max_tracking_error_m": num(self.max_tracking_error_m),
-            "max_path_deviation_m": num(self.max_path_deviation_m),
+            **{k: (v if isinstance(v, int) else num(v)) for k, v in self.tracking.items()},
             "landing_error_m": num(self.landing_error_m),
             "hover_yaw_rate_rad_s": num(self.hover_yaw_rate_rad_s),
             "r_star_rad_s": num(self.r_star_rad_s),
@@ -187,7 +195,6 @@ def fly(
     home = home or mission.home or PX4_DEFAULT_HOME
     items, hold_seq = with_hover_hold(mission.items, opt.hover_s)
     exec_cfg = executor_config or ExecutorConfig()
-    path = planned_path_enu_m(items, home, (0.0, 0.0, 0.0), exec_cfg.rtl_altitude_m)
     veh = SimVehicle(
         vehicle, sim, home=home,
         options=VehicleOptions(omega0=opt.omega0, reference_hz=opt.executor_hz, seed=opt.seed),
@@ -196,6 +203,7 @@ def fly(
     )
     origin = lc.Origin(link_id=0, sysid=255, compid=190)
     veh.handle(lc.MissionUploaded(items=items, origin=origin), source="fly")
+    path = veh.planned_path_enu_m  # the same path log info reads from /mission/items
     if opt.fault is not None and opt.fault_at_s is None:
         veh.set_fault(opt.fault, source="fly")
     for cmd in (lc.Arm(origin=origin), lc.MissionStart(origin=origin)):
@@ -215,12 +223,18 @@ def fly(
     fault_zmin = math.inf
     next_progress_us = 1_000_000
     t_wall0 = time.perf_counter()
+    track_pos = np.empty((max_steps, 3))  # true position at the start of each period
+    track_phase = np.empty(max_steps, dtype=np.int64)  # and the phase of that period
+    n_track = 0
     for k in range(max_steps):
         now_us = plant.now_us
         if fault_at_us is not None and fault_z0 is None and now_us >= fault_at_us:
             veh.set_fault(opt.fault, source="fly")
             fault_z0 = float(plant.state[2])
+        track_pos[n_track] = plant.state[0:3]
         veh.control_step()
+        track_phase[n_track] = phase_code(None if veh.setpoint is None else veh.setpoint.phase)
+        n_track += 1
         for ev in veh.pop_events():
             if ev.kind == EventKind.MISSION_COMPLETE:
                 mission_complete = True
@@ -253,11 +267,7 @@ def fly(
     phase = np.array([str(p) for p in tr_phase])
     seq = np.array([-1 if q is None else q for q in tr_seq])
     dist = path_distance_m(pos, path)
-    on_square = phase == str(Phase.WAYPOINT)
-    airborne = pos[:, 2] > 0.3
-    tracking_rmse = float(np.sqrt(np.mean(dist[on_square] ** 2))) if on_square.any() else math.nan
-    max_track = float(np.max(dist[on_square])) if on_square.any() else math.nan
-    max_dev = float(np.max(dist[airborne])) if airborne.any() else math.nan
+    figures = tracking_figures(track_pos[:n_track], track_phase[:n_track], path)
     landing_error = float(np.linalg.norm(plant.state[0:2] - path[-1, 0:2]))
     hover_r = None
     hover_w0 = None
@@ -305,9 +315,7 @@ def fly(
             k: round(v, 4) for k, v in dataclasses.asdict(veh.impact).items()},
         sim_time_s=plant.now_us * 1e-6,
         wall_time_s=wall,
-        tracking_rmse_m=tracking_rmse,
-        max_tracking_error_m=max_track,
-        max_path_deviation_m=max_dev,
+        tracking=figures,
         landing_error_m=landing_error,
         hover_yaw_rate_rad_s=hover_r,
         r_star_rad_s=r_star,

@@ -37,8 +37,16 @@ from cvpp_sitl.model.sensors import StateSensors
 
 from . import commands as lc
 from .commander import Commander, CommanderConfig, Decision
-from .mission import ExecutorConfig, MissionEvent, Phase, Setpoint, VehicleView
+from .mission import (
+    ExecutorConfig,
+    MissionEvent,
+    Phase,
+    Setpoint,
+    VehicleView,
+    planned_path_enu_m,
+)
 from .snapshot import VehicleSnapshot
+from .tracking import phase_code
 from .vocabulary import LandedState
 
 
@@ -142,6 +150,8 @@ class SimVehicle:
         self.kicks = tuple(kicks)
         self.recorder = recorder
         self.setpoint: Setpoint | None = None
+        #: the planned path of the last accepted mission (M, 3) ENU [m] (tracking figures)
+        self.planned_path_enu_m: np.ndarray | None = None
         self._sp_us = 0
         self._k = 0  # control steps done
         self._ref_div = hz // self.options.reference_hz
@@ -218,12 +228,19 @@ class SimVehicle:
         "mavlink", "fly", the file a ``--mission`` came from).
         """
         decision = self.commander.handle(cmd, self.now_us, self.view(), self.prearm_failure())
-        if (isinstance(cmd, lc.MissionUploaded) and self.recorder is not None
-                and decision is not None and decision.result == 0):  # MAV_RESULT_ACCEPTED
-            self.recorder.write(self.recorder.topic("/mission/items"), self.now_us, {
-                "source": source, "link": cmd.origin.link_id, "items": [
-                    {k: (None if isinstance(v, float) and math.isnan(v) else v)
-                     for k, v in asdict(item).items()} for item in cmd.items]})
+        if (isinstance(cmd, lc.MissionUploaded) and decision is not None
+                and decision.result == 0):  # MAV_RESULT_ACCEPTED
+            # The path the mission plans from where the vehicle thinks it is (tracking figures).
+            start = self.est.est[0, E_POS].copy()
+            start[2] = max(0.0, start[2])
+            self.planned_path_enu_m = planned_path_enu_m(
+                cmd.items, self.home, start, self.commander.executor_config.rtl_altitude_m)
+            if self.recorder is not None:
+                self.recorder.write(self.recorder.topic("/mission/items"), self.now_us, {
+                    "source": source, "link": cmd.origin.link_id, "items": [
+                        {k: (None if isinstance(v, float) and math.isnan(v) else v)
+                         for k, v in asdict(item).items()} for item in cmd.items],
+                    "path_enu_m": self.planned_path_enu_m.tolist()})
         return decision
 
     def set_fault(self, fault: FaultSpec | None, source: str = "") -> FaultSpec | None:
@@ -331,8 +348,10 @@ class SimVehicle:
         rec.write(self._t_est, now_us, (*e[0, 0:6].tolist(), *self.est.euler[0].tolist(),
                                         *e[0, 10:13].tolist()))
         yaw = self._yaw_ref[0]
+        sp = self.setpoint
         rec.write(self._t_sp, now_us, (*self._pos_ref[0].tolist(), *self._vel_ref[0].tolist(),
-                                       float(yaw)))
+                                       float(yaw), phase_code(None if sp is None else sp.phase),
+                                       -1 if sp is None or sp.seq is None else int(sp.seq)))
         s = self.plant.state
         if self._k % self._rstar_div == 0:
             f = self.ctl.fault

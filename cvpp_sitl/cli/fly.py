@@ -173,9 +173,10 @@ def format_text(s: dict) -> str:
            f"; hit the ground at {s['impact']['down_speed_m_s']:.1f} m/s down, "
            f"{s['impact']['horizontal_speed_m_s']:.1f} m/s sideways, tilted "
            f"{s['impact']['tilt_rad']:.2f} rad"),
-        f"tracking on the legs RMSE {f(s['tracking_rmse_m'], '.3f')} m, "
-        f"max {f(s['max_tracking_error_m'], '.3f')} m; whole flight max "
-        f"{f(s['max_path_deviation_m'], '.3f')} m",
+        f"tracking on the legs RMSE {f(s['tracking_rmse_m'], '.3f')} m horizontal, "
+        f"{f(s['tracking_rmse_3d_m'], '.3f')} m 3-D; max {f(s['max_tracking_error_m'], '.3f')} "
+        f"/ {f(s['max_tracking_error_3d_m'], '.3f')} m; whole flight max "
+        f"{f(s['max_path_deviation_m'], '.3f')} / {f(s['max_path_deviation_3d_m'], '.3f')} m",
         f"hover yaw rate       {f(s['hover_yaw_rate_rad_s'], '+.4f')} rad/s   "
         f"predicted r* {f(s['r_star_rad_s'], '+.4f')} rad/s (eq. (14))",
     ]

@@ -491,6 +491,7 @@ def summarize(path: str | os.PathLike) -> dict[str, Any]:
         "faults": [{"t_s": t * 1e-6, **v} for t, v in log.json_messages("/fault")],
         "mission": _mission_summary(log),
         "tracking": _tracking(log),
+        "setpoint_error": _setpoint_error(log),
         "yaw_rate": _yaw_rate(log),
     }
     return out
@@ -525,7 +526,9 @@ def _hold(t_query: np.ndarray, t_src: np.ndarray, values: np.ndarray) -> tuple[n
     return values[np.clip(idx, 0, None)], valid
 
 
-def _tracking(log: Log) -> dict[str, Any] | None:
+def _setpoint_error(log: Log) -> dict[str, Any] | None:
+    """True position minus the (held) moving setpoint, every /plant/state sample: the lag of the
+    reference included, take-off and landing too. Not the tracking figure of ``fly``."""
     state, sp = log.arrays("/plant/state"), log.arrays("/setpoint")
     if not state or not sp or len(sp["now_us"]) == 0 or "pos_enu_m" not in state:
         return None
@@ -544,6 +547,27 @@ def _tracking(log: Log) -> dict[str, Any] | None:
         "max_error_m": float(norm.max()),
         "final_error_m": float(norm[-1]),
     }
+
+
+def _tracking(log: Log) -> dict[str, Any] | None:
+    """``fly``'s tracking figures (:func:`cvpp_sitl.autopilot.tracking.tracking_figures`): the
+    true position at each /setpoint time against the planned path of the last /mission/items.
+
+    None for a log without a planned path or without the setpoint's phase (older logs)."""
+    from cvpp_sitl.autopilot.tracking import tracking_figures
+
+    items = log.json_messages("/mission/items")
+    path = items[-1][1].get("path_enu_m") if items and isinstance(items[-1][1], dict) else None
+    state, sp = log.arrays("/plant/state"), log.arrays("/setpoint")
+    if not path or not state or not sp or "phase" not in sp or "pos_enu_m" not in state:
+        return None
+    idx = np.searchsorted(state["now_us"], sp["now_us"])
+    idx_c = np.clip(idx, 0, len(state["now_us"]) - 1)
+    exact = state["now_us"][idx_c] == sp["now_us"]  # the state at the start of the period
+    if not exact.any():
+        return None
+    return tracking_figures(state["pos_enu_m"][idx_c[exact]], sp["phase"][exact],
+                            np.asarray(path, dtype=float))
 
 
 def _yaw_rate(log: Log) -> dict[str, Any] | None:
@@ -603,9 +627,19 @@ def format_info(info: dict[str, Any]) -> str:
     tr = info["tracking"]
     if tr:
         lines.append(
-            f"tracking: rmse {tr['rmse_m']:.3f} m (xy {tr['rmse_xy_m']:.3f} m, "
-            f"z {tr['rmse_z_m']:.3f} m), max {tr['max_error_m']:.3f} m, final "
-            f"{tr['final_error_m']:.3f} m over {tr['samples']:,} samples"
+            f"tracking on the legs (as fly): RMSE {tr['tracking_rmse_m']:.3f} m horizontal, "
+            f"{tr['tracking_rmse_3d_m']:.3f} m 3-D; max {tr['max_tracking_error_m']:.3f} m / "
+            f"{tr['max_tracking_error_3d_m']:.3f} m; whole flight max "
+            f"{tr['max_path_deviation_m']:.3f} m / {tr['max_path_deviation_3d_m']:.3f} m over "
+            f"{tr['tracking_samples']:,} samples on the legs"
+        )
+    se = info["setpoint_error"]
+    if se:
+        lines.append(
+            f"setpoint error (true minus moving setpoint, whole log): rmse {se['rmse_m']:.3f} m "
+            f"(xy {se['rmse_xy_m']:.3f} m, z {se['rmse_z_m']:.3f} m), max "
+            f"{se['max_error_m']:.3f} m, final {se['final_error_m']:.3f} m over "
+            f"{se['samples']:,} samples"
         )
     yr = info["yaw_rate"]
     if yr:

@@ -283,6 +283,8 @@ CATALOGUE: dict[str, TopicSpec] = {
             ("pos_enu_m", "float64", 3, "position setpoint, world ENU [m]"),
             ("vel_ff_enu_m_s", "float64", 3, "velocity feed-forward, world ENU [m/s]"),
             ("yaw_rad", "float64", 1, "yaw setpoint (ignored while a propeller is stuck) [rad]"),
+            ("phase", "uint8", 1, "executor phase (autopilot.tracking.PHASE_CODES), 255 none"),
+            ("seq", "int32", 1, "mission item the setpoint belongs to, -1 none"),
         ),
         _cdr(
             "/loop/timing",
@@ -1416,6 +1418,8 @@ def bench_recorder(n: int = 50_000, mix: bool = True) -> float:
                     vals[-2:] = [False, 0]
                 elif name in ("/controller/output", "/loop/timing"):
                     vals[-1] = 1
+                elif name == "/setpoint":
+                    vals[-2:] = [1, 2]  # phase, seq
                 calls.append((name, now_us, tuple(vals)))
         step += 1
     count = sum(3 if name == "pose" else 1 for name, _, _ in calls)
