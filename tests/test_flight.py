@@ -208,3 +208,18 @@ def test_the_square_the_tools_fly_is_the_repository_mission():
 
     assert SQUARE_PLAN == ROOT / "missions" / "square.plan"
     assert SQUARE_PLAN.is_file()
+
+
+def test_a_hover_hold_shorter_than_the_spin_up_warns(capsys):
+    # Experiment 1 spins up with τ = Iz/(k_γ |r*|) = 0.25/(0.05 · 0.2393) = 20.9 s: a 15 s hold
+    # measures r long before it reaches r*; fly must say so instead of printing it beside r*.
+    assert cli(["fly", str(ROOT / "missions" / "square.plan"), "--stuck-prop", "1",
+                "--stuck-angle", "0.18", "--hover-s", "15", "--no-log", "--json"]) == 0
+    out = capsys.readouterr()
+    import json
+
+    s = json.loads(out.out)
+    assert s["spin_up_time_constant_s"] == pytest.approx(20.9, abs=0.05)
+    assert s["hover_yaw_rate_converged"] is False
+    assert s["hover_s_needed"] > 45
+    assert "has not converged" in out.err and "--hover-s" in out.err

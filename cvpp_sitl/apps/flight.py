@@ -271,6 +271,7 @@ def fly(
     landing_error = float(np.linalg.norm(plant.state[0:2] - path[-1, 0:2]))
     hover_r = None
     hover_w0 = None
+    window_start_s = None
     if hold_seq is not None:
         in_hold = (seq == hold_seq) & (phase == str(Phase.LOITER))
         if in_hold.any():
@@ -278,9 +279,12 @@ def fly(
             window = in_hold & (t >= t_end - opt.yaw_window_s)
             hover_r = float(np.mean(rates[window, 2]))
             hover_w0 = float(np.mean(states[window, pl.OMEGA0]))
+            window_start_s = float(t[window][0])
     ctl = veh.ctl
     w0_final = ctl.omega0_target_rad_s
     r_star = None if ctl.fault is None else r_star_for(vehicle, ctl.fault, w0_final)
+    spin = spin_up_check(vehicle, r_star, t, pos[:, 2], opt.fault_at_s, window_start_s,
+                         opt.hover_s)
     fault_loss = None if fault_z0 is None else max(0.0, fault_z0 - fault_zmin)
     f = ctl.fault
     options = {
@@ -300,6 +304,7 @@ def fly(
         "physics_hz": sim.physics_hz,
         "hover_s": opt.hover_s,
         "seed": opt.seed,
+        **spin,
     }
     trace = {
         "t_s": t, "pos_enu_m": pos, "ref_enu_m": np.array(tr_ref),
@@ -326,6 +331,43 @@ def fly(
         log_path=None if recorder is None or getattr(recorder, "path", None) is None
         else str(recorder.path),
     )
+
+
+#: The hover yaw rate counts as converged when the tanh spin-up law leaves it within this share
+#: of r* at the start of the measuring window.
+SPIN_UP_TOLERANCE = 0.02
+
+
+def spin_up_check(vehicle: VehicleParams, r_star: float | None, t_s: np.ndarray,
+                  z_m: np.ndarray, fault_at_s: float | None, window_start_s: float | None,
+                  hover_s: float) -> dict:
+    """Has the yaw rate had time to reach r* before the hover window? (docs/controller.md §4)
+
+    Without feedback on yaw, r obeys Iz ṙ = u4* − k_γ r|r|: from r = 0 it follows
+    r* tanh(t/τ) with τ = Iz/(k_γ |r*|) (21 s for experiment 1). The spin starts when the
+    vehicle leaves the ground with the fault in force (friction holds it on the ground). Returns
+    ``spin_up_time_constant_s``, ``hover_yaw_rate_converged`` (None when not applicable) and
+    ``hover_s_needed`` (the hold that would leave it within ``SPIN_UP_TOLERANCE`` of r*).
+    """
+    out = {"spin_up_time_constant_s": None, "hover_yaw_rate_converged": None,
+           "hover_s_needed": None}
+    if r_star is None or not math.isfinite(r_star) or r_star == 0.0:
+        return out
+    kg = vehicle.drag_rotational_n_m_s2
+    if kg <= 0.0:
+        return out
+    tau = vehicle.inertia_z_kg_m2 / (kg * abs(r_star))
+    out["spin_up_time_constant_s"] = round(tau, 3)
+    if window_start_s is None:
+        return out
+    start = fault_at_s or 0.0
+    airborne = (t_s >= start) & (z_m > 0.05)
+    spin_start = float(t_s[airborne][0]) if airborne.any() else start
+    need = math.atanh(1.0 - SPIN_UP_TOLERANCE) * tau  # time the spin needs before the window
+    elapsed = window_start_s - spin_start
+    out["hover_yaw_rate_converged"] = bool(elapsed >= need)
+    out["hover_s_needed"] = round(hover_s + max(0.0, need - elapsed), 1)
+    return out
 
 
 def square_realtime_factor(recorder: bool = True, path: str | None = None) -> float:

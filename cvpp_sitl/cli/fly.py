@@ -148,6 +148,11 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         plot_flight(result, args.plot)
     summary = result.summary()
+    if summary.get("hover_yaw_rate_converged") is False:
+        print(f"cvpp-sitl fly: warning: the yaw rate has not converged to r* in the hover hold "
+              f"(spin-up time constant Iz/(k_gamma |r*|) = "
+              f"{summary['spin_up_time_constant_s']:.1f} s): the measured hover yaw rate is not "
+              f"r*; use --hover-s {summary['hover_s_needed']:g} or more", file=sys.stderr)
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
@@ -178,7 +183,9 @@ def format_text(s: dict) -> str:
         f"/ {f(s['max_tracking_error_3d_m'], '.3f')} m; whole flight max "
         f"{f(s['max_path_deviation_m'], '.3f')} / {f(s['max_path_deviation_3d_m'], '.3f')} m",
         f"hover yaw rate       {f(s['hover_yaw_rate_rad_s'], '+.4f')} rad/s   "
-        f"predicted r* {f(s['r_star_rad_s'], '+.4f')} rad/s (eq. (14))",
+        f"predicted r* {f(s['r_star_rad_s'], '+.4f')} rad/s (eq. (14))"
+        + (" NOT CONVERGED (hold too short, see the warning)"
+           if s.get("hover_yaw_rate_converged") is False else ""),
     ]
     if s["fault_altitude_loss_m"] is not None:
         lines.append(f"altitude lost at the fault {s['fault_altitude_loss_m']:.3f} m")
