@@ -245,7 +245,7 @@ def test_estimate_is_truth_without_noise():
     est = Estimator(V, NoiseParams(), control_hz=250)
     sensors = StateSensors(NoiseParams())
     est.set_fault(FaultSpec(1, 0.18))
-    est.reset(p.state[None])
+    est.command(p.inputs[None, pl.U_PITCH_CMD])  # what the servos were told
     for k in range(50):
         for _ in range(4):
             p.step()
@@ -259,7 +259,7 @@ def test_estimate_beats_the_raw_measurements_with_noise():
     est = Estimator(V, noise, control_hz=250)
     sensors = StateSensors(noise, rng=np.random.default_rng(7))
     est.set_fault(FaultSpec(1, 0.18))
-    est.reset(p.state[None])
+    est.command(p.inputs[None, pl.U_PITCH_CMD])
     meas_err, est_err, rate_meas, rate_est = [], [], [], []
     for k in range(1000):
         for _ in range(4):
@@ -294,7 +294,7 @@ def test_servo_model_reports_the_rate_limit():
     p = _hover_plant()
     est = Estimator(V, NoiseParams(), control_hz=250)
     est.set_fault(FaultSpec(1, 0.18))
-    est.reset(p.state[None])
+    est.command(p.inputs[None, pl.U_PITCH_CMD])
     from cvpp_sitl.control.estimator import E_SERVO_LIMITED
 
     sensors = StateSensors(NoiseParams())

@@ -166,7 +166,9 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
     sensors = StateSensors(noise, n=n, rng=rng)
     est = Estimator(vehicle, noise, n=n, control_hz=control_hz)
     est.set_fault(fault)
-    est.reset(plant.states)
+    # The estimator starts from its first measurement (not the true state), its servo model at
+    # the trim the servos were last commanded to.
+    est.command(states[:, pl.PITCH])
     target = np.zeros((n, 3))
     zero = np.zeros((n, 3))
     yaw = np.full(n, math.nan)

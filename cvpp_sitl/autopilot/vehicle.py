@@ -144,7 +144,6 @@ class SimVehicle:
         self.sensors = StateSensors(self.sim.noise, n=1, rng=self.rng)
         self.est = Estimator(self.vehicle, self.sim.noise, n=1, control_hz=hz,
                              config=estimator_config)
-        self.est.reset(self.plant.state[None])
         self.commander = Commander(home, commander_config, executor_config)
         self.wind = WindModel(self.sim.wind, self.sim.dt_s) if self.sim.wind.enabled else None
         self.kicks = tuple(kicks)

@@ -26,7 +26,6 @@ from dataclasses import dataclass, fields
 import numba
 import numpy as np
 
-from cvpp_sitl.model import plant as pl
 from cvpp_sitl.model.params import FaultSpec, NoiseParams, VehicleParams
 from cvpp_sitl.model.quaternion import qexp, qlog, qmul
 from cvpp_sitl.model.sensors import M_OMEGA0, M_ON_GROUND, NM
@@ -260,6 +259,7 @@ class Estimator:
         self._fs = np.zeros((n, NF))
         self._cmd = np.zeros((n, 4))
         self._last_us: int | None = None
+        self._initialized = False  # the first update starts from its measurement
         self._stuck = -1
         self._c = 0.0
         # Compile (or load from numba's cache) the kernel now, not in the first update.
@@ -279,16 +279,38 @@ class Estimator:
                 raise ValueError("the estimator needs the stuck angle (FaultSpec.angle_rad)")
             self._stuck, self._c = fault.prop - 1, float(fault.angle_rad)
 
-    def reset(self, plant_states: np.ndarray) -> None:
-        """Start the filter at the given plant states (N, NX) (as a converged filter would be)."""
-        s = np.atleast_2d(plant_states)
-        self._fs[:, 0:13] = s[:, 0:13]
-        self._fs[:, E_OMEGA0] = s[:, pl.OMEGA0]
-        self._fs[:, E_ON_GROUND] = s[:, pl.ON_GROUND]
-        self._fs[:, F_PITCH:F_PITCH + 4] = s[:, pl.PITCH]
-        self._cmd[:] = s[:, pl.PITCH]
-        self.est[:] = self._fs[:, :NE]
+    def reset(self) -> None:
+        """Forget the estimate: the next :meth:`update` starts from its own measurement.
+
+        The filter never starts from the plant's state (it has none): the first update takes
+        the measured position, velocity, attitude and rates as they are, and the servo model
+        starts at the pitch commands given to :meth:`command` before it (what the servos were
+        last told, zero after power-up).
+        """
+        self._initialized = False
         self._last_us = None
+
+    def _start_from(self, meas: np.ndarray) -> None:
+        """The first estimate: the measurement itself (attitude normalised), servos at command."""
+        f = self._fs
+        f[:, 0:13] = meas[:, 0:13]  # position, velocity, attitude, rates (same layout, M_*)
+        f[:, 6:10] /= np.linalg.norm(f[:, 6:10], axis=1, keepdims=True)
+        f[:, E_OMEGA0] = meas[:, M_OMEGA0]
+        f[:, E_ON_GROUND] = meas[:, M_ON_GROUND]
+        f[:, E_SERVO_LIMITED] = 0.0
+        lim = self.vehicle.pitch_limit_rad
+        f[:, F_PITCH:F_PITCH + 4] = np.clip(self._cmd, -lim, lim)
+        if self._stuck >= 0:
+            f[:, F_PITCH + self._stuck] = self._c
+        self.est[:] = f[:, :NE]
+        q = f[:, 6:10]
+        self.euler[:] = np.stack([
+            np.arctan2(2 * (q[:, 0] * q[:, 1] + q[:, 2] * q[:, 3]),
+                       1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2)),
+            np.arcsin(np.clip(2 * (q[:, 0] * q[:, 2] - q[:, 3] * q[:, 1]), -1, 1)),
+            np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]),
+                       1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))], axis=1)
+        self._initialized = True
 
     def command(self, pitch_cmd_rad: np.ndarray) -> None:
         """The pitch commands (N, 4) [rad] sent to the servos after this update."""
@@ -296,6 +318,10 @@ class Estimator:
 
     def update(self, now_us: int, meas: np.ndarray) -> np.ndarray:
         """Filter one measurement of each vehicle (N, NM); returns est (N, NE)."""
+        if not self._initialized:
+            self._start_from(meas)
+            self._last_us = now_us
+            return self.est
         if self._last_us is None:
             dt = self.dt_s
         else:
