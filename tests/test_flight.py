@@ -189,16 +189,15 @@ def test_fly_cli_refuses_bad_input():
 
 
 def test_a_flight_that_ends_in_the_ground_is_reported_as_a_crash():
-    # Propeller 1 stuck at 0.30 rad leaves the opposite propeller 0.014 rad of headroom; with the
-    # paper's 20 dB noise it cannot hold the attitude and flies into the ground.
+    # Propeller 1 stuck at 0.05 rad at ω0 = 707.7 rad/s puts the free pair's trim 0.015 rad from
+    # α_sat: no thrust margin, it flies into the ground (docs/controller.md, "Where it fails").
     from cvpp_sitl.autopilot.mission import load_mission
-    from cvpp_sitl.model.params import NoiseParams
 
-    result = fly(load_mission("missions/square.plan"),
-                 sim=SimParams(control_hz=250, noise=NoiseParams(snr_db=20.0)),
-                 options=FlightOptions(fault=FaultSpec(1, 0.30), omega0=707.7))
+    result = fly(load_mission("missions/square.plan"), sim=SimParams(control_hz=250),
+                 options=FlightOptions(fault=FaultSpec(1, 0.05), omega0=707.7, hover_s=0.0))
     assert result.crashed
     assert not result.landed and not result.mission_complete
+    assert result.impact["down_speed_m_s"] > 3.0  # reported with how it hit the ground
 
 
 def test_the_square_the_tools_fly_is_the_repository_mission():

@@ -10,12 +10,13 @@ commands, and the plant runs the physics steps of the period. The recorder gets 
 actuator state every physics step, every controller output, estimate and setpoint, the mission
 events and the fault; the caller adds the run's options as metadata.
 
-The vehicle starts disarmed at rest on the ground at home; ``fly`` uploads the mission, arms and
-starts it at t = 0, as a ground station would; the commander disarms after the landing. A fault
-is present from the start (the paper's experiments) or injected at ``fault_at_s``. ``hover_s`` > 0
-inserts a hover hold of that length after the take-off (a LOITER_TIME item): the hover yaw rate
-is measured there (mean of the true body rate r over the last ``yaw_window_s`` of the hold) and
-compared with r* of eq. (14).
+The vehicle starts disarmed at rest on the ground at home; ``fly`` uploads the mission, waits for
+the pre-arm checks (the estimator converging from its first measurements: 0.8 s with the paper's
+20 dB noise, none without noise), then arms and starts it, as a ground station would; the
+commander disarms after the landing. A fault is present from the start (the paper's
+experiments) or injected at ``fault_at_s``. ``hover_s`` > 0 inserts a hover hold of that length
+after the take-off (a LOITER_TIME item): the hover yaw rate is measured there (mean of the true
+body rate r over the last ``yaw_window_s`` of the hold) and compared with r* of eq. (14).
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ class FlightOptions:
     fault_window_s: float = 5.0  # altitude loss measured over this long after injection
     executor_hz: int = 50
     max_time_s: float = 600.0
+    align_timeout_s: float = 60.0  # wait at most this long on the ground for the pre-arm checks
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -206,6 +208,13 @@ def fly(
     path = veh.planned_path_enu_m  # the same path log info reads from /mission/items
     if opt.fault is not None and opt.fault_at_s is None:
         veh.set_fault(opt.fault, source="fly")
+    # As a ground station would: wait (disarmed, on the ground) until the pre-arm checks pass,
+    # i.e. the estimator has converged from its first measurements.
+    wait_steps = round(opt.align_timeout_s * sim.control_hz)
+    for _ in range(wait_steps):
+        if veh.prearm_failure() is None:
+            break
+        veh.control_step()
     for cmd in (lc.Arm(origin=origin), lc.MissionStart(origin=origin)):
         decision = veh.handle(cmd)
         if decision is None or decision.result != 0:  # MAV_RESULT_ACCEPTED

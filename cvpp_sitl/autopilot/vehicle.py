@@ -144,6 +144,8 @@ class SimVehicle:
         self.sensors = StateSensors(self.sim.noise, n=1, rng=self.rng)
         self.est = Estimator(self.vehicle, self.sim.noise, n=1, control_hz=hz,
                              config=estimator_config)
+        # Boot: the flight controller samples its sensors once and starts its estimate there.
+        self.est.update(self.plant.now_us, self.sensors.sample(self.plant.state.reshape(1, pl.NX)))
         self.commander = Commander(home, commander_config, executor_config)
         self.wind = WindModel(self.sim.wind, self.sim.dt_s) if self.sim.wind.enabled else None
         self.kicks = tuple(kicks)
@@ -192,6 +194,8 @@ class SimVehicle:
             return "plant state is not finite"
         if not np.all(np.isfinite(self.est.est)):
             return "estimator not healthy"
+        if not self.est.aligned:
+            return "estimator still aligning (converging from its first measurements)"
         return self._fault_facts()["prearm"]
 
     def _fault_facts(self) -> dict:

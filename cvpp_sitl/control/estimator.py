@@ -60,30 +60,47 @@ class EstimatorConfig:
                 raise ValueError(f"estimator {f.name} must be a finite number > 0, got {v!r}")
 
 
-def steady_state_gain(dt_s: float, accel_std: float, pos_std: float,
-                      vel_std: float) -> np.ndarray:
-    """Steady-state Kalman gain (2, 2) of x' = v, v' = a + w, measuring both x and v.
+def gain_sequence(dt_s: float, accel_std: float, pos_std: float, vel_std: float,
+                  tol: float = 1e-13) -> np.ndarray:
+    """Kalman gains (n, 2, 2) of x' = v, v' = a + w, measuring both x and v, from the start.
 
-    Discrete white-noise acceleration model: Q = σ_a² G Gᵀ, G = (dt²/2, dt). With no
+    Discrete white-noise acceleration model: Q = σ_a² G Gᵀ, G = (dt²/2, dt). The filter starts
+    from one measurement (P0 = R) and the gains run to their steady state (the last entry):
+    the estimate averages the first measurements as fast as it optimally can. With no
     measurement noise the gain is the identity (the estimate is the measurement).
     """
     if pos_std == 0.0 and vel_std == 0.0:
-        return np.eye(2)
+        return np.eye(2)[None]
     F = np.array([[1.0, dt_s], [0.0, 1.0]])
     G = np.array([[0.5 * dt_s * dt_s], [dt_s]])
     Q = accel_std**2 * (G @ G.T)
     R = np.diag([max(pos_std, 1e-12) ** 2, max(vel_std, 1e-12) ** 2])
-    P = np.diag([pos_std**2 + 1e-12, vel_std**2 + 1e-12])
+    P = R.copy()  # after the first measurement, which the filter starts from
+    gains = []
     K = np.eye(2)
-    for _ in range(100_000):
+    for _ in range(200_000):
         Pm = F @ P @ F.T + Q
         K_new = Pm @ np.linalg.inv(Pm + R)
         P = (np.eye(2) - K_new) @ Pm
-        if np.max(np.abs(K_new - K)) < 1e-13:
-            K = K_new
+        gains.append(K_new)
+        if np.max(np.abs(K_new - K)) < tol:
             break
         K = K_new
-    return K
+    return np.ascontiguousarray(gains)
+
+
+def updates_to_align(gains: np.ndarray, factor: float = 1.5) -> int:
+    """Updates after which the filter started from one measurement is within ``factor`` of its
+    steady-state accuracy: its first gain entry (the position or angle weight, which equals
+    that variance over the measurement's) falls within ``factor`` of the steady value."""
+    k00 = gains[:, 0, 0]
+    return int(np.argmax(k00 <= factor * k00[-1]))
+
+
+def steady_state_gain(dt_s: float, accel_std: float, pos_std: float,
+                      vel_std: float) -> np.ndarray:
+    """Steady-state Kalman gain (2, 2) (the last of :func:`gain_sequence`)."""
+    return gain_sequence(dt_s, accel_std, pos_std, vel_std)[-1]
 
 
 # Kernel parameters.
@@ -249,11 +266,18 @@ class Estimator:
         p[P_KB], p[P_KG] = v.drag_linear_n_s2_m2, v.drag_rotational_n_m_s2
         p[P_YAWF] = v.yaw_moment_factor
         self._p = p
-        self.gain_translation = steady_state_gain(
+        # Gains from the start (one measurement) to the steady state, per update (gain_sequence).
+        self._gains_translation = gain_sequence(
             self.dt_s, self.config.accel_noise_m_s2, self.sigma["pos_m"], self.sigma["vel_m_s"])
-        self.gain_rotation = steady_state_gain(
+        self._gains_rotation = gain_sequence(
             self.dt_s, self.config.angular_accel_noise_rad_s2, self.sigma["angle_rad"],
             self.sigma["rate_rad_s"])
+        self.gain_translation = self._gains_translation[-1]  # steady state
+        self.gain_rotation = self._gains_rotation[-1]
+        self._k = 0  # updates since the start
+        #: updates before the estimate is within 1.5x of its steady-state variance (pre-arm)
+        self.align_updates = max(updates_to_align(self._gains_translation),
+                                 updates_to_align(self._gains_rotation))
         self.est = np.zeros((n, NE))
         self.euler = np.zeros((n, 3))
         self._fs = np.zeros((n, NF))
@@ -289,6 +313,12 @@ class Estimator:
         """
         self._initialized = False
         self._last_us = None
+        self._k = 0
+
+    @property
+    def aligned(self) -> bool:
+        """True once the estimate has converged from its measured start (a pre-arm check)."""
+        return self._initialized and self._k >= self.align_updates
 
     def _start_from(self, meas: np.ndarray) -> None:
         """The first estimate: the measurement itself (attitude normalised), servos at command."""
@@ -327,6 +357,10 @@ class Estimator:
         else:
             dt = min(max((now_us - self._last_us) * 1e-6, 0.0), 0.1)
         self._last_us = now_us
-        filter_kernel(meas, self._fs, self._cmd, self._p, self.gain_translation,
-                      self.gain_rotation, self._stuck, self._c, dt, self.est, self.euler)
+        k = self._k
+        self._k += 1
+        kt = self._gains_translation[min(k, len(self._gains_translation) - 1)]
+        ka = self._gains_rotation[min(k, len(self._gains_rotation) - 1)]
+        filter_kernel(meas, self._fs, self._cmd, self._p, kt, ka, self._stuck, self._c, dt,
+                      self.est, self.euler)
         return self.est
