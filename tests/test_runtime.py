@@ -24,6 +24,15 @@ def runtime():
     return Runtime(RunConfig(links=("udpin:127.0.0.1:0",), speedup=0.0))
 
 
+def ready(rt, max_s=30.0):
+    """Step until the pre-arm checks pass (the navigation filter aligned), as a GCS waits."""
+    for _ in range(round(max_s * rt.vehicle.sim.control_hz)):
+        if rt.vehicle.prearm_failure() is None:
+            return rt
+        rt.step()
+    raise AssertionError(f"not ready: {rt.vehicle.prearm_failure()}")
+
+
 def capture(rt):
     sent = []
     rt._send = lambda out: sent.extend(out)  # what would go to the sockets
@@ -117,6 +126,7 @@ def test_reboot_keeps_the_mission_and_refuses_while_armed(runtime):
     feed(runtime, cmd_long(mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1))
     assert results(sent, mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN) == [mav.MAV_RESULT_ACCEPTED]
     assert runtime.vehicle.now_us == t_us and len(runtime.vehicle.commander.mission) == 7
+    ready(runtime)
     feed(runtime, cmd_long(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1))
     sent.clear()
     feed(runtime, mav.MAVLink_command_long_message(
@@ -131,6 +141,7 @@ def test_gcs_failsafe_through_the_runtime_on_simulated_time():
                            params={"FS_GCS_ENABLE": 1, "FS_GCS_TIMEOUT": 3.0}))
     sent = capture(rt)
     heartbeat = mav.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)
+    ready(rt)
     feed(rt, heartbeat)
     feed(rt, cmd_long(mav.MAV_CMD_DO_SET_MODE, 1, 4))
     feed(rt, cmd_long(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1))

@@ -64,6 +64,7 @@ class FlightOptions:
     executor_hz: int = 50
     max_time_s: float = 600.0
     align_timeout_s: float = 60.0  # wait at most this long on the ground for the pre-arm checks
+    sensors: str = "avionics"  # or "state": the paper's full-state model (VehicleOptions)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -199,7 +200,8 @@ def fly(
     exec_cfg = executor_config or ExecutorConfig()
     veh = SimVehicle(
         vehicle, sim, home=home,
-        options=VehicleOptions(omega0=opt.omega0, reference_hz=opt.executor_hz, seed=opt.seed),
+        options=VehicleOptions(omega0=opt.omega0, reference_hz=opt.executor_hz, seed=opt.seed,
+                               sensors=opt.sensors),
         gains=gains, controller_config=controller_config, estimator_config=estimator_config,
         executor_config=exec_cfg, recorder=recorder,
     )

@@ -84,6 +84,23 @@ class VehicleSnapshot:
     gps_ok: bool = True
     throttle_pct: float = 0.0
     time_unix_us: int = 0  # 0 = unknown (no clock in the core); SYSTEM_TIME sends it as is
+    # --- sensors, estimate and simulator truth (issue 10) -----------------------------------
+    # The fields above are the onboard estimate, as a flight controller reports it; the
+    # simulator's truth goes out separately (SIMSTATE, as ArduPilot SITL). None = not available.
+    true_pos_enu_m: Vec3 | None = None
+    true_euler_rad: Vec3 | None = None
+    true_body_rates_flu_rad_s: Vec3 | None = None
+    true_accel_flu_m_s2: Vec3 | None = None  # specific force in the body frame [m/s²]
+    wind_estimate_enu_m_s: Vec3 | None = None  # the onboard wind estimate (WIND)
+    true_wind_enu_m_s: Vec3 | None = None
+    imu_gyro_flu_rad_s: Vec3 | None = None  # the latest IMU sample (SCALED_IMU, RAW_IMU)
+    imu_accel_flu_m_s2: Vec3 | None = None
+    mag_flu_gauss: Vec3 | None = None
+    baro_alt_m: float | None = None  # barometric altitude above the boot level
+    ekf_aligned: bool = True
+    ekf_test_ratios: Vec4 | None = None  # innovation test ratios: velocity, pos_h, pos_v, mag
+    ekf_position_std_m: Vec3 | None = None
+    ekf_velocity_std_m_s: Vec3 | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.now_us, bool) or not isinstance(self.now_us, int) or self.now_us < 0:

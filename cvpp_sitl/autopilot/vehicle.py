@@ -27,9 +27,19 @@ import numba
 import numpy as np
 
 from cvpp_sitl.control.controller import O_LAW, O_PITCH, O_W0, BatchController, ControllerConfig
-from cvpp_sitl.control.estimator import E_ON_GROUND, E_POS, E_VEL, Estimator, EstimatorConfig
+from cvpp_sitl.control.ekf import Ekf, EkfConfig
+from cvpp_sitl.control.estimator import (
+    E_ON_GROUND,
+    E_POS,
+    E_QUAT,
+    E_RATES,
+    E_VEL,
+    Estimator,
+    EstimatorConfig,
+)
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
+from cvpp_sitl.model.avionics import A_BARO_ALT, A_MAG, Avionics, AvionicsParams
 from cvpp_sitl.model.disturbance import Kick, WindModel, kicks_at
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home, enu_to_geodetic
 from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams, WindParams
@@ -49,6 +59,8 @@ from .snapshot import VehicleSnapshot
 from .tracking import phase_code
 from .vocabulary import LandedState
 
+SENSOR_MODELS = ("avionics", "state")
+
 
 @dataclass(frozen=True)
 class VehicleOptions:
@@ -59,8 +71,16 @@ class VehicleOptions:
     pose_hz: int = 50  # Foxglove pose topics
     r_star_hz: int = 10  # /analysis/r_star
     seed: int = 0
+    # What the flight controller measures (docs/sensors.md): "avionics" (default) the IMU, GPS,
+    # barometer and magnetometer of model/avionics.py with the navigation filter control/ekf.py;
+    # "state" the paper's full-state measurement (SimParams.noise: 20 dB with --noise, the truth
+    # without noise) with control/estimator.py, for reproducing the paper.
+    sensors: str = "avionics"
 
     def __post_init__(self) -> None:
+        if self.sensors not in SENSOR_MODELS:
+            raise ValueError(f"sensors must be one of {', '.join(SENSOR_MODELS)}, got "
+                             f"{self.sensors!r}")
         for name in ("reference_hz", "pose_hz", "r_star_hz"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v > 0):
@@ -117,6 +137,8 @@ class SimVehicle:
         gains=None,
         controller_config: ControllerConfig | None = None,
         estimator_config: EstimatorConfig | None = None,
+        avionics: AvionicsParams | None = None,
+        ekf_config: EkfConfig | None = None,
         commander_config: CommanderConfig | None = None,
         executor_config: ExecutorConfig | None = None,
         kicks: tuple[Kick, ...] = (),
@@ -141,11 +163,23 @@ class SimVehicle:
         hz = self.sim.control_hz
         self.ctl = BatchController(self.vehicle, gains, controller_config, n=1,
                                    omega0=self.options.omega0, control_hz=hz)
-        self.sensors = StateSensors(self.sim.noise, n=1, rng=self.rng)
-        self.est = Estimator(self.vehicle, self.sim.noise, n=1, control_hz=hz,
-                             config=estimator_config)
+        self.sensor_model = self.options.sensors
+        if self.sensor_model == "state":
+            self.sensors = StateSensors(self.sim.noise, n=1, rng=self.rng)
+            self.est = Estimator(self.vehicle, self.sim.noise, n=1, control_hz=hz,
+                                 config=estimator_config)
+        else:
+            if self.sim.noise.enabled:
+                raise ValueError("measurement noise as SNR (NoiseParams, --noise) is the paper's "
+                                 "full-state sensor model: use sensors='state' (--sensors state)")
+            self.avionics_params = avionics or AvionicsParams()
+            self.sensors = Avionics(self.avionics_params, n=1, physics_hz=self.sim.physics_hz,
+                                    control_hz=hz, gravity_m_s2=self.vehicle.gravity_m_s2,
+                                    rng=self.rng)
+            self.est = Ekf(self.vehicle, self.avionics_params, n=1,
+                           physics_hz=self.sim.physics_hz, control_hz=hz, config=ekf_config)
         # Boot: the flight controller samples its sensors once and starts its estimate there.
-        self.est.update(self.plant.now_us, self.sensors.sample(self.plant.state.reshape(1, pl.NX)))
+        self._estimate(self.plant.now_us)
         self.commander = Commander(home, commander_config, executor_config)
         self.wind = WindModel(self.sim.wind, self.sim.dt_s) if self.sim.wind.enabled else None
         self.kicks = tuple(kicks)
@@ -195,7 +229,9 @@ class SimVehicle:
         if not np.all(np.isfinite(self.est.est)):
             return "estimator not healthy"
         if not self.est.aligned:
-            return "estimator still aligning (converging from its first measurements)"
+            why = (self.est.alignment_failure() if self.sensor_model == "avionics"
+                   else "converging from its first measurements")
+            return f"estimator still aligning ({why})"
         return self._fault_facts()["prearm"]
 
     def _fault_facts(self) -> dict:
@@ -288,7 +324,7 @@ class SimVehicle:
         """One control period: estimate, reference, control, physics steps."""
         now_us = self.plant.now_us
         rec = self.recorder
-        e = self.est.update(now_us, self.sensors.sample(self.plant.state.reshape(1, pl.NX)))
+        e = self._estimate(now_us)
         if self._k % self._ref_div == 0:
             self.commander.yaw_rad = float(self.est.euler[0, 2])
             sp = self.commander.update(now_us, self.view(), self.last_gcs_heartbeat_us)
@@ -323,6 +359,14 @@ class SimVehicle:
             self.commander.crash(f"Crash: hit the ground at {self.now_us * 1e-6:.2f} s"
                                  + ("" if self.impact is None else f" ({self.impact.text()})"))
 
+    def _estimate(self, now_us: int) -> np.ndarray:
+        """The sensors sample the plant, the estimator filters their measurements only."""
+        states = self.plant.state.reshape(1, pl.NX)
+        if self.sensor_model == "state":
+            return self.est.update(now_us, self.sensors.sample(states))
+        imu, frame = self.sensors.frame(now_us, states)
+        return self.est.update(now_us, imu, frame)
+
     def _physics(self, rec) -> None:
         plant = self.plant
         f = plant.fault
@@ -335,6 +379,8 @@ class SimVehicle:
                 plant.disturb(wind, force, torque)
             before = plant.state.copy() if plant.state[2] < 1.0 and not plant.crashed else None
             s = plant.step()
+            if self.sensor_model == "avionics":  # the IMU samples every physics step
+                self.sensors.imu_step(plant._next.reshape(1, pl.NX), s.reshape(1, pl.NX))
             if before is not None and plant.crashed:
                 self.impact = Impact.of(before)
             if rec is not None:
@@ -384,6 +430,7 @@ class SimVehicle:
         w0_target = self.ctl.omega0_target_rad_s
         cmd = self.plant.inputs[pl.U_PITCH_CMD]
         facts = self._fault_facts()
+        e = self.est.est[0]
         return VehicleSnapshot(
             now_us=self.now_us,
             home=self.home,
@@ -391,11 +438,12 @@ class SimVehicle:
             custom_mode=self.commander.mode,
             failsafe=self.commander.failsafe,
             landed_state=self.landed_state(),
-            pos_enu_m=tuple(s[0:3]),
-            vel_enu_m_s=tuple(s[3:6]),
-            euler_rad=tuple(pl.euler_from_quat(s[pl.QUAT])),
-            quat_wxyz=tuple(s[pl.QUAT]),
-            body_rates_flu_rad_s=tuple(s[pl.RATES]),
+            # the onboard estimate, as a flight controller reports it (truth: sensor_fields)
+            pos_enu_m=tuple(e[E_POS]),
+            vel_enu_m_s=tuple(e[E_VEL]),
+            euler_rad=tuple(self.est.euler[0]),
+            quat_wxyz=tuple(e[E_QUAT]),
+            body_rates_flu_rad_s=tuple(e[E_RATES]),
             pitch_rad=tuple(s[pl.PITCH]),
             pitch_cmd_rad=tuple(cmd),
             pitch_limit_rad=self.vehicle.pitch_limit_rad,
@@ -415,8 +463,41 @@ class SimVehicle:
             prearm_ok=self.prearm_failure() is None,
             throttle_pct=float(np.clip(100.0 * np.mean(np.abs(cmd))
                                        / self.vehicle.pitch_limit_rad, 0.0, 100.0)),
+            **self.sensor_fields(),
             **extra,
         )
+
+    def sensor_fields(self) -> dict:
+        """Truth (for SIMSTATE), the latest sensor samples and the filter's health."""
+        s = self.plant.state
+        prev = self.plant._next  # the state before the last physics step
+        R = pl.rotation_from_quat(s[pl.QUAT])
+        acc_world = ((s[pl.VEL] - prev[pl.VEL]) / self.sim.dt_s
+                     + (0.0, 0.0, self.vehicle.gravity_m_s2))
+        out = {
+            "true_pos_enu_m": tuple(s[pl.POS]),
+            "true_euler_rad": tuple(pl.euler_from_quat(s[pl.QUAT])),
+            "true_body_rates_flu_rad_s": tuple(s[pl.RATES]),
+            "true_accel_flu_m_s2": tuple(R.T @ acc_world),
+            "true_wind_enu_m_s": tuple(self.plant.inputs[pl.U_WIND]),
+        }
+        if self.sensor_model == "avionics":
+            sen, est = self.sensors, self.est
+            last = sen.imu[max(0, sen._k_imu - 1)] if sen._k_imu else sen.imu[-1]
+            out.update(
+                gps_ok=bool(sen.gps_fix),
+                imu_gyro_flu_rad_s=tuple(last[0, 0:3]),
+                imu_accel_flu_m_s2=tuple(last[0, 3:6]),
+                mag_flu_gauss=tuple(sen.frame_out[0, A_MAG]),
+                baro_alt_m=float(sen.frame_out[0, A_BARO_ALT]),
+                ekf_aligned=bool(est.aligned),
+                ekf_test_ratios=tuple(est.ratios[0]),
+                ekf_position_std_m=tuple(est.position_std_m()[0]),
+                ekf_velocity_std_m_s=tuple(est.velocity_std_m_s()[0]),
+            )
+        else:
+            out["ekf_aligned"] = bool(self.est.aligned)
+        return out
 
 
 @numba.njit(cache=True)

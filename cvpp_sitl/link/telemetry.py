@@ -26,6 +26,8 @@ BATTERY_STATUS       1       EXTRA3
 SYSTEM_TIME          1       EXTRA3
 CVPP_STATUS          4       EXTRA3
 HOME_POSITION        0.5     (none; only once home is set)
+SIMSTATE             4       EXTRA3 (the simulator's truth; the rest is the estimate)
+WIND                 1       EXTRA3 (the onboard wind estimate, when there is one)
 ==================== ======= ==================
 
 Rates are global (all links get the same stream); SET_MESSAGE_INTERVAL and REQUEST_DATA_STREAM
@@ -423,6 +425,43 @@ def _system_time(snap: VehicleSnapshot) -> mav.MAVLink_message:
     )
 
 
+# --- simulator truth and wind (issue 10) ------------------------------------------------------
+def _simstate(snap: VehicleSnapshot) -> mav.MAVLink_message | None:
+    """SIMSTATE (ArduPilot SITL): the simulator's true attitude, accelerations, rates, position.
+
+    The other messages carry the onboard estimate, as a flight controller reports it.
+    """
+    if snap.true_pos_enu_m is None or snap.true_euler_rad is None:
+        return None
+    roll, pitch, yaw = frames.euler_paper_to_mavlink(*(_fin(v) for v in snap.true_euler_rad))
+    rates = frames.body_rates_flu_to_frd([_f32(v) for v in snap.true_body_rates_flu_rad_s])
+    acc = frames.body_rates_flu_to_frd([_f32(v) for v in (snap.true_accel_flu_m_s2 or (0, 0, 0))])
+    if all(math.isfinite(v) for v in snap.true_pos_enu_m):
+        lat, lon, _ = frames.enu_to_geodetic(snap.home, snap.true_pos_enu_m)
+    else:
+        lat = lon = math.nan
+    return mav.MAVLink_simstate_message(
+        roll=float(roll), pitch=float(pitch), yaw=float(yaw),
+        # ArduPilot's SIMSTATE accelerations are the specific force in the body frame (FRD)
+        xacc=_f32(acc[0]), yacc=_f32(acc[1]), zacc=_f32(acc[2]),
+        xgyro=_f32(rates[0]), ygyro=_f32(rates[1]), zgyro=_f32(rates[2]),
+        lat=_e7(_fin(lat)), lng=_e7(_fin(lon)),
+    )
+
+
+def _wind(snap: VehicleSnapshot) -> mav.MAVLink_message | None:
+    """WIND: the onboard wind estimate (as ArduPilot's AHRS reports it); not sent without one."""
+    w = snap.wind_estimate_enu_m_s
+    if w is None or not all(math.isfinite(v) for v in w):
+        return None
+    east, north, up = w
+    speed = math.hypot(east, north)
+    # direction the wind comes FROM, degrees clockwise from North (ArduPilot: 0..360)
+    direction = (math.degrees(math.atan2(-east, -north)) + 360.0) % 360.0 if speed > 0 else 0.0
+    return mav.MAVLink_wind_message(direction=_f32(direction), speed=_f32(speed),
+                                    speed_z=_f32(-up))
+
+
 # --- the stream table -----------------------------------------------------------------------
 @dataclass(frozen=True)
 class StreamDef:
@@ -519,6 +558,10 @@ STREAMS: tuple[StreamDef, ...] = (
         _cvpp_status,
     ),
     StreamDef(mav.MAVLINK_MSG_ID_HOME_POSITION, "HOME_POSITION", 2_000_000, None, home_position),
+    # --- simulator truth and wind (issue 10): ArduPilot streams both in EXTRA3 -----------------
+    StreamDef(mav.MAVLINK_MSG_ID_SIMSTATE, "SIMSTATE", 250_000, mav.MAV_DATA_STREAM_EXTRA3,
+              _simstate),
+    StreamDef(mav.MAVLINK_MSG_ID_WIND, "WIND", 1_000_000, mav.MAV_DATA_STREAM_EXTRA3, _wind),
 )
 STREAMS_BY_ID: dict[int, StreamDef] = {s.msg_id: s for s in STREAMS}
 
