@@ -85,32 +85,34 @@ class _Poison:
             monkeypatch.setattr(cls, name, method)
 
 
-def _fly(sim):
+def _fly(sim, sensors):
     from cvpp_sitl.apps.flight import SQUARE_PLAN, FlightOptions, fly
     from cvpp_sitl.autopilot.mission import load_mission
     from cvpp_sitl.model.params import FaultSpec
 
     res = fly(load_mission(SQUARE_PLAN), sim=sim,
-              options=FlightOptions(fault=FaultSpec(1, 0.18), hover_s=0.0, max_time_s=12.0))
+              options=FlightOptions(fault=FaultSpec(1, 0.18), hover_s=0.0, max_time_s=12.0,
+                                    sensors=sensors))
     return res.trace["pos_enu_m"], res.trace["euler_rad"]
 
 
 def _estimator_classes():
-    from cvpp_sitl.control import estimator
+    from cvpp_sitl.control import ekf, estimator
 
-    return [estimator.Estimator]
+    return [estimator.Estimator, ekf.Ekf]
 
 
-@pytest.mark.parametrize("snr_db", [np.inf, 20.0])
-def test_the_estimator_never_reads_the_plant_state_in_flight(monkeypatch, snr_db):
+@pytest.mark.parametrize(("sensors", "snr_db"), [("state", np.inf), ("state", 20.0),
+                                                 ("avionics", np.inf)])
+def test_the_estimator_never_reads_the_plant_state_in_flight(monkeypatch, sensors, snr_db):
     from cvpp_sitl.model.params import NoiseParams, SimParams
 
     sim = SimParams(control_hz=250, noise=NoiseParams(snr_db=snr_db))
-    clean = _fly(sim)
+    clean = _fly(sim, sensors)
     poison = _Poison(monkeypatch)
     for cls in _estimator_classes():
         poison.wrap(monkeypatch, cls)
-    dirty = _fly(sim)
+    dirty = _fly(sim, sensors)
     assert poison.plants, "the poison found no plant"
     for a, b in zip(clean, dirty, strict=True):
         assert np.all(np.isfinite(b))

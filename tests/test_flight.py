@@ -26,7 +26,8 @@ def test_experiment_1_square_without_noise(tmp_path):
     log = tmp_path / "exp1.mcap"
     rec = Recorder(log, {"test": "exp1"})
     res = fly(SQUARE, vehicle=V, sim=SimParams(control_hz=250),
-              options=FlightOptions(omega0=W0, fault=EXP1, hover_s=0.0), recorder=rec)
+              options=FlightOptions(omega0=W0, fault=EXP1, hover_s=0.0, sensors="state"),
+              recorder=rec)
     rec.close()
     assert res.mission_complete and res.landed
     assert res.landing_error_m <= 0.5
@@ -52,8 +53,8 @@ def test_experiment_1_square_without_noise(tmp_path):
     from cvpp_sitl.logs.logtools import summarize
 
     info = summarize(log)["tracking"]
-    for key, value in res.tracking.items():
-        assert info[key] == pytest.approx(value, rel=1e-12, abs=1e-15), key
+    for key, value in info.items():
+        assert value == pytest.approx(res.tracking[key], rel=1e-12, abs=1e-15), key
     assert res.tracking["tracking_rmse_3d_m"] >= res.tracking["tracking_rmse_m"]
     assert res.summary()["tracking_rmse_3d_m"] == pytest.approx(res.tracking["tracking_rmse_3d_m"],
                                                                abs=1e-6)
@@ -61,7 +62,8 @@ def test_experiment_1_square_without_noise(tmp_path):
 
 def test_experiment_1_square_with_20_db_noise():
     res = fly(SQUARE, vehicle=V, sim=SimParams(control_hz=250, noise=NoiseParams(snr_db=20.0)),
-              options=FlightOptions(omega0=W0, fault=EXP1, hover_s=0.0, seed=5))
+              options=FlightOptions(omega0=W0, fault=EXP1, hover_s=0.0, seed=5,
+                                    sensors="state"))
     assert res.mission_complete and res.landed and not res.crashed
     assert res.max_path_deviation_m <= 1.5
     assert res.max_path_deviation_m <= 0.15  # regression guard (0.057 m measured)
@@ -70,7 +72,8 @@ def test_experiment_1_square_with_20_db_noise():
 
 def test_hover_yaw_rate_settles_at_r_star():
     # 60 s hover hold after take-off; the yaw rate is uncontrolled and settles slowly.
-    res = fly(SQUARE, vehicle=V, options=FlightOptions(omega0=W0, fault=EXP1, hover_s=60.0))
+    res = fly(SQUARE, vehicle=V, options=FlightOptions(omega0=W0, fault=EXP1, hover_s=60.0,
+                                                       sensors="state"))
     r_star = analysis.equilibrium(V, 1, 0.18, W0).r_star_rad_s
     assert res.r_star_rad_s == pytest.approx(r_star)
     assert abs(r_star) > 0.1  # a real spin: the test can fail
@@ -82,7 +85,8 @@ def test_hover_yaw_rate_settles_at_r_star():
 def test_fault_injected_mid_flight_at_5_m(angle):
     # Healthy take-off, hold at 5 m, propeller 3 sticks at t = 8 s (at 0.25 rad, or frozen where
     # it is): the controller switches law, loses < 1 m and flies on.
-    opt = FlightOptions(omega0=W0, fault=FaultSpec(3, angle), fault_at_s=8.0, hover_s=10.0)
+    opt = FlightOptions(omega0=W0, fault=FaultSpec(3, angle), fault_at_s=8.0, hover_s=10.0,
+                        sensors="state")
     res = fly(SQUARE, vehicle=V, options=opt)
     assert res.trace["pos_enu_m"][np.searchsorted(res.trace["t_s"], 8.0), 2] == pytest.approx(
         5.0, abs=0.1)
@@ -106,7 +110,7 @@ def test_auto_omega0_brings_the_hover_spin_to_zero():
 
 
 def test_healthy_square_and_plot(tmp_path):
-    res = fly(SQUARE, vehicle=V, options=FlightOptions(omega0=W0, hover_s=0.0))
+    res = fly(SQUARE, vehicle=V, options=FlightOptions(omega0=W0, hover_s=0.0, sensors="state"))
     assert res.mission_complete and res.landed and res.tracking_rmse_m <= 0.25
     assert res.r_star_rad_s is None and res.options["stuck_prop"] is None
     png = tmp_path / "fly.png"
@@ -194,7 +198,8 @@ def test_a_flight_that_ends_in_the_ground_is_reported_as_a_crash():
     from cvpp_sitl.autopilot.mission import load_mission
 
     result = fly(load_mission("missions/square.plan"), sim=SimParams(control_hz=250),
-                 options=FlightOptions(fault=FaultSpec(1, 0.05), omega0=707.7, hover_s=0.0))
+                 options=FlightOptions(fault=FaultSpec(1, 0.05), omega0=707.7, hover_s=0.0,
+                                       sensors="state"))
     assert result.crashed
     assert not result.landed and not result.mission_complete
     assert result.impact["down_speed_m_s"] > 3.0  # reported with how it hit the ground

@@ -206,8 +206,6 @@ def fly(
         executor_config=exec_cfg, recorder=recorder,
     )
     origin = lc.Origin(link_id=0, sysid=255, compid=190)
-    veh.handle(lc.MissionUploaded(items=items, origin=origin), source="fly")
-    path = veh.planned_path_enu_m  # the same path log info reads from /mission/items
     if opt.fault is not None and opt.fault_at_s is None:
         veh.set_fault(opt.fault, source="fly")
     # As a ground station would: wait (disarmed, on the ground) until the pre-arm checks pass,
@@ -217,6 +215,9 @@ def fly(
         if veh.prearm_failure() is None:
             break
         veh.control_step()
+    # The ground station uploads the mission once the vehicle knows where it is.
+    veh.handle(lc.MissionUploaded(items=items, origin=origin), source="fly")
+    path = veh.planned_path_enu_m  # the same path log info reads from /mission/items
     for cmd in (lc.Arm(origin=origin), lc.MissionStart(origin=origin)):
         decision = veh.handle(cmd)
         if decision is None or decision.result != 0:  # MAV_RESULT_ACCEPTED
@@ -236,6 +237,7 @@ def fly(
     t_wall0 = time.perf_counter()
     track_pos = np.empty((max_steps, 3))  # true position at the start of each period
     track_phase = np.empty(max_steps, dtype=np.int64)  # and the phase of that period
+    track_est = np.empty((max_steps, 3))  # the onboard estimate of the position then
     n_track = 0
     for k in range(max_steps):
         now_us = plant.now_us
@@ -243,6 +245,7 @@ def fly(
             veh.set_fault(opt.fault, source="fly")
             fault_z0 = float(plant.state[2])
         track_pos[n_track] = plant.state[0:3]
+        track_est[n_track] = veh.est.est[0, 0:3]  # what the vehicle believed at that moment
         veh.control_step()
         track_phase[n_track] = phase_code(None if veh.setpoint is None else veh.setpoint.phase)
         n_track += 1
@@ -279,6 +282,12 @@ def fly(
     seq = np.array([-1 if q is None else q for q in tr_seq])
     dist = path_distance_m(pos, path)
     figures = tracking_figures(track_pos[:n_track], track_phase[:n_track], path)
+    # The same on the onboard estimate: what the controller achieved in its own frame; the
+    # difference to the figures above is the navigation error (GPS, EKF).
+    believed = tracking_figures(track_est[:n_track], track_phase[:n_track], path)
+    figures["estimate_tracking_rmse_3d_m"] = believed["tracking_rmse_3d_m"]
+    figures["navigation_error_rms_m"] = float(np.sqrt(np.mean(np.sum(
+        (track_est[:n_track] - track_pos[:n_track]) ** 2, axis=1)))) if n_track else math.nan
     landing_error = float(np.linalg.norm(plant.state[0:2] - path[-1, 0:2]))
     hover_r = None
     hover_w0 = None
@@ -308,6 +317,7 @@ def fly(
         "stuck_prop": None if f is None else f.prop,
         "stuck_angle_rad": None if f is None else round(float(f.angle_rad), 9),
         "fault_at_s": opt.fault_at_s,
+        "sensors": opt.sensors,
         "noise_snr_db": sim.noise.snr_db if sim.noise.enabled else None,
         "noise_sigma": sim.noise.sigma() if sim.noise.enabled else None,
         "servo_cutoff_hz": vehicle.servo_cutoff_hz,

@@ -1,9 +1,11 @@
 """``cvpp-sitl fly MISSION``: fly a mission headless, as fast as the machine allows.
 
 The same onboard side as ``cvpp-sitl run`` (controller, estimator, commander, mission executor),
-without MAVLink. Defaults: experiment 1's ω0 = 707.7 rad/s, the 10 Hz servo lag, no measurement
-noise (``--noise`` = the paper's 20 dB), a 60 s hover hold after take-off to measure the
-self-spin rate, and a flight log under ``logs/``. ``--json`` prints one JSON object.
+without MAVLink. Defaults: experiment 1's ω0 = 707.7 rad/s, the 10 Hz servo lag, the flight
+controller's sensors (IMU, GPS, barometer, magnetometer) and EKF (``--noise`` = the paper's 20 dB
+on the full state, ``--sensors state`` the true state, for reproducing the paper), a 60 s hover
+hold after take-off to measure the self-spin rate, and a flight log under ``logs/``. ``--json``
+prints one JSON object.
 """
 
 from __future__ import annotations
@@ -31,12 +33,21 @@ def snr_arg(text: str) -> float:
     return value
 
 
-def add_common_vehicle_options(p: argparse.ArgumentParser) -> None:
-    """Options shared by ``fly`` and ``montecarlo``: noise, servo lag, rates, vehicle file."""
-    p.add_argument("--snr-db", type=snr_arg, default=math.inf, metavar="DB",
-                   help="measurement noise as SNR in dB (σ = A·10^(−SNR/20) per state group, "
-                        "NoiseParams); default inf = no noise")
+def add_common_vehicle_options(p: argparse.ArgumentParser, *, sensors: str = "avionics",
+                               snr_db: float = math.inf) -> None:
+    """Options shared by ``fly`` and ``montecarlo``: sensors and noise, servo lag, rates,
+    vehicle file. ``sensors`` and ``snr_db`` are the command's defaults."""
+    p.add_argument("--sensors", choices=("avionics", "state"), default=None,
+                   help="what the flight controller measures: 'avionics' the IMU, GPS, baro "
+                        "and magnetometer with the onboard EKF (docs/sensors.md), 'state' the "
+                        f"paper's noisy full state (default {sensors}; --noise/--snr-db imply "
+                        "'state')")
+    p.add_argument("--snr-db", type=snr_arg, default=None, metavar="DB",
+                   help="the paper's measurement noise as SNR in dB on the full state (σ = "
+                        "A·10^(−SNR/20) per state group, NoiseParams; implies --sensors state); "
+                        f"inf = the true state (default {snr_db:g})")
     p.add_argument("--noise", action="store_true", help="the paper's 20 dB noise (--snr-db 20)")
+    p.set_defaults(default_sensors=sensors, default_snr_db=snr_db)
     p.add_argument("--servo-hz", type=finite_float, default=None, metavar="HZ",
                    help="pitch-servo lag cut-off [Hz] (default: the vehicle's, 10; 0 = ideal)")
     p.add_argument("--control-hz", type=int, choices=(250, 500), default=250,
@@ -51,6 +62,16 @@ def build_vehicle_and_noise(args):
     if args.servo_hz is not None:
         vehicle = replace(vehicle, servo_cutoff_hz=args.servo_hz)
     snr = 20.0 if args.noise else args.snr_db
+    sensors = args.sensors
+    if snr is not None:
+        if sensors == "avionics" and math.isfinite(snr):
+            raise UsageError("--noise / --snr-db is the paper's full-state noise: it goes with "
+                             "--sensors state, not avionics")
+        sensors = sensors or "state"
+    sensors = sensors or args.default_sensors
+    if snr is None:
+        snr = args.default_snr_db if sensors == "state" else math.inf
+    args.sensors_resolved = sensors
     return vehicle, NoiseParams(snr_db=snr)
 
 
@@ -111,7 +132,8 @@ def run(args: argparse.Namespace) -> int:
     vehicle, noise = build_vehicle_and_noise(args)
     fault = None if args.stuck_prop is None else FaultSpec(args.stuck_prop, args.stuck_angle)
     options = FlightOptions(omega0=args.omega0, fault=fault, fault_at_s=args.fault_at_s,
-                            hover_s=args.hover_s, max_time_s=args.max_time_s, seed=args.seed)
+                            hover_s=args.hover_s, max_time_s=args.max_time_s, seed=args.seed,
+                            sensors=args.sensors_resolved)
     sim = SimParams(control_hz=args.control_hz, noise=noise)
     if fault is not None:
         fault.check_angle(vehicle)
@@ -129,6 +151,7 @@ def run(args: argparse.Namespace) -> int:
                         for k in ("omega0", "fault", "fault_at_s", "hover_s", "seed")},
             "vehicle": dataclasses.asdict(vehicle),
             "noise": dataclasses.asdict(noise),
+            "sensors": args.sensors_resolved,
             "physics_hz": sim.physics_hz,
             "control_hz": sim.control_hz,
         })
@@ -167,7 +190,9 @@ def format_text(s: dict) -> str:
     fault = ("healthy" if s["stuck_prop"] is None else
              f"propeller {s['stuck_prop']} stuck at {s['stuck_angle_rad']:.4f} rad"
              + ("" if s["fault_at_s"] is None else f" from t = {s['fault_at_s']:g} s"))
-    noise = "no noise" if s["noise_snr_db"] is None else f"{s['noise_snr_db']:g} dB SNR noise"
+    noise = ("avionics sensors (IMU, GPS, baro, mag) with the EKF" if s.get("sensors") == "avionics"
+             else "true state (no noise)" if s["noise_snr_db"] is None
+             else f"{s['noise_snr_db']:g} dB SNR noise on the state")
     lines = [
         f"{fault}; omega0 {s['omega0']} -> {s['omega0_rad_s']:.1f} rad/s; {noise}; "
         f"servo lag {s['servo_cutoff_hz']:g} Hz; control {s['control_hz']} Hz",
@@ -182,6 +207,8 @@ def format_text(s: dict) -> str:
         f"{f(s['tracking_rmse_3d_m'], '.3f')} m 3-D; max {f(s['max_tracking_error_m'], '.3f')} "
         f"/ {f(s['max_tracking_error_3d_m'], '.3f')} m; whole flight max "
         f"{f(s['max_path_deviation_m'], '.3f')} / {f(s['max_path_deviation_3d_m'], '.3f')} m",
+        f"navigation error     {f(s['navigation_error_rms_m'], '.3f')} m RMS (estimate minus "
+        f"truth); the estimate tracks the legs to {f(s['estimate_tracking_rmse_3d_m'], '.3f')} m",
         f"hover yaw rate       {f(s['hover_yaw_rate_rad_s'], '+.4f')} rad/s   "
         f"predicted r* {f(s['r_star_rad_s'], '+.4f')} rad/s (eq. (14))"
         + (" NOT CONVERGED (hold too short, see the warning)"

@@ -1,8 +1,9 @@
 """``cvpp-sitl montecarlo``: the paper's experiment 2, all trials in one batch.
 
 Defaults: 100 trials, roll and pitch uniform in ±1.57 rad, propeller 1 stuck at 0.05 rad,
-ω0 = 996.9 rad/s, free air, 10 Hz servo lag, no noise. The success criterion is numeric
-(paper-notes item 6), printed with every result and set by the ``--*-bound`` options.
+ω0 = 996.9 rad/s, free air, 10 Hz servo lag, the paper's 20 dB noise (``--snr-db inf``: none).
+The success criterion is numeric (paper-notes item 6), printed with every result and set by the
+``--*-bound`` options.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from . import finite_float, prop_arg
+from . import UsageError, finite_float, prop_arg
 from .fly import add_common_vehicle_options, build_vehicle_and_noise
 
 
@@ -37,7 +38,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="criterion: |p| and |q| below this (default 0.1)")
     p.add_argument("--position-bound", type=finite_float, default=0.5, metavar="M",
                    help="criterion: distance to the target below this (default 0.5)")
-    add_common_vehicle_options(p)
+    add_common_vehicle_options(p, sensors="state", snr_db=20.0)
     p.add_argument("--plot", metavar="PNG", help="draw Fig. 7")
     p.add_argument("--log", metavar="PATH",
                    help="write an MCAP log: the options and criterion as metadata, one "
@@ -57,6 +58,10 @@ def run(args: argparse.Namespace) -> int:
                                stuck_angle_rad=args.stuck_angle, omega0_rad_s=args.omega0,
                                max_angle_rad=args.max_angle, criterion=criterion)
     vehicle, noise = build_vehicle_and_noise(args)
+    if args.sensors_resolved != "state":
+        raise UsageError("montecarlo starts every trial in free air, tumbling: the avionics "
+                         "suite needs a ground alignment; it runs the paper's full-state sensors "
+                         "(--sensors state, 20 dB by default)")
     FaultSpec(opt.prop, opt.stuck_angle_rad).check_angle(vehicle)
     progress, close = mc.tqdm_progress()
     try:

@@ -242,7 +242,7 @@ def ekf_kernel(imu, frame, xs, Ps, hist_p, hist_v, k_hist, dt_imu, cfg, qd, mag_
                 P[D_V + j, D_V + j] = 0.5 ** 2
                 # levelled by the accelerometer: its bias is the tilt's uncertainty
                 P[D_TH + j, D_TH + j] = (cfg[11] / g) ** 2 + 1e-6
-                P[D_BG + j, D_BG + j] = cfg[10] ** 2 / cnt + 1e-8
+                P[D_BG + j, D_BG + j] = cfg[10] ** 2 / cnt + 1e-10
                 P[D_BA + j, D_BA + j] = cfg[11] ** 2
             P[D_TH + 2, D_TH + 2] = 0.05 ** 2
             P[D_BB, D_BB] = 0.0  # height from the barometer (the offset is not observed)
@@ -516,7 +516,9 @@ class Ekf:
             max(gps.velocity_noise_m_s, 0.02) ** 2, max(sp.baro.noise_m, 0.02) ** 2,
             max(mag_std, 0.005) ** 2, c.constant_position_m**2, self.dt_s,
             1.0,  # initial position σ [m] (alignment)
-            max(imu.gyro_bias_turn_on_rad_s, 1e-4), max(imu.accel_bias_turn_on_m_s2, 1e-3),
+            # the boot calibration's accuracy per sample: the gyro's white σ at the IMU rate
+            max(imu.gyro_noise_density_rad_s_rt_hz * math.sqrt(physics_hz / 2), 1e-6),
+            max(imu.accel_bias_turn_on_m_s2, 1e-3),
             max(v_std, 1.0),  # (unused: initial baro offset σ [m])
             float(gps.rate_hz),
             max(1.0, round(c.align_imu_s * physics_hz)),  # IMU samples averaged at boot

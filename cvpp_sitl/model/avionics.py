@@ -12,10 +12,11 @@ with a default from common hardware; ``docs/sensors.md`` gives each source.
   delta-velocity IMU integrates. Each adds white noise of density ND (σ = ND·√(f_s/2) per sample
   at the sample rate f_s) and a bias: a turn-on value drawn once, then a random walk.
 * **GPS** (u-blox M8-class): fixes at ``rate_hz``, delivered ``lag_ms`` later (the receiver's
-  computation and the serial link). Position = truth + a first-order Gauss-Markov error (the
-  slowly wandering error of a single-frequency receiver, σ per axis and correlation time) +
-  white noise; velocity = truth + white noise. ``set_fix(False)`` drops the fix (no fixes until
-  it is restored), as ArduPilot's SIM_GPS_DISABLE.
+  computation and the serial link). Position = truth + the slowly wandering error of a
+  single-frequency receiver (a first-order Gauss-Markov process, σ per axis and correlation time
+  of minutes, smoothed by a second first-order stage: smooth over seconds) + white noise;
+  velocity = truth + white noise. ``set_fix(False)`` drops the fix (no fixes until it is
+  restored), as ArduPilot's SIM_GPS_DISABLE.
 * **Barometer** (MEAS MS5611 at OSR 4096), altitude above the boot level at ``rate_hz``: truth +
   white noise + a random-walk drift from zero at boot (the flight controller zeroes its
   barometer when it boots).
@@ -80,13 +81,14 @@ class GpsParams:
     horizontal_error_m: float = 1.7  # σ per axis of the wandering error (CEP 2.0 m / 1.18)
     vertical_error_m: float = 3.0  # σ; receivers are ~1.7x worse vertically
     error_time_constant_s: float = 200.0  # correlation time of that error (minutes)
+    error_smoothing_s: float = 20.0  # ... and smooth over seconds (a second first-order stage)
     horizontal_noise_m: float = 0.1  # white jitter per fix
     vertical_noise_m: float = 0.2
     velocity_noise_m_s: float = 0.05  # datasheet velocity accuracy
 
     def __post_init__(self) -> None:
         _non_negative(self)
-        _positive(self, "rate_hz", "error_time_constant_s")
+        _positive(self, "rate_hz", "error_time_constant_s", "error_smoothing_s")
         if not isinstance(self.rate_hz, int) or 1_000 % self.rate_hz:
             raise ValueError(f"GPS rate_hz must be an integer dividing 1000, got {self.rate_hz!r}")
         if not isinstance(self.lag_ms, int) or not 0 <= self.lag_ms <= 1000:
@@ -270,6 +272,10 @@ class Avionics:
         self._gps_err = self.rng.standard_normal((n, 3)) * np.array(
             [p.gps.horizontal_error_m] * 2 + [p.gps.vertical_error_m])
         self._gps_a = math.exp(-self._gps_period_us * 1e-6 / p.gps.error_time_constant_s)
+        self._gps_a2 = math.exp(-self._gps_period_us * 1e-6 / p.gps.error_smoothing_s)
+        # the smoothed error starts in its stationary distribution too (variance ≈ σ² τ/(τ+τs))
+        self._gps_err2 = self._gps_err * math.sqrt(
+            p.gps.error_time_constant_s / (p.gps.error_time_constant_s + p.gps.error_smoothing_s))
         self.gps_fix = True
         self._last_fix = np.zeros((n, 7))  # pos, vel, age
         # baro
@@ -336,7 +342,9 @@ class Avionics:
             white = self.rng.standard_normal((self.n, 6)) * np.array(
                 [g.horizontal_noise_m] * 2 + [g.vertical_noise_m] + [g.velocity_noise_m_s] * 3)
             fix = np.empty((self.n, 6))
-            fix[:, 0:3] = states[:, pl.POS] + self._gps_err + white[:, 0:3]
+            a2 = self._gps_a2
+            self._gps_err2 = a2 * self._gps_err2 + (1.0 - a2) * self._gps_err
+            fix[:, 0:3] = states[:, pl.POS] + self._gps_err2 + white[:, 0:3]
             fix[:, 3:6] = states[:, pl.VEL] + white[:, 3:6]
             self._gps_queue.append((t_fix + g.lag_ms * 1000, t_fix, fix))
         while self._gps_queue and self._gps_queue[0][0] <= now_us:
