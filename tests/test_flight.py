@@ -227,3 +227,20 @@ def test_a_hover_hold_shorter_than_the_spin_up_warns(capsys):
     assert s["hover_yaw_rate_converged"] is False
     assert s["hover_s_needed"] > 45
     assert "has not converged" in out.err and "--hover-s" in out.err
+
+
+def test_the_square_with_the_fault_in_wind_and_light_turbulence_on_the_default_sensors():
+    # How issue 10 is judged: the flight controller's sensors and EKF (the default), Dryden
+    # turbulence at light intensity, a 5 m/s mean wind, propeller 1 stuck at 0.18 rad.
+    from cvpp_sitl.model.params import TURBULENCE_W20_M_S, WindParams
+
+    wind = WindParams(mean_east_m_s=5.0, turbulence_w20_m_s=TURBULENCE_W20_M_S["light"])
+    res = fly(SQUARE, vehicle=V, sim=SimParams(control_hz=250, wind=wind),
+              options=FlightOptions(omega0=W0, fault=EXP1, hover_s=0.0, seed=1))
+    assert res.options["sensors"] == "avionics"
+    assert res.mission_complete and res.landed and not res.crashed
+    t = res.tracking
+    assert t["tracking_rmse_3d_m"] >= t["tracking_rmse_m"] > 0.0
+    # the controller tracks its own estimate closely; the rest is the GPS's wandering error
+    assert t["estimate_tracking_rmse_3d_m"] < 0.15
+    assert t["tracking_rmse_3d_m"] < t["navigation_error_rms_m"] + 0.3

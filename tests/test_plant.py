@@ -392,3 +392,39 @@ def test_kicks_are_active_only_in_their_window():
     assert_array_equal(kicks_at([k], 1000)[0], [1, 2, 3])
     assert_array_equal(kicks_at([k, k], 1499)[1], [0, 0, 1.0])
     assert_array_equal(kicks_at([k], 1500)[0], 0)
+
+
+def test_dryden_turbulence_has_the_mil_f_8785c_intensities():
+    # Light turbulence (W20 = 15 kt) at 100 ft, hovering in a 5 m/s mean wind: σ_w = 0.1 W20,
+    # σ_u = σ_v = σ_w / (0.177 + 0.000823 h)^0.4 (MIL-F-8785C, low altitude).
+    from cvpp_sitl.model.disturbance import WindField
+    from cvpp_sitl.model.params import TURBULENCE_W20_M_S
+
+    w20 = TURBULENCE_W20_M_S["light"]
+    field = WindField(WindParams(mean_east_m_s=5.0, turbulence_w20_m_s=w20), dt_s=0.01, n=200)
+    rng = np.random.default_rng(2)
+    pos = np.tile([0.0, 0.0, 100 * 0.3048], (200, 1))
+    vel = np.zeros((200, 3))
+    out = []
+    for k in range(6000):
+        w = field.step(rng, pos, vel, k * 10_000)
+        if k >= 3000 and k % 20 == 0:
+            out.append(w.copy())
+    w = np.concatenate(out)
+    sigma_w = 0.1 * w20
+    sigma_u = sigma_w / (0.177 + 0.000823 * 100) ** 0.4
+    assert_allclose(w.mean(axis=0), [5.0, 0.0, 0.0], atol=0.15)
+    assert_allclose(w.std(axis=0), [sigma_u, sigma_u, sigma_w], rtol=0.08)
+
+
+def test_a_discrete_gust_is_a_one_minus_cosine_along_the_mean_wind():
+    from cvpp_sitl.model.disturbance import discrete_gust_m_s
+
+    p = WindParams(mean_north_m_s=3.0, discrete_gust_m_s=4.0, discrete_gust_s=2.0,
+                   discrete_gust_start_s=5.0, discrete_gust_period_s=10.0)
+    assert discrete_gust_m_s(p, 4_999_000) == 0.0
+    assert discrete_gust_m_s(p, 6_000_000) == pytest.approx(4.0)  # peak halfway
+    assert discrete_gust_m_s(p, 7_500_000) == 0.0
+    assert discrete_gust_m_s(p, 16_000_000) == pytest.approx(4.0)  # and again 10 s later
+    wind = WindModel(p, dt_s=0.001)
+    assert_allclose(wind.step(np.random.default_rng(0), now_us=6_000_000), [0, 7.0, 0])

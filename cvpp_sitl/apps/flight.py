@@ -318,6 +318,7 @@ def fly(
         "stuck_angle_rad": None if f is None else round(float(f.angle_rad), 9),
         "fault_at_s": opt.fault_at_s,
         "sensors": opt.sensors,
+        "wind": {k: v for k, v in dataclasses.asdict(sim.wind).items() if v} or None,
         "noise_snr_db": sim.noise.snr_db if sim.noise.enabled else None,
         "noise_sigma": sim.noise.sigma() if sim.noise.enabled else None,
         "servo_cutoff_hz": vehicle.servo_cutoff_hz,

@@ -374,7 +374,8 @@ class SimVehicle:
         stuck_angle = math.nan if f is None else float(f.angle_rad)
         for _ in range(self.sim.control_divider):
             if self.wind is not None or self.kicks:
-                wind = self.wind.step(self.rng) if self.wind is not None else (0.0, 0.0, 0.0)
+                wind = ((0.0, 0.0, 0.0) if self.wind is None else self.wind.step(
+                    self.rng, plant.state[pl.POS], plant.state[pl.VEL], plant.now_us))
                 force, torque = kicks_at(self.kicks, plant.now_us)
                 plant.disturb(wind, force, torque)
             before = plant.state.copy() if plant.state[2] < 1.0 and not plant.crashed else None

@@ -53,6 +53,9 @@ def add_common_vehicle_options(p: argparse.ArgumentParser, *, sensors: str = "av
     p.add_argument("--control-hz", type=int, choices=(250, 500), default=250,
                    help="controller rate (default 250 Hz; physics runs at 1000 Hz)")
     p.add_argument("--vehicle", metavar="TOML", help="vehicle override file ([vehicle] table)")
+    from .world import add_wind_options
+
+    add_wind_options(p)
 
 
 def build_vehicle_and_noise(args):
@@ -134,7 +137,10 @@ def run(args: argparse.Namespace) -> int:
     options = FlightOptions(omega0=args.omega0, fault=fault, fault_at_s=args.fault_at_s,
                             hover_s=args.hover_s, max_time_s=args.max_time_s, seed=args.seed,
                             sensors=args.sensors_resolved)
-    sim = SimParams(control_hz=args.control_hz, noise=noise)
+    from .world import wind_params
+
+    wind = wind_params(args)
+    sim = SimParams(control_hz=args.control_hz, noise=noise, wind=wind)
     if fault is not None:
         fault.check_angle(vehicle)
     recorder = None
@@ -152,6 +158,7 @@ def run(args: argparse.Namespace) -> int:
             "vehicle": dataclasses.asdict(vehicle),
             "noise": dataclasses.asdict(noise),
             "sensors": args.sensors_resolved,
+            "wind": dataclasses.asdict(wind),
             "physics_hz": sim.physics_hz,
             "control_hz": sim.control_hz,
         })

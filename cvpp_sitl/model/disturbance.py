@@ -1,4 +1,4 @@
-"""Disturbances for the plant: mean wind with Gauss-Markov gusts, and scheduled force/torque kicks.
+"""Disturbances for the plant: wind (mean, Dryden turbulence, gusts) and force/torque kicks.
 
 Pure: randomness comes in as a ``numpy.random.Generator``, time as ``now_us``. Wind is a world
 (z-up) velocity; the plant's quadratic drag acts on the air-relative velocity.
@@ -9,30 +9,143 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from .params import WindParams
 
+FT = 0.3048  # m per ft
 
-class WindModel:
-    """Mean wind plus a first-order Gauss-Markov gust per axis, sampled once per physics step.
 
-    gust[k+1] = a·gust[k] + σ·sqrt(1 − a²)·n[k], a = exp(−dt/T): a stationary process with
-    standard deviation σ (``gust_std_m_s``) and correlation time T (``gust_time_constant_s``).
+@numba.njit(cache=True)
+def dryden_kernel(state, pos, vel, mean, w20, dt, noise, out):
+    """Advance the Dryden turbulence of N vehicles one step; writes the gust velocity (N, 3).
+
+    MIL-F-8785C low-altitude model (10 ft <= h <= 1000 ft; h clamped there): with h in ft,
+    L_w = h, L_u = L_v = h / (0.177 + 0.000823 h)^1.2, σ_w = 0.1 W20,
+    σ_u = σ_v = σ_w / (0.177 + 0.000823 h)^0.4; the spectra as shaping filters in time with
+    τ = L/V (Taylor's frozen turbulence, V the airspeed against the mean wind, at least 1 m/s):
+    u = σ_u √(2τ) / (1 + τ s), v and w = σ √τ (1 + √3 τ s) / (1 + τ s)², each of variance σ².
+    u is along the mean wind (world x without wind), v across it, w up. ``state`` (N, 5):
+    u, then (x1, x2) of v and of w; ``noise`` (N, 3) unit normals.
+    """
+    mx, my = mean[0], mean[1]
+    mh = math.sqrt(mx * mx + my * my)
+    cx, cy = (mx / mh, my / mh) if mh > 1e-6 else (1.0, 0.0)
+    sigma_w = 0.1 * w20
+    sq = math.sqrt(dt)
+    for n in range(pos.shape[0]):
+        h = pos[n, 2] / FT
+        h = 10.0 if h < 10.0 else (1000.0 if h > 1000.0 else h)
+        k = 0.177 + 0.000823 * h
+        lw = h * FT
+        lu = h / k**1.2 * FT
+        su = sigma_w / k**0.4
+        ax = vel[n, 0] - mean[0]
+        ay = vel[n, 1] - mean[1]
+        az = vel[n, 2] - mean[2]
+        v_air = max(math.sqrt(ax * ax + ay * ay + az * az), 1.0)
+        s = state[n]
+        # u: first order, exact
+        tu = lu / v_air
+        a = math.exp(-dt / tu)
+        s[0] = a * s[0] + su * math.sqrt(1.0 - a * a) * noise[n, 0]
+        # v and w: (1 + √3 τ s)/(1 + τ s)² driven by unit white noise, Euler-Maruyama
+        vals = (0.0, 0.0)
+        for c in range(2):
+            tau = lu / v_air if c == 0 else lw / v_air
+            sig = su if c == 0 else sigma_w
+            i = 1 + 2 * c
+            inv = 1.0 / tau
+            x1 = s[i]
+            x2 = s[i + 1]
+            x2 += (-inv * inv * x1 - 2.0 * inv * x2) * dt + sq * noise[n, 1 + c]
+            x1 += x2 * dt
+            s[i] = x1
+            s[i + 1] = x2
+            y = sig * math.sqrt(tau) / (tau * tau) * (x1 + math.sqrt(3.0) * tau * x2)
+            vals = (y, vals[1]) if c == 0 else (vals[0], y)
+        out[n, 0] = cx * s[0] - cy * vals[0]
+        out[n, 1] = cy * s[0] + cx * vals[0]
+        out[n, 2] = vals[1]
+
+
+def discrete_gust_m_s(params: WindParams, now_us: int) -> float:
+    """The 1-cosine gust speed at ``now_us`` (MIL-F-8785C's discrete gust shape, in time):
+    A/2 (1 − cos(2π t/T)) over each gust's duration T, 0 between gusts."""
+    amp = params.discrete_gust_m_s
+    if amp == 0.0:
+        return 0.0
+    t = now_us * 1e-6 - params.discrete_gust_start_s
+    if t < 0.0:
+        return 0.0
+    if params.discrete_gust_period_s > 0.0:
+        t %= params.discrete_gust_period_s
+    dur = params.discrete_gust_s
+    if t > dur:
+        return 0.0
+    return 0.5 * amp * (1.0 - math.cos(2.0 * math.pi * t / dur))
+
+
+class WindField:
+    """The wind at N vehicles, sampled once per physics step (see :class:`WindParams`):
+    mean + Dryden turbulence + discrete gusts + Gauss-Markov gusts, world ENU [m/s].
+
+    Gauss-Markov gusts: gust[k+1] = a·gust[k] + σ·sqrt(1 − a²)·n[k], a = exp(−dt/T), a stationary
+    process with standard deviation σ (``gust_std_m_s``) and correlation time T.
     """
 
-    def __init__(self, params: WindParams, dt_s: float):
+    def __init__(self, params: WindParams, dt_s: float, n: int = 1):
         self.params = params
-        self.mean_m_s = np.array([params.mean_east_m_s, params.mean_north_m_s, params.mean_up_m_s])
+        self.n = n
+        self.dt_s = dt_s
+        self.mean_m_s = np.array(params.mean_enu_m_s, dtype=float)
         self._a = math.exp(-dt_s / params.gust_time_constant_s)
         self._b = params.gust_std_m_s * math.sqrt(1.0 - self._a**2)
-        self.gust_m_s = np.zeros(3)
+        self.gust_m_s = np.zeros((n, 3))
+        self.turbulence_m_s = np.zeros((n, 3))
+        self._dryden = np.zeros((n, 5))
+        self._noise = np.zeros((n, 3))
+        mh = math.hypot(*self.mean_m_s[:2])
+        self._gust_dir = (self.mean_m_s / np.linalg.norm(self.mean_m_s) if mh > 1e-6
+                          else np.array([1.0, 0.0, 0.0]))
+        self.out = np.zeros((n, 3))
+        if params.turbulence_w20_m_s > 0.0:
+            dryden_kernel(np.zeros((1, 5)), np.zeros((1, 3)), np.zeros((1, 3)), self.mean_m_s,
+                          1.0, dt_s, np.zeros((1, 3)), np.zeros((1, 3)))
 
-    def step(self, rng: np.random.Generator) -> np.ndarray:
-        """Advance one step; returns the wind velocity (3,) [m/s], world frame."""
+    def step(self, rng: np.random.Generator, pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray,
+             now_us: int) -> np.ndarray:
+        """Advance one step at the vehicles' positions and velocities (N, 3); returns (N, 3)."""
+        out = self.out
+        out[:] = self.mean_m_s
         if self._b > 0.0:
-            self.gust_m_s = self._a * self.gust_m_s + self._b * rng.standard_normal(3)
-        return self.mean_m_s + self.gust_m_s
+            self.gust_m_s *= self._a
+            self.gust_m_s += self._b * rng.standard_normal((self.n, 3))
+            out += self.gust_m_s
+        p = self.params
+        if p.turbulence_w20_m_s > 0.0:
+            rng.standard_normal(out=self._noise)
+            dryden_kernel(self._dryden, np.atleast_2d(pos_enu_m), np.atleast_2d(vel_enu_m_s),
+                          self.mean_m_s, p.turbulence_w20_m_s, self.dt_s, self._noise,
+                          self.turbulence_m_s)
+            out += self.turbulence_m_s
+        g = discrete_gust_m_s(p, now_us)
+        if g != 0.0:
+            out += g * self._gust_dir
+        return out
+
+
+class WindModel(WindField):
+    """One vehicle's wind (a :class:`WindField` with N = 1); ``step`` returns (3,)."""
+
+    def __init__(self, params: WindParams, dt_s: float):
+        super().__init__(params, dt_s, n=1)
+
+    def step(self, rng: np.random.Generator, pos_enu_m=(0.0, 0.0, 0.0),
+             vel_enu_m_s=(0.0, 0.0, 0.0), now_us: int = 0) -> np.ndarray:
+        return super().step(rng, np.asarray(pos_enu_m, float).reshape(1, 3),
+                            np.asarray(vel_enu_m_s, float).reshape(1, 3), now_us)[0].copy()
 
 
 @dataclass(frozen=True)

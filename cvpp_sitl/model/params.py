@@ -182,27 +182,50 @@ class NoiseParams:
         }
 
 
+#: MIL-F-8785C low-altitude turbulence intensities: the wind speed at 20 ft, W20 [m/s]
+#: (light 15 kt, moderate 30 kt, severe 45 kt).
+TURBULENCE_W20_M_S = {"light": 7.717, "moderate": 15.433, "severe": 23.150}
+
+
 @dataclass(frozen=True)
 class WindParams:
-    """Mean wind plus gusts (a first-order Gauss-Markov process per world axis), z-up world."""
+    """The wind at the vehicle, z-up world (``model/disturbance.py`` says how each part is made).
+
+    Mean wind; Dryden turbulence (MIL-F-8785C low-altitude form: intensity from W20, the wind
+    speed at 20 ft, and the vehicle's altitude); discrete 1-cosine gusts along the mean wind;
+    and the older Gauss-Markov gusts per world axis.
+    """
 
     mean_east_m_s: float = 0.0  # world x
     mean_north_m_s: float = 0.0  # world y
     mean_up_m_s: float = 0.0  # world z
-    gust_std_m_s: float = 0.0
-    gust_time_constant_s: float = 2.0
+    gust_std_m_s: float = 0.0  # Gauss-Markov gusts per axis: σ ...
+    gust_time_constant_s: float = 2.0  # ... and correlation time
+    turbulence_w20_m_s: float = 0.0  # Dryden intensity (TURBULENCE_W20_M_S); 0 = none
+    discrete_gust_m_s: float = 0.0  # 1-cosine gust peak speed along the mean wind; 0 = none
+    discrete_gust_s: float = 2.0  # its duration (0 → peak → 0)
+    discrete_gust_start_s: float = 10.0  # the first one starts at this simulated time
+    discrete_gust_period_s: float = 0.0  # and repeats every this long (0 = once)
 
     def __post_init__(self) -> None:
         _check_finite(self)
-        if self.gust_std_m_s < 0.0:
-            raise ValueError(f"gust_std_m_s must be >= 0, got {self.gust_std_m_s!r}")
-        _check_positive(self, "gust_time_constant_s")
+        for name in ("gust_std_m_s", "turbulence_w20_m_s", "discrete_gust_start_s",
+                     "discrete_gust_period_s"):
+            if getattr(self, name) < 0.0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        _check_positive(self, "gust_time_constant_s", "discrete_gust_s")
+        if 0.0 < self.discrete_gust_period_s < self.discrete_gust_s:
+            raise ValueError("discrete_gust_period_s must be 0 (once) or at least "
+                             "discrete_gust_s")
+
+    @property
+    def mean_enu_m_s(self) -> tuple[float, float, float]:
+        return (self.mean_east_m_s, self.mean_north_m_s, self.mean_up_m_s)
 
     @property
     def enabled(self) -> bool:
-        return self.gust_std_m_s > 0.0 or any(
-            v != 0.0 for v in (self.mean_east_m_s, self.mean_north_m_s, self.mean_up_m_s)
-        )
+        return (self.gust_std_m_s > 0.0 or self.turbulence_w20_m_s > 0.0
+                or self.discrete_gust_m_s != 0.0 or any(v != 0.0 for v in self.mean_enu_m_s))
 
 
 @dataclass(frozen=True)
