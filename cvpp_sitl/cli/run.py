@@ -43,6 +43,15 @@ def add_parser(subparsers) -> None:
     p.add_argument("--auto-start-s", type=finite_float, metavar="S",
                    help="arm and start the --mission at this simulated time, as a script would "
                         "(inputs fixed in simulated time: the flight is the same at any speedup)")
+    p.add_argument("--sensors", choices=("avionics", "state"),
+                   help="what the flight controller measures: 'avionics' (default) IMU, GPS, "
+                        "baro, magnetometer and the EKF; 'state' the paper's full state "
+                        "(parameter SIM_SENSORS)")
+    p.add_argument("--noise", action="store_true",
+                   help="the paper's 20 dB noise on the full state (implies --sensors state)")
+    from .world import add_wind_options
+
+    add_wind_options(p)
     p.set_defaults(func=run)
 
 
@@ -80,6 +89,21 @@ def build_runtime(args, transport=None):
     home = parse_home(args.home) if args.home else PX4_DEFAULT_HOME
     fault = None if args.stuck_prop is None else FaultSpec(args.stuck_prop, args.stuck_angle)
     params = dict(_parse_param(t) for t in args.param)
+    if args.noise and args.sensors == "avionics":
+        raise UsageError("--noise is the paper's full-state noise: it goes with --sensors state")
+    if args.noise or args.sensors == "state":
+        params.setdefault("SIM_SENSORS", 1)
+    if args.noise:
+        params.setdefault("SIM_NOISE_SNR", 20.0)
+    if args.wind is not None:
+        params.setdefault("SIM_WIND_SPD", args.wind[0])
+        params.setdefault("SIM_WIND_DIR", args.wind[1] % 360.0)
+    if args.turbulence is not None:
+        params.setdefault("SIM_WIND_TURB", args.turbulence)
+    if args.gust is not None:
+        for name, value in zip(("SIM_WIND_GUST", "SIM_WIND_GUST_S", "SIM_WIND_GUST_T"),
+                               (args.gust[0], *args.gust[1:2], *args.gust[3:4]), strict=False):
+            params.setdefault(name, value)
     if args.auto_start_s is not None and args.mission is None:
         raise UsageError("--auto-start-s starts the preloaded mission: give --mission FILE")
     if args.mission is not None:

@@ -45,6 +45,7 @@ from cvpp_sitl.autopilot.vocabulary import Severity
 from cvpp_sitl.link import MavlinkEndpoint
 from cvpp_sitl.link.dialect import MavResult, Packer, parse_datagram
 from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.model.avionics import AvionicsParams
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home
 from cvpp_sitl.model.params import FaultSpec, NoiseParams, SimParams, WindParams
 
@@ -102,10 +103,38 @@ def _sim_params(store: ParamStore, base: SimParams | None = None) -> SimParams:
     wind = WindParams(mean_east_m_s=-speed * math.sin(from_rad),
                       mean_north_m_s=-speed * math.cos(from_rad),
                       gust_std_m_s=float(store.get("SIM_GUST_STD")),
-                      gust_time_constant_s=float(store.get("SIM_GUST_TAU")))
+                      gust_time_constant_s=float(store.get("SIM_GUST_TAU")),
+                      turbulence_w20_m_s=float(store.get("SIM_WIND_TURB")),
+                      discrete_gust_m_s=float(store.get("SIM_WIND_GUST")),
+                      discrete_gust_s=float(store.get("SIM_WIND_GUST_S")),
+                      discrete_gust_period_s=max(float(store.get("SIM_WIND_GUST_T")),
+                                                 float(store.get("SIM_WIND_GUST_S")))
+                      if float(store.get("SIM_WIND_GUST_T")) > 0 else 0.0)
     return replace(base, control_hz=int(store.get("CTL_RATE_HZ")),
                    ground_enabled=bool(store.get("SIM_GROUND")),
                    noise=NoiseParams(snr_db=snr if snr > 0.0 else math.inf), wind=wind)
+
+
+def _sensor_setup(store: ParamStore) -> tuple[str, AvionicsParams]:
+    """(sensor model, avionics figures) from SIM_SENSORS and the SIM_GPS/BARO/MAG/GYR/ACC_*."""
+    from dataclasses import replace as dc_replace
+
+    base = AvionicsParams()
+    g = store.get
+    av = AvionicsParams(
+        imu=dc_replace(base.imu, gyro_noise_density_rad_s_rt_hz=float(g("SIM_GYR_RND")),
+                       accel_noise_density_m_s2_rt_hz=float(g("SIM_ACC_RND")),
+                       gyro_bias_turn_on_rad_s=float(g("SIM_GYR_BIAS")),
+                       accel_bias_turn_on_m_s2=float(g("SIM_ACC_BIAS"))),
+        gps=dc_replace(base.gps, rate_hz=int(g("SIM_GPS_HZ")), lag_ms=int(g("SIM_GPS_LAG_MS")),
+                       horizontal_error_m=float(g("SIM_GPS_ERR_H")),
+                       error_time_constant_s=float(g("SIM_GPS_ERR_TAU")),
+                       horizontal_noise_m=float(g("SIM_GPS_NOISE"))),
+        baro=dc_replace(base.baro, noise_m=float(g("SIM_BARO_RND")),
+                        drift_m_rt_s=float(g("SIM_BARO_DRIFT"))),
+        mag=dc_replace(base.mag, noise_gauss=float(g("SIM_MAG_RND"))),
+    )
+    return ("state" if int(g("SIM_SENSORS")) == 1 else "avionics"), av
 
 
 def _omega0_setting(store: ParamStore) -> float | str:
@@ -218,12 +247,20 @@ class Runtime:
     def _build_vehicle(self, start_us: int = 0) -> SimVehicle:
         """The vehicle the parameters describe, its clock starting at ``start_us``."""
         p = self.params
+        sensors, avionics = _sensor_setup(p)
+        sim = _sim_params(p)
+        if sensors == "avionics" and sim.noise.enabled:
+            raise ValueError("SIM_NOISE_SNR is the paper's full-state noise: set SIM_SENSORS 1 "
+                             "(or run with --noise)")
         vehicle = SimVehicle(
-            vehicle_params(p), _sim_params(p), home=self.config.home,
-            options=VehicleOptions(omega0=_omega0_setting(p), seed=self.config.seed),
+            vehicle_params(p), sim, home=self.config.home,
+            options=VehicleOptions(omega0=_omega0_setting(p), seed=self.config.seed,
+                                   sensors=sensors),
             commander_config=_commander_config(p), executor_config=_executor_config(p),
-            recorder=self.recorder,
+            recorder=self.recorder, avionics=avionics,
         )
+        if sensors == "avionics" and int(p.get("SIM_GPS_DISABLE")):
+            vehicle.sensors.set_fix(False)
         vehicle.plant.now_us = start_us
         prop = int(p.get("SIM_STUCK_PROP"))
         if prop:
@@ -577,7 +614,10 @@ class Runtime:
                 self.params)
         if names & {"DISARM_DELAY", "FS_GCS_ENABLE", "FS_GCS_TIMEOUT"}:
             v.commander.config = _commander_config(self.params)
-        if names & {"SIM_WIND_SPD", "SIM_WIND_DIR", "SIM_GUST_STD", "SIM_GUST_TAU"}:
+        if "SIM_GPS_DISABLE" in names and v.sensor_model == "avionics":
+            v.sensors.set_fix(not int(self.params.get("SIM_GPS_DISABLE")))
+        if names & {"SIM_WIND_SPD", "SIM_WIND_DIR", "SIM_GUST_STD", "SIM_GUST_TAU",
+                    "SIM_WIND_TURB", "SIM_WIND_GUST", "SIM_WIND_GUST_S", "SIM_WIND_GUST_T"}:
             v.set_wind(_sim_params(self.params).wind)
         if "SIM_SPEEDUP" in names:
             speedup = float(self.params.get("SIM_SPEEDUP"))
