@@ -27,6 +27,51 @@ def test_initial_attitudes_cover_the_range(result):
         assert a.min() < -1.2 and a.max() > 1.2  # large angles of both signs are tried
 
 
+def test_defaults_are_harder_than_the_paper(result):
+    # 20 dB noise, the estimator from its first measurement, rates and velocities drawn too
+    s = result.summary()
+    assert s["noise_snr_db"] == 20.0 and s["estimator_start"] == "first measurement"
+    assert s["max_rate_rad_s"] > 0 and s["max_speed_m_s"] > 0
+
+
+def test_the_success_rate_has_its_confidence_interval(result):
+    from scipy.stats import binomtest
+
+    s = result.summary()
+    lo, hi = s["success_rate_ci95_wilson"]
+    assert lo <= s["success_rate"] <= hi
+    # against an independent value: 95/100 -> Wilson [0.888, 0.978] (closed form)
+    ci = binomtest(95, 100).proportion_ci(method="wilson")
+    z = 1.959964
+    p, n = 0.95, 100
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    assert (ci.low, ci.high) == pytest.approx((centre - half, centre + half), abs=1e-9)
+    lo, hi = s["success_rate_ci95_clopper_pearson"]
+    assert lo <= s["success_rate"] <= hi
+
+
+def test_a_steady_wind_tilt_is_not_a_failure():
+    # Hovering in a 15 m/s wind the thrust leans 13 degrees into the drag: the criterion measures
+    # the tilt from that trim, so the raw tilt (above a 0.02 rad bound) does not fail the trials.
+    crit = mc.SuccessCriterion(tilt_rad=0.02)
+    res = mc.run(mc.MonteCarloOptions(trials=20, seed=5, max_angle_rad=0.3, max_rate_rad_s=0.0,
+                                      max_speed_m_s=0.0, max_wind_m_s=15.0, criterion=crit),
+                 noise=NoiseParams())
+    windy = res.draws["wind_speed_m_s"] > 12.0
+    assert windy.any()
+    assert res.success[windy].all()
+    trim = np.arctan(0.01 * res.draws["wind_speed_m_s"] ** 2 / 10.0)  # k_β w² / (m g)
+    assert trim[windy].min() > 0.02  # a criterion on the raw tilt would have failed them
+
+
+def test_draws_perturb_the_plant_only():
+    res = mc.run(mc.MonteCarloOptions(trials=10, seed=2, mismatch=0.1, servo_hz_range=(5, 10)))
+    f = res.draws["mismatch"]
+    assert np.all(np.abs(f["mass"] - 1) <= 0.1) and np.std(f["k1"]) > 0
+    assert np.all((res.draws["servo_cutoff_hz"] >= 5) & (res.draws["servo_cutoff_hz"] <= 10))
+
+
 def test_summary_prints_the_criterion(result):
     s = result.summary()
     assert s["criterion"]["tilt_rad"] == 0.05 and "t = 5 s" in s["criterion"]["text"]
@@ -48,10 +93,11 @@ def test_criterion_can_fail():
     assert res.successes == 0
 
 
-def test_with_paper_noise_most_trials_recover():
-    res = mc.run(mc.MonteCarloOptions(trials=50, seed=2), noise=NoiseParams(snr_db=20.0))
-    assert res.success_rate >= 0.9
-    assert res.noise_snr_db == 20.0
+def test_without_noise_the_paper_setting_recovers_every_trial():
+    res = mc.run(mc.MonteCarloOptions(trials=50, seed=2, max_rate_rad_s=0.0, max_speed_m_s=0.0),
+                 noise=NoiseParams())
+    assert res.success_rate == 1.0
+    assert res.noise_snr_db is None
 
 
 def test_bad_options():

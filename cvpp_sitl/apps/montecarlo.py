@@ -1,17 +1,25 @@
 """Experiment 2 of the paper: recovery from random initial attitudes, all trials in one batch.
 
-Each trial starts in free air at the target (0, 0, 0) at rest, yaw 0, with roll φ0 and pitch θ0
-drawn uniformly from ±``max_angle_rad`` (1.57 rad), propeller ``prop`` stuck at ``c`` (0.05 rad),
-the motor at ω0 (996.9 rad/s) and the other servos at the trim u_F* of §3.1. The N trials run
-through :class:`~cvpp_sitl.model.plant.BatchPlant`, one
+Each trial starts in free air at the target (0, 0, 0), yaw 0, with roll φ0 and pitch θ0 drawn
+uniformly from ±``max_angle_rad`` (1.57 rad), propeller ``prop`` stuck at ``c`` (0.05 rad), the
+motor at ω0 (996.9 rad/s) and the other servos at the trim u_F* of §3.1. Harder than the paper by
+default: the paper's 20 dB noise on every state, the estimator started from its first
+(noisy) measurement, and the initial body rates and velocity drawn too (uniform in
+±``max_rate_rad_s`` per axis and ±``max_speed_m_s`` per axis). Optional: a mean wind per trial
+(speed uniform in [0, ``max_wind_m_s``], direction uniform) with Dryden turbulence, the servo
+bandwidth drawn per trial, and model mismatch (mass, inertia, k1..k4 each uniform within
+±``mismatch``) in the plant only. The N trials run through
+:class:`~cvpp_sitl.model.plant.BatchPlant` (one parameter row per trial), one
 :class:`~cvpp_sitl.control.estimator.Estimator` and one
 :class:`~cvpp_sitl.control.controller.BatchController` for all N at once, in simulated time.
 
 The paper's criterion ("sufficiently close to the target after 5 s", paper-notes item 6) is made
-numeric by :class:`SuccessCriterion`: at t = ``settle_s`` the tilt (angle between body z and world
-z), the roll/pitch rates and the distance to the target must all be below their bounds. The yaw
-angle and yaw rate are not part of it: they are the uncontrollable modes (r tends to r*, which is
-not 0 for c = 0.05 rad < c†).
+numeric by :class:`SuccessCriterion`: at t = ``settle_s`` the tilt, the roll/pitch rates and the
+distance to the target must all be below their bounds. The tilt is measured from the trim
+attitude for the trial's mean wind (the thrust must lean into the drag), so a steady wind tilt
+is not a failure. The yaw angle and yaw rate are not part of it: they are the uncontrollable
+modes (r tends to r*, which is not 0 for c = 0.05 rad < c†). The success rate comes with its 95 %
+confidence interval (Wilson score and Clopper-Pearson, scipy's ``binomtest``).
 """
 
 from __future__ import annotations
@@ -34,7 +42,15 @@ from cvpp_sitl.control.controller import (
 from cvpp_sitl.control.estimator import Estimator
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
-from cvpp_sitl.model.params import FaultSpec, NoiseParams, SimParams, VehicleParams
+from cvpp_sitl.model.disturbance import WindField
+from cvpp_sitl.model.params import (
+    FaultSpec,
+    ModelMismatch,
+    NoiseParams,
+    SimParams,
+    VehicleParams,
+    WindParams,
+)
 from cvpp_sitl.model.sensors import StateSensors
 
 
@@ -43,7 +59,7 @@ class SuccessCriterion:
     """A trial succeeds when, at t = ``settle_s``, every figure is within its bound."""
 
     settle_s: float = 5.0  # evaluated this long after the start [s]
-    tilt_rad: float = 0.05  # angle between body z and world z [rad]
+    tilt_rad: float = 0.05  # angle between body z and the trim thrust direction [rad]
     rate_rad_s: float = 0.1  # |p| and |q| [rad/s]
     position_m: float = 0.5  # distance to the target [m]
 
@@ -53,7 +69,8 @@ class SuccessCriterion:
                 raise ValueError(f"criterion {name} must be a finite number > 0, got {v!r}")
 
     def text(self) -> str:
-        return (f"at t = {self.settle_s:g} s: tilt < {self.tilt_rad:g} rad, |p|, |q| < "
+        return (f"at t = {self.settle_s:g} s: tilt from the trim for the mean wind < "
+                f"{self.tilt_rad:g} rad, |p|, |q| < "
                 f"{self.rate_rad_s:g} rad/s, distance to target < {self.position_m:g} m")
 
 
@@ -65,6 +82,12 @@ class MonteCarloOptions:
     stuck_angle_rad: float = 0.05
     omega0_rad_s: float = 996.9
     max_angle_rad: float = 1.57
+    max_rate_rad_s: float = 0.5  # initial p, q, r uniform in ± this (the paper: 0)
+    max_speed_m_s: float = 1.0  # initial velocity uniform in ± this per axis (the paper: 0)
+    max_wind_m_s: float = 0.0  # mean wind per trial uniform in [0, this], direction uniform
+    turbulence_w20_m_s: float = 0.0  # Dryden turbulence on top (MIL-F-8785C W20)
+    servo_hz_range: tuple[float, float] | None = None  # servo cut-off per trial, uniform
+    mismatch: float = 0.0  # plant mass, inertia, k1..k4 each uniform in (1 ± this) x nominal
     criterion: SuccessCriterion = SuccessCriterion()
 
     def __post_init__(self) -> None:
@@ -72,6 +95,17 @@ class MonteCarloOptions:
             raise ValueError(f"trials must be an integer in 1..100000, got {self.trials!r}")
         if not (math.isfinite(self.max_angle_rad) and 0.0 <= self.max_angle_rad < math.pi):
             raise ValueError(f"max_angle_rad must be in [0, pi), got {self.max_angle_rad!r}")
+        for name in ("max_rate_rad_s", "max_speed_m_s", "max_wind_m_s", "turbulence_w20_m_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not (math.isfinite(self.mismatch) and 0.0 <= self.mismatch < 1.0):
+            raise ValueError(f"mismatch must be in [0, 1), got {self.mismatch!r}")
+        if self.servo_hz_range is not None:
+            lo, hi = self.servo_hz_range
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo <= hi):
+                raise ValueError(f"servo_hz_range must be 0 < lo <= hi, got "
+                                 f"{self.servo_hz_range!r}")
         FaultSpec(self.prop, self.stuck_angle_rad)
 
 
@@ -92,10 +126,22 @@ class MonteCarloResult:
     noise_snr_db: float | None
     r_star_rad_s: float
     noise_sigma: dict | None = None  # σ per state group (NoiseParams.sigma), None without noise
+    draws: dict | None = None  # per-trial draws beyond the attitude (arrays (N,) or (N, 3))
 
     @property
     def success_rate(self) -> float:
         return self.successes / self.trials
+
+    def confidence_interval(self, level: float = 0.95) -> dict[str, tuple[float, float]]:
+        """The success rate's confidence interval: Wilson score and Clopper-Pearson (exact)."""
+        from scipy.stats import binomtest
+
+        test = binomtest(self.successes, self.trials)
+        out = {}
+        for name, method in (("wilson", "wilson"), ("clopper_pearson", "exact")):
+            ci = test.proportion_ci(confidence_level=level, method=method)
+            out[name] = (float(ci.low), float(ci.high))
+        return out
 
     def summary(self) -> dict:
         o = self.options
@@ -106,10 +152,13 @@ class MonteCarloResult:
                                       self.final_distance_m, self.success, strict=True)
             if not ok
         ]
+        ci = self.confidence_interval()
         return {
             "trials": self.trials,
             "successes": self.successes,
             "success_rate": self.success_rate,
+            "success_rate_ci95_wilson": [round(v, 4) for v in ci["wilson"]],
+            "success_rate_ci95_clopper_pearson": [round(v, 4) for v in ci["clopper_pearson"]],
             "criterion": {**asdict(o.criterion), "text": o.criterion.text()},
             "wall_time_s": round(self.wall_time_s, 4),
             "setup_wall_time_s": round(self.setup_wall_time_s, 4),
@@ -119,6 +168,13 @@ class MonteCarloResult:
             "stuck_angle_rad": o.stuck_angle_rad,
             "omega0_rad_s": o.omega0_rad_s,
             "max_angle_rad": o.max_angle_rad,
+            "max_rate_rad_s": o.max_rate_rad_s,
+            "max_speed_m_s": o.max_speed_m_s,
+            "max_wind_m_s": o.max_wind_m_s,
+            "turbulence_w20_m_s": o.turbulence_w20_m_s,
+            "servo_hz_range": None if o.servo_hz_range is None else list(o.servo_hz_range),
+            "mismatch": o.mismatch,
+            "estimator_start": "first measurement",
             "noise_snr_db": self.noise_snr_db,
             "noise_sigma": self.noise_sigma,
             "r_star_rad_s": round(self.r_star_rad_s, 6),
@@ -128,17 +184,72 @@ class MonteCarloResult:
 
 def initial_states(vehicle: VehicleParams, opt: MonteCarloOptions,
                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(states (N, NX), roll0 (N,), pitch0 (N,)) of the trials."""
+    """(states (N, NX), roll0 (N,), pitch0 (N,)) of the trials (rates and velocity drawn too).
+
+    The attitudes are drawn first, so a seed gives the paper-style attitudes whatever else is
+    drawn after them (see :func:`draw_world`).
+    """
     n = opt.trials
     roll = rng.uniform(-opt.max_angle_rad, opt.max_angle_rad, n)
     pitch = rng.uniform(-opt.max_angle_rad, opt.max_angle_rad, n)
+    rates = rng.uniform(-opt.max_rate_rad_s, opt.max_rate_rad_s, (n, 3))
+    vel = rng.uniform(-opt.max_speed_m_s, opt.max_speed_m_s, (n, 3))
     eq = analysis.equilibrium(vehicle, opt.prop, opt.stuck_angle_rad, opt.omega0_rad_s)
     states = np.empty((n, pl.NX))
     for i in range(n):
         states[i] = pl.initial_state(vehicle, euler_rad=(roll[i], pitch[i], 0.0),
+                                     rates_rad_s=rates[i], vel_m_s=vel[i],
                                      pitch_rad=eq.alpha_star_rad,
                                      omega0_rad_s=opt.omega0_rad_s)
     return states, roll, pitch
+
+
+def draw_world(vehicle: VehicleParams, opt: MonteCarloOptions, rng: np.random.Generator):
+    """(plant per trial, mean wind per trial (N, 3), draws for the summary)."""
+    n = opt.trials
+    draws: dict = {}
+    wind = np.zeros((n, 3))
+    if opt.max_wind_m_s > 0.0:
+        speed = rng.uniform(0.0, opt.max_wind_m_s, n)
+        heading = rng.uniform(0.0, 2.0 * math.pi, n)
+        wind[:, 0] = speed * np.cos(heading)
+        wind[:, 1] = speed * np.sin(heading)
+        draws["wind_speed_m_s"] = speed
+    servo = None
+    if opt.servo_hz_range is not None:
+        servo = rng.uniform(*opt.servo_hz_range, n)
+        draws["servo_cutoff_hz"] = servo
+    plants = []
+    keys = ("mass", "inertia_x", "inertia_y", "inertia_z", "k1", "k2", "k3", "k4")
+    factors = (rng.uniform(1.0 - opt.mismatch, 1.0 + opt.mismatch, (n, len(keys)))
+               if opt.mismatch > 0.0 else np.ones((n, len(keys))))
+    if opt.mismatch > 0.0:
+        draws["mismatch"] = {k: factors[:, j] for j, k in enumerate(keys)}
+    for i in range(n):
+        m = ModelMismatch(**dict(zip(keys, factors[i], strict=True)),
+                          servo_cutoff=1.0 if servo is None or vehicle.servo_cutoff_hz == 0
+                          else servo[i] / vehicle.servo_cutoff_hz)
+        plants.append(m.apply(vehicle))
+    return plants, wind, draws
+
+
+def trim_tilt_rad(states: np.ndarray, plants: list[VehicleParams],
+                  wind_enu_m_s: np.ndarray) -> np.ndarray:
+    """Angle (N,) between body z and the trim thrust direction for each trial's mean wind.
+
+    Hovering in a steady wind w the thrust balances gravity and the drag k_β w|w| (eq. (1) at
+    v = 0): it leans along m g ẑ − k_β w|w|. The tilt from that is what the criterion bounds.
+    """
+    q = states[:, pl.QUAT]
+    bz = np.stack([2 * (q[:, 1] * q[:, 3] + q[:, 0] * q[:, 2]),
+                   2 * (q[:, 2] * q[:, 3] - q[:, 0] * q[:, 1]),
+                   1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2)], axis=1)
+    kb = np.array([v.drag_linear_n_s2_m2 for v in plants])[:, None]
+    mg = np.array([v.weight_n for v in plants])
+    trim = -kb * wind_enu_m_s * np.abs(wind_enu_m_s)
+    trim[:, 2] += mg
+    trim /= np.linalg.norm(trim, axis=1, keepdims=True)
+    return np.arccos(np.clip(np.sum(bz * trim, axis=1), -1.0, 1.0))
 
 
 def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | None = None,
@@ -149,7 +260,7 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
     t_setup = time.perf_counter()
     opt = options or MonteCarloOptions()
     vehicle = vehicle or VehicleParams()
-    noise = noise or NoiseParams()
+    noise = noise if noise is not None else NoiseParams(snr_db=20.0)  # the paper's, by default
     sim = SimParams(control_hz=control_hz, ground_enabled=False, noise=noise)
     if gains is None:
         from cvpp_sitl.control.synthesis import default_gains  # offline, before the loop
@@ -157,9 +268,14 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
         gains = default_gains(vehicle)
     rng = np.random.default_rng(opt.seed)
     states, roll0, pitch0 = initial_states(vehicle, opt, rng)
+    plants, mean_wind, draws = draw_world(vehicle, opt, rng)
     n = opt.trials
     fault = FaultSpec(opt.prop, opt.stuck_angle_rad)
-    plant = pl.BatchPlant(states, vehicle, sim)
+    plant = pl.BatchPlant(states, vehicle, sim, vehicles=plants)  # the onboard side: nominal
+    wind = None
+    if opt.max_wind_m_s > 0.0 or opt.turbulence_w20_m_s > 0.0:
+        wind = WindField(WindParams(turbulence_w20_m_s=opt.turbulence_w20_m_s), sim.dt_s, n=n)
+        wind.mean_m_s = mean_wind
     plant.set_fault(fault)
     ctl = BatchController(vehicle, gains, controller_config, n=n, fault=fault,
                           omega0=opt.omega0_rad_s, control_hz=control_hz)
@@ -186,14 +302,15 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
         plant.inputs[:, pl.U_PITCH_CMD] = pitch
         plant.inputs[:, pl.U_OMEGA0_CMD] = out[:, O_W0]
         for _ in range(div):
+            if wind is not None:
+                plant.inputs[:, pl.U_WIND] = wind.step(rng, plant.states[:, pl.POS],
+                                                       plant.states[:, pl.VEL], plant.now_us)
             plant.step()
         if progress is not None and (k % 25 == 0 or k == ticks - 1):
             progress(k + 1, ticks)
     wall = time.perf_counter() - t0
     s = plant.states
-    q = s[:, pl.QUAT]
-    cos_tilt = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)
-    tilt = np.arccos(np.clip(cos_tilt, -1.0, 1.0))
+    tilt = trim_tilt_rad(s, plants, mean_wind)  # from the trim attitude for the mean wind
     rate = np.max(np.abs(s[:, 10:12]), axis=1)
     dist = np.linalg.norm(s[:, pl.POS], axis=1)
     c = opt.criterion
@@ -206,7 +323,7 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
         final_tilt_rad=tilt, final_rate_rad_s=rate, final_distance_m=dist, wall_time_s=wall,
         sim_time_s=plant.now_us * 1e-6, setup_wall_time_s=setup, options=opt,
         noise_snr_db=noise.snr_db if noise.enabled else None, r_star_rad_s=r_star,
-        noise_sigma=noise.sigma() if noise.enabled else None,
+        noise_sigma=noise.sigma() if noise.enabled else None, draws=draws or None,
     )
 
 

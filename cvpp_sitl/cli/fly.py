@@ -34,7 +34,7 @@ def snr_arg(text: str) -> float:
 
 
 def add_common_vehicle_options(p: argparse.ArgumentParser, *, sensors: str = "avionics",
-                               snr_db: float = math.inf) -> None:
+                               snr_db: float = math.inf, wind: bool = True) -> None:
     """Options shared by ``fly`` and ``montecarlo``: sensors and noise, servo lag, rates,
     vehicle file. ``sensors`` and ``snr_db`` are the command's defaults."""
     p.add_argument("--sensors", choices=("avionics", "state"), default=None,
@@ -53,9 +53,10 @@ def add_common_vehicle_options(p: argparse.ArgumentParser, *, sensors: str = "av
     p.add_argument("--control-hz", type=int, choices=(250, 500), default=250,
                    help="controller rate (default 250 Hz; physics runs at 1000 Hz)")
     p.add_argument("--vehicle", metavar="TOML", help="vehicle override file ([vehicle] table)")
-    from .world import add_wind_options
+    if wind:
+        from .world import add_wind_options
 
-    add_wind_options(p)
+        add_wind_options(p)
 
 
 def build_vehicle_and_noise(args):

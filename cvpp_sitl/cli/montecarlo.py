@@ -13,6 +13,7 @@ import json
 
 from . import UsageError, finite_float, prop_arg
 from .fly import add_common_vehicle_options, build_vehicle_and_noise
+from .world import turbulence_arg
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -30,6 +31,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="central motor speed [rad/s] (default 996.9)")
     p.add_argument("--max-angle", type=finite_float, default=1.57, metavar="RAD",
                    help="initial roll and pitch are uniform in ±this (default 1.57)")
+    p.add_argument("--max-rate", type=finite_float, default=0.5, metavar="RAD_S",
+                   help="initial p, q, r uniform in ±this (default 0.5; the paper: 0)")
+    p.add_argument("--max-speed", type=finite_float, default=1.0, metavar="M_S",
+                   help="initial velocity uniform in ±this per axis (default 1; the paper: 0)")
+    p.add_argument("--max-wind", type=finite_float, default=0.0, metavar="M_S",
+                   help="mean wind per trial, speed uniform in [0, this], direction uniform "
+                        "(default 0)")
+    p.add_argument("--turbulence", type=turbulence_arg, default=0.0, metavar="LEVEL|W20",
+                   help="Dryden turbulence on every trial: light, moderate, severe or W20 [m/s]")
+    p.add_argument("--servo-hz-range", type=_range_arg, metavar="LO,HI",
+                   help="servo cut-off per trial, uniform in [LO, HI] Hz (the plant only)")
+    p.add_argument("--mismatch", type=finite_float, default=0.0, metavar="FRAC",
+                   help="plant mass, inertia, k1..k4 each uniform in (1 ± FRAC) x nominal; the "
+                        "onboard side keeps the nominal values (default 0)")
     p.add_argument("--settle-s", type=finite_float, default=5.0, metavar="S",
                    help="criterion: evaluated at this time (default 5)")
     p.add_argument("--tilt-bound", type=finite_float, default=0.05, metavar="RAD",
@@ -38,7 +53,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="criterion: |p| and |q| below this (default 0.1)")
     p.add_argument("--position-bound", type=finite_float, default=0.5, metavar="M",
                    help="criterion: distance to the target below this (default 0.5)")
-    add_common_vehicle_options(p, sensors="state", snr_db=20.0)
+    add_common_vehicle_options(p, sensors="state", snr_db=20.0, wind=False)
     p.add_argument("--plot", metavar="PNG", help="draw Fig. 7")
     p.add_argument("--log", metavar="PATH",
                    help="write an MCAP log: the options and criterion as metadata, one "
@@ -56,7 +71,11 @@ def run(args: argparse.Namespace) -> int:
                                     rate_rad_s=args.rate_bound, position_m=args.position_bound)
     opt = mc.MonteCarloOptions(trials=args.trials, seed=args.seed, prop=args.stuck_prop,
                                stuck_angle_rad=args.stuck_angle, omega0_rad_s=args.omega0,
-                               max_angle_rad=args.max_angle, criterion=criterion)
+                               max_angle_rad=args.max_angle, max_rate_rad_s=args.max_rate,
+                               max_speed_m_s=args.max_speed, max_wind_m_s=args.max_wind,
+                               turbulence_w20_m_s=args.turbulence,
+                               servo_hz_range=args.servo_hz_range, mismatch=args.mismatch,
+                               criterion=criterion)
     vehicle, noise = build_vehicle_and_noise(args)
     if args.sensors_resolved != "state":
         raise UsageError("montecarlo starts every trial in free air, tumbling: the avionics "
@@ -82,14 +101,31 @@ def run(args: argparse.Namespace) -> int:
           f"{s['stuck_angle_rad']:g} rad, omega0 {s['omega0_rad_s']:g} rad/s, initial roll and "
           f"pitch uniform in +-{s['max_angle_rad']:g} rad, free air, {noise_text}")
     print(f"criterion: {s['criterion']['text']}")
-    print(f"success {s['successes']}/{s['trials']} = {100 * s['success_rate']:.1f} %   "
-          f"(paper: 95 %)")
+    lo, hi = s["success_rate_ci95_wilson"]
+    print(f"success {s['successes']}/{s['trials']} = {100 * s['success_rate']:.1f} % "
+          f"(95 % confidence interval {100 * lo:.1f}..{100 * hi:.1f} %, Wilson)   (paper: 95 %)")
+    print(f"harder than the paper: initial rates ±{s['max_rate_rad_s']:g} rad/s, velocity "
+          f"±{s['max_speed_m_s']:g} m/s, estimator from its first measurement"
+          + (f", wind up to {s['max_wind_m_s']:g} m/s" if s["max_wind_m_s"] else "")
+          + (f", turbulence W20 {s['turbulence_w20_m_s']:g} m/s" if s["turbulence_w20_m_s"]
+             else "")
+          + (f", servo {s['servo_hz_range'][0]:g}..{s['servo_hz_range'][1]:g} Hz"
+             if s["servo_hz_range"] else "")
+          + (f", plant mismatch ±{100 * s['mismatch']:g} %" if s["mismatch"] else ""))
     for fail in s["failures"][:10]:
         print(f"  not recovered: roll0 {fail['roll0_rad']:+.3f} pitch0 {fail['pitch0_rad']:+.3f}"
               f" -> tilt {fail['tilt_rad']:.3f} rad, {fail['distance_m']:.3f} m")
     print(f"wall time {s['wall_time_s']:.2f} s for all trials in one batch "
           f"(+{s['setup_wall_time_s']:.2f} s setup: gains, kernels)")
     return 0
+
+
+def _range_arg(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO,HI, got {text!r}") from None
+    return lo, hi
 
 
 def _write_log(path: str, result, summary: dict) -> None:

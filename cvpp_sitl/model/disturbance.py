@@ -26,24 +26,25 @@ def dryden_kernel(state, pos, vel, mean, w20, dt, noise, out):
     σ_u = σ_v = σ_w / (0.177 + 0.000823 h)^0.4; the spectra as shaping filters in time with
     τ = L/V (Taylor's frozen turbulence, V the airspeed against the mean wind, at least 1 m/s):
     u = σ_u √(2τ) / (1 + τ s), v and w = σ √τ (1 + √3 τ s) / (1 + τ s)², each of variance σ².
-    u is along the mean wind (world x without wind), v across it, w up. ``state`` (N, 5):
+    u is along the mean wind (world x without wind), v across it, w up; ``mean`` (N, 3) the mean
+    wind of each vehicle. ``state`` (N, 5):
     u, then (x1, x2) of v and of w; ``noise`` (N, 3) unit normals.
     """
-    mx, my = mean[0], mean[1]
-    mh = math.sqrt(mx * mx + my * my)
-    cx, cy = (mx / mh, my / mh) if mh > 1e-6 else (1.0, 0.0)
     sigma_w = 0.1 * w20
     sq = math.sqrt(dt)
     for n in range(pos.shape[0]):
+        mx, my = mean[n, 0], mean[n, 1]
+        mh = math.sqrt(mx * mx + my * my)
+        cx, cy = (mx / mh, my / mh) if mh > 1e-6 else (1.0, 0.0)
         h = pos[n, 2] / FT
         h = 10.0 if h < 10.0 else (1000.0 if h > 1000.0 else h)
         k = 0.177 + 0.000823 * h
         lw = h * FT
         lu = h / k**1.2 * FT
         su = sigma_w / k**0.4
-        ax = vel[n, 0] - mean[0]
-        ay = vel[n, 1] - mean[1]
-        az = vel[n, 2] - mean[2]
+        ax = vel[n, 0] - mean[n, 0]
+        ay = vel[n, 1] - mean[n, 1]
+        az = vel[n, 2] - mean[n, 2]
         v_air = max(math.sqrt(ax * ax + ay * ay + az * az), 1.0)
         s = state[n]
         # u: first order, exact
@@ -99,20 +100,20 @@ class WindField:
         self.params = params
         self.n = n
         self.dt_s = dt_s
-        self.mean_m_s = np.array(params.mean_enu_m_s, dtype=float)
+        self.mean_m_s = np.tile(np.array(params.mean_enu_m_s, dtype=float), (n, 1))  # (N, 3)
         self._a = math.exp(-dt_s / params.gust_time_constant_s)
         self._b = params.gust_std_m_s * math.sqrt(1.0 - self._a**2)
         self.gust_m_s = np.zeros((n, 3))
         self.turbulence_m_s = np.zeros((n, 3))
         self._dryden = np.zeros((n, 5))
         self._noise = np.zeros((n, 3))
-        mh = math.hypot(*self.mean_m_s[:2])
-        self._gust_dir = (self.mean_m_s / np.linalg.norm(self.mean_m_s) if mh > 1e-6
+        mean = np.array(params.mean_enu_m_s, dtype=float)
+        self._gust_dir = (mean / np.linalg.norm(mean) if math.hypot(*mean[:2]) > 1e-6
                           else np.array([1.0, 0.0, 0.0]))
         self.out = np.zeros((n, 3))
         if params.turbulence_w20_m_s > 0.0:
-            dryden_kernel(np.zeros((1, 5)), np.zeros((1, 3)), np.zeros((1, 3)), self.mean_m_s,
-                          1.0, dt_s, np.zeros((1, 3)), np.zeros((1, 3)))
+            dryden_kernel(np.zeros((1, 5)), np.zeros((1, 3)), np.zeros((1, 3)),
+                          self.mean_m_s[:1], 1.0, dt_s, np.zeros((1, 3)), np.zeros((1, 3)))
 
     def step(self, rng: np.random.Generator, pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray,
              now_us: int) -> np.ndarray:

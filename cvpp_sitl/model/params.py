@@ -264,6 +264,45 @@ class SimParams:
         return self.physics_hz // self.control_hz
 
 
+@dataclass(frozen=True)
+class ModelMismatch:
+    """The plant's parameters as factors of the nominal ones the onboard side keeps (1 = same).
+
+    Only the simulated vehicle changes: the estimator, the controller and its synthesis keep the
+    nominal :class:`VehicleParams` (a real vehicle differs from its model).
+    """
+
+    mass: float = 1.0
+    inertia_x: float = 1.0
+    inertia_y: float = 1.0
+    inertia_z: float = 1.0
+    k1: float = 1.0
+    k2: float = 1.0
+    k3: float = 1.0
+    k4: float = 1.0
+    servo_cutoff: float = 1.0
+
+    _FIELDS = {"mass": "mass_kg", "inertia_x": "inertia_x_kg_m2", "inertia_y": "inertia_y_kg_m2",
+               "inertia_z": "inertia_z_kg_m2", "k1": "k1_force", "k2": "k2_torque",
+               "k3": "k3_torque", "k4": "k4_torque", "servo_cutoff": "servo_cutoff_hz"}
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
+                raise ValueError(f"mismatch factor {f.name} must be a finite number > 0, "
+                                 f"got {v!r}")
+
+    @property
+    def is_nominal(self) -> bool:
+        return all(getattr(self, f.name) == 1.0 for f in fields(self))
+
+    def apply(self, vehicle: VehicleParams) -> VehicleParams:
+        """The perturbed plant."""
+        return replace(vehicle, **{field_name: getattr(vehicle, field_name) * getattr(self, name)
+                                   for name, field_name in self._FIELDS.items()})
+
+
 def replace(obj, **changes):
     """dataclasses.replace, re-validated (frozen dataclasses validate in __post_init__)."""
     return dataclasses.replace(obj, **changes)

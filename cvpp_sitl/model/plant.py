@@ -308,9 +308,10 @@ def step_kernel(s, u, p, dt, out, work):
 
 @numba.njit(cache=True)
 def step_batch_kernel(states, inputs, p, dt, out, work):
-    """Batch step: N vehicles, ``states``/``out`` (N, NX), ``inputs`` (N, NU), shared params."""
+    """Batch step: N vehicles, ``states``/``out`` (N, NX), ``inputs`` (N, NU), params (N, NP)
+    (one row per vehicle: the plants may differ, e.g. Monte Carlo draws of model mismatch)."""
     for n in range(states.shape[0]):
-        _step_one(states[n], inputs[n], p, dt, out[n], work)
+        _step_one(states[n], inputs[n], p[n], dt, out[n], work)
 
 
 @numba.njit(cache=True)
@@ -471,10 +472,16 @@ class BatchPlant:
     """
 
     def __init__(self, states: np.ndarray, vehicle: VehicleParams | None = None,
-                 sim: SimParams | None = None):
+                 sim: SimParams | None = None, vehicles: list[VehicleParams] | None = None):
         self.vehicle = vehicle or VehicleParams()
         self.sim = sim or SimParams()
-        self.params = pack_params(self.vehicle, self.sim)
+        n_states = np.asarray(states).shape[0]
+        # one parameter row per vehicle (``vehicles``: each its own plant; else all ``vehicle``)
+        rows = vehicles if vehicles is not None else [self.vehicle] * n_states
+        if len(rows) != n_states:
+            raise ValueError(f"vehicles must have one entry per state ({n_states}), "
+                             f"got {len(rows)}")
+        self.params = np.ascontiguousarray([pack_params(v, self.sim) for v in rows])
         self.dt_s = self.sim.dt_s
         self.dt_us = self.sim.dt_us
         self.now_us = 0
