@@ -244,3 +244,19 @@ def test_the_square_with_the_fault_in_wind_and_light_turbulence_on_the_default_s
     # the controller tracks its own estimate closely; the rest is the GPS's wandering error
     assert t["estimate_tracking_rmse_3d_m"] < 0.15
     assert t["tracking_rmse_3d_m"] < t["navigation_error_rms_m"] + 0.3
+
+
+def test_model_mismatch_perturbs_the_plant_and_not_the_onboard_model():
+    from cvpp_sitl.autopilot.vehicle import SimVehicle
+    from cvpp_sitl.model.params import ModelMismatch
+
+    veh = SimVehicle(V, SimParams(control_hz=250),
+                     mismatch=ModelMismatch(mass=1.2, inertia_z=0.8, k1=0.9))
+    assert veh.plant.vehicle.mass_kg == pytest.approx(1.2 * V.mass_kg)
+    assert veh.plant.vehicle.k1_force == pytest.approx(0.9 * V.k1_force)
+    assert veh.est.vehicle == V and veh.ctl.vehicle == V  # onboard: nominal
+    res = fly(SQUARE, vehicle=V, options=FlightOptions(
+        omega0=W0, fault=EXP1, hover_s=0.0, sensors="state",
+        mismatch=ModelMismatch(mass=1.1, inertia_x=1.2, inertia_y=1.2, k3=1.2)))
+    assert res.mission_complete and res.landed
+    assert res.options["mismatch"]["mass"] == 1.1

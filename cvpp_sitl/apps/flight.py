@@ -45,7 +45,7 @@ from cvpp_sitl.control.controller import ControllerConfig, ControllerGains
 from cvpp_sitl.control.estimator import EstimatorConfig
 from cvpp_sitl.model import plant as pl
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home
-from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams
+from cvpp_sitl.model.params import FaultSpec, ModelMismatch, SimParams, VehicleParams
 
 #: The paper's 10 m square (experiment 1), in the repository's missions/ folder.
 SQUARE_PLAN = Path(__file__).resolve().parents[2] / "missions" / "square.plan"
@@ -65,6 +65,7 @@ class FlightOptions:
     max_time_s: float = 600.0
     align_timeout_s: float = 60.0  # wait at most this long on the ground for the pre-arm checks
     sensors: str = "avionics"  # or "state": the paper's full-state model (VehicleOptions)
+    mismatch: ModelMismatch = ModelMismatch()  # the plant's parameters / the nominal ones
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -203,7 +204,7 @@ def fly(
         options=VehicleOptions(omega0=opt.omega0, reference_hz=opt.executor_hz, seed=opt.seed,
                                sensors=opt.sensors),
         gains=gains, controller_config=controller_config, estimator_config=estimator_config,
-        executor_config=exec_cfg, recorder=recorder,
+        executor_config=exec_cfg, recorder=recorder, mismatch=opt.mismatch,
     )
     origin = lc.Origin(link_id=0, sysid=255, compid=190)
     if opt.fault is not None and opt.fault_at_s is None:
@@ -318,6 +319,7 @@ def fly(
         "stuck_angle_rad": None if f is None else round(float(f.angle_rad), 9),
         "fault_at_s": opt.fault_at_s,
         "sensors": opt.sensors,
+        "mismatch": None if opt.mismatch.is_nominal else dataclasses.asdict(opt.mismatch),
         "wind": {k: v for k, v in dataclasses.asdict(sim.wind).items() if v} or None,
         "noise_snr_db": sim.noise.snr_db if sim.noise.enabled else None,
         "noise_sigma": sim.noise.sigma() if sim.noise.enabled else None,

@@ -42,7 +42,13 @@ from cvpp_sitl.model import plant as pl
 from cvpp_sitl.model.avionics import A_BARO_ALT, A_MAG, Avionics, AvionicsParams
 from cvpp_sitl.model.disturbance import Kick, WindModel, kicks_at
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home, enu_to_geodetic
-from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams, WindParams
+from cvpp_sitl.model.params import (
+    FaultSpec,
+    ModelMismatch,
+    SimParams,
+    VehicleParams,
+    WindParams,
+)
 from cvpp_sitl.model.sensors import StateSensors
 
 from . import commands as lc
@@ -143,6 +149,7 @@ class SimVehicle:
         executor_config: ExecutorConfig | None = None,
         kicks: tuple[Kick, ...] = (),
         recorder=None,
+        mismatch: ModelMismatch | None = None,
     ):
         self.vehicle = vehicle or VehicleParams()
         self.sim = sim or SimParams(control_hz=250)
@@ -159,7 +166,11 @@ class SimVehicle:
             gains = default_gains(self.vehicle)
         self.gains = gains
         self.rng = np.random.default_rng(self.options.seed)
-        self.plant = pl.Plant(self.vehicle, self.sim)
+        # The simulated vehicle may differ from the model the onboard side knows (mismatch):
+        # the plant gets the perturbed parameters, everything onboard keeps ``self.vehicle``.
+        self.mismatch = mismatch or ModelMismatch()
+        self.plant_vehicle = self.mismatch.apply(self.vehicle)
+        self.plant = pl.Plant(self.plant_vehicle, self.sim)
         hz = self.sim.control_hz
         self.ctl = BatchController(self.vehicle, gains, controller_config, n=1,
                                    omega0=self.options.omega0, control_hz=hz)

@@ -54,9 +54,10 @@ def add_common_vehicle_options(p: argparse.ArgumentParser, *, sensors: str = "av
                    help="controller rate (default 250 Hz; physics runs at 1000 Hz)")
     p.add_argument("--vehicle", metavar="TOML", help="vehicle override file ([vehicle] table)")
     if wind:
-        from .world import add_wind_options
+        from .world import add_mismatch_option, add_wind_options
 
         add_wind_options(p)
+        add_mismatch_option(p)
 
 
 def build_vehicle_and_noise(args):
@@ -132,14 +133,14 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--fault-at-s needs --stuck-prop (which propeller to stick)")
     if args.log and args.no_log:
         raise UsageError("--log and --no-log exclude each other")
+    from .world import mismatch_params, wind_params
+
     mission = load_mission(args.mission)
     vehicle, noise = build_vehicle_and_noise(args)
     fault = None if args.stuck_prop is None else FaultSpec(args.stuck_prop, args.stuck_angle)
     options = FlightOptions(omega0=args.omega0, fault=fault, fault_at_s=args.fault_at_s,
                             hover_s=args.hover_s, max_time_s=args.max_time_s, seed=args.seed,
-                            sensors=args.sensors_resolved)
-    from .world import wind_params
-
+                            sensors=args.sensors_resolved, mismatch=mismatch_params(args))
     wind = wind_params(args)
     sim = SimParams(control_hz=args.control_hz, noise=noise, wind=wind)
     if fault is not None:

@@ -49,9 +49,10 @@ def add_parser(subparsers) -> None:
                         "(parameter SIM_SENSORS)")
     p.add_argument("--noise", action="store_true",
                    help="the paper's 20 dB noise on the full state (implies --sensors state)")
-    from .world import add_wind_options
+    from .world import add_mismatch_option, add_wind_options
 
     add_wind_options(p)
+    add_mismatch_option(p)
     p.set_defaults(func=run)
 
 
@@ -78,6 +79,8 @@ def build_runtime(args, transport=None):
     from cvpp_sitl.model.params import FaultSpec
     from cvpp_sitl.sim.runtime import RunConfig, Runtime
     from cvpp_sitl.sim.transport import DEFAULT_LINKS, parse_url
+
+    from .world import mismatch_params
 
     if (args.stuck_prop is None) != (args.stuck_angle is None):
         raise UsageError("--stuck-prop and --stuck-angle go together")
@@ -114,7 +117,7 @@ def build_runtime(args, transport=None):
                        fault=fault, omega0=args.omega0, duration_s=args.duration_s,
                        params_file=args.params, sysid=args.sysid, params=params,
                        command_line=tuple(sys.argv), mission=args.mission,
-                       auto_start_s=args.auto_start_s)
+                       auto_start_s=args.auto_start_s, mismatch=mismatch_params(args))
     log_path = None if (args.log or "").lower() == "none" else (args.log or default_log_path())
     recorder = None
     if log_path is not None:

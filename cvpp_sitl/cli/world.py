@@ -89,3 +89,45 @@ def wind_params(args, base=None):
         return replace(w, **changes) if changes else w
     except ValueError as err:
         raise UsageError(f"wind: {err}") from None
+
+
+MISMATCH_NAMES = ("mass", "inertia_x", "inertia_y", "inertia_z", "inertia", "k1", "k2", "k3",
+                  "k4", "servo_cutoff")
+
+
+def mismatch_arg(text: str) -> tuple[str, float]:
+    """``--mismatch NAME=FACTOR``: one plant parameter as a factor of the nominal one."""
+    name, sep, value = text.partition("=")
+    name = name.strip().lower()
+    if not sep or name not in MISMATCH_NAMES:
+        raise argparse.ArgumentTypeError(
+            f"--mismatch expects NAME=FACTOR with NAME one of {', '.join(MISMATCH_NAMES)}, "
+            f"got {text!r}")
+    try:
+        factor = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--mismatch {name}: {value!r} is not a number") from None
+    if not (math.isfinite(factor) and factor > 0):
+        raise argparse.ArgumentTypeError(f"--mismatch {name}: factor must be > 0, got {value}")
+    return name, factor
+
+
+def add_mismatch_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mismatch", type=mismatch_arg, action="append", default=[],
+                   metavar="NAME=FACTOR",
+                   help="perturb the simulated vehicle only (the onboard estimator and "
+                        "controller keep the nominal model): " + ", ".join(MISMATCH_NAMES)
+                        + " (inertia = all three axes), e.g. --mismatch mass=1.1 (repeatable)")
+
+
+def mismatch_params(args):
+    from cvpp_sitl.model.params import ModelMismatch
+
+    factors: dict[str, float] = {}
+    for name, factor in getattr(args, "mismatch", None) or []:
+        if name == "inertia":
+            for axis in "xyz":
+                factors[f"inertia_{axis}"] = factor
+        else:
+            factors[name] = factor
+    return ModelMismatch(**factors)

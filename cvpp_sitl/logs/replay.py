@@ -544,7 +544,7 @@ def run_config_from_metadata(meta: dict[str, str]):
     caller sets the recorded initial values). ValueError naming the key if one is unreadable.
     """
     from cvpp_sitl.model.frames import Home
-    from cvpp_sitl.model.params import FaultSpec
+    from cvpp_sitl.model.params import FaultSpec, ModelMismatch
     from cvpp_sitl.sim.runtime import DEFAULT_LINKS, RunConfig
 
     def get(key: str, conv, default=None):
@@ -565,6 +565,10 @@ def run_config_from_metadata(meta: dict[str, str]):
     def omega0(text: str) -> float | str:
         return "auto" if text == "auto" else float(text)
 
+    def mismatch(text: str) -> ModelMismatch:
+        return ModelMismatch(**{k: float(v) for k, v in
+                                (item.split("=") for item in text.split(","))})
+
     prop = get("stuck_prop", int)
     fault = None if prop is None else FaultSpec(prop, get("stuck_angle_rad", float))
     links = tuple(u for u in meta.get("links", "").split(",") if u) or DEFAULT_LINKS
@@ -582,6 +586,7 @@ def run_config_from_metadata(meta: dict[str, str]):
         command_line=tuple(meta.get("command_line", "").split()),
         mission=meta.get("mission") or None,
         auto_start_s=get("auto_start_s", float),
+        mismatch=get("mismatch", mismatch, ModelMismatch()),
     )
 
 

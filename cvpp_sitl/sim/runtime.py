@@ -26,7 +26,7 @@ import select
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from cvpp_sitl import __version__
@@ -47,7 +47,7 @@ from cvpp_sitl.link.dialect import MavResult, Packer, parse_datagram
 from cvpp_sitl.link.dialect import mavlink as mav
 from cvpp_sitl.model.avionics import AvionicsParams
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home
-from cvpp_sitl.model.params import FaultSpec, NoiseParams, SimParams, WindParams
+from cvpp_sitl.model.params import FaultSpec, ModelMismatch, NoiseParams, SimParams, WindParams
 
 from .pacing import Pacer
 from .transport import DEFAULT_LINKS, Transport
@@ -76,6 +76,7 @@ class RunConfig:
     # start at a simulated time. See Runtime._preload_mission and Runtime._auto_start.
     mission: str | None = None  # mission file (QGC .plan or WPL 110), --mission
     auto_start_s: float | None = None  # simulated time of arm + MISSION_START, --auto-start-s
+    mismatch: ModelMismatch = ModelMismatch()  # the simulated vehicle / the nominal, --mismatch
 
     def __post_init__(self) -> None:
         if self.auto_start_s is not None:
@@ -185,6 +186,8 @@ def config_metadata(config: RunConfig, mission_text: str = "") -> dict[str, str]
         "mission": config.mission or "",
         "mission_text": mission_text,
         "auto_start_s": "" if config.auto_start_s is None else repr(config.auto_start_s),
+        "mismatch": "" if config.mismatch.is_nominal else ",".join(
+            f"{k}={v!r}" for k, v in asdict(config.mismatch).items() if v != 1.0),
     }
 
 
@@ -257,7 +260,7 @@ class Runtime:
             options=VehicleOptions(omega0=_omega0_setting(p), seed=self.config.seed,
                                    sensors=sensors),
             commander_config=_commander_config(p), executor_config=_executor_config(p),
-            recorder=self.recorder, avionics=avionics,
+            recorder=self.recorder, avionics=avionics, mismatch=self.config.mismatch,
         )
         if sensors == "avionics" and int(p.get("SIM_GPS_DISABLE")):
             vehicle.sensors.set_fix(False)
