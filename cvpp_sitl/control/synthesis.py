@@ -58,7 +58,7 @@ import scipy.linalg as sla
 
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
-from cvpp_sitl.model.params import VehicleParams
+from cvpp_sitl.model.params import SimParams, VehicleParams
 
 from .controller import (
     FAULT_STATES,
@@ -363,7 +363,7 @@ def linearise_plant(vehicle: VehicleParams, prop: int | None, c_rad: float,
 
     ``prop`` None linearises the healthy hover (all four pitches free, r* = 0).
     """
-    params = pl.pack_params(vehicle)
+    params = pl.pack_params(vehicle, SimParams(ground_enabled=False))  # free air, as the paper
     if prop is None:
         alpha = analysis.healthy_hover(vehicle, omega0_rad_s)
         r_star = 0.0

@@ -316,6 +316,15 @@ def _full_alpha(eq: Equilibrium, alpha_free_rad) -> np.ndarray:
     return alpha
 
 
+def _free_air_params(vehicle: VehicleParams) -> np.ndarray:
+    """The plant's packed parameters without ground contact (the paper has no ground: the
+    trajectory is linearised at z = 0, where the landing gear would otherwise act)."""
+    from . import plant
+    from .params import SimParams
+
+    return plant.pack_params(vehicle, SimParams(ground_enabled=False))
+
+
 def euler_vector_field(vehicle: VehicleParams, eq: Equilibrium, x12, alpha_free_rad,
                        packed: np.ndarray | None = None) -> np.ndarray:
     """ẋ = f(x, u_F) in the paper's 12-state order, evaluated with the plant's own derivative.
@@ -329,7 +338,7 @@ def euler_vector_field(vehicle: VehicleParams, eq: Equilibrium, x12, alpha_free_
     """
     from . import plant
 
-    p = plant.pack_params(vehicle) if packed is None else packed
+    p = _free_air_params(vehicle) if packed is None else packed
     x12 = np.asarray(x12, dtype=float)
     phi, theta, psi = x12[3:6]
     x13 = np.concatenate([x12[0:3], x12[9:12], plant.quat_from_euler(phi, theta, psi),
@@ -354,9 +363,8 @@ def jacobians_numeric(vehicle: VehicleParams, eq: Equilibrium, psi_rad: float = 
     function is smooth at x*, so the truncation error is O(step²) (about 1e-9 here) and the
     round-off about 1e-16 |f| / step.
     """
-    from . import plant
 
-    packed = plant.pack_params(vehicle)
+    packed = _free_air_params(vehicle)
     x0 = trim_state(eq, psi_rad)
     u0 = eq.alpha_free_rad
     a = np.empty((12, 12))
