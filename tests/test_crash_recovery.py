@@ -1,8 +1,9 @@
 """Crash recovery: `cvpp-sitl run` killed with SIGKILL in flight leaves a log that recovers.
 
 Each run is the real command line in a subprocess (`python -m cvpp_sitl run`, speedup 1, an MCAP
-log), flying a preloaded mission that starts itself at 0.1 s of simulated time. It is killed
-with SIGKILL at a seeded random simulated time between 1.2 s and 3.0 s (airborne by then), five
+log), flying a preloaded mission that starts itself at 0.1 s of simulated time, or as soon after
+as the navigation filter has aligned (about 1.7 s). It is killed with SIGKILL at a seeded random
+simulated time between 4.0 s and 6.0 s (airborne by then), five
 times (the five runs overlap, to keep the wall time short). For every file: the raw file is
 incomplete (no footer); `logtools.recover` writes a complete file that mcap's own reader opens
 through its summary, with valid CRCs and as many messages as the statistics say; and the
@@ -198,7 +199,7 @@ def kill_and_recover(tmp_path, i, t_kill_us):
 def test_sigkill_in_flight_then_recover(tmp_path):
     write_mission(tmp_path / "climb.plan")
     rng = np.random.default_rng(20261212)
-    kill_at_us = [int(t) for t in rng.uniform(1.2e6, 3.0e6, KILLS)]
+    kill_at_us = [int(t) for t in rng.uniform(4.0e6, 6.0e6, KILLS)]
     with ThreadPoolExecutor(KILLS) as pool:  # the runs overlap: five vehicles at once
         futures = [pool.submit(kill_and_recover, tmp_path, i, t) for i, t in enumerate(kill_at_us)]
         report = [f.result() for f in futures]

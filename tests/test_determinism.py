@@ -68,8 +68,8 @@ def run_args(mission):
     return [
         "--seed", "7", "--mission", str(mission), "--auto-start-s", repr(START_S),
         "--duration-s", repr(DURATION_S), "--param", "FS_GCS_ENABLE=0",
-        "--param", "SIM_NOISE_SNR=20", "--param", "SIM_WIND_SPD=2", "--param", "SIM_GUST_STD=0.5",
-    ]  # fmt: skip
+        "--param", "SIM_WIND_SPD=2", "--param", "SIM_GUST_STD=0.5", "--turbulence", "light",
+    ]  # fmt: skip  (the default sensors: every IMU, GPS, baro and mag sample is random too)
 
 
 def run_unpaced(mission, log):

@@ -13,7 +13,7 @@ import time
 import pytest
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
-from test_e2e_pymavlink import command, connect
+from test_e2e_pymavlink import arm, command, connect
 
 from cvpp_sitl.logs import logtools
 from cvpp_sitl.logs import recorder as recmod
@@ -29,7 +29,7 @@ def flight_log(tmp_path_factory):
         gcs = connect(vehicle)
         rt = vehicle.runtime
         assert command(gcs, 176, 1, 4) == 0
-        assert command(gcs, 400, 1) == 0
+        assert arm(gcs) == 0
         assert command(gcs, 22, 0, 0, 0, 0, 0, 0, 4.0) == 0
         assert wait_until(lambda: rt.vehicle.plant.state[2] > 3.8, 30)
         assert command(gcs, 420, 102, 2, 2, 0.12) == 0  # propeller 2 stuck at 0.12 rad

@@ -134,7 +134,10 @@ def test_mavproxy_flies_the_square_mission(tmp_path):
     # 20 is half a second of wall time between "arm throttle" and "takeoff 5" -- less than a
     # loaded machine may take to read one line of MAVProxy output.
     assert MISSION.is_file(), f"{MISSION} is missing"
-    with sitl(speedup=20, args=["--param", "DISARM_DELAY=60"]) as vehicle:
+    # SIM_GPS_ERR_H=0: the square is checked on the true track to decimetres; the GPS's
+    # wandering error (1.7 m by default) would move it whole (docs/sensors.md)
+    with sitl(speedup=20, args=["--param", "DISARM_DELAY=60", "--param",
+                                "SIM_GPS_ERR_H=0"]) as vehicle:
         rt = vehicle.runtime
         probe = WireProbe(rt)
         probe.install()

@@ -53,7 +53,11 @@ WAIT_S = 60.0  # wall-time bound of one wait; the flights take a few seconds at 
 # DISARM_DELAY 10 s (the default) is 0.5 s of wall time at speedup 20: a stall of the shared VM
 # between MAVSDK's arm and its takeoff / mission start would let the vehicle disarm on the ground.
 # 0 turns the auto-disarm off.
-FLIGHT_ARGS = ("--param", "DISARM_DELAY=0")
+# The GPS's wandering error (1.7 m by default, docs/sensors.md) would move the true track and the
+# reported position by a metre or two: the tests that compare them with home or the mission turn
+# it off; the rest of the sensor suite and the EKF fly as by default.
+EXACT_GPS = ("--param", "SIM_GPS_ERR_H=0")
+FLIGHT_ARGS = ("--param", "DISARM_DELAY=0", *EXACT_GPS)
 
 
 @contextlib.contextmanager
@@ -137,7 +141,7 @@ def plant_track(log_path: Path) -> dict[str, np.ndarray]:
 
 # --- 1. discovery and health ----------------------------------------------------------------
 def test_discovery_health_position_and_home_near_px4_default():
-    with sitl(speedup=10) as vehicle, ground_station(vehicle) as gcs:
+    with sitl(speedup=10, args=list(EXACT_GPS)) as vehicle, ground_station(vehicle) as gcs:
         assert gcs.system.get_system_id() == 1
         assert gcs.system.has_autopilot()
         assert 1 in gcs.system.component_ids()
@@ -161,7 +165,7 @@ def test_discovery_health_position_and_home_near_px4_default():
 
 # --- 2. parameters --------------------------------------------------------------------------
 def test_param_int_and_float_round_trip_and_refusal():
-    with sitl(speedup=10) as vehicle, ground_station(vehicle) as gcs:
+    with sitl(speedup=10, args=list(EXACT_GPS)) as vehicle, ground_station(vehicle) as gcs:
         params, p = vehicle.runtime.params, gcs.param
         assert p.get_param_int("SYS_FAILURE_EN") == 0
         p.set_param_int("SYS_FAILURE_EN", 1)
@@ -330,7 +334,7 @@ def test_failure_stuck_servo_in_flight_keeps_altitude_and_lands(tmp_path):
 
 
 def test_failure_injection_refused_until_sys_failure_en_then_cleared():
-    with sitl(speedup=10) as vehicle, ground_station(vehicle) as gcs:
+    with sitl(speedup=10, args=list(EXACT_GPS)) as vehicle, ground_station(vehicle) as gcs:
         rt = vehicle.runtime
         with pytest.raises(FailureError) as refused:
             gcs.failure.inject(FailureUnit.SYSTEM_SERVO, FailureType.STUCK, 1)

@@ -41,6 +41,24 @@ def latest(gcs, msg_type, wait_s=0.5):
         last = msg or last
 
 
+# The tests below check the true track (step hooks) against the commands to tens of
+# centimetres. The GPS's wandering error (1.7 m by default, docs/sensors.md) would move the whole
+# track by that much: it is off here; the rest of the sensor suite and the EKF fly as by default.
+EXACT_GPS = ("--param", "SIM_GPS_ERR_H=0")
+
+
+def arm(gcs, timeout_s=30.0):
+    """Arm once the pre-arm checks pass: the navigation filter needs a couple of simulated
+    seconds after boot to align (gyro calibration, first GPS fixes), as ArduPilot's EKF does;
+    a ground station retries until it is ready. Returns the last COMMAND_ACK result."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        result = command(gcs, 400, 1)
+        if result == 0 or time.monotonic() > deadline:
+            return result
+        time.sleep(0.1)
+
+
 def command(gcs, cmd, *params, timeout_s=5.0):
     """COMMAND_LONG with retransmission (confirmation 0, 1, 2, ...) as real clients do."""
     p = list(params) + [0.0] * (7 - len(params))
@@ -74,11 +92,11 @@ def test_heartbeat_identity_and_param_round_trip():
 
 
 def test_guided_takeoff_setpoint_and_land():
-    with sitl(speedup=20) as vehicle:
+    with sitl(speedup=20, args=list(EXACT_GPS)) as vehicle:
         gcs = connect(vehicle)
         rt = vehicle.runtime
         assert command(gcs, 176, 1, 4) == 0  # GUIDED
-        assert command(gcs, 400, 1) == 0  # arm
+        assert arm(gcs) == 0  # arm
         assert command(gcs, 22, 0, 0, 0, 0, 0, 0, 5.0) == 0  # takeoff 5 m
         assert wait_until(lambda: rt.vehicle.plant.state[2] > 4.8, 20)
         # position setpoint 5 m north, 5 m up (NED z = -5), type_mask: position only
@@ -101,7 +119,7 @@ def test_bad_datagrams_and_values_never_reach_the_controller():
         gcs = connect(vehicle)
         gcs.port.sendto(b"\xfd\x09garbage" * 3, gcs.destination_addr)
         assert command(gcs, 176, 1, 4) == 0
-        assert command(gcs, 400, 1) == 0
+        assert arm(gcs) == 0
         assert command(gcs, 22, 0, 0, 0, 0, 0, 0, math.nan) != 0  # NaN altitude refused
         gcs.mav.set_position_target_local_ned_send(0, 1, 1, 1, 0b0000_1111_1111_1000,
                                                    math.inf, 0.0, -5.0, 0, 0, 0, 0, 0, 0, 0, 0)
@@ -165,7 +183,7 @@ def test_square_in_auto_with_the_fault_injected_mid_flight():
     mission = load_mission("missions/square.plan")
     wire = mission.to_wire_items()
     square = np.array([[0, 0], [0, 10], [10, 10], [10, 0], [0, 0]], float)
-    with sitl(speedup=20, args=["--param", "SYS_FAILURE_EN=1", "--param",
+    with sitl(speedup=20, args=[*EXACT_GPS, "--param", "SYS_FAILURE_EN=1", "--param",
                                 "DISARM_DELAY=60"]) as vehicle:
         gcs = connect(vehicle)
         rt = vehicle.runtime
@@ -176,7 +194,7 @@ def test_square_in_auto_with_the_fault_injected_mid_flight():
         samples = []  # one consistent true state per control period, from the loop's thread
         rt.step_hooks.append(
             lambda rt: samples.append((rt.vehicle.now_us, *rt.vehicle.plant.state[0:3])))
-        assert command(gcs, 400, 1) == 0  # arm
+        assert arm(gcs) == 0  # arm
         assert command(gcs, 300) == 0  # MISSION_START (switches to AUTO)
         assert wait_until(lambda: samples and samples[-1][3] > 4.9
                           and rt.vehicle.commander.mission_seq >= 3, 60)
@@ -223,7 +241,7 @@ def test_reposition_and_change_speed_with_the_sitl_vehicle_fixture(sitl_vehicle)
     peak = []
     rt.step_hooks.append(lambda rt: peak.append(float(np.hypot(*rt.vehicle.plant.state[3:5]))))
     assert command(gcs, 176, 1, 4) == 0
-    assert command(gcs, 400, 1) == 0
+    assert arm(gcs) == 0
     assert command(gcs, 22, 0, 0, 0, 0, 0, 0, 5.0) == 0
     assert wait_until(lambda: rt.vehicle.plant.state[2] > 4.8, 30)
     assert command(gcs, 178, 1, 1.0) == 0  # DO_CHANGE_SPEED: ground speed 1 m/s
@@ -234,7 +252,9 @@ def test_reposition_and_change_speed_with_the_sitl_vehicle_fixture(sitl_vehicle)
     ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5,
                          condition="COMMAND_ACK.command==192")
     assert ack is not None and ack.result == 0
-    assert wait_until(lambda: abs(rt.vehicle.plant.state[0] - 8.0) < 0.2
-                      and abs(rt.vehicle.plant.state[2] - 6.0) < 0.2, 60)
+    # the point is where the vehicle's own estimate puts it (the fixture's GPS wanders by a
+    # metre or two, docs/sensors.md); the speed below is the true one
+    est = rt.vehicle.est.est
+    assert wait_until(lambda: abs(est[0, 0] - 8.0) < 0.2 and abs(est[0, 2] - 6.0) < 0.2, 60)
     # flew at about the commanded 1 m/s (the shaper alone would allow 3 m/s)
     assert max(peak) < 2.0

@@ -21,7 +21,7 @@ import time
 
 import pytest
 from pymavlink import mavutil
-from test_e2e_pymavlink import command, connect
+from test_e2e_pymavlink import arm, command, connect
 
 from cvpp_sitl.cli import main
 from cvpp_sitl.link.dialect import mavlink as mav
@@ -44,7 +44,7 @@ def fly_guided(log_path):
         gcs = connect(vehicle)
         rt = vehicle.runtime
         assert command(gcs, mav.MAV_CMD_DO_SET_MODE, 1, 4) == 0  # GUIDED
-        assert command(gcs, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+        assert arm(gcs) == 0
         assert command(gcs, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, TAKEOFF_ALT_M) == 0
         assert wait_until(lambda: rt.vehicle.plant.state[2] > TAKEOFF_ALT_M - 0.3, 30)
         mask = 0b0000_1111_1111_1000  # position only

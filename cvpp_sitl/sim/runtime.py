@@ -237,6 +237,8 @@ class Runtime:
             mission_text = Path(config.mission).read_text(encoding="utf-8")
         self._auto_start_us = (None if config.auto_start_s is None
                                else round(config.auto_start_s * 1e6))
+        self._auto_start_deadline_us = (0 if self._auto_start_us is None
+                                        else self._auto_start_us + 60_000_000)
         if recorder is not None:
             self._t_params = recorder.topic("/params")
             self._t_timing = recorder.topic("/loop/timing")
@@ -496,7 +498,12 @@ class Runtime:
         Decided by the vehicle's commander like MAV_CMD_COMPONENT_ARM_DISARM and
         MAV_CMD_MISSION_START from a ground station, before this period's control step; the
         outcome goes out as a STATUSTEXT. Nothing crosses a link, so nothing is on /mavlink/in.
+        While the pre-arm checks fail (the navigation filter aligning after boot) it waits and
+        tries again every control period, for up to a minute, as a script waits for "EKF ready".
         """
+        failure = self.vehicle.prearm_failure()
+        if failure is not None and self.vehicle.now_us < self._auto_start_deadline_us:
+            return  # try again next period
         self._auto_start_us = None
         now_us = self.vehicle.now_us
         origin = lc.Origin(link_id=-1, sysid=self.config.sysid, compid=1, now_us=now_us)
