@@ -181,3 +181,19 @@ def test_design_cli_prints_weights_gamma_and_poles(capsys):
     assert cli(["design"]) == 0
     text = capsys.readouterr().out
     assert "gamma_min" in text and "poles" in text
+
+
+def test_the_servo_lag_margin_of_the_design():
+    # The loop with these gains goes unstable below a servo cut-off of 1.72 Hz (experiment 1,
+    # fault law; 1.69 Hz healthy), and its worst damping falls as the servo slows: 0.69 at the
+    # paper's 10 Hz, 0.37 at 5 Hz, 0.18 at 3 Hz, 0.04 at 2 Hz (docs/controller.md §1).
+    from cvpp_sitl.control import synthesis as sy
+    from cvpp_sitl.control.synthesis import default_gains
+
+    gains = default_gains(V)
+    limit = sy.min_stable_servo_hz(V, gains, 1, 0.18, 707.7)
+    assert limit == pytest.approx(1.725, abs=0.01)
+    assert sy.servo_loop_margin(V, gains, 1, 0.18, 707.7, 0.99 * limit)[0] > 0.0
+    assert sy.servo_loop_margin(V, gains, 1, 0.18, 707.7, 1.01 * limit)[0] < 0.0
+    damping = [sy.servo_loop_margin(V, gains, 1, 0.18, 707.7, f)[1] for f in (2, 3, 5, 10)]
+    assert damping == sorted(damping) and damping[0] < 0.1 < 0.6 < damping[-1]

@@ -82,7 +82,14 @@ def compute(vehicle, prop: int, c: float, omega0) -> dict:
         loops["with_servo_lag" if lag else "without_servo_lag"] = {
             "poles": ev, "psi_mode": psi_mode}
     A_h, _ = sy.closed_loop(vehicle, d.gains, None, 0.0, w0, servo_lag=True)
+    servo = {
+        "min_stable_servo_hz_fault": sy.min_stable_servo_hz(vehicle, d.gains, prop, c, w0),
+        "min_stable_servo_hz_healthy": sy.min_stable_servo_hz(vehicle, d.gains, None, 0.0, w0),
+        "damping_by_servo_hz": {f: sy.servo_loop_margin(vehicle, d.gains, prop, c, w0, f)[1]
+                                for f in (2.0, 3.0, 5.0, 10.0, 20.0)},
+    }
     return {
+        "servo": servo,
         "design": d,
         "omega0_rad_s": w0,
         "equilibrium": eq,
@@ -119,6 +126,13 @@ def to_json(res: dict, prop: int, c: float) -> dict:
     for key, loop in res["loops"].items():
         out["check"][f"fault_loop_poles_{key}"] = _poles(loop["poles"])
     out["check"]["psi_mode"] = res["loops"]["with_servo_lag"]["psi_mode"]
+    sv = res["servo"]
+    out["servo_robustness"] = {
+        "min_stable_servo_hz_fault": round(sv["min_stable_servo_hz_fault"], 3),
+        "min_stable_servo_hz_healthy": round(sv["min_stable_servo_hz_healthy"], 3),
+        "min_damping_ratio_by_servo_hz": {str(k): round(v, 4)
+                                          for k, v in sv["damping_by_servo_hz"].items()},
+    }
     return out
 
 
@@ -159,6 +173,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"  fault loop {key.replace('_', ' ')}: {_fmt_poles(loop['poles'])}; "
               f"psi mode {loop['psi_mode']}")
     print(f"  healthy loop with servo lag: {_fmt_poles(res['healthy_loop_poles'])}")
+    sv = res["servo"]
+    print(f"  servo lag: the loop (these gains) is unstable below a servo cut-off of "
+          f"{sv['min_stable_servo_hz_fault']:.2f} Hz with the fault, "
+          f"{sv['min_stable_servo_hz_healthy']:.2f} Hz healthy; smallest damping ratio at "
+          + ", ".join(f"{k:g} Hz {v:.2f}" for k, v in sv["damping_by_servo_hz"].items()))
     print("  the paper's form u_F - u_F* = -K~ T^-1(psi) x (3x10, rad, independent of psi):")
     with np.printoptions(precision=2, suppress=True, linewidth=150):
         for row in res["paper_gain"]:

@@ -491,3 +491,40 @@ def split_poles(Acl: np.ndarray, names: list[str], tol: float = 1e-6):
     sub = Acl[np.ix_(keep, keep)]
     coupled = np.max(np.abs(Acl[keep, i])) > tol
     return np.linalg.eigvals(sub), (None if coupled else Acl[i, i])
+
+
+# --------------------------------------------------------------------------------------------
+# Robustness to the servo lag (issue 10)
+# --------------------------------------------------------------------------------------------
+
+#: Below this |eigenvalue| [1/s] a mode counts as one of the slow yaw modes the law leaves out.
+SLOW_YAW_MODE = 0.35
+
+
+def servo_loop_margin(vehicle: VehicleParams, gains: ControllerGains, prop: int | None,
+                      c_rad: float, omega0_rad_s: float, cutoff_hz: float) -> tuple[float, float]:
+    """(largest real part [1/s], smallest damping ratio) of the loop's modes with a first-order
+    servo of ``cutoff_hz`` (the gains unchanged), leaving out ψ and the slow yaw-rate mode."""
+    from cvpp_sitl.model.params import replace
+
+    A, names = closed_loop(replace(vehicle, servo_cutoff_hz=cutoff_hz), gains, prop, c_rad,
+                           omega0_rad_s, servo_lag=True)
+    ev = split_poles(A, names)[0] if prop is not None else np.linalg.eigvals(A)
+    ev = ev[np.abs(ev) > SLOW_YAW_MODE]
+    return float(ev.real.max()), float(np.min(-ev.real / np.abs(ev)))
+
+
+def min_stable_servo_hz(vehicle: VehicleParams, gains: ControllerGains, prop: int | None,
+                        c_rad: float, omega0_rad_s: float, lo: float = 0.1,
+                        hi: float = 100.0, rel_tol: float = 1e-3) -> float:
+    """The servo cut-off [Hz] below which the linearised loop (fixed gains) is unstable, by
+    bisection on :func:`servo_loop_margin` (a fast mode crosses into the right half-plane)."""
+    if servo_loop_margin(vehicle, gains, prop, c_rad, omega0_rad_s, hi)[0] >= 0.0:
+        return math.inf
+    while hi / lo > 1.0 + rel_tol:
+        mid = math.sqrt(lo * hi)
+        if servo_loop_margin(vehicle, gains, prop, c_rad, omega0_rad_s, mid)[0] < 0.0:
+            hi = mid
+        else:
+            lo = mid
+    return hi
