@@ -64,10 +64,14 @@ class StateSensors:
     """The paper's noisy full-state measurement for N vehicles (see the module docstring)."""
 
     def __init__(self, noise: NoiseParams | None = None, *, n: int = 1,
-                 rng: np.random.Generator | None = None, block: int = 256):
+                 rng: np.random.Generator | None = None, block: int = 256,
+                 rngs: list[np.random.Generator] | None = None):
         self.noise = noise or NoiseParams()
         self.n = n
         self.rng = rng if rng is not None else np.random.default_rng(0)
+        if rngs is not None and (rng is not None or len(rngs) != n):
+            raise ValueError(f"give rng or {n} rngs (one per vehicle), not both")
+        self.rngs = None if rngs is None else list(rngs)
         s = self.noise.sigma()
         self._sigma = np.array([s["pos_m"], s["vel_m_s"], s["angle_rad"], s["rate_rad_s"]])
         self.meas = np.zeros((n, NM))
@@ -82,7 +86,10 @@ class StateSensors:
     def sample(self, plant_states: np.ndarray) -> np.ndarray:
         """One measurement of each vehicle (N, NM) from the true states (N, NX)."""
         if self._k >= self._block:
-            if self.noise.enabled:
+            if self.noise.enabled and self.rngs is not None:
+                for i, r in enumerate(self.rngs):  # vehicle i's own stream
+                    self._normals[:, i, :] = r.standard_normal((self._block, 12))
+            elif self.noise.enabled:
                 self.rng.standard_normal(out=self._normals)
             self._k = 0
         z = self._normals[self._k]
