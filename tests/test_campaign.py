@@ -428,3 +428,14 @@ def test_sigint_interrupts_the_cli_and_the_same_command_resumes(tmp_path):
     assert chunk_name(0, 2) in {p.name for p in chunks.iterdir()}
     Campaign(load_spec(spec), tmp_path / "ref").run(in_process=True, progress=False)
     assert_same_rows(ResultsDir(out).read(), ResultsDir(tmp_path / "ref").read())
+
+
+def test_bench_reports_campaign_throughput_under_its_keys():
+    from cvpp_sitl.apps import bench
+
+    fake = {"trials_per_s": {"1": 100.0, "2": 180.0}, "scaling_efficiency": 0.9}
+    report = bench.run_all([("campaign_throughput", lambda: fake)])
+    assert report["campaign_trials_per_s"] == {"1": 100.0, "2": 180.0}
+    assert report["campaign_scaling_efficiency"] == 0.9
+    assert "campaign_throughput" not in report
+    assert "campaign_throughput" in dict(bench.default_sections())

@@ -259,6 +259,58 @@ def square_speedup20_wall_fraction() -> float:
     return wall / sim_s if sim_s > 0 else math.inf
 
 
+# --- campaign throughput (issue 15) ---------------------------------------------------------
+
+#: The bench campaign: hover recovery, experiment 2's conditions, 16 cells of 50 trials.
+BENCH_CAMPAIGN = {
+    "campaign": {"name": "bench", "scenario": "hover", "trials_per_cell": 50, "seed": 0,
+                 "chunk_trials": 50},
+    "factors": {"prop": [1, 2, 3, 4], "c_rad": [0.05, 0.1, 0.15, 0.2],
+                "roll0_rad": {"uniform": [-1.57, 1.57]}, "pitch0_rad": {"uniform": [-1.57, 1.57]},
+                "snr_db": 20},
+    "hover": {"duration_s": 5.0},
+}
+
+
+def _warm_worker(spec, gains) -> None:
+    """Load the kernels (numba cache) and run a 1-trial chunk, outside the timing."""
+    from .campaign.trials import run_chunk
+
+    run_chunk(spec, [0], gains)
+
+
+def campaign_throughput(workers=(1, 2)) -> dict:
+    """Hover-recovery trials per wall second on a local Dask cluster of 1 and 2 processes.
+
+    800 trials of 5 s (16 cells x 50) per measurement; the cluster's start and each worker's
+    first chunk (kernel loading) are outside the timing. ``scaling_efficiency`` is
+    rate(2) / (2 rate(1)).
+    """
+    import logging
+    import tempfile
+
+    from distributed import Client, LocalCluster
+
+    from .campaign.runner import Campaign
+    from .campaign.spec import parse_spec
+    from .campaign.trials import design_gains
+
+    spec = parse_spec(BENCH_CAMPAIGN)
+    gains = design_gains(spec)
+    rates = {}
+    for n in workers:
+        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                          dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
+                Client(cluster) as client, tempfile.TemporaryDirectory() as tmp:
+            client.run(_warm_worker, spec, gains)
+            summary = Campaign(spec, tmp).run(client=client, progress=False)
+            rates[str(n)] = summary["trials"] / summary["wall_time_s"]
+    out = {"trials_per_s": rates}
+    if "1" in rates and "2" in rates:
+        out["scaling_efficiency"] = rates["2"] / (2.0 * rates["1"])
+    return out
+
+
 def machine() -> dict:
     return {
         "python": platform.python_version(),
@@ -295,6 +347,11 @@ def run_all(sections: list[tuple[str, Callable[[], object]]] | None = None) -> d
         ack = report.pop("command_ack_ms")
         report["command_ack_p50_ms"], report["command_ack_p99_ms"] = ack["p50"], ack["p99"]
         report["command_ack_samples"], report["command_ack_lost"] = ack["n"], ack["lost"]
+    if "campaign_throughput" in report:  # issue 15's keys
+        ct = report.pop("campaign_throughput")
+        report["campaign_trials_per_s"] = ct["trials_per_s"]
+        if "scaling_efficiency" in ct:
+            report["campaign_scaling_efficiency"] = ct["scaling_efficiency"]
     report["targets"] = check_targets(report)
     report["machine"] = machine()
     return report
@@ -310,4 +367,5 @@ def default_sections() -> list[tuple[str, Callable[[], object]]]:
         ("heartbeat_after_launch_s", heartbeat_after_launch_s),
         ("command_ack_ms", command_ack_latency_ms),
         ("square_speedup20_wall_fraction", square_speedup20_wall_fraction),
+        ("campaign_throughput", campaign_throughput),  # issue 15
     ]

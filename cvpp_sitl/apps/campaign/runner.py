@@ -62,7 +62,8 @@ class Campaign:
 
     def run(self, *, scheduler: str | None = None, workers: int | None = None,
             in_process: bool = False, progress: bool = True,
-            on_chunk: Callable[[int, int], None] | None = None) -> dict:
+            on_chunk: Callable[[int, int], None] | None = None, client=None) -> dict:
+        """Run what is not done yet; ``client``: a ``distributed.Client`` to use (kept open)."""
         spec = self.spec
         resumed = self.results.prepare(spec, vehicle_theory(spec))
         done = self.results.done()
@@ -78,7 +79,7 @@ class Campaign:
                 for a, b in pending:
                     self._finished(a, b, run_chunk_range(spec, self.gains, a, b), bar, on_chunk)
             else:
-                info.update(self._run_dask(pending, scheduler, workers, bar, on_chunk))
+                info.update(self._run_dask(pending, scheduler, workers, bar, on_chunk, client))
         finally:
             bar.close()
         wall = time.perf_counter() - t0
@@ -93,11 +94,14 @@ class Campaign:
         if on_chunk is not None:
             on_chunk(a, b)
 
-    def _run_dask(self, pending, scheduler, workers, bar, on_chunk) -> dict:
+    def _run_dask(self, pending, scheduler, workers, bar, on_chunk, client=None) -> dict:
         from distributed import Client, LocalCluster, as_completed
 
         cluster = None
-        if scheduler is None:
+        own = client is None
+        if client is not None:
+            pass
+        elif scheduler is None:
             n = workers or os.cpu_count() or 1
             cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                    dashboard_address=None, silence_logs=logging.ERROR)
@@ -122,7 +126,8 @@ class Campaign:
         finally:
             for f in futures:
                 f.cancel()
-            client.close()
+            if own:
+                client.close()
             if cluster is not None:
                 cluster.close()
 
