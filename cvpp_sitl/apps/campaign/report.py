@@ -379,8 +379,11 @@ def _failures(cols, spec, out: Path):
              and cols[n].dtype != object]
     if len(drawn) < 2 or not fail.any():
         return None
-    adm = cols["admissible"].astype(bool)
-    sel = adm if (fail & adm).any() else np.ones_like(adm)
+    # trials of cells where most survive: there the failures depend on the trial's own inputs
+    cell_rate = _cell_rates(cols["cell"], ~fail)
+    sel = cell_rate >= 0.5
+    if not (fail & sel).any():
+        sel = np.ones_like(fail)
     # the two drawn inputs whose quintiles spread the failure rate most
     spread = []
     for n in drawn:
@@ -401,13 +404,20 @@ def _failures(cols, spec, out: Path):
     ax.scatter(x[f], y[f], s=8, marker="x", color="r", label=f"failed ({f.sum()})")
     ax.set_xlabel(xn)
     ax.set_ylabel(yn)
-    ax.set_title("Failed trials over the two inputs that separate them most"
-                 + (" (admissible cells)" if sel is adm else ""))
+    ax.set_title("Failed trials in cells where most survive", fontsize=10)
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
     return (_save(fig, out, "failures.png"), "Failure clusters",
-            f"Failed trials over {xn} and {yn}, the drawn inputs whose quintiles spread the "
-            "failure rate most.")
+            f"Trials of the cells where at least half survive (there a failure depends on the "
+            f"trial's own inputs), over {xn} and {yn}, the drawn inputs whose quintiles spread "
+            "the failure rate most.")
+
+
+def _cell_rates(cell: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Each trial's cell survival rate (per trial, shape of ``cell``)."""
+    _, inv = np.unique(cell, return_inverse=True)
+    rate = np.bincount(inv, weights=ok.astype(float)) / np.bincount(inv)
+    return rate[inv]
 
 
 def _detection(cols, out: Path):

@@ -469,6 +469,10 @@ def parse_spec(data: dict, *, source: str = "<spec>", base_dir: Path | None = No
         if f is None:
             raise SpecError(f"factors.{name}: unknown factor; known: "
                             f"{[x.name for x in FACTORS]}")
+        if name == "fault_onset_s" and scenario == "hover":
+            raise SpecError("factors.fault_onset_s: a fault after the start of a hover batch "
+                            "needs the fault kinds of issue 9 (the servo slewing to c, the law "
+                            "switching on detection), not in this build yet; flights take it")
         if scenario not in f.scenarios:
             raise SpecError(f"factors.{name}: does not apply to scenario {scenario!r} "
                             f"(only {list(f.scenarios)})")
