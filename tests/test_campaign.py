@@ -397,6 +397,7 @@ def test_dask_scheduler_and_two_workers_on_loopback(tmp_path):
     cluster = ResultsDir(tmp_path / "cluster")
     assert cluster.done() == [(a, a + 2) for a in range(0, 16, 2)]
     assert_same_rows(cluster.read(), ResultsDir(tmp_path / "here").read())
+    assert cluster.differing_columns(ResultsDir(tmp_path / "here")) == []
 
 
 @pytest.mark.slow

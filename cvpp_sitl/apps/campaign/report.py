@@ -173,10 +173,12 @@ def _findings(cols, cells, theory, spec) -> list[str]:
         ok &= cells["survived"] > 0.5
         if ok.any():
             err = cells["mean_r_rad_s"][ok] - cells["r_star_rad_s"][ok]
+            med = float(np.median(np.abs(err)))
             out.append(f"r vs r* over {ok.sum()} admissible cells where most trials survived: "
-                       f"median |r − r*| = {np.median(np.abs(err)):.4f} rad/s, "
-                       f"largest {np.max(np.abs(err)):.4f} rad/s (the mean r of a short trial "
-                       "has not spun up yet: see the plot)")
+                       f"median |r − r*| = {med:.4f} rad/s, "
+                       f"largest {np.max(np.abs(err)):.4f} rad/s"
+                       + (" (the mean r of a short trial has not spun up yet: see the plot)"
+                          if med > 0.02 else ""))
         if "spin_balance_r_rad_s" in cells:
             ok &= np.isfinite(cells["spin_balance_r_rad_s"])
             err = cells["spin_balance_r_rad_s"][ok] - cells["r_star_rad_s"][ok]

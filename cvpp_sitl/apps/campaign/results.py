@@ -123,6 +123,25 @@ class ResultsDir:
         table = pa.concat_tables([pq.read_table(f, columns=columns) for f in files])
         return table
 
+    def differing_columns(self, other: ResultsDir) -> list[str]:
+        """Columns whose values differ from ``other``'s, bit for bit (nan included); [] when the
+        two folders hold the same rows. Raises if the row counts or schemas differ."""
+        import numpy as np
+
+        a, b = self.read(), other.read()
+        if a.schema != b.schema or a.num_rows != b.num_rows:
+            raise ValueError(f"{self.path} and {other.path}: different columns or row counts "
+                             f"({a.num_rows} and {b.num_rows} rows)")
+        out = []
+        for name in a.column_names:
+            x = a.column(name).to_numpy(zero_copy_only=False)
+            y = b.column(name).to_numpy(zero_copy_only=False)
+            if x.dtype == np.float64:
+                x, y = x.view(np.int64), y.view(np.int64)
+            if not np.array_equal(x, y):
+                out.append(name)
+        return out
+
     def write_summary(self, summary: dict) -> None:
         _write_atomic(self.path / "summary.json", json.dumps(summary, indent=2).encode())
 
