@@ -299,8 +299,9 @@ def campaign_throughput(workers=(1, 2)) -> dict:
     gains = design_gains(spec)
     rates = {}
     for n in workers:
-        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                          dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
+        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                          dashboard_address="127.0.0.1:0",
+                          silence_logs=logging.ERROR) as cluster, \
                 Client(cluster) as client, tempfile.TemporaryDirectory() as tmp:
             client.run(_warm_worker, spec, gains)
             summary = Campaign(spec, tmp).run(client=client, progress=False)

@@ -104,7 +104,8 @@ class Campaign:
         elif scheduler is None:
             n = workers or os.cpu_count() or 1
             cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=logging.ERROR)
+                                   host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                                   silence_logs=logging.ERROR)
             client = Client(cluster)
         else:
             try:
@@ -127,9 +128,9 @@ class Campaign:
             for f in futures:
                 f.cancel()
             if own:
-                client.close()
+                client.close(timeout=5)
             if cluster is not None:
-                cluster.close()
+                cluster.close(timeout=5)  # after Ctrl-C its workers may be mid-task: no waiting
 
     def _check_workers(self, client, scheduler) -> int:
         if scheduler is not None:
