@@ -142,7 +142,9 @@ def run_hover(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.ndarr
     sensors = StateSensors(noise, n=n, rngs=[trial_rng(spec.seed, r["trial"], 1) for r in rows])
     est = Estimator(vehicle, noise, n=n, control_hz=h.control_hz)
     est.set_fault(fault)
-    est.reset(plant.states)
+    # the estimator starts from its first measurement (never the plant's state), its servo
+    # model at the trim the servos were last commanded to
+    est.command(states[:, pl.PITCH])
     wind = _hover_wind(spec, rows, sim.dt_s)
     target = np.zeros((n, 3))
     target[:, 2] = z0
@@ -274,7 +276,8 @@ def run_flights(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.nda
         opt = FlightOptions(omega0=r["omega0"], fault=FaultSpec(int(r["prop"]),
                                                                 float(r["c_rad"])),
                             fault_at_s=onset if onset > 0.0 else None, hover_s=fs.hover_s,
-                            max_time_s=fs.max_time_s, seed=seed)
+                            max_time_s=fs.max_time_s, seed=seed,
+                            sensors="state")  # the campaign's `sensors` factor: state only
         res = fly(mission, vehicle=vehicle, sim=sim, options=opt, gains=gains)
         w0 = float(res.options["omega0_rad_s"])
         th = theory(vehicle, int(r["prop"]), float(r["c_rad"]), w0)
