@@ -246,8 +246,8 @@ def fly(
             veh.set_fault(opt.fault, source="fly")
             fault_z0 = float(plant.state[2])
         track_pos[n_track] = plant.state[0:3]
-        track_est[n_track] = veh.est.est[0, 0:3]  # what the vehicle believed at that moment
         veh.control_step()
+        track_est[n_track] = veh.est.est[0, 0:3]  # what it believed at that moment (t_k)
         track_phase[n_track] = phase_code(None if veh.setpoint is None else veh.setpoint.phase)
         n_track += 1
         for ev in veh.pop_events():
