@@ -2,7 +2,7 @@
 
 Each run is the real command line in a subprocess (`python -m cvpp_sitl run`, speedup 1, an MCAP
 log), flying a preloaded mission that starts itself at 0.1 s of simulated time, or as soon after
-as the navigation filter has aligned (about 1.7 s). It is killed with SIGKILL at a seeded random
+as the navigation filter has aligned (about 1.3 s). It is killed with SIGKILL at a seeded random
 simulated time between 4.0 s and 6.0 s (airborne by then), five
 times (the five runs overlap, to keep the wall time short). For every file: the raw file is
 incomplete (no footer); `logtools.recover` writes a complete file that mcap's own reader opens
