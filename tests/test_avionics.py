@@ -129,3 +129,29 @@ def test_simstate_carries_the_truth():
     assert msg.zacc == pytest.approx(-10.0, abs=1e-4)  # FRD: gravity's reaction is up = −z
     lat, lon, _ = snap.home.lat_deg, snap.home.lon_deg, None
     assert msg.lat == round(lat * 1e7) and msg.lng == round(lon * 1e7)
+
+
+def test_the_ekf_estimates_the_wind_from_the_drag_and_wind_goes_out():
+    from cvpp_sitl.autopilot import commands as lc
+    from cvpp_sitl.autopilot.vocabulary import CopterMode
+    from cvpp_sitl.link import telemetry
+    from cvpp_sitl.link.dialect import mavlink as mav
+    from cvpp_sitl.model.params import WindParams
+
+    veh = SimVehicle(V, SimParams(control_hz=250,
+                                  wind=WindParams(mean_east_m_s=-4.0, mean_north_m_s=3.0)))
+    assert telemetry.encode(mav.MAVLINK_MSG_ID_WIND, veh.snapshot()) is None  # none yet
+    while veh.prearm_failure() is not None:
+        veh.control_step()
+    o = lc.Origin(0, 255, 190)
+    for cmd in (lc.SetMode(custom_mode=CopterMode.GUIDED, origin=o), lc.Arm(origin=o),
+                lc.Takeoff(alt_m=5.0, origin=o)):
+        assert veh.handle(cmd).result == 0
+    for _ in range(40 * 250):
+        veh.control_step()
+    # within the accelerometer bias's share (0.049 m/s² ~ 0.5 m/s at 5 m/s of wind)
+    np.testing.assert_allclose(veh.est.wind_enu_m_s[0, :2], [-4.0, 3.0], atol=0.8)
+    msg = telemetry.encode(mav.MAVLINK_MSG_ID_WIND, veh.snapshot())
+    # blowing towards the north-west: it comes FROM the south-east (ArduPilot's convention)
+    assert msg.speed == pytest.approx(5.0, abs=0.8)
+    assert msg.direction == pytest.approx(math.degrees(math.atan2(4.0, -3.0)) % 360, abs=10)

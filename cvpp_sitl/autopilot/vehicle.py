@@ -506,6 +506,8 @@ class SimVehicle:
                 ekf_test_ratios=tuple(est.ratios[0]),
                 ekf_position_std_m=tuple(est.position_std_m()[0]),
                 ekf_velocity_std_m_s=tuple(est.velocity_std_m_s()[0]),
+                wind_estimate_enu_m_s=(tuple(est.wind_enu_m_s[0]) if est._wind_valid[0]
+                                       else None),
             )
         else:
             out["ekf_aligned"] = bool(self.est.aligned)

@@ -26,7 +26,9 @@ Filter (the structure of PX4's EKF2 and ArduPilot's EKF3, smaller):
   the first GPS fix, which resets them; the filter reports ``aligned`` (a pre-arm check) once
   GPS has been fused for ``align_gps_s`` and the position and heading uncertainties are below
   their limits;
-* body rates for the controller: the period's mean gyro minus the estimated bias.
+* body rates for the controller: the period's mean gyro minus the estimated bias;
+* the wind, from the drag the accelerometer feels across the thrust axis (low-passed, inverted
+  through eq. (1)'s quadratic drag), for WIND.
 
 A copy of the servo model (lag, rate limit, saturation, the stuck propeller held at c) runs on
 the pitch commands, as in the paper-model estimator, for ``E_SERVO_LIMITED`` (anti-windup).
@@ -70,7 +72,8 @@ NT = 4
 S_PHASE = 0  # 0 booting, 1 attitude aligned (no GPS yet), 2 GPS fused
 S_GPS_TIME = 1  # seconds of GPS fusion
 S_FUSED_GPS = 2  # 1.0 if a GPS fix was fused this period
-NS = 3
+S_FORCE = 3  # (3) the period's mean specific force, bias-corrected, body FLU [m/s²]
+NS = 6
 
 
 @dataclass(frozen=True)
@@ -85,6 +88,7 @@ class EkfConfig:
     align_heading_std_rad: float = 0.1  # ... and heading σ below this
     heading_noise_margin: float = 2.0  # magnetic heading variance margin (tilt, offsets)
     align_imu_s: float = 0.5  # IMU averaged at boot, still on the ground (gyro bias, level)
+    wind_filter_s: float = 5.0  # low-pass of the drag the wind estimate is inverted from
     gps_height: bool = False  # fuse GPS altitude too (ArduPilot's default height is the baro)
 
     def __post_init__(self) -> None:
@@ -305,6 +309,9 @@ def ekf_kernel(imu, frame, xs, Ps, hist_p, hist_v, k_hist, dt_imu, cfg, qd, mag_
         rates[n, 0] = wx
         rates[n, 1] = wy
         rates[n, 2] = wz
+        st[S_FORCE] = fx
+        st[S_FORCE + 1] = fy
+        st[S_FORCE + 2] = fz
         T = nk * dt_imu
         _rot(x[6], x[7], x[8], x[9], R)
         # F = I + A T (first order)
@@ -537,6 +544,10 @@ class Ekf:
         self.rates = np.zeros((n, 3))
         self._scratch = np.zeros((n, ND, 51))
         self._align = np.zeros((n, 7))
+        self._drag_lp = np.zeros((n, 3))
+        #: the onboard wind estimate, world ENU [m/s] (horizontal), valid once airborne
+        self.wind_enu_m_s = np.zeros((n, 3))
+        self._wind_valid = np.zeros(n, dtype=bool)
         self.est = np.zeros((n, NE))
         self.est[:, 6] = 1.0
         self.euler = np.zeros((n, 3))
@@ -564,6 +575,7 @@ class Ekf:
                        1e-3, self._cfg, self._qd, self._mag_ref, np.zeros((1, NS)),
                        np.zeros((1, NT)), np.zeros((1, 3)), np.zeros((1, ND, 51)),
                        np.zeros((1, 7)))
+        _rot(1.0, 0.0, 0.0, 0.0, np.empty((3, 3)))
         servo_kernel(np.zeros((1, 4)), np.zeros((1, 4)), 0.3, 0.5, 0.1, -1, 0.0, np.zeros(1))
 
     # --- the estimator's interface ---------------------------------------------------------
@@ -628,7 +640,35 @@ class Ekf:
         servo_kernel(self._cmd, self._pitch, self._asat, self._decay, self._dmax, self._stuck,
                      self._c, self._limited)
         output_kernel(self.xs, self.rates, frame, self._limited, self.est, self.euler)
+        self._estimate_wind(frame)
         return self.est
+
+    def _estimate_wind(self, frame: np.ndarray) -> None:
+        """The wind from the drag the accelerometer feels (ArduPilot's multicopter drag method).
+
+        The thrust acts along body z only, so the body-x/y specific force is the drag of eq. (1)
+        over m: D = −k_β a|a| per world axis with a = v − w the air-relative velocity. Low-passed
+        (``wind_filter_s``) in the world frame, inverted for a, and w = v − a. Only while
+        airborne (on the ground the gear's reaction is in the accelerometer too).
+        """
+        v = self.vehicle
+        if v.drag_linear_n_s2_m2 <= 0.0:
+            return
+        air = (frame[:, A_ON_GROUND] < 0.5) & (self.status[:, S_PHASE] >= 2.0)
+        f_body = self.status[:, S_FORCE:S_FORCE + 3].copy()
+        f_body[:, 2] = 0.0  # the thrust's axis: the drag along it is not separable
+        q = self.xs[:, X_Q:X_Q + 4]
+        R = np.empty((self.n, 3, 3))
+        for n in range(self.n):
+            _rot(q[n, 0], q[n, 1], q[n, 2], q[n, 3], R[n])
+        drag = v.mass_kg * np.einsum("nij,nj->ni", R, f_body)
+        k = min(1.0, self.dt_s / self.config.wind_filter_s)
+        self._drag_lp[air] += k * (drag[air] - self._drag_lp[air])
+        a = -np.sign(self._drag_lp) * np.sqrt(np.abs(self._drag_lp) / v.drag_linear_n_s2_m2)
+        wind = self.xs[:, X_V:X_V + 3] - a
+        wind[:, 2] = 0.0
+        self.wind_enu_m_s[air] = wind[air]
+        self._wind_valid |= air
 
     # --- what telemetry reads (EKF_STATUS_REPORT, logs) ------------------------------------
     @property
