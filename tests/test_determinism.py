@@ -1,10 +1,11 @@
 """Determinism: the same seeded mission at speedup 0 and at speedup 20 with a reading client.
 
-Two `cvpp-sitl run`s of one seeded mission (measurement noise at the paper's 20 dB and wind
-gusts, both drawn from the seeded generator) whose only inputs are fixed in simulated time: the
-mission is preloaded (`--mission`) and armed and started at 1.0 s of simulated time
-(`--auto-start-s`), as ArduPilot SITL scripts do. Run A goes as fast as possible with no client;
-run B is paced at 20x while a scripted pymavlink client reads over loopback UDP: heartbeats,
+Two `cvpp-sitl run`s of one seeded mission (the default IMU, GPS, baro and magnetometer noise,
+wind gusts and Dryden turbulence, all drawn from the seeded generator) whose only inputs are
+fixed in simulated time: the mission is preloaded (`--mission`) and armed and started at 1.0 s of
+simulated time or as soon after as the pre-arm checks pass (`--auto-start-s`: the navigation
+filter aligns at 1.324 s), as ArduPilot SITL scripts do. Run A goes as fast as possible with no
+client; run B is paced at 20x while a scripted pymavlink client reads over loopback UDP: heartbeats,
 the whole parameter list, the mission download and the telemetry streams, through the flight.
 Their state topics (:data:`cvpp_sitl.logs.replay.STATE_TOPICS`: plant, controller, estimator,
 setpoint, r*, mission events, faults, poses) must be byte-identical, and `replay --resimulate`
@@ -69,6 +70,7 @@ def run_args(mission):
         "--seed", "7", "--mission", str(mission), "--auto-start-s", repr(START_S),
         "--duration-s", repr(DURATION_S), "--param", "FS_GCS_ENABLE=0",
         "--param", "SIM_WIND_SPD=2", "--param", "SIM_GUST_STD=0.5", "--turbulence", "light",
+        "--param", "SIM_GPS_ERR_H=0",  # the end point is checked on the true track
     ]  # fmt: skip  (the default sensors: every IMU, GPS, baro and mag sample is random too)
 
 
@@ -168,7 +170,8 @@ def test_same_seeded_mission_unpaced_and_at_speedup_20_is_byte_identical(tmp_pat
     reader = run_paced_with_reader(mission, log_b)
 
     # the client really was there: it read the parameters, the mission and the telemetry
-    assert any(t.startswith("Auto start: mission started at 1.000 s") for t in reader.texts)
+    # (the navigation filter aligns at 1.324 s, after the requested 1.0 s)
+    assert any(t.startswith("Auto start: mission started at 1.32") for t in reader.texts)
     assert reader.seen.get("ATTITUDE", 0) > 50 and reader.max_alt_mm > 1500
     inbound = lt.open_log(log_b, ["/mavlink/in"]).json_messages("/mavlink/in")
     assert {"HEARTBEAT", "PARAM_REQUEST_LIST", "MISSION_REQUEST_LIST",

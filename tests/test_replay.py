@@ -40,7 +40,9 @@ TAKEOFF_ALT_M = 3.0
 
 def fly_guided(log_path):
     """GUIDED, arm, takeoff, setpoint 2 m north, land; returns when the vehicle disarmed."""
-    with sitl(speedup=20, log_path=log_path) as vehicle:
+    # SIM_GPS_ERR_H=0: the flight is checked on the true track to 0.2 m; the GPS's wandering
+    # error (1.7 m by default, docs/sensors.md) would move it whole
+    with sitl(speedup=20, log_path=log_path, args=["--param", "SIM_GPS_ERR_H=0"]) as vehicle:
         gcs = connect(vehicle)
         rt = vehicle.runtime
         assert command(gcs, mav.MAV_CMD_DO_SET_MODE, 1, 4) == 0  # GUIDED
