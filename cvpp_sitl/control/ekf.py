@@ -485,6 +485,26 @@ def output_kernel(xs, rates, frame, limited, est, euler):
         euler[n, 2] = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
 
 
+@numba.njit(cache=True)
+def wind_kernel(xs, status, frame, mass, kb, k, drag_lp, wind, valid):
+    """The onboard wind estimate of N vehicles (see :meth:`Ekf._estimate_wind`)."""
+    R = np.empty((3, 3))
+    for n in range(xs.shape[0]):
+        if frame[n, A_ON_GROUND] > 0.5 or status[n, S_PHASE] < 2.0:
+            continue
+        x = xs[n]
+        _rot(x[6], x[7], x[8], x[9], R)
+        fx = status[n, S_FORCE]
+        fy = status[n, S_FORCE + 1]
+        for j in range(2):
+            d = mass * (R[j, 0] * fx + R[j, 1] * fy)  # drag, world axis j (thrust axis left out)
+            drag_lp[n, j] += k * (d - drag_lp[n, j])
+            a = -math.copysign(math.sqrt(abs(drag_lp[n, j]) / kb), drag_lp[n, j])
+            wind[n, j] = x[X_V + j] - a
+        wind[n, 2] = 0.0
+        valid[n] = True
+
+
 class Ekf:
     """The navigation filter for N vehicles (same interface as :class:`Estimator`).
 
@@ -575,7 +595,8 @@ class Ekf:
                        1e-3, self._cfg, self._qd, self._mag_ref, np.zeros((1, NS)),
                        np.zeros((1, NT)), np.zeros((1, 3)), np.zeros((1, ND, 51)),
                        np.zeros((1, 7)))
-        _rot(1.0, 0.0, 0.0, 0.0, np.empty((3, 3)))
+        wind_kernel(np.zeros((1, NXN)) + np.eye(1, NXN, X_Q), np.zeros((1, NS)), frame, 1.0,
+                    0.01, 0.1, np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, dtype=np.bool_))
         servo_kernel(np.zeros((1, 4)), np.zeros((1, 4)), 0.3, 0.5, 0.1, -1, 0.0, np.zeros(1))
 
     # --- the estimator's interface ---------------------------------------------------------
@@ -649,26 +670,14 @@ class Ekf:
         The thrust acts along body z only, so the body-x/y specific force is the drag of eq. (1)
         over m: D = −k_β a|a| per world axis with a = v − w the air-relative velocity. Low-passed
         (``wind_filter_s``) in the world frame, inverted for a, and w = v − a. Only while
-        airborne (on the ground the gear's reaction is in the accelerometer too).
+        airborne and aligned (on the ground the gear's reaction is in the accelerometer too).
         """
         v = self.vehicle
         if v.drag_linear_n_s2_m2 <= 0.0:
             return
-        air = (frame[:, A_ON_GROUND] < 0.5) & (self.status[:, S_PHASE] >= 2.0)
-        f_body = self.status[:, S_FORCE:S_FORCE + 3].copy()
-        f_body[:, 2] = 0.0  # the thrust's axis: the drag along it is not separable
-        q = self.xs[:, X_Q:X_Q + 4]
-        R = np.empty((self.n, 3, 3))
-        for n in range(self.n):
-            _rot(q[n, 0], q[n, 1], q[n, 2], q[n, 3], R[n])
-        drag = v.mass_kg * np.einsum("nij,nj->ni", R, f_body)
-        k = min(1.0, self.dt_s / self.config.wind_filter_s)
-        self._drag_lp[air] += k * (drag[air] - self._drag_lp[air])
-        a = -np.sign(self._drag_lp) * np.sqrt(np.abs(self._drag_lp) / v.drag_linear_n_s2_m2)
-        wind = self.xs[:, X_V:X_V + 3] - a
-        wind[:, 2] = 0.0
-        self.wind_enu_m_s[air] = wind[air]
-        self._wind_valid |= air
+        wind_kernel(self.xs, self.status, frame, v.mass_kg, v.drag_linear_n_s2_m2,
+                    min(1.0, self.dt_s / self.config.wind_filter_s), self._drag_lp,
+                    self.wind_enu_m_s, self._wind_valid)
 
     # --- what telemetry reads (EKF_STATUS_REPORT, logs) ------------------------------------
     @property

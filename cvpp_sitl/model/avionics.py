@@ -291,6 +291,7 @@ class Avionics:
         self._mag_offset = self.rng.standard_normal((n, 3)) * p.mag.offset_gauss
         self._last_mag = np.zeros((n, 3))
         self.frame_out = np.zeros((n, NA))
+        self._flags_set = False
         self._mag_tmp = np.zeros((n, 3))
         # compile (or load from numba's cache) now
         z = np.zeros((1, pl.NX))
@@ -325,9 +326,18 @@ class Avionics:
         out = self.frame_out
         imu = self.imu[:self._k_imu]
         self._k_imu = 0
-        out[:, A_GPS_NEW] = 0.0
-        out[:, A_BARO_NEW] = 0.0
-        out[:, A_MAG_NEW] = 0.0
+        if self._flags_set:
+            out[:, A_GPS_NEW] = 0.0
+            out[:, A_BARO_NEW] = 0.0
+            out[:, A_MAG_NEW] = 0.0
+            self._flags_set = False
+        head = self._gps_queue[0][0] if self._gps_queue else now_us + 1
+        if (now_us < self._gps_next_us and now_us < self._baro_next_us
+                and now_us < self._mag_next_us and now_us < head and self._baro_z0 is not None):
+            out[:, A_OMEGA0] = states[:, pl.OMEGA0]  # nothing due: the RPM and the gear switch
+            out[:, A_ON_GROUND] = states[:, pl.ON_GROUND]
+            return imu, out
+        self._flags_set = True
         # GPS: fixes computed on schedule, delivered lag_ms later
         while now_us >= self._gps_next_us:
             t_fix = self._gps_next_us
