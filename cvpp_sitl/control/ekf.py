@@ -451,12 +451,15 @@ def ekf_kernel(imu, frame, xs, Ps, hist_p, hist_v, k_hist, dt_imu, cfg, qd, mag_
 
 @numba.njit(cache=True)
 def servo_kernel(cmd, pitch, asat, decay, dmax, stuck, c_stuck, limited):
-    """The onboard servo model over one period: pitch (N, 4) updated in place; limited (N,)."""
+    """The onboard servo model over one period: pitch (N, 4) updated in place; limited (N,).
+
+    stuck (N,) the believed stuck propeller per vehicle (0-based, −1 none), c_stuck (N,) [rad].
+    """
     for n in range(cmd.shape[0]):
         lim = 0.0
         for i in range(4):
-            if i == stuck:
-                pitch[n, i] = c_stuck
+            if i == stuck[n]:
+                pitch[n, i] = c_stuck[n]
                 continue
             target = _clip(cmd[n, i], -asat, asat)
             lagged = target + (pitch[n, i] - target) * decay
@@ -579,8 +582,8 @@ class Ekf:
                        if v.servo_cutoff_hz > 0 else 0.0)
         self._asat = v.pitch_limit_rad
         self._dmax = v.pitch_rate_limit_rad_s * self.dt_s
-        self._stuck = -1
-        self._c = 0.0
+        self._stuck = np.full(n, -1, dtype=np.int64)  # the servo model's belief per vehicle
+        self._c = np.zeros(n)
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -597,17 +600,24 @@ class Ekf:
                        np.zeros((1, 7)))
         wind_kernel(np.zeros((1, NXN)) + np.eye(1, NXN, X_Q), np.zeros((1, NS)), frame, 1.0,
                     0.01, 0.1, np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, dtype=np.bool_))
-        servo_kernel(np.zeros((1, 4)), np.zeros((1, 4)), 0.3, 0.5, 0.1, -1, 0.0, np.zeros(1))
+        servo_kernel(np.zeros((1, 4)), np.zeros((1, 4)), 0.3, 0.5, 0.1,
+                     np.full(1, -1, dtype=np.int64), np.zeros(1), np.zeros(1))
 
     # --- the estimator's interface ---------------------------------------------------------
-    def set_fault(self, fault: FaultSpec | None) -> None:
-        """The servo model holds the stuck propeller at its angle (known, as in the paper)."""
-        if fault is None:
-            self._stuck, self._c = -1, 0.0
-        else:
-            if fault.angle_rad is None:
-                raise ValueError("the estimator needs the stuck angle (FaultSpec.angle_rad)")
-            self._stuck, self._c = fault.prop - 1, float(fault.angle_rad)
+    def set_fault(self, fault: FaultSpec | None, index: int | None = None) -> None:
+        """The servo model of vehicle ``index`` (all when None) holds the stuck propeller at its
+        angle: the onboard belief (known, as in the paper, or a fault detector's)."""
+        if fault is not None and fault.angle_rad is None:
+            raise ValueError("the estimator needs the stuck angle (FaultSpec.angle_rad)")
+        sel = slice(None) if index is None else index
+        self._stuck[sel] = -1 if fault is None else fault.prop - 1
+        self._c[sel] = 0.0 if fault is None else float(fault.angle_rad)
+
+    def set_beliefs(self, props: np.ndarray, angles_rad: np.ndarray) -> None:
+        """Every vehicle's servo-model belief at once: ``props`` (N,) 0 = none or 1..4,
+        ``angles_rad`` (N,) the stuck angles."""
+        self._stuck[:] = np.asarray(props, dtype=np.int64) - 1
+        self._c[:] = np.where(self._stuck >= 0, angles_rad, 0.0)
 
     def reset(self) -> None:
         """Forget the estimate: the next updates align again from the sensors."""
