@@ -142,3 +142,11 @@ def test_montecarlo_log_holds_every_trial_and_the_criterion(tmp_path, capsys):
     with open(log, "rb") as f:
         meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
     assert "tilt" in meta["montecarlo"]["criterion"]
+
+
+def test_a_gust_along_the_wind_reaches_the_trials():
+    calm = mc.run(mc.MonteCarloOptions(trials=6, seed=4, max_wind_m_s=5.0))
+    gusty = mc.run(mc.MonteCarloOptions(trials=6, seed=4, max_wind_m_s=5.0, gust_m_s=6.0,
+                                        gust_s=1.0, gust_start_s=3.0))
+    assert gusty.summary()["gust"]["peak_m_s"] == 6.0
+    assert not np.array_equal(calm.final_distance_m, gusty.final_distance_m)

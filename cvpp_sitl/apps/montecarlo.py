@@ -86,6 +86,9 @@ class MonteCarloOptions:
     max_speed_m_s: float = 1.0  # initial velocity uniform in ± this per axis (the paper: 0)
     max_wind_m_s: float = 0.0  # mean wind per trial uniform in [0, this], direction uniform
     turbulence_w20_m_s: float = 0.0  # Dryden turbulence on top (MIL-F-8785C W20)
+    gust_m_s: float = 0.0  # a 1-cosine gust along each trial's mean wind, peak [m/s] ...
+    gust_s: float = 1.0  # ... lasting this long, starting at gust_start_s
+    gust_start_s: float = 1.0
     servo_hz_range: tuple[float, float] | None = None  # servo cut-off per trial, uniform
     mismatch: float = 0.0  # plant mass, inertia, k1..k4 each uniform in (1 ± this) x nominal
     criterion: SuccessCriterion = SuccessCriterion()
@@ -172,6 +175,8 @@ class MonteCarloResult:
             "max_speed_m_s": o.max_speed_m_s,
             "max_wind_m_s": o.max_wind_m_s,
             "turbulence_w20_m_s": o.turbulence_w20_m_s,
+            "gust": None if o.gust_m_s == 0.0 else {"peak_m_s": o.gust_m_s, "duration_s": o.gust_s,
+                                                    "start_s": o.gust_start_s},
             "servo_hz_range": None if o.servo_hz_range is None else list(o.servo_hz_range),
             "mismatch": o.mismatch,
             "estimator_start": "first measurement",
@@ -273,8 +278,10 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
     fault = FaultSpec(opt.prop, opt.stuck_angle_rad)
     plant = pl.BatchPlant(states, vehicle, sim, vehicles=plants)  # the onboard side: nominal
     wind = None
-    if opt.max_wind_m_s > 0.0 or opt.turbulence_w20_m_s > 0.0:
-        wind = WindField(WindParams(turbulence_w20_m_s=opt.turbulence_w20_m_s), sim.dt_s, n=n)
+    if opt.max_wind_m_s > 0.0 or opt.turbulence_w20_m_s > 0.0 or opt.gust_m_s != 0.0:
+        wind = WindField(WindParams(turbulence_w20_m_s=opt.turbulence_w20_m_s,
+                                    discrete_gust_m_s=opt.gust_m_s, discrete_gust_s=opt.gust_s,
+                                    discrete_gust_start_s=opt.gust_start_s), sim.dt_s, n=n)
         wind.mean_m_s = mean_wind
     plant.set_fault(fault)
     ctl = BatchController(vehicle, gains, controller_config, n=n, fault=fault,

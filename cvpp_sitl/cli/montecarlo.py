@@ -13,7 +13,7 @@ import json
 
 from . import UsageError, finite_float, prop_arg
 from .fly import add_common_vehicle_options, build_vehicle_and_noise
-from .world import turbulence_arg
+from .world import gust_arg, turbulence_arg
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -40,6 +40,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "(default 0)")
     p.add_argument("--turbulence", type=turbulence_arg, default=0.0, metavar="LEVEL|W20",
                    help="Dryden turbulence on every trial: light, moderate, severe or W20 [m/s]")
+    p.add_argument("--gust", type=gust_arg, metavar="PEAK[,DUR_S[,START_S]]",
+                   help="a 1-cosine gust along each trial's mean wind (east without one): peak "
+                        "[m/s], duration (1 s), start (1 s)")
     p.add_argument("--servo-hz-range", type=_range_arg, metavar="LO,HI",
                    help="servo cut-off per trial, uniform in [LO, HI] Hz (the plant only)")
     p.add_argument("--mismatch", type=finite_float, default=0.0, metavar="FRAC",
@@ -75,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
                                max_speed_m_s=args.max_speed, max_wind_m_s=args.max_wind,
                                turbulence_w20_m_s=args.turbulence,
                                servo_hz_range=args.servo_hz_range, mismatch=args.mismatch,
-                               criterion=criterion)
+                               **_gust(args.gust), criterion=criterion)
     vehicle, noise = build_vehicle_and_noise(args)
     if args.sensors_resolved != "state":
         raise UsageError("montecarlo starts every trial in free air, tumbling: the avionics "
@@ -111,13 +114,22 @@ def run(args: argparse.Namespace) -> int:
              else "")
           + (f", servo {s['servo_hz_range'][0]:g}..{s['servo_hz_range'][1]:g} Hz"
              if s["servo_hz_range"] else "")
-          + (f", plant mismatch ±{100 * s['mismatch']:g} %" if s["mismatch"] else ""))
+          + (f", plant mismatch ±{100 * s['mismatch']:g} %" if s["mismatch"] else "")
+          + (f", a {s['gust']['peak_m_s']:g} m/s gust" if s["gust"] else ""))
     for fail in s["failures"][:10]:
         print(f"  not recovered: roll0 {fail['roll0_rad']:+.3f} pitch0 {fail['pitch0_rad']:+.3f}"
               f" -> tilt {fail['tilt_rad']:.3f} rad, {fail['distance_m']:.3f} m")
     print(f"wall time {s['wall_time_s']:.2f} s for all trials in one batch "
           f"(+{s['setup_wall_time_s']:.2f} s setup: gains, kernels)")
     return 0
+
+
+def _gust(values) -> dict:
+    if not values:
+        return {}
+    if len(values) > 3:
+        raise UsageError("montecarlo --gust takes PEAK[,DURATION_S[,START_S]]")
+    return dict(zip(("gust_m_s", "gust_s", "gust_start_s"), values, strict=False))
 
 
 def _range_arg(text: str) -> tuple[float, float]:

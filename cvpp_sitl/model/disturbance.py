@@ -133,7 +133,11 @@ class WindField:
             out += self.turbulence_m_s
         g = discrete_gust_m_s(p, now_us)
         if g != 0.0:
-            out += g * self._gust_dir
+            # along each vehicle's mean wind (east without one)
+            mh = np.hypot(self.mean_m_s[:, 0], self.mean_m_s[:, 1])
+            d = np.where(mh[:, None] > 1e-6, self.mean_m_s / np.maximum(
+                np.linalg.norm(self.mean_m_s, axis=1, keepdims=True), 1e-12), self._gust_dir)
+            out += g * d
         return out
 
 
