@@ -142,8 +142,9 @@ def test_autopilot_version_capabilities(request_kind):
         mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST,
     ):
         assert av.capabilities & bit
-    assert not av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
-    assert not av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_FTP
+    # geofence and rally points (issue 13): QGroundControl loads and offers them only with these
+    assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+    assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
     assert av.capabilities == CAPABILITIES
 
 
@@ -205,7 +206,8 @@ def test_set_message_interval_refuses_unknown_and_nan():
     ep, gcs = make()
     gcs.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 10_000)
     gcs.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE, math.nan)
-    assert [a.result for a in gcs.acks()] == [MavResult.DENIED, MavResult.DENIED]
+    # an unknown message is UNSUPPORTED (quietly: issue 13), a NaN interval DENIED
+    assert [a.result for a in gcs.acks()] == [MavResult.UNSUPPORTED, MavResult.DENIED]
     assert ep.streams.interval_us(mav.MAVLINK_MSG_ID_ATTITUDE) == 100_000
 
 

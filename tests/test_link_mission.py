@@ -291,19 +291,6 @@ def test_capacity_and_empty_uploads():
     assert len(gcs.download()) == 1  # home only
 
 
-def test_fence_and_rally_are_refused_or_empty():
-    ep, gcs = make()
-    fence = mav.MAV_MISSION_TYPE_FENCE
-    gcs.send(mav.MAVLink_mission_count_message(1, 1, 4, fence))
-    (ack,) = gcs.take("MISSION_ACK")
-    assert ack.type == MissionResult.UNSUPPORTED and ack.mission_type == fence
-    gcs.send(mav.MAVLink_mission_request_list_message(1, 1, mav.MAV_MISSION_TYPE_RALLY))
-    (count,) = gcs.take("MISSION_COUNT")
-    assert count.count == 0 and count.mission_type == mav.MAV_MISSION_TYPE_RALLY
-    gcs.send(mav.MAVLink_mission_clear_all_message(1, 1, fence))
-    assert gcs.take("MISSION_ACK")[0].type == MissionResult.ACCEPTED
-
-
 def test_clear_all_and_set_current():
     ep, gcs = make()
     gcs.upload(square())

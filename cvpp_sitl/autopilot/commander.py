@@ -46,6 +46,7 @@ from .mission import (
     Setpoint,
     VehicleView,
 )
+from .safety import DISARM, TERMINATE, FailsafeOptions, Safety, SafetyAction
 from .vocabulary import CopterMode, Result, Severity
 
 ACCEPTED, DENIED, FAILED = Result.ACCEPTED, Result.DENIED, Result.FAILED
@@ -67,6 +68,7 @@ class CommanderConfig:
     fs_gcs_enable: int = 0  # FS_GCS_ENABLE: 0 off, 1 RTL, 5 LAND
     fs_gcs_timeout_s: float = 5.0  # FS_GCS_TIMEOUT
     airborne_altitude_m: float = 0.3  # above this (and off the ground) the vehicle is flying
+    yaw_rate_max_rad_s: float = 0.0  # ATC_RATE_Y_MAX: GUIDED yaw-rate targets; 0 = no limit
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.disarm_delay_s) and self.disarm_delay_s >= 0.0):
@@ -133,6 +135,9 @@ class Commander:
         # them at the mission speeds, as ArduCopter's guided mode flies at WPNAV_SPEED.
         self._carrot: np.ndarray | None = None
         self._carrot_us = 0
+        # Geofence, rally points, battery failsafe (issue 13): autopilot/safety.py
+        self.safety = Safety(home)
+        self._phase: Phase | None = None  # phase of the last reference (landing or not)
 
     # --- queries -----------------------------------------------------------------------------
     def flying(self, view: VehicleView) -> bool:
@@ -175,6 +180,7 @@ class Commander:
         if not cmd.force:
             if self.mode in _NOT_ARMABLE:
                 return Decision(DENIED, f"Arm: Mode not armable ({self.mode.name})")
+            prearm_failure = prearm_failure or self.safety.prearm_failure(view)
             if prearm_failure:
                 return Decision(DENIED, f"PreArm: {prearm_failure}")
         self.armed = True
@@ -198,6 +204,7 @@ class Commander:
             return Decision(ACCEPTED)
         if mode == CopterMode.AUTO and not self.mission:
             return Decision(DENIED, "AUTO: no mission uploaded")
+        self.safety.fence.manual_recovery_start(now_us)  # the pilot takes over a breach
         self._enter_mode(mode, now_us, view)
         return Decision(ACCEPTED)
 
@@ -282,6 +289,9 @@ class Commander:
             yaw, yaw_rate = prev_yaw, cmd.yaw_rate_rad_s
         else:
             yaw, yaw_rate = cmd.yaw_rad, cmd.yaw_rate_rad_s
+        limit = self.config.yaw_rate_max_rad_s
+        if yaw_rate is not None and limit > 0.0:  # ATC_RATE_Y_MAX
+            yaw_rate = float(np.clip(yaw_rate, -limit, limit))
         if velocity_only or self._carrot is None:  # a position target flies from here
             self._carrot = np.array(prev_pos, float)
             self._carrot_us = now_us
@@ -339,7 +349,8 @@ class Commander:
             self._run_items((MissionItem(seq=1, command=mavlink.MAV_CMD_NAV_LAND),))
 
     def _run_items(self, items) -> None:
-        self._executor = MissionExecutor(items, self.home, self.executor_config)
+        self._executor = MissionExecutor(items, self.home, self.executor_config,
+                                         return_planner=self.safety.return_plan)
         self._executor_is_mission = False
 
     def _start_mission(self, now_us: int) -> None:
@@ -347,7 +358,7 @@ class Commander:
         start = (self.mission[0].seq if self.mission_finished or not self.mission_seq
                  else self.mission_seq)
         self._executor = MissionExecutor(self.mission, self.home, self.executor_config,
-                                         start_seq=start)
+                                         start_seq=start, return_planner=self.safety.return_plan)
         self._executor_is_mission = True
         self.mission_finished = False
         self._took_off = True
@@ -372,11 +383,13 @@ class Commander:
                last_gcs_heartbeat_us: int | None = None) -> Setpoint | None:
         """The reference for this control step, or None when disarmed (motor off)."""
         self._check_gcs_failsafe(now_us, view, last_gcs_heartbeat_us)
+        self._check_safety(now_us, view)
         if not self.armed:
             return None
         if self.flying(view):
             self._took_off = True
         sp = self._reference(now_us, view)
+        self._phase = sp.phase
         if sp.landed_request_disarm:
             self._disarm("Landed: disarming")
             return None
@@ -475,8 +488,11 @@ class Commander:
         lost = now_us - last_gcs_heartbeat_us > self.config.fs_gcs_timeout_s * 1e6
         if lost and not self.failsafe:
             self.failsafe = True
-            if self.armed and self.flying(view) and self.mode not in (CopterMode.RTL,
-                                                                      CopterMode.LAND):
+            if self.armed and self.flying(view) and self._gcs_failsafe_continues():
+                self._say(Severity.CRITICAL, f"GCS failsafe: continuing in {self.mode.name} "
+                                             "(FS_OPTIONS)")
+            elif self.armed and self.flying(view) and self.mode not in (CopterMode.RTL,
+                                                                        CopterMode.LAND):
                 mode = CopterMode.RTL if self.config.fs_gcs_enable == 1 else CopterMode.LAND
                 self._say(Severity.CRITICAL, f"GCS failsafe: {mode.name}")
                 self._enter_mode(mode, now_us, view)
@@ -485,3 +501,54 @@ class Commander:
         elif not lost and self.failsafe:
             self.failsafe = False
             self._say(Severity.INFO, "GCS failsafe cleared")
+
+    # --- geofence, rally, battery failsafe (issue 13; the state is autopilot/safety.py) -------
+    def _landing(self) -> bool:
+        return self.mode == CopterMode.LAND or self._phase == Phase.LAND
+
+    def _gcs_failsafe_continues(self) -> bool:
+        """FS_OPTIONS exceptions of the GCS failsafe."""
+        if self._landing() and self.safety.continues(FailsafeOptions.CONTINUE_LANDING):
+            return True
+        if self.mode == CopterMode.AUTO:
+            return self.safety.continues(FailsafeOptions.CONTINUE_AUTO_ON_GCS)
+        if self.mode in (CopterMode.STABILIZE, CopterMode.LOITER):  # pilot-controlled modes
+            return self.safety.continues(FailsafeOptions.CONTINUE_PILOT_ON_GCS)
+        return False
+
+    def _check_safety(self, now_us: int, view: VehicleView) -> None:
+        for action in self.safety.update(now_us, view, self.armed, self.flying(view),
+                                         self.mode, self._landing()):
+            self._apply_safety(action, now_us, view)
+
+    def _apply_safety(self, action: SafetyAction, now_us: int, view: VehicleView) -> None:
+        if action.mode is None:
+            self._say(action.severity, action.text)
+        elif action.mode in (DISARM, TERMINATE):
+            self._disarm(action.text)
+            self._texts[-1] = (action.severity, action.text)
+        else:
+            self._say(action.severity, action.text)
+            if action.mode != self.mode:
+                self._enter_mode(action.mode, now_us, view)
+
+    def rtl_target(self, pos_enu_m) -> np.ndarray:
+        """Where an RTL from ``pos_enu_m`` would go now (ENU, z = return altitude) [m]."""
+        plan = self.safety.return_plan(pos_enu_m, self.executor_config.rtl_altitude_m)
+        return np.array([*plan.target_en_m, plan.alt_m])
+
+    def _on_FenceUploaded(self, cmd: lc.FenceUploaded, now_us, view, prearm_failure):
+        self.safety.set_fence_items(cmd.items)
+        return Decision(ACCEPTED)
+
+    def _on_RallyUploaded(self, cmd: lc.RallyUploaded, now_us, view, prearm_failure):
+        self.safety.set_rally_items(cmd.items)
+        return Decision(ACCEPTED)
+
+    def _on_FenceEnable(self, cmd: lc.FenceEnable, now_us, view, prearm_failure):
+        fence = self.safety.fence
+        if cmd.action == lc.FenceEnableAction.DISABLE_FLOOR:
+            fence.disable_floor()
+            return Decision(ACCEPTED, "Fence floor disabled")
+        fence.enable(cmd.action == lc.FenceEnableAction.ENABLE)
+        return Decision(ACCEPTED, f"Fence {'enabled' if fence.config.enabled else 'disabled'}")

@@ -20,7 +20,9 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import ClassVar
 
+from .fence import FenceItem
 from .mission import MissionItem
+from .rtl import RallyItem
 from .vocabulary import CopterMode
 
 __all__ = [
@@ -47,6 +49,10 @@ __all__ = [
     "StorageAction",
     "ParamStorage",
     "Reboot",
+    "FenceUploaded",
+    "RallyUploaded",
+    "FenceEnableAction",
+    "FenceEnable",
 ]
 
 
@@ -263,3 +269,35 @@ class Reboot(Command):
     """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN param1 = 1 (reboot the autopilot)."""
 
     needs_completion: ClassVar[bool] = True
+
+
+# --- geofence and rally points (issue 13) -----------------------------------------------------
+@dataclass(frozen=True)
+class FenceUploaded(Command):
+    """A complete, validated fence upload (mission_type 1), already answered with MISSION_ACK
+    ACCEPTED; ``items`` empty = the fence was cleared."""
+
+    items: tuple[FenceItem, ...] = ()
+
+
+@dataclass(frozen=True)
+class RallyUploaded(Command):
+    """A complete rally-point upload (mission_type 2), already answered; empty = cleared."""
+
+    items: tuple[RallyItem, ...] = ()
+
+
+class FenceEnableAction(IntEnum):
+    """MAV_CMD_DO_FENCE_ENABLE param1."""
+
+    DISABLE = 0
+    ENABLE = 1
+    DISABLE_FLOOR = 2  # ArduPilot: stop checking the minimum altitude only
+
+
+@dataclass(frozen=True)
+class FenceEnable(Command):
+    """MAV_CMD_DO_FENCE_ENABLE (the runtime keeps FENCE_ENABLE in step)."""
+
+    needs_completion: ClassVar[bool] = True
+    action: FenceEnableAction

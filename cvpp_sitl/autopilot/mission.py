@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
@@ -35,10 +35,13 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from cvpp_sitl.model.frames import Home, geodetic_to_enu
 
+from .rtl import ReturnPlan
+
 __all__ = [
     "MissionItem",
     "Mission",
     "SUPPORTED_COMMANDS",
+    "POSITION_COMMANDS",
     "parse_plan",
     "parse_wpl",
     "format_plan",
@@ -72,6 +75,7 @@ _POSITION_COMMANDS = frozenset(
     }
 )
 _NAV_COMMANDS = _POSITION_COMMANDS | {mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH}
+POSITION_COMMANDS = _POSITION_COMMANDS  # x, y, z are a position (finite); others may be NaN
 SUPPORTED_COMMANDS = _NAV_COMMANDS | {mavlink.MAV_CMD_DO_CHANGE_SPEED}
 
 _GLOBAL_FRAMES = frozenset(
@@ -130,7 +134,9 @@ class MissionItem:
 
     ``x`` = latitude [deg], ``y`` = longitude [deg] as floats (not 1e7 ints); ``z`` = altitude [m]
     (AMSL in the GLOBAL frames, above home in the GLOBAL_RELATIVE_ALT frames). ``param1..param4``
-    may be NaN ("default"); everything else must be finite. Supported commands: NAV_WAYPOINT (16:
+    may be NaN ("default"), and so may ``x``, ``y``, ``z`` of the commands without a position
+    (RETURN_TO_LAUNCH, DO_CHANGE_SPEED: MAVLink's "unused"); everything else must be finite.
+    Supported commands: NAV_WAYPOINT (16:
     param1 hold [s], param2 acceptance radius [m], 0 = default), NAV_LOITER_UNLIM (17),
     NAV_LOITER_TIME (19: param1 [s]), NAV_RETURN_TO_LAUNCH (20), NAV_LAND (21: lat = lon = 0 lands
     where the vehicle is), NAV_TAKEOFF (22: z = altitude), DO_CHANGE_SPEED (178: param1 speed
@@ -167,8 +173,8 @@ class MissionItem:
             object.__setattr__(self, name, _finite_or_nan(name, getattr(self, name)))
         for name in ("x", "y", "z"):
             value = _finite_or_nan(name, getattr(self, name))
-            if math.isnan(value):
-                raise ValueError(f"{name} must be finite, got nan")
+            if math.isnan(value) and self.command in _POSITION_COMMANDS:
+                raise ValueError(f"{name} must be finite for a position, got nan")
             object.__setattr__(self, name, value)
         self._check_command()
 
@@ -661,6 +667,7 @@ class _Move:
     phase: Phase
     radius_m: float
     vertical_check: bool = False
+    speed_m_s: float | None = None  # horizontal speed of this leg (None: the cruise speed)
     # Set by begin(): a leg is (start, unit direction, profile, start time).
     start_enu_m: np.ndarray | None = None
     direction: np.ndarray | None = None
@@ -673,7 +680,9 @@ class _Move:
         length = float(np.linalg.norm(delta))
         self.direction = delta / length if length > 1e-9 else np.zeros(3)
         v0 = max(0.0, float(ex._ref_vel @ self.direction))
-        v_max = _leg_speed_limit(self.direction, ex._speeds) if length > 1e-9 else 1.0
+        speeds = ex._speeds if self.speed_m_s is None else {**ex._speeds,
+                                                             "cruise": self.speed_m_s}
+        v_max = _leg_speed_limit(self.direction, speeds) if length > 1e-9 else 1.0
         self.profile = _SpeedProfile.plan(length, v0, v_max, ex.config.accel_m_s2)
         self.t0_us = now_us
 
@@ -803,6 +812,7 @@ class MissionExecutor:
         config: ExecutorConfig | None = None,
         *,
         start_seq: int | None = None,
+        return_planner: Callable[[np.ndarray, float], ReturnPlan] | None = None,
     ) -> None:
         self.items: tuple[MissionItem, ...] = tuple(items)
         if self.items and self.items[0].seq == 0:
@@ -817,6 +827,9 @@ class MissionExecutor:
                 )
         self.home = home
         self.config = config or ExecutorConfig()
+        # (reference position, RTL_ALT [m]) -> where an RTL goes; default home (rally points
+        # and ArduCopter's return altitude: autopilot/rtl.py through the commander)
+        self._return_planner = return_planner or ReturnPlan.home
         self._speeds = {
             "cruise": self.config.cruise_speed_m_s,
             "climb": self.config.climb_speed_m_s,
@@ -999,11 +1012,19 @@ class MissionExecutor:
                     stages.append(_Move(np.array([xy[0], xy[1], ref[2]]), Phase.LAND, radius))
             return [*stages, _Descend()], []
         if cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            z = max(ref[2], cfg.rtl_altitude_m)
-            stages = []
+            plan = self._return_planner(ref.copy(), cfg.rtl_altitude_m)
+            z = plan.alt_m
+            tx, ty = plan.target_en_m
+            stages: list = []
             if z > ref[2] + 1e-6:
                 stages.append(_Move(np.array([ref[0], ref[1], z]), Phase.RTL, radius))
-            stages.append(_Move(np.array([0.0, 0.0, z]), Phase.RTL, radius))
+            stages.append(_Move(np.array([tx, ty, z]), Phase.RTL, radius, speed_m_s=plan.speed_m_s))
+            if plan.loiter_s > 0.0:
+                stages.append(_Hold(round(plan.loiter_s * 1e6), Phase.RTL))
+            if plan.final_alt_m > 0.0:  # RTL_ALT_FINAL: hold there instead of landing
+                if plan.final_alt_m < z - 1e-6:
+                    stages.append(_Move(np.array([tx, ty, plan.final_alt_m]), Phase.RTL, radius))
+                return [*stages, _Hold(None, Phase.LOITER)], []
             return [*stages, _Descend()], []
         raise ValueError(f"{item.command_name} cannot be executed")  # unreachable: validated
 

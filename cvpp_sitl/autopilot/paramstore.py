@@ -83,6 +83,11 @@ class ParamDef:
     description: str
     reboot_required: bool = False
     choices: tuple[int, ...] | None = None  # INT32 only: the allowed values, if not a range
+    # Ground-station metadata (QGroundControl's parameter JSON, ArduPilot's apm.pdef.xml):
+    # labels of enumerated values and of bitmask bits. Documentation only; ``choices``
+    # restricts.
+    values: tuple[tuple[int, str], ...] = ()  # (value, label)
+    bitmask: tuple[tuple[int, str], ...] = ()  # (bit index, label)
 
     def __post_init__(self) -> None:
         if not (1 <= len(self.name) <= MAX_NAME_LEN) or not self.name.isascii():
@@ -105,6 +110,16 @@ class ParamDef:
                 raise ValueError(f"{self.name}: default {self.default} not in {self.choices}")
         elif self.choices is not None:
             raise ValueError(f"{self.name}: choices are for INT32 parameters only")
+        if (self.values or self.bitmask) and self.type is not ParamType.INT32:
+            raise ValueError(f"{self.name}: value labels and bitmasks are for INT32 parameters")
+        for bit, _label in self.bitmask:
+            if not 0 <= bit < 31 or self.max < (1 << bit):
+                raise ValueError(f"{self.name}: bit {bit} is outside the range {self.max:g}")
+
+    @property
+    def fixed(self) -> bool:
+        """True for a parameter the vehicle has only one value for (min == max)."""
+        return self.min == self.max
 
     def full_description(self) -> str:
         text = self.description
@@ -156,6 +171,177 @@ def _veh(name: str, lo: float, hi: float, unit: str, what: str) -> ParamDef:
         f"{what} (VehicleParams.{field})",
         reboot_required=True,
     )
+
+
+# --- QGroundControl features (issue 13): geofence, rally, RTL, battery, failsafe options, and
+# the ArduCopter parameters QGroundControl's panels read. One block, so merges stay simple. ---
+def _fixed(name: str, value: float, what: str, ptype: ParamType = ParamType.INT32,
+           unit: str = "", values: tuple[tuple[int, str], ...] = ()) -> ParamDef:
+    """A parameter the vehicle has exactly one value for (min = max); ``what`` says why."""
+    return ParamDef(name, ptype, value, value, value, unit, f"Fixed: {what}", values=values)
+
+
+_BATT_FS_ACTIONS = (  # ArduCopter's BATT_FS_LOW_ACT / BATT_FS_CRT_ACT numbers
+    (0, "None"), (1, "Land"), (2, "RTL"), (3, "SmartRTL or RTL (RTL here)"),
+    (4, "SmartRTL or Land (Land here)"), (5, "Terminate (motor off)"),
+    (6, "Auto DO_LAND_START or RTL (RTL here)"), (7, "Brake or Land (Brake here)"),
+)
+_FENCE_ACTIONS = (  # ArduCopter's FENCE_ACTION numbers
+    (0, "Report only"), (1, "RTL or Land"), (2, "Always Land"),
+    (3, "SmartRTL or RTL or Land (RTL here)"), (4, "Brake or Land"),
+    (5, "SmartRTL or Land (Land here)"),
+)
+_NO_PID = ("this vehicle flies the H-infinity state-feedback law of docs/controller.md, which "
+           "has no PID gains; ArduCopter's default is reported")
+_SITL_COMPASS_ID, _SITL_IMU_ID = 97539, 2753028  # ArduPilot SITL's device ids
+
+QGC_PARAMS: tuple[ParamDef, ...] = (
+    # geofence (AC_Fence): autopilot/fence.py
+    ParamDef("FENCE_ENABLE", _I, 0, 0, 1, "", "Geofence on (1) or off (0); DO_FENCE_ENABLE "
+             "switches it in flight", values=((0, "Disabled"), (1, "Enabled"))),
+    ParamDef("FENCE_TYPE", _I, 7, 0, 15, "", "Fence types checked: bit 0 maximum altitude, "
+             "1 circle of FENCE_RADIUS around home, 2 the uploaded polygons and circles, "
+             "3 minimum altitude", bitmask=((0, "Max altitude"), (1, "Circle"), (2, "Polygon"),
+                                            (3, "Min altitude"))),
+    ParamDef("FENCE_ACTION", _I, 1, 0, 5, "", "What a breach does (while flying; on the ground "
+             "it disarms): RTL, Land or Brake; farther than 100 m outside: Land",
+             choices=tuple(v for v, _ in _FENCE_ACTIONS), values=_FENCE_ACTIONS),
+    ParamDef("FENCE_ALT_MAX", _R, 100.0, 10.0, 1000.0, "m",
+             "Maximum altitude above home; RTL climbs no higher than this minus FENCE_MARGIN"),
+    ParamDef("FENCE_ALT_MIN", _R, -10.0, -100.0, 100.0, "m", "Minimum altitude above home, "
+             "checked once the vehicle has climbed above it in this flight"),
+    ParamDef("FENCE_RADIUS", _R, 300.0, 30.0, 10000.0, "m", "Radius of the circle fence around "
+             "home"),
+    ParamDef("FENCE_MARGIN", _R, 2.0, 1.0, 10.0, "m", "Distance kept from the fence: the RTL "
+             "altitude limit and the rally points a return may use"),
+    # rally points (AP_Rally): autopilot/rtl.py
+    ParamDef("RALLY_LIMIT_KM", _R, 0.3, 0.0, 10.0, "km", "When every rally point is farther "
+             "than this, RTL goes home; 0 = no limit"),
+    ParamDef("RALLY_INCL_HOME", _I, 1, 0, 1, "", "1: RTL goes to home when it is nearer than "
+             "every rally point; 0: always to the nearest rally point",
+             values=((0, "Rally points only"), (1, "Home or the nearest rally point"))),
+    # return to launch (ArduCopter mode RTL): autopilot/rtl.py
+    ParamDef("RTL_ALT_FINAL", _R, 0.0, 0.0, 1000.0, "cm", "Altitude RTL ends at over its target;"
+             " 0 = land and disarm"),
+    ParamDef("RTL_LOIT_TIME", _I, 5000, 0, 60000, "ms", "Hover over the RTL target before the "
+             "final descent"),
+    ParamDef("RTL_CLIMB_MIN", _R, 0.0, 0.0, 3000.0, "cm", "RTL climbs at least this much before "
+             "it flies back"),
+    ParamDef("RTL_SPEED", _R, 0.0, 0.0, 2000.0, "cm/s", "Horizontal speed of the RTL return "
+             "leg; 0 = WPNAV_SPEED"),
+    ParamDef("RTL_CONE_SLOPE", _R, 3.0, 0.0, 10.0, "", "Near its target RTL climbs only to this "
+             "slope times the distance (at least 2 m); below 0.5 = off"),
+    # battery monitor (AP_BattMonitor, analog power module): autopilot/battery.py
+    ParamDef("BATT_MONITOR", _I, 4, 0, 4, "", "Battery monitor: 0 off, 3 voltage only, 4 voltage "
+             "and current", choices=(0, 3, 4), values=((0, "Disabled"), (3, "Analog Voltage "
+             "Only"), (4, "Analog Voltage and Current")), reboot_required=True),
+    ParamDef("BATT_CAPACITY", _I, 5000, 0, 1000000, "mAh", "Capacity the monitor counts the "
+             "remaining charge from (the simulated pack's is SIM_BATT_CAP_AH)"),
+    ParamDef("BATT_LOW_VOLT", _R, 10.5, 0.0, 100.0, "V", "Low-battery failsafe below this "
+             "voltage for BATT_LOW_TIMER; 0 = off"),
+    ParamDef("BATT_CRT_VOLT", _R, 0.0, 0.0, 100.0, "V", "Critical-battery failsafe below this "
+             "voltage for BATT_LOW_TIMER; 0 = off"),
+    ParamDef("BATT_LOW_MAH", _R, 0.0, 0.0, 1e6, "mAh", "Low-battery failsafe when less than "
+             "this remains of BATT_CAPACITY; 0 = off"),
+    ParamDef("BATT_CRT_MAH", _R, 0.0, 0.0, 1e6, "mAh", "Critical-battery failsafe when less "
+             "than this remains; 0 = off"),
+    ParamDef("BATT_FS_LOW_ACT", _I, 0, 0, 7, "", "Action of the low-battery failsafe (on the "
+             "ground: disarm)", choices=tuple(v for v, _ in _BATT_FS_ACTIONS),
+             values=_BATT_FS_ACTIONS),
+    ParamDef("BATT_FS_CRT_ACT", _I, 0, 0, 7, "", "Action of the critical-battery failsafe",
+             choices=tuple(v for v, _ in _BATT_FS_ACTIONS), values=_BATT_FS_ACTIONS),
+    ParamDef("BATT_LOW_TIMER", _I, 10, 0, 120, "s", "How long the voltage must stay below a "
+             "threshold before the failsafe triggers"),
+    ParamDef("BATT_FS_VOLTSRC", _I, 0, 0, 1, "", "Voltage the failsafe compares: 0 as measured, "
+             "1 sag-compensated (plus current times the estimated resistance)",
+             values=((0, "Raw Voltage"), (1, "Sag Compensated Voltage"))),
+    ParamDef("BATT_ARM_VOLT", _R, 0.0, 0.0, 100.0, "V", "Arming needs at least this voltage; "
+             "0 = no check"),
+    ParamDef("BATT_ARM_MAH", _I, 0, 0, 1000000, "mAh", "Arming needs at least this much "
+             "remaining; 0 = no check"),
+    _fixed("BATT_VOLT_PIN", 13, "the simulated power module's voltage is on analog pin 13"),
+    _fixed("BATT_CURR_PIN", 12, "the simulated power module's current is on analog pin 12"),
+    ParamDef("BATT_VOLT_MULT", _R, 10.1, 0.1, 100.0, "", "Volts of battery per volt on the "
+             "voltage pin (the simulated module's divider is 10.1)"),
+    ParamDef("BATT_AMP_PERVLT", _R, 17.0, 0.0, 1000.0, "A/V", "Amps per volt on the current pin "
+             "(the simulated module's is 17.0)"),
+    ParamDef("BATT_AMP_OFFSET", _R, 0.0, -5.0, 5.0, "V", "Current-pin voltage at zero current"),
+    # the simulated battery pack and loads (world side): model/battery.py
+    ParamDef("SIM_BATT_CAP_AH", _R, 5.0, 0.01, 100.0, "Ah", "Capacity of the simulated pack",
+             reboot_required=True),
+    ParamDef("SIM_BATT_CELLS", _I, 3, 1, 14, "", "Lithium-polymer cells in series",
+             reboot_required=True),
+    ParamDef("SIM_BATT_RES", _R, 0.045, 0.0, 1.0, "Ohm", "Internal resistance of the pack "
+             "(voltage sag = current times this)"),
+    ParamDef("SIM_BATT_SOC", _R, 100.0, 0.0, 100.0, "%", "State of charge of the pack at start",
+             reboot_required=True),
+    ParamDef("SIM_MOT_EFF", _R, 0.8, 0.1, 1.0, "", "Central motor and ESC efficiency, shaft over "
+             "electrical power"),
+    ParamDef("SIM_AVIONICS_W", _R, 2.5, 0.0, 100.0, "W", "Power of the flight controller, GPS "
+             "and radios"),
+    ParamDef("SIM_SERVO_W", _R, 0.1, 0.0, 10.0, "W", "Power of each pitch servo holding still"),
+    ParamDef("SIM_SERVO_WRAD", _R, 1.0, 0.0, 100.0, "W.s/rad", "Extra servo power per rad/s of "
+             "pitch slew"),
+    # failsafe options and pilot limits (ArduCopter)
+    ParamDef("FS_OPTIONS", _I, 0, 0, 63, "", "Failsafe exceptions: bit 1 continue the mission "
+             "in AUTO on GCS failsafe, 3 continue landing on any failsafe, 4 continue in "
+             "pilot-controlled modes on GCS failsafe (bits 0, 2: RC failsafe; 5: no gripper)",
+             bitmask=((0, "Continue if in Auto on RC failsafe"),
+                      (1, "Continue if in Auto on GCS failsafe"),
+                      (2, "Continue if in Guided on RC failsafe"),
+                      (3, "Continue if landing on any failsafe"),
+                      (4, "Continue if in pilot controlled modes on GCS failsafe"),
+                      (5, "Release Gripper"))),
+    ParamDef("PILOT_TKOFF_ALT", _R, 0.0, 0.0, 1000.0, "cm", "Altitude of a pilot takeoff from "
+             "the sticks (QGroundControl's minimum takeoff altitude); 0 = 1 m"),
+    ParamDef("ATC_RATE_Y_MAX", _R, 0.0, 0.0, 1080.0, "deg/s", "Largest commanded yaw rate "
+             "(GUIDED yaw-rate targets); 0 = no limit"),
+    # hardware QGroundControl's setup pages read; the simulated vehicle has one of each
+    _fixed("FRAME_CLASS", 1, "one central motor, four variable-pitch propellers: a quad",
+           values=((1, "Quad"),)),
+    _fixed("FRAME_TYPE", 0, "propellers on the body axes (the paper's plus layout)",
+           values=((0, "Plus"),)),
+    _fixed("AHRS_ORIENTATION", 0, "the autopilot is mounted level, facing forward",
+           values=((0, "None"),)),
+    _fixed("COMPASS_DEV_ID", _SITL_COMPASS_ID, "one simulated compass (ArduPilot SITL's id)"),
+    _fixed("COMPASS_DEV_ID2", 0, "no second compass"),
+    _fixed("COMPASS_DEV_ID3", 0, "no third compass"),
+    _fixed("COMPASS_PRIO1_ID", _SITL_COMPASS_ID, "the one compass is the first"),
+    _fixed("COMPASS_PRIO2_ID", 0, "no second compass"),
+    _fixed("COMPASS_PRIO3_ID", 0, "no third compass"),
+    _fixed("COMPASS_USE", 1, "the compass is used"),
+    _fixed("COMPASS_USE2", 0, "no second compass"),
+    _fixed("COMPASS_USE3", 0, "no third compass"),
+    _fixed("COMPASS_EXTERNAL", 0, "the compass is internal"),
+    _fixed("COMPASS_ORIENT", 0, "the compass is aligned with the body"),
+    *(_fixed(f"COMPASS_OFS{n}_{a}", 0.001 if n == "" else 0.0,
+             "the simulated compass needs no calibration (non-zero so that QGroundControl "
+             "counts it calibrated)" if n == "" else "no such compass", _R, "mGauss")
+      for n in ("", "2", "3") for a in "XYZ"),
+    _fixed("COMPASS_DEC", 0.0, "the simulated field has no declination", _R, "rad"),
+    *(_fixed(f"INS_ACCOFFS_{a}", 0.001, "the simulated accelerometer needs no calibration "
+             "(non-zero so that QGroundControl counts it calibrated)", _R, "m/s/s")
+      for a in "XYZ"),
+    _fixed("INS_ACC_ID", _SITL_IMU_ID, "one simulated IMU (ArduPilot SITL's id)"),
+    # QGroundControl's tuning page (basic tuning); the law is H-infinity, not PID
+    _fixed("ATC_RAT_RLL_P", 0.135, _NO_PID, _R),
+    _fixed("ATC_RAT_RLL_I", 0.135, _NO_PID, _R),
+    _fixed("ATC_RAT_RLL_D", 0.0036, _NO_PID, _R),
+    _fixed("ATC_RAT_PIT_P", 0.135, _NO_PID, _R),
+    _fixed("ATC_RAT_PIT_I", 0.135, _NO_PID, _R),
+    _fixed("ATC_RAT_PIT_D", 0.0036, _NO_PID, _R),
+    _fixed("ATC_RAT_YAW_P", 0.18, _NO_PID, _R),
+    _fixed("ATC_RAT_YAW_I", 0.018, _NO_PID, _R),
+    _fixed("ATC_INPUT_TC", 0.15, _NO_PID, _R, "s"),
+    _fixed("PSC_ACCZ_P", 0.5, _NO_PID, _R),
+    _fixed("PSC_ACCZ_I", 1.0, _NO_PID, _R),
+    _fixed("MOT_SPIN_ARM", 0.1, "the central motor holds its commanded speed from arming on; "
+           "ArduCopter's default is reported", _R),
+    _fixed("MOT_SPIN_MIN", 0.15, "thrust comes from the pitch servos, not from motor speed; "
+           "ArduCopter's default is reported", _R),
+    _fixed("AUTOTUNE_AXES", 7, "no autotune: " + _NO_PID,
+           values=((7, "Roll, pitch and yaw"),)),
+)
 
 
 PARAM_TABLE: tuple[ParamDef, ...] = (
@@ -347,6 +533,7 @@ PARAM_TABLE: tuple[ParamDef, ...] = (
     _veh("VEH_DRAG_LIN", 0.0, 10.0, "N.s^2/m^2", "Translational drag coefficient k_beta"),
     _veh("VEH_DRAG_ROT", 0.0, 10.0, "N.m.s^2", "Rotational drag coefficient k_gamma"),
     _veh("VEH_GND_FRIC", 0.0, 2.0, "", "Coulomb friction coefficient of the landing gear"),
+    *QGC_PARAMS,  # issue 13: fence, rally, RTL, battery, QGroundControl panels
 )
 
 
@@ -436,6 +623,11 @@ class ParamStore:
         if not math.isfinite(value):
             raise ParamError(f"{name} must be a finite number, got {value!r}")
         unit = f" {d.unit}" if d.unit else ""
+        if d.fixed:  # a float32 echo of the value is the value
+            if float32(float(value)) != float32(d.min):
+                why = d.description.removeprefix("Fixed: ")
+                raise ParamError(f"{name} is fixed at {d.min:g}{unit} on this vehicle: {why}")
+            return self._coerce_default(d)
         if d.type is ParamType.INT32:
             if value != int(value):
                 raise ParamError(f"{name} is an integer parameter, got {value!r}")

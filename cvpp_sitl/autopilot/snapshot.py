@@ -21,10 +21,44 @@ from cvpp_sitl.model.frames import Home
 
 from .vocabulary import CopterMode, LandedState
 
-__all__ = ["VehicleSnapshot", "Vec3", "Vec4"]
+__all__ = ["VehicleSnapshot", "SensorReport", "Vec3", "Vec4", "EKF_GOOD_FLAGS"]
 
 Vec3 = tuple[float, float, float]
 Vec4 = tuple[float, float, float, float]
+
+
+#: EKF_STATUS_FLAGS of a healthy estimate: attitude, horizontal and vertical velocity, relative
+#: and absolute horizontal position, absolute vertical position, predicted positions.
+EKF_GOOD_FLAGS = 1 | 2 | 4 | 8 | 16 | 32 | 256 | 512
+
+
+@dataclass(frozen=True)
+class SensorReport:
+    """What the raw-sensor telemetry reports (SCALED_IMU, RAW_IMU, SCALED_PRESSURE, VIBRATION,
+    EKF_STATUS_REPORT, WIND), from :meth:`cvpp_sitl.autopilot.vehicle.SimVehicle.sensor_report`.
+
+    Body frame FLU, world ENU, SI units: ``accel_flu_m_s2`` the specific force (what an
+    accelerometer reads: +g up at rest), ``gyro_flu_rad_s`` the body rates, ``mag_flu_gauss``
+    the Earth field in the body, ``pressure_pa``/``temperature_c`` the static air,
+    ``vibration_m_s2`` the RMS of the accelerometer's high-frequency part per axis and
+    ``clipping`` the samples beyond the accelerometer's range; ``ekf_flags`` are
+    EKF_STATUS_FLAGS, the ``ekf_*_ratio`` innovation test ratios (< 0.5 good, > 1 rejected);
+    ``wind_enu_m_s`` the wind velocity (where the air moves to).
+    """
+
+    accel_flu_m_s2: Vec3 = (0.0, 0.0, 9.80665)
+    gyro_flu_rad_s: Vec3 = (0.0, 0.0, 0.0)
+    mag_flu_gauss: Vec3 = (0.216, 0.0, -0.424)
+    pressure_pa: float = 101325.0
+    temperature_c: float = 15.0
+    vibration_m_s2: Vec3 = (0.0, 0.0, 0.0)
+    clipping: tuple[int, int, int] = (0, 0, 0)
+    ekf_flags: int = EKF_GOOD_FLAGS
+    ekf_velocity_ratio: float = 0.0
+    ekf_pos_horiz_ratio: float = 0.0
+    ekf_pos_vert_ratio: float = 0.0
+    ekf_compass_ratio: float = 0.0
+    wind_enu_m_s: Vec3 = (0.0, 0.0, 0.0)
 
 
 def _tuple(value, n: int, name: str) -> tuple[float, ...]:
@@ -74,8 +108,21 @@ class VehicleSnapshot:
     zero_spin_achievable: bool = False
     omega0_auto: bool = False
     battery_voltage_v: float = 12.6
-    battery_remaining_pct: float = 100.0
+    battery_remaining_pct: float | None = 100.0  # None = unknown (no current sensor)
     battery_current_a: float | None = None
+    # the battery monitor beyond the above (issue 13); None = unknown
+    battery_present: bool = True  # BATT_MONITOR != 0
+    battery_consumed_mah: float | None = None
+    battery_energy_wh: float | None = None
+    battery_time_remaining_s: float | None = None
+    battery_level: int = 0  # autopilot.battery.BatteryLevel: 0 ok, 1 low, 2 critical
+    # the geofence (issue 13)
+    fence_enabled: bool = False
+    fence_breached: bool = False
+    fence_breach_count: int = 0
+    fence_breach_types: int = 0  # autopilot.fence.FenceType of the last breach
+    fence_breach_time_us: int = 0
+    sensors: SensorReport = SensorReport()
     mission_seq: int = 0  # wire seq of the current item (1..n; 0 = none)
     mission_total: int = 0  # items 1..n on the vehicle (home excluded)
     mission_active: bool = False  # the executor is running the mission (AUTO, armed)

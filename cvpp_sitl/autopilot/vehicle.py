@@ -14,6 +14,12 @@ telemetry; the headless tools drive it with the same commands. Per control perio
 The recorder gets the plant and actuator state every physics step, every controller output,
 estimate and setpoint, the pose, mission events, faults and texts.
 
+The battery (issue 13): after the physics steps the pack (world side, ``model/battery.py``)
+supplies the motor's shaft power, the servos and the avionics, and the onboard monitor
+(``autopilot/battery.py``, inside the commander's safety state) reads the power module's pins.
+A depleted pack stops the central motor. :meth:`SimVehicle.sensor_report` is the one place the
+raw-sensor telemetry (IMU, barometer, compass, vibration, EKF status, wind) is computed.
+
 Pure in the sense of the design: time advances only by stepping (``now_us``), randomness comes
 from the seeded generator given at construction.
 """
@@ -30,15 +36,24 @@ from cvpp_sitl.control.controller import O_LAW, O_PITCH, O_W0, BatchController, 
 from cvpp_sitl.control.estimator import E_ON_GROUND, E_POS, E_VEL, Estimator, EstimatorConfig
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
+from cvpp_sitl.model.battery import (
+    BatteryPack,
+    BatteryParams,
+    PowerParams,
+    electrical_power_w,
+    power_module_pins,
+    shaft_power_w,
+)
 from cvpp_sitl.model.disturbance import Kick, WindModel, kicks_at
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home, enu_to_geodetic
 from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams, WindParams
 from cvpp_sitl.model.sensors import StateSensors
 
 from . import commands as lc
+from .battery import BatteryConfig
 from .commander import Commander, CommanderConfig, Decision
 from .mission import ExecutorConfig, MissionEvent, Phase, Setpoint, VehicleView
-from .snapshot import VehicleSnapshot
+from .snapshot import EKF_GOOD_FLAGS, SensorReport, VehicleSnapshot
 from .vocabulary import LandedState
 
 
@@ -94,6 +109,9 @@ class SimVehicle:
         executor_config: ExecutorConfig | None = None,
         kicks: tuple[Kick, ...] = (),
         recorder=None,
+        battery: BatteryParams | None = None,
+        power: PowerParams | None = None,
+        battery_config: BatteryConfig | None = None,
     ):
         self.vehicle = vehicle or VehicleParams()
         self.sim = sim or SimParams(control_hz=250)
@@ -119,6 +137,18 @@ class SimVehicle:
                              config=estimator_config)
         self.est.reset(self.plant.state[None])
         self.commander = Commander(home, commander_config, executor_config)
+        # the battery: the pack and its loads (world), the monitor (onboard, in the commander)
+        self.battery = BatteryPack(battery)
+        self.power = power or PowerParams()
+        self.commander.safety.battery.config = battery_config or BatteryConfig()
+        self.commander.safety.battery.measure(0, *power_module_pins(self.battery.voltage_v, 0.0))
+        self._pitch_prev = self.plant.state[pl.PITCH].tolist()
+        self._shaft_power_w = 0.0
+        self._electrical_power_w = 0.0
+        self._battery_steps = hz // self.options.reference_hz  # the pack at the reference rate
+        self._battery_record_div = self._battery_steps * max(1, self.options.reference_hz // 10)
+        self._sensor_filters = _SensorFilters(self.vehicle.gravity_m_s2)
+        self._wind_enu_m_s = np.zeros(3)
         self.wind = WindModel(self.sim.wind, self.sim.dt_s) if self.sim.wind.enabled else None
         self.kicks = tuple(kicks)
         self.recorder = recorder
@@ -146,6 +176,7 @@ class SimVehicle:
             self._t_rstar = recorder.topic("/analysis/r_star")
             self._t_event = recorder.topic("/mission/event")
             self._t_fault = recorder.topic("/fault")
+            self._t_battery = recorder.topic("/battery")
 
     # --- time and state ----------------------------------------------------------------------
     @property
@@ -163,7 +194,7 @@ class SimVehicle:
             return "plant state is not finite"
         if not np.all(np.isfinite(self.est.est)):
             return "estimator not healthy"
-        return self._fault_facts()["prearm"]
+        return self._fault_facts()["prearm"] or self.commander.safety.prearm_failure(self.view())
 
     def _fault_facts(self) -> dict:
         """What the closed forms say about the fault in force at the ω0 target (r*, c†, zero
@@ -273,14 +304,39 @@ class SimVehicle:
         o = self.ctl.update(now_us, e, self._pos_ref, self._vel_ref, self._yaw_ref, self._armed)
         pitch_cmd = o[0, O_PITCH:O_PITCH + 4]
         self.est.command(pitch_cmd)
-        self.plant.command(pitch_cmd, o[0, O_W0])
+        # A depleted pack cannot turn the central motor (world physics, model/battery.py).
+        self.plant.command(pitch_cmd, 0.0 if self.battery.depleted else o[0, O_W0])
         if rec is not None:
             self._record_control(now_us, o, e)
         self._physics(rec)
+        if self._k % self._battery_steps == self._battery_steps - 1:  # the reference rate
+            self._battery_step(rec)
+            self._sensor_filters.update(self.plant.state, self._battery_steps / self.sim.control_hz)
         self._k += 1
         if self.plant.crashed and not self._crash_reported:
             self._crash_reported = True
             self.commander.crash(f"Crash: hit the ground at {self.now_us * 1e-6:.2f} s")
+
+    def _battery_step(self, rec) -> None:
+        """The pack supplies the load of the last ``_battery_steps`` control periods (at the
+        reference rate); the onboard monitor reads the power module."""
+        s = self.plant.state
+        dt_s = self._battery_steps / self.sim.control_hz
+        pitch = s[pl.PITCH].tolist()
+        rate = [(a - b) / dt_s for a, b in zip(pitch, self._pitch_prev, strict=True)]
+        self._pitch_prev = pitch
+        omega0 = float(s[pl.OMEGA0])
+        self._shaft_power_w = shaft_power_w(self.vehicle, pitch, omega0)
+        self._electrical_power_w = electrical_power_w(self.vehicle, self.power, pitch, rate,
+                                                      omega0, self._shaft_power_w)
+        was_depleted = self.battery.depleted
+        volts, amps = self.battery.step(self._electrical_power_w, dt_s)
+        self.commander.safety.battery.measure(self.now_us, *power_module_pins(volts, amps))
+        if rec is not None and (self._k % self._battery_record_div == 0
+                                or self.battery.depleted != was_depleted):
+            rec.write(self._t_battery, self.now_us, (
+                volts, amps, self.battery.soc_pct, self._shaft_power_w,
+                self._electrical_power_w, self.battery.depleted))
 
     def _physics(self, rec) -> None:
         plant = self.plant
@@ -290,6 +346,7 @@ class SimVehicle:
         for _ in range(self.sim.control_divider):
             if self.wind is not None or self.kicks:
                 wind = self.wind.step(self.rng) if self.wind is not None else (0.0, 0.0, 0.0)
+                self._wind_enu_m_s = wind
                 force, torque = kicks_at(self.kicks, plant.now_us)
                 plant.disturb(wind, force, torque)
             s = plant.step()
@@ -369,7 +426,66 @@ class SimVehicle:
             prearm_ok=self.prearm_failure() is None,
             throttle_pct=float(np.clip(100.0 * np.mean(np.abs(cmd))
                                        / self.vehicle.pitch_limit_rad, 0.0, 100.0)),
+            **self._battery_and_fence(),
+            sensors=self.sensor_report(),
             **extra,
+        )
+
+    # --- battery, fence and sensor telemetry (issue 13) ---------------------------------------
+    def _battery_and_fence(self) -> dict:
+        """Snapshot fields of the onboard battery monitor and the geofence."""
+        mon = self.commander.safety.battery
+        fence = self.commander.safety.fence
+        return dict(
+            battery_present=mon.enabled,
+            battery_voltage_v=mon.voltage_v if mon.enabled else 0.0,
+            battery_current_a=mon.current_a if mon.enabled else None,
+            battery_remaining_pct=mon.remaining_pct if mon.enabled else None,
+            battery_consumed_mah=mon.consumed_mah if mon.config.has_current else None,
+            battery_energy_wh=mon.consumed_wh if mon.config.has_current else None,
+            battery_time_remaining_s=mon.time_remaining_s,
+            battery_level=int(mon.level),
+            fence_enabled=bool(fence.active_types),
+            fence_breached=bool(fence.breaches),
+            fence_breach_count=fence.breach_count,
+            fence_breach_types=int(fence.last_breach),
+            fence_breach_time_us=fence.breach_time_us,
+        )
+
+    def sensor_report(self) -> SensorReport:
+        """The raw-sensor telemetry now: the one place it is computed (issue 10's sensor models
+        and estimator will feed it; until then the specific force and rates come from the
+        plant's motion, the field and pressure from models of them, the EKF status from the
+        estimator against its latest measurements, the wind from the wind model)."""
+        s = self.plant.state
+        f = self._sensor_filters
+        alt_amsl_m = self.home.alt_amsl_m + float(s[2])
+        pressure_pa, temperature_c = isa_static(alt_amsl_m)
+        rot = pl.rotation_from_quat(s[pl.QUAT])
+        mag = rot.T @ EARTH_FIELD_ENU_GAUSS
+        sigma = self.sim.noise.sigma()
+        meas, est = self.sensors.meas[0], self.est.est[0]
+
+        def ratio(i0, i1, sig):
+            if not sig > 0.0:
+                return 0.0
+            return float(np.linalg.norm(meas[i0:i1] - est[i0:i1]) / (5.0 * sig))
+
+        finite = bool(np.all(np.isfinite(est)))
+        return SensorReport(
+            accel_flu_m_s2=tuple(f.accel_flu_m_s2),
+            gyro_flu_rad_s=tuple(s[pl.RATES]),
+            mag_flu_gauss=tuple(mag),
+            pressure_pa=pressure_pa,
+            temperature_c=temperature_c,
+            vibration_m_s2=tuple(math.sqrt(v) for v in f.vibration_var),
+            clipping=tuple(f.clipping),
+            ekf_flags=EKF_GOOD_FLAGS if finite else 1024,  # EKF_UNINITIALIZED
+            ekf_velocity_ratio=ratio(3, 6, sigma["vel_m_s"]),
+            ekf_pos_horiz_ratio=ratio(0, 2, sigma["pos_m"]),
+            ekf_pos_vert_ratio=ratio(2, 3, sigma["pos_m"]),
+            ekf_compass_ratio=0.0,
+            wind_enu_m_s=tuple(float(w) for w in self._wind_enu_m_s),
         )
 
 
@@ -390,3 +506,55 @@ def state_row(s, stuck_angle, row):
     row[20] = s[pl.OMEGA0]
     row[21] = stuck_angle
     row[22] = s[pl.ON_GROUND]
+
+
+#: The Earth's field at the default home (WMM-like figures for Zurich: 0.48 gauss, 63 degrees
+#: inclination, 2.5 degrees declination), world ENU [gauss].
+EARTH_FIELD_ENU_GAUSS = np.array([0.0094, 0.2158, -0.4240])
+_ACCEL_RANGE_M_S2 = 16.0 * 9.80665  # a +-16 g accelerometer clips beyond this
+
+
+def isa_static(alt_amsl_m: float) -> tuple[float, float]:
+    """(pressure [Pa], temperature [degC]) of the ICAO standard atmosphere at an altitude."""
+    t_k = 288.15 - 0.0065 * alt_amsl_m
+    return 101325.0 * (t_k / 288.15) ** 5.25588, t_k - 273.15
+
+
+class _SensorFilters:
+    """Specific force from the change of velocity each reference period, its vibration (RMS of
+    what a 0.1 s low-pass leaves, averaged over 1 s) and clipping counts, body FLU. Plain
+    floats: it runs in the loop."""
+
+    def __init__(self, gravity_m_s2: float) -> None:
+        self.g = gravity_m_s2
+        self.vel_prev: list[float] | None = None
+        self.accel_flu_m_s2 = [0.0, 0.0, gravity_m_s2]
+        self.lowpass = list(self.accel_flu_m_s2)
+        self.vibration_var = [0.0, 0.0, 0.0]
+        self.clipping = [0, 0, 0]
+
+    def update(self, state, dt_s: float) -> None:
+        vx, vy, vz, qw, qx, qy, qz = state[3:10].tolist()
+        prev = self.vel_prev
+        self.vel_prev = [vx, vy, vz]
+        if prev is None:
+            return
+        fx, fy, fz = (vx - prev[0]) / dt_s, (vy - prev[1]) / dt_s, (vz - prev[2]) / dt_s + self.g
+        if not math.isfinite(fx + fy + fz + qw + qx + qy + qz):
+            return
+        # f_body = Rᵀ f_world for the unit quaternion q (body -> world)
+        bx = ((1 - 2 * (qy * qy + qz * qz)) * fx + 2 * (qx * qy + qw * qz) * fy
+              + 2 * (qx * qz - qw * qy) * fz)
+        by = (2 * (qx * qy - qw * qz) * fx + (1 - 2 * (qx * qx + qz * qz)) * fy
+              + 2 * (qy * qz + qw * qx) * fz)
+        bz = (2 * (qx * qz + qw * qy) * fx + 2 * (qy * qz - qw * qx) * fy
+              + (1 - 2 * (qx * qx + qy * qy)) * fz)
+        f = (bx, by, bz)
+        self.accel_flu_m_s2 = list(f)
+        a_lp, a_var = min(1.0, dt_s / 0.1), min(1.0, dt_s / 1.0)
+        for j in range(3):
+            self.lowpass[j] += a_lp * (f[j] - self.lowpass[j])
+            hp = f[j] - self.lowpass[j]
+            self.vibration_var[j] += a_var * (hp * hp - self.vibration_var[j])
+            if abs(f[j]) > _ACCEL_RANGE_M_S2:
+                self.clipping[j] += 1

@@ -75,11 +75,17 @@ PX4_AUTO_SUB_MODES: dict[int, CopterMode] = {
 
 
 class Refused(Exception):
-    """A command that cannot be executed: the COMMAND_ACK result and a reason sentence."""
+    """A command that cannot be executed: the COMMAND_ACK result and a reason sentence.
 
-    def __init__(self, result: MavResult, text: str) -> None:
+    ``quiet`` refusals are answered by the ACK alone, without a WARNING STATUSTEXT: benign
+    ones a ground station expects at connect (a message the vehicle does not have, asked for by
+    REQUEST_MESSAGE), which QGroundControl would otherwise show the pilot.
+    """
+
+    def __init__(self, result: MavResult, text: str, *, quiet: bool = False) -> None:
         super().__init__(text)
         self.result = result
+        self.quiet = quiet
 
 
 @dataclass(frozen=True)

@@ -49,6 +49,8 @@ from cvpp_sitl.autopilot.commands import (
     ClearFault,
     Command,
     Disarm,
+    FenceEnable,
+    FenceEnableAction,
     InjectFault,
     Land,
     MissionSetCurrent,
@@ -106,6 +108,8 @@ CAPABILITIES = (
     | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
     | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+    | mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE  # geofence upload/download (mission_type 1)
+    | mav.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY  # rally points (mission_type 2)
 )
 
 
@@ -257,6 +261,7 @@ class MavlinkEndpoint:
             mav.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home_position,
             mav.MAV_CMD_PREFLIGHT_STORAGE: self._cmd_preflight_storage,
             mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: self._cmd_reboot,
+            mav.MAV_CMD_DO_FENCE_ENABLE: self._cmd_fence_enable,
         }
 
     # ======================================================================================
@@ -518,6 +523,8 @@ class MavlinkEndpoint:
         except Refused as refusal:
             self._command_ack(origin, refusal.result)
             self._remember(key, refusal.result)
+            if refusal.quiet:
+                return []
             self._warn_limited(
                 f"cmd{args.command}:{refusal}",
                 link_id,
@@ -557,7 +564,7 @@ class MavlinkEndpoint:
         return [changed] if changed is not None else []
 
     def _on_mission_count(self, msg, link_id: int, now_us: int):
-        return self.mission.on_count(msg, self._origin(msg, link_id, now_us), now_us)
+        return self.mission.on_count(msg, self._origin(msg, link_id, now_us), now_us, self._snap)
 
     def _on_mission_item(self, msg, link_id: int, now_us: int):
         return self.mission.on_item(msg, self._origin(msg, link_id, now_us), now_us, self._snap)
@@ -572,7 +579,7 @@ class MavlinkEndpoint:
         self.mission.on_ack(msg, self._origin(msg, link_id, now_us))
 
     def _on_mission_clear_all(self, msg, link_id: int, now_us: int):
-        return self.mission.on_clear_all(msg, self._origin(msg, link_id, now_us))
+        return self.mission.on_clear_all(msg, self._origin(msg, link_id, now_us), self._snap)
 
     def _on_mission_set_current(self, msg, link_id: int, now_us: int):
         cmds = self.mission.on_set_current(msg, self._origin(msg, link_id, now_us))
@@ -796,8 +803,9 @@ class MavlinkEndpoint:
             return self._cmd_capabilities(a, o)
         if msg_id == mav.MAVLINK_MSG_ID_HOME_POSITION:
             return self._cmd_get_home_position(a, o)
-        if not self.streams.knows(msg_id):
-            raise Refused(MavResult.DENIED, f"message {msg_id} cannot be requested")
+        if not self.streams.knows(msg_id):  # QGroundControl asks for several at connect
+            raise Refused(MavResult.UNSUPPORTED, f"message {msg_id} cannot be requested",
+                          quiet=True)
         self._one_shots[msg_id] = None
         return MavResult.ACCEPTED
 
@@ -811,7 +819,8 @@ class MavlinkEndpoint:
         msg_id = integer("message id param1", a.p[0], 0, 2**24 - 1)
         interval = integer("interval param2", a.p[1], -1, 2**31 - 1)
         if not self.streams.set_interval(msg_id, interval):
-            raise Refused(MavResult.DENIED, f"message {msg_id} cannot be streamed")
+            raise Refused(MavResult.UNSUPPORTED, f"message {msg_id} cannot be streamed",
+                          quiet=True)
         return MavResult.ACCEPTED
 
     def _cmd_get_message_interval(self, a: CommandArgs, o: Origin):
@@ -835,6 +844,10 @@ class MavlinkEndpoint:
         if what != 1:
             raise Refused(MavResult.UNSUPPORTED, "only reboot (param1 = 1) is supported")
         return Reboot(origin=o)
+
+    def _cmd_fence_enable(self, a: CommandArgs, o: Origin):
+        action = integer("fence enable param1", a.p[0], 0, 2)
+        return FenceEnable(action=FenceEnableAction(action), origin=o)
 
     def _encode_one_shot(self, msg_id: int, snap: VehicleSnapshot):
         return telemetry.encode(msg_id, snap)

@@ -21,8 +21,17 @@ cancel) leaves the previous mission in place.
   value :class:`cvpp_sitl.autopilot.mission.MissionItem` refuses -> INVALID. A STATUSTEXT gives the
   reason.
 - ``count`` above ``capacity`` (home included) -> NO_SPACE. ``count`` 0 clears the mission.
-- Fence and rally (mission_type 1, 2) are not supported: an upload gets MISSION_ACK UNSUPPORTED,
-  a download gets MISSION_COUNT 0, a clear is ACCEPTED (there is nothing to clear).
+- Fence (mission_type 1) and rally points (mission_type 2) go through the same state machine,
+  with ArduPilot's numbering for them (items from seq 0, no home row): fence items are
+  MAV_CMD_NAV_FENCE_* (polygon vertices, circles, return point), rally items
+  MAV_CMD_NAV_RALLY_POINT. The whole fence is checked when its last item arrives (every polygon
+  complete, :func:`cvpp_sitl.autopilot.fence.zones_from_items`: MISSION_ACK INVALID otherwise,
+  the previous fence kept); then the vehicle gets one
+  :class:`~cvpp_sitl.autopilot.commands.FenceUploaded` (or ``RallyUploaded``), also for a clear
+  or an upload of count 0 (with no items).
+- NaN is MAVLink's "unused" in param1..4 of every item, and in x, y, z of items without a
+  position (DO_CHANGE_SPEED, RETURN_TO_LAUNCH: MAVSDK's mission plugin sends NaN there); it is
+  kept and sent back on download.
 - A second uploader while an upload runs gets MISSION_ACK DENIED; the same sender restarting
   (a new MISSION_COUNT) restarts the upload.
 
@@ -43,14 +52,18 @@ from dataclasses import dataclass, replace
 
 from cvpp_sitl.autopilot.commands import (
     Command,
+    FenceUploaded,
     MissionCleared,
     MissionSetCurrent,
     MissionUploaded,
     Origin,
+    RallyUploaded,
     ReplyKind,
     Reposition,
 )
-from cvpp_sitl.autopilot.mission import SUPPORTED_COMMANDS, MissionItem
+from cvpp_sitl.autopilot.fence import FENCE_COMMANDS, FenceItem, zones_from_items
+from cvpp_sitl.autopilot.mission import POSITION_COMMANDS, SUPPORTED_COMMANDS, MissionItem
+from cvpp_sitl.autopilot.rtl import RALLY_COMMAND, RallyItem
 from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
 from cvpp_sitl.autopilot.vocabulary import Severity
 from cvpp_sitl.model import frames
@@ -59,7 +72,8 @@ from .dialect import MissionResult
 from .dialect import mavlink as mav
 from .setpoints import SetpointError, geodetic_target
 
-__all__ = ["MissionService", "RawItem", "MissionTimeouts"]
+__all__ = ["MissionService", "RawItem", "MissionTimeouts", "to_mission_item", "to_fence_item",
+           "to_rally_item"]
 
 SendFn = Callable[[int | None, mav.MAVLink_message], None]
 TextFn = Callable[[int | None, Severity, str], None]
@@ -172,7 +186,8 @@ class RawItem:
             return 0
         return int(min(max(round(scaled), _INT32_MIN), _INT32_MAX))
 
-    def to_msg(self, int_form: bool, target: tuple[int, int]) -> mav.MAVLink_message:
+    def to_msg(self, int_form: bool, target: tuple[int, int],
+               mission_type: int = mav.MAV_MISSION_TYPE_MISSION) -> mav.MAVLink_message:
         """MISSION_ITEM_INT (``int_form``) or MISSION_ITEM addressed to ``target``."""
         common = dict(
             target_system=target[0],
@@ -187,7 +202,7 @@ class RawItem:
             param3=self.param3,
             param4=self.param4,
             z=self.z,
-            mission_type=mav.MAV_MISSION_TYPE_MISSION,
+            mission_type=mission_type,
         )
         if int_form:
             return mav.MAVLink_mission_item_int_message(
@@ -223,8 +238,9 @@ def to_mission_item(raw: RawItem) -> MissionItem:
         raw.y_float(),
         float(raw.z),
     )
+    positional = raw.command in POSITION_COMMANDS
     for i, value in enumerate(numbers):
-        bad = math.isinf(value) if i < 4 else not math.isfinite(value)
+        bad = math.isinf(value) if i < 4 or not positional else not math.isfinite(value)
         if bad:
             raise ItemError(_INVALID_PARAM[i], f"item {raw.seq}: param{i + 1} is {value!r}")
     try:
@@ -246,6 +262,50 @@ def to_mission_item(raw: RawItem) -> MissionItem:
         raise ItemError(MissionResult.INVALID, f"item {raw.seq}: {err}") from None
 
 
+_FENCE_FRAMES = _EXECUTABLE_FRAMES - {mav.MAV_FRAME_MISSION}
+
+
+def _check_numbers(raw: RawItem, which: tuple[int, ...]) -> tuple[float, ...]:
+    """param1..4, x, y, z as floats; ItemError for a non-finite one among ``which``."""
+    numbers = (raw.param1, raw.param2, raw.param3, raw.param4, raw.x_float(), raw.y_float(),
+               float(raw.z))
+    for i in which:
+        if not math.isfinite(numbers[i]):
+            raise ItemError(_INVALID_PARAM[i], f"item {raw.seq}: param{i + 1} is {numbers[i]!r}")
+    return numbers
+
+
+def to_fence_item(raw: RawItem) -> FenceItem:
+    """Check a received fence item (mission_type 1); ItemError with the MISSION_ACK result."""
+    if raw.command not in FENCE_COMMANDS:
+        raise ItemError(MissionResult.UNSUPPORTED,
+                        f"fence item {raw.seq}: command {raw.command} is not a fence command")
+    if raw.frame not in _FENCE_FRAMES:
+        raise ItemError(MissionResult.UNSUPPORTED_FRAME,
+                        f"fence item {raw.seq}: frame {raw.frame} is not supported")
+    numbers = _check_numbers(raw, (0, 4, 5))
+    try:
+        return FenceItem(raw.seq, raw.command, numbers[0], numbers[4], numbers[5])
+    except ValueError as err:
+        raise ItemError(MissionResult.INVALID, str(err)) from None
+
+
+def to_rally_item(raw: RawItem, home: frames.Home) -> RallyItem:
+    """Check a received rally point (mission_type 2); altitude made relative to ``home``."""
+    if raw.command != RALLY_COMMAND:
+        raise ItemError(MissionResult.UNSUPPORTED,
+                        f"rally item {raw.seq}: command {raw.command} is not RALLY_POINT (5100)")
+    if raw.frame not in _FENCE_FRAMES:
+        raise ItemError(MissionResult.UNSUPPORTED_FRAME,
+                        f"rally item {raw.seq}: frame {raw.frame} is not supported")
+    numbers = _check_numbers(raw, (4, 5, 6))
+    alt = numbers[6] if raw.frame in _RELATIVE_FRAMES else numbers[6] - home.alt_amsl_m
+    try:
+        return RallyItem(raw.seq, numbers[4], numbers[5], alt)
+    except ValueError as err:
+        raise ItemError(MissionResult.INVALID, str(err)) from None
+
+
 @dataclass(frozen=True)
 class MissionTimeouts:
     """Simulated-time timers of the upload: re-request interval and retries before giving up."""
@@ -260,6 +320,7 @@ class MissionTimeouts:
 
 @dataclass
 class _Upload:
+    mission_type: int
     link_id: int
     sysid: int
     compid: int
@@ -278,8 +339,20 @@ class _Upload:
         return (self.link_id, self.sysid, self.compid)
 
 
+_MISSION = mav.MAV_MISSION_TYPE_MISSION
+_FENCE = mav.MAV_MISSION_TYPE_FENCE
+_RALLY = mav.MAV_MISSION_TYPE_RALLY
+_TYPES = (_MISSION, _FENCE, _RALLY)
+_TYPE_NAMES = {_MISSION: "Mission", _FENCE: "Fence", _RALLY: "Rally"}
+
+
 class MissionService:
-    """Stored mission (wire items 0..n) and the upload state machine."""
+    """Stored mission (wire items 0..n), fence and rally items, and their upload state machines.
+
+    One upload may run per mission type; ``capacity`` bounds the mission (home included),
+    ``fence_capacity`` and ``rally_capacity`` the other two. The properties ``count``, ``total``,
+    ``raw_items`` and ``uploading`` describe the mission (type 0).
+    """
 
     def __init__(
         self,
@@ -287,36 +360,50 @@ class MissionService:
         text: TextFn,
         capacity: int = 500,
         timeouts: MissionTimeouts | None = None,
+        fence_capacity: int = 200,
+        rally_capacity: int = 20,
     ) -> None:
-        if capacity < 1:
-            raise ValueError(f"mission capacity must be >= 1, got {capacity}")
+        if min(capacity, fence_capacity, rally_capacity) < 1:
+            raise ValueError(f"mission capacities must be >= 1, got {capacity}, "
+                             f"{fence_capacity}, {rally_capacity}")
         self._send = send
         self._text = text
         self.capacity = capacity
+        self.capacities = {_MISSION: capacity, _FENCE: fence_capacity, _RALLY: rally_capacity}
         self.timeouts = timeouts or MissionTimeouts()
-        self._items: list[RawItem] = []  # wire items, seq 0 = home row; empty = no mission
-        self._upload: _Upload | None = None
-        self._last_done: tuple[tuple[int, int, int], int] | None = None  # (sender, count)
+        # wire items per type; the mission's seq 0 is the home row (empty = no mission)
+        self._stores: dict[int, list[RawItem]] = {t: [] for t in _TYPES}
+        self._uploads: dict[int, _Upload | None] = {t: None for t in _TYPES}
+        self._last_done: dict[int, tuple[tuple[int, int, int], int] | None] = {
+            t: None for t in _TYPES}  # (sender, count) of the last completed upload
         self.requests_sent: list[tuple[int, int]] = []  # (now_us, seq) of the current upload
 
     # --- state ----------------------------------------------------------------------------
     @property
     def count(self) -> int:
         """Wire count as a download reports it: home plus the items (1 = home only)."""
-        return max(1, len(self._items))
+        return max(1, len(self._stores[_MISSION]))
 
     @property
     def total(self) -> int:
         """Mission items excluding home (MISSION_CURRENT.total)."""
-        return max(0, len(self._items) - 1)
+        return max(0, len(self._stores[_MISSION]) - 1)
 
     @property
     def raw_items(self) -> tuple[RawItem, ...]:
-        return tuple(self._items)
+        return tuple(self._stores[_MISSION])
 
     @property
     def uploading(self) -> bool:
-        return self._upload is not None
+        return self._uploads[_MISSION] is not None
+
+    def stored(self, mission_type: int) -> tuple[RawItem, ...]:
+        """The items of one mission type as received (mission: home row first)."""
+        return tuple(self._stores[mission_type])
+
+    def count_of(self, mission_type: int) -> int:
+        """How many items a download of ``mission_type`` reports."""
+        return self.count if mission_type == _MISSION else len(self._stores[mission_type])
 
     # --- helpers --------------------------------------------------------------------------
     def _ack(
@@ -325,7 +412,7 @@ class MissionService:
         sysid: int,
         compid: int,
         result: MissionResult,
-        mission_type: int = mav.MAV_MISSION_TYPE_MISSION,
+        mission_type: int = _MISSION,
     ) -> None:
         self._send(
             link_id,
@@ -349,109 +436,144 @@ class MissionService:
                 target_system=up.sysid,
                 target_component=up.compid,
                 seq=up.next_seq,
-                mission_type=mav.MAV_MISSION_TYPE_MISSION,
+                mission_type=up.mission_type,
             ),
         )
         up.last_request_us = now_us
-        self.requests_sent.append((now_us, up.next_seq))
+        if up.mission_type == _MISSION:
+            self.requests_sent.append((now_us, up.next_seq))
 
-    def _abort(self, result: MissionResult | None, reason: str) -> None:
-        up = self._upload
-        self._upload = None
+    def _abort(self, mission_type: int, result: MissionResult | None, reason: str) -> None:
+        up = self._uploads[mission_type]
+        self._uploads[mission_type] = None
         if up is None:
             return
         if result is not None:
-            self._ack(up.link_id, up.sysid, up.compid, result)
+            self._ack(up.link_id, up.sysid, up.compid, result, mission_type)
+        what = _TYPE_NAMES[mission_type]
         self._text(
-            up.link_id, Severity.WARNING, f"Mission upload failed: {reason}; previous mission kept"
+            up.link_id, Severity.WARNING,
+            f"{what} upload failed: {reason}; previous {what.lower()} kept",
         )
 
+    def _stored_command(self, mission_type: int, items: list[RawItem], origin: Origin,
+                        snap: VehicleSnapshot | None) -> Command:
+        """The vehicle's notification for a stored list (checks the whole list: ItemError)."""
+        if mission_type == _MISSION:
+            if not items:
+                return MissionCleared(origin=origin)
+            return MissionUploaded(items=tuple(to_mission_item(r) for r in items[1:]),
+                                   origin=origin)
+        home = snap.home if snap is not None else frames.PX4_DEFAULT_HOME
+        if mission_type == _FENCE:
+            fence_items = tuple(to_fence_item(r) for r in items)
+            try:
+                zones_from_items(fence_items, home)
+            except ValueError as err:
+                raise ItemError(MissionResult.INVALID, str(err)) from None
+            return FenceUploaded(items=fence_items, origin=origin)
+        return RallyUploaded(items=tuple(to_rally_item(r, home) for r in items), origin=origin)
+
     # --- handlers -------------------------------------------------------------------------
-    def on_count(self, msg, origin: Origin, now_us: int) -> list[Command]:
+    def on_count(self, msg, origin: Origin, now_us: int,
+                 snap: VehicleSnapshot | None = None) -> list[Command]:
         link, sysid, compid = origin.link_id, origin.sysid, origin.compid
         mtype = msg.mission_type
-        if mtype != mav.MAV_MISSION_TYPE_MISSION:
-            result = MissionResult.ACCEPTED if msg.count == 0 else MissionResult.UNSUPPORTED
-            self._ack(link, sysid, compid, result, mtype)
+        if mtype not in _TYPES:
+            self._ack(link, sysid, compid, MissionResult.UNSUPPORTED, mtype)
             return []
-        up = self._upload
+        up = self._uploads[mtype]
         if up is not None and up.sender() != (link, sysid, compid):
-            self._ack(link, sysid, compid, MissionResult.DENIED)
+            self._ack(link, sysid, compid, MissionResult.DENIED, mtype)
             return []
-        self._upload = None
+        self._uploads[mtype] = None
         if msg.count == 0:
-            self._items = []
-            self._ack(link, sysid, compid, MissionResult.ACCEPTED)
-            return [MissionCleared(origin=origin)]
-        if msg.count > self.capacity:
-            self._ack(link, sysid, compid, MissionResult.NO_SPACE)
+            self._stores[mtype] = []
+            self._ack(link, sysid, compid, MissionResult.ACCEPTED, mtype)
+            return [self._stored_command(mtype, [], origin, snap)]
+        capacity = self.capacities[mtype]
+        if msg.count > capacity:
+            self._ack(link, sysid, compid, MissionResult.NO_SPACE, mtype)
             self._text(
                 link,
                 Severity.WARNING,
-                f"Mission of {msg.count} items exceeds capacity {self.capacity}",
+                f"{_TYPE_NAMES[mtype]} of {msg.count} items exceeds capacity {capacity}",
             )
             return []
-        self.requests_sent = []
-        self._upload = _Upload(link, sysid, compid, msg.count, [], now_us, now_us)
-        self._request(self._upload, now_us)
+        if mtype == _MISSION:
+            self.requests_sent = []
+        up = _Upload(mtype, link, sysid, compid, msg.count, [], now_us, now_us)
+        self._uploads[mtype] = up
+        self._request(up, now_us)
         return []
 
     def on_item(
         self, msg, origin: Origin, now_us: int, snap: VehicleSnapshot | None
     ) -> list[Command]:
         link, sysid, compid = origin.link_id, origin.sysid, origin.compid
-        if msg.mission_type != mav.MAV_MISSION_TYPE_MISSION:
-            self._ack(link, sysid, compid, MissionResult.UNSUPPORTED, msg.mission_type)
+        mtype = msg.mission_type
+        if mtype not in _TYPES:
+            self._ack(link, sysid, compid, MissionResult.UNSUPPORTED, mtype)
             return []
-        up = self._upload
+        up = self._uploads[mtype]
         if up is None or up.sender() != (link, sysid, compid):
-            if msg.current == _GUIDED_GOTO:
+            if mtype == _MISSION and msg.current == _GUIDED_GOTO:
                 return self._guided_goto(msg, origin, snap)
-            if self._last_done == ((link, sysid, compid), msg.seq + 1):
-                self._ack(link, sysid, compid, MissionResult.ACCEPTED)  # our ACK was lost
+            if self._last_done[mtype] == ((link, sysid, compid), msg.seq + 1):
+                self._ack(link, sysid, compid, MissionResult.ACCEPTED, mtype)  # our ACK was lost
             return []
         if msg.seq < up.next_seq:
             return []  # duplicate: already stored
         if msg.seq > up.next_seq:
-            self._ack(link, sysid, compid, MissionResult.INVALID_SEQUENCE)
+            self._ack(link, sysid, compid, MissionResult.INVALID_SEQUENCE, mtype)
             return []
         raw = RawItem.from_msg(msg)
         up.use_int = raw.is_int
-        if raw.seq > 0:
+        check = {_MISSION: to_mission_item, _FENCE: to_fence_item,
+                 _RALLY: lambda r: to_rally_item(r, frames.PX4_DEFAULT_HOME)}[mtype]
+        if mtype != _MISSION or raw.seq > 0:
             try:
-                to_mission_item(raw)
+                check(raw)
             except ItemError as err:
-                self._abort(err.result, str(err))
+                self._abort(mtype, err.result, str(err))
                 return []
         up.items.append(raw)
         up.retries = 0
         if up.next_seq < up.count:
             self._request(up, now_us)
             return []
-        # complete and valid: swap atomically
-        self._upload = None
-        self._items = up.items
-        self._last_done = (up.sender(), up.count)
-        self._ack(link, sysid, compid, MissionResult.ACCEPTED)
-        items = tuple(to_mission_item(r) for r in up.items[1:])
-        return [MissionUploaded(items=items, origin=origin)]
+        # complete: check the whole list, then swap atomically
+        try:
+            stored = self._stored_command(mtype, up.items, origin, snap)
+        except ItemError as err:
+            self._abort(mtype, err.result, str(err))
+            return []
+        self._uploads[mtype] = None
+        self._stores[mtype] = up.items
+        self._last_done[mtype] = (up.sender(), up.count)
+        self._ack(link, sysid, compid, MissionResult.ACCEPTED, mtype)
+        return [stored]
 
     def on_ack(self, msg, origin: Origin) -> None:
         """A MISSION_ACK from the GCS: end of a download, or the uploader giving up."""
-        up = self._upload
+        mtype = msg.mission_type
+        up = self._uploads.get(mtype)
         if up is not None and up.sender() == (origin.link_id, origin.sysid, origin.compid):
             if msg.type != MissionResult.ACCEPTED:
-                self._abort(None, "cancelled by the ground station")
+                self._abort(mtype, None, "cancelled by the ground station")
 
     def on_request_list(self, msg, origin: Origin) -> None:
         mtype = msg.mission_type
-        count = self.count if mtype == mav.MAV_MISSION_TYPE_MISSION else 0
+        if mtype not in _TYPES:
+            self._ack(origin.link_id, origin.sysid, origin.compid, MissionResult.UNSUPPORTED,
+                      mtype)
+            return
         self._send(
             origin.link_id,
             mav.MAVLink_mission_count_message(
                 target_system=origin.sysid,
                 target_component=origin.compid,
-                count=count,
+                count=self.count_of(mtype),
                 mission_type=mtype,
             ),
         )
@@ -475,8 +597,8 @@ class MissionService:
                 home.alt_amsl_m,
                 True,
             )
-        if self._items:
-            return self._items[0]
+        if self._stores[_MISSION]:
+            return self._stores[_MISSION][0]
         return RawItem(
             0,
             mav.MAV_FRAME_GLOBAL,
@@ -495,28 +617,41 @@ class MissionService:
 
     def on_request(self, msg, origin: Origin, snap: VehicleSnapshot | None) -> None:
         """MISSION_REQUEST_INT / MISSION_REQUEST: send the item (int form for _INT)."""
-        if msg.mission_type != mav.MAV_MISSION_TYPE_MISSION or msg.seq >= self.count:
+        mtype = msg.mission_type
+        if mtype not in _TYPES or msg.seq >= self.count_of(mtype):
             self._ack(
                 origin.link_id,
                 origin.sysid,
                 origin.compid,
-                MissionResult.INVALID_SEQUENCE,
-                msg.mission_type,
+                MissionResult.INVALID_SEQUENCE if mtype in _TYPES else MissionResult.UNSUPPORTED,
+                mtype,
             )
             return
-        raw = self.home_item(snap) if msg.seq == 0 else self._items[msg.seq]
+        if mtype == _MISSION and msg.seq == 0:
+            raw = self.home_item(snap)
+        else:
+            raw = self._stores[mtype][msg.seq]
         raw = replace(raw, current=0)
         int_form = msg.get_type() == "MISSION_REQUEST_INT"
-        self._send(origin.link_id, raw.to_msg(int_form, (origin.sysid, origin.compid)))
+        self._send(origin.link_id, raw.to_msg(int_form, (origin.sysid, origin.compid), mtype))
 
-    def on_clear_all(self, msg, origin: Origin) -> list[Command]:
+    def on_clear_all(self, msg, origin: Origin, snap: VehicleSnapshot | None = None
+                     ) -> list[Command]:
         mtype = msg.mission_type
+        if mtype == mav.MAV_MISSION_TYPE_ALL:
+            cleared = list(_TYPES)
+        elif mtype in _TYPES:
+            cleared = [mtype]
+        else:
+            self._ack(origin.link_id, origin.sysid, origin.compid, MissionResult.UNSUPPORTED,
+                      mtype)
+            return []
         out: list[Command] = []
-        if mtype in (mav.MAV_MISSION_TYPE_MISSION, mav.MAV_MISSION_TYPE_ALL):
-            if self._upload is not None:
-                self._abort(MissionResult.OPERATION_CANCELLED, "mission cleared")
-            self._items = []
-            out.append(MissionCleared(origin=origin))
+        for t in cleared:
+            if self._uploads[t] is not None:
+                self._abort(t, MissionResult.OPERATION_CANCELLED, f"{_TYPE_NAMES[t]} cleared")
+            self._stores[t] = []
+            out.append(self._stored_command(t, [], origin, snap))
         self._ack(origin.link_id, origin.sysid, origin.compid, MissionResult.ACCEPTED, mtype)
         return out
 
@@ -571,14 +706,15 @@ class MissionService:
     # --- timers ---------------------------------------------------------------------------
     def poll(self, now_us: int) -> None:
         """Re-request a missing item after ``retry_us``; give up after ``max_retries``."""
-        up = self._upload
-        if up is None or now_us - up.last_request_us < self.timeouts.retry_us:
-            return
-        if up.retries >= self.timeouts.max_retries:
-            self._abort(
-                MissionResult.OPERATION_CANCELLED,
-                f"no item {up.next_seq} after {up.retries + 1} requests",
-            )
-            return
-        up.retries += 1
-        self._request(up, now_us)
+        for mtype, up in self._uploads.items():
+            if up is None or now_us - up.last_request_us < self.timeouts.retry_us:
+                continue
+            if up.retries >= self.timeouts.max_retries:
+                self._abort(
+                    mtype,
+                    MissionResult.OPERATION_CANCELLED,
+                    f"no item {up.next_seq} after {up.retries + 1} requests",
+                )
+                continue
+            up.retries += 1
+            self._request(up, now_us)

@@ -26,7 +26,20 @@ BATTERY_STATUS       1       EXTRA3
 SYSTEM_TIME          1       EXTRA3
 CVPP_STATUS          4       EXTRA3
 HOME_POSITION        0.5     (none; only once home is set)
+FENCE_STATUS         1       EXTENDED_STATUS (only while the fence is enabled)
+RAW_IMU              2       RAW_SENSORS
+SCALED_IMU           2       RAW_SENSORS
+SCALED_PRESSURE      2       RAW_SENSORS
+EKF_STATUS_REPORT    1       EXTRA3
+VIBRATION            1       EXTRA3
+WIND                 1       EXTRA3
 ==================== ======= ==================
+
+BATTERY_STATUS and SYS_STATUS carry the onboard battery monitor's readings (voltage, current,
+consumed charge and energy, remaining, time remaining, charge state from the failsafe level);
+with BATT_MONITOR 0 the battery is absent (SYS_STATUS voltage UINT16_MAX, BATTERY_STATUS not
+sent). SYS_STATUS has the GEOFENCE bit present always, enabled while the fence is on and healthy
+unless breached.
 
 Rates are global (all links get the same stream); SET_MESSAGE_INTERVAL and REQUEST_DATA_STREAM
 from any client change them for everyone, last request wins. A message is sent at most once per
@@ -161,7 +174,15 @@ def heartbeat(snap: VehicleSnapshot) -> mav.MAVLink_message:
 
 
 def _sys_status(snap: VehicleSnapshot) -> mav.MAVLink_message:
-    health = SENSORS_PRESENT | mav.MAV_SYS_STATUS_GEOFENCE  # no fence: healthy, never breached
+    present = SENSORS_PRESENT | mav.MAV_SYS_STATUS_GEOFENCE
+    if not snap.battery_present:
+        present &= ~mav.MAV_SYS_STATUS_SENSOR_BATTERY
+    enabled = present if snap.fence_enabled else present & ~mav.MAV_SYS_STATUS_GEOFENCE
+    health = present
+    if snap.fence_breached:
+        health &= ~mav.MAV_SYS_STATUS_GEOFENCE
+    if snap.battery_level:  # a battery failsafe (ArduPilot: the battery is unhealthy)
+        health &= ~mav.MAV_SYS_STATUS_SENSOR_BATTERY
     if not snap.gps_ok:
         health &= ~mav.MAV_SYS_STATUS_SENSOR_GPS
     if not snap.prearm_ok:
@@ -169,14 +190,16 @@ def _sys_status(snap: VehicleSnapshot) -> mav.MAVLink_message:
     if snap.fault_law_active:
         health &= ~mav.MAV_SYS_STATUS_SENSOR_YAW_POSITION  # yaw is not controllable (sec. 4.2)
     current = snap.battery_current_a
+    voltage = (_int(snap.battery_voltage_v * 1000.0, 0, UINT16_MAX - 1, UINT16_MAX)
+               if snap.battery_present else UINT16_MAX)
     return mav.MAVLink_sys_status_message(
-        onboard_control_sensors_present=SENSORS_PRESENT,
-        onboard_control_sensors_enabled=SENSORS_PRESENT,
+        onboard_control_sensors_present=present,
+        onboard_control_sensors_enabled=enabled,
         onboard_control_sensors_health=health,
         load=100,
-        voltage_battery=_int(snap.battery_voltage_v * 1000.0, 0, UINT16_MAX - 1, UINT16_MAX),
+        voltage_battery=voltage,
         current_battery=-1 if current is None else _int(current * 100.0, -1, INT16_MAX, -1),
-        battery_remaining=_int(snap.battery_remaining_pct, 0, 100, -1),
+        battery_remaining=_percent(snap.battery_remaining_pct),
         drop_rate_comm=0,
         errors_comm=0,
         errors_count1=0,
@@ -322,9 +345,22 @@ def home_position(snap: VehicleSnapshot) -> mav.MAVLink_message | None:
     )
 
 
-def _battery_status(snap: VehicleSnapshot) -> mav.MAVLink_message:
+def _percent(value: float | None) -> int:
+    return -1 if value is None else _int(value, 0, 100, -1)
+
+
+# battery failsafe level (autopilot.battery.BatteryLevel) -> MAV_BATTERY_CHARGE_STATE
+_CHARGE_STATES = (mav.MAV_BATTERY_CHARGE_STATE_OK, mav.MAV_BATTERY_CHARGE_STATE_LOW,
+                  mav.MAV_BATTERY_CHARGE_STATE_CRITICAL)
+
+
+def _battery_status(snap: VehicleSnapshot) -> mav.MAVLink_message | None:
+    if not snap.battery_present:
+        return None  # no monitor (BATT_MONITOR 0): no battery to report, as ArduPilot
     voltage_mv = _int(snap.battery_voltage_v * 1000.0, 0, UINT16_MAX - 1, UINT16_MAX)
     current = snap.battery_current_a
+    consumed, energy, left = (snap.battery_consumed_mah, snap.battery_energy_wh,
+                              snap.battery_time_remaining_s)
     return mav.MAVLink_battery_status_message(
         id=0,
         battery_function=mav.MAV_BATTERY_FUNCTION_ALL,
@@ -332,11 +368,11 @@ def _battery_status(snap: VehicleSnapshot) -> mav.MAVLink_message:
         temperature=INT16_MAX,  # unknown
         voltages=[voltage_mv] + [UINT16_MAX] * 9,  # cells unknown: total in cell 0
         current_battery=-1 if current is None else _int(current * 100.0, -1, INT16_MAX, -1),
-        current_consumed=-1,
-        energy_consumed=-1,
-        battery_remaining=_int(snap.battery_remaining_pct, 0, 100, -1),
-        time_remaining=0,
-        charge_state=mav.MAV_BATTERY_CHARGE_STATE_OK,
+        current_consumed=-1 if consumed is None else _int(consumed, 0, INT32_MAX, -1),
+        energy_consumed=-1 if energy is None else _int(energy * 36.0, 0, INT32_MAX, -1),  # hJ
+        battery_remaining=_percent(snap.battery_remaining_pct),
+        time_remaining=0 if left is None else _int(left, 0, INT32_MAX, 0),
+        charge_state=_CHARGE_STATES[min(max(int(snap.battery_level), 0), 2)],
         voltages_ext=[0, 0, 0, 0],
         mode=0,
         fault_bitmask=0,
@@ -421,6 +457,101 @@ def _system_time(snap: VehicleSnapshot) -> mav.MAVLink_message:
     return mav.MAVLink_system_time_message(
         time_unix_usec=max(0, int(snap.time_unix_us)), time_boot_ms=_time_boot_ms(snap.now_us)
     )
+
+
+# --- issue 13: fence status, raw sensors, EKF status, vibration, wind -----------------------
+def _fence_status(snap: VehicleSnapshot) -> mav.MAVLink_message | None:
+    if not snap.fence_enabled:
+        return None  # ArduPilot sends FENCE_STATUS only while the fence is enabled
+    kinds = snap.fence_breach_types
+    if kinds & 8:  # FenceType.ALT_MIN
+        breach_type = mav.FENCE_BREACH_MINALT
+    elif kinds & 1:  # FenceType.ALT_MAX
+        breach_type = mav.FENCE_BREACH_MAXALT
+    elif kinds & 6:  # CIRCLE or POLYGON
+        breach_type = mav.FENCE_BREACH_BOUNDARY
+    else:
+        breach_type = mav.FENCE_BREACH_NONE
+    return mav.MAVLink_fence_status_message(
+        breach_status=int(snap.fence_breached),
+        breach_count=_int(snap.fence_breach_count, 0, UINT16_MAX),
+        breach_type=breach_type,
+        breach_time=_time_boot_ms(snap.fence_breach_time_us),
+        breach_mitigation=mav.FENCE_MITIGATE_NONE,
+    )
+
+
+_G = 9.80665  # m/s² per g (ArduPilot's GRAVITY_MSS) for the milli-g fields
+
+
+def _imu_fields(snap: VehicleSnapshot) -> dict:
+    """Body FRD: accelerometer [mG], gyro [mrad/s], magnetometer [mgauss] (SCALED_IMU units)."""
+    sens = snap.sensors
+    acc = frames.body_rates_flu_to_frd([_fin(v) for v in sens.accel_flu_m_s2])  # FLU -> FRD
+    gyro = frames.body_rates_flu_to_frd([_fin(v) for v in sens.gyro_flu_rad_s])
+    mag = frames.body_rates_flu_to_frd([_fin(v) for v in sens.mag_flu_gauss])
+    out = {}
+    for name, vec, scale in (("acc", acc, 1000.0 / _G), ("gyro", gyro, 1000.0),
+                             ("mag", mag, 1000.0)):
+        for axis, value in zip("xyz", vec, strict=True):
+            out[f"{axis}{name}"] = _int(value * scale, INT16_MIN, INT16_MAX)
+    return out
+
+
+def _scaled_imu(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    return mav.MAVLink_scaled_imu_message(
+        time_boot_ms=_time_boot_ms(snap.now_us), **_imu_fields(snap),
+        temperature=_int(snap.sensors.temperature_c * 100.0, INT16_MIN, INT16_MAX))
+
+
+def _raw_imu(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    # ArduPilot fills RAW_IMU with the scaled values of its first IMU (mG, mrad/s, mgauss).
+    return mav.MAVLink_raw_imu_message(
+        time_usec=snap.now_us, **_imu_fields(snap), id=0,
+        temperature=_int(snap.sensors.temperature_c * 100.0, INT16_MIN, INT16_MAX))
+
+
+def _scaled_pressure(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    sens = snap.sensors
+    return mav.MAVLink_scaled_pressure_message(
+        time_boot_ms=_time_boot_ms(snap.now_us),
+        press_abs=_f32(sens.pressure_pa / 100.0),  # hPa
+        press_diff=0.0,  # no airspeed sensor
+        temperature=_int(sens.temperature_c * 100.0, INT16_MIN, INT16_MAX),
+        temperature_press_diff=0,
+    )
+
+
+def _ekf_status_report(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    sens = snap.sensors
+    return mav.MAVLink_ekf_status_report_message(
+        flags=int(sens.ekf_flags) & 0xFFFF,
+        velocity_variance=_f32(_fin(sens.ekf_velocity_ratio)),
+        pos_horiz_variance=_f32(_fin(sens.ekf_pos_horiz_ratio)),
+        pos_vert_variance=_f32(_fin(sens.ekf_pos_vert_ratio)),
+        compass_variance=_f32(_fin(sens.ekf_compass_ratio)),
+        terrain_alt_variance=0.0,
+        airspeed_variance=0.0,
+    )
+
+
+def _vibration(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    sens = snap.sensors
+    vib = [_f32(_fin(v)) for v in sens.vibration_m_s2]
+    clip = [_int(c, 0, 2**32 - 1) for c in sens.clipping]
+    return mav.MAVLink_vibration_message(
+        time_usec=snap.now_us, vibration_x=vib[0], vibration_y=vib[1], vibration_z=vib[2],
+        clipping_0=clip[0], clipping_1=clip[1], clipping_2=clip[2])
+
+
+def _wind(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    """ArduPilot's WIND: the direction the wind comes FROM [deg, 0 = north, clockwise], the
+    horizontal speed and the vertical speed (up positive) [m/s]."""
+    e, n, u = (_fin(v) for v in snap.sensors.wind_enu_m_s)
+    speed = math.hypot(e, n)
+    direction = math.degrees(math.atan2(-e, -n)) % 360.0 if speed > 0.0 else 0.0
+    return mav.MAVLink_wind_message(direction=_f32(direction), speed=_f32(speed),
+                                    speed_z=_f32(u))
 
 
 # --- the stream table -----------------------------------------------------------------------
@@ -519,6 +650,20 @@ STREAMS: tuple[StreamDef, ...] = (
         _cvpp_status,
     ),
     StreamDef(mav.MAVLINK_MSG_ID_HOME_POSITION, "HOME_POSITION", 2_000_000, None, home_position),
+    # issue 13: fence status, raw sensors, EKF status, vibration, wind
+    StreamDef(mav.MAVLINK_MSG_ID_FENCE_STATUS, "FENCE_STATUS", 1_000_000,
+              mav.MAV_DATA_STREAM_EXTENDED_STATUS, _fence_status),
+    StreamDef(mav.MAVLINK_MSG_ID_RAW_IMU, "RAW_IMU", 500_000, mav.MAV_DATA_STREAM_RAW_SENSORS,
+              _raw_imu),
+    StreamDef(mav.MAVLINK_MSG_ID_SCALED_IMU, "SCALED_IMU", 500_000,
+              mav.MAV_DATA_STREAM_RAW_SENSORS, _scaled_imu),
+    StreamDef(mav.MAVLINK_MSG_ID_SCALED_PRESSURE, "SCALED_PRESSURE", 500_000,
+              mav.MAV_DATA_STREAM_RAW_SENSORS, _scaled_pressure),
+    StreamDef(mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, "EKF_STATUS_REPORT", 1_000_000,
+              mav.MAV_DATA_STREAM_EXTRA3, _ekf_status_report),
+    StreamDef(mav.MAVLINK_MSG_ID_VIBRATION, "VIBRATION", 1_000_000, mav.MAV_DATA_STREAM_EXTRA3,
+              _vibration),
+    StreamDef(mav.MAVLINK_MSG_ID_WIND, "WIND", 1_000_000, mav.MAV_DATA_STREAM_EXTRA3, _wind),
 )
 STREAMS_BY_ID: dict[int, StreamDef] = {s.msg_id: s for s in STREAMS}
 

@@ -293,6 +293,20 @@ CATALOGUE: dict[str, TopicSpec] = {
             ("realtime_factor", "float64", 1, "simulated over wall time, recent window"),
             ("overruns", "uint32", 1, "missed pacing deadlines so far"),
         ),
+        # issue 13: the battery pack (world side, model/battery.py), 10 Hz
+        _cdr(
+            "/battery",
+            "Battery",
+            "the simulated pack and its load (true values; telemetry reports the onboard "
+            "monitor's readings)",
+            ("voltage_v", "float64", 1, "terminal voltage under load [V]"),
+            ("current_a", "float64", 1, "current drawn [A]"),
+            ("soc_pct", "float64", 1, "true state of charge [%]"),
+            ("shaft_power_w", "float64", 1, "central motor shaft power, omega0 times the "
+             "rotor drag torques (eq. (4)) [W]"),
+            ("electrical_power_w", "float64", 1, "power drawn from the pack [W]"),
+            ("depleted", "bool", 1, "the pack is empty: the motor stopped"),
+        ),
         _cdr(
             "/analysis/r_star",
             "RStar",

@@ -14,7 +14,8 @@ iteration:
    possible), serving the network while waiting, so that replies never wait for a deadline.
 
 Every protocol timer runs on simulated time inside the endpoint and the commander; the wall
-clock appears only in pacing, in the wall-clock heartbeat and in the recorder's metadata.
+clock appears only in pacing, in the wall-clock heartbeat, in the recorder's metadata and in
+SYSTEM_TIME's Unix time (the wall clock at start plus the simulated time since).
 SIGINT and SIGTERM end the loop cleanly: the recorder finishes a complete, indexed file.
 """
 
@@ -31,7 +32,9 @@ from pathlib import Path
 
 from cvpp_sitl import __version__
 from cvpp_sitl.autopilot import commands as lc
+from cvpp_sitl.autopilot.battery import BatteryConfig
 from cvpp_sitl.autopilot.commander import ACCEPTED, DENIED, FAILED, CommanderConfig, Decision
+from cvpp_sitl.autopilot.fence import FenceConfig
 from cvpp_sitl.autopilot.mission import (
     EventKind,
     ExecutorConfig,
@@ -40,11 +43,13 @@ from cvpp_sitl.autopilot.mission import (
     load_mission,
 )
 from cvpp_sitl.autopilot.paramstore import ParamStore, cm_to_m, vehicle_params
+from cvpp_sitl.autopilot.rtl import ReturnConfig
 from cvpp_sitl.autopilot.vehicle import SimVehicle, VehicleOptions
 from cvpp_sitl.autopilot.vocabulary import Severity
 from cvpp_sitl.link import MavlinkEndpoint
 from cvpp_sitl.link.dialect import MavResult, Packer, parse_datagram
 from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.model.battery import BatteryParams, PowerParams
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home
 from cvpp_sitl.model.params import FaultSpec, NoiseParams, SimParams, WindParams
 
@@ -130,7 +135,71 @@ def _commander_config(store: ParamStore) -> CommanderConfig:
         fs_gcs_enable=int(store.get("FS_GCS_ENABLE")) if store.get("FS_GCS_ENABLE") in (0, 1, 5)
         else 1,
         fs_gcs_timeout_s=float(store.get("FS_GCS_TIMEOUT")),
+        yaw_rate_max_rad_s=math.radians(float(store.get("ATC_RATE_Y_MAX"))),
     )
+
+
+# --- issue 13: geofence, rally/RTL, battery parameters -> their configurations ---------------
+FENCE_PARAMS = frozenset({"FENCE_ENABLE", "FENCE_TYPE", "FENCE_ACTION", "FENCE_ALT_MAX",
+                          "FENCE_ALT_MIN", "FENCE_RADIUS", "FENCE_MARGIN"})
+RETURN_PARAMS = frozenset({"RTL_CLIMB_MIN", "RTL_ALT_FINAL", "RTL_LOIT_TIME", "RTL_SPEED",
+                           "RTL_CONE_SLOPE", "RALLY_LIMIT_KM", "RALLY_INCL_HOME"})
+POWER_PARAMS = frozenset({"SIM_MOT_EFF", "SIM_AVIONICS_W", "SIM_SERVO_W", "SIM_SERVO_WRAD"})
+
+
+def _fence_config(store: ParamStore) -> FenceConfig:
+    return FenceConfig(
+        enabled=bool(store.get("FENCE_ENABLE")), types=int(store.get("FENCE_TYPE")),
+        action=int(store.get("FENCE_ACTION")), alt_max_m=float(store.get("FENCE_ALT_MAX")),
+        alt_min_m=float(store.get("FENCE_ALT_MIN")), radius_m=float(store.get("FENCE_RADIUS")),
+        margin_m=float(store.get("FENCE_MARGIN")))
+
+
+def _return_config(store: ParamStore) -> ReturnConfig:
+    speed = cm_to_m(float(store.get("RTL_SPEED")))
+    return ReturnConfig(
+        climb_min_m=cm_to_m(float(store.get("RTL_CLIMB_MIN"))),
+        final_alt_m=cm_to_m(float(store.get("RTL_ALT_FINAL"))),
+        loiter_s=int(store.get("RTL_LOIT_TIME")) / 1000.0,
+        speed_m_s=speed if speed > 0.0 else None,
+        cone_slope=float(store.get("RTL_CONE_SLOPE")),
+        rally_limit_m=1000.0 * float(store.get("RALLY_LIMIT_KM")),
+        rally_incl_home=bool(store.get("RALLY_INCL_HOME")))
+
+
+def _battery_config(store: ParamStore, monitor: int | None = None) -> BatteryConfig:
+    """BatteryConfig from BATT_*; ``monitor`` keeps the running monitor type (a reboot
+    parameter) when given."""
+    return BatteryConfig(
+        monitor=int(store.get("BATT_MONITOR")) if monitor is None else monitor,
+        capacity_mah=float(store.get("BATT_CAPACITY")),
+        low_volt=float(store.get("BATT_LOW_VOLT")),
+        critical_volt=float(store.get("BATT_CRT_VOLT")),
+        low_mah=float(store.get("BATT_LOW_MAH")),
+        critical_mah=float(store.get("BATT_CRT_MAH")),
+        low_timer_s=float(store.get("BATT_LOW_TIMER")),
+        sag_compensated=bool(store.get("BATT_FS_VOLTSRC")),
+        arm_volt=float(store.get("BATT_ARM_VOLT")),
+        arm_mah=float(store.get("BATT_ARM_MAH")),
+        volt_mult=float(store.get("BATT_VOLT_MULT")),
+        amp_per_volt=float(store.get("BATT_AMP_PERVLT")),
+        amp_offset_v=float(store.get("BATT_AMP_OFFSET")),
+        low_action=int(store.get("BATT_FS_LOW_ACT")),
+        critical_action=int(store.get("BATT_FS_CRT_ACT")))
+
+
+def _battery_params(store: ParamStore) -> BatteryParams:
+    return BatteryParams(cells=int(store.get("SIM_BATT_CELLS")),
+                         capacity_ah=float(store.get("SIM_BATT_CAP_AH")),
+                         internal_resistance_ohm=float(store.get("SIM_BATT_RES")),
+                         initial_soc_pct=float(store.get("SIM_BATT_SOC")))
+
+
+def _power_params(store: ParamStore) -> PowerParams:
+    return PowerParams(motor_efficiency=float(store.get("SIM_MOT_EFF")),
+                       avionics_w=float(store.get("SIM_AVIONICS_W")),
+                       servo_hold_w=float(store.get("SIM_SERVO_W")),
+                       servo_w_per_rad_s=float(store.get("SIM_SERVO_WRAD")))
 
 
 def config_metadata(config: RunConfig, mission_text: str = "") -> dict[str, str]:
@@ -199,6 +268,7 @@ class Runtime:
         self._timing_wall0 = self.clock()
         self._step_wall_s = 0.0  # wall time spent in step() since the last /loop/timing
         self._timing_sim0_us = 0
+        self._unix_start_us = time.time_ns() // 1000  # SYSTEM_TIME: wall clock at start
         mission, mission_text = None, ""
         if config.mission is not None:
             mission = load_mission(config.mission)  # ValueError with a sentence
@@ -222,8 +292,12 @@ class Runtime:
             vehicle_params(p), _sim_params(p), home=self.config.home,
             options=VehicleOptions(omega0=_omega0_setting(p), seed=self.config.seed),
             commander_config=_commander_config(p), executor_config=_executor_config(p),
-            recorder=self.recorder,
+            recorder=self.recorder, battery=_battery_params(p), power=_power_params(p),
+            battery_config=_battery_config(p),
         )
+        vehicle.commander.safety.configure(fence=_fence_config(p),
+                                           return_config=_return_config(p),
+                                           options=int(p.get("FS_OPTIONS")))
         vehicle.plant.now_us = start_us
         prop = int(p.get("SIM_STUCK_PROP"))
         if prop:
@@ -323,7 +397,8 @@ class Runtime:
         for severity, text in v.pop_texts():
             ep.statustext(severity, text)
         if self._k % self._poll_div == 0:
-            self._send(ep.poll(v.snapshot(), v.now_us))
+            self._send(ep.poll(v.snapshot(time_unix_us=self._unix_start_us + v.now_us),
+                               v.now_us))
         else:
             self._send(ep.flush())
         self._wall_heartbeat()
@@ -477,6 +552,11 @@ class Runtime:
             return self._clear(cmd)
         if isinstance(cmd, lc.ParamStorage):
             return self._storage(cmd)
+        if isinstance(cmd, lc.FenceEnable) and cmd.action != lc.FenceEnableAction.DISABLE_FLOOR:
+            self.params.set("FENCE_ENABLE", int(cmd.action))  # ArduPilot: the value in use
+            self.endpoint.announce_param("FENCE_ENABLE")
+            self._apply_param_changes()
+            return Decision(ACCEPTED, f"Fence {'enabled' if cmd.action else 'disabled'}")
         if isinstance(cmd, lc.Reboot):
             if self.vehicle.commander.armed:
                 return Decision(DENIED, "Reboot: disarm first")
@@ -488,6 +568,9 @@ class Runtime:
             # The mission is stored on the vehicle, as in ArduPilot (the endpoint still has it).
             self.vehicle.commander.mission = old.commander.mission
             self.vehicle.commander.mission_seq = old.commander.mission_seq
+            safety, old_safety = self.vehicle.commander.safety, old.commander.safety
+            safety.set_fence_items(old_safety.fence.items)  # so are the fence and rally points
+            safety.set_rally_items(old_safety.rally.items)
             return Decision(ACCEPTED, "Rebooted: vehicle state reset")
         if isinstance(cmd, lc.ParamChanged):
             if self.recorder is not None:
@@ -575,8 +658,9 @@ class Runtime:
                     "WPNAV_RADIUS", "RTL_ALT"}:
             v.commander.default_executor_config = v.commander.executor_config = _executor_config(
                 self.params)
-        if names & {"DISARM_DELAY", "FS_GCS_ENABLE", "FS_GCS_TIMEOUT"}:
+        if names & {"DISARM_DELAY", "FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "ATC_RATE_Y_MAX"}:
             v.commander.config = _commander_config(self.params)
+        self._apply_safety_params(names)
         if names & {"SIM_WIND_SPD", "SIM_WIND_DIR", "SIM_GUST_STD", "SIM_GUST_TAU"}:
             v.set_wind(_sim_params(self.params).wind)
         if "SIM_SPEEDUP" in names:
@@ -587,6 +671,23 @@ class Runtime:
         if reboot:
             self.endpoint.statustext(Severity.NOTICE,
                                      f"{', '.join(sorted(reboot))}: takes effect after reboot")
+
+    def _apply_safety_params(self, names: set[str]) -> None:
+        """Issue 13: fence, RTL/rally, battery monitor, simulated pack and loads."""
+        v, p = self.vehicle, self.params
+        safety = v.commander.safety
+        if names & FENCE_PARAMS:
+            safety.configure(fence=_fence_config(p))
+        if names & RETURN_PARAMS:
+            safety.configure(return_config=_return_config(p))
+        if "FS_OPTIONS" in names:
+            safety.configure(options=int(p.get("FS_OPTIONS")))
+        if any(n.startswith("BATT_") for n in names):  # BATT_MONITOR waits for a reboot
+            safety.configure(battery=_battery_config(p, monitor=safety.battery.config.monitor))
+        if "SIM_BATT_RES" in names:
+            v.battery.set_resistance(float(p.get("SIM_BATT_RES")))
+        if names & POWER_PARAMS:
+            v.power = _power_params(p)
 
     # --- recorder ----------------------------------------------------------------------------
     def _on_message(self, direction, link_id, now_us, raw, msg) -> None:

@@ -182,14 +182,16 @@ class FakeGcs:
         max_time_us: int = 60_000_000,
         step_us: int = 10_000,
         count: int | None = None,
+        mission_type: int = mav.MAV_MISSION_TYPE_MISSION,
     ) -> mav.MAVLink_message | None:
         """Upload mission items (MISSION_ITEM_INT or MISSION_ITEM messages) answering requests.
 
         Returns the MISSION_ACK the vehicle sent (None if none came within ``max_time_us``).
+        ``mission_type`` 1 uploads a fence, 2 rally points (the items carry the same type).
         """
         ts, tc = self.target
         n = len(items) if count is None else count
-        count_msg = mav.MAVLink_mission_count_message(ts, tc, n, mav.MAV_MISSION_TYPE_MISSION)
+        count_msg = mav.MAVLink_mission_count_message(ts, tc, n, mission_type)
         self.send(count_msg)
         sent_count_us, asked = self.now_us, False
         end = self.now_us + max_time_us
@@ -209,11 +211,13 @@ class FakeGcs:
             self.advance(step_us, step_us)
 
     def download(
-        self, int_form: bool = True, max_time_us: int = 10_000_000
+        self, int_form: bool = True, max_time_us: int = 10_000_000,
+        mission_type: int = mav.MAV_MISSION_TYPE_MISSION,
     ) -> list[mav.MAVLink_message] | None:
-        """Download the mission (MISSION_REQUEST_LIST, then each item); None on a timeout."""
+        """Download the mission (MISSION_REQUEST_LIST, then each item); None on a timeout.
+        ``mission_type`` 1 downloads the fence, 2 the rally points."""
         ts, tc = self.target
-        self.send(mav.MAVLink_mission_request_list_message(ts, tc, mav.MAV_MISSION_TYPE_MISSION))
+        self.send(mav.MAVLink_mission_request_list_message(ts, tc, mission_type))
         counts = self.take("MISSION_COUNT")
         if not counts:
             return None
@@ -225,14 +229,10 @@ class FakeGcs:
             else mav.MAVLink_mission_request_message
         )
         for seq in range(counts[-1].count):
-            self.send(req(ts, tc, seq, mav.MAV_MISSION_TYPE_MISSION))
+            self.send(req(ts, tc, seq, mission_type))
             got = self.take(kind)
             if not got:
                 return None
             items.append(got[-1])
-        self.send(
-            mav.MAVLink_mission_ack_message(
-                ts, tc, mav.MAV_MISSION_ACCEPTED, mav.MAV_MISSION_TYPE_MISSION
-            )
-        )
+        self.send(mav.MAVLink_mission_ack_message(ts, tc, mav.MAV_MISSION_ACCEPTED, mission_type))
         return items
