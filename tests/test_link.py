@@ -883,3 +883,18 @@ def test_a_failing_hook_does_not_break_the_link():
     gcs.command_long(31999)
     assert [a.result for a in gcs.acks()] == [MavResult.UNSUPPORTED]
     assert ep.stats.hook_errors == 2 and ep.stats.handler_errors == 0
+
+
+def test_benign_refusals_at_connect_send_no_warning():
+    """Regression (issue 13): QGroundControl asks at connect for messages a vehicle may not have
+    (COMPONENT_METADATA 397, COMPONENT_INFORMATION 395, AVAILABLE_MODES 435, the gimbal probe
+    GIMBAL_MANAGER_INFORMATION 280) and sets intervals; each was refused with a WARNING
+    STATUSTEXT, which QGroundControl shows the pilot. Now: the ACK alone."""
+    ep, gcs = make()
+    for msg_id in (397, 395, 435, 280):
+        gcs.command_long(mav.MAV_CMD_REQUEST_MESSAGE, msg_id)
+    gcs.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, 435, 1_000_000)
+    assert [a.result for a in gcs.acks()] == [MavResult.UNSUPPORTED] * 5
+    assert gcs.texts() == []
+    gcs.command_long(mav.MAV_CMD_REQUEST_MESSAGE, math.nan)  # a bad argument still says why
+    assert gcs.acks()[0].result == MavResult.DENIED and gcs.texts()

@@ -387,3 +387,24 @@ def test_upload_with_random_drops_never_skips_or_repeats(seed, n, loss_up, loss_
     (uploaded,) = [c for c in gcs.commands if isinstance(c, MissionUploaded)]
     assert [i.seq for i in uploaded.items] == list(range(1, n + 1))
     assert [i.z for i in uploaded.items] == [float(s) for s in range(1, n + 1)]
+
+
+def test_nan_unused_params_of_items_without_a_position_are_accepted_and_kept():
+    """Regression (issue 13): MAVSDK's mission plugin sends DO_CHANGE_SPEED with NaN in the
+    unused x/y/z (MAVLink's "unused"); the upload was refused with INVALID_PARAM7."""
+    ep, gcs = make()
+    items = square()
+    speed = mav.MAVLink_mission_item_message(
+        1, 1, len(items), mav.MAV_FRAME_MISSION, mav.MAV_CMD_DO_CHANGE_SPEED, 0, 1,
+        1.0, 3.0, -1.0, math.nan, math.nan, math.nan, math.nan, mav.MAV_MISSION_TYPE_MISSION)
+    rtl = mav.MAVLink_mission_item_int_message(
+        1, 1, len(items) + 1, mav.MAV_FRAME_MISSION, mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, 0, 1,
+        math.nan, math.nan, math.nan, math.nan, 0, 0, math.nan, mav.MAV_MISSION_TYPE_MISSION)
+    assert gcs.upload(items + [speed, rtl]).type == MissionResult.ACCEPTED
+    uploaded = [c for c in gcs.commands if isinstance(c, MissionUploaded)][-1]
+    assert uploaded.items[-2].param2 == 3.0 and math.isnan(uploaded.items[-2].z)
+    down = gcs.download(int_form=False)
+    assert down[-2].command == mav.MAV_CMD_DO_CHANGE_SPEED and math.isnan(down[-2].z)
+    # a position still needs finite numbers
+    bad = item_int(len(items), lat=HOME.lat_deg, alt=math.nan)
+    assert gcs.upload(items + [bad]).type == MissionResult.INVALID_PARAM7
