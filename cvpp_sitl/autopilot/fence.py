@@ -12,7 +12,8 @@ What is fenced (``FENCE_TYPE``, ArduPilot's bits, :class:`FenceType`):
 
 :meth:`Geofence.check` runs every reference update, armed or not (a breach on the ground is the
 pre-arm failure "vehicle outside fence"), and returns the fence types *newly* breached. As in
-ArduPilot, a breach is announced once until it clears, except that flying 20 m beyond an
+ArduPilot, a breach is announced once until it clears (back inside by ``FENCE_MARGIN``, so that
+it does not flap at the fence line), except that flying 20 m beyond an
 altitude or circle breach (the "backup fence") counts as a new breach, so that its action runs
 again; for ``MANUAL_RECOVERY_US`` after the pilot changes mode during a breach new breaches are
 ignored (the pilot is recovering). What a breach does is the commander's
@@ -376,6 +377,10 @@ class Geofence:
                 return FenceType(0)
             self._recovery_until_us = None
         now_breached = self.violations(p)
+        # a breach clears only once the vehicle is back inside by FENCE_MARGIN (no flapping at
+        # the fence line while it turns back)
+        within_margin = self.violations(p, self.config.margin_m)
+        now_breached |= within_margin & self.breaches
         self._alt_breach_m = max(0.0, p[2] - self.config.alt_max_m)
         self._circle_breach_m = max(0.0, math.hypot(p[0], p[1]) - self.config.radius_m)
         new = FenceType(0)

@@ -213,7 +213,8 @@ QGC_PARAMS: tuple[ParamDef, ...] = (
     ParamDef("FENCE_RADIUS", _R, 300.0, 30.0, 10000.0, "m", "Radius of the circle fence around "
              "home"),
     ParamDef("FENCE_MARGIN", _R, 2.0, 1.0, 10.0, "m", "Distance kept from the fence: the RTL "
-             "altitude limit and the rally points a return may use"),
+             "altitude limit, the rally points a return may use, and how far back inside a "
+             "breach clears"),
     # rally points (AP_Rally): autopilot/rtl.py
     ParamDef("RALLY_LIMIT_KM", _R, 0.3, 0.0, 10.0, "km", "When every rally point is farther "
              "than this, RTL goes home; 0 = no limit"),
