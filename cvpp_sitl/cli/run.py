@@ -94,7 +94,7 @@ def build_runtime(args, transport=None):
     log_path = None if (args.log or "").lower() == "none" else (args.log or default_log_path())
     recorder = None
     if log_path is not None:
-        recorder = Recorder(log_path, metadata={
+        recorder = Recorder(log_path, tlog=True, metadata={
             "command": "run", "command_line": " ".join(sys.argv), "seed": str(args.seed),
             "speedup": str(args.speedup), "links": ",".join(links), "home": str(home),
         })
@@ -111,6 +111,7 @@ def build_runtime(args, transport=None):
 def run(args) -> int:
     # Open the links first and heartbeat while the vehicle is built (the H∞ design and the
     # compiled kernels take a second or more): ground stations see the vehicle at once.
+    from cvpp_sitl.logs.tlog import tlog_path_for
     from cvpp_sitl.sim.boot import BootHeartbeat
     from cvpp_sitl.sim.transport import DEFAULT_LINKS, Transport
 
@@ -128,7 +129,8 @@ def run(args) -> int:
     print(runtime.connection_help(), flush=True)
     if runtime.recorder is not None:
         if runtime.recorder.error is None:
-            print(f"  flight log: {runtime.recorder.path}", flush=True)
+            print(f"  flight log: {runtime.recorder.path} (MAVLink telemetry log: "
+                  f"{tlog_path_for(runtime.recorder.path)})", flush=True)
         else:
             print(f"  no flight log: {runtime.recorder.error}", flush=True)
     summary = runtime.run()

@@ -98,6 +98,7 @@ __all__ = ["MavlinkEndpoint", "EndpointStats", "CAPABILITIES", "FLIGHT_SW_VERSIO
 log = logging.getLogger(__name__)
 
 MessageHook = Callable[[str, "int | None", int, bytes, "mav.MAVLink_message"], None]
+TextHook = Callable[["int | None", Severity, str], None]
 
 CAPABILITIES = (
     mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
@@ -203,6 +204,9 @@ class MavlinkEndpoint:
         self.sysid = sysid
         self.compid = compid
         self.on_message = on_message
+        #: called as on_text(link_id, severity, text) for every STATUSTEXT queued, whole (before
+        #: it is cut into 50-character chunks): the runtime's /log topic and terminal
+        self.on_text: TextHook | None = None
         self.stats = EndpointStats()
         self.streams = telemetry.StreamScheduler()
         self.command_retry_window_us = command_retry_window_us
@@ -411,6 +415,12 @@ class MavlinkEndpoint:
                 log.exception("on_message hook failed (further failures are only counted)")
 
     def _text(self, link_id: int | None, severity: Severity, text: str) -> None:
+        if self.on_text is not None:
+            try:
+                self.on_text(link_id, severity, text)
+            except Exception:  # noqa: BLE001 - a failing listener must not take the link down
+                self.stats.hook_errors += 1
+                log.exception("on_text hook failed")
         raw = text.encode("ascii", "replace")
         if len(raw) <= _STATUSTEXT_LEN:
             self._send(link_id, mav.MAVLink_statustext_message(severity=int(severity), text=raw))

@@ -69,6 +69,8 @@ from typing import Any
 
 from cvpp_sitl import __version__
 
+from .tlog import TlogWriter, tlog_path_for
+
 _log = logging.getLogger("cvpp_sitl.recorder")
 
 # --------------------------------------------------------------------------------------------
@@ -951,6 +953,9 @@ class Recorder:
         compression: chunk compression, ``"lz4"`` (default), ``"zstd"`` or ``"none"``. On
             plant-state data lz4 saves about 25 % of the file for 0.15 us per message, zstd
             about 35 % for 0.45 us; the loop's budget at 50x real time favours lz4.
+        tlog: also write every MAVLink frame of :meth:`write_raw_mavlink` to a MAVProxy-style
+            telemetry log beside the file (``.tlog``, :mod:`cvpp_sitl.logs.tlog`), created with
+            the first frame.
 
     Typical use in the loop (``now_us`` is the loop's simulated clock and never decreases)::
 
@@ -977,6 +982,7 @@ class Recorder:
         metadata: Mapping[str, Any] | None = None,
         flush_interval_us: int = 100_000,
         compression: str = "lz4",
+        tlog: bool = False,
     ) -> None:
         if not isinstance(flush_interval_us, int) or flush_interval_us <= 0:
             raise ValueError(
@@ -994,6 +1000,9 @@ class Recorder:
         self._topics: dict[str, Topic] = {}
         self._next_flush_us = -(1 << 62)
         self._buf = bytearray()
+        self._tlog_wanted = tlog
+        self.tlog: TlogWriter | None = None  # created with the first MAVLink frame
+        self._start_unix_us = time.time_ns() // 1000
         meta = {
             "cvpp_sitl_version": __version__,
             "wall_clock_start_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds"),
@@ -1172,6 +1181,10 @@ class Recorder:
             return
         if direction not in ("in", "out"):
             raise ValueError(f"direction must be 'in' or 'out', got {direction!r}")
+        if self._tlog_wanted:
+            if self.tlog is None:
+                self.tlog = TlogWriter(tlog_path_for(self.path), self._start_unix_us)
+            self.tlog.write(now_us, raw_bytes)
         fields = dict(decoded) if decoded else {}
         name = str(fields.pop("mavpackettype", ""))
         raw = bytes(raw_bytes)
@@ -1286,6 +1299,8 @@ class Recorder:
 
     def close(self) -> None:
         """Write the summary and footer and close the file. Idempotent; never raises OSError."""
+        if self.tlog is not None:
+            self.tlog.close()
         if self._closed:
             return
         assert self._file is not None

@@ -21,6 +21,7 @@ SIGINT and SIGTERM end the loop cleanly: the recorder finishes a complete, index
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import select
@@ -256,6 +257,15 @@ class Runtime:
         self.step_hooks: list[Callable[[Runtime], None]] = []
         self.endpoint = MavlinkEndpoint(self.params, sysid=config.sysid, compid=1,
                                         on_message=self._on_message if recorder else None)
+        self.endpoint.on_text = self._on_text
+        #: called as listener(now_us, severity, text) for every STATUSTEXT the vehicle sends
+        #: (the terminal of `cvpp-sitl run` prints them)
+        self.text_listeners: list[Callable[[int, int, str], None]] = []
+        self._log_records: collections.deque = collections.deque(maxlen=1000)
+        self._log_handler: logging.Handler | None = None
+        if recorder is not None:  # the vehicle's own warnings go to /log too
+            self._log_handler = _QueueHandler(self._log_records)
+            logging.getLogger("cvpp_sitl").addHandler(self._log_handler)
         self.vehicle = self._build_vehicle()
         self.transport: Transport | None = transport
         self.pacer = Pacer(config.speedup, clock=clock)
@@ -345,6 +355,10 @@ class Runtime:
         if self.transport is not None:
             self.transport.close()
             self.transport = None
+        if self._log_handler is not None:
+            logging.getLogger("cvpp_sitl").removeHandler(self._log_handler)
+            self._log_handler = None
+            self._drain_log_records()
         if self.recorder is not None:
             self.recorder.close()
 
@@ -402,6 +416,8 @@ class Runtime:
         else:
             self._send(ep.flush())
         self._wall_heartbeat()
+        if self._log_records:
+            self._drain_log_records()
         self._k += 1
         self._step_wall_s += self.clock() - t0
         if self.recorder is not None and self._k % self._timing_div == 0:
@@ -697,6 +713,26 @@ class Runtime:
             decoded = None
         self.recorder.write_raw_mavlink(direction, "all" if link_id is None else str(link_id),
                                         now_us, raw, decoded)
+        if direction == "in" and decoded is not None and decoded.get("mavpackettype") == (
+                "STATUSTEXT"):  # a ground station's text goes to /log too
+            text = str(decoded.get("text", ""))
+            self.recorder.log_text(now_us, text, _log_level(int(decoded.get("severity", 6))),
+                                   name=f"mavlink {msg.get_srcSystem()}/{msg.get_srcComponent()}")
+
+    def _on_text(self, link_id, severity, text: str) -> None:
+        """Every STATUSTEXT the vehicle sends: /log, and the terminal's listeners."""
+        now_us = self.vehicle.now_us if hasattr(self, "vehicle") else 0
+        if self.recorder is not None:
+            self.recorder.log_text(now_us, text, _log_level(int(severity)), name="vehicle")
+        for listener in self.text_listeners:
+            listener(now_us, int(severity), text)
+
+    def _drain_log_records(self) -> None:
+        now_us = self.vehicle.now_us
+        while self._log_records:
+            level, name, message = self._log_records.popleft()
+            if self.recorder is not None:
+                self.recorder.log_text(now_us, message, level, name=name)
 
     def summary(self) -> dict:
         return {
@@ -706,6 +742,32 @@ class Runtime:
             "max_lag_s": self.pacer.stats.max_lag_s,
             **self.stats,
         }
+
+
+def _log_level(severity: int) -> str:
+    """MAV_SEVERITY -> foxglove.Log level name."""
+    if severity <= Severity.ALERT:
+        return "fatal"
+    if severity <= Severity.ERROR:
+        return "error"
+    if severity == Severity.WARNING:
+        return "warning"
+    return "debug" if severity >= Severity.DEBUG else "info"
+
+
+class _QueueHandler(logging.Handler):
+    """Queues the package's log records (WARNING and above) for /log; the loop writes them."""
+
+    def __init__(self, queue: collections.deque) -> None:
+        super().__init__(logging.WARNING)
+        self._queue = queue
+
+    def emit(self, record: logging.LogRecord) -> None:
+        level = "error" if record.levelno >= logging.ERROR else "warning"
+        try:
+            self._queue.append((level, record.name, record.getMessage()))
+        except Exception:  # noqa: BLE001 - logging must never raise into the caller
+            self.handleError(record)
 
 
 _GLOBAL_FRAMES = frozenset({mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
