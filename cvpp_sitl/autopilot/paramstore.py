@@ -53,6 +53,8 @@ __all__ = [
     "vehicle_params",
     "float32",
     "cm_to_m",
+    "default_params_path",
+    "QGC_PARAMS",
 ]
 
 MAX_NAME_LEN = 16  # PARAM_VALUE.param_id is char[16]
@@ -748,6 +750,12 @@ def vehicle_params(store: ParamStore, base: VehicleParams | None = None) -> Vehi
         if pname in store:
             values[field] = float(store.get(pname))
     return VehicleParams(**values)
+
+
+def default_params_path(instance: int = 0) -> Path:
+    """The parameter file of vehicle instance N in the working directory (``cvpp-sitl run
+    --instance N``), as ArduPilot SITL keeps one per instance: ``cvpp-sitl-N.parm``."""
+    return Path(f"cvpp-sitl-{int(instance)}.parm")
 
 
 def cm_to_m(value_cm: float) -> float:

@@ -196,6 +196,10 @@ class SimVehicle:
             return "estimator not healthy"
         return self._fault_facts()["prearm"] or self.commander.safety.prearm_failure(self.view())
 
+    def fault_facts(self) -> dict:
+        """r*, c†, zero spin and the pre-arm verdict for the fault the controller knows."""
+        return self._fault_facts()
+
     def _fault_facts(self) -> dict:
         """What the closed forms say about the fault in force at the ω0 target (r*, c†, zero
         spin, whether the speed can balance it), cached: it changes only with them."""

@@ -36,7 +36,16 @@ def add_parser(subparsers) -> None:
                         "MAV_CMD_PREFLIGHT_STORAGE (MAVProxy: param save)")
     p.add_argument("--param", action="append", metavar="NAME=VALUE", default=[],
                    help="set a parameter at start (repeatable), e.g. SYS_FAILURE_EN=1")
-    p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
+    p.add_argument("--sysid", type=int, default=None,
+                   help="MAVLink system id (default 1, or 1 + N with --instance N)")
+    # issue 13: several vehicles, and the terminal
+    p.add_argument("--instance", type=_instance_arg, default=None, metavar="N",
+                   help="vehicle instance N (ArduPilot's -I N): system id 1 + N, default links "
+                        "udpout 14550 (shared by every instance, as QGroundControl listens) and "
+                        "udpout 14540 + N, udpin/tcpin ports of --link offset by 10 N, its own "
+                        "parameter file (cvpp-sitl-N.parm) and flight log")
+    p.add_argument("--quiet", action="store_true",
+                   help="no live status line and no STATUSTEXT lines on the terminal")
     p.add_argument("--mission", metavar="FILE",
                    help="QGC .plan or QGC WPL 110 mission, loaded at start as if a ground station "
                         "had uploaded it (ground stations download it as usual)")
@@ -44,6 +53,49 @@ def add_parser(subparsers) -> None:
                    help="arm and start the --mission at this simulated time, as a script would "
                         "(inputs fixed in simulated time: the flight is the same at any speedup)")
     p.set_defaults(func=run)
+
+
+MAX_INSTANCE = 99
+
+
+def _instance_arg(text: str) -> int:
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"instance must be an integer, got {text!r}") from None
+    if not 0 <= value <= MAX_INSTANCE:
+        raise argparse.ArgumentTypeError(f"instance must be 0..{MAX_INSTANCE}, got {value}")
+    return value
+
+
+def instance_links(links: tuple[str, ...] | None, instance: int | None) -> tuple[str, ...]:
+    """The links of instance N: the defaults (GCS port shared, API port + N), or the given URLs
+    with their listening (udpin/tcpin) ports offset by 10 N (0 = any port: kept)."""
+    from cvpp_sitl.sim.transport import DEFAULT_LINKS, parse_url
+
+    n = instance or 0
+    if not links:
+        if instance is None:
+            return DEFAULT_LINKS
+        return ("udpout:127.0.0.1:14550", f"udpout:127.0.0.1:{14540 + n}")
+    out = []
+    for url in links:
+        u = parse_url(url)  # ValueError with a sentence for a bad URL
+        if u.kind in ("udpin", "tcpin") and u.port and n:
+            if u.port + 10 * n > 65535:
+                raise UsageError(f"--instance {n}: port {u.port} + {10 * n} is beyond 65535")
+            url = f"{u.kind}:{u.host}:{u.port + 10 * n}"
+        out.append(url)
+    return tuple(out)
+
+
+def instance_sysid(args) -> int:
+    """--sysid, or 1 + N for --instance N, or 1."""
+    if args.sysid is not None:
+        return args.sysid
+    return 1 + (args.instance or 0)
 
 
 def _parse_param(text: str) -> tuple[str, float]:
@@ -64,19 +116,21 @@ def build_runtime(args, transport=None):
 
     ``transport``: sockets already open (see :func:`run`), else the runtime opens its own.
     """
+    from cvpp_sitl.autopilot.paramstore import default_params_path
     from cvpp_sitl.logs.recorder import Recorder, default_log_path
     from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, parse_home
     from cvpp_sitl.model.params import FaultSpec
     from cvpp_sitl.sim.runtime import RunConfig, Runtime
-    from cvpp_sitl.sim.transport import DEFAULT_LINKS, parse_url
 
     if (args.stuck_prop is None) != (args.stuck_angle is None):
         raise UsageError("--stuck-prop and --stuck-angle go together")
-    if not 1 <= args.sysid <= 255:
-        raise UsageError(f"--sysid must be 1..255, got {args.sysid}")
-    links = tuple(args.link) if args.link else DEFAULT_LINKS
-    for url in links:
-        parse_url(url)  # ValueError with a sentence for a bad URL
+    sysid = instance_sysid(args)
+    if not 1 <= sysid <= 255:
+        raise UsageError(f"--sysid must be 1..255, got {sysid}")
+    links = instance_links(tuple(args.link or ()), args.instance)
+    params_file = args.params
+    if params_file is None and args.instance is not None:
+        params_file = str(default_params_path(args.instance))
     home = parse_home(args.home) if args.home else PX4_DEFAULT_HOME
     fault = None if args.stuck_prop is None else FaultSpec(args.stuck_prop, args.stuck_angle)
     params = dict(_parse_param(t) for t in args.param)
@@ -88,10 +142,12 @@ def build_runtime(args, transport=None):
         load_mission(args.mission)  # a bad file is a one-line error before anything starts
     config = RunConfig(links=links, speedup=args.speedup, seed=args.seed, home=home,
                        fault=fault, omega0=args.omega0, duration_s=args.duration_s,
-                       params_file=args.params, sysid=args.sysid, params=params,
+                       params_file=params_file, sysid=sysid, params=params,
                        command_line=tuple(sys.argv), mission=args.mission,
                        auto_start_s=args.auto_start_s)
-    log_path = None if (args.log or "").lower() == "none" else (args.log or default_log_path())
+    prefix = "cvpp-sitl" if args.instance is None else f"cvpp-sitl-i{args.instance}"
+    log_path = (None if (args.log or "").lower() == "none"
+                else (args.log or default_log_path(prefix=prefix)))
     recorder = None
     if log_path is not None:
         recorder = Recorder(log_path, tlog=True, metadata={
@@ -113,15 +169,16 @@ def run(args) -> int:
     # compiled kernels take a second or more): ground stations see the vehicle at once.
     from cvpp_sitl.logs.tlog import tlog_path_for
     from cvpp_sitl.sim.boot import BootHeartbeat
-    from cvpp_sitl.sim.transport import DEFAULT_LINKS, Transport
+    from cvpp_sitl.sim.transport import Transport
 
-    links = tuple(args.link) if args.link else DEFAULT_LINKS
+    links = instance_links(tuple(args.link or ()), args.instance)
     try:
         transport = Transport(links)
     except OSError as err:
         raise UsageError(str(err)) from None
+    sysid = instance_sysid(args)
     try:
-        with BootHeartbeat(transport, sysid=args.sysid if 1 <= args.sysid <= 255 else 1):
+        with BootHeartbeat(transport, sysid=sysid if 1 <= sysid <= 255 else 1):
             runtime = build_runtime(args, transport=transport)
     except BaseException:
         transport.close()
@@ -133,7 +190,54 @@ def run(args) -> int:
                   f"{tlog_path_for(runtime.recorder.path)})", flush=True)
         else:
             print(f"  no flight log: {runtime.recorder.error}", flush=True)
-    summary = runtime.run()
+    terminal = None if args.quiet else _Terminal(runtime)
+    try:
+        summary = runtime.run()
+    finally:
+        if terminal is not None:
+            terminal.finish()
     print(f"stopped at {summary['sim_time_s']:.1f} s simulated; "
           f"{summary['overruns']} pacing overruns", flush=True)
     return 0
+
+
+class _Terminal:
+    """The live status line (rewritten in place on a terminal, a line every 10 s in a pipe)
+    and each STATUSTEXT as it is sent (sim/status.py builds the lines)."""
+
+    def __init__(self, runtime) -> None:
+        from cvpp_sitl.sim.status import StatusLine, format_text
+
+        self._tty = sys.stdout.isatty()
+        self._line = StatusLine(interval_s=1.0 if self._tty else 10.0)
+        self._format_text = format_text
+        self._shown = False
+        runtime.step_hooks.append(self._on_step)
+        runtime.text_listeners.append(self._on_text)
+
+    def _write(self, text: str) -> None:
+        try:
+            sys.stdout.write(text)
+            sys.stdout.flush()
+        except (OSError, ValueError):  # a closed pipe: the vehicle keeps flying
+            pass
+
+    def _on_step(self, runtime) -> None:
+        line = self._line.sample(runtime)
+        if line is None:
+            return
+        if self._tty:
+            self._write("\r\x1b[2K" + line)
+            self._shown = True
+        else:
+            self._write(line + "\n")
+
+    def _on_text(self, now_us: int, severity: int, text: str) -> None:
+        prefix = "\r\x1b[2K" if self._tty and self._shown else ""
+        self._write(prefix + self._format_text(now_us, severity, text) + "\n")
+        if self._tty and self._shown:
+            self._write(self._line.text)
+
+    def finish(self) -> None:
+        if self._tty and self._shown:
+            self._write("\n")
