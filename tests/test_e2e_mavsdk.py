@@ -348,3 +348,49 @@ def test_failure_injection_refused_until_sys_failure_en_then_cleared():
         assert gcs.param.get_param_int("SIM_STUCK_PROP") == 2
         gcs.failure.inject(FailureUnit.SYSTEM_SERVO, FailureType.OK, 2)
         assert rt.vehicle.plant.fault is None
+
+
+# --- 6. mission (the non-raw plugin) --------------------------------------------------------
+def test_mission_plugin_uploads_and_flies_the_square(tmp_path):
+    """MAVSDK's Mission plugin (not mission_raw): its items carry NaN in the params they do not
+    use (DO_CHANGE_SPEED's z, NAV_TAKEOFF's params), which the vehicle accepts (issue 13). It
+    inserts no home row, so its first item becomes ArduPilot's seq 0 (home, not flown): the
+    plan starts with a placeholder at home, as ArduPilot users of this plugin do."""
+    from mavsdk.plugins.mission import Mission
+    from mavsdk.plugins.mission import MissionItem as Item
+    from mavsdk.plugins.mission import MissionPlan
+
+    from cvpp_sitl.model import frames
+
+    nan = math.nan
+
+    def item(east_m, north_m, action=Item.VehicleAction.NONE, speed=2.0):
+        lat, lon, _ = frames.enu_to_geodetic(frames.PX4_DEFAULT_HOME, (east_m, north_m, 0.0))
+        return Item(lat, lon, 5.0, speed, False, nan, nan, Item.CameraAction.NONE, nan, nan,
+                    0.5, nan, nan, action)
+
+    plan = [item(0, 0, speed=nan),  # seq 0: ArduPilot's home row
+            item(0, 0, Item.VehicleAction.TAKEOFF, speed=nan),
+            *(item(e, n) for e, n in SQUARE_ENU_M[1:]),
+            item(0, 0, Item.VehicleAction.LAND, speed=nan)]
+    log = tmp_path / "mission.mcap"
+    with (
+        sitl(speedup=20, args=FLIGHT_ARGS, log_path=log) as vehicle,
+        ground_station(vehicle) as gcs,
+    ):
+        rt = vehicle.runtime
+        mission = Mission(gcs.system)
+        wait_ready(gcs)
+        mission.upload_mission(MissionPlan(plan))  # raises MissionError if refused
+        commands = [it.command for it in rt.vehicle.commander.mission]
+        # takeoff, four waypoints each with its DO_CHANGE_SPEED (NaN z), a waypoint and LAND
+        assert commands == [22] + [16, 178] * 4 + [16, 21]
+        gcs.action.arm()
+        mission.start_mission()
+        assert wait_until(lambda: not rt.vehicle.commander.armed, 120.0), "mission did not end"
+        wait_landed(gcs, rt)
+        assert rt.vehicle.commander.mission_finished
+    pos = plant_track(log)["pos_enu_m"]
+    assert np.max(distance_to_polyline_m(pos[:, :2], SQUARE_ENU_M)) < 1.0
+    for corner in SQUARE_ENU_M[1:4]:
+        assert np.min(np.linalg.norm(pos[:, :2] - corner, axis=1)) < 1.0, corner
