@@ -113,6 +113,14 @@
       <extensions/>
       <field type="float" name="airspeed_variance">Airspeed variance.</field>
     </message>
+    <!-- issue 13: COMPONENT_METADATA, as in MAVLink's common.xml (newer than pymavlink's copy):
+         QGroundControl and MAVSDK ask for it at connect to find the parameter metadata. -->
+    <message id="397" name="COMPONENT_METADATA">
+      <description>Component metadata message, which may be requested using MAV_CMD_REQUEST_MESSAGE. This contains the MAVLink FTP URI and CRC for the component's general metadata file.</description>
+      <field type="uint32_t" name="time_boot_ms" units="ms">Timestamp (time since system boot).</field>
+      <field type="uint32_t" name="file_crc">CRC32 of the general metadata file.</field>
+      <field type="char[100]" name="uri">MAVLink FTP URI for the general metadata file (COMP_METADATA_TYPE_GENERAL), which may be compressed with xz. The file contains general component metadata, and may contain URI links for additional metadata (see COMP_METADATA_TYPE). The information is static from boot, and may be generated at compile time. The string needs to be zero terminated.</field>
+    </message>
     <message id="52900" name="CVPP_STATUS">
       <description>Fault and spin state of a centrally-powered variable-pitch-propeller quadcopter. Angles and rates in the paper's frame (z up): a positive yaw rate is counter-clockwise seen from above, the opposite sign of MAVLink's NED yawspeed.</description>
       <field type="uint32_t" name="time_boot_ms" units="ms">Timestamp (time since system boot, simulated time).</field>

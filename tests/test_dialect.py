@@ -64,7 +64,8 @@ def test_ardupilot_messages_are_ardupilotmegas_own():
     # ardupilotmega.xml's, so that MAVProxy and QGroundControl decode them as ArduPilot's.
     from pymavlink.dialects.v20 import ardupilotmega, common
 
-    ours = set(mavlink.mavlink_map) - set(common.mavlink_map) - {CVPP_STATUS_ID}
+    ours = (set(mavlink.mavlink_map) - set(common.mavlink_map)
+            - {CVPP_STATUS_ID, mavlink.MAVLINK_MSG_ID_COMPONENT_METADATA})
     assert ours, "no ArduPilot messages in the dialect"
     for msg_id in ours:
         mine, theirs = mavlink.mavlink_map[msg_id], ardupilotmega.mavlink_map[msg_id]
@@ -73,6 +74,16 @@ def test_ardupilot_messages_are_ardupilotmegas_own():
     for name in ("EKF_STATUS_FLAGS",):
         assert {k: e.name for k, e in mavlink.enums[name].items()} == {
             k: e.name for k, e in ardupilotmega.enums[name].items()}
+
+def test_component_metadata_is_mavlink_commons_own():
+    # COMPONENT_METADATA (397) is in MAVLink's common.xml, newer than pymavlink's copy (issue 13):
+    # the C headers generated from it give MAVLINK_MSG_ID_COMPONENT_METADATA_CRC 182 and a
+    # 108-byte payload, which QGroundControl and MAVSDK use.
+    cls = mavlink.MAVLink_component_metadata_message
+    assert (cls.id, cls.crc_extra, cls.fieldnames) == (397, 182, ["time_boot_ms", "file_crc",
+                                                                  "uri"])
+    assert cls.unpacker.size == 108
+
 
 def test_flags_enum_mirrors_xml():
     xml = mavlink.enums["CVPP_STATUS_FLAGS"]

@@ -356,9 +356,8 @@ def test_mission_plugin_uploads_and_flies_the_square(tmp_path):
     use (DO_CHANGE_SPEED's z, NAV_TAKEOFF's params), which the vehicle accepts (issue 13). It
     inserts no home row, so its first item becomes ArduPilot's seq 0 (home, not flown): the
     plan starts with a placeholder at home, as ArduPilot users of this plugin do."""
-    from mavsdk.plugins.mission import Mission
+    from mavsdk.plugins.mission import Mission, MissionPlan
     from mavsdk.plugins.mission import MissionItem as Item
-    from mavsdk.plugins.mission import MissionPlan
 
     from cvpp_sitl.model import frames
 

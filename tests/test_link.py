@@ -145,6 +145,7 @@ def test_autopilot_version_capabilities(request_kind):
     # geofence and rally points (issue 13): QGroundControl loads and offers them only with these
     assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
     assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+    assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_FTP  # read-only: the metadata
     assert av.capabilities == CAPABILITIES
 
 
@@ -891,7 +892,7 @@ def test_benign_refusals_at_connect_send_no_warning():
     GIMBAL_MANAGER_INFORMATION 280) and sets intervals; each was refused with a WARNING
     STATUSTEXT, which QGroundControl shows the pilot. Now: the ACK alone."""
     ep, gcs = make()
-    for msg_id in (397, 395, 435, 280):
+    for msg_id in (395, 435, 280, 12345):  # (397, COMPONENT_METADATA, is answered now)
         gcs.command_long(mav.MAV_CMD_REQUEST_MESSAGE, msg_id)
     gcs.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, 435, 1_000_000)
     assert [a.result for a in gcs.acks()] == [MavResult.UNSUPPORTED] * 5

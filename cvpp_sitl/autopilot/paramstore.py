@@ -385,6 +385,9 @@ PARAM_TABLE: tuple[ParamDef, ...] = (
         5,
         "",
         "Ground-station loss failsafe: 0 off, 1 RTL, 5 LAND (other values act as 1)",
+        values=((0, "Disabled"), (1, "RTL"), (2, "RTL (ArduCopter: or continue in Auto)"),
+                (3, "RTL (ArduCopter: SmartRTL or RTL)"), (4, "RTL (ArduCopter: SmartRTL or "
+                "Land)"), (5, "Land")),  # labels for ground stations (issue 13)
     ),
     ParamDef(
         "FS_GCS_TIMEOUT",

@@ -57,7 +57,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 # Subcommand modules, in the order `--help` lists them.
-SUBCOMMANDS = ("run", "swarm", "replay", "fly", "analyze", "design", "montecarlo", "log", "bench")
+SUBCOMMANDS = ("run", "swarm", "replay", "fly", "analyze", "design", "montecarlo", "log", "params",
+               "bench")
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:

@@ -14,8 +14,12 @@ What the endpoint answers by itself (no completion needed): HEARTBEAT stream, te
 and their rates (SET_MESSAGE_INTERVAL 511, GET_MESSAGE_INTERVAL 510, REQUEST_DATA_STREAM),
 REQUEST_MESSAGE 512 and REQUEST_AUTOPILOT_CAPABILITIES 520 (AUTOPILOT_VERSION), GET_HOME_POSITION
 410, DO_SET_MISSION_CURRENT 224, DO_CHANGE_SPEED with "no change", the parameter protocol
-(:mod:`.param_service`), the mission protocol (:mod:`.mission_service`), TIMESYNC, and FTP (a NAK
-at once, so MAVProxy falls back to PARAM_REQUEST_LIST). Every COMMAND_LONG / COMMAND_INT gets
+(:mod:`.param_service`), the mission protocol (:mod:`.mission_service`: mission, fence, rally),
+TIMESYNC, MAVLink FTP read-only (:mod:`.ftp_service`: the parameter metadata named by
+COMPONENT_METADATA, :mod:`.param_metadata`; ``@PARAM/param.pck`` is NAKed at once, so
+QGroundControl and MAVProxy fall back to PARAM_REQUEST_LIST), and REQUEST_MESSAGE of a message
+the vehicle does not have with UNSUPPORTED alone (no STATUSTEXT: QGroundControl asks for several
+at connect). Every COMMAND_LONG / COMMAND_INT gets
 exactly one COMMAND_ACK, addressed to its sender on its link: UNSUPPORTED for unknown commands,
 DENIED with a STATUSTEXT for bad arguments (NaN, infinity, out of range), or the vehicle's result
 through :meth:`MavlinkEndpoint.complete`. A retransmission (``confirmation`` > 0) of a command
@@ -39,6 +43,7 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+import zlib
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, fields
 
@@ -89,7 +94,9 @@ from .command_decode import (
 )
 from .dialect import MavResult, MissionResult, Packer, parse_datagram
 from .dialect import mavlink as mav
+from .ftp_service import FtpService
 from .mission_service import MissionService, MissionTimeouts
+from .param_metadata import GENERAL_PATH, metadata_files
 from .param_service import ParamService
 from .setpoints import SetpointError, decode_global_int, decode_local_ned, geodetic_target
 
@@ -111,6 +118,7 @@ CAPABILITIES = (
     | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
     | mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE  # geofence upload/download (mission_type 1)
     | mav.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY  # rally points (mission_type 2)
+    | mav.MAV_PROTOCOL_CAPABILITY_FTP  # MAVLink FTP, read-only: the component metadata
 )
 
 
@@ -140,11 +148,6 @@ _STATUSTEXT_LEN = 50
 _INT32_MAX = 2**31 - 1
 _WARN_INTERVAL_US = 1_000_000  # rate limit of repeated warnings (e.g. bad setpoints at 20 Hz)
 
-# FTP (MAVLink FTP protocol) opcodes and errors used for the immediate NAK.
-_FTP_TERMINATE, _FTP_RESET = 1, 2
-_FTP_ACK, _FTP_NAK = 128, 129
-_FTP_ERR_FILE_NOT_FOUND, _FTP_ERR_INVALID_SESSION = 10, 4
-_FTP_PATH_OPS = frozenset({3, 4, 6, 8, 9, 10, 12, 13, 14, 16})  # list, open, create, remove...
 
 
 @dataclass
@@ -224,6 +227,9 @@ class MavlinkEndpoint:
         self.gcs_heartbeats: dict[tuple[int, int, int], int] = {}  # (link, sys, comp) -> now_us
         self.param_service = ParamService(params, self._send, self._text, burst=param_burst)
         self.mission = MissionService(self._send, self._text, mission_capacity, mission_timeouts)
+        # MAVLink FTP, read-only: the component metadata (parameter units, ranges, labels)
+        self.ftp = FtpService(self._send, metadata_files(params.definitions))
+        self._general_metadata_crc = zlib.crc32(self.ftp.files[GENERAL_PATH])
         self._handlers: dict[str, Callable] = {
             "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command,
@@ -630,42 +636,7 @@ class MavlinkEndpoint:
             self._send(link_id, mav.MAVLink_timesync_message(tc1=now_us * 1000, ts1=msg.ts1))
 
     def _on_ftp(self, msg, link_id: int, now_us: int):
-        payload = bytes(msg.payload)
-        seq = payload[0] | (payload[1] << 8)
-        session, opcode = payload[2], payload[3]
-        if opcode in (_FTP_ACK, _FTP_NAK):
-            return
-        if opcode in (_FTP_TERMINATE, _FTP_RESET):
-            reply_op, size, data = _FTP_ACK, 0, b""
-        else:
-            err = _FTP_ERR_FILE_NOT_FOUND if opcode in _FTP_PATH_OPS else _FTP_ERR_INVALID_SESSION
-            reply_op, size, data = _FTP_NAK, 1, bytes([err])
-        header = bytes(
-            [
-                (seq + 1) & 0xFF,
-                ((seq + 1) >> 8) & 0xFF,
-                session,
-                reply_op,
-                size,
-                opcode,
-                0,
-                0,
-                0,
-                0,
-                0,
-                0,
-            ]
-        )
-        body = (header + data).ljust(251, b"\x00")
-        self._send(
-            link_id,
-            mav.MAVLink_file_transfer_protocol_message(
-                target_network=0,
-                target_system=msg.get_srcSystem(),
-                target_component=msg.get_srcComponent(),
-                payload=list(body),
-            ),
-        )
+        self.ftp.handle(msg, link_id)
 
     # ======================================================================================
     # commands: (CommandArgs, Origin) -> Command | MavResult | (MavResult, [Command])
@@ -813,6 +784,12 @@ class MavlinkEndpoint:
             return self._cmd_capabilities(a, o)
         if msg_id == mav.MAVLINK_MSG_ID_HOME_POSITION:
             return self._cmd_get_home_position(a, o)
+        if msg_id == mav.MAVLINK_MSG_ID_COMPONENT_METADATA:
+            self._command_ack(o, MavResult.ACCEPTED)  # ACK first, then the message
+            self._send(o.link_id, mav.MAVLink_component_metadata_message(
+                time_boot_ms=(self._now_us // 1000) % 2**32,
+                file_crc=self._general_metadata_crc, uri=f"mftp://{GENERAL_PATH}".encode()))
+            return _ALREADY_ACKED
         if not self.streams.knows(msg_id):  # QGroundControl asks for several at connect
             raise Refused(MavResult.UNSUPPORTED, f"message {msg_id} cannot be requested",
                           quiet=True)
