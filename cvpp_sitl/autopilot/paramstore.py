@@ -295,8 +295,9 @@ QGC_PARAMS: tuple[ParamDef, ...] = (
                       (3, "Continue if landing on any failsafe"),
                       (4, "Continue if in pilot controlled modes on GCS failsafe"),
                       (5, "Release Gripper"))),
-    ParamDef("PILOT_TKOFF_ALT", _R, 0.0, 0.0, 1000.0, "cm", "Altitude of a pilot takeoff from "
-             "the sticks (QGroundControl's minimum takeoff altitude); 0 = 1 m"),
+    ParamDef("PILOT_TKOFF_ALT", _R, 0.0, 0.0, 1000.0, "cm", "Altitude a takeoff from the "
+             "throttle stick climbs to (ArduCopter's pilot takeoff, for the stick modes); "
+             "QGroundControl offers no lower takeoff altitude than this"),
     ParamDef("ATC_RATE_Y_MAX", _R, 0.0, 0.0, 1080.0, "deg/s", "Largest commanded yaw rate "
              "(GUIDED yaw-rate targets); 0 = no limit"),
     # hardware QGroundControl's setup pages read; the simulated vehicle has one of each

@@ -122,13 +122,17 @@ CAPABILITIES = (
 )
 
 
-def _sw_version(major: int, minor: int, patch: int) -> int:
-    return (major << 24) | (minor << 16) | (patch << 8) | mav.FIRMWARE_VERSION_TYPE_OFFICIAL
+def _sw_version(major: int, minor: int, patch: int,
+                kind: int = mav.FIRMWARE_VERSION_TYPE_OFFICIAL) -> int:
+    return (major << 24) | (minor << 16) | (patch << 8) | kind
 
 
-# The ArduCopter protocol level we emulate (clients gate features on it); our own version goes
-# in middleware_sw_version.
-FLIGHT_SW_VERSION = _sw_version(4, 5, 0)
+# The ArduCopter protocol level we emulate (clients gate features on it: QGroundControl picks
+# ArduCopter 4.5's parameter names, RTL_ALT not RTL_ALT_M); our own version goes in
+# middleware_sw_version. The type is DEV: for an OFFICIAL version older than ArduPilot's latest
+# stable release QGroundControl shows "Vehicle is not running latest stable firmware!" at
+# connect (FirmwarePlugin::checkIfIsLatestStable), a warning that means nothing here.
+FLIGHT_SW_VERSION = _sw_version(4, 5, 0, mav.FIRMWARE_VERSION_TYPE_DEV)
 _OWN_VERSION = _sw_version(*(int(p) for p in __version__.split(".")[:3]))
 
 _MISSION_MESSAGES = frozenset(
