@@ -1,4 +1,4 @@
-"""QGroundControl's connect sequence for an ArduPilot vehicle, replayed; then its panels' parameters.
+"""QGroundControl's connect sequence for an ArduPilot vehicle, replayed; then its panels' params.
 
 What QGroundControl (4.4 to 5.1) does when an ArduCopter appears, step by step, as its sources
 do it (docs/ground-stations.md has the references): the stream requests of APMFirmwarePlugin,
@@ -331,7 +331,8 @@ def test_connect_sequence_completes_without_a_warning(connected):
     av = seen["autopilot_version"]
     assert av.flight_sw_version >> 24 == 4 and (av.flight_sw_version >> 16) & 0xFF == 5
     assert av.flight_sw_version & 0xFF == mavlink.FIRMWARE_VERSION_TYPE_DEV  # no "not stable"
-    bad = [(t.severity, t.text) for t in seen["texts"] if t.severity <= mavlink.MAV_SEVERITY_WARNING]
+    bad = [(t.severity, t.text) for t in seen["texts"]
+           if t.severity <= mavlink.MAV_SEVERITY_WARNING]
     assert bad == [], f"QGroundControl would show these to the pilot: {bad}"
     assert len(seen["mission"]) == 8 and seen["mission"][0].seq == 0  # home + the square
     assert [m.command for m in seen["fence"]] == [5001] * 4 + [5004]
