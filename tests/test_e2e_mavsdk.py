@@ -393,3 +393,28 @@ def test_mission_plugin_uploads_and_flies_the_square(tmp_path):
     assert np.max(distance_to_polyline_m(pos[:, :2], SQUARE_ENU_M)) < 1.0
     for corner in SQUARE_ENU_M[1:4]:
         assert np.min(np.linalg.norm(pos[:, :2] - corner, axis=1)) < 1.0, corner
+
+
+# --- 7. geofence plugin -------------------------------------------------------------------
+def test_geofence_plugin_uploads_and_clears_polygons_and_circles():
+    """MAVSDK's Geofence plugin (mission protocol, mission_type 1): an inclusion polygon and an
+    exclusion circle reach the vehicle's fence; a clear removes them."""
+    from mavsdk.plugins.geofence import Circle, FenceType, Geofence, GeofenceData, Point, Polygon
+
+    from cvpp_sitl.model import frames
+
+    def point(east_m, north_m):
+        lat, lon, _ = frames.enu_to_geodetic(frames.PX4_DEFAULT_HOME, (east_m, north_m, 0.0))
+        return Point(lat, lon)
+
+    with sitl(speedup=10) as vehicle, ground_station(vehicle) as gcs:
+        fence = vehicle.runtime.vehicle.commander.safety.fence
+        geofence = Geofence(gcs.system)
+        square = [point(-50, -50), point(50, -50), point(50, 50), point(-50, 50)]
+        geofence.upload_geofence(GeofenceData([Polygon(square, FenceType.INCLUSION)],
+                                              [Circle(point(20, 0), 5.0, FenceType.EXCLUSION)]))
+        assert [(z.inclusion, z.is_circle) for z in fence.zones] == [(True, False), (False, True)]
+        np.testing.assert_allclose(fence.zones[0].vertices_en_m[2], (50.0, 50.0), atol=0.01)
+        assert fence.zones[1].radius_m == 5.0
+        geofence.clear_geofence()
+        assert wait_until(lambda: fence.zones == (), WAIT_S)
