@@ -223,3 +223,43 @@ def test_mavproxy_flies_the_square_mission(tmp_path):
 
     # MAVProxy wrote nothing into its working directory (--no-state)
     assert list((tmp_path / "mavproxy" / "run").iterdir()) == []
+
+
+@pytest.mark.skipif(
+    MAVPROXY is None, reason="mavproxy.py (MAVProxy 1.8, a test dependency) is not installed"
+)
+def test_mavproxy_loads_a_fence_and_rally_points_with_the_mission_protocol(tmp_path):
+    """`fence load` and `rally load` of QGC WPL 110 files (MAVProxy's fence and rally modules,
+    mission_type 1 and 2): the vehicle gets the zones and the points; `fence list` reads back."""
+    from cvpp_sitl.model import frames
+
+    def row(seq, command, p1, east_m, north_m, alt_m, frame):
+        lat, lon, _ = frames.enu_to_geodetic(frames.PX4_DEFAULT_HOME, (east_m, north_m, 0.0))
+        return f"{seq}\t0\t{frame}\t{command}\t{p1}\t0\t0\t0\t{lat:.7f}\t{lon:.7f}\t{alt_m}\t1"
+
+    corners = [(-40, -40), (40, -40), (40, 40), (-40, 40)]
+    fence = ["QGC WPL 110", *(row(i, 5001, 4, e, n, 0, 0) for i, (e, n) in enumerate(corners)),
+             row(4, 5004, 6, 15, 0, 0, 0)]
+    rally = ["QGC WPL 110", row(0, 5100, 0, 10, 10, 12, 3), row(1, 5100, 0, -20, 5, 8, 3)]
+    (tmp_path / "fence.txt").write_text("\n".join(fence) + "\n")
+    (tmp_path / "rally.txt").write_text("\n".join(rally) + "\n")
+    with sitl(speedup=10) as vehicle:
+        safety = vehicle.runtime.vehicle.commander.safety
+        with MavProxy.start(vehicle.connection, tmp_path / "mavproxy") as mp:
+            mp.wait_for(r"Received \d+ parameters", PARAMS_WALL_S)
+            start = len(mp.snapshot())
+            mp.send(f"fence load {tmp_path / 'fence.txt'}")
+            mp.wait_for(r"Loaded 5 fence items in", UPLOAD_WALL_S, start=start)
+            assert wait_until(lambda: len(safety.fence.zones) == 2, 10.0)
+            start = len(mp.snapshot())
+            mp.send(f"rally load {tmp_path / 'rally.txt'}")
+            mp.wait_for(r"Loaded 2 rally items in", UPLOAD_WALL_S, start=start)
+            assert wait_until(lambda: len(safety.rally) == 2, 10.0)
+            start = len(mp.snapshot())
+            mp.send("fence list")
+            mp.wait_for(r"(Saved|Requesting|Fence) ", UPLOAD_WALL_S, start=start)
+        text = "\n".join(mp.snapshot())
+    zone_in, zone_out = safety.fence.zones
+    assert zone_in.inclusion and not zone_out.inclusion and zone_out.radius_m == 6.0
+    assert [round(p[2], 3) for p in safety.rally.enu_m] == [12.0, 8.0]
+    assert "Traceback" not in text
