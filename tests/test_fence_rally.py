@@ -300,3 +300,56 @@ def test_fence_type_circle_of_fence_radius_needs_no_upload():
     f = Geofence(FenceConfig(enabled=True, types=int(FenceType.CIRCLE), radius_m=300.0))
     assert f.allows((0.0, 299.0, 10.0)) and not f.allows((0.0, 301.0, 10.0))
     assert math.isclose(f.config.safe_alt_max_m, 98.0)
+
+
+# --- RTL's settings, failsafe options, the yaw-rate limit --------------------------------------
+def test_rtl_hovers_rtl_loit_time_then_holds_at_rtl_alt_final():
+    from cvpp_sitl.autopilot.mission import ExecutorConfig, MissionExecutor, MissionItem, Phase
+
+    plan = ReturnConfig(loiter_s=2.0, final_alt_m=3.0, cone_slope=0.0)
+    ex = MissionExecutor(
+        (MissionItem(seq=1, command=mav.MAV_CMD_NAV_RETURN_TO_LAUNCH),), HOME,
+        ExecutorConfig(rtl_altitude_m=8.0),
+        return_planner=lambda p, alt: plan_return(p, alt, plan, RallyPoints()))
+    t, sp, phases = 0, None, []
+    pos = np.array([6.0, 0.0, 5.0])
+    while t < 60_000_000:
+        sp = ex.update(t, VehicleView(pos, np.zeros(3), False))
+        pos = sp.pos_enu_m.copy()  # a perfect tracker
+        phases.append((t, sp.phase, float(pos[2])))
+        t += 20_000
+    assert np.allclose(sp.pos_enu_m, (0.0, 0.0, 3.0)) and sp.phase == Phase.LOITER
+    at_top = [t for t, ph, z in phases if ph == Phase.RTL and abs(z - 8.0) < 1e-9]
+    assert at_top and (at_top[-1] - at_top[0]) >= 2_000_000 - 20_000  # the RTL_LOIT_TIME hover
+    assert not sp.landed_request_disarm  # holds at RTL_ALT_FINAL, does not land
+
+
+def test_gcs_failsafe_continues_the_mission_with_fs_options_bit_1():
+    from cvpp_sitl.autopilot.commander import CommanderConfig
+    from cvpp_sitl.autopilot.mission import MissionItem
+    from cvpp_sitl.autopilot.safety import FailsafeOptions
+
+    air = view(0.0, 0.0, 5.0)
+    for options, mode in ((0, CopterMode.RTL),
+                          (int(FailsafeOptions.CONTINUE_AUTO_ON_GCS), CopterMode.AUTO)):
+        c = Commander(HOME, CommanderConfig(fs_gcs_enable=1, fs_gcs_timeout_s=5.0))
+        c.safety.configure(options=options)
+        c.handle(cmd(lc.MissionUploaded, items=(
+            MissionItem(seq=1, command=mav.MAV_CMD_NAV_LOITER_UNLIM, x=HOME.lat_deg,
+                        y=HOME.lon_deg, z=5.0),)), 0, air)
+        c.handle(cmd(lc.SetMode, CopterMode.GUIDED), 0, air)
+        assert c.handle(cmd(lc.Arm), 0, air).result == ACCEPTED
+        c.handle(cmd(lc.SetMode, CopterMode.AUTO), 0, air)
+        c.update(6_000_000, air, last_gcs_heartbeat_us=0)
+        assert c.failsafe and c.mode == mode
+
+
+def test_atc_rate_y_max_limits_guided_yaw_rate_targets():
+    from cvpp_sitl.autopilot.commander import CommanderConfig
+
+    air = view(0.0, 0.0, 5.0)
+    c = Commander(HOME, CommanderConfig(yaw_rate_max_rad_s=math.radians(30.0)))
+    c.handle(cmd(lc.SetMode, CopterMode.GUIDED), 0, air)
+    assert c.handle(cmd(lc.Arm), 0, air).result == ACCEPTED
+    c.handle(cmd(lc.PositionTarget, pos_enu_m=(0.0, 0.0, 5.0), yaw_rate_rad_s=2.0), 0, air)
+    assert c._guided.yaw_rate_rad_s == pytest.approx(math.radians(30.0))

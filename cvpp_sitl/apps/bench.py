@@ -259,6 +259,52 @@ def square_speedup20_wall_fraction() -> float:
     return wall / sim_s if sim_s > 0 else math.inf
 
 
+# --- issue 13: many vehicles, one loop or one process each -----------------------------------
+def _swarm_runtime(instance: int):
+    from cvpp_sitl.sim.runtime import RunConfig, Runtime
+
+    return Runtime(RunConfig(speedup=0.0, links=("udpin:127.0.0.1:0",), sysid=1 + instance))
+
+
+def _swarm_child(instance: int, sim_s: float, ready, start, results) -> None:
+    rt = _swarm_runtime(instance)  # no sockets: the loop's own work only
+    end_us = round(sim_s * 1e6)
+    ready.put(instance)
+    start.wait()
+    t0 = time.perf_counter()
+    while rt.vehicle.now_us < end_us:
+        rt.step()
+    results.put(time.perf_counter() - t0)
+
+
+def swarm_vehicle_s_per_s(n: int = 2, sim_s: float = 20.0) -> dict:
+    """N vehicles (idle on the ground, no sockets): simulated vehicle-seconds per wall second
+    when one loop steps them all in turn, and when each runs in its own process (as
+    ``cvpp-sitl swarm`` does), side by side. Set-up (the H∞ design, compiling) not timed."""
+    import multiprocessing as mp
+
+    runtimes = [_swarm_runtime(i) for i in range(n)]
+    end_us = round(sim_s * 1e6)
+    t0 = time.perf_counter()
+    while runtimes[-1].vehicle.now_us < end_us:
+        for rt in runtimes:
+            rt.step()
+    one_loop = n * sim_s / (time.perf_counter() - t0)
+    ctx = mp.get_context("fork")
+    ready, start, results = ctx.Queue(), ctx.Event(), ctx.Queue()
+    procs = [ctx.Process(target=_swarm_child, args=(i, sim_s, ready, start, results))
+             for i in range(n)]
+    for p in procs:
+        p.start()
+    for _ in procs:  # every child has built its vehicle
+        ready.get(timeout=600)
+    start.set()
+    walls = [results.get(timeout=600) for _ in procs]
+    for p in procs:
+        p.join()
+    return {"n": n, "one_loop": one_loop, "processes": n * sim_s / max(walls)}
+
+
 def machine() -> dict:
     return {
         "python": platform.python_version(),
@@ -310,4 +356,5 @@ def default_sections() -> list[tuple[str, Callable[[], object]]]:
         ("heartbeat_after_launch_s", heartbeat_after_launch_s),
         ("command_ack_ms", command_ack_latency_ms),
         ("square_speedup20_wall_fraction", square_speedup20_wall_fraction),
+        ("swarm_vehicle_s_per_s", swarm_vehicle_s_per_s),
     ]
