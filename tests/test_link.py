@@ -142,8 +142,10 @@ def test_autopilot_version_capabilities(request_kind):
         mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST,
     ):
         assert av.capabilities & bit
-    assert not av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
-    assert not av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_FTP
+    # geofence and rally points (issue 13): QGroundControl loads and offers them only with these
+    assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+    assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+    assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_FTP  # read-only: the metadata
     assert av.capabilities == CAPABILITIES
 
 
@@ -205,7 +207,8 @@ def test_set_message_interval_refuses_unknown_and_nan():
     ep, gcs = make()
     gcs.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 10_000)
     gcs.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE, math.nan)
-    assert [a.result for a in gcs.acks()] == [MavResult.DENIED, MavResult.DENIED]
+    # an unknown message is UNSUPPORTED (quietly: issue 13), a NaN interval DENIED
+    assert [a.result for a in gcs.acks()] == [MavResult.UNSUPPORTED, MavResult.DENIED]
     assert ep.streams.interval_us(mav.MAVLINK_MSG_ID_ATTITUDE) == 100_000
 
 
@@ -881,3 +884,18 @@ def test_a_failing_hook_does_not_break_the_link():
     gcs.command_long(31999)
     assert [a.result for a in gcs.acks()] == [MavResult.UNSUPPORTED]
     assert ep.stats.hook_errors == 2 and ep.stats.handler_errors == 0
+
+
+def test_benign_refusals_at_connect_send_no_warning():
+    """Regression (issue 13): QGroundControl asks at connect for messages a vehicle may not have
+    (COMPONENT_METADATA 397, COMPONENT_INFORMATION 395, AVAILABLE_MODES 435, the gimbal probe
+    GIMBAL_MANAGER_INFORMATION 280) and sets intervals; each was refused with a WARNING
+    STATUSTEXT, which QGroundControl shows the pilot. Now: the ACK alone."""
+    ep, gcs = make()
+    for msg_id in (395, 435, 280, 12345):  # (397, COMPONENT_METADATA, is answered now)
+        gcs.command_long(mav.MAV_CMD_REQUEST_MESSAGE, msg_id)
+    gcs.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, 435, 1_000_000)
+    assert [a.result for a in gcs.acks()] == [MavResult.UNSUPPORTED] * 5
+    assert gcs.texts() == []
+    gcs.command_long(mav.MAV_CMD_REQUEST_MESSAGE, math.nan)  # a bad argument still says why
+    assert gcs.acks()[0].result == MavResult.DENIED and gcs.texts()
