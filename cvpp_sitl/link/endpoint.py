@@ -14,8 +14,12 @@ What the endpoint answers by itself (no completion needed): HEARTBEAT stream, te
 and their rates (SET_MESSAGE_INTERVAL 511, GET_MESSAGE_INTERVAL 510, REQUEST_DATA_STREAM),
 REQUEST_MESSAGE 512 and REQUEST_AUTOPILOT_CAPABILITIES 520 (AUTOPILOT_VERSION), GET_HOME_POSITION
 410, DO_SET_MISSION_CURRENT 224, DO_CHANGE_SPEED with "no change", the parameter protocol
-(:mod:`.param_service`), the mission protocol (:mod:`.mission_service`), TIMESYNC, and FTP (a NAK
-at once, so MAVProxy falls back to PARAM_REQUEST_LIST). Every COMMAND_LONG / COMMAND_INT gets
+(:mod:`.param_service`), the mission protocol (:mod:`.mission_service`: mission, fence, rally),
+TIMESYNC, MAVLink FTP read-only (:mod:`.ftp_service`: the parameter metadata named by
+COMPONENT_METADATA, :mod:`.param_metadata`; ``@PARAM/param.pck`` is NAKed at once, so
+QGroundControl and MAVProxy fall back to PARAM_REQUEST_LIST), and REQUEST_MESSAGE of a message
+the vehicle does not have with UNSUPPORTED alone (no STATUSTEXT: QGroundControl asks for several
+at connect). Every COMMAND_LONG / COMMAND_INT gets
 exactly one COMMAND_ACK, addressed to its sender on its link: UNSUPPORTED for unknown commands,
 DENIED with a STATUSTEXT for bad arguments (NaN, infinity, out of range), or the vehicle's result
 through :meth:`MavlinkEndpoint.complete`. A retransmission (``confirmation`` > 0) of a command
@@ -39,6 +43,7 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+import zlib
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, fields
 
@@ -49,6 +54,8 @@ from cvpp_sitl.autopilot.commands import (
     ClearFault,
     Command,
     Disarm,
+    FenceEnable,
+    FenceEnableAction,
     InjectFault,
     Land,
     MissionSetCurrent,
@@ -87,7 +94,9 @@ from .command_decode import (
 )
 from .dialect import MavResult, MissionResult, Packer, parse_datagram
 from .dialect import mavlink as mav
+from .ftp_service import FtpService
 from .mission_service import MissionService, MissionTimeouts
+from .param_metadata import GENERAL_PATH, metadata_files
 from .param_service import ParamService
 from .setpoints import SetpointError, decode_global_int, decode_local_ned, geodetic_target
 
@@ -96,6 +105,7 @@ __all__ = ["MavlinkEndpoint", "EndpointStats", "CAPABILITIES", "FLIGHT_SW_VERSIO
 log = logging.getLogger(__name__)
 
 MessageHook = Callable[[str, "int | None", int, bytes, "mav.MAVLink_message"], None]
+TextHook = Callable[["int | None", Severity, str], None]
 
 CAPABILITIES = (
     mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
@@ -106,16 +116,23 @@ CAPABILITIES = (
     | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
     | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+    | mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE  # geofence upload/download (mission_type 1)
+    | mav.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY  # rally points (mission_type 2)
+    | mav.MAV_PROTOCOL_CAPABILITY_FTP  # MAVLink FTP, read-only: the component metadata
 )
 
 
-def _sw_version(major: int, minor: int, patch: int) -> int:
-    return (major << 24) | (minor << 16) | (patch << 8) | mav.FIRMWARE_VERSION_TYPE_OFFICIAL
+def _sw_version(major: int, minor: int, patch: int,
+                kind: int = mav.FIRMWARE_VERSION_TYPE_OFFICIAL) -> int:
+    return (major << 24) | (minor << 16) | (patch << 8) | kind
 
 
-# The ArduCopter protocol level we emulate (clients gate features on it); our own version goes
-# in middleware_sw_version.
-FLIGHT_SW_VERSION = _sw_version(4, 5, 0)
+# The ArduCopter protocol level we emulate (clients gate features on it: QGroundControl picks
+# ArduCopter 4.5's parameter names, RTL_ALT not RTL_ALT_M); our own version goes in
+# middleware_sw_version. The type is DEV: for an OFFICIAL version older than ArduPilot's latest
+# stable release QGroundControl shows "Vehicle is not running latest stable firmware!" at
+# connect (FirmwarePlugin::checkIfIsLatestStable), a warning that means nothing here.
+FLIGHT_SW_VERSION = _sw_version(4, 5, 0, mav.FIRMWARE_VERSION_TYPE_DEV)
 _OWN_VERSION = _sw_version(*(int(p) for p in __version__.split(".")[:3]))
 
 _MISSION_MESSAGES = frozenset(
@@ -135,11 +152,6 @@ _STATUSTEXT_LEN = 50
 _INT32_MAX = 2**31 - 1
 _WARN_INTERVAL_US = 1_000_000  # rate limit of repeated warnings (e.g. bad setpoints at 20 Hz)
 
-# FTP (MAVLink FTP protocol) opcodes and errors used for the immediate NAK.
-_FTP_TERMINATE, _FTP_RESET = 1, 2
-_FTP_ACK, _FTP_NAK = 128, 129
-_FTP_ERR_FILE_NOT_FOUND, _FTP_ERR_INVALID_SESSION = 10, 4
-_FTP_PATH_OPS = frozenset({3, 4, 6, 8, 9, 10, 12, 13, 14, 16})  # list, open, create, remove...
 
 
 @dataclass
@@ -199,6 +211,9 @@ class MavlinkEndpoint:
         self.sysid = sysid
         self.compid = compid
         self.on_message = on_message
+        #: called as on_text(link_id, severity, text) for every STATUSTEXT queued, whole (before
+        #: it is cut into 50-character chunks): the runtime's /log topic and terminal
+        self.on_text: TextHook | None = None
         self.stats = EndpointStats()
         self.streams = telemetry.StreamScheduler()
         self.command_retry_window_us = command_retry_window_us
@@ -216,6 +231,9 @@ class MavlinkEndpoint:
         self.gcs_heartbeats: dict[tuple[int, int, int], int] = {}  # (link, sys, comp) -> now_us
         self.param_service = ParamService(params, self._send, self._text, burst=param_burst)
         self.mission = MissionService(self._send, self._text, mission_capacity, mission_timeouts)
+        # MAVLink FTP, read-only: the component metadata (parameter units, ranges, labels)
+        self.ftp = FtpService(self._send, metadata_files(params.definitions))
+        self._general_metadata_crc = zlib.crc32(self.ftp.files[GENERAL_PATH])
         self._handlers: dict[str, Callable] = {
             "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command,
@@ -257,6 +275,7 @@ class MavlinkEndpoint:
             mav.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home_position,
             mav.MAV_CMD_PREFLIGHT_STORAGE: self._cmd_preflight_storage,
             mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: self._cmd_reboot,
+            mav.MAV_CMD_DO_FENCE_ENABLE: self._cmd_fence_enable,
         }
 
     # ======================================================================================
@@ -406,6 +425,12 @@ class MavlinkEndpoint:
                 log.exception("on_message hook failed (further failures are only counted)")
 
     def _text(self, link_id: int | None, severity: Severity, text: str) -> None:
+        if self.on_text is not None:
+            try:
+                self.on_text(link_id, severity, text)
+            except Exception:  # noqa: BLE001 - a failing listener must not take the link down
+                self.stats.hook_errors += 1
+                log.exception("on_text hook failed")
         raw = text.encode("ascii", "replace")
         if len(raw) <= _STATUSTEXT_LEN:
             self._send(link_id, mav.MAVLink_statustext_message(severity=int(severity), text=raw))
@@ -518,6 +543,8 @@ class MavlinkEndpoint:
         except Refused as refusal:
             self._command_ack(origin, refusal.result)
             self._remember(key, refusal.result)
+            if refusal.quiet:
+                return []
             self._warn_limited(
                 f"cmd{args.command}:{refusal}",
                 link_id,
@@ -557,7 +584,7 @@ class MavlinkEndpoint:
         return [changed] if changed is not None else []
 
     def _on_mission_count(self, msg, link_id: int, now_us: int):
-        return self.mission.on_count(msg, self._origin(msg, link_id, now_us), now_us)
+        return self.mission.on_count(msg, self._origin(msg, link_id, now_us), now_us, self._snap)
 
     def _on_mission_item(self, msg, link_id: int, now_us: int):
         return self.mission.on_item(msg, self._origin(msg, link_id, now_us), now_us, self._snap)
@@ -572,7 +599,7 @@ class MavlinkEndpoint:
         self.mission.on_ack(msg, self._origin(msg, link_id, now_us))
 
     def _on_mission_clear_all(self, msg, link_id: int, now_us: int):
-        return self.mission.on_clear_all(msg, self._origin(msg, link_id, now_us))
+        return self.mission.on_clear_all(msg, self._origin(msg, link_id, now_us), self._snap)
 
     def _on_mission_set_current(self, msg, link_id: int, now_us: int):
         cmds = self.mission.on_set_current(msg, self._origin(msg, link_id, now_us))
@@ -613,42 +640,7 @@ class MavlinkEndpoint:
             self._send(link_id, mav.MAVLink_timesync_message(tc1=now_us * 1000, ts1=msg.ts1))
 
     def _on_ftp(self, msg, link_id: int, now_us: int):
-        payload = bytes(msg.payload)
-        seq = payload[0] | (payload[1] << 8)
-        session, opcode = payload[2], payload[3]
-        if opcode in (_FTP_ACK, _FTP_NAK):
-            return
-        if opcode in (_FTP_TERMINATE, _FTP_RESET):
-            reply_op, size, data = _FTP_ACK, 0, b""
-        else:
-            err = _FTP_ERR_FILE_NOT_FOUND if opcode in _FTP_PATH_OPS else _FTP_ERR_INVALID_SESSION
-            reply_op, size, data = _FTP_NAK, 1, bytes([err])
-        header = bytes(
-            [
-                (seq + 1) & 0xFF,
-                ((seq + 1) >> 8) & 0xFF,
-                session,
-                reply_op,
-                size,
-                opcode,
-                0,
-                0,
-                0,
-                0,
-                0,
-                0,
-            ]
-        )
-        body = (header + data).ljust(251, b"\x00")
-        self._send(
-            link_id,
-            mav.MAVLink_file_transfer_protocol_message(
-                target_network=0,
-                target_system=msg.get_srcSystem(),
-                target_component=msg.get_srcComponent(),
-                payload=list(body),
-            ),
-        )
+        self.ftp.handle(msg, link_id)
 
     # ======================================================================================
     # commands: (CommandArgs, Origin) -> Command | MavResult | (MavResult, [Command])
@@ -796,8 +788,15 @@ class MavlinkEndpoint:
             return self._cmd_capabilities(a, o)
         if msg_id == mav.MAVLINK_MSG_ID_HOME_POSITION:
             return self._cmd_get_home_position(a, o)
-        if not self.streams.knows(msg_id):
-            raise Refused(MavResult.DENIED, f"message {msg_id} cannot be requested")
+        if msg_id == mav.MAVLINK_MSG_ID_COMPONENT_METADATA:
+            self._command_ack(o, MavResult.ACCEPTED)  # ACK first, then the message
+            self._send(o.link_id, mav.MAVLink_component_metadata_message(
+                time_boot_ms=(self._now_us // 1000) % 2**32,
+                file_crc=self._general_metadata_crc, uri=f"mftp://{GENERAL_PATH}".encode()))
+            return _ALREADY_ACKED
+        if not self.streams.knows(msg_id):  # QGroundControl asks for several at connect
+            raise Refused(MavResult.UNSUPPORTED, f"message {msg_id} cannot be requested",
+                          quiet=True)
         self._one_shots[msg_id] = None
         return MavResult.ACCEPTED
 
@@ -811,7 +810,8 @@ class MavlinkEndpoint:
         msg_id = integer("message id param1", a.p[0], 0, 2**24 - 1)
         interval = integer("interval param2", a.p[1], -1, 2**31 - 1)
         if not self.streams.set_interval(msg_id, interval):
-            raise Refused(MavResult.DENIED, f"message {msg_id} cannot be streamed")
+            raise Refused(MavResult.UNSUPPORTED, f"message {msg_id} cannot be streamed",
+                          quiet=True)
         return MavResult.ACCEPTED
 
     def _cmd_get_message_interval(self, a: CommandArgs, o: Origin):
@@ -835,6 +835,10 @@ class MavlinkEndpoint:
         if what != 1:
             raise Refused(MavResult.UNSUPPORTED, "only reboot (param1 = 1) is supported")
         return Reboot(origin=o)
+
+    def _cmd_fence_enable(self, a: CommandArgs, o: Origin):
+        action = integer("fence enable param1", a.p[0], 0, 2)
+        return FenceEnable(action=FenceEnableAction(action), origin=o)
 
     def _encode_one_shot(self, msg_id: int, snap: VehicleSnapshot):
         return telemetry.encode(msg_id, snap)
