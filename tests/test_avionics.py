@@ -140,7 +140,7 @@ def test_the_ekf_estimates_the_wind_from_the_drag_and_wind_goes_out():
 
     veh = SimVehicle(V, SimParams(control_hz=250,
                                   wind=WindParams(mean_east_m_s=-4.0, mean_north_m_s=3.0)))
-    assert telemetry.encode(mav.MAVLINK_MSG_ID_WIND, veh.snapshot()) is None  # none yet
+    assert telemetry.encode(mav.MAVLINK_MSG_ID_WIND, veh.snapshot()).speed == 0.0  # none yet
     while veh.prearm_failure() is not None:
         veh.control_step()
     o = lc.Origin(0, 255, 190)
