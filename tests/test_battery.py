@@ -117,6 +117,8 @@ def test_resistance_estimate_and_sag_compensated_voltage():
 
 def test_vehicle_hover_draws_the_modelled_power_from_its_pack():
     v = SimVehicle()
+    while v.prearm_failure() is not None:  # the navigation filter aligns first (1.3 s)
+        v.control_step()
     view = v.view()
     v.handle(lc.SetMode(CopterMode.GUIDED, origin=lc.Origin(0, 255, 190)))
     assert v.handle(lc.Arm(origin=lc.Origin(0, 255, 190))).result == ACCEPTED

@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 from pymavlink import mavutil
-from test_e2e_pymavlink import command, connect
+from test_e2e_pymavlink import arm, command, connect
 
 from cvpp_sitl.logs.logtools import read_log
 from cvpp_sitl.model import frames
@@ -24,6 +24,7 @@ from cvpp_sitl.testing import sitl, wait_until
 pytestmark = pytest.mark.e2e
 mavlink = mavutil.mavlink
 HOME = frames.PX4_DEFAULT_HOME
+EXACT_GPS = ("--param", "SIM_GPS_ERR_H=0")
 
 
 def sent(log, *names):
@@ -49,7 +50,7 @@ def reposition(gcs, east_m, north_m, alt_m, speed_m_s):
 
 def take_off(gcs, rt, alt_m=5.0):
     assert command(gcs, 176, 1, 4) == 0  # GUIDED
-    assert command(gcs, 400, 1) == 0  # arm
+    assert arm(gcs) == 0  # once the pre-arm checks pass (the EKF aligns in 1.3 s)
     assert command(gcs, 22, 0, 0, 0, 0, 0, 0, alt_m) == 0
     assert wait_until(lambda: rt.vehicle.plant.state[2] > alt_m - 0.2, 30)
 
@@ -69,7 +70,9 @@ def test_fence_breach_in_flight_triggers_rtl_and_do_fence_enable(tmp_path):
     args = ["--param", "FENCE_TYPE=2", "--param", "FENCE_RADIUS=30", "--param",
             "RTL_LOIT_TIME=0", "--param", "DISARM_DELAY=0", "--param", "RTL_ALT=500"]
     log = tmp_path / "fence.mcap"
-    with sitl(speedup=20, args=args, log_path=log) as vehicle:
+    # SIM_GPS_ERR_H=0: positions are checked on the true track to decimetres; the GPS's
+    # wandering error (1.7 m by default, docs/sensors.md) would move it whole
+    with sitl(speedup=20, args=[*args, *EXACT_GPS], log_path=log) as vehicle:
         gcs = connect(vehicle)
         rt = vehicle.runtime
         assert command(gcs, mavlink.MAV_CMD_DO_FENCE_ENABLE, 1) == 0
@@ -103,7 +106,9 @@ def test_battery_failsafe_rtl_goes_to_the_nearest_rally_point_and_battery_status
             "BATT_LOW_MAH=70", "--param", "BATT_FS_LOW_ACT=2", "--param", "RTL_LOIT_TIME=0",
             "--param", "DISARM_DELAY=0", "--param", "RALLY_LIMIT_KM=0"]
     log = tmp_path / "rally.mcap"
-    with sitl(speedup=20, args=args, log_path=log) as vehicle:
+    # SIM_GPS_ERR_H=0: positions are checked on the true track to decimetres; the GPS's
+    # wandering error (1.7 m by default, docs/sensors.md) would move it whole
+    with sitl(speedup=20, args=[*args, *EXACT_GPS], log_path=log) as vehicle:
         gcs = connect(vehicle)
         rt = vehicle.runtime
         points = [(12.0, 0.0), (-15.0, 25.0)]  # east, north [m]

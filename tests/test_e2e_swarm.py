@@ -123,6 +123,11 @@ def test_swarm_of_two_flies_both_on_one_gcs_link(tmp_path):
         assert all(h.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA for h in hb.values())
         for sysid in (1, 2):
             assert gcs.command(sysid, mav.MAV_CMD_DO_SET_MODE, 1, 4) == 0  # GUIDED
+            # arm once the pre-arm checks pass (the navigation filter aligns in 1.3 s)
+            deadline = time.monotonic() + 30
+            while (gcs.command(sysid, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) != 0
+                   and time.monotonic() < deadline):
+                time.sleep(0.2)
             assert gcs.command(sysid, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
         for sysid, alt in ((1, 4.0), (2, 6.0)):
             assert gcs.command(sysid, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt) == 0

@@ -9,7 +9,9 @@ from cvpp_sitl.sim.status import StatusLine, format_text
 
 def test_status_line_shows_time_factor_mode_altitude_fault_r_and_clients():
     clock = [0.0]
-    rt = Runtime(RunConfig(speedup=0.0, params={"DISARM_DELAY": 0}), clock=lambda: clock[0])
+    # the paper's state sensors: ready to arm at once (the avionics EKF aligns in 1.3 s)
+    rt = Runtime(RunConfig(speedup=0.0, params={"DISARM_DELAY": 0, "SIM_SENSORS": 1}),
+                 clock=lambda: clock[0])
     line = StatusLine(interval_s=1.0, clock=lambda: clock[0])
     origin = lc.Origin(0, 255, 190)
     rt.vehicle.handle(lc.SetMode(CopterMode.GUIDED, origin=origin))

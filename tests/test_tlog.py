@@ -57,8 +57,10 @@ def test_a_run_leaves_a_tlog_that_mavlogdump_reads_and_a_log_topic(tmp_path):
                 break
         gcs.mav.statustext_send(mav.MAV_SEVERITY_NOTICE, b"hello from the ground")
         gcs.mav.command_long_send(1, 1, 176, 0, 1, 4, 0, 0, 0, 0, 0)  # GUIDED
-        gcs.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)  # arm
         rt = vehicle.runtime
+        # arm once the pre-arm checks pass (the navigation filter aligns in 1.3 s)
+        assert wait_until(lambda: rt.vehicle.prearm_failure() is None, 10)
+        gcs.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)  # arm
         assert wait_until(lambda: rt.vehicle.commander.armed, 10)
         time.sleep(0.3)
     tlog = tlog_path_for(log)
