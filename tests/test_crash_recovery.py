@@ -188,7 +188,8 @@ def kill_and_recover(tmp_path, i, t_kill_us):
     raw_states = [t for cid, t, _ in raw.messages if cid == state_cid]
     assert last_state_us == raw_states[-1] // 1000  # everything readable was kept
     assert computed_us - last_state_us <= FLUSH_BOUND_US, (i, computed_us, last_state_us)
-    assert last_state_us <= computed_us + FLUSH_BOUND_US
+    # (No upper bound: the vehicle computes on between the pinger's last answer and the kill,
+    # for as long as this test process happens not to be scheduled; that is wall-clock time.)
     state = lt.open_log(result.out_path, ["/plant/state"]).arrays("/plant/state")
     assert not state["on_ground"][-1] and state["pos_enu_m"][-1, 2] > 0.05  # in flight
     assert np.all(np.diff(state["now_us"]) == 1000)  # no hole: every physics step up to there

@@ -169,7 +169,7 @@ def test_slow_replay_keeps_heartbeats_per_wall_second_and_stops_on_sigint(flown_
     )
     try:
         heartbeats, max_boot_ms = 0, 0
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 120  # a liveness bound only: start-up is slow under load
         while heartbeats < 3 and time.monotonic() < deadline:
             msg = conn.recv_match(blocking=True, timeout=0.5)
             if msg is None:
