@@ -1,9 +1,11 @@
 """``cvpp-sitl fly MISSION``: fly a mission headless, as fast as the machine allows.
 
 The same onboard side as ``cvpp-sitl run`` (controller, estimator, commander, mission executor),
-without MAVLink. Defaults: experiment 1's ω0 = 707.7 rad/s, the 10 Hz servo lag, no measurement
-noise (``--noise`` = the paper's 20 dB), a 60 s hover hold after take-off to measure the
-self-spin rate, and a flight log under ``logs/``. ``--json`` prints one JSON object.
+without MAVLink. Defaults: experiment 1's ω0 = 707.7 rad/s, the 10 Hz servo lag, the flight
+controller's sensors (IMU, GPS, barometer, magnetometer) and EKF (``--noise`` = the paper's 20 dB
+on the full state, ``--sensors state`` the true state, for reproducing the paper), a 60 s hover
+hold after take-off to measure the self-spin rate, and a flight log under ``logs/``. ``--json``
+prints one JSON object.
 """
 
 from __future__ import annotations
@@ -31,17 +33,31 @@ def snr_arg(text: str) -> float:
     return value
 
 
-def add_common_vehicle_options(p: argparse.ArgumentParser) -> None:
-    """Options shared by ``fly`` and ``montecarlo``: noise, servo lag, rates, vehicle file."""
-    p.add_argument("--snr-db", type=snr_arg, default=math.inf, metavar="DB",
-                   help="measurement noise as SNR in dB (σ = A·10^(−SNR/20) per state group, "
-                        "NoiseParams); default inf = no noise")
+def add_common_vehicle_options(p: argparse.ArgumentParser, *, sensors: str = "avionics",
+                               snr_db: float = math.inf, wind: bool = True) -> None:
+    """Options shared by ``fly`` and ``montecarlo``: sensors and noise, servo lag, rates,
+    vehicle file. ``sensors`` and ``snr_db`` are the command's defaults."""
+    p.add_argument("--sensors", choices=("avionics", "state"), default=None,
+                   help="what the flight controller measures: 'avionics' the IMU, GPS, baro "
+                        "and magnetometer with the onboard EKF (docs/sensors.md), 'state' the "
+                        f"paper's noisy full state (default {sensors}; --noise/--snr-db imply "
+                        "'state')")
+    p.add_argument("--snr-db", type=snr_arg, default=None, metavar="DB",
+                   help="the paper's measurement noise as SNR in dB on the full state (σ = "
+                        "A·10^(−SNR/20) per state group, NoiseParams; implies --sensors state); "
+                        f"inf = the true state (default {snr_db:g})")
     p.add_argument("--noise", action="store_true", help="the paper's 20 dB noise (--snr-db 20)")
+    p.set_defaults(default_sensors=sensors, default_snr_db=snr_db)
     p.add_argument("--servo-hz", type=finite_float, default=None, metavar="HZ",
                    help="pitch-servo lag cut-off [Hz] (default: the vehicle's, 10; 0 = ideal)")
     p.add_argument("--control-hz", type=int, choices=(250, 500), default=250,
                    help="controller rate (default 250 Hz; physics runs at 1000 Hz)")
     p.add_argument("--vehicle", metavar="TOML", help="vehicle override file ([vehicle] table)")
+    if wind:
+        from .world import add_mismatch_option, add_wind_options
+
+        add_wind_options(p)
+        add_mismatch_option(p)
 
 
 def build_vehicle_and_noise(args):
@@ -51,6 +67,16 @@ def build_vehicle_and_noise(args):
     if args.servo_hz is not None:
         vehicle = replace(vehicle, servo_cutoff_hz=args.servo_hz)
     snr = 20.0 if args.noise else args.snr_db
+    sensors = args.sensors
+    if snr is not None:
+        if sensors == "avionics" and math.isfinite(snr):
+            raise UsageError("--noise / --snr-db is the paper's full-state noise: it goes with "
+                             "--sensors state, not avionics")
+        sensors = sensors or "state"
+    sensors = sensors or args.default_sensors
+    if snr is None:
+        snr = args.default_snr_db if sensors == "state" else math.inf
+    args.sensors_resolved = sensors
     return vehicle, NoiseParams(snr_db=snr)
 
 
@@ -107,12 +133,16 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--fault-at-s needs --stuck-prop (which propeller to stick)")
     if args.log and args.no_log:
         raise UsageError("--log and --no-log exclude each other")
+    from .world import mismatch_params, wind_params
+
     mission = load_mission(args.mission)
     vehicle, noise = build_vehicle_and_noise(args)
     fault = None if args.stuck_prop is None else FaultSpec(args.stuck_prop, args.stuck_angle)
     options = FlightOptions(omega0=args.omega0, fault=fault, fault_at_s=args.fault_at_s,
-                            hover_s=args.hover_s, max_time_s=args.max_time_s, seed=args.seed)
-    sim = SimParams(control_hz=args.control_hz, noise=noise)
+                            hover_s=args.hover_s, max_time_s=args.max_time_s, seed=args.seed,
+                            sensors=args.sensors_resolved, mismatch=mismatch_params(args))
+    wind = wind_params(args)
+    sim = SimParams(control_hz=args.control_hz, noise=noise, wind=wind)
     if fault is not None:
         fault.check_angle(vehicle)
     recorder = None
@@ -129,6 +159,8 @@ def run(args: argparse.Namespace) -> int:
                         for k in ("omega0", "fault", "fault_at_s", "hover_s", "seed")},
             "vehicle": dataclasses.asdict(vehicle),
             "noise": dataclasses.asdict(noise),
+            "sensors": args.sensors_resolved,
+            "wind": dataclasses.asdict(wind),
             "physics_hz": sim.physics_hz,
             "control_hz": sim.control_hz,
         })
@@ -148,6 +180,11 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         plot_flight(result, args.plot)
     summary = result.summary()
+    if summary.get("hover_yaw_rate_converged") is False:
+        print(f"cvpp-sitl fly: warning: the yaw rate has not converged to r* in the hover hold "
+              f"(spin-up time constant Iz/(k_gamma |r*|) = "
+              f"{summary['spin_up_time_constant_s']:.1f} s): the measured hover yaw rate is not "
+              f"r*; use --hover-s {summary['hover_s_needed']:g} or more", file=sys.stderr)
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
@@ -162,18 +199,29 @@ def format_text(s: dict) -> str:
     fault = ("healthy" if s["stuck_prop"] is None else
              f"propeller {s['stuck_prop']} stuck at {s['stuck_angle_rad']:.4f} rad"
              + ("" if s["fault_at_s"] is None else f" from t = {s['fault_at_s']:g} s"))
-    noise = "no noise" if s["noise_snr_db"] is None else f"{s['noise_snr_db']:g} dB SNR noise"
+    noise = ("avionics sensors (IMU, GPS, baro, mag) with the EKF" if s.get("sensors") == "avionics"
+             else "true state (no noise)" if s["noise_snr_db"] is None
+             else f"{s['noise_snr_db']:g} dB SNR noise on the state")
     lines = [
         f"{fault}; omega0 {s['omega0']} -> {s['omega0_rad_s']:.1f} rad/s; {noise}; "
         f"servo lag {s['servo_cutoff_hz']:g} Hz; control {s['control_hz']} Hz",
         f"mission complete     {s['mission_complete']}   landed {s['landed']}   "
         f"crashed {s['crashed']} "
-        f"({f(s['landing_error_m'], '.3f')} m from the landing point)",
-        f"tracking on the legs RMSE {f(s['tracking_rmse_m'], '.3f')} m, "
-        f"max {f(s['max_tracking_error_m'], '.3f')} m; whole flight max "
-        f"{f(s['max_path_deviation_m'], '.3f')} m",
+        f"({f(s['landing_error_m'], '.3f')} m from the landing point)"
+        + ("" if not s.get("impact") else
+           f"; hit the ground at {s['impact']['down_speed_m_s']:.1f} m/s down, "
+           f"{s['impact']['horizontal_speed_m_s']:.1f} m/s sideways, tilted "
+           f"{s['impact']['tilt_rad']:.2f} rad"),
+        f"tracking on the legs RMSE {f(s['tracking_rmse_m'], '.3f')} m horizontal, "
+        f"{f(s['tracking_rmse_3d_m'], '.3f')} m 3-D; max {f(s['max_tracking_error_m'], '.3f')} "
+        f"/ {f(s['max_tracking_error_3d_m'], '.3f')} m; whole flight max "
+        f"{f(s['max_path_deviation_m'], '.3f')} / {f(s['max_path_deviation_3d_m'], '.3f')} m",
+        f"navigation error     {f(s['navigation_error_rms_m'], '.3f')} m RMS (estimate minus "
+        f"truth); the estimate tracks the legs to {f(s['estimate_tracking_rmse_3d_m'], '.3f')} m",
         f"hover yaw rate       {f(s['hover_yaw_rate_rad_s'], '+.4f')} rad/s   "
-        f"predicted r* {f(s['r_star_rad_s'], '+.4f')} rad/s (eq. (14))",
+        f"predicted r* {f(s['r_star_rad_s'], '+.4f')} rad/s (eq. (14))"
+        + (" NOT CONVERGED (hold too short, see the warning)"
+           if s.get("hover_yaw_rate_converged") is False else ""),
     ]
     if s["fault_altitude_loss_m"] is not None:
         lines.append(f"altitude lost at the fault {s['fault_altitude_loss_m']:.3f} m")
