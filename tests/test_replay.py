@@ -150,8 +150,12 @@ def test_with_sequence_keeps_the_frame_valid():
 
 def test_slow_replay_keeps_heartbeats_per_wall_second_and_stops_on_sigint(flown_log):
     """At 0.02x the recorded 1 Hz heartbeat would come every 50 s of wall time; the replay
-    repeats the latest one meanwhile. Checked in simulated time: three HEARTBEATs arrive while
-    the replayed stream is still in its first simulated second."""
+    repeats the latest one meanwhile. Checked in simulated time: two HEARTBEATs more than the
+    log holds in its first simulated second arrive while the replayed stream is still in it."""
+    messages = rp.outbound_messages(flown_log)
+    t0_us = messages[0].now_us
+    recorded = sum(1 for m in messages if m.msg_id == 0 and m.now_us - t0_us < 1_000_000)
+    assert recorded >= 1  # the boot heartbeat (and the first 1 Hz one, 4 ms later)
     conn, port = listener()
     proc = subprocess.Popen(
         [
@@ -172,14 +176,14 @@ def test_slow_replay_keeps_heartbeats_per_wall_second_and_stops_on_sigint(flown_
     try:
         heartbeats, max_boot_ms = 0, 0
         deadline = time.monotonic() + 120  # a liveness bound only: start-up is slow under load
-        while heartbeats < 3 and time.monotonic() < deadline:
+        while heartbeats < recorded + 2 and time.monotonic() < deadline:
             msg = conn.recv_match(blocking=True, timeout=0.5)
             if msg is None:
                 continue
             if msg.get_type() == "HEARTBEAT":
                 heartbeats += 1
             max_boot_ms = max(max_boot_ms, getattr(msg, "time_boot_ms", 0))
-        assert heartbeats >= 3
+        assert heartbeats >= recorded + 2
         assert max_boot_ms < 1000  # still in the first simulated second of the log
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=15)
