@@ -27,7 +27,8 @@ from cvpp_sitl.apps.campaign.spec import SpecError, load_spec, parse_spec, trial
 from cvpp_sitl.apps.campaign.trials import run_chunk
 from cvpp_sitl.cli import main
 from cvpp_sitl.model import analysis
-from cvpp_sitl.model.params import NoiseParams, VehicleParams
+from cvpp_sitl.model.disturbance import WindModel
+from cvpp_sitl.model.params import ModelMismatch, NoiseParams, VehicleParams, WindParams
 from cvpp_sitl.model.sensors import StateSensors, measure_kernel
 from cvpp_sitl.model.wind_batch import BatchWindModel
 
@@ -94,9 +95,14 @@ def test_cells_and_trial_layout():
      "does not apply to scenario 'square'"),
     ({"factors": {"fault_kind": "runaway"}}, "needs the fault kinds of issue 9"),
     ({"factors": {"fault_knowledge": "detect"}}, "needs the onboard fault detector of issue 9"),
-    ({"factors": {"turbulence": "light"}}, "needs the Dryden turbulence model of issue 10"),
-    ({"factors": {"sensors": "fc"}}, "needs the flight-controller sensor models"),
-    ({"factors": {"mismatch_mass_frac": {"linspace": [-0.1, 0.1, 3]}}}, "mismatch of issue 10"),
+    ({"factors": {"turbulence_w20_m_s": "gale"}}, "none, light, moderate, severe"),
+    ({"factors": {"turbulence_w20_m_s": {"choice": ["light", "severe"]}}},
+     "shares turbulence_w20_m_s"),
+    ({"factors": {"sensors": "fc"}}, "'avionics' cannot fly the hover-recovery batch"),
+    ({"factors": {"sensors": "gps"}}, "must be one of \\['state', 'avionics'\\]"),
+    ({"factors": {"mismatch_mass_frac": [-1.0, 0.1]}}, "must be > -1"),
+    ({"factors": {"mismatch_k4_frac": {"normal": [0.0, 0.1]}}}, "use uniform or choice"),
+    ({"factors": {"gust_duration_s": 0.0}}, "gust_duration_s: must be > 0"),
     ({"campaign": {"metrics": ["survived", "detection_delay_s"]}}, "detection_delay_s needs"),
     ({"campaign": {"metrics": ["tracking_rmse_m"]}}, "not a metric of scenario 'hover'"),
     ({"campaign": {"trials": 7, "trials_per_cell": None}}, "not a multiple of the 4 grid"),
@@ -231,6 +237,185 @@ def test_square_flight_trials(tmp_path):
     assert rows["r_star_rad_s"][0] == pytest.approx(-0.239, abs=1e-3)
 
 
+# --- the world of issue 10: turbulence, 1-cosine gusts, the sensor suite, mismatch -------------
+
+def world(**campaign) -> dict:
+    """Every issue-10 factor at once: Dryden turbulence (a grid: the batch shares W20), a
+    1-cosine gust, a mean wind and mismatch drawn per trial, the paper's 20 dB noise."""
+    return {
+        "campaign": {"scenario": "hover", "trials_per_cell": 4, "seed": 11, **campaign},
+        "factors": {"prop": 2, "c_rad": 0.1, "turbulence_w20_m_s": ["light", "severe"],
+                    "roll0_rad": {"uniform": [-0.8, 0.8]}, "snr_db": 20,
+                    "wind_east_m_s": {"uniform": [0.0, 5.0]},
+                    "gust_peak_m_s": {"uniform": [0.0, 3.0]}, "gust_start_s": 0.2,
+                    "gust_duration_s": 0.5,
+                    "mismatch_mass_frac": {"uniform": [-0.1, 0.1]},
+                    "mismatch_inertia_frac": {"choice": [-0.05, 0.05]},
+                    "mismatch_k1_frac": {"uniform": [-0.1, 0.1]},
+                    "mismatch_k4_frac": {"uniform": [-0.2, 0.2]}},
+        "hover": {"duration_s": 1.0, "r_window_s": 0.5},
+        "criterion": {"settle_s": 1.0},
+    }
+
+
+def run_cells(spec, pieces=None) -> pa.Table:
+    """All trials, one chunk per cell (or the given pieces)."""
+    per = spec.trials_per_cell
+    pieces = pieces or [list(range(c * per, (c + 1) * per)) for c in range(spec.n_cells)]
+    return pa.concat_tables([run_chunk(spec, p) for p in pieces])
+
+
+def test_world_factors_are_per_trial_and_do_not_depend_on_chunking():
+    spec = parse_spec(world())
+    ref = run_cells(spec)
+    assert_same_rows(run_cells(spec, [[0, 1], [2], [3], [4], [5, 6, 7]]), ref)
+    assert_same_rows(run_cells(parse_spec(world())), ref)  # a seed gives the same rows
+    rows = ref.to_pydict()
+    assert rows["turbulence_w20_m_s"] == [7.717] * 4 + [23.15] * 4  # MIL-F-8785C W20 by name
+    assert len(set(rows["mismatch_mass_frac"])) == 8 and len(set(rows["max_deviation_m"])) == 8
+    assert set(rows["mismatch_inertia_frac"]) == {-0.05, 0.05}
+    other = run_cells(parse_spec(world(seed=12))).to_pydict()
+    assert other["max_deviation_m"] != rows["max_deviation_m"]
+    # the theory columns are the simulated (mismatched) vehicle's, not the nominal one's
+    for i in range(8):
+        plant = ModelMismatch(mass=1 + rows["mismatch_mass_frac"][i],
+                              k1=1 + rows["mismatch_k1_frac"][i],
+                              k4=1 + rows["mismatch_k4_frac"][i],
+                              **{f"inertia_{a}": 1 + rows["mismatch_inertia_frac"][i]
+                                 for a in "xyz"}).apply(VehicleParams())
+        r_star = analysis.equilibrium(plant, 2, 0.1, 996.9).r_star_rad_s
+        assert rows["r_star_rad_s"][i] == pytest.approx(r_star, rel=1e-12)
+
+
+def test_batch_dryden_and_cosine_gust_are_the_wind_fields():
+    """BatchWindModel's turbulence and 1-cosine gust are issue 10's WindField, bit for bit, and
+    one vehicle's wind does not depend on the others in the batch."""
+    dt = 1e-3
+    alone = WindModel(WindParams(mean_east_m_s=3.0, turbulence_w20_m_s=15.433,
+                                 discrete_gust_m_s=4.0, discrete_gust_s=1.0,
+                                 discrete_gust_start_s=0.5), dt)
+    rng = np.random.default_rng(5)
+    batch = BatchWindModel(np.array([[3.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), 0.0, 2.0, dt,
+                           [None, None], turbulence_w20_m_s=15.433,
+                           turbulence_rngs=[np.random.default_rng(5), np.random.default_rng(6)],
+                           gust_peak_m_s=4.0, gust_start_s=0.5, gust_duration_s=1.0)
+    pos = np.array([[0.0, 0.0, 20.0], [0.0, 0.0, 5.0]])
+    vel = np.array([[0.3, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    for k in range(3000):
+        a = alone.step(rng, pos[0], vel[0], k * 1000)
+        np.testing.assert_array_equal(batch.step(pos, vel)[0], a)
+    with pytest.raises(ValueError, match="positions and velocities"):
+        batch.step()
+
+
+def test_turbulence_widens_the_deviation_and_narrows_survival():
+    """From the vehicle's trim at rest (no noise): calm air keeps it exactly at the target;
+    light, moderate, severe Dryden turbulence push it away more and more."""
+    spec = parse_spec({"campaign": {"trials_per_cell": 6, "seed": 1},
+                       "factors": {"c_rad": 0.05, "turbulence_w20_m_s": [
+                           "none", "light", "moderate", "severe"]},
+                       "hover": {"duration_s": 5.0}})
+    rows = run_cells(spec).to_pydict()
+    dev = np.array(rows["max_deviation_m"]).reshape(4, 6)
+    ok = np.array(rows["survived"]).reshape(4, 6)
+    assert np.all(dev[0] == 0.0) and ok[0].all()
+    med = np.median(dev, axis=1)
+    assert med[0] < med[1] < med[2] < med[3]
+    assert ok.sum(axis=1)[3] <= ok.sum(axis=1)[1]
+
+
+def test_mismatch_moves_spin_and_boundary_where_the_theory_says():
+    """The onboard side keeps the nominal vehicle; the simulated one is scaled. The measured
+    spin balance follows r* of eq. (14) for the simulated vehicle; ω0 'auto' (the zero-spin ω0*
+    of eq. (20), ω0*² = m g / (4 k1 c): mass and k1 only) spins when m/k1 is off and does not
+    when both are off alike; a heavier plant moves the lower ω0 bound of eq. (16) past ω0."""
+    v = VehicleParams()
+    # k3, k4 at a fixed ω0: r* moves with the plant's torque coefficients
+    spec = parse_spec({"campaign": {"trials_per_cell": 1, "seed": 1},
+                       "factors": {"c_rad": 0.2, "mismatch_k3_frac": [0.0, 0.3],
+                                   "mismatch_k4_frac": [0.0, 0.3]},
+                       "hover": {"duration_s": 3.0}, "criterion": {"settle_s": 3.0}})
+    rows = run_cells(spec).to_pydict()
+    nominal = analysis.equilibrium(v, 1, 0.2, 996.9).r_star_rad_s
+    for i in range(4):
+        plant = ModelMismatch(k3=1 + rows["mismatch_k3_frac"][i],
+                              k4=1 + rows["mismatch_k4_frac"][i]).apply(v)
+        r_star = analysis.equilibrium(plant, 1, 0.2, 996.9).r_star_rad_s
+        assert rows["survived"][i] and rows["r_star_rad_s"][i] == pytest.approx(r_star)
+        assert rows["spin_balance_r_rad_s"][i] == pytest.approx(r_star, abs=2e-3)
+        if i:
+            assert abs(r_star - nominal) > 0.02
+    # ω0 auto: residual spin of the sign of the m/k1 error, none when m and k1 move together
+    spec = parse_spec({"campaign": {"trials_per_cell": 1, "seed": 1},
+                       "factors": {"c_rad": 0.2, "omega0": "auto",
+                                   "mismatch_mass_frac": [-0.1, 0.0, 0.1],
+                                   "mismatch_k1_frac": [0.0, 0.1]},
+                       "hover": {"duration_s": 3.0}, "criterion": {"settle_s": 3.0}})
+    rows = run_cells(spec).to_pydict()
+    w0 = analysis.omega0_zero_spin_rad_s(v, 0.2)
+    spin = {}
+    for i in range(6):
+        m, k1 = rows["mismatch_mass_frac"][i], rows["mismatch_k1_frac"][i]
+        plant = ModelMismatch(mass=1 + m, k1=1 + k1).apply(v)
+        r_star = analysis.equilibrium(plant, 1, 0.2, w0).r_star_rad_s
+        assert rows["omega0_rad_s"][i] == pytest.approx(w0) and rows["survived"][i]
+        assert rows["spin_balance_r_rad_s"][i] == pytest.approx(r_star, abs=2e-3)
+        spin[(m, k1)] = r_star
+    assert spin[(0.0, 0.0)] == spin[(0.1, 0.1)] == pytest.approx(0.0, abs=1e-9)
+    assert spin[(0.1, 0.0)] > 0.3 and spin[(-0.1, 0.0)] < -0.3 and spin[(0.0, 0.1)] < -0.3
+    # the admissible interval: lower bound ∝ √m (eq. (16)); ω0 = 700 rad/s at c = 0.1
+    spec = parse_spec({"campaign": {"trials_per_cell": 2, "seed": 1},
+                       "factors": {"c_rad": 0.1, "omega0": 700.0, "snr_db": 20,
+                                   "mismatch_mass_frac": [0.0, 0.1, 0.3]}})
+    rows = run_cells(spec).to_pydict()
+    for i, m in enumerate((0.0, 0.0, 0.1, 0.1, 0.3, 0.3)):
+        lo, _ = analysis.omega0_interval_rad_s(ModelMismatch(mass=1 + m).apply(v), 0.1)
+        assert rows["admissible"][i] == (lo < 700.0)
+        assert rows["survived"][i] == (lo < 700.0), (m, lo)
+    assert analysis.omega0_interval_rad_s(v, 0.1)[0] < 700.0  # nominally inside
+
+
+def test_steady_wind_tilt_is_measured_from_the_trim():
+    """In a steady wind the thrust leans into the drag (8 m/s: 0.064 rad, more than the 0.05
+    rad bound): the trials hold the target and are counted as survivors."""
+    spec = parse_spec({"campaign": {"trials_per_cell": 1, "seed": 1},
+                       "factors": {"c_rad": 0.05, "wind_east_m_s": [8.0, 15.0]}})
+    rows = run_cells(spec).to_pydict()
+    assert rows["survived"] == [True, True]
+    assert max(rows["final_tilt_rad"]) < 1e-3 and max(rows["final_distance_m"]) < 0.5
+
+
+SHORT_HOP = """QGC WPL 110
+0\t1\t0\t16\t0\t0\t0\t0\t47.397742\t8.545594\t488.0\t1
+1\t0\t3\t22\t0\t0\t0\t0\t47.397742\t8.545594\t3.0\t1
+2\t0\t3\t16\t0\t0\t0\t0\t47.397778\t8.545594\t3.0\t1
+3\t0\t3\t21\t0\t0\t0\t0\t47.397778\t8.545594\t0.0\t1
+"""
+
+
+def test_a_mission_on_the_avionics_sensors_in_turbulence_with_mismatch(tmp_path):
+    """The flight scenarios fly the flight controller's sensors and EKF ('fc' = 'avionics'),
+    Dryden turbulence and a plant unlike the onboard model (a 4 m hop, to keep it short)."""
+    (tmp_path / "hop.waypoints").write_text(SHORT_HOP)
+    spec = load_spec_text(tmp_path, {
+        "campaign": {"scenario": "mission", "trials_per_cell": 1, "seed": 2},
+        "factors": {"c_rad": 0.18, "omega0": 707.7, "sensors": "fc",
+                    "turbulence_w20_m_s": "light", "wind_east_m_s": 3.0,
+                    "mismatch_mass_frac": 0.05},
+        "flight": {"mission": "hop.waypoints", "hover_s": 0.0}})
+    rows = run_chunk(spec, [0]).to_pydict()
+    assert rows["sensors"] == ["avionics"] and rows["turbulence_w20_m_s"] == [7.717]
+    assert rows["survived"] == [True] and rows["crashed"] == [False]
+    assert 0.0 < rows["tracking_rmse_m"][0] < 3.0
+    plant = ModelMismatch(mass=1.05).apply(VehicleParams())
+    assert rows["r_star_rad_s"][0] == pytest.approx(
+        analysis.equilibrium(plant, 1, 0.18, 707.7).r_star_rad_s, rel=1e-12)
+
+
+def load_spec_text(folder: Path, data: dict):
+    return parse_spec(data, source=str(folder / "spec.toml"), base_dir=folder)
+
+
 # --- the pieces it adds below apps/ ------------------------------------------------------------
 
 def test_state_sensors_single_stream_unchanged():
@@ -315,7 +500,7 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     spec.write_text('[campaign]\ntrials_per_cell = 2\n[factors]\nturbulence = "light"\n')
     assert main(["campaign", str(spec), "--in-process"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "issue 10" in err
+    assert err.count("\n") == 0 and "factors.turbulence: unknown factor" in err
     assert main(["campaign", "report"]) == 2
     assert "needs the results folder" in capsys.readouterr().err
     assert main(["campaign", str(spec), "--scheduler", "localhost:1"]) == 2

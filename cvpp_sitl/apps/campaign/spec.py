@@ -13,9 +13,11 @@ that trial's own random stream (:func:`trial_rng`), so a trial's inputs and resu
 the spec and its index: not on chunking, worker count or machine.
 
 In the hover scenario, the trials of one batch chunk share the vehicle, the fault, ω0 and the
-noise figures (the batch controller and estimator hold them once for all N vehicles): those
-*group* factors must be fixed or grids there; per-trial factors (initial state, wind) may be
-drawn. In the flight scenarios every trial is its own vehicle and any factor may be drawn.
+noise figures (the batch controller and estimator hold them once for all N vehicles) and the
+turbulence intensity (one W20 for the Dryden kernel): those *group* factors must be fixed or
+grids there; per-trial factors (initial state, wind, gusts, the plant's parameter mismatch: the
+batch plant has a parameter row per vehicle) may be drawn. In the flight scenarios every trial
+is its own vehicle and any factor may be drawn.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from cvpp_sitl.model.params import VehicleParams
+from cvpp_sitl.model.params import TURBULENCE_W20_M_S, VehicleParams
 
 SCENARIOS = ("hover", "square", "mission")
 FLIGHT_SCENARIOS = ("square", "mission")
@@ -74,6 +76,24 @@ FACTORS: tuple[Factor, ...] = (
     Factor("wind_up_m_s", 0.0, "mean wind toward world z Up [m/s]"),
     Factor("gust_std_m_s", 0.0, "gust standard deviation per axis [m/s] (Gauss-Markov)"),
     Factor("gust_time_constant_s", 2.0, "gust correlation time [s]"),
+    # -- the world of issue 10: Dryden turbulence, 1-cosine gusts, sensor suite, mismatch ---------
+    Factor("turbulence_w20_m_s", 0.0, "Dryden turbulence (MIL-F-8785C low altitude) intensity as "
+           "W20, the wind at 20 ft [m/s]: a number, or none | light | moderate | severe",
+           group=True, kind="w20"),
+    Factor("gust_peak_m_s", 0.0, "1-cosine gust along the mean wind (east without one): peak "
+           "[m/s]; 0 = none"),
+    Factor("gust_start_s", 1.0, "1-cosine gust: start [s]"),
+    Factor("gust_duration_s", 1.0, "1-cosine gust: duration [s]"),
+    Factor("sensors", "state", "sensor model: state (the paper's full-state noise, snr_db) | "
+           "avionics (IMU, GPS, baro, mag and the EKF; 'fc' is the same; flights only)",
+           group=True, kind="str", choices=("state", "avionics")),
+    Factor("mismatch_mass_frac", 0.0, "plant mass / nominal − 1 (the onboard model keeps the "
+           "nominal vehicle)"),
+    Factor("mismatch_inertia_frac", 0.0, "plant Ix, Iy, Iz / nominal − 1"),
+    Factor("mismatch_k1_frac", 0.0, "plant k1 (thrust) / nominal − 1"),
+    Factor("mismatch_k2_frac", 0.0, "plant k2 (torque) / nominal − 1"),
+    Factor("mismatch_k3_frac", 0.0, "plant k3 (torque) / nominal − 1"),
+    Factor("mismatch_k4_frac", 0.0, "plant k4 (torque) / nominal − 1"),
     Factor("fault_onset_s", 0.0, "time the propeller sticks [s] (0 = from the start)",
            scenarios=FLIGHT_SCENARIOS),
     # -- factors whose models other issues are adding (refused until they are on main) ---------
@@ -82,22 +102,15 @@ FACTORS: tuple[Factor, ...] = (
     Factor("fault_knowledge", "oracle", "oracle (the paper: the fault is known at once) | detect",
            group=True, kind="str", choices=("oracle",),
            needs="the onboard fault detector of issue 9 (fault_knowledge = 'detect')"),
-    Factor("turbulence", "none", "Dryden turbulence intensity: none | light | moderate | severe",
-           kind="str", choices=("none",), needs="the Dryden turbulence model of issue 10"),
-    Factor("sensors", "state", "sensor model: state (the paper's full-state noise) | fc",
-           group=True, kind="str", choices=("state",),
-           needs="the flight-controller sensor models (IMU, GPS, baro, mag) of issue 10"),
-    Factor("mismatch_mass_frac", 0.0, "plant mass / nominal − 1", group=True,
-           needs="the plant/onboard parameter mismatch of issue 10"),
-    Factor("mismatch_inertia_frac", 0.0, "plant inertia / nominal − 1", group=True,
-           needs="the plant/onboard parameter mismatch of issue 10"),
-    Factor("mismatch_k1_frac", 0.0, "plant k1 / nominal − 1", group=True,
-           needs="the plant/onboard parameter mismatch of issue 10"),
-    Factor("mismatch_k3_frac", 0.0, "plant k3 / nominal − 1", group=True,
-           needs="the plant/onboard parameter mismatch of issue 10"),
-    Factor("mismatch_k4_frac", 0.0, "plant k4 / nominal − 1", group=True,
-           needs="the plant/onboard parameter mismatch of issue 10"),
 )
+#: The mismatch factors and the ModelMismatch fields each scales (factor = 1 + value).
+MISMATCH_FIELDS = {
+    "mismatch_mass_frac": ("mass",),
+    "mismatch_inertia_frac": ("inertia_x", "inertia_y", "inertia_z"),
+    "mismatch_k1_frac": ("k1",), "mismatch_k2_frac": ("k2",), "mismatch_k3_frac": ("k3",),
+    "mismatch_k4_frac": ("k4",),
+}
+SENSOR_ALIASES = {"fc": "avionics"}
 FACTOR_BY_NAME = {f.name: f for f in FACTORS}
 
 #: Metrics per scenario, in column order. ``needs`` as for factors.
@@ -165,6 +178,21 @@ def _check_value(f: Factor, v: Any, where: str) -> Any:
         if not v > 0.0:
             raise SpecError(f"{where}: omega0 must be > 0 rad/s, got {v!r}")
         return v
+    if f.kind == "w20":
+        if isinstance(v, str):
+            key = v.strip().lower()
+            if key == "none":
+                return 0.0
+            if key not in TURBULENCE_W20_M_S:
+                raise SpecError(f"{where}: {f.name} must be W20 in m/s or one of none, "
+                                f"{', '.join(TURBULENCE_W20_M_S)}; got {v!r}")
+            return TURBULENCE_W20_M_S[key]
+        v = _number(v, where)
+        if v < 0.0:
+            raise SpecError(f"{where}: {f.name} must be >= 0 m/s, got {v!r}")
+        return v
+    if f.name == "sensors" and isinstance(v, str):
+        v = SENSOR_ALIASES.get(v.strip().lower(), v)
     if f.kind == "int":
         if isinstance(v, bool) or not isinstance(v, int):
             raise SpecError(f"{where}: {f.name} must be an integer, got {v!r}")
@@ -208,7 +236,7 @@ def parse_factor(f: Factor, raw: Any) -> Fixed | Grid | Draw:
             if not isinstance(args, list) or not args:
                 raise SpecError(f"{where}.choice: expected a non-empty list of values")
             return Draw("choice", tuple(_check_value(f, v, f"{where}.choice") for v in args))
-        if f.kind not in ("float", "omega0"):
+        if f.kind not in ("float", "omega0", "w20"):
             raise SpecError(f"{where}: {key} needs a numeric factor; {f.name} takes a value, a "
                             f"list or {{choice = [...]}}")
         if not isinstance(args, list):
@@ -356,7 +384,8 @@ def _json_dict(obj) -> dict:
 
 def trial_rng(seed: int, trial: int, stream: int = 0) -> np.random.Generator:
     """Trial ``trial``'s own random stream ``stream`` (0: factor draws, 1: sensor noise,
-    2: gusts, 3: the flight's vehicle seed): SeedSequence(seed) spawned by the index."""
+    2: gusts, 3: the flight's vehicle seed, 4: Dryden turbulence): SeedSequence(seed) spawned
+    by the index."""
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(trial, stream)))
 
 
@@ -485,6 +514,12 @@ def parse_spec(data: dict, *, source: str = "<spec>", base_dir: Path | None = No
         value = parse_factor(f, table[f.name])
         if f.needs is not None and _differs_from_today(f, value):
             raise SpecError(f"factors.{f.name}: needs {f.needs}, which is not in this build yet")
+        if scenario == "hover" and f.name == "sensors" and "avionics" in _values(value):
+            raise SpecError(
+                "factors.sensors: 'avionics' cannot fly the hover-recovery batch: its EKF "
+                "calibrates its gyros and levels itself on the ground before take-off, and "
+                "these trials start tumbling in free air; use 'state' (the paper's model, "
+                "snr_db) for hover, 'avionics' in the square and mission scenarios")
         if scenario == "hover" and f.group and isinstance(value, Draw):
             raise SpecError(
                 f"factors.{f.name}: in the hover scenario every trial of a batch chunk shares "
@@ -604,6 +639,19 @@ def _check_factor_ranges(factors: dict, vp: VehicleParams) -> None:
         raise SpecError("factors.gust_time_constant_s: must be > 0")
     if "fault_onset_s" in factors and any(v < 0.0 for v in _values(factors["fault_onset_s"])):
         raise SpecError("factors.fault_onset_s: must be >= 0")
+    for name in MISMATCH_FIELDS:
+        if name in factors and any(v <= -1.0 for v in _values(factors[name])):
+            raise SpecError(f"factors.{name}: must be > -1 (the plant's value is nominal x "
+                            "(1 + it))")
+        if name in factors and isinstance(factors[name], Draw) and \
+                factors[name].dist == "normal":
+            raise SpecError(f"factors.{name}: a normal draw can reach -1 (a massless plant); "
+                            "use uniform or choice")
+    if "gust_start_s" in factors and any(v < 0.0 for v in _values(factors["gust_start_s"])):
+        raise SpecError("factors.gust_start_s: must be >= 0")
+    if "gust_duration_s" in factors and any(
+            v <= 0.0 for v in _values(factors["gust_duration_s"])):
+        raise SpecError("factors.gust_duration_s: must be > 0")
     if any(v < -60.0 for v in _values(factors["snr_db"])):
         raise SpecError("factors.snr_db: must be above -60 dB (or inf)")
 

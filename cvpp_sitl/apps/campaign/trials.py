@@ -11,7 +11,11 @@ air (or ``altitude_m`` above the ground, ground contact on), at the trial's atti
 velocity, the stuck propeller at c, the others at the trim u_F* of eq. (10) (clipped to ±α_sat
 where the cell has no equilibrium), the motor at the controller's ω0 target. They run
 ``duration_s`` through :class:`BatchPlant`, :class:`StateSensors`, :class:`Estimator` and
-:class:`BatchController`, which hold the cell's fault, ω0 and noise figures for all N.
+:class:`BatchController`, which hold the cell's fault, ω0 and noise figures for all N. The
+plant has a parameter row per trial (its mismatch, :func:`plant_vehicle`); the onboard side
+keeps the nominal vehicle. The wind (:class:`BatchWindModel`: mean, Gauss-Markov gusts from
+stream 2, Dryden turbulence from stream 4, a 1-cosine gust) is per trial too. The tilt of the
+criterion is measured from the trim attitude for the trial's mean wind.
 """
 
 from __future__ import annotations
@@ -25,11 +29,18 @@ from cvpp_sitl.control.controller import O_PITCH, O_W0, BatchController
 from cvpp_sitl.control.estimator import Estimator
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
-from cvpp_sitl.model.params import FaultSpec, NoiseParams, SimParams, VehicleParams, WindParams
+from cvpp_sitl.model.params import (
+    FaultSpec,
+    ModelMismatch,
+    NoiseParams,
+    SimParams,
+    VehicleParams,
+    WindParams,
+)
 from cvpp_sitl.model.sensors import StateSensors
 from cvpp_sitl.model.wind_batch import BatchWindModel
 
-from .spec import FACTORS, CampaignSpec, trial_inputs, trial_rng
+from .spec import FACTORS, MISMATCH_FIELDS, CampaignSpec, trial_inputs, trial_rng
 
 #: Input columns kept beside the factors (identity of the row).
 ID_COLUMNS = ("trial", "cell", "rep")
@@ -48,6 +59,13 @@ def cell_vehicle(spec: CampaignSpec, inputs: dict) -> VehicleParams:
     from cvpp_sitl.model.params import replace
 
     return replace(spec.vehicle_params(), servo_cutoff_hz=float(inputs["servo_cutoff_hz"]))
+
+
+def plant_vehicle(vehicle: VehicleParams, inputs: dict) -> VehicleParams:
+    """The simulated vehicle of a trial: ``vehicle`` scaled by its mismatch factors (the
+    onboard side keeps ``vehicle``)."""
+    m = _mismatch(inputs)
+    return vehicle if m.is_nominal else m.apply(vehicle)
 
 
 def trim_pitch_rad(vehicle: VehicleParams, prop: int, c_rad: float,
@@ -137,7 +155,9 @@ def run_hover(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.ndarr
             euler_rad=(r["roll0_rad"], r["pitch0_rad"], r["yaw0_rad"]),
             rates_rad_s=(r["p0_rad_s"], r["q0_rad_s"], r["r0_rad_s"]),
             pitch_rad=alpha0, omega0_rad_s=w0)
-    plant = pl.BatchPlant(states, vehicle, sim)
+    plants = [plant_vehicle(vehicle, r) for r in rows]
+    mismatched = any(p is not vehicle for p in plants)
+    plant = pl.BatchPlant(states, vehicle, sim, vehicles=plants if mismatched else None)
     plant.set_fault(fault)
     sensors = StateSensors(noise, n=n, rngs=[trial_rng(spec.seed, r["trial"], 1) for r in rows])
     est = Estimator(vehicle, noise, n=n, control_hz=h.control_hz)
@@ -148,6 +168,9 @@ def run_hover(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.ndarr
     wind = _hover_wind(spec, rows, sim.dt_s)
     target = np.zeros((n, 3))
     target[:, 2] = z0
+    # the tilt is measured from the trim attitude for the trial's mean wind (the thrust leans
+    # into the drag k_β w|w|, eq. (1) at v = 0), not from the vertical
+    trim_z = _trim_direction(plants, wind.mean_m_s if wind is not None else np.zeros((n, 3)))
     zero = np.zeros((n, 3))
     yaw = np.full(n, math.nan)
     armed = np.ones(n, dtype=np.bool_)
@@ -175,7 +198,8 @@ def run_hover(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.ndarr
         plant.inputs[:, pl.U_OMEGA0_CMD] = out[:, O_W0]
         for _ in range(div):
             if wind is not None:
-                plant.inputs[:, pl.U_WIND] = wind.step()
+                plant.inputs[:, pl.U_WIND] = wind.step(plant.states[:, pl.POS],
+                                                       plant.states[:, pl.VEL])
             plant.step()
         kk = k + 1  # simulated time is now kk / control_hz
         if kk == r_from:
@@ -186,7 +210,7 @@ def run_hover(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.ndarr
             r_abs_sum += r * np.abs(r)
             r_count += 1
         if kk % mdiv == 0 or kk == settle_tick or kk == ticks:
-            ok, dist = _within(plant.states, target, crit)
+            ok, dist = _within(plant.states, target, crit, trim_z)
             max_dev = np.fmax(max_dev, np.where(np.isfinite(dist), dist, np.inf))
             settled_at = np.where(ok, np.where(np.isnan(settled_at), kk / h.control_hz,
                                                settled_at), math.nan)
@@ -195,19 +219,27 @@ def run_hover(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.ndarr
     s = plant.states
     finite = np.all(np.isfinite(s), axis=1)
     crashed = (s[:, pl.CRASHED] > 0.5) | ~finite
-    tilt, rate, dist = _figures(s, target)
-    th = theory(vehicle, fault.prop, fault.angle_rad, w0)
+    tilt, rate, dist = _figures(s, target, trim_z)
+    # the theory of the simulated vehicle (with a mismatch, not the one the controller knows)
+    if mismatched:
+        ths = [theory(p, fault.prop, fault.angle_rad, w0) for p in plants]
+        admissible = np.array([t["admissible"] for t in ths])
+        r_star = np.array([t["r_star_rad_s"] for t in ths])
+    else:
+        th = theory(vehicle, fault.prop, fault.angle_rad, w0)
+        admissible, r_star = np.full(n, th["admissible"]), np.full(n, th["r_star_rad_s"])
     # The yaw moment acting over the window, from the yaw-rate balance of eq. (2) (Ix = Iy or
     # p, q ≈ 0 once recovered): l·u4 + τ_ext = Iz ṙ + kγ r|r|, and the rate at which it would
     # balance the drag, as eq. (12) does for u4*: r_eq = sgn(M) √(|M| / kγ).
+    # (with the simulated vehicle's Iz and kγ: this is a measurement of the plant's moment)
     window_s = max(r_count, 1) / h.control_hz
     kg = vehicle.drag_rotational_n_m_s2
-    moment = (vehicle.inertia_z_kg_m2 * (s[:, 12] - r_start) / window_s
-              + kg * r_abs_sum / max(r_count, 1))
+    iz = np.array([p.inertia_z_kg_m2 for p in plants])
+    moment = iz * (s[:, 12] - r_start) / window_s + kg * r_abs_sum / max(r_count, 1)
     r_eq = np.sign(moment) * np.sqrt(np.abs(moment) / kg) if kg > 0 else np.full(n, np.nan)
     return {
         "omega0_rad_s": np.full(n, w0),
-        "admissible": np.full(n, th["admissible"]),
+        "admissible": admissible,
         "survived": recovered & ok & ~crashed,
         "recovered": recovered & ~crashed,
         "crashed": crashed,
@@ -215,7 +247,7 @@ def run_hover(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.ndarr
         "settle_time_s": settled_at,
         "mean_r_rad_s": r_sum / max(r_count, 1),
         "spin_balance_r_rad_s": r_eq,
-        "r_star_rad_s": np.full(n, th["r_star_rad_s"]),
+        "r_star_rad_s": r_star,
         "final_omega0_rad_s": s[:, pl.OMEGA0].copy(),
         "final_tilt_rad": tilt,
         "final_rate_rad_s": rate,
@@ -223,9 +255,24 @@ def run_hover(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.ndarr
     }
 
 
-def _figures(s: np.ndarray, target: np.ndarray):
+def _trim_direction(plants: list[VehicleParams], mean_wind_m_s: np.ndarray) -> np.ndarray | None:
+    """Unit thrust direction (N, 3) of the trim in each trial's mean wind: m g ẑ − k_β w|w|
+    (eq. (1) at v = 0); None when no trial has a wind (the trim is vertical)."""
+    if not np.any(mean_wind_m_s != 0.0):
+        return None
+    kb = np.array([p.drag_linear_n_s2_m2 for p in plants])[:, None]
+    d = -kb * mean_wind_m_s * np.abs(mean_wind_m_s)
+    d[:, 2] += np.array([p.weight_n for p in plants])
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _figures(s: np.ndarray, target: np.ndarray, trim_z: np.ndarray | None = None):
     q = s[:, pl.QUAT]
-    cos_tilt = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)
+    cos_tilt = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)  # body z · world z
+    if trim_z is not None:  # body z · the trim direction
+        bx = 2.0 * (q[:, 1] * q[:, 3] + q[:, 0] * q[:, 2])
+        by = 2.0 * (q[:, 2] * q[:, 3] - q[:, 0] * q[:, 1])
+        cos_tilt = bx * trim_z[:, 0] + by * trim_z[:, 1] + cos_tilt * trim_z[:, 2]
     tilt = np.arccos(np.clip(cos_tilt, -1.0, 1.0))
     rate = np.maximum(np.abs(s[:, 10]), np.abs(s[:, 11]))
     d = s[:, pl.POS] - target
@@ -233,20 +280,30 @@ def _figures(s: np.ndarray, target: np.ndarray):
     return tilt, rate, dist
 
 
-def _within(s: np.ndarray, target: np.ndarray, crit) -> tuple[np.ndarray, np.ndarray]:
-    tilt, rate, dist = _figures(s, target)
+def _within(s: np.ndarray, target: np.ndarray, crit, trim_z=None):
+    tilt, rate, dist = _figures(s, target, trim_z)
     ok = (tilt < crit.tilt_rad) & (rate < crit.rate_rad_s) & (dist < crit.position_m)
     return ok, dist
 
 
 def _hover_wind(spec: CampaignSpec, rows: list[dict], dt_s: float) -> BatchWindModel | None:
+    """The chunk's wind (None when calm): mean, Gauss-Markov gusts (stream 2), Dryden
+    turbulence (stream 4, one W20 for the chunk: a group factor) and 1-cosine gusts."""
+    def col(name):
+        return np.array([r[name] for r in rows], dtype=float)
+
     mean = np.array([[r["wind_east_m_s"], r["wind_north_m_s"], r["wind_up_m_s"]] for r in rows])
-    std = np.array([r["gust_std_m_s"] for r in rows])
-    if not (np.any(mean != 0.0) or np.any(std > 0.0)):
+    std, peak = col("gust_std_m_s"), col("gust_peak_m_s")
+    w20 = float(rows[0]["turbulence_w20_m_s"])
+    if not (np.any(mean != 0.0) or np.any(std > 0.0) or w20 > 0.0 or np.any(peak != 0.0)):
         return None
-    tau = np.array([r["gust_time_constant_s"] for r in rows])
-    return BatchWindModel(mean, std, tau, dt_s,
-                          [trial_rng(spec.seed, r["trial"], 2) for r in rows])
+    return BatchWindModel(
+        mean, std, col("gust_time_constant_s"), dt_s,
+        [trial_rng(spec.seed, r["trial"], 2) for r in rows],
+        turbulence_w20_m_s=w20,
+        turbulence_rngs=[trial_rng(spec.seed, r["trial"], 4) for r in rows] if w20 > 0 else None,
+        gust_peak_m_s=peak, gust_start_s=col("gust_start_s"),
+        gust_duration_s=col("gust_duration_s"))
 
 
 # --- flights on the scalar SimVehicle ----------------------------------------------------------
@@ -266,9 +323,14 @@ def run_flights(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.nda
     fs = spec.flight
     for r in rows:
         vehicle = cell_vehicle(spec, r)
+        plant = plant_vehicle(vehicle, r)
         wind = WindParams(mean_east_m_s=r["wind_east_m_s"], mean_north_m_s=r["wind_north_m_s"],
                           mean_up_m_s=r["wind_up_m_s"], gust_std_m_s=r["gust_std_m_s"],
-                          gust_time_constant_s=r["gust_time_constant_s"])
+                          gust_time_constant_s=r["gust_time_constant_s"],
+                          turbulence_w20_m_s=float(r["turbulence_w20_m_s"]),
+                          discrete_gust_m_s=float(r["gust_peak_m_s"]),
+                          discrete_gust_s=float(r["gust_duration_s"]),
+                          discrete_gust_start_s=float(r["gust_start_s"]))
         sim = SimParams(control_hz=fs.control_hz, noise=NoiseParams(snr_db=float(r["snr_db"])),
                         wind=wind)
         seed = int(trial_rng(spec.seed, r["trial"], 3).integers(2**62))
@@ -276,11 +338,11 @@ def run_flights(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.nda
         opt = FlightOptions(omega0=r["omega0"], fault=FaultSpec(int(r["prop"]),
                                                                 float(r["c_rad"])),
                             fault_at_s=onset if onset > 0.0 else None, hover_s=fs.hover_s,
-                            max_time_s=fs.max_time_s, seed=seed,
-                            sensors="state")  # the campaign's `sensors` factor: state only
+                            max_time_s=fs.max_time_s, seed=seed, sensors=r["sensors"],
+                            mismatch=_mismatch(r))
         res = fly(mission, vehicle=vehicle, sim=sim, options=opt, gains=gains)
         w0 = float(res.options["omega0_rad_s"])
-        th = theory(vehicle, int(r["prop"]), float(r["c_rad"]), w0)
+        th = theory(plant, int(r["prop"]), float(r["c_rad"]), w0)
         out["omega0_rad_s"].append(w0)
         out["admissible"].append(th["admissible"])
         out["survived"].append(bool(res.mission_complete and not res.crashed))
@@ -293,6 +355,11 @@ def run_flights(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.nda
         out["final_omega0_rad_s"].append(float(res.trace["omega0_rad_s"][-1]))
         out["final_distance_m"].append(_num(res.landing_error_m))
     return {k: np.asarray(v) for k, v in out.items()}
+
+
+def _mismatch(inputs: dict) -> ModelMismatch:
+    return ModelMismatch(**{t: 1.0 + float(inputs.get(name, 0.0))
+                            for name, targets in MISMATCH_FIELDS.items() for t in targets})
 
 
 def _num(v) -> float:
