@@ -195,6 +195,44 @@ def test_local_dask_cluster_gives_identical_rows(tmp_path, reference):
     assert_same_rows(ResultsDir(tmp_path).read(), reference)
 
 
+def test_tasks_the_cluster_drops_end_the_run_cleanly_and_resume(tmp_path, reference):
+    """A scheduler that loses the client (starved of CPU past its timeouts) cancels its tasks:
+    the run stops with ClusterLost (not a crash on the cancelled task's exception), the chunks
+    already written stay, and the same campaign resumes to the same rows."""
+    from distributed import Client, Future, LocalCluster
+
+    from cvpp_sitl.apps.campaign.runner import ClusterLost
+
+    spec = parse_spec(small())
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        def drop_the_rest(a, b):  # after the first chunk, the scheduler forgets everything
+            client.cancel([Future(k, client) for k in list(client.futures)])
+
+        with pytest.raises(ClusterLost, match="dropped the task of trials"):
+            Campaign(spec, tmp_path).run(client=client, progress=False, on_chunk=drop_the_rest)
+    assert 1 <= len(ResultsDir(tmp_path).done()) < 4
+    summary = Campaign(spec, tmp_path).run(in_process=True, progress=False)
+    assert summary["resumed"] and summary["complete"]
+    assert_same_rows(ResultsDir(tmp_path).read(), reference)
+
+
+
+def test_cli_says_how_to_resume_after_the_cluster_dropped_tasks(tmp_path, capsys, monkeypatch):
+    from cvpp_sitl.apps.campaign import runner
+
+    def lost(self, **kwargs):
+        raise runner.ClusterLost("the Dask scheduler dropped the task of trials 5..9")
+
+    monkeypatch.setattr(runner.Campaign, "run", lost)
+    spec = tmp_path / "s.toml"
+    spec.write_text("[campaign]\ntrials_per_cell = 2\n")
+    assert main(["campaign", str(spec), "--out", str(tmp_path / "res")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "dropped the task of trials 5..9" in err
+    assert "run the same command again to resume" in err
+
+
 # --- the hover scenario against the theory -----------------------------------------------------
 
 def test_hover_rows_agree_with_the_theory(reference):

@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
                          f"{args.scheduler!r}")
     from dataclasses import replace
 
-    from cvpp_sitl.apps.campaign.runner import Campaign, nan_to_none
+    from cvpp_sitl.apps.campaign.runner import Campaign, ClusterLost, nan_to_none
     from cvpp_sitl.apps.campaign.spec import load_spec
 
     spec = load_spec(args.spec)
@@ -76,6 +76,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"cvpp-sitl campaign: interrupted with {done} of {spec.trials} trials done in "
               f"{out}; run the same command again to resume", file=sys.stderr)
         return 130
+    except ClusterLost as exc:
+        done = sum(b - a for a, b in campaign.results.done())
+        print(f"cvpp-sitl campaign: {exc}; {done} of {spec.trials} trials done in {out}; run "
+              "the same command again to resume", file=sys.stderr)
+        return 1
     if args.json:
         print(json.dumps(nan_to_none(summary), indent=2))
         return 0

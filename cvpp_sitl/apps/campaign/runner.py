@@ -122,15 +122,21 @@ class Campaign:
             index = {f.key: ab for f, ab in zip(futures, pending, strict=True)}
             for fut, table in as_completed(futures, with_results=True):
                 a, b = index[fut.key]
+                if fut.status == "cancelled" or isinstance(table, BaseException):
+                    # as_completed hands a cancelled task back as its exception: the scheduler
+                    # dropped it (it lost this client, e.g. starved of CPU past its timeouts)
+                    raise ClusterLost(f"the Dask scheduler dropped the task of trials {a}..{b - 1}"
+                                      f" ({type(table).__name__}: it lost this client?)")
                 self._finished(a, b, table, bar, on_chunk)
             return {"workers": n_workers}
         finally:
+            # never let the clean-up hide what happened (a close that times out raises)
             for f in futures:
-                f.cancel()
+                _quietly(f.cancel)
             if own:
-                client.close(timeout=5)
+                _quietly(client.close, timeout=5)
             if cluster is not None:
-                cluster.close(timeout=5)  # after Ctrl-C its workers may be mid-task: no waiting
+                _quietly(cluster.close, timeout=5)  # after Ctrl-C workers may be mid-task
 
     def _check_workers(self, client, scheduler) -> int:
         if scheduler is not None:
@@ -182,6 +188,18 @@ class Campaign:
         if "crashed" in table.column_names:
             out["crashed"] = pc.sum(table.column("crashed")).as_py() or 0
         return out
+
+
+class ClusterLost(RuntimeError):
+    """The cluster dropped tasks mid-run; the finished chunks are saved (resume with the same
+    command)."""
+
+
+def _quietly(fn, *args, **kwargs) -> None:
+    try:
+        fn(*args, **kwargs)
+    except Exception as exc:  # noqa: BLE001 - clean-up after a failure or Ctrl-C
+        logging.getLogger(__name__).debug("clean-up: %s", exc)
 
 
 def _rate(k, n) -> float | None:
