@@ -85,15 +85,15 @@ def test_flags_enum_mirrors_xml():
 
 
 def test_mode_and_result_numbers_are_ardupilot_and_mavlink_ones():
+    # every ArduCopter mode, numbered as ardupilotmega.xml's COPTER_MODE
+    from pymavlink.dialects.v20 import ardupilotmega
+
     assert {m.name: m.value for m in CopterMode} == {
-        "STABILIZE": 0,
-        "AUTO": 3,
-        "GUIDED": 4,
-        "LOITER": 5,
-        "RTL": 6,
-        "LAND": 9,
-        "BRAKE": 17,
+        e.name.removeprefix("COPTER_MODE_"): v
+        for v, e in ardupilotmega.enums["COPTER_MODE"].items()
+        if not e.name.endswith("ENUM_END")
     }
+    assert CopterMode.STABILIZE == 0 and CopterMode.BRAKE == 17 and CopterMode.SMART_RTL == 21
     assert MavResult.UNSUPPORTED == 3 and MavResult.DENIED == 2
     assert MissionResult.INVALID_SEQUENCE == 13 and MissionResult.NO_SPACE == 4
 

@@ -461,6 +461,10 @@ def test_confirmation_retransmission_does_not_execute_twice():
         (1, 4, 6, CopterMode.LAND),  # PX4 AUTO.LAND
         (1, 6, 0, CopterMode.RTL),  # ArduPilot 6 (a PX4 OFFBOARD needs sub mode != 0)
         (1, 3, 0, CopterMode.AUTO),
+        (1, 2, 0, CopterMode.ALT_HOLD),  # every ArduCopter number reaches the commander,
+        (1, 16, 0, CopterMode.POSHOLD),  # which decides (autopilot/modes.py)
+        (1, 14, 0, CopterMode.FLIP),
+        (1, 2, 3, CopterMode.ALT_HOLD),  # PX4 ALTCTL (a sub mode marks PX4)
     ],
 )
 def test_do_set_mode_encodings(p1, p2, p3, mode):
@@ -471,7 +475,8 @@ def test_do_set_mode_encodings(p1, p2, p3, mode):
 
 
 @pytest.mark.parametrize(
-    ("p1", "p2"), [(0, 4), (1, 2), (1, 16), (1, math.nan), (math.inf, 4), (1, 4.5), (300, 4)]
+    ("p1", "p2"),
+    [(0, 4), (1, 8), (1, 29), (1, math.nan), (math.inf, 4), (1, 4.5), (300, 4)],
 )
 def test_do_set_mode_refusals(p1, p2):
     ep, gcs = make()

@@ -1,28 +1,51 @@
-"""Flight modes, arming and the reference the controller flies: the vehicle's decision maker.
+"""Flight modes, arming, pilot input and the reference the controller flies: the decision maker.
 
 The commander turns link commands (``cvpp_sitl.autopilot.commands``) into decisions (a MAV_RESULT
-and an optional sentence for the ground station) and, every control step, into the position
-reference the controller tracks (:class:`cvpp_sitl.autopilot.mission.Setpoint`). It behaves like
-ArduCopter where the MAVLink clients rely on it:
+and an optional sentence for the ground station) and, every reference step, into the reference
+the controller tracks (:class:`cvpp_sitl.autopilot.mission.Setpoint`: a position, or for the
+stick modes a lean and a collective). It behaves like ArduCopter where clients and pilots rely on
+it; which modes it flies and why it refuses the others is :mod:`cvpp_sitl.autopilot.modes`
+(docs/modes.md):
 
-- STABILIZE is the landed default; with no pilot sticks it holds position if ever in the air.
-- GUIDED flies TAKEOFF, position / velocity / yaw targets and DO_REPOSITION; a velocity target
-  that is not refreshed for ``guided_timeout_s`` stops the vehicle.
+- Stick modes (STABILIZE, ACRO, SPORT, ALT_HOLD, LOITER, POSHOLD: :mod:`.pilot`; CIRCLE:
+  :mod:`.circle`) read the pilot's sticks from :class:`~cvpp_sitl.autopilot.rc.RcInput`
+  (RC_CHANNELS_OVERRIDE, MANUAL_CONTROL). Without any pilot input the sticks read centred (the
+  throttle at mid stick, or at the bottom on the ground), so a mode selected from a ground
+  station holds rather than drops.
+- GUIDED flies TAKEOFF, position / velocity / yaw targets, DO_REPOSITION and attitude targets
+  (SET_ATTITUDE_TARGET, also GUIDED_NOGPS); a velocity or attitude target not refreshed for
+  ``guided_timeout_s`` stops the vehicle (levels it).
 - AUTO flies the uploaded mission; on the ground it waits for MAV_CMD_MISSION_START (which also
   switches to AUTO), in the air it starts at once from the current item.
-- LOITER and BRAKE hold the position where they were entered.
-- RTL and LAND run the mission executor on a one-item mission (RETURN_TO_LAUNCH, LAND here), so
-  there is one implementation of climbing, flying home and landing.
-- Arming refuses AUTO, RTL and LAND ("mode not armable", as ArduCopter) and failed pre-arm
-  checks unless forced; disarming in the air needs force. After a LAND/RTL/mission landing the
-  vehicle disarms at once; armed on the ground without taking off it disarms after
-  ``disarm_delay_s`` (DISARM_DELAY).
-- GCS failsafe (``fs_gcs_enable``, off by default as in ArduPilot): no GCS heartbeat for
-  ``fs_gcs_timeout_s`` of simulated time while flying switches to RTL (1) or LAND (5).
+- RTL, LAND and SMART_RTL run the mission executor on a short generated mission (RTL to
+  :meth:`Commander.rtl_target`, LAND here, SMART_RTL the retraced path of :mod:`.smart_rtl` and
+  home), so there is one implementation of climbing, flying legs and landing. BRAKE stops and
+  holds. THROW waits armed with the motor stopped until the vehicle falls (:mod:`.throw`).
+- The heading of AUTO, GUIDED, RTL and SMART_RTL follows :mod:`.yaw` (WP_YAW_BEHAVIOR,
+  MAV_CMD_CONDITION_YAW, MAV_CMD_DO_SET_ROI).
+- Home (HOME_POSITION, RTL's destination, relative altitudes) starts at the frame's origin, moves
+  to where the vehicle arms (as ArduCopter) and to wherever MAV_CMD_DO_SET_HOME puts it, which
+  also keeps it there (locked) until reboot.
+- The flight-mode switch: the FLTMODE_CH channel's position selects FLTMODE1..6 when it changes.
+- With a stuck propeller (:attr:`Commander.stuck_prop`, set by the vehicle from the controller's
+  law in force: onboard knowledge) yaw cannot be controlled: the sticks fly in a pilot frame
+  fixed to the ground (the heading when the fault law took over; simple mode), the yaw stick and
+  the yaw of setpoints are ignored, each said once per fault, and CONDITION_YAW / DO_SET_ROI are
+  refused with the reason.
+- Arming refuses the modes ArduCopter does not arm in and failed pre-arm checks unless forced;
+  disarming in the air needs force. After a LAND/RTL/mission landing the vehicle disarms at once;
+  on the ground without taking off, or landed in a stick mode with the throttle at the bottom, it
+  disarms after ``disarm_delay_s`` (DISARM_DELAY).
+- Failsafes: GCS (``fs_gcs_enable``, off by default as in ArduPilot): no GCS heartbeat for
+  ``fs_gcs_timeout_s`` while flying switches to RTL (1) or LAND (5). Radio (``fs_thr_enable``,
+  FS_THR_ENABLE, on by default as in ArduCopter): pilot input that was present stops (RC_FS_TIMEOUT)
+  or its throttle drops below FS_THR_VALUE; in a stick mode the vehicle acts (RTL, LAND, SMART_RTL,
+  BRAKE as FS_THR_ENABLE says), in an automatic mode it carries on (ArduCopter's FS_OPTIONS
+  "continue in AUTO / GUIDED"), on the ground it disarms.
 
 Pure: time (``now_us``) and the vehicle state (:class:`cvpp_sitl.autopilot.mission.VehicleView`)
-come in as arguments. Frames: the paper's local ENU around home, metres, radians (ψ,
-counter-clockwise).
+come in as arguments. Frames: the paper's local ENU around the frame's origin (the boot home),
+metres, radians (ψ counter-clockwise from East).
 """
 
 from __future__ import annotations
@@ -33,9 +56,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from cvpp_sitl.model.frames import Home
+from cvpp_sitl.model.frames import Home, enu_to_geodetic, heading_deg
 
 from . import commands as lc
+from .circle import CircleConfig, CircleNav
 from .mission import (
     EventKind,
     ExecutorConfig,
@@ -46,15 +70,42 @@ from .mission import (
     Setpoint,
     VehicleView,
 )
+from .modes import MODES, STICK_MODES
+from .pilot import (
+    GROUND_IDLE_DEPTH_M,
+    Acro,
+    AltHold,
+    AltitudeTarget,
+    Loiter,
+    PilotConfig,
+    PilotContext,
+    PosHold,
+    Stabilize,
+    stopping_point,
+)
+from .rc import RcConfig, RcInput, Sticks
+from .smart_rtl import PathRecorder, SmartRtlConfig
+from .throw import ThrowConfig, ThrowMode
 from .vocabulary import CopterMode, Result, Severity
+from .yaw import AutoYaw
+
+__all__ = ["Commander", "CommanderConfig", "Decision", "GROUND_IDLE_DEPTH_M", "ACCEPTED", "DENIED",
+           "FAILED"]
 
 ACCEPTED, DENIED, FAILED = Result.ACCEPTED, Result.DENIED, Result.FAILED
 
-#: How far below the ground the reference sits while armed on the ground without a takeoff, so
-#: that the controller keeps the vehicle pressed down instead of hovering at z = 0 [m].
-GROUND_IDLE_DEPTH_M = 1.0
-#: Modes ArduCopter refuses to arm in.
-_NOT_ARMABLE = frozenset({CopterMode.AUTO, CopterMode.RTL, CopterMode.LAND})
+_MAX_STEP_S = 0.1  # the stick modes integrate at most this much time per update
+_HOME_MAX_DISTANCE_M = 50_000.0  # a home farther from the frame's origin is refused
+# FS_THR_ENABLE actions: the mode to switch to, and the fallback when it cannot be entered.
+_FS_THR_ACTIONS = {
+    1: (CopterMode.RTL, CopterMode.LAND),
+    2: (CopterMode.RTL, CopterMode.LAND),  # continue a mission in AUTO, else RTL
+    3: (CopterMode.LAND, CopterMode.LAND),
+    4: (CopterMode.SMART_RTL, CopterMode.RTL),
+    5: (CopterMode.SMART_RTL, CopterMode.LAND),
+    6: (CopterMode.RTL, CopterMode.LAND),  # AUTO's DO_LAND_START (none here), else RTL
+    7: (CopterMode.BRAKE, CopterMode.LAND),
+}
 
 
 @dataclass(frozen=True)
@@ -62,11 +113,15 @@ class CommanderConfig:
     """Settings of the mode logic (mirrored by parameters of the same meaning)."""
 
     disarm_delay_s: float = 10.0  # DISARM_DELAY: armed on the ground without takeoff; 0 = never
-    guided_timeout_s: float = 3.0  # a GUIDED velocity target expires after this long
+    guided_timeout_s: float = 3.0  # GUID_TIMEOUT: a GUIDED velocity / attitude target expires
     takeoff_speed_m_s: float = 1.0  # GUIDED takeoff climb rate
     fs_gcs_enable: int = 0  # FS_GCS_ENABLE: 0 off, 1 RTL, 5 LAND
     fs_gcs_timeout_s: float = 5.0  # FS_GCS_TIMEOUT
     airborne_altitude_m: float = 0.3  # above this (and off the ground) the vehicle is flying
+    fs_thr_enable: int = 1  # FS_THR_ENABLE: 0 off, 1..7 as ArduCopter (see _FS_THR_ACTIONS)
+    wp_yaw_behavior: int = 2  # WP_YAW_BEHAVIOR: 0 hold, 1 face next wp, 2 ... except RTL, 3 course
+    flight_modes: tuple[int, ...] = (0, 0, 0, 0, 0, 0)  # FLTMODE1..6 (ArduCopter: all STABILIZE)
+    guided_options: int = 0  # GUID_OPTIONS; bit 3: SET_ATTITUDE_TARGET thrust is thrust
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.disarm_delay_s) and self.disarm_delay_s >= 0.0):
@@ -80,6 +135,14 @@ class CommanderConfig:
         if self.fs_gcs_enable not in (0, 1, 5):
             raise ValueError(f"fs_gcs_enable must be 0 (off), 1 (RTL) or 5 (LAND), "
                              f"got {self.fs_gcs_enable!r}")
+        if self.fs_thr_enable not in range(8):
+            raise ValueError(f"fs_thr_enable must be 0..7, got {self.fs_thr_enable!r}")
+        if self.wp_yaw_behavior not in (0, 1, 2, 3):
+            raise ValueError(f"wp_yaw_behavior must be 0..3, got {self.wp_yaw_behavior!r}")
+        if len(self.flight_modes) != 6:
+            raise ValueError("flight_modes needs six entries (FLTMODE1..6)")
+        for m in self.flight_modes:
+            CopterMode(m)  # ValueError for a number that is no ArduCopter mode
 
 
 @dataclass
@@ -102,33 +165,73 @@ class _GuidedTarget:
     speed_z_m_s: float | None = None  # vertical speed (None: WPNAV_SPEED_UP / _DN)
 
 
+@dataclass
+class _AttitudeHold:
+    """The SET_ATTITUDE_TARGET in force (GUIDED, GUIDED_NOGPS) and its altitude target."""
+
+    target: lc.AttitudeTarget | None
+    updated_us: int
+    alt: AltitudeTarget
+    yaw_rad: float | None = None
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
 class Commander:
     """Mode state machine; see the module docstring for the behaviour."""
 
     def __init__(self, home: Home, config: CommanderConfig | None = None,
-                 executor_config: ExecutorConfig | None = None):
-        self.home = home
+                 executor_config: ExecutorConfig | None = None, *,
+                 pilot_config: PilotConfig | None = None, rc_config: RcConfig | None = None,
+                 circle_config: CircleConfig | None = None,
+                 smart_rtl_config: SmartRtlConfig | None = None,
+                 throw_config: ThrowConfig | None = None):
+        #: The frame's origin (the boot home): every ENU position here is around it.
+        self.origin = home
+        self.home_enu_m = np.zeros(3)  # home in that frame
+        self.home_locked = False  # set by DO_SET_HOME: arming no longer moves home
         self.config = config or CommanderConfig()
         #: speeds from the parameters; ``executor_config`` is what flies now (DO_CHANGE_SPEED)
         self.default_executor_config = executor_config or ExecutorConfig()
         self.executor_config = self.default_executor_config
+        self.pilot_config = pilot_config or PilotConfig()
+        self.circle_config = circle_config or CircleConfig()
+        self.throw_config = throw_config or ThrowConfig()
+        self.rc = RcInput(rc_config)
+        self.path = PathRecorder(smart_rtl_config)
         self.armed = False
         self.mode = CopterMode.STABILIZE
-        self.failsafe = False
+        self.gcs_failsafe = False
+        self.radio_failsafe = False
         self.mission: tuple[MissionItem, ...] = ()
         self.mission_seq = 0  # wire seq of the current mission item, 0 = none
         self.mission_finished = False  # the mission ran to its end (MISSION_STATE_COMPLETE)
-        self._executor: MissionExecutor | None = None  # AUTO, RTL and LAND
+        self._executor: MissionExecutor | None = None  # AUTO, RTL, LAND and SMART_RTL
         self._executor_is_mission = False
         self._guided: _GuidedTarget | None = None
+        self._attitude: _AttitudeHold | None = None
         self._hold_enu_m: np.ndarray | None = None
+        self._stick = None  # the stick mode's reference (pilot.py / circle.py)
+        self._throw: ThrowMode | None = None
+        self.autoyaw = AutoYaw(self.config.wp_yaw_behavior, self.pilot_config.yaw_rate_limit_rad_s)
         self._took_off = False  # a takeoff was commanded since arming (or the vehicle flew)
         self._armed_on_ground_since_us: int | None = None
         self._events: list[MissionEvent] = []
         self._texts: list[tuple[int, str]] = []
         self.yaw_rad = 0.0  # the vehicle's heading ψ, kept current by the caller [rad]
+        self.tilt_rad = 0.0  # and its tilt from level [rad] (THROW's uprighting)
+        #: the stuck propeller of the law in force (0: healthy), kept current by the caller
+        self.stuck_prop = 0
+        self._fault_frame_yaw: float | None = None  # the pilot frame while yaw is lost
+        self._said: set[str] = set()  # what was said once for the fault in force
         self.crashed = False  # set by crash(): a wreck does not arm (reboot to start over)
         self._setpoint_warned = False
+        self._no_input_warned = False
+        self._switch_position: int | None = None  # the flight-mode switch position applied
+        self._last_update_us: int | None = None
+        self._last_view: VehicleView | None = None
         # GUIDED position targets are flown by a reference point (the carrot) that moves toward
         # them at the mission speeds, as ArduCopter's guided mode flies at WPNAV_SPEED.
         self._carrot: np.ndarray | None = None
@@ -139,8 +242,37 @@ class Commander:
         return not view.on_ground and view.pos_enu_m[2] > self.config.airborne_altitude_m
 
     @property
+    def failsafe(self) -> bool:
+        """A failsafe is active (GCS or radio): HEARTBEAT system_status CRITICAL."""
+        return self.gcs_failsafe or self.radio_failsafe
+
+    @property
     def mission_active(self) -> bool:
         return self._executor is not None and self._executor_is_mission
+
+    @property
+    def yaw_controllable(self) -> bool:
+        return self.stuck_prop == 0
+
+    @property
+    def home(self) -> Home:
+        """Home as latitude, longitude, altitude AMSL (what HOME_POSITION reports)."""
+        lat, lon, alt = enu_to_geodetic(self.origin, self.home_enu_m)
+        return Home(float(lat), float(lon), float(alt))
+
+    def rtl_target(self) -> np.ndarray:
+        """Where RTL returns to, ENU [m]: home. (The hook for rally points.)"""
+        return self.home_enu_m.copy()
+
+    @property
+    def simple_frame_yaw_rad(self) -> float | None:
+        """The ground-fixed pilot frame's heading while yaw is lost (None: yaw controllable)."""
+        return self._fault_frame_yaw
+
+    def pilot_frame_yaw(self) -> float:
+        """The heading of the frame the sticks and body-relative commands fly in [rad]: the
+        vehicle's heading, or with yaw lost the heading held when the fault law took over."""
+        return self.yaw_rad if self._fault_frame_yaw is None else self._fault_frame_yaw
 
     def pop_events(self) -> list[MissionEvent]:
         """Mission events (item reached, current changed, complete, landed) since last call."""
@@ -155,6 +287,12 @@ class Commander:
     def _say(self, severity: int, text: str) -> None:
         self._texts.append((severity, text))
 
+    def _say_once(self, key: str, severity: int, text: str) -> None:
+        """Say ``text`` once while the current fault lasts (``key`` names what it is about)."""
+        if key not in self._said:
+            self._said.add(key)
+            self._say(severity, text)
+
     # --- commands ----------------------------------------------------------------------------
     def handle(self, cmd: lc.Command, now_us: int, view: VehicleView,
                prearm_failure: str | None = None) -> Decision | None:
@@ -165,6 +303,7 @@ class Commander:
         handler = getattr(self, f"_on_{type(cmd).__name__}", None)
         if handler is None:
             return None
+        self._last_view = view
         return handler(cmd, now_us, view, prearm_failure)
 
     def _on_Arm(self, cmd: lc.Arm, now_us, view, prearm_failure):
@@ -173,13 +312,16 @@ class Commander:
         if self.crashed:
             return Decision(DENIED, "Arm: the vehicle crashed; reboot it first")
         if not cmd.force:
-            if self.mode in _NOT_ARMABLE:
+            if not MODES[self.mode].armable:
                 return Decision(DENIED, f"Arm: Mode not armable ({self.mode.name})")
             if prearm_failure:
                 return Decision(DENIED, f"PreArm: {prearm_failure}")
         self.armed = True
         self._took_off = self.flying(view)
         self._armed_on_ground_since_us = now_us if view.on_ground else None
+        if not self.home_locked:  # ArduCopter: home is where the vehicle arms
+            self.home_enu_m = view.pos_enu_m.copy()
+        self.path.start(view.pos_enu_m)
         self._enter_mode(self.mode, now_us, view)
         self._say(Severity.INFO, "Arming motors")
         return Decision(ACCEPTED)
@@ -193,11 +335,21 @@ class Commander:
         return Decision(ACCEPTED)
 
     def _on_SetMode(self, cmd: lc.SetMode, now_us, view, prearm_failure):
-        mode = CopterMode(cmd.custom_mode)
+        return self._set_mode(CopterMode(cmd.custom_mode), now_us, view)
+
+    def _set_mode(self, mode: CopterMode, now_us: int, view: VehicleView) -> Decision:
+        info = MODES[mode]
+        if info.refusal is not None:
+            return Decision(DENIED, f"{mode.name}: {info.refusal}")
         if mode == self.mode:  # as ArduCopter: the mode in force is not restarted
             return Decision(ACCEPTED)
         if mode == CopterMode.AUTO and not self.mission:
             return Decision(DENIED, "AUTO: no mission uploaded")
+        if mode == CopterMode.SMART_RTL and not (self.armed and self.path.available):
+            why = "arm and fly first" if not self.armed else self.path.failure or "no path"
+            return Decision(DENIED, f"SMART_RTL: no path to retrace ({why})")
+        if mode == CopterMode.THROW and self.armed:
+            return Decision(DENIED, "THROW: disarm first (ArduCopter enters THROW disarmed)")
         self._enter_mode(mode, now_us, view)
         return Decision(ACCEPTED)
 
@@ -209,13 +361,15 @@ class Commander:
         if not (cmd.alt_m > 0.0):
             return Decision(DENIED, f"Takeoff: altitude must be > 0 m, got {cmd.alt_m:g}")
         pos = view.pos_enu_m.copy()
-        pos[2] = max(cmd.alt_m, pos[2]) if self.flying(view) else cmd.alt_m
+        alt = self.home_enu_m[2] + cmd.alt_m  # above home
+        pos[2] = max(alt, pos[2]) if self.flying(view) else alt
+        self._attitude = None
         self._guided = _GuidedTarget(pos, np.zeros(3), None, None, now_us, velocity_only=False,
                                      speed_z_m_s=self.config.takeoff_speed_m_s)
         self._carrot = None  # climb from where the vehicle is
         self._took_off = True
         self._armed_on_ground_since_us = None
-        self._say(Severity.INFO, f"Takeoff to {pos[2]:.1f} m")
+        self._say(Severity.INFO, f"Takeoff to {cmd.alt_m:.1f} m")
         return Decision(ACCEPTED)
 
     def _on_Land(self, cmd, now_us, view, prearm_failure):
@@ -233,7 +387,8 @@ class Commander:
             return Decision(DENIED, "Mission start: arm first")
         if cmd.first:
             self.mission_seq = self._clamp_seq(cmd.first)
-        self.mode = CopterMode.AUTO
+        if self.mode != CopterMode.AUTO:
+            self._enter_mode(CopterMode.AUTO, now_us, view, start_mission=False)
         self._start_mission(now_us)
         return Decision(ACCEPTED)
 
@@ -258,6 +413,11 @@ class Commander:
             if not cmd.change_mode:
                 return Decision(DENIED, "Reposition: switch to GUIDED first")
             self._enter_mode(CopterMode.GUIDED, now_us, view)
+        if cmd.yaw_rad is not None:
+            self._heading_ignored("setpoint", "the heading of targets")
+        else:
+            self.autoyaw.to_default()
+        self._attitude = None
         self._guided = _GuidedTarget(np.array(cmd.pos_enu_m, float), np.zeros(3), cmd.yaw_rad,
                                      None, now_us, velocity_only=False, speed_m_s=cmd.speed_m_s)
         self._took_off = True
@@ -270,6 +430,11 @@ class Commander:
                 self._say(Severity.WARNING,
                           "Setpoint ignored: arm and switch to GUIDED first")
             return Decision(DENIED)
+        if cmd.yaw_rad is not None or cmd.yaw_rate_rad_s is not None:
+            self._heading_ignored("setpoint", "the heading of targets")
+        else:
+            self.autoyaw.to_default()
+        self._attitude = None
         velocity_only = cmd.pos_enu_m is None
         vel = np.zeros(3) if cmd.vel_enu_m_s is None else np.array(cmd.vel_enu_m_s, float)
         prev_pos, prev_yaw = (self._extrapolate(self._guided, now_us) if self._guided is not None
@@ -288,6 +453,62 @@ class Commander:
         self._guided = _GuidedTarget(pos, vel, yaw, yaw_rate, now_us, velocity_only)
         if pos[2] > self.config.airborne_altitude_m or vel[2] > 0.0:
             self._took_off = True
+        return Decision(ACCEPTED)
+
+    def _on_AttitudeTarget(self, cmd: lc.AttitudeTarget, now_us, view, prearm_failure):
+        if self.mode not in (CopterMode.GUIDED, CopterMode.GUIDED_NOGPS) or not self.armed:
+            if not self._setpoint_warned:
+                self._setpoint_warned = True
+                self._say(Severity.WARNING,
+                          "Attitude target ignored: arm and switch to GUIDED or GUIDED_NOGPS")
+            return Decision(DENIED)
+        if cmd.yaw_rad is not None or cmd.yaw_rate_rad_s is not None:
+            self._heading_ignored("setpoint", "the heading of targets")
+        if self._attitude is None:
+            self._attitude = _AttitudeHold(cmd, now_us, AltitudeTarget())
+        else:
+            self._attitude.target, self._attitude.updated_us = cmd, now_us
+        self._guided = None
+        climb = cmd.climb_rate_m_s
+        if (climb is not None and climb > 0.0) or (cmd.thrust_fraction or 0.0) > 0.5:
+            self._took_off = True
+        return Decision(ACCEPTED)
+
+    def _on_RcOverride(self, cmd: lc.RcOverride, now_us, view, prearm_failure):
+        self.rc.override(cmd.channels, now_us)
+        return Decision(ACCEPTED)
+
+    def _on_ManualControl(self, cmd: lc.ManualControl, now_us, view, prearm_failure):
+        self.rc.manual_control(cmd.x, cmd.y, cmd.z, cmd.r, now_us)
+        return Decision(ACCEPTED)
+
+    def _on_ConditionYaw(self, cmd: lc.ConditionYaw, now_us, view, prearm_failure):
+        if not self.yaw_controllable:
+            return Decision(DENIED, f"CONDITION_YAW: propeller {self.stuck_prop} is stuck; the "
+                                    "heading cannot be controlled (the vehicle spins)")
+        self.autoyaw.set_fixed(self.yaw_rad, yaw_rad=cmd.yaw_rad, offset_rad=cmd.offset_rad,
+                               rate_rad_s=cmd.rate_rad_s, direction=cmd.direction)
+        return Decision(ACCEPTED)
+
+    def _on_SetRoi(self, cmd: lc.SetRoi, now_us, view, prearm_failure):
+        if cmd.pos_enu_m is not None and not self.yaw_controllable:
+            return Decision(DENIED, f"DO_SET_ROI: propeller {self.stuck_prop} is stuck; the "
+                                    "vehicle cannot face a point (it spins)")
+        self.autoyaw.set_roi(cmd.pos_enu_m)
+        return Decision(ACCEPTED)
+
+    def _on_SetHome(self, cmd: lc.SetHome, now_us, view, prearm_failure):
+        pos = view.pos_enu_m.copy() if cmd.current else np.array(cmd.pos_enu_m, float)
+        if not np.all(np.isfinite(pos)):
+            return Decision(FAILED, "Home: no valid position")
+        if math.hypot(pos[0], pos[1]) > _HOME_MAX_DISTANCE_M:
+            return Decision(DENIED, f"Home: more than {_HOME_MAX_DISTANCE_M / 1000:g} km from "
+                                    "the origin")
+        self.home_enu_m = pos
+        self.home_locked = True
+        h = self.home
+        self._say(Severity.INFO, f"Home set to {h.lat_deg:.7f}, {h.lon_deg:.7f}, "
+                                 f"{h.alt_amsl_m:.1f} m AMSL")
         return Decision(ACCEPTED)
 
     def _on_MissionUploaded(self, cmd: lc.MissionUploaded, now_us, view, prearm_failure):
@@ -315,39 +536,100 @@ class Commander:
             self._executor.set_current(self.mission_seq, now_us)
         return Decision(ACCEPTED)
 
+    def _heading_ignored(self, key: str, what: str) -> None:
+        if not self.yaw_controllable:
+            self._say_once(key, Severity.WARNING,
+                           f"Ignoring {what}: propeller {self.stuck_prop} is stuck, the heading "
+                           "cannot be controlled")
+
     # --- modes -------------------------------------------------------------------------------
     def _clamp_seq(self, seq: int) -> int:
         first, last = self.mission[0].seq, self.mission[-1].seq
         return min(max(int(seq), first), last)
 
-    def _enter_mode(self, mode: CopterMode, now_us: int, view: VehicleView) -> None:
+    def _enter_mode(self, mode: CopterMode, now_us: int, view: VehicleView, *,
+                    start_mission: bool = True) -> None:
         self.mode = mode
         self._setpoint_warned = False
+        self._no_input_warned = False
         self._carrot = None
         self.executor_config = self.default_executor_config  # DO_CHANGE_SPEED lasts a mode
         self._executor = None
         self._executor_is_mission = False
         self._guided = None
-        self._hold_enu_m = view.pos_enu_m.copy()
+        self._attitude = None
+        self._stick = None
+        self._throw = None
+        self.autoyaw.reset()
+        p = self.pilot_config
+        self._hold_enu_m = (stopping_point(view, p.max_accel_xy_m_s2, p.max_accel_z_m_s2)
+                            if self.flying(view) else view.pos_enu_m.copy())
+        if mode == CopterMode.THROW:
+            self._throw = ThrowMode(self.throw_config)
         if not self.armed:
             return
-        if mode == CopterMode.AUTO and self.flying(view):
+        if mode == CopterMode.AUTO and self.flying(view) and start_mission:
             self._start_mission(now_us)
         elif mode == CopterMode.RTL:
             self._run_items((MissionItem(seq=1, command=mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH),))
         elif mode == CopterMode.LAND:
             self._run_items((MissionItem(seq=1, command=mavlink.MAV_CMD_NAV_LAND),))
+        elif mode == CopterMode.SMART_RTL:
+            self._run_items(self._smart_rtl_items(view))
+        elif mode == CopterMode.GUIDED_NOGPS:
+            self._attitude = _AttitudeHold(None, now_us, AltitudeTarget())
+        elif mode == CopterMode.CIRCLE:
+            self._stick = CircleNav(self.circle_config, p, view, self.pilot_frame_yaw())
+        elif mode in STICK_MODES:
+            self._stick = self._stick_mode(mode, view)
+
+    def _stick_mode(self, mode: CopterMode, view: VehicleView):
+        p = self.pilot_config
+        if mode == CopterMode.STABILIZE:
+            return Stabilize(p)
+        if mode == CopterMode.ACRO:
+            return Acro(p)
+        if mode == CopterMode.SPORT:
+            return Acro(p, sport=True)
+        if mode == CopterMode.ALT_HOLD:
+            return AltHold(p)
+        if mode == CopterMode.LOITER:
+            return Loiter(p, view)
+        if mode == CopterMode.POSHOLD:
+            return PosHold(p, view)
+        raise ValueError(f"{mode.name} is not a stick mode")  # unreachable: STICK_MODES
 
     def _run_items(self, items) -> None:
-        self._executor = MissionExecutor(items, self.home, self.executor_config)
+        self._executor = MissionExecutor(items, self.origin, self.executor_config,
+                                         home_enu_m=self.home_enu_m,
+                                         rtl_target_enu_m=self.rtl_target())
         self._executor_is_mission = False
+
+    def _smart_rtl_items(self, view: VehicleView) -> tuple[MissionItem, ...]:
+        """The retraced path as waypoints (AMSL, so the recorded altitudes are flown), then
+        home at the last point's altitude, then LAND."""
+        radius = self.path.config.accuracy_m
+        points = self.path.return_path(view.pos_enu_m)
+        home = self.home_enu_m.copy()
+        last = points[-1] if points else view.pos_enu_m
+        home[2] = max(float(last[2]), home[2] + self.config.airborne_altitude_m)
+        points = [*points, home]
+        items = []
+        for p in points:
+            lat, lon, alt = enu_to_geodetic(self.origin, p)
+            items.append(MissionItem(seq=len(items) + 1, frame=mavlink.MAV_FRAME_GLOBAL,
+                                     command=mavlink.MAV_CMD_NAV_WAYPOINT, param2=radius,
+                                     x=float(lat), y=float(lon), z=float(alt)))
+        items.append(MissionItem(seq=len(items) + 1, command=mavlink.MAV_CMD_NAV_LAND))
+        return tuple(items)
 
     def _start_mission(self, now_us: int) -> None:
         # A finished mission starts again from its first item (ArduPilot's resume()).
         start = (self.mission[0].seq if self.mission_finished or not self.mission_seq
                  else self.mission_seq)
-        self._executor = MissionExecutor(self.mission, self.home, self.executor_config,
-                                         start_seq=start)
+        self._executor = MissionExecutor(self.mission, self.origin, self.executor_config,
+                                         start_seq=start, home_enu_m=self.home_enu_m,
+                                         rtl_target_enu_m=self.rtl_target())
         self._executor_is_mission = True
         self.mission_finished = False
         self._took_off = True
@@ -364,47 +646,106 @@ class Commander:
         self._executor = None
         self._executor_is_mission = False
         self._guided = None
+        self._attitude = None
         self._armed_on_ground_since_us = None
+        self.path.stop()
+        if self._throw is not None:
+            self._throw = ThrowMode(self.throw_config)
         self._say(Severity.INFO, text)
 
-    # --- every control step ------------------------------------------------------------------
+    # --- every reference step ----------------------------------------------------------------
     def update(self, now_us: int, view: VehicleView,
                last_gcs_heartbeat_us: int | None = None) -> Setpoint | None:
-        """The reference for this control step, or None when disarmed (motor off)."""
+        """The reference for this step, or None when disarmed (motor off)."""
+        dt = (0.02 if self._last_update_us is None
+              else min(max(now_us - self._last_update_us, 0) * 1e-6, _MAX_STEP_S))
+        self._last_update_us = now_us
+        self._last_view = view
+        self._track_fault()
         self._check_gcs_failsafe(now_us, view, last_gcs_heartbeat_us)
+        self._check_radio(now_us, view)
         if not self.armed:
             return None
         if self.flying(view):
             self._took_off = True
-        sp = self._reference(now_us, view)
+            message = self.path.update(view.pos_enu_m)
+            if message:
+                self._say(Severity.WARNING, message)
+        sp = self._reference(now_us, view, dt)
         if sp.landed_request_disarm:
             self._disarm("Landed: disarming")
             return None
-        # Auto-disarm: armed on the ground, never taken off, for DISARM_DELAY (0 = never).
-        if view.on_ground and not self._took_off and self.config.disarm_delay_s > 0.0:
+        if self._throw is not None and self._throw.next_mode is not None:
+            self._throw_done(now_us, view)
+        # Auto-disarm: on the ground for DISARM_DELAY (0 = never) without having taken off, or
+        # landed in a stick mode with the throttle at the bottom (ArduCopter's throttle_zero).
+        if self._idle_on_ground(now_us, view) and self.config.disarm_delay_s > 0.0:
             if self._armed_on_ground_since_us is None:
                 self._armed_on_ground_since_us = now_us
             elif now_us - self._armed_on_ground_since_us >= self.config.disarm_delay_s * 1e6:
-                self._disarm("Disarming: no takeoff")
+                self._disarm("Disarming: no takeoff" if not self._took_off
+                             else "Disarming: landed")
                 return None
         else:
             self._armed_on_ground_since_us = None
         return sp
 
-    def _reference(self, now_us: int, view: VehicleView) -> Setpoint:
+    def _idle_on_ground(self, now_us: int, view: VehicleView) -> bool:
+        if not view.on_ground or self.mode == CopterMode.THROW:
+            return False
+        if not self._took_off:
+            return True
+        if self.mode in STICK_MODES or self.mode == CopterMode.CIRCLE:
+            thr = self.rc.throttle_pwm(now_us)
+            return thr is None or self.rc.config.cal(self.rc.config.throttle_channel).range(
+                thr) == 0.0
+        return False
+
+    def _context(self, now_us: int, view: VehicleView, dt: float) -> PilotContext:
+        sticks = self.rc.sticks(now_us)
+        if sticks is None:
+            # No pilot: centred sticks, the throttle at mid stick (hold), or at the bottom on
+            # the ground (the vehicle does not lift off by itself).
+            sticks = Sticks(throttle=0.0 if view.on_ground else 0.5)
+            if self.flying(view) and not self._no_input_warned:
+                self._no_input_warned = True
+                self._say(Severity.NOTICE, f"{self.mode.name}: no pilot input; sticks centred")
+        elif sticks.yaw_right != 0.0 and not self.yaw_controllable:
+            self._say_once("yaw_stick", Severity.WARNING,
+                           f"Yaw stick ignored: propeller {self.stuck_prop} is stuck, the "
+                           "heading cannot be controlled")
+        return PilotContext(now_us, dt, view, sticks, self.yaw_rad, self.pilot_frame_yaw(),
+                            self.yaw_controllable)
+
+    def _reference(self, now_us: int, view: VehicleView, dt: float) -> Setpoint:
+        mode = self.mode
         if self._executor is not None:
             sp = self._executor.update(now_us, view)
             for event in self._executor.pop_events():
+                if event.kind == EventKind.CURRENT_CHANGED:
+                    self.autoyaw.new_waypoint()
                 if self._executor_is_mission:
                     self._events.append(event)
                     if event.kind == EventKind.MISSION_COMPLETE:
                         self.mission_finished = True
             if self._executor_is_mission and self._executor.current_seq is not None:
                 self.mission_seq = self._executor.current_seq
+            if MODES[mode].auto_yaw:
+                rtl = (mode in (CopterMode.RTL, CopterMode.SMART_RTL)
+                       or self._executor.current_command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+                yaw = self.autoyaw.update(dt, view.pos_enu_m, view.vel_enu_m_s,
+                                          self._executor.target_enu_m, rtl)
+                sp = replace(sp, yaw_rad=yaw)
             return sp
-        if self.mode == CopterMode.GUIDED and self._guided is not None:
-            return self._guided_reference(now_us, view)
-        if self.mode == CopterMode.AUTO or not self._took_off:
+        if mode in (CopterMode.GUIDED, CopterMode.GUIDED_NOGPS) and self._attitude is not None:
+            return self._attitude_reference(now_us, view, dt)
+        if mode == CopterMode.GUIDED and self._guided is not None:
+            return self._guided_reference(now_us, view, dt)
+        if self._stick is not None:
+            return self._stick.update(self._context(now_us, view, dt))
+        if self._throw is not None:
+            return self._throw.update(now_us, view, dt, self.tilt_rad)
+        if mode == CopterMode.AUTO or not self._took_off:
             return self._ground_idle(view)  # AUTO on the ground waits for MISSION_START
         hold = self._hold_enu_m if self._hold_enu_m is not None else view.pos_enu_m
         return Setpoint(hold.copy(), np.zeros(3), None, Phase.LOITER, None)
@@ -413,6 +754,15 @@ class Commander:
         pos = view.pos_enu_m.copy()
         pos[2] = -GROUND_IDLE_DEPTH_M
         return Setpoint(pos, np.zeros(3), None, Phase.IDLE, None)
+
+    def _throw_done(self, now_us: int, view: VehicleView) -> None:
+        mode = self._throw.next_mode
+        self._throw.next_mode = None
+        if mode == CopterMode.THROW:
+            return  # THROW_NEXTMODE 18: stay in THROW, holding
+        decision = self._set_mode(mode, now_us, view)
+        if decision.result != ACCEPTED:
+            self._say(Severity.WARNING, f"Throw: {decision.text}; holding")
 
     def _extrapolate(self, g: _GuidedTarget, now_us: int) -> tuple[np.ndarray, float | None]:
         """Where a GUIDED target's reference is at ``now_us``: position moved along a velocity
@@ -424,7 +774,7 @@ class Commander:
             yaw = (self.yaw_rad if yaw is None else yaw) + g.yaw_rate_rad_s * dt_s
         return pos, yaw
 
-    def _guided_reference(self, now_us: int, view: VehicleView) -> Setpoint:
+    def _guided_reference(self, now_us: int, view: VehicleView, dt: float) -> Setpoint:
         g = self._guided
         if (g.velocity_only and np.any(g.vel_enu_m_s)
                 and now_us - g.updated_us > self.config.guided_timeout_s * 1e6):
@@ -437,12 +787,56 @@ class Commander:
         if g.yaw_rate_rad_s is not None and g.yaw_rad is None:
             g.yaw_rad = self.yaw_rad  # integrate from the heading the target was given at
         pos, yaw = self._extrapolate(g, now_us)
+        if yaw is None and g.yaw_rate_rad_s is None:  # no heading given: auto-yaw
+            yaw = self.autoyaw.update(dt, view.pos_enu_m, view.vel_enu_m_s,
+                                      None if g.velocity_only else g.pos_enu_m)
         climbing = view.on_ground or pos[2] > view.pos_enu_m[2] + 0.5
         phase = Phase.TAKEOFF if climbing else Phase.WAYPOINT
         if g.velocity_only:
             return Setpoint(np.array(pos, float), g.vel_enu_m_s.copy(), yaw, phase, None)
         ref, vel = self._advance_carrot(g, now_us, view)
         return Setpoint(ref, vel, yaw, phase, None)
+
+    def _attitude_reference(self, now_us: int, view: VehicleView, dt: float) -> Setpoint:
+        """SET_ATTITUDE_TARGET flown: the lean and a climb rate (or the collective); level and
+        holding the altitude without a target or once it is older than ``guided_timeout_s``."""
+        a = self._attitude
+        t = a.target
+        if t is not None and now_us - a.updated_us > self.config.guided_timeout_s * 1e6:
+            self._say(Severity.WARNING, "GUIDED: attitude target timed out; levelling")
+            a.target = t = None
+        lean = np.zeros(2) if t is None else np.array(t.lean_enu_rad, float)
+        n = float(np.linalg.norm(lean))
+        limit = self.pilot_config.angle_max_rad
+        if n > limit:
+            lean *= limit / n
+        thrust = None
+        if t is not None and t.thrust_fraction is not None:
+            ttw = self.pilot_config.max_thrust_to_weight
+            thrust = min(max(t.thrust_fraction, 0.0), 1.0) * ttw
+            z, vz = float(view.pos_enu_m[2]), 0.0
+            if view.on_ground and thrust <= 1.0:
+                lean[:] = 0.0
+        else:
+            climb = 0.0 if t is None or t.climb_rate_m_s is None else t.climb_rate_m_s
+            p = self.pilot_config
+            climb = min(max(climb, -p.descent_max_m_s), p.climb_max_m_s)
+            z, vz, landed = a.alt.update(PilotContext(now_us, dt, view, Sticks(), self.yaw_rad,
+                                                      self.pilot_frame_yaw(),
+                                                      self.yaw_controllable), climb)
+            if landed:
+                lean[:] = 0.0
+        if not self.yaw_controllable or t is None:
+            yaw = a.yaw_rad
+        elif t.yaw_rad is not None:
+            yaw = a.yaw_rad = t.yaw_rad
+        else:
+            base = self.yaw_rad if a.yaw_rad is None else a.yaw_rad
+            yaw = a.yaw_rad = _wrap(base + (t.yaw_rate_rad_s or 0.0) * dt)
+        pos = view.pos_enu_m.copy()
+        pos[2] = z
+        return Setpoint(pos, np.array([0.0, 0.0, vz]), yaw, Phase.PILOT, None,
+                        lean_enu_rad=lean, thrust_to_weight=thrust)
 
     def _advance_carrot(self, g: _GuidedTarget, now_us: int, view: VehicleView):
         """Move the reference point toward a position target at the target's (or the mission)
@@ -468,13 +862,70 @@ class Commander:
             vel[2] = np.sign(delta[2]) * v_z
         return self._carrot.copy(), vel
 
+    # --- the fault, the pilot's radio and the ground station ----------------------------------
+    def _track_fault(self) -> None:
+        """Freeze the pilot frame when the yaw is lost (simple mode) and say so once."""
+        if not self.yaw_controllable and self._fault_frame_yaw is None:
+            self._fault_frame_yaw = self.yaw_rad
+            self._said.clear()
+            self._say(Severity.WARNING,
+                      f"Yaw lost (propeller {self.stuck_prop} stuck): sticks now fly fixed to "
+                      f"the ground, forward = heading {heading_deg(self.yaw_rad):03.0f} deg")
+        elif self.yaw_controllable and self._fault_frame_yaw is not None:
+            self._fault_frame_yaw = None
+            self._said.clear()
+            self._say(Severity.INFO, "Yaw control back: sticks fly relative to the heading")
+
+    def _check_radio(self, now_us: int, view: VehicleView) -> None:
+        """The flight-mode switch and the radio failsafe."""
+        rc = self.rc
+        position = rc.mode_switch(now_us)
+        if (position is not None and position != self._switch_position
+                and not self.radio_failsafe):
+            self._switch_position = position
+            mode = CopterMode(self.config.flight_modes[position - 1])
+            decision = self._set_mode(mode, now_us, view)
+            if decision.result == ACCEPTED:
+                self._say(Severity.INFO, f"Mode switch position {position}: {mode.name}")
+            else:
+                self._say(Severity.WARNING, f"Mode switch position {position}: {decision.text}")
+        if not self.config.fs_thr_enable or not rc.ever_present:
+            if self.radio_failsafe:
+                self.radio_failsafe = False
+            return
+        thr = rc.throttle_pwm(now_us)
+        low = thr is not None and thr < rc.config.fs_throttle_pwm
+        lost = low or not rc.present(now_us)
+        if lost and not self.radio_failsafe:
+            self.radio_failsafe = True
+            self._radio_failsafe_action(now_us, view, "throttle low" if low else "no input")
+        elif not lost and self.radio_failsafe:
+            self.radio_failsafe = False
+            self._say(Severity.INFO, "Radio failsafe cleared")
+
+    def _radio_failsafe_action(self, now_us: int, view: VehicleView, why: str) -> None:
+        if not self.armed:
+            self._say(Severity.WARNING, f"Radio failsafe ({why})")
+            return
+        if not self.flying(view) and self.mode != CopterMode.THROW:
+            self._disarm(f"Radio failsafe ({why}): disarming")
+            return
+        if self.mode not in STICK_MODES and self.mode != CopterMode.CIRCLE:
+            self._say(Severity.WARNING, f"Radio failsafe ({why}): continuing in {self.mode.name}")
+            return
+        first, fallback = _FS_THR_ACTIONS[self.config.fs_thr_enable]
+        for mode in (first, fallback):
+            if self._set_mode(mode, now_us, view).result == ACCEPTED:
+                self._say(Severity.CRITICAL, f"Radio failsafe ({why}): {mode.name}")
+                return
+
     def _check_gcs_failsafe(self, now_us: int, view: VehicleView,
                             last_gcs_heartbeat_us: int | None) -> None:
         if not self.config.fs_gcs_enable or last_gcs_heartbeat_us is None:
             return
         lost = now_us - last_gcs_heartbeat_us > self.config.fs_gcs_timeout_s * 1e6
-        if lost and not self.failsafe:
-            self.failsafe = True
+        if lost and not self.gcs_failsafe:
+            self.gcs_failsafe = True
             if self.armed and self.flying(view) and self.mode not in (CopterMode.RTL,
                                                                       CopterMode.LAND):
                 mode = CopterMode.RTL if self.config.fs_gcs_enable == 1 else CopterMode.LAND
@@ -482,6 +933,6 @@ class Commander:
                 self._enter_mode(mode, now_us, view)
             else:
                 self._say(Severity.CRITICAL, "GCS failsafe")
-        elif not lost and self.failsafe:
-            self.failsafe = False
+        elif not lost and self.gcs_failsafe:
+            self.gcs_failsafe = False
             self._say(Severity.INFO, "GCS failsafe cleared")

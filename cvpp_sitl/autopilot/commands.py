@@ -47,6 +47,12 @@ __all__ = [
     "StorageAction",
     "ParamStorage",
     "Reboot",
+    "RcOverride",
+    "ManualControl",
+    "ConditionYaw",
+    "SetRoi",
+    "SetHome",
+    "AttitudeTarget",
 ]
 
 
@@ -263,3 +269,88 @@ class Reboot(Command):
     """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN param1 = 1 (reboot the autopilot)."""
 
     needs_completion: ClassVar[bool] = True
+
+
+# --- pilot input, heading and home (issue 12) ----------------------------------------------
+
+
+@dataclass(frozen=True)
+class RcOverride(Command):
+    """RC_CHANNELS_OVERRIDE, decoded: per channel 1..18 None (ignore), 0 (release) or PWM [us]."""
+
+    channels: tuple[int | None, ...]
+
+
+@dataclass(frozen=True)
+class ManualControl(Command):
+    """MANUAL_CONTROL: x forward, y right, r clockwise in -1000..1000, z throttle 0..1000.
+
+    None marks an axis the sender does not use (INT16_MAX on the wire). ``buttons`` is kept for
+    the log; the vehicle has no button functions.
+    """
+
+    x: int | None
+    y: int | None
+    z: int | None
+    r: int | None
+    buttons: int = 0
+
+
+@dataclass(frozen=True)
+class ConditionYaw(Command):
+    """MAV_CMD_CONDITION_YAW in the paper frame (psi counter-clockwise from East).
+
+    Absolute: ``yaw_rad`` is the target psi and ``direction`` +1 turns counter-clockwise (psi
+    increasing), -1 clockwise, 0 the shortest way. Relative: ``offset_rad`` is added to the
+    current heading target. ``rate_rad_s`` None = the default turn rate.
+    """
+
+    needs_completion: ClassVar[bool] = True
+    yaw_rad: float | None = None
+    offset_rad: float | None = None
+    rate_rad_s: float | None = None
+    direction: int = 0
+
+
+@dataclass(frozen=True)
+class SetRoi(Command):
+    """MAV_CMD_DO_SET_ROI(_LOCATION) / _NONE: face ``pos_enu_m`` [m], or None to stop."""
+
+    needs_completion: ClassVar[bool] = True
+    pos_enu_m: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class SetHome(Command):
+    """MAV_CMD_DO_SET_HOME: ``current`` (param1 = 1) or the given point.
+
+    ``lat_deg``/``lon_deg``/``alt_amsl_m`` the new home as sent (ignored when ``current``);
+    ``pos_enu_m`` the same point in the local frame (around the frame's origin).
+    """
+
+    needs_completion: ClassVar[bool] = True
+    current: bool = True
+    lat_deg: float = 0.0
+    lon_deg: float = 0.0
+    alt_amsl_m: float = 0.0
+    pos_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class AttitudeTarget(Command):
+    """SET_ATTITUDE_TARGET (GUIDED, GUIDED_NOGPS), decoded into the paper frame.
+
+    ``lean_enu_rad`` the world-frame lean of the thrust axis toward East and North [rad] (from
+    the target quaternion's tilt), ``yaw_rad`` psi of the target quaternion (None: body yaw rate
+    ``yaw_rate_rad_s`` instead, or neither: hold). Exactly one of ``climb_rate_m_s`` (the thrust
+    field as ArduCopter reads it by default: 0.5 = hold, 0 / 1 = full descent / climb speed) and
+    ``thrust_fraction`` (GUID_OPTIONS bit 3: the thrust field as the collective, 0..1 of the
+    maximum) is given. The lean is what the target attitude does to the thrust axis on the
+    ground, so it keeps its meaning when the heading cannot follow (a stuck propeller).
+    """
+
+    lean_enu_rad: tuple[float, float]
+    yaw_rad: float | None = None
+    yaw_rate_rad_s: float | None = None
+    climb_rate_m_s: float | None = None
+    thrust_fraction: float | None = None

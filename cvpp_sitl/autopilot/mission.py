@@ -541,15 +541,23 @@ class Phase(StrEnum):
     LAND = "land"
     RTL = "rtl"
     IDLE = "idle"
+    PILOT = "pilot"  # a stick mode: the pilot flies it
+    CIRCLE = "circle"
 
 
 @dataclass(frozen=True)
 class Setpoint:
-    """Reference for the position controller, local ENU around home.
+    """Reference for the controller, local ENU around the frame's origin (home at boot).
 
-    ``yaw_rad`` is None: the mission leaves the heading to the controller (ArduCopter ignores the
-    yaw params of these items too, and a vehicle with a stuck propeller cannot hold a heading).
-    ``landed_request_disarm`` is True once a LAND or RTL has ended on the ground.
+    ``yaw_rad`` None holds the heading (the executor leaves it to the commander's auto-yaw; a
+    vehicle with a stuck propeller cannot hold one anyway). ``landed_request_disarm`` is True
+    once a LAND or RTL has ended on the ground.
+
+    The stick modes fly an axis by something other than position: ``lean_enu_rad`` (2,) [rad]
+    replaces the horizontal position by the lean of the thrust axis toward East and North,
+    ``thrust_to_weight`` replaces the altitude by the collective as a multiple of the weight
+    (controller REF_LEAN / REF_THRUST). ``motors_stopped``: armed, but the motor must not turn
+    (THROW before the throw).
     """
 
     pos_enu_m: np.ndarray  # (3,) [m]
@@ -558,6 +566,9 @@ class Setpoint:
     phase: Phase
     seq: int | None  # the item being flown, None when the mission is complete
     landed_request_disarm: bool = False
+    lean_enu_rad: np.ndarray | None = None
+    thrust_to_weight: float | None = None
+    motors_stopped: bool = False
 
 
 class EventKind(StrEnum):
@@ -803,6 +814,8 @@ class MissionExecutor:
         config: ExecutorConfig | None = None,
         *,
         start_seq: int | None = None,
+        home_enu_m=None,
+        rtl_target_enu_m=None,
     ) -> None:
         self.items: tuple[MissionItem, ...] = tuple(items)
         if self.items and self.items[0].seq == 0:
@@ -816,6 +829,11 @@ class MissionExecutor:
                     f"mission items must have consecutive seq, got {a.seq} then {b.seq}"
                 )
         self.home = home
+        #: Home in the frame around ``home`` (DO_SET_HOME moves it away from the origin): the
+        #: reference of relative altitudes; RTL flies to ``rtl_target_enu_m`` (home by default).
+        self.home_enu_m = np.zeros(3) if home_enu_m is None else _vec3("home_enu_m", home_enu_m)
+        self.rtl_target_enu_m = (self.home_enu_m.copy() if rtl_target_enu_m is None
+                                 else _vec3("rtl_target_enu_m", rtl_target_enu_m))
         self.config = config or ExecutorConfig()
         self._speeds = {
             "cruise": self.config.cruise_speed_m_s,
@@ -846,6 +864,20 @@ class MissionExecutor:
     @property
     def finished(self) -> bool:
         return self._complete
+
+    @property
+    def target_enu_m(self) -> np.ndarray | None:
+        """Where the leg being flown ends (None while holding, descending or done): what
+        auto-yaw's "face the next waypoint" faces."""
+        if self._complete or self._stages is None or self._stage_index >= len(self._stages):
+            return None
+        stage = self._stages[self._stage_index]
+        return stage.target_enu_m.copy() if isinstance(stage, _Move) else None
+
+    @property
+    def current_command(self) -> int | None:
+        """MAV_CMD of the item being flown (None when complete)."""
+        return None if self._complete else self.items[self._index].command
 
     @property
     def cruise_speed_m_s(self) -> float:
@@ -973,53 +1005,59 @@ class MissionExecutor:
         if item.command == mavlink.MAV_CMD_NAV_WAYPOINT and _param_or(item.param2, 0.0) > 0.0:
             radius = item.param2
         hold_us = round(max(0.0, _param_or(item.param1, 0.0)) * 1e6)
+        hz = float(self.home_enu_m[2])
         cmd = item.command
         if cmd == mavlink.MAV_CMD_DO_CHANGE_SPEED:
             self.change_speed(int(_param_or(item.param1, _SPEED_TYPE_GROUNDSPEED)), item.param2)
             return [], []
         if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
-            target = np.array([ref[0], ref[1], _altitude_above_home(item, self.home)])
+            target = np.array([ref[0], ref[1], _altitude_above_home(item, self.home, hz)])
             if view.pos_enu_m[2] >= target[2] - radius:
                 return [], []  # already there: completes at once, as in ArduCopter
             return [_Move(target, Phase.TAKEOFF, radius, vertical_check=True)], []
         if cmd == mavlink.MAV_CMD_NAV_WAYPOINT:
-            target = _item_position_enu(item, self.home, ref)
+            target = _item_position_enu(item, self.home, ref, hz)
             return [_Move(target, Phase.WAYPOINT, radius)], [_Hold(hold_us, Phase.WAYPOINT)]
         if cmd == mavlink.MAV_CMD_NAV_LOITER_TIME:
-            target = _item_position_enu(item, self.home, ref)
+            target = _item_position_enu(item, self.home, ref, hz)
             return [_Move(target, Phase.LOITER, radius)], [_Hold(hold_us, Phase.LOITER)]
         if cmd == mavlink.MAV_CMD_NAV_LOITER_UNLIM:
-            target = _item_position_enu(item, self.home, ref)
+            target = _item_position_enu(item, self.home, ref, hz)
             return [_Move(target, Phase.LOITER, radius)], [_Hold(None, Phase.LOITER)]
         if cmd == mavlink.MAV_CMD_NAV_LAND:
             stages = []
             if item.x != 0.0 or item.y != 0.0:
-                xy = _item_position_enu(item, self.home, ref)[:2]
+                xy = _item_position_enu(item, self.home, ref, hz)[:2]
                 if math.hypot(*(xy - ref[:2])) > 1e-6:
                     stages.append(_Move(np.array([xy[0], xy[1], ref[2]]), Phase.LAND, radius))
             return [*stages, _Descend()], []
         if cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            z = max(ref[2], cfg.rtl_altitude_m)
+            target = self.rtl_target_enu_m
+            z = max(ref[2], hz + cfg.rtl_altitude_m)
             stages = []
             if z > ref[2] + 1e-6:
                 stages.append(_Move(np.array([ref[0], ref[1], z]), Phase.RTL, radius))
-            stages.append(_Move(np.array([0.0, 0.0, z]), Phase.RTL, radius))
+            stages.append(_Move(np.array([target[0], target[1], z]), Phase.RTL, radius))
             return [*stages, _Descend()], []
         raise ValueError(f"{item.command_name} cannot be executed")  # unreachable: validated
 
 
-def _altitude_above_home(item: MissionItem, home: Home) -> float:
-    """The item's altitude as height above home [m]."""
-    return item.z if item.frame in _RELATIVE_ALT_FRAMES else item.z - home.alt_amsl_m
+def _altitude_above_home(item: MissionItem, home: Home, home_z_m: float = 0.0) -> float:
+    """The item's altitude as the ENU z [m] of the frame whose origin is ``home``: above home
+    (ENU ``home_z_m``, moved by DO_SET_HOME) in the relative frames, AMSL otherwise."""
+    if item.frame in _RELATIVE_ALT_FRAMES:
+        return home_z_m + item.z
+    return item.z - home.alt_amsl_m
 
 
-def _item_position_enu(item: MissionItem, home: Home, fallback_enu_m: np.ndarray) -> np.ndarray:
+def _item_position_enu(item: MissionItem, home: Home, fallback_enu_m: np.ndarray,
+                       home_z_m: float = 0.0) -> np.ndarray:
     """ENU position [m] of a positional item; lat = lon = 0 and alt = 0 take the fallback's."""
     if item.x == 0.0 and item.y == 0.0:
         pos = fallback_enu_m.copy()
-        pos[2] = _altitude_above_home(item, home)
+        pos[2] = _altitude_above_home(item, home, home_z_m)
     else:
-        alt_amsl = home.alt_amsl_m + _altitude_above_home(item, home)
+        alt_amsl = home.alt_amsl_m + _altitude_above_home(item, home, home_z_m)
         pos = geodetic_to_enu(home, item.x, item.y, alt_amsl)
     if item.z == 0.0 and item.command != mavlink.MAV_CMD_NAV_LAND:
         pos[2] = fallback_enu_m[2]

@@ -143,6 +143,109 @@ VEHICLE_PARAM_FIELDS: tuple[tuple[str, str], ...] = (
 
 _R, _I = ParamType.REAL32, ParamType.INT32
 
+# ArduCopter's flight-mode numbers (FLTMODE1..6, THROW_NEXTMODE); autopilot.vocabulary owns them.
+_MODE_NUMBERS = (0, 1, 2, 3, 4, 5, 6, 7, 9, 11, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24,
+                 25, 26, 27, 28)
+_RC_DEFAULT_DZ = {1: 20, 2: 20, 3: 30, 4: 20}  # ArduCopter's default dead zones
+
+
+def _rc_channel_params(n: int) -> tuple[ParamDef, ...]:
+    return (
+        ParamDef(f"RC{n}_MIN", _I, 1100, 800, 2200, "PWM", f"RC channel {n} minimum PWM"),
+        ParamDef(f"RC{n}_MAX", _I, 1900, 800, 2200, "PWM", f"RC channel {n} maximum PWM"),
+        ParamDef(f"RC{n}_TRIM", _I, 1500, 800, 2200, "PWM",
+                 f"RC channel {n} trim (centre) PWM"),
+        ParamDef(f"RC{n}_REVERSED", _I, 0, 0, 1, "", f"RC channel {n} reversed: 1 = yes"),
+        ParamDef(f"RC{n}_DZ", _I, _RC_DEFAULT_DZ.get(n, 0), 0, 200, "PWM",
+                 f"RC channel {n} dead zone around the trim (throttle: above the minimum)"),
+    )
+
+
+PILOT_PARAMS: tuple[ParamDef, ...] = (
+    ParamDef("FS_THR_ENABLE", _I, 1, 0, 7, "",
+             "Radio failsafe when pilot input that was present stops or its throttle falls "
+             "below FS_THR_VALUE, in a stick mode: 0 off, 1 RTL, 2 continue AUTO else RTL, 3 "
+             "LAND, 4 SMART_RTL else RTL, 5 SMART_RTL else LAND, 6 RTL, 7 BRAKE else LAND"),
+    ParamDef("FS_THR_VALUE", _I, 975, 910, 1100, "PWM",
+             "Throttle PWM below which the radio failsafe triggers"),
+    ParamDef("RC_OVERRIDE_TIME", _R, 3.0, -1.0, 120.0, "s",
+             "How long an RC override (RC_CHANNELS_OVERRIDE, MANUAL_CONTROL) holds a channel; "
+             "-1 never expires, 0 ignores overrides"),
+    ParamDef("RC_FS_TIMEOUT", _R, 1.0, 0.5, 10.0, "s",
+             "Pilot input counts as lost after this long without an RC frame"),
+    ParamDef("RCMAP_ROLL", _I, 1, 1, 16, "", "RC channel of the roll stick"),
+    ParamDef("RCMAP_PITCH", _I, 2, 1, 16, "", "RC channel of the pitch stick"),
+    ParamDef("RCMAP_THROTTLE", _I, 3, 1, 16, "", "RC channel of the throttle stick"),
+    ParamDef("RCMAP_YAW", _I, 4, 1, 16, "", "RC channel of the yaw stick"),
+    *(d for n in range(1, 17) for d in _rc_channel_params(n)),
+    ParamDef("FLTMODE_CH", _I, 5, 0, 16, "",
+             "RC channel of the flight-mode switch; 0 = none"),
+    *(ParamDef(f"FLTMODE{i}", _I, 0, 0, 28, "",
+               f"Flight mode of switch position {i} (ArduCopter mode number)",
+               choices=_MODE_NUMBERS) for i in range(1, 7)),
+    ParamDef("ANGLE_MAX", _I, 3000, 1000, 8000, "cdeg",
+             "Largest lean angle of the stick modes (the controller holds 57 deg at most)"),
+    ParamDef("PILOT_Y_RATE", _R, 202.5, 1.0, 360.0, "deg/s",
+             "Yaw rate at full yaw stick (limited to the controller's 17 deg/s heading slew)"),
+    ParamDef("PILOT_SPEED_UP", _I, 250, 50, 500, "cm/s",
+             "Climb rate at full throttle in ALT_HOLD, LOITER, POSHOLD (the controller "
+             "climbs at 150 cm/s at most)"),
+    ParamDef("PILOT_SPEED_DN", _I, 0, 0, 500, "cm/s",
+             "Descent rate at zero throttle in those modes; 0 = PILOT_SPEED_UP"),
+    ParamDef("THR_DZ", _I, 100, 0, 300, "",
+             "Dead band of the throttle around mid stick (of 1000) in the climb-rate modes"),
+    ParamDef("LOIT_SPEED", _R, 1250.0, 20.0, 3500.0, "cm/s",
+             "LOITER speed at full stick (the controller flies 300 cm/s at most)"),
+    ParamDef("LOIT_ACC_MAX", _R, 500.0, 100.0, 981.0, "cm/s/s",
+             "LOITER acceleration toward the stick's speed (the controller's 150 at most)"),
+    ParamDef("LOIT_BRK_ACCEL", _R, 250.0, 25.0, 250.0, "cm/s/s",
+             "LOITER braking deceleration once the sticks are released"),
+    ParamDef("LOIT_BRK_DELAY", _R, 1.0, 0.0, 2.0, "s",
+             "LOITER delay after the sticks are released before braking at LOIT_BRK_ACCEL"),
+    ParamDef("PHLD_BRAKE_RATE", _I, 8, 4, 12, "deg/s",
+             "POSHOLD: rate at which the brake lean builds up (and its gain)"),
+    ParamDef("PHLD_BRAKE_ANGLE", _I, 3000, 2000, 4500, "cdeg", "POSHOLD: largest brake lean"),
+    ParamDef("ACRO_RP_RATE", _R, 360.0, 1.0, 1080.0, "deg/s",
+             "ACRO and SPORT lean rate at full roll / pitch stick"),
+    ParamDef("ACRO_Y_RATE", _R, 202.5, 1.0, 360.0, "deg/s",
+             "ACRO and SPORT yaw rate at full yaw stick (limited as PILOT_Y_RATE)"),
+    ParamDef("ACRO_TRAINER", _I, 2, 0, 2, "",
+             "ACRO trainer: 0 off, 1 levels the vehicle, 2 levels and limits it to ANGLE_MAX"),
+    ParamDef("ACRO_BAL_ROLL", _R, 1.0, 0.0, 3.0, "1/s", "ACRO trainer's levelling rate, roll"),
+    ParamDef("ACRO_BAL_PITCH", _R, 1.0, 0.0, 3.0, "1/s", "ACRO trainer's levelling rate, pitch"),
+    ParamDef("CIRCLE_RADIUS", _R, 1000.0, 0.0, 200000.0, "cm",
+             "CIRCLE radius; 0 turns in place"),
+    ParamDef("CIRCLE_RATE", _R, 20.0, -90.0, 90.0, "deg/s",
+             "CIRCLE rate, positive clockwise (limited by WPNAV_SPEED and the controller's "
+             "acceleration)"),
+    ParamDef("CIRCLE_OPTIONS", _I, 1, 0, 15, "",
+             "CIRCLE bits: 0 pilot changes radius and rate, 1 face the direction of travel, 2 "
+             "start at the centre, 3 mount ROI (no effect: no mount)"),
+    ParamDef("SRTL_ACCURACY", _R, 2.0, 0.5, 10.0, "m",
+             "SMART_RTL: smallest distance between recorded points"),
+    ParamDef("SRTL_POINTS", _I, 300, 0, 500, "",
+             "SMART_RTL: how many points the path holds; 0 = recording off"),
+    ParamDef("WP_YAW_BEHAVIOR", _I, 2, 0, 3, "",
+             "Heading in AUTO, GUIDED, RTL: 0 hold, 1 face the next waypoint, 2 the same "
+             "except RTL, 3 along the ground course"),
+    ParamDef("GUID_OPTIONS", _I, 0, 0, 255, "",
+             "GUIDED options; bit 3: SET_ATTITUDE_TARGET's thrust is thrust (else climb rate)"),
+    ParamDef("GUID_TIMEOUT", _R, 3.0, 0.1, 5.0, "s",
+             "GUIDED velocity and attitude targets expire after this long"),
+    ParamDef("THROW_NEXTMODE", _I, 18, 3, 18, "",
+             "Mode after a throw: 3 AUTO, 4 GUIDED, 5 LOITER, 6 RTL, 9 LAND, 17 BRAKE, 18 stay "
+             "in THROW", choices=(3, 4, 5, 6, 9, 17, 18)),
+    ParamDef("THROW_TYPE", _I, 0, 0, 1, "", "Throw: 0 upward, 1 drop"),
+    ParamDef("THROW_MOT_START", _I, 0, 0, 1, "",
+             "Throw: 0 motor stopped until the throw, 1 running (zero pitch)"),
+    ParamDef("SIM_SHOVE_X", _R, 0.0, -100.0, 100.0, "m/s/s",
+             "Shove acceleration North (how a simulated vehicle is thrown)"),
+    ParamDef("SIM_SHOVE_Y", _R, 0.0, -100.0, 100.0, "m/s/s", "Shove acceleration East"),
+    ParamDef("SIM_SHOVE_Z", _R, 0.0, -100.0, 100.0, "m/s/s", "Shove acceleration Down"),
+    ParamDef("SIM_SHOVE_TIME", _I, 0, 0, 10000, "ms",
+             "Setting it applies the SIM_SHOVE_* acceleration for this long (then it is 0)"),
+)
+
 
 def _veh(name: str, lo: float, hi: float, unit: str, what: str) -> ParamDef:
     field = dict(VEHICLE_PARAM_FIELDS)[name]
@@ -347,6 +450,8 @@ PARAM_TABLE: tuple[ParamDef, ...] = (
     _veh("VEH_DRAG_LIN", 0.0, 10.0, "N.s^2/m^2", "Translational drag coefficient k_beta"),
     _veh("VEH_DRAG_ROT", 0.0, 10.0, "N.m.s^2", "Rotational drag coefficient k_gamma"),
     _veh("VEH_GND_FRIC", 0.0, 2.0, "", "Coulomb friction coefficient of the landing gear"),
+    # --- pilot input, flight modes, heading (issue 12; ArduCopter's names and units) -------
+    *PILOT_PARAMS,
 )
 
 

@@ -41,7 +41,9 @@ def _tuple(value, n: int, name: str) -> tuple[float, ...]:
 class VehicleSnapshot:
     """The vehicle at ``now_us`` (simulated time), paper frame, SI units.
 
-    Frames: ``pos_enu_m``/``vel_enu_m_s`` world ENU around ``home``; ``euler_rad`` (roll phi,
+    Frames: ``pos_enu_m``/``vel_enu_m_s`` world ENU around ``origin`` (the boot home; None: the
+    same as ``home``), ``home`` is the current home (MAV_CMD_DO_SET_HOME moves it), at
+    ``home_enu_m`` in that frame; ``euler_rad`` (roll phi,
     pitch theta, yaw psi) with R = Rz(psi) Ry(theta) Rx(phi), body FLU -> ENU;
     ``quat_wxyz`` the same attitude, scalar first; ``body_rates_flu_rad_s`` (p, q, r).
     ``pitch_rad``/``pitch_cmd_rad`` the four propellers' actual and commanded pitch, paper
@@ -84,6 +86,14 @@ class VehicleSnapshot:
     gps_ok: bool = True
     throttle_pct: float = 0.0
     time_unix_us: int = 0  # 0 = unknown (no clock in the core); SYSTEM_TIME sends it as is
+    # --- pilot input, home and the frame of body-relative commands (issue 12) -----------------
+    origin: Home | None = None  # the ENU frame's origin (None: home)
+    home_enu_m: Vec3 = (0.0, 0.0, 0.0)
+    rc_channels_pwm: tuple[int, ...] = ()  # channels 1..18 as received (0 = none); () = no RC
+    rc_present: bool = False  # pilot input present now
+    #: heading of the frame that body-relative commands (BODY_NED setpoints) fly in: the
+    #: vehicle's heading, or with yaw lost the ground-fixed pilot frame (None: the heading)
+    pilot_frame_yaw_rad: float | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.now_us, bool) or not isinstance(self.now_us, int) or self.now_us < 0:
@@ -100,18 +110,32 @@ class VehicleSnapshot:
             object.__setattr__(self, name, _tuple(getattr(self, name), n, name))
         if not isinstance(self.home, Home):
             raise ValueError(f"home must be a frames.Home, got {self.home!r}")
+        if self.origin is not None and not isinstance(self.origin, Home):
+            raise ValueError(f"origin must be a frames.Home or None, got {self.origin!r}")
+        object.__setattr__(self, "home_enu_m", _tuple(self.home_enu_m, 3, "home_enu_m"))
+        object.__setattr__(self, "rc_channels_pwm", tuple(int(v) for v in self.rc_channels_pwm))
         if self.stuck_prop not in (0, 1, 2, 3, 4):
             raise ValueError(f"stuck_prop must be 0..4, got {self.stuck_prop!r}")
         object.__setattr__(self, "custom_mode", CopterMode(self.custom_mode))
         object.__setattr__(self, "landed_state", LandedState(self.landed_state))
 
     # --- derived quantities (frames does the geodesy) -------------------------------------
+    @property
+    def frame_origin(self) -> Home:
+        """The origin of the ENU frame the positions are in."""
+        return self.home if self.origin is None else self.origin
+
+    @property
+    def frame_yaw_rad(self) -> float:
+        """Heading of the frame body-relative commands fly in (see ``pilot_frame_yaw_rad``)."""
+        return self.yaw_rad if self.pilot_frame_yaw_rad is None else self.pilot_frame_yaw_rad
+
     @cached_property
     def geodetic(self) -> tuple[float, float, float]:
-        """(lat_deg, lon_deg, alt_amsl_m) of ``pos_enu_m`` around ``home`` (NaN if not finite)."""
+        """(lat_deg, lon_deg, alt_amsl_m) of ``pos_enu_m`` (NaN if not finite)."""
         if not all(math.isfinite(v) for v in self.pos_enu_m):
             return (math.nan, math.nan, math.nan)
-        return frames.enu_to_geodetic(self.home, self.pos_enu_m)
+        return frames.enu_to_geodetic(self.frame_origin, self.pos_enu_m)
 
     @property
     def lat_deg(self) -> float:

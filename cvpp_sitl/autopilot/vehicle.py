@@ -26,7 +26,15 @@ from dataclasses import asdict, dataclass, replace
 import numba
 import numpy as np
 
-from cvpp_sitl.control.controller import O_LAW, O_PITCH, O_W0, BatchController, ControllerConfig
+from cvpp_sitl.control.controller import (
+    O_LAW,
+    O_PITCH,
+    O_W0,
+    REF_LEAN,
+    REF_THRUST,
+    BatchController,
+    ControllerConfig,
+)
 from cvpp_sitl.control.estimator import E_ON_GROUND, E_POS, E_VEL, Estimator, EstimatorConfig
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
@@ -36,9 +44,14 @@ from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams, WindPara
 from cvpp_sitl.model.sensors import StateSensors
 
 from . import commands as lc
+from .circle import CircleConfig
 from .commander import Commander, CommanderConfig, Decision
 from .mission import ExecutorConfig, MissionEvent, Phase, Setpoint, VehicleView
+from .pilot import PilotConfig
+from .rc import RcConfig
+from .smart_rtl import SmartRtlConfig
 from .snapshot import VehicleSnapshot
+from .throw import ThrowConfig
 from .vocabulary import LandedState
 
 
@@ -92,6 +105,11 @@ class SimVehicle:
         estimator_config: EstimatorConfig | None = None,
         commander_config: CommanderConfig | None = None,
         executor_config: ExecutorConfig | None = None,
+        pilot_config: PilotConfig | None = None,
+        rc_config: RcConfig | None = None,
+        circle_config: CircleConfig | None = None,
+        smart_rtl_config: SmartRtlConfig | None = None,
+        throw_config: ThrowConfig | None = None,
         kicks: tuple[Kick, ...] = (),
         recorder=None,
     ):
@@ -118,7 +136,11 @@ class SimVehicle:
         self.est = Estimator(self.vehicle, self.sim.noise, n=1, control_hz=hz,
                              config=estimator_config)
         self.est.reset(self.plant.state[None])
-        self.commander = Commander(home, commander_config, executor_config)
+        self.commander = Commander(
+            home, commander_config, executor_config,
+            pilot_config=self._pilot_limits(pilot_config or PilotConfig()), rc_config=rc_config,
+            circle_config=circle_config, smart_rtl_config=smart_rtl_config,
+            throw_config=throw_config)
         self.wind = WindModel(self.sim.wind, self.sim.dt_s) if self.sim.wind.enabled else None
         self.kicks = tuple(kicks)
         self.recorder = recorder
@@ -131,6 +153,9 @@ class SimVehicle:
         self._pos_ref = np.zeros((1, 3))
         self._vel_ref = np.zeros((1, 3))
         self._yaw_ref = np.full(1, math.nan)
+        self._ref_mode = np.zeros(1, dtype=np.int64)
+        self._lean_ref = np.zeros((1, 2))
+        self._thrust_ref = np.ones(1)
         self._armed = np.zeros(1, dtype=np.bool_)
         self._row = np.zeros(23)
         self._events: list[MissionEvent] = []
@@ -146,6 +171,27 @@ class SimVehicle:
             self._t_rstar = recorder.topic("/analysis/r_star")
             self._t_event = recorder.topic("/mission/event")
             self._t_fault = recorder.topic("/fault")
+
+    def _pilot_limits(self, pilot: PilotConfig) -> PilotConfig:
+        """The stick modes' settings with the controller's own limits filled in."""
+        c = self.ctl.config
+        w0 = self.ctl.config.healthy_omega0_rad_s
+        ttw = 4.0 * self.vehicle.b1(w0) * self.vehicle.pitch_limit_rad / self.vehicle.weight_n
+        return replace(pilot, max_speed_xy_m_s=c.max_speed_xy_m_s,
+                       max_speed_z_m_s=c.max_speed_z_m_s, max_accel_xy_m_s2=c.max_accel_xy_m_s2,
+                       max_accel_z_m_s2=c.max_accel_z_m_s2,
+                       yaw_rate_limit_rad_s=c.yaw_rate_limit_rad_s,
+                       lean_limit_rad=c.lean_limit_rad, max_thrust_to_weight=max(ttw, 1.01))
+
+    def set_pilot_config(self, pilot: PilotConfig) -> None:
+        """New stick-mode settings (parameters changed), with the controller's limits."""
+        self.commander.pilot_config = self._pilot_limits(pilot)
+
+    def shove(self, accel_enu_m_s2, duration_us: int) -> None:
+        """Push the vehicle with ``accel_enu_m_s2`` [m/s², world] from now for ``duration_us``
+        (ArduPilot SITL's SIM_SHOVE: how a simulated vehicle is thrown)."""
+        force = tuple(float(a) * self.vehicle.mass_kg for a in accel_enu_m_s2)
+        self.kicks = (*self.kicks, Kick(self.now_us, int(duration_us), force))
 
     # --- time and state ----------------------------------------------------------------------
     @property
@@ -250,9 +296,14 @@ class SimVehicle:
         rec = self.recorder
         e = self.est.update(now_us, self.sensors.sample(self.plant.state.reshape(1, pl.NX)))
         if self._k % self._ref_div == 0:
-            self.commander.yaw_rad = float(self.est.euler[0, 2])
+            euler = self.est.euler[0]
+            self.commander.yaw_rad = float(euler[2])
+            self.commander.tilt_rad = math.acos(max(-1.0, min(1.0, math.cos(euler[0])
+                                                              * math.cos(euler[1]))))
+            # Onboard knowledge of the fault: the law the controller has in force.
+            self.commander.stuck_prop = 0 if self.ctl.fault is None else self.ctl.fault.prop
             sp = self.commander.update(now_us, self.view(), self.last_gcs_heartbeat_us)
-            self._armed[0] = sp is not None
+            self._armed[0] = sp is not None and not sp.motors_stopped
             self.setpoint = sp
             self._sp_us = now_us
             for ev in self.commander.pop_events():
@@ -270,7 +321,17 @@ class SimVehicle:
             self._pos_ref[0] = sp.pos_enu_m + age_s * sp.vel_enu_m_s
             self._vel_ref[0] = sp.vel_enu_m_s
             self._yaw_ref[0] = math.nan if sp.yaw_rad is None else sp.yaw_rad
-        o = self.ctl.update(now_us, e, self._pos_ref, self._vel_ref, self._yaw_ref, self._armed)
+        mode = 0
+        if sp is not None and sp.lean_enu_rad is not None:
+            mode |= REF_LEAN
+            self._lean_ref[0] = sp.lean_enu_rad
+        if sp is not None and sp.thrust_to_weight is not None:
+            mode |= REF_THRUST
+            self._thrust_ref[0] = sp.thrust_to_weight
+        self._ref_mode[0] = mode
+        o = self.ctl.update(now_us, e, self._pos_ref, self._vel_ref, self._yaw_ref, self._armed,
+                            ref_mode=self._ref_mode, lean_ref=self._lean_ref,
+                            thrust_ref=self._thrust_ref)
         pitch_cmd = o[0, O_PITCH:O_PITCH + 4]
         self.est.command(pitch_cmd)
         self.plant.command(pitch_cmd, o[0, O_W0])
@@ -338,9 +399,16 @@ class SimVehicle:
         w0_target = self.ctl.omega0_target_rad_s
         cmd = self.plant.inputs[pl.U_PITCH_CMD]
         facts = self._fault_facts()
+        c = self.commander
+        now = self.now_us
         return VehicleSnapshot(
-            now_us=self.now_us,
-            home=self.home,
+            now_us=now,
+            home=c.home,
+            origin=self.home,
+            home_enu_m=tuple(c.home_enu_m),
+            rc_channels_pwm=c.rc.channels_pwm(now),
+            rc_present=c.rc.present(now),
+            pilot_frame_yaw_rad=c.simple_frame_yaw_rad,
             armed=self.commander.armed,
             custom_mode=self.commander.mode,
             failsafe=self.commander.failsafe,

@@ -5,7 +5,8 @@ The autopilot owns these enums; the link layer maps them onto the wire (``link.d
 (``tests/test_dialect.py``) checks each one against pymavlink's numbers:
 
 - :class:`CopterMode`: ArduCopter's custom-mode numbers (HEARTBEAT.custom_mode, DO_SET_MODE);
-  the vehicle identifies as ArduCopter, so these are its own mode numbers.
+  the vehicle identifies as ArduCopter, so these are its own mode numbers (all of them; the
+  ones it flies are listed in :mod:`cvpp_sitl.autopilot.modes`).
 - :class:`LandedState`: MAV_LANDED_STATE's numbering.
 - :class:`Result`: the decision on a command; MAV_RESULT's numbering.
 - :class:`Severity`: the syslog levels of RFC 5424, which MAV_SEVERITY uses as well.
@@ -19,15 +20,38 @@ __all__ = ["CopterMode", "LandedState", "Result", "Severity"]
 
 
 class CopterMode(IntEnum):
-    """ArduCopter flight-mode numbers this vehicle implements."""
+    """Every ArduCopter flight-mode number (ardupilotmega.xml's COPTER_MODE).
+
+    Which of them this vehicle flies, and why it refuses the others, is the table of
+    :mod:`cvpp_sitl.autopilot.modes` (and docs/modes.md).
+    """
 
     STABILIZE = 0
+    ACRO = 1
+    ALT_HOLD = 2
     AUTO = 3
     GUIDED = 4
     LOITER = 5
     RTL = 6
+    CIRCLE = 7
     LAND = 9
+    DRIFT = 11
+    SPORT = 13
+    FLIP = 14
+    AUTOTUNE = 15
+    POSHOLD = 16
     BRAKE = 17
+    THROW = 18
+    AVOID_ADSB = 19
+    GUIDED_NOGPS = 20
+    SMART_RTL = 21
+    FLOWHOLD = 22
+    FOLLOW = 23
+    ZIGZAG = 24
+    SYSTEMID = 25
+    AUTOROTATE = 26
+    AUTO_RTL = 27
+    TURTLE = 28
 
 
 class LandedState(IntEnum):

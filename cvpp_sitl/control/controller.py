@@ -42,6 +42,19 @@ The law (see docs/controller.md for the derivation and the numbers)
    input, and r goes to 0 in tens of seconds instead of the hundreds quadratic drag alone needs
    near r = 0. The gains need no change when ω0 moves (force units).
 
+6. **Lean and collective references (the stick modes).** Per vehicle, ``ref_mode`` says which
+   axes follow the position reference. With ``REF_LEAN`` the horizontal position, velocity and
+   integral states are zero and the tilt reference is the given lean instead of a_s/g: the same
+   gain rows then act as an attitude controller (their roll/pitch block alone has closed-loop
+   poles at -15.9 ± 6.6j for both laws, docs/controller.md). The lean is given on the ground
+   (world frame) and turned into the heading frame by T(ψ), so with a stuck propeller "lean
+   north" stays north while the body spins at r*: the paper's heading frame is what makes
+   simple-mode piloting possible. With ``REF_THRUST`` the altitude states are zero and the
+   collective is the given multiple of the weight (divided by cos tilt). The yaw reference works
+   in every mode (healthy law only: the fault law has no yaw input). An axis that is not
+   position-controlled keeps its shaped reference on the estimate and its integral frozen, so
+   position control takes over again without a jump.
+
 The fault (propeller, angle) is known to the controller as in the paper: :meth:`set_fault`
 switches the law at once, keeping the integrators (same meaning in both laws).
 """
@@ -151,6 +164,7 @@ class ControllerConfig:
     vel_error_limit_xy_m_s: float = 3.0
     vel_error_limit_z_m_s: float = 2.0
     tilt_ff_limit_rad: float = 0.35  # limit of the tilt feed-forward a_s/g
+    lean_limit_rad: float = 1.0  # hard limit of a lean reference (REF_LEAN; 57 deg)
     integrator_limit_m_s: float = 2.0  # |∫e dt| per axis
     airborne_altitude_m: float = 0.3  # integrators frozen below this estimated altitude
     spinup_fraction: float = 0.95  # law starts once ω0 reaches this share of its target
@@ -175,8 +189,8 @@ class ControllerConfig:
 # Packed parameter vector of the kernel.
 (C_M, C_G, C_K1, C_K3, C_K4, C_ASAT, C_VXY, C_VZ, C_AXY, C_AZ, C_KS, C_KV, C_EPXY, C_EPZ,
  C_EVXY, C_EVZ, C_TILTFF, C_INTMAX, C_AIRZ, C_SPIN, C_COSMIN, C_YAWRATE, C_WRAMP,
- C_RFILT, C_WMAX) = range(25)
-NC = 25
+ C_RFILT, C_WMAX, C_LEANMAX) = range(26)
+NC = 26
 
 # Per-vehicle controller state.
 S_PS = 0  # shaped position (3)
@@ -201,6 +215,11 @@ NO = 16
 
 PHASE_DISARMED, PHASE_SPINUP, PHASE_FLYING = 0, 1, 2
 LAW_HEALTHY, LAW_FAULT = 0, 1
+
+# What the reference of one vehicle means (``ref_mode``, bit flags; 0 = position control).
+REF_POSITION = 0  # horizontal and vertical: pos_ref / vel_ref, shaped
+REF_LEAN = 1  # horizontal: lean_ref, the world-frame lean of the thrust axis [rad]
+REF_THRUST = 2  # vertical: thrust_ref, the collective as a multiple of the weight
 
 E_QUAT0 = E_QUAT.start
 E_RATES0 = E_RATES.start
@@ -235,6 +254,7 @@ def pack_config(vehicle: VehicleParams, config: ControllerConfig) -> np.ndarray:
     c[C_WRAMP] = min(config.omega0_ramp_rad_s2, vehicle.omega_rate_limit_rad_s2)
     c[C_RFILT] = config.auto_yaw_filter_s
     c[C_WMAX] = vehicle.omega_max_rad_s
+    c[C_LEANMAX] = config.lean_limit_rad
     return c
 
 
@@ -304,12 +324,14 @@ def _clip_norm2(a, b, lim):
 
 
 @numba.njit(cache=True)
-def control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, st, cfg, kh, kf, alloc,
-                   n_law, stuck, c_stuck, w0_target, w0_trim, dt, out, x):
+def control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, ref_mode, lean_ref, thrust_ref, st,
+                   cfg, kh, kf, alloc, n_law, stuck, c_stuck, w0_target, w0_trim, dt, out, x):
     """One control update for N vehicles (see the module docstring for the law).
 
     est (N, NE) estimates; pos_ref, vel_ref (N, 3) world [m, m/s]; yaw_ref (N,) [rad] or nan;
-    armed (N,) bool; st (N, NS) controller state (updated); cfg (NC,); kh (4, 15), kf (3, 13);
+    armed (N,) bool; ref_mode (N,) int REF_* flags; lean_ref (N, 2) world lean toward East and
+    North [rad] (used with REF_LEAN); thrust_ref (N,) collective / weight (with REF_THRUST);
+    st (N, NS) controller state (updated); cfg (NC,); kh (4, 15), kf (3, 13);
     alloc (4, 4) unit allocation (columns scaled by 1/b1 and, for yaw, by 1/n inside);
     n_law 0 healthy / 1 fault; stuck 0-based index or −1; c_stuck [rad];
     w0_target [rad/s]; w0_trim (3,) = (gain [rad/s per rad/s], limit [rad/s], ω0 floor
@@ -392,12 +414,27 @@ def control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, st, cfg, kh, kf, alloc
         o[O_PHASE] = PHASE_FLYING
         wb = max(w0m, 0.5 * w0_target)
         b1 = cfg[C_K1] * wb * wb
-        # -- setpoint shaping.
-        ax, ay = _shape_axis2(pos_ref[n, 0], pos_ref[n, 1], vel_ref[n, 0], vel_ref[n, 1], s,
-                              S_PS, cfg[C_VXY], cfg[C_AXY], cfg[C_KS], cfg[C_KV], dt)
-        az = _shape_axis1(pos_ref[n, 2], vel_ref[n, 2], s, S_PS + 2, cfg[C_VZ], cfg[C_AZ],
-                          cfg[C_KS], cfg[C_KV], dt)
-        # -- errors (estimate minus shaped reference), clipped.
+        # -- setpoint shaping; an axis flown by lean or collective instead keeps its shaped
+        # reference on the estimate, so that position control takes over without a jump.
+        lean = (ref_mode[n] & REF_LEAN) != 0
+        direct_thrust = (ref_mode[n] & REF_THRUST) != 0
+        if lean:
+            for j in range(2):
+                s[S_PS + j] = e[j]
+                s[S_VS + j] = e[3 + j]
+            ax = 0.0
+            ay = 0.0
+        else:
+            ax, ay = _shape_axis2(pos_ref[n, 0], pos_ref[n, 1], vel_ref[n, 0], vel_ref[n, 1],
+                                  s, S_PS, cfg[C_VXY], cfg[C_AXY], cfg[C_KS], cfg[C_KV], dt)
+        if direct_thrust:
+            s[S_PS + 2] = e[2]
+            s[S_VS + 2] = e[5]
+            az = 0.0
+        else:
+            az = _shape_axis1(pos_ref[n, 2], vel_ref[n, 2], s, S_PS + 2, cfg[C_VZ], cfg[C_AZ],
+                              cfg[C_KS], cfg[C_KV], dt)
+        # -- errors (estimate minus shaped reference), clipped; zero on a lean / collective axis.
         ex, ey, c1 = _clip_norm2(e[0] - s[S_PS], e[1] - s[S_PS + 1], cfg[C_EPXY])
         ez = e[2] - s[S_PS + 2]
         c2 = abs(ez) > cfg[C_EPZ]
@@ -424,18 +461,31 @@ def control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, st, cfg, kh, kf, alloc
         o[O_TILT] = math.acos(_clip(cos_tilt, -1.0, 1.0))
         cp = math.cos(psi)
         sp = math.sin(psi)
-        # Heading-frame feed-forward of the shaped acceleration.
-        ahx = cp * ax + sp * ay
-        ahy = -sp * ax + cp * ay
-        tlim = cfg[C_TILTFF]
-        theta_ff = _clip(ahx / g, -tlim, tlim)
-        phi_ff = _clip(-ahy / g, -tlim, tlim)
+        if lean:
+            # The lean reference in the heading frame: T(psi) turns a lean fixed on the ground
+            # into the tilt the (possibly spinning) body must hold. Forward lean is +theta,
+            # leaning left is -phi (body FLU).
+            lim = cfg[C_LEANMAX]
+            lfwd = cp * lean_ref[n, 0] + sp * lean_ref[n, 1]
+            lleft = -sp * lean_ref[n, 0] + cp * lean_ref[n, 1]
+            theta_ff = _clip(lfwd, -lim, lim)
+            phi_ff = _clip(-lleft, -lim, lim)
+            ex = ey = vx = vy = 0.0
+        else:
+            # Heading-frame feed-forward of the shaped acceleration.
+            ahx = cp * ax + sp * ay
+            ahy = -sp * ax + cp * ay
+            tlim = cfg[C_TILTFF]
+            theta_ff = _clip(ahx / g, -tlim, tlim)
+            phi_ff = _clip(-ahy / g, -tlim, tlim)
+        if direct_thrust:
+            ez = vz = 0.0
         # -- the law's state vector (FAULT_STATES / HEALTHY_STATES order).
-        ix = s[S_INT]
-        iy = s[S_INT + 1]
+        ix = 0.0 if lean else s[S_INT]
+        iy = 0.0 if lean else s[S_INT + 1]
         xv[0] = cp * ix + sp * iy
         xv[1] = -sp * ix + cp * iy
-        xv[2] = s[S_INT + 2]
+        xv[2] = 0.0 if direct_thrust else s[S_INT + 2]
         xv[3] = cp * ex + sp * ey
         xv[4] = -sp * ex + cp * ey
         xv[5] = ez
@@ -472,8 +522,12 @@ def control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, st, cfg, kh, kf, alloc
                 v0 -= kf[0, j] * xj
                 v1 -= kf[1, j] * xj
                 v2 -= kf[2, j] * xj
-        # Collective: feed-forward, tilt compensation; deviation from the trim's mg.
-        thrust = (mg + m * az + v0) / max(cos_tilt, cfg[C_COSMIN])
+        # Collective: feed-forward (or the pilot's collective), tilt compensation; deviation
+        # from the trim's mg.
+        if direct_thrust:
+            thrust = max(thrust_ref[n], 0.0) * mg / max(cos_tilt, cfg[C_COSMIN])
+        else:
+            thrust = (mg + m * az + v0) / max(cos_tilt, cfg[C_COSMIN])
         if e[E_ONGROUND] > 0.5 and thrust < 0.0:
             thrust = 0.0  # resting on the ground: never push it down
         dT = thrust - mg
@@ -553,11 +607,15 @@ def control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, st, cfg, kh, kf, alloc
             sat = True  # a servo is rate-limited (d_α): the pitch lags its command
         o[O_SAT] = 1.0 if sat else 0.0
         # -- integrators (anti-windup: frozen while saturated, clipped or on the ground).
+        # An axis flown by lean or collective keeps its integral for when position control
+        # returns (the wind it learned is still there).
         if airborne and not sat and not clipped:
             imax = cfg[C_INTMAX]
-            s[S_INT] = _clip(s[S_INT] + ex * dt, -imax, imax)
-            s[S_INT + 1] = _clip(s[S_INT + 1] + ey * dt, -imax, imax)
-            s[S_INT + 2] = _clip(s[S_INT + 2] + ez * dt, -imax, imax)
+            if not lean:
+                s[S_INT] = _clip(s[S_INT] + ex * dt, -imax, imax)
+                s[S_INT + 1] = _clip(s[S_INT + 1] + ey * dt, -imax, imax)
+            if not direct_thrust:
+                s[S_INT + 2] = _clip(s[S_INT + 2] + ez * dt, -imax, imax)
 
 
 # --------------------------------------------------------------------------------------------
@@ -658,6 +716,9 @@ class BatchController:
         self.state = np.zeros((n, NS))
         self.out = np.zeros((n, NO))
         self._x = np.zeros((n, 15))
+        self._ref_mode = np.zeros(n, dtype=np.int64)  # REF_POSITION for all, when not given
+        self._lean_ref = np.zeros((n, 2))
+        self._thrust_ref = np.ones(n)
         self._alloc = np.zeros((4, 4))
         self._last_us: int | None = None
         self._w0_trim = np.zeros(3)
@@ -672,9 +733,11 @@ class BatchController:
         est = np.zeros((1, NE))
         est[0, E_QUAT0] = 1.0
         z3 = np.zeros((1, 3))
-        control_kernel(est, z3, z3, np.zeros(1), np.ones(1, dtype=np.bool_), np.zeros((1, NS)),
-                       self._cfg, self.gains.k_healthy, self.gains.k_fault, self._alloc, 0, -1,
-                       0.0, 700.0, np.zeros(3), self.dt_s, np.zeros((1, NO)), np.zeros((1, 15)))
+        control_kernel(est, z3, z3, np.zeros(1), np.ones(1, dtype=np.bool_),
+                       np.zeros(1, dtype=np.int64), np.zeros((1, 2)), np.zeros(1),
+                       np.zeros((1, NS)), self._cfg, self.gains.k_healthy, self.gains.k_fault,
+                       self._alloc, 0, -1, 0.0, 700.0, np.zeros(3), self.dt_s,
+                       np.zeros((1, NO)), np.zeros((1, 15)))
 
     # -- configuration -------------------------------------------------------------------------
     def set_omega0(self, omega0: float | str) -> None:
@@ -729,12 +792,21 @@ class BatchController:
 
     # -- the loop ------------------------------------------------------------------------------
     def update(self, now_us: int, est: np.ndarray, pos_ref: np.ndarray, vel_ref: np.ndarray,
-               yaw_ref: np.ndarray, armed: np.ndarray) -> np.ndarray:
+               yaw_ref: np.ndarray, armed: np.ndarray, *, ref_mode: np.ndarray | None = None,
+               lean_ref: np.ndarray | None = None,
+               thrust_ref: np.ndarray | None = None) -> np.ndarray:
         """One control step for all vehicles; returns :attr:`out` (N, NO), overwritten each call.
 
         est (N, NE) from :mod:`cvpp_sitl.control.estimator`; pos_ref, vel_ref (N, 3) world ENU [m],
         [m/s]; yaw_ref (N,) [rad], nan = hold; armed (N,) bool. The step length is the time since
         the previous update (the nominal control period on the first), capped at 0.1 s.
+
+        The stick modes' references (None = position control for all): ``ref_mode`` (N,) int of
+        REF_* flags; with REF_LEAN the horizontal axes fly ``lean_ref`` (N, 2), the world-frame
+        lean [rad] of the thrust axis toward East and North (rotated into the heading frame here,
+        so that it means the same direction on the ground while the body spins); with REF_THRUST
+        the collective is ``thrust_ref`` (N,) times the weight, divided by cos(tilt) (ArduCopter's
+        angle boost). The yaw reference keeps its meaning in every mode.
         """
         if self._last_us is None:
             dt = self.dt_s
@@ -748,11 +820,13 @@ class BatchController:
         f = self.fault
         stuck = -1 if f is None else f.prop - 1
         c = 0.0 if f is None else float(f.angle_rad)
-        control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, self.state, self._cfg,
-                       self.gains.k_healthy, self.gains.k_fault, self._alloc,
-                       0 if f is None else 1, stuck, c, self.omega0_target_rad_s, self._w0_trim, dt,
-                       self.out,
-                       self._x)
+        control_kernel(est, pos_ref, vel_ref, yaw_ref, armed,
+                       self._ref_mode if ref_mode is None else ref_mode,
+                       self._lean_ref if lean_ref is None else lean_ref,
+                       self._thrust_ref if thrust_ref is None else thrust_ref,
+                       self.state, self._cfg, self.gains.k_healthy, self.gains.k_fault,
+                       self._alloc, 0 if f is None else 1, stuck, c, self.omega0_target_rad_s,
+                       self._w0_trim, dt, self.out, self._x)
         return self.out
 
     def reset(self) -> None:
@@ -777,6 +851,9 @@ class Controller:
         self._vel = np.zeros((1, 3))
         self._yaw = np.full(1, math.nan)
         self._armed = np.zeros(1, dtype=np.bool_)
+        self._mode = np.zeros(1, dtype=np.int64)
+        self._lean = np.zeros((1, 2))
+        self._thrust = np.ones(1)
         o = self.batch.out[0]
         self._views = (o[O_PITCH:O_PITCH + 4], o[O_U:O_U + 4], o[O_ERR:O_ERR + 3])
 
@@ -799,14 +876,27 @@ class Controller:
         return self.batch.law
 
     def update(self, now_us: int, est: np.ndarray, pos_ref_enu_m, vel_ref_enu_m_s,
-               yaw_ref_rad: float | None, armed: bool) -> ControlOutput:
-        """One control step. ``est`` (NE,) or (1, NE); references world ENU; yaw None = hold."""
+               yaw_ref_rad: float | None, armed: bool, *, lean_enu_rad=None,
+               thrust_to_weight: float | None = None) -> ControlOutput:
+        """One control step. ``est`` (NE,) or (1, NE); references world ENU; yaw None = hold.
+
+        ``lean_enu_rad`` (2,) flies the horizontal axes by lean instead of position,
+        ``thrust_to_weight`` the vertical axis by collective (see :meth:`BatchController.update`).
+        """
         self._pos[0] = pos_ref_enu_m
         self._vel[0] = vel_ref_enu_m_s
         self._yaw[0] = math.nan if yaw_ref_rad is None else yaw_ref_rad
         self._armed[0] = armed
+        self._mode[0] = ((0 if lean_enu_rad is None else REF_LEAN)
+                         | (0 if thrust_to_weight is None else REF_THRUST))
+        if lean_enu_rad is not None:
+            self._lean[0] = lean_enu_rad
+        if thrust_to_weight is not None:
+            self._thrust[0] = thrust_to_weight
         e = est if est.ndim == 2 else est.reshape(1, NE)
-        o = self.batch.update(now_us, e, self._pos, self._vel, self._yaw, self._armed)[0]
+        o = self.batch.update(now_us, e, self._pos, self._vel, self._yaw, self._armed,
+                              ref_mode=self._mode, lean_ref=self._lean,
+                              thrust_ref=self._thrust)[0]
         pitch, u, err = self._views
         return ControlOutput(pitch, float(o[O_W0]), _LAW_NAMES[int(o[O_LAW])],
                              _PHASE_NAMES[int(o[O_PHASE])], bool(o[O_SAT]), u, err)

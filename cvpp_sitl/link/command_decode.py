@@ -55,9 +55,9 @@ FORCE_DISARM_MAGIC = 21196  # param2: disarm in flight
 PX4_AUTO = 4
 PX4_MAIN_MODES: dict[int, CopterMode] = {
     1: CopterMode.STABILIZE,  # MANUAL
-    2: CopterMode.LOITER,  # ALTCTL: the closest hold mode we have
-    3: CopterMode.LOITER,  # POSCTL
-    5: CopterMode.STABILIZE,  # ACRO
+    2: CopterMode.ALT_HOLD,  # ALTCTL
+    3: CopterMode.LOITER,  # POSCTL: sticks to velocity, as LOITER
+    5: CopterMode.ACRO,  # ACRO
     6: CopterMode.GUIDED,  # OFFBOARD
     7: CopterMode.STABILIZE,  # STABILIZED
     8: CopterMode.STABILIZE,  # RATTITUDE (legacy)
@@ -142,11 +142,13 @@ def integer(name: str, value: float, lo: int, hi: int) -> int:
 
 
 def _ardupilot_mode(number: int) -> CopterMode:
+    """An ArduCopter mode number; which of them the vehicle flies is the commander's decision
+    (autopilot/modes.py), which says why it refuses the others."""
     try:
         return CopterMode(number)
     except ValueError:
-        names = ", ".join(f"{m.name} {m.value}" for m in CopterMode)
-        raise Refused(MavResult.DENIED, f"mode {number} is not available ({names})") from None
+        raise Refused(MavResult.DENIED, f"mode {number} is not an ArduCopter mode (0..28 without "
+                                        "8, 10 and 12)") from None
 
 
 def _px4_mode(main: int, sub: int) -> CopterMode:

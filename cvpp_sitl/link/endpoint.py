@@ -89,6 +89,14 @@ from .dialect import MavResult, MissionResult, Packer, parse_datagram
 from .dialect import mavlink as mav
 from .mission_service import MissionService, MissionTimeouts
 from .param_service import ParamService
+from .pilot_decode import (
+    decode_attitude_target,
+    decode_condition_yaw,
+    decode_manual_control,
+    decode_rc_override,
+    decode_set_home,
+    decode_set_roi,
+)
 from .setpoints import SetpointError, decode_global_int, decode_local_ned, geodetic_target
 
 __all__ = ["MavlinkEndpoint", "EndpointStats", "CAPABILITIES", "FLIGHT_SW_VERSION"]
@@ -238,6 +246,10 @@ class MavlinkEndpoint:
             "REQUEST_DATA_STREAM": self._on_request_data_stream,
             "TIMESYNC": self._on_timesync,
             "FILE_TRANSFER_PROTOCOL": self._on_ftp,
+            # pilot input (issue 12)
+            "RC_CHANNELS_OVERRIDE": self._on_rc_override,
+            "MANUAL_CONTROL": self._on_manual_control,
+            "SET_ATTITUDE_TARGET": self._on_attitude_target,
         }
         self._commands: dict[int, Callable[[CommandArgs, Origin], object]] = {
             mav.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
@@ -257,6 +269,12 @@ class MavlinkEndpoint:
             mav.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home_position,
             mav.MAV_CMD_PREFLIGHT_STORAGE: self._cmd_preflight_storage,
             mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: self._cmd_reboot,
+            # heading and home (issue 12)
+            mav.MAV_CMD_CONDITION_YAW: lambda a, o: decode_condition_yaw(a, o),
+            mav.MAV_CMD_DO_SET_ROI: lambda a, o: decode_set_roi(a, self._snap, o),
+            mav.MAV_CMD_DO_SET_ROI_LOCATION: lambda a, o: decode_set_roi(a, self._snap, o),
+            mav.MAV_CMD_DO_SET_ROI_NONE: lambda a, o: decode_set_roi(a, self._snap, o),
+            mav.MAV_CMD_DO_SET_HOME: lambda a, o: decode_set_home(a, self._snap, o),
         }
 
     # ======================================================================================
@@ -379,6 +397,10 @@ class MavlinkEndpoint:
     def set_mission_current(self, seq: int) -> None:
         """Queue MISSION_CURRENT(seq) now (the executor moved on), besides the stream."""
         self._send(None, telemetry.mission_current(self._snapshot_or_default(), seq=seq))
+
+    def send_home_position(self) -> None:
+        """Queue HOME_POSITION for the next poll (home moved: clients learn it at once)."""
+        self._one_shots[mav.MAVLINK_MSG_ID_HOME_POSITION] = None
 
     def announce_param(self, name: str) -> None:
         """Queue PARAM_VALUE of ``name`` to every link (after the runtime changed it)."""
@@ -604,6 +626,30 @@ class MavlinkEndpoint:
             )
         ]
 
+    def _on_rc_override(self, msg, link_id: int, now_us: int):
+        return [decode_rc_override(msg, self._origin(msg, link_id, now_us))]
+
+    def _on_manual_control(self, msg, link_id: int, now_us: int):
+        cmd = decode_manual_control(msg, self.sysid, self._origin(msg, link_id, now_us))
+        if cmd is None:
+            return []
+        # ArduPilot counts MANUAL_CONTROL as the ground station's heartbeat (GCS failsafe).
+        self.last_gcs_heartbeat_us = now_us
+        return [cmd]
+
+    def _on_attitude_target(self, msg, link_id: int, now_us: int):
+        def param(name: str, default: float) -> float:
+            return float(self.params.get(name)) if name in self.params else default
+
+        try:
+            cmd = decode_attitude_target(
+                msg, int(param("GUID_OPTIONS", 0)), param("WPNAV_SPEED_UP", 250.0) / 100.0,
+                param("WPNAV_SPEED_DN", 150.0) / 100.0, self._origin(msg, link_id, now_us))
+        except Refused as refusal:
+            self._warn_limited(f"att:{refusal}", link_id, f"Attitude target refused: {refusal}")
+            return []
+        return [cmd]
+
     def _on_request_data_stream(self, msg, link_id: int, now_us: int):
         rate = msg.req_message_rate if msg.start_stop else 0
         self.streams.set_group_rate(msg.req_stream_id, rate)
@@ -737,7 +783,8 @@ class MavlinkEndpoint:
         if math.isnan(alt):
             alt, relative = snap.alt_rel_m, True
         try:
-            pos, alt_rel = geodetic_target(snap.home, lat, lon, alt, relative)
+            pos, alt_rel = geodetic_target(snap.frame_origin, lat, lon, alt, relative,
+                                           snap.home.alt_amsl_m)
         except SetpointError as err:
             raise Refused(MavResult.DENIED, str(err)) from None
         return Reposition(

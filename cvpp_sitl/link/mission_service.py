@@ -551,7 +551,8 @@ class MissionService:
             return []
         lat, lon, alt = raw.x_float(), raw.y_float(), float(raw.z)
         try:
-            pos, alt_rel = geodetic_target(snap.home, lat, lon, alt, raw.frame in _RELATIVE_FRAMES)
+            pos, alt_rel = geodetic_target(snap.frame_origin, lat, lon, alt,
+                                           raw.frame in _RELATIVE_FRAMES, snap.home.alt_amsl_m)
         except SetpointError as err:
             self._ack(link, sysid, compid, MissionResult.INVALID)
             self._text(link, Severity.WARNING, f"Guided target refused: {err}")

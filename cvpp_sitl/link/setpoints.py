@@ -12,6 +12,8 @@ Decodes SET_POSITION_TARGET_LOCAL_NED and SET_POSITION_TARGET_GLOBAL_INT the way
 - LOCAL_NED frames: ``LOCAL_NED`` (absolute, origin at home), ``LOCAL_OFFSET_NED`` (position
   offset from the current position), ``BODY_NED`` and ``BODY_OFFSET_NED`` (offset and velocity
   rotated by the current heading; ``BODY_OFFSET_NED`` also makes yaw relative to the heading).
+  With yaw lost to a stuck propeller "the heading" is the ground-fixed pilot frame
+  (``VehicleSnapshot.frame_yaw_rad``), as for the sticks.
 - GLOBAL_INT frames: ``GLOBAL_INT``/``GLOBAL`` (altitude AMSL), ``GLOBAL_RELATIVE_ALT_INT``/
   ``GLOBAL_RELATIVE_ALT`` (altitude above home); terrain frames are refused.
 
@@ -168,8 +170,10 @@ def _yaw_rate(use: bool, yaw_rate_ned: float) -> float | None:
 
 
 def _current(snap: VehicleSnapshot) -> tuple[np.ndarray, float]:
+    """The position and the heading of the body frame: with yaw lost (a stuck propeller) the
+    ground-fixed pilot frame, so that "forward" keeps one direction while the body spins."""
     pos = np.asarray(snap.pos_enu_m, dtype=float)
-    psi = snap.yaw_rad
+    psi = snap.frame_yaw_rad
     if not (np.all(np.isfinite(pos)) and math.isfinite(psi)):
         raise SetpointError("vehicle state is not valid; relative setpoint refused")
     return pos, psi
@@ -214,18 +218,22 @@ def decode_local_ned(msg, snap: VehicleSnapshot) -> Setpoint:
 
 
 def geodetic_target(
-    home: frames.Home, lat_deg: float, lon_deg: float, alt_m: float, relative_alt: bool
+    home: frames.Home, lat_deg: float, lon_deg: float, alt_m: float, relative_alt: bool,
+    home_alt_amsl_m: float | None = None,
 ) -> tuple[tuple[float, float, float], float]:
     """(pos_enu_m, alt above home [m]) of a geodetic target; SetpointError if out of range.
 
-    ``alt_m`` is above home when ``relative_alt``, else AMSL.
+    ``home`` is the local frame's origin; ``home_alt_amsl_m`` home's altitude, when DO_SET_HOME
+    moved home away from the origin (None: the origin's). ``alt_m`` is above home when
+    ``relative_alt``, else AMSL.
     """
     _finite("latitude/longitude/altitude", lat_deg, lon_deg, alt_m)
     if not -90.0 <= lat_deg <= 90.0 or not -180.0 <= lon_deg <= 180.0:
         raise SetpointError(f"latitude/longitude {lat_deg:g}, {lon_deg:g} out of range")
-    alt_amsl = alt_m + home.alt_amsl_m if relative_alt else alt_m
+    home_alt = home.alt_amsl_m if home_alt_amsl_m is None else home_alt_amsl_m
+    alt_amsl = alt_m + home_alt if relative_alt else alt_m
     pos = _check_position(frames.geodetic_to_enu(home, lat_deg, lon_deg, alt_amsl))
-    return pos, alt_amsl - home.alt_amsl_m
+    return pos, alt_amsl - home_alt
 
 
 def decode_global_int(msg, snap: VehicleSnapshot) -> Setpoint:
@@ -241,11 +249,12 @@ def decode_global_int(msg, snap: VehicleSnapshot) -> Setpoint:
     pos = vel = None
     if use_pos:
         pos, _ = geodetic_target(
-            snap.home,
+            snap.frame_origin,
             frames.e7_to_deg(msg.lat_int),
             frames.e7_to_deg(msg.lon_int),
             msg.alt,
             relative,
+            snap.home.alt_amsl_m,
         )
     if use_vel:
         _finite("velocity", msg.vx, msg.vy, msg.vz)

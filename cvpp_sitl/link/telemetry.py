@@ -17,6 +17,7 @@ GPS_RAW_INT          2       EXTENDED_STATUS
 MISSION_CURRENT      1       EXTENDED_STATUS
 EXTENDED_SYS_STATE   1       EXTENDED_STATUS
 SERVO_OUTPUT_RAW     4       RC_CHANNELS
+RC_CHANNELS          2       RC_CHANNELS
 GLOBAL_POSITION_INT  5       POSITION
 LOCAL_POSITION_NED   5       POSITION
 ATTITUDE             10      EXTRA1
@@ -39,6 +40,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from cvpp_sitl.autopilot.modes import MODES
 from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
 from cvpp_sitl.autopilot.vocabulary import CopterMode
 from cvpp_sitl.model import frames
@@ -64,9 +66,7 @@ INT16_MIN, INT16_MAX = -32768, 32767
 INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 
 # ArduCopter modes that run position control (HEARTBEAT base_mode GUIDED_ENABLED).
-_GUIDED_MODES = frozenset(
-    {CopterMode.AUTO, CopterMode.GUIDED, CopterMode.LOITER, CopterMode.RTL, CopterMode.BRAKE}
-)
+_GUIDED_MODES = frozenset(m for m, info in MODES.items() if info.position_control)
 
 SENSORS_PRESENT = (
     mav.MAV_SYS_STATUS_SENSOR_3D_GYRO
@@ -303,17 +303,19 @@ def _extended_sys_state(snap: VehicleSnapshot) -> mav.MAVLink_message:
 
 
 def home_position(snap: VehicleSnapshot) -> mav.MAVLink_message | None:
-    """HOME_POSITION, or None while home is not set. Home is the ENU origin: local x=y=z=0."""
+    """HOME_POSITION, or None while home is not set; x, y, z: home in the local NED frame
+    (0 until MAV_CMD_DO_SET_HOME or an arming elsewhere moves it from the origin)."""
     if not snap.home_set:
         return None
     home = snap.home
+    local = frames.enu_to_ned([_fin(v) for v in snap.home_enu_m])
     return mav.MAVLink_home_position_message(
         latitude=_e7(home.lat_deg),
         longitude=_e7(home.lon_deg),
         altitude=_mm(home.alt_amsl_m),
-        x=0.0,
-        y=0.0,
-        z=0.0,
+        x=_f32(local[0]),
+        y=_f32(local[1]),
+        z=_f32(local[2]),
         q=[1.0, 0.0, 0.0, 0.0],
         approach_x=0.0,
         approach_y=0.0,
@@ -385,6 +387,18 @@ def _servo_output_raw(snap: VehicleSnapshot) -> mav.MAVLink_message:
         servo7_raw=0,
         servo8_raw=0,
     )
+
+
+def _rc_channels(snap: VehicleSnapshot) -> mav.MAVLink_message:
+    """RC_CHANNELS: what the vehicle receives on channels 1..18 (overrides, MANUAL_CONTROL).
+
+    ``chancount`` is the highest channel holding a value; a channel without one is UINT16_MAX
+    (MAVLink's "unused"). RSSI is UINT8_MAX (unknown): there is no radio receiver.
+    """
+    pwm = list(snap.rc_channels_pwm[:18]) + [0] * (18 - len(snap.rc_channels_pwm[:18]))
+    count = max((i + 1 for i, v in enumerate(pwm) if v), default=0)
+    chans = [_int(v, 0, UINT16_MAX - 1) if v else UINT16_MAX for v in pwm]
+    return mav.MAVLink_rc_channels_message(_time_boot_ms(snap.now_us), count, *chans, 255)
 
 
 def cvpp_flags(snap: VehicleSnapshot) -> CvppStatusFlags:
@@ -471,6 +485,13 @@ STREAMS: tuple[StreamDef, ...] = (
         250_000,
         mav.MAV_DATA_STREAM_RC_CHANNELS,
         _servo_output_raw,
+    ),
+    StreamDef(  # pilot input (issue 12)
+        mav.MAVLINK_MSG_ID_RC_CHANNELS,
+        "RC_CHANNELS",
+        500_000,
+        mav.MAV_DATA_STREAM_RC_CHANNELS,
+        _rc_channels,
     ),
     StreamDef(
         mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,

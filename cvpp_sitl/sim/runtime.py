@@ -31,6 +31,7 @@ from pathlib import Path
 
 from cvpp_sitl import __version__
 from cvpp_sitl.autopilot import commands as lc
+from cvpp_sitl.autopilot.circle import CircleConfig
 from cvpp_sitl.autopilot.commander import ACCEPTED, DENIED, FAILED, CommanderConfig, Decision
 from cvpp_sitl.autopilot.mission import (
     EventKind,
@@ -40,6 +41,10 @@ from cvpp_sitl.autopilot.mission import (
     load_mission,
 )
 from cvpp_sitl.autopilot.paramstore import ParamStore, cm_to_m, vehicle_params
+from cvpp_sitl.autopilot.pilot import PilotConfig
+from cvpp_sitl.autopilot.rc import NUM_CALIBRATED, ChannelCal, RcConfig
+from cvpp_sitl.autopilot.smart_rtl import SmartRtlConfig
+from cvpp_sitl.autopilot.throw import ThrowConfig
 from cvpp_sitl.autopilot.vehicle import SimVehicle, VehicleOptions
 from cvpp_sitl.autopilot.vocabulary import Severity
 from cvpp_sitl.link import MavlinkEndpoint
@@ -130,7 +135,77 @@ def _commander_config(store: ParamStore) -> CommanderConfig:
         fs_gcs_enable=int(store.get("FS_GCS_ENABLE")) if store.get("FS_GCS_ENABLE") in (0, 1, 5)
         else 1,
         fs_gcs_timeout_s=float(store.get("FS_GCS_TIMEOUT")),
+        guided_timeout_s=float(store.get("GUID_TIMEOUT")),
+        fs_thr_enable=int(store.get("FS_THR_ENABLE")),
+        wp_yaw_behavior=int(store.get("WP_YAW_BEHAVIOR")),
+        flight_modes=tuple(int(store.get(f"FLTMODE{i}")) for i in range(1, 7)),
+        guided_options=int(store.get("GUID_OPTIONS")),
     )
+
+
+# --- pilot input and the stick modes (issue 12) ---------------------------------------------
+#: Parameters that only the pilot-input configurations read (applied live when changed).
+_PILOT_PARAM_PREFIXES = ("RC", "ANGLE_MAX", "PILOT_", "THR_DZ", "LOIT_", "PHLD_", "ACRO_",
+                         "CIRCLE_", "SRTL_", "THROW_", "FS_THR_VALUE", "WPNAV_SPEED")
+
+
+def _rc_config(store: ParamStore) -> RcConfig:
+    def cal(n: int) -> ChannelCal:
+        return ChannelCal(min_pwm=int(store.get(f"RC{n}_MIN")),
+                          max_pwm=int(store.get(f"RC{n}_MAX")),
+                          trim_pwm=int(store.get(f"RC{n}_TRIM")),
+                          dead_zone_pwm=int(store.get(f"RC{n}_DZ")),
+                          reversed=bool(store.get(f"RC{n}_REVERSED")))
+
+    return RcConfig(
+        channels=tuple(cal(n) for n in range(1, NUM_CALIBRATED + 1)),
+        roll_channel=int(store.get("RCMAP_ROLL")), pitch_channel=int(store.get("RCMAP_PITCH")),
+        throttle_channel=int(store.get("RCMAP_THROTTLE")), yaw_channel=int(store.get("RCMAP_YAW")),
+        override_timeout_s=float(store.get("RC_OVERRIDE_TIME")),
+        fs_timeout_s=float(store.get("RC_FS_TIMEOUT")),
+        mode_channel=int(store.get("FLTMODE_CH")),
+        fs_throttle_pwm=int(store.get("FS_THR_VALUE")),
+    )
+
+
+def _pilot_config(store: ParamStore) -> PilotConfig:
+    rad = math.radians
+    return PilotConfig(
+        angle_max_rad=rad(store.get("ANGLE_MAX") / 100.0),
+        yaw_rate_rad_s=rad(store.get("PILOT_Y_RATE")),
+        speed_up_m_s=cm_to_m(store.get("PILOT_SPEED_UP")),
+        speed_dn_m_s=cm_to_m(store.get("PILOT_SPEED_DN")),
+        throttle_deadzone=store.get("THR_DZ") / 1000.0,
+        loiter_speed_m_s=cm_to_m(store.get("LOIT_SPEED")),
+        loiter_accel_m_s2=cm_to_m(store.get("LOIT_ACC_MAX")),
+        loiter_brake_accel_m_s2=cm_to_m(store.get("LOIT_BRK_ACCEL")),
+        loiter_brake_delay_s=float(store.get("LOIT_BRK_DELAY")),
+        poshold_brake_rate_rad_s=rad(store.get("PHLD_BRAKE_RATE")),
+        poshold_brake_angle_rad=rad(store.get("PHLD_BRAKE_ANGLE") / 100.0),
+        acro_rate_rad_s=rad(store.get("ACRO_RP_RATE")),
+        acro_yaw_rate_rad_s=rad(store.get("ACRO_Y_RATE")),
+        acro_trainer=int(store.get("ACRO_TRAINER")),
+        acro_balance_roll_1_s=float(store.get("ACRO_BAL_ROLL")),
+        acro_balance_pitch_1_s=float(store.get("ACRO_BAL_PITCH")),
+    )
+
+
+def _circle_config(store: ParamStore) -> CircleConfig:
+    return CircleConfig(radius_m=cm_to_m(store.get("CIRCLE_RADIUS")),
+                        rate_cw_rad_s=math.radians(store.get("CIRCLE_RATE")),
+                        options=int(store.get("CIRCLE_OPTIONS")),
+                        speed_m_s=cm_to_m(store.get("WPNAV_SPEED")))
+
+
+def _smart_rtl_config(store: ParamStore) -> SmartRtlConfig:
+    return SmartRtlConfig(accuracy_m=float(store.get("SRTL_ACCURACY")),
+                          max_points=int(store.get("SRTL_POINTS")))
+
+
+def _throw_config(store: ParamStore) -> ThrowConfig:
+    return ThrowConfig(next_mode=int(store.get("THROW_NEXTMODE")),
+                       throw_type=int(store.get("THROW_TYPE")),
+                       motor_start=int(store.get("THROW_MOT_START")))
 
 
 def config_metadata(config: RunConfig, mission_text: str = "") -> dict[str, str]:
@@ -222,7 +297,9 @@ class Runtime:
             vehicle_params(p), _sim_params(p), home=self.config.home,
             options=VehicleOptions(omega0=_omega0_setting(p), seed=self.config.seed),
             commander_config=_commander_config(p), executor_config=_executor_config(p),
-            recorder=self.recorder,
+            pilot_config=_pilot_config(p), rc_config=_rc_config(p),
+            circle_config=_circle_config(p), smart_rtl_config=_smart_rtl_config(p),
+            throw_config=_throw_config(p), recorder=self.recorder,
         )
         vehicle.plant.now_us = start_us
         prop = int(p.get("SIM_STUCK_PROP"))
@@ -495,7 +572,10 @@ class Runtime:
                                     {"event": "set", "name": cmd.name, "value": cmd.value,
                                      "link": cmd.origin.link_id})
             return None
-        return self.vehicle.handle(cmd)
+        decision = self.vehicle.handle(cmd)
+        if isinstance(cmd, lc.SetHome) and decision is not None and decision.result == ACCEPTED:
+            self.endpoint.send_home_position()  # clients see the new home at once
+        return decision
 
     def _inject(self, cmd: lc.InjectFault) -> Decision:
         try:
@@ -575,8 +655,15 @@ class Runtime:
                     "WPNAV_RADIUS", "RTL_ALT"}:
             v.commander.default_executor_config = v.commander.executor_config = _executor_config(
                 self.params)
-        if names & {"DISARM_DELAY", "FS_GCS_ENABLE", "FS_GCS_TIMEOUT"}:
+        if names & {"DISARM_DELAY", "FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "GUID_TIMEOUT",
+                    "FS_THR_ENABLE", "WP_YAW_BEHAVIOR", "GUID_OPTIONS"} or any(
+                        n.startswith("FLTMODE") and n != "FLTMODE_CH" for n in names):
             v.commander.config = _commander_config(self.params)
+            v.commander.autoyaw.wp_yaw_behavior = v.commander.config.wp_yaw_behavior
+        if any(n.startswith(_PILOT_PARAM_PREFIXES) or n == "FLTMODE_CH" for n in names):
+            self._apply_pilot_params()
+        if "SIM_SHOVE_TIME" in names and self.params.get("SIM_SHOVE_TIME") > 0:
+            self._shove()
         if names & {"SIM_WIND_SPD", "SIM_WIND_DIR", "SIM_GUST_STD", "SIM_GUST_TAU"}:
             v.set_wind(_sim_params(self.params).wind)
         if "SIM_SPEEDUP" in names:
@@ -587,6 +674,30 @@ class Runtime:
         if reboot:
             self.endpoint.statustext(Severity.NOTICE,
                                      f"{', '.join(sorted(reboot))}: takes effect after reboot")
+
+    def _apply_pilot_params(self) -> None:
+        """RC, stick-mode, CIRCLE, SMART_RTL and THROW parameters changed: new configurations
+        (a value the configuration refuses is announced and the old one kept)."""
+        c = self.vehicle.commander
+        try:
+            rc, pilot = _rc_config(self.params), _pilot_config(self.params)
+            circle, srtl = _circle_config(self.params), _smart_rtl_config(self.params)
+            throw = _throw_config(self.params)
+        except ValueError as err:
+            self.endpoint.statustext(Severity.WARNING, f"RC / pilot parameters not applied: {err}")
+            return
+        c.rc.config = rc
+        self.vehicle.set_pilot_config(pilot)
+        c.circle_config, c.throw_config = circle, throw
+        c.path.config = srtl
+
+    def _shove(self) -> None:
+        """SIM_SHOVE_TIME set: push the vehicle with SIM_SHOVE_X/Y/Z (NED), then reset it."""
+        p = self.params
+        accel_enu = (p.get("SIM_SHOVE_Y"), p.get("SIM_SHOVE_X"), -p.get("SIM_SHOVE_Z"))
+        self.vehicle.shove(accel_enu, int(p.get("SIM_SHOVE_TIME")) * 1000)
+        p.set("SIM_SHOVE_TIME", 0)
+        self.endpoint.announce_param("SIM_SHOVE_TIME")
 
     # --- recorder ----------------------------------------------------------------------------
     def _on_message(self, direction, link_id, now_us, raw, msg) -> None:
