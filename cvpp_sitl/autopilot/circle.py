@@ -118,7 +118,7 @@ class CircleNav:
         r = self.radius_m
         xy = self.centre_xy + r * np.array([c, sn])
         vxy = r * self.omega_rad_s * np.array([-sn, c])
-        z, vz, _ = self.alt.update(ctx, climb_rate_m_s(s.throttle, self.pilot))
+        z, vz, _ = self.alt.update(ctx, climb_rate_m_s(s.throttle, self.pilot, s.throttle_mid))
         yaw = self._yaw(ctx)
         return Setpoint(np.array([xy[0], xy[1], z]), np.array([vxy[0], vxy[1], vz]), yaw,
                         Phase.CIRCLE, None)

@@ -115,7 +115,9 @@ _TABLE = (
     ModeInfo(_M.SYSTEMID, "System ID", "",
              refusal="injects chirps for system identification; the model is known (Table 1 "
                      "of the paper)"),
-    ModeInfo(_M.AUTOROTATE, "Autorotate", "", refusal="helicopters only", armable=False),
+    ModeInfo(_M.AUTOROTATE, "Autorotate", "",
+             refusal="helicopters only: it glides down on a freewheeling main rotor",
+             armable=False),
     ModeInfo(_M.AUTO_RTL, "Auto RTL", "",
              refusal="entered by a mission's DO_LAND_START, which missions here cannot hold; "
                      "use RTL or SMART_RTL", armable=False),

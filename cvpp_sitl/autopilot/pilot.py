@@ -160,10 +160,11 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def climb_rate_m_s(throttle: float, cfg: PilotConfig) -> float:
-    """ALT_HOLD's climb rate [m/s, up +] for a throttle stick 0..1 (ArduCopter's dead band)."""
-    top = 0.5 + cfg.throttle_deadzone
-    bottom = 0.5 - cfg.throttle_deadzone
+def climb_rate_m_s(throttle: float, cfg: PilotConfig, mid: float = 0.5) -> float:
+    """ALT_HOLD's climb rate [m/s, up +] for a throttle stick 0..1 with mid stick at ``mid``
+    (ArduCopter's dead band of THR_DZ around it)."""
+    top = min(mid + cfg.throttle_deadzone, 0.99)
+    bottom = max(mid - cfg.throttle_deadzone, 0.01)
     if throttle > top:
         return cfg.climb_max_m_s * (throttle - top) / (1.0 - top)
     if throttle < bottom:
@@ -171,12 +172,13 @@ def climb_rate_m_s(throttle: float, cfg: PilotConfig) -> float:
     return 0.0
 
 
-def collective(throttle: float, cfg: PilotConfig) -> float:
-    """STABILIZE's collective as a multiple of the weight for a throttle stick 0..1."""
+def collective(throttle: float, cfg: PilotConfig, mid: float = 0.5) -> float:
+    """STABILIZE's collective as a multiple of the weight for a throttle stick 0..1: 0 at the
+    bottom, the weight at mid stick ``mid``, the largest collective at the top."""
     t = min(max(throttle, 0.0), 1.0)
-    if t <= 0.5:
-        return 2.0 * t
-    return 1.0 + (cfg.max_thrust_to_weight - 1.0) * (t - 0.5) / 0.5
+    if t <= mid:
+        return t / mid
+    return 1.0 + (cfg.max_thrust_to_weight - 1.0) * (t - mid) / (1.0 - mid)
 
 
 def stick_lean(sticks: Sticks, angle_max_rad: float) -> tuple[float, float]:
@@ -272,7 +274,7 @@ class Stabilize:
 
     def update(self, ctx: PilotContext) -> Setpoint:
         s = ctx.sticks
-        thrust = collective(s.throttle, self.cfg)
+        thrust = collective(s.throttle, self.cfg, s.throttle_mid)
         landed = ctx.view.on_ground and thrust <= 1.0
         fwd, right = (0.0, 0.0) if landed else stick_lean(s, self.cfg.angle_max_rad)
         yaw = self.yaw.update(ctx, s.yaw_right * self.cfg.stick_yaw_rate_rad_s)
@@ -304,10 +306,10 @@ class Acro:
         yaw_rate = min(cfg.acro_yaw_rate_rad_s, cfg.yaw_rate_limit_rad_s)
         yaw = self.yaw.update(ctx, s.yaw_right * yaw_rate)
         if self.sport:
-            z, vz, landed = self.alt.update(ctx, climb_rate_m_s(s.throttle, cfg))
+            z, vz, landed = self.alt.update(ctx, climb_rate_m_s(s.throttle, cfg, s.throttle_mid))
             thrust = None
         else:
-            thrust = collective(s.throttle, cfg)
+            thrust = collective(s.throttle, cfg, s.throttle_mid)
             z, vz, landed = float(ctx.view.pos_enu_m[2]), 0.0, ctx.view.on_ground and thrust <= 1
         if landed:
             self.lean = [0.0, 0.0]
@@ -324,7 +326,7 @@ class AltHold:
 
     def update(self, ctx: PilotContext) -> Setpoint:
         s = ctx.sticks
-        z, vz, landed = self.alt.update(ctx, climb_rate_m_s(s.throttle, self.cfg))
+        z, vz, landed = self.alt.update(ctx, climb_rate_m_s(s.throttle, self.cfg, s.throttle_mid))
         fwd, right = (0.0, 0.0) if landed else stick_lean(s, self.cfg.angle_max_rad)
         yaw = self.yaw.update(ctx, s.yaw_right * self.cfg.stick_yaw_rate_rad_s)
         return _lean_setpoint(ctx, fwd, right, z, vz, yaw, None)
@@ -344,7 +346,7 @@ class Loiter:
 
     def update(self, ctx: PilotContext) -> Setpoint:
         cfg, s, dt, view = self.cfg, ctx.sticks, ctx.dt_s, ctx.view
-        z, vz, landed = self.alt.update(ctx, climb_rate_m_s(s.throttle, cfg))
+        z, vz, landed = self.alt.update(ctx, climb_rate_m_s(s.throttle, cfg, s.throttle_mid))
         v_max = min(cfg.loiter_speed_m_s, cfg.max_speed_xy_m_s)
         a_max = min(cfg.loiter_accel_m_s2, cfg.max_accel_xy_m_s2)
         if landed:
@@ -406,7 +408,7 @@ class PosHold:
 
     def update(self, ctx: PilotContext) -> Setpoint:
         cfg, s, dt, view = self.cfg, ctx.sticks, ctx.dt_s, ctx.view
-        z, vz, landed = self.alt.update(ctx, climb_rate_m_s(s.throttle, cfg))
+        z, vz, landed = self.alt.update(ctx, climb_rate_m_s(s.throttle, cfg, s.throttle_mid))
         yaw = self.yaw.update(ctx, s.yaw_right * cfg.stick_yaw_rate_rad_s)
         target = stick_lean(s, cfg.angle_max_rad)
         if landed:

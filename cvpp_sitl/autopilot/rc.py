@@ -18,7 +18,8 @@ failsafe acts when present input goes away, or when the throttle PWM drops below
 :meth:`RcInput.sticks` reads the four stick channels through the channel map (RCMAP_ROLL,
 RCMAP_PITCH, RCMAP_THROTTLE, RCMAP_YAW) and each channel's RCn_MIN / MAX / TRIM / DZ /
 REVERSED, as ArduPilot's RC_Channel: the angle channels are -1..1 around the trim with the
-dead zone cut out, the throttle 0..1 above RCn_MIN + DZ. Signs are the pilot's: ``right``,
+dead zone cut out, the throttle 0..1 above RCn_MIN + DZ (mid stick where the trim reads). Signs
+are the pilot's: ``right``,
 ``forward`` (pitch stick pushed: low PWM on a normal channel), ``yaw_right`` (clockwise seen from
 above), ``throttle``. :meth:`RcInput.mode_switch` is the position 1..6 of the FLTMODE_CH
 channel by ArduCopter's PWM bands, debounced for 0.2 s.
@@ -145,12 +146,18 @@ class RcConfig:
 
 @dataclass(frozen=True)
 class Sticks:
-    """The pilot's sticks: ``right``, ``forward``, ``yaw_right`` in -1..1, ``throttle`` 0..1."""
+    """The pilot's sticks: ``right``, ``forward``, ``yaw_right`` in -1..1, ``throttle`` 0..1.
+
+    ``throttle_mid`` is where the throttle reads at the channel's trim (RC3_TRIM, through its
+    dead zone): mid stick, the hover of STABILIZE and the centre of ALT_HOLD's dead band, as
+    ArduCopter's get_throttle_mid().
+    """
 
     right: float = 0.0
     forward: float = 0.0
     yaw_right: float = 0.0
     throttle: float = 0.5
+    throttle_mid: float = 0.5
 
     @property
     def centred(self) -> bool:
@@ -259,12 +266,15 @@ class RcInput:
         pitch = self.pwm(c.pitch_channel, now_us)
         yaw = self.pwm(c.yaw_channel, now_us)
         thr = self.pwm(c.throttle_channel, now_us)
+        thr_cal = c.cal(c.throttle_channel)
+        mid = min(max(thr_cal.range(thr_cal.trim_pwm), 0.05), 0.95)
         return Sticks(
             right=0.0 if roll is None else c.cal(c.roll_channel).angle(roll),
             # pitch stick forward is a low PWM on a normal channel: nose down
             forward=0.0 if pitch is None else -c.cal(c.pitch_channel).angle(pitch),
             yaw_right=0.0 if yaw is None else c.cal(c.yaw_channel).angle(yaw),
-            throttle=0.5 if thr is None else c.cal(c.throttle_channel).range(thr),
+            throttle=mid if thr is None else thr_cal.range(thr),
+            throttle_mid=mid,
         )
 
     def mode_switch(self, now_us: int) -> int | None:

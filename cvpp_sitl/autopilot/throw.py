@@ -8,10 +8,11 @@ ArduCopter's ModeThrow, in four stages here:
    5 m/s; it is confirmed when, within 0.5 s of such a moment, the vertical speed has fallen by
    2.5 m/s: the vehicle left the hand and is in free fall (ArduCopter also checks the
    accelerometer; the velocity drop is the same free fall seen one integration later).
-2. **Uprighting.** The motor starts; the vehicle levels and holds the height it had at the
-   detection.
-3. **Stabilising.** Once level and falling slower than 0.5 m/s, it holds the position where it
-   would stop.
+2. **Uprighting.** The motor starts; the vehicle levels and brakes its vertical speed with the
+   collective (1 - 0.5 s/m x the climb rate, times the weight: no thrust while it still rises at
+   2 m/s, full thrust when it falls fast; ArduCopter levels at half throttle).
+3. **Stabilising.** Once level and slower than 0.5 m/s vertically, it holds that height and the
+   position where it would stop.
 4. **Done.** Settled for 1 s, the commander switches to THROW_NEXTMODE (18, the default, stays in
    THROW holding the position).
 
@@ -42,6 +43,7 @@ _CONFIRM_WINDOW_US = 500_000
 _CONFIRM_DROP_M_S = 2.5
 _LEVEL_RAD = math.radians(30.0)  # ArduCopter uprights to within 30 deg of level
 _SETTLE_US = 1_000_000
+_BRAKE_GAIN_S_M = 0.5  # uprighting collective: 1 - gain x climb rate (times the weight)
 
 
 class ThrowStage(StrEnum):
@@ -102,16 +104,16 @@ class ThrowMode:
                 return Setpoint(idle, np.zeros(3), None, Phase.IDLE, None,
                                 motors_stopped=self.config.motor_start == 0)
             self.stage = ThrowStage.UPRIGHTING
-            self._hold_z = float(pos[2])
         if self.stage == ThrowStage.UPRIGHTING:
-            if abs(tilt_rad) < _LEVEL_RAD and abs(view.vel_enu_m_s[2]) < _VERTICAL_SPEED_M_S:
+            vz = float(view.vel_enu_m_s[2])
+            if abs(tilt_rad) < _LEVEL_RAD and abs(vz) < _VERTICAL_SPEED_M_S:
                 self.stage = ThrowStage.STABILISING
                 self._hold_xy = stopping_point(view, 1.5, 1.5)[:2]
+                self._hold_z = float(pos[2])
             else:
-                ref = pos.copy()
-                ref[2] = self._hold_z
-                return Setpoint(ref, np.zeros(3), None, Phase.PILOT, None,
-                                lean_enu_rad=np.zeros(2))
+                return Setpoint(pos.copy(), np.zeros(3), None, Phase.PILOT, None,
+                                lean_enu_rad=np.zeros(2),
+                                thrust_to_weight=max(0.0, 1.0 - _BRAKE_GAIN_S_M * vz))
         ref = np.array([self._hold_xy[0], self._hold_xy[1], self._hold_z])
         if self.stage == ThrowStage.STABILISING:
             settled = float(np.linalg.norm(view.vel_enu_m_s)) < _VERTICAL_SPEED_M_S

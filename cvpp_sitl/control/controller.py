@@ -21,7 +21,10 @@ The law (see docs/controller.md for the derivation and the numbers)
    this is T(ψ) of eq. (26), so one constant gain serves the whole spinning trajectory. The
    tilt reference is the shaped acceleration a_s/g in the heading frame (flatness feed-forward).
 3. **State feedback in force units.** v = −K x with x in :data:`FAULT_STATES` (13) or
-   :data:`HEALTHY_STATES` (15): v = [ΔT, Δτx/l, Δτy/l(, Δu4)]. The collective part gets the
+   :data:`HEALTHY_STATES` (15): v = [ΔT, Δτx/l, Δτy/l(, Δu4)]. The healthy heading reference
+   slews toward the yaw reference at ``yaw_rate_limit_rad_s`` and its rate is fed forward
+   (the yaw-rate state is r minus it), so a turning heading is followed without the lag of the
+   slow yaw loop. The collective part gets the
    vertical feed-forward m·a_s,z and is divided by cos(tilt) (clamped), so altitude holds while
    tilted.
 4. **Allocation with priorities, no wind-up.** α = α* + G⁻¹ v / b1(ω0 measured) (yaw column
@@ -498,12 +501,15 @@ def control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, ref_mode, lean_ref, th
         xv[12] = e[E_RATES0 + 1]
         if n_law == LAW_HEALTHY:
             yr = yaw_ref[n]
+            r_ref = 0.0
             if not math.isnan(yr):
                 dy = _wrap(yr - s[S_YAW])
                 lim = cfg[C_YAWRATE] * dt
-                s[S_YAW] = _wrap(s[S_YAW] + _clip(dy, -lim, lim))
+                step = _clip(dy, -lim, lim)
+                s[S_YAW] = _wrap(s[S_YAW] + step)
+                r_ref = step / dt  # the heading reference's own rate: feed-forward
             xv[13] = _wrap(psi - s[S_YAW])
-            xv[14] = e[E_RATES0 + 2]
+            xv[14] = e[E_RATES0 + 2] - r_ref
             nxs = 15
         else:
             nxs = 13

@@ -1,0 +1,299 @@
+"""Commander: every ArduCopter mode accepted or refused with its reason, pilot input, the radio
+failsafe, the mode switch, the stuck-propeller rules, auto-yaw, home, SMART_RTL, THROW."""
+
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from pymavlink.dialects.v20 import common as mavlink
+
+from cvpp_sitl.autopilot import commands as lc
+from cvpp_sitl.autopilot.commander import ACCEPTED, DENIED, Commander, CommanderConfig
+from cvpp_sitl.autopilot.mission import MissionItem, Phase, VehicleView
+from cvpp_sitl.autopilot.modes import MODES
+from cvpp_sitl.autopilot.vocabulary import CopterMode as M
+from cvpp_sitl.autopilot.vocabulary import Severity
+from cvpp_sitl.model.frames import PX4_DEFAULT_HOME
+
+ORIGIN = lc.Origin(link_id=0, sysid=255, compid=190)
+GROUND = VehicleView(np.zeros(3), np.zeros(3), True)
+STEP = 20_000
+
+
+def air(x=0.0, y=0.0, z=5.0, vx=0.0, vy=0.0):
+    return VehicleView(np.array([x, y, z]), np.array([vx, vy, 0.0]), False)
+
+
+def cmd(cls, *args, **kw):
+    return cls(*args, origin=ORIGIN, **kw)
+
+
+def flying(mode, view=None, **config):
+    """A commander armed in GUIDED in the air, then switched to ``mode``."""
+    v = view or air()
+    c = Commander(PX4_DEFAULT_HOME, CommanderConfig(**config))
+    c.handle(cmd(lc.SetMode, M.GUIDED), 0, v)
+    assert c.handle(cmd(lc.Arm), 0, v).result == ACCEPTED
+    if mode != M.GUIDED:
+        assert c.handle(cmd(lc.SetMode, mode), 0, v).result == ACCEPTED
+    c.pop_texts()
+    return c
+
+
+def sticks(c, t_us, x=0, y=0, z=500, r=0, view=None):
+    c.handle(cmd(lc.ManualControl, x, y, z, r), t_us, view or air())
+
+
+def texts(c):
+    return [t for _, t in c.pop_texts()]
+
+
+@pytest.mark.parametrize("mode", [m for m, info in MODES.items() if not info.supported])
+def test_every_refused_mode_says_why(mode):
+    c = Commander(PX4_DEFAULT_HOME)
+    d = c.handle(cmd(lc.SetMode, mode), 0, air())
+    assert d.result == DENIED and d.text.startswith(f"{mode.name}: ") and len(d.text) > 30
+    assert c.mode == M.STABILIZE
+
+
+@pytest.mark.parametrize("mode", [m for m, info in MODES.items() if info.supported
+                                  and m not in (M.AUTO, M.SMART_RTL, M.THROW)])
+def test_every_supported_mode_is_entered_in_flight_and_gives_a_reference(mode):
+    c = flying(mode)
+    assert c.mode == mode
+    sp = c.update(STEP, air())
+    assert sp is not None and np.all(np.isfinite(sp.pos_enu_m))
+
+
+def test_stick_modes_without_pilot_hold_and_say_so_once():
+    c = flying(M.ALT_HOLD)
+    for k in range(1, 20):
+        sp = c.update(k * STEP, air())
+    assert sp.pos_enu_m[2] == pytest.approx(5.0)
+    assert sp.lean_enu_rad is not None
+    assert texts(c) == ["ALT_HOLD: no pilot input; sticks centred"]
+
+
+def test_radio_failsafe_when_pilot_input_stops_in_a_stick_mode():
+    c = flying(M.LOITER)
+    for k in range(1, 50):
+        sticks(c, k * STEP)
+        c.update(k * STEP, air())
+    assert not c.radio_failsafe and c.mode == M.LOITER
+    t = 49 * STEP
+    while c.mode == M.LOITER and t < 3_000_000:
+        t += STEP
+        c.update(t, air())
+    assert c.mode == M.RTL and c.radio_failsafe and c.failsafe
+    assert t - 49 * STEP == pytest.approx(1_000_000, abs=STEP)  # RC_FS_TIMEOUT 1 s
+    assert "Radio failsafe (no input): RTL" in texts(c)
+    sticks(c, t + STEP)
+    c.update(t + STEP, air())
+    assert not c.radio_failsafe and c.mode == M.RTL  # the pilot switches back himself
+
+
+@pytest.mark.parametrize(("fs", "mode"),
+                         [(3, M.LAND), (4, M.SMART_RTL), (7, M.BRAKE), (0, M.ALT_HOLD)])
+def test_radio_failsafe_actions(fs, mode):
+    c = flying(M.ALT_HOLD, fs_thr_enable=fs)
+    sticks(c, 0)
+    c.update(STEP, air())
+    c.update(2_000_000, air())
+    assert c.mode == mode  # 4: SMART_RTL (its path is the arming point), else RTL
+
+
+def test_radio_failsafe_on_low_throttle_pwm_and_in_auto_modes_carries_on():
+    c = flying(M.ALT_HOLD)
+    c.handle(cmd(lc.RcOverride, (1500, 1500, 900, 1500) + (None,) * 14), 0, air())
+    c.update(STEP, air())
+    assert c.mode == M.RTL and any("throttle low" in t for t in texts(c))
+    g = flying(M.GUIDED)
+    sticks(g, 0)
+    g.update(STEP, air())
+    g.update(2_000_000, air())
+    assert g.mode == M.GUIDED and any("continuing in GUIDED" in t for t in texts(g))
+    landed = flying(M.STABILIZE, view=GROUND)
+    sticks(landed, 0, z=0, view=GROUND)
+    landed.update(STEP, GROUND)
+    landed.update(2_000_000, GROUND)
+    assert not landed.armed
+
+
+def test_mode_switch_selects_fltmode_and_reports_refusals():
+    c = flying(M.GUIDED, flight_modes=(0, 2, 5, 16, 14, 17))
+    t = 0
+    for pwm, want in [(1295, M.ALT_HOLD), (1555, M.POSHOLD), (1685, M.POSHOLD), (1815, M.BRAKE)]:
+        for _ in range(15):
+            t += STEP
+            c.handle(cmd(lc.RcOverride, (0, 0, 1500, 0, pwm) + (None,) * 13), t, air())
+            c.update(t, air())
+        assert c.mode == want
+    said = texts(c)
+    assert "Mode switch position 2: ALT_HOLD" in said
+    assert any(s.startswith("Mode switch position 5: FLIP: ") for s in said)
+    c.handle(cmd(lc.SetMode, M.LOITER), t, air())  # a GCS mode change sticks
+    for _ in range(20):
+        t += STEP
+        c.handle(cmd(lc.RcOverride, (0, 0, 1500, 0, 1815) + (None,) * 13), t, air())
+        c.update(t, air())
+    assert c.mode == M.LOITER  # the switch acts on a change of position only
+
+
+def test_stuck_propeller_fixes_the_pilot_frame_and_refuses_heading_commands():
+    c = flying(M.ALT_HOLD)
+    c.yaw_rad = 1.0
+    c.update(STEP, air())
+    c.stuck_prop = 1  # the controller's law in force (set by the vehicle each step)
+    c.update(2 * STEP, air())
+    assert c.simple_frame_yaw_rad == 1.0
+    assert [t for t in texts(c) if "Yaw" in t] == [
+        "Yaw lost (propeller 1 stuck): sticks now fly fixed to the ground, forward = heading "
+        "033 deg"]
+    c.yaw_rad = 2.5  # spinning
+    for k in range(3, 10):
+        sticks(c, k * STEP, x=1000, r=800)
+        sp = c.update(k * STEP, air())
+    assert sp.yaw_rad is None
+    assert_allclose(sp.lean_enu_rad / np.linalg.norm(sp.lean_enu_rad),
+                    [math.cos(1.0), math.sin(1.0)], atol=1e-12)  # forward = the frozen heading
+    assert [t for t in texts(c) if "Yaw stick ignored" in t] == [
+        "Yaw stick ignored: propeller 1 is stuck, the heading cannot be controlled"]  # once
+    d = c.handle(cmd(lc.ConditionYaw, yaw_rad=0.0), 0, air())
+    assert d.result == DENIED and "propeller 1 is stuck" in d.text
+    assert c.handle(cmd(lc.SetRoi, (10.0, 0.0, 0.0)), 0, air()).result == DENIED
+    assert c.handle(cmd(lc.SetRoi, None), 0, air()).result == ACCEPTED  # clearing is harmless
+    g = flying(M.GUIDED)
+    g.stuck_prop = 2
+    g.update(STEP, air())
+    for k in range(5):
+        g.handle(cmd(lc.PositionTarget, pos_enu_m=(1, 0, 5), yaw_rad=1.0), k * STEP, air())
+    assert len([t for t in texts(g) if t.startswith("Ignoring the heading")]) == 1
+    g.stuck_prop = 0
+    g.update(10 * STEP, air())
+    assert g.simple_frame_yaw_rad is None
+    assert "Yaw control back" in texts(g)[-1]
+
+
+def test_condition_yaw_and_roi_steer_guided_and_a_new_target_restores_the_default():
+    c = flying(M.GUIDED)
+    c.handle(cmd(lc.PositionTarget, pos_enu_m=(0, 0, 5)), 0, air())
+    assert c.handle(cmd(lc.ConditionYaw, yaw_rad=-math.pi / 2, direction=0), 0,
+                    air()).result == ACCEPTED
+    for k in range(1, 400):
+        sp = c.update(k * STEP, air())
+    assert sp.yaw_rad == pytest.approx(-math.pi / 2)
+    c.handle(cmd(lc.SetRoi, (-10.0, 0.0, 0.0)), 0, air())
+    assert c.update(400 * STEP, air()).yaw_rad == pytest.approx(math.pi)
+    c.handle(cmd(lc.PositionTarget, pos_enu_m=(0, 20, 5)), 401 * STEP, air())
+    assert c.update(402 * STEP, air()).yaw_rad == pytest.approx(math.pi / 2)  # face the target
+
+
+def _square_mission():
+    lat0, lon0 = PX4_DEFAULT_HOME.lat_deg, PX4_DEFAULT_HOME.lon_deg
+    return (MissionItem(seq=1, command=mavlink.MAV_CMD_NAV_WAYPOINT, x=lat0, y=lon0 + 2e-4, z=5),
+            MissionItem(seq=2, command=mavlink.MAV_CMD_NAV_WAYPOINT, x=lat0 + 2e-4, y=lon0 + 2e-4,
+                        z=5))
+
+
+@pytest.mark.parametrize(("behaviour", "first_yaw"), [(0, None), (1, 0.0), (2, 0.0)])
+def test_wp_yaw_behavior_in_auto(behaviour, first_yaw):
+    c = flying(M.GUIDED, wp_yaw_behavior=behaviour)
+    c.handle(cmd(lc.MissionUploaded, items=_square_mission()), 0, air())
+    c.handle(cmd(lc.MissionStart), 0, air())
+    sp = c.update(STEP, air())
+    if first_yaw is None:
+        assert sp.yaw_rad is None
+    else:
+        assert sp.yaw_rad == pytest.approx(first_yaw, abs=1e-3)  # the first leg goes East
+
+
+def test_set_home_moves_rtl_and_home_follows_arming_unless_set():
+    c = flying(M.GUIDED, view=air(20, 0, 5))
+    assert_allclose(c.home_enu_m, [20, 0, 5])  # armed there (in the air here): home is there
+    c.handle(cmd(lc.SetHome, current=False, pos_enu_m=(-10.0, 5.0, 0.0)), 0, air(20, 0, 5))
+    assert c.home_locked and "Home set to" in texts(c)[-1]
+    c.handle(cmd(lc.ReturnToLaunch), 0, air(20, 0, 5))
+    t = 0
+    v = air(20, 0, 5)
+    for _ in range(5000):
+        t += 100_000
+        sp = c.update(t, v)
+        v = air(*sp.pos_enu_m)
+        if sp.phase == Phase.LAND:
+            break
+    assert_allclose(sp.pos_enu_m[:2], [-10, 5], atol=1e-6)  # lands at the new home
+    assert c.rtl_target()[0] == -10.0
+    c.handle(cmd(lc.Disarm, force=True), t, v)
+    c.handle(cmd(lc.Arm), t, GROUND)
+    assert_allclose(c.home_enu_m, [-10, 5, 0])  # locked: arming does not move it
+
+
+def test_smart_rtl_needs_a_path_and_retraces_it():
+    c = Commander(PX4_DEFAULT_HOME)
+    d = c.handle(cmd(lc.SetMode, M.SMART_RTL), 0, GROUND)
+    assert d.result == DENIED and "arm and fly first" in d.text
+    c = flying(M.GUIDED, view=GROUND)
+    t = 0
+    for p in [(0, 0, 5), (10, 0, 5), (10, 10, 5)]:
+        for s in np.linspace(0, 1, 40):
+            t += STEP
+            c.update(t, air(*(np.array(p) * s + c._last_view.pos_enu_m * (1 - s))))
+    assert c.handle(cmd(lc.SetMode, M.SMART_RTL), t, air(10, 10, 5)).result == ACCEPTED
+    items = c._executor.items
+    wps = [(i.x, i.y) for i in items if i.command == mavlink.MAV_CMD_NAV_WAYPOINT]
+    assert len(wps) >= 2 and items[-1].command == mavlink.MAV_CMD_NAV_LAND
+
+
+def test_throw_is_entered_disarmed_and_arms_with_the_motor_stopped():
+    c = flying(M.GUIDED)
+    assert c.handle(cmd(lc.SetMode, M.THROW), 0, air()).result == DENIED
+    c = Commander(PX4_DEFAULT_HOME)
+    assert c.handle(cmd(lc.SetMode, M.THROW), 0, GROUND).result == ACCEPTED
+    assert c.handle(cmd(lc.Arm), 0, GROUND).result == ACCEPTED
+    sp = c.update(STEP, GROUND)
+    assert sp.motors_stopped and c.armed
+    assert c.update(20_000_000, GROUND) is not None  # no auto-disarm while waiting for a throw
+
+
+def test_attitude_targets_in_guided_nogps_lean_and_time_out():
+    c = flying(M.GUIDED_NOGPS)
+    sp = c.update(STEP, air())
+    assert_allclose(sp.lean_enu_rad, 0.0)
+    assert sp.pos_enu_m[2] == 5.0
+    c.handle(cmd(lc.AttitudeTarget, (0.1, 0.0), yaw_rad=0.5, climb_rate_m_s=0.5), STEP, air())
+    sp = c.update(2 * STEP, air())
+    assert_allclose(sp.lean_enu_rad, [0.1, 0.0])
+    assert sp.yaw_rad == 0.5
+    assert sp.vel_enu_m_s[2] == 0.5
+    sp = c.update(4_000_000, air())
+    assert_allclose(sp.lean_enu_rad, 0.0)
+    assert "attitude target timed out" in texts(c)[-1]
+    s = flying(M.LOITER)
+    assert s.handle(cmd(lc.AttitudeTarget, (0.1, 0.0), climb_rate_m_s=0.0), 0,
+                    air()).result == DENIED
+
+
+def test_landed_in_a_stick_mode_with_throttle_down_disarms_after_the_delay():
+    c = flying(M.ALT_HOLD, view=GROUND, disarm_delay_s=2.0)
+    c._took_off = True  # it flew and came back down
+    t = 0
+    while c.armed and t < 5_000_000:
+        t += STEP
+        sticks(c, t, z=0, view=GROUND)
+        c.update(t, GROUND)
+    assert not c.armed and t == pytest.approx(2_000_000, abs=2 * STEP)
+    c2 = flying(M.ALT_HOLD, view=GROUND, disarm_delay_s=2.0)
+    c2._took_off = True
+    for k in range(1, 200):  # throttle at mid: the pilot is about to take off; stays armed
+        sticks(c2, k * STEP, z=500, view=GROUND)
+        c2.update(k * STEP, GROUND)
+    assert c2.armed
+
+
+def test_severities():
+    c = flying(M.LOITER)
+    sticks(c, 0)
+    c.update(STEP, air())
+    c.update(2_000_000, air())
+    assert (Severity.CRITICAL, "Radio failsafe (no input): RTL") in c.pop_texts()
