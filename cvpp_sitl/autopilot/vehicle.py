@@ -7,12 +7,15 @@ telemetry; the headless tools drive it with the same commands. Per control perio
 
 1. the sensors sample the plant, the estimator filters their measurements;
 2. the commander (at ``reference_hz``; its setpoint extrapolated along its velocity between
-   updates) gives the reference from the flight mode: mission executor, GUIDED target, hold;
+   updates) gives the reference from the flight mode: mission executor, GUIDED target, the
+   pilot's sticks, hold; it learns the fault from the controller's law in force (onboard
+   knowledge, never the plant's);
 3. the controller computes the pitch and motor commands;
 4. the plant runs the physics steps of the period, with wind and kicks.
 
 The recorder gets the plant and actuator state every physics step, every controller output,
-estimate and setpoint, the pose, mission events, faults and texts.
+estimate and setpoint, the pose, the flight mode with the pilot's sticks and the stick modes'
+lean and collective references (/pilot, every reference step), mission events, faults and texts.
 
 Pure in the sense of the design: time advances only by stepping (``now_us``), randomness comes
 from the seeded generator given at construction.
@@ -171,6 +174,7 @@ class SimVehicle:
             self._t_rstar = recorder.topic("/analysis/r_star")
             self._t_event = recorder.topic("/mission/event")
             self._t_fault = recorder.topic("/fault")
+            self._t_pilot = recorder.topic("/pilot")
 
     def _pilot_limits(self, pilot: PilotConfig) -> PilotConfig:
         """The stick modes' settings with the controller's own limits filled in."""
@@ -306,6 +310,8 @@ class SimVehicle:
             self._armed[0] = sp is not None and not sp.motors_stopped
             self.setpoint = sp
             self._sp_us = now_us
+            if rec is not None:
+                self._record_pilot(now_us, sp)
             for ev in self.commander.pop_events():
                 self._events.append(ev)
                 if rec is not None:
@@ -359,6 +365,20 @@ class SimVehicle:
                 vals = self._row.tolist()
                 vals.append(stuck_prop)
                 rec.write(self._t_state, plant.now_us, vals)
+
+    def _record_pilot(self, now_us: int, sp: Setpoint | None) -> None:
+        c = self.commander
+        sticks = c.rc.sticks(now_us)
+        lean = (math.nan, math.nan) if sp is None or sp.lean_enu_rad is None else tuple(
+            float(v) for v in sp.lean_enu_rad)
+        thrust = math.nan if sp is None or sp.thrust_to_weight is None else sp.thrust_to_weight
+        flags = 0 if sp is None else ((REF_LEAN if sp.lean_enu_rad is not None else 0)
+                                      | (REF_THRUST if sp.thrust_to_weight is not None else 0))
+        stick_values = ((math.nan,) * 4 if sticks is None else
+                        (sticks.right, sticks.forward, sticks.yaw_right, sticks.throttle))
+        self.recorder.write(self._t_pilot, now_us, (int(c.mode), flags, *lean, float(thrust),
+                                                    *stick_values, sticks is not None,
+                                                    c.radio_failsafe))
 
     def _record_control(self, now_us: int, o: np.ndarray, e: np.ndarray) -> None:
         rec = self.recorder

@@ -284,6 +284,20 @@ CATALOGUE: dict[str, TopicSpec] = {
             ("vel_ff_enu_m_s", "float64", 3, "velocity feed-forward, world ENU [m/s]"),
             ("yaw_rad", "float64", 1, "yaw setpoint (ignored while a propeller is stuck) [rad]"),
         ),
+        _cdr(  # pilot input and the stick modes' references (issue 12)
+            "/pilot",
+            "PilotReference",
+            "flight mode, the pilot's sticks and what the stick modes fly instead of a position, "
+            "every reference step",
+            ("custom_mode", "uint8", 1, "ArduCopter flight-mode number"),
+            ("ref_mode", "uint8", 1, "controller reference flags: 1 lean, 2 collective"),
+            ("lean_enu_rad", "float64", 2, "lean of the thrust axis toward East, North [rad]"),
+            ("thrust_to_weight", "float64", 1, "collective / weight (nan: altitude control)"),
+            ("sticks", "float64", 4, "right, forward, yaw right (-1..1), throttle (0..1); nan "
+                                     "without pilot input"),
+            ("rc_present", "bool", 1, "pilot input present"),
+            ("radio_failsafe", "bool", 1, "radio failsafe active"),
+        ),
         _cdr(
             "/loop/timing",
             "LoopTiming",
