@@ -297,3 +297,56 @@ def test_severities():
     c.update(STEP, air())
     c.update(2_000_000, air())
     assert (Severity.CRITICAL, "Radio failsafe (no input): RTL") in c.pop_texts()
+
+
+def test_mission_heading_and_home_items():
+    lat0, lon0 = PX4_DEFAULT_HOME.lat_deg, PX4_DEFAULT_HOME.lon_deg
+    rel = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
+    items = (
+        MissionItem(seq=1, command=mavlink.MAV_CMD_NAV_WAYPOINT, x=lat0, y=lon0 + 1e-4, z=5),
+        MissionItem(seq=2, frame=mavlink.MAV_FRAME_MISSION, command=mavlink.MAV_CMD_CONDITION_YAW,
+                    param1=180.0, param3=0.0),  # face South on the next leg
+        MissionItem(seq=3, command=mavlink.MAV_CMD_NAV_WAYPOINT, x=lat0 + 1e-4, y=lon0 + 1e-4,
+                    z=5),
+        MissionItem(seq=4, frame=rel, command=mavlink.MAV_CMD_DO_SET_ROI_LOCATION, x=lat0,
+                    y=lon0, z=0.0),
+        MissionItem(seq=5, command=mavlink.MAV_CMD_NAV_WAYPOINT, x=lat0 + 2e-4, y=lon0, z=5),
+        MissionItem(seq=6, command=mavlink.MAV_CMD_DO_SET_HOME, param1=1.0),
+        MissionItem(seq=7, command=mavlink.MAV_CMD_NAV_LOITER_UNLIM),
+    )
+    c = flying(M.GUIDED)
+    c.handle(cmd(lc.MissionUploaded, items=items), 0, air())
+    c.handle(cmd(lc.MissionStart), 0, air())
+    t, v, yaws = 0, air(), {}
+    for _ in range(20_000):
+        t += STEP
+        sp = c.update(t, v)
+        v = air(*sp.pos_enu_m)
+        yaws.setdefault(c.mission_seq, []).append(sp.yaw_rad)
+        if c.mission_seq == 7:
+            break
+    assert yaws[3][-1] == pytest.approx(-math.pi / 2)  # CONDITION_YAW 180 on the leg after it
+    assert np.hypot(*v.pos_enu_m[:2]) > 20 and c.autoyaw.roi_enu_m is not None
+    to_roi = math.atan2(-v.pos_enu_m[1], -v.pos_enu_m[0])
+    assert math.remainder(yaws[7][-1] - to_roi, 2 * math.pi) == pytest.approx(0, abs=0.05)
+    assert_allclose(c.home_enu_m, v.pos_enu_m, atol=0.01)  # DO_SET_HOME here
+    assert not c.home_locked  # a mission's home is not locked (ArduCopter)
+    stuck = flying(M.GUIDED)
+    stuck.stuck_prop = 1
+    stuck.handle(cmd(lc.MissionUploaded, items=items), 0, air())
+    stuck.handle(cmd(lc.MissionStart), 0, air())
+    for k in range(1, 3000):
+        stuck.update(k * STEP, air(*stuck._executor.target_enu_m) if stuck._executor
+                     and stuck._executor.target_enu_m is not None else air())
+    said = texts(stuck)
+    assert any("Mission item 2 CONDITION_YAW skipped: propeller 1 is stuck" in t for t in said)
+
+
+@pytest.mark.parametrize(("command", "frame", "kw", "why"), [
+    (mavlink.MAV_CMD_CONDITION_YAW, 2, {"param1": 400.0}, "0..360"),
+    (mavlink.MAV_CMD_CONDITION_YAW, 2, {"param1": 90.0, "param3": 2.0}, "direction"),
+    (mavlink.MAV_CMD_DO_SET_ROI_LOCATION, 2, {"x": 47.0, "y": 8.0}, "global frame"),
+])
+def test_mission_heading_items_are_checked(command, frame, kw, why):
+    with pytest.raises(ValueError, match=why):
+        MissionItem(seq=1, frame=frame, command=command, **kw)

@@ -25,7 +25,8 @@ it; which modes it flies and why it refuses the others is :mod:`cvpp_sitl.autopi
   MAV_CMD_CONDITION_YAW, MAV_CMD_DO_SET_ROI).
 - Home (HOME_POSITION, RTL's destination, relative altitudes) starts at the frame's origin, moves
   to where the vehicle arms (as ArduCopter) and to wherever MAV_CMD_DO_SET_HOME puts it, which
-  also keeps it there (locked) until reboot.
+  also keeps it there (locked) until reboot. Missions may carry DO_SET_HOME, CONDITION_YAW and
+  DO_SET_ROI items too (:meth:`Commander._apply_do`).
 - The flight-mode switch: the FLTMODE_CH channel's position selects FLTMODE1..6 when it changes.
 - With a stuck propeller (:attr:`Commander.stuck_prop`, set by the vehicle from the controller's
   law in force: onboard knowledge) yaw cannot be controlled: the sticks fly in a pilot frame
@@ -61,6 +62,7 @@ from cvpp_sitl.model.frames import Home, enu_to_geodetic, heading_deg
 from . import commands as lc
 from .circle import CircleConfig, CircleNav
 from .mission import (
+    DoRequest,
     EventKind,
     ExecutorConfig,
     MissionEvent,
@@ -87,7 +89,7 @@ from .rc import RcConfig, RcInput, Sticks
 from .smart_rtl import PathRecorder, SmartRtlConfig
 from .throw import ThrowConfig, ThrowMode
 from .vocabulary import CopterMode, Result, Severity
-from .yaw import AutoYaw
+from .yaw import AutoYaw, condition_yaw_args
 
 __all__ = ["Commander", "CommanderConfig", "Decision", "GROUND_IDLE_DEPTH_M", "ACCEPTED", "DENIED",
            "FAILED"]
@@ -177,6 +179,10 @@ class _AttitudeHold:
 
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _param_or_zero(value: float) -> float:
+    return 0.0 if math.isnan(value) else value
 
 
 class Commander:
@@ -504,11 +510,7 @@ class Commander:
         if math.hypot(pos[0], pos[1]) > _HOME_MAX_DISTANCE_M:
             return Decision(DENIED, f"Home: more than {_HOME_MAX_DISTANCE_M / 1000:g} km from "
                                     "the origin")
-        self.home_enu_m = pos
-        self.home_locked = True
-        h = self.home
-        self._say(Severity.INFO, f"Home set to {h.lat_deg:.7f}, {h.lon_deg:.7f}, "
-                                 f"{h.alt_amsl_m:.1f} m AMSL")
+        self._set_home(pos, lock=True)  # ArduPilot: a GCS-set home is locked
         return Decision(ACCEPTED)
 
     def _on_MissionUploaded(self, cmd: lc.MissionUploaded, now_us, view, prearm_failure):
@@ -728,6 +730,8 @@ class Commander:
                     self._events.append(event)
                     if event.kind == EventKind.MISSION_COMPLETE:
                         self.mission_finished = True
+            for request in self._executor.pop_do_requests():  # after the events: see _apply_do
+                self._apply_do(request, view)
             if self._executor_is_mission and self._executor.current_seq is not None:
                 self.mission_seq = self._executor.current_seq
             if MODES[mode].auto_yaw:
@@ -749,6 +753,37 @@ class Commander:
             return self._ground_idle(view)  # AUTO on the ground waits for MISSION_START
         hold = self._hold_enu_m if self._hold_enu_m is not None else view.pos_enu_m
         return Setpoint(hold.copy(), np.zeros(3), None, Phase.LOITER, None)
+
+    def _apply_do(self, request: DoRequest, view: VehicleView) -> None:
+        """A mission's heading or home item. Applied after the step's events, so a
+        CONDITION_YAW turns the vehicle on the leg after it, until the next waypoint starts
+        (ArduCopter runs it alongside the waypoint before it)."""
+        item, cmd = request.item, request.item.command
+        what = f"Mission item {item.seq} {item.command_name.removeprefix('MAV_CMD_')}"
+        if cmd == mavlink.MAV_CMD_DO_SET_HOME:
+            here = _param_or_zero(item.param1) == 1.0 or request.pos_enu_m is None
+            self._set_home(view.pos_enu_m if here else request.pos_enu_m, lock=False)
+            return
+        clears = cmd == mavlink.MAV_CMD_DO_SET_ROI_NONE or (
+            cmd != mavlink.MAV_CMD_CONDITION_YAW and request.pos_enu_m is None)
+        if clears:
+            self.autoyaw.set_roi(None)
+        elif not self.yaw_controllable:
+            self._say_once(f"mission:{item.seq}", Severity.WARNING,
+                           f"{what} skipped: propeller {self.stuck_prop} is stuck, the heading "
+                           "cannot be controlled")
+        elif cmd == mavlink.MAV_CMD_CONDITION_YAW:
+            self.autoyaw.set_fixed(self.yaw_rad, **condition_yaw_args(
+                item.param1, item.param2, item.param3, item.param4))
+        else:
+            self.autoyaw.set_roi(request.pos_enu_m)
+
+    def _set_home(self, pos_enu_m, *, lock: bool) -> None:
+        self.home_enu_m = np.array(pos_enu_m, float)
+        self.home_locked = self.home_locked or lock
+        h = self.home
+        self._say(Severity.INFO, f"Home set to {h.lat_deg:.7f}, {h.lon_deg:.7f}, "
+                                 f"{h.alt_amsl_m:.1f} m AMSL")
 
     def _ground_idle(self, view: VehicleView) -> Setpoint:
         pos = view.pos_enu_m.copy()

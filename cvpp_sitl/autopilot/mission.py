@@ -35,6 +35,8 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from cvpp_sitl.model.frames import Home, geodetic_to_enu
 
+from .yaw import condition_yaw_args
+
 __all__ = [
     "MissionItem",
     "Mission",
@@ -52,6 +54,7 @@ __all__ = [
     "Phase",
     "EventKind",
     "MissionEvent",
+    "DoRequest",
     "MissionExecutor",
     "planned_path_enu_m",
     "path_distance_m",
@@ -72,7 +75,21 @@ _POSITION_COMMANDS = frozenset(
     }
 )
 _NAV_COMMANDS = _POSITION_COMMANDS | {mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH}
-SUPPORTED_COMMANDS = _NAV_COMMANDS | {mavlink.MAV_CMD_DO_CHANGE_SPEED}
+# DO items the executor hands to the commander (heading and home: issue 12); the ROI and home
+# ones carry a location in x, y, z (lat = lon = 0: none / the current position).
+_HANDED_OVER = frozenset(
+    {
+        mavlink.MAV_CMD_CONDITION_YAW,
+        mavlink.MAV_CMD_DO_SET_ROI,
+        mavlink.MAV_CMD_DO_SET_ROI_LOCATION,
+        mavlink.MAV_CMD_DO_SET_ROI_NONE,
+        mavlink.MAV_CMD_DO_SET_HOME,
+    }
+)
+_LOCATION_DO_COMMANDS = frozenset(
+    {mavlink.MAV_CMD_DO_SET_ROI, mavlink.MAV_CMD_DO_SET_ROI_LOCATION, mavlink.MAV_CMD_DO_SET_HOME}
+)
+SUPPORTED_COMMANDS = _NAV_COMMANDS | {mavlink.MAV_CMD_DO_CHANGE_SPEED} | _HANDED_OVER
 
 _GLOBAL_FRAMES = frozenset(
     {
@@ -134,7 +151,10 @@ class MissionItem:
     param1 hold [s], param2 acceptance radius [m], 0 = default), NAV_LOITER_UNLIM (17),
     NAV_LOITER_TIME (19: param1 [s]), NAV_RETURN_TO_LAUNCH (20), NAV_LAND (21: lat = lon = 0 lands
     where the vehicle is), NAV_TAKEOFF (22: z = altitude), DO_CHANGE_SPEED (178: param1 speed
-    type, param2 speed [m/s], -1 no change, -2 default). Unsupported commands (DO_JUMP included)
+    type, param2 speed [m/s], -1 no change, -2 default), and the heading and home items the
+    commander applies: CONDITION_YAW (115: param1..4 as the command), DO_SET_ROI (201) and
+    DO_SET_ROI_LOCATION (195: x, y, z the point; lat = lon = 0 stops), DO_SET_ROI_NONE (197),
+    DO_SET_HOME (179: param1 1 = here, else x, y, z). Unsupported commands (DO_JUMP included)
     raise ``ValueError`` naming the command.
     """
 
@@ -199,11 +219,24 @@ class MissionItem:
             raise ValueError(f"acceptance radius param2 must be >= 0 m, got {self.param2!r}")
         if cmd == mavlink.MAV_CMD_DO_CHANGE_SPEED:
             _check_speed_change(_param_or(self.param1, _SPEED_TYPE_GROUNDSPEED), self.param2)
+        if cmd == mavlink.MAV_CMD_CONDITION_YAW:
+            condition_yaw_args(self.param1, self.param2, self.param3, self.param4)
+        if cmd in _LOCATION_DO_COMMANDS and self.has_location:
+            if self.frame not in _GLOBAL_FRAMES:
+                raise ValueError(f"{self.command_name} with a location needs a global frame, "
+                                 f"got {self.frame} ({_enum_name('MAV_FRAME', self.frame)})")
+            if not (-90.0 <= self.x <= 90.0 and -180.0 <= self.y <= 180.0):
+                raise ValueError(f"latitude/longitude {self.x!r}, {self.y!r} out of range")
 
     @property
     def numbers(self) -> tuple[float, ...]:
         """(param1, param2, param3, param4, x, y, z): the seven numbers of the item."""
         return tuple(getattr(self, name) for name in _NUMBER_FIELDS)
+
+    @property
+    def has_location(self) -> bool:
+        """A DO item's x, y give a location (lat = lon = 0 means none, as in ArduPilot)."""
+        return not (self.x == 0.0 and self.y == 0.0)
 
     @property
     def is_nav(self) -> bool:
@@ -571,6 +604,15 @@ class Setpoint:
     motors_stopped: bool = False
 
 
+@dataclass(frozen=True)
+class DoRequest:
+    """A DO item for the commander (CONDITION_YAW, DO_SET_ROI*, DO_SET_HOME) and its location
+    in ENU [m] (None: no location given)."""
+
+    item: MissionItem
+    pos_enu_m: np.ndarray | None
+
+
 class EventKind(StrEnum):
     ITEM_REACHED = "item_reached"  # -> MISSION_ITEM_REACHED(seq)
     CURRENT_CHANGED = "current_changed"  # -> MISSION_CURRENT(seq)
@@ -851,6 +893,7 @@ class MissionExecutor:
         self._landed = False
         self._last_now_us: int | None = None
         self._events: list[MissionEvent] = []
+        self._handed: list[DoRequest] = []
         if start_seq is not None:
             self._index = self._index_of(start_seq)
 
@@ -887,6 +930,11 @@ class MissionExecutor:
         """Events since the last call, oldest first."""
         events, self._events = self._events, []
         return events
+
+    def pop_do_requests(self) -> list[DoRequest]:
+        """The heading and home DO items reached since the last call, for the commander."""
+        handed, self._handed = self._handed, []
+        return handed
 
     def planned_path_enu_m(self, start_enu_m=(0.0, 0.0, 0.0)) -> np.ndarray:
         """The planned path as a polyline (M, 3) in ENU [m]; see :func:`planned_path_enu_m`."""
@@ -1009,6 +1057,12 @@ class MissionExecutor:
         cmd = item.command
         if cmd == mavlink.MAV_CMD_DO_CHANGE_SPEED:
             self.change_speed(int(_param_or(item.param1, _SPEED_TYPE_GROUNDSPEED)), item.param2)
+            return [], []
+        if cmd in _HANDED_OVER:  # the commander applies it (heading, home)
+            pos = None
+            if cmd in _LOCATION_DO_COMMANDS and item.has_location:
+                pos = _item_position_enu(item, self.home, ref, hz)
+            self._handed.append(DoRequest(item, pos))
             return [], []
         if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
             target = np.array([ref[0], ref[1], _altitude_above_home(item, self.home, hz)])

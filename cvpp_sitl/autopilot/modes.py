@@ -55,17 +55,21 @@ _TABLE = (
     ModeInfo(_M.ALT_HOLD, "Altitude Hold",
              "sticks to lean angles and yaw rate, throttle to climb rate (THR_DZ, PILOT_SPEED_UP,"
              " PILOT_SPEED_DN); altitude held at mid stick", pilot=True),
-    ModeInfo(_M.AUTO, "Auto", "flies the uploaded mission; on the ground waits for MISSION_START",
+    ModeInfo(_M.AUTO, "Auto",
+             "flies the uploaded mission (heading by WP_YAW_BEHAVIOR, mission CONDITION_YAW and "
+             "DO_SET_ROI); on the ground waits for MISSION_START",
              armable=False, auto_yaw=True, position_control=True),
     ModeInfo(_M.GUIDED, "Guided",
-             "takeoff, position / velocity / attitude targets, DO_REPOSITION",
+             "takeoff, position / velocity / yaw targets, attitude targets "
+             "(SET_ATTITUDE_TARGET), DO_REPOSITION; heading by WP_YAW_BEHAVIOR, CONDITION_YAW, "
+             "DO_SET_ROI",
              auto_yaw=True, position_control=True),
     ModeInfo(_M.LOITER, "Loiter",
              "position held; sticks to horizontal velocity (LOIT_SPEED, LOIT_ACC_MAX, "
              "LOIT_BRK_ACCEL), throttle to climb rate, yaw stick to yaw rate",
              pilot=True, position_control=True),
     ModeInfo(_M.RTL, "RTL",
-             "climbs to RTL_ALT, returns to home (DO_SET_HOME moves it) and lands",
+             "climbs to RTL_ALT above home, returns to home (DO_SET_HOME moves it) and lands",
              armable=False, auto_yaw=True, position_control=True),
     ModeInfo(_M.CIRCLE, "Circle",
              "circles a centre CIRCLE_RADIUS ahead of the vehicle at CIRCLE_RATE, facing the "
@@ -81,8 +85,8 @@ _TABLE = (
              "sticks to roll, pitch and yaw rates as ACRO (levelled at ACRO_BAL_*, limited "
              "to ANGLE_MAX), throttle to climb rate as ALT_HOLD", pilot=True),
     ModeInfo(_M.FLIP, "Flip", "",
-             refusal="needs a full roll; the pitch-only thrust of this vehicle cannot "
-                     "hold it past 60 deg of tilt"),
+             refusal="rolls through 360 deg; the law holds the tilt within 57 deg "
+                     "(lean_limit_rad) and the collective to 60 deg"),
     ModeInfo(_M.AUTOTUNE, "Autotune", "",
              refusal="the gains are the offline H-infinity design (cvpp-sitl design); "
                      "nothing is tuned in flight"),
@@ -90,7 +94,8 @@ _TABLE = (
              "sticks to lean angles; on release brakes (PHLD_BRAKE_RATE, PHLD_BRAKE_ANGLE) and "
              "then holds the position; throttle to climb rate", pilot=True,
              position_control=True),
-    ModeInfo(_M.BRAKE, "Brake", "stops and holds the position", armable=False,
+    ModeInfo(_M.BRAKE, "Brake", "stops at the controller's deceleration and holds where it "
+             "stopped", armable=False,
              position_control=True),
     ModeInfo(_M.THROW, "Throw",
              "armed with the motor stopped; a throw (SIM_SHOVE_*) is detected by the fall, the "
@@ -102,8 +107,9 @@ _TABLE = (
     ModeInfo(_M.GUIDED_NOGPS, "Guided No GPS",
              "SET_ATTITUDE_TARGET only: attitude and climb rate (or thrust, GUID_OPTIONS bit 3)"),
     ModeInfo(_M.SMART_RTL, "Smart RTL",
-             "retraces the path flown since arming (SRTL_ACCURACY, SRTL_POINTS) back to home, "
-             "then lands", armable=False, auto_yaw=True, position_control=True),
+             "retraces the path flown since arming (SRTL_ACCURACY, SRTL_POINTS), flies to home "
+             "(DO_SET_HOME moves it) and lands", armable=False, auto_yaw=True,
+             position_control=True),
     ModeInfo(_M.FLOWHOLD, "Flow Hold", "",
              refusal="needs an optical-flow sensor; this vehicle has none (LOITER and POSHOLD "
                      "hold position with GPS)"),
@@ -136,3 +142,16 @@ STICK_MODES = frozenset(m for m, info in MODES.items() if info.pilot)
 
 def mode_info(mode: CopterMode) -> ModeInfo:
     return MODES[CopterMode(mode)]
+
+
+def markdown_table() -> str:
+    """The mode table of docs/modes.md (scripts/gen_modes_doc.py writes it there)."""
+    rows = ["| # | mode | QGroundControl | sticks | arms | on this vehicle |",
+            "| ---: | --- | --- | :---: | :---: | --- |"]
+    for mode in sorted(MODES):
+        info = MODES[mode]
+        what = f"flown: {info.how}" if info.supported else f"**refused**: {info.refusal}"
+        arms = ("yes" if info.armable else "no") if info.supported else ""
+        rows.append(f"| {int(mode)} | {mode.name} | {info.label} | "
+                    f"{'yes' if info.pilot else ''} | {arms} | {what} |")
+    return "\n".join(rows) + "\n"

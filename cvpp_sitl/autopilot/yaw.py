@@ -29,8 +29,10 @@ from enum import StrEnum
 
 import numpy as np
 
+from cvpp_sitl.model.frames import heading_deg_to_psi
+
 __all__ = ["YawSource", "AutoYaw", "WP_YAW_NONE", "WP_YAW_NEXT_WP", "WP_YAW_NEXT_WP_NOT_RTL",
-           "WP_YAW_COURSE"]
+           "WP_YAW_COURSE", "condition_yaw_args"]
 
 WP_YAW_NONE, WP_YAW_NEXT_WP, WP_YAW_NEXT_WP_NOT_RTL, WP_YAW_COURSE = 0, 1, 2, 3
 _FACE_MIN_DIST_M = 2.0  # ArduCopter WPNAV_YAW_DIST_MIN
@@ -40,6 +42,34 @@ _ROI_MIN_DIST_M = 1.0
 
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def condition_yaw_args(angle_deg: float, rate_deg_s: float, direction: float,
+                       relative: float) -> dict:
+    """MAV_CMD_CONDITION_YAW's param1..4 (compass degrees, clockwise; NaN = 0) as the keyword
+    arguments of :meth:`AutoYaw.set_fixed` in the paper frame. ValueError, saying why, for what
+    ArduCopter refuses: an angle outside 0..360, a negative rate, a direction other than -1, 0,
+    1, param4 other than 0 (absolute) or 1 (relative). A relative angle is a clockwise offset,
+    times the direction when one is given (ArduCopter's set_fixed_yaw)."""
+    rate = 0.0 if math.isnan(rate_deg_s) else rate_deg_s
+    direction = 0.0 if math.isnan(direction) else direction
+    relative = 0.0 if math.isnan(relative) else relative
+    if not (math.isfinite(angle_deg) and 0.0 <= angle_deg <= 360.0):
+        raise ValueError(f"CONDITION_YAW angle must be 0..360 deg, got {angle_deg:g}")
+    if not (math.isfinite(rate) and rate >= 0.0):
+        raise ValueError(f"CONDITION_YAW rate must be >= 0 deg/s, got {rate:g}")
+    if direction not in (-1.0, 0.0, 1.0):
+        raise ValueError(f"CONDITION_YAW direction must be -1, 0 or 1, got {direction:g}")
+    if relative not in (0.0, 1.0):
+        raise ValueError(f"CONDITION_YAW param4 must be 0 (absolute) or 1 (relative), got "
+                         f"{relative:g}")
+    rate_rad_s = math.radians(rate) if rate > 0.0 else None
+    if relative:
+        # a clockwise offset (compass sense); ψ is counter-clockwise: the sign flips
+        return {"offset_rad": -math.radians(angle_deg * (direction or 1.0)),
+                "rate_rad_s": rate_rad_s}
+    return {"yaw_rad": heading_deg_to_psi(angle_deg), "rate_rad_s": rate_rad_s,
+            "direction": -int(direction)}
 
 
 class YawSource(StrEnum):

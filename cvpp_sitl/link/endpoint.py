@@ -13,7 +13,8 @@ the simulated time, and polls for what is due with a :class:`VehicleSnapshot`::
 What the endpoint answers by itself (no completion needed): HEARTBEAT stream, telemetry streams
 and their rates (SET_MESSAGE_INTERVAL 511, GET_MESSAGE_INTERVAL 510, REQUEST_DATA_STREAM),
 REQUEST_MESSAGE 512 and REQUEST_AUTOPILOT_CAPABILITIES 520 (AUTOPILOT_VERSION), GET_HOME_POSITION
-410, DO_SET_MISSION_CURRENT 224, DO_CHANGE_SPEED with "no change", the parameter protocol
+410, DO_SET_MISSION_CURRENT 224, DO_CHANGE_SPEED with "no change", DO_FLIGHTTERMINATION with
+param1 0, the parameter protocol
 (:mod:`.param_service`), the mission protocol (:mod:`.mission_service`), TIMESYNC, and FTP (a NAK
 at once, so MAVProxy falls back to PARAM_REQUEST_LIST). Every COMMAND_LONG / COMMAND_INT gets
 exactly one COMMAND_ACK, addressed to its sender on its link: UNSUPPORTED for unknown commands,
@@ -24,7 +25,9 @@ a command answered within ``command_retry_window_us`` gets the same ACK again.
 
 Messages addressed to another system (``target_system`` not ours and not 0), or to another
 component of ours (except mission messages, which old GCSs address to component 190), are
-ignored, as are our own messages looped back. Each datagram is parsed with a fresh parser
+ignored, as are our own messages looped back. Pilot input (RC_CHANNELS_OVERRIDE, MANUAL_CONTROL),
+attitude targets, CONDITION_YAW, DO_SET_ROI* and DO_SET_HOME are decoded by
+:mod:`.pilot_decode`. Each datagram is parsed with a fresh parser
 (:func:`cvpp_sitl.link.dialect.parse_datagram`): a bad datagram costs only itself. A handler that
 raises (a bug) is counted in ``stats.handler_errors`` and logged, never propagated.
 
@@ -67,7 +70,7 @@ from cvpp_sitl.autopilot.commands import (
 )
 from cvpp_sitl.autopilot.paramstore import ParamStore
 from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
-from cvpp_sitl.autopilot.vocabulary import Severity
+from cvpp_sitl.autopilot.vocabulary import CopterMode, Severity
 from cvpp_sitl.model import frames
 
 from . import telemetry
@@ -275,6 +278,9 @@ class MavlinkEndpoint:
             mav.MAV_CMD_DO_SET_ROI_LOCATION: lambda a, o: decode_set_roi(a, self._snap, o),
             mav.MAV_CMD_DO_SET_ROI_NONE: lambda a, o: decode_set_roi(a, self._snap, o),
             mav.MAV_CMD_DO_SET_HOME: lambda a, o: decode_set_home(a, self._snap, o),
+            mav.MAV_CMD_NAV_LOITER_UNLIM: lambda a, o: SetMode(custom_mode=CopterMode.LOITER,
+                                                               origin=o),  # ArduCopter's
+            mav.MAV_CMD_DO_FLIGHTTERMINATION: self._cmd_flight_termination,
         }
 
     # ======================================================================================
@@ -707,6 +713,12 @@ class MavlinkEndpoint:
         if p1 == 0.0:
             return Disarm(force=force_code == FORCE_DISARM_MAGIC, origin=o)
         raise Refused(MavResult.DENIED, f"param1 must be 1 (arm) or 0 (disarm), got {p1:g}")
+
+    def _cmd_flight_termination(self, a: CommandArgs, o: Origin):
+        """ArduCopter without advanced failsafe: param1 > 0.5 disarms at once, even flying."""
+        if finite("terminate param1", a.p[0]) > 0.5:
+            return Disarm(force=True, origin=o)
+        return MavResult.ACCEPTED
 
     def _cmd_set_mode(self, a: CommandArgs, o: Origin):
         return SetMode(custom_mode=decode_do_set_mode(a.p[0], a.p[1], a.p[2]), origin=o)

@@ -41,6 +41,7 @@ from cvpp_sitl.autopilot.commands import (
     SetRoi,
 )
 from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
+from cvpp_sitl.autopilot.yaw import condition_yaw_args
 from cvpp_sitl.model import frames
 
 from .command_decode import CommandArgs, Refused, finite
@@ -132,27 +133,11 @@ def decode_attitude_target(msg, guid_options: int, speed_up_m_s: float, speed_dn
 
 
 def decode_condition_yaw(a: CommandArgs, origin: Origin) -> ConditionYaw:
-    angle = finite("target angle param1", a.p[0])
-    if not 0.0 <= angle <= 360.0:
-        raise Refused(MavResult.DENIED, f"CONDITION_YAW angle must be 0..360 deg, got {angle:g}")
-    rate = 0.0 if math.isnan(a.p[1]) else finite("turn rate param2", a.p[1])
-    if rate < 0.0:
-        raise Refused(MavResult.DENIED, f"CONDITION_YAW rate must be >= 0 deg/s, got {rate:g}")
-    direction = 0.0 if math.isnan(a.p[2]) else finite("direction param3", a.p[2])
-    if direction not in (-1.0, 0.0, 1.0):
-        raise Refused(MavResult.DENIED, f"CONDITION_YAW direction must be -1, 0 or 1, "
-                                        f"got {direction:g}")
-    relative = 0.0 if math.isnan(a.p[3]) else finite("relative param4", a.p[3])
-    if relative not in (0.0, 1.0):
-        raise Refused(MavResult.DENIED, f"CONDITION_YAW param4 must be 0 (absolute) or 1 "
-                                        f"(relative), got {relative:g}")
-    rate_rad_s = math.radians(rate) if rate > 0.0 else None
-    if relative:
-        # A clockwise offset (compass sense), ψ counter-clockwise: the sign flips.
-        offset = -math.radians(angle * (direction or 1.0))
-        return ConditionYaw(offset_rad=offset, rate_rad_s=rate_rad_s, origin=origin)
-    return ConditionYaw(yaw_rad=frames.heading_deg_to_psi(angle), rate_rad_s=rate_rad_s,
-                        direction=-int(direction), origin=origin)
+    try:
+        args = condition_yaw_args(a.p[0], a.p[1], a.p[2], a.p[3])
+    except ValueError as err:
+        raise Refused(MavResult.DENIED, str(err)) from None
+    return ConditionYaw(**args, origin=origin)
 
 
 def _location(a: CommandArgs, snap: VehicleSnapshot | None, default_relative: bool):
