@@ -176,7 +176,7 @@ def test_stuck_propeller_fixes_the_pilot_frame_and_refuses_heading_commands():
 
 
 def test_condition_yaw_and_roi_steer_guided_and_a_new_target_restores_the_default():
-    c = flying(M.GUIDED)
+    c = flying(M.GUIDED, wp_yaw_behavior=2)  # ArduCopter's default: face the next waypoint
     c.handle(cmd(lc.PositionTarget, pos_enu_m=(0, 0, 5)), 0, air())
     assert c.handle(cmd(lc.ConditionYaw, yaw_rad=-math.pi / 2, direction=0), 0,
                     air()).result == ACCEPTED
@@ -196,7 +196,7 @@ def _square_mission():
                         z=5))
 
 
-@pytest.mark.parametrize(("behaviour", "first_yaw"), [(0, None), (1, 0.0), (2, 0.0)])
+@pytest.mark.parametrize(("behaviour", "first_yaw"), [(0, None), (1, 0.0), (2, 0.0), (3, None)])
 def test_wp_yaw_behavior_in_auto(behaviour, first_yaw):
     c = flying(M.GUIDED, wp_yaw_behavior=behaviour)
     c.handle(cmd(lc.MissionUploaded, items=_square_mission()), 0, air())
@@ -317,7 +317,7 @@ def test_mission_heading_and_home_items():
     c = flying(M.GUIDED)
     c.handle(cmd(lc.MissionUploaded, items=items), 0, air())
     c.handle(cmd(lc.MissionStart), 0, air())
-    t, v, yaws = 0, air(), {}
+    t, v, yaws = 0, air(), {}  # (WP_YAW_BEHAVIOR 0: the ROI and CONDITION_YAW persist)
     for _ in range(20_000):
         t += STEP
         sp = c.update(t, v)

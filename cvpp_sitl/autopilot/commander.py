@@ -121,7 +121,9 @@ class CommanderConfig:
     fs_gcs_timeout_s: float = 5.0  # FS_GCS_TIMEOUT
     airborne_altitude_m: float = 0.3  # above this (and off the ground) the vehicle is flying
     fs_thr_enable: int = 1  # FS_THR_ENABLE: 0 off, 1..7 as ArduCopter (see _FS_THR_ACTIONS)
-    wp_yaw_behavior: int = 2  # WP_YAW_BEHAVIOR: 0 hold, 1 face next wp, 2 ... except RTL, 3 course
+    # WP_YAW_BEHAVIOR: 0 hold (here the default, see docs/modes.md), 1 face the next waypoint,
+    # 2 the same except RTL (ArduCopter's default), 3 along the course
+    wp_yaw_behavior: int = 0
     flight_modes: tuple[int, ...] = (0, 0, 0, 0, 0, 0)  # FLTMODE1..6 (ArduCopter: all STABILIZE)
     guided_options: int = 0  # GUID_OPTIONS; bit 3: SET_ATTITUDE_TARGET thrust is thrust
 

@@ -225,9 +225,9 @@ PILOT_PARAMS: tuple[ParamDef, ...] = (
              "SMART_RTL: smallest distance between recorded points"),
     ParamDef("SRTL_POINTS", _I, 300, 0, 500, "",
              "SMART_RTL: how many points the path holds; 0 = recording off"),
-    ParamDef("WP_YAW_BEHAVIOR", _I, 2, 0, 3, "",
-             "Heading in AUTO, GUIDED, RTL: 0 hold, 1 face the next waypoint, 2 the same "
-             "except RTL, 3 along the ground course"),
+    ParamDef("WP_YAW_BEHAVIOR", _I, 0, 0, 3, "",
+             "Heading in AUTO, GUIDED, RTL: 0 hold (default here; ArduCopter's is 2), 1 face "
+             "the next waypoint, 2 the same except RTL, 3 along the ground course"),
     ParamDef("GUID_OPTIONS", _I, 0, 0, 255, "",
              "GUIDED options; bit 3: SET_ATTITUDE_TARGET's thrust is thrust (else climb rate)"),
     ParamDef("GUID_TIMEOUT", _R, 3.0, 0.1, 5.0, "s",

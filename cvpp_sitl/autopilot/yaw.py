@@ -2,8 +2,9 @@
 
 Three sources, the latest command winning until the mode changes:
 
-- **Default**, by WP_YAW_BEHAVIOR: 0 never turn (hold), 1 face the next waypoint, 2 the same
-  except on the return of RTL (ArduCopter's default), 3 look ahead along the ground course. "Face
+- **Default**, by WP_YAW_BEHAVIOR: 0 never turn (hold; this vehicle's default), 1 face the next
+  waypoint, 2 the same except on the return of RTL (ArduCopter's default), 3 look ahead along the
+  ground course. "Face
   the next waypoint" points at the leg's destination while the vehicle is more than 2 m from it
   (ArduCopter's WPNAV_YAW_DIST_MIN) and holds the last heading nearer; "look ahead" follows the
   course above 1 m/s of ground speed.
