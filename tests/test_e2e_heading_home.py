@@ -114,7 +114,9 @@ def test_set_home_then_smart_rtl_and_rtl_go_to_the_new_home():
         # retraced: it passed the corner (15, 15) again on the way to the new home
         assert min(np.linalg.norm(s[:2] - (15.0, 15.0)) for s in back) < 1.5
         assert np.linalg.norm(rt.vehicle.plant.state[:2] - (15.0, 0.0)) < 0.5  # landed at home
-        # once more, and RTL (climbing to RTL_ALT 8 m above home first)
+        # once more, and RTL (climbing to RTL_ALT above home first)
+        assert command(gcs, 400, 1) == mav.MAV_RESULT_DENIED  # SMART_RTL is not armable
+        assert command(gcs, 176, 1, CopterMode.GUIDED) == 0
         assert command(gcs, 400, 1) == 0
         assert command(gcs, 22, 0, 0, 0, 0, 0, 0, 5.0) == 0
         assert wait_until(lambda: rt.vehicle.plant.state[2] > 4.8, WALL_S)
@@ -123,7 +125,9 @@ def test_set_home_then_smart_rtl_and_rtl_go_to_the_new_home():
         assert command(gcs, 20) == 0
         assert wait_until(lambda: not rt.vehicle.commander.armed, WALL_S)
         rtl = probe.between(t_rtl, rt.vehicle.now_us)
-        assert max(s[2] for s in rtl) == pytest.approx(8.0, abs=0.3)
+        # home was set in the air, 5 m up: as in ArduPilot its altitude is home's, so RTL_ALT is
+        # 8 m above that, and the landing ends on the ground below it
+        assert max(s[2] for s in rtl) == pytest.approx(5.0 + 8.0, abs=0.3)
         assert np.linalg.norm(rt.vehicle.plant.state[:2] - (15.0, 0.0)) < 0.5
 
 
