@@ -19,8 +19,8 @@ from cvpp_sitl.model import plant as pl
 
 __all__ = ["TrackProbe", "BOX", "LEG_S", "PAUSE_S", "check_box", "heading", "spin_rad"]
 
-LEG_S = 5.0  # simulated seconds per leg
-PAUSE_S = 3.0  # stop between legs
+LEG_S = 4.0  # simulated seconds per leg
+PAUSE_S = 2.0  # stop between legs
 # (name, unit direction East, North) of the four legs
 BOX = (("east", (1.0, 0.0)), ("north", (0.0, 1.0)), ("west", (-1.0, 0.0)),
        ("south", (0.0, -1.0)))

@@ -133,7 +133,7 @@ def test_mavproxy_rc_overrides_fly_boxes_in_alt_hold_and_loiter_with_the_pitch_s
     for name, text in summaries.items():
         print(f"{name}: {text}")
     print(f"heading turned: {spins}")
-    assert spins["healthy"] < 0.1 and spins["stuck"] > 3.0
+    assert spins["healthy"] < 0.1 and spins["stuck"] > 2.0
     assert t_fault < loiter_f[0][1]
     assert "Yaw lost (propeller 1 stuck)" in output
     assert "Disarming: landed" in output

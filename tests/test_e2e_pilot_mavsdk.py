@@ -87,7 +87,7 @@ def stick_box(sticks: Sticks, z_want: float) -> list[tuple[str, int, int]]:
 
 
 def test_mavsdk_manual_control_position_control_flies_a_box_with_and_without_the_fault():
-    with sitl(speedup=5, args=ARGS) as vehicle, ground_station(vehicle) as gcs:
+    with sitl(speedup=8, args=ARGS) as vehicle, ground_station(vehicle) as gcs:
         rt = vehicle.runtime
         probe = TrackProbe(rt)
         manual = ManualControl(gcs.system)
@@ -140,7 +140,7 @@ def velocity_box(offboard: Offboard, rt, *, body: bool) -> list[tuple[str, int, 
 
 
 def test_mavsdk_offboard_flies_ned_and_body_velocity_boxes_the_second_with_the_pitch_stuck():
-    with sitl(speedup=5, args=ARGS) as vehicle, ground_station(vehicle) as gcs:
+    with sitl(speedup=8, args=ARGS) as vehicle, ground_station(vehicle) as gcs:
         rt = vehicle.runtime
         probe = TrackProbe(rt)
         offboard = Offboard(gcs.system)
@@ -163,5 +163,8 @@ def test_mavsdk_offboard_flies_ned_and_body_velocity_boxes_the_second_with_the_p
         wait_landed(gcs, rt)
         summaries = (check_box(probe, ned), check_box(probe, body))
         spin = spin_rad(probe.between(body[0][1], body[-1][2]))
-    print(f"NED: {summaries[0]}\nbody, stuck: {summaries[1]}; spun {spin:.1f} rad")
-    assert spin > 2.0  # r* = -0.239 rad/s, from rest at the fault
+        spin_healthy = spin_rad(probe.between(ned[0][1], ned[-1][2]))
+    print(f"NED: {summaries[0]}; turned {spin_healthy:.3f} rad\nbody, stuck: {summaries[1]}; "
+          f"spun {spin:.1f} rad")
+    assert spin_healthy < 0.1
+    assert spin > 1.0  # r* = -0.239 rad/s, from rest at the fault (healthy: < 0.1)

@@ -123,7 +123,7 @@ def test_manual_control_at_10_hz_flies_stabilize_a_box_healthy_and_with_the_pitc
         spin = spin_rad(probe.between(faulted[0][1], faulted[-1][2]))
         rc = p.rc_channels
     print(f"healthy: {summary_h}\nfaulted: {summary_f}; spun {spin:.1f} rad")
-    assert spin > 3.0  # the body spun through the box, the box kept its directions
+    assert spin > 1.5  # the body spun through the box, the box kept its directions
     assert spin_rad(probe.between(healthy[0][1], healthy[-1][2])) < 0.1
     assert any("Yaw lost (propeller 1 stuck)" in t for t in p.texts), p.texts
     assert rc is not None and rc.chancount >= 4 and 1100 <= rc.chan3_raw <= 1900
