@@ -168,3 +168,21 @@ def test_the_controller_holds_a_lean_given_on_the_ground_in_both_laws(fault):
     assert np.max(np.abs(np.array(axes) - tan_lean)) < 0.01  # steady, while spinning
     spun = max(headings) - min(headings)
     assert (spun > 0.5) if fault else (spun < 0.01), spun
+
+
+def test_the_attitude_block_of_the_gains_is_stable_alone():
+    # REF_LEAN zeroes the translational states: the roll/pitch rows act through the attitude
+    # block only, which must be a stable loop on its own (design model, both laws).
+    from cvpp_sitl.control.synthesis import DesignWeights, default_gains, design_model
+    from cvpp_sitl.model.params import VehicleParams
+
+    vehicle = VehicleParams()
+    gains = default_gains(vehicle)
+    for healthy, k in ((True, gains.k_healthy), (False, gains.k_fault)):
+        m = design_model(vehicle, DesignWeights(), healthy=healthy)
+        att = [m.state_names.index(n) for n in ("phi", "theta", "p", "q")]
+        poles = np.linalg.eigvals(m.A[np.ix_(att, att)] - m.B2[att, :] @ k[:, att])
+        print(f"{'healthy' if healthy else 'fault'} attitude poles: {np.round(poles, 2)}")
+        assert np.all(poles.real < -10.0)
+        assert np.allclose(sorted(poles.real), -15.94, atol=0.05)
+        assert np.allclose(sorted(abs(poles.imag)), 6.58, atol=0.05)
