@@ -223,7 +223,7 @@ def test_set_home_moves_rtl_and_home_follows_arming_unless_set():
         if sp.phase == Phase.LAND:
             break
     assert_allclose(sp.pos_enu_m[:2], [-10, 5], atol=1e-6)  # lands at the new home
-    assert c.rtl_target()[0] == -10.0
+    assert c.rtl_target(v.pos_enu_m)[0] == -10.0
     c.handle(cmd(lc.Disarm, force=True), t, v)
     c.handle(cmd(lc.Arm), t, GROUND)
     assert_allclose(c.home_enu_m, [-10, 5, 0])  # locked: arming does not move it
@@ -350,3 +350,49 @@ def test_mission_heading_and_home_items():
 def test_mission_heading_items_are_checked(command, frame, kw, why):
     with pytest.raises(ValueError, match=why):
         MissionItem(seq=1, frame=frame, command=command, **kw)
+
+
+def _switch(c, t, pwm, view, n=15, x=0):
+    for _ in range(n):
+        t += STEP
+        c.handle(cmd(lc.RcOverride, (1500 + x, 1500, 1500, 1500, pwm) + (None,) * 13), t, view)
+        sp = c.update(t, view)
+    return t, sp
+
+
+def test_simple_and_super_simple_fly_the_sticks_in_the_arming_frame_or_away_from_home():
+    # positions 1 (pwm 1165) ALT_HOLD plain, 2 (1295) ALT_HOLD simple, 3 (1425) super simple
+    c = flying(M.GUIDED, view=GROUND, flight_modes=(2, 2, 2, 2, 2, 2), simple_modes=0b010,
+               super_simple=0b100)
+    assert c._simple_yaw == 0.0  # armed heading East
+    c.yaw_rad = math.pi / 2  # now facing North
+    t, sp = _switch(c, 0, 1165, air(), x=400)  # right roll stick
+    assert c.simple_mode == 0 and sp.lean_enu_rad[0] > 0.0  # right of North = East
+    t, sp = _switch(c, t, 1295, air(), x=400)
+    assert c.simple_mode == 1  # right of the arming heading (East) = South
+    assert sp.lean_enu_rad[1] < 0.0 and abs(sp.lean_enu_rad[0]) < 1e-9
+    t, sp = _switch(c, t, 1425, air(3.0, 0.0), x=400)  # 3 m from home: the arming frame still
+    assert c.simple_mode == 2 and sp.lean_enu_rad[1] < 0.0
+    t, sp = _switch(c, t, 1425, air(0.0, 20.0), x=400)  # 20 m North of home: forward = North
+    assert c.stick_frame_yaw() == pytest.approx(math.pi / 2)
+    assert sp.lean_enu_rad[0] > 0.0 and abs(sp.lean_enu_rad[1]) < 1e-9  # right = East
+
+
+@pytest.mark.parametrize("flown, mode", [(True, M.SMART_RTL), (False, M.RTL)])
+def test_smartrtl_failsafe_actions_retrace_the_path_or_fall_back(flown, mode):
+    from cvpp_sitl.autopilot.battery import BatteryConfig
+    from cvpp_sitl.model.battery import power_module_pins
+
+    c = flying(M.GUIDED, view=GROUND)
+    c.safety.battery.config = BatteryConfig(low_volt=11.0, low_timer_s=0.0, low_action=3)
+    c.safety.battery.measure(0, *power_module_pins(12.4, 1.0))
+    t = 0
+    for x in np.linspace(0.0, 20.0, 60) if flown else [0.0]:
+        t += STEP
+        c.update(t, air(x, 0.0, 5.0))
+    if not flown:
+        c.path.failure = "test: no path"
+    c.safety.battery.measure(t + STEP, *power_module_pins(10.9, 6.0))
+    c.update(t + STEP, air(20.0 if flown else 0.0, 0.0, 5.0))
+    assert c.mode == mode
+    assert any(s.startswith("Battery 1 is low") and s.endswith(mode.name) for s in texts(c))

@@ -231,3 +231,19 @@ def test_throw_waits_with_the_motor_stopped_then_catches_itself():
     for k in range(60):
         t.update(800_000 + k * 20_000, view(z=3.0), DT)
     assert t.stage == ThrowStage.DONE and t.next_mode == CopterMode.LOITER
+
+
+def test_pilot_takeoff_climbs_to_pilot_tkoff_alt_then_the_stick_has_the_altitude():
+    cfg = PilotConfig(takeoff_alt_m=2.0)
+    m = AltHold(cfg)
+    z, on_ground = 0.0, True
+    for _ in range(150):  # 3 s: throttle just above the dead band, mid stick once airborne
+        sp = m.update(ctx(Sticks(throttle=0.65), v=view(z=z, ground=on_ground)))
+        z, on_ground = float(sp.pos_enu_m[2]), False
+    assert z == pytest.approx(2.0 + 1.5 * 0.05 / 0.4 * (150 * DT - 2.0 / 1.5), abs=0.05)
+    m = AltHold(cfg)  # the takeoff at the largest climb rate, whatever the stick adds
+    sp = m.update(ctx(Sticks(throttle=0.65), v=view(z=0, ground=True)))
+    assert sp.vel_enu_m_s[2] == pytest.approx(cfg.climb_max_m_s)
+    for _ in range(200):
+        sp = m.update(ctx(Sticks(throttle=0.5), v=view(z=float(sp.pos_enu_m[2]))))
+    assert sp.pos_enu_m[2] == pytest.approx(2.0) and m.alt.takeoff_to_m is None

@@ -27,7 +27,9 @@ it; which modes it flies and why it refuses the others is :mod:`cvpp_sitl.autopi
   to where the vehicle arms (as ArduCopter) and to wherever MAV_CMD_DO_SET_HOME puts it, which
   also keeps it there (locked) until reboot. Missions may carry DO_SET_HOME, CONDITION_YAW and
   DO_SET_ROI items too (:meth:`Commander._apply_do`).
-- The flight-mode switch: the FLTMODE_CH channel's position selects FLTMODE1..6 when it changes.
+- The flight-mode switch: the FLTMODE_CH channel's position selects FLTMODE1..6 when it changes,
+  and simple mode with it (SIMPLE, SUPER_SIMPLE bit per position): the roll and pitch sticks then
+  fly in the frame of the heading at arming, or (super simple) forward = away from home.
 - With a stuck propeller (:attr:`Commander.stuck_prop`, set by the vehicle from the controller's
   law in force: onboard knowledge) yaw cannot be controlled: the sticks fly in a pilot frame
   fixed to the ground (the heading when the fault law took over; simple mode), the yaw stick and
@@ -86,6 +88,7 @@ from .pilot import (
     stopping_point,
 )
 from .rc import RcConfig, RcInput, Sticks
+from .safety import DISARM, TERMINATE, FailsafeOptions, Safety, SafetyAction
 from .smart_rtl import PathRecorder, SmartRtlConfig
 from .throw import ThrowConfig, ThrowMode
 from .vocabulary import CopterMode, Result, Severity
@@ -98,6 +101,7 @@ ACCEPTED, DENIED, FAILED = Result.ACCEPTED, Result.DENIED, Result.FAILED
 
 _MAX_STEP_S = 0.1  # the stick modes integrate at most this much time per update
 _HOME_MAX_DISTANCE_M = 50_000.0  # a home farther from the frame's origin is refused
+_SUPER_SIMPLE_RADIUS_M = 10.0  # super simple follows the bearing from home beyond this
 # FS_THR_ENABLE actions: the mode to switch to, and the fallback when it cannot be entered.
 _FS_THR_ACTIONS = {
     1: (CopterMode.RTL, CopterMode.LAND),
@@ -126,6 +130,9 @@ class CommanderConfig:
     wp_yaw_behavior: int = 0
     flight_modes: tuple[int, ...] = (0, 0, 0, 0, 0, 0)  # FLTMODE1..6 (ArduCopter: all STABILIZE)
     guided_options: int = 0  # GUID_OPTIONS; bit 3: SET_ATTITUDE_TARGET thrust is thrust
+    yaw_rate_max_rad_s: float = 0.0  # ATC_RATE_Y_MAX: GUIDED yaw-rate targets; 0 = no limit
+    simple_modes: int = 0  # SIMPLE: bit i = switch position i + 1 flies in simple mode
+    super_simple: int = 0  # SUPER_SIMPLE: the same for super simple (wins over SIMPLE)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.disarm_delay_s) and self.disarm_delay_s >= 0.0):
@@ -143,6 +150,9 @@ class CommanderConfig:
             raise ValueError(f"fs_thr_enable must be 0..7, got {self.fs_thr_enable!r}")
         if self.wp_yaw_behavior not in (0, 1, 2, 3):
             raise ValueError(f"wp_yaw_behavior must be 0..3, got {self.wp_yaw_behavior!r}")
+        for name in ("simple_modes", "super_simple"):
+            if getattr(self, name) not in range(64):
+                raise ValueError(f"{name} must be a bitmask 0..63, got {getattr(self, name)!r}")
         if len(self.flight_modes) != 6:
             raise ValueError("flight_modes needs six entries (FLTMODE1..6)")
         for m in self.flight_modes:
@@ -239,12 +249,19 @@ class Commander:
         self._setpoint_warned = False
         self._no_input_warned = False
         self._switch_position: int | None = None  # the flight-mode switch position applied
+        #: simple mode of the switch position: 0 off, 1 simple, 2 super simple
+        self.simple_mode = 0
+        self._simple_yaw = 0.0  # simple mode's frame: the heading at arming
+        self._super_simple_yaw = 0.0  # super simple's: the bearing from home to the vehicle
         self._last_update_us: int | None = None
         self._last_view: VehicleView | None = None
         # GUIDED position targets are flown by a reference point (the carrot) that moves toward
         # them at the mission speeds, as ArduCopter's guided mode flies at WPNAV_SPEED.
         self._carrot: np.ndarray | None = None
         self._carrot_us = 0
+        # Geofence, rally points, battery failsafe (issue 13): autopilot/safety.py
+        self.safety = Safety(home)
+        self._phase: Phase | None = None  # phase of the last reference (landing or not)
 
     # --- queries -----------------------------------------------------------------------------
     def flying(self, view: VehicleView) -> bool:
@@ -272,14 +289,19 @@ class Commander:
             self._home_cache = (key, Home(float(lat), float(lon), float(alt)))
         return self._home_cache[1]
 
-    def rtl_target(self) -> np.ndarray:
-        """Where RTL returns to, ENU [m]: home. (The hook for rally points.)"""
-        return self.home_enu_m.copy()
-
     @property
     def simple_frame_yaw_rad(self) -> float | None:
         """The ground-fixed pilot frame's heading while yaw is lost (None: yaw controllable)."""
         return self._fault_frame_yaw
+
+    def stick_frame_yaw(self) -> float:
+        """The heading of the frame the roll and pitch sticks fly in [rad]: simple mode's
+        (the heading at arming), super simple's (away from home) or :meth:`pilot_frame_yaw`."""
+        if self.simple_mode == 2:
+            return self._super_simple_yaw
+        if self.simple_mode == 1:
+            return self._simple_yaw
+        return self.pilot_frame_yaw()
 
     def pilot_frame_yaw(self) -> float:
         """The heading of the frame the sticks and body-relative commands fly in [rad]: the
@@ -326,6 +348,7 @@ class Commander:
         if not cmd.force:
             if not MODES[self.mode].armable:
                 return Decision(DENIED, f"Arm: Mode not armable ({self.mode.name})")
+            prearm_failure = prearm_failure or self.safety.prearm_failure(view)
             if prearm_failure:
                 return Decision(DENIED, f"PreArm: {prearm_failure}")
         self.armed = True
@@ -334,6 +357,8 @@ class Commander:
         if not self.home_locked:  # ArduCopter: home is where the vehicle arms
             self.home_enu_m = view.pos_enu_m.copy()
         self.path.start(view.pos_enu_m)
+        # simple mode flies in the frame of the heading at arming; super simple starts so too
+        self._simple_yaw = self._super_simple_yaw = self.yaw_rad
         self._enter_mode(self.mode, now_us, view)
         self._say(Severity.INFO, "Arming motors")
         return Decision(ACCEPTED)
@@ -362,6 +387,7 @@ class Commander:
             return Decision(DENIED, f"SMART_RTL: no path to retrace ({why})")
         if mode == CopterMode.THROW and self.armed:
             return Decision(DENIED, "THROW: disarm first (ArduCopter enters THROW disarmed)")
+        self.safety.fence.manual_recovery_start(now_us)  # the pilot takes over a breach
         self._enter_mode(mode, now_us, view)
         return Decision(ACCEPTED)
 
@@ -459,6 +485,9 @@ class Commander:
             yaw, yaw_rate = prev_yaw, cmd.yaw_rate_rad_s
         else:
             yaw, yaw_rate = cmd.yaw_rad, cmd.yaw_rate_rad_s
+        limit = self.config.yaw_rate_max_rad_s
+        if yaw_rate is not None and limit > 0.0:  # ATC_RATE_Y_MAX
+            yaw_rate = float(np.clip(yaw_rate, -limit, limit))
         if velocity_only or self._carrot is None:  # a position target flies from here
             self._carrot = np.array(prev_pos, float)
             self._carrot_us = now_us
@@ -610,7 +639,7 @@ class Commander:
     def _run_items(self, items) -> None:
         self._executor = MissionExecutor(items, self.origin, self.executor_config,
                                          home_enu_m=self.home_enu_m,
-                                         rtl_target_enu_m=self.rtl_target())
+                                         return_planner=self._return_plan)
         self._executor_is_mission = False
 
     def _smart_rtl_items(self, view: VehicleView) -> tuple[MissionItem, ...]:
@@ -637,7 +666,7 @@ class Commander:
                  else self.mission_seq)
         self._executor = MissionExecutor(self.mission, self.origin, self.executor_config,
                                          start_seq=start, home_enu_m=self.home_enu_m,
-                                         rtl_target_enu_m=self.rtl_target())
+                                         return_planner=self._return_plan)
         self._executor_is_mission = True
         self.mission_finished = False
         self._took_off = True
@@ -672,6 +701,7 @@ class Commander:
         self._track_fault()
         self._check_gcs_failsafe(now_us, view, last_gcs_heartbeat_us)
         self._check_radio(now_us, view)
+        self._check_safety(now_us, view)
         if not self.armed:
             return None
         if self.flying(view):
@@ -680,6 +710,7 @@ class Commander:
             if message:
                 self._say(Severity.WARNING, message)
         sp = self._reference(now_us, view, dt)
+        self._phase = sp.phase
         if sp.landed_request_disarm:
             self._disarm("Landed: disarming")
             return None
@@ -722,8 +753,20 @@ class Commander:
             self._say_once("yaw_stick", Severity.WARNING,
                            f"Yaw stick ignored: propeller {self.stuck_prop} is stuck, the "
                            "heading cannot be controlled")
-        return PilotContext(now_us, dt, view, sticks, self.yaw_rad, self.pilot_frame_yaw(),
+        if self.simple_mode == 2:
+            self._update_super_simple(view)
+        return PilotContext(now_us, dt, view, sticks, self.yaw_rad, self.stick_frame_yaw(),
                             self.yaw_controllable)
+
+    def _update_super_simple(self, view: VehicleView) -> None:
+        """Super simple's frame: forward = away from home, once 10 m out (ArduCopter's
+        SUPER_SIMPLE_RADIUS), updated when the bearing moved by 5 degrees or more."""
+        d = view.pos_enu_m[:2] - self.home_enu_m[:2]
+        if float(np.hypot(d[0], d[1])) < _SUPER_SIMPLE_RADIUS_M:
+            return
+        bearing = math.atan2(float(d[1]), float(d[0]))
+        if abs(math.remainder(bearing - self._super_simple_yaw, math.tau)) >= math.radians(5.0):
+            self._super_simple_yaw = bearing
 
     def _reference(self, now_us: int, view: VehicleView, dt: float) -> Setpoint:
         mode = self.mode
@@ -926,6 +969,9 @@ class Commander:
             self._switch_position = position
             mode = CopterMode(self.config.flight_modes[position - 1])
             decision = self._set_mode(mode, now_us, view)
+            bit = 1 << (position - 1)  # ArduCopter sets simple mode whatever the mode change did
+            self.simple_mode = (2 if self.config.super_simple & bit
+                                else 1 if self.config.simple_modes & bit else 0)
             if decision.result == ACCEPTED:
                 self._say(Severity.INFO, f"Mode switch position {position}: {mode.name}")
             else:
@@ -967,8 +1013,11 @@ class Commander:
         lost = now_us - last_gcs_heartbeat_us > self.config.fs_gcs_timeout_s * 1e6
         if lost and not self.gcs_failsafe:
             self.gcs_failsafe = True
-            if self.armed and self.flying(view) and self.mode not in (CopterMode.RTL,
-                                                                      CopterMode.LAND):
+            if self.armed and self.flying(view) and self._gcs_failsafe_continues():
+                self._say(Severity.CRITICAL, f"GCS failsafe: continuing in {self.mode.name} "
+                                             "(FS_OPTIONS)")
+            elif self.armed and self.flying(view) and self.mode not in (CopterMode.RTL,
+                                                                        CopterMode.LAND):
                 mode = CopterMode.RTL if self.config.fs_gcs_enable == 1 else CopterMode.LAND
                 self._say(Severity.CRITICAL, f"GCS failsafe: {mode.name}")
                 self._enter_mode(mode, now_us, view)
@@ -977,3 +1026,65 @@ class Commander:
         elif not lost and self.gcs_failsafe:
             self.gcs_failsafe = False
             self._say(Severity.INFO, "GCS failsafe cleared")
+
+    # --- geofence, rally, battery failsafe (issue 13; the state is autopilot/safety.py) -------
+    def _landing(self) -> bool:
+        return self.mode == CopterMode.LAND or self._phase == Phase.LAND
+
+    def _gcs_failsafe_continues(self) -> bool:
+        """FS_OPTIONS exceptions of the GCS failsafe."""
+        if self._landing() and self.safety.continues(FailsafeOptions.CONTINUE_LANDING):
+            return True
+        if self.mode == CopterMode.AUTO:
+            return self.safety.continues(FailsafeOptions.CONTINUE_AUTO_ON_GCS)
+        if self.mode in STICK_MODES or self.mode == CopterMode.CIRCLE:  # the pilot flies it
+            return self.safety.continues(FailsafeOptions.CONTINUE_PILOT_ON_GCS)
+        return False
+
+    def _check_safety(self, now_us: int, view: VehicleView) -> None:
+        for action in self.safety.update(now_us, view, self.armed, self.flying(view),
+                                         self.mode, self._landing()):
+            self._apply_safety(action, now_us, view)
+
+    def _apply_safety(self, action: SafetyAction, now_us: int, view: VehicleView) -> None:
+        if action.mode is None:
+            self._say(action.severity, action.text)
+        elif action.mode in (DISARM, TERMINATE):
+            self._disarm(action.text)
+            self._texts[-1] = (action.severity, action.text)
+        else:
+            mode = action.mode
+            if (mode == CopterMode.SMART_RTL and not self.path.available
+                    and action.fallback is not None):
+                mode = action.fallback  # ArduCopter: no SmartRTL path, the fallback mode
+            text = action.text
+            if action.fallback is not None:  # say which of the two it is
+                text = text.replace(f"{action.mode.name} or {action.fallback.name}", mode.name)
+            self._say(action.severity, text)
+            if mode != self.mode:
+                self._enter_mode(mode, now_us, view)
+
+    def _return_plan(self, pos_enu_m, rtl_alt_m: float):
+        """The RTL plan the executor flies: rally point or home (where DO_SET_HOME put it)."""
+        return self.safety.return_plan(pos_enu_m, rtl_alt_m, self.home_enu_m)
+
+    def rtl_target(self, pos_enu_m) -> np.ndarray:
+        """Where an RTL from ``pos_enu_m`` would go now (ENU, z = return altitude) [m]."""
+        plan = self._return_plan(pos_enu_m, self.executor_config.rtl_altitude_m)
+        return np.array([*plan.target_en_m, plan.alt_m])
+
+    def _on_FenceUploaded(self, cmd: lc.FenceUploaded, now_us, view, prearm_failure):
+        self.safety.set_fence_items(cmd.items)
+        return Decision(ACCEPTED)
+
+    def _on_RallyUploaded(self, cmd: lc.RallyUploaded, now_us, view, prearm_failure):
+        self.safety.set_rally_items(cmd.items)
+        return Decision(ACCEPTED)
+
+    def _on_FenceEnable(self, cmd: lc.FenceEnable, now_us, view, prearm_failure):
+        fence = self.safety.fence
+        if cmd.action == lc.FenceEnableAction.DISABLE_FLOOR:
+            fence.disable_floor()
+            return Decision(ACCEPTED, "Fence floor disabled")
+        fence.enable(cmd.action == lc.FenceEnableAction.ENABLE)
+        return Decision(ACCEPTED, f"Fence {'enabled' if fence.config.enabled else 'disabled'}")

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
@@ -35,12 +35,14 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from cvpp_sitl.model.frames import Home, geodetic_to_enu
 
+from .rtl import ReturnPlan
 from .yaw import condition_yaw_args
 
 __all__ = [
     "MissionItem",
     "Mission",
     "SUPPORTED_COMMANDS",
+    "POSITION_COMMANDS",
     "parse_plan",
     "parse_wpl",
     "format_plan",
@@ -89,6 +91,7 @@ _HANDED_OVER = frozenset(
 _LOCATION_DO_COMMANDS = frozenset(
     {mavlink.MAV_CMD_DO_SET_ROI, mavlink.MAV_CMD_DO_SET_ROI_LOCATION, mavlink.MAV_CMD_DO_SET_HOME}
 )
+POSITION_COMMANDS = _POSITION_COMMANDS  # x, y, z are a position (finite); others may be NaN
 SUPPORTED_COMMANDS = _NAV_COMMANDS | {mavlink.MAV_CMD_DO_CHANGE_SPEED} | _HANDED_OVER
 
 _GLOBAL_FRAMES = frozenset(
@@ -147,7 +150,9 @@ class MissionItem:
 
     ``x`` = latitude [deg], ``y`` = longitude [deg] as floats (not 1e7 ints); ``z`` = altitude [m]
     (AMSL in the GLOBAL frames, above home in the GLOBAL_RELATIVE_ALT frames). ``param1..param4``
-    may be NaN ("default"); everything else must be finite. Supported commands: NAV_WAYPOINT (16:
+    may be NaN ("default"), and so may ``x``, ``y``, ``z`` of the commands without a position
+    (RETURN_TO_LAUNCH, DO_CHANGE_SPEED: MAVLink's "unused"); everything else must be finite.
+    Supported commands: NAV_WAYPOINT (16:
     param1 hold [s], param2 acceptance radius [m], 0 = default), NAV_LOITER_UNLIM (17),
     NAV_LOITER_TIME (19: param1 [s]), NAV_RETURN_TO_LAUNCH (20), NAV_LAND (21: lat = lon = 0 lands
     where the vehicle is), NAV_TAKEOFF (22: z = altitude), DO_CHANGE_SPEED (178: param1 speed
@@ -187,8 +192,8 @@ class MissionItem:
             object.__setattr__(self, name, _finite_or_nan(name, getattr(self, name)))
         for name in ("x", "y", "z"):
             value = _finite_or_nan(name, getattr(self, name))
-            if math.isnan(value):
-                raise ValueError(f"{name} must be finite, got nan")
+            if math.isnan(value) and self.command in _POSITION_COMMANDS:
+                raise ValueError(f"{name} must be finite for a position, got nan")
             object.__setattr__(self, name, value)
         self._check_command()
 
@@ -714,6 +719,7 @@ class _Move:
     phase: Phase
     radius_m: float
     vertical_check: bool = False
+    speed_m_s: float | None = None  # horizontal speed of this leg (None: the cruise speed)
     # Set by begin(): a leg is (start, unit direction, profile, start time).
     start_enu_m: np.ndarray | None = None
     direction: np.ndarray | None = None
@@ -726,7 +732,9 @@ class _Move:
         length = float(np.linalg.norm(delta))
         self.direction = delta / length if length > 1e-9 else np.zeros(3)
         v0 = max(0.0, float(ex._ref_vel @ self.direction))
-        v_max = _leg_speed_limit(self.direction, ex._speeds) if length > 1e-9 else 1.0
+        speeds = ex._speeds if self.speed_m_s is None else {**ex._speeds,
+                                                             "cruise": self.speed_m_s}
+        v_max = _leg_speed_limit(self.direction, speeds) if length > 1e-9 else 1.0
         self.profile = _SpeedProfile.plan(length, v0, v_max, ex.config.accel_m_s2)
         self.t0_us = now_us
 
@@ -857,7 +865,7 @@ class MissionExecutor:
         *,
         start_seq: int | None = None,
         home_enu_m=None,
-        rtl_target_enu_m=None,
+        return_planner: Callable[[np.ndarray, float], ReturnPlan] | None = None,
     ) -> None:
         self.items: tuple[MissionItem, ...] = tuple(items)
         if self.items and self.items[0].seq == 0:
@@ -872,11 +880,13 @@ class MissionExecutor:
                 )
         self.home = home
         #: Home in the frame around ``home`` (DO_SET_HOME moves it away from the origin): the
-        #: reference of relative altitudes; RTL flies to ``rtl_target_enu_m`` (home by default).
+        #: reference of relative altitudes and of the default RTL.
         self.home_enu_m = np.zeros(3) if home_enu_m is None else _vec3("home_enu_m", home_enu_m)
-        self.rtl_target_enu_m = (self.home_enu_m.copy() if rtl_target_enu_m is None
-                                 else _vec3("rtl_target_enu_m", rtl_target_enu_m))
         self.config = config or ExecutorConfig()
+        # (reference position, RTL_ALT [m]) -> where an RTL goes; default home (rally points
+        # and ArduCopter's return altitude: autopilot/rtl.py through the commander)
+        self._return_planner = return_planner or (
+            lambda pos, rtl_alt: ReturnPlan.home(pos, rtl_alt, self.home_enu_m))
         self._speeds = {
             "cruise": self.config.cruise_speed_m_s,
             "climb": self.config.climb_speed_m_s,
@@ -1086,12 +1096,19 @@ class MissionExecutor:
                     stages.append(_Move(np.array([xy[0], xy[1], ref[2]]), Phase.LAND, radius))
             return [*stages, _Descend()], []
         if cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            target = self.rtl_target_enu_m
-            z = max(ref[2], hz + cfg.rtl_altitude_m)
-            stages = []
+            plan = self._return_planner(ref.copy(), cfg.rtl_altitude_m)
+            z = plan.alt_m
+            tx, ty = plan.target_en_m
+            stages: list = []
             if z > ref[2] + 1e-6:
                 stages.append(_Move(np.array([ref[0], ref[1], z]), Phase.RTL, radius))
-            stages.append(_Move(np.array([target[0], target[1], z]), Phase.RTL, radius))
+            stages.append(_Move(np.array([tx, ty, z]), Phase.RTL, radius, speed_m_s=plan.speed_m_s))
+            if plan.loiter_s > 0.0:
+                stages.append(_Hold(round(plan.loiter_s * 1e6), Phase.RTL))
+            if plan.final_alt_m > 0.0:  # RTL_ALT_FINAL: hold there instead of landing
+                if plan.final_alt_m < z - 1e-6:
+                    stages.append(_Move(np.array([tx, ty, plan.final_alt_m]), Phase.RTL, radius))
+                return [*stages, _Hold(None, Phase.LOITER)], []
             return [*stages, _Descend()], []
         raise ValueError(f"{item.command_name} cannot be executed")  # unreachable: validated
 

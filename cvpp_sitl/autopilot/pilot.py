@@ -100,6 +100,7 @@ class PilotConfig:
     acro_trainer: int = 2  # ACRO_TRAINER: 0 off, 1 levelling, 2 levelling and limited
     acro_balance_roll_1_s: float = 1.0  # ACRO_BAL_ROLL
     acro_balance_pitch_1_s: float = 1.0  # ACRO_BAL_PITCH
+    takeoff_alt_m: float = 0.0  # PILOT_TKOFF_ALT: a stick takeoff climbs this high; 0 = off
     max_speed_xy_m_s: float = 3.0  # controller limits
     max_speed_z_m_s: float = 1.5
     max_accel_xy_m_s2: float = 1.5
@@ -118,7 +119,7 @@ class PilotConfig:
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         for name in ("speed_dn_m_s", "loiter_brake_delay_s", "acro_balance_roll_1_s",
-                     "acro_balance_pitch_1_s"):
+                     "acro_balance_pitch_1_s", "takeoff_alt_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -237,19 +238,35 @@ class PilotYaw:
 
 class AltitudeTarget:
     """ALT_HOLD's vertical: a climb rate integrated into an altitude target, with takeoff and
-    ground idle. ``update`` returns (z reference, climb feed-forward, landed)."""
+    ground idle. ``update`` returns (z reference, climb feed-forward, landed).
 
-    def __init__(self, z_m: float | None = None) -> None:
+    With ``cfg.takeoff_alt_m`` > 0 (PILOT_TKOFF_ALT) a climb from the ground is ArduCopter's
+    pilot takeoff: the vehicle climbs at the largest climb rate until it is that high above
+    where it took off (the stick may add nothing beyond it), then the stick has the altitude.
+    """
+
+    def __init__(self, z_m: float | None = None, cfg: PilotConfig | None = None) -> None:
         self.z_m = z_m
+        self.cfg = cfg
+        self.takeoff_to_m: float | None = None  # the pilot takeoff's altitude while it runs
 
     def update(self, ctx: PilotContext, climb_m_s: float) -> tuple[float, float, bool]:
         view = ctx.view
         z_now = float(view.pos_enu_m[2])
         if view.on_ground and climb_m_s <= 0.0:
             self.z_m = None  # landed: the next climb takes off from where the vehicle stands
+            self.takeoff_to_m = None
             return -GROUND_IDLE_DEPTH_M, 0.0, True
         if self.z_m is None:
             self.z_m = z_now
+            cfg = self.cfg
+            if view.on_ground and cfg is not None and cfg.takeoff_alt_m > 0.0:
+                self.takeoff_to_m = z_now + cfg.takeoff_alt_m
+        if self.takeoff_to_m is not None:
+            climb_m_s = max(climb_m_s, self.cfg.climb_max_m_s)
+            if self.z_m + climb_m_s * ctx.dt_s >= self.takeoff_to_m:
+                self.z_m, climb_m_s, self.takeoff_to_m = self.takeoff_to_m, 0.0, None
+                return self.z_m, 0.0, False
         self.z_m = min(max(self.z_m + climb_m_s * ctx.dt_s, z_now - _ALT_LEAD_M),
                        z_now + _ALT_LEAD_M)
         return self.z_m, climb_m_s, False
@@ -289,7 +306,7 @@ class Acro:
         self.sport = sport
         self.lean = [0.0, 0.0]  # (forward, right) in the pilot frame [rad]
         self.yaw = PilotYaw()
-        self.alt = AltitudeTarget()
+        self.alt = AltitudeTarget(cfg=cfg)
 
     def update(self, ctx: PilotContext) -> Setpoint:
         cfg, s, dt = self.cfg, ctx.sticks, ctx.dt_s
@@ -322,7 +339,7 @@ class AltHold:
     def __init__(self, cfg: PilotConfig) -> None:
         self.cfg = cfg
         self.yaw = PilotYaw()
-        self.alt = AltitudeTarget()
+        self.alt = AltitudeTarget(cfg=cfg)
 
     def update(self, ctx: PilotContext) -> Setpoint:
         s = ctx.sticks
@@ -342,7 +359,7 @@ class Loiter:
         self.vel_xy = np.zeros(2)
         self.released_s = math.inf  # time since the sticks were centred
         self.yaw = PilotYaw()
-        self.alt = AltitudeTarget()
+        self.alt = AltitudeTarget(cfg=cfg)
 
     def update(self, ctx: PilotContext) -> Setpoint:
         cfg, s, dt, view = self.cfg, ctx.sticks, ctx.dt_s, ctx.view
@@ -402,7 +419,7 @@ class PosHold:
         self.brake_timer_s: float | None = None
         self.hold_xy = view.pos_enu_m[:2].copy()
         self.yaw = PilotYaw()
-        self.alt = AltitudeTarget()
+        self.alt = AltitudeTarget(cfg=cfg)
         # ArduCopter's brake gain [rad per m/s] from the brake rate in deg/s.
         self.gain = math.radians((15.0 * math.degrees(cfg.poshold_brake_rate_rad_s) + 95.0) * 0.01)
 
