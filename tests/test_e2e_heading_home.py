@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from e2e_pilot import TrackProbe, heading
 from pymavlink import mavutil
-from test_e2e_pymavlink import command, connect
+from test_e2e_pymavlink import EXACT_GPS, arm, command, connect
 
 from cvpp_sitl.autopilot.vocabulary import CopterMode
 from cvpp_sitl.model import frames
@@ -39,22 +39,27 @@ def texts_and(gcs, kinds=("STATUSTEXT",), wait_s=0.5):
 
 
 def goto(gcs, rt, x, y, z):
-    """A GUIDED position target in LOCAL_NED (x East, y North, z up here), until it is there."""
+    """A GUIDED position target in LOCAL_NED (x East, y North, z up here), until the vehicle is
+    there and has stopped (a loaded machine may take a while to answer the next command: the
+    vehicle must not be passing through)."""
     def there():
         gcs.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x0DF8,
                                                    y, x, -z, 0, 0, 0, 0, 0, 0, 0, 0)
-        return np.linalg.norm(rt.vehicle.plant.state[:3] - (x, y, z)) < 0.3
+        s = rt.vehicle.plant.state
+        return np.linalg.norm(s[:3] - (x, y, z)) < 0.3 and np.linalg.norm(s[3:6]) < 0.2
     assert wait_until(there, WALL_S, interval_s=0.1), rt.vehicle.plant.state[:3]
 
 
 def test_heading_commands_healthy_then_refused_with_the_pitch_stuck():
-    with sitl(speedup=20, args=["--param", "SYS_FAILURE_EN=1", "--param",
-                                "DISARM_DELAY=0"]) as vehicle:
+    # SIM_GPS_ERR_H=0 (test_e2e_pymavlink): the true heading and track are checked to 0.05 rad
+    # and 0.3 m, the GPS's wandering error (1.7 m) would move the estimate by more
+    with sitl(speedup=20, args=["--param", "SYS_FAILURE_EN=1", "--param", "DISARM_DELAY=0",
+                                *EXACT_GPS]) as vehicle:
         gcs = connect(vehicle)
         rt = vehicle.runtime
         probe = TrackProbe(rt)
         assert command(gcs, 176, 1, CopterMode.GUIDED) == 0
-        assert command(gcs, 400, 1) == 0
+        assert arm(gcs) == 0  # once the pre-arm checks pass (the EKF aligned)
         assert command(gcs, 22, 0, 0, 0, 0, 0, 0, 5.0) == 0
         assert wait_until(lambda: rt.vehicle.plant.state[2] > 4.8, WALL_S)
         # QGroundControl: heading 000 (North), direction 1 = clockwise: from East (090) that is
@@ -87,13 +92,14 @@ def test_heading_commands_healthy_then_refused_with_the_pitch_stuck():
 
 
 def test_set_home_then_smart_rtl_and_rtl_go_to_the_new_home():
-    args = ["--param", "DISARM_DELAY=0", "--param", "RTL_ALT=800", "--param", "SRTL_ACCURACY=1"]
+    args = ["--param", "DISARM_DELAY=0", "--param", "RTL_ALT=800", "--param", "SRTL_ACCURACY=1",
+            *EXACT_GPS]
     with sitl(speedup=20, args=args) as vehicle:
         gcs = connect(vehicle)
         rt = vehicle.runtime
         probe = TrackProbe(rt)
         assert command(gcs, 176, 1, CopterMode.GUIDED) == 0
-        assert command(gcs, 400, 1) == 0
+        assert arm(gcs) == 0  # once the pre-arm checks pass (the EKF aligned)
         assert command(gcs, 22, 0, 0, 0, 0, 0, 0, 5.0) == 0
         assert wait_until(lambda: rt.vehicle.plant.state[2] > 4.8, WALL_S)
         goto(gcs, rt, 15.0, 0.0, 5.0)
@@ -117,7 +123,7 @@ def test_set_home_then_smart_rtl_and_rtl_go_to_the_new_home():
         # once more, and RTL (climbing to RTL_ALT above home first)
         assert command(gcs, 400, 1) == mav.MAV_RESULT_DENIED  # SMART_RTL is not armable
         assert command(gcs, 176, 1, CopterMode.GUIDED) == 0
-        assert command(gcs, 400, 1) == 0
+        assert arm(gcs) == 0  # once the pre-arm checks pass (the EKF aligned)
         assert command(gcs, 22, 0, 0, 0, 0, 0, 0, 5.0) == 0
         assert wait_until(lambda: rt.vehicle.plant.state[2] > 4.8, WALL_S)
         goto(gcs, rt, 0.0, -10.0, 5.0)
@@ -126,8 +132,9 @@ def test_set_home_then_smart_rtl_and_rtl_go_to_the_new_home():
         assert wait_until(lambda: not rt.vehicle.commander.armed, WALL_S)
         rtl = probe.between(t_rtl, rt.vehicle.now_us)
         # home was set in the air, 5 m up: as in ArduPilot its altitude is home's, so RTL_ALT is
-        # 8 m above that, and the landing ends on the ground below it
-        assert max(s[2] for s in rtl) == pytest.approx(5.0 + 8.0, abs=0.3)
+        # 8 m above that, and the landing ends on the ground below it (true altitude: within
+        # the barometer's and the EKF's vertical error at the two moments, a few decimetres)
+        assert max(s[2] for s in rtl) == pytest.approx(5.0 + 8.0, abs=0.6)
         assert np.linalg.norm(rt.vehicle.plant.state[:2] - (15.0, 0.0)) < 0.5
 
 
@@ -137,7 +144,7 @@ def test_throw_mode_catches_a_pushed_vehicle():
         rt = vehicle.runtime
         probe = TrackProbe(rt)
         assert command(gcs, 176, 1, CopterMode.THROW) == 0
-        assert command(gcs, 400, 1) == 0
+        assert arm(gcs) == 0  # once the pre-arm checks pass (the EKF aligned)
         assert rt.vehicle.plant.state[pl.OMEGA0] == 0.0  # armed, the motor stopped
         for name, value in (("SIM_SHOVE_Z", -25.0), ("SIM_SHOVE_TIME", 500)):
             gcs.mav.param_set_send(1, 1, name.encode(), value, mav.MAV_PARAM_TYPE_REAL32

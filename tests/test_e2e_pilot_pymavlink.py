@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from e2e_pilot import BOX, LEG_S, PAUSE_S, TrackProbe, check_box, spin_rad
 from pymavlink import mavutil
-from test_e2e_pymavlink import command, connect
+from test_e2e_pymavlink import arm, command, connect
 
 from cvpp_sitl.autopilot.vocabulary import CopterMode
 from cvpp_sitl.testing import sitl, wait_until
@@ -105,7 +105,7 @@ def test_manual_control_at_10_hz_flies_stabilize_a_box_healthy_and_with_the_pitc
         p = JoystickPilot(gcs)
         p.fly(1.0, lambda p: (0, 0, 0, 0))  # sticks centred, throttle down
         assert rt.vehicle.commander.mode == CopterMode.STABILIZE
-        assert command(gcs, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+        assert arm(gcs) == 0  # once the pre-arm checks pass (the EKF aligned)
         p.fly(8.0, lambda p: (0, 0, hover_throttle(p, min(4.0, 1.0 + p.pos[2])), 0))
         assert abs(p.pos[2] - 4.0) < 0.5, p.pos
         healthy = fly_box(p, 4.0)
@@ -151,7 +151,7 @@ def test_the_flight_mode_switch_on_channel_5_picks_fltmode_with_and_without_the_
 
         switch(1295)  # position 2: ALT_HOLD
         assert rt.vehicle.commander.mode == CopterMode.ALT_HOLD
-        assert command(gcs, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+        assert arm(gcs) == 0  # once the pre-arm checks pass (the EKF aligned)
         switch(1295, throttle=1800, seconds=5.0)  # climb in ALT_HOLD
         switch(1425, seconds=1.0)  # position 3: LOITER
         assert rt.vehicle.commander.mode == CopterMode.LOITER
@@ -187,7 +187,7 @@ def test_a_stick_flight_is_logged_and_resimulates_identically(tmp_path):
         p = JoystickPilot(gcs)
         assert command(gcs, mav.MAV_CMD_DO_SET_MODE, 1, CopterMode.ALT_HOLD) == 0
         p.fly(0.5, lambda p: (0, 0, 500, 0))
-        assert command(gcs, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+        assert arm(gcs) == 0  # once the pre-arm checks pass (the EKF aligned)
         p.fly(4.0, lambda p: (0, 0, 900, 0))  # climb
         p.fly(4.0, lambda p: (600, -300, 500, 400))  # forward and left, yawing right
     pilot = lt.open_log(log, ["/pilot"]).arrays("/pilot")

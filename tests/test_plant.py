@@ -233,8 +233,56 @@ def test_never_sinks_below_the_ground_and_lands_level():
         lowest = min(lowest, p.state[2])
     assert lowest == 0.0
     assert p.on_ground and not p.crashed
-    assert_allclose(pl.euler_from_quat(p.state[pl.QUAT])[:2], 0.0, atol=1e-12)
-    assert pl.euler_from_quat(p.state[pl.QUAT])[2] == pytest.approx(0.7)
+    # the landing gear rocks it onto its feet (no snapping: see the next test)
+    assert_allclose(pl.euler_from_quat(p.state[pl.QUAT])[:2], 0.0, atol=1e-9)
+    assert pl.euler_from_quat(p.state[pl.QUAT])[2] == pytest.approx(0.7, abs=0.02)
+
+
+def _tilt_rad(state) -> float:
+    q = state[pl.QUAT]
+    return math.acos(min(1.0, 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2)))
+
+
+def test_a_tilted_touchdown_is_not_snapped_level():
+    # Regression: the ground contact used to set any tilt below 1 rad to level in the first step
+    # on the ground. Now the landing gear's moment rocks the vehicle onto its feet over tens of
+    # milliseconds: right after contact it is still tilted, and the tilt falls smoothly.
+    s = pl.initial_state(V, pos_m=(0, 0, 0.005), euler_rad=(0.3, 0, 0), vel_m_s=(0, 0, -0.5))
+    p = pl.Plant(V, SimParams(), s)
+    tilts = []
+    while len(tilts) < 400:
+        p.step()
+        if p.state[2] == 0.0:
+            tilts.append(_tilt_rad(p.state))
+    assert not p.crashed
+    assert tilts[0] > 0.29  # touching down, still tilted
+    steps = np.abs(np.diff(tilts))
+    assert steps.max() < 0.02  # no jump to level
+    assert 0.25 > tilts[40] > 0.2 and tilts[-1] < 1e-3  # on its feet within 0.4 s
+
+
+@pytest.mark.parametrize(("start", "why"), [
+    ({"pos_m": (0, 0, 0.02), "vel_m_s": (20, 0, -0.5), "euler_rad": (0.9, 0, 0)},
+     "20 m/s sideways, tilted 0.9 rad"),
+    ({"pos_m": (0, 0, 0.02), "vel_m_s": (3, 0, -0.3)}, "3 m/s sideways, level"),
+    ({"pos_m": (0, 0, 0.02), "vel_m_s": (0, 0, -0.3), "euler_rad": (0, 0.7, 0)},
+     "slow, tilted 40 degrees"),
+])
+def test_a_touchdown_at_speed_or_tilted_beyond_30_degrees_is_a_crash(start, why):
+    # Regression: only a vertical speed above 3 m/s or a tilt above 1 rad counted.
+    p = pl.Plant(V, SimParams(), pl.initial_state(V, **start))
+    run(p, 0.5)
+    assert p.crashed, why
+
+
+def test_a_vehicle_pushed_over_on_the_ground_tips_and_crashes():
+    # The gear holds at most N·l: a roll moment well above it tips the vehicle over.
+    p = pl.Plant(V, SimParams())
+    run(p, 0.1)
+    assert p.on_ground and not p.crashed
+    p.disturb(torque_n_m=(3.0 * V.weight_n * V.arm_length_m, 0.0, 0.0))
+    run(p, 1.0)
+    assert p.crashed
 
 
 @pytest.mark.parametrize("start", [
@@ -262,7 +310,7 @@ def test_a_normal_landing_is_no_crash():
 
 
 def test_slides_no_further_than_friction_allows():
-    v0 = 3.0
+    v0 = 1.5  # below crash_horizontal_speed_m_s
     v = VehicleParams(drag_linear_n_s2_m2=0.0)  # friction alone
     p = pl.Plant(v, SimParams(), pl.initial_state(v, vel_m_s=(v0, 0, 0)))
     run(p, 3.0)
@@ -344,3 +392,39 @@ def test_kicks_are_active_only_in_their_window():
     assert_array_equal(kicks_at([k], 1000)[0], [1, 2, 3])
     assert_array_equal(kicks_at([k, k], 1499)[1], [0, 0, 1.0])
     assert_array_equal(kicks_at([k], 1500)[0], 0)
+
+
+def test_dryden_turbulence_has_the_mil_f_8785c_intensities():
+    # Light turbulence (W20 = 15 kt) at 100 ft, hovering in a 5 m/s mean wind: σ_w = 0.1 W20,
+    # σ_u = σ_v = σ_w / (0.177 + 0.000823 h)^0.4 (MIL-F-8785C, low altitude).
+    from cvpp_sitl.model.disturbance import WindField
+    from cvpp_sitl.model.params import TURBULENCE_W20_M_S
+
+    w20 = TURBULENCE_W20_M_S["light"]
+    field = WindField(WindParams(mean_east_m_s=5.0, turbulence_w20_m_s=w20), dt_s=0.01, n=200)
+    rng = np.random.default_rng(2)
+    pos = np.tile([0.0, 0.0, 100 * 0.3048], (200, 1))
+    vel = np.zeros((200, 3))
+    out = []
+    for k in range(6000):
+        w = field.step(rng, pos, vel, k * 10_000)
+        if k >= 3000 and k % 20 == 0:
+            out.append(w.copy())
+    w = np.concatenate(out)
+    sigma_w = 0.1 * w20
+    sigma_u = sigma_w / (0.177 + 0.000823 * 100) ** 0.4
+    assert_allclose(w.mean(axis=0), [5.0, 0.0, 0.0], atol=0.15)
+    assert_allclose(w.std(axis=0), [sigma_u, sigma_u, sigma_w], rtol=0.08)
+
+
+def test_a_discrete_gust_is_a_one_minus_cosine_along_the_mean_wind():
+    from cvpp_sitl.model.disturbance import discrete_gust_m_s
+
+    p = WindParams(mean_north_m_s=3.0, discrete_gust_m_s=4.0, discrete_gust_s=2.0,
+                   discrete_gust_start_s=5.0, discrete_gust_period_s=10.0)
+    assert discrete_gust_m_s(p, 4_999_000) == 0.0
+    assert discrete_gust_m_s(p, 6_000_000) == pytest.approx(4.0)  # peak halfway
+    assert discrete_gust_m_s(p, 7_500_000) == 0.0
+    assert discrete_gust_m_s(p, 16_000_000) == pytest.approx(4.0)  # and again 10 s later
+    wind = WindModel(p, dt_s=0.001)
+    assert_allclose(wind.step(np.random.default_rng(0), now_us=6_000_000), [0, 7.0, 0])

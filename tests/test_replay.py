@@ -21,7 +21,7 @@ import time
 
 import pytest
 from pymavlink import mavutil
-from test_e2e_pymavlink import command, connect
+from test_e2e_pymavlink import arm, command, connect
 
 from cvpp_sitl.cli import main
 from cvpp_sitl.link.dialect import mavlink as mav
@@ -40,11 +40,13 @@ TAKEOFF_ALT_M = 3.0
 
 def fly_guided(log_path):
     """GUIDED, arm, takeoff, setpoint 2 m north, land; returns when the vehicle disarmed."""
-    with sitl(speedup=20, log_path=log_path) as vehicle:
+    # SIM_GPS_ERR_H=0: the flight is checked on the true track to 0.2 m; the GPS's wandering
+    # error (1.7 m by default, docs/sensors.md) would move it whole
+    with sitl(speedup=20, log_path=log_path, args=["--param", "SIM_GPS_ERR_H=0"]) as vehicle:
         gcs = connect(vehicle)
         rt = vehicle.runtime
         assert command(gcs, mav.MAV_CMD_DO_SET_MODE, 1, 4) == 0  # GUIDED
-        assert command(gcs, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+        assert arm(gcs) == 0
         assert command(gcs, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, TAKEOFF_ALT_M) == 0
         assert wait_until(lambda: rt.vehicle.plant.state[2] > TAKEOFF_ALT_M - 0.3, 30)
         mask = 0b0000_1111_1111_1000  # position only
@@ -169,7 +171,7 @@ def test_slow_replay_keeps_heartbeats_per_wall_second_and_stops_on_sigint(flown_
     )
     try:
         heartbeats, max_boot_ms = 0, 0
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 120  # a liveness bound only: start-up is slow under load
         while heartbeats < 3 and time.monotonic() < deadline:
             msg = conn.recv_match(blocking=True, timeout=0.5)
             if msg is None:
@@ -264,10 +266,12 @@ def test_resimulate_of_a_tampered_command_diverges_where_it_should(flown_log, tm
     assert result["identical"] is False
     # GUIDED climbs with a reference point at the takeoff speed (1 m/s): both references rise
     # alike until the original one stops at its altitude, where they part
+    # (the original's executor phase ends the take-off in that same update: /setpoint.phase)
     sp = result["topics"]["/setpoint"]["divergence"]
-    assert sp["field"] == "pos_enu_m[2]"
-    assert sp["original"] == pytest.approx(TAKEOFF_ALT_M, abs=1e-6)
-    assert sp["other"] >= sp["original"]
+    assert sp["field"] in ("pos_enu_m[2]", "phase")
+    if sp["field"] == "pos_enu_m[2]":
+        assert sp["original"] == pytest.approx(TAKEOFF_ALT_M, abs=1e-6)
+        assert sp["other"] >= sp["original"]
     assert t_cmd_us <= sp["now_us"] < t_cmd_us + round((TAKEOFF_ALT_M + 1.0) * 1e6)
     # the vehicle's state parts right after its references do (within a control period or two)
     d = result["divergence"]

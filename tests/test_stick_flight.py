@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 
 from cvpp_sitl.autopilot import commands as lc
-from cvpp_sitl.autopilot.vehicle import SimVehicle
+from cvpp_sitl.autopilot.vehicle import SimVehicle, VehicleOptions
 from cvpp_sitl.autopilot.vocabulary import CopterMode
 from cvpp_sitl.control.controller import REF_LEAN, REF_THRUST
 from cvpp_sitl.model import plant as pl
+from cvpp_sitl.model.avionics import AvionicsParams, GpsParams
 from cvpp_sitl.model.frames import quat_to_matrix
 from cvpp_sitl.model.params import FaultSpec
 
@@ -30,23 +31,39 @@ def heading(state) -> float:
     return math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
 
 
+#: The flight controller's sensors and EKF (the default world) with the GPS's slowly wandering
+#: error off: the tracks are checked on the truth to decimetres (the EKF follows the GPS).
+EXACT_GPS = AvionicsParams(gps=GpsParams(horizontal_error_m=0.0))
+
+
+def ready_vehicle(**kw) -> SimVehicle:
+    """A vehicle whose pre-arm checks pass (the navigation filter has aligned), as a pilot
+    waits before arming."""
+    v = SimVehicle(avionics=EXACT_GPS, **kw)
+    while v.prearm_failure() is not None:
+        assert v.now_us < 30e6, v.prearm_failure()
+        v.control_step()
+    return v
+
+
 def fly(mode: CopterMode, script, duration_s: float, fault: bool = False):
-    """Fly ``script(t, true state) -> (x, y, z, r)`` at 10 Hz: a pilot who watches the vehicle.
-    Returns (t, true state) every 0.1 s, and the STATUSTEXTs."""
-    v = SimVehicle()
+    """Fly ``script(t, true state) -> (x, y, z, r)`` at 10 Hz: a pilot who watches the vehicle,
+    t from arming. Returns (t, true state) every 0.1 s, and the STATUSTEXTs."""
+    v = ready_vehicle()
     assert v.handle(lc.SetMode(custom_mode=mode, origin=ORIGIN)).result == 0
     samples, texts = [], []
     armed = False
-    while v.now_us < duration_s * 1e6:
-        t = v.now_us * 1e-6
-        if v._k % 25 == 0:  # 10 Hz at CTL_RATE_HZ 250
+    t0_us, k0 = v.now_us, v._k
+    while v.now_us - t0_us < duration_s * 1e6:
+        t = (v.now_us - t0_us) * 1e-6
+        if (v._k - k0) % 25 == 0:  # 10 Hz at CTL_RATE_HZ 250
             x, y, z, r = script(t, v.plant.state)
             v.handle(lc.ManualControl(x, y, z, r, origin=ORIGIN))
             if not armed:
                 assert v.handle(lc.Arm(origin=ORIGIN)).result == 0
                 armed = True
             samples.append((t, v.plant.state.copy()))
-        if fault and v._k == round(FAULT_AT_S * 250):
+        if fault and v._k - k0 == round(FAULT_AT_S * 250):
             v.set_fault(FaultSpec(1, 0.18))
         v.control_step()
         texts += [text for _, text in v.pop_texts()]
@@ -115,8 +132,11 @@ def test_loiter_stops_where_the_sticks_are_released_and_holds():
 
     samples, _ = fly(CopterMode.LOITER, script, 30.0)
     stopped = at(samples, 20.0)
-    assert np.linalg.norm(at(samples, 29.5)[:2] - stopped[:2]) < 0.1
-    assert np.linalg.norm(at(samples, 20.0)[3:5]) < 0.05
+    drift = np.linalg.norm(at(samples, 29.5)[:2] - stopped[:2])
+    speeds = [np.linalg.norm(s[3:5]) for t, s in samples if t >= 20.0]
+    print(f"LOITER after release: drift {drift:.3f} m over 9.5 s, speed <= {max(speeds):.3f} m/s")
+    assert drift < 0.1
+    assert max(speeds) < 0.15  # stopped (what is left: the EKF's jitter on the sensors)
     assert at(samples, 14.9)[3] == pytest.approx(3.0, abs=0.15)  # full stick: 3 m/s (limit)
 
 
@@ -140,10 +160,11 @@ def test_stabilize_flies_collective_and_yaw_rate():
 def test_the_controller_holds_a_lean_given_on_the_ground_in_both_laws(fault):
     # The law's REF_LEAN: a world lean of 0.1 rad toward North at hover collective; with the
     # fault the body spins and the thrust axis must still lean North (T(psi)).
-    v = SimVehicle()
+    # the law alone on the paper's full-state measurement (noise-free: the truth)
+    v = SimVehicle(options=VehicleOptions(sensors="state"))
     v.plant.state[2] = 5.0
     v.plant.state[pl.OMEGA0] = 707.7
-    v.est.reset(v.plant.state[None])
+    v.est.reset()  # starts from its next (exact) measurement of the lifted state
     if fault is not None:
         v.set_fault(fault)
     pos, vel, yaw = np.array([[0.0, 0.0, 5.0]]), np.zeros((1, 3)), np.full(1, math.nan)

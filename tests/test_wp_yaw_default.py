@@ -24,10 +24,13 @@ def square_with_a_frozen_pitch(wp_yaw_behavior: int):
     v = SimVehicle(commander_config=CommanderConfig(wp_yaw_behavior=wp_yaw_behavior,
                                                     disarm_delay_s=60.0))
     v.handle(lc.MissionUploaded(items=load_mission("missions/square.plan").items, origin=ORIGIN))
+    while v.prearm_failure() is not None:  # the navigation filter aligns first
+        v.control_step()
     assert v.handle(lc.Arm(origin=ORIGIN)).result == 0
     assert v.handle(lc.MissionStart(origin=ORIGIN)).result == 0
     fault = None
-    while v.now_us < 90e6 and (v.commander.armed or v.now_us < 1e6):
+    t0_us = v.now_us
+    while v.now_us < t0_us + 90e6 and (v.commander.armed or v.now_us < t0_us + 1e6):
         v.control_step()
         if fault is None and v.plant.state[2] > 4.9 and v.commander.mission_seq >= 3:
             # the first leg (North) has just started: the vehicle accelerates

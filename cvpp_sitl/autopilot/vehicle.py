@@ -44,9 +44,19 @@ from cvpp_sitl.control.controller import (
     BatchController,
     ControllerConfig,
 )
-from cvpp_sitl.control.estimator import E_ON_GROUND, E_POS, E_VEL, Estimator, EstimatorConfig
+from cvpp_sitl.control.ekf import Ekf, EkfConfig
+from cvpp_sitl.control.estimator import (
+    E_ON_GROUND,
+    E_POS,
+    E_QUAT,
+    E_RATES,
+    E_VEL,
+    Estimator,
+    EstimatorConfig,
+)
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
+from cvpp_sitl.model.avionics import A_BARO_ALT, A_MAG, Avionics, AvionicsParams
 from cvpp_sitl.model.battery import (
     BatteryPack,
     BatteryParams,
@@ -57,20 +67,36 @@ from cvpp_sitl.model.battery import (
 )
 from cvpp_sitl.model.disturbance import Kick, WindModel, kicks_at
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home, enu_to_geodetic
-from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams, WindParams
+from cvpp_sitl.model.params import (
+    FaultSpec,
+    ModelMismatch,
+    SimParams,
+    VehicleParams,
+    WindParams,
+)
 from cvpp_sitl.model.sensors import StateSensors
 
 from . import commands as lc
 from .battery import BatteryConfig
 from .circle import CircleConfig
 from .commander import Commander, CommanderConfig, Decision
-from .mission import ExecutorConfig, MissionEvent, Phase, Setpoint, VehicleView
+from .mission import (
+    ExecutorConfig,
+    MissionEvent,
+    Phase,
+    Setpoint,
+    VehicleView,
+    planned_path_enu_m,
+)
 from .pilot import PilotConfig
 from .rc import RcConfig
 from .smart_rtl import SmartRtlConfig
 from .snapshot import EKF_GOOD_FLAGS, SensorReport, VehicleSnapshot
 from .throw import ThrowConfig
+from .tracking import phase_code
 from .vocabulary import LandedState
+
+SENSOR_MODELS = ("avionics", "state")
 
 
 @dataclass(frozen=True)
@@ -82,8 +108,16 @@ class VehicleOptions:
     pose_hz: int = 50  # Foxglove pose topics
     r_star_hz: int = 10  # /analysis/r_star
     seed: int = 0
+    # What the flight controller measures (docs/sensors.md): "avionics" (default) the IMU, GPS,
+    # barometer and magnetometer of model/avionics.py with the navigation filter control/ekf.py;
+    # "state" the paper's full-state measurement (SimParams.noise: 20 dB with --noise, the truth
+    # without noise) with control/estimator.py, for reproducing the paper.
+    sensors: str = "avionics"
 
     def __post_init__(self) -> None:
+        if self.sensors not in SENSOR_MODELS:
+            raise ValueError(f"sensors must be one of {', '.join(SENSOR_MODELS)}, got "
+                             f"{self.sensors!r}")
         for name in ("reference_hz", "pose_hz", "r_star_hz"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v > 0):
@@ -108,6 +142,25 @@ def _zero_spin(vehicle: VehicleParams, c_rad: float) -> bool:
         return False
 
 
+@dataclass(frozen=True)
+class Impact:
+    """How the vehicle hit the ground when it crashed (the state just before the crash step)."""
+
+    down_speed_m_s: float
+    horizontal_speed_m_s: float
+    tilt_rad: float
+
+    @classmethod
+    def of(cls, s: np.ndarray) -> Impact:
+        cos_tilt = 1.0 - 2.0 * (s[7] ** 2 + s[8] ** 2)
+        return cls(float(-s[5]), float(math.hypot(s[3], s[4])),
+                   float(math.acos(min(1.0, max(-1.0, cos_tilt)))))
+
+    def text(self) -> str:
+        return (f"{self.down_speed_m_s:.1f} m/s down, {self.horizontal_speed_m_s:.1f} m/s "
+                f"sideways, tilted {math.degrees(self.tilt_rad):.0f} deg")
+
+
 class SimVehicle:
     """The vehicle: call :meth:`control_step` repeatedly; commands go through :meth:`handle`."""
 
@@ -121,6 +174,8 @@ class SimVehicle:
         gains=None,
         controller_config: ControllerConfig | None = None,
         estimator_config: EstimatorConfig | None = None,
+        avionics: AvionicsParams | None = None,
+        ekf_config: EkfConfig | None = None,
         commander_config: CommanderConfig | None = None,
         executor_config: ExecutorConfig | None = None,
         pilot_config: PilotConfig | None = None,
@@ -130,6 +185,7 @@ class SimVehicle:
         throw_config: ThrowConfig | None = None,
         kicks: tuple[Kick, ...] = (),
         recorder=None,
+        mismatch: ModelMismatch | None = None,
         battery: BatteryParams | None = None,
         power: PowerParams | None = None,
         battery_config: BatteryConfig | None = None,
@@ -149,14 +205,31 @@ class SimVehicle:
             gains = default_gains(self.vehicle)
         self.gains = gains
         self.rng = np.random.default_rng(self.options.seed)
-        self.plant = pl.Plant(self.vehicle, self.sim)
+        # The simulated vehicle may differ from the model the onboard side knows (mismatch):
+        # the plant gets the perturbed parameters, everything onboard keeps ``self.vehicle``.
+        self.mismatch = mismatch or ModelMismatch()
+        self.plant_vehicle = self.mismatch.apply(self.vehicle)
+        self.plant = pl.Plant(self.plant_vehicle, self.sim)
         hz = self.sim.control_hz
         self.ctl = BatchController(self.vehicle, gains, controller_config, n=1,
                                    omega0=self.options.omega0, control_hz=hz)
-        self.sensors = StateSensors(self.sim.noise, n=1, rng=self.rng)
-        self.est = Estimator(self.vehicle, self.sim.noise, n=1, control_hz=hz,
-                             config=estimator_config)
-        self.est.reset(self.plant.state[None])
+        self.sensor_model = self.options.sensors
+        if self.sensor_model == "state":
+            self.sensors = StateSensors(self.sim.noise, n=1, rng=self.rng)
+            self.est = Estimator(self.vehicle, self.sim.noise, n=1, control_hz=hz,
+                                 config=estimator_config)
+        else:
+            if self.sim.noise.enabled:
+                raise ValueError("measurement noise as SNR (NoiseParams, --noise) is the paper's "
+                                 "full-state sensor model: use sensors='state' (--sensors state)")
+            self.avionics_params = avionics or AvionicsParams()
+            self.sensors = Avionics(self.avionics_params, n=1, physics_hz=self.sim.physics_hz,
+                                    control_hz=hz, gravity_m_s2=self.vehicle.gravity_m_s2,
+                                    rng=self.rng)
+            self.est = Ekf(self.vehicle, self.avionics_params, n=1,
+                           physics_hz=self.sim.physics_hz, control_hz=hz, config=ekf_config)
+        # Boot: the flight controller samples its sensors once and starts its estimate there.
+        self._estimate(self.plant.now_us)
         self.commander = Commander(
             home, commander_config, executor_config,
             pilot_config=self._pilot_limits(pilot_config or PilotConfig()), rc_config=rc_config,
@@ -178,6 +251,8 @@ class SimVehicle:
         self.kicks = tuple(kicks)
         self.recorder = recorder
         self.setpoint: Setpoint | None = None
+        #: the planned path of the last accepted mission (M, 3) ENU [m] (tracking figures)
+        self.planned_path_enu_m: np.ndarray | None = None
         self._sp_us = 0
         self._k = 0  # control steps done
         self._ref_div = hz // self.options.reference_hz
@@ -194,6 +269,7 @@ class SimVehicle:
         self._events: list[MissionEvent] = []
         self.last_gcs_heartbeat_us: int | None = None
         self._crash_reported = False
+        self.impact: Impact | None = None  # how the plant hit the ground, once it crashed
         self._facts_key: tuple | None = None
         self._facts: dict = {}
         if recorder is not None:
@@ -244,6 +320,10 @@ class SimVehicle:
             return "plant state is not finite"
         if not np.all(np.isfinite(self.est.est)):
             return "estimator not healthy"
+        if not self.est.aligned:
+            why = (self.est.alignment_failure() if self.sensor_model == "avionics"
+                   else "converging from its first measurements")
+            return f"estimator still aligning ({why})"
         return self._fault_facts()["prearm"] or self.commander.safety.prearm_failure(self.view())
 
     def fault_facts(self) -> dict:
@@ -283,12 +363,19 @@ class SimVehicle:
         "mavlink", "fly", the file a ``--mission`` came from).
         """
         decision = self.commander.handle(cmd, self.now_us, self.view(), self.prearm_failure())
-        if (isinstance(cmd, lc.MissionUploaded) and self.recorder is not None
-                and decision is not None and decision.result == 0):  # MAV_RESULT_ACCEPTED
-            self.recorder.write(self.recorder.topic("/mission/items"), self.now_us, {
-                "source": source, "link": cmd.origin.link_id, "items": [
-                    {k: (None if isinstance(v, float) and math.isnan(v) else v)
-                     for k, v in asdict(item).items()} for item in cmd.items]})
+        if (isinstance(cmd, lc.MissionUploaded) and decision is not None
+                and decision.result == 0):  # MAV_RESULT_ACCEPTED
+            # The path the mission plans from where the vehicle thinks it is (tracking figures).
+            start = self.est.est[0, E_POS].copy()
+            start[2] = max(0.0, start[2])
+            self.planned_path_enu_m = planned_path_enu_m(
+                cmd.items, self.home, start, self.commander.executor_config.rtl_altitude_m)
+            if self.recorder is not None:
+                self.recorder.write(self.recorder.topic("/mission/items"), self.now_us, {
+                    "source": source, "link": cmd.origin.link_id, "items": [
+                        {k: (None if isinstance(v, float) and math.isnan(v) else v)
+                         for k, v in asdict(item).items()} for item in cmd.items],
+                    "path_enu_m": self.planned_path_enu_m.tolist()})
         return decision
 
     def set_fault(self, fault: FaultSpec | None, source: str = "") -> FaultSpec | None:
@@ -333,7 +420,7 @@ class SimVehicle:
         """One control period: estimate, reference, control, physics steps."""
         now_us = self.plant.now_us
         rec = self.recorder
-        e = self.est.update(now_us, self.sensors.sample(self.plant.state.reshape(1, pl.NX)))
+        e = self._estimate(now_us)
         if self._k % self._ref_div == 0:
             euler = self.est.euler[0]
             self.commander.yaw_rad = float(euler[2])
@@ -386,7 +473,16 @@ class SimVehicle:
         self._k += 1
         if self.plant.crashed and not self._crash_reported:
             self._crash_reported = True
-            self.commander.crash(f"Crash: hit the ground at {self.now_us * 1e-6:.2f} s")
+            self.commander.crash(f"Crash: hit the ground at {self.now_us * 1e-6:.2f} s"
+                                 + ("" if self.impact is None else f" ({self.impact.text()})"))
+
+    def _estimate(self, now_us: int) -> np.ndarray:
+        """The sensors sample the plant, the estimator filters their measurements only."""
+        states = self.plant.state.reshape(1, pl.NX)
+        if self.sensor_model == "state":
+            return self.est.update(now_us, self.sensors.sample(states))
+        imu, frame = self.sensors.frame(now_us, states)
+        return self.est.update(now_us, imu, frame)
 
     def _battery_step(self, rec) -> None:
         """The pack supplies the load of the last ``_battery_steps`` control periods (at the
@@ -416,11 +512,17 @@ class SimVehicle:
         stuck_angle = math.nan if f is None else float(f.angle_rad)
         for _ in range(self.sim.control_divider):
             if self.wind is not None or self.kicks:
-                wind = self.wind.step(self.rng) if self.wind is not None else (0.0, 0.0, 0.0)
-                self._wind_enu_m_s = wind
+                wind = ((0.0, 0.0, 0.0) if self.wind is None else self.wind.step(
+                    self.rng, plant.state[pl.POS], plant.state[pl.VEL], plant.now_us))
+                self._wind_enu_m_s = np.asarray(wind, dtype=float)
                 force, torque = kicks_at(self.kicks, plant.now_us)
                 plant.disturb(wind, force, torque)
+            before = plant.state.copy() if plant.state[2] < 1.0 and not plant.crashed else None
             s = plant.step()
+            if self.sensor_model == "avionics":  # the IMU samples every physics step
+                self.sensors.imu_step(plant._next.reshape(1, pl.NX), s.reshape(1, pl.NX))
+            if before is not None and plant.crashed:
+                self.impact = Impact.of(before)
             if rec is not None:
                 state_row(s, stuck_angle, self._row)
                 vals = self._row.tolist()
@@ -449,8 +551,10 @@ class SimVehicle:
         rec.write(self._t_est, now_us, (*e[0, 0:6].tolist(), *self.est.euler[0].tolist(),
                                         *e[0, 10:13].tolist()))
         yaw = self._yaw_ref[0]
+        sp = self.setpoint
         rec.write(self._t_sp, now_us, (*self._pos_ref[0].tolist(), *self._vel_ref[0].tolist(),
-                                       float(yaw)))
+                                       float(yaw), phase_code(None if sp is None else sp.phase),
+                                       -1 if sp is None or sp.seq is None else int(sp.seq)))
         s = self.plant.state
         if self._k % self._rstar_div == 0:
             f = self.ctl.fault
@@ -482,6 +586,7 @@ class SimVehicle:
         facts = self._fault_facts()
         c = self.commander
         now = self.now_us
+        e = self.est.est[0]
         return VehicleSnapshot(
             now_us=now,
             home=c.home,
@@ -494,11 +599,12 @@ class SimVehicle:
             custom_mode=self.commander.mode,
             failsafe=self.commander.failsafe,
             landed_state=self.landed_state(),
-            pos_enu_m=tuple(s[0:3]),
-            vel_enu_m_s=tuple(s[3:6]),
-            euler_rad=tuple(pl.euler_from_quat(s[pl.QUAT])),
-            quat_wxyz=tuple(s[pl.QUAT]),
-            body_rates_flu_rad_s=tuple(s[pl.RATES]),
+            # the onboard estimate, as a flight controller reports it (truth: sensor_fields)
+            pos_enu_m=tuple(e[E_POS]),
+            vel_enu_m_s=tuple(e[E_VEL]),
+            euler_rad=tuple(self.est.euler[0]),
+            quat_wxyz=tuple(e[E_QUAT]),
+            body_rates_flu_rad_s=tuple(e[E_RATES]),
             pitch_rad=tuple(s[pl.PITCH]),
             pitch_cmd_rad=tuple(cmd),
             pitch_limit_rad=self.vehicle.pitch_limit_rad,
@@ -518,10 +624,45 @@ class SimVehicle:
             prearm_ok=self.prearm_failure() is None,
             throttle_pct=float(np.clip(100.0 * np.mean(np.abs(cmd))
                                        / self.vehicle.pitch_limit_rad, 0.0, 100.0)),
+            **self.sensor_fields(),
             **self._battery_and_fence(),
             sensors=self.sensor_report(),
             **extra,
         )
+
+    def sensor_fields(self) -> dict:
+        """Truth (for SIMSTATE), the latest sensor samples and the filter's health."""
+        s = self.plant.state
+        prev = self.plant._next  # the state before the last physics step
+        R = pl.rotation_from_quat(s[pl.QUAT])
+        acc_world = ((s[pl.VEL] - prev[pl.VEL]) / self.sim.dt_s
+                     + (0.0, 0.0, self.vehicle.gravity_m_s2))
+        out = {
+            "true_pos_enu_m": tuple(s[pl.POS]),
+            "true_euler_rad": tuple(pl.euler_from_quat(s[pl.QUAT])),
+            "true_body_rates_flu_rad_s": tuple(s[pl.RATES]),
+            "true_accel_flu_m_s2": tuple(R.T @ acc_world),
+            "true_wind_enu_m_s": tuple(self.plant.inputs[pl.U_WIND]),
+        }
+        if self.sensor_model == "avionics":
+            sen, est = self.sensors, self.est
+            last = sen.imu[max(0, sen._k_imu - 1)] if sen._k_imu else sen.imu[-1]
+            out.update(
+                gps_ok=bool(sen.gps_fix),
+                imu_gyro_flu_rad_s=tuple(last[0, 0:3]),
+                imu_accel_flu_m_s2=tuple(last[0, 3:6]),
+                mag_flu_gauss=tuple(sen.frame_out[0, A_MAG]),
+                baro_alt_m=float(sen.frame_out[0, A_BARO_ALT]),
+                ekf_aligned=bool(est.aligned),
+                ekf_test_ratios=tuple(est.ratios[0]),
+                ekf_position_std_m=tuple(est.position_std_m()[0]),
+                ekf_velocity_std_m_s=tuple(est.velocity_std_m_s()[0]),
+                wind_estimate_enu_m_s=(tuple(est.wind_enu_m_s[0]) if est._wind_valid[0]
+                                       else None),
+            )
+        else:
+            out["ekf_aligned"] = bool(self.est.aligned)
+        return out
 
     # --- battery, fence and sensor telemetry (issue 13) ---------------------------------------
     def _battery_and_fence(self) -> dict:
@@ -545,10 +686,14 @@ class SimVehicle:
         )
 
     def sensor_report(self) -> SensorReport:
-        """The raw-sensor telemetry now: the one place it is computed (issue 10's sensor models
-        and estimator will feed it; until then the specific force and rates come from the
+        """The raw-sensor telemetry now: the one place it is computed. With the flight
+        controller's sensors (the default) it is their latest samples (IMU, magnetometer, the
+        barometer's pressure), the EKF's innovation test ratios and health, and its wind
+        estimate; with the paper's state model the specific force and rates come from the
         plant's motion, the field and pressure from models of them, the EKF status from the
-        estimator against its latest measurements, the wind from the wind model)."""
+        estimator against its latest measurements, the wind from the wind model."""
+        if self.sensor_model == "avionics":
+            return self._avionics_report()
         s = self.plant.state
         f = self._sensor_filters
         alt_amsl_m = self.home.alt_amsl_m + float(s[2])
@@ -578,6 +723,36 @@ class SimVehicle:
             ekf_pos_vert_ratio=ratio(2, 3, sigma["pos_m"]),
             ekf_compass_ratio=0.0,
             wind_enu_m_s=tuple(float(w) for w in self._wind_enu_m_s),
+        )
+
+
+    def _avionics_report(self) -> SensorReport:
+        """SensorReport from model/avionics.py's samples and control/ekf.py's state."""
+        sen, est = self.sensors, self.est
+        f = self._sensor_filters
+        last = sen.imu[sen._k_imu - 1] if sen._k_imu else sen.imu[-1]
+        baro_alt_m = float(sen.frame_out[0, A_BARO_ALT])
+        pressure_pa, temperature_c = isa_static(self.home.alt_amsl_m + baro_alt_m)
+        ratios = est.ratios[0]
+        ok = bool(est.aligned) and bool(np.all(np.isfinite(est.est)))
+        flags = EKF_GOOD_FLAGS if ok else (1024 if est.status[0, 0] < 1.0 else 0)
+        if ok and not sen.gps_fix:
+            flags &= ~(8 | 16)  # no absolute horizontal position (EKF_POS_HORIZ_ABS, _REL)
+        wind = est.wind_enu_m_s[0] if est._wind_valid[0] else np.zeros(3)
+        return SensorReport(
+            accel_flu_m_s2=tuple(float(v) for v in last[0, 3:6]),
+            gyro_flu_rad_s=tuple(float(v) for v in last[0, 0:3]),
+            mag_flu_gauss=tuple(float(v) for v in sen.frame_out[0, A_MAG]),
+            pressure_pa=pressure_pa,
+            temperature_c=temperature_c,
+            vibration_m_s2=tuple(math.sqrt(v) for v in f.vibration_var),
+            clipping=tuple(f.clipping),
+            ekf_flags=flags,
+            ekf_velocity_ratio=float(ratios[0]),
+            ekf_pos_horiz_ratio=float(ratios[1]),
+            ekf_pos_vert_ratio=float(ratios[2]),
+            ekf_compass_ratio=float(ratios[3]),
+            wind_enu_m_s=tuple(float(w) for w in wind),
         )
 
 

@@ -27,6 +27,7 @@ BATTERY_STATUS       1       EXTRA3
 SYSTEM_TIME          1       EXTRA3
 CVPP_STATUS          4       EXTRA3
 HOME_POSITION        0.5     (none; only once home is set)
+SIMSTATE             4       EXTRA3 (the simulator's truth; the rest is the estimate)
 FENCE_STATUS         1       EXTENDED_STATUS (only while the fence is enabled)
 RAW_IMU              2       RAW_SENSORS
 SCALED_IMU           2       RAW_SENSORS
@@ -473,6 +474,30 @@ def _system_time(snap: VehicleSnapshot) -> mav.MAVLink_message:
     )
 
 
+# --- simulator truth (issue 10) ---------------------------------------------------------------
+def _simstate(snap: VehicleSnapshot) -> mav.MAVLink_message | None:
+    """SIMSTATE (ArduPilot SITL): the simulator's true attitude, accelerations, rates, position.
+
+    The other messages carry the onboard estimate, as a flight controller reports it.
+    """
+    if snap.true_pos_enu_m is None or snap.true_euler_rad is None:
+        return None
+    roll, pitch, yaw = frames.euler_paper_to_mavlink(*(_fin(v) for v in snap.true_euler_rad))
+    rates = frames.body_rates_flu_to_frd([_f32(v) for v in snap.true_body_rates_flu_rad_s])
+    acc = frames.body_rates_flu_to_frd([_f32(v) for v in (snap.true_accel_flu_m_s2 or (0, 0, 0))])
+    if all(math.isfinite(v) for v in snap.true_pos_enu_m):
+        lat, lon, _ = frames.enu_to_geodetic(snap.home, snap.true_pos_enu_m)
+    else:
+        lat = lon = math.nan
+    return mav.MAVLink_simstate_message(
+        roll=float(roll), pitch=float(pitch), yaw=float(yaw),
+        # ArduPilot's SIMSTATE accelerations are the specific force in the body frame (FRD)
+        xacc=_f32(acc[0]), yacc=_f32(acc[1]), zacc=_f32(acc[2]),
+        xgyro=_f32(rates[0]), ygyro=_f32(rates[1]), zgyro=_f32(rates[2]),
+        lat=_e7(_fin(lat)), lng=_e7(_fin(lon)),
+    )
+
+
 # --- issue 13: fence status, raw sensors, EKF status, vibration, wind -----------------------
 def _fence_status(snap: VehicleSnapshot) -> mav.MAVLink_message | None:
     if not snap.fence_enabled:
@@ -671,6 +696,9 @@ STREAMS: tuple[StreamDef, ...] = (
         _cvpp_status,
     ),
     StreamDef(mav.MAVLINK_MSG_ID_HOME_POSITION, "HOME_POSITION", 2_000_000, None, home_position),
+    # --- simulator truth (issue 10): ArduPilot streams it in EXTRA3 ---------------------------
+    StreamDef(mav.MAVLINK_MSG_ID_SIMSTATE, "SIMSTATE", 250_000, mav.MAV_DATA_STREAM_EXTRA3,
+              _simstate),
     # issue 13: fence status, raw sensors, EKF status, vibration, wind
     StreamDef(mav.MAVLINK_MSG_ID_FENCE_STATUS, "FENCE_STATUS", 1_000_000,
               mav.MAV_DATA_STREAM_EXTENDED_STATUS, _fence_status),

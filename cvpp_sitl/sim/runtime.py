@@ -28,7 +28,7 @@ import select
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from cvpp_sitl import __version__
@@ -55,9 +55,10 @@ from cvpp_sitl.autopilot.vocabulary import Severity
 from cvpp_sitl.link import MavlinkEndpoint
 from cvpp_sitl.link.dialect import MavResult, Packer, parse_datagram
 from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.model.avionics import AvionicsParams
 from cvpp_sitl.model.battery import BatteryParams, PowerParams
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home
-from cvpp_sitl.model.params import FaultSpec, NoiseParams, SimParams, WindParams
+from cvpp_sitl.model.params import FaultSpec, ModelMismatch, NoiseParams, SimParams, WindParams
 
 from .pacing import Pacer
 from .transport import DEFAULT_LINKS, Transport
@@ -86,6 +87,7 @@ class RunConfig:
     # start at a simulated time. See Runtime._preload_mission and Runtime._auto_start.
     mission: str | None = None  # mission file (QGC .plan or WPL 110), --mission
     auto_start_s: float | None = None  # simulated time of arm + MISSION_START, --auto-start-s
+    mismatch: ModelMismatch = ModelMismatch()  # the simulated vehicle / the nominal, --mismatch
 
     def __post_init__(self) -> None:
         if self.auto_start_s is not None:
@@ -113,10 +115,38 @@ def _sim_params(store: ParamStore, base: SimParams | None = None) -> SimParams:
     wind = WindParams(mean_east_m_s=-speed * math.sin(from_rad),
                       mean_north_m_s=-speed * math.cos(from_rad),
                       gust_std_m_s=float(store.get("SIM_GUST_STD")),
-                      gust_time_constant_s=float(store.get("SIM_GUST_TAU")))
+                      gust_time_constant_s=float(store.get("SIM_GUST_TAU")),
+                      turbulence_w20_m_s=float(store.get("SIM_WIND_TURB")),
+                      discrete_gust_m_s=float(store.get("SIM_WIND_GUST")),
+                      discrete_gust_s=float(store.get("SIM_WIND_GUST_S")),
+                      discrete_gust_period_s=max(float(store.get("SIM_WIND_GUST_T")),
+                                                 float(store.get("SIM_WIND_GUST_S")))
+                      if float(store.get("SIM_WIND_GUST_T")) > 0 else 0.0)
     return replace(base, control_hz=int(store.get("CTL_RATE_HZ")),
                    ground_enabled=bool(store.get("SIM_GROUND")),
                    noise=NoiseParams(snr_db=snr if snr > 0.0 else math.inf), wind=wind)
+
+
+def _sensor_setup(store: ParamStore) -> tuple[str, AvionicsParams]:
+    """(sensor model, avionics figures) from SIM_SENSORS and the SIM_GPS/BARO/MAG/GYR/ACC_*."""
+    from dataclasses import replace as dc_replace
+
+    base = AvionicsParams()
+    g = store.get
+    av = AvionicsParams(
+        imu=dc_replace(base.imu, gyro_noise_density_rad_s_rt_hz=float(g("SIM_GYR_RND")),
+                       accel_noise_density_m_s2_rt_hz=float(g("SIM_ACC_RND")),
+                       gyro_bias_turn_on_rad_s=float(g("SIM_GYR_BIAS")),
+                       accel_bias_turn_on_m_s2=float(g("SIM_ACC_BIAS"))),
+        gps=dc_replace(base.gps, rate_hz=int(g("SIM_GPS_HZ")), lag_ms=int(g("SIM_GPS_LAG_MS")),
+                       horizontal_error_m=float(g("SIM_GPS_ERR_H")),
+                       error_time_constant_s=float(g("SIM_GPS_ERR_TAU")),
+                       horizontal_noise_m=float(g("SIM_GPS_NOISE"))),
+        baro=dc_replace(base.baro, noise_m=float(g("SIM_BARO_RND")),
+                        drift_m_rt_s=float(g("SIM_BARO_DRIFT"))),
+        mag=dc_replace(base.mag, noise_gauss=float(g("SIM_MAG_RND"))),
+    )
+    return ("state" if int(g("SIM_SENSORS")) == 1 else "avionics"), av
 
 
 def _omega0_setting(store: ParamStore) -> float | str:
@@ -304,6 +334,8 @@ def config_metadata(config: RunConfig, mission_text: str = "") -> dict[str, str]
         "mission": config.mission or "",
         "mission_text": mission_text,
         "auto_start_s": "" if config.auto_start_s is None else repr(config.auto_start_s),
+        "mismatch": "" if config.mismatch.is_nominal else ",".join(
+            f"{k}={v!r}" for k, v in asdict(config.mismatch).items() if v != 1.0),
     }
 
 
@@ -363,6 +395,8 @@ class Runtime:
             mission_text = Path(config.mission).read_text(encoding="utf-8")
         self._auto_start_us = (None if config.auto_start_s is None
                                else round(config.auto_start_s * 1e6))
+        self._auto_start_deadline_us = (0 if self._auto_start_us is None
+                                        else self._auto_start_us + 60_000_000)
         if recorder is not None:
             self._t_params = recorder.topic("/params")
             self._t_timing = recorder.topic("/loop/timing")
@@ -376,19 +410,28 @@ class Runtime:
     def _build_vehicle(self, start_us: int = 0) -> SimVehicle:
         """The vehicle the parameters describe, its clock starting at ``start_us``."""
         p = self.params
+        sensors, avionics = _sensor_setup(p)
+        sim = _sim_params(p)
+        if sensors == "avionics" and sim.noise.enabled:
+            raise ValueError("SIM_NOISE_SNR is the paper's full-state noise: set SIM_SENSORS 1 "
+                             "(or run with --noise)")
         vehicle = SimVehicle(
-            vehicle_params(p), _sim_params(p), home=self.config.home,
-            options=VehicleOptions(omega0=_omega0_setting(p), seed=self.config.seed),
+            vehicle_params(p), sim, home=self.config.home,
+            options=VehicleOptions(omega0=_omega0_setting(p), seed=self.config.seed,
+                                   sensors=sensors),
             commander_config=_commander_config(p), executor_config=_executor_config(p),
             pilot_config=_pilot_config(p), rc_config=_rc_config(p),
             circle_config=_circle_config(p), smart_rtl_config=_smart_rtl_config(p),
             throw_config=_throw_config(p),
-            recorder=self.recorder, battery=_battery_params(p), power=_power_params(p),
+            recorder=self.recorder, avionics=avionics, mismatch=self.config.mismatch,
+            battery=_battery_params(p), power=_power_params(p),
             battery_config=_battery_config(p),
         )
         vehicle.commander.safety.configure(fence=_fence_config(p),
                                            return_config=_return_config(p),
                                            options=int(p.get("FS_OPTIONS")))
+        if sensors == "avionics" and int(p.get("SIM_GPS_DISABLE")):
+            vehicle.sensors.set_fix(False)
         vehicle.plant.now_us = start_us
         prop = int(p.get("SIM_STUCK_PROP"))
         if prop:
@@ -628,7 +671,12 @@ class Runtime:
         Decided by the vehicle's commander like MAV_CMD_COMPONENT_ARM_DISARM and
         MAV_CMD_MISSION_START from a ground station, before this period's control step; the
         outcome goes out as a STATUSTEXT. Nothing crosses a link, so nothing is on /mavlink/in.
+        While the pre-arm checks fail (the navigation filter aligning after boot) it waits and
+        tries again every control period, for up to a minute, as a script waits for "EKF ready".
         """
+        failure = self.vehicle.prearm_failure()
+        if failure is not None and self.vehicle.now_us < self._auto_start_deadline_us:
+            return  # try again next period
         self._auto_start_us = None
         now_us = self.vehicle.now_us
         origin = lc.Origin(link_id=-1, sysid=self.config.sysid, compid=1, now_us=now_us)
@@ -769,7 +817,10 @@ class Runtime:
         if "SIM_SHOVE_TIME" in names and self.params.get("SIM_SHOVE_TIME") > 0:
             self._shove()
         self._apply_safety_params(names)
-        if names & {"SIM_WIND_SPD", "SIM_WIND_DIR", "SIM_GUST_STD", "SIM_GUST_TAU"}:
+        if "SIM_GPS_DISABLE" in names and v.sensor_model == "avionics":
+            v.sensors.set_fix(not int(self.params.get("SIM_GPS_DISABLE")))
+        if names & {"SIM_WIND_SPD", "SIM_WIND_DIR", "SIM_GUST_STD", "SIM_GUST_TAU",
+                    "SIM_WIND_TURB", "SIM_WIND_GUST", "SIM_WIND_GUST_S", "SIM_WIND_GUST_T"}:
             v.set_wind(_sim_params(self.params).wind)
         if "SIM_SPEEDUP" in names:
             speedup = float(self.params.get("SIM_SPEEDUP"))
