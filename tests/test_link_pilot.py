@@ -170,3 +170,21 @@ def test_body_frame_setpoints_use_the_fixed_pilot_frame_with_the_yaw_lost():
     (cmd,) = gcs.send(mav.MAVLink_set_position_target_local_ned_message(
         0, 1, 1, mav.MAV_FRAME_BODY_NED, mask, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0))
     assert_allclose(cmd.vel_enu_m_s, [0.0, 1.0, 0.0], atol=1e-12)  # healthy: the heading
+
+
+def test_simstate_gives_the_true_position_in_the_frame_s_origin_after_a_home_move():
+    # SIMSTATE's truth is around the frame's origin (the boot home), as every position is; a
+    # home moved by DO_SET_HOME (or by arming) must not shift it (the merge of issue 10's SIMSTATE
+    # with issue 12's home once did: 11 m North here)
+    from cvpp_sitl.link import telemetry
+
+    home = frames.Home(HOME.lat_deg + 1e-4, HOME.lon_deg, HOME.alt_amsl_m + 2)
+    truth = (3.0, 11.13, 7.0)
+    snap = VehicleSnapshot(now_us=0, home=home, origin=HOME, home_enu_m=(0.0, 11.13, 2.0),
+                           pos_enu_m=truth, true_pos_enu_m=truth, true_euler_rad=(0.0, 0.0, 0.0),
+                           true_body_rates_flu_rad_s=(0.0, 0.0, 0.0))
+    msg = telemetry.encode(mav.MAVLINK_MSG_ID_SIMSTATE, snap)
+    lat, lon, _ = frames.enu_to_geodetic(HOME, truth)
+    assert (msg.lat, msg.lng) == (frames.deg_to_e7(lat), frames.deg_to_e7(lon))
+    gp = telemetry.encode(mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, snap)
+    assert (msg.lat, msg.lng) == (gp.lat, gp.lon)  # the estimate equals the truth here

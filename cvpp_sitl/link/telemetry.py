@@ -486,7 +486,7 @@ def _simstate(snap: VehicleSnapshot) -> mav.MAVLink_message | None:
     rates = frames.body_rates_flu_to_frd([_f32(v) for v in snap.true_body_rates_flu_rad_s])
     acc = frames.body_rates_flu_to_frd([_f32(v) for v in (snap.true_accel_flu_m_s2 or (0, 0, 0))])
     if all(math.isfinite(v) for v in snap.true_pos_enu_m):
-        lat, lon, _ = frames.enu_to_geodetic(snap.home, snap.true_pos_enu_m)
+        lat, lon, _ = frames.enu_to_geodetic(snap.frame_origin, snap.true_pos_enu_m)
     else:
         lat = lon = math.nan
     return mav.MAVLink_simstate_message(
