@@ -364,3 +364,34 @@ def test_atc_rate_y_max_limits_guided_yaw_rate_targets():
     assert c.handle(cmd(lc.Arm), 0, air).result == ACCEPTED
     c.handle(cmd(lc.PositionTarget, pos_enu_m=(0.0, 0.0, 5.0), yaw_rate_rad_s=2.0), 0, air)
     assert c._guided.yaw_rate_rad_s == pytest.approx(math.radians(30.0))
+
+
+def test_the_circle_and_altitude_fences_are_around_home_when_home_moves():
+    # AC_Fence: FENCE_RADIUS and FENCE_ALT_MAX are from home, which arming and DO_SET_HOME move
+    # away from the frame's origin (issue 12); they stayed at the origin after the merge
+    c = Commander(HOME)
+    both = int(FenceType.CIRCLE | FenceType.ALT_MAX)
+    c.safety.configure(fence=FenceConfig(enabled=True, types=both, radius_m=30.0,
+                                         alt_max_m=20.0, action=1))
+    ground = view(100.0, 0.0, 5.0, on_ground=True)  # landed on a 5 m roof 100 m East
+    assert c.handle(cmd(lc.SetHome, current=True), 0, ground).result == ACCEPTED
+    assert c.safety.prearm_failure(ground) is None  # at home: inside its circle
+    c.handle(cmd(lc.SetMode, CopterMode.GUIDED), 0, ground)
+    assert c.handle(cmd(lc.Arm), 0, ground).result == ACCEPTED
+    c.handle(cmd(lc.Takeoff, 10.0), 0, ground)
+    c.update(10_000, view(110.0, 0.0, 22.0))  # 17 m above home, 10 m out: inside both
+    assert c.mode == CopterMode.GUIDED
+    c.update(20_000, view(110.0, 0.0, 26.0))  # 21 m above home
+    assert c.mode == CopterMode.RTL
+    assert any("Fence breached: max altitude" in t for _, t in c.pop_texts())
+    c2 = Commander(HOME)
+    c2.safety.configure(fence=FenceConfig(enabled=True, types=int(FenceType.CIRCLE),
+                                          radius_m=30.0, action=1))
+    start = view(20.0, 0.0, 0.0, on_ground=True)  # arms 20 m from the origin: home is there
+    c2.handle(cmd(lc.SetMode, CopterMode.GUIDED), 0, start)
+    assert c2.handle(cmd(lc.Arm), 0, start).result == ACCEPTED
+    c2.handle(cmd(lc.Takeoff, 10.0), 0, start)
+    c2.update(10_000, view(45.0, 0.0, 10.0))  # 25 m from home (45 m from the origin)
+    assert c2.mode == CopterMode.GUIDED
+    c2.update(20_000, view(51.0, 0.0, 10.0))
+    assert c2.mode == CopterMode.RTL

@@ -355,7 +355,7 @@ class Commander:
         self._took_off = self.flying(view)
         self._armed_on_ground_since_us = now_us if view.on_ground else None
         if not self.home_locked:  # ArduCopter: home is where the vehicle arms
-            self.home_enu_m = view.pos_enu_m.copy()
+            self._move_home(view.pos_enu_m)
         self.path.start(view.pos_enu_m)
         # simple mode flies in the frame of the heading at arming; super simple starts so too
         self._simple_yaw = self._super_simple_yaw = self.yaw_rad
@@ -827,8 +827,13 @@ class Commander:
         else:
             self.autoyaw.set_roi(request.pos_enu_m)
 
-    def _set_home(self, pos_enu_m, *, lock: bool) -> None:
+    def _move_home(self, pos_enu_m) -> None:
+        """Home is at ``pos_enu_m`` now; the fence's circle and altitudes follow it."""
         self.home_enu_m = np.array(pos_enu_m, float)
+        self.safety.fence.home_enu_m = self.home_enu_m.copy()
+
+    def _set_home(self, pos_enu_m, *, lock: bool) -> None:
+        self._move_home(pos_enu_m)
         self.home_locked = self.home_locked or lock
         h = self.home
         self._say(Severity.INFO, f"Home set to {h.lat_deg:.7f}, {h.lon_deg:.7f}, "

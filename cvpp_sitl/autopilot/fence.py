@@ -255,6 +255,9 @@ class Geofence:
     def __init__(self, config: FenceConfig | None = None, home: Home | None = None) -> None:
         self.config = config or FenceConfig()
         self.home = home
+        #: home in the ENU frame of the positions (DO_SET_HOME and arming move it from the
+        #: origin): the altitude fences and the circle are around it, as AC_Fence's
+        self.home_enu_m = np.zeros(3)
         self.items: tuple[FenceItem, ...] = ()
         self.zones: tuple[FenceZone, ...] = ()
         self.breaches = FenceType(0)
@@ -320,15 +323,16 @@ class Geofence:
         """The fence types ``pos_enu_m`` violates now (the floor only if it is armed)."""
         types = self.active_types
         p = np.asarray(pos_enu_m, float)
+        h = p - self.home_enu_m  # the altitude and circle fences are around home
         out = FenceType(0)
-        if types & FenceType.ALT_MAX and p[2] >= self.config.alt_max_m - margin_m:
+        if types & FenceType.ALT_MAX and h[2] >= self.config.alt_max_m - margin_m:
             out |= FenceType.ALT_MAX
-        if types & FenceType.CIRCLE and math.hypot(p[0], p[1]) >= self.config.radius_m - margin_m:
+        if types & FenceType.CIRCLE and math.hypot(h[0], h[1]) >= self.config.radius_m - margin_m:
             out |= FenceType.CIRCLE
         if types & FenceType.POLYGON and self.zones and self._polygon_breached(p[:2], margin_m):
             out |= FenceType.POLYGON
         if (types & FenceType.ALT_MIN and self.floor_enabled
-                and p[2] <= self.config.alt_min_m + margin_m):
+                and h[2] <= self.config.alt_min_m + margin_m):
             out |= FenceType.ALT_MIN
         return out
 
@@ -367,10 +371,11 @@ class Geofence:
         p = np.asarray(pos_enu_m, float)
         if not np.all(np.isfinite(p)):
             return FenceType(0)  # no position: nothing can be said
+        h = p - self.home_enu_m  # around home (altitudes, circle)
         if not armed:
             self.reset_flight()
         elif (types & FenceType.ALT_MIN and not self.floor_disabled_by_command
-              and p[2] > self.config.alt_min_m):
+              and h[2] > self.config.alt_min_m):
             self.floor_enabled = True
         if self._recovery_until_us is not None:
             if now_us < self._recovery_until_us:
@@ -381,8 +386,8 @@ class Geofence:
         # the fence line while it turns back)
         within_margin = self.violations(p, self.config.margin_m)
         now_breached |= within_margin & self.breaches
-        self._alt_breach_m = max(0.0, p[2] - self.config.alt_max_m)
-        self._circle_breach_m = max(0.0, math.hypot(p[0], p[1]) - self.config.radius_m)
+        self._alt_breach_m = max(0.0, h[2] - self.config.alt_max_m)
+        self._circle_breach_m = max(0.0, math.hypot(h[0], h[1]) - self.config.radius_m)
         new = FenceType(0)
         for kind in FenceType:
             if not now_breached & kind:
@@ -395,11 +400,11 @@ class Geofence:
                 continue
             fresh = not self.breaches & kind
             if kind is FenceType.ALT_MAX:
-                fresh = fresh or (self._backup_alt_m > 0.0 and p[2] >= self._backup_alt_m)
+                fresh = fresh or (self._backup_alt_m > 0.0 and h[2] >= self._backup_alt_m)
                 if fresh:
-                    self._backup_alt_m = p[2] + BACKUP_DISTANCE_M
+                    self._backup_alt_m = h[2] + BACKUP_DISTANCE_M
             elif kind is FenceType.CIRCLE:
-                dist = math.hypot(p[0], p[1])
+                dist = math.hypot(h[0], h[1])
                 fresh = fresh or (self._backup_radius_m > 0.0 and dist >= self._backup_radius_m)
                 if fresh:
                     self._backup_radius_m = dist + BACKUP_DISTANCE_M
