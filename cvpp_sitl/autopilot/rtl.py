@@ -107,9 +107,10 @@ class ReturnConfig:
 
 @dataclass(frozen=True)
 class ReturnPlan:
-    """Where an RTL flies: ``target_en_m`` (east, north) [m] at ``alt_m`` above home, hovers
-    ``loiter_s``, then lands (``final_alt_m`` 0) or holds at ``final_alt_m``; ``speed_m_s``
-    None = cruise speed. ``rally_seq`` is the rally point's wire seq, None for home."""
+    """Where an RTL flies: ``target_en_m`` (east, north) [m] at ``alt_m`` (ENU z: above home
+    when home is the frame's origin), hovers ``loiter_s``, then lands (``final_alt_m`` 0) or
+    holds at ``final_alt_m`` (ENU z); ``speed_m_s`` None = cruise speed. ``rally_seq`` is the
+    rally point's wire seq, None for home."""
 
     target_en_m: tuple[float, float]
     alt_m: float
@@ -119,15 +120,20 @@ class ReturnPlan:
     rally_seq: int | None = None
 
     @staticmethod
-    def home(pos_enu_m, rtl_alt_m: float) -> ReturnPlan:
-        """The plain plan: home at the higher of RTL_ALT and the current altitude, land."""
-        return ReturnPlan((0.0, 0.0), max(float(pos_enu_m[2]), rtl_alt_m))
+    def home(pos_enu_m, rtl_alt_m: float, home_enu_m=(0.0, 0.0, 0.0)) -> ReturnPlan:
+        """The plain plan: home (at ``home_enu_m`` in the frame, where DO_SET_HOME put it) at
+        the higher of RTL_ALT above home and the current altitude, land."""
+        h = np.asarray(home_enu_m, float)
+        return ReturnPlan((float(h[0]), float(h[1])), max(float(pos_enu_m[2]), h[2] + rtl_alt_m))
 
 
 def _choose_target(pos_en: np.ndarray, rally: RallyPoints, config: ReturnConfig,
-                   fence: Geofence | None) -> tuple[np.ndarray, float, int | None]:
-    """(target EN, target altitude, rally seq or None) per AP_Rally."""
-    home_dist = float(np.hypot(*pos_en))
+                   fence: Geofence | None, home_en: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, float, int | None]:
+    """(target EN, target altitude above home, rally seq or None) per AP_Rally; home is at
+    ``home_en`` in the frame (the origin unless DO_SET_HOME moved it)."""
+    home_en = np.zeros(2) if home_en is None else np.asarray(home_en, float)
+    home_dist = float(np.hypot(*(pos_en - home_en)))
     best, best_dist = None, math.inf
     for i, p in enumerate(rally.enu_m):
         if fence is not None and fence.active_types and not fence.allows(
@@ -137,22 +143,24 @@ def _choose_target(pos_en: np.ndarray, rally: RallyPoints, config: ReturnConfig,
         if d < best_dist:
             best, best_dist = i, d
     if best is None:
-        return np.zeros(2), 0.0, None
+        return home_en.copy(), 0.0, None
     if config.rally_limit_m > 0.0 and best_dist > config.rally_limit_m:
-        return np.zeros(2), 0.0, None  # every rally point beyond the limit: home
+        return home_en.copy(), 0.0, None  # every rally point beyond the limit: home
     if config.rally_incl_home and home_dist < best_dist:
-        return np.zeros(2), 0.0, None
+        return home_en.copy(), 0.0, None
     p = rally.enu_m[best]
     return p[:2].copy(), float(p[2]), rally.items[best].seq
 
 
 def plan_return(pos_enu_m, rtl_alt_m: float, config: ReturnConfig, rally: RallyPoints,
-                fence: Geofence | None = None) -> ReturnPlan:
+                fence: Geofence | None = None, home_enu_m=(0.0, 0.0, 0.0)) -> ReturnPlan:
     """ArduCopter's return target and altitude for a vehicle at ``pos_enu_m`` (module
-    docstring). ``rtl_alt_m`` is RTL_ALT [m]."""
+    docstring). ``rtl_alt_m`` is RTL_ALT [m]; ``home_enu_m`` home in the frame (DO_SET_HOME
+    moves it from the origin): the altitudes are above it, the plan's ``alt_m`` is ENU z."""
+    home = np.asarray(home_enu_m, float)
     pos = np.asarray(pos_enu_m, float)
-    target, target_alt, seq = _choose_target(pos[:2], rally, config, fence)
-    curr_alt = float(pos[2])
+    target, target_alt, seq = _choose_target(pos[:2], rally, config, fence, home[:2])
+    curr_alt = float(pos[2]) - home[2]  # above home
     min_alt = max(RTL_ALT_MIN_M, curr_alt + config.climb_min_m)
     alt = max(target_alt, rtl_alt_m, min_alt)
     if config.cone_slope >= _MIN_CONE_SLOPE:
@@ -163,5 +171,6 @@ def plan_return(pos_enu_m, rtl_alt_m: float, config: ReturnConfig, rally: RallyP
         safe = fence.config.safe_alt_max_m
         if alt > safe:
             alt = max(curr_alt, safe)
-    return ReturnPlan((float(target[0]), float(target[1])), alt, config.loiter_s,
-                      config.final_alt_m, config.speed_m_s, seq)
+    final = config.final_alt_m + home[2] if config.final_alt_m > 0.0 else 0.0
+    return ReturnPlan((float(target[0]), float(target[1])), alt + home[2], config.loiter_s,
+                      final, config.speed_m_s, seq)
