@@ -623,19 +623,25 @@ def test_dask_scheduler_and_two_workers_on_loopback(tmp_path):
     assert cluster.differing_columns(ResultsDir(tmp_path / "here")) == []
 
 
+def _sigint_default() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.slow
 def test_sigint_interrupts_the_cli_and_the_same_command_resumes(tmp_path):
     """Ctrl-C (SIGINT) on `cvpp-sitl campaign` on a local cluster: exit 130 with the finished
     chunks kept; the same command finishes the rest; rows equal an uninterrupted run."""
     spec = tmp_path / "s.toml"
-    # 80 chunks: enough that the run cannot finish while a loaded machine starves this test
-    # between two looks at the folder (12 per cell did, once, in the whole suite)
-    spec.write_text(SPEC_TEXT.replace("trials_per_cell = 4", "trials_per_cell = 40")
+    spec.write_text(SPEC_TEXT.replace("trials_per_cell = 4", "trials_per_cell = 12")
                     .replace('name = "loopback"', 'name = "sigint"'))
     out = tmp_path / "res"
     cmd = [sys.executable, "-m", "cvpp_sitl", "campaign", str(spec), "--out", str(out),
            "--workers", "2", "--no-progress", "--json"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # A shell starts background jobs with SIGINT ignored, and children inherit that (pytest run
+    # as `pytest &` would send its Ctrl-C to a CLI that cannot hear it): the CLI gets the
+    # default disposition, as in a terminal.
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_sigint_default)
     chunks = out / "chunks"
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline and proc.poll() is None:
@@ -647,12 +653,12 @@ def test_sigint_interrupts_the_cli_and_the_same_command_resumes(tmp_path):
     assert proc.returncode == 130, err
     assert "run the same command again to resume" in err
     done = ResultsDir(out).done()
-    assert 3 <= len(done) < 80
+    assert 3 <= len(done) < 24
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout)
     assert summary["resumed"] and summary["complete"]
-    assert summary["trials_this_run"] == 160 - sum(b - a for a, b in done)
+    assert summary["trials_this_run"] == 48 - sum(b - a for a, b in done)
     assert chunk_name(0, 2) in {p.name for p in chunks.iterdir()}
     Campaign(load_spec(spec), tmp_path / "ref").run(in_process=True, progress=False)
     assert_same_rows(ResultsDir(out).read(), ResultsDir(tmp_path / "ref").read())
