@@ -52,7 +52,10 @@ def test_20000_hostile_datagrams_leave_the_vehicle_flying_and_answering():
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.settimeout(0.2)
         addr = ("127.0.0.1", vehicle.port)
-        sent = 0
+        # A MAVLink frame first, as every sender's: a udpin socket reads nothing from an
+        # address that has sent no MAVLink yet (junk from a stranger is dropped unread).
+        sock.sendto(Packer(66, 66).pack(mav.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)), addr)
+        sent = 1
         for data in datagrams(seed=4242, n=20_000):
             sock.sendto(data, addr)
             sent += 1
@@ -66,7 +69,7 @@ def test_20000_hostile_datagrams_leave_the_vehicle_flying_and_answering():
                 assert np.all(np.isfinite(state))
                 out = rt.vehicle.ctl.out[0]
                 assert np.all(np.isfinite(out[O_PITCH:O_PITCH + 4])) and math.isfinite(out[O_W0])
-        assert sent == 20_000
+        assert sent == 20_001
         # Still answering: one command, ACKed within 1 s of simulated time. A sender id of its
         # own (77) tells its ACK apart from the answers to the fuzz's commands.
         packer = Packer(77, 77)
@@ -94,7 +97,7 @@ def test_20000_hostile_datagrams_leave_the_vehicle_flying_and_answering():
         ack = _wait_ack(sock, mav.MAV_CMD_REQUEST_MESSAGE, timeout_s=10)
         assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
         assert seen["out"] - seen["in"] < 1_000_000  # answered within 1 s of simulated time
-        assert rt.endpoint.stats.rx_datagrams == 20_001  # every one of them, and ours
+        assert rt.endpoint.stats.rx_datagrams == 20_002  # every one of them, and ours
         assert rt.endpoint.stats.handler_errors == 0
         assert np.all(np.isfinite(rt.vehicle.plant.state))
         sock.close()

@@ -87,8 +87,10 @@ def test_udpin_answers_each_peer():
             link_a, link_b = links[_frame(1)], links[_frame(2)]
             assert link_a != link_b
             assert t.links[link_a].remote[1] == a.getsockname()[1]
-            t.send(link_b, b"only-b")
+            t.send(link_b, b"only-b")  # a reply reaches a pending peer
             assert _sock_recv(b) == b"only-b"
+            t.confirm(link_a)  # the endpoint accepted their frames: telemetry from now on
+            t.confirm(link_b)
             t.send(None, b"everyone")
             assert _sock_recv(a) == b"everyone" and _sock_recv(b) == b"everyone"
             a.sendto(_frame(3), ("127.0.0.1", port))  # the same peer keeps its link

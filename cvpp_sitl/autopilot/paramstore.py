@@ -317,6 +317,35 @@ PARAM_TABLE: tuple[ParamDef, ...] = (
         "1 = ground contact at z = 0; 0 = no ground",
         reboot_required=True,
     ),
+    # --- hardening: links, peers and their limits (issue 11) ----------------------------------
+    ParamDef(
+        "NET_PEER_MAX",
+        _I,
+        16,
+        1,
+        256,
+        "",
+        "Peers per udpin socket; a newcomer beyond it makes room only if a peer has been "
+        "silent for 2 s, else it is refused (logged once)",
+    ),
+    ParamDef(
+        "NET_PEER_TIMEOUT",
+        _R,
+        60.0,
+        5.0,
+        3600.0,
+        "s",
+        "A udpin peer silent this long (wall-clock time) is forgotten and gets no more telemetry",
+    ),
+    ParamDef(
+        "NET_TCP_MAX",
+        _I,
+        8,
+        1,
+        64,
+        "",
+        "TCP clients per tcpin socket; one more is accepted and closed at once (logged once)",
+    ),
     # --- controller ------------------------------------------------------------------------
     ParamDef(
         "CTL_RATE_HZ",

@@ -23,6 +23,10 @@ __all__ = [
     "MavResult",
     "MissionResult",
     "parse_datagram",
+    "split_frames",
+    "decode_frame",
+    "first_frame_ok",
+    "StreamFramer",
     "Packer",
 ]
 
@@ -77,36 +81,103 @@ class MissionResult(IntEnum):
 
 
 def parse_datagram(data: bytes) -> tuple[list[mavlink.MAVLink_message], int]:
-    """Decode every MAVLink frame in one datagram with a fresh parser.
+    """Decode every MAVLink frame in one datagram.
 
     Returns ``(messages, errors)``: the messages that decoded (CRC checked, unknown ids dropped)
-    and the number of bad frames or junk runs. Never raises for any input bytes. pymavlink's
-    parser keeps state across calls, so a parser per datagram keeps one bad datagram from
-    corrupting the next; a frame split across datagrams is not reassembled (UDP never splits
-    one, and the TCP transport delivers whole frames).
+    and the number of bad frames or junk runs. Never raises for any input bytes. Frames are
+    found with :func:`split_frames` (magic byte, length, CRC, all at C speed), and only frames
+    whose CRC holds go to pymavlink's decoder, so junk costs about a microsecond per datagram
+    rather than pymavlink's byte-by-byte parser; a frame split across datagrams is not
+    reassembled (UDP never splits one, and the TCP transport delivers whole frames).
     """
-    parser = mavlink.MAVLink(None)
-    parser.robust_parsing = True
+    frames, errors = split_frames(data)
     messages: list[mavlink.MAVLink_message] = []
-    errors = 0
-    try:
-        got = parser.parse_buffer(data)
-    except Exception:  # noqa: BLE001 - pymavlink raises assorted errors on hostile bytes
-        return messages, 1
-    for msg in got or ():
-        if isinstance(msg, mavlink.MAVLink_bad_data):
+    for frame in frames:
+        msg = decode_frame(frame)
+        if msg is None:
             errors += 1
-        elif isinstance(msg, mavlink.MAVLink_unknown):
-            continue
-        else:
+        elif not isinstance(msg, mavlink.MAVLink_unknown):
             messages.append(msg)
-    if parser.buf_len() > 0:
-        errors += 1  # a truncated frame at the end
     return messages, errors
+
+
+_DECODER = mavlink.MAVLink(None)  # decode() keeps no state between frames (no signing key)
+
+
+def decode_frame(frame: bytes) -> mavlink.MAVLink_message | None:
+    """One whole frame (as :func:`split_frames` gives it) -> message, or None if it is bad."""
+    try:
+        return _DECODER.decode(bytearray(frame))
+    except Exception:  # noqa: BLE001 - pymavlink raises assorted errors on hostile bytes
+        return None
+
+
+def split_frames(data: bytes) -> tuple[list[bytes], int]:
+    """The whole MAVLink 1/2 frames in ``data`` and the number of bad regions between them.
+
+    A frame is found by its magic byte and length; its CRC (with the dialect's CRC_EXTRA) is
+    checked, so junk that happens to start with a magic byte costs one byte of resync. Each
+    maximal run of bytes that is no good frame (junk, a bad CRC, a truncated frame) counts as
+    one error. Frames of ids this dialect does not know cannot be checked and are returned as
+    they are (the decoder drops them).
+    """
+    frames: list[bytes] = []
+    errors, i, n = 0, 0, len(data)
+    bad = False  # inside a bad region (already counted)
+
+    def mark() -> None:
+        nonlocal errors, bad
+        if not bad:
+            errors += 1
+            bad = True
+
+    while i < n:
+        j = _next_magic(data, i)
+        if j < 0:
+            mark()  # trailing junk
+            break
+        if j > i:
+            mark()  # junk before the next magic byte
+        if n - j < 3:
+            mark()  # truncated header
+            break
+        length = _frame_length(data, j)
+        frame = bytes(data[j : j + length]) if n - j >= length else None
+        if frame is not None and _crc_ok(frame):
+            frames.append(frame)
+            bad = False
+            i = j + length
+        else:  # a truncated frame, a bad CRC, or junk that starts with a magic byte
+            mark()
+            i = j + 1
+    return frames, errors
+
+
+def first_frame_ok(data: bytes) -> bool:
+    """True if ``data`` starts with a whole MAVLink frame of a known id whose CRC holds: what
+    every MAVLink sender's datagram looks like (the transport's cheap check on strangers)."""
+    if len(data) < 3 or data[0] not in (_V1_MAGIC, _V2_MAGIC):
+        return False
+    length = _frame_length(data, 0)
+    if len(data) < length:
+        return False
+    frame = bytes(data[:length])
+    return _known_id(frame) and _crc_ok(frame)
 
 
 _V1_MAGIC, _V2_MAGIC = 0xFE, 0xFD
 _V1_OVERHEAD, _V2_OVERHEAD, _SIGNATURE_LEN = 8, 12, 13
+
+
+def _next_magic(buf, start: int) -> int:
+    """Index of the first MAVLink magic byte at or after ``start`` (-1 if none)."""
+    a = buf.find(b"\xfd", start)
+    b = buf.find(b"\xfe", start)
+    if a < 0:
+        return b
+    if b < 0:
+        return a
+    return min(a, b)
 
 
 class StreamFramer:
@@ -116,6 +187,8 @@ class StreamFramer:
     so that junk that happens to start with a magic byte costs one byte of resync instead of
     swallowing the frames behind it. Frames of message ids this dialect does not know cannot be
     checked and are passed on by length. ``max_buffer`` bounds the bytes kept while waiting.
+    Junk is skipped with ``bytes.find`` (C speed), so a client sending junk at full rate costs
+    microseconds per kilobyte.
     """
 
     def __init__(self, max_buffer: int = 1 << 16) -> None:
@@ -129,10 +202,13 @@ class StreamFramer:
         buf = self._buf
         i = 0
         while True:
-            # skip to the next magic byte
-            while i < len(buf) and buf[i] not in (_V1_MAGIC, _V2_MAGIC):
-                i += 1
-                self.junk_bytes += 1
+            j = _next_magic(buf, i)
+            if j < 0:  # no magic byte left: all junk
+                self.junk_bytes += len(buf) - i
+                i = len(buf)
+                break
+            self.junk_bytes += j - i
+            i = j
             if len(buf) - i < 3:
                 break
             length = _frame_length(buf, i)
@@ -158,8 +234,13 @@ class StreamFramer:
             buf.clear()
         return frames
 
+    @property
+    def buffered(self) -> int:
+        """Bytes waiting for the rest of a frame."""
+        return len(self._buf)
 
-def _frame_length(buf: bytearray, i: int) -> int:
+
+def _frame_length(buf, i: int) -> int:
     """Total length of the frame whose magic byte is at ``buf[i]`` (needs 3 bytes)."""
     if buf[i] == _V2_MAGIC:
         length = buf[i + 1] + _V2_OVERHEAD
@@ -171,15 +252,14 @@ def _frame_length(buf: bytearray, i: int) -> int:
 
 def _next_checked_frame(buf: bytearray, start: int) -> int | None:
     """Index of the first complete frame of a known id with a good CRC at or after ``start``."""
-    for j in range(start, len(buf) - 2):
-        if buf[j] not in (_V1_MAGIC, _V2_MAGIC):
-            continue
+    j = _next_magic(buf, start)
+    while 0 <= j and j < len(buf) - 2:
         length = _frame_length(buf, j)
-        if len(buf) - j < length:
-            continue
-        frame = bytes(buf[j : j + length])
-        if _known_id(frame) and _crc_ok(frame):
-            return j
+        if len(buf) - j >= length:
+            frame = bytes(buf[j : j + length])
+            if _known_id(frame) and _crc_ok(frame):
+                return j
+        j = _next_magic(buf, j + 1)
     return None
 
 
@@ -195,6 +275,8 @@ def _known_id(frame: bytes) -> bool:
 
 def _crc_ok(frame: bytes) -> bool:
     """True if the frame's CRC matches (or its message id is unknown here)."""
+    if frame[0] == _V2_MAGIC and len(frame) < _V2_OVERHEAD:
+        return False
     payload_end = (10 if frame[0] == _V2_MAGIC else 6) + frame[1]
     cls = mavlink.mavlink_map.get(_msg_id(frame))
     if cls is None:

@@ -213,6 +213,10 @@ class MavlinkEndpoint:
         self._warned: dict[str, int] = {}
         self._statustext_id = 0
         self.last_gcs_heartbeat_us: int | None = None
+        #: True when the last datagram given to receive() held a frame valid for this vehicle
+        #: (decoded, not our own echo; signed if signing is on): the transport then confirms
+        #: its sender as a peer that gets telemetry
+        self.last_datagram_valid = False
         self.gcs_heartbeats: dict[tuple[int, int, int], int] = {}  # (link, sys, comp) -> now_us
         self.param_service = ParamService(params, self._send, self._text, burst=param_burst)
         self.mission = MissionService(self._send, self._text, mission_capacity, mission_timeouts)
@@ -284,6 +288,7 @@ class MavlinkEndpoint:
         """
         self._now_us = max(self._now_us, now_us)
         self.stats.rx_datagrams += 1
+        self.last_datagram_valid = False
         messages, errors = parse_datagram(bytes(datagram))
         self.stats.rx_errors += errors
         out: list[Command] = []
@@ -291,6 +296,8 @@ class MavlinkEndpoint:
             self.stats.rx_messages += 1
             if self.on_message is not None:
                 self._hook("in", link_id, now_us, bytes(msg.get_msgbuf()), msg)
+            if not self._is_own(msg):
+                self.last_datagram_valid = True
             if not self._accepts(msg):
                 self.stats.rx_ignored += 1
                 continue
@@ -427,8 +434,11 @@ class MavlinkEndpoint:
         self._warned[key] = self._now_us
         self._text(link_id, Severity.WARNING, text)
 
+    def _is_own(self, msg) -> bool:
+        return msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == self.compid
+
     def _accepts(self, msg) -> bool:
-        if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == self.compid:
+        if self._is_own(msg):
             return False  # our own message looped back
         target_system = getattr(msg, "target_system", None)
         if target_system is not None and target_system not in (0, self.sysid):

@@ -189,6 +189,7 @@ class Runtime:
                                         on_message=self._on_message if recorder else None)
         self.vehicle = self._build_vehicle()
         self.transport: Transport | None = transport
+        self._apply_net_limits()
         self.pacer = Pacer(config.speedup, clock=clock)
         self._poll_div = max(1, self.vehicle.sim.control_hz // config.telemetry_hz)
         self._k = 0
@@ -266,6 +267,17 @@ class Runtime:
         """Open the sockets of the configured links (unless given at construction)."""
         if self.transport is None:
             self.transport = Transport(self.config.links)
+            self._apply_net_limits()
+
+    def _apply_net_limits(self) -> None:
+        """The transport's peer and client limits from NET_PEER_MAX, NET_PEER_TIMEOUT and
+        NET_TCP_MAX."""
+        t = self.transport
+        if t is None:
+            return
+        t.max_peers = int(self.params.get("NET_PEER_MAX"))
+        t.peer_timeout_s = float(self.params.get("NET_PEER_TIMEOUT"))
+        t.max_tcp_clients = int(self.params.get("NET_TCP_MAX"))
 
     def close(self) -> None:
         if self.transport is not None:
@@ -367,11 +379,13 @@ class Runtime:
             time.sleep(timeout_s)
             return
         fds = self.transport.fileno_list()
+        if self.transport.pending_input():  # read earlier beyond a link's budget: no waiting
+            timeout_s = 0.0
         try:
             readable, _, _ = select.select(fds, [], [], max(0.0, timeout_s))
         except InterruptedError:
             return
-        if readable:
+        if readable or self.transport.pending_input():
             self._serve_network()
         self._wall_heartbeat()  # a long wait (a small speedup) still heartbeats each wall second
 
@@ -399,6 +413,8 @@ class Runtime:
                 ep.complete(cmd, int(decision.result), decision.text)
             elif decision is not None and decision.text:
                 ep.statustext(Severity.WARNING, decision.text, link_id)
+        if ep.last_datagram_valid and self.transport is not None:
+            self.transport.confirm(link_id)  # a MAVLink peer: it gets telemetry from now on
         for severity, text in self.vehicle.pop_texts():
             ep.statustext(severity, text)
         self._apply_param_changes()
@@ -579,6 +595,8 @@ class Runtime:
             v.commander.config = _commander_config(self.params)
         if names & {"SIM_WIND_SPD", "SIM_WIND_DIR", "SIM_GUST_STD", "SIM_GUST_TAU"}:
             v.set_wind(_sim_params(self.params).wind)
+        if names & {"NET_PEER_MAX", "NET_PEER_TIMEOUT", "NET_TCP_MAX"}:
+            self._apply_net_limits()
         if "SIM_SPEEDUP" in names:
             speedup = float(self.params.get("SIM_SPEEDUP"))
             self.pacer = Pacer(speedup, clock=self.clock)
