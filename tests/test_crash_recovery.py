@@ -115,7 +115,7 @@ def flying_run(tmp_path, name, seed):
     cmd = [
         sys.executable, "-m", "cvpp_sitl", "run", "--link", "udpin:127.0.0.1:0",
         "--speedup", "1", "--log", str(log), "--seed", str(seed), "--mission", str(mission),
-        "--auto-start-s", "0.1", "--param", "FS_GCS_ENABLE=0",
+        "--auto-start-s", "0.1", "--param", "FS_GCS_ENABLE=0", "--params", "none",
     ]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines, port = [], None

@@ -67,7 +67,7 @@ def write_mission(path):
 def run_args(mission):
     return [
         "--seed", "7", "--mission", str(mission), "--auto-start-s", repr(START_S),
-        "--duration-s", repr(DURATION_S), "--param", "FS_GCS_ENABLE=0",
+        "--duration-s", repr(DURATION_S), "--param", "FS_GCS_ENABLE=0", "--params", "none",
         "--param", "SIM_NOISE_SNR=20", "--param", "SIM_WIND_SPD=2", "--param", "SIM_GUST_STD=0.5",
     ]  # fmt: skip
 

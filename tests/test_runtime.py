@@ -39,16 +39,17 @@ def results(sent, command):
     return out
 
 
-def test_parameters_persist_across_restarts_when_asked(tmp_path):
+def test_every_accepted_param_set_is_stored_and_read_back_at_the_next_start(tmp_path):
     path = tmp_path / "vehicle.parm"
-    rt = Runtime(RunConfig(links=("udpin:127.0.0.1:0",), params_file=str(path)))
+    rt = Runtime(RunConfig(links=("udpin:127.0.0.1:0",), params_file=str(path),
+                           params_create=True))
     sent = capture(rt)
     feed(rt, mav.MAVLink_param_set_message(1, 1, b"WPNAV_SPEED", 350.0,
                                            mav.MAV_PARAM_TYPE_REAL32))
     assert rt.params.get("WPNAV_SPEED") == 350.0
     assert rt.vehicle.commander.executor_config.cruise_speed_m_s == pytest.approx(3.5)
-    assert not path.exists()
-    feed(rt, cmd_long(mav.MAV_CMD_PREFLIGHT_STORAGE, 1))  # write
+    assert path.read_text() == "WPNAV_SPEED 350\n"  # stored at once, as ArduPilot does
+    feed(rt, cmd_long(mav.MAV_CMD_PREFLIGHT_STORAGE, 1))  # write: nothing left to do
     assert results(sent, mav.MAV_CMD_PREFLIGHT_STORAGE) == [mav.MAV_RESULT_ACCEPTED]
     again = Runtime(RunConfig(links=("udpin:127.0.0.1:0",), params_file=str(path)))
     assert again.params.get("WPNAV_SPEED") == 350.0

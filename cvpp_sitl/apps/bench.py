@@ -136,7 +136,8 @@ def heartbeat_after_launch_s(repeats: int = 3) -> dict:
             t0 = time.perf_counter()
             proc = subprocess.Popen(
                 [sys.executable, "-m", "cvpp_sitl", "run", "--link", f"udpout:127.0.0.1:{port}",
-                 "--log", "none"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                 "--log", "none", "--params", "none"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             t_first = t_ready = math.inf
             try:
                 while t_ready == math.inf and time.perf_counter() - t0 < 60:

@@ -13,10 +13,18 @@ INT32) and unknown values with a :class:`ParamError` whose message is a sentence
 on. Every accepted change is queued as ``(name, value)``; the runtime drains the queue with
 :meth:`ParamStore.drain_changes` and applies what it can.
 
-Persistence: :meth:`ParamStore.save` writes a plain text file, one ``NAME VALUE`` per line with
-``#`` comments (the format MAVProxy's ``param load`` reads); :meth:`ParamStore.load` reads it back
-(also ``NAME,VALUE``). Only values that differ from the defaults need to be in a file; unknown
-names and invalid values are an error naming the line.
+Persistence, as ArduPilot's (every accepted PARAM_SET is stored, as SITL stores it in
+``eeprom.bin``; QGroundControl never sends MAV_CMD_PREFLIGHT_STORAGE to an ArduPilot vehicle and
+MAVProxy's ``param save`` writes a local file only): :class:`ParamFile` is a plain text file,
+one ``NAME VALUE`` (or ``NAME,VALUE``) per line with ``#`` comments, the format MAVProxy's
+``param load`` reads. It is kept as the user wrote it: a change rewrites the value on its own
+line (or appends a line) and leaves every comment, every other line and their order alone;
+values the command line set for one run are never written into it. Every write is atomic and
+durable (:func:`atomic_write_text`: a temporary file in the same folder, ``fsync``, ``rename``,
+``fsync`` of the folder), keeps the file's mode and writes through a symlink to its target.
+:func:`default_params_path` names the default file of each vehicle instance in the working
+directory. :meth:`ParamStore.save` writes a whole store the same way (a snapshot, for tools).
+Unknown names and invalid values in a file are an error naming the file and line.
 
 Conventions chosen here (documented per entry too):
 
@@ -34,7 +42,9 @@ from __future__ import annotations
 
 import math
 import os
+import stat
 import struct
+import tempfile
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, fields
 from enum import IntEnum
@@ -53,9 +63,24 @@ __all__ = [
     "vehicle_params",
     "float32",
     "cm_to_m",
+    "FLOAT32_MAX",
+    "MIN_SPEEDUP",
+    "MAX_SPEEDUP",
+    "check_speedup",
+    "ParamFile",
+    "atomic_write_text",
+    "default_params_path",
+    "format_value",
 ]
 
 MAX_NAME_LEN = 16  # PARAM_VALUE.param_id is char[16]
+FLOAT32_MAX = 3.4028234663852886e38  # the largest finite IEEE single: what PARAM_VALUE can carry
+
+#: The smallest non-zero SIM_SPEEDUP: one control period at the slowest control rate (50 Hz,
+#: 20 ms) then lasts 1 s of wall time, the heartbeat period, so pacing never waits longer than
+#: a heartbeat period for one step (0 keeps its meaning: as fast as possible).
+MIN_SPEEDUP = 0.02
+MAX_SPEEDUP = 1000.0
 
 
 class ParamType(IntEnum):
@@ -66,7 +91,12 @@ class ParamType(IntEnum):
 
 
 def float32(value: float) -> float:
-    """Round a Python float to the nearest IEEE single (what a PARAM_VALUE carries)."""
+    """Round a Python float to the nearest IEEE single (what a PARAM_VALUE carries).
+
+    Values beyond the float32 range (``|value| > FLOAT32_MAX``) become +-inf, never an error.
+    """
+    if abs(value) > FLOAT32_MAX:
+        return math.copysign(math.inf, value) if not math.isnan(value) else value
     return struct.unpack("<f", struct.pack("<f", value))[0]
 
 
@@ -83,6 +113,8 @@ class ParamDef:
     description: str
     reboot_required: bool = False
     choices: tuple[int, ...] | None = None  # INT32 only: the allowed values, if not a range
+    #: REAL32 only: values in (0, min_nonzero) are refused (0 keeps a meaning of its own)
+    min_nonzero: float | None = None
 
     def __post_init__(self) -> None:
         if not (1 <= len(self.name) <= MAX_NAME_LEN) or not self.name.isascii():
@@ -105,6 +137,12 @@ class ParamDef:
                 raise ValueError(f"{self.name}: default {self.default} not in {self.choices}")
         elif self.choices is not None:
             raise ValueError(f"{self.name}: choices are for INT32 parameters only")
+        if self.min_nonzero is not None and not (
+            self.type is ParamType.REAL32 and self.min == 0.0 < self.min_nonzero <= self.max
+        ):
+            raise ValueError(f"{self.name}: min_nonzero needs a REAL32 range starting at 0")
+        if self.type is ParamType.REAL32 and max(abs(self.min), abs(self.max)) > FLOAT32_MAX:
+            raise ValueError(f"{self.name}: the range must fit a float32")
 
     def full_description(self) -> str:
         text = self.description
@@ -302,9 +340,12 @@ PARAM_TABLE: tuple[ParamDef, ...] = (
         _R,
         1.0,
         0.0,
-        1000.0,
+        MAX_SPEEDUP,
         "",
-        "Simulated seconds per wall-clock second; 0 = as fast as possible",
+        "Simulated seconds per wall-clock second; 0 = as fast as possible; at least 0.02 "
+        "otherwise (one 20 ms control period in at most a 1 s heartbeat period of wall time); "
+        "above what the machine can run, the loop runs as fast as it can",
+        min_nonzero=MIN_SPEEDUP,
     ),
     _veh("SIM_SERVO_HZ", 0.0, 1000.0, "Hz", "Pitch-servo first-order cutoff; 0 = ideal servo"),
     ParamDef(
@@ -478,12 +519,20 @@ class ParamStore:
                 )
             return ivalue
         fvalue = float(value)
+        if abs(fvalue) > FLOAT32_MAX:
+            raise ParamError(
+                f"{name} must be in [{d.min:g}, {d.max:g}]{unit}, got {fvalue:g} (beyond float32)"
+            )
         # A float32 on the wire that rounds to a bound counts as that bound.
-        for bound in (d.min, d.max):
-            if fvalue != bound and float32(fvalue) == float32(bound):
+        for bound in (d.min, d.max, d.min_nonzero):
+            if bound is not None and fvalue != bound and float32(fvalue) == float32(bound):
                 fvalue = bound
         if not d.min <= fvalue <= d.max:
             raise ParamError(f"{name} must be in [{d.min:g}, {d.max:g}]{unit}, got {fvalue:g}")
+        if d.min_nonzero is not None and 0.0 < fvalue < d.min_nonzero:
+            raise ParamError(
+                f"{name} must be 0 or in [{d.min_nonzero:g}, {d.max:g}]{unit}, got {fvalue:g}"
+            )
         return fvalue
 
     def set(self, name: str, value: object) -> bool:
@@ -527,36 +576,18 @@ class ParamStore:
 
     # --- persistence ----------------------------------------------------------------------
     def save(self, path: str | os.PathLike, *, only_changed: bool = False) -> None:
-        """Write ``NAME VALUE`` lines (all parameters, or only non-defaults), atomically."""
-        path = Path(path)
+        """Write ``NAME VALUE`` lines (all parameters, or only non-defaults), atomically
+        (:func:`atomic_write_text`). OSError if the file cannot be written."""
         values = self.non_default() if only_changed else self.as_dict()
         lines = ["# cvpp-sitl parameters: NAME VALUE per line (MAVProxy param format)"]
         for name, value in values.items():
-            text = str(value) if isinstance(value, int) else repr(float(value))
-            lines.append(f"{name} {text}")
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text("\n".join(lines) + "\n")
-        os.replace(tmp, path)
+            lines.append(f"{name} {format_value(self.definition(name), value)}")
+        atomic_write_text(path, "\n".join(lines) + "\n")
 
     @staticmethod
     def read_file(path: str | os.PathLike) -> dict[str, float]:
         """Parse a parameter file into name -> value without applying it (ValueError if bad)."""
-        result: dict[str, float] = {}
-        text = Path(path).read_text()
-        for lineno, raw in enumerate(text.splitlines(), start=1):
-            line = raw.split("#", 1)[0].strip()
-            if not line:
-                continue
-            parts = line.replace(",", " ").split()
-            if len(parts) != 2:
-                raise ValueError(f"{path}:{lineno}: expected 'NAME VALUE', got {raw.strip()!r}")
-            name, text_value = parts
-            try:
-                value = float(text_value)
-            except ValueError:
-                raise ValueError(f"{path}:{lineno}: {text_value!r} is not a number") from None
-            result[name.upper()] = value
-        return result
+        return ParamFile.open(path).values()
 
     def load(self, path: str | os.PathLike) -> list[str]:
         """Apply a parameter file; all or nothing. Returns the names whose value changed.
@@ -564,16 +595,210 @@ class ParamStore:
         Raises ValueError naming the file and parameter for unknown names or refused values
         (nothing is applied then).
         """
-        values = self.read_file(path)
+        return self.apply_file(ParamFile.open(path))
+
+    def apply_file(self, pfile: ParamFile) -> list[str]:
+        """Apply the values of ``pfile``; all or nothing (ValueError naming file and line)."""
         checked = {}
-        for name, value in values.items():
+        for name, (value, lineno) in pfile.entries().items():
+            where = f"{pfile.path}:{lineno}"
             if name not in self._index:
-                raise ValueError(f"{path}: unknown parameter {name}")
+                raise ValueError(f"{where}: unknown parameter {name}")
             try:
                 checked[name] = self.validate(name, value)
             except ParamError as err:
-                raise ValueError(f"{path}: {err}") from None
+                raise ValueError(f"{where}: {err}") from None
         return [name for name, value in checked.items() if self.set(name, value)]
+
+
+def format_value(d: ParamDef, value: float | int) -> str:
+    """A value as a parameter file holds it: INT32 as an integer; REAL32 as the shortest text
+    that reads back to the same number (to the same float32 when the value came from the wire,
+    so 0.3 stays "0.3" and not "0.30000001192092896")."""
+    if d.type is ParamType.INT32:
+        return str(int(value))
+    value = float(value)
+    if float32(value) == value:
+        import numpy as np  # shortest round trip of a float32 (already loaded by the vehicle)
+
+        text = np.format_float_positional(np.float32(value), unique=True, trim="-")
+        if float32(float(text)) == value:
+            return text
+    return repr(value)
+
+
+def default_params_path(instance: int = 0, directory: str | os.PathLike = ".") -> Path:
+    """The default parameter file of vehicle instance ``instance`` (``cvpp-sitl-N.parm`` in
+    ``directory``, the working directory by default), as ArduPilot SITL keeps ``eeprom.bin``
+    in its working directory: each instance of a swarm gets its own."""
+    if isinstance(instance, bool) or not isinstance(instance, int) or instance < 0:
+        raise ValueError(f"instance must be an integer >= 0, got {instance!r}")
+    return Path(directory) / f"cvpp-sitl-{instance}.parm"
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Replace the file at ``path`` with ``text``, atomically and durably; returns the path
+    written (the target of a symlink).
+
+    A temporary file in the target's folder gets the text, the mode of the file it replaces
+    (or 0666 less the umask for a new file), ``fsync``; then ``os.replace`` swaps it in and the
+    folder is ``fsync``-ed, so a crash leaves either the old file or the new one, never a
+    mixture or nothing. A symlink is followed: its target is replaced and the link stays.
+    OSError if the folder is not writable (the original file is then untouched).
+    """
+    target = Path(os.path.realpath(os.fspath(path)))
+    try:
+        mode = stat.S_IMODE(os.stat(target).st_mode)
+    except FileNotFoundError:
+        umask = os.umask(0)
+        os.umask(umask)
+        mode = 0o666 & ~umask
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fchmod(f.fileno(), mode)
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    try:
+        dir_fd = os.open(target.parent, os.O_RDONLY)
+    except OSError:
+        return target
+    try:
+        os.fsync(dir_fd)
+    except OSError:
+        pass  # some file systems cannot fsync a folder; the rename is still atomic
+    finally:
+        os.close(dir_fd)
+    return target
+
+
+class ParamFile:
+    """A parameter file as its user wrote it: lines, comments, order and the values it sets.
+
+    :meth:`open` reads it (ValueError with a sentence for a missing file, a folder, an
+    unreadable or malformed one; ``create=True`` accepts a missing file, created at the first
+    :meth:`save`). :meth:`set` changes a value on its own line(s), keeping the separator,
+    indentation and trailing comment, or appends ``NAME VALUE``; :meth:`clear_values` drops
+    every value line and keeps the comments; :meth:`save` writes atomically
+    (:func:`atomic_write_text`) if anything changed.
+    """
+
+    def __init__(self, path: Path, lines: list[str], exists: bool) -> None:
+        self.path = path
+        self._lines = lines
+        self.exists = exists
+        self.dirty = False
+
+    @classmethod
+    def open(cls, path: str | os.PathLike, create: bool = False) -> ParamFile:
+        p = Path(path)
+        if p.is_dir():
+            raise ValueError(f"parameter file {p} is a directory; name a file")
+        try:
+            raw = p.read_bytes()
+        except FileNotFoundError:
+            if create:
+                if not p.parent.is_dir():
+                    raise ValueError(f"cannot create parameter file {p}: no folder "
+                                     f"{p.parent}") from None
+                return cls(p, [], exists=False)
+            raise ValueError(f"parameter file {p} does not exist (a typo? --params-create "
+                             "starts a new one)") from None
+        except OSError as err:
+            raise ValueError(f"cannot read parameter file {p}: {err.strerror or err}") from None
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise ValueError(f"parameter file {p} is not a text file") from None
+        pf = cls(p, text.splitlines(), exists=True)
+        pf.entries()  # syntax errors now, with the line
+        return pf
+
+    @staticmethod
+    def _parse(line: str) -> tuple[str, str] | None:
+        """(NAME, value text) of a value line, None for blank and comment lines."""
+        body = line.split("#", 1)[0].strip()
+        if not body:
+            return None
+        parts = body.replace(",", " ").split()
+        if len(parts) != 2:
+            raise ValueError("expected 'NAME VALUE'")
+        return parts[0].upper(), parts[1]
+
+    def entries(self) -> dict[str, tuple[float, int]]:
+        """NAME -> (value, line number), in file order (the last line of a name wins)."""
+        out: dict[str, tuple[float, int]] = {}
+        for lineno, line in enumerate(self._lines, start=1):
+            try:
+                parsed = self._parse(line)
+            except ValueError:
+                raise ValueError(f"{self.path}:{lineno}: expected 'NAME VALUE', got "
+                                 f"{line.strip()!r}") from None
+            if parsed is None:
+                continue
+            name, text = parsed
+            try:
+                value = float(text)
+            except ValueError:
+                raise ValueError(f"{self.path}:{lineno}: {text!r} is not a number") from None
+            out.pop(name, None)
+            out[name] = (value, lineno)
+        return out
+
+    def values(self) -> dict[str, float]:
+        """NAME -> value of every value line (the last line of a name wins)."""
+        return {name: value for name, (value, _) in self.entries().items()}
+
+    def set(self, name: str, text: str) -> bool:
+        """Set ``name`` to the value ``text`` (see :func:`format_value`); True if the file
+        changes."""
+        changed, found = False, False
+        for i, line in enumerate(self._lines):
+            parsed = self._parse(line)
+            if parsed is None or parsed[0] != name:
+                continue
+            found = True
+            if parsed[1] == text:
+                continue
+            body, hash_, comment = line.partition("#")
+            indent = body[: len(body) - len(body.lstrip())]
+            sep = "," if "," in body else " "
+            tail = body[len(body.rstrip()):]
+            key = body.strip().replace(",", " ").split()[0]
+            self._lines[i] = f"{indent}{key}{sep}{text}{tail}{hash_}{comment}"
+            changed = True
+        if not found:
+            self._lines.append(f"{name} {text}")
+            changed = True
+        self.dirty |= changed
+        return changed
+
+    def clear_values(self) -> None:
+        """Drop every value line, keep comments and blank lines (a reset to defaults)."""
+        kept = [line for line in self._lines if self._parse(line) is None]
+        if kept != self._lines:
+            self._lines = kept
+            self.dirty = True
+
+    def text(self) -> str:
+        return "\n".join(self._lines) + ("\n" if self._lines else "")
+
+    def save(self) -> bool:
+        """Write the file if it changed (atomically); True if written. OSError if it cannot."""
+        if not self.dirty:
+            return False
+        atomic_write_text(self.path, self.text())
+        self.dirty = False
+        self.exists = True
+        return True
 
 
 def vehicle_params(store: ParamStore, base: VehicleParams | None = None) -> VehicleParams:
@@ -584,6 +809,19 @@ def vehicle_params(store: ParamStore, base: VehicleParams | None = None) -> Vehi
         if pname in store:
             values[field] = float(store.get(pname))
     return VehicleParams(**values)
+
+
+def check_speedup(speedup: float, what: str = "--speedup") -> float:
+    """``speedup`` if it is 0 or within [MIN_SPEEDUP, MAX_SPEEDUP], else ValueError naming
+    ``what`` (the SIM_SPEEDUP rule, for command-line options and the run configuration)."""
+    if isinstance(speedup, bool) or not isinstance(speedup, int | float) or not (
+        speedup == 0.0 or MIN_SPEEDUP <= speedup <= MAX_SPEEDUP
+    ):
+        raise ValueError(
+            f"{what} must be 0 (as fast as possible) or in [{MIN_SPEEDUP:g}, {MAX_SPEEDUP:g}], "
+            f"got {speedup!r}"
+        )
+    return float(speedup)
 
 
 def cm_to_m(value_cm: float) -> float:

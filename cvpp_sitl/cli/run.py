@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import sys
+from pathlib import Path
 
 from . import UsageError, finite_float, omega0_arg, prop_arg
 
@@ -15,8 +16,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--link", action="append", metavar="URL",
                    help="udpout:HOST:PORT, udpin:HOST:PORT or tcpin:HOST:PORT (repeatable; "
                         "default: udpout:127.0.0.1:14550 and udpout:127.0.0.1:14540)")
-    p.add_argument("--speedup", type=finite_float, default=1.0,
-                   help="simulated seconds per wall second; 0 = as fast as possible (default 1)")
+    p.add_argument("--speedup", type=finite_float, default=None,
+                   help="simulated seconds per wall second: 0 = as fast as possible, else "
+                        "0.02..1000 (default: the parameter SIM_SPEEDUP, 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of noise and gusts (default 0)")
     p.add_argument("--log", metavar="PATH",
                    help="MCAP flight log (default: a new file under logs/; 'none' for no log)")
@@ -31,12 +33,17 @@ def add_parser(subparsers) -> None:
                         "707.7 rad/s)")
     p.add_argument("--duration-s", type=finite_float, metavar="S",
                    help="stop after this much simulated time")
-    p.add_argument("--params", metavar="FILE",
-                   help="parameter file: loaded at start if it exists, written on "
-                        "MAV_CMD_PREFLIGHT_STORAGE (MAVProxy: param save)")
+    p.add_argument("--params", metavar="FILE|none",
+                   help="parameter file, read at start; every accepted PARAM_SET is written to "
+                        "it, as ArduPilot stores parameters (default: cvpp-sitl-0.parm in the "
+                        "working directory, created when first needed; 'none': nothing stored)")
+    p.add_argument("--params-create", action="store_true",
+                   help="create the --params FILE if it does not exist (else a missing file is "
+                        "an error: a typo must not run on defaults)")
     p.add_argument("--param", action="append", metavar="NAME=VALUE", default=[],
                    help="set a parameter at start (repeatable), e.g. SYS_FAILURE_EN=1")
-    p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
+    p.add_argument("--sysid", type=int, default=None,
+                   help="MAVLink system id 1..255 (default: the parameter SYSID_THISMAV, 1)")
     p.add_argument("--mission", metavar="FILE",
                    help="QGC .plan or QGC WPL 110 mission, loaded at start as if a ground station "
                         "had uploaded it (ground stations download it as usual)")
@@ -67,12 +74,12 @@ def build_runtime(args, transport=None):
     from cvpp_sitl.logs.recorder import Recorder, default_log_path
     from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, parse_home
     from cvpp_sitl.model.params import FaultSpec
-    from cvpp_sitl.sim.runtime import RunConfig, Runtime
+    from cvpp_sitl.sim.runtime import RunConfig, Runtime, initial_params
     from cvpp_sitl.sim.transport import DEFAULT_LINKS, parse_url
 
     if (args.stuck_prop is None) != (args.stuck_angle is None):
         raise UsageError("--stuck-prop and --stuck-angle go together")
-    if not 1 <= args.sysid <= 255:
+    if args.sysid is not None and not 1 <= args.sysid <= 255:
         raise UsageError(f"--sysid must be 1..255, got {args.sysid}")
     links = tuple(args.link) if args.link else DEFAULT_LINKS
     for url in links:
@@ -88,12 +95,17 @@ def build_runtime(args, transport=None):
         load_mission(args.mission)  # a bad file is a one-line error before anything starts
     config = RunConfig(links=links, speedup=args.speedup, seed=args.seed, home=home,
                        fault=fault, omega0=args.omega0, duration_s=args.duration_s,
-                       params_file=args.params, sysid=args.sysid, params=params,
-                       command_line=tuple(sys.argv), mission=args.mission,
-                       auto_start_s=args.auto_start_s)
+                       params_file=params_file(args),
+                       params_create=args.params_create or args.params is None,
+                       sysid=args.sysid, params=params, command_line=tuple(sys.argv),
+                       mission=args.mission, auto_start_s=args.auto_start_s)
+    initial_params(config)  # a bad parameter file or value: one line, before any log exists
     log_path = None if (args.log or "").lower() == "none" else (args.log or default_log_path())
     recorder = None
     if log_path is not None:
+        if args.log and Path(log_path).exists():
+            raise UsageError(f"--log {log_path} exists: flight logs are never overwritten; "
+                             "name a new file (or leave --log out for a new one under logs/)")
         recorder = Recorder(log_path, metadata={
             "command": "run", "command_line": " ".join(sys.argv), "seed": str(args.seed),
             "speedup": str(args.speedup), "links": ",".join(links), "home": str(home),
@@ -108,19 +120,33 @@ def build_runtime(args, transport=None):
         raise
 
 
+def params_file(args) -> str | None:
+    """The parameter file of this run: ``--params FILE``, none for ``--params none``, else the
+    instance's default file in the working directory."""
+    from cvpp_sitl.autopilot.paramstore import default_params_path
+
+    if args.params is None:
+        return str(default_params_path(0))
+    return None if args.params.strip().lower() == "none" else args.params
+
+
 def run(args) -> int:
     # Open the links first and heartbeat while the vehicle is built (the H∞ design and the
     # compiled kernels take a second or more): ground stations see the vehicle at once.
+    from cvpp_sitl.autopilot.paramstore import check_speedup
     from cvpp_sitl.sim.boot import BootHeartbeat
+    from cvpp_sitl.sim.runtime import boot_sysid
     from cvpp_sitl.sim.transport import DEFAULT_LINKS, Transport
 
+    if args.speedup is not None:
+        check_speedup(args.speedup)  # ValueError: one line, before any socket opens
     links = tuple(args.link) if args.link else DEFAULT_LINKS
     try:
         transport = Transport(links)
     except OSError as err:
         raise UsageError(str(err)) from None
     try:
-        with BootHeartbeat(transport, sysid=args.sysid if 1 <= args.sysid <= 255 else 1):
+        with BootHeartbeat(transport, sysid=boot_sysid(args.sysid, params_file(args))):
             runtime = build_runtime(args, transport=transport)
     except BaseException:
         transport.close()

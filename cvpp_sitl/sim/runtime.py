@@ -39,7 +39,14 @@ from cvpp_sitl.autopilot.mission import (
     MissionItem,
     load_mission,
 )
-from cvpp_sitl.autopilot.paramstore import ParamStore, cm_to_m, vehicle_params
+from cvpp_sitl.autopilot.paramstore import (
+    ParamFile,
+    ParamStore,
+    check_speedup,
+    cm_to_m,
+    format_value,
+    vehicle_params,
+)
 from cvpp_sitl.autopilot.vehicle import SimVehicle, VehicleOptions
 from cvpp_sitl.autopilot.vocabulary import Severity
 from cvpp_sitl.link import MavlinkEndpoint
@@ -53,20 +60,29 @@ from .transport import DEFAULT_LINKS, Transport
 
 log = logging.getLogger(__name__)
 
+#: Longest simulated time an option may name [s] (about 31 years): far beyond any flight, and
+#: microsecond counts stay exact integers.
+MAX_SIM_TIME_S = 1e9
+_TELEMETRY_RATES = (1, 2, 5, 10, 25, 50)  # divide every CTL_RATE_HZ choice
+
 
 @dataclass(frozen=True)
 class RunConfig:
     """Options of ``cvpp-sitl run`` (the command-line contract), validated."""
 
     links: tuple[str, ...] = DEFAULT_LINKS
-    speedup: float = 1.0  # simulated seconds per wall second; 0 = as fast as possible
+    # simulated seconds per wall second; 0 = as fast as possible; None: SIM_SPEEDUP decides
+    # (the parameter file's, else 1)
+    speedup: float | None = 1.0
     seed: int = 0
     home: Home = PX4_DEFAULT_HOME
     fault: FaultSpec | None = None
     omega0: float | str | None = None  # None: the SIM_OMEGA0 parameter decides
     duration_s: float | None = None  # stop after this much simulated time
-    params_file: str | None = None  # load at start, save on MAV_CMD_PREFLIGHT_STORAGE
-    sysid: int = 1
+    # parameter file: read at start; every accepted PARAM_SET is written to it (None: none)
+    params_file: str | None = None
+    params_create: bool = False  # a missing params_file is created, not an error
+    sysid: int | None = 1  # None: SYSID_THISMAV decides (the parameter file's, else 1)
     telemetry_hz: int = 50
     command_line: tuple[str, ...] = ()
     params: dict = field(default_factory=dict)  # name -> value overrides
@@ -83,12 +99,21 @@ class RunConfig:
                                  f"{self.auto_start_s!r}")
             if self.mission is None:
                 raise ValueError("--auto-start-s starts the preloaded mission: give --mission FILE")
-        if not (math.isfinite(self.speedup) and self.speedup >= 0.0):
-            raise ValueError(f"--speedup must be a finite number >= 0 (0 = as fast as possible),"
-                             f" got {self.speedup!r}")
+        if self.speedup is not None:
+            check_speedup(self.speedup)
         if self.duration_s is not None and not (math.isfinite(self.duration_s)
-                                                and self.duration_s > 0.0):
-            raise ValueError(f"--duration-s must be a finite number > 0, got {self.duration_s!r}")
+                                                and 0.0 < self.duration_s <= MAX_SIM_TIME_S):
+            raise ValueError(f"--duration-s must be in (0, {MAX_SIM_TIME_S:g}] s, got "
+                             f"{self.duration_s!r}")
+        if self.auto_start_s is not None and self.auto_start_s > MAX_SIM_TIME_S:
+            raise ValueError(f"--auto-start-s must be at most {MAX_SIM_TIME_S:g} s, got "
+                             f"{self.auto_start_s!r}")
+        if self.telemetry_hz not in _TELEMETRY_RATES:
+            raise ValueError(f"telemetry_hz must be one of {_TELEMETRY_RATES}, got "
+                             f"{self.telemetry_hz!r}")
+        if self.sysid is not None and (isinstance(self.sysid, bool) or not isinstance(
+                self.sysid, int) or not 1 <= self.sysid <= 255):
+            raise ValueError(f"--sysid must be 1..255, got {self.sysid!r}")
         if not self.links:
             raise ValueError("at least one --link is needed")
 
@@ -133,6 +158,50 @@ def _commander_config(store: ParamStore) -> CommanderConfig:
     )
 
 
+def initial_params(config: RunConfig) -> tuple[ParamStore, ParamFile | None]:
+    """The parameters a run starts with, and its parameter file (None without one).
+
+    The file's values first (ValueError naming the file and line for a bad one; a missing file
+    is an error unless ``config.params_create``), then what the command line sets for this run:
+    ``--param``, the fault, ``--omega0``, ``--sysid`` and ``--speedup`` (SYSID_THISMAV and
+    SIM_SPEEDUP: what clients read is what runs). No change is queued.
+    """
+    store = ParamStore()
+    pfile = None
+    if config.params_file:
+        pfile = ParamFile.open(config.params_file, create=config.params_create)
+        store.apply_file(pfile)
+    for name, value in config.params.items():
+        store.set(name, value)
+    if config.fault is not None:
+        store.set("SIM_STUCK_PROP", config.fault.prop)
+        if config.fault.angle_rad is not None:
+            store.set("SIM_STUCK_ANGLE", config.fault.angle_rad)
+    if config.omega0 is not None:
+        store.set("SIM_OMEGA0", 0.0 if config.omega0 == "auto" else config.omega0)
+    if config.sysid is not None:
+        store.set("SYSID_THISMAV", config.sysid)
+    if config.speedup is not None:
+        store.set("SIM_SPEEDUP", config.speedup)
+    store.drain_changes()  # start-up values, not changes
+    return store, pfile
+
+
+def boot_sysid(sysid: int | None, params_file: str | None) -> int:
+    """The system id to heartbeat with while booting: ``sysid``, else the parameter file's
+    SYSID_THISMAV, else 1 (a bad file is reported by the runtime itself, later)."""
+    if sysid is not None:
+        return sysid if 1 <= sysid <= 255 else 1
+    if params_file:
+        try:
+            value = ParamFile.open(params_file).values().get("SYSID_THISMAV", 1.0)
+        except ValueError:
+            return 1
+        if value == int(value) and 1 <= value <= 255:
+            return int(value)
+    return 1
+
+
 def config_metadata(config: RunConfig, mission_text: str = "") -> dict[str, str]:
     """The run's options as MCAP metadata (strings), enough to rebuild it for --resimulate.
 
@@ -164,22 +233,13 @@ class Runtime:
 
     def __init__(self, config: RunConfig, *, recorder=None, transport: Transport | None = None,
                  clock: Callable[[], float] = time.monotonic):
-        self.config = config
         self.clock = clock
-        self.params = ParamStore()
-        if config.params_file and Path(config.params_file).exists():
-            self.params.load(config.params_file)
-        for name, value in config.params.items():
-            self.params.set(name, value)
-        if config.fault is not None:
-            self.params.set("SIM_STUCK_PROP", config.fault.prop)
-            if config.fault.angle_rad is not None:
-                self.params.set("SIM_STUCK_ANGLE", config.fault.angle_rad)
-        if config.omega0 is not None:
-            self.params.set("SIM_OMEGA0", 0.0 if config.omega0 == "auto" else config.omega0)
-        self.params.set("SYSID_THISMAV", config.sysid)
-        self.params.set("SIM_SPEEDUP", config.speedup)  # what clients read is what runs
-        self.params.drain_changes()  # start-up values, not changes
+        self.params, self.param_file = initial_params(config)
+        # the command line's values for this run (never written to the parameter file)
+        config = replace(config, sysid=int(self.params.get("SYSID_THISMAV")),
+                         speedup=float(self.params.get("SIM_SPEEDUP")))
+        self.config = config
+        self._param_save_error: str | None = None
         self.recorder = recorder
         self.stop_requested = False
         #: called as hook(runtime) after every control period, in the loop's thread: where a
@@ -280,6 +340,7 @@ class Runtime:
         t.max_tcp_clients = int(self.params.get("NET_TCP_MAX"))
 
     def close(self) -> None:
+        self._save_params()
         if self.transport is not None:
             self.transport.close()
             self.transport = None
@@ -308,8 +369,11 @@ class Runtime:
                 if end_us is not None and self.vehicle.now_us >= end_us:
                     break
                 self.step()
-                self.pacer.wait(self.vehicle.now_us, self._serve_while_waiting,
-                                stop=lambda: self.stop_requested)
+                pacer = self.pacer
+                # a PARAM_SET SIM_SPEEDUP replaces the pacer: the wait for the old deadline
+                # ends at once (a vehicle slowed down by mistake is never stuck in it)
+                pacer.wait(self.vehicle.now_us, self._serve_while_waiting,
+                           stop=lambda p=pacer: self.stop_requested or self.pacer is not p)
         finally:
             for sig, handler in old.items():
                 signal.signal(sig, handler)
@@ -393,10 +457,12 @@ class Runtime:
         if self.transport is None:
             return
         for link_id, data in self.transport.recv_all():
-            self.feed(data, link_id)
+            self.feed(data, link_id, save=False)
+        self._save_params()  # once per batch: a burst of PARAM_SETs costs one write
 
-    def feed(self, datagram: bytes, link_id: int) -> None:
-        """Handle one datagram from ``link_id`` now and send what it causes."""
+    def feed(self, datagram: bytes, link_id: int, save: bool = True) -> None:
+        """Handle one datagram from ``link_id`` now and send what it causes (``save``: write
+        the parameter file now if a PARAM_SET changed it)."""
         self.stats["datagrams"] += 1
         ep = self.endpoint
         for cmd in ep.receive(datagram, link_id, self.vehicle.now_us):
@@ -418,6 +484,8 @@ class Runtime:
         for severity, text in self.vehicle.pop_texts():
             ep.statustext(severity, text)
         self._apply_param_changes()
+        if save:
+            self._save_params()
         self._send(ep.flush())
 
     def _send(self, out) -> None:
@@ -510,6 +578,9 @@ class Runtime:
                 self.recorder.write(self._t_params, self.vehicle.now_us,
                                     {"event": "set", "name": cmd.name, "value": cmd.value,
                                      "link": cmd.origin.link_id})
+            if self.param_file is not None:  # every accepted PARAM_SET is stored (ArduPilot)
+                self.param_file.set(cmd.name, format_value(self.params.definition(cmd.name),
+                                                           self.params.get(cmd.name)))
             return None
         return self.vehicle.handle(cmd)
 
@@ -549,20 +620,49 @@ class Runtime:
         self._apply_param_changes(from_fault=True)
 
     def _storage(self, cmd: lc.ParamStorage) -> Decision:
-        path = self.config.params_file
+        """MAV_CMD_PREFLIGHT_STORAGE. Every accepted PARAM_SET is already stored (as in
+        ArduPilot), so WRITE only makes sure the file is up to date; READ applies the file
+        again; RESET sets every parameter to its default and removes the values from the file
+        (its comments stay)."""
+        pfile = self.param_file
         if cmd.action == lc.StorageAction.RESET:
             self.params.reset_defaults()
+            if pfile is not None:
+                pfile.clear_values()
+                if not self._save_params():
+                    return Decision(FAILED, f"Parameters reset, not saved: "
+                                            f"{self._param_save_error}")
             return Decision(ACCEPTED, "Parameters reset to defaults")
-        if path is None:
-            return Decision(FAILED, "No parameter file: start with --params FILE to persist")
+        if pfile is None:
+            return Decision(FAILED, "No parameter file: parameters are not stored "
+                                    "(started with --params none)")
+        if cmd.action == lc.StorageAction.WRITE:
+            if not self._save_params():
+                return Decision(FAILED, f"Parameter storage: {self._param_save_error}")
+            return Decision(ACCEPTED, f"Parameters saved to {pfile.path}")
         try:
-            if cmd.action == lc.StorageAction.WRITE:
-                self.params.save(path)
-                return Decision(ACCEPTED, f"Parameters saved to {path}")
-            self.params.load(path)
-            return Decision(ACCEPTED, f"Parameters loaded from {path}")
-        except (OSError, ValueError) as err:
+            fresh = ParamFile.open(pfile.path, create=True)
+            self.params.apply_file(fresh)
+        except ValueError as err:
             return Decision(FAILED, f"Parameter storage: {err}")
+        self.param_file = fresh
+        return Decision(ACCEPTED, f"Parameters loaded from {pfile.path}")
+
+    def _save_params(self) -> bool:
+        """Write the parameter file if a PARAM_SET changed it; False (and one STATUSTEXT per
+        new reason) if it cannot be written: the values still apply, for this run."""
+        if self.param_file is None:
+            return True
+        try:
+            self.param_file.save()
+        except OSError as err:
+            reason = f"cannot write {self.param_file.path}: {err.strerror or err}"
+            if reason != self._param_save_error:
+                self.endpoint.statustext(Severity.WARNING, f"Parameters not saved: {reason}")
+            self._param_save_error = reason
+            return False
+        self._param_save_error = None
+        return True
 
     # --- parameters --------------------------------------------------------------------------
     def _apply_param_changes(self, from_fault: bool = False) -> None:

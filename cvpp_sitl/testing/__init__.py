@@ -77,11 +77,14 @@ def sitl(speedup: float = 20.0, *, args: Sequence[str] = (), subprocess_mode: bo
          startup_timeout_s: float = 30.0) -> Iterator[SitlVehicle]:
     """Run a vehicle for the ``with`` block; yields a :class:`SitlVehicle`.
 
-    ``log_path`` None writes no flight log. ``subprocess_mode`` runs ``python -m cvpp_sitl
+    ``log_path`` None writes no flight log; the parameters are not stored either (``--params
+    none``) unless ``args`` give ``--params``. ``subprocess_mode`` runs ``python -m cvpp_sitl
     run`` (what a user runs), else a thread in this process (faster to start, and the runtime
     is reachable for assertions).
     """
     extra = list(args)
+    if "--params" not in extra:  # a test vehicle starts from the defaults and stores nothing
+        extra += ["--params", "none"]
     extra += ["--speedup", repr(float(speedup)),
               "--log", "none" if log_path is None else str(log_path)]
     if duration_s is not None:
