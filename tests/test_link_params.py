@@ -89,8 +89,10 @@ def test_param_set_accepted_is_echoed_to_every_link_and_reported():
 
 def test_param_set_refused_echoes_the_old_value_and_says_why():
     ep, gcs = make()
-    for value in (9.0, 1.5, math.nan, math.inf):
-        assert gcs.send(mav.MAVLink_param_set_message(1, 1, b"SIM_STUCK_PROP", value, 6)) == []
+    for i, value in enumerate((9.0, 1.5, math.nan, math.inf)):
+        # one second apart: refusal texts are limited to one per second per peer and kind
+        assert gcs.send(mav.MAVLink_param_set_message(1, 1, b"SIM_STUCK_PROP", value, 6),
+                        now_us=i * 1_000_000) == []
         (v,) = gcs.take("PARAM_VALUE")
         assert v.param_value == 0.0
         (text,) = gcs.texts()

@@ -89,6 +89,7 @@ from .dialect import MavResult, MissionResult, Packer, parse_datagram
 from .dialect import mavlink as mav
 from .mission_service import MissionService, MissionTimeouts
 from .param_service import ParamService
+from .ratelimit import RateLimiter
 from .setpoints import SetpointError, decode_global_int, decode_local_ned, geodetic_target
 
 __all__ = ["MavlinkEndpoint", "EndpointStats", "CAPABILITIES", "FLIGHT_SW_VERSION"]
@@ -133,7 +134,6 @@ _MISSION_MESSAGES = frozenset(
 )
 _STATUSTEXT_LEN = 50
 _INT32_MAX = 2**31 - 1
-_WARN_INTERVAL_US = 1_000_000  # rate limit of repeated warnings (e.g. bad setpoints at 20 Hz)
 
 # FTP (MAVLink FTP protocol) opcodes and errors used for the immediate NAK.
 _FTP_TERMINATE, _FTP_RESET = 1, 2
@@ -152,6 +152,7 @@ class EndpointStats:
     rx_ignored: int = 0  # not addressed to us, or our own
     handler_errors: int = 0  # exceptions inside a handler (bugs), logged
     nonfinite_dropped: int = 0  # commands dropped by the last-line finite check (bugs)
+    texts_suppressed: int = 0  # refusal STATUSTEXTs not sent (rate limit per peer and kind)
     hook_errors: int = 0  # exceptions raised by the on_message hook
     tx_messages: int = 0
     commands_out: int = 0
@@ -210,7 +211,8 @@ class MavlinkEndpoint:
         self._pending: dict[int, tuple[int, int, int, int]] = {}  # token -> command key
         self._recent: dict[tuple[int, int, int, int], tuple[MavResult, int]] = {}
         self._one_shots: dict[int, None] = {}  # msg ids to send at the next poll (ordered)
-        self._warned: dict[str, int] = {}
+        #: refusal STATUSTEXTs per (peer, kind): one a second per kind, five per peer
+        self.refusal_limits = RateLimiter()
         self._statustext_id = 0
         self.last_gcs_heartbeat_us: int | None = None
         #: True when the last datagram given to receive() held a frame valid for this vehicle
@@ -218,8 +220,10 @@ class MavlinkEndpoint:
         #: its sender as a peer that gets telemetry
         self.last_datagram_valid = False
         self.gcs_heartbeats: dict[tuple[int, int, int], int] = {}  # (link, sys, comp) -> now_us
-        self.param_service = ParamService(params, self._send, self._text, burst=param_burst)
-        self.mission = MissionService(self._send, self._text, mission_capacity, mission_timeouts)
+        self.param_service = ParamService(params, self._send, self._limited_text("PARAM"),
+                                          burst=param_burst)
+        self.mission = MissionService(self._send, self._limited_text("MISSION"),
+                                      mission_capacity, mission_timeouts)
         self._handlers: dict[str, Callable] = {
             "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command,
@@ -341,8 +345,10 @@ class MavlinkEndpoint:
                 ),
             )
         if text:
-            sev = Severity.INFO if result == MavResult.ACCEPTED else Severity.WARNING
-            self._text(None, sev, text)
+            if result == MavResult.ACCEPTED:
+                self._text(None, Severity.INFO, text)
+            else:  # to everyone, as ArduPilot's PreArm texts, but limited per requester
+                self.refusal(origin.link_id, ("COMMAND", origin.command), text, to_all=True)
         return True
 
     def poll(
@@ -427,12 +433,27 @@ class MavlinkEndpoint:
                 ),
             )
 
-    def _warn_limited(self, key: str, link_id: int | None, text: str) -> None:
-        last = self._warned.get(key)
-        if last is not None and self._now_us - last < _WARN_INTERVAL_US:
-            return
-        self._warned[key] = self._now_us
-        self._text(link_id, Severity.WARNING, text)
+    def refusal(self, link_id: int | None, kind, text: str, to_all: bool = False,
+                severity: Severity = Severity.WARNING) -> bool:
+        """A STATUSTEXT explaining a refusal to ``link_id`` (or to every link), unless that
+        peer had one of this ``kind`` within the last second, or five of any kind
+        (:class:`~.ratelimit.RateLimiter`). True if it was sent."""
+        if not self.refusal_limits.allow(link_id, kind, self._now_us):
+            self.stats.texts_suppressed += 1
+            return False
+        self._text(None if to_all else link_id, severity, text)
+        return True
+
+    def _limited_text(self, kind: str):
+        """A service's text function whose texts to one link are limited as refusals."""
+
+        def text(link_id: int | None, severity: Severity, message: str) -> None:
+            if link_id is None:
+                self._text(None, severity, message)
+            else:
+                self.refusal(link_id, kind, message, severity=severity)
+
+        return text
 
     def _is_own(self, msg) -> bool:
         return msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == self.compid
@@ -528,11 +549,8 @@ class MavlinkEndpoint:
         except Refused as refusal:
             self._command_ack(origin, refusal.result)
             self._remember(key, refusal.result)
-            self._warn_limited(
-                f"cmd{args.command}:{refusal}",
-                link_id,
-                f"Command {args.command} refused: {refusal}",
-            )
+            self.refusal(link_id, ("COMMAND", args.command),
+                         f"Command {args.command} refused: {refusal}")
             return []
         if isinstance(reply, Command):
             return [reply]
@@ -552,12 +570,12 @@ class MavlinkEndpoint:
             mode = decode_set_mode_message(msg.base_mode, msg.custom_mode)
         except Refused as refusal:
             self._command_ack(origin, refusal.result)
-            self._text(link_id, Severity.WARNING, f"SET_MODE refused: {refusal}")
+            self.refusal(link_id, "SET_MODE", f"SET_MODE refused: {refusal}")
             return []
         return [SetMode(custom_mode=mode, origin=origin)]
 
     def _on_param_request_list(self, msg, link_id: int, now_us: int):
-        self.param_service.request_list(link_id)
+        self.param_service.request_list(link_id, now_us)
 
     def _on_param_request_read(self, msg, link_id: int, now_us: int):
         self.param_service.request_read(msg, link_id)
@@ -594,7 +612,7 @@ class MavlinkEndpoint:
         snap = self._snap
         kind = msg.get_type()
         if snap is None:
-            self._warn_limited(kind, link_id, "Setpoint refused: no vehicle state yet")
+            self.refusal(link_id, kind, "Setpoint refused: no vehicle state yet")
             return []
         try:
             decode = (
@@ -602,7 +620,7 @@ class MavlinkEndpoint:
             )
             sp = decode(msg, snap)
         except SetpointError as err:
-            self._warn_limited(f"{kind}:{err}", link_id, f"Setpoint refused: {err}")
+            self.refusal(link_id, kind, f"Setpoint refused: {err}")
             return []
         return [
             PositionTarget(

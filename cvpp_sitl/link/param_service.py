@@ -1,7 +1,11 @@
 """The MAVLink parameter protocol over a :class:`cvpp_sitl.autopilot.paramstore.ParamStore`.
 
 - PARAM_REQUEST_LIST: every parameter, in index order, to the requesting link, a few per poll
-  (``burst``) so a list never floods one datagram burst; a new request restarts the list.
+  (``burst``) so a list never floods one datagram burst. A 14-byte request makes ~2 KB of
+  replies, so each link gets at most one list per ``list_interval_us`` of simulated time (2 s):
+  a request while its list is still going out, or sooner than that after the last one started,
+  is ignored (counted in ``lists_refused``); the client's own retries of missing values by
+  PARAM_REQUEST_READ are always answered.
 - PARAM_REQUEST_READ: by index (``param_index >= 0``) or by name (``-1``); unknown ones are
   ignored, as ArduPilot does (the client times out).
 - PARAM_SET: validated by the store. Accepted: PARAM_VALUE with the new value to every link (so
@@ -40,7 +44,8 @@ def _name(raw) -> str:
 class ParamService:
     """Parameter protocol state: pending list transfers per link."""
 
-    def __init__(self, store: ParamStore, send: SendFn, text: TextFn, burst: int = 5) -> None:
+    def __init__(self, store: ParamStore, send: SendFn, text: TextFn, burst: int = 5,
+                 list_interval_us: int = 2_000_000) -> None:
         if burst < 1:
             raise ValueError(f"param burst must be >= 1, got {burst}")
         self._store = store
@@ -48,6 +53,9 @@ class ParamService:
         self._text = text
         self._burst = burst
         self._lists: dict[int, deque[int]] = {}
+        self.list_interval_us = list_interval_us
+        self._list_started: dict[int, int] = {}  # link -> simulated time its last list started
+        self.lists_refused = 0
 
     @property
     def store(self) -> ParamStore:
@@ -63,8 +71,19 @@ class ParamService:
             param_index=index,
         )
 
-    def request_list(self, link_id: int) -> None:
+    def request_list(self, link_id: int, now_us: int = 0) -> bool:
+        """Start a list transfer to ``link_id``; False if refused by the rate limit."""
+        last = self._list_started.get(link_id)
+        if link_id in self._lists or (last is not None
+                                      and 0 <= now_us - last < self.list_interval_us):
+            self.lists_refused += 1
+            return False
+        if len(self._list_started) >= 1024:  # forget links no limit can still refer to
+            cutoff = now_us - self.list_interval_us
+            self._list_started = {k: t for k, t in self._list_started.items() if t > cutoff}
+        self._list_started[link_id] = now_us
         self._lists[link_id] = deque(range(len(self._store)))
+        return True
 
     def request_read(self, msg, link_id: int) -> None:
         index = msg.param_index

@@ -30,7 +30,10 @@ HOME_POSITION        0.5     (none; only once home is set)
 
 Rates are global (all links get the same stream); SET_MESSAGE_INTERVAL and REQUEST_DATA_STREAM
 from any client change them for everyone, last request wins. A message is sent at most once per
-poll, so a rate above the runtime's poll rate is capped by it.
+poll, so a rate above the runtime's poll rate is capped by it. Requested intervals are raised to
+each message's minimum, :func:`min_interval_us`: a tenth of its default interval and never below
+20 ms (50 Hz), so one request cannot make the vehicle send more than about 8 times its default
+traffic (SET_MESSAGE_INTERVAL of 1 us on every stream once made 130 KB/s).
 """
 
 from __future__ import annotations
@@ -56,6 +59,8 @@ __all__ = [
     "system_status",
     "encode",
     "SENSORS_PRESENT",
+    "MIN_STREAM_INTERVAL_US",
+    "min_interval_us",
 ]
 
 FLT_MAX = 3.4028234663852886e38
@@ -532,6 +537,15 @@ def encode(msg_id: int, snap: VehicleSnapshot) -> mav.MAVLink_message | None:
 DISABLED = -1  # interval meaning "not streamed"
 
 
+MIN_STREAM_INTERVAL_US = 20_000  # 50 Hz: the runtime's telemetry poll rate
+
+
+def min_interval_us(spec: StreamDef) -> int:
+    """The shortest interval a client may ask for: a tenth of the default, at least 20 ms."""
+    default = spec.default_interval_us
+    return max(MIN_STREAM_INTERVAL_US, default // 10 if default > 0 else 0)
+
+
 class StreamScheduler:
     """Per-message intervals in simulated microseconds and the next due time of each.
 
@@ -553,15 +567,18 @@ class StreamScheduler:
         return self._interval[msg_id]
 
     def set_interval(self, msg_id: int, interval_us: int | None) -> bool:
-        """Set one message's interval: >0 us, -1 disable, None or 0 the default.
+        """Set one message's interval: >0 us (raised to :func:`min_interval_us`), -1 disable,
+        None or 0 the default.
 
         Returns False (and changes nothing) if the message is not streamable.
         """
         if msg_id not in self._defs:
             return False
+        spec = self._defs[msg_id]
         if interval_us is None or interval_us == 0:
-            interval_us = self._defs[msg_id].default_interval_us
-        self._interval[msg_id] = DISABLED if interval_us < 0 else int(interval_us)
+            interval_us = spec.default_interval_us
+        self._interval[msg_id] = (DISABLED if interval_us < 0
+                                  else max(int(interval_us), min_interval_us(spec)))
         self._next[msg_id] = None  # restart from the next poll
         return True
 
