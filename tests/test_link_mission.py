@@ -240,8 +240,8 @@ def test_item_out_of_sequence_is_flagged_without_ending_the_upload():
         (item_int(2, alt=math.inf), MissionResult.INVALID_PARAM7),
         (item_int(2, p=(math.inf, 0, 0, 0)), MissionResult.INVALID_PARAM1),
         (item_int(2, p=(0, 0, 0, -math.inf)), MissionResult.INVALID_PARAM4),
-        (item_int(2, p=(-5.0, 0, 0, 0)), MissionResult.INVALID),  # negative hold time
-        (item_int(2, lat=95.0), MissionResult.INVALID),
+        (item_int(2, p=(-5.0, 0, 0, 0)), MissionResult.INVALID_PARAM1),  # negative hold time
+        (item_int(2, lat=95.0), MissionResult.INVALID_PARAM5_X),
     ],
 )
 def test_bad_items_end_the_upload_with_the_right_code_and_keep_the_old_mission(bad, result):

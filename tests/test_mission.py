@@ -200,6 +200,7 @@ def test_mission_numbering_and_wire_items():
 # ----------------------------------------------------------------------------------------------
 
 finite_param = st.floats(-1e4, 1e4, allow_nan=False) | st.just(float("nan"))
+yaw_param = st.floats(-360.0, 360.0, allow_nan=False) | st.just(float("nan"))  # a heading [deg]
 
 
 @st.composite
@@ -229,7 +230,7 @@ def missions(draw):
                 param1=draw(st.floats(0.0, 100.0)),
                 param2=draw(st.floats(0.0, 10.0)),
                 param3=draw(finite_param),
-                param4=draw(finite_param),
+                param4=draw(yaw_param),
                 x=draw(st.floats(-90.0, 90.0)),
                 y=draw(st.floats(-180.0, 180.0)),
                 z=draw(st.floats(-100.0, 1000.0)),

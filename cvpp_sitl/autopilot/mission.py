@@ -37,6 +37,8 @@ from cvpp_sitl.model.frames import Home, geodetic_to_enu
 
 __all__ = [
     "MissionItem",
+    "ItemFieldError",
+    "MIN_SPEED_M_S",
     "Mission",
     "SUPPORTED_COMMANDS",
     "parse_plan",
@@ -87,6 +89,10 @@ _RELATIVE_ALT_FRAMES = frozenset(
 )
 # Commands without a position (RTL, DO_*) also accept MAV_FRAME_MISSION, as QGC writes them.
 _NO_POSITION_FRAMES = _GLOBAL_FRAMES | {mavlink.MAV_FRAME_MISSION}
+# |z| of a positional item [m]: AMSL in the GLOBAL frames, so home's altitude range (10 km)
+# plus the local frame's altitude range (MAX_LOCAL_ALTITUDE_M); the link checks the altitude
+# above the actual home.
+MAX_ITEM_ALTITUDE_M = 20_000.0
 
 # DO_CHANGE_SPEED param1 (SPEED_TYPE) and the special values of param2.
 _SPEED_TYPE_AIRSPEED = 0
@@ -96,6 +102,15 @@ _SPEED_TYPE_DESCENT = 3
 _SPEED_NO_CHANGE = -1.0
 _SPEED_DEFAULT = -2.0
 _MAX_SPEED_M_S = 50.0
+#: The slowest speed a DO_CHANGE_SPEED may set [m/s] (ArduCopter's WPNAV_SPEED_UP/DN minimum,
+#: 10 cm/s): 1e-30 m/s would stop the vehicle forever, silently.
+MIN_SPEED_M_S = 0.1
+#: The longest hold a waypoint or LOITER_TIME may ask for [s] (ArduPilot keeps it in 16 bits).
+MAX_HOLD_S = 65535.0
+#: The largest acceptance radius of a waypoint [m].
+MAX_ACCEPTANCE_RADIUS_M = 1000.0
+#: |yaw| of an item's param4 [deg]: a heading, so within one turn either way.
+MAX_YAW_DEG = 360.0
 
 
 # The seven numbers of an item, in the order of MISSION_ITEM_INT, .plan params and WPL columns.
@@ -122,6 +137,15 @@ def _finite_or_nan(name: str, value: object) -> float:
 def _param_or(value: float, default: float) -> float:
     """The param, or ``default`` when it is NaN."""
     return default if math.isnan(value) else value
+
+
+class ItemFieldError(ValueError):
+    """A mission item value out of its physical range; ``field`` names it (``param1`` ..
+    ``param4``, ``x``, ``y``, ``z``), so the link can answer the matching MISSION_ACK."""
+
+    def __init__(self, field: str, text: str) -> None:
+        super().__init__(text)
+        self.field = field
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -189,16 +213,30 @@ class MissionItem:
             )
         if cmd in _POSITION_COMMANDS:
             if not -90.0 <= self.x <= 90.0:
-                raise ValueError(f"latitude x must be in [-90, 90] deg, got {self.x!r}")
+                raise ItemFieldError("x", f"latitude x must be in [-90, 90] deg, got {self.x!r}")
             if not -180.0 <= self.y <= 180.0:
-                raise ValueError(f"longitude y must be in [-180, 180] deg, got {self.y!r}")
+                raise ItemFieldError("y",
+                                     f"longitude y must be in [-180, 180] deg, got {self.y!r}")
         if cmd in (mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_LOITER_TIME):
-            if _param_or(self.param1, 0.0) < 0.0:
-                raise ValueError(f"hold time param1 must be >= 0 s, got {self.param1!r}")
-        if cmd == mavlink.MAV_CMD_NAV_WAYPOINT and _param_or(self.param2, 0.0) < 0.0:
-            raise ValueError(f"acceptance radius param2 must be >= 0 m, got {self.param2!r}")
+            if not 0.0 <= _param_or(self.param1, 0.0) <= MAX_HOLD_S:
+                raise ItemFieldError("param1", f"hold time param1 must be in [0, {MAX_HOLD_S:g}]"
+                                               f" s, got {self.param1!r}")
+        if cmd == mavlink.MAV_CMD_NAV_WAYPOINT and not (
+                0.0 <= _param_or(self.param2, 0.0) <= MAX_ACCEPTANCE_RADIUS_M):
+            raise ItemFieldError("param2", f"acceptance radius param2 must be in [0, "
+                                           f"{MAX_ACCEPTANCE_RADIUS_M:g}] m, got {self.param2!r}")
+        if cmd in _NAV_COMMANDS and abs(_param_or(self.param4, 0.0)) > MAX_YAW_DEG:
+            raise ItemFieldError("param4", f"yaw param4 must be within +-{MAX_YAW_DEG:g} deg, "
+                                           f"got {self.param4!r}")
+        if cmd in _POSITION_COMMANDS and abs(self.z) > MAX_ITEM_ALTITUDE_M:
+            raise ItemFieldError("z", f"altitude z must be within +-{MAX_ITEM_ALTITUDE_M:g} m, "
+                                      f"got {self.z!r}")
         if cmd == mavlink.MAV_CMD_DO_CHANGE_SPEED:
-            _check_speed_change(_param_or(self.param1, _SPEED_TYPE_GROUNDSPEED), self.param2)
+            try:
+                _check_speed_change(_param_or(self.param1, _SPEED_TYPE_GROUNDSPEED), self.param2)
+            except ValueError as err:
+                raise ItemFieldError("param2" if "param2" in str(err) else "param1",
+                                     str(err)) from None
 
     @property
     def numbers(self) -> tuple[float, ...]:
@@ -223,10 +261,10 @@ def _check_speed_change(speed_type: float, speed_m_s: float) -> None:
         )
     if math.isnan(speed_m_s) or speed_m_s in (_SPEED_NO_CHANGE, _SPEED_DEFAULT):
         return
-    if not 0.0 < speed_m_s <= _MAX_SPEED_M_S:
+    if not MIN_SPEED_M_S <= speed_m_s <= _MAX_SPEED_M_S:
         raise ValueError(
-            f"DO_CHANGE_SPEED speed param2 must be in (0, {_MAX_SPEED_M_S}] m/s, or -1 (no "
-            f"change) or -2 (default), got {speed_m_s!r}"
+            f"DO_CHANGE_SPEED speed param2 must be in [{MIN_SPEED_M_S:g}, {_MAX_SPEED_M_S:g}] "
+            f"m/s, or -1 (no change) or -2 (default), got {speed_m_s!r}"
         )
 
 

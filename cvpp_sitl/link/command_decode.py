@@ -29,6 +29,7 @@ import math
 from dataclasses import dataclass
 
 from cvpp_sitl.autopilot.commands import SpeedType
+from cvpp_sitl.autopilot.mission import MAX_YAW_DEG, MIN_SPEED_M_S
 from cvpp_sitl.autopilot.vocabulary import CopterMode
 
 from .dialect import MavResult
@@ -44,6 +45,8 @@ __all__ = [
     "PX4_AUTO_SUB_MODES",
     "MAX_TAKEOFF_ALT_M",
     "MAX_SPEED_M_S",
+    "MIN_SPEED_M_S",
+    "MAX_YAW_DEG",
 ]
 
 MAX_TAKEOFF_ALT_M = 1000.0
@@ -228,8 +231,9 @@ def decode_speed(p1: float, p2: float) -> tuple[SpeedType, float | None] | None:
     if p2 == -2.0:
         return stype, None
     finite("speed param2", p2)
-    if not 0.0 < p2 <= MAX_SPEED_M_S:
+    if not MIN_SPEED_M_S <= p2 <= MAX_SPEED_M_S:
         raise Refused(
-            MavResult.DENIED, f"speed must be in (0, {MAX_SPEED_M_S:g}] m/s (or -1, -2), got {p2:g}"
+            MavResult.DENIED,
+            f"speed must be in [{MIN_SPEED_M_S:g}, {MAX_SPEED_M_S:g}] m/s (or -1, -2), got {p2:g}",
         )
     return stype, float(p2)

@@ -76,6 +76,8 @@ from .command_decode import (
     FORCE_DISARM_MAGIC,
     MAX_SPEED_M_S,
     MAX_TAKEOFF_ALT_M,
+    MAX_YAW_DEG,
+    MIN_SPEED_M_S,
     CommandArgs,
     Refused,
     decode_do_set_mode,
@@ -278,6 +280,11 @@ class MavlinkEndpoint:
     @property
     def last_snapshot(self) -> VehicleSnapshot | None:
         return self._snap
+
+    def observe(self, snapshot: VehicleSnapshot) -> None:
+        """Remember the vehicle's state (home, position) without polling: for the checks of
+        requests that come before the first :meth:`poll` (a mission preloaded at start)."""
+        self._snap = snapshot
 
     @property
     def pending_count(self) -> int:
@@ -733,13 +740,17 @@ class MavlinkEndpoint:
     def _cmd_reposition(self, a: CommandArgs, o: Origin):
         snap = self._need_snapshot()
         p = a.p
-        speed = None if math.isnan(p[0]) or p[0] < 0 else p[0]
-        if speed is not None and speed > MAX_SPEED_M_S:
-            raise Refused(MavResult.DENIED, f"speed {speed:g} m/s is above {MAX_SPEED_M_S:g}")
+        speed = None if math.isnan(p[0]) or p[0] <= 0 else p[0]  # <= 0: default (ArduPilot)
+        if speed is not None and not MIN_SPEED_M_S <= speed <= MAX_SPEED_M_S:
+            raise Refused(MavResult.DENIED, f"speed {speed:g} m/s is outside "
+                                            f"[{MIN_SPEED_M_S:g}, {MAX_SPEED_M_S:g}]")
         flags = 0 if math.isnan(p[1]) else integer("flags param2", p[1], 0, 255)
         yaw = None
         if not math.isnan(p[3]):
             heading = finite("yaw param4", p[3])
+            if abs(heading) > MAX_YAW_DEG:
+                raise Refused(MavResult.DENIED,
+                              f"yaw param4 must be within +-{MAX_YAW_DEG:g} deg, got {heading:g}")
             if flags & mav.MAV_DO_REPOSITION_FLAGS_RELATIVE_YAW:
                 if not math.isfinite(snap.yaw_rad):
                     raise Refused(MavResult.TEMPORARILY_REJECTED, "vehicle yaw is not valid")

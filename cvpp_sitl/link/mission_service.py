@@ -17,9 +17,13 @@ cancel) leaves the previous mission in place.
 - Item checks, with the MISSION_ACK result sent on failure: unsupported command -> UNSUPPORTED;
   frame not GLOBAL/GLOBAL_RELATIVE_ALT(_INT) (or MISSION for commands without a position) ->
   UNSUPPORTED_FRAME; infinite param1..4 -> INVALID_PARAM1..4 (NaN is MAVLink's "default" and is
-  kept); non-finite x/y/z -> INVALID_PARAM5_X / INVALID_PARAM6_Y / INVALID_PARAM7; any other
-  value :class:`cvpp_sitl.autopilot.mission.MissionItem` refuses -> INVALID. A STATUSTEXT gives the
-  reason.
+  kept); non-finite x/y/z -> INVALID_PARAM5_X / INVALID_PARAM6_Y / INVALID_PARAM7. Values must
+  be physical, not only finite: a position farther than ``MAX_LOCAL_DISTANCE_M`` (100 km) from
+  home -> INVALID_PARAM5_X, an altitude beyond +-``MAX_LOCAL_ALTITUDE_M`` (10 km) of home ->
+  INVALID_PARAM7, and the ranges :class:`cvpp_sitl.autopilot.mission.MissionItem` enforces
+  (hold time, acceptance radius, yaw within +-360 deg, DO_CHANGE_SPEED 0.1..50 m/s) ->
+  INVALID_PARAM1..4 of the value concerned; anything else it refuses -> INVALID. A STATUSTEXT
+  gives the reason. Home is the vehicle's (its latest snapshot).
 - ``count`` above ``capacity`` (home included) -> NO_SPACE. ``count`` 0 clears the mission.
 - Fence and rally (mission_type 1, 2) are not supported: an upload gets MISSION_ACK UNSUPPORTED,
   a download gets MISSION_COUNT 0, a clear is ACCEPTED (there is nothing to clear).
@@ -50,7 +54,7 @@ from cvpp_sitl.autopilot.commands import (
     ReplyKind,
     Reposition,
 )
-from cvpp_sitl.autopilot.mission import SUPPORTED_COMMANDS, MissionItem
+from cvpp_sitl.autopilot.mission import SUPPORTED_COMMANDS, ItemFieldError, MissionItem
 from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
 from cvpp_sitl.autopilot.vocabulary import Severity
 from cvpp_sitl.model import frames
@@ -204,6 +208,30 @@ class ItemError(Exception):
         self.result = result
 
 
+_FIELD_RESULT = dict(zip(("param1", "param2", "param3", "param4", "x", "y", "z"), _INVALID_PARAM,
+                         strict=True))
+
+
+def check_reach(item: MissionItem, home: frames.Home | None) -> None:
+    """ItemError if a positional item lies beyond the local frame's reach around ``home``:
+    farther than MAX_LOCAL_DISTANCE_M (INVALID_PARAM5_X) or beyond +-MAX_LOCAL_ALTITUDE_M of
+    home's altitude (INVALID_PARAM7). lat = lon = 0 means "where the vehicle is"."""
+    if home is None or not item.is_nav or item.command == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+        return
+    rel = item.frame in _RELATIVE_FRAMES
+    alt_rel = item.z if rel else item.z - home.alt_amsl_m
+    if not (item.x == 0.0 and item.y == 0.0):
+        e, n, _ = frames.geodetic_to_enu(home, item.x, item.y, home.alt_amsl_m)
+        if math.hypot(e, n) > frames.MAX_LOCAL_DISTANCE_M:
+            raise ItemError(MissionResult.INVALID_PARAM5_X,
+                            f"item {item.seq}: {math.hypot(e, n) / 1000:.0f} km from home, more "
+                            f"than {frames.MAX_LOCAL_DISTANCE_M / 1000:g} km")
+    if abs(alt_rel) > frames.MAX_LOCAL_ALTITUDE_M and not (item.z == 0.0 and rel):
+        raise ItemError(MissionResult.INVALID_PARAM7,
+                        f"item {item.seq}: altitude {alt_rel:g} m from home's, beyond "
+                        f"+-{frames.MAX_LOCAL_ALTITUDE_M:g} m")
+
+
 def to_mission_item(raw: RawItem) -> MissionItem:
     """Check a received item and convert it for the executor (x, y in degrees); ItemError."""
     if raw.command not in SUPPORTED_COMMANDS:
@@ -242,6 +270,8 @@ def to_mission_item(raw: RawItem) -> MissionItem:
             y=numbers[5],
             z=numbers[6],
         )
+    except ItemFieldError as err:
+        raise ItemError(_FIELD_RESULT[err.field], f"item {raw.seq}: {err}") from None
     except ValueError as err:
         raise ItemError(MissionResult.INVALID, f"item {raw.seq}: {err}") from None
 
@@ -419,7 +449,7 @@ class MissionService:
         up.use_int = raw.is_int
         if raw.seq > 0:
             try:
-                to_mission_item(raw)
+                check_reach(to_mission_item(raw), snap.home if snap is not None else None)
             except ItemError as err:
                 self._abort(err.result, str(err))
                 return []

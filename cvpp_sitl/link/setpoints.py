@@ -44,10 +44,11 @@ __all__ = [
     "MAX_YAW_RATE_RAD_S",
 ]
 
-MAX_DISTANCE_M = 100_000.0  # a target farther than this from home is refused
-MAX_ALT_M = 10_000.0  # |altitude above home| limit
+MAX_DISTANCE_M = frames.MAX_LOCAL_DISTANCE_M  # a target farther than this from home is refused
+MAX_ALT_M = frames.MAX_LOCAL_ALTITUDE_M  # |altitude above home| limit
 MAX_SPEED_M_S = 50.0
 MAX_YAW_RATE_RAD_S = 20.0
+MAX_YAW_RAD = 2.0 * math.pi  # a yaw is an angle: within one turn either way
 
 _POS = (
     mav.POSITION_TARGET_TYPEMASK_X_IGNORE
@@ -152,6 +153,8 @@ def _yaw(use: bool, yaw_ned: float, relative: bool, snap: VehicleSnapshot) -> fl
     if not use:
         return None
     _finite("yaw", yaw_ned)
+    if abs(yaw_ned) > MAX_YAW_RAD:
+        raise SetpointError(f"yaw {yaw_ned:g} rad is beyond +-2 pi")
     if relative:
         _, psi = _current(snap)
         yaw_ned = frames.psi_to_yaw_ned(psi) + yaw_ned

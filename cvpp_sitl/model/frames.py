@@ -24,9 +24,18 @@ Since ``P @ F = Rz(pi/2)`` and ``Rx(pi) Rz(a) Ry(b) Rx(c) Rx(pi) = Rz(-a) Ry(-b)
 ``R_ned_frd = Rz(pi/2 - psi) Ry(-theta) Rx(phi)``: roll unchanged, pitch negated,
 yaw_ned = pi/2 - psi. The tests check this against the matrices.
 
-Geodesy: a WGS-84 local tangent plane around :class:`Home` (pymap3d). Altitudes called ``amsl``
-are used as heights above the ellipsoid in that plane (the geoid undulation is a constant offset
-that cancels in local coordinates); this is consistent in both directions.
+Geodesy: one local frame around :class:`Home`, as ArduPilot's: a local tangent plane whose
+horizontal axes are North and East at home, scaled by the WGS-84 radii of curvature there
+(north = dlat * M(lat_home); east = dlon * N(lat_home) * cos(mean latitude), ArduPilot's
+``longitude_scale`` at the mean latitude), and whose z is the altitude above home exactly
+(``z = alt_amsl - home.alt_amsl_m``), the way ArduPilot measures altitude. So the ground
+(z = 0, home's altitude) never rises above a target far away: on a true tangent plane a point
+20 km away at home's altitude lies 31 m below it (d^2 / 2R), and a DO_REPOSITION there at +5 m
+once sent the vehicle into the ground. Horizontal distances stay within 0.32 m of the WGS-84
+geodesic at 20 km and 7.9 m at 100 km (:data:`MAX_LOCAL_DISTANCE_M`, the farthest a target may
+lie; ``tests/test_frames.py`` checks it against Vincenty's formula). Both directions are exact
+inverses of each other. Longitudes wrap at +-180; the east scale is held at 1/100 of the
+equator's near the poles, as ArduPilot does.
 
 Array shapes: vector functions accept ``(3,)`` or ``(N, 3)`` (quaternions ``(4,)`` or ``(N, 4)``,
 scalar-first ``(w, x, y, z)``), angle functions accept floats or arrays of any shape.
@@ -34,11 +43,11 @@ scalar-first ``(w, x, y, z)``), angle functions accept floats or arrays of any s
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
-import pymap3d
 
 __all__ = [
     "Home",
@@ -69,6 +78,8 @@ __all__ = [
     "FRD_TO_FLU",
     "enu_to_geodetic",
     "geodetic_to_enu",
+    "MAX_LOCAL_DISTANCE_M",
+    "MAX_LOCAL_ALTITUDE_M",
     "deg_to_e7",
     "e7_to_deg",
     "m_to_mm",
@@ -351,15 +362,49 @@ def quat_mavlink_to_paper(q_ned_frd) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
+#: The farthest from home [m] a target, waypoint or setpoint may lie: where the local frame's
+#: horizontal distances are still within 8 m of the WGS-84 geodesic (0.32 m at 20 km).
+MAX_LOCAL_DISTANCE_M = 100_000.0
+#: The largest |altitude above home| [m] of a target, waypoint or setpoint.
+MAX_LOCAL_ALTITUDE_M = 10_000.0
+
+_WGS84_A = 6378137.0  # semi-major axis [m]
+_WGS84_F = 1.0 / 298.257223563
+_WGS84_E2 = _WGS84_F * (2.0 - _WGS84_F)  # first eccentricity squared
+_MIN_LON_SCALE = 0.01  # cos(latitude) floor near the poles (ArduPilot's longitude_scale)
+
+
+@functools.lru_cache(maxsize=64)
+def _radii_m(lat_deg: float) -> tuple[float, float]:
+    """WGS-84 meridian radius M and prime-vertical radius N [m] at ``lat_deg``."""
+    s = math.sin(math.radians(lat_deg))
+    w = math.sqrt(1.0 - _WGS84_E2 * s * s)
+    return _WGS84_A * (1.0 - _WGS84_E2) / w**3, _WGS84_A / w
+
+
+def _wrap180(angle_deg):
+    """Wrap degrees to [-180, 180)."""
+    return (np.asarray(angle_deg, dtype=float) + 180.0) % 360.0 - 180.0
+
+
+def _lon_scale(lat0_deg: float, lat_deg):
+    """cos of the mean latitude, held at _MIN_LON_SCALE near the poles."""
+    mean = np.radians((lat0_deg + np.asarray(lat_deg, dtype=float)) / 2.0)
+    return np.maximum(np.cos(mean), _MIN_LON_SCALE)
+
+
 def enu_to_geodetic(home: Home, pos_enu_m):
     """Local ENU position [m] around ``home`` -> (lat_deg, lon_deg, alt_amsl_m).
 
     ``pos_enu_m`` of shape (3,) gives three floats; (N, 3) gives three arrays of shape (N,).
+    The local frame is the module docstring's: z is the altitude above home.
     """
     p = _vec3(pos_enu_m)
-    lat, lon, alt = pymap3d.enu2geodetic(
-        p[..., 0], p[..., 1], p[..., 2], home.lat_deg, home.lon_deg, home.alt_amsl_m
-    )
+    m0, n0 = _radii_m(home.lat_deg)
+    lat = home.lat_deg + np.degrees(p[..., 1] / m0)
+    lon = home.lon_deg + np.degrees(p[..., 0] / (n0 * _lon_scale(home.lat_deg, lat)))
+    lon = np.where((lon >= -180.0) & (lon <= 180.0), lon, _wrap180(lon))
+    alt = home.alt_amsl_m + p[..., 2]
     if p.ndim == 1:
         return float(lat), float(lon), float(alt)
     return np.asarray(lat, dtype=float), np.asarray(lon, dtype=float), np.asarray(alt, dtype=float)
@@ -368,12 +413,17 @@ def enu_to_geodetic(home: Home, pos_enu_m):
 def geodetic_to_enu(home: Home, lat_deg, lon_deg, alt_amsl_m) -> np.ndarray:
     """(lat_deg, lon_deg, alt_amsl_m) -> local ENU position [m] around ``home``.
 
-    Scalars give shape (3,); arrays of shape (N,) give (N, 3).
+    Scalars give shape (3,); arrays of shape (N,) give (N, 3). The inverse of
+    :func:`enu_to_geodetic`; z is the altitude above home.
     """
-    e, n, u = pymap3d.geodetic2enu(
-        lat_deg, lon_deg, alt_amsl_m, home.lat_deg, home.lon_deg, home.alt_amsl_m
-    )
-    return np.stack([np.asarray(e, float), np.asarray(n, float), np.asarray(u, float)], axis=-1)
+    lat = np.asarray(lat_deg, dtype=float)
+    m0, n0 = _radii_m(home.lat_deg)
+    north = np.radians(lat - home.lat_deg) * m0
+    east = (np.radians(_wrap180(np.asarray(lon_deg, dtype=float) - home.lon_deg)) * n0
+            * _lon_scale(home.lat_deg, lat))
+    up = np.asarray(alt_amsl_m, dtype=float) - home.alt_amsl_m
+    return np.stack([np.asarray(east, float), np.asarray(north, float), np.asarray(up, float)],
+                    axis=-1)
 
 
 # --------------------------------------------------------------------------------------------

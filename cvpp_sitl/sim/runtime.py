@@ -505,6 +505,7 @@ class Runtime:
         goes on /mission/items and, as a file, into the log as an attachment.
         """
         ep = self.endpoint
+        ep.observe(self.vehicle.snapshot())  # its home: items are checked against it
         items = mission.to_wire_items()
         target = (self.config.sysid, 1)
         packer = Packer(255, 190)
