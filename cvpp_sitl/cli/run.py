@@ -47,6 +47,11 @@ def add_parser(subparsers) -> None:
     p.add_argument("--mission", metavar="FILE",
                    help="QGC .plan or QGC WPL 110 mission, loaded at start as if a ground station "
                         "had uploaded it (ground stations download it as usual)")
+    p.add_argument("--signing-key", metavar="HEX64|PASSPHRASE",
+                   help="MAVLink 2 signing: a 32-byte key as 64 hex digits, or a passphrase "
+                        "(its SHA-256, as MAVProxy's 'signing setup PASSPHRASE'); unsigned and "
+                        "wrongly signed messages are then refused (RADIO_STATUS excepted) and "
+                        "every message sent is signed. Never logged")
     p.add_argument("--auto-start-s", type=finite_float, metavar="S",
                    help="arm and start the --mission at this simulated time, as a script would "
                         "(inputs fixed in simulated time: the flight is the same at any speedup)")
@@ -93,12 +98,17 @@ def build_runtime(args, transport=None):
         from cvpp_sitl.autopilot.mission import load_mission
 
         load_mission(args.mission)  # a bad file is a one-line error before anything starts
+    from cvpp_sitl.link.signing import parse_key
+
+    signing_key = None if args.signing_key is None else parse_key(args.signing_key)
+    argv = redacted_argv(sys.argv)
     config = RunConfig(links=links, speedup=args.speedup, seed=args.seed, home=home,
                        fault=fault, omega0=args.omega0, duration_s=args.duration_s,
                        params_file=params_file(args),
                        params_create=args.params_create or args.params is None,
-                       sysid=args.sysid, params=params, command_line=tuple(sys.argv),
-                       mission=args.mission, auto_start_s=args.auto_start_s)
+                       sysid=args.sysid, params=params, command_line=tuple(argv),
+                       mission=args.mission, auto_start_s=args.auto_start_s,
+                       signing_key=signing_key)
     initial_params(config)  # a bad parameter file or value: one line, before any log exists
     log_path = None if (args.log or "").lower() == "none" else (args.log or default_log_path())
     recorder = None
@@ -107,7 +117,7 @@ def build_runtime(args, transport=None):
             raise UsageError(f"--log {log_path} exists: flight logs are never overwritten; "
                              "name a new file (or leave --log out for a new one under logs/)")
         recorder = Recorder(log_path, metadata={
-            "command": "run", "command_line": " ".join(sys.argv), "seed": str(args.seed),
+            "command": "run", "command_line": " ".join(argv), "seed": str(args.seed),
             "speedup": str(args.speedup), "links": ",".join(links), "home": str(home),
         })
     try:
@@ -118,6 +128,24 @@ def build_runtime(args, transport=None):
         if isinstance(err, ValueError):  # a ParamError, or a mission the vehicle refuses
             raise UsageError(str(err)) from None
         raise
+
+
+def redacted_argv(argv) -> list[str]:
+    """``argv`` with the value of ``--signing-key`` (or an abbreviation argparse accepts)
+    replaced: logs must not hold the key."""
+    out, hide = [], False
+    for a in argv:
+        name, eq, _ = a.partition("=")
+        is_key = len(name) >= 4 and "--signing-key".startswith(name)
+        if hide:
+            out.append("***")
+            hide = False
+        elif is_key and eq:
+            out.append(f"{name}=***")
+        else:
+            out.append(a)
+            hide = is_key
+    return out
 
 
 def params_file(args) -> str | None:

@@ -93,6 +93,7 @@ from .mission_service import MissionService, MissionTimeouts
 from .param_service import ParamService
 from .ratelimit import RateLimiter
 from .setpoints import SetpointError, decode_global_int, decode_local_ned, geodetic_target
+from .signing import Signing, Verdict, log_safe
 
 __all__ = ["MavlinkEndpoint", "EndpointStats", "CAPABILITIES", "FLIGHT_SW_VERSION"]
 
@@ -155,6 +156,7 @@ class EndpointStats:
     handler_errors: int = 0  # exceptions inside a handler (bugs), logged
     nonfinite_dropped: int = 0  # commands dropped by the last-line finite check (bugs)
     texts_suppressed: int = 0  # refusal STATUSTEXTs not sent (rate limit per peer and kind)
+    rx_unauthenticated: int = 0  # refused by signing (unsigned, bad signature, old timestamp)
     hook_errors: int = 0  # exceptions raised by the on_message hook
     tx_messages: int = 0
     commands_out: int = 0
@@ -195,10 +197,13 @@ class MavlinkEndpoint:
         param_burst: int = 5,
         command_retry_window_us: int = 5_000_000,
         on_message: MessageHook | None = None,
+        signing: Signing | None = None,
     ) -> None:
         if not 1 <= sysid <= 255 or not 1 <= compid <= 255:
             raise ValueError(f"sysid and compid must be in 1..255, got {sysid}, {compid}")
         self.params = params
+        #: MAVLink 2 signing (:mod:`.signing`): off unless given a key
+        self.signing = signing if signing is not None else Signing()
         self.sysid = sysid
         self.compid = compid
         self.on_message = on_message
@@ -228,6 +233,7 @@ class MavlinkEndpoint:
                                       mission_capacity, mission_timeouts)
         self._handlers: dict[str, Callable] = {
             "HEARTBEAT": self._on_heartbeat,
+            "SETUP_SIGNING": self._on_setup_signing,
             "COMMAND_LONG": self._on_command,
             "COMMAND_INT": self._on_command,
             "SET_MODE": self._on_set_mode,
@@ -305,8 +311,16 @@ class MavlinkEndpoint:
         out: list[Command] = []
         for msg in messages:
             self.stats.rx_messages += 1
+            verdict = self.signing.check(msg)
+            if verdict not in (Verdict.ACCEPTED, Verdict.UNSIGNED_ALLOWED):
+                # never reaches the vehicle, nor the log's /mavlink/in (what the vehicle heard)
+                self.stats.rx_unauthenticated += 1
+                self.refusal(link_id, "SIGNING", f"{msg.get_type()} refused: {verdict.value} "
+                                                 "(signing is on)")
+                continue
             if self.on_message is not None:
-                self._hook("in", link_id, now_us, bytes(msg.get_msgbuf()), msg)
+                self._hook("in", link_id, now_us, log_safe(bytes(msg.get_msgbuf())),
+                           _redacted(msg))
             if not self._is_own(msg):
                 self.last_datagram_valid = True
             if not self._accepts(msg):
@@ -412,9 +426,9 @@ class MavlinkEndpoint:
 
     def _send(self, link_id: int | None, msg: mav.MAVLink_message) -> None:
         data = self._packer.pack(msg)
-        self._outbox.append((link_id, data))
+        self._outbox.append((link_id, self.signing.sign(data)))
         self.stats.tx_messages += 1
-        if self.on_message is not None:
+        if self.on_message is not None:  # logged without the signature (signing.log_safe)
             self._hook("out", link_id, self._now_us, data, msg)
 
     def _hook(self, direction: str, link_id: int | None, now_us: int, raw: bytes, msg) -> None:
@@ -534,6 +548,25 @@ class MavlinkEndpoint:
         if msg.type == mav.MAV_TYPE_GCS:
             self.last_gcs_heartbeat_us = now_us
             self.gcs_heartbeats[(link_id, msg.get_srcSystem(), msg.get_srcComponent())] = now_us
+
+    def _on_setup_signing(self, msg, link_id: int, now_us: int):
+        """SETUP_SIGNING: accepted only while signing is on (the message then passed the
+        signature check: a holder of the key changes it, or an all-zero key and timestamp turn
+        signing off); with signing off it is refused, since anyone could send it (the key comes
+        from ``--signing-key``). Addressed to this system only, never broadcast."""
+        if msg.target_system != self.sysid:
+            return
+        if not self.signing.enabled:
+            self.refusal(link_id, "SETUP_SIGNING", "SETUP_SIGNING refused: signing is off; "
+                                                   "start the vehicle with --signing-key")
+            return
+        key = bytes(msg.secret_key)
+        if not any(key) and msg.initial_timestamp == 0:
+            self.signing.set_key(None)
+            self._text(link_id, Severity.NOTICE, "Signing disabled")
+            return
+        self.signing.set_key(key, msg.initial_timestamp)
+        self._text(link_id, Severity.NOTICE, "Signing key changed")
 
     def _on_command(self, msg, link_id: int, now_us: int):
         args = CommandArgs.from_msg(msg)
@@ -877,6 +910,14 @@ class MavlinkEndpoint:
 
     def _encode_one_shot(self, msg_id: int, snap: VehicleSnapshot):
         return telemetry.encode(msg_id, snap)
+
+
+def _redacted(msg):
+    """``msg`` as a log may keep it: a SETUP_SIGNING's key blanked to 32 x 0xFF."""
+    if msg.get_type() != "SETUP_SIGNING":
+        return msg
+    return mav.MAVLink_setup_signing_message(msg.target_system, msg.target_component,
+                                             [0xFF] * 32, msg.initial_timestamp)
 
 
 class _AlreadyAcked:

@@ -14,7 +14,8 @@ iteration:
    possible), serving the network while waiting, so that replies never wait for a deadline.
 
 Every protocol timer runs on simulated time inside the endpoint and the commander; the wall
-clock appears only in pacing, in the wall-clock heartbeat and in the recorder's metadata.
+clock appears only in pacing, in the wall-clock heartbeat (which also keeps MAVLink signing
+timestamps up with it), in peer expiry (the transport) and in the recorder's metadata.
 SIGINT and SIGTERM end the loop cleanly: the recorder finishes a complete, indexed file.
 """
 
@@ -52,6 +53,7 @@ from cvpp_sitl.autopilot.vocabulary import Severity
 from cvpp_sitl.link import MavlinkEndpoint
 from cvpp_sitl.link.dialect import MavResult, Packer, parse_datagram
 from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.link.signing import Signing, timestamp_of_unix
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home
 from cvpp_sitl.model.params import FaultSpec, NoiseParams, SimParams, WindParams
 
@@ -91,8 +93,13 @@ class RunConfig:
     # start at a simulated time. See Runtime._preload_mission and Runtime._auto_start.
     mission: str | None = None  # mission file (QGC .plan or WPL 110), --mission
     auto_start_s: float | None = None  # simulated time of arm + MISSION_START, --auto-start-s
+    # MAVLink 2 signing key (32 bytes, --signing-key): never in a log, a parameter or a repr
+    signing_key: bytes | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
+        if self.signing_key is not None and (
+                not isinstance(self.signing_key, bytes) or len(self.signing_key) != 32):
+            raise ValueError("a signing key is 32 bytes")
         if self.auto_start_s is not None:
             if not (math.isfinite(self.auto_start_s) and self.auto_start_s >= 0.0):
                 raise ValueError(f"--auto-start-s must be a finite number >= 0, got "
@@ -245,8 +252,10 @@ class Runtime:
         #: called as hook(runtime) after every control period, in the loop's thread: where a
         #: test samples a consistent true state (``runtime.vehicle.plant.state.copy()``)
         self.step_hooks: list[Callable[[Runtime], None]] = []
-        self.endpoint = MavlinkEndpoint(self.params, sysid=config.sysid, compid=1,
-                                        on_message=self._on_message if recorder else None)
+        self.endpoint = MavlinkEndpoint(
+            self.params, sysid=config.sysid, compid=1,
+            on_message=self._on_message if recorder else None,
+            signing=Signing(config.signing_key, timestamp_of_unix(time.time())))
         self.vehicle = self._build_vehicle()
         self.transport: Transport | None = transport
         self._apply_net_limits()
@@ -431,6 +440,8 @@ class Runtime:
         now = self.clock()
         if now - self._last_wall_heartbeat < 1.0:
             return
+        if self.endpoint.signing.enabled:  # signing timestamps never fall behind the wall clock
+            self.endpoint.signing.observe_wall_clock(time.time())
         sim_elapsed_us = self.vehicle.now_us - self._sim_at_wall_heartbeat_us
         if sim_elapsed_us < 1_000_000:  # the 1 Hz (simulated) stream did not cover it
             self.endpoint.heartbeat()
