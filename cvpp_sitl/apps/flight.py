@@ -316,6 +316,154 @@ def fly(
     )
 
 
+# --- what a `fly` log records to be resimulated ----------------------------------------------
+
+#: Name of the MCAP metadata record that describes a `fly` run (read by :func:`resimulate_fly`).
+FLY_CONFIG = "fly_config"
+
+
+def _json_safe(value):
+    """Floats as JSON cannot hold them (inf, nan) as strings."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    return value
+
+
+def fly_config_metadata(mission_text: str, *, vehicle: VehicleParams, sim: SimParams,
+                        options: FlightOptions) -> dict[str, str]:
+    """The ``fly_config`` metadata of a run: everything :func:`resimulate_fly` needs."""
+    import json
+
+    opts = dataclasses.asdict(options)
+    return {
+        "mission_text": mission_text,
+        "options": json.dumps(_json_safe(opts)),
+        "vehicle": json.dumps(_json_safe(dataclasses.asdict(vehicle))),
+        "noise": json.dumps(_json_safe(dataclasses.asdict(sim.noise))),
+        "physics_hz": str(sim.physics_hz),
+        "control_hz": str(sim.control_hz),
+    }
+
+
+def _fly_inputs(meta: dict[str, str], attachments) -> tuple:
+    """(mission, vehicle, sim, options, notes) from ``fly_config`` (or, for logs written
+    before it existed, the ``cvpp_sitl`` record of a fly log and its mission attachment).
+    ValueError naming what is unreadable."""
+    import json
+
+    from cvpp_sitl.autopilot.mission import parse_plan, parse_wpl
+    from cvpp_sitl.model.params import NoiseParams
+
+    notes = []
+
+    def load(key: str, default=None):
+        text = meta.get(key)
+        if text is None:
+            if default is not None:
+                return default
+            raise ValueError(f"fly metadata: {key} is missing")
+        try:
+            return json.loads(text) if isinstance(text, str) else text
+        except (ValueError, RecursionError):
+            raise ValueError(f"fly metadata: {key} is not JSON") from None
+
+    def num(v):
+        return float(v) if isinstance(v, str) else v
+
+    text = meta.get("mission_text")
+    if text is None:  # an older fly log: the mission is its attachment
+        found = [a for a in attachments if a.name.endswith((".plan", ".waypoints", ".txt"))]
+        if not found:
+            raise ValueError("fly metadata: no mission (no mission_text, no attachment)")
+        text = found[-1].data.decode("utf-8", "replace")
+        notes.append("options not recorded by this older log take their defaults")
+    source = "<recorded mission>"
+    mission = parse_plan(text, source) if text.lstrip().startswith("{") else parse_wpl(
+        text.lstrip(), source)
+    raw_opts = load("options")
+    if not isinstance(raw_opts, dict):
+        raise ValueError("fly metadata: options is not an object")
+    fault = raw_opts.get("fault")
+    opts = {k: num(v) for k, v in raw_opts.items() if k in {f.name for f in
+                                                            dataclasses.fields(FlightOptions)}}
+    if isinstance(fault, dict):
+        opts["fault"] = FaultSpec(int(fault["prop"]), None if fault.get("angle_rad") is None
+                                  else float(fault["angle_rad"]))
+    elif fault is not None:
+        raise ValueError("fly metadata: fault is not an object")
+    for k in ("executor_hz", "seed"):
+        if k in opts:
+            opts[k] = int(opts[k])
+    options = FlightOptions(**opts)
+    vehicle = VehicleParams(**{k: num(v) for k, v in load("vehicle").items()})
+    noise = {k: num(v) for k, v in load("noise", {}).items()}
+    if noise.get("snr_db") is None:
+        noise["snr_db"] = math.inf
+    sim = SimParams(physics_hz=int(meta.get("physics_hz", 1000)),
+                    control_hz=int(meta.get("control_hz", 250)), noise=NoiseParams(**noise))
+    return mission, vehicle, sim, options, notes
+
+
+def resimulate_fly(path, *, topics=("/plant/state",), out_path=None):
+    """Re-fly a ``cvpp-sitl fly`` log from what it recorded and compare ``topics`` with it, byte
+    for byte (a :class:`cvpp_sitl.logs.replay.ResimResult`). ``fly`` takes no input while it
+    flies, so its options and mission are its whole input. The flight is bounded by the
+    original's number of /plant/state messages (a crafted log cannot make it fly for ever).
+    Raises :class:`cvpp_sitl.logs.logtools.LogError` for a log that is not one of ``fly``."""
+    import tempfile
+
+    from cvpp_sitl import __version__
+    from cvpp_sitl.logs import logtools as lt
+    from cvpp_sitl.logs import replay as rp
+    from cvpp_sitl.logs.recorder import Recorder
+
+    path = Path(path)
+    topics = list(topics)
+    if out_path is not None and Path(out_path).exists():
+        raise lt.LogError(f"{out_path} exists: logs are never overwritten; choose a new --out")
+    scan = lt.LogStream(path, [], attachment_data=True).run()
+    meta = rp.meta_record(scan, FLY_CONFIG)
+    if meta is None:
+        base = rp.meta_record(scan, "cvpp_sitl") or {}
+        if base.get("command") != "fly":
+            raise lt.LogError(f"{path} is not a log of `cvpp-sitl fly` or `cvpp-sitl run`: "
+                              "nothing to resimulate")
+        meta = base
+    try:
+        mission, vehicle, sim, options, notes = _fly_inputs(meta, scan.attachments)
+    except (ValueError, TypeError, KeyError) as err:
+        raise lt.LogError(f"{path}: cannot rebuild the flight: {err}") from None
+    end_us = rp.end_of_topic(scan, topics[0], path)
+    bound_s = (end_us + 2_000_000) * 1e-6  # the original ended there (+ the last second)
+    options = dataclasses.replace(options, max_time_s=min(options.max_time_s, bound_s))
+    result = rp.ResimResult(path=path, comparisons=[], original_complete=scan.complete,
+                            notes=notes)
+    result.log_version = (rp.meta_record(scan, "cvpp_sitl") or {}).get("cvpp_sitl_version", "")
+    if result.log_version and result.log_version != __version__:
+        result.notes.append(
+            f"log written by cvpp-sitl {result.log_version}, resimulated with {__version__}")
+    wall0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="cvpp-resim-") as tmp:
+        out = Path(out_path) if out_path is not None else Path(tmp) / "resim.mcap"
+        recorder = Recorder(out, metadata={"command": "replay --resimulate", "source": str(path)})
+        try:
+            flown = fly(mission, vehicle=vehicle, sim=sim, options=options, recorder=recorder)
+        except ValueError as err:
+            raise lt.LogError(f"{path}: cannot rebuild the flight: {err}") from None
+        finally:
+            recorder.close()
+        result.sim_time_s = flown.sim_time_s
+        result.wall_s = time.perf_counter() - wall0
+        if recorder.error:
+            raise lt.LogError(f"resimulation log: {recorder.error}")
+        result.comparisons = rp.compare_logs(path, out, topics)
+        if out_path is not None:
+            result.out_path = out
+    return result
+
+
 def square_realtime_factor(recorder: bool = True, path: str | None = None) -> float:
     """Realtime factor of the headless square mission (experiment 1, no hover hold), for bench.
 

@@ -224,7 +224,8 @@ PARAM_TABLE: tuple[ParamDef, ...] = (
         0,
         65535,
         "",
-        "Pre-arm checks: 0 skips them, any other value runs all of them (ArduPilot)",
+        "Pre-arm checks: 0 skips them, any other value runs all of them (ArduPilot); the "
+        "'Logging failed' check runs with bit 0 (all) or bit 1024 (logging) set",
     ),
     ParamDef(
         "FS_GCS_ENABLE",

@@ -21,6 +21,7 @@ from the seeded generator given at construction.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 
 import numba
@@ -138,6 +139,9 @@ class SimVehicle:
         self._crash_reported = False
         self._facts_key: tuple | None = None
         self._facts: dict = {}
+        #: pre-arm checks of the system around the vehicle (the runtime's "Logging failed"):
+        #: each returns the failure's text or None; they run after the vehicle's own
+        self.extra_prearm_checks: list[Callable[[], str | None]] = []
         if recorder is not None:
             self._t_state = recorder.topic("/plant/state")
             self._t_ctl = recorder.topic("/controller/output")
@@ -163,7 +167,13 @@ class SimVehicle:
             return "plant state is not finite"
         if not np.all(np.isfinite(self.est.est)):
             return "estimator not healthy"
-        return self._fault_facts()["prearm"]
+        failure = self._fault_facts()["prearm"]
+        if failure is None:
+            for check in self.extra_prearm_checks:
+                failure = check()
+                if failure is not None:
+                    break
+        return failure
 
     def _fault_facts(self) -> dict:
         """What the closed forms say about the fault in force at the ω0 target (r*, c†, zero

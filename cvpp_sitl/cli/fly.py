@@ -119,7 +119,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_log:
         from cvpp_sitl.logs.recorder import Recorder
 
+        from .run import check_new_log
+
         path = Path(args.log) if args.log else default_log_path("fly")
+        check_new_log(path)
         recorder = Recorder(path, {
             "command": "fly",
             "argv": sys.argv,
@@ -133,11 +136,16 @@ def run(args: argparse.Namespace) -> int:
             "control_hz": sim.control_hz,
         })
         try:
-            recorder.attach(Path(args.mission).name, Path(args.mission).read_bytes(),
+            mission_bytes = Path(args.mission).read_bytes()
+            recorder.attach(Path(args.mission).name, mission_bytes,
                             "application/json" if str(args.mission).endswith(".plan")
                             else "text/plain")
         except OSError:
-            pass
+            mission_bytes = b""
+        from cvpp_sitl.apps.flight import FLY_CONFIG, fly_config_metadata
+
+        recorder.add_metadata(FLY_CONFIG, fly_config_metadata(  # for replay --resimulate
+            mission_bytes.decode("utf-8", "replace"), vehicle=vehicle, sim=sim, options=options))
     try:
         result = fly(mission, vehicle=vehicle, sim=sim, options=options, recorder=recorder)
     finally:

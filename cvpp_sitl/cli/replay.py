@@ -18,7 +18,8 @@ def add_parser(subparsers) -> None:
         "with --resimulate, re-run the simulation from the recorded inputs and compare the state "
         "with the log byte for byte (exit 0 identical, 1 diverges, 2 bad input).",
     )
-    p.add_argument("log", metavar="LOG.mcap", help="flight log written by `cvpp-sitl run`")
+    p.add_argument("log", metavar="LOG.mcap",
+                   help="flight log written by `cvpp-sitl run` (or, with --resimulate, `fly`)")
     p.add_argument(
         "--link",
         action="append",
@@ -82,7 +83,12 @@ def replay(args) -> int:
                 if name not in topics:
                     topics.append(name)
         try:
-            result = rp.resimulate(args.log, topics=topics, out_path=args.out)
+            if rp.log_kind(args.log) == "fly":
+                from cvpp_sitl.apps.flight import resimulate_fly
+
+                result = resimulate_fly(args.log, topics=topics, out_path=args.out)
+            else:
+                result = rp.resimulate(args.log, topics=topics, out_path=args.out)
         except LogError as err:
             raise UsageError(str(err)) from None
         print(rp.format_json(result.to_dict()) if args.json else result.describe(), flush=True)
@@ -99,19 +105,20 @@ def _telemetry(args, rp, log_error) -> int:
     links = tuple(args.link) if args.link else DEFAULT_LINKS
     for url in links:
         parse_url(url)  # ValueError with a sentence for a bad URL
-    try:
-        messages = rp.outbound_messages(args.log, include_replies=args.all_links)
+    try:  # two streaming passes: the count and span first, then the frames as they go out
+        count, first_us, last_us = rp.outbound_summary(args.log, include_replies=args.all_links)
     except log_error as err:
         raise UsageError(str(err)) from None
+    messages = rp.iter_outbound(args.log, include_replies=args.all_links)
     player = rp.TelemetryReplay(messages, links, args.speedup, resequence=not args.keep_seq)
     try:
         player.open()
     except OSError as err:
         raise UsageError(str(err)) from None
-    span_s = (messages[-1].now_us - messages[0].now_us) * 1e-6
+    span_s = (last_us - first_us) * 1e-6
     if not args.json:
         print(
-            f"replaying {len(messages)} messages ({span_s:.1f} s simulated) of {args.log} at "
+            f"replaying {count} messages ({span_s:.1f} s simulated) of {args.log} at "
             f"{'full speed' if args.speedup == 0 else f'{args.speedup:g}x'} on "
             + ", ".join(player.bound_links()),
             flush=True,

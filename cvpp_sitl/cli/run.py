@@ -113,9 +113,7 @@ def build_runtime(args, transport=None):
     log_path = None if (args.log or "").lower() == "none" else (args.log or default_log_path())
     recorder = None
     if log_path is not None:
-        if args.log and Path(log_path).exists():
-            raise UsageError(f"--log {log_path} exists: flight logs are never overwritten; "
-                             "name a new file (or leave --log out for a new one under logs/)")
+        check_new_log(log_path)
         recorder = Recorder(log_path, metadata={
             "command": "run", "command_line": " ".join(argv), "seed": str(args.seed),
             "speedup": str(args.speedup), "links": ",".join(links), "home": str(home),
@@ -128,6 +126,17 @@ def build_runtime(args, transport=None):
         if isinstance(err, ValueError):  # a ParamError, or a mission the vehicle refuses
             raise UsageError(str(err)) from None
         raise
+
+
+def check_new_log(path) -> None:
+    """UsageError if ``path`` names an existing file or a folder: flight logs are never
+    overwritten (a device such as /dev/null is fine)."""
+    p = Path(path)
+    if p.is_dir():
+        raise UsageError(f"--log {p} is a directory; name a new file")
+    if p.is_file():
+        raise UsageError(f"--log {p} exists: flight logs are never overwritten; name a new "
+                         "file (or leave --log out for a new one under logs/)")
 
 
 def redacted_argv(argv) -> list[str]:

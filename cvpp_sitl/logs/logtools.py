@@ -66,7 +66,12 @@ class AttachmentInfo:
     media_type: str
     log_time_ns: int
     create_time_ns: int
-    data: bytes
+    data: bytes  # b"" when the reader was asked not to keep attachment data
+    size_bytes: int = -1  # the attachment's size (-1: len(data))
+
+    def __post_init__(self) -> None:
+        if self.size_bytes < 0:
+            object.__setattr__(self, "size_bytes", len(self.data))
 
 
 @dataclass
@@ -142,7 +147,17 @@ class _Body:
         return out
 
 
+#: The largest record (a chunk, an attachment) and the largest chunk once decompressed that the
+#: tools read [bytes]: the recorder's chunks are some tens of kilobytes, so anything near this
+#: is a crafted or damaged file, and reading it whole is what would cost memory.
+MAX_RECORD_BYTES = 64 << 20
+_READ_BLOCK = 1 << 20
+
+
 def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    if size > MAX_RECORD_BYTES:
+        raise ValueError(f"chunk of {size:,} bytes uncompressed is larger than the "
+                         f"{MAX_RECORD_BYTES >> 20} MiB these tools read")
     if compression == "":
         return data
     if compression == "zstd":
@@ -152,82 +167,183 @@ def _decompress(compression: str, data: bytes, size: int) -> bytes:
     if compression == "lz4":
         import lz4.frame
 
-        return lz4.frame.decompress(data)
+        with lz4.frame.LZ4FrameDecompressor() as d:  # never more than the header's size
+            out = d.decompress(data, max_length=size + 1)
+        return out
     raise ValueError(f"unsupported chunk compression {compression!r}")
 
 
-def _open_bytes(path: str | os.PathLike) -> bytes:
+def _open_file(path: str | os.PathLike):
+    """The log opened for reading, after the checks that make a one-line error."""
     p = Path(path)
     if not p.exists():
         raise LogError(f"{p}: no such file")
     if p.is_dir():
         raise LogError(f"{p} is a directory, not an MCAP file")
     try:
-        data = p.read_bytes()
+        f = p.open("rb")
     except OSError as exc:
         raise LogError(f"cannot read {p}: {exc.strerror or exc}") from None
-    if not data:
-        raise LogError(f"{p} is empty (the recorder wrote nothing)")
-    if len(data) < len(rec.MAGIC) and rec.MAGIC.startswith(data):
-        raise LogError(f"{p} is too short to hold any MCAP record ({len(data)} bytes)")
-    if not data.startswith(rec.MAGIC):
-        raise LogError(f"{p} is not an MCAP file (no MCAP magic at the start)")
-    return data
+    try:
+        head = f.read(len(rec.MAGIC))
+        if not head:
+            raise LogError(f"{p} is empty (the recorder wrote nothing)")
+        if len(head) < len(rec.MAGIC) and rec.MAGIC.startswith(head):
+            raise LogError(f"{p} is too short to hold any MCAP record ({len(head)} bytes)")
+        if head != rec.MAGIC:
+            raise LogError(f"{p} is not an MCAP file (no MCAP magic at the start)")
+    except BaseException:
+        f.close()
+        raise
+    return f
+
+
+class LogStream:
+    """One pass over a log in file order, reading at most one record at a time.
+
+    Iterating yields batches: the messages of one chunk (or one message outside chunks) as
+    ``(channel_id, log_time_ns, data)`` of the channels of ``topics`` (all if None). Meanwhile
+    :attr:`scan` fills in: schemas, channels, counts and time ranges of every channel,
+    metadata, attachments (their data only if ``attachment_data``), and at the end whether the
+    file is complete or what stopped the pass (a truncated or corrupt tail is no error).
+    ``on_record(opcode, body)`` sees every data-section record that is not a message (for
+    ``recover``). Memory is bounded by :data:`MAX_RECORD_BYTES`, whatever the file's size.
+    Raises :class:`LogError` for a missing, empty or non-MCAP file.
+    """
+
+    def __init__(self, path: str | os.PathLike, topics: Iterable[str] | None = None, *,
+                 attachment_data: bool = True, on_record=None) -> None:
+        self.path = Path(path)
+        self._want = None if topics is None else set(topics)
+        self._attachment_data = attachment_data
+        self._on_record = on_record
+        self._f = _open_file(path)
+        size = os.fstat(self._f.fileno()).st_size
+        self.scan = Scan(path=self.path, size=size, good_end=len(rec.MAGIC))
+        self._keep: dict[int, bool] = {}
+
+    def __iter__(self) -> Iterator[list[tuple[int, int, bytes]]]:
+        try:
+            yield from self._records()
+        finally:
+            self._f.close()
+
+    def messages(self) -> Iterator[tuple[int, int, bytes]]:
+        """The kept messages one by one (the batches flattened)."""
+        for batch in self:
+            yield from batch
+
+    def run(self) -> Scan:
+        """Read the whole file (keeping nothing but :attr:`scan`) and return :attr:`scan`."""
+        for _ in self:
+            pass
+        return self.scan
+
+    def _records(self) -> Iterator[list[tuple[int, int, bytes]]]:
+        out, f = self.scan, self._f
+        pos, size = len(rec.MAGIC), out.size
+        in_summary = False
+        while True:
+            head = f.read(9)
+            if len(head) < 9:
+                out.problem = (
+                    f"no footer: the file ends at byte {size} "
+                    "(the writer was killed or did not close the file)"
+                    if pos >= size
+                    else f"truncated record header at byte {pos}"
+                )
+                return
+            opcode, length = struct.unpack("<BQ", head)
+            end = pos + 9 + length
+            if end > size:
+                out.problem = f"truncated record (opcode {opcode}) at byte {pos}"
+                return
+            if length > MAX_RECORD_BYTES:
+                out.problem = (f"record (opcode {opcode}) of {length:,} bytes at byte {pos} is "
+                               f"larger than the {MAX_RECORD_BYTES >> 20} MiB these tools read")
+                return
+            if opcode == rec.OP_DATA_END:
+                in_summary = True
+                out.has_summary = True
+            if in_summary and opcode != rec.OP_FOOTER:
+                f.seek(length, os.SEEK_CUR)  # the summary repeats what the data section held
+                pos = end
+                continue
+            body = memoryview(f.read(length))
+            batch: list[tuple[int, int, bytes]] = []
+            try:
+                if opcode == rec.OP_FOOTER:
+                    if f.read(len(rec.MAGIC) + 1) == rec.MAGIC:
+                        out.complete = True
+                    else:
+                        out.problem = f"footer at byte {pos} is not followed by the closing magic"
+                    return
+                if opcode == rec.OP_CHUNK:
+                    inner = _chunk_records(body)
+                    out.chunk_count += 1
+                    for op, sub in inner:
+                        self._handle(op, sub, batch)
+                else:
+                    self._handle(opcode, body, batch)
+            except Exception as exc:  # struct.error, CRC mismatch, a decompressor's own errors
+                out.problem = f"corrupt record (opcode {opcode}) at byte {pos}: {exc}"
+                return
+            pos = end
+            out.good_end = pos
+            if batch:
+                yield batch
+
+    def _handle(self, opcode: int, body: memoryview, batch: list) -> None:
+        out = self.scan
+        if opcode == rec.OP_MESSAGE:
+            channel_id, _seq, log_time = struct.unpack_from("<HIQ", body, 0)
+            out.counts[channel_id] = out.counts.get(channel_id, 0) + 1
+            lo, hi = out.time_range_ns.get(channel_id, (log_time, log_time))
+            out.time_range_ns[channel_id] = (min(lo, log_time), max(hi, log_time))
+            if self._keep.get(channel_id, self._want is None):
+                batch.append((channel_id, log_time, bytes(body[22:])))
+            return
+        if self._on_record is not None:
+            self._on_record(opcode, body)
+        b = _Body(body)
+        if opcode == rec.OP_HEADER:
+            out.profile, out.library = b.s(), b.s()
+        elif opcode == rec.OP_SCHEMA:
+            sid = b.u("<H")
+            name, encoding = b.s(), b.s()
+            out.schemas[sid] = SchemaInfo(sid, name, encoding, b.blob("<I"))
+        elif opcode == rec.OP_CHANNEL:
+            cid, sid = b.u("<H"), b.u("<H")
+            topic, encoding = b.s(), b.s()
+            out.channels[cid] = ChannelInfo(cid, sid, topic, encoding, b.map_ss())
+            self._keep[cid] = self._want is None or topic in self._want
+        elif opcode == rec.OP_ATTACHMENT:
+            log_time, create_time = b.u("<Q"), b.u("<Q")
+            name, media_type = b.s(), b.s()
+            data = b.blob("<Q")
+            crc = b.u("<I")
+            if crc and zlib.crc32(body[: b.pos - 4]) != crc:
+                raise ValueError("attachment CRC mismatch")
+            out.attachments.append(AttachmentInfo(
+                name, media_type, log_time, create_time,
+                data if self._attachment_data else b"", len(data)))
+        elif opcode == rec.OP_METADATA:
+            name = b.s()
+            out.metadata.append((name, b.map_ss()))
 
 
 def scan(path: str | os.PathLike, topics: Iterable[str] | None = None) -> Scan:
     """Read ``path`` record by record. Keep message data of ``topics`` (all if None).
 
     Raises :class:`LogError` for a missing, empty or non-MCAP file. A truncated or corrupt tail
-    is not an error: the scan stops there and says so in ``problem``.
+    is not an error: the scan stops there and says so in ``problem``. The messages kept are in
+    memory (the caller chose the topics); :class:`LogStream` reads without keeping them.
     """
-    data = _open_bytes(path)
-    want = None if topics is None else set(topics)
-    out = Scan(path=Path(path), size=len(data), good_end=8)
-    view = memoryview(data)
-    keep: dict[int, bool] = {}
-    pos, size = 8, len(data)
-    in_summary = False
-    while True:
-        if pos + 9 > size:
-            out.problem = (
-                f"no footer: the file ends at byte {size} "
-                "(the writer was killed or did not close the file)"
-                if pos == size
-                else f"truncated record header at byte {pos}"
-            )
-            break
-        opcode, length = struct.unpack_from("<BQ", view, pos)
-        body_start, end = pos + 9, pos + 9 + length
-        if end > size:
-            out.problem = f"truncated record (opcode {opcode}) at byte {pos}"
-            break
-        body = view[body_start:end]
-        try:
-            if opcode == rec.OP_FOOTER:
-                if bytes(view[end:]) == rec.MAGIC:
-                    out.complete = True
-                else:
-                    out.problem = f"footer at byte {pos} is not followed by the closing magic"
-                break
-            if opcode == rec.OP_CHUNK:
-                inner = _chunk_records(body)
-                out.chunk_count += 1
-                for op, sub in inner:
-                    _handle(out, op, sub, want, keep, in_chunk=True)
-            else:
-                if opcode == rec.OP_DATA_END:
-                    in_summary = True
-                    out.has_summary = True
-                if not in_summary:
-                    _handle(out, opcode, body, want, keep, in_chunk=False)
-        except Exception as exc:  # struct.error, CRC mismatch, a decompressor's own error types
-            out.problem = f"corrupt record (opcode {opcode}) at byte {pos}: {exc}"
-            break
-        pos = end
-        if not in_summary:
-            out.good_end = pos
-    return out
+    stream = LogStream(path, topics)
+    messages = stream.scan.messages
+    for batch in stream:
+        messages.extend(batch)
+    return stream.scan
 
 
 def _chunk_records(body: memoryview) -> list[tuple[int, memoryview]]:
@@ -253,47 +369,6 @@ def _chunk_records(body: memoryview) -> list[tuple[int, memoryview]]:
         records.append((opcode, view[pos + 9 : end]))
         pos = end
     return records
-
-
-def _handle(
-    out: Scan,
-    opcode: int,
-    body: memoryview,
-    want: set[str] | None,
-    keep: dict[int, bool],
-    in_chunk: bool,
-) -> None:
-    if opcode == rec.OP_MESSAGE:
-        channel_id, _seq, log_time = struct.unpack_from("<HIQ", body, 0)
-        out.counts[channel_id] = out.counts.get(channel_id, 0) + 1
-        lo, hi = out.time_range_ns.get(channel_id, (log_time, log_time))
-        out.time_range_ns[channel_id] = (min(lo, log_time), max(hi, log_time))
-        if keep.get(channel_id, want is None):
-            out.messages.append((channel_id, log_time, bytes(body[22:])))
-        return
-    b = _Body(body)
-    if opcode == rec.OP_HEADER:
-        out.profile, out.library = b.s(), b.s()
-    elif opcode == rec.OP_SCHEMA:
-        sid = b.u("<H")
-        name, encoding = b.s(), b.s()
-        out.schemas[sid] = SchemaInfo(sid, name, encoding, b.blob("<I"))
-    elif opcode == rec.OP_CHANNEL:
-        cid, sid = b.u("<H"), b.u("<H")
-        topic, encoding = b.s(), b.s()
-        out.channels[cid] = ChannelInfo(cid, sid, topic, encoding, b.map_ss())
-        keep[cid] = want is None or topic in want
-    elif opcode == rec.OP_ATTACHMENT:
-        log_time, create_time = b.u("<Q"), b.u("<Q")
-        name, media_type = b.s(), b.s()
-        data = b.blob("<Q")
-        crc = b.u("<I")
-        if crc and zlib.crc32(body[: b.pos - 4]) != crc:
-            raise ValueError("attachment CRC mismatch")
-        out.attachments.append(AttachmentInfo(name, media_type, log_time, create_time, data))
-    elif opcode == rec.OP_METADATA:
-        name = b.s()
-        out.metadata.append((name, b.map_ss()))
 
 
 # --------------------------------------------------------------------------------------------
@@ -380,6 +455,10 @@ class Log:
             else:
                 self._decoders[cid] = None
 
+    def decoders_snapshot(self) -> dict[int, Any]:
+        """Channel id -> decoder ("json", a CDR decoder, or None), for streaming readers."""
+        return dict(self._decoders)
+
     def rows(self, channel_id: int) -> list[tuple[int, bytes]]:
         """``(log_time_ns, data)`` of one channel, in file order."""
         if self._by_channel is None:
@@ -450,12 +529,252 @@ _INFO_TOPICS = (
     "/mission/event",
     "/analysis/r_star",
 )
+_MAX_FAULTS_LISTED = 1000  # /fault messages kept for the summary (a crafted log may hold more)
+_RESERVOIR = 100_000  # samples kept for a median: exact up to this many (2.8 h of r* at 10 Hz)
+
+
+class _Reservoir:
+    """A uniform sample of at most ``size`` values (seeded), for a median in bounded memory."""
+
+    def __init__(self, size: int = _RESERVOIR, seed: int = 0) -> None:
+        self.size, self.n = size, 0
+        self.values = np.empty(size)
+        self._rng = np.random.default_rng(seed)
+
+    def add(self, x: np.ndarray) -> None:
+        for v in np.asarray(x, dtype=float).ravel():
+            if self.n < self.size:
+                self.values[self.n] = v
+            else:
+                j = int(self._rng.integers(0, self.n + 1))
+                if j < self.size:
+                    self.values[j] = v
+            self.n += 1
+
+    def median(self) -> float | None:
+        k = min(self.n, self.size)
+        return float(np.median(self.values[:k])) if k else None
+
+
+class _Columns:
+    """Decoder of one flat CDR channel into numpy columns, a batch at a time."""
+
+    def __init__(self, log_decoders: dict, cid: int | None) -> None:
+        dec = log_decoders.get(cid) if cid is not None else None
+        self.dec = dec if isinstance(dec, _CdrDecoder) else None
+
+    def __call__(self, rows: list[tuple[int, bytes]]) -> dict[str, np.ndarray] | None:
+        if self.dec is None or not rows:
+            return None
+        size = self.dec.dtype.itemsize
+        good = [(t, d[:size]) for t, d in rows if len(d) >= size]
+        if not good:
+            return None
+        table = np.frombuffer(b"".join(d for _, d in good), dtype=self.dec.dtype)
+        out = {"now_us": np.array([t // 1000 for t, _ in good], dtype=np.int64)}
+        for f in self.dec.fields:
+            out[f.name] = np.array(table[f.name])
+        return out
+
+
+class _Summary:
+    """``log info``'s figures, accumulated batch by batch (memory independent of the log)."""
+
+    def __init__(self) -> None:
+        self.faults: list[dict] = []
+        self.fault_count = 0
+        self.items_last: Any = None
+        self.uploads = 0
+        self.events: dict[str, int] = {}
+        self.last_event: tuple[int, Any] | None = None
+        # tracking: state position against the setpoint held (zero-order hold)
+        self.sp_last: tuple[int, np.ndarray] | None = None
+        self.pending: dict[str, np.ndarray] | None = None  # states at the latest time so far
+        self.trk_n, self.trk_sq, self.trk_xy, self.trk_z = 0, 0.0, 0.0, 0.0
+        self.trk_max, self.trk_final = 0.0, 0.0
+        # yaw rate with a stuck propeller
+        self.stuck_t0: int | None = None
+        self.stuck_t1 = 0
+        self.r_all = [0, 0.0]
+        self.r_settled = [0, 0.0]
+        self.r_star, self.r_meas = _Reservoir(seed=1), _Reservoir(seed=2)
+        self.has_rstar = False
+
+    def add(self, names: dict[int, str], decoders: dict, batch: list) -> None:
+        by_topic: dict[str, list[tuple[int, bytes]]] = {}
+        for cid, t, data in batch:
+            by_topic.setdefault(names.get(cid, ""), []).append((cid, t, data))
+        for topic in ("/fault", "/mission/items", "/mission/event"):
+            for cid, t, data in by_topic.get(topic, ()):
+                self._json(topic, t // 1000, _json_value(decoders, cid, data))
+        cid_of = {topic: rows[0][0] for topic, rows in by_topic.items()}
+        state = _Columns(decoders, cid_of.get("/plant/state"))(
+            [(t, d) for _, t, d in by_topic.get("/plant/state", ())])
+        sp = _Columns(decoders, cid_of.get("/setpoint"))(
+            [(t, d) for _, t, d in by_topic.get("/setpoint", ())])
+        rs = _Columns(decoders, cid_of.get("/analysis/r_star"))(
+            [(t, d) for _, t, d in by_topic.get("/analysis/r_star", ())])
+        if state is not None:
+            self._yaw(state)
+        self._track(state, sp)
+        if rs is not None and "r_star_rad_s" in rs and len(rs["now_us"]):
+            self.has_rstar = True
+            self.r_star.add(rs["r_star_rad_s"])
+            self.r_meas.add(rs.get("r_meas_rad_s", np.array([])))
+
+    def _json(self, topic: str, now_us: int, value: Any) -> None:
+        if topic == "/fault":
+            self.fault_count += 1
+            if len(self.faults) < _MAX_FAULTS_LISTED and isinstance(value, dict):
+                self.faults.append({"t_s": now_us * 1e-6, **value})
+        elif topic == "/mission/items":
+            self.uploads += 1
+            self.items_last = value
+        else:
+            name = str(value.get("event", "?")) if isinstance(value, dict) else "?"
+            self.events[name] = self.events.get(name, 0) + 1
+            self.last_event = (now_us, value)
+
+    def _yaw(self, st: dict[str, np.ndarray]) -> None:
+        if "stuck_prop" not in st or "rates_body_rad_s" not in st:
+            return
+        stuck = st["stuck_prop"] > 0
+        if not stuck.any():
+            return
+        t = st["now_us"][stuck]
+        r = st["rates_body_rad_s"][stuck][:, 2]
+        if self.stuck_t0 is None:
+            self.stuck_t0 = int(t[0])
+        self.stuck_t1 = int(t[-1])
+        settled = t >= self.stuck_t0 + 2_000_000  # ignore the first 2 s after the fault
+        self.r_all[0] += len(r)
+        self.r_all[1] += float(np.sum(r))
+        self.r_settled[0] += int(settled.sum())
+        self.r_settled[1] += float(np.sum(r[settled]))
+
+    def _track(self, st: dict | None, sp: dict | None) -> None:
+        """Zero-order hold of the setpoint at each state's time. States at the latest time
+        seen wait for the next batch, which may still hold a setpoint of that same time."""
+        if st is not None and "pos_enu_m" not in st:
+            st = None
+        if sp is not None and "pos_enu_m" not in sp:
+            sp = None
+        parts = [p for p in (self.pending, st) if p is not None and len(p["now_us"])]
+        if not parts and sp is None:
+            return
+        sp_t = [] if sp is None else [sp["now_us"]]
+        sp_p = [] if sp is None else [sp["pos_enu_m"]]
+        if self.sp_last is not None:
+            sp_t.insert(0, np.array([self.sp_last[0]]))
+            sp_p.insert(0, self.sp_last[1][None, :])
+        if sp_t:
+            t_src, p_src = np.concatenate(sp_t), np.concatenate(sp_p)
+            order = np.argsort(t_src, kind="stable")
+            t_src, p_src = t_src[order], p_src[order]
+            self.sp_last = (int(t_src[-1]), p_src[-1].copy())
+        if not parts:
+            return
+        t = np.concatenate([p["now_us"] for p in parts])
+        pos = np.concatenate([p["pos_enu_m"] for p in parts])
+        latest = max(int(t.max()), self.sp_last[0] if self.sp_last else int(t.max()))
+        hold = t >= latest
+        self.pending = {"now_us": t[hold], "pos_enu_m": pos[hold]} if hold.any() else None
+        t, pos = t[~hold], pos[~hold]
+        self._score(t, pos, t_src if sp_t else None, p_src if sp_t else None)
+
+    def _score(self, t, pos, t_src, p_src) -> None:
+        if t_src is None or not len(t):
+            return
+        ref, valid = _hold(t, t_src, p_src)
+        if not valid.any():
+            return
+        err = (pos - ref)[valid]
+        norm = np.linalg.norm(err, axis=1)
+        self.trk_n += int(valid.sum())
+        self.trk_sq += float(np.sum(norm**2))
+        self.trk_xy += float(np.sum(np.sum(err[:, :2] ** 2, axis=1)))
+        self.trk_z += float(np.sum(err[:, 2] ** 2))
+        self.trk_max = max(self.trk_max, float(norm.max()))
+        self.trk_final = float(norm[-1])
+
+    def finish(self) -> None:
+        if self.pending is not None and self.sp_last is not None:
+            t_src = np.array([self.sp_last[0]])
+            self._score(self.pending["now_us"], self.pending["pos_enu_m"], t_src,
+                        self.sp_last[1][None, :])
+        self.pending = None
+
+    def tracking(self) -> dict[str, Any] | None:
+        if not self.trk_n:
+            return None
+        n = self.trk_n
+        return {
+            "samples": n,
+            "rmse_m": math.sqrt(self.trk_sq / n),
+            "rmse_xy_m": math.sqrt(self.trk_xy / n),
+            "rmse_z_m": math.sqrt(self.trk_z / n),
+            "max_error_m": self.trk_max,
+            "final_error_m": self.trk_final,
+        }
+
+    def yaw_rate(self) -> dict[str, Any] | None:
+        out: dict[str, Any] = {}
+        if self.stuck_t0 is not None:
+            n, total = self.r_settled if self.r_settled[0] else self.r_all
+            out["fault_active_s"] = (self.stuck_t1 - self.stuck_t0) * 1e-6
+            out["r_meas_mean_rad_s"] = total / n
+        if self.has_rstar:
+            out["r_star_rad_s"] = self.r_star.median()
+            out["r_meas_median_rad_s"] = self.r_meas.median()
+        return out or None
+
+    def mission(self) -> dict[str, Any] | None:
+        if not self.uploads and not self.events:
+            return None
+        last = self.items_last
+        items = last.get("items", []) if isinstance(last, dict) else []
+        return {
+            "item_count": len(items) if isinstance(items, list) else 0,
+            "uploads": self.uploads,
+            "events": dict(self.events),
+            "last_event": (
+                {"t_s": self.last_event[0] * 1e-6, **self.last_event[1]}
+                if self.last_event and isinstance(self.last_event[1], dict)
+                else None
+            ),
+        }
+
+
+def _json_value(decoders: dict, cid: int, data: bytes) -> Any:
+    """A JSON message's value, or None if it does not parse (a crafted log)."""
+    if decoders.get(cid) != "json":
+        return None
+    try:
+        return json.loads(data)
+    except (ValueError, RecursionError):
+        return None
+
+
+def _decoders(s: Scan) -> dict[int, Any]:
+    return Log(s).decoders_snapshot()
 
 
 def summarize(path: str | os.PathLike) -> dict[str, Any]:
-    """What ``log info`` prints, as a dict with unit-suffixed keys."""
-    log = open_log(path, _INFO_TOPICS)
-    s = log.scan
+    """What ``log info`` prints, as a dict with unit-suffixed keys.
+
+    One streaming pass (:class:`LogStream`): memory does not grow with the log's size.
+    """
+    stream = LogStream(path, _INFO_TOPICS, attachment_data=False)
+    s = stream.scan
+    acc = _Summary()
+    decoders: dict[int, Any] = {}
+    names: dict[int, str] = {}
+    for batch in stream:
+        if len(decoders) != len(s.channels):
+            decoders = _decoders(s)
+            names = {cid: ch.topic for cid, ch in s.channels.items()}
+        acc.add(names, decoders, batch)
+    acc.finish()
     times = [t for lo_hi in s.time_range_ns.values() for t in lo_hi]
     start_ns, end_ns = (min(times), max(times)) if times else (0, 0)
     topics = {}
@@ -485,37 +804,17 @@ def summarize(path: str | os.PathLike) -> dict[str, Any]:
         "chunk_count": s.chunk_count,
         "topics": topics,
         "attachments": [
-            {"name": a.name, "media_type": a.media_type, "size_bytes": len(a.data)}
+            {"name": a.name, "media_type": a.media_type, "size_bytes": a.size_bytes}
             for a in s.attachments
         ],
-        "faults": [{"t_s": t * 1e-6, **v} for t, v in log.json_messages("/fault")],
-        "mission": _mission_summary(log),
-        "tracking": _tracking(log),
-        "yaw_rate": _yaw_rate(log),
+        "faults": acc.faults,
+        "mission": acc.mission(),
+        "tracking": acc.tracking(),
+        "yaw_rate": acc.yaw_rate(),
     }
+    if acc.fault_count > len(acc.faults):
+        out["faults_not_listed"] = acc.fault_count - len(acc.faults)
     return out
-
-
-def _mission_summary(log: Log) -> dict[str, Any] | None:
-    items = log.json_messages("/mission/items")
-    events = log.json_messages("/mission/event")
-    if not items and not events:
-        return None
-    counts: dict[str, int] = {}
-    for _, e in events:
-        name = str(e.get("event", "?")) if isinstance(e, dict) else "?"
-        counts[name] = counts.get(name, 0) + 1
-    last_items = items[-1][1].get("items", []) if items and isinstance(items[-1][1], dict) else []
-    return {
-        "item_count": len(last_items),
-        "uploads": len(items),
-        "events": counts,
-        "last_event": (
-            {"t_s": events[-1][0] * 1e-6, **events[-1][1]}
-            if events and isinstance(events[-1][1], dict)
-            else None
-        ),
-    }
 
 
 def _hold(t_query: np.ndarray, t_src: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, Any]:
@@ -523,46 +822,6 @@ def _hold(t_query: np.ndarray, t_src: np.ndarray, values: np.ndarray) -> tuple[n
     idx = np.searchsorted(t_src, t_query, side="right") - 1
     valid = idx >= 0
     return values[np.clip(idx, 0, None)], valid
-
-
-def _tracking(log: Log) -> dict[str, Any] | None:
-    state, sp = log.arrays("/plant/state"), log.arrays("/setpoint")
-    if not state or not sp or len(sp["now_us"]) == 0 or "pos_enu_m" not in state:
-        return None
-    if "pos_enu_m" not in sp:
-        return None
-    ref, valid = _hold(state["now_us"], sp["now_us"], sp["pos_enu_m"])
-    if not valid.any():
-        return None
-    err = (state["pos_enu_m"] - ref)[valid]
-    norm = np.linalg.norm(err, axis=1)
-    return {
-        "samples": int(valid.sum()),
-        "rmse_m": float(np.sqrt(np.mean(norm**2))),
-        "rmse_xy_m": float(np.sqrt(np.mean(np.sum(err[:, :2] ** 2, axis=1)))),
-        "rmse_z_m": float(np.sqrt(np.mean(err[:, 2] ** 2))),
-        "max_error_m": float(norm.max()),
-        "final_error_m": float(norm[-1]),
-    }
-
-
-def _yaw_rate(log: Log) -> dict[str, Any] | None:
-    state = log.arrays("/plant/state")
-    rstar = log.arrays("/analysis/r_star")
-    out: dict[str, Any] = {}
-    if state and "stuck_prop" in state and "rates_body_rad_s" in state:
-        stuck = state["stuck_prop"] > 0
-        if stuck.any():
-            t = state["now_us"][stuck]
-            settled = t >= t[0] + 2_000_000  # ignore the first 2 s after the fault
-            r = state["rates_body_rad_s"][stuck][:, 2]
-            window = r[settled] if settled.any() else r
-            out["fault_active_s"] = float((t[-1] - t[0]) * 1e-6)
-            out["r_meas_mean_rad_s"] = float(np.mean(window))
-    if rstar and len(rstar["now_us"]):
-        out["r_star_rad_s"] = float(np.median(rstar["r_star_rad_s"]))
-        out["r_meas_median_rad_s"] = float(np.median(rstar["r_meas_rad_s"]))
-    return out or None
 
 
 def format_info(info: dict[str, Any]) -> str:
@@ -633,49 +892,118 @@ def _csv_name(topic: str) -> str:
     return "".join(c if c.isalnum() or c in "_-." else "_" for c in name) + ".csv"
 
 
+_MAX_EXPORT_CHANNELS = 512  # CSV files open at once
+_MAX_JSON_KEYS = 1000  # columns of one JSON topic's CSV
+
+
 def export_csv(path: str | os.PathLike, out_dir: str | os.PathLike) -> list[Path]:
     """Write one CSV per topic into ``out_dir`` (created). Columns: ``now_us``, ``t_s``, then
-    the flattened fields (CDR) or the top-level keys (JSON, nested values as JSON text)."""
-    log = open_log(path)
+    the flattened fields (CDR) or the top-level keys (JSON, nested values as JSON text).
+
+    Two streaming passes (the JSON columns first, then the rows), so memory does not grow with
+    the log's size. LogError for a log with more than 512 channels or a JSON topic with more
+    than 1000 keys (a crafted file).
+    """
+    first = LogStream(path, attachment_data=False)
+    decoders: dict[int, Any] = {}
+    keys: dict[int, dict[str, None]] = {}
+    for batch in first:
+        if len(decoders) != len(first.scan.channels):
+            decoders = _decoders(first.scan)
+        for cid, _t, data in batch:
+            if decoders.get(cid) != "json":
+                continue
+            value = _json_value(decoders, cid, data)
+            if isinstance(value, dict):
+                known = keys.setdefault(cid, {})
+                known.update(dict.fromkeys(value))
+                if len(known) > _MAX_JSON_KEYS:
+                    raise LogError(f"{path}: topic {first.scan.channels[cid].topic} has more "
+                                   f"than {_MAX_JSON_KEYS} different keys; not exported")
+    channels = first.scan.channels
+    if len(channels) > _MAX_EXPORT_CHANNELS:
+        raise LogError(f"{path} has {len(channels)} channels, more than the "
+                       f"{_MAX_EXPORT_CHANNELS} exported at once")
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise LogError(f"cannot create {out}: {exc.strerror or exc}") from None
-    written = []
-    for cid, ch in log.scan.channels.items():
-        rows = log.rows(cid)
+    names: dict[int, Path] = {}
+    for cid, ch in channels.items():
         target = out / _csv_name(ch.topic)
-        arrays = log.arrays(ch.topic)
-        try:
-            with target.open("w", newline="") as f:
-                w = csv.writer(f)
-                if arrays is not None:
-                    _write_cdr_csv(w, arrays)
+        while target in names.values():  # two channels of the same topic name
+            target = target.with_name(target.stem + f"_{cid}.csv")
+        names[cid] = target
+    files: dict[int, Any] = {}
+    writers: dict[int, Any] = {}
+    try:
+        for cid, target in names.items():
+            try:
+                files[cid] = target.open("w", newline="")
+            except OSError as exc:
+                raise LogError(f"cannot write {target}: {exc.strerror or exc}") from None
+            writers[cid] = csv.writer(files[cid])
+            dec = decoders.get(cid)
+            if isinstance(dec, _CdrDecoder):
+                writers[cid].writerow(["now_us", "t_s", *_cdr_header(dec)])
+            else:
+                ks = keys.get(cid)
+                writers[cid].writerow(["now_us", "t_s", *ks] if ks else ["now_us", "t_s", "data"])
+        second = LogStream(path, attachment_data=False)
+        for batch in second:
+            rows: dict[int, list[tuple[int, bytes]]] = {}
+            for cid, t, data in batch:
+                rows.setdefault(cid, []).append((t, data))
+            for cid, chunk_rows in rows.items():
+                w = writers.get(cid)
+                if w is None:
+                    continue
+                dec = decoders.get(cid)
+                if isinstance(dec, _CdrDecoder):
+                    _write_cdr_rows(w, _Columns(decoders, cid)(chunk_rows))
                 else:
-                    _write_json_csv(w, log, cid, rows)
-        except OSError as exc:
-            raise LogError(f"cannot write {target}: {exc.strerror or exc}") from None
-        written.append(target)
-    return written
+                    _write_json_rows(w, decoders, cid, chunk_rows, keys.get(cid))
+    except OSError as exc:
+        raise LogError(f"cannot write into {out}: {exc.strerror or exc}") from None
+    finally:
+        for f in files.values():
+            f.close()
+    return list(names.values())
 
 
-def _write_cdr_csv(w: Any, arrays: dict[str, np.ndarray]) -> None:
+def _cdr_header(dec: _CdrDecoder) -> list[str]:
+    header = []
+    for f in dec.fields:
+        header.extend([f.name] if f.count == 1 else [f"{f.name}[{i}]" for i in range(f.count)])
+    return header
+
+
+def _write_cdr_rows(w: Any, arrays: dict[str, np.ndarray] | None) -> None:
+    if arrays is None:
+        return
     names = [k for k in arrays if k != "now_us"]
-    header = ["now_us", "t_s"]
     cols = [arrays["now_us"], arrays["now_us"] * 1e-6]
     for name in names:
         a = arrays[name]
         if a.ndim == 1:
-            header.append(name)
             cols.append(a)
         else:
-            for i in range(a.shape[1]):
-                header.append(f"{name}[{i}]")
-                cols.append(a[:, i])
-    w.writerow(header)
+            cols.extend(a[:, i] for i in range(a.shape[1]))
     for row in zip(*cols, strict=True):
         w.writerow([_cell(v) for v in row])
+
+
+def _write_json_rows(w: Any, decoders: dict, cid: int, rows: list[tuple[int, bytes]],
+                     keys: dict[str, None] | None) -> None:
+    for t, d in rows:
+        now_us = t // 1000
+        v = _json_value(decoders, cid, d) if decoders.get(cid) == "json" else d
+        if keys and isinstance(v, dict):
+            cells = [_json_cell(v.get(k, "")) for k in keys]
+        else:
+            cells = [_json_cell(v)]
+        w.writerow([now_us, repr(now_us * 1e-6), *cells])
 
 
 def _cell(v: Any) -> Any:
@@ -688,21 +1016,6 @@ def _cell(v: Any) -> Any:
     return v
 
 
-def _write_json_csv(w: Any, log: Log, cid: int, rows: list[tuple[int, bytes]]) -> None:
-    values = [(t // 1000, log.decode(cid, d)) for t, d in rows]
-    keys: dict[str, None] = {}
-    for _, v in values:
-        if isinstance(v, dict):
-            keys.update(dict.fromkeys(v))
-    w.writerow(["now_us", "t_s", *keys] if keys else ["now_us", "t_s", "data"])
-    for now_us, v in values:
-        if keys and isinstance(v, dict):
-            cells = [_json_cell(v.get(k, "")) for k in keys]
-        else:
-            cells = [_json_cell(v)]
-        w.writerow([now_us, repr(now_us * 1e-6), *cells])
-
-
 def _json_cell(v: Any) -> Any:
     if isinstance(v, (dict, list)):
         return json.dumps(v, separators=(",", ":"))
@@ -711,24 +1024,61 @@ def _json_cell(v: Any) -> Any:
     return v
 
 
+_PLOT_TOPICS = ("/plant/state", "/setpoint", "/controller/output", "/analysis/r_star")
+MAX_PLOT_POINTS = 20_000  # samples kept per topic for a plot (a 1 kHz state: 20 s undecimated)
+
+
+def plot_series(path: str | os.PathLike, max_points: int = MAX_PLOT_POINTS):
+    """(columns per plotted topic, at most ``max_points`` evenly strided samples each; the
+    /fault messages (at most 1000); whether the file is complete). Two streaming passes: the
+    counts, then every k-th sample, so memory does not grow with the log's size."""
+    counts = LogStream(path, [], attachment_data=False).run()
+    stride = {}
+    for cid, ch in counts.channels.items():
+        if ch.topic in _PLOT_TOPICS:
+            stride[ch.topic] = max(1, -(-counts.counts.get(cid, 0) // max_points))
+    stream = LogStream(path, [*_PLOT_TOPICS, "/fault"], attachment_data=False)
+    kept: dict[str, list[tuple[int, bytes]]] = {t: [] for t in _PLOT_TOPICS}
+    seen: dict[str, int] = dict.fromkeys(_PLOT_TOPICS, 0)
+    faults: list[tuple[int, Any]] = []
+    decoders: dict[int, Any] = {}
+    for batch in stream:
+        if len(decoders) != len(stream.scan.channels):
+            decoders = _decoders(stream.scan)
+        names = {cid: ch.topic for cid, ch in stream.scan.channels.items()}
+        for cid, t, data in batch:
+            topic = names.get(cid)
+            if topic == "/fault":
+                if len(faults) < _MAX_FAULTS_LISTED:
+                    faults.append((t // 1000, _json_value(decoders, cid, data)))
+                continue
+            if topic in kept:
+                if seen[topic] % stride.get(topic, 1) == 0:
+                    kept[topic].append((t, data))
+                seen[topic] += 1
+    cids = {ch.topic: cid for cid, ch in stream.scan.channels.items()}
+    series = {}
+    for topic, rows in kept.items():
+        cols = _Columns(decoders, cids.get(topic))(rows)
+        if cols is not None:
+            series[topic] = cols
+    return series, faults, stream.scan.complete
+
+
 def plot_log(path: str | os.PathLike, out_png: str | os.PathLike) -> Path:
     """Draw tracking, attitude, yaw rate vs r*, pitch commands vs actual and omega0 into one
-    PNG (matplotlib Agg). Panels without data say so."""
+    PNG (matplotlib Agg), from at most :data:`MAX_PLOT_POINTS` samples per topic (a long log is
+    strided evenly). Panels without data say so."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    log = open_log(
-        path, ["/plant/state", "/setpoint", "/controller/output", "/analysis/r_star", "/fault"]
-    )
-    st = log.arrays("/plant/state")
-    sp = log.arrays("/setpoint")
-    co = log.arrays("/controller/output")
-    rs = log.arrays("/analysis/r_star")
-    faults = log.json_messages("/fault")
+    series, faults, complete = plot_series(path)
+    st, sp = series.get("/plant/state"), series.get("/setpoint")
+    co, rs = series.get("/controller/output"), series.get("/analysis/r_star")
     fig, axes = plt.subplots(3, 2, figsize=(13, 11), constrained_layout=True)
-    fig.suptitle(f"{Path(path).name}" + ("" if log.scan.complete else " (incomplete file)"))
+    fig.suptitle(f"{Path(path).name}" + ("" if complete else " (incomplete file)"))
 
     def t(a: dict[str, np.ndarray]) -> np.ndarray:
         return a["now_us"] * 1e-6
@@ -872,24 +1222,33 @@ def recover(
 ) -> RecoverResult:
     """Rewrite everything readable in ``path`` into a complete, indexed MCAP file.
 
-    Schemas, channels (same ids), messages, attachments and metadata are copied; a metadata
-    record ``cvpp_sitl_recovery`` says what was dropped. A complete input is left alone
-    (``written=False``). Raises :class:`LogError` for unreadable input or output.
+    Schemas, channels (same ids), messages, attachments and metadata are copied in file order;
+    a metadata record ``cvpp_sitl_recovery`` says what was dropped. A complete input is left
+    alone (``written=False``). Two streaming passes (is it complete? then the copy), so memory
+    does not grow with the log's size. Raises :class:`LogError` for unreadable input, an
+    existing output (never overwritten) or an unwritable one.
     """
-    s = scan(path)
+    s = LogStream(path, [], attachment_data=False).run()
     if s.complete:
         return RecoverResult(None, False, sum(s.counts.values()), _end_us(s), 0, None)
     out = Path(out_path) if out_path is not None else default_recovered_path(path)
     if out.resolve() == Path(path).resolve():
         raise LogError("recover writes a new file: choose an --out other than the input")
+    if out.exists():
+        raise LogError(f"{out} exists: recover never overwrites a file; choose another --out")
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         f = rec.McapFile(out, compression="zstd")  # offline: the smaller file wins
-        _copy(s, f, chunk_interval_us)
-        f.finish()
     except OSError as exc:
         raise LogError(f"cannot write {out}: {exc.strerror or exc}") from None
-    return RecoverResult(out, True, len(s.messages), _end_us(s), s.size - s.good_end, s.problem)
+    try:
+        copied, source = _copy(path, f, chunk_interval_us)
+        f.finish()
+    except OSError as exc:
+        f.close_fd()
+        raise LogError(f"cannot write {out}: {exc.strerror or exc}") from None
+    return RecoverResult(out, True, copied, _end_us(source), source.size - source.good_end,
+                         source.problem)
 
 
 def _end_us(s: Scan) -> int:
@@ -897,15 +1256,45 @@ def _end_us(s: Scan) -> int:
     return max(ends) // 1000 if ends else 0
 
 
-def _copy(s: Scan, f: rec.McapFile, chunk_interval_us: int) -> None:
-    for sc in s.schemas.values():
-        f.add_schema(sc.id, sc.name, sc.encoding, sc.data)
-    for ch in s.channels.values():
-        f.add_channel(ch.id, ch.schema_id, ch.topic, ch.message_encoding, ch.metadata)
-    for name, data in s.metadata:
-        f.add_metadata(name, data)
-    for a in s.attachments:
-        f.add_attachment(a.name, a.media_type, a.data, a.log_time_ns, a.create_time_ns)
+def _copy(path: str | os.PathLike, f: rec.McapFile, chunk_interval_us: int) -> tuple[int, Scan]:
+    """Stream every readable record of ``path`` into ``f``; (messages copied, the scan)."""
+
+    def on_record(opcode: int, body: memoryview) -> None:
+        b = _Body(body)
+        if opcode == rec.OP_SCHEMA:
+            sid = b.u("<H")
+            name, encoding = b.s(), b.s()
+            f.add_schema(sid, name, encoding, b.blob("<I"))
+        elif opcode == rec.OP_CHANNEL:
+            cid, sid = b.u("<H"), b.u("<H")
+            topic, encoding = b.s(), b.s()
+            f.add_channel(cid, sid, topic, encoding, b.map_ss())
+        elif opcode == rec.OP_METADATA:
+            name = b.s()
+            f.add_metadata(name, b.map_ss())
+        elif opcode == rec.OP_ATTACHMENT:
+            log_time, create_time = b.u("<Q"), b.u("<Q")
+            name, media_type = b.s(), b.s()
+            data = b.blob("<Q")
+            crc = b.u("<I")
+            if crc and zlib.crc32(body[: b.pos - 4]) != crc:
+                return  # the reader stops at it (attachment CRC mismatch): not copied
+            f.add_attachment(name, media_type, data, log_time, create_time)
+
+    stream = LogStream(path, attachment_data=False, on_record=on_record)
+    copied = 0
+    next_flush_ns = -math.inf
+    interval_ns = chunk_interval_us * 1000
+    for batch in stream:
+        for cid, t, data in batch:
+            if cid not in f.entries:  # a message whose channel record was lost
+                continue
+            f.add_message(cid, t, data)
+            copied += 1
+            if t >= next_flush_ns:
+                f.flush_chunk()
+                next_flush_ns = t + interval_ns
+    s = stream.scan
     f.add_metadata(
         "cvpp_sitl_recovery",
         {
@@ -915,12 +1304,4 @@ def _copy(s: Scan, f: rec.McapFile, chunk_interval_us: int) -> None:
             "reason": s.problem or "",
         },
     )
-    next_flush_ns = -math.inf
-    interval_ns = chunk_interval_us * 1000
-    for cid, t, data in s.messages:
-        if cid not in f.entries:  # a message whose channel record was lost: cannot describe it
-            continue
-        f.add_message(cid, t, data)
-        if t >= next_flush_ns:
-            f.flush_chunk()
-            next_flush_ns = t + interval_ns
+    return copied, s

@@ -598,6 +598,13 @@ class McapFile:
     Messages are appended to :attr:`buf` (the current chunk's records), and each message's
     ``(log_time_ns, offset)`` to its channel's list in :attr:`entries`; :meth:`flush_chunk`
     writes the chunk and clears both *in place* (so callers may keep references to them).
+
+    The file is created, never truncated: an existing regular file at ``path`` is a
+    ``FileExistsError`` (an OSError), so a flight log is never overwritten (a device or a pipe
+    such as ``/dev/null`` is written to). Memory stays flat however long the run:
+    the chunk index records, which the summary needs at the end (one per 100 ms of simulated
+    time, 0.6 MB per simulated minute once kept in memory), go to an anonymous temporary file
+    beside the log as they are made, and :meth:`finish` streams them into the summary.
     """
 
     def __init__(self, path: str | os.PathLike, compression: str = "lz4") -> None:
@@ -612,14 +619,20 @@ class McapFile:
         self._crc = 0
         self._schemas: dict[int, bytes] = {}
         self._channels: dict[int, bytes] = {}
-        self._chunks: list[_ChunkIndex] = []
+        self._chunk_count = 0
+        self._chunk_index_spill = None  # anonymous temporary file of chunk index records
         self._attachment_index: list[bytes] = []
         self._metadata_index: list[bytes] = []
         self._counts: dict[int, int] = {}
         self._start_ns: int | None = None
         self._end_ns = 0
         self._n_attachments = self._n_metadata = 0
-        flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC
+        self._dir = os.path.dirname(os.path.abspath(os.fspath(path)))
+        # never truncate an existing file; a device or a pipe (/dev/null, a FIFO) is written
+        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL
+        if os.path.exists(path) and not os.path.isfile(path):
+            flags = os.O_WRONLY
+            self._dir = tempfile.gettempdir()
         self._fd: int | None = os.open(os.fspath(path), flags, 0o644)
         self._pending += MAGIC
         self._pending += _record(OP_HEADER, _s("") + _s(f"cvpp-sitl/{__version__}"))
@@ -747,7 +760,7 @@ class McapFile:
             parts.append(rec)
             self._counts[ch] += n
             entries.clear()
-        self._chunks.append(
+        self._spill_chunk_index(
             _ChunkIndex(
                 start_ns,
                 end_ns,
@@ -758,38 +771,57 @@ class McapFile:
                 name,
                 len(packed),
                 len(data),
-            )
+            ).record()
         )
         self._start_ns = start_ns if self._start_ns is None else min(self._start_ns, start_ns)
         self._end_ns = max(self._end_ns, end_ns)
         return b"".join(parts)
 
+    def _spill_chunk_index(self, record: bytes) -> None:
+        if self._chunk_index_spill is None:
+            self._chunk_index_spill = tempfile.TemporaryFile(dir=self._dir,
+                                                             prefix=".mcap-chunk-index-")
+        self._chunk_index_spill.write(record)
+        self._chunk_count += 1
+
+    def _chunk_index_blocks(self, size: int = 1 << 20):
+        """The spilled chunk index records, in blocks of at most ``size`` bytes."""
+        f = self._chunk_index_spill
+        if f is None:
+            return
+        f.flush()
+        f.seek(0)
+        while block := f.read(size):
+            yield block
+
     def finish(self) -> None:
-        """Write the last chunk, the summary section and the footer; close the file."""
+        """Write the last chunk, the summary section and the footer; close the file. The
+        summary is streamed (memory independent of the number of chunks)."""
         self.flush_chunk()
         self._write(_record(OP_DATA_END, _U32.pack(self._crc)))
         summary_start = self._pos
-        groups: list[tuple[int, list[bytes]]] = [
+        summary_crc = 0
+        groups = [
             (OP_SCHEMA, list(self._schemas.values())),
             (OP_CHANNEL, list(self._channels.values())),
             (OP_STATISTICS, [self._statistics()]),
-            (OP_CHUNK_INDEX, [c.record() for c in self._chunks]),
+            (OP_CHUNK_INDEX, self._chunk_index_blocks()),
             (OP_ATTACHMENT_INDEX, self._attachment_index),
             (OP_METADATA_INDEX, self._metadata_index),
         ]
-        summary, offsets = bytearray(), bytearray()
-        for opcode, records in groups:
-            if not records:
-                continue
-            start = summary_start + len(summary)
-            block = b"".join(records)
-            summary += block
-            offsets += _record(OP_SUMMARY_OFFSET, struct.pack("<BQQ", opcode, start, len(block)))
-        offsets_start = summary_start + len(summary)
-        summary += offsets
+        offsets = bytearray()
+        for opcode, blocks in groups:
+            start = self._pos
+            for block in blocks:
+                self._write(block)
+                summary_crc = zlib.crc32(block, summary_crc)
+            if self._pos > start:
+                offsets += _record(OP_SUMMARY_OFFSET,
+                                   struct.pack("<BQQ", opcode, start, self._pos - start))
+        offsets_start = self._pos
         footer_head = struct.pack("<BQQQ", OP_FOOTER, 20, summary_start, offsets_start)
-        summary_crc = zlib.crc32(footer_head, zlib.crc32(summary))
-        self._write(bytes(summary) + footer_head + _U32.pack(summary_crc) + MAGIC)
+        summary_crc = zlib.crc32(footer_head, zlib.crc32(offsets, summary_crc))
+        self._write(bytes(offsets) + footer_head + _U32.pack(summary_crc) + MAGIC)
         self.close_fd()
 
     def _statistics(self) -> bytes:
@@ -803,7 +835,7 @@ class McapFile:
                 len(self._channels),
                 self._n_attachments,
                 self._n_metadata,
-                len(self._chunks),
+                self._chunk_count,
                 self._start_ns or 0,
                 self._end_ns,
             )
@@ -812,6 +844,12 @@ class McapFile:
         )
 
     def close_fd(self) -> None:
+        if self._chunk_index_spill is not None:
+            spill, self._chunk_index_spill = self._chunk_index_spill, None
+            try:
+                spill.close()
+            except OSError:
+                pass
         if self._fd is not None:
             fd, self._fd = self._fd, None
             try:

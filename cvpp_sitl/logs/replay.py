@@ -40,6 +40,7 @@ user's file.
 from __future__ import annotations
 
 import base64
+import itertools
 import json
 import math
 import select
@@ -47,7 +48,7 @@ import signal
 import struct
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -63,6 +64,8 @@ from . import logtools as lt
 
 __all__ = [
     "ReplayMessage",
+    "iter_outbound",
+    "outbound_summary",
     "outbound_messages",
     "with_sequence",
     "ReplayStats",
@@ -75,6 +78,9 @@ __all__ = [
     "resimulate",
     "format_json",
     "STATE_TOPICS",
+    "log_kind",
+    "meta_record",
+    "end_of_topic",
 ]
 
 #: Topics computed from simulated time and the recorded inputs only (no wall clock): what a
@@ -112,16 +118,20 @@ class ReplayMessage:
     raw: bytes
 
 
-def outbound_messages(path: str | Path, include_replies: bool = False) -> list[ReplayMessage]:
-    """The ``/mavlink/out`` frames of a log, in order.
+def iter_outbound(path: str | Path, include_replies: bool = False) -> Iterator[ReplayMessage]:
+    """The ``/mavlink/out`` frames of a log, in order, read as they are needed (streaming:
+    memory independent of the log's size).
 
     ``include_replies`` False keeps the frames sent to every link (``link == "all"``); True keeps
-    the replies to single clients too. Raises :class:`cvpp_sitl.logs.logtools.LogError` if the file
-    is not a flight log or holds no outbound MAVLink.
+    the replies to single clients too. Unreadable entries of a damaged log are skipped. Raises
+    :class:`cvpp_sitl.logs.logtools.LogError` if the file is not an MCAP file.
     """
-    log = lt.open_log(path, ["/mavlink/out"])
-    out: list[ReplayMessage] = []
-    for now_us, value in log.json_messages("/mavlink/out"):
+    stream = lt.LogStream(path, ["/mavlink/out"], attachment_data=False)
+    for _cid, t, data in stream.messages():
+        try:
+            value = json.loads(data)
+        except (ValueError, RecursionError):
+            continue
         if not isinstance(value, dict) or "raw" not in value:
             continue
         link = str(value.get("link", "all"))
@@ -129,9 +139,29 @@ def outbound_messages(path: str | Path, include_replies: bool = False) -> list[R
             continue
         try:
             raw = base64.b64decode(value["raw"], validate=True)
+            msg_id = int(value.get("msg_id", -1))
         except (ValueError, TypeError):
             continue
-        out.append(ReplayMessage(now_us, link, int(value.get("msg_id", -1)), raw))
+        yield ReplayMessage(t // 1000, link, msg_id, raw)
+
+
+def outbound_summary(path: str | Path, include_replies: bool = False) -> tuple[int, int, int]:
+    """(frames, first and last simulated time [us]) of :func:`iter_outbound`, in one streaming
+    pass; LogError if there is nothing to replay."""
+    n, first, last = 0, 0, 0
+    for m in iter_outbound(path, include_replies):
+        if n == 0:
+            first = m.now_us
+        last = m.now_us
+        n += 1
+    if not n:
+        raise lt.LogError(f"{path} holds no outbound MAVLink (/mavlink/out) to replay")
+    return n, first, last
+
+
+def outbound_messages(path: str | Path, include_replies: bool = False) -> list[ReplayMessage]:
+    """:func:`iter_outbound` as a list (in memory); LogError if it is empty."""
+    out = list(iter_outbound(path, include_replies))
     if not out:
         raise lt.LogError(f"{path} holds no outbound MAVLink (/mavlink/out) to replay")
     return out
@@ -205,7 +235,7 @@ class TelemetryReplay:
 
     def __init__(
         self,
-        messages: Sequence[ReplayMessage],
+        messages: Iterable[ReplayMessage],
         links: Sequence[str],
         speedup: float = 1.0,
         *,
@@ -215,9 +245,12 @@ class TelemetryReplay:
     ) -> None:
         if not links:
             raise ValueError("at least one --link is needed")
-        if not messages:
+        it = iter(messages)
+        first = next(it, None)
+        if first is None:
             raise ValueError("nothing to replay: no messages")
-        self.messages = list(messages)
+        self._first = first
+        self._rest = it  # consumed by run(): a log's frames are read as they are sent
         self.links = tuple(links)
         self.pacer = Pacer(speedup, clock=clock)  # ValueError for a bad speedup
         self.resequence = resequence
@@ -225,7 +258,7 @@ class TelemetryReplay:
         self.clock = clock
         self.transport: Transport | None = None
         self.stop_requested = False
-        self.stats = ReplayStats(messages=len(self.messages))
+        self.stats = ReplayStats()
         self._seq = 0
         self._last_heartbeat: bytes | None = None
         self._last_heartbeat_wall = -math.inf
@@ -257,9 +290,10 @@ class TelemetryReplay:
                 old[sig] = signal.signal(sig, self.request_stop)
         st = self.stats
         try:
-            st.start_s = self.messages[0].now_us * 1e-6
-            self.pacer.start(self.messages[0].now_us)
-            for m in self.messages:
+            st.start_s = self._first.now_us * 1e-6
+            self.pacer.start(self._first.now_us)
+            for m in itertools.chain((self._first,), self._rest):
+                st.messages += 1
                 if self.stop_requested:
                     break
                 self.pacer.wait(m.now_us, self._wait)
@@ -429,34 +463,67 @@ def _is_json(log: lt.Log, cid: int) -> bool:
     return log.scan.channels[cid].message_encoding == "json"
 
 
-def _compare_topic(log_a: lt.Log, log_b: lt.Log, topic: str) -> TopicComparison:
-    cid_a = log_a.scan.topic_channels().get(topic)
-    cid_b = log_b.scan.topic_channels().get(topic)
-    rows_a = log_a.rows(cid_a) if cid_a is not None else []
-    rows_b = log_b.rows(cid_b) if cid_b is not None else []
-    for i, ((ta, a), (tb, b)) in enumerate(zip(rows_a, rows_b, strict=False)):
-        if ta != tb:
+class _TopicRows:
+    """One topic's ``(log_time_ns, data)`` of a log, in file order: from a :class:`~logtools.Log`
+    in memory, or streamed from a path (then the counts are known once it is exhausted)."""
+
+    def __init__(self, source: str | Path | lt.Log, topic: str) -> None:
+        self.count = 0
+        if isinstance(source, lt.Log):
+            self.log = source
+            cid = source.scan.topic_channels().get(topic)
+            rows = source.rows(cid) if cid is not None else []
+            self.cid = cid
+            self._rows: Iterator = iter(rows)
+        else:
+            self._stream = lt.LogStream(source, [topic], attachment_data=False)
+            self.log = lt.Log(self._stream.scan)  # decoders fill in as channels are read
+            self.cid = None
+            self._rows = ((t, d) for _cid, t, d in self._stream.messages())
+
+    def __iter__(self):
+        for row in self._rows:
+            self.count += 1
+            yield row
+
+    def exhaust(self) -> None:
+        for _ in self:
+            pass
+
+    def decode_ids(self, topic: str) -> int | None:
+        if self.cid is None:
+            self.log = lt.Log(self.log.scan)  # the channels read so far
+            self.cid = self.log.scan.topic_channels().get(topic)
+        return self.cid
+
+
+def _compare_topic(a_src, b_src, topic: str) -> TopicComparison:
+    a, b = _TopicRows(a_src, topic), _TopicRows(b_src, topic)
+    ia, ib = iter(a), iter(b)
+    i = 0
+    while True:
+        ra, rb = next(ia, None), next(ib, None)
+        if ra is None or rb is None:
+            if ra is None and rb is None:
+                return TopicComparison(topic, a.count, b.count, None)
+            longer_t = (ra or rb)[0]
+            a.exhaust()
+            b.exhaust()
             return TopicComparison(
-                topic,
-                len(rows_a),
-                len(rows_b),
-                Divergence(i, min(ta, tb) // 1000, "log_time", ta // 1000, tb // 1000),
-            )
-        if a != b:
-            name, va, vb = _first_field(log_a, cid_a, a, log_b, cid_b, b)
-            return TopicComparison(
-                topic, len(rows_a), len(rows_b), Divergence(i, ta // 1000, name, va, vb)
-            )
-    if len(rows_a) != len(rows_b):
-        n = min(len(rows_a), len(rows_b))
-        longer = rows_a if len(rows_a) > n else rows_b
-        return TopicComparison(
-            topic,
-            len(rows_a),
-            len(rows_b),
-            Divergence(n, longer[n][0] // 1000, "message count", len(rows_a), len(rows_b)),
-        )
-    return TopicComparison(topic, len(rows_a), len(rows_b), None)
+                topic, a.count, b.count,
+                Divergence(i, longer_t // 1000, "message count", a.count, b.count))
+        (ta, da), (tb, db) = ra, rb
+        if ta != tb or da != db:
+            if ta != tb:
+                div = Divergence(i, min(ta, tb) // 1000, "log_time", ta // 1000, tb // 1000)
+            else:
+                cid_a, cid_b = a.decode_ids(topic), b.decode_ids(topic)  # (re)build decoders
+                name, va, vb = _first_field(a.log, cid_a, da, b.log, cid_b, db)
+                div = Divergence(i, ta // 1000, name, va, vb)
+            a.exhaust()
+            b.exhaust()
+            return TopicComparison(topic, a.count, b.count, div)
+        i += 1
 
 
 def compare_logs(
@@ -466,12 +533,11 @@ def compare_logs(
 ) -> list[TopicComparison]:
     """Compare ``topics`` of two logs message by message (log time and data bytes, in order).
 
-    A topic missing from a log counts as an empty stream. Paths or :class:`~logtools.Log` objects.
+    A topic missing from a log counts as an empty stream. Paths are streamed, one pass per
+    topic (memory independent of the logs' size); :class:`~logtools.Log` objects are read from
+    memory.
     """
-    topics = list(topics)
-    log_a = original if isinstance(original, lt.Log) else lt.open_log(original, topics)
-    log_b = other if isinstance(other, lt.Log) else lt.open_log(other, topics)
-    return [_compare_topic(log_a, log_b, t) for t in topics]
+    return [_compare_topic(original, other, t) for t in topics]
 
 
 # ============================================================================================
@@ -531,9 +597,13 @@ class ResimResult:
         return "\n".join(lines)
 
 
-def _meta(scan: lt.Scan, name: str) -> dict[str, str] | None:
+def meta_record(scan: lt.Scan, name: str) -> dict[str, str] | None:
+    """The last metadata record called ``name`` of a scanned log, or None."""
     found = [data for n, data in scan.metadata if n == name]
     return found[-1] if found else None
+
+
+_meta = meta_record
 
 
 def run_config_from_metadata(meta: dict[str, str]):
@@ -585,6 +655,78 @@ def run_config_from_metadata(meta: dict[str, str]):
     )
 
 
+def _first_pass(path: Path) -> tuple[lt.Scan, dict | None]:
+    """(the scan of ``path``: metadata, counts, time ranges; the initial parameters), in one
+    streaming pass that keeps nothing but /params."""
+    stream = lt.LogStream(path, ["/params"], attachment_data=False)
+    initial = None
+    for _cid, _t, data in stream.messages():
+        if initial is not None:
+            continue
+        try:
+            v = json.loads(data)
+        except (ValueError, RecursionError):
+            continue
+        if isinstance(v, dict) and v.get("event") == "initial" and isinstance(
+                v.get("values"), dict):
+            initial = v["values"]
+    return stream.scan, initial
+
+
+#: A resimulation steps at most this many physics steps per recorded /plant/state message, and
+#: this many besides: a log whose last state time does not fit its number of states (a state at
+#: t = 1e18 ns once made `replay --resimulate` run for ever) is refused, not run.
+_STEPS_PER_STATE, _STEPS_SLACK = 1.01, 1000
+
+
+def end_of_topic(scan: lt.Scan, topic: str, path: Path) -> int:
+    """The simulated time [us] of the last ``topic`` message, checked against the number of
+    /plant/state messages (one per 1 ms physics step): bounded work for any log."""
+    channels = scan.topic_channels()
+    cid = channels.get(topic)
+    if cid is None or not scan.counts.get(cid):
+        raise lt.LogError(f"{path} has no {topic} messages to compare")
+    end_us = scan.time_range_ns[cid][1] // 1000
+    state = channels.get("/plant/state")
+    n_state = scan.counts.get(state, 0) if state is not None else 0
+    bound_us = (n_state * _STEPS_PER_STATE + _STEPS_SLACK) * 1000
+    if end_us > bound_us:
+        raise lt.LogError(
+            f"{path}: its last {topic} message is at {end_us * 1e-6:.6g} s but it holds "
+            f"{n_state} /plant/state messages (one per millisecond): a damaged or crafted log, "
+            "not resimulated")
+    return end_us
+
+
+class _Inbound:
+    """The recorded /mavlink/in messages up to ``end_us``, streamed: (now_us, raw, link)."""
+
+    def __init__(self, path: Path, end_us: int) -> None:
+        self.path, self.end_us = path, end_us
+        self.beyond = 0
+
+    def __iter__(self):
+        for _cid, t, data in lt.LogStream(self.path, ["/mavlink/in"],
+                                          attachment_data=False).messages():
+            now_us = t // 1000
+            try:
+                v = json.loads(data)
+                raw = base64.b64decode(v["raw"], validate=True)
+                link = int(v["link"])
+            except (KeyError, TypeError, ValueError, RecursionError):
+                raise lt.LogError(
+                    f"{self.path}: unreadable /mavlink/in message at {now_us * 1e-6:.6f} s"
+                ) from None
+            if now_us > self.end_us:
+                self.beyond += 1
+                continue
+            yield now_us, raw, link
+
+
+def _inbound(path: Path, end_us: int) -> _Inbound:
+    return _Inbound(path, end_us)
+
+
 def resimulate(
     path: str | Path,
     *,
@@ -608,39 +750,19 @@ def resimulate(
     topics = list(topics)
     if not topics:
         raise ValueError("compare at least one topic")
-    original = lt.open_log(path, [*topics, "/mavlink/in", "/params"])
-    scan = original.scan
+    if out_path is not None and Path(out_path).exists():
+        raise lt.LogError(f"{out_path} exists: logs are never overwritten; choose a new --out")
+    scan, initial = _first_pass(path)
     meta = _meta(scan, "run_config")
     if meta is None:
         raise lt.LogError(
             f"{path} has no run_config metadata: only logs of `cvpp-sitl run` can be resimulated"
+            " here (a `cvpp-sitl fly` log is resimulated by `cvpp-sitl replay --resimulate`)"
         )
-    initial = next(
-        (
-            v["values"]
-            for _, v in original.json_messages("/params")
-            if isinstance(v, dict)
-            and v.get("event") == "initial"
-            and isinstance(v.get("values"), dict)
-        ),
-        None,
-    )
     if initial is None:
         raise lt.LogError(f"{path} has no initial parameters (first /params message)")
-    state_cid = scan.topic_channels().get(topics[0])
-    if state_cid is None or not original.rows(state_cid):
-        raise lt.LogError(f"{path} has no {topics[0]} messages to compare")
-    end_us = original.rows(state_cid)[-1][0] // 1000  # the last one
-    inbound = []
-    for now_us, v in original.json_messages("/mavlink/in"):
-        try:
-            raw = base64.b64decode(v["raw"], validate=True)
-            link = int(v["link"])
-        except (KeyError, TypeError, ValueError):
-            raise lt.LogError(
-                f"{path}: unreadable /mavlink/in message at {now_us * 1e-6:.6f} s"
-            ) from None
-        inbound.append((now_us, raw, link))
+    end_us = end_of_topic(scan, topics[0], path)
+    inbound = _inbound(path, end_us)
 
     result = ResimResult(path=path, comparisons=[], original_complete=scan.complete)
     result.log_version = (_meta(scan, "cvpp_sitl") or {}).get("cvpp_sitl_version", "")
@@ -692,9 +814,12 @@ def resimulate(
                 if runtime.vehicle.now_us != now_us:
                     result.late_inbound += 1
                 runtime.feed(raw, link)
+                result.inbound_messages += 1
             while runtime.vehicle.now_us < end_us:
                 runtime.step()
-            result.inbound_messages = len(inbound)
+            if inbound.beyond:
+                result.notes.append(f"{inbound.beyond} inbound messages after the last "
+                                    f"{topics[0]} message were not fed")
             result.sim_time_s = runtime.vehicle.now_us * 1e-6
         finally:
             runtime.close()
@@ -706,10 +831,22 @@ def resimulate(
                 f"{result.late_inbound} inbound messages have times that are no "
                 "control period start; fed at the next one"
             )
-        result.comparisons = compare_logs(original, lt.open_log(out, topics), topics)
+        result.comparisons = compare_logs(path, out, topics)
         if out_path is not None:
             result.out_path = out
     return result
+
+
+def log_kind(path: str | Path) -> str | None:
+    """"run" for a `cvpp-sitl run` log (run_config metadata), "fly" for a `cvpp-sitl fly` log,
+    else None. LogError if the file is not an MCAP file."""
+    scan = lt.LogStream(path, [], attachment_data=False).run()
+    if meta_record(scan, "run_config") is not None:
+        return "run"
+    if meta_record(scan, "fly_config") is not None or (
+            meta_record(scan, "cvpp_sitl") or {}).get("command") == "fly":
+        return "fly"
+    return None
 
 
 def format_json(obj: Any) -> str:

@@ -62,6 +62,8 @@ from .transport import DEFAULT_LINKS, Transport
 
 log = logging.getLogger(__name__)
 
+_ARMING_CHECK_ALL, _ARMING_CHECK_LOGGING = 1, 1024  # ArduPilot's ARMING_CHECK bits
+
 #: Longest simulated time an option may name [s] (about 31 years): far beyond any flight, and
 #: microsecond counts stay exact integers.
 MAX_SIM_TIME_S = 1e9
@@ -247,6 +249,7 @@ class Runtime:
                          speedup=float(self.params.get("SIM_SPEEDUP")))
         self.config = config
         self._param_save_error: str | None = None
+        self._log_failure_announced = False
         self.recorder = recorder
         self.stop_requested = False
         #: called as hook(runtime) after every control period, in the loop's thread: where a
@@ -295,6 +298,7 @@ class Runtime:
             recorder=self.recorder,
         )
         vehicle.plant.now_us = start_us
+        vehicle.extra_prearm_checks.append(self._logging_prearm)
         prop = int(p.get("SIM_STUCK_PROP"))
         if prop:
             vehicle.set_fault(FaultSpec(prop, float(p.get("SIM_STUCK_ANGLE"))), source="params")
@@ -412,6 +416,9 @@ class Runtime:
         else:
             self._send(ep.flush())
         self._wall_heartbeat()
+        if (self.recorder is not None and self.recorder.error
+                and not self._log_failure_announced):
+            self._announce_log_failure()
         self._k += 1
         self._step_wall_s += self.clock() - t0
         if self.recorder is not None and self._k % self._timing_div == 0:
@@ -719,6 +726,23 @@ class Runtime:
                                      f"{', '.join(sorted(reboot))}: takes effect after reboot")
 
     # --- recorder ----------------------------------------------------------------------------
+    def _logging_prearm(self) -> str | None:
+        """ArduPilot's pre-arm check "Logging failed": the flight log cannot be written.
+        Waived by ARMING_CHECK 0, or by clearing both bit 0 (all) and bit 1024 (logging)."""
+        if self.recorder is None or not self.recorder.error:
+            return None
+        checks = int(self.params.get("ARMING_CHECK"))
+        if checks == 0 or not checks & (_ARMING_CHECK_ALL | _ARMING_CHECK_LOGGING):
+            return None
+        return "Logging failed"
+
+    def _announce_log_failure(self) -> None:
+        """Tell every ground station, once: the vehicle flies on, what was written stays
+        (``cvpp-sitl log recover`` repairs it), arming is refused (see _logging_prearm)."""
+        self._log_failure_announced = True
+        self.endpoint.statustext(Severity.CRITICAL, f"Logging failed: {self.recorder.error}")
+        self._send(self.endpoint.flush())
+
     def _on_message(self, direction, link_id, now_us, raw, msg) -> None:
         try:
             decoded = msg.to_dict()
