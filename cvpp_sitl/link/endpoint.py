@@ -311,7 +311,8 @@ class MavlinkEndpoint:
         out: list[Command] = []
         for msg in messages:
             self.stats.rx_messages += 1
-            verdict = self.signing.check(msg)
+            # link_id < 0: the runtime itself (a --mission preloaded at start), no peer
+            verdict = self.signing.check(msg) if link_id >= 0 else Verdict.ACCEPTED
             if verdict not in (Verdict.ACCEPTED, Verdict.UNSIGNED_ALLOWED):
                 # never reaches the vehicle, nor the log's /mavlink/in (what the vehicle heard)
                 self.stats.rx_unauthenticated += 1
