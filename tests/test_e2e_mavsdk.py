@@ -53,7 +53,11 @@ WAIT_S = 60.0  # wall-time bound of one wait; the flights take a few seconds at 
 # DISARM_DELAY 10 s (the default) is 0.5 s of wall time at speedup 20: a stall of the shared VM
 # between MAVSDK's arm and its takeoff / mission start would let the vehicle disarm on the ground.
 # 0 turns the auto-disarm off.
-FLIGHT_ARGS = ("--param", "DISARM_DELAY=0")
+# The GPS's wandering error (1.7 m by default, docs/sensors.md) would move the true track and the
+# reported position by a metre or two: the tests that compare them with home or the mission turn
+# it off; the rest of the sensor suite and the EKF fly as by default.
+EXACT_GPS = ("--param", "SIM_GPS_ERR_H=0")
+FLIGHT_ARGS = ("--param", "DISARM_DELAY=0", *EXACT_GPS)
 
 
 @contextlib.contextmanager
@@ -137,7 +141,7 @@ def plant_track(log_path: Path) -> dict[str, np.ndarray]:
 
 # --- 1. discovery and health ----------------------------------------------------------------
 def test_discovery_health_position_and_home_near_px4_default():
-    with sitl(speedup=10) as vehicle, ground_station(vehicle) as gcs:
+    with sitl(speedup=10, args=list(EXACT_GPS)) as vehicle, ground_station(vehicle) as gcs:
         assert gcs.system.get_system_id() == 1
         assert gcs.system.has_autopilot()
         assert 1 in gcs.system.component_ids()
@@ -161,7 +165,7 @@ def test_discovery_health_position_and_home_near_px4_default():
 
 # --- 2. parameters --------------------------------------------------------------------------
 def test_param_int_and_float_round_trip_and_refusal():
-    with sitl(speedup=10) as vehicle, ground_station(vehicle) as gcs:
+    with sitl(speedup=10, args=list(EXACT_GPS)) as vehicle, ground_station(vehicle) as gcs:
         params, p = vehicle.runtime.params, gcs.param
         assert p.get_param_int("SYS_FAILURE_EN") == 0
         p.set_param_int("SYS_FAILURE_EN", 1)
@@ -330,7 +334,7 @@ def test_failure_stuck_servo_in_flight_keeps_altitude_and_lands(tmp_path):
 
 
 def test_failure_injection_refused_until_sys_failure_en_then_cleared():
-    with sitl(speedup=10) as vehicle, ground_station(vehicle) as gcs:
+    with sitl(speedup=10, args=list(EXACT_GPS)) as vehicle, ground_station(vehicle) as gcs:
         rt = vehicle.runtime
         with pytest.raises(FailureError) as refused:
             gcs.failure.inject(FailureUnit.SYSTEM_SERVO, FailureType.STUCK, 1)
@@ -348,3 +352,73 @@ def test_failure_injection_refused_until_sys_failure_en_then_cleared():
         assert gcs.param.get_param_int("SIM_STUCK_PROP") == 2
         gcs.failure.inject(FailureUnit.SYSTEM_SERVO, FailureType.OK, 2)
         assert rt.vehicle.plant.fault is None
+
+
+# --- 6. mission (the non-raw plugin) --------------------------------------------------------
+def test_mission_plugin_uploads_and_flies_the_square(tmp_path):
+    """MAVSDK's Mission plugin (not mission_raw): its items carry NaN in the params they do not
+    use (DO_CHANGE_SPEED's z, NAV_TAKEOFF's params), which the vehicle accepts (issue 13). It
+    inserts no home row, so its first item becomes ArduPilot's seq 0 (home, not flown): the
+    plan starts with a placeholder at home, as ArduPilot users of this plugin do."""
+    from mavsdk.plugins.mission import Mission, MissionPlan
+    from mavsdk.plugins.mission import MissionItem as Item
+
+    from cvpp_sitl.model import frames
+
+    nan = math.nan
+
+    def item(east_m, north_m, action=Item.VehicleAction.NONE, speed=2.0):
+        lat, lon, _ = frames.enu_to_geodetic(frames.PX4_DEFAULT_HOME, (east_m, north_m, 0.0))
+        return Item(lat, lon, 5.0, speed, False, nan, nan, Item.CameraAction.NONE, nan, nan,
+                    0.5, nan, nan, action)
+
+    plan = [item(0, 0, speed=nan),  # seq 0: ArduPilot's home row
+            item(0, 0, Item.VehicleAction.TAKEOFF, speed=nan),
+            *(item(e, n) for e, n in SQUARE_ENU_M[1:]),
+            item(0, 0, Item.VehicleAction.LAND, speed=nan)]
+    log = tmp_path / "mission.mcap"
+    with (
+        sitl(speedup=20, args=FLIGHT_ARGS, log_path=log) as vehicle,
+        ground_station(vehicle) as gcs,
+    ):
+        rt = vehicle.runtime
+        mission = Mission(gcs.system)
+        wait_ready(gcs)
+        mission.upload_mission(MissionPlan(plan))  # raises MissionError if refused
+        commands = [it.command for it in rt.vehicle.commander.mission]
+        # takeoff, four waypoints each with its DO_CHANGE_SPEED (NaN z), a waypoint and LAND
+        assert commands == [22] + [16, 178] * 4 + [16, 21]
+        gcs.action.arm()
+        mission.start_mission()
+        assert wait_until(lambda: not rt.vehicle.commander.armed, 120.0), "mission did not end"
+        wait_landed(gcs, rt)
+        assert rt.vehicle.commander.mission_finished
+    pos = plant_track(log)["pos_enu_m"]
+    assert np.max(distance_to_polyline_m(pos[:, :2], SQUARE_ENU_M)) < 1.0
+    for corner in SQUARE_ENU_M[1:4]:
+        assert np.min(np.linalg.norm(pos[:, :2] - corner, axis=1)) < 1.0, corner
+
+
+# --- 7. geofence plugin -------------------------------------------------------------------
+def test_geofence_plugin_uploads_and_clears_polygons_and_circles():
+    """MAVSDK's Geofence plugin (mission protocol, mission_type 1): an inclusion polygon and an
+    exclusion circle reach the vehicle's fence; a clear removes them."""
+    from mavsdk.plugins.geofence import Circle, FenceType, Geofence, GeofenceData, Point, Polygon
+
+    from cvpp_sitl.model import frames
+
+    def point(east_m, north_m):
+        lat, lon, _ = frames.enu_to_geodetic(frames.PX4_DEFAULT_HOME, (east_m, north_m, 0.0))
+        return Point(lat, lon)
+
+    with sitl(speedup=10) as vehicle, ground_station(vehicle) as gcs:
+        fence = vehicle.runtime.vehicle.commander.safety.fence
+        geofence = Geofence(gcs.system)
+        square = [point(-50, -50), point(50, -50), point(50, 50), point(-50, 50)]
+        geofence.upload_geofence(GeofenceData([Polygon(square, FenceType.INCLUSION)],
+                                              [Circle(point(20, 0), 5.0, FenceType.EXCLUSION)]))
+        assert [(z.inclusion, z.is_circle) for z in fence.zones] == [(True, False), (False, True)]
+        np.testing.assert_allclose(fence.zones[0].vertices_en_m[2], (50.0, 50.0), atol=0.01)
+        assert fence.zones[1].radius_m == 5.0
+        geofence.clear_geofence()
+        assert wait_until(lambda: fence.zones == (), WAIT_S)

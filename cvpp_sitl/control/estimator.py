@@ -26,7 +26,6 @@ from dataclasses import dataclass, fields
 import numba
 import numpy as np
 
-from cvpp_sitl.model import plant as pl
 from cvpp_sitl.model.params import FaultSpec, NoiseParams, VehicleParams
 from cvpp_sitl.model.quaternion import qexp, qlog, qmul
 from cvpp_sitl.model.sensors import M_OMEGA0, M_ON_GROUND, NM
@@ -61,35 +60,53 @@ class EstimatorConfig:
                 raise ValueError(f"estimator {f.name} must be a finite number > 0, got {v!r}")
 
 
-def steady_state_gain(dt_s: float, accel_std: float, pos_std: float,
-                      vel_std: float) -> np.ndarray:
-    """Steady-state Kalman gain (2, 2) of x' = v, v' = a + w, measuring both x and v.
+def gain_sequence(dt_s: float, accel_std: float, pos_std: float, vel_std: float,
+                  tol: float = 1e-13) -> np.ndarray:
+    """Kalman gains (n, 2, 2) of x' = v, v' = a + w, measuring both x and v, from the start.
 
-    Discrete white-noise acceleration model: Q = σ_a² G Gᵀ, G = (dt²/2, dt). With no
+    Discrete white-noise acceleration model: Q = σ_a² G Gᵀ, G = (dt²/2, dt). The filter starts
+    from one measurement (P0 = R) and the gains run to their steady state (the last entry):
+    the estimate averages the first measurements as fast as it optimally can. With no
     measurement noise the gain is the identity (the estimate is the measurement).
     """
     if pos_std == 0.0 and vel_std == 0.0:
-        return np.eye(2)
+        return np.eye(2)[None]
     F = np.array([[1.0, dt_s], [0.0, 1.0]])
     G = np.array([[0.5 * dt_s * dt_s], [dt_s]])
     Q = accel_std**2 * (G @ G.T)
     R = np.diag([max(pos_std, 1e-12) ** 2, max(vel_std, 1e-12) ** 2])
-    P = np.diag([pos_std**2 + 1e-12, vel_std**2 + 1e-12])
+    P = R.copy()  # after the first measurement, which the filter starts from
+    gains = []
     K = np.eye(2)
-    for _ in range(100_000):
+    for _ in range(200_000):
         Pm = F @ P @ F.T + Q
         K_new = Pm @ np.linalg.inv(Pm + R)
         P = (np.eye(2) - K_new) @ Pm
-        if np.max(np.abs(K_new - K)) < 1e-13:
-            K = K_new
+        gains.append(K_new)
+        if np.max(np.abs(K_new - K)) < tol:
             break
         K = K_new
-    return K
+    return np.ascontiguousarray(gains)
+
+
+def updates_to_align(gains: np.ndarray, factor: float = 1.5) -> int:
+    """Updates after which the filter started from one measurement is within ``factor`` of its
+    steady-state accuracy: its first gain entry (the position or angle weight, which equals
+    that variance over the measurement's) falls within ``factor`` of the steady value."""
+    k00 = gains[:, 0, 0]
+    return int(np.argmax(k00 <= factor * k00[-1]))
+
+
+def steady_state_gain(dt_s: float, accel_std: float, pos_std: float,
+                      vel_std: float) -> np.ndarray:
+    """Steady-state Kalman gain (2, 2) (the last of :func:`gain_sequence`)."""
+    return gain_sequence(dt_s, accel_std, pos_std, vel_std)[-1]
 
 
 # Kernel parameters.
-(P_M, P_G, P_IX, P_IY, P_IZ, P_L, P_K1, P_K3, P_K4, P_ASAT, P_DA, P_FC, P_KB, P_KG) = range(14)
-NPE = 14
+(P_M, P_G, P_IX, P_IY, P_IZ, P_L, P_K1, P_K3, P_K4, P_ASAT, P_DA, P_FC, P_KB, P_KG,
+ P_YAWF) = range(15)
+NPE = 15
 
 
 @numba.njit(cache=True)
@@ -173,7 +190,7 @@ def filter_kernel(meas, fs, cmd, p, kt, ka, stuck, c_stuck, dt, est, euler):
             kg = p[P_KG]
             dp = ((iy - iz) * qr * rr + arm * (f4 - f2) - kg * pr * abs(pr)) / ix
             dq = ((iz - ix) * rr * pr + arm * (f3 - f1) - kg * qr * abs(qr)) / iy
-            dr = ((ix - iy) * pr * qr + arm * u4 - kg * rr * abs(rr)) / iz
+            dr = ((ix - iy) * pr * qr + p[P_YAWF] * u4 - kg * rr * abs(rr)) / iz
         # -- translation: predict, then correct (per axis, 2x2 gain kt).
         acc = (acc0, acc1, acc2)
         for j in range(3):
@@ -247,17 +264,26 @@ class Estimator:
         p[P_L], p[P_K1], p[P_K3], p[P_K4] = v.arm_length_m, v.k1_force, v.k3_torque, v.k4_torque
         p[P_ASAT], p[P_DA], p[P_FC] = v.pitch_limit_rad, v.pitch_rate_limit_rad_s, v.servo_cutoff_hz
         p[P_KB], p[P_KG] = v.drag_linear_n_s2_m2, v.drag_rotational_n_m_s2
+        p[P_YAWF] = v.yaw_moment_factor
         self._p = p
-        self.gain_translation = steady_state_gain(
+        # Gains from the start (one measurement) to the steady state, per update (gain_sequence).
+        self._gains_translation = gain_sequence(
             self.dt_s, self.config.accel_noise_m_s2, self.sigma["pos_m"], self.sigma["vel_m_s"])
-        self.gain_rotation = steady_state_gain(
+        self._gains_rotation = gain_sequence(
             self.dt_s, self.config.angular_accel_noise_rad_s2, self.sigma["angle_rad"],
             self.sigma["rate_rad_s"])
+        self.gain_translation = self._gains_translation[-1]  # steady state
+        self.gain_rotation = self._gains_rotation[-1]
+        self._k = 0  # updates since the start
+        #: updates before the estimate is within 1.5x of its steady-state variance (pre-arm)
+        self.align_updates = max(updates_to_align(self._gains_translation),
+                                 updates_to_align(self._gains_rotation))
         self.est = np.zeros((n, NE))
         self.euler = np.zeros((n, 3))
         self._fs = np.zeros((n, NF))
         self._cmd = np.zeros((n, 4))
         self._last_us: int | None = None
+        self._initialized = False  # the first update starts from its measurement
         self._stuck = -1
         self._c = 0.0
         # Compile (or load from numba's cache) the kernel now, not in the first update.
@@ -277,16 +303,44 @@ class Estimator:
                 raise ValueError("the estimator needs the stuck angle (FaultSpec.angle_rad)")
             self._stuck, self._c = fault.prop - 1, float(fault.angle_rad)
 
-    def reset(self, plant_states: np.ndarray) -> None:
-        """Start the filter at the given plant states (N, NX) (as a converged filter would be)."""
-        s = np.atleast_2d(plant_states)
-        self._fs[:, 0:13] = s[:, 0:13]
-        self._fs[:, E_OMEGA0] = s[:, pl.OMEGA0]
-        self._fs[:, E_ON_GROUND] = s[:, pl.ON_GROUND]
-        self._fs[:, F_PITCH:F_PITCH + 4] = s[:, pl.PITCH]
-        self._cmd[:] = s[:, pl.PITCH]
-        self.est[:] = self._fs[:, :NE]
+    def reset(self) -> None:
+        """Forget the estimate: the next :meth:`update` starts from its own measurement.
+
+        The filter never starts from the plant's state (it has none): the first update takes
+        the measured position, velocity, attitude and rates as they are, and the servo model
+        starts at the pitch commands given to :meth:`command` before it (what the servos were
+        last told, zero after power-up).
+        """
+        self._initialized = False
         self._last_us = None
+        self._k = 0
+
+    @property
+    def aligned(self) -> bool:
+        """True once the estimate has converged from its measured start (a pre-arm check)."""
+        return self._initialized and self._k >= self.align_updates
+
+    def _start_from(self, meas: np.ndarray) -> None:
+        """The first estimate: the measurement itself (attitude normalised), servos at command."""
+        f = self._fs
+        f[:, 0:13] = meas[:, 0:13]  # position, velocity, attitude, rates (same layout, M_*)
+        f[:, 6:10] /= np.linalg.norm(f[:, 6:10], axis=1, keepdims=True)
+        f[:, E_OMEGA0] = meas[:, M_OMEGA0]
+        f[:, E_ON_GROUND] = meas[:, M_ON_GROUND]
+        f[:, E_SERVO_LIMITED] = 0.0
+        lim = self.vehicle.pitch_limit_rad
+        f[:, F_PITCH:F_PITCH + 4] = np.clip(self._cmd, -lim, lim)
+        if self._stuck >= 0:
+            f[:, F_PITCH + self._stuck] = self._c
+        self.est[:] = f[:, :NE]
+        q = f[:, 6:10]
+        self.euler[:] = np.stack([
+            np.arctan2(2 * (q[:, 0] * q[:, 1] + q[:, 2] * q[:, 3]),
+                       1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2)),
+            np.arcsin(np.clip(2 * (q[:, 0] * q[:, 2] - q[:, 3] * q[:, 1]), -1, 1)),
+            np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]),
+                       1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))], axis=1)
+        self._initialized = True
 
     def command(self, pitch_cmd_rad: np.ndarray) -> None:
         """The pitch commands (N, 4) [rad] sent to the servos after this update."""
@@ -294,11 +348,19 @@ class Estimator:
 
     def update(self, now_us: int, meas: np.ndarray) -> np.ndarray:
         """Filter one measurement of each vehicle (N, NM); returns est (N, NE)."""
+        if not self._initialized:
+            self._start_from(meas)
+            self._last_us = now_us
+            return self.est
         if self._last_us is None:
             dt = self.dt_s
         else:
             dt = min(max((now_us - self._last_us) * 1e-6, 0.0), 0.1)
         self._last_us = now_us
-        filter_kernel(meas, self._fs, self._cmd, self._p, self.gain_translation,
-                      self.gain_rotation, self._stuck, self._c, dt, self.est, self.euler)
+        k = self._k
+        self._k += 1
+        kt = self._gains_translation[min(k, len(self._gains_translation) - 1)]
+        ka = self._gains_rotation[min(k, len(self._gains_rotation) - 1)]
+        filter_kernel(meas, self._fs, self._cmd, self._p, kt, ka, self._stuck, self._c, dt,
+                      self.est, self.euler)
         return self.est

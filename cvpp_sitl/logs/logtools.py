@@ -580,7 +580,8 @@ class _Columns:
 class _Summary:
     """``log info``'s figures, accumulated batch by batch (memory independent of the log)."""
 
-    def __init__(self) -> None:
+    def __init__(self, planned_path: np.ndarray | None = None) -> None:
+        self.path_tracker = None if planned_path is None else _PathTracking(planned_path)
         self.faults: list[dict] = []
         self.fault_count = 0
         self.items_last: Any = None
@@ -616,6 +617,8 @@ class _Summary:
             [(t, d) for _, t, d in by_topic.get("/analysis/r_star", ())])
         if state is not None:
             self._yaw(state)
+        if self.path_tracker is not None:
+            self.path_tracker.add(state, sp)
         self._track(state, sp)
         if rs is not None and "r_star_rad_s" in rs and len(rs["now_us"]):
             self.has_rstar = True
@@ -704,6 +707,9 @@ class _Summary:
                         self.sp_last[1][None, :])
         self.pending = None
 
+    def path_tracking(self) -> dict[str, Any] | None:
+        return None if self.path_tracker is None else self.path_tracker.figures()
+
     def tracking(self) -> dict[str, Any] | None:
         if not self.trk_n:
             return None
@@ -745,6 +751,110 @@ class _Summary:
         }
 
 
+def _last_planned_path(path: str | os.PathLike) -> np.ndarray | None:
+    """The ``path_enu_m`` of the last /mission/items message (the planned path ``fly`` and
+    ``log info`` measure tracking against), or None."""
+    stream = LogStream(path, ["/mission/items"], attachment_data=False)
+    last = None
+    for _cid, _t, data in stream.messages():
+        last = data
+    if last is None:
+        return None
+    try:
+        value = json.loads(last)
+        p = value.get("path_enu_m") if isinstance(value, dict) else None
+        arr = np.asarray(p, dtype=float) if p else None
+    except (ValueError, TypeError, RecursionError):
+        return None
+    if arr is None or arr.ndim != 2 or arr.shape[1] != 3 or not len(arr):
+        return None
+    return arr
+
+
+class _PathTracking:
+    """``fly``'s tracking figures (:func:`cvpp_sitl.autopilot.tracking.tracking_figures`),
+    accumulated: the true position at each /setpoint time (the state at the start of the
+    control period) against the planned path; sums and maxima instead of the samples."""
+
+    _KEEP_NS = 20_000_000  # states kept for a setpoint of the next batch (20 ms)
+
+    def __init__(self, path_enu_m: np.ndarray) -> None:
+        from cvpp_sitl.autopilot.mission import Phase
+        from cvpp_sitl.autopilot.tracking import AIRBORNE_ALTITUDE_M, PHASE_CODES
+
+        self.path = path_enu_m
+        self.leg_code = PHASE_CODES.index(Phase.WAYPOINT)
+        self.airborne_m = AIRBORNE_ALTITUDE_M
+        self.n_legs = 0
+        self.sq2 = self.sq3 = 0.0
+        self.max2 = self.max3 = -math.inf
+        self.dev2 = self.dev3 = -math.inf
+        self.matched = 0
+        self.states_t = np.zeros(0, dtype=np.int64)
+        self.states_p = np.zeros((0, 3))
+        self.pending_t = np.zeros(0, dtype=np.int64)
+        self.pending_c = np.zeros(0, dtype=np.int64)
+
+    def add(self, st: dict | None, sp: dict | None) -> None:
+        from cvpp_sitl.autopilot.tracking import path_distance_3d_m
+
+        if st is not None and "pos_enu_m" in st:
+            self.states_t = np.concatenate([self.states_t, st["now_us"]])
+            self.states_p = np.concatenate([self.states_p, st["pos_enu_m"]])
+        if sp is not None and "phase" in sp:
+            self.pending_t = np.concatenate([self.pending_t, sp["now_us"]])
+            self.pending_c = np.concatenate([self.pending_c, sp["phase"].astype(np.int64)])
+        if not len(self.states_t) or not len(self.pending_t):
+            return
+        order = np.argsort(self.states_t, kind="stable")
+        t_s, p_s = self.states_t[order], self.states_p[order]
+        idx = np.clip(np.searchsorted(t_s, self.pending_t), 0, len(t_s) - 1)
+        exact = t_s[idx] == self.pending_t
+        later = self.pending_t > t_s[-1]  # its state may still come in the next batch
+        if exact.any():
+            pos, codes = p_s[idx[exact]], self.pending_c[exact]
+            finite = np.all(np.isfinite(pos), axis=1)
+            pos, codes = pos[finite], codes[finite]
+            if len(pos):
+                self.matched += len(pos)
+                from cvpp_sitl.autopilot.mission import path_distance_m
+
+                d2 = path_distance_m(pos, self.path)
+                d3 = path_distance_3d_m(pos, self.path)
+                legs = codes == self.leg_code
+                air = pos[:, 2] > self.airborne_m
+                self.n_legs += int(legs.sum())
+                self.sq2 += float(np.sum(d2[legs] ** 2))
+                self.sq3 += float(np.sum(d3[legs] ** 2))
+                if legs.any():
+                    self.max2 = max(self.max2, float(d2[legs].max()))
+                    self.max3 = max(self.max3, float(d3[legs].max()))
+                if air.any():
+                    self.dev2 = max(self.dev2, float(d2[air].max()))
+                    self.dev3 = max(self.dev3, float(d3[air].max()))
+        self.pending_t, self.pending_c = self.pending_t[later], self.pending_c[later]
+        keep = t_s >= t_s[-1] - self._KEEP_NS // 1000
+        self.states_t, self.states_p = t_s[keep], p_s[keep]
+
+    def figures(self) -> dict[str, Any] | None:
+        if not self.matched:
+            return None
+
+        def finite_or_nan(x: float) -> float:
+            return x if math.isfinite(x) else math.nan
+
+        n = self.n_legs
+        return {
+            "tracking_samples": n,
+            "tracking_rmse_m": math.sqrt(self.sq2 / n) if n else math.nan,
+            "max_tracking_error_m": finite_or_nan(self.max2),
+            "tracking_rmse_3d_m": math.sqrt(self.sq3 / n) if n else math.nan,
+            "max_tracking_error_3d_m": finite_or_nan(self.max3),
+            "max_path_deviation_m": finite_or_nan(self.dev2),
+            "max_path_deviation_3d_m": finite_or_nan(self.dev3),
+        }
+
+
 def _json_value(decoders: dict, cid: int, data: bytes) -> Any:
     """A JSON message's value, or None if it does not parse (a crafted log)."""
     if decoders.get(cid) != "json":
@@ -762,11 +872,12 @@ def _decoders(s: Scan) -> dict[int, Any]:
 def summarize(path: str | os.PathLike) -> dict[str, Any]:
     """What ``log info`` prints, as a dict with unit-suffixed keys.
 
-    One streaming pass (:class:`LogStream`): memory does not grow with the log's size.
+    Two streaming passes (:class:`LogStream`): the planned path of the last /mission/items
+    first, then everything else; memory does not grow with the log's size.
     """
+    acc = _Summary(planned_path=_last_planned_path(path))
     stream = LogStream(path, _INFO_TOPICS, attachment_data=False)
     s = stream.scan
-    acc = _Summary()
     decoders: dict[int, Any] = {}
     names: dict[int, str] = {}
     for batch in stream:
@@ -809,7 +920,8 @@ def summarize(path: str | os.PathLike) -> dict[str, Any]:
         ],
         "faults": acc.faults,
         "mission": acc.mission(),
-        "tracking": acc.tracking(),
+        "tracking": acc.path_tracking(),
+        "setpoint_error": acc.tracking(),
         "yaw_rate": acc.yaw_rate(),
     }
     if acc.fault_count > len(acc.faults):
@@ -862,9 +974,19 @@ def format_info(info: dict[str, Any]) -> str:
     tr = info["tracking"]
     if tr:
         lines.append(
-            f"tracking: rmse {tr['rmse_m']:.3f} m (xy {tr['rmse_xy_m']:.3f} m, "
-            f"z {tr['rmse_z_m']:.3f} m), max {tr['max_error_m']:.3f} m, final "
-            f"{tr['final_error_m']:.3f} m over {tr['samples']:,} samples"
+            f"tracking on the legs (as fly): RMSE {tr['tracking_rmse_m']:.3f} m horizontal, "
+            f"{tr['tracking_rmse_3d_m']:.3f} m 3-D; max {tr['max_tracking_error_m']:.3f} m / "
+            f"{tr['max_tracking_error_3d_m']:.3f} m; whole flight max "
+            f"{tr['max_path_deviation_m']:.3f} m / {tr['max_path_deviation_3d_m']:.3f} m over "
+            f"{tr['tracking_samples']:,} samples on the legs"
+        )
+    se = info["setpoint_error"]
+    if se:
+        lines.append(
+            f"setpoint error (true minus moving setpoint, whole log): rmse {se['rmse_m']:.3f} m "
+            f"(xy {se['rmse_xy_m']:.3f} m, z {se['rmse_z_m']:.3f} m), max "
+            f"{se['max_error_m']:.3f} m, final {se['final_error_m']:.3f} m over "
+            f"{se['samples']:,} samples"
         )
     yr = info["yaw_rate"]
     if yr:

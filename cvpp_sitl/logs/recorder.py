@@ -69,6 +69,8 @@ from typing import Any
 
 from cvpp_sitl import __version__
 
+from .tlog import TlogWriter, tlog_path_for
+
 _log = logging.getLogger("cvpp_sitl.recorder")
 
 # --------------------------------------------------------------------------------------------
@@ -283,6 +285,8 @@ CATALOGUE: dict[str, TopicSpec] = {
             ("pos_enu_m", "float64", 3, "position setpoint, world ENU [m]"),
             ("vel_ff_enu_m_s", "float64", 3, "velocity feed-forward, world ENU [m/s]"),
             ("yaw_rad", "float64", 1, "yaw setpoint (ignored while a propeller is stuck) [rad]"),
+            ("phase", "uint8", 1, "executor phase (autopilot.tracking.PHASE_CODES), 255 none"),
+            ("seq", "int32", 1, "mission item the setpoint belongs to, -1 none"),
         ),
         _cdr(
             "/loop/timing",
@@ -292,6 +296,20 @@ CATALOGUE: dict[str, TopicSpec] = {
             ("lag_us", "float64", 1, "how far the paced loop is behind its deadline [us]"),
             ("realtime_factor", "float64", 1, "simulated over wall time, recent window"),
             ("overruns", "uint32", 1, "missed pacing deadlines so far"),
+        ),
+        # issue 13: the battery pack (world side, model/battery.py), 10 Hz
+        _cdr(
+            "/battery",
+            "Battery",
+            "the simulated pack and its load (true values; telemetry reports the onboard "
+            "monitor's readings)",
+            ("voltage_v", "float64", 1, "terminal voltage under load [V]"),
+            ("current_a", "float64", 1, "current drawn [A]"),
+            ("soc_pct", "float64", 1, "true state of charge [%]"),
+            ("shaft_power_w", "float64", 1, "central motor shaft power, omega0 times the "
+             "rotor drag torques (eq. (4)) [W]"),
+            ("electrical_power_w", "float64", 1, "power drawn from the pack [W]"),
+            ("depleted", "bool", 1, "the pack is empty: the motor stopped"),
         ),
         _cdr(
             "/analysis/r_star",
@@ -975,6 +993,9 @@ class Recorder:
         compression: chunk compression, ``"lz4"`` (default), ``"zstd"`` or ``"none"``. On
             plant-state data lz4 saves about 25 % of the file for 0.15 us per message, zstd
             about 35 % for 0.45 us; the loop's budget at 50x real time favours lz4.
+        tlog: also write every MAVLink frame of :meth:`write_raw_mavlink` to a MAVProxy-style
+            telemetry log beside the file (``.tlog``, :mod:`cvpp_sitl.logs.tlog`), created with
+            the first frame.
 
     Typical use in the loop (``now_us`` is the loop's simulated clock and never decreases)::
 
@@ -1001,6 +1022,7 @@ class Recorder:
         metadata: Mapping[str, Any] | None = None,
         flush_interval_us: int = 100_000,
         compression: str = "lz4",
+        tlog: bool = False,
     ) -> None:
         if not isinstance(flush_interval_us, int) or flush_interval_us <= 0:
             raise ValueError(
@@ -1018,6 +1040,9 @@ class Recorder:
         self._topics: dict[str, Topic] = {}
         self._next_flush_us = -(1 << 62)
         self._buf = bytearray()
+        self._tlog_wanted = tlog
+        self.tlog: TlogWriter | None = None  # created with the first MAVLink frame
+        self._start_unix_us = time.time_ns() // 1000
         meta = {
             "cvpp_sitl_version": __version__,
             "wall_clock_start_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds"),
@@ -1196,6 +1221,10 @@ class Recorder:
             return
         if direction not in ("in", "out"):
             raise ValueError(f"direction must be 'in' or 'out', got {direction!r}")
+        if self._tlog_wanted:
+            if self.tlog is None:
+                self.tlog = TlogWriter(tlog_path_for(self.path), self._start_unix_us)
+            self.tlog.write(now_us, raw_bytes)
         fields = dict(decoded) if decoded else {}
         name = str(fields.pop("mavpackettype", ""))
         raw = bytes(raw_bytes)
@@ -1310,6 +1339,8 @@ class Recorder:
 
     def close(self) -> None:
         """Write the summary and footer and close the file. Idempotent; never raises OSError."""
+        if self.tlog is not None:
+            self.tlog.close()
         if self._closed:
             return
         assert self._file is not None
@@ -1454,6 +1485,8 @@ def bench_recorder(n: int = 50_000, mix: bool = True) -> float:
                     vals[-2:] = [False, 0]
                 elif name in ("/controller/output", "/loop/timing"):
                     vals[-1] = 1
+                elif name == "/setpoint":
+                    vals[-2:] = [1, 2]  # phase, seq
                 calls.append((name, now_us, tuple(vals)))
         step += 1
     count = sum(3 if name == "pose" else 1 for name, _, _ in calls)
