@@ -125,6 +125,46 @@ def test_the_writer_never_truncates_an_existing_file(tmp_path):
     assert old.read_bytes() == b"keep me"
 
 
+# the .tlog written beside the MCAP (issue 13) is a log too: never truncated
+
+
+def test_the_tlog_writer_never_truncates_an_existing_file(tmp_path):
+    from cvpp_sitl.logs.tlog import TlogWriter
+
+    old = tmp_path / "x.tlog"
+    old.write_bytes(b"a MAVProxy telemetry log")
+    w = TlogWriter(old, start_unix_us=0)
+    assert w.error and str(old) in w.error
+    w.write(0, b"\xfd" * 20)
+    w.close()
+    assert old.read_bytes() == b"a MAVProxy telemetry log"
+
+
+def test_run_log_whose_tlog_exists_is_refused_and_the_tlog_kept(tmp_path, capsys):
+    tlog = tmp_path / "flight.tlog"
+    tlog.write_bytes(b"yesterday's telemetry" * 100)
+    rc = main(["run", "--link", "udpin:127.0.0.1:0", "--params", "none", "--log",
+               str(tmp_path / "flight.mcap"), "--duration-s", "0.01"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "never overwritten" in err and len(err.strip().splitlines()) == 1
+    assert tlog.read_bytes() == b"yesterday's telemetry" * 100
+    assert not (tmp_path / "flight.mcap").exists()
+
+
+def test_the_default_log_name_skips_a_name_whose_tlog_exists(tmp_path, monkeypatch):
+    import datetime as _dt
+
+    class Frozen(_dt.datetime):
+        @classmethod
+        def now(cls, tz=None):
+            return _dt.datetime(2026, 12, 18, 8, 0, 0, tzinfo=tz)
+
+    monkeypatch.setattr(rec._dt, "datetime", Frozen)
+    (tmp_path / "cvpp-sitl-20261218-080000.tlog").write_bytes(b"keep")
+    path = rec.default_log_path(tmp_path)
+    assert path.name == "cvpp-sitl-20261218-080000-2.mcap"
+
+
 def test_recover_and_resimulate_never_overwrite_their_output(tmp_path, run_log):
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(run_log.read_bytes()[:-200])

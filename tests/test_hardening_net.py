@@ -17,7 +17,6 @@ import pytest
 
 from cvpp_sitl.link.dialect import Packer, parse_datagram
 from cvpp_sitl.link.dialect import mavlink as mav
-from cvpp_sitl.sim import transport as tr
 from cvpp_sitl.sim.runtime import RunConfig, Runtime
 from cvpp_sitl.sim.transport import Transport
 
@@ -297,7 +296,9 @@ def test_a_tcp_client_sending_junk_at_full_rate_is_read_within_a_budget():
             for _ in range(20):
                 before = t.stats.bytes_in
                 t.recv_all()
-                assert t.stats.bytes_in - before <= tr.TCP_READ_BYTES
+                # a fixed bound, not tr.TCP_READ_BYTES (4 KB), so that the old code, which read
+                # whatever the kernel held, fails here rather than on a missing name
+                assert t.stats.bytes_in - before <= 64 * 1024
             assert t.stats.tcp_junk_bytes > 0
         finally:
             stop.set()

@@ -149,6 +149,11 @@ def check_new_log(path) -> None:
     if p.is_file():
         raise UsageError(f"--log {p} exists: flight logs are never overwritten; name a new "
                          "file (or leave --log out for a new one under logs/)")
+    from cvpp_sitl.logs.tlog import tlog_path_for
+
+    if p.suffix != ".tlog" and tlog_path_for(p).is_file():
+        raise UsageError(f"--log {p}: its telemetry log {tlog_path_for(p)} exists and is never "
+                         "overwritten; name a new file")
 
 
 def redacted_argv(argv) -> list[str]:

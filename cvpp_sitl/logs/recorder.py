@@ -887,7 +887,7 @@ def default_log_path(directory: str | os.PathLike = "logs", prefix: str = "cvpp-
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
     base = Path(directory) / f"{prefix}-{stamp}"
     path, n = base.with_suffix(".mcap"), 1
-    while path.exists():
+    while path.exists() or path.with_suffix(".tlog").exists():  # the .tlog beside it too
         n += 1
         path = base.with_name(f"{base.name}-{n}.mcap")
     return path
