@@ -400,7 +400,7 @@ def test_dask_scheduler_and_two_workers_on_loopback(tmp_path):
     assert cluster.differing_columns(ResultsDir(tmp_path / "here")) == []
 
 
-@pytest.mark.slow
+# no slow marker: a plain pytest leaves slow tests out, and this is the only Ctrl-C test
 def test_sigint_interrupts_the_cli_and_the_same_command_resumes(tmp_path):
     """Ctrl-C (SIGINT) on `cvpp-sitl campaign` on a local cluster: exit 130 with the finished
     chunks kept; the same command finishes the rest; rows equal an uninterrupted run."""

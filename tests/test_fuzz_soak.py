@@ -10,11 +10,15 @@ test_e2e_fuzz.py). Checked afterwards, from the vehicle's own log: no crash (exi
 the mission completed, every state finite; and its resident memory, sampled from /proc while it
 flew, flat. Bounded form: 20,000 + 2,000 at speedup 20; slow form: 1,000,000 + 100,000.
 
-Soak: the runtime in this process, ``--speedup 0``, hovering in AUTO (LOITER_UNLIM) with a ground
-station feeding a heartbeat every simulated second and a request every ten, its flight log on.
-Every simulated minute: RSS, log size and the cost of a control step (the minimum over one-second
-windows, robust to the machine's load). Flat RSS and step cost, linear log size. Bounded form:
-30 simulated minutes; slow form: 24 hours.
+Soak: the runtime in this process, ``--speedup 0``, its flight log on, in the default world
+(avionics sensors and EKF): it hovers for two thirds of the run (a LOITER_TIME; the pack sized
+for it), lands, and sits on the ground for the rest, while a ground station feeds a heartbeat
+every simulated second and a request every ten. Every simulated minute: RSS, log size and the
+CPU time of a control step (the minimum over one-second windows; CPU time, not wall time, so the
+machine's load does not count). Flat RSS and step cost, linear log size in each phase. Bounded
+form: 30 simulated minutes (about 100 s of CPU: its print says); slow form: 24 hours (48
+times that, and about 20 GB of log in the temporary folder while it runs: 17 MB a minute in
+flight, 6 on the ground).
 """
 
 from __future__ import annotations
@@ -277,30 +281,37 @@ def test_fuzz_nightly_1000000_hostile_and_100000_crafted_while_flying(tmp_path):
 # --- soak ---------------------------------------------------------------------------------------
 
 
-def _hover_mission(path: Path) -> None:
+def _hover_mission(path: Path, hover_s: float) -> None:
+    """Take off to 10 m, hold there ``hover_s`` (LOITER_TIME), land."""
     from cvpp_sitl.autopilot.mission import Mission, MissionItem, save_plan
     from cvpp_sitl.model.frames import PX4_DEFAULT_HOME as home
 
+    at = {"x": home.lat_deg, "y": home.lon_deg}
     save_plan(Mission(items=(
-        MissionItem(seq=1, command=mav.MAV_CMD_NAV_TAKEOFF, x=home.lat_deg, y=home.lon_deg,
-                    z=10.0),
-        MissionItem(seq=2, command=mav.MAV_CMD_NAV_LOITER_UNLIM, x=home.lat_deg,
-                    y=home.lon_deg, z=10.0),
+        MissionItem(seq=1, command=mav.MAV_CMD_NAV_TAKEOFF, z=10.0, **at),
+        MissionItem(seq=2, command=mav.MAV_CMD_NAV_LOITER_TIME, param1=hover_s, z=10.0, **at),
+        MissionItem(seq=3, command=mav.MAV_CMD_NAV_LAND, z=0.0, **at),
     ), home=home), path)
 
 
-def soak(tmp_path: Path, minutes: int) -> list[dict]:
-    """Hover ``minutes`` simulated minutes; one sample per simulated minute."""
+def soak(tmp_path: Path, minutes: int) -> tuple[list[dict], int]:
+    """``minutes`` simulated minutes: a hover of two thirds of them (the pack sized for it),
+    the landing, the rest on the ground. One sample per simulated minute; returns (samples,
+    minutes spent airborne)."""
     from cvpp_sitl.cli import build_parser
     from cvpp_sitl.cli.run import build_runtime
 
     mission = tmp_path / "hover.plan"
-    _hover_mission(mission)
+    hover_min = minutes * 2 // 3
+    _hover_mission(mission, hover_min * 60.0)
+    # the default 5 Ah pack hovers ~55 min; 100 Ah ~18 h
+    pack = [] if hover_min < 40 else ["--param", "SIM_BATT_CAP_AH=100",
+                                      "--param", "BATT_CAPACITY=100000"]
     log = tmp_path / "soak.mcap"
     args = build_parser().parse_args(
         ["run", "--link", "udpin:127.0.0.1:0", "--speedup", "0", "--log", str(log),
          "--params", "none", "--mission", str(mission), "--auto-start-s", "1",
-         "--param", "FS_GCS_ENABLE=0"])
+         "--param", "FS_GCS_ENABLE=0", *pack])
     rt = build_runtime(args)
     rt._send = lambda out: None  # no sockets: what the vehicle sends is dropped
     gcs = Packer(255, 190)
@@ -312,61 +323,71 @@ def soak(tmp_path: Path, minutes: int) -> list[dict]:
         mav.MAVLink_mission_request_list_message(1, 1, 0),
     )]
     hz = rt.vehicle.sim.control_hz
-    samples = []
-    k = 0
+    samples, airborne, k = [], 0, 0
+    cpu0 = time.process_time()
     try:
         for minute in range(minutes):
-            window_costs = []
+            window_costs, up = [], False
             for _second in range(60):
                 rt.feed(heartbeat, 0)
                 if k % 10 == 0:
                     rt.feed(requests[(k // 10) % len(requests)], 0)
                 k += 1
-                t0 = time.perf_counter()
+                t0 = time.process_time()
                 for _ in range(hz):
                     rt.step()
-                window_costs.append((time.perf_counter() - t0) / hz)
+                window_costs.append((time.process_time() - t0) / hz)
+                up |= rt.vehicle.plant.state[2] > 5.0
             assert np.all(np.isfinite(rt.vehicle.plant.state))
+            assert not rt.vehicle.plant.crashed
+            airborne += up
             samples.append({"minute": minute + 1, "rss_mb": rss_mb(),
                             "log_bytes": rt.recorder.bytes_written,
-                            "step_us": min(window_costs) * 1e6,
-                            "z_m": float(rt.vehicle.plant.state[2])})
+                            "step_us": min(window_costs) * 1e6, "airborne": up,
+                            "cpu_s": time.process_time() - cpu0})
+        assert not rt.vehicle.commander.armed and rt.vehicle.plant.on_ground  # landed
     finally:
         rt.close()
     assert lt.LogStream(log, []).run().complete
-    log.unlink()  # 11 MB a simulated minute: do not keep it in pytest's temporary folders
-    return samples
+    log.unlink()  # ~11 MB a simulated minute: do not keep it in pytest's temporary folders
+    return samples, airborne
 
 
-def _assert_soak(samples: list[dict]) -> None:
+def _assert_soak(samples: list[dict], airborne: int) -> None:
     warm = max(2, len(samples) // 10)  # after the first minutes (imports, caches, JIT)
     rss0, rss1 = samples[warm]["rss_mb"], samples[-1]["rss_mb"]
     minutes = samples[-1]["minute"] - samples[warm]["minute"]
     assert rss1 - rss0 < max(5.0, 0.02 * minutes), (rss0, rss1)  # was ~0.6 MB a minute
-    growth = [b["log_bytes"] - a["log_bytes"] for a, b in zip(samples[warm:], samples[warm + 1:],
-                                                              strict=False)]
-    half = len(growth) // 2
-    first, second = statistics.mean(growth[:half]), statistics.mean(growth[half:])
-    assert abs(second - first) / first < 0.05, (first, second)  # linear: as many bytes a minute
+    # linear: as many bytes a minute, in flight and on the ground (which compresses better)
+    rates: dict[bool, list[int]] = {True: [], False: []}
+    run = samples[warm:]
+    for a, b, c in zip(run, run[1:], run[2:], strict=False):  # not the minutes of the landing
+        if a["airborne"] == b["airborne"] == c["airborne"]:
+            rates[b["airborne"]].append(b["log_bytes"] - a["log_bytes"])
+    for phase, r in rates.items():
+        if len(r) >= 3:
+            assert (max(r) - min(r)) / statistics.mean(r) < 0.1, (phase, r)
+    first, second = (statistics.mean(rates[True] or [0]), statistics.mean(rates[False] or [0]))
     steps = [s["step_us"] for s in samples[warm:]]
     q = max(1, len(steps) // 4)
     early, late = statistics.median(steps[:q]), statistics.median(steps[-q:])
-    assert late < 2.0 * early, (early, late)  # per-step cost flat (robust to the load)
-    assert all(abs(s["z_m"] - 10.0) < 1.0 for s in samples[warm:])  # still hovering
-    print(f"soak: {samples[-1]['minute']} min, RSS {rss0:.1f} -> {rss1:.1f} MB, "
-          f"{first / 1e6:.3f} / {second / 1e6:.3f} MB of log a minute, step "
-          f"{early:.0f} -> {late:.0f} us")
+    assert late < 2.0 * early, (early, late, steps)  # per-step CPU flat (robust to the load)
+    assert airborne >= samples[-1]["minute"] * 2 // 3, airborne  # it hovered, then landed
+    print(f"soak: {samples[-1]['minute']} min in {samples[-1]['cpu_s']:.0f} s of CPU, "
+          f"{airborne} airborne, RSS {rss0:.1f} -> "
+          f"{rss1:.1f} MB, {first / 1e6:.3f} MB of log a minute in flight, {second / 1e6:.3f} "
+          f"on the ground, step {early:.0f} -> {late:.0f} us")
 
 
 @linux_only
 def test_soak_bounded_30_simulated_minutes(tmp_path):
-    _assert_soak(soak(tmp_path, 30))
+    _assert_soak(*soak(tmp_path, 30))
 
 
 @linux_only
 @pytest.mark.slow
 def test_soak_24_simulated_hours(tmp_path):
-    _assert_soak(soak(tmp_path, 24 * 60))
+    _assert_soak(*soak(tmp_path, 24 * 60))
 
 
 def test_crafted_frames_have_valid_crcs():

@@ -36,7 +36,7 @@ def test_param_request_list_is_limited_per_peer():
         gcs.advance(500_000, step_us=20_000)
     values = gcs.take("PARAM_VALUE")
     lists = len(values) / n
-    assert lists <= 10_000_000 / ep.param_service.list_interval_us + 1, lists  # 1 per 2 s
+    assert lists <= 6, lists  # one list per 2 s (list_interval_us) in 10 s; was 20
     assert ep.param_service.lists_refused >= 10
     # a read of one missing value is always answered
     gcs.send(mav.MAVLink_param_request_read_message(1, 1, b"WPNAV_SPEED", -1))

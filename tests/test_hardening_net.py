@@ -236,6 +236,25 @@ def test_tcp_clients_are_capped_and_the_refused_one_sees_a_closed_connection():
                 c.close()
 
 
+def test_tcp_clients_beyond_the_default_cap_are_closed():
+    # Found: no cap on TCP clients. The default NET_TCP_MAX is 8: the ninth is closed at once.
+    with Transport(["tcpin:127.0.0.1:0"]) as t:
+        port = t.local_addresses()[0][1][1]
+        conns = [socket.create_connection(("127.0.0.1", port), timeout=DEADLINE_S)
+                 for _ in range(9)]
+        try:
+            end = time.monotonic() + DEADLINE_S
+            while time.monotonic() < end and len(t.links) < 9:
+                t.recv_all()
+                if select.select([conns[8]], [], [], 0.002)[0]:  # closed by the vehicle
+                    break
+            assert len(t.links) == 8
+            assert conns[8].recv(100) == b""
+        finally:
+            for c in conns:
+                c.close()
+
+
 # --- item 6: fairness ----------------------------------------------------------------------------
 
 
@@ -257,7 +276,8 @@ def test_one_flooding_udp_peer_is_read_within_a_budget_and_others_still_get_thro
             time.sleep(0.05)  # let loopback deliver (not a timing assertion)
             got = t.recv_all()
             per_link = {lk: sum(1 for g, _ in got if g == lk) for lk, _ in got}
-            # the other peer's datagram is delivered now, not after the flood's
+            # the other peer's datagram is delivered now, the flood's a budget (32) at a time
+            assert per_link[other_link] == 1 and per_link[flood_link] <= 32, per_link  # was 200
             assert per_link == {flood_link: t.budget_per_link, other_link: 1}
             delivered = t.budget_per_link
             while delivered < n:  # the flood's rest follows, a budget per call
