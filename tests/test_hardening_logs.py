@@ -52,12 +52,14 @@ def _msgs(sent) -> list:
     return [m for _, d in sent for m in parse_datagram(d)[0]]
 
 
-def _arm(rt) -> int:
-    """Feed an arm command; the COMMAND_ACK result."""
+def _arm(rt, texts: list | None = None) -> int:
+    """Feed an arm command; the COMMAND_ACK result (the STATUSTEXTs sent into ``texts``)."""
     sent = _capture(rt)
     rt.feed(GCS.pack(mav.MAVLink_command_long_message(
         1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)), 0)
     (ack,) = [m for m in _msgs(sent) if m.get_type() == "COMMAND_ACK"]
+    if texts is not None:
+        texts.extend(m.text for m in _msgs(sent) if m.get_type() == "STATUSTEXT")
     return ack.result
 
 
@@ -232,7 +234,12 @@ def test_the_logging_check_is_waived_by_arming_check(tmp_path, arming_check, res
     rt.step()
     assert any(m.get_type() == "STATUSTEXT" and m.text.startswith("Logging failed")
                for m in _msgs(sent))
-    assert _arm(rt) == result
+    for _ in range(2 * rt.vehicle.sim.control_hz):  # 2 s: past the EKF's alignment (issue 10)
+        rt.step()
+    texts: list[str] = []
+    assert _arm(rt, texts) == result
+    refusals = [t for t in texts if t.startswith("PreArm")]
+    assert refusals == (["PreArm: Logging failed"] if result == mav.MAV_RESULT_DENIED else [])
 
 
 # --- item 10: memory flat -----------------------------------------------------------------------
@@ -438,11 +445,17 @@ def test_byte_flips_anywhere_give_a_problem_or_a_one_line_error(tmp_path, run_lo
 # --- item 9: replay --resimulate on fly logs ------------------------------------------------------
 
 
-def test_replay_resimulate_works_on_fly_logs(tmp_path):
+@pytest.mark.parametrize("world", [
+    ["--noise"],  # the paper's sensors
+    # the default world (IMU, GPS, baro, mag, EKF) with issue 10's wind and mismatch: the log
+    # records them too (the sensors name once failed as "could not convert string to float")
+    ["--wind", "3,90", "--turbulence", "light", "--mismatch", "mass=1.05"],
+], ids=["paper", "default-world-wind-mismatch"])
+def test_replay_resimulate_works_on_fly_logs(tmp_path, world):
     # Found: only `run` logs carried what a resimulation needs.
     log = tmp_path / "fly.mcap"
     code, out, err = run_cli("fly", REPO / "missions" / "square.plan", "--stuck-prop", "1",
-                             "--stuck-angle", "0.18", "--hover-s", "0", "--noise", "--log", log,
+                             "--stuck-angle", "0.18", "--hover-s", "0", *world, "--log", log,
                              "--json")
     assert code == 0, err
     code, out, err = run_cli("replay", log, "--resimulate", "--topic", "state", "--json")

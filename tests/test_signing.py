@@ -29,9 +29,19 @@ OTHER = os.urandom(32)
 NOW_TS = sg.timestamp_of_unix(time.time())
 
 
-def _pymavlink(key: bytes | None, sysid: int = 255, link_id: int = 1, ts: int = NOW_TS,
+@pytest.fixture(autouse=True)
+def _now_ts():
+    """NOW_TS is the wall clock at the start of each test: a vehicle refuses a new stream more
+    than a minute behind its clock, and the whole suite reaches this file minutes after import."""
+    global NOW_TS
+    NOW_TS = sg.timestamp_of_unix(time.time())
+
+
+def _pymavlink(key: bytes | None, sysid: int = 255, link_id: int = 1, ts: int | None = None,
                compid: int = 190) -> mav.MAVLink:
-    """pymavlink's own signing (the generated MAVLink class), as a client sets it up."""
+    """pymavlink's own signing (the generated MAVLink class), as a client sets it up; ``ts``
+    defaults to NOW_TS."""
+    ts = NOW_TS if ts is None else ts
     m = mav.MAVLink(None, srcSystem=sysid, srcComponent=compid)
     if key is not None:
         m.signing.secret_key = key

@@ -418,6 +418,8 @@ def fly_config_metadata(mission_text: str, *, vehicle: VehicleParams, sim: SimPa
         "options": json.dumps(_json_safe(opts)),
         "vehicle": json.dumps(_json_safe(dataclasses.asdict(vehicle))),
         "noise": json.dumps(_json_safe(dataclasses.asdict(sim.noise))),
+        "wind": json.dumps(_json_safe(dataclasses.asdict(sim.wind))),
+        "ground_enabled": json.dumps(sim.ground_enabled),
         "physics_hz": str(sim.physics_hz),
         "control_hz": str(sim.control_hz),
     }
@@ -430,7 +432,7 @@ def _fly_inputs(meta: dict[str, str], attachments) -> tuple:
     import json
 
     from cvpp_sitl.autopilot.mission import parse_plan, parse_wpl
-    from cvpp_sitl.model.params import NoiseParams
+    from cvpp_sitl.model.params import NoiseParams, WindParams
 
     notes = []
 
@@ -445,8 +447,14 @@ def _fly_inputs(meta: dict[str, str], attachments) -> tuple:
         except (ValueError, RecursionError):
             raise ValueError(f"fly metadata: {key} is not JSON") from None
 
-    def num(v):
-        return float(v) if isinstance(v, str) else v
+    def num(v):  # _json_safe wrote non-finite floats as their repr; other strings stay
+        return float(v) if isinstance(v, str) and v in ("inf", "-inf", "nan") else v
+
+    def obj(key: str) -> dict:
+        value = load(key, {})
+        if not isinstance(value, dict):
+            raise ValueError(f"fly metadata: {key} is not an object")
+        return {k: num(v) for k, v in value.items()}
 
     text = meta.get("mission_text")
     if text is None:  # an older fly log: the mission is its attachment
@@ -462,8 +470,13 @@ def _fly_inputs(meta: dict[str, str], attachments) -> tuple:
     if not isinstance(raw_opts, dict):
         raise ValueError("fly metadata: options is not an object")
     fault = raw_opts.get("fault")
+    mismatch = raw_opts.get("mismatch")
     opts = {k: num(v) for k, v in raw_opts.items() if k in {f.name for f in
                                                             dataclasses.fields(FlightOptions)}}
+    if isinstance(mismatch, dict):  # issue 10's parameter mismatch, a dataclass of factors
+        opts["mismatch"] = ModelMismatch(**{k: num(v) for k, v in mismatch.items()})
+    elif mismatch is not None:
+        raise ValueError("fly metadata: mismatch is not an object")
     if isinstance(fault, dict):
         opts["fault"] = FaultSpec(int(fault["prop"]), None if fault.get("angle_rad") is None
                                   else float(fault["angle_rad"]))
@@ -474,11 +487,15 @@ def _fly_inputs(meta: dict[str, str], attachments) -> tuple:
             opts[k] = int(opts[k])
     options = FlightOptions(**opts)
     vehicle = VehicleParams(**{k: num(v) for k, v in load("vehicle").items()})
-    noise = {k: num(v) for k, v in load("noise", {}).items()}
+    noise = obj("noise")
     if noise.get("snr_db") is None:
         noise["snr_db"] = math.inf
+    ground = load("ground_enabled", True)
+    if not isinstance(ground, bool):
+        raise ValueError("fly metadata: ground_enabled is not true or false")
     sim = SimParams(physics_hz=int(meta.get("physics_hz", 1000)),
-                    control_hz=int(meta.get("control_hz", 250)), noise=NoiseParams(**noise))
+                    control_hz=int(meta.get("control_hz", 250)), noise=NoiseParams(**noise),
+                    wind=WindParams(**obj("wind")), ground_enabled=ground)
     return mission, vehicle, sim, options, notes
 
 
