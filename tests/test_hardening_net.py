@@ -329,11 +329,15 @@ def test_a_tcp_client_sending_junk_at_full_rate_is_read_within_a_budget():
 @pytest.mark.parametrize("kind", ["udp", "tcp"])
 def test_the_loop_keeps_heartbeating_and_answering_under_a_junk_flood(kind):
     """A whole vehicle (no pacing): with a junk flood on one link, a ground station on another
-    gets every COMMAND_ACK and a heartbeat every simulated second."""
-    rt = Runtime(RunConfig(links=("udpin:127.0.0.1:0", "tcpin:127.0.0.1:0"), speedup=0.0))
+    gets every COMMAND_ACK and a heartbeat every simulated second. The ground station has a
+    socket of its own: on the flooded one the kernel itself drops datagrams when its buffer
+    overflows, whatever the vehicle does (the whole suite under load once lost one there)."""
+    rt = Runtime(RunConfig(links=("udpin:127.0.0.1:0", "tcpin:127.0.0.1:0",
+                                  "udpin:127.0.0.1:0"), speedup=0.0))
     rt.open()
     udp_port = int(rt.bound_links()[0].rsplit(":", 1)[1])
     tcp_port = int(rt.bound_links()[1].rsplit(":", 1)[1])
+    gcs_port = int(rt.bound_links()[2].rsplit(":", 1)[1])
     stop = threading.Event()
     gcs = _client()
     if kind == "tcp":
@@ -363,13 +367,13 @@ def test_the_loop_keeps_heartbeating_and_answering_under_a_junk_flood(kind):
     thread = threading.Thread(target=spew, daemon=True)
     try:
         thread.start()
-        gcs.sendto(_heartbeat(), ("127.0.0.1", udp_port))
+        gcs.sendto(_heartbeat(), ("127.0.0.1", gcs_port))
         packer = Packer(255, 190)
         acks, beats = 0, 0
         for _ in range(5):  # five commands, one per simulated second
             gcs.sendto(packer.pack(mav.MAVLink_command_long_message(
                 1, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
-                0, 0, 0, 0, 0, 0)), ("127.0.0.1", udp_port))
+                0, 0, 0, 0, 0, 0)), ("127.0.0.1", gcs_port))
             for _ in range(250):
                 rt.step()
                 for m in (m for d in _drain(gcs) for m in parse_datagram(d)[0]):
