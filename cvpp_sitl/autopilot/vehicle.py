@@ -30,6 +30,7 @@ from the seeded generator given at construction.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 
 import numba
@@ -272,6 +273,9 @@ class SimVehicle:
         self.impact: Impact | None = None  # how the plant hit the ground, once it crashed
         self._facts_key: tuple | None = None
         self._facts: dict = {}
+        #: pre-arm checks of the system around the vehicle (the runtime's "Logging failed"):
+        #: each returns the failure's text or None; they run after the vehicle's own
+        self.extra_prearm_checks: list[Callable[[], str | None]] = []
         if recorder is not None:
             self._t_state = recorder.topic("/plant/state")
             self._t_ctl = recorder.topic("/controller/output")
@@ -324,7 +328,14 @@ class SimVehicle:
             why = (self.est.alignment_failure() if self.sensor_model == "avionics"
                    else "converging from its first measurements")
             return f"estimator still aligning ({why})"
-        return self._fault_facts()["prearm"] or self.commander.safety.prearm_failure(self.view())
+        failure = (self._fault_facts()["prearm"]
+                   or self.commander.safety.prearm_failure(self.view()))
+        if failure is None:
+            for check in self.extra_prearm_checks:
+                failure = check()
+                if failure is not None:
+                    break
+        return failure
 
     def fault_facts(self) -> dict:
         """r*, c†, zero spin and the pre-arm verdict for the fault the controller knows."""
