@@ -627,7 +627,7 @@ def _sigint_default() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-@pytest.mark.slow
+# no slow marker: a plain pytest leaves slow tests out, and this is the only Ctrl-C test
 def test_sigint_interrupts_the_cli_and_the_same_command_resumes(tmp_path):
     """Ctrl-C (SIGINT) on `cvpp-sitl campaign` on a local cluster: exit 130 with the finished
     chunks kept; the same command finishes the rest; rows equal an uninterrupted run."""

@@ -14,7 +14,8 @@ iteration:
    possible), serving the network while waiting, so that replies never wait for a deadline.
 
 Every protocol timer runs on simulated time inside the endpoint and the commander; the wall
-clock appears only in pacing, in the wall-clock heartbeat, in the recorder's metadata and in
+clock appears only in pacing, in the wall-clock heartbeat (which also keeps MAVLink signing
+timestamps up with it), in peer expiry (the transport), in the recorder's metadata and in
 SYSTEM_TIME's Unix time (the wall clock at start plus the simulated time since).
 SIGINT and SIGTERM end the loop cleanly: the recorder finishes a complete, indexed file.
 """
@@ -44,7 +45,14 @@ from cvpp_sitl.autopilot.mission import (
     MissionItem,
     load_mission,
 )
-from cvpp_sitl.autopilot.paramstore import ParamStore, cm_to_m, vehicle_params
+from cvpp_sitl.autopilot.paramstore import (
+    ParamFile,
+    ParamStore,
+    check_speedup,
+    cm_to_m,
+    format_value,
+    vehicle_params,
+)
 from cvpp_sitl.autopilot.pilot import PilotConfig
 from cvpp_sitl.autopilot.rc import NUM_CALIBRATED, ChannelCal, RcConfig
 from cvpp_sitl.autopilot.rtl import ReturnConfig
@@ -55,6 +63,7 @@ from cvpp_sitl.autopilot.vocabulary import Severity
 from cvpp_sitl.link import MavlinkEndpoint
 from cvpp_sitl.link.dialect import MavResult, Packer, parse_datagram
 from cvpp_sitl.link.dialect import mavlink as mav
+from cvpp_sitl.link.signing import Signing, timestamp_of_unix
 from cvpp_sitl.model.avionics import AvionicsParams
 from cvpp_sitl.model.battery import BatteryParams, PowerParams
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home
@@ -65,20 +74,31 @@ from .transport import DEFAULT_LINKS, Transport
 
 log = logging.getLogger(__name__)
 
+_ARMING_CHECK_ALL, _ARMING_CHECK_LOGGING = 1, 1024  # ArduPilot's ARMING_CHECK bits
+
+#: Longest simulated time an option may name [s] (about 31 years): far beyond any flight, and
+#: microsecond counts stay exact integers.
+MAX_SIM_TIME_S = 1e9
+_TELEMETRY_RATES = (1, 2, 5, 10, 25, 50)  # divide every CTL_RATE_HZ choice
+
 
 @dataclass(frozen=True)
 class RunConfig:
     """Options of ``cvpp-sitl run`` (the command-line contract), validated."""
 
     links: tuple[str, ...] = DEFAULT_LINKS
-    speedup: float = 1.0  # simulated seconds per wall second; 0 = as fast as possible
+    # simulated seconds per wall second; 0 = as fast as possible; None: SIM_SPEEDUP decides
+    # (the parameter file's, else 1)
+    speedup: float | None = 1.0
     seed: int = 0
     home: Home = PX4_DEFAULT_HOME
     fault: FaultSpec | None = None
     omega0: float | str | None = None  # None: the SIM_OMEGA0 parameter decides
     duration_s: float | None = None  # stop after this much simulated time
-    params_file: str | None = None  # load at start, save on MAV_CMD_PREFLIGHT_STORAGE
-    sysid: int = 1
+    # parameter file: read at start; every accepted PARAM_SET is written to it (None: none)
+    params_file: str | None = None
+    params_create: bool = False  # a missing params_file is created, not an error
+    sysid: int | None = 1  # None: SYSID_THISMAV decides (the parameter file's, else 1)
     telemetry_hz: int = 50
     command_line: tuple[str, ...] = ()
     params: dict = field(default_factory=dict)  # name -> value overrides
@@ -87,21 +107,35 @@ class RunConfig:
     # start at a simulated time. See Runtime._preload_mission and Runtime._auto_start.
     mission: str | None = None  # mission file (QGC .plan or WPL 110), --mission
     auto_start_s: float | None = None  # simulated time of arm + MISSION_START, --auto-start-s
+    # MAVLink 2 signing key (32 bytes, --signing-key): never in a log, a parameter or a repr
+    signing_key: bytes | None = field(default=None, repr=False)
     mismatch: ModelMismatch = ModelMismatch()  # the simulated vehicle / the nominal, --mismatch
 
     def __post_init__(self) -> None:
+        if self.signing_key is not None and (
+                not isinstance(self.signing_key, bytes) or len(self.signing_key) != 32):
+            raise ValueError("a signing key is 32 bytes")
         if self.auto_start_s is not None:
             if not (math.isfinite(self.auto_start_s) and self.auto_start_s >= 0.0):
                 raise ValueError(f"--auto-start-s must be a finite number >= 0, got "
                                  f"{self.auto_start_s!r}")
             if self.mission is None:
                 raise ValueError("--auto-start-s starts the preloaded mission: give --mission FILE")
-        if not (math.isfinite(self.speedup) and self.speedup >= 0.0):
-            raise ValueError(f"--speedup must be a finite number >= 0 (0 = as fast as possible),"
-                             f" got {self.speedup!r}")
+        if self.speedup is not None:
+            check_speedup(self.speedup)
         if self.duration_s is not None and not (math.isfinite(self.duration_s)
-                                                and self.duration_s > 0.0):
-            raise ValueError(f"--duration-s must be a finite number > 0, got {self.duration_s!r}")
+                                                and 0.0 < self.duration_s <= MAX_SIM_TIME_S):
+            raise ValueError(f"--duration-s must be in (0, {MAX_SIM_TIME_S:g}] s, got "
+                             f"{self.duration_s!r}")
+        if self.auto_start_s is not None and self.auto_start_s > MAX_SIM_TIME_S:
+            raise ValueError(f"--auto-start-s must be at most {MAX_SIM_TIME_S:g} s, got "
+                             f"{self.auto_start_s!r}")
+        if self.telemetry_hz not in _TELEMETRY_RATES:
+            raise ValueError(f"telemetry_hz must be one of {_TELEMETRY_RATES}, got "
+                             f"{self.telemetry_hz!r}")
+        if self.sysid is not None and (isinstance(self.sysid, bool) or not isinstance(
+                self.sysid, int) or not 1 <= self.sysid <= 255):
+            raise ValueError(f"--sysid must be 1..255, got {self.sysid!r}")
         if not self.links:
             raise ValueError("at least one --link is needed")
 
@@ -248,6 +282,50 @@ def _throw_config(store: ParamStore) -> ThrowConfig:
                        motor_start=int(store.get("THROW_MOT_START")))
 
 
+def initial_params(config: RunConfig) -> tuple[ParamStore, ParamFile | None]:
+    """The parameters a run starts with, and its parameter file (None without one).
+
+    The file's values first (ValueError naming the file and line for a bad one; a missing file
+    is an error unless ``config.params_create``), then what the command line sets for this run:
+    ``--param``, the fault, ``--omega0``, ``--sysid`` and ``--speedup`` (SYSID_THISMAV and
+    SIM_SPEEDUP: what clients read is what runs). No change is queued.
+    """
+    store = ParamStore()
+    pfile = None
+    if config.params_file:
+        pfile = ParamFile.open(config.params_file, create=config.params_create)
+        store.apply_file(pfile)
+    for name, value in config.params.items():
+        store.set(name, value)
+    if config.fault is not None:
+        store.set("SIM_STUCK_PROP", config.fault.prop)
+        if config.fault.angle_rad is not None:
+            store.set("SIM_STUCK_ANGLE", config.fault.angle_rad)
+    if config.omega0 is not None:
+        store.set("SIM_OMEGA0", 0.0 if config.omega0 == "auto" else config.omega0)
+    if config.sysid is not None:
+        store.set("SYSID_THISMAV", config.sysid)
+    if config.speedup is not None:
+        store.set("SIM_SPEEDUP", config.speedup)
+    store.drain_changes()  # start-up values, not changes
+    return store, pfile
+
+
+def boot_sysid(sysid: int | None, params_file: str | None, default: int | None = 1):
+    """The system id to heartbeat with while booting: ``sysid``, else the parameter file's
+    SYSID_THISMAV, else ``default`` (a bad file is reported by the runtime itself, later)."""
+    if sysid is not None:
+        return sysid if 1 <= sysid <= 255 else 1
+    if params_file:
+        try:
+            value = ParamFile.open(params_file).values().get("SYSID_THISMAV")
+        except ValueError:
+            return default
+        if value is not None and value == int(value) and 1 <= value <= 255:
+            return int(value)
+    return default
+
+
 # --- issue 13: geofence, rally/RTL, battery parameters -> their configurations ---------------
 FENCE_PARAMS = frozenset({"FENCE_ENABLE", "FENCE_TYPE", "FENCE_ACTION", "FENCE_ALT_MAX",
                           "FENCE_ALT_MIN", "FENCE_RADIUS", "FENCE_MARGIN"})
@@ -344,29 +422,23 @@ class Runtime:
 
     def __init__(self, config: RunConfig, *, recorder=None, transport: Transport | None = None,
                  clock: Callable[[], float] = time.monotonic):
-        self.config = config
         self.clock = clock
-        self.params = ParamStore()
-        if config.params_file and Path(config.params_file).exists():
-            self.params.load(config.params_file)
-        for name, value in config.params.items():
-            self.params.set(name, value)
-        if config.fault is not None:
-            self.params.set("SIM_STUCK_PROP", config.fault.prop)
-            if config.fault.angle_rad is not None:
-                self.params.set("SIM_STUCK_ANGLE", config.fault.angle_rad)
-        if config.omega0 is not None:
-            self.params.set("SIM_OMEGA0", 0.0 if config.omega0 == "auto" else config.omega0)
-        self.params.set("SYSID_THISMAV", config.sysid)
-        self.params.set("SIM_SPEEDUP", config.speedup)  # what clients read is what runs
-        self.params.drain_changes()  # start-up values, not changes
+        self.params, self.param_file = initial_params(config)
+        # the command line's values for this run (never written to the parameter file)
+        config = replace(config, sysid=int(self.params.get("SYSID_THISMAV")),
+                         speedup=float(self.params.get("SIM_SPEEDUP")))
+        self.config = config
+        self._param_save_error: str | None = None
+        self._log_failure_announced = False
         self.recorder = recorder
         self.stop_requested = False
         #: called as hook(runtime) after every control period, in the loop's thread: where a
         #: test samples a consistent true state (``runtime.vehicle.plant.state.copy()``)
         self.step_hooks: list[Callable[[Runtime], None]] = []
-        self.endpoint = MavlinkEndpoint(self.params, sysid=config.sysid, compid=1,
-                                        on_message=self._on_message if recorder else None)
+        self.endpoint = MavlinkEndpoint(
+            self.params, sysid=config.sysid, compid=1,
+            on_message=self._on_message if recorder else None,
+            signing=Signing(config.signing_key, timestamp_of_unix(time.time())))
         self.endpoint.on_text = self._on_text
         #: called as listener(now_us, severity, text) for every STATUSTEXT the vehicle sends
         #: (the terminal of `cvpp-sitl run` prints them)
@@ -378,6 +450,7 @@ class Runtime:
             logging.getLogger("cvpp_sitl").addHandler(self._log_handler)
         self.vehicle = self._build_vehicle()
         self.transport: Transport | None = transport
+        self._apply_net_limits()
         self.pacer = Pacer(config.speedup, clock=clock)
         self._poll_div = max(1, self.vehicle.sim.control_hz // config.telemetry_hz)
         self._k = 0
@@ -433,6 +506,7 @@ class Runtime:
         if sensors == "avionics" and int(p.get("SIM_GPS_DISABLE")):
             vehicle.sensors.set_fix(False)
         vehicle.plant.now_us = start_us
+        vehicle.extra_prearm_checks.append(self._logging_prearm)
         prop = int(p.get("SIM_STUCK_PROP"))
         if prop:
             vehicle.set_fault(FaultSpec(prop, float(p.get("SIM_STUCK_ANGLE"))), source="params")
@@ -474,8 +548,20 @@ class Runtime:
         """Open the sockets of the configured links (unless given at construction)."""
         if self.transport is None:
             self.transport = Transport(self.config.links)
+            self._apply_net_limits()
+
+    def _apply_net_limits(self) -> None:
+        """The transport's peer and client limits from NET_PEER_MAX, NET_PEER_TIMEOUT and
+        NET_TCP_MAX."""
+        t = self.transport
+        if t is None:
+            return
+        t.max_peers = int(self.params.get("NET_PEER_MAX"))
+        t.peer_timeout_s = float(self.params.get("NET_PEER_TIMEOUT"))
+        t.max_tcp_clients = int(self.params.get("NET_TCP_MAX"))
 
     def close(self) -> None:
+        self._save_params()
         if self.transport is not None:
             self.transport.close()
             self.transport = None
@@ -508,8 +594,11 @@ class Runtime:
                 if end_us is not None and self.vehicle.now_us >= end_us:
                     break
                 self.step()
-                self.pacer.wait(self.vehicle.now_us, self._serve_while_waiting,
-                                stop=lambda: self.stop_requested)
+                pacer = self.pacer
+                # a PARAM_SET SIM_SPEEDUP replaces the pacer: the wait for the old deadline
+                # ends at once (a vehicle slowed down by mistake is never stuck in it)
+                pacer.wait(self.vehicle.now_us, self._serve_while_waiting,
+                           stop=lambda p=pacer: self.stop_requested or self.pacer is not p)
         finally:
             for sig, handler in old.items():
                 signal.signal(sig, handler)
@@ -540,6 +629,9 @@ class Runtime:
         else:
             self._send(ep.flush())
         self._wall_heartbeat()
+        if (self.recorder is not None and self.recorder.error
+                and not self._log_failure_announced):
+            self._announce_log_failure()
         if self._log_records:
             self._drain_log_records()
         self._k += 1
@@ -570,6 +662,8 @@ class Runtime:
         now = self.clock()
         if now - self._last_wall_heartbeat < 1.0:
             return
+        if self.endpoint.signing.enabled:  # signing timestamps never fall behind the wall clock
+            self.endpoint.signing.observe_wall_clock(time.time())
         sim_elapsed_us = self.vehicle.now_us - self._sim_at_wall_heartbeat_us
         if sim_elapsed_us < 1_000_000:  # the 1 Hz (simulated) stream did not cover it
             self.endpoint.heartbeat()
@@ -582,11 +676,13 @@ class Runtime:
             time.sleep(timeout_s)
             return
         fds = self.transport.fileno_list()
+        if self.transport.pending_input():  # read earlier beyond a link's budget: no waiting
+            timeout_s = 0.0
         try:
             readable, _, _ = select.select(fds, [], [], max(0.0, timeout_s))
         except InterruptedError:
             return
-        if readable:
+        if readable or self.transport.pending_input():
             self._serve_network()
         self._wall_heartbeat()  # a long wait (a small speedup) still heartbeats each wall second
 
@@ -594,10 +690,12 @@ class Runtime:
         if self.transport is None:
             return
         for link_id, data in self.transport.recv_all():
-            self.feed(data, link_id)
+            self.feed(data, link_id, save=False)
+        self._save_params()  # once per batch: a burst of PARAM_SETs costs one write
 
-    def feed(self, datagram: bytes, link_id: int) -> None:
-        """Handle one datagram from ``link_id`` now and send what it causes."""
+    def feed(self, datagram: bytes, link_id: int, save: bool = True) -> None:
+        """Handle one datagram from ``link_id`` now and send what it causes (``save``: write
+        the parameter file now if a PARAM_SET changed it)."""
         self.stats["datagrams"] += 1
         ep = self.endpoint
         for cmd in ep.receive(datagram, link_id, self.vehicle.now_us):
@@ -614,9 +712,13 @@ class Runtime:
                 ep.complete(cmd, int(decision.result), decision.text)
             elif decision is not None and decision.text:
                 ep.statustext(Severity.WARNING, decision.text, link_id)
+        if ep.last_datagram_valid and self.transport is not None:
+            self.transport.confirm(link_id)  # a MAVLink peer: it gets telemetry from now on
         for severity, text in self.vehicle.pop_texts():
             ep.statustext(severity, text)
         self._apply_param_changes()
+        if save:
+            self._save_params()
         self._send(ep.flush())
 
     def _send(self, out) -> None:
@@ -636,6 +738,7 @@ class Runtime:
         goes on /mission/items and, as a file, into the log as an attachment.
         """
         ep = self.endpoint
+        ep.observe(self.vehicle.snapshot())  # its home: items are checked against it
         items = mission.to_wire_items()
         target = (self.config.sysid, 1)
         packer = Packer(255, 190)
@@ -722,6 +825,9 @@ class Runtime:
                 self.recorder.write(self._t_params, self.vehicle.now_us,
                                     {"event": "set", "name": cmd.name, "value": cmd.value,
                                      "link": cmd.origin.link_id})
+            if self.param_file is not None:  # every accepted PARAM_SET is stored (ArduPilot)
+                self.param_file.set(cmd.name, format_value(self.params.definition(cmd.name),
+                                                           self.params.get(cmd.name)))
             return None
         decision = self.vehicle.handle(cmd)
         if isinstance(cmd, lc.SetHome) and decision is not None and decision.result == ACCEPTED:
@@ -764,20 +870,49 @@ class Runtime:
         self._apply_param_changes(from_fault=True)
 
     def _storage(self, cmd: lc.ParamStorage) -> Decision:
-        path = self.config.params_file
+        """MAV_CMD_PREFLIGHT_STORAGE. Every accepted PARAM_SET is already stored (as in
+        ArduPilot), so WRITE only makes sure the file is up to date; READ applies the file
+        again; RESET sets every parameter to its default and removes the values from the file
+        (its comments stay)."""
+        pfile = self.param_file
         if cmd.action == lc.StorageAction.RESET:
             self.params.reset_defaults()
+            if pfile is not None:
+                pfile.clear_values()
+                if not self._save_params():
+                    return Decision(FAILED, f"Parameters reset, not saved: "
+                                            f"{self._param_save_error}")
             return Decision(ACCEPTED, "Parameters reset to defaults")
-        if path is None:
-            return Decision(FAILED, "No parameter file: start with --params FILE to persist")
+        if pfile is None:
+            return Decision(FAILED, "No parameter file: parameters are not stored "
+                                    "(started with --params none)")
+        if cmd.action == lc.StorageAction.WRITE:
+            if not self._save_params():
+                return Decision(FAILED, f"Parameter storage: {self._param_save_error}")
+            return Decision(ACCEPTED, f"Parameters saved to {pfile.path}")
         try:
-            if cmd.action == lc.StorageAction.WRITE:
-                self.params.save(path)
-                return Decision(ACCEPTED, f"Parameters saved to {path}")
-            self.params.load(path)
-            return Decision(ACCEPTED, f"Parameters loaded from {path}")
-        except (OSError, ValueError) as err:
+            fresh = ParamFile.open(pfile.path, create=True)
+            self.params.apply_file(fresh)
+        except ValueError as err:
             return Decision(FAILED, f"Parameter storage: {err}")
+        self.param_file = fresh
+        return Decision(ACCEPTED, f"Parameters loaded from {pfile.path}")
+
+    def _save_params(self) -> bool:
+        """Write the parameter file if a PARAM_SET changed it; False (and one STATUSTEXT per
+        new reason) if it cannot be written: the values still apply, for this run."""
+        if self.param_file is None:
+            return True
+        try:
+            self.param_file.save()
+        except OSError as err:
+            reason = f"cannot write {self.param_file.path}: {err.strerror or err}"
+            if reason != self._param_save_error:
+                self.endpoint.statustext(Severity.WARNING, f"Parameters not saved: {reason}")
+            self._param_save_error = reason
+            return False
+        self._param_save_error = None
+        return True
 
     # --- parameters --------------------------------------------------------------------------
     def _apply_param_changes(self, from_fault: bool = False) -> None:
@@ -822,6 +957,8 @@ class Runtime:
         if names & {"SIM_WIND_SPD", "SIM_WIND_DIR", "SIM_GUST_STD", "SIM_GUST_TAU",
                     "SIM_WIND_TURB", "SIM_WIND_GUST", "SIM_WIND_GUST_S", "SIM_WIND_GUST_T"}:
             v.set_wind(_sim_params(self.params).wind)
+        if names & {"NET_PEER_MAX", "NET_PEER_TIMEOUT", "NET_TCP_MAX"}:
+            self._apply_net_limits()
         if "SIM_SPEEDUP" in names:
             speedup = float(self.params.get("SIM_SPEEDUP"))
             self.pacer = Pacer(speedup, clock=self.clock)
@@ -873,6 +1010,23 @@ class Runtime:
             v.power = _power_params(p)
 
     # --- recorder ----------------------------------------------------------------------------
+    def _logging_prearm(self) -> str | None:
+        """ArduPilot's pre-arm check "Logging failed": the flight log cannot be written.
+        Waived by ARMING_CHECK 0, or by clearing both bit 0 (all) and bit 1024 (logging)."""
+        if self.recorder is None or not self.recorder.error:
+            return None
+        checks = int(self.params.get("ARMING_CHECK"))
+        if checks == 0 or not checks & (_ARMING_CHECK_ALL | _ARMING_CHECK_LOGGING):
+            return None
+        return "Logging failed"
+
+    def _announce_log_failure(self) -> None:
+        """Tell every ground station, once: the vehicle flies on, what was written stays
+        (``cvpp-sitl log recover`` repairs it), arming is refused (see _logging_prearm)."""
+        self._log_failure_announced = True
+        self.endpoint.statustext(Severity.CRITICAL, f"Logging failed: {self.recorder.error}")
+        self._send(self.endpoint.flush())
+
     def _on_message(self, direction, link_id, now_us, raw, msg) -> None:
         try:
             decoded = msg.to_dict()
