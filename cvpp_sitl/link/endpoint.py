@@ -748,7 +748,7 @@ class MavlinkEndpoint:
                 msg, int(param("GUID_OPTIONS", 0)), param("WPNAV_SPEED_UP", 250.0) / 100.0,
                 param("WPNAV_SPEED_DN", 150.0) / 100.0, self._origin(msg, link_id, now_us))
         except Refused as refusal:
-            self._warn_limited(f"att:{refusal}", link_id, f"Attitude target refused: {refusal}")
+            self.refusal(link_id, "SET_ATTITUDE_TARGET", f"Attitude target refused: {refusal}")
             return []
         return [cmd]
 
