@@ -160,7 +160,8 @@ def test_fly_cli_json_and_log(tmp_path, capsys):
         reader = make_reader(f)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         attachments = [a.name for a in reader.iter_attachments()]
-    assert json.loads(meta["cvpp_sitl"]["options"])["fault"] == {"prop": 1, "angle_rad": 0.18}
+    assert json.loads(meta["cvpp_sitl"]["options"])["fault"] == {"prop": 1, "angle_rad": 0.18,
+                                                                "kind": "jam-at"}
     assert meta["cvpp_sitl"]["command"] == "fly"
     assert attachments == ["square.waypoints"]
 

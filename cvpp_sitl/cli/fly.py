@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
             "argv": sys.argv,
             "mission": str(args.mission),
             "options": {k: getattr(options, k) if not isinstance(getattr(options, k), FaultSpec)
-                        else dataclasses.asdict(getattr(options, k))
+                        else getattr(options, k).as_dict()
                         for k in ("omega0", "fault", "fault_at_s", "hover_s", "seed")},
             "vehicle": dataclasses.asdict(vehicle),
             "noise": dataclasses.asdict(noise),

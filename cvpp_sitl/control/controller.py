@@ -42,8 +42,11 @@ The law (see docs/controller.md for the derivation and the numbers)
    input, and r goes to 0 in tens of seconds instead of the hundreds quadratic drag alone needs
    near r = 0. The gains need no change when ω0 moves (force units).
 
-The fault (propeller, angle) is known to the controller as in the paper: :meth:`set_fault`
-switches the law at once, keeping the integrators (same meaning in both laws).
+The fault (propeller, angle) is what the onboard side believes: given at once in the paper's
+setting (``oracle``), or found in flight by the fault detector (:mod:`cvpp_sitl.control.fdi`,
+``detect``). :meth:`BatchController.set_fault` switches the law of one vehicle or of all at once,
+keeping the integrators (same meaning in both laws); each vehicle of a batch has its own fault,
+law and ω0 target.
 """
 
 from __future__ import annotations
@@ -304,23 +307,29 @@ def _clip_norm2(a, b, lim):
 
 
 @numba.njit(cache=True)
-def control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, st, cfg, kh, kf, alloc,
-                   n_law, stuck, c_stuck, w0_target, w0_trim, dt, out, x):
+def control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, st, cfg, kh, kf, alloc_table,
+                   stuck_n, c_n, w0_target_n, w0_trim_n, dt, out, x):
     """One control update for N vehicles (see the module docstring for the law).
 
     est (N, NE) estimates; pos_ref, vel_ref (N, 3) world [m, m/s]; yaw_ref (N,) [rad] or nan;
     armed (N,) bool; st (N, NS) controller state (updated); cfg (NC,); kh (4, 15), kf (3, 13);
-    alloc (4, 4) unit allocation (columns scaled by 1/b1 and, for yaw, by 1/n inside);
-    n_law 0 healthy / 1 fault; stuck 0-based index or −1; c_stuck [rad];
-    w0_target [rad/s]; w0_trim (3,) = (gain [rad/s per rad/s], limit [rad/s], ω0 floor
-    [rad/s]) of the ``auto`` yaw-rate trim (gain 0 = off); dt [s]; out (N, NO) written;
-    x (N, 15) scratch (the law's state vector).
+    alloc_table (5, 4, 4) unit allocations, healthy then stuck propeller 1..4 (columns scaled by
+    1/b1 and, for yaw, by 1/n inside); per vehicle: stuck_n (N,) the stuck propeller's 0-based
+    index or −1 (healthy law), c_n (N,) its angle [rad], w0_target_n (N,) [rad/s], w0_trim_n
+    (N, 3) = (gain [rad/s per rad/s], limit [rad/s], ω0 floor [rad/s]) of the ``auto`` yaw-rate
+    trim (gain 0 = off); dt [s]; out (N, NO) written; x (N, 15) scratch (the law's state).
     """
     m = cfg[C_M]
     g = cfg[C_G]
     asat = cfg[C_ASAT]
     mg = m * g
     for n in range(est.shape[0]):
+        stuck = stuck_n[n]
+        c_stuck = c_n[n]
+        n_law = LAW_HEALTHY if stuck < 0 else LAW_FAULT
+        alloc = alloc_table[stuck + 1]
+        w0_target = w0_target_n[n]
+        w0_trim = w0_trim_n[n]
         e = est[n]
         s = st[n]
         o = out[n]
@@ -635,10 +644,11 @@ def auto_yaw_trim(vehicle: VehicleParams, fault: FaultSpec | None, config: Contr
 
 
 class BatchController:
-    """The onboard law for N vehicles sharing one vehicle model, gains, fault and ω0 mode.
+    """The onboard law for N vehicles sharing one vehicle model, gains and ω0 mode.
 
     ``update`` takes (N, ...) arrays and writes :attr:`out` (N, NO); see the column constants
-    ``O_*``. Construction compiles (or loads from numba's cache) the kernel once.
+    ``O_*``. Each vehicle has its own fault belief (:meth:`set_fault` with ``index``), law and ω0
+    target. Construction compiles (or loads from numba's cache) the kernel once.
     """
 
     def __init__(self, vehicle: VehicleParams, gains: ControllerGains,
@@ -658,12 +668,21 @@ class BatchController:
         self.state = np.zeros((n, NS))
         self.out = np.zeros((n, NO))
         self._x = np.zeros((n, 15))
-        self._alloc = np.zeros((4, 4))
+        # Unit allocations: healthy, then propeller 1..4 stuck (yaw column 0).
+        self._alloc = np.zeros((5, 4, 4))
+        self._alloc[0] = allocation_matrix(None, 1.0, 1.0)
+        for prop in range(1, 5):
+            self._alloc[prop, :, :3] = allocation_matrix(prop, 1.0)
         self._last_us: int | None = None
-        self._w0_trim = np.zeros(3)
+        #: each vehicle's fault belief (what its law assumes), None = healthy law
+        self.faults: list[FaultSpec | None] = [None] * n
+        self._stuck = np.full(n, -1, dtype=np.int64)
+        self._c = np.zeros(n)
+        self._w0_target = np.zeros(n)
+        self._w0_trim = np.zeros((n, 3))
+        self._reset_yaw = np.zeros(n, dtype=np.bool_)
         self.omega0_mode: float | str = "auto"
         self.set_omega0(omega0)
-        self.fault: FaultSpec | None = None
         self.set_fault(fault)
         self._warm_up()
 
@@ -673,8 +692,9 @@ class BatchController:
         est[0, E_QUAT0] = 1.0
         z3 = np.zeros((1, 3))
         control_kernel(est, z3, z3, np.zeros(1), np.ones(1, dtype=np.bool_), np.zeros((1, NS)),
-                       self._cfg, self.gains.k_healthy, self.gains.k_fault, self._alloc, 0, -1,
-                       0.0, 700.0, np.zeros(3), self.dt_s, np.zeros((1, NO)), np.zeros((1, 15)))
+                       self._cfg, self.gains.k_healthy, self.gains.k_fault, self._alloc,
+                       np.full(1, -1, dtype=np.int64), np.zeros(1), np.full(1, 700.0),
+                       np.zeros((1, 3)), self.dt_s, np.zeros((1, NO)), np.zeros((1, 15)))
 
     # -- configuration -------------------------------------------------------------------------
     def set_omega0(self, omega0: float | str) -> None:
@@ -691,10 +711,12 @@ class BatchController:
                     f"(ω_max), got {omega0!r}"
                 )
             self.omega0_mode = w
-        self._update_target()
+        for i in range(self.n):
+            self._update_target(i)
 
-    def set_fault(self, fault: FaultSpec | None) -> None:
-        """Switch to the stuck-propeller law for ``fault`` (angle required), or back to healthy."""
+    def set_fault(self, fault: FaultSpec | None, index: int | None = None) -> None:
+        """Switch vehicle ``index`` (all vehicles when None) to the stuck-propeller law for
+        ``fault`` (its prop and angle; the angle is required), or back to the healthy law."""
         if fault is not None:
             if fault.angle_rad is None:
                 raise ValueError(
@@ -702,26 +724,42 @@ class BatchController:
                     "(the plant resolves a fault frozen 'where it is' into an angle)"
                 )
             fault.check_angle(self.vehicle)
-        self.fault = fault
-        if fault is None:
-            self._alloc[:] = allocation_matrix(None, 1.0, 1.0)
-            # The healthy law holds the heading the vehicle has now.
-            self._reset_yaw = True
-        else:
-            self._alloc[:, :3] = allocation_matrix(fault.prop, 1.0)
-            self._alloc[:, 3] = 0.0
-        self._update_target()
+        for i in range(self.n) if index is None else (index,):
+            self.faults[i] = fault
+            if fault is None:
+                self._stuck[i] = -1
+                self._c[i] = 0.0
+                # The healthy law holds the heading the vehicle has when it takes over.
+                self._reset_yaw[i] = True
+            else:
+                self._stuck[i] = fault.prop - 1
+                self._c[i] = float(fault.angle_rad)
+            self._update_target(i)
 
-    def _update_target(self) -> None:
-        if not hasattr(self, "fault"):
+    def _update_target(self, i: int) -> None:
+        if not hasattr(self, "faults"):
             return
-        self._w0_trim[:] = 0.0
+        self._w0_trim[i] = 0.0
         if self.omega0_mode == "auto":
-            self.omega0_target_rad_s = auto_omega0_rad_s(self.vehicle, self.fault, self.config)
-            self._w0_trim[:] = auto_yaw_trim(self.vehicle, self.fault, self.config,
-                                             self.omega0_target_rad_s)
+            f = self.faults[i]
+            self._w0_target[i] = auto_omega0_rad_s(self.vehicle, f, self.config)
+            self._w0_trim[i] = auto_yaw_trim(self.vehicle, f, self.config, self._w0_target[i])
         else:
-            self.omega0_target_rad_s = float(self.omega0_mode)
+            self._w0_target[i] = float(self.omega0_mode)
+
+    @property
+    def fault(self) -> FaultSpec | None:
+        """Vehicle 0's fault belief (the only vehicle when N = 1): what its law assumes."""
+        return self.faults[0]
+
+    @property
+    def omega0_target_rad_s(self) -> float:
+        """Vehicle 0's ω0 target [rad/s] (:attr:`omega0_targets_rad_s` for all)."""
+        return float(self._w0_target[0])
+
+    @property
+    def omega0_targets_rad_s(self) -> np.ndarray:
+        return self._w0_target
 
     @property
     def law(self) -> str:
@@ -741,18 +779,13 @@ class BatchController:
         else:
             dt = min(max((now_us - self._last_us) * 1e-6, 0.0), 0.1)
         self._last_us = now_us
-        if getattr(self, "_reset_yaw", False):
-            q = est[:, E_QUAT]
-            self.state[:, S_YAW] = 2.0 * np.arctan2(q[:, 3], q[:, 0])
-            self._reset_yaw = False
-        f = self.fault
-        stuck = -1 if f is None else f.prop - 1
-        c = 0.0 if f is None else float(f.angle_rad)
+        if self._reset_yaw.any():
+            q = est[self._reset_yaw, E_QUAT0:E_QUAT0 + 4]
+            self.state[self._reset_yaw, S_YAW] = 2.0 * np.arctan2(q[:, 3], q[:, 0])
+            self._reset_yaw[:] = False
         control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, self.state, self._cfg,
-                       self.gains.k_healthy, self.gains.k_fault, self._alloc,
-                       0 if f is None else 1, stuck, c, self.omega0_target_rad_s, self._w0_trim, dt,
-                       self.out,
-                       self._x)
+                       self.gains.k_healthy, self.gains.k_fault, self._alloc, self._stuck,
+                       self._c, self._w0_target, self._w0_trim, dt, self.out, self._x)
         return self.out
 
     def reset(self) -> None:

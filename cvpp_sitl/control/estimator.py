@@ -98,11 +98,12 @@ def _clip(v, lo, hi):
 
 
 @numba.njit(cache=True)
-def filter_kernel(meas, fs, cmd, p, kt, ka, stuck, c_stuck, dt, est, euler):
+def filter_kernel(meas, fs, cmd, p, kt, ka, stuck_n, c_n, dt, est, euler):
     """Predict with the model over ``dt``, correct with ``meas``; writes est (N, NE), euler (N, 3).
 
     fs (N, NF) filter state (estimate + servo model), cmd (N, 4) pitch commands held over the
-    last interval, kt / ka (2, 2) translational / rotational Kalman gains.
+    last interval, kt / ka (2, 2) translational / rotational Kalman gains; per vehicle, the
+    servo model's stuck propeller stuck_n (N,) (0-based, −1 = none) held at c_n (N,) [rad].
     """
     m_kg = p[P_M]
     g = p[P_G]
@@ -117,6 +118,8 @@ def filter_kernel(meas, fs, cmd, p, kt, ka, stuck, c_stuck, dt, est, euler):
     for n in range(meas.shape[0]):
         z = meas[n]
         f = fs[n]
+        stuck = stuck_n[n]
+        c_stuck = c_n[n]
         on_ground = z[M_ON_GROUND] > 0.5
         w0 = z[M_OMEGA0]
         b1 = p[P_K1] * w0 * w0
@@ -258,24 +261,25 @@ class Estimator:
         self._fs = np.zeros((n, NF))
         self._cmd = np.zeros((n, 4))
         self._last_us: int | None = None
-        self._stuck = -1
-        self._c = 0.0
+        self._stuck = np.full(n, -1, dtype=np.int64)
+        self._c = np.zeros(n)
         # Compile (or load from numba's cache) the kernel now, not in the first update.
         m1 = np.zeros((1, NM))
         m1[0, 6] = 1.0
         f1 = np.zeros((1, NF))
         f1[0, 6] = 1.0
         filter_kernel(m1, f1, np.zeros((1, 4)), self._p, self.gain_translation,
-                      self.gain_rotation, -1, 0.0, self.dt_s, np.zeros((1, NE)), np.zeros((1, 3)))
+                      self.gain_rotation, np.full(1, -1, dtype=np.int64), np.zeros(1),
+                      self.dt_s, np.zeros((1, NE)), np.zeros((1, 3)))
 
-    def set_fault(self, fault: FaultSpec | None) -> None:
-        """The servo model holds the stuck propeller at its angle (known, as in the paper)."""
-        if fault is None:
-            self._stuck, self._c = -1, 0.0
-        else:
-            if fault.angle_rad is None:
-                raise ValueError("the estimator needs the stuck angle (FaultSpec.angle_rad)")
-            self._stuck, self._c = fault.prop - 1, float(fault.angle_rad)
+    def set_fault(self, fault: FaultSpec | None, index: int | None = None) -> None:
+        """The servo model of vehicle ``index`` (all when None) holds the stuck propeller at its
+        angle: the onboard belief (given in the paper's setting, or found by the detector)."""
+        if fault is not None and fault.angle_rad is None:
+            raise ValueError("the estimator needs the stuck angle (FaultSpec.angle_rad)")
+        sel = slice(None) if index is None else index
+        self._stuck[sel] = -1 if fault is None else fault.prop - 1
+        self._c[sel] = 0.0 if fault is None else float(fault.angle_rad)
 
     def reset(self, plant_states: np.ndarray) -> None:
         """Start the filter at the given plant states (N, NX) (as a converged filter would be)."""

@@ -91,22 +91,67 @@ class VehicleParams:
         return self.weight_n / (4.0 * self.b1(omega0_rad_s))
 
 
+#: The fault kinds of a pitch servo (``FaultSpec.kind``); see :class:`FaultSpec`.
+FAULT_KINDS = ("jam", "jam-at", "runaway", "intermittent")
+
+
 @dataclass(frozen=True)
 class FaultSpec:
-    """One propeller's pitch servo stuck.
+    """One propeller's pitch servo stops following its command, from the moment it is injected.
 
-    ``prop`` is 1..4 (the paper's numbering, "plus" layout). ``angle_rad`` is the stuck pitch c;
-    ``None`` means frozen at whatever angle the servo has when the fault occurs.
+    ``prop`` is 1..4 (the paper's numbering, "plus" layout). ``kind`` says what the servo does:
+
+    * ``"jam"``: it freezes where it is (``angle_rad`` None when injected; the plant fills in
+      the angle it froze at);
+    * ``"jam-at"``: it slews at its rate limit d_α to ``angle_rad`` (required) and stays there,
+      whatever the command: the stuck pitch c of the paper, reached without teleporting;
+    * ``"runaway"``: it drives at d_α to ``angle_rad`` and stays; ``None`` is a hard-over to the
+      positive end stop +α_sat (the plant fills it in);
+    * ``"intermittent"``: it freezes where it is, frees again (follows its command), freezes
+      again wherever it is then, and so on: stuck during the intervals of ``schedule_s``
+      (seconds after the injection, half-open [start, end)), or, when that is None, for
+      exponentially distributed durations of mean ``stuck_mean_s`` stuck and ``free_mean_s``
+      free, drawn from ``seed``, starting stuck.
+
+    ``kind`` None is inferred: ``"jam-at"`` with an angle, ``"jam"`` without (what a stuck
+    fault meant before kinds existed: ``FaultSpec(1, 0.18)`` is propeller 1 stuck at 0.18 rad).
     """
 
     prop: int
     angle_rad: float | None = None
+    kind: str | None = None
+    schedule_s: tuple[tuple[float, float], ...] | None = None
+    stuck_mean_s: float = 1.0
+    free_mean_s: float = 1.0
+    seed: int = 0
 
     def __post_init__(self) -> None:
         if not isinstance(self.prop, int) or isinstance(self.prop, bool) or not 1 <= self.prop <= 4:
             raise ValueError(f"stuck propeller must be 1, 2, 3 or 4, got {self.prop!r}")
         if self.angle_rad is not None and not math.isfinite(self.angle_rad):
             raise ValueError(f"stuck angle must be a finite number, got {self.angle_rad!r}")
+        kind = self.kind
+        if kind is None:
+            kind = "jam" if self.angle_rad is None else "jam-at"
+            object.__setattr__(self, "kind", kind)
+        if kind not in FAULT_KINDS:
+            raise ValueError(f"fault kind must be one of {', '.join(FAULT_KINDS)}, got {kind!r}")
+        if kind == "jam-at" and self.angle_rad is None:
+            raise ValueError("a jam-at fault needs its angle (the pitch the servo jams at)")
+        for name in ("stuck_mean_s", "free_mean_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        if self.schedule_s is not None:
+            intervals = tuple((float(a), float(b)) for a, b in self.schedule_s)
+            last = -math.inf
+            for a, b in intervals:
+                if not (math.isfinite(a) and math.isfinite(b) and last <= a < b and a >= 0.0):
+                    raise ValueError(
+                        "schedule_s must be increasing, non-overlapping [start, end) intervals "
+                        f"of seconds >= 0 after the injection, got {self.schedule_s!r}")
+                last = b
+            object.__setattr__(self, "schedule_s", intervals)
 
     def check_angle(self, vehicle: VehicleParams) -> None:
         """Raise ValueError unless the stuck angle lies within ±α_sat."""
@@ -116,6 +161,36 @@ class FaultSpec:
                 f"stuck angle must lie within ±{lim:g} rad (the pitch limit α_sat), "
                 f"got {self.angle_rad:g}"
             )
+
+    def as_dict(self) -> dict:
+        """JSON-ready: prop, angle_rad and kind (and the schedule of an intermittent fault)."""
+        d = {"prop": self.prop, "angle_rad": self.angle_rad, "kind": self.kind}
+        if self.kind == "intermittent":
+            d.update(schedule_s=None if self.schedule_s is None else [list(i) for i in
+                                                                       self.schedule_s],
+                     stuck_mean_s=self.stuck_mean_s, free_mean_s=self.free_mean_s,
+                     seed=self.seed)
+        return d
+
+    def stuck_intervals_us(self, onset_us: int):
+        """The stuck intervals [start_us, end_us) of an intermittent fault injected at
+        ``onset_us``, as a generator (endless for a seeded schedule). Other kinds: one interval
+        from the onset on."""
+        if self.kind != "intermittent":
+            yield onset_us, 2**62
+            return
+        if self.schedule_s is not None:
+            for a, b in self.schedule_s:
+                yield onset_us + round(a * 1e6), onset_us + round(b * 1e6)
+            return
+        import numpy as np  # the seeded schedule only
+
+        rng = np.random.default_rng(self.seed)
+        t = onset_us
+        while True:
+            end = t + max(1, round(rng.exponential(self.stuck_mean_s) * 1e6))
+            yield t, end
+            t = end + max(1, round(rng.exponential(self.free_mean_s) * 1e6))
 
 
 @dataclass(frozen=True)
@@ -165,6 +240,30 @@ class NoiseParams:
 
 
 @dataclass(frozen=True)
+class ActuatorSensorParams:
+    """What the flight controller measures of its actuators (``model/sensors.py``).
+
+    The central motor's ESC reports its shaft load torque (the sum of the four propellers' drag
+    torques of eq. (4); real ESCs report current, which is proportional to it); pitch servos
+    report their position only if the vehicle has servos with feedback (``servo_feedback``, off
+    by default: hobby servos do not). The noise figures apply when measurement noise is on
+    (``NoiseParams.enabled``); with noise off these sensors are exact too.
+    """
+
+    motor_load_std_n_m: float = 5e-4  # 1σ of the load torque reading [N·m] (~1 % of hover load)
+    servo_feedback: bool = False
+    servo_feedback_std_rad: float = 0.002  # 1σ of a servo position reading [rad] (0.11°)
+
+    def __post_init__(self) -> None:
+        for name in ("motor_load_std_n_m", "servo_feedback_std_rad"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not isinstance(self.servo_feedback, bool):
+            raise ValueError(f"servo_feedback must be True or False, got {self.servo_feedback!r}")
+
+
+@dataclass(frozen=True)
 class WindParams:
     """Mean wind plus gusts (a first-order Gauss-Markov process per world axis), z-up world."""
 
@@ -196,6 +295,7 @@ class SimParams:
     ground_enabled: bool = True
     noise: NoiseParams = field(default_factory=NoiseParams)
     wind: WindParams = field(default_factory=WindParams)
+    actuator_sensors: ActuatorSensorParams = field(default_factory=ActuatorSensorParams)
 
     def __post_init__(self) -> None:
         hz = self.physics_hz

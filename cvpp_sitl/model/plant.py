@@ -14,7 +14,10 @@ paper's model, kept for now; the dimensionally right u4 is the planned default.
 Physics per step (one fixed pipeline, as ArduPilot's SIM_Multicopter):
 
 1. actuators: each pitch servo is a first-order lag (``servo_cutoff_hz``) towards its saturated
-   command, with rate limit d_α, integrated exactly over the step; a stuck servo keeps its angle.
+   command, with rate limit d_α, integrated exactly over the step; a stuck servo ignores its
+   command: it keeps its angle (jam) or slews at d_α to its stuck target and stays (jam-at,
+   runaway); an intermittent fault switches between stuck and free on its schedule
+   (:class:`~cvpp_sitl.model.params.FaultSpec`).
    The central motor slews towards its command at most d_ω, within [0, ω_max].
 2. rigid body: eqs (1)-(2) with the rigid-body gyroscopic terms I·ω̇ = τ − ω × (I·ω)
    (paper-notes item 1; the paper's sign is wrong), quadratic drag on the air-relative velocity,
@@ -35,7 +38,7 @@ batch step run the same compiled function per vehicle, so they agree bit for bit
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numba
 import numpy as np
@@ -60,7 +63,8 @@ U_WIND = slice(5, 8)  # wind velocity, world [m/s]
 U_FORCE = slice(8, 11)  # external force, world [N]
 U_TORQUE = slice(11, 14)  # external torque, body [N·m]
 U_STUCK = 14  # stuck propeller index 0..3, or −1 for none
-NU = 15
+U_STUCK_TARGET = 15  # the stuck servo slews at d_α to this angle [rad]; nan = holds where it is
+NU = 16
 
 # --- packed vehicle parameters (order of _PARAM_FIELDS) --------------------------------------
 _PARAM_FIELDS = (
@@ -180,7 +184,11 @@ def _step_one(s, u, p, dt, out, work):
     for i in range(4):
         a0[i] = s[13 + i]
         if i == stuck:
-            a1[i] = a0[i]
+            tgt = u[U_STUCK_TARGET]
+            if tgt != tgt:  # nan: jammed where it is
+                a1[i] = a0[i]
+            else:  # jam-at / runaway: at the rate limit to the target, then held there
+                a1[i] = a0[i] + _clip(_clip(tgt, -asat, asat) - a0[i], -da_max, da_max)
             continue
         target = _clip(u[i], -asat, asat)
         lagged = target + (a0[i] - target) * decay
@@ -373,6 +381,44 @@ class Disturbance:
     torque_n_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
+class _Intermittent:
+    """The stuck/free timeline of one intermittent fault (``FaultSpec.stuck_intervals_us``)."""
+
+    def __init__(self, fault: FaultSpec, onset_us: int):
+        self._intervals = fault.stuck_intervals_us(onset_us)
+        self.stuck = False
+        self.next_us: int | None = None
+        self._end_us = 0
+        self._advance()
+
+    def _advance(self) -> None:
+        nxt = next(self._intervals, None)
+        if nxt is None:
+            self.next_us = None
+        else:
+            self.next_us, self._end_us = nxt
+
+    def toggle(self) -> bool:
+        """Switch at ``next_us``; returns whether the servo is stuck from now on."""
+        if self.stuck:
+            self.stuck = False
+            self._advance()
+        else:
+            self.stuck = True
+            self.next_us = self._end_us
+        return self.stuck
+
+
+def _resolve(fault: FaultSpec, vehicle: VehicleParams, angle_now: float) -> FaultSpec:
+    """The fault with the angle the servo holds or heads to filled in (see FaultSpec)."""
+    fault.check_angle(vehicle)
+    if fault.kind in ("jam", "intermittent"):
+        return replace(fault, angle_rad=float(angle_now))
+    if fault.kind == "runaway" and fault.angle_rad is None:
+        return replace(fault, angle_rad=vehicle.pitch_limit_rad)  # hard-over, + end stop
+    return fault
+
+
 class Plant:
     """One vehicle: state, fault and the scalar RK4 step at the physics rate.
 
@@ -391,7 +437,10 @@ class Plant:
         self.state = initial_state(self.vehicle) if state is None else np.array(state, float)
         self.inputs = np.zeros(NU)
         self.inputs[U_STUCK] = -1.0
+        self.inputs[U_STUCK_TARGET] = math.nan
+        #: the injected fault with its angle resolved (the truth; see :meth:`set_fault`)
         self.fault: FaultSpec | None = None
+        self._intermittent: _Intermittent | None = None
         self._next = np.empty(NX)
         self._work = np.empty(NWORK)
 
@@ -407,24 +456,58 @@ class Plant:
         self.inputs[U_FORCE] = force_n
         self.inputs[U_TORQUE] = torque_n_m
 
-    def set_fault(self, fault: FaultSpec | None) -> None:
-        """Stick one propeller's pitch (at ``fault.angle_rad``, or where it is now), or clear."""
+    def set_fault(self, fault: FaultSpec | None, *, settle: bool = False) -> None:
+        """Inject ``fault`` now (see :class:`FaultSpec` for the kinds), or clear with None.
+
+        The servo never teleports: a jam-at or runaway slews there at d_α from the next step,
+        unless ``settle``: the servo is there already (a fault present from power-up, as in the
+        paper's experiments). :attr:`fault` is the fault with its angle filled in (where a jam
+        froze, the hard-over angle of a runaway, the angle of an intermittent's latest episode).
+        """
+        self._intermittent = None
         if fault is None:
             self.fault = None
             self.inputs[U_STUCK] = -1.0
+            self.inputs[U_STUCK_TARGET] = math.nan
             return
-        fault.check_angle(self.vehicle)
         i = fault.prop - 1
-        if fault.angle_rad is not None:
-            self.state[13 + i] = fault.angle_rad
-        else:
-            fault = FaultSpec(fault.prop, float(self.state[13 + i]))
+        fault = _resolve(fault, self.vehicle, self.state[13 + i])
         self.fault = fault
+        if fault.kind == "intermittent":
+            self._intermittent = _Intermittent(fault, self.now_us)
+            self.inputs[U_STUCK] = -1.0
+            self.inputs[U_STUCK_TARGET] = math.nan
+            self._poll_intermittent()
+            return
+        if fault.kind == "jam":
+            self.inputs[U_STUCK_TARGET] = math.nan
+        else:
+            self.inputs[U_STUCK_TARGET] = fault.angle_rad
+            if settle:
+                self.state[13 + i] = fault.angle_rad
         self.inputs[U_STUCK] = float(i)
+
+    def _poll_intermittent(self) -> None:
+        it = self._intermittent
+        while it.next_us is not None and self.now_us >= it.next_us:
+            i = self.fault.prop - 1
+            if it.toggle():
+                self.fault = replace(self.fault, angle_rad=float(self.state[13 + i]))
+                self.inputs[U_STUCK] = float(i)
+            else:
+                self.inputs[U_STUCK] = -1.0
+
+    @property
+    def servo_stuck(self) -> bool:
+        """True while the faulty servo ignores its command (always, except an intermittent
+        fault's free spells)."""
+        return self.fault is not None and self.inputs[U_STUCK] >= 0.0
 
     # stepping ---------------------------------------------------------------------------
     def step(self) -> np.ndarray:
         """Advance one physics step; returns the new state (a view, do not keep it)."""
+        if self._intermittent is not None:
+            self._poll_intermittent()
         step_kernel(self.state, self.inputs, self.params, self.dt_s, self._next, self._work)
         self.state, self._next = self._next, self.state
         self.now_us += self.dt_us
@@ -448,7 +531,7 @@ class BatchPlant:
     """N vehicles stepped together; the same compiled step as :class:`Plant`, per vehicle.
 
     ``states`` (N, NX) and ``inputs`` (N, NU) are public arrays: set ``inputs[:, U_PITCH_CMD]``
-    etc. before each :meth:`step`.
+    etc. before each :meth:`step`. Each vehicle may have its own fault (:meth:`set_fault_at`).
     """
 
     def __init__(self, states: np.ndarray, vehicle: VehicleParams | None = None,
@@ -462,23 +545,66 @@ class BatchPlant:
         self.states = np.array(states, dtype=float, order="C")  # a copy: the caller keeps theirs
         if self.states.ndim != 2 or self.states.shape[1] != NX:
             raise ValueError(f"states must have shape (N, {NX}), got {self.states.shape}")
-        self.inputs = np.zeros((self.states.shape[0], NU))
+        n = self.states.shape[0]
+        self.inputs = np.zeros((n, NU))
         self.inputs[:, U_STUCK] = -1.0
+        self.inputs[:, U_STUCK_TARGET] = math.nan
+        #: each vehicle's injected fault, angle resolved (the truth), or None
+        self.faults: list[FaultSpec | None] = [None] * n
+        self._intermittent: dict[int, _Intermittent] = {}
+        self._next_toggle_us: int | None = None
         self._next = np.empty_like(self.states)
         self._work = np.empty(NWORK)
 
-    def set_fault(self, fault: FaultSpec | None) -> None:
+    def set_fault(self, fault: FaultSpec | None, *, settle: bool = False) -> None:
         """The same fault on every vehicle (see :meth:`Plant.set_fault`)."""
+        for n in range(self.states.shape[0]):
+            self.set_fault_at(n, fault, settle=settle)
+
+    def set_fault_at(self, index: int, fault: FaultSpec | None, *, settle: bool = False) -> None:
+        """Inject ``fault`` on vehicle ``index`` now, or clear it (see :meth:`Plant.set_fault`)."""
+        u = self.inputs[index]
+        self._intermittent.pop(index, None)
         if fault is None:
-            self.inputs[:, U_STUCK] = -1.0
+            self.faults[index] = None
+            u[U_STUCK] = -1.0
+            u[U_STUCK_TARGET] = math.nan
+            self._schedule()
             return
-        fault.check_angle(self.vehicle)
         i = fault.prop - 1
-        if fault.angle_rad is not None:
-            self.states[:, 13 + i] = fault.angle_rad
-        self.inputs[:, U_STUCK] = float(i)
+        fault = _resolve(fault, self.vehicle, self.states[index, 13 + i])
+        self.faults[index] = fault
+        u[U_STUCK_TARGET] = math.nan if fault.kind in ("jam", "intermittent") else fault.angle_rad
+        if fault.kind == "intermittent":
+            u[U_STUCK] = -1.0
+            self._intermittent[index] = _Intermittent(fault, self.now_us)
+            self._schedule()
+            self._poll_intermittent()
+            return
+        if settle and fault.kind != "jam":
+            self.states[index, 13 + i] = fault.angle_rad
+        u[U_STUCK] = float(i)
+        self._schedule()
+
+    def _schedule(self) -> None:
+        times = [it.next_us for it in self._intermittent.values() if it.next_us is not None]
+        self._next_toggle_us = min(times) if times else None
+
+    def _poll_intermittent(self) -> None:
+        for n, it in self._intermittent.items():
+            while it.next_us is not None and self.now_us >= it.next_us:
+                i = self.faults[n].prop - 1
+                if it.toggle():
+                    self.faults[n] = replace(self.faults[n],
+                                             angle_rad=float(self.states[n, 13 + i]))
+                    self.inputs[n, U_STUCK] = float(i)
+                else:
+                    self.inputs[n, U_STUCK] = -1.0
+        self._schedule()
 
     def step(self) -> np.ndarray:
+        if self._next_toggle_us is not None and self.now_us >= self._next_toggle_us:
+            self._poll_intermittent()
         step_batch_kernel(self.states, self.inputs, self.params, self.dt_s, self._next,
                           self._work)
         self.states, self._next = self._next, self.states

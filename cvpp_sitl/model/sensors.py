@@ -15,6 +15,11 @@ item 6), one sample per control update:
 σ per group comes from :class:`~cvpp_sitl.model.params.NoiseParams`: σ = A·10^(−SNR/20); with
 noise off the measurement is the truth. Noise is drawn from the generator given at construction
 in blocks of ``block`` samples, so a seed gives the same sequence whatever the caller's timing.
+
+:class:`ActuatorSensors` measures the actuators (:class:`~cvpp_sitl.model.params.
+ActuatorSensorParams`): the central motor's load torque, Σ τ_i of eq. (4) at the actual pitches
+(what its ESC's current says), and, on a vehicle whose servos have position feedback, the four
+actual pitch angles; NaN where the vehicle has no such sensor.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import numba
 import numpy as np
 
 from . import plant as pl
-from .params import NoiseParams
+from .params import ActuatorSensorParams, NoiseParams, VehicleParams
 from .quaternion import qexp, qmul
 
 # Measurement layout (N, NM).
@@ -88,4 +93,60 @@ class StateSensors:
         z = self._normals[self._k]
         self._k += 1
         measure_kernel(plant_states, z, self._sigma, self.meas)
+        return self.meas
+
+
+# Actuator measurement layout (N, NA).
+A_MOTOR_LOAD = 0  # central motor load torque Σ τ_i, eq. (4) [N·m]
+A_SERVO = slice(1, 5)  # pitch servo positions α1..α4 [rad]; nan without servo feedback
+NA = 5
+
+
+@numba.njit(cache=True)
+def actuator_kernel(truth, noise, k, sig, feedback, meas):
+    """Actuator measurements (N, NA) from plant states (N, NX), unit normals (N, 5).
+
+    k = (k2, k3, k4) of eq. (4); sig = (σ load, σ servo); feedback 0/1.
+    """
+    for n in range(truth.shape[0]):
+        t = truth[n]
+        w = t[pl.OMEGA0]
+        load = 0.0
+        for i in range(4):
+            a = t[13 + i]
+            load += k[0] * w * w + k[1] * w * w * a * a + k[2] * w * a  # eq. (4)
+            meas[n, 1 + i] = a + sig[1] * noise[n, 1 + i] if feedback else np.nan
+        meas[n, A_MOTOR_LOAD] = load + sig[0] * noise[n, 0]
+
+
+class ActuatorSensors:
+    """Motor load and (optional) servo position readings for N vehicles, once per control update."""
+
+    def __init__(self, vehicle: VehicleParams, params: ActuatorSensorParams | None = None,
+                 noise_on: bool = False, *, n: int = 1,
+                 rng: np.random.Generator | None = None, block: int = 256):
+        self.params = params or ActuatorSensorParams()
+        self.n = n
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.noise_on = bool(noise_on)
+        self._k = np.array([vehicle.k2_torque, vehicle.k3_torque, vehicle.k4_torque])
+        self._sig = (np.array([self.params.motor_load_std_n_m, self.params.servo_feedback_std_rad])
+                     if self.noise_on else np.zeros(2))
+        self.meas = np.zeros((n, NA))
+        self._block = block
+        self._normals = np.zeros((block, n, NA))
+        self._i = block
+        dummy = np.zeros((1, pl.NX))
+        actuator_kernel(dummy, np.zeros((1, NA)), self._k, self._sig, False, np.zeros((1, NA)))
+
+    def sample(self, plant_states: np.ndarray) -> np.ndarray:
+        """One reading of each vehicle (N, NA) from the true states (N, NX)."""
+        if self._i >= self._block:
+            if self.noise_on:
+                self.rng.standard_normal(out=self._normals)
+            self._i = 0
+        z = self._normals[self._i]
+        self._i += 1
+        actuator_kernel(plant_states, z, self._k, self._sig, self.params.servo_feedback,
+                        self.meas)
         return self.meas
