@@ -12,10 +12,14 @@ events and the fault; the caller adds the run's options as metadata.
 
 The vehicle starts disarmed at rest on the ground at home; ``fly`` uploads the mission, arms and
 starts it at t = 0, as a ground station would; the commander disarms after the landing. A fault
-is present from the start (the paper's experiments) or injected at ``fault_at_s``. ``hover_s`` > 0
-inserts a hover hold of that length after the take-off (a LOITER_TIME item): the hover yaw rate
-is measured there (mean of the true body rate r over the last ``yaw_window_s`` of the hold) and
-compared with r* of eq. (14).
+is present from the start (the paper's experiments) or injected at ``fault_at_s``. With
+``fault_knowledge="detect"`` (the default) the onboard fault detector has to find it (a fault
+present from the start fails the pre-flight sweep: the vehicle refuses to arm); ``"oracle"``
+tells the controller at once, as the paper assumes. The figures of the detector (onset,
+detection, delay, isolated propeller, estimated angle, false alarms) come with the result.
+``hover_s`` > 0 inserts a hover hold of that length after the take-off (a LOITER_TIME item):
+the hover yaw rate is measured there (mean of the true body rate r over the last
+``yaw_window_s`` of the hold) and compared with r* of eq. (14).
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ from cvpp_sitl.autopilot.mission import (
 from cvpp_sitl.autopilot.vehicle import SimVehicle, VehicleOptions, r_star_for
 from cvpp_sitl.control.controller import ControllerConfig, ControllerGains
 from cvpp_sitl.control.estimator import EstimatorConfig
+from cvpp_sitl.control.fdi import FdiConfig
 from cvpp_sitl.model import plant as pl
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home
 from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams
@@ -57,15 +62,26 @@ class FlightOptions:
     omega0: float | str = 707.7  # rad/s, or "auto"
     fault: FaultSpec | None = None  # stuck propeller; angle None = frozen where it is
     fault_at_s: float | None = None  # None: from the start (paper); else injection time [s]
+    # ... or once the mission's legs (setpoint phase WAYPOINT) have taken this long [s]: the
+    # same point of the mission whatever happened before (campaigns, detect against oracle)
+    fault_at_leg_s: float | None = None
     hover_s: float = 60.0  # hover hold after take-off [s]; 0 = none
     yaw_window_s: float = 10.0  # the hover yaw rate is the mean over this end of the hold
     fault_window_s: float = 5.0  # altitude loss measured over this long after injection
     executor_hz: int = 50
     max_time_s: float = 600.0
     seed: int = 0
+    fault_knowledge: str = "detect"  # "detect" (onboard detector) or "oracle" (told at once)
 
     def __post_init__(self) -> None:
-        if self.fault is not None and self.fault.angle_rad is None and self.fault_at_s is None:
+        if self.fault_at_s is not None and self.fault_at_leg_s is not None:
+            raise ValueError("fault_at_s and fault_at_leg_s exclude each other")
+        if self.fault_at_leg_s is not None and not (math.isfinite(self.fault_at_leg_s)
+                                                    and self.fault_at_leg_s >= 0.0):
+            raise ValueError(f"fault_at_leg_s must be a finite time >= 0 s, got "
+                             f"{self.fault_at_leg_s!r}")
+        if (self.fault is not None and self.fault.angle_rad is None and self.fault_at_s is None
+                and self.fault_at_leg_s is None):
             raise ValueError(
                 "a fault from the start needs its angle (--stuck-angle); an angle-less fault "
                 "freezes the servo where it is, which needs an injection time (--fault-at-s)"
@@ -79,6 +95,9 @@ class FlightOptions:
             raise ValueError(f"fault_at_s must be a finite time >= 0 s, got {self.fault_at_s!r}")
         if not (isinstance(self.executor_hz, int) and self.executor_hz > 0):
             raise ValueError(f"executor_hz must be a positive integer, got {self.executor_hz!r}")
+        if self.fault_knowledge not in ("detect", "oracle"):
+            raise ValueError(f"fault knowledge must be 'detect' or 'oracle', got "
+                             f"{self.fault_knowledge!r}")
 
 
 @dataclass
@@ -101,6 +120,7 @@ class FlightResult:
     trace: dict[str, np.ndarray] = field(repr=False)
     path_enu_m: np.ndarray = field(repr=False)
     log_path: str | None = None
+    fdi: dict = field(default_factory=dict)  # FdiTracker.summary()
 
     @property
     def realtime_factor(self) -> float:
@@ -125,7 +145,81 @@ class FlightResult:
             "r_star_rad_s": num(self.r_star_rad_s),
             "fault_altitude_loss_m": num(self.fault_altitude_loss_m),
             "log_path": self.log_path,
+            **self.fdi,
             **self.options,
+        }
+
+
+class FdiTracker:
+    """The detector's figures over one flight, from outside the vehicle (it may read the truth).
+
+    ``onset`` marks the injection (the plant's fault). A *false alarm* is the detector leaving
+    "healthy" (suspected or isolated) while the plant has no fault; the *detection* is its first
+    departure from healthy at or after the onset; the isolation its first isolation after it.
+    """
+
+    def __init__(self):
+        self.onset_us: int | None = None
+        self.fault: FaultSpec | None = None
+        self.false_alarms = 0
+        self.detected_us: int | None = None
+        self.first_residual_us: int | None = None
+        self.isolated_us: int | None = None
+        self.isolated_prop: int | None = None
+        self.angle_at_isolation_rad: float | None = None
+        self._status = 0
+
+    def onset(self, veh: SimVehicle) -> None:
+        self.onset_us = veh.now_us
+        self.fault = veh.plant.fault
+
+    def update(self, veh: SimVehicle) -> None:
+        if veh.fdi is None:
+            return
+        o = veh.fdi.out[0]
+        status = int(o["status"])
+        if status != 0 and self._status == 0:
+            if self.onset_us is None:
+                self.false_alarms += 1
+            elif self.detected_us is None:
+                self.detected_us = veh.now_us
+                t_first = int(o["t_first_us"])
+                self.first_residual_us = t_first if t_first >= self.onset_us else veh.now_us
+        if status == 2 and self.isolated_us is None and self.onset_us is not None:
+            self.isolated_us = veh.now_us
+            self.isolated_prop = int(o["prop"])
+            self.angle_at_isolation_rad = float(o["c_hat_rad"])
+        self._status = status
+
+    def summary(self, veh: SimVehicle) -> dict:
+        """The JSON keys of ``fly --json`` (times in simulated seconds; None when n/a)."""
+        def s(us):
+            return None if us is None else round(us * 1e-6, 6)
+
+        def delay(us):
+            return None if us is None or self.onset_us is None else round(
+                (us - self.onset_us) * 1e-6, 6)
+
+        est = veh.fdi.isolated() if veh.fdi is not None else None
+        truth = veh.plant.fault if self.fault is not None else None
+        angle = None if est is None else round(est[1], 6)
+        return {
+            "fault_onset_s": s(self.onset_us),
+            "fault_kind": None if self.fault is None else self.fault.kind,
+            "fault_detected_s": s(self.detected_us),
+            "detection_delay_s": delay(self.detected_us),
+            "first_residual_s": s(self.first_residual_us),
+            "fault_isolated_s": s(self.isolated_us),
+            "isolation_delay_s": delay(self.isolated_us),
+            "isolated_prop": None if est is None else est[0],
+            "estimated_angle_rad": angle,
+            "angle_at_isolation_rad": None if self.angle_at_isolation_rad is None
+            else round(self.angle_at_isolation_rad, 6),
+            "true_prop": None if truth is None else truth.prop,
+            "true_angle_rad": None if truth is None else round(float(truth.angle_rad), 6),
+            "angle_error_rad": None if est is None or truth is None
+            else round(est[1] - float(truth.angle_rad), 6),
+            "false_alarms": self.false_alarms if veh.fdi is not None else None,
         }
 
 
@@ -155,6 +249,7 @@ def fly(
     controller_config: ControllerConfig | None = None,
     estimator_config: EstimatorConfig | None = None,
     executor_config: ExecutorConfig | None = None,
+    fdi_config: FdiConfig | None = None,
     recorder=None,
     home: Home | None = None,
     progress: Callable[[float], None] | None = None,
@@ -188,20 +283,26 @@ def fly(
     path = planned_path_enu_m(items, home, (0.0, 0.0, 0.0), exec_cfg.rtl_altitude_m)
     veh = SimVehicle(
         vehicle, sim, home=home,
-        options=VehicleOptions(omega0=opt.omega0, reference_hz=opt.executor_hz, seed=opt.seed),
+        options=VehicleOptions(omega0=opt.omega0, reference_hz=opt.executor_hz, seed=opt.seed,
+                               fault_knowledge=opt.fault_knowledge),
         gains=gains, controller_config=controller_config, estimator_config=estimator_config,
-        executor_config=exec_cfg, recorder=recorder,
+        executor_config=exec_cfg, fdi_config=fdi_config, recorder=recorder,
     )
     origin = lc.Origin(link_id=0, sysid=255, compid=190)
     veh.handle(lc.MissionUploaded(items=items, origin=origin), source="fly")
-    if opt.fault is not None and opt.fault_at_s is None:
-        veh.set_fault(opt.fault, source="fly")
+    tracker = FdiTracker()
+    mid_flight = opt.fault_at_s is not None or opt.fault_at_leg_s is not None
+    if opt.fault is not None and not mid_flight:
+        veh.set_fault(opt.fault, source="fly", settle=True)
+        tracker.onset(veh)
     for cmd in (lc.Arm(origin=origin), lc.MissionStart(origin=origin)):
         decision = veh.handle(cmd)
         if decision is None or decision.result != 0:  # MAV_RESULT_ACCEPTED
             text = getattr(decision, "text", None) or "refused"
             raise ValueError(f"the vehicle refused {type(cmd).__name__}: {text}")
     fault_at_us = None if opt.fault_at_s is None else round(opt.fault_at_s * 1e6)
+    leg_us, fault_at_leg_us = 0, None if opt.fault_at_leg_s is None else round(
+        opt.fault_at_leg_s * 1e6)
     plant = veh.plant
     control_hz = sim.control_hz
     trace_div = control_hz // opt.executor_hz
@@ -215,10 +316,18 @@ def fly(
     t_wall0 = time.perf_counter()
     for k in range(max_steps):
         now_us = plant.now_us
+        if fault_at_leg_us is not None and fault_z0 is None and leg_us >= fault_at_leg_us:
+            fault_at_us = now_us
         if fault_at_us is not None and fault_z0 is None and now_us >= fault_at_us:
             veh.set_fault(opt.fault, source="fly")
+            tracker.onset(veh)
             fault_z0 = float(plant.state[2])
         veh.control_step()
+        if veh.setpoint is not None and veh.setpoint.phase == Phase.WAYPOINT:
+            leg_us += plant.now_us - now_us
+        tracker.update(veh)
+        if veh.preflight_failure is not None:
+            raise ValueError(f"the vehicle refused to arm: PreArm: {veh.preflight_failure}")
         for ev in veh.pop_events():
             if ev.kind == EventKind.MISSION_COMPLETE:
                 mission_complete = True
@@ -281,6 +390,7 @@ def fly(
         "stuck_prop": None if f is None else f.prop,
         "stuck_angle_rad": None if f is None else round(float(f.angle_rad), 9),
         "fault_at_s": opt.fault_at_s,
+        "fault_at_leg_s": opt.fault_at_leg_s,
         "noise_snr_db": sim.noise.snr_db if sim.noise.enabled else None,
         "noise_sigma": sim.noise.sigma() if sim.noise.enabled else None,
         "servo_cutoff_hz": vehicle.servo_cutoff_hz,
@@ -288,6 +398,7 @@ def fly(
         "physics_hz": sim.physics_hz,
         "hover_s": opt.hover_s,
         "seed": opt.seed,
+        "fault_knowledge": opt.fault_knowledge,
     }
     trace = {
         "t_s": t, "pos_enu_m": pos, "ref_enu_m": np.array(tr_ref),
@@ -309,6 +420,7 @@ def fly(
         r_star_rad_s=r_star,
         fault_altitude_loss_m=fault_loss,
         options=options,
+        fdi=tracker.summary(veh),
         trace=trace,
         path_enu_m=path,
         log_path=None if recorder is None or getattr(recorder, "path", None) is None

@@ -359,6 +359,12 @@ class Commander:
         self._disarm(text)
         self._texts[-1] = (Severity.EMERGENCY, text)
 
+    def abort_arming(self, text: str) -> None:
+        """A pre-flight check that runs once armed (the servo sweep) failed: disarm, and say
+        why (CRITICAL, ``PreArm: ...`` as ArduCopter's refusals)."""
+        self._disarm(text)
+        self._texts[-1] = (Severity.CRITICAL, text)
+
     def _disarm(self, text: str) -> None:
         self.armed = False
         self._executor = None

@@ -19,7 +19,7 @@ from functools import cached_property
 from cvpp_sitl.model import frames
 from cvpp_sitl.model.frames import Home
 
-from .vocabulary import CopterMode, LandedState
+from .vocabulary import CopterMode, FdiState, LandedState
 
 __all__ = ["VehicleSnapshot", "Vec3", "Vec4"]
 
@@ -66,13 +66,18 @@ class VehicleSnapshot:
     pitch_limit_rad: float = 0.3142
     omega0_rad_s: float = 0.0
     omega0_target_rad_s: float = 0.0
-    stuck_prop: int = 0  # 0 = healthy, 1..4 = that propeller's pitch is stuck
-    stuck_angle_rad: float = 0.0
+    stuck_prop: int = 0  # the onboard belief: 0 = healthy law, 1..4 = that propeller stuck
+    stuck_angle_rad: float = 0.0  # ... at this angle (the detector's estimate, or the oracle's)
     r_star_rad_s: float = 0.0  # predicted self-spin rate, eq. (14), z up
     c_dagger_rad: float = 0.0  # eq. (22)
     fault_law_active: bool = False
     zero_spin_achievable: bool = False
     omega0_auto: bool = False
+    # the onboard fault detector (control/fdi.py); OFF with fault_knowledge "oracle"
+    fdi_state: FdiState = FdiState.OFF
+    fdi_prop: int = 0  # isolated propeller 1..4, 0 = none
+    fdi_angle_rad: float = math.nan  # its estimated stuck angle
+    fdi_detect_us: int = -1  # simulated time of the detection, −1 = none
     battery_voltage_v: float = 12.6
     battery_remaining_pct: float = 100.0
     battery_current_a: float | None = None
@@ -104,6 +109,9 @@ class VehicleSnapshot:
             raise ValueError(f"stuck_prop must be 0..4, got {self.stuck_prop!r}")
         object.__setattr__(self, "custom_mode", CopterMode(self.custom_mode))
         object.__setattr__(self, "landed_state", LandedState(self.landed_state))
+        object.__setattr__(self, "fdi_state", FdiState(self.fdi_state))
+        if self.fdi_prop not in (0, 1, 2, 3, 4):
+            raise ValueError(f"fdi_prop must be 0..4, got {self.fdi_prop!r}")
 
     # --- derived quantities (frames does the geodesy) -------------------------------------
     @cached_property

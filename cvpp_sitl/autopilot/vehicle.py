@@ -5,11 +5,20 @@ This is the onboard side of the emulator, without any MAVLink or sockets: the re
 telemetry; the headless tools drive it with the same commands. Per control period
 (``SimParams.control_hz``):
 
-1. the sensors sample the plant, the estimator filters their measurements;
+1. the sensors sample the plant, the estimator filters their measurements; with
+   ``fault_knowledge="detect"`` (the default) the fault detector (control/fdi.py) reads the gyro,
+   the estimate and the actuator readings, and its belief (healthy, or propeller i stuck at ĉ)
+   is what the controller and the estimator assume; with ``"oracle"`` (the paper's assumption)
+   they are told the plant's fault when it is injected;
 2. the commander (at ``reference_hz``; its setpoint extrapolated along its velocity between
    updates) gives the reference from the flight mode: mission executor, GUIDED target, hold;
-3. the controller computes the pitch and motor commands;
+3. the controller computes the pitch and motor commands (plus the detector's probe, or the
+   pre-flight servo sweep while it runs on the ground after arming);
 4. the plant runs the physics steps of the period, with wind and kicks.
+
+What the onboard side knows never comes from the plant: with ``detect``, injecting a fault
+(:meth:`SimVehicle.set_fault`) changes only the plant. ``ctl.fault`` is the onboard belief (the
+law in force), and that is what the snapshot (the ground's view) reports.
 
 The recorder gets the plant and actuator state every physics step, every controller output,
 estimate and setpoint, the pose, mission events, faults and texts.
@@ -27,19 +36,37 @@ import numba
 import numpy as np
 
 from cvpp_sitl.control.controller import O_LAW, O_PITCH, O_W0, BatchController, ControllerConfig
-from cvpp_sitl.control.estimator import E_ON_GROUND, E_POS, E_VEL, Estimator, EstimatorConfig
+from cvpp_sitl.control.estimator import (
+    E_OMEGA0,
+    E_ON_GROUND,
+    E_POS,
+    E_VEL,
+    Estimator,
+    EstimatorConfig,
+)
+from cvpp_sitl.control.fdi import (
+    STATUS_HEALTHY,
+    STATUS_ISOLATED,
+    STATUS_SUSPECTED,
+    FaultDetector,
+    FdiConfig,
+    FdiNoise,
+    PreflightSweep,
+)
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
 from cvpp_sitl.model.disturbance import Kick, WindModel, kicks_at
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home, enu_to_geodetic
 from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams, WindParams
-from cvpp_sitl.model.sensors import StateSensors
+from cvpp_sitl.model.sensors import M_RATES, M_VEL, ActuatorSensors, StateSensors
 
 from . import commands as lc
 from .commander import Commander, CommanderConfig, Decision
 from .mission import ExecutorConfig, MissionEvent, Phase, Setpoint, VehicleView
 from .snapshot import VehicleSnapshot
-from .vocabulary import LandedState
+from .vocabulary import FdiState, LandedState, Severity
+
+FAULT_KNOWLEDGE = ("detect", "oracle")
 
 
 @dataclass(frozen=True)
@@ -51,12 +78,19 @@ class VehicleOptions:
     pose_hz: int = 50  # Foxglove pose topics
     r_star_hz: int = 10  # /analysis/r_star
     seed: int = 0
+    # What the onboard side knows of a fault: "detect" finds it (control/fdi.py), "oracle" is
+    # told at once (the paper's assumption, for reproducing its experiments).
+    fault_knowledge: str = "detect"
+    preflight_sweep: bool = True  # with "detect": sweep the servos after arming, on the ground
 
     def __post_init__(self) -> None:
         for name in ("reference_hz", "pose_hz", "r_star_hz"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v > 0):
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.fault_knowledge not in FAULT_KNOWLEDGE:
+            raise ValueError(f"fault knowledge must be 'detect' or 'oracle', got "
+                             f"{self.fault_knowledge!r}")
 
 
 def r_star_for(vehicle: VehicleParams, fault: FaultSpec | None, omega0_rad_s: float) -> float:
@@ -92,6 +126,7 @@ class SimVehicle:
         estimator_config: EstimatorConfig | None = None,
         commander_config: CommanderConfig | None = None,
         executor_config: ExecutorConfig | None = None,
+        fdi_config: FdiConfig | None = None,
         kicks: tuple[Kick, ...] = (),
         recorder=None,
     ):
@@ -118,6 +153,29 @@ class SimVehicle:
         self.est = Estimator(self.vehicle, self.sim.noise, n=1, control_hz=hz,
                              config=estimator_config)
         self.est.reset(self.plant.state[None])
+        act = self.sim.actuator_sensors
+        # Their own noise stream: the state sensors' draws stay what they were without them.
+        self.actuators = ActuatorSensors(self.vehicle, act, self.sim.noise.enabled, n=1,
+                                         rng=np.random.default_rng([self.options.seed, 1]))
+        self.fdi: FaultDetector | None = None
+        self.sweep: PreflightSweep | None = None
+        if self.options.fault_knowledge == "detect":
+            self.fdi = FaultDetector(self.vehicle, FdiNoise.of(self.sim.noise, act), n=1,
+                                     control_hz=hz, config=fdi_config,
+                                     servo_feedback=act.servo_feedback)
+            self.fdi.seed_servo_model(self.plant.state[None, pl.PITCH])
+            if self.options.preflight_sweep:
+                self.sweep = PreflightSweep(self.vehicle, hz, servo_feedback=act.servo_feedback)
+        #: a failed pre-flight sweep: arming is refused with it until a reboot
+        self.preflight_failure: str | None = None
+        self._fdi_seen = (STATUS_HEALTHY, 0)
+        self._fdi_c_applied = math.nan
+        self._fdi_recovered = False
+        self._fdi_c_trace: list[tuple[int, float]] = []
+        self._oracle_told: FaultSpec | None = None
+        self._texts: list[tuple[int, str]] = []
+        self._hold = np.zeros(1, dtype=np.bool_)
+        self._pitch_cmd = np.zeros((1, 4))
         self.commander = Commander(home, commander_config, executor_config)
         self.wind = WindModel(self.sim.wind, self.sim.dt_s) if self.sim.wind.enabled else None
         self.kicks = tuple(kicks)
@@ -146,6 +204,9 @@ class SimVehicle:
             self._t_rstar = recorder.topic("/analysis/r_star")
             self._t_event = recorder.topic("/mission/event")
             self._t_fault = recorder.topic("/fault")
+            if self.fdi is not None:
+                self._t_fdi = recorder.topic("/fdi/residual")
+                self._t_fdi_event = recorder.topic("/fdi/event")
 
     # --- time and state ----------------------------------------------------------------------
     @property
@@ -163,12 +224,15 @@ class SimVehicle:
             return "plant state is not finite"
         if not np.all(np.isfinite(self.est.est)):
             return "estimator not healthy"
+        if self.preflight_failure is not None:
+            return self.preflight_failure
         return self._fault_facts()["prearm"]
 
     def _fault_facts(self) -> dict:
-        """What the closed forms say about the fault in force at the ω0 target (r*, c†, zero
-        spin, whether the speed can balance it), cached: it changes only with them."""
-        f = self.plant.fault
+        """What the closed forms say about the fault the onboard side believes in, at the ω0
+        target (r*, c†, zero spin, whether the speed can balance it), cached: it changes only
+        with them."""
+        f = self.ctl.fault
         w = self.ctl.omega0_target_rad_s
         key = (f, w)
         if self._facts_key == key:
@@ -197,7 +261,12 @@ class SimVehicle:
         An accepted mission goes to the recorder's /mission/items, with ``source`` (who sent it:
         "mavlink", "fly", the file a ``--mission`` came from).
         """
+        was_armed = self.commander.armed
         decision = self.commander.handle(cmd, self.now_us, self.view(), self.prearm_failure())
+        if (isinstance(cmd, lc.Arm) and not was_armed and self.commander.armed
+                and self.sweep is not None and not cmd.force
+                and not self.commander.flying(self.view())):
+            self.sweep.start()
         if (isinstance(cmd, lc.MissionUploaded) and self.recorder is not None
                 and decision is not None and decision.result == 0):  # MAV_RESULT_ACCEPTED
             self.recorder.write(self.recorder.topic("/mission/items"), self.now_us, {
@@ -206,25 +275,44 @@ class SimVehicle:
                      for k, v in asdict(item).items()} for item in cmd.items]})
         return decision
 
-    def set_fault(self, fault: FaultSpec | None, source: str = "") -> FaultSpec | None:
-        """Stick a propeller's pitch (or clear with None); returns the fault with its angle.
+    def set_fault(self, fault: FaultSpec | None, source: str = "", *,
+                  settle: bool = False) -> FaultSpec | None:
+        """Inject ``fault`` in the plant (or clear it with None); returns it as the plant holds
+        it (the angle filled in). ``settle``: present from power-up (the servo is there).
 
-        Plant, estimator and controller learn the fault at once (the controller knows it, as in
-        the paper); the recorder gets a /fault event.
+        With ``oracle`` the estimator and controller are told at once (the paper's assumption);
+        with ``detect`` nothing onboard changes: the detector has to find it. The recorder gets
+        a /fault event (the truth, for analysis; the onboard side never reads it).
         """
-        self.plant.set_fault(fault)
+        self.plant.set_fault(fault, settle=settle)
         resolved = self.plant.fault
-        self.ctl.set_fault(resolved)
-        self.est.set_fault(resolved)
+        if self.options.fault_knowledge == "oracle":
+            self._oracle_sync()
         if self.recorder is not None:
             if resolved is None:
                 self.recorder.write(self._t_fault, self.now_us,
                                     {"event": "clear", "source": source})
             else:
                 self.recorder.write(self._t_fault, self.now_us, {
-                    "event": "inject", "prop": resolved.prop,
+                    "event": "inject", "prop": resolved.prop, "kind": resolved.kind,
                     "angle_rad": float(resolved.angle_rad), "source": source})
         return resolved
+
+    def _oracle_sync(self) -> None:
+        """``oracle``: the controller and estimator assume what the stuck servo does now (an
+        intermittent fault's free spells included)."""
+        f = self.plant.fault
+        told = FaultSpec(f.prop, f.angle_rad) if f is not None and self.plant.servo_stuck else None
+        if told != self._oracle_told:
+            self.ctl.set_fault(told)
+            self.est.set_fault(told)
+            self._oracle_told = told
+
+    @property
+    def fdi_state(self) -> FdiState:
+        if self.fdi is None:
+            return FdiState.OFF
+        return FdiState(int(self.fdi.out["status"][0]))
 
     def set_omega0(self, omega0: float | str) -> None:
         self.ctl.set_omega0(omega0)
@@ -241,14 +329,25 @@ class SimVehicle:
         return events
 
     def pop_texts(self) -> list[tuple[int, str]]:
-        return self.commander.pop_texts()
+        texts, self._texts = self._texts, []
+        return texts + self.commander.pop_texts()
+
+    def _say(self, severity: int, text: str) -> None:
+        self._texts.append((severity, text))
 
     # --- the loop ----------------------------------------------------------------------------
     def control_step(self) -> None:
-        """One control period: estimate, reference, control, physics steps."""
+        """One control period: estimate, detect, reference, control, physics steps."""
         now_us = self.plant.now_us
         rec = self.recorder
-        e = self.est.update(now_us, self.sensors.sample(self.plant.state.reshape(1, pl.NX)))
+        states = self.plant.state.reshape(1, pl.NX)
+        meas = self.sensors.sample(states)
+        act = self._actuator_readings(states)
+        e = self.est.update(now_us, meas)
+        if self.fdi is not None:
+            self._fdi_step(now_us, meas[:, M_RATES], meas[:, M_VEL.start + 2], e, act)
+        elif self.options.fault_knowledge == "oracle":
+            self._oracle_sync()
         if self._k % self._ref_div == 0:
             self.commander.yaw_rad = float(self.est.euler[0, 2])
             sp = self.commander.update(now_us, self.view(), self.last_gcs_heartbeat_us)
@@ -270,10 +369,19 @@ class SimVehicle:
             self._pos_ref[0] = sp.pos_enu_m + age_s * sp.vel_enu_m_s
             self._vel_ref[0] = sp.vel_enu_m_s
             self._yaw_ref[0] = math.nan if sp.yaw_rad is None else sp.yaw_rad
-        o = self.ctl.update(now_us, e, self._pos_ref, self._vel_ref, self._yaw_ref, self._armed)
-        pitch_cmd = o[0, O_PITCH:O_PITCH + 4]
+        sweep_cmd = self._sweep_step(e, act)
+        o = self.ctl.update(now_us, e, self._pos_ref, self._vel_ref, self._yaw_ref, self._armed,
+                            self._hold)
+        pitch_cmd = self._pitch_cmd
+        pitch_cmd[0] = o[0, O_PITCH:O_PITCH + 4]
+        if sweep_cmd is not None:
+            pitch_cmd[0] = sweep_cmd
+        elif self.fdi is not None:
+            self.fdi.probe(pitch_cmd)
         self.est.command(pitch_cmd)
-        self.plant.command(pitch_cmd, o[0, O_W0])
+        if self.fdi is not None:
+            self.fdi.command(pitch_cmd)
+        self.plant.command(pitch_cmd[0], o[0, O_W0])
         if rec is not None:
             self._record_control(now_us, o, e)
         self._physics(rec)
@@ -282,9 +390,125 @@ class SimVehicle:
             self._crash_reported = True
             self.commander.crash(f"Crash: hit the ground at {self.now_us * 1e-6:.2f} s")
 
+    # --- fault detection (fault_knowledge="detect") ------------------------------------------
+    def _actuator_readings(self, states: np.ndarray) -> np.ndarray:
+        """The actuator sensors, sampled when something onboard reads them (the detector and its
+        sweep); their noise has its own generator, so skipping them changes nothing else."""
+        if self.fdi is None:
+            return self.actuators.meas
+        return self.actuators.sample(states)
+
+    def _sweep_step(self, e: np.ndarray, act: np.ndarray) -> np.ndarray | None:
+        """The pre-flight sweep's commands while it runs (the controller held in spin-up)."""
+        sw = self.sweep
+        self._hold[0] = False
+        if sw is None or not sw.active:
+            return None
+        if not self.commander.armed:
+            sw.active = False  # disarmed meanwhile
+            return None
+        self._hold[0] = True
+        if e[0, E_OMEGA0] < self.ctl.config.spinup_fraction * self.ctl.omega0_target_rad_s:
+            return None  # the rotor is still spinning up
+        cmd = sw.update(act[0], float(e[0, E_OMEGA0]))
+        if cmd is not None:
+            return cmd
+        self._hold[0] = False
+        fdi_event = {"event": "preflight_pass" if sw.failure is None else "preflight_fail"}
+        if sw.failure is None:
+            self._say(Severity.INFO, "FDI: pre-flight servo sweep passed")
+            if self.fdi.isolated() is not None:  # the servos follow again: forget the fault
+                self.fdi.reset()
+                self.fdi.seed_servo_model(self._pitch_cmd)
+                self._apply_fdi_beliefs()
+                self._fdi_seen = (STATUS_HEALTHY, 0)
+        else:
+            self.preflight_failure = f"{sw.failure}; reboot to check again"
+            self.commander.abort_arming(f"PreArm: {sw.failure}")
+            fdi_event["text"] = sw.failure
+        if self.recorder is not None:
+            self.recorder.write(self._t_fdi_event, self.now_us, fdi_event)
+        return None
+
+    def _apply_fdi_beliefs(self) -> None:
+        out = self.fdi.out
+        props = np.where(out["status"] == STATUS_ISOLATED, out["prop"], 0)
+        self.ctl.set_beliefs(props, out["c_hat_rad"])
+        self.est.set_beliefs(props, out["c_hat_rad"])
+
+    def _fdi_step(self, now_us: int, gyro: np.ndarray, vel_up: np.ndarray, e: np.ndarray,
+                  act: np.ndarray) -> None:
+        out = self.fdi.update(now_us, gyro, vel_up, e, act)
+        o = out[0]
+        status, prop = int(o["status"]), int(o["prop"])
+        if status == STATUS_ISOLATED or self._fdi_seen[0] == STATUS_ISOLATED:
+            c = float(o["c_hat_rad"])
+            # a refined angle reaches the law once it moved 0.1 mrad (the law does not notice less)
+            if (status, prop) != self._fdi_seen or abs(c - self._fdi_c_applied) > 1e-4:
+                self._apply_fdi_beliefs()
+                self._fdi_c_applied = c
+        if (status, prop) != self._fdi_seen:
+            self._announce_fdi(now_us, o, self._fdi_seen[0])
+            self._fdi_seen = (status, prop)
+        if status == STATUS_ISOLATED and not self._fdi_recovered:
+            self._check_recovered(now_us, o)
+        if self.recorder is not None:
+            self.recorder.write(self._t_fdi, now_us, (
+                status, prop, float(o["c_hat_rad"]), *o["residual_rad_s2"].tolist(),
+                self.fdi.residual_sigma_rad_s2, *o["llr"].tolist(), *o["c_est_rad"].tolist(),
+                *o["servo_residual"].tolist(), float(o["probe_rad"])))
+
+    def _announce_fdi(self, now_us: int, o, was: int) -> None:
+        """STATUSTEXT and /fdi/event at each change of the detector's belief."""
+        t_first = int(o["t_first_us"])
+        since = (now_us - t_first) * 1e-6 if t_first >= 0 else 0.0
+        status = int(o["status"])
+        events = []
+        if was == STATUS_HEALTHY and status in (STATUS_SUSPECTED, STATUS_ISOLATED):
+            res = float(np.max(np.abs(o["residual_rad_s2"][:2])))
+            self._say(Severity.WARNING, f"FDI: fault detected, {since:.3f} s after the first "
+                                        f"residual ({res:.2f} rad/s/s)")
+            events.append({"event": "detected", "t_first_us": t_first, "since_first_s": since,
+                           "residual_rad_s2": res})
+        if status == STATUS_ISOLATED:
+            prop, c = int(o["prop"]), float(o["c_hat_rad"])
+            self._say(Severity.CRITICAL, f"FDI: propeller {prop} pitch stuck at {c:.3f} rad, "
+                                         f"{since:.3f} s after the first residual: stuck law on")
+            events.append({"event": "isolated", "prop": prop, "angle_rad": c,
+                           "t_first_us": t_first, "since_first_s": since})
+            self._fdi_recovered = False
+            self._fdi_c_trace = [(now_us, c)]
+        elif status == STATUS_HEALTHY and was == STATUS_SUSPECTED:
+            self._say(Severity.INFO, "FDI: suspicion cleared, no propeller explains it")
+            events.append({"event": "cleared"})
+        if self.recorder is not None:
+            for ev in events:
+                self.recorder.write(self._t_fdi_event, now_us, ev)
+
+    def _check_recovered(self, now_us: int, o) -> None:
+        """Announce the recovery once ĉ has settled (moved < 2 mrad over 0.5 s) and the vehicle
+        is level again (estimated tilt < 0.1 rad)."""
+        c = float(o["c_hat_rad"])
+        trace = self._fdi_c_trace
+        if now_us - trace[-1][0] >= 100_000:
+            trace.append((now_us, c))
+            del trace[:-6]
+        if len(trace) < 6 or max(v for _, v in trace) - min(v for _, v in trace) > 0.002:
+            return
+        q = self.est.est[0, 6:10]
+        if 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2) < math.cos(0.1):
+            return
+        self._fdi_recovered = True
+        first = float(self.fdi.out["t_isolate_us"][0]) * 1e-6
+        self._say(Severity.INFO, f"FDI: recovered on the stuck law, propeller {int(o['prop'])} "
+                                 f"at {c:.3f} rad (isolated at {first:.2f} s)")
+        if self.recorder is not None:
+            self.recorder.write(self._t_fdi_event, now_us, {
+                "event": "recovered", "prop": int(o["prop"]), "angle_rad": c})
+
     def _physics(self, rec) -> None:
         plant = self.plant
-        f = plant.fault
+        f = plant.fault if plant.servo_stuck else None
         stuck_prop = 0 if f is None else f.prop
         stuck_angle = math.nan if f is None else float(f.angle_rad)
         for _ in range(self.sim.control_divider):
@@ -331,6 +555,13 @@ class SimVehicle:
             return LandedState.LANDING
         return LandedState.IN_AIR
 
+    def _fdi_snapshot(self) -> dict:
+        if self.fdi is None:
+            return {}
+        o = self.fdi.out[0]
+        return {"fdi_state": FdiState(int(o["status"])), "fdi_prop": int(o["prop"]),
+                "fdi_angle_rad": float(o["c_hat_rad"]), "fdi_detect_us": int(o["t_detect_us"])}
+
     def snapshot(self, **extra) -> VehicleSnapshot:
         """The vehicle now, for the MAVLink endpoint (paper frame, SI units)."""
         s = self.plant.state
@@ -362,6 +593,7 @@ class SimVehicle:
             fault_law_active=f is not None,
             zero_spin_achievable=facts["zero_spin"],
             omega0_auto=self.ctl.omega0_mode == "auto",
+            **self._fdi_snapshot(),
             mission_seq=self.commander.mission_seq,
             mission_total=len(self.commander.mission),
             mission_active=self.commander.mission_active,

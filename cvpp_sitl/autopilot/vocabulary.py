@@ -9,13 +9,15 @@ The autopilot owns these enums; the link layer maps them onto the wire (``link.d
 - :class:`LandedState`: MAV_LANDED_STATE's numbering.
 - :class:`Result`: the decision on a command; MAV_RESULT's numbering.
 - :class:`Severity`: the syslog levels of RFC 5424, which MAV_SEVERITY uses as well.
+- :class:`FdiState`: the onboard fault detector's state, CVPP_STATUS.fdi_state of our dialect
+  (the CVPP_FDI_STATE enum of ``mavlink/cvpp.xml``).
 """
 
 from __future__ import annotations
 
 from enum import IntEnum
 
-__all__ = ["CopterMode", "LandedState", "Result", "Severity"]
+__all__ = ["CopterMode", "LandedState", "Result", "Severity", "FdiState"]
 
 
 class CopterMode(IntEnum):
@@ -61,3 +63,13 @@ class Severity(IntEnum):
     NOTICE = 5
     INFO = 6
     DEBUG = 7
+
+
+class FdiState(IntEnum):
+    """What the onboard fault detector believes (control/fdi.py); OFF: fault knowledge is given
+    (``oracle``, the paper's assumption), no detector runs."""
+
+    HEALTHY = 0
+    SUSPECTED = 1
+    ISOLATED = 2
+    OFF = 3

@@ -307,12 +307,13 @@ def _clip_norm2(a, b, lim):
 
 
 @numba.njit(cache=True)
-def control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, st, cfg, kh, kf, alloc_table,
+def control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, hold, st, cfg, kh, kf, alloc_table,
                    stuck_n, c_n, w0_target_n, w0_trim_n, dt, out, x):
     """One control update for N vehicles (see the module docstring for the law).
 
     est (N, NE) estimates; pos_ref, vel_ref (N, 3) world [m, m/s]; yaw_ref (N,) [rad] or nan;
-    armed (N,) bool; st (N, NS) controller state (updated); cfg (NC,); kh (4, 15), kf (3, 13);
+    armed (N,) bool; hold (N,) bool: armed but held in the spin-up phase (the pre-flight
+    checks on the ground); st (N, NS) controller state (updated); cfg (NC,); kh (4, 15), kf (3, 13);
     alloc_table (5, 4, 4) unit allocations, healthy then stuck propeller 1..4 (columns scaled by
     1/b1 and, for yaw, by 1/n inside); per vehicle: stuck_n (N,) the stuck propeller's 0-based
     index or −1 (healthy law), c_n (N,) its angle [rad], w0_target_n (N,) [rad/s], w0_trim_n
@@ -385,7 +386,7 @@ def control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, st, cfg, kh, kf, alloc
         s[S_W0] = w0c
         o[O_W0] = w0c
         w0m = e[E_OMEGA0]
-        if not airborne and w0m < cfg[C_SPIN] * w0_target:
+        if hold[n] or (not airborne and w0m < cfg[C_SPIN] * w0_target):
             for i in range(4):
                 o[O_PITCH + i] = 0.0
                 o[O_U + i] = 0.0
@@ -674,13 +675,15 @@ class BatchController:
         for prop in range(1, 5):
             self._alloc[prop, :, :3] = allocation_matrix(prop, 1.0)
         self._last_us: int | None = None
-        #: each vehicle's fault belief (what its law assumes), None = healthy law
-        self.faults: list[FaultSpec | None] = [None] * n
+        # Each vehicle's fault belief (what its law assumes): stuck propeller (0-based, −1 =
+        # healthy law) and angle; the ω0 target of ``auto`` was computed at angle _c_basis.
         self._stuck = np.full(n, -1, dtype=np.int64)
         self._c = np.zeros(n)
+        self._c_basis = np.zeros(n)
         self._w0_target = np.zeros(n)
         self._w0_trim = np.zeros((n, 3))
         self._reset_yaw = np.zeros(n, dtype=np.bool_)
+        self._no_hold = np.zeros(n, dtype=np.bool_)
         self.omega0_mode: float | str = "auto"
         self.set_omega0(omega0)
         self.set_fault(fault)
@@ -691,7 +694,8 @@ class BatchController:
         est = np.zeros((1, NE))
         est[0, E_QUAT0] = 1.0
         z3 = np.zeros((1, 3))
-        control_kernel(est, z3, z3, np.zeros(1), np.ones(1, dtype=np.bool_), np.zeros((1, NS)),
+        control_kernel(est, z3, z3, np.zeros(1), np.ones(1, dtype=np.bool_),
+                       np.zeros(1, dtype=np.bool_), np.zeros((1, NS)),
                        self._cfg, self.gains.k_healthy, self.gains.k_fault, self._alloc,
                        np.full(1, -1, dtype=np.int64), np.zeros(1), np.full(1, 700.0),
                        np.zeros((1, 3)), self.dt_s, np.zeros((1, NO)), np.zeros((1, 15)))
@@ -725,7 +729,6 @@ class BatchController:
                 )
             fault.check_angle(self.vehicle)
         for i in range(self.n) if index is None else (index,):
-            self.faults[i] = fault
             if fault is None:
                 self._stuck[i] = -1
                 self._c[i] = 0.0
@@ -736,21 +739,48 @@ class BatchController:
                 self._c[i] = float(fault.angle_rad)
             self._update_target(i)
 
+    def set_beliefs(self, props: np.ndarray, angles_rad: np.ndarray,
+                    retarget_rad: float = 0.005) -> None:
+        """Every vehicle's belief at once (the fault detector's output): ``props`` (N,) 0 =
+        healthy or the stuck propeller 1..4, ``angles_rad`` (N,) its angle. A law switches only
+        where the propeller changed; a refined angle takes effect at once, and with ``auto``
+        the ω0 target follows once the angle has moved by ``retarget_rad``."""
+        stuck = np.asarray(props, dtype=np.int64) - 1
+        for i in np.flatnonzero(stuck != self._stuck):
+            p = int(stuck[i]) + 1
+            self.set_fault(None if p == 0 else FaultSpec(p, float(angles_rad[i])), index=int(i))
+        on = stuck >= 0
+        lim = self.vehicle.pitch_limit_rad
+        self._c[on] = np.clip(np.asarray(angles_rad)[on], -lim, lim)
+        if self.omega0_mode == "auto":
+            for i in np.flatnonzero(on & (np.abs(self._c - self._c_basis) > retarget_rad)):
+                self._update_target(int(i))
+
     def _update_target(self, i: int) -> None:
-        if not hasattr(self, "faults"):
+        if not hasattr(self, "_stuck"):
             return
         self._w0_trim[i] = 0.0
+        self._c_basis[i] = self._c[i]
         if self.omega0_mode == "auto":
-            f = self.faults[i]
+            f = self._fault_of(i)
             self._w0_target[i] = auto_omega0_rad_s(self.vehicle, f, self.config)
             self._w0_trim[i] = auto_yaw_trim(self.vehicle, f, self.config, self._w0_target[i])
         else:
             self._w0_target[i] = float(self.omega0_mode)
 
+    def _fault_of(self, i: int) -> FaultSpec | None:
+        return None if self._stuck[i] < 0 else FaultSpec(int(self._stuck[i]) + 1,
+                                                          float(self._c[i]))
+
+    @property
+    def faults(self) -> list[FaultSpec | None]:
+        """Each vehicle's fault belief (what its law assumes), None = healthy law."""
+        return [self._fault_of(i) for i in range(self.n)]
+
     @property
     def fault(self) -> FaultSpec | None:
         """Vehicle 0's fault belief (the only vehicle when N = 1): what its law assumes."""
-        return self.faults[0]
+        return self._fault_of(0)
 
     @property
     def omega0_target_rad_s(self) -> float:
@@ -767,12 +797,15 @@ class BatchController:
 
     # -- the loop ------------------------------------------------------------------------------
     def update(self, now_us: int, est: np.ndarray, pos_ref: np.ndarray, vel_ref: np.ndarray,
-               yaw_ref: np.ndarray, armed: np.ndarray) -> np.ndarray:
+               yaw_ref: np.ndarray, armed: np.ndarray,
+               hold: np.ndarray | None = None) -> np.ndarray:
         """One control step for all vehicles; returns :attr:`out` (N, NO), overwritten each call.
 
         est (N, NE) from :mod:`cvpp_sitl.control.estimator`; pos_ref, vel_ref (N, 3) world ENU [m],
-        [m/s]; yaw_ref (N,) [rad], nan = hold; armed (N,) bool. The step length is the time since
-        the previous update (the nominal control period on the first), capped at 0.1 s.
+        [m/s]; yaw_ref (N,) [rad], nan = hold; armed (N,) bool; hold (N,) bool (None: none)
+        keeps armed vehicles in the spin-up phase (motor to ω0, pitches 0) for pre-flight checks.
+        The step length is the time since the previous update (the nominal control period on the
+        first), capped at 0.1 s.
         """
         if self._last_us is None:
             dt = self.dt_s
@@ -783,7 +816,9 @@ class BatchController:
             q = est[self._reset_yaw, E_QUAT0:E_QUAT0 + 4]
             self.state[self._reset_yaw, S_YAW] = 2.0 * np.arctan2(q[:, 3], q[:, 0])
             self._reset_yaw[:] = False
-        control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, self.state, self._cfg,
+        if hold is None:
+            hold = self._no_hold
+        control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, hold, self.state, self._cfg,
                        self.gains.k_healthy, self.gains.k_fault, self._alloc, self._stuck,
                        self._c, self._w0_target, self._w0_trim, dt, self.out, self._x)
         return self.out

@@ -281,6 +281,12 @@ class Estimator:
         self._stuck[sel] = -1 if fault is None else fault.prop - 1
         self._c[sel] = 0.0 if fault is None else float(fault.angle_rad)
 
+    def set_beliefs(self, props: np.ndarray, angles_rad: np.ndarray) -> None:
+        """Every vehicle's servo-model belief at once: ``props`` (N,) 0 = none or 1..4,
+        ``angles_rad`` (N,) the stuck angle (the fault detector's output)."""
+        self._stuck[:] = np.asarray(props, dtype=np.int64) - 1
+        self._c[:] = np.where(self._stuck >= 0, angles_rad, 0.0)
+
     def reset(self, plant_states: np.ndarray) -> None:
         """Start the filter at the given plant states (N, NX) (as a converged filter would be)."""
         s = np.atleast_2d(plant_states)
