@@ -78,6 +78,21 @@
         <description>At least one commanded propeller pitch is at its limit.</description>
       </entry>
     </enum>
+    <enum name="CVPP_FDI_STATE">
+      <description>What the onboard fault detector believes (CVPP_STATUS.fdi_state).</description>
+      <entry value="0" name="CVPP_FDI_STATE_HEALTHY">
+        <description>Every pitch servo follows its command.</description>
+      </entry>
+      <entry value="1" name="CVPP_FDI_STATE_SUSPECTED">
+        <description>The residuals say something is wrong; no propeller is isolated yet.</description>
+      </entry>
+      <entry value="2" name="CVPP_FDI_STATE_ISOLATED">
+        <description>Propeller fdi_prop's pitch is stuck at about fdi_angle_rad; the stuck-propeller law is in force.</description>
+      </entry>
+      <entry value="3" name="CVPP_FDI_STATE_OFF">
+        <description>No detector runs: the fault is known to the controller when injected (fault knowledge "oracle", the paper's assumption).</description>
+      </entry>
+    </enum>
   </enums>
   <messages>
     <message id="164" name="SIMSTATE">
@@ -116,14 +131,19 @@
     <message id="52900" name="CVPP_STATUS">
       <description>Fault and spin state of a centrally-powered variable-pitch-propeller quadcopter. Angles and rates in the paper's frame (z up): a positive yaw rate is counter-clockwise seen from above, the opposite sign of MAVLink's NED yawspeed.</description>
       <field type="uint32_t" name="time_boot_ms" units="ms">Timestamp (time since system boot, simulated time).</field>
-      <field type="float" name="stuck_angle_rad" units="rad">Pitch angle c of the stuck propeller; 0 when no propeller is stuck.</field>
+      <field type="float" name="stuck_angle_rad" units="rad">Pitch angle c of the stuck propeller the controller's law assumes (the onboard belief); 0 when none.</field>
       <field type="float" name="omega0_rad_s" units="rad/s">Common spin rate omega0 of the four propellers (central motor), measured.</field>
       <field type="float" name="omega0_target_rad_s" units="rad/s">Spin rate omega0 the controller is steering toward.</field>
       <field type="float" name="r_star_rad_s" units="rad/s">Predicted equilibrium self-spin yaw rate r* (eq. (14)), paper frame (z up); 0 when healthy.</field>
       <field type="float" name="r_rad_s" units="rad/s">Measured body yaw rate r, paper frame (z up).</field>
       <field type="float" name="c_dagger_rad" units="rad">Threshold c-dagger of the stuck angle above which a zero-spin omega0 exists (eq. (22)).</field>
       <field type="uint16_t" name="flags" enum="CVPP_STATUS_FLAGS" display="bitmask">State bits.</field>
-      <field type="uint8_t" name="stuck_prop">Stuck propeller 1..4; 0 = none.</field>
+      <field type="uint8_t" name="stuck_prop">Stuck propeller 1..4 the controller's law assumes (the onboard belief); 0 = none.</field>
+      <extensions/>
+      <field type="uint8_t" name="fdi_state" enum="CVPP_FDI_STATE">State of the onboard fault detector.</field>
+      <field type="uint8_t" name="fdi_prop">Propeller the detector isolated, 1..4; 0 = none.</field>
+      <field type="float" name="fdi_angle_rad" units="rad">The detector's estimate of the stuck pitch angle c; NaN until isolated.</field>
+      <field type="uint32_t" name="fdi_detect_time_boot_ms" units="ms">Time of the detection of the current fault (simulated time since boot); 0 = none.</field>
     </message>
   </messages>
 </mavlink>

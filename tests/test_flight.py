@@ -26,7 +26,8 @@ def test_experiment_1_square_without_noise(tmp_path):
     log = tmp_path / "exp1.mcap"
     rec = Recorder(log, {"test": "exp1"})
     res = fly(SQUARE, vehicle=V, sim=SimParams(control_hz=250),
-              options=FlightOptions(omega0=W0, fault=EXP1, hover_s=0.0), recorder=rec)
+              options=FlightOptions(omega0=W0, fault=EXP1, hover_s=0.0,
+                                    fault_knowledge="oracle"), recorder=rec)
     rec.close()
     assert res.mission_complete and res.landed
     assert res.landing_error_m <= 0.5
@@ -50,7 +51,8 @@ def test_experiment_1_square_without_noise(tmp_path):
 
 def test_experiment_1_square_with_20_db_noise():
     res = fly(SQUARE, vehicle=V, sim=SimParams(control_hz=250, noise=NoiseParams(snr_db=20.0)),
-              options=FlightOptions(omega0=W0, fault=EXP1, hover_s=0.0, seed=5))
+              options=FlightOptions(omega0=W0, fault=EXP1, hover_s=0.0, seed=5,
+                                    fault_knowledge="oracle"))
     assert res.mission_complete and res.landed and not res.crashed
     assert res.max_path_deviation_m <= 1.5
     assert res.max_path_deviation_m <= 0.15  # regression guard (0.057 m measured)
@@ -59,7 +61,8 @@ def test_experiment_1_square_with_20_db_noise():
 
 def test_hover_yaw_rate_settles_at_r_star():
     # 60 s hover hold after take-off; the yaw rate is uncontrolled and settles slowly.
-    res = fly(SQUARE, vehicle=V, options=FlightOptions(omega0=W0, fault=EXP1, hover_s=60.0))
+    res = fly(SQUARE, vehicle=V, options=FlightOptions(omega0=W0, fault=EXP1, hover_s=60.0,
+                                                       fault_knowledge="oracle"))
     r_star = analysis.equilibrium(V, 1, 0.18, W0).r_star_rad_s
     assert res.r_star_rad_s == pytest.approx(r_star)
     assert abs(r_star) > 0.1  # a real spin: the test can fail
@@ -71,7 +74,8 @@ def test_hover_yaw_rate_settles_at_r_star():
 def test_fault_injected_mid_flight_at_5_m(angle):
     # Healthy take-off, hold at 5 m, propeller 3 sticks at t = 8 s (at 0.25 rad, or frozen where
     # it is): the controller switches law, loses < 1 m and flies on.
-    opt = FlightOptions(omega0=W0, fault=FaultSpec(3, angle), fault_at_s=8.0, hover_s=10.0)
+    opt = FlightOptions(omega0=W0, fault=FaultSpec(3, angle), fault_at_s=8.0, hover_s=10.0,
+                        fault_knowledge="oracle")
     res = fly(SQUARE, vehicle=V, options=opt)
     assert res.trace["pos_enu_m"][np.searchsorted(res.trace["t_s"], 8.0), 2] == pytest.approx(
         5.0, abs=0.1)
@@ -87,7 +91,7 @@ def test_auto_omega0_brings_the_hover_spin_to_zero():
     c = 0.18
     assert c >= analysis.c_dagger_rad(V)
     res = fly(SQUARE, vehicle=V, options=FlightOptions(omega0="auto", fault=FaultSpec(1, c),
-                                                       hover_s=60.0))
+                                                       hover_s=60.0, fault_knowledge="oracle"))
     assert res.options["omega0_rad_s"] == pytest.approx(analysis.omega0_zero_spin_rad_s(V, c))
     assert res.r_star_rad_s == pytest.approx(0.0, abs=1e-9)
     assert abs(res.hover_yaw_rate_rad_s) <= 0.01
@@ -147,7 +151,7 @@ def test_fly_cli_json_and_log(tmp_path, capsys):
     log = tmp_path / "run.mcap"
     rc = cli(["fly", str(ROOT / "missions" / "square.waypoints"), "--stuck-prop", "1",
               "--stuck-angle", "0.18", "--omega0", "707.7", "--hover-s", "0", "--log", str(log),
-              "--json"])
+              "--fault-knowledge", "oracle", "--json"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     for key in ("mission_complete", "landed", "sim_time_s", "wall_time_s", "realtime_factor",
@@ -186,7 +190,8 @@ def test_a_flight_that_ends_in_the_ground_is_reported_as_a_crash():
 
     result = fly(load_mission("missions/square.plan"),
                  sim=SimParams(control_hz=250, noise=NoiseParams(snr_db=20.0)),
-                 options=FlightOptions(fault=FaultSpec(1, 0.30), omega0=707.7))
+                 options=FlightOptions(fault=FaultSpec(1, 0.30), omega0=707.7,
+                                       fault_knowledge="oracle"))
     assert result.crashed
     assert not result.landed and not result.mission_complete
 

@@ -75,7 +75,7 @@ def test_montecarlo_cli_json(capsys):
     from test_flight import cli
 
     assert cli(["montecarlo", "--trials", "20", "--seed", "4", "--position-bound", "0.3",
-                "--json"]) == 0
+                "--fault-knowledge", "oracle", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["trials"] == 20 and out["success_rate"] == out["successes"] / 20 >= 0.95
     assert out["criterion"]["position_m"] == 0.3

@@ -84,6 +84,8 @@ def written(tmp_path: Path) -> tuple[Path, dict[str, list]]:
                             "source": "PARAM_SET"},
                 "/montecarlo/trial": {"trial": k, "roll0_rad": 0.1, "pitch0_rad": -0.2,
                                       "success": k % 20 != 0},
+                "/fdi/event": {"event": "isolated", "prop": 2, "angle_rad": 0.12,
+                               "t_first_us": now_us, "since_first_s": 0.03},
             }
             for name, value in jsons.items():
                 rec.write(rec.topic(name), now_us, value)

@@ -61,7 +61,10 @@ def test_storage_without_a_file_fails_with_a_reason(runtime):
     assert results(sent, mav.MAV_CMD_PREFLIGHT_STORAGE) == [mav.MAV_RESULT_FAILED]
 
 
-def test_fault_injection_is_gated_and_mirrored_in_the_sim_parameters(runtime):
+def test_fault_injection_is_gated_and_mirrored_in_the_sim_parameters():
+    # fault knowledge "oracle": the controller is told, as in the paper (detect: tests/test_fdi*)
+    runtime = Runtime(RunConfig(links=("udpin:127.0.0.1:0",), speedup=0.0,
+                                fault_knowledge="oracle"))
     sent = capture(runtime)
     inject = cmd_long(mav.MAV_CMD_INJECT_FAILURE, mav.FAILURE_UNIT_SYSTEM_SERVO,
                       mav.FAILURE_TYPE_STUCK, 3, 0.15)
@@ -92,7 +95,8 @@ def test_the_fault_through_sim_parameters(runtime):
                                                 mav.MAV_PARAM_TYPE_INT32))
     fault = runtime.vehicle.plant.fault
     assert fault is not None and fault.prop == 4 and fault.angle_rad == pytest.approx(0.2)
-    runtime.step()
+    for _ in range(10):  # it slews there at its rate limit (never teleports): 18 ms
+        runtime.step()
     assert runtime.vehicle.plant.state[13 + 3] == pytest.approx(0.2)
 
 

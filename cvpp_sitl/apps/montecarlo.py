@@ -7,6 +7,13 @@ through :class:`~cvpp_sitl.model.plant.BatchPlant`, one
 :class:`~cvpp_sitl.control.estimator.Estimator` and one
 :class:`~cvpp_sitl.control.controller.BatchController` for all N at once, in simulated time.
 
+What the controller knows of the fault is ``knowledge``: ``"oracle"`` (the paper's assumption, the
+default of :func:`run`: told at once) or ``"detect"`` (the batch fault detector of
+:mod:`cvpp_sitl.control.fdi` finds it, each vehicle on its own, and switches that vehicle's law).
+The fault is present from the start (the paper), or injected at ``onset_s``; with
+``random_faults`` each trial draws its propeller, kind (jam, jam-at, runaway), angle (uniform
+over the admissible range at ω0) and onset (uniform over [0, ``max_onset_s``]).
+
 The paper's criterion ("sufficiently close to the target after 5 s", paper-notes item 6) is made
 numeric by :class:`SuccessCriterion`: at t = ``settle_s`` the tilt (angle between body z and world
 z), the roll/pitch rates and the distance to the target must all be below their bounds. The yaw
@@ -66,13 +73,25 @@ class MonteCarloOptions:
     omega0_rad_s: float = 996.9
     max_angle_rad: float = 1.57
     criterion: SuccessCriterion = SuccessCriterion()
+    fault_kind: str = "jam-at"  # of the fault at stuck_angle_rad (jam: frozen where it is)
+    onset_s: float = 0.0  # 0: the fault is there from the start (the paper)
+    random_faults: bool = False  # draw prop, kind, angle and onset per trial
+    max_onset_s: float = 2.0  # ... the onset uniform over [0, this]
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.onset_s) and 0.0 <= self.onset_s < self.criterion.settle_s):
+            raise ValueError(f"onset_s must lie in [0, {self.criterion.settle_s:g}) s, got "
+                             f"{self.onset_s!r}")
+        if self.random_faults and not (math.isfinite(self.max_onset_s)
+                                       and 0.0 <= self.max_onset_s < self.criterion.settle_s):
+            raise ValueError(f"max_onset_s must lie in [0, {self.criterion.settle_s:g}) s, got "
+                             f"{self.max_onset_s!r}")
         if not (isinstance(self.trials, int) and 1 <= self.trials <= 100_000):
             raise ValueError(f"trials must be an integer in 1..100000, got {self.trials!r}")
         if not (math.isfinite(self.max_angle_rad) and 0.0 <= self.max_angle_rad < math.pi):
             raise ValueError(f"max_angle_rad must be in [0, pi), got {self.max_angle_rad!r}")
-        FaultSpec(self.prop, self.stuck_angle_rad)
+        FaultSpec(self.prop, None if self.fault_kind in ("jam", "intermittent")
+                  else self.stuck_angle_rad, self.fault_kind)
 
 
 @dataclass
@@ -92,6 +111,10 @@ class MonteCarloResult:
     noise_snr_db: float | None
     r_star_rad_s: float
     noise_sigma: dict | None = None  # σ per state group (NoiseParams.sigma), None without noise
+    knowledge: str = "oracle"
+    faults: list | None = None  # per trial (FaultSpec, onset_s)
+    detector: dict | None = None  # detect: per trial onset, detection, isolation (FdiTracker-like)
+    compared: MonteCarloResult | None = None  # the same trials with the other knowledge
 
     @property
     def success_rate(self) -> float:
@@ -123,6 +146,17 @@ class MonteCarloResult:
             "noise_sigma": self.noise_sigma,
             "r_star_rad_s": round(self.r_star_rad_s, 6),
             "failures": fails,
+            "fault_knowledge": self.knowledge,
+            "fault_kind": None if o.random_faults else o.fault_kind,
+            "onset_s": None if o.random_faults else o.onset_s,
+            "random_faults": o.random_faults,
+            **({} if self.detector is None else {"detector": self.detector}),
+            **({} if self.compared is None else {self.compared.knowledge: {
+                "successes": self.compared.successes,
+                "success_rate": self.compared.success_rate,
+                "lost_by_detect": [int(i) for i in np.flatnonzero(
+                    self.compared.success & ~self.success)],
+            }}),
         }
 
 
@@ -141,45 +175,128 @@ def initial_states(vehicle: VehicleParams, opt: MonteCarloOptions,
     return states, roll, pitch
 
 
+def draw_faults(vehicle: VehicleParams, opt: MonteCarloOptions,
+                rng: np.random.Generator) -> list[tuple[FaultSpec, float]]:
+    """Each trial's fault and onset [s]: the options' fault, or random ones."""
+    if not opt.random_faults:
+        f = FaultSpec(opt.prop, None if opt.fault_kind in ("jam", "intermittent")
+                      else opt.stuck_angle_rad, opt.fault_kind)
+        return [(f, opt.onset_s)] * opt.trials
+    lo = max(-vehicle.pitch_limit_rad,
+             vehicle.weight_n / (2.0 * vehicle.b1(opt.omega0_rad_s)) - vehicle.pitch_limit_rad)
+    kinds = ("jam", "jam-at", "runaway")
+    out = []
+    for _ in range(opt.trials):
+        prop = int(rng.integers(1, 5))
+        kind = kinds[int(rng.integers(3))]
+        angle = float(rng.uniform(lo, vehicle.pitch_limit_rad))
+        out.append((FaultSpec(prop, None if kind == "jam" else angle, kind),
+                    float(rng.uniform(0.0, opt.max_onset_s))))
+    return out
+
+
 def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | None = None,
         noise: NoiseParams | None = None, control_hz: int = 250,
         gains: ControllerGains | None = None, controller_config: ControllerConfig | None = None,
-        progress: Callable[[int, int], None] | None = None) -> MonteCarloResult:
-    """Run all trials at once; ``progress(done_steps, total_steps)`` is called now and then."""
-    t_setup = time.perf_counter()
-    opt = options or MonteCarloOptions()
+        progress: Callable[[int, int], None] | None = None, knowledge: str = "oracle",
+        compare: bool = False) -> MonteCarloResult:
+    """Run all trials at once; ``progress(done_steps, total_steps)`` is called now and then.
+
+    ``knowledge`` "oracle" or "detect"; ``compare``: also run the other one on the same trials
+    (the result's ``compared``).
+    """
+    if knowledge not in ("oracle", "detect"):
+        raise ValueError(f"fault knowledge must be 'detect' or 'oracle', got {knowledge!r}")
     vehicle = vehicle or VehicleParams()
-    noise = noise or NoiseParams()
-    sim = SimParams(control_hz=control_hz, ground_enabled=False, noise=noise)
     if gains is None:
         from cvpp_sitl.control.synthesis import default_gains  # offline, before the loop
 
         gains = default_gains(vehicle)
+    res = _run(options or MonteCarloOptions(), vehicle, noise or NoiseParams(), control_hz,
+               gains, controller_config, progress, knowledge)
+    if compare:
+        res.compared = _run(options or MonteCarloOptions(), vehicle, noise or NoiseParams(),
+                            control_hz, gains, controller_config, progress,
+                            "oracle" if knowledge == "detect" else "detect")
+    return res
+
+
+def _run(opt, vehicle, noise, control_hz, gains, controller_config, progress, knowledge):
+    from cvpp_sitl.control.fdi import STATUS_ISOLATED, FaultDetector, FdiConfig, FdiNoise
+    from cvpp_sitl.model.params import ActuatorSensorParams
+    from cvpp_sitl.model.sensors import M_RATES, M_VEL, ActuatorSensors
+
+    t_setup = time.perf_counter()
+    sim = SimParams(control_hz=control_hz, ground_enabled=False, noise=noise)
     rng = np.random.default_rng(opt.seed)
     states, roll0, pitch0 = initial_states(vehicle, opt, rng)
+    faults = draw_faults(vehicle, opt, np.random.default_rng([opt.seed, 7]))
     n = opt.trials
-    fault = FaultSpec(opt.prop, opt.stuck_angle_rad)
+    onset_us = np.array([round(t * 1e6) for _, t in faults])
+    pending = onset_us > 0  # not injected yet
     plant = pl.BatchPlant(states, vehicle, sim)
-    plant.set_fault(fault)
-    ctl = BatchController(vehicle, gains, controller_config, n=n, fault=fault,
-                          omega0=opt.omega0_rad_s, control_hz=control_hz)
+    ctl = BatchController(vehicle, gains, controller_config, n=n, omega0=opt.omega0_rad_s,
+                          control_hz=control_hz)
     sensors = StateSensors(noise, n=n, rng=rng)
     est = Estimator(vehicle, noise, n=n, control_hz=control_hz)
-    est.set_fault(fault)
+    for i, (f, _) in enumerate(faults):
+        if onset_us[i] == 0:
+            plant.set_fault_at(i, f, settle=True)
+            if knowledge == "oracle":
+                ctl.set_fault(plant.faults[i], index=i)
+                est.set_fault(plant.faults[i], index=i)
     est.reset(plant.states)
+    fdi = None
+    if knowledge == "detect":
+        act_sensors = ActuatorSensors(vehicle, ActuatorSensorParams(), noise.enabled, n=n,
+                                      rng=np.random.default_rng([opt.seed, 1]))
+        # free air at z = 0 (no ground): the detector works at any altitude, from the start
+        fdi = FaultDetector(vehicle, FdiNoise.of(noise), n=n, control_hz=control_hz,
+                            config=FdiConfig(airborne_altitude_m=-1e9))
+        fdi.seed_servo_model(plant.states[:, pl.PITCH])
+        detected = np.full(n, -1, dtype=np.int64)
+        isolated = np.full(n, -1, dtype=np.int64)
+        false_alarms = np.zeros(n, dtype=np.int64)
+        was = np.zeros(n, dtype=np.int64)
     target = np.zeros((n, 3))
     zero = np.zeros((n, 3))
     yaw = np.full(n, math.nan)
     armed = np.ones(n, dtype=np.bool_)
+    pitch = np.zeros((n, 4))
     div = sim.control_divider
     ticks = round(opt.criterion.settle_s * control_hz)
     t0 = time.perf_counter()
     setup = t0 - t_setup
     for k in range(ticks):
         now_us = plant.now_us
-        e = est.update(now_us, sensors.sample(plant.states))
+        if pending.any():
+            for i in np.flatnonzero(pending & (onset_us <= now_us)):
+                plant.set_fault_at(int(i), faults[i][0])
+                pending[i] = False
+                if knowledge == "oracle":
+                    ctl.set_fault(plant.faults[i], index=int(i))
+                    est.set_fault(plant.faults[i], index=int(i))
+        meas = sensors.sample(plant.states)
+        e = est.update(now_us, meas)
+        if fdi is not None:
+            o = fdi.update(now_us, meas[:, M_RATES], meas[:, M_VEL.start + 2], e,
+                           act_sensors.sample(plant.states))
+            status = o["status"]
+            props = np.where(status == STATUS_ISOLATED, o["prop"], 0)
+            ctl.set_beliefs(props, o["c_hat_rad"])
+            est.set_beliefs(props, o["c_hat_rad"])
+            started = (status != 0) & (was == 0)
+            injected = ~pending
+            false_alarms += started & ~injected
+            detected[started & injected & (detected < 0)] = now_us
+            newly = (status == STATUS_ISOLATED) & (isolated < 0) & injected
+            isolated[newly] = now_us
+            was = status.copy()
         out = ctl.update(now_us, e, target, zero, yaw, armed)
-        pitch = out[:, O_PITCH:O_PITCH + 4]
+        pitch[:] = out[:, O_PITCH:O_PITCH + 4]
+        if fdi is not None:
+            fdi.probe(pitch)
+            fdi.command(pitch)
         est.command(pitch)
         plant.inputs[:, pl.U_PITCH_CMD] = pitch
         plant.inputs[:, pl.U_OMEGA0_CMD] = out[:, O_W0]
@@ -199,13 +316,45 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
     ok &= np.all(np.isfinite(s), axis=1)
     r_star = analysis.equilibrium(vehicle, opt.prop, opt.stuck_angle_rad,
                                   opt.omega0_rad_s).r_star_rad_s
+    detector = None
+    if fdi is not None:
+        detector = _detector_summary(faults, onset_us, detected, isolated, false_alarms, fdi,
+                                     plant)
     return MonteCarloResult(
         trials=n, successes=int(ok.sum()), roll0_rad=roll0, pitch0_rad=pitch0, success=ok,
         final_tilt_rad=tilt, final_rate_rad_s=rate, final_distance_m=dist, wall_time_s=wall,
         sim_time_s=plant.now_us * 1e-6, setup_wall_time_s=setup, options=opt,
         noise_snr_db=noise.snr_db if noise.enabled else None, r_star_rad_s=r_star,
-        noise_sigma=noise.sigma() if noise.enabled else None,
+        noise_sigma=noise.sigma() if noise.enabled else None, knowledge=knowledge,
+        faults=faults, detector=detector,
     )
+
+
+def _detector_summary(faults, onset_us, detected, isolated, false_alarms, fdi, plant) -> dict:
+    """Delay percentiles, isolation accuracy and angle error of the batch detector."""
+    from cvpp_sitl.control.fdi import STATUS_ISOLATED
+
+    o = fdi.out
+    delay = np.where(detected >= 0, (detected - onset_us) * 1e-6, np.inf)
+    iso = np.where(isolated >= 0, (isolated - onset_us) * 1e-6, np.inf)
+    true_prop = np.array([f.prop for f, _ in faults])
+    right = (o["status"] == STATUS_ISOLATED) & (o["prop"] == true_prop)
+    truth = np.array([math.nan if f is None else f.angle_rad for f in plant.faults])
+    err = np.abs(o["c_hat_rad"] - truth)[right]
+
+    def pct(v, q):
+        x = float(np.percentile(v, q, method="higher")) if v.size else math.nan
+        return None if not math.isfinite(x) else round(x, 4)
+
+    return {
+        "detected": int(np.isfinite(delay).sum()),
+        "detection_delay_p50_s": pct(delay, 50), "detection_delay_p90_s": pct(delay, 90),
+        "detection_delay_p99_s": pct(delay, 99),
+        "isolation_delay_p50_s": pct(iso, 50), "isolation_delay_p99_s": pct(iso, 99),
+        "isolation_accuracy": round(float(right.mean()), 4),
+        "angle_error_p50_rad": pct(err, 50), "angle_error_p99_rad": pct(err, 99),
+        "false_alarms": int(false_alarms.sum()),
+    }
 
 
 def tqdm_progress(total_label: str = "trials") -> tuple[Callable[[int, int], None], Callable]:

@@ -189,15 +189,18 @@ class PositionTarget(Command):
 
 @dataclass(frozen=True)
 class InjectFault(Command):
-    """MAV_CMD_INJECT_FAILURE (servo, stuck): pitch of propeller ``prop`` (1..4) stuck.
+    """MAV_CMD_INJECT_FAILURE (servo): the pitch servo of propeller ``prop`` (1..4) fails.
 
-    ``angle_rad`` None = frozen where the servo is; else the stuck pitch c [rad] (param4, if the
-    caller gives a finite, in-range value: an extension of ours).
+    ``kind`` is a :data:`~cvpp_sitl.model.params.FAULT_KINDS` name: STUCK is "jam" (frozen where
+    the servo is) or, with an angle, "jam-at"; WRONG is "runaway"; INTERMITTENT "intermittent".
+    ``angle_rad`` is the angle of a jam-at or runaway [rad] (param4, if the caller gives a
+    finite, in-range value: an extension of ours); None: where it is, or a hard-over.
     """
 
     needs_completion: ClassVar[bool] = True
     prop: int
     angle_rad: float | None = None
+    kind: str | None = None
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,9 @@ Conventions chosen here (documented per entry too):
 
 - ``SIM_NOISE_SNR`` is the paper's measurement-noise SNR in dB; 0 turns noise off (the physics
   default), any value in (0, 120] turns it on.
+- ``SIM_STUCK_KIND`` says how the SIM_STUCK_PROP servo fails (the fault kinds of
+  ``FaultSpec``); ``FDI_MODE`` chooses what the onboard side knows of it (0 detect, the
+  default; 1 oracle, the paper's assumption).
 - ``SIM_OMEGA0`` is the fixed ω0 (the paper's assumption); 0 means ``auto``: after a fault the
   controller retunes ω0 toward the least spin, zero when c ≥ c† (eq. (20), paper-notes item 7).
 - ``SIM_WIND_DIR`` is in degrees, the direction the wind blows FROM, clockwise from North
@@ -315,6 +318,51 @@ PARAM_TABLE: tuple[ParamDef, ...] = (
         1,
         "",
         "1 = ground contact at z = 0; 0 = no ground",
+        reboot_required=True,
+    ),
+    # --- fault kinds and onboard fault detection (issue 9) --------------------------------
+    ParamDef(
+        "SIM_STUCK_KIND",
+        _I,
+        0,
+        0,
+        3,
+        "",
+        "How the SIM_STUCK_PROP servo fails: 0 jam-at (slews to SIM_STUCK_ANGLE at its rate "
+        "limit and stays), 1 jam (frozen where it is), 2 runaway (drives to SIM_STUCK_ANGLE), "
+        "3 intermittent (sticks and frees again on a seeded schedule)",
+        choices=(0, 1, 2, 3),
+    ),
+    ParamDef(
+        "FDI_MODE",
+        _I,
+        0,
+        0,
+        1,
+        "",
+        "Fault knowledge: 0 detect (the onboard detector finds a stuck servo; injecting a fault "
+        "changes only the plant), 1 oracle (the controller is told at once, as in the paper)",
+        reboot_required=True,
+    ),
+    ParamDef(
+        "FDI_SERVO_FB",
+        _I,
+        0,
+        0,
+        1,
+        "",
+        "1: the pitch servos report their position and the fault detector uses it",
+        reboot_required=True,
+    ),
+    ParamDef(
+        "FDI_PREARM",
+        _I,
+        1,
+        0,
+        1,
+        "",
+        "1: after arming on the ground, sweep each pitch servo with the rotor spinning and "
+        "refuse to fly if one does not follow (detect mode)",
         reboot_required=True,
     ),
     # --- controller ------------------------------------------------------------------------

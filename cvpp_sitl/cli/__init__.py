@@ -49,6 +49,44 @@ def prop_arg(text: str) -> int:
     return value
 
 
+def add_fault_options(p: argparse.ArgumentParser, *, knowledge_default: str | None) -> None:
+    """``--fault-kind`` and ``--fault-knowledge`` (run, fly, montecarlo): issue 9."""
+    from cvpp_sitl.model.params import FAULT_KINDS
+
+    p.add_argument("--fault-kind", choices=FAULT_KINDS, metavar="|".join(FAULT_KINDS),
+                   help="how the --stuck-prop servo fails: jam (frozen where it is), jam-at "
+                        "(slews at its rate limit to --stuck-angle and stays; the default with "
+                        "an angle), runaway (drives to --stuck-angle, default a hard-over to "
+                        "+alpha_sat), intermittent (sticks and frees again, seeded)")
+    p.add_argument("--fault-knowledge", choices=("detect", "oracle"),
+                   default=knowledge_default,
+                   help="detect: the onboard detector has to find the fault (injecting it "
+                        "changes only the plant); oracle: the controller is told at once, as "
+                        "the paper assumes"
+                        + (f" (default {knowledge_default})" if knowledge_default else
+                           " (default: parameter FDI_MODE, detect)"))
+
+
+def fault_spec(args, *, from_start: bool):
+    """The FaultSpec of --stuck-prop/--stuck-angle/--fault-kind, or None; UsageError if they do
+    not go together."""
+    from cvpp_sitl.model.params import FaultSpec
+
+    kind = getattr(args, "fault_kind", None)
+    if args.stuck_prop is None:
+        if args.stuck_angle is not None or kind is not None:
+            raise UsageError("--stuck-angle and --fault-kind need --stuck-prop (which "
+                             "propeller fails)")
+        return None
+    if kind is None and args.stuck_angle is None and from_start:
+        raise UsageError("--stuck-prop needs --stuck-angle (or a --fault-kind: jam, runaway, "
+                         "intermittent)")
+    if kind in ("jam", "intermittent") and args.stuck_angle is not None:
+        raise UsageError(f"a {kind} fault freezes the servo where it is: leave out "
+                         f"--stuck-angle")
+    return FaultSpec(args.stuck_prop, args.stuck_angle, kind)
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with exit code 2 and a one-line message (argparse's default prints usage too)."""
 

@@ -16,7 +16,7 @@ import math
 import sys
 from pathlib import Path
 
-from . import UsageError, finite_float, omega0_arg, prop_arg
+from . import UsageError, add_fault_options, fault_spec, finite_float, omega0_arg, prop_arg
 
 
 def snr_arg(text: str) -> float:
@@ -80,6 +80,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-log", action="store_true", help="do not write a flight log")
     p.add_argument("--plot", metavar="PNG", help="draw Fig. 5 (track) and Fig. 6 (states)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    add_fault_options(p, knowledge_default="detect")
     p.set_defaults(func=run)
     return p
 
@@ -101,17 +102,18 @@ def run(args: argparse.Namespace) -> int:
     from cvpp_sitl.autopilot.mission import load_mission
     from cvpp_sitl.model.params import FaultSpec, SimParams
 
-    if args.stuck_angle is not None and args.stuck_prop is None:
-        raise UsageError("--stuck-angle needs --stuck-prop (which propeller is stuck)")
     if args.fault_at_s is not None and args.stuck_prop is None:
         raise UsageError("--fault-at-s needs --stuck-prop (which propeller to stick)")
     if args.log and args.no_log:
         raise UsageError("--log and --no-log exclude each other")
     mission = load_mission(args.mission)
     vehicle, noise = build_vehicle_and_noise(args)
-    fault = None if args.stuck_prop is None else FaultSpec(args.stuck_prop, args.stuck_angle)
+    if args.stuck_angle is not None and args.stuck_prop is None:
+        raise UsageError("--stuck-angle needs --stuck-prop (which propeller is stuck)")
+    fault = fault_spec(args, from_start=False)
     options = FlightOptions(omega0=args.omega0, fault=fault, fault_at_s=args.fault_at_s,
-                            hover_s=args.hover_s, max_time_s=args.max_time_s, seed=args.seed)
+                            hover_s=args.hover_s, max_time_s=args.max_time_s, seed=args.seed,
+                            fault_knowledge=args.fault_knowledge)
     sim = SimParams(control_hz=args.control_hz, noise=noise)
     if fault is not None:
         fault.check_angle(vehicle)
@@ -126,7 +128,8 @@ def run(args: argparse.Namespace) -> int:
             "mission": str(args.mission),
             "options": {k: getattr(options, k) if not isinstance(getattr(options, k), FaultSpec)
                         else getattr(options, k).as_dict()
-                        for k in ("omega0", "fault", "fault_at_s", "hover_s", "seed")},
+                        for k in ("omega0", "fault", "fault_at_s", "hover_s", "seed",
+                                  "fault_knowledge")},
             "vehicle": dataclasses.asdict(vehicle),
             "noise": dataclasses.asdict(noise),
             "physics_hz": sim.physics_hz,
@@ -155,6 +158,20 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _detector_text(s: dict, f) -> str:
+    """One line on the onboard detector's figures (fault_knowledge detect)."""
+    alarms = f"false alarms {s['false_alarms']}"
+    if s["fault_onset_s"] is None:
+        return f"fault detector       no fault injected; {alarms}"
+    if s["fault_detected_s"] is None:
+        return f"fault detector       the fault was not detected; {alarms}"
+    iso = ("not isolated" if s["isolated_prop"] is None else
+           f"propeller {s['isolated_prop']} isolated after {f(s['isolation_delay_s'], '.3f')} s, "
+           f"c = {f(s['estimated_angle_rad'], '.4f')} rad (true {f(s['true_angle_rad'], '.4f')})")
+    return (f"fault detector       detected {f(s['detection_delay_s'], '.3f')} s after the "
+            f"injection; {iso}; {alarms}")
+
+
 def format_text(s: dict) -> str:
     def f(v, fmt):
         return "n/a" if v is None else format(v, fmt)
@@ -175,6 +192,8 @@ def format_text(s: dict) -> str:
         f"hover yaw rate       {f(s['hover_yaw_rate_rad_s'], '+.4f')} rad/s   "
         f"predicted r* {f(s['r_star_rad_s'], '+.4f')} rad/s (eq. (14))",
     ]
+    if s.get("fault_knowledge") == "detect":
+        lines.append(_detector_text(s, f))
     if s["fault_altitude_loss_m"] is not None:
         lines.append(f"altitude lost at the fault {s['fault_altitude_loss_m']:.3f} m")
     lines.append(f"simulated {s['sim_time_s']:.1f} s in {s['wall_time_s']:.2f} s wall "

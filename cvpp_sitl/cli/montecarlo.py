@@ -1,8 +1,14 @@
-"""``cvpp-sitl montecarlo``: the paper's experiment 2, all trials in one batch.
+"""``cvpp-sitl montecarlo``: the paper's experiment 2 in one batch, or random faults on a mission.
 
-Defaults: 100 trials, roll and pitch uniform in ±1.57 rad, propeller 1 stuck at 0.05 rad,
-ω0 = 996.9 rad/s, free air, 10 Hz servo lag, no noise. The success criterion is numeric
-(paper-notes item 6), printed with every result and set by the ``--*-bound`` options.
+Experiment 2 (default): 100 trials, roll and pitch uniform in ±1.57 rad, propeller 1 stuck at
+0.05 rad, ω0 = 996.9 rad/s, free air, 10 Hz servo lag, no noise. The success criterion is numeric
+(paper-notes item 6), printed with every result and set by the ``--*-bound`` options. With
+``--fault-knowledge detect`` (the default) the onboard detector has to find the fault, and the
+same trials also run with ``oracle`` (the paper's assumption), side by side.
+
+``--mission FILE``: each trial flies the mission and one random fault strikes at a random point
+of its legs (``apps/fault_campaign.py``), with ``detect`` and ``oracle`` on the same trials,
+spread over ``--jobs`` processes: detection delays, isolation accuracy, angle error, survival.
 """
 
 from __future__ import annotations
@@ -10,7 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from . import finite_float, prop_arg
+from . import UsageError, add_fault_options, finite_float, prop_arg
 from .fly import add_common_vehicle_options, build_vehicle_and_noise
 
 
@@ -25,8 +31,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="stuck propeller (default 1)")
     p.add_argument("--stuck-angle", type=finite_float, default=0.05, metavar="RAD",
                    help="stuck pitch c [rad] (default 0.05)")
-    p.add_argument("--omega0", type=finite_float, default=996.9, metavar="RAD_S",
-                   help="central motor speed [rad/s] (default 996.9)")
+    p.add_argument("--omega0", type=finite_float, default=None, metavar="RAD_S",
+                   help="central motor speed [rad/s] (default 996.9; 707.7 with --mission)")
     p.add_argument("--max-angle", type=finite_float, default=1.57, metavar="RAD",
                    help="initial roll and pitch are uniform in ±this (default 1.57)")
     p.add_argument("--settle-s", type=finite_float, default=5.0, metavar="S",
@@ -43,6 +49,24 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="write an MCAP log: the options and criterion as metadata, one "
                         "/montecarlo/trial message per trial (initial attitude, outcome)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    # --- fault kinds, fault knowledge, random faults, mission campaigns (issue 9) ----------
+    add_fault_options(p, knowledge_default="detect")
+    p.add_argument("--onset-s", type=finite_float, default=0.0, metavar="S",
+                   help="experiment 2: inject the fault at this time (default 0: from the start)")
+    p.add_argument("--random-faults", action="store_true",
+                   help="experiment 2: draw each trial's propeller, kind (jam, jam-at, runaway), "
+                        "angle (admissible range) and onset (uniform over --max-onset-s)")
+    p.add_argument("--max-onset-s", type=finite_float, default=2.0, metavar="S",
+                   help="with --random-faults: onsets uniform over [0, S] (default 2)")
+    p.add_argument("--mission", metavar="FILE",
+                   help="random mid-flight faults on this mission (QGC .plan or WPL 110), "
+                        "detect and oracle side by side, instead of experiment 2")
+    p.add_argument("--jobs", type=int, default=2,
+                   help="with --mission: processes flying the trials (default 2)")
+    p.add_argument("--servo-feedback", action="store_true",
+                   help="with --mission: the servos report their position (FDI_SERVO_FB)")
+    p.add_argument("--out", metavar="JSON",
+                   help="with --mission: write every trial's figures to this file")
     p.set_defaults(func=run)
     return p
 
@@ -51,17 +75,26 @@ def run(args: argparse.Namespace) -> int:
     from cvpp_sitl.apps import montecarlo as mc
     from cvpp_sitl.model.params import FaultSpec
 
+    if args.mission is not None:
+        return run_campaign(args)
+    if args.jobs != 2 or args.servo_feedback or args.out:
+        raise UsageError("--jobs, --servo-feedback and --out go with --mission")
     criterion = mc.SuccessCriterion(settle_s=args.settle_s, tilt_rad=args.tilt_bound,
                                     rate_rad_s=args.rate_bound, position_m=args.position_bound)
+    kind = args.fault_kind or "jam-at"
     opt = mc.MonteCarloOptions(trials=args.trials, seed=args.seed, prop=args.stuck_prop,
-                               stuck_angle_rad=args.stuck_angle, omega0_rad_s=args.omega0,
-                               max_angle_rad=args.max_angle, criterion=criterion)
+                               stuck_angle_rad=args.stuck_angle,
+                               omega0_rad_s=996.9 if args.omega0 is None else args.omega0,
+                               max_angle_rad=args.max_angle, criterion=criterion,
+                               fault_kind=kind, onset_s=args.onset_s,
+                               random_faults=args.random_faults, max_onset_s=args.max_onset_s)
     vehicle, noise = build_vehicle_and_noise(args)
     FaultSpec(opt.prop, opt.stuck_angle_rad).check_angle(vehicle)
     progress, close = mc.tqdm_progress()
     try:
         result = mc.run(opt, vehicle=vehicle, noise=noise, control_hz=args.control_hz,
-                        progress=progress)
+                        progress=progress, knowledge=args.fault_knowledge,
+                        compare=args.fault_knowledge == "detect")
     finally:
         close()
     if args.plot:
@@ -78,7 +111,13 @@ def run(args: argparse.Namespace) -> int:
           f"pitch uniform in +-{s['max_angle_rad']:g} rad, free air, {noise_text}")
     print(f"criterion: {s['criterion']['text']}")
     print(f"success {s['successes']}/{s['trials']} = {100 * s['success_rate']:.1f} %   "
-          f"(paper: 95 %)")
+          f"(paper: 95 %) with fault knowledge {s['fault_knowledge']}")
+    if "oracle" in s and s["fault_knowledge"] == "detect":
+        d = s["detector"]
+        print(f"  same trials with oracle: {s['oracle']['successes']}/{s['trials']}; detector: "
+              f"delay p50 {d['detection_delay_p50_s']} s, p99 {d['detection_delay_p99_s']} s, "
+              f"isolation right {100 * d['isolation_accuracy']:.1f} %, false alarms "
+              f"{d['false_alarms']}")
     for fail in s["failures"][:10]:
         print(f"  not recovered: roll0 {fail['roll0_rad']:+.3f} pitch0 {fail['pitch0_rad']:+.3f}"
               f" -> tilt {fail['tilt_rad']:.3f} rad, {fail['distance_m']:.3f} m")
@@ -108,3 +147,49 @@ def _write_log(path: str, result, summary: dict) -> None:
                 "final_distance_m": float(result.final_distance_m[i])})
     if rec.error is not None:
         raise ValueError(rec.error)
+
+
+def run_campaign(args: argparse.Namespace) -> int:
+    """``--mission``: random mid-flight faults, detect and oracle side by side."""
+    import json
+    import math
+
+    from cvpp_sitl.apps import fault_campaign as fc
+    from cvpp_sitl.apps.montecarlo import tqdm_progress
+    from cvpp_sitl.autopilot.mission import load_mission
+
+    load_mission(args.mission)  # a bad file is a one-line error before anything starts
+    vehicle, noise = build_vehicle_and_noise(args)
+    kinds = (args.fault_kind,) if args.fault_kind else ("jam", "jam-at", "runaway")
+    knowledge = ("detect", "oracle") if args.fault_knowledge == "detect" else ("oracle",)
+    opt = fc.CampaignOptions(trials=args.trials, seed=args.seed, kinds=kinds,
+                             omega0_rad_s=707.7 if args.omega0 is None else args.omega0,
+                             snr_db=noise.snr_db, servo_feedback=args.servo_feedback,
+                             knowledge=knowledge, jobs=args.jobs, mission=args.mission)
+    progress, close = tqdm_progress("flights")
+    try:
+        result = fc.run(opt, vehicle=vehicle, progress=progress)
+    finally:
+        close()
+    s = result.summary()
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"summary": s, "trials": result.trials}, f, indent=1)
+    if args.json:
+        print(json.dumps(s, indent=2))
+        return 0
+    noise_text = ("no noise" if not math.isfinite(opt.snr_db) else f"{opt.snr_db:g} dB noise")
+    print(f"{s['trials']} random faults on {s['mission']} ({', '.join(kinds)}; onset uniform "
+          f"over {s['legs_s']:g} s of legs), omega0 {opt.omega0_rad_s:g} rad/s, {noise_text}"
+          + (", servo feedback" if opt.servo_feedback else ""))
+    for k in knowledge:
+        print(f"survival with {k}: {s[k + '_survived']}/{s['trials']} = "
+              f"{100 * s[k + '_survival']:.1f} %")
+    if "detect" in s:
+        d = s["detect"]
+        print(f"detection delay p50 {d['detection_delay_p50_s']} s, p90 "
+              f"{d['detection_delay_p90_s']} s, p99 {d['detection_delay_p99_s']} s; isolation "
+              f"right {100 * d['isolation_accuracy']:.1f} %; |c estimate - c| p99 "
+              f"{d['angle_error_p99_rad']} rad; false alarms {d['false_alarms']}")
+    print(f"wall time {s['wall_time_s']:.0f} s on {opt.jobs} processes")
+    return 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import sys
 
-from . import UsageError, finite_float, omega0_arg, prop_arg
+from . import UsageError, add_fault_options, fault_spec, finite_float, omega0_arg, prop_arg
 
 
 def add_parser(subparsers) -> None:
@@ -43,6 +43,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--auto-start-s", type=finite_float, metavar="S",
                    help="arm and start the --mission at this simulated time, as a script would "
                         "(inputs fixed in simulated time: the flight is the same at any speedup)")
+    add_fault_options(p, knowledge_default=None)
     p.set_defaults(func=run)
 
 
@@ -66,19 +67,16 @@ def build_runtime(args, transport=None):
     """
     from cvpp_sitl.logs.recorder import Recorder, default_log_path
     from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, parse_home
-    from cvpp_sitl.model.params import FaultSpec
     from cvpp_sitl.sim.runtime import RunConfig, Runtime
     from cvpp_sitl.sim.transport import DEFAULT_LINKS, parse_url
 
-    if (args.stuck_prop is None) != (args.stuck_angle is None):
-        raise UsageError("--stuck-prop and --stuck-angle go together")
     if not 1 <= args.sysid <= 255:
         raise UsageError(f"--sysid must be 1..255, got {args.sysid}")
     links = tuple(args.link) if args.link else DEFAULT_LINKS
     for url in links:
         parse_url(url)  # ValueError with a sentence for a bad URL
     home = parse_home(args.home) if args.home else PX4_DEFAULT_HOME
-    fault = None if args.stuck_prop is None else FaultSpec(args.stuck_prop, args.stuck_angle)
+    fault = fault_spec(args, from_start=True)
     params = dict(_parse_param(t) for t in args.param)
     if args.auto_start_s is not None and args.mission is None:
         raise UsageError("--auto-start-s starts the preloaded mission: give --mission FILE")
@@ -90,7 +88,7 @@ def build_runtime(args, transport=None):
                        fault=fault, omega0=args.omega0, duration_s=args.duration_s,
                        params_file=args.params, sysid=args.sysid, params=params,
                        command_line=tuple(sys.argv), mission=args.mission,
-                       auto_start_s=args.auto_start_s)
+                       auto_start_s=args.auto_start_s, fault_knowledge=args.fault_knowledge)
     log_path = None if (args.log or "").lower() == "none" else (args.log or default_log_path())
     recorder = None
     if log_path is not None:

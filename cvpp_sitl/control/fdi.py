@@ -105,13 +105,15 @@ class FdiConfig:
     c_sigma_max_rad: float = 0.01  # ... and its angle's standard error below this
     suspect_timeout_s: float = 2.0  # a suspicion without isolation ends after this long quiet
     refine_time_s: float = 0.1  # time constant of the refinement of ĉ after isolation
-    gyro_sigma_floor_rad_s: float = 0.002  # floor on the gyro σ: model error, noise-free runs
+    gyro_sigma_floor_rad_s: float = 0.005  # floor on the gyro σ: model error, noise-free runs
     velocity_sigma_floor_m_s: float = 0.01  # ... on the vertical velocity σ (wind, drag)
     load_floor_n_m: float = 1e-4  # ... on the motor load σ
     load_model_error: float = 0.02  # the load model (eq. (4)) trusted to this share of the load
     load_window_s: float = 0.012  # window of the load residual's detection
     airborne_altitude_m: float = 0.3  # below (or touching the ground) the detector rests ...
-    settle_s: float = 0.5  # ... and starts deciding this long after leaving the ground
+    # (a large negative value: it works at any altitude, e.g. in free air without a ground)
+    settle_s: float = 0.5  # ... and runs its windowed ratios this long after leaving the ground,
+    settle_fast_s: float = 0.1  # ... its residuals, load check and onset regression this long
     feedback_window_s: float = 0.012  # servo feedback: window of the normalised energy
     feedback_sigma: float = 4.0  # ... isolation when its RMS exceeds this many σ
     feedback_floor_rad: float = 2e-4  # floor on the servo reading σ (model error)
@@ -119,8 +121,9 @@ class FdiConfig:
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
-                raise ValueError(f"fdi {f.name} must be a finite number >= 0, got {v!r}")
+            lo = -math.inf if f.name == "airborne_altitude_m" else 0.0  # any altitude: no ground
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= lo):
+                raise ValueError(f"fdi {f.name} must be a finite number >= {lo:g}, got {v!r}")
         for name in ("probe_hz", "probe_hz_feedback", "fast_bandwidth_hz", "slow_bandwidth_hz",
                      "highpass_hz", "window_s", "refine_time_s", "gyro_sigma_floor_rad_s",
                      "velocity_sigma_floor_m_s", "feedback_window_s", "feedback_floor_rad",
@@ -219,6 +222,7 @@ class FdiParams(NamedTuple):
     refine: float  # dt / refine_time
     airborne_m: float
     settle_us: float
+    settle_fast_us: float
     probe_rad: float
     probe_boost: float
     probe_half: int  # updates per probe half period
@@ -250,6 +254,7 @@ STATE_DTYPE = np.dtype([
     ("status", np.int64), ("prop", np.int64), ("c_hat", np.float64),
     ("t_first_us", np.int64), ("t_detect_us", np.int64), ("t_isolate_us", np.int64),
     ("t_active_us", np.int64), ("t_evidence_us", np.int64),
+    ("w_prev", np.float64, 3),  # the estimated rates at the previous update
     ("fw", np.float64, 3), ("fd", np.float64, 3),  # fast observer per axis p, q, r
     ("sw", np.float64, 3), ("sd", np.float64, 3),  # slow observer
     ("hp_x", np.float64, 4), ("hp_y", np.float64, 4),  # high-pass of b1·α_i
@@ -303,6 +308,7 @@ def _rest(s, o, z, now_us):
     """On the ground or below the airborne altitude: observers at the measurement, nothing
     accumulated; a suspicion ends, an isolation stays (the belief latches)."""
     for j in range(3):
+        s.w_prev[j] = z[j]
         s.fw[j] = z[j]
         s.sw[j] = z[j]
         s.fd[j] = 0.0
@@ -527,10 +533,13 @@ def fdi_kernel(gyro, vel_up, est, act, cmd, st, out, params, now_us, dt):
             _rest(s, o, z, now_us)
             _report(s, o, p, False)
             continue
-        # 2. model angular accelerations, eqs (2)-(5), with the estimated rates.
-        pr = e[_E_P]
-        qr = e[_E_P + 1]
-        rr = e[_E_P + 2]
+        # 2. model angular accelerations over the interval, eqs (2)-(5), with the estimated rates
+        # at its middle (the mean of its ends: the drag and gyroscopic terms are quadratic).
+        pr = 0.5 * (e[_E_P] + s.w_prev[0])
+        qr = 0.5 * (e[_E_P + 1] + s.w_prev[1])
+        rr = 0.5 * (e[_E_P + 2] + s.w_prev[2])
+        for j in range(3):
+            s.w_prev[j] = e[_E_P + j]
         u4 = 0.0
         for i in range(4):
             t = b3 * abar[i] * abar[i] + b4 * abar[i]
@@ -559,7 +568,10 @@ def fdi_kernel(gyro, vel_up, est, act, cmd, st, out, params, now_us, dt):
             nu[j] = v
             o.residual_rad_s2[j] = s.fd[j]
         # 3. hypotheses: shadows and windowed likelihood ratios (the cheap, always-on test).
+        # The windowed ratios wait for the slow observer to settle; the residuals, the load and
+        # the onset regression only for the fast one.
         settled = now_us - s.t_active_us >= p.settle_us
+        awake = now_us - s.t_active_us >= p.settle_fast_us
         for i in range(4):
             g = _gain(p, i, 1.0)
             x = b1 * abar[i]
@@ -575,9 +587,9 @@ def fdi_kernel(gyro, vel_up, est, act, cmd, st, out, params, now_us, dt):
             if settled:
                 s.glr_c[i] = p.lam * s.glr_c[i] + nu[PROP_AXIS[i]] * ev
                 s.glr_e[i] = p.lam * s.glr_e[i] + ev * ev
-            o.llr[i] = (2.0 * s.glr_c[i] - s.glr_e[i]) / p.s_slow
+            o.llr[i] = (2.0 * s.glr_c[i] - s.glr_e[i]) / p.s_slow if settled else -np.inf
         fb = _feedback(s, o, act[n], p)
-        if settled:
+        if awake:
             meas[0] = z[0]
             meas[1] = z[1]
             # a missing vertical reading: the model's own prediction (adds no evidence)
@@ -605,7 +617,7 @@ def fdi_kernel(gyro, vel_up, est, act, cmd, st, out, params, now_us, dt):
             for i in range(4):
                 o.onset_llr[i] = 0.0
                 o.c_est_rad[i] = np.nan
-        _report(s, o, p, settled)
+        _report(s, o, p, awake)
 
 
 @numba.njit(cache=True)
@@ -774,7 +786,9 @@ class FaultDetector:
             load_var=noise.motor_load_std_n_m**2 + cfg.load_floor_n_m**2,
             load_rel=cfg.load_model_error, lam_q=math.exp(-dt / cfg.load_window_s),
             refine=min(1.0, dt / cfg.refine_time_s), airborne_m=cfg.airborne_altitude_m,
-            settle_us=cfg.settle_s * 1e6, probe_rad=cfg.probe_amplitude_rad,
+            settle_us=cfg.settle_s * 1e6,
+            settle_fast_us=min(cfg.settle_fast_s, cfg.settle_s) * 1e6,
+            probe_rad=cfg.probe_amplitude_rad,
             probe_boost=cfg.probe_boost, probe_half=int(round(half)),
             probe_half_suspect=max(1, round(cfg.probe_suspect_half_s * control_hz)),
             probe_flip_updates=max(1, min(round(cfg.probe_first_flip_s * control_hz),

@@ -404,6 +404,20 @@ enums["CVPP_STATUS_FLAGS"][16] = EnumEntry("CVPP_STATUS_FLAGS_PITCH_SATURATED", 
 CVPP_STATUS_FLAGS_ENUM_END = 17
 enums["CVPP_STATUS_FLAGS"][17] = EnumEntry("CVPP_STATUS_FLAGS_ENUM_END", """""")
 
+# CVPP_FDI_STATE
+enums["CVPP_FDI_STATE"] = Enum()
+enums["CVPP_FDI_STATE"].bitmask = False
+CVPP_FDI_STATE_HEALTHY = 0
+enums["CVPP_FDI_STATE"][0] = EnumEntry("CVPP_FDI_STATE_HEALTHY", """Every pitch servo follows its command.""")
+CVPP_FDI_STATE_SUSPECTED = 1
+enums["CVPP_FDI_STATE"][1] = EnumEntry("CVPP_FDI_STATE_SUSPECTED", """The residuals say something is wrong; no propeller is isolated yet.""")
+CVPP_FDI_STATE_ISOLATED = 2
+enums["CVPP_FDI_STATE"][2] = EnumEntry("CVPP_FDI_STATE_ISOLATED", """Propeller fdi_prop's pitch is stuck at about fdi_angle_rad; the stuck-propeller law is in force.""")
+CVPP_FDI_STATE_OFF = 3
+enums["CVPP_FDI_STATE"][3] = EnumEntry("CVPP_FDI_STATE_OFF", """No detector runs: the fault is known to the controller when injected (fault knowledge "oracle", the paper's assumption).""")
+CVPP_FDI_STATE_ENUM_END = 4
+enums["CVPP_FDI_STATE"][4] = EnumEntry("CVPP_FDI_STATE_ENUM_END", """""")
+
 # HL_FAILURE_FLAG
 enums["HL_FAILURE_FLAG"] = Enum()
 enums["HL_FAILURE_FLAG"].bitmask = True
@@ -6720,22 +6734,22 @@ class MAVLink_cvpp_status_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_CVPP_STATUS
     msgname = "CVPP_STATUS"
-    fieldnames = ["time_boot_ms", "stuck_angle_rad", "omega0_rad_s", "omega0_target_rad_s", "r_star_rad_s", "r_rad_s", "c_dagger_rad", "flags", "stuck_prop"]
-    ordered_fieldnames = ["time_boot_ms", "stuck_angle_rad", "omega0_rad_s", "omega0_target_rad_s", "r_star_rad_s", "r_rad_s", "c_dagger_rad", "flags", "stuck_prop"]
-    fieldtypes = ["uint32_t", "float", "float", "float", "float", "float", "float", "uint16_t", "uint8_t"]
+    fieldnames = ["time_boot_ms", "stuck_angle_rad", "omega0_rad_s", "omega0_target_rad_s", "r_star_rad_s", "r_rad_s", "c_dagger_rad", "flags", "stuck_prop", "fdi_state", "fdi_prop", "fdi_angle_rad", "fdi_detect_time_boot_ms"]
+    ordered_fieldnames = ["time_boot_ms", "stuck_angle_rad", "omega0_rad_s", "omega0_target_rad_s", "r_star_rad_s", "r_rad_s", "c_dagger_rad", "flags", "stuck_prop", "fdi_state", "fdi_prop", "fdi_angle_rad", "fdi_detect_time_boot_ms"]
+    fieldtypes = ["uint32_t", "float", "float", "float", "float", "float", "float", "uint16_t", "uint8_t", "uint8_t", "uint8_t", "float", "uint32_t"]
     fielddisplays_by_name: Dict[str, str] = {"flags": "bitmask"}
-    fieldenums_by_name: Dict[str, str] = {"flags": "CVPP_STATUS_FLAGS"}
-    fieldunits_by_name: Dict[str, str] = {"time_boot_ms": "ms", "stuck_angle_rad": "rad", "omega0_rad_s": "rad/s", "omega0_target_rad_s": "rad/s", "r_star_rad_s": "rad/s", "r_rad_s": "rad/s", "c_dagger_rad": "rad"}
-    native_format = bytearray(b"<IffffffHB")
-    orders = [0, 1, 2, 3, 4, 5, 6, 7, 8]
-    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1]
-    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0]
+    fieldenums_by_name: Dict[str, str] = {"flags": "CVPP_STATUS_FLAGS", "fdi_state": "CVPP_FDI_STATE"}
+    fieldunits_by_name: Dict[str, str] = {"time_boot_ms": "ms", "stuck_angle_rad": "rad", "omega0_rad_s": "rad/s", "omega0_target_rad_s": "rad/s", "r_star_rad_s": "rad/s", "r_rad_s": "rad/s", "c_dagger_rad": "rad", "fdi_angle_rad": "rad", "fdi_detect_time_boot_ms": "ms"}
+    native_format = bytearray(b"<IffffffHBBBfI")
+    orders = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]
+    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
     crc_extra = 138
-    unpacker = struct.Struct("<IffffffHB")
+    unpacker = struct.Struct("<IffffffHBBBfI")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, time_boot_ms: int, stuck_angle_rad: float, omega0_rad_s: float, omega0_target_rad_s: float, r_star_rad_s: float, r_rad_s: float, c_dagger_rad: float, flags: int, stuck_prop: int):
+    def __init__(self, time_boot_ms: int, stuck_angle_rad: float, omega0_rad_s: float, omega0_target_rad_s: float, r_star_rad_s: float, r_rad_s: float, c_dagger_rad: float, flags: int, stuck_prop: int, fdi_state: int = 0, fdi_prop: int = 0, fdi_angle_rad: float = 0, fdi_detect_time_boot_ms: int = 0):
         MAVLink_message.__init__(self, MAVLink_cvpp_status_message.id, MAVLink_cvpp_status_message.msgname)
         self._fieldnames = MAVLink_cvpp_status_message.fieldnames
         self._instance_field = MAVLink_cvpp_status_message.instance_field
@@ -6749,9 +6763,13 @@ class MAVLink_cvpp_status_message(MAVLink_message):
         self.c_dagger_rad = c_dagger_rad
         self.flags = flags
         self.stuck_prop = stuck_prop
+        self.fdi_state = fdi_state
+        self.fdi_prop = fdi_prop
+        self.fdi_angle_rad = fdi_angle_rad
+        self.fdi_detect_time_boot_ms = fdi_detect_time_boot_ms
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_boot_ms, self.stuck_angle_rad, self.omega0_rad_s, self.omega0_target_rad_s, self.r_star_rad_s, self.r_rad_s, self.c_dagger_rad, self.flags, self.stuck_prop), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_boot_ms, self.stuck_angle_rad, self.omega0_rad_s, self.omega0_target_rad_s, self.r_star_rad_s, self.r_rad_s, self.c_dagger_rad, self.flags, self.stuck_prop, self.fdi_state, self.fdi_prop, self.fdi_angle_rad, self.fdi_detect_time_boot_ms), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -17532,7 +17550,7 @@ class MAVLink(object):
         """
         self.send(self.ekf_status_report_encode(flags, velocity_variance, pos_horiz_variance, pos_vert_variance, compass_variance, terrain_alt_variance, airspeed_variance), force_mavlink1=force_mavlink1)
 
-    def cvpp_status_encode(self, time_boot_ms: int, stuck_angle_rad: float, omega0_rad_s: float, omega0_target_rad_s: float, r_star_rad_s: float, r_rad_s: float, c_dagger_rad: float, flags: int, stuck_prop: int) -> MAVLink_cvpp_status_message:
+    def cvpp_status_encode(self, time_boot_ms: int, stuck_angle_rad: float, omega0_rad_s: float, omega0_target_rad_s: float, r_star_rad_s: float, r_rad_s: float, c_dagger_rad: float, flags: int, stuck_prop: int, fdi_state: int = 0, fdi_prop: int = 0, fdi_angle_rad: float = 0, fdi_detect_time_boot_ms: int = 0) -> MAVLink_cvpp_status_message:
         """
         Fault and spin state of a centrally-powered variable-pitch-propeller
         quadcopter. Angles and rates in the paper's frame (z up): a
@@ -17540,19 +17558,23 @@ class MAVLink(object):
         opposite sign of MAVLink's NED yawspeed.
 
         time_boot_ms              : Timestamp (time since system boot, simulated time). [ms] (type:uint32_t)
-        stuck_angle_rad           : Pitch angle c of the stuck propeller; 0 when no propeller is stuck. [rad] (type:float)
+        stuck_angle_rad           : Pitch angle c of the stuck propeller the controller's law assumes (the onboard belief); 0 when none. [rad] (type:float)
         omega0_rad_s              : Common spin rate omega0 of the four propellers (central motor), measured. [rad/s] (type:float)
         omega0_target_rad_s        : Spin rate omega0 the controller is steering toward. [rad/s] (type:float)
         r_star_rad_s              : Predicted equilibrium self-spin yaw rate r* (eq. (14)), paper frame (z up); 0 when healthy. [rad/s] (type:float)
         r_rad_s                   : Measured body yaw rate r, paper frame (z up). [rad/s] (type:float)
         c_dagger_rad              : Threshold c-dagger of the stuck angle above which a zero-spin omega0 exists (eq. (22)). [rad] (type:float)
         flags                     : State bits. (type:uint16_t, values:CVPP_STATUS_FLAGS)
-        stuck_prop                : Stuck propeller 1..4; 0 = none. (type:uint8_t)
+        stuck_prop                : Stuck propeller 1..4 the controller's law assumes (the onboard belief); 0 = none. (type:uint8_t)
+        fdi_state                 : State of the onboard fault detector. (type:uint8_t, values:CVPP_FDI_STATE)
+        fdi_prop                  : Propeller the detector isolated, 1..4; 0 = none. (type:uint8_t)
+        fdi_angle_rad             : The detector's estimate of the stuck pitch angle c; NaN until isolated. [rad] (type:float)
+        fdi_detect_time_boot_ms        : Time of the detection of the current fault (simulated time since boot); 0 = none. [ms] (type:uint32_t)
 
         """
-        return MAVLink_cvpp_status_message(time_boot_ms, stuck_angle_rad, omega0_rad_s, omega0_target_rad_s, r_star_rad_s, r_rad_s, c_dagger_rad, flags, stuck_prop)
+        return MAVLink_cvpp_status_message(time_boot_ms, stuck_angle_rad, omega0_rad_s, omega0_target_rad_s, r_star_rad_s, r_rad_s, c_dagger_rad, flags, stuck_prop, fdi_state, fdi_prop, fdi_angle_rad, fdi_detect_time_boot_ms)
 
-    def cvpp_status_send(self, time_boot_ms: int, stuck_angle_rad: float, omega0_rad_s: float, omega0_target_rad_s: float, r_star_rad_s: float, r_rad_s: float, c_dagger_rad: float, flags: int, stuck_prop: int, force_mavlink1: bool = False) -> None:
+    def cvpp_status_send(self, time_boot_ms: int, stuck_angle_rad: float, omega0_rad_s: float, omega0_target_rad_s: float, r_star_rad_s: float, r_rad_s: float, c_dagger_rad: float, flags: int, stuck_prop: int, fdi_state: int = 0, fdi_prop: int = 0, fdi_angle_rad: float = 0, fdi_detect_time_boot_ms: int = 0, force_mavlink1: bool = False) -> None:
         """
         Fault and spin state of a centrally-powered variable-pitch-propeller
         quadcopter. Angles and rates in the paper's frame (z up): a
@@ -17560,17 +17582,21 @@ class MAVLink(object):
         opposite sign of MAVLink's NED yawspeed.
 
         time_boot_ms              : Timestamp (time since system boot, simulated time). [ms] (type:uint32_t)
-        stuck_angle_rad           : Pitch angle c of the stuck propeller; 0 when no propeller is stuck. [rad] (type:float)
+        stuck_angle_rad           : Pitch angle c of the stuck propeller the controller's law assumes (the onboard belief); 0 when none. [rad] (type:float)
         omega0_rad_s              : Common spin rate omega0 of the four propellers (central motor), measured. [rad/s] (type:float)
         omega0_target_rad_s        : Spin rate omega0 the controller is steering toward. [rad/s] (type:float)
         r_star_rad_s              : Predicted equilibrium self-spin yaw rate r* (eq. (14)), paper frame (z up); 0 when healthy. [rad/s] (type:float)
         r_rad_s                   : Measured body yaw rate r, paper frame (z up). [rad/s] (type:float)
         c_dagger_rad              : Threshold c-dagger of the stuck angle above which a zero-spin omega0 exists (eq. (22)). [rad] (type:float)
         flags                     : State bits. (type:uint16_t, values:CVPP_STATUS_FLAGS)
-        stuck_prop                : Stuck propeller 1..4; 0 = none. (type:uint8_t)
+        stuck_prop                : Stuck propeller 1..4 the controller's law assumes (the onboard belief); 0 = none. (type:uint8_t)
+        fdi_state                 : State of the onboard fault detector. (type:uint8_t, values:CVPP_FDI_STATE)
+        fdi_prop                  : Propeller the detector isolated, 1..4; 0 = none. (type:uint8_t)
+        fdi_angle_rad             : The detector's estimate of the stuck pitch angle c; NaN until isolated. [rad] (type:float)
+        fdi_detect_time_boot_ms        : Time of the detection of the current fault (simulated time since boot); 0 = none. [ms] (type:uint32_t)
 
         """
-        self.send(self.cvpp_status_encode(time_boot_ms, stuck_angle_rad, omega0_rad_s, omega0_target_rad_s, r_star_rad_s, r_rad_s, c_dagger_rad, flags, stuck_prop), force_mavlink1=force_mavlink1)
+        self.send(self.cvpp_status_encode(time_boot_ms, stuck_angle_rad, omega0_rad_s, omega0_target_rad_s, r_star_rad_s, r_rad_s, c_dagger_rad, flags, stuck_prop, fdi_state, fdi_prop, fdi_angle_rad, fdi_detect_time_boot_ms), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """

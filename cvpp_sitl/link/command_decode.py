@@ -16,11 +16,21 @@ Flight modes (DO_SET_MODE and SET_MODE):
   mode 0 cannot be told from ArduPilot's encoding and is read as ArduPilot's.
 
 Failure injection (MAV_CMD_INJECT_FAILURE, 420): param1 unit, param2 type, param3 instance.
-Only FAILURE_UNIT_SYSTEM_SERVO with FAILURE_TYPE_STUCK (pitch servo stuck) and FAILURE_TYPE_OK
-(clear) are supported, else UNSUPPORTED. Instance 1..4 is the propeller (paper numbering);
-instance 0 means propeller 1 for STUCK (the paper's case) and every propeller for OK. param4, a
-reserved field, may carry the stuck angle [rad] as an extension: 0 or NaN = frozen where the servo
-is, otherwise it must lie within +-``pitch_limit_rad``. The SYS_FAILURE_EN gate is the endpoint's.
+Only FAILURE_UNIT_SYSTEM_SERVO (a pitch servo) is supported, with these failure types (else
+UNSUPPORTED), each a fault kind of :class:`~cvpp_sitl.model.params.FaultSpec`:
+
+- FAILURE_TYPE_STUCK (2): the servo jams, frozen where it is ("jam"), or, with param4 an angle,
+  it slews at its rate limit to that angle and stays there ("jam-at");
+- FAILURE_TYPE_WRONG (4): runaway, the servo drives at its rate limit to param4 and stays there,
+  or, with param4 0 or NaN, hard-over to the positive end stop ("runaway");
+- FAILURE_TYPE_INTERMITTENT (7): it sticks and frees again on a seeded random schedule
+  ("intermittent"; param4 ignored);
+- FAILURE_TYPE_OK (0): cleared (the servo follows its commands again).
+
+Instance 1..4 is the propeller (paper numbering); instance 0 means propeller 1 for a failure
+(the paper's case) and every propeller for OK. param4, a reserved field, carries the angle [rad]
+as an extension: 0 or NaN = none, otherwise it must lie within +-``pitch_limit_rad``. The
+SYS_FAILURE_EN gate is the endpoint's.
 """
 
 from __future__ import annotations
@@ -181,11 +191,17 @@ def decode_set_mode_message(base_mode: int, custom_mode: int) -> CopterMode:
 
 @dataclass(frozen=True)
 class FaultRequest:
-    """Decoded MAV_CMD_INJECT_FAILURE: ``stuck`` True = inject, False = clear."""
+    """Decoded MAV_CMD_INJECT_FAILURE: ``stuck`` True = inject (``kind``), False = clear."""
 
     stuck: bool
     prop: int | None
     angle_rad: float | None
+    kind: str | None = None
+
+
+#: MAVLink FAILURE_TYPE -> fault kind (see the module docstring).
+_FAILURE_KINDS = {mav.FAILURE_TYPE_STUCK: "jam", mav.FAILURE_TYPE_WRONG: "runaway",
+                  mav.FAILURE_TYPE_INTERMITTENT: "intermittent"}
 
 
 def decode_fault(p: tuple[float, ...], pitch_limit_rad: float) -> FaultRequest:
@@ -196,15 +212,16 @@ def decode_fault(p: tuple[float, ...], pitch_limit_rad: float) -> FaultRequest:
         raise Refused(
             MavResult.UNSUPPORTED, f"failure unit {unit} is not supported (only SYSTEM_SERVO 102)"
         )
-    if ftype not in (mav.FAILURE_TYPE_STUCK, mav.FAILURE_TYPE_OK):
+    if ftype not in _FAILURE_KINDS and ftype != mav.FAILURE_TYPE_OK:
         raise Refused(
-            MavResult.UNSUPPORTED, f"failure type {ftype} is not supported (only OK 0 and STUCK 2)"
+            MavResult.UNSUPPORTED, f"failure type {ftype} is not supported (OK 0, STUCK 2, "
+            "WRONG 4 = runaway, INTERMITTENT 7)"
         )
     instance = integer("failure instance param3", p[2], 0, 4)
     if ftype == mav.FAILURE_TYPE_OK:
         return FaultRequest(stuck=False, prop=instance or None, angle_rad=None)
     angle = p[3]
-    if math.isnan(angle) or angle == 0.0:
+    if math.isnan(angle) or angle == 0.0 or ftype == mav.FAILURE_TYPE_INTERMITTENT:
         angle_rad = None
     else:
         finite("stuck angle param4", angle)
@@ -213,7 +230,10 @@ def decode_fault(p: tuple[float, ...], pitch_limit_rad: float) -> FaultRequest:
                 MavResult.DENIED, f"stuck angle {angle:g} rad is outside +-{pitch_limit_rad:g} rad"
             )
         angle_rad = float(angle)
-    return FaultRequest(stuck=True, prop=instance or 1, angle_rad=angle_rad)
+    kind = _FAILURE_KINDS[ftype]
+    if kind == "jam" and angle_rad is not None:
+        kind = "jam-at"
+    return FaultRequest(stuck=True, prop=instance or 1, angle_rad=angle_rad, kind=kind)
 
 
 def decode_speed(p1: float, p2: float) -> tuple[SpeedType, float | None] | None:

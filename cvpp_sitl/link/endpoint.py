@@ -759,7 +759,7 @@ class MavlinkEndpoint:
         )
         req = decode_fault(a.p, limit)
         if req.stuck:
-            return InjectFault(prop=req.prop, angle_rad=req.angle_rad, origin=o)
+            return InjectFault(prop=req.prop, angle_rad=req.angle_rad, kind=req.kind, origin=o)
         return ClearFault(prop=req.prop, origin=o)
 
     def _cmd_set_mission_current(self, a: CommandArgs, o: Origin):

@@ -414,6 +414,11 @@ def _cvpp_status(snap: VehicleSnapshot) -> mav.MAVLink_message:
         c_dagger_rad=_f32(snap.c_dagger_rad),
         flags=int(cvpp_flags(snap)),
         stuck_prop=snap.stuck_prop,
+        # the onboard fault detector (issue 9), MAVLink 2 extension fields
+        fdi_state=int(snap.fdi_state),
+        fdi_prop=snap.fdi_prop,
+        fdi_angle_rad=_f32(snap.fdi_angle_rad),
+        fdi_detect_time_boot_ms=0 if snap.fdi_detect_us < 0 else _time_boot_ms(snap.fdi_detect_us),
     )
 
 

@@ -29,6 +29,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
+
 from cvpp_sitl import __version__
 from cvpp_sitl.autopilot import commands as lc
 from cvpp_sitl.autopilot.commander import ACCEPTED, DENIED, FAILED, CommanderConfig, Decision
@@ -46,7 +48,13 @@ from cvpp_sitl.link import MavlinkEndpoint
 from cvpp_sitl.link.dialect import MavResult, Packer, parse_datagram
 from cvpp_sitl.link.dialect import mavlink as mav
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home
-from cvpp_sitl.model.params import FaultSpec, NoiseParams, SimParams, WindParams
+from cvpp_sitl.model.params import (
+    ActuatorSensorParams,
+    FaultSpec,
+    NoiseParams,
+    SimParams,
+    WindParams,
+)
 
 from .pacing import Pacer
 from .transport import DEFAULT_LINKS, Transport
@@ -64,6 +72,7 @@ class RunConfig:
     home: Home = PX4_DEFAULT_HOME
     fault: FaultSpec | None = None
     omega0: float | str | None = None  # None: the SIM_OMEGA0 parameter decides
+    fault_knowledge: str | None = None  # "detect" / "oracle"; None: the FDI_MODE parameter
     duration_s: float | None = None  # stop after this much simulated time
     params_file: str | None = None  # load at start, save on MAV_CMD_PREFLIGHT_STORAGE
     sysid: int = 1
@@ -91,6 +100,9 @@ class RunConfig:
             raise ValueError(f"--duration-s must be a finite number > 0, got {self.duration_s!r}")
         if not self.links:
             raise ValueError("at least one --link is needed")
+        if self.fault_knowledge not in (None, "detect", "oracle"):
+            raise ValueError(f"--fault-knowledge must be detect or oracle, got "
+                             f"{self.fault_knowledge!r}")
 
 
 def _sim_params(store: ParamStore, base: SimParams | None = None) -> SimParams:
@@ -105,7 +117,35 @@ def _sim_params(store: ParamStore, base: SimParams | None = None) -> SimParams:
                       gust_time_constant_s=float(store.get("SIM_GUST_TAU")))
     return replace(base, control_hz=int(store.get("CTL_RATE_HZ")),
                    ground_enabled=bool(store.get("SIM_GROUND")),
-                   noise=NoiseParams(snr_db=snr if snr > 0.0 else math.inf), wind=wind)
+                   noise=NoiseParams(snr_db=snr if snr > 0.0 else math.inf), wind=wind,
+                   actuator_sensors=ActuatorSensorParams(
+                       servo_feedback=bool(store.get("FDI_SERVO_FB"))))
+
+
+# --- fault kinds and fault knowledge (issue 9) ---------------------------------------------
+#: SIM_STUCK_KIND values -> FaultSpec kinds (0 keeps the meaning SIM_STUCK_* had before kinds).
+STUCK_KIND_PARAM = {0: "jam-at", 1: "jam", 2: "runaway", 3: "intermittent"}
+
+
+def _fault_from_params(store: ParamStore) -> FaultSpec | None:
+    prop = int(store.get("SIM_STUCK_PROP"))
+    if prop == 0:
+        return None
+    kind = STUCK_KIND_PARAM[int(store.get("SIM_STUCK_KIND"))]
+    angle = float(store.get("SIM_STUCK_ANGLE")) if kind in ("jam-at", "runaway") else None
+    return FaultSpec(prop, angle, kind)
+
+
+def _knowledge(store: ParamStore) -> str:
+    return "oracle" if int(store.get("FDI_MODE")) == 1 else "detect"
+
+
+def _same_fault(a: FaultSpec | None, b: FaultSpec | None) -> bool:
+    """The parameters describe the fault the plant has (a jam's resolved angle aside)."""
+    if a is None or b is None:
+        return a is b
+    same_angle = a.angle_rad is None or a.angle_rad == b.angle_rad
+    return a.prop == b.prop and a.kind == b.kind and same_angle
 
 
 def _omega0_setting(store: ParamStore) -> float | str:
@@ -148,6 +188,8 @@ def config_metadata(config: RunConfig, mission_text: str = "") -> dict[str, str]
         "stuck_angle_rad": "" if fault is None or fault.angle_rad is None
         else repr(fault.angle_rad),
         "omega0": "" if config.omega0 is None else str(config.omega0),
+        "fault_kind": "" if fault is None else str(fault.kind),
+        "fault_knowledge": config.fault_knowledge or "",
         "duration_s": "" if config.duration_s is None else repr(config.duration_s),
         "sysid": str(config.sysid),
         "telemetry_hz": str(config.telemetry_hz),
@@ -173,8 +215,12 @@ class Runtime:
             self.params.set(name, value)
         if config.fault is not None:
             self.params.set("SIM_STUCK_PROP", config.fault.prop)
+            kinds = {k: v for v, k in STUCK_KIND_PARAM.items()}
+            self.params.set("SIM_STUCK_KIND", kinds[config.fault.kind])
             if config.fault.angle_rad is not None:
                 self.params.set("SIM_STUCK_ANGLE", config.fault.angle_rad)
+        if config.fault_knowledge is not None:
+            self.params.set("FDI_MODE", 1 if config.fault_knowledge == "oracle" else 0)
         if config.omega0 is not None:
             self.params.set("SIM_OMEGA0", 0.0 if config.omega0 == "auto" else config.omega0)
         self.params.set("SYSID_THISMAV", config.sysid)
@@ -220,14 +266,17 @@ class Runtime:
         p = self.params
         vehicle = SimVehicle(
             vehicle_params(p), _sim_params(p), home=self.config.home,
-            options=VehicleOptions(omega0=_omega0_setting(p), seed=self.config.seed),
+            options=VehicleOptions(omega0=_omega0_setting(p), seed=self.config.seed,
+                                   fault_knowledge=_knowledge(p),
+                                   preflight_sweep=bool(p.get("FDI_PREARM"))
+                                   and bool(p.get("ARMING_CHECK"))),
             commander_config=_commander_config(p), executor_config=_executor_config(p),
             recorder=self.recorder,
         )
         vehicle.plant.now_us = start_us
-        prop = int(p.get("SIM_STUCK_PROP"))
-        if prop:
-            vehicle.set_fault(FaultSpec(prop, float(p.get("SIM_STUCK_ANGLE"))), source="params")
+        fault = _fault_from_params(p)
+        if fault is not None:  # present from power-up: the servo is there already
+            vehicle.set_fault(fault, source="params", settle=True)
         return vehicle
 
     def connection_help(self) -> str:
@@ -499,7 +548,8 @@ class Runtime:
 
     def _inject(self, cmd: lc.InjectFault) -> Decision:
         try:
-            fault = self.vehicle.set_fault(FaultSpec(cmd.prop, cmd.angle_rad), source="mavlink")
+            fault = self.vehicle.set_fault(FaultSpec(cmd.prop, cmd.angle_rad, cmd.kind),
+                                           source="mavlink")
         except ValueError as err:
             return Decision(DENIED, f"Fault: {err}")
         self._sync_fault_params(fault)
@@ -507,12 +557,20 @@ class Runtime:
         return Decision(ACCEPTED)
 
     def _announce_fault(self, fault: FaultSpec | None, cleared_prop: int | None = None) -> None:
+        """The simulator acknowledges an injection. With ``oracle`` the vehicle knows the fault
+        (as before); with ``detect`` this is the simulation speaking ("SIM:"), and what the
+        vehicle believes comes from its detector ("FDI: ...")."""
+        oracle = self.vehicle.options.fault_knowledge == "oracle"
         if fault is None:
             which = "" if cleared_prop is None else f": propeller {cleared_prop}"
-            self.endpoint.statustext(Severity.INFO, f"Fault cleared{which}")
-        else:
+            self.endpoint.statustext(Severity.INFO, f"{'' if oracle else 'SIM: '}Fault cleared"
+                                                    f"{which}")
+        elif oracle:
             self.endpoint.statustext(Severity.CRITICAL, f"Fault: propeller {fault.prop} pitch "
                                      f"stuck at {fault.angle_rad:.3f} rad")
+        else:
+            self.endpoint.statustext(Severity.NOTICE, f"SIM: injected {fault.kind} on "
+                                     f"propeller {fault.prop}'s pitch servo")
 
     def _clear(self, cmd: lc.ClearFault) -> Decision:
         current = self.vehicle.plant.fault
@@ -524,11 +582,15 @@ class Runtime:
         return Decision(ACCEPTED)
 
     def _sync_fault_params(self, fault: FaultSpec | None) -> None:
-        """Keep SIM_STUCK_PROP / SIM_STUCK_ANGLE equal to the fault in force."""
+        """Keep SIM_STUCK_PROP / _ANGLE / _KIND equal to the fault in force (in the plant)."""
         self.params.set("SIM_STUCK_PROP", 0 if fault is None else fault.prop)
         if fault is not None:
-            self.params.set("SIM_STUCK_ANGLE", float(fault.angle_rad))
-        for name in ("SIM_STUCK_PROP", "SIM_STUCK_ANGLE"):
+            self.params.set("SIM_STUCK_ANGLE", float(np.clip(
+                fault.angle_rad, -self.vehicle.vehicle.pitch_limit_rad,
+                self.vehicle.vehicle.pitch_limit_rad)))
+            self.params.set("SIM_STUCK_KIND",
+                            {k: v for v, k in STUCK_KIND_PARAM.items()}[fault.kind])
+        for name in ("SIM_STUCK_PROP", "SIM_STUCK_ANGLE", "SIM_STUCK_KIND"):
             self.endpoint.announce_param(name)
         self._apply_param_changes(from_fault=True)
 
@@ -559,12 +621,10 @@ class Runtime:
             for name, value in changes:
                 self.recorder.write(self._t_params, v.now_us,
                                     {"event": "change", "name": name, "value": value})
-        if not from_fault and names & {"SIM_STUCK_PROP", "SIM_STUCK_ANGLE"}:
-            prop = int(self.params.get("SIM_STUCK_PROP"))
+        if not from_fault and names & {"SIM_STUCK_PROP", "SIM_STUCK_ANGLE", "SIM_STUCK_KIND"}:
             try:
-                fault = None if prop == 0 else FaultSpec(prop, float(
-                    self.params.get("SIM_STUCK_ANGLE")))
-                if fault != v.plant.fault:  # e.g. SIM_STUCK_ANGLE set while healthy: nothing
+                fault = _fault_from_params(self.params)
+                if not _same_fault(fault, v.plant.fault):  # e.g. SIM_STUCK_ANGLE while healthy
                     v.set_fault(fault, source="params")
                     self._announce_fault(fault)
             except ValueError as err:
