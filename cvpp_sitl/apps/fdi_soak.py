@@ -75,8 +75,8 @@ def random_kicks(opt: SoakOptions, rng: np.random.Generator) -> tuple[Kick, ...]
 _WORKER: dict = {}
 
 
-def _init(vehicle, gains, opt) -> None:
-    _WORKER.update(vehicle=vehicle, gains=gains, options=opt)
+def _init(vehicle, gains, opt, fdi_config=None) -> None:
+    _WORKER.update(vehicle=vehicle, gains=gains, options=opt, fdi_config=fdi_config)
 
 
 def fly_segment(index: int) -> dict:
@@ -96,6 +96,7 @@ def fly_segment(index: int) -> dict:
                       gust_time_constant_s=opt.gust_time_constant_s)
     sim = SimParams(control_hz=250, noise=NoiseParams(snr_db=opt.snr_db), wind=wind)
     veh = SimVehicle(w["vehicle"], sim, gains=w["gains"], kicks=random_kicks(opt, rng),
+                     fdi_config=w.get("fdi_config"),
                      options=VehicleOptions(omega0=opt.omega0_rad_s,
                                             seed=int(rng.integers(2**31))))
     origin = lc.Origin(link_id=0, sysid=255, compid=190)
@@ -106,10 +107,12 @@ def fly_segment(index: int) -> dict:
             raise RuntimeError(f"soak segment {index}: {type(cmd).__name__} refused: {d}")
     fdi = veh.fdi
     sigma = fdi.residual_sigma_rad_s2
+    lam = fdi.params.lam_q
+    lq_sigma = math.sqrt((1.0 - lam) / (1.0 + lam))  # the windowed load residual's σ
     steps = round(opt.segment_s * sim.control_hz)
     next_target = round(8.0 * sim.control_hz)  # after the climb
     alarms, isolations, was = 0, 0, STATUS_HEALTHY
-    max_res, max_llr, max_onset_lead, flying_s = 0.0, -math.inf, -math.inf, 0.0
+    max_res, max_load, max_llr, max_onset_lead, flying_s = 0.0, 0.0, -math.inf, -math.inf, 0.0
     for k in range(steps):
         if k == next_target:
             pos = (rng.uniform(-opt.box_m, opt.box_m), rng.uniform(-opt.box_m, opt.box_m),
@@ -128,6 +131,7 @@ def fly_segment(index: int) -> dict:
         if veh.plant.state[2] > 0.5:
             flying_s += 1.0 / sim.control_hz
             max_res = max(max_res, float(np.max(np.abs(o["residual_rad_s2"][:2]))) / sigma)
+            max_load = max(max_load, abs(float(fdi.state["lq"][0])) / lq_sigma)
             max_llr = max(max_llr, float(np.max(o["llr"])))
             on = o["onset_llr"]
             if np.any(on != 0.0):
@@ -137,12 +141,12 @@ def fly_segment(index: int) -> dict:
             break
     return {"segment": index, "false_alarms": alarms, "isolations": isolations,
             "flying_s": flying_s, "crashed": veh.plant.crashed, "kicks": len(veh.kicks),
-            "max_residual_sigma": max_res, "max_llr": max_llr,
+            "max_residual_sigma": max_res, "max_load_sigma": max_load, "max_llr": max_llr,
             "max_onset_lead": None if max_onset_lead == -math.inf else max_onset_lead}
 
 
 def run(options: SoakOptions | None = None, *, vehicle: VehicleParams | None = None,
-        progress=None) -> dict:
+        progress=None, fdi_config=None) -> dict:
     """Fly every segment; returns the totals (JSON-ready)."""
     from cvpp_sitl.control.fdi import FdiConfig
     from cvpp_sitl.control.synthesis import default_gains
@@ -154,19 +158,20 @@ def run(options: SoakOptions | None = None, *, vehicle: VehicleParams | None = N
     n = opt.segments
     results = []
     if opt.jobs == 1:
-        _init(vehicle, gains, opt)
+        _init(vehicle, gains, opt, fdi_config)
         for i in range(n):
             results.append(fly_segment(i))
             if progress is not None:
                 progress(len(results), n)
     else:
         with ProcessPoolExecutor(max_workers=min(opt.jobs, os.cpu_count() or 1),
-                                 initializer=_init, initargs=(vehicle, gains, opt)) as pool:
+                                 initializer=_init,
+                                 initargs=(vehicle, gains, opt, fdi_config)) as pool:
             for r in pool.map(fly_segment, range(n)):
                 results.append(r)
                 if progress is not None:
                     progress(len(results), n)
-    cfg = FdiConfig()
+    cfg = fdi_config or FdiConfig()
     return {
         "flying_hours": round(sum(r["flying_s"] for r in results) / 3600.0, 3),
         "segments": n,
@@ -175,6 +180,7 @@ def run(options: SoakOptions | None = None, *, vehicle: VehicleParams | None = N
         "crashes": sum(r["crashed"] for r in results),
         "kicks": sum(r["kicks"] for r in results),
         "max_residual_sigma": round(max(r["max_residual_sigma"] for r in results), 3),
+        "max_load_residual_sigma": round(max(r["max_load_sigma"] for r in results), 3),
         "detect_sigma": cfg.detect_sigma,
         "max_llr": round(max(r["max_llr"] for r in results), 2),
         "suspect_llr": cfg.suspect_llr,

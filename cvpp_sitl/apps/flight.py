@@ -327,7 +327,7 @@ def fly(
             leg_us += plant.now_us - now_us
         tracker.update(veh)
         if veh.preflight_failure is not None:
-            raise ValueError(f"the vehicle refused to arm: PreArm: {veh.preflight_failure}")
+            raise ValueError(f"the vehicle refused to arm: PreArm: {veh.sweep.failure}")
         for ev in veh.pop_events():
             if ev.kind == EventKind.MISSION_COMPLETE:
                 mission_complete = True

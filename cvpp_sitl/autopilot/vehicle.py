@@ -220,8 +220,8 @@ class SimVehicle:
     # --- commands ----------------------------------------------------------------------------
     def prearm_failure(self) -> str | None:
         """The first failed pre-arm check, or None."""
-        if not np.all(np.isfinite(self.plant.state)):
-            return "plant state is not finite"
+        if not np.all(np.isfinite(self.sensors.meas)):  # what the sensors say, not the truth
+            return "sensor readings are not finite"
         if not np.all(np.isfinite(self.est.est)):
             return "estimator not healthy"
         if self.preflight_failure is not None:
@@ -423,9 +423,12 @@ class SimVehicle:
                 self._apply_fdi_beliefs()
                 self._fdi_seen = (STATUS_HEALTHY, 0)
         else:
-            self.preflight_failure = f"{sw.failure}; reboot to check again"
-            self.commander.abort_arming(f"PreArm: {sw.failure}")
-            fdi_event["text"] = sw.failure
+            # STATUSTEXT holds 50 characters unsplit: the gist first, the figures after
+            prop = sw.failed_prop
+            self.preflight_failure = f"propeller {prop} servo failed the sweep; reboot"
+            self.commander.abort_arming(f"PreArm: propeller {prop} servo fails the sweep")
+            self._say(Severity.CRITICAL, f"FDI: {sw.failure}")
+            fdi_event.update(text=sw.failure, prop=prop)
         if self.recorder is not None:
             self.recorder.write(self._t_fdi_event, self.now_us, fdi_event)
         return None
@@ -464,16 +467,16 @@ class SimVehicle:
         since = (now_us - t_first) * 1e-6 if t_first >= 0 else 0.0
         status = int(o["status"])
         events = []
+        # Each text fits one STATUSTEXT (50 characters): ground stations show it whole.
         if was == STATUS_HEALTHY and status in (STATUS_SUSPECTED, STATUS_ISOLATED):
             res = float(np.max(np.abs(o["residual_rad_s2"][:2])))
-            self._say(Severity.WARNING, f"FDI: fault detected, {since:.3f} s after the first "
-                                        f"residual ({res:.2f} rad/s/s)")
+            self._say(Severity.WARNING, f"FDI: fault detected {since:.3f} s after 1st residual")
             events.append({"event": "detected", "t_first_us": t_first, "since_first_s": since,
                            "residual_rad_s2": res})
         if status == STATUS_ISOLATED:
             prop, c = int(o["prop"]), float(o["c_hat_rad"])
-            self._say(Severity.CRITICAL, f"FDI: propeller {prop} pitch stuck at {c:.3f} rad, "
-                                         f"{since:.3f} s after the first residual: stuck law on")
+            self._say(Severity.CRITICAL, f"FDI: propeller {prop} pitch stuck at {c:.3f} rad")
+            self._say(Severity.CRITICAL, f"FDI: stuck law on, {since:.3f} s after 1st residual")
             events.append({"event": "isolated", "prop": prop, "angle_rad": c,
                            "t_first_us": t_first, "since_first_s": since})
             self._fdi_recovered = False
@@ -499,9 +502,7 @@ class SimVehicle:
         if 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2) < math.cos(0.1):
             return
         self._fdi_recovered = True
-        first = float(self.fdi.out["t_isolate_us"][0]) * 1e-6
-        self._say(Severity.INFO, f"FDI: recovered on the stuck law, propeller {int(o['prop'])} "
-                                 f"at {c:.3f} rad (isolated at {first:.2f} s)")
+        self._say(Severity.INFO, f"FDI: recovered, propeller {int(o['prop'])} at {c:.3f} rad")
         if self.recorder is not None:
             self.recorder.write(self._t_fdi_event, now_us, {
                 "event": "recovered", "prop": int(o["prop"]), "angle_rad": c})

@@ -97,7 +97,7 @@ class FdiConfig:
     highpass_hz: float = 1.0  # command signatures are high-passed at this corner
     window_s: float = 0.25  # exponential window of the likelihood ratios
     first_sigma: float = 3.0  # residual of the "first residual" [σ of the residual]
-    detect_sigma: float = 6.0  # residual that raises a suspicion [σ]
+    detect_sigma: float = 7.0  # residual that raises a suspicion [σ]
     first_llr: float = 8.0  # Λ of the "first residual"
     suspect_llr: float = 15.0  # Λ that raises a suspicion
     isolate_llr: float = 25.0  # Λ_i needed to isolate propeller i ...
@@ -902,6 +902,7 @@ class PreflightSweep:
         self._dmax = vehicle.pitch_rate_limit_rad_s / control_hz
         self.active = False
         self.failure: str | None = None  # the last sweep's verdict (None: passed or not run)
+        self.failed_prop: int | None = None  # ... the propeller that failed it
         self._k = 0
         self._alpha = np.zeros(4)
         self._cmd = np.zeros(4)
@@ -915,6 +916,7 @@ class PreflightSweep:
     def start(self) -> None:
         self.active = True
         self.failure = None
+        self.failed_prop = None
         self._k = 0
         self._alpha[:] = 0.0
         self._cmd[:] = 0.0
@@ -968,6 +970,7 @@ class PreflightSweep:
             expected = (self._sums[i, 0, 1] - self._sums[i, 1, 1]) / self._hold
             ratio = measured / expected if expected != 0.0 else 0.0
             if not self.config.pass_fraction <= ratio <= 2.0 - self.config.pass_fraction:
+                self.failed_prop = i + 1
                 return (f"propeller {i + 1} pitch servo does not follow the pre-flight sweep "
                         f"({what} changed {measured:.2g} {unit}, expected {expected:.2g})")
         return None

@@ -1,0 +1,202 @@
+"""The onboard fault detector: detection, isolation and estimation of a stuck pitch (issue 9).
+
+Flights on the nonlinear plant in simulated time: each fault kind on each propeller, with the
+paper's 20 dB noise, must be found (the right propeller, c within 0.01 rad) and survived; healthy
+flight must raise nothing; a fault present before take-off must fail the pre-flight sweep.
+"""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cvpp_sitl.apps.flight import FlightOptions, fly
+from cvpp_sitl.autopilot.mission import load_mission
+from cvpp_sitl.control.fdi import (
+    PROBE_PATTERN,
+    STATUS_HEALTHY,
+    FaultDetector,
+    FdiConfig,
+    FdiNoise,
+    observer_gains,
+    observer_noise,
+)
+from cvpp_sitl.model.params import (
+    ActuatorSensorParams,
+    FaultSpec,
+    NoiseParams,
+    SimParams,
+    VehicleParams,
+)
+from cvpp_sitl.model.sensors import NA
+
+ROOT = Path(__file__).resolve().parent.parent
+SQUARE = load_mission(ROOT / "missions" / "square.plan")
+V = VehicleParams()
+NOISY = SimParams(control_hz=250, noise=NoiseParams(snr_db=20.0))
+
+
+@pytest.fixture(scope="module")
+def gains():
+    from cvpp_sitl.control.synthesis import default_gains
+
+    return default_gains(V)
+
+
+def flight(gains, fault, *, leg_s=12.0, sim=NOISY, seed=3, knowledge="detect", **kw):
+    return fly(SQUARE, vehicle=V, sim=sim, gains=gains,
+               options=FlightOptions(fault=fault, fault_at_leg_s=leg_s, hover_s=0.0, seed=seed,
+                                     fault_knowledge=knowledge, max_time_s=90.0), **kw)
+
+
+# --- the thresholds come from the declared noise -------------------------------------------------
+
+def test_observer_gains_place_a_double_pole_and_noise_follows_the_gyro_sigma():
+    dt = 0.004
+    kw, kd = observer_gains(8.0, dt)
+    M = (np.eye(2) - np.array([[kw], [kd]]) @ np.array([[1.0, 0.0]])) @ np.array(
+        [[1.0, dt], [0.0, 1.0]])
+    p = math.exp(-2 * math.pi * 8.0 * dt)
+    assert np.allclose(np.linalg.eigvals(M), [p, p], atol=1e-6)
+    _, s1 = observer_noise(kw, kd, dt, 0.01)
+    _, s2 = observer_noise(kw, kd, dt, 0.02)
+    assert s2 == pytest.approx(2 * s1)  # linear in the gyro's σ
+
+
+def test_thresholds_scale_with_the_declared_sensor_noise():
+    quiet = FaultDetector(V, FdiNoise.of(NoiseParams(snr_db=40.0)))
+    loud = FaultDetector(V, FdiNoise.of(NoiseParams(snr_db=20.0)))
+    # 20 dB is ten times the gyro σ of 40 dB; the floor (model error) keeps 40 dB from going to 0
+    assert loud.residual_sigma_rad_s2 > 3 * quiet.residual_sigma_rad_s2
+    sim = [FdiNoise.of(NoiseParams(snr_db=20.0), ActuatorSensorParams()).gyro_std_rad_s,
+           NoiseParams(snr_db=20.0).sigma()["rate_rad_s"]]
+    assert sim[0] == sim[1]
+
+
+def test_probe_is_a_pure_yaw_moment():
+    # Σ pattern = 0 (no thrust), 1/3 and 2/4 move together (no roll or pitch moment), and the
+    # yaw moment u4 = −τ1 + τ2 − τ3 + τ4 gets every share with the same sign.
+    assert PROBE_PATTERN.sum() == 0
+    assert PROBE_PATTERN[0] == PROBE_PATTERN[2] and PROBE_PATTERN[1] == PROBE_PATTERN[3]
+    assert np.all(PROBE_PATTERN * np.array([-1, 1, -1, 1]) > 0)
+
+
+def test_a_quiet_healthy_hover_never_leaves_healthy():
+    det = FaultDetector(V, FdiNoise.of(NoiseParams()), config=FdiConfig())
+    w0 = 707.7
+    a = V.hover_pitch_rad(w0)
+    det.seed_servo_model(np.full((1, 4), a))
+    est = np.zeros((1, 16))
+    est[0, 2], est[0, 6], est[0, 13] = 5.0, 1.0, w0
+    act = np.full((1, NA), np.nan)
+    act[0, 0] = 4 * (V.k2_torque * w0**2 + V.k3_torque * w0**2 * a * a + V.k4_torque * w0 * a)
+    cmd = np.full((1, 4), a)
+    for k in range(2500):  # 10 s
+        det.command(cmd)
+        out = det.update(k * 4000, np.zeros((1, 3)), np.zeros(1), est, act)
+        assert out["status"][0] == STATUS_HEALTHY
+        cmd = det.probe(np.full((1, 4), a))
+    assert abs(out["probe_rad"][0]) == FdiConfig().probe_amplitude_rad  # probing while flying
+
+
+# --- faults in flight ----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("fault", [
+    FaultSpec(1, 0.25, "jam-at"),
+    FaultSpec(2, kind="jam"),
+    FaultSpec(3, 0.08, "runaway"),
+    FaultSpec(4, kind="runaway"),  # hard-over to +α_sat: beyond what the stuck law can hold
+])
+def test_each_kind_on_each_propeller_is_found_and_estimated(gains, fault):
+    res = flight(gains, fault)
+    s = res.summary()
+    assert s["fault_kind"] == fault.kind and s["true_prop"] == fault.prop
+    assert s["false_alarms"] == 0
+    assert s["isolated_prop"] == fault.prop
+    assert abs(s["angle_error_rad"]) <= 0.01
+    assert s["detection_delay_s"] <= 0.25 and s["isolation_delay_s"] <= 0.3
+    if fault.angle_rad is None and fault.kind == "runaway":
+        assert s["true_angle_rad"] == pytest.approx(V.pitch_limit_rad)
+    else:
+        assert res.mission_complete and not res.crashed
+
+
+def test_servo_feedback_isolates_within_a_few_updates(gains):
+    sim = SimParams(control_hz=250, noise=NoiseParams(snr_db=20.0),
+                    actuator_sensors=ActuatorSensorParams(servo_feedback=True))
+    s = flight(gains, FaultSpec(3, 0.12, "jam-at"), sim=sim).summary()
+    assert s["isolated_prop"] == 3 and s["isolation_delay_s"] <= 0.03
+    assert abs(s["angle_error_rad"]) <= 0.01
+
+
+def test_an_intermittent_fault_is_isolated_and_the_belief_latches(gains):
+    fault = FaultSpec(2, kind="intermittent", schedule_s=((0.0, 1.5), (2.5, 4.0)))
+    res = flight(gains, fault, leg_s=5.0)
+    s = res.summary()
+    assert s["isolated_prop"] == 2 and s["isolation_delay_s"] <= 0.5
+    assert res.mission_complete and not res.crashed
+
+
+def test_oracle_is_told_at_once_and_runs_no_detector(gains):
+    s = flight(gains, FaultSpec(1, 0.2), knowledge="oracle").summary()
+    assert s["fault_detected_s"] is None and s["false_alarms"] is None
+    assert s["stuck_prop"] == 1 and s["stuck_angle_rad"] == pytest.approx(0.2)
+    assert s["mission_complete"]
+
+
+def test_healthy_noisy_flight_raises_nothing(gains):
+    s = fly(SQUARE, vehicle=V, sim=NOISY, gains=gains,
+            options=FlightOptions(hover_s=20.0, seed=11)).summary()
+    assert s["false_alarms"] == 0 and s["fault_onset_s"] is None
+    assert s["mission_complete"] and s["stuck_prop"] is None
+
+
+# --- before flight -------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("feedback", [False, True])
+def test_a_servo_stuck_before_take_off_fails_the_preflight_sweep(gains, feedback):
+    sim = SimParams(control_hz=250, noise=NoiseParams(snr_db=20.0),
+                    actuator_sensors=ActuatorSensorParams(servo_feedback=feedback))
+    with pytest.raises(ValueError, match="PreArm: propeller 3 pitch servo does not follow"):
+        fly(SQUARE, vehicle=V, sim=sim, gains=gains,
+            options=FlightOptions(fault=FaultSpec(3, 0.1), hover_s=0.0))
+
+
+def test_the_sweep_passes_a_healthy_vehicle_and_holds_it_on_the_ground(gains):
+    from cvpp_sitl.autopilot import commands as lc
+    from cvpp_sitl.autopilot.vehicle import SimVehicle
+
+    veh = SimVehicle(V, NOISY, gains=gains)
+    origin = lc.Origin(link_id=0, sysid=255, compid=190)
+    assert veh.handle(lc.Arm(origin=origin)).result == 0
+    assert veh.sweep.active
+    z_max, swept = 0.0, set()
+    for _ in range(2 * veh.sweep.steps + 250):
+        veh.control_step()
+        z_max = max(z_max, float(veh.plant.state[2]))
+        swept |= {int(i) for i in np.flatnonzero(np.abs(veh._pitch_cmd[0]) > 0.05)}
+    assert not veh.sweep.active and veh.sweep.failure is None
+    assert veh.preflight_failure is None and veh.commander.armed
+    assert swept == {0, 1, 2, 3} and z_max == 0.0  # every servo moved; it never lifted off
+    texts = [t for _, t in veh.pop_texts()]
+    assert "FDI: pre-flight servo sweep passed" in texts
+
+
+def test_a_failed_sweep_refuses_the_next_arming_at_once_naming_the_propeller(gains):
+    from cvpp_sitl.autopilot import commands as lc
+    from cvpp_sitl.autopilot.vehicle import SimVehicle
+
+    veh = SimVehicle(V, NOISY, gains=gains)
+    veh.set_fault(FaultSpec(4, kind="jam"), settle=True)
+    origin = lc.Origin(link_id=0, sysid=255, compid=190)
+    assert veh.handle(lc.Arm(origin=origin)).result == 0  # accepted: the sweep runs armed
+    for _ in range(2 * veh.sweep.steps + 250):
+        veh.control_step()
+    assert not veh.commander.armed
+    texts = [t for _, t in veh.pop_texts()]
+    assert "PreArm: propeller 4 servo fails the sweep" in texts
+    assert all(len(t) <= 50 for t in texts if not t.startswith("FDI: propeller 4 pitch servo"))
+    again = veh.handle(lc.Arm(origin=origin))
+    assert again.result != 0 and "propeller 4" in again.text
+    assert veh.snapshot().prearm_ok is False
