@@ -116,6 +116,7 @@ def flying_run(tmp_path, name, seed):
         sys.executable, "-m", "cvpp_sitl", "run", "--link", "udpin:127.0.0.1:0",
         "--speedup", "1", "--log", str(log), "--seed", str(seed), "--mission", str(mission),
         "--auto-start-s", "0.1", "--param", "FS_GCS_ENABLE=0",
+        "--param", "FDI_PREARM=0",  # airborne by 1.2 s: no pre-flight servo sweep first
     ]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines, port = [], None

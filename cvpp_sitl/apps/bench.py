@@ -32,6 +32,7 @@ TARGETS = {
     "first_heartbeat_s": ("<=", 1.0),
     "command_ack_p99_ms": ("<=", 10.0),
     "square_speedup20_wall_fraction": ("<=", 1.0 / 15.0),
+    "fdi_us_per_vehicle_update.healthy": ("<=", 1.0),  # "well under a microsecond" (issue 9)
 }
 
 
@@ -259,6 +260,58 @@ def square_speedup20_wall_fraction() -> float:
     return wall / sim_s if sim_s > 0 else math.inf
 
 
+# --- onboard fault detection (issue 9) ---------------------------------------------------------
+
+def fdi_us_per_vehicle_update(n: int = 1000, updates: int = 500, repeats: int = 3) -> dict:
+    """Wall time of the fault detector per vehicle per control update [µs], N vehicles hovering
+    with the 20 dB noise: ``healthy`` (monitoring) and ``suspected`` (the onset regression runs
+    too, for every vehicle: the worst case)."""
+    from cvpp_sitl.control.fdi import FaultDetector, FdiNoise
+    from cvpp_sitl.model.params import NoiseParams
+    from cvpp_sitl.model.sensors import NA
+
+    vehicle = VehicleParams()
+    noise = NoiseParams(snr_db=20.0)
+    w0 = 707.7
+    a = vehicle.hover_pitch_rad(w0)
+    rng = np.random.default_rng(0)
+    est = np.zeros((n, 16))
+    est[:, 2], est[:, 6], est[:, 13] = 5.0, 1.0, w0
+    act = np.full((n, NA), np.nan)
+    act[:, 0] = 4 * (vehicle.k2_torque * w0**2 + vehicle.k3_torque * w0**2 * a * a
+                     + vehicle.k4_torque * w0 * a)
+    gyro = rng.normal(0.0, 0.02, (updates, n, 3))
+    vz = rng.normal(0.0, 0.1, (updates, n))
+    out = {}
+    for case in ("healthy", "suspected"):
+        det = FaultDetector(vehicle, FdiNoise.of(noise), n=n)
+        det.seed_servo_model(np.full((n, 4), a))
+        det.command(np.full((n, 4), a))
+
+        def once(det=det, case=case) -> float:
+            t0 = time.perf_counter()
+            for k in range(updates):
+                if case == "suspected":
+                    det.state["status"] = 1
+                det.update(1_000_000 + k * 4000, gyro[k], vz[k], est, act)
+            return (time.perf_counter() - t0) / (updates * n) * 1e6
+
+        out[case] = _best_of(repeats, once)
+    return out
+
+
+def batch_onboard_vehicle_s_per_s(n: int = 1000, sim_s: float = 0.5, repeats: int = 2) -> float:
+    """Plant, sensors, estimator, controller and fault detector for N vehicles in one batch
+    (experiment 2's loop with ``detect``): simulated vehicle-seconds per wall second."""
+    from .montecarlo import MonteCarloOptions, SuccessCriterion
+    from .montecarlo import run as mc_run
+
+    opt = MonteCarloOptions(trials=n, criterion=SuccessCriterion(settle_s=sim_s))
+    mc_run(MonteCarloOptions(trials=2, criterion=SuccessCriterion(settle_s=0.1)),
+           knowledge="detect")  # kernels loaded
+    return _best_rate(repeats, lambda: n * sim_s / mc_run(opt, knowledge="detect").wall_time_s)
+
+
 def machine() -> dict:
     return {
         "python": platform.python_version(),
@@ -310,4 +363,6 @@ def default_sections() -> list[tuple[str, Callable[[], object]]]:
         ("heartbeat_after_launch_s", heartbeat_after_launch_s),
         ("command_ack_ms", command_ack_latency_ms),
         ("square_speedup20_wall_fraction", square_speedup20_wall_fraction),
+        ("fdi_us_per_vehicle_update", fdi_us_per_vehicle_update),
+        ("batch_onboard_vehicle_s_per_s", batch_onboard_vehicle_s_per_s),
     ]

@@ -458,8 +458,10 @@ class SimVehicle:
         if self.recorder is not None:
             self.recorder.write(self._t_fdi, now_us, (
                 status, prop, float(o["c_hat_rad"]), *o["residual_rad_s2"].tolist(),
-                self.fdi.residual_sigma_rad_s2, *o["llr"].tolist(), *o["c_est_rad"].tolist(),
-                *o["servo_residual"].tolist(), float(o["probe_rad"])))
+                self.fdi.residual_sigma_rad_s2, *o["llr"].tolist(), *o["onset_llr"].tolist(),
+                *o["onset_llr_torque"].tolist(), float(o["load_residual_n_m"]),
+                *o["c_est_rad"].tolist(), *o["servo_residual"].tolist(),
+                float(o["probe_rad"])))
 
     def _announce_fdi(self, now_us: int, o, was: int) -> None:
         """STATUSTEXT and /fdi/event at each change of the detector's belief."""

@@ -79,6 +79,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="MCAP flight log (default: a new file under logs/)")
     p.add_argument("--no-log", action="store_true", help="do not write a flight log")
     p.add_argument("--plot", metavar="PNG", help="draw Fig. 5 (track) and Fig. 6 (states)")
+    p.add_argument("--plot-fdi", metavar="PNG",
+                   help="draw the fault detector's residuals around the injection (needs the "
+                        "log and --fault-knowledge detect)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     add_fault_options(p, knowledge_default="detect")
     p.set_defaults(func=run)
@@ -150,6 +153,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"cvpp-sitl fly: warning: {recorder.error}", file=sys.stderr)
     if args.plot:
         plot_flight(result, args.plot)
+    if args.plot_fdi:
+        if recorder is None:
+            raise UsageError("--plot-fdi reads the flight log: leave out --no-log")
+        from cvpp_sitl.apps.fdi_plot import plot_fdi
+
+        plot_fdi(recorder.path, args.plot_fdi)
     summary = result.summary()
     if args.json:
         print(json.dumps(summary, indent=2))

@@ -345,10 +345,11 @@ def _gain(p, i, b1):
 
 @numba.njit(cache=True)
 def _isolate(s, i, c, p, b1, now_us):
-    """Isolate propeller i (0-based) at angle c; the fast observer's d̂ is moved to the new
-    model (the stuck propeller held at c), so the switch makes no transient."""
+    """Isolate propeller i (0-based) at angle c. The fast observer's d̂ on its axis restarts at
+    0: the new model (the stuck propeller held at c) explains what it was tracking, and its
+    lagging estimate of the old residual would otherwise pull the refinement of c."""
     c = _clip(c, -p.asat_rad, p.asat_rad)
-    s.fd[PROP_AXIS[i]] += _gain(p, i, b1) * (s.fs_d[i] - c)
+    s.fd[PROP_AXIS[i]] = 0.0
     s.status = 2
     s.prop = i + 1
     s.c_hat = c
