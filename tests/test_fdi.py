@@ -200,3 +200,105 @@ def test_a_failed_sweep_refuses_the_next_arming_at_once_naming_the_propeller(gai
     again = veh.handle(lc.Arm(origin=origin))
     assert again.result != 0 and "propeller 4" in again.text
     assert veh.snapshot().prearm_ok is False
+
+
+# --- false alarms -------------------------------------------------------------------------------
+
+def soak(hours, segment_s):
+    from cvpp_sitl.apps import fdi_soak
+
+    return fdi_soak.run(fdi_soak.SoakOptions(hours=hours, segment_s=segment_s, jobs=1, seed=7))
+
+
+def test_healthy_gusty_kicked_aggressive_flight_raises_no_alarm_bounded():
+    s = soak(hours=120.0 / 3600.0, segment_s=120.0)
+    assert s["false_alarms"] == 0 and s["false_isolations"] == 0 and s["crashes"] == 0
+    assert s["kicks"] > 5 and s["flying_hours"] > 0.025
+    assert s["max_residual_sigma"] < s["detect_sigma"]
+
+
+@pytest.mark.slow
+def test_ten_hours_of_healthy_flight_raise_no_alarm():
+    # the figure: 0 false alarms in 10 simulated hours (cvpp-sitl montecarlo
+    # --healthy-hours 10 --noise runs the same on 2 processes)
+    s = soak(hours=10.0, segment_s=600.0)
+    assert s["flying_hours"] >= 9.9
+    assert s["false_alarms"] == 0 and s["false_isolations"] == 0
+
+
+# --- the tools: fly --json, montecarlo batch and mission campaigns ------------------------------
+
+def test_fly_json_reports_the_detector_figures(capsys):
+    import json
+
+    from test_flight import cli
+
+    assert cli(["fly", str(ROOT / "missions" / "square.plan"), "--stuck-prop", "4",
+                "--fault-kind", "runaway", "--stuck-angle", "0.1", "--fault-at-s", "14",
+                "--noise", "--hover-s", "0", "--no-log", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("fault_onset_s", "fault_detected_s", "detection_delay_s", "isolated_prop",
+                "estimated_angle_rad", "false_alarms", "fault_knowledge"):
+        assert key in out
+    assert out["fault_onset_s"] == pytest.approx(14.0, abs=0.005)
+    assert out["isolated_prop"] == 4 and abs(out["estimated_angle_rad"] - 0.1) <= 0.01
+    assert out["detection_delay_s"] == pytest.approx(out["fault_detected_s"]
+                                                     - out["fault_onset_s"], abs=1e-6)
+    assert out["fault_knowledge"] == "detect" and out["false_alarms"] == 0
+
+
+def test_fault_options_that_do_not_go_together_are_one_line_errors():
+    from test_flight import cli
+
+    from cvpp_sitl.cli import UsageError
+
+    plan = str(ROOT / "missions" / "square.plan")
+    with pytest.raises(UsageError, match="freezes the servo where it is"):
+        cli(["fly", plan, "--stuck-prop", "1", "--fault-kind", "jam", "--stuck-angle", "0.1",
+             "--fault-at-s", "5", "--no-log"])
+    with pytest.raises(UsageError, match="need --stuck-prop"):
+        cli(["fly", plan, "--fault-kind", "runaway", "--no-log"])
+    with pytest.raises(SystemExit):
+        cli(["fly", plan, "--stuck-prop", "1", "--fault-kind", "stuck", "--no-log"])
+
+
+def test_batch_detector_on_experiment_2_side_by_side_with_oracle():
+    from cvpp_sitl.apps import montecarlo as mc
+
+    opt = mc.MonteCarloOptions(trials=24, seed=5, random_faults=True, max_onset_s=2.0)
+    res = mc.run(opt, noise=NoiseParams(snr_db=20.0), knowledge="detect", compare=True)
+    s = res.summary()
+    d = s["detector"]
+    assert s["fault_knowledge"] == "detect" and s["oracle"]["successes"] >= 22
+    assert d["detected"] == 24 and d["isolation_accuracy"] >= 23 / 24
+    assert d["false_alarms"] == 0 and d["angle_error_p99_rad"] <= 0.01
+    assert s["successes"] >= s["oracle"]["successes"] - 1
+    kinds = {f.kind for f, _ in res.faults}
+    assert kinds == {"jam", "jam-at", "runaway"} and len({f.prop for f, _ in res.faults}) == 4
+
+
+def test_experiment_2_with_oracle_is_the_paper_setting_unchanged():
+    from cvpp_sitl.apps import montecarlo as mc
+
+    oracle = mc.run(mc.MonteCarloOptions(trials=30, seed=0))
+    detect = mc.run(mc.MonteCarloOptions(trials=30, seed=0), knowledge="detect")
+    assert oracle.knowledge == "oracle" and oracle.successes == 30
+    assert np.array_equal(oracle.roll0_rad, detect.roll0_rad)  # the same trials
+    assert detect.detector["isolation_accuracy"] == 1.0
+
+
+def test_mission_campaign_draws_admissible_faults_and_flies_both_knowledges():
+    from cvpp_sitl.apps import fault_campaign as fc
+
+    lo, hi = fc.admissible_angles_rad(V, 707.7)
+    assert lo == pytest.approx(V.weight_n / (2 * V.b1(707.7)) - V.pitch_limit_rad)
+    assert hi == V.pitch_limit_rad
+    trials = fc.draw_trials(fc.CampaignOptions(trials=200, seed=1), V, legs_s=28.0)
+    assert {t.fault.kind for t in trials} == {"jam", "jam-at", "runaway"}
+    assert {t.fault.prop for t in trials} == {1, 2, 3, 4}
+    assert all(lo <= t.fault.angle_rad <= hi for t in trials if t.fault.angle_rad is not None)
+    assert all(0.0 <= t.leg_s < 28.0 for t in trials)
+    res = fc.run(fc.CampaignOptions(trials=2, seed=1, jobs=1))
+    s = res.summary()
+    assert s["trials"] == 2 and {"detect_survival", "oracle_survival", "detect"} <= set(s)
+    assert s["detect"]["isolation_accuracy"] == 1.0 and s["detect"]["false_alarms"] == 0

@@ -178,15 +178,16 @@ class FdiTracker:
             return
         o = veh.fdi.out[0]
         status = int(o["status"])
+        # the detector's own times (the update that decided), not the clock after the step
         if status != 0 and self._status == 0:
             if self.onset_us is None:
                 self.false_alarms += 1
             elif self.detected_us is None:
-                self.detected_us = veh.now_us
+                self.detected_us = int(o["t_detect_us"])
                 t_first = int(o["t_first_us"])
-                self.first_residual_us = t_first if t_first >= self.onset_us else veh.now_us
+                self.first_residual_us = t_first if t_first >= self.onset_us else None
         if status == 2 and self.isolated_us is None and self.onset_us is not None:
-            self.isolated_us = veh.now_us
+            self.isolated_us = int(o["t_isolate_us"])
             self.isolated_prop = int(o["prop"])
             self.angle_at_isolation_rad = float(o["c_hat_rad"])
         self._status = status

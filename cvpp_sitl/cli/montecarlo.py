@@ -67,6 +67,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="with --mission: the servos report their position (FDI_SERVO_FB)")
     p.add_argument("--out", metavar="JSON",
                    help="with --mission: write every trial's figures to this file")
+    p.add_argument("--healthy-hours", type=finite_float, metavar="H",
+                   help="instead: the false-alarm soak, H simulated hours of healthy GUIDED "
+                        "flight with random targets, wind, gusts and kicks (apps/fdi_soak.py)")
     p.set_defaults(func=run)
     return p
 
@@ -75,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
     from cvpp_sitl.apps import montecarlo as mc
     from cvpp_sitl.model.params import FaultSpec
 
+    if args.healthy_hours is not None:
+        return run_soak(args)
     if args.mission is not None:
         return run_campaign(args)
     if args.jobs != 2 or args.servo_feedback or args.out:
@@ -192,4 +197,35 @@ def run_campaign(args: argparse.Namespace) -> int:
               f"right {100 * d['isolation_accuracy']:.1f} %; |c estimate - c| p99 "
               f"{d['angle_error_p99_rad']} rad; false alarms {d['false_alarms']}")
     print(f"wall time {s['wall_time_s']:.0f} s on {opt.jobs} processes")
+    return 0
+
+
+def run_soak(args: argparse.Namespace) -> int:
+    """``--healthy-hours``: the detector's false alarms over hours of healthy flight."""
+    import json
+    import math
+
+    from cvpp_sitl.apps import fdi_soak
+    from cvpp_sitl.apps.montecarlo import tqdm_progress
+
+    vehicle, noise = build_vehicle_and_noise(args)
+    opt = fdi_soak.SoakOptions(hours=args.healthy_hours, seed=args.seed, jobs=args.jobs,
+                               snr_db=noise.snr_db,
+                               omega0_rad_s=707.7 if args.omega0 is None else args.omega0)
+    progress, close = tqdm_progress("segments")
+    try:
+        s = fdi_soak.run(opt, vehicle=vehicle, progress=progress)
+    finally:
+        close()
+    if args.json:
+        print(json.dumps(s, indent=2))
+        return 0
+    noise_text = "no noise" if not math.isfinite(opt.snr_db) else f"{opt.snr_db:g} dB noise"
+    print(f"{s['flying_hours']:.2f} h of healthy flight ({s['segments']} segments, {noise_text}, "
+          f"wind {opt.wind_m_s:g} m/s, gusts {opt.gust_std_m_s:g} m/s, {s['kicks']} kicks): "
+          f"{s['false_alarms']} false alarms, {s['false_isolations']} false isolations, "
+          f"{s['crashes']} crashes")
+    print(f"largest residual {s['max_residual_sigma']:.2f} sigma (detection at "
+          f"{s['detect_sigma']:g}), largest likelihood ratio {s['max_llr']:.1f} (suspicion at "
+          f"{s['suspect_llr']:g}); wall time {s['wall_time_s']:.0f} s")
     return 0
