@@ -124,3 +124,27 @@ def test_fdi_mode_oracle_and_the_kind_parameter():
     assert v.plant.fault.kind == "runaway" and v.plant.fault.angle_rad == -0.1
     assert v.ctl.fault.prop == 3  # told at once
     assert v.snapshot().fdi_state == FdiState.OFF
+
+
+def test_run_options_fault_kind_and_knowledge():
+    from cvpp_sitl.cli import UsageError, build_parser
+    from cvpp_sitl.cli.run import build_runtime
+
+    def runtime(*extra):
+        args = build_parser().parse_args(["run", "--link", "udpin:127.0.0.1:0", "--log", "none",
+                                          "--speedup", "0", *extra])
+        return build_runtime(args)
+
+    rt = runtime("--stuck-prop", "2", "--fault-kind", "runaway", "--fault-knowledge", "oracle")
+    v = rt.vehicle
+    assert v.options.fault_knowledge == "oracle" and rt.params.get("FDI_MODE") == 1
+    assert v.plant.fault.kind == "runaway" and v.plant.fault.angle_rad == v.vehicle.pitch_limit_rad
+    assert v.plant.state[14] == v.vehicle.pitch_limit_rad  # present from power-up: there already
+    assert rt.params.get("SIM_STUCK_KIND") == 2
+    rt = runtime("--stuck-prop", "4", "--fault-kind", "jam")
+    assert rt.vehicle.options.fault_knowledge == "detect" and rt.vehicle.ctl.fault is None
+    assert rt.vehicle.plant.fault.kind == "jam"
+    with pytest.raises(UsageError, match="needs --stuck-angle"):
+        runtime("--stuck-prop", "1")
+    with pytest.raises(UsageError, match="where it is"):
+        runtime("--stuck-prop", "1", "--fault-kind", "intermittent", "--stuck-angle", "0.1")

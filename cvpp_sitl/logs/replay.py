@@ -566,7 +566,8 @@ def run_config_from_metadata(meta: dict[str, str]):
         return "auto" if text == "auto" else float(text)
 
     prop = get("stuck_prop", int)
-    fault = None if prop is None else FaultSpec(prop, get("stuck_angle_rad", float))
+    fault = None if prop is None else FaultSpec(prop, get("stuck_angle_rad", float),
+                                                 meta.get("fault_kind") or None)  # issue 9
     links = tuple(u for u in meta.get("links", "").split(",") if u) or DEFAULT_LINKS
     return RunConfig(
         links=links,
@@ -582,6 +583,7 @@ def run_config_from_metadata(meta: dict[str, str]):
         command_line=tuple(meta.get("command_line", "").split()),
         mission=meta.get("mission") or None,
         auto_start_s=get("auto_start_s", float),
+        fault_knowledge=meta.get("fault_knowledge") or None,  # issue 9
     )
 
 

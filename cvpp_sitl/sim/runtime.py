@@ -219,6 +219,8 @@ class Runtime:
             self.params.set("SIM_STUCK_KIND", kinds[config.fault.kind])
             if config.fault.angle_rad is not None:
                 self.params.set("SIM_STUCK_ANGLE", config.fault.angle_rad)
+            elif config.fault.kind == "runaway":  # a hard-over: to the + end stop
+                self.params.set("SIM_STUCK_ANGLE", vehicle_params(self.params).pitch_limit_rad)
         if config.fault_knowledge is not None:
             self.params.set("FDI_MODE", 1 if config.fault_knowledge == "oracle" else 0)
         if config.omega0 is not None:
