@@ -171,6 +171,14 @@ class CampaignResult:
             out["detect"]["by_kind"] = {
                 kind: detector_figures([t for t in self.trials if t["kind"] == kind], "detect")
                 for kind in o.kinds}
+        # per trial, the keys of fly --json (detect's), with both survivals
+        out["per_trial"] = [{
+            "trial": t["trial"], "prop": t["prop"], "kind": t["kind"], "angle_rad": t["angle_rad"],
+            **{k: t[o.knowledge[0]][k] for k in (
+                "fault_onset_s", "fault_detected_s", "detection_delay_s", "isolated_prop",
+                "estimated_angle_rad", "false_alarms")},
+            **{f"survived_{k}": t[k]["survived"] for k in o.knowledge},
+        } for t in self.trials]
         if set(o.knowledge) == {"detect", "oracle"}:
             lost = [t["trial"] for t in self.trials
                     if t["oracle"]["survived"] and not t["detect"]["survived"]]

@@ -346,7 +346,19 @@ def _detector_summary(faults, onset_us, detected, isolated, false_alarms, fdi, p
         x = float(np.percentile(v, q, method="higher")) if v.size else math.nan
         return None if not math.isfinite(x) else round(x, 4)
 
+    def num(x):
+        return None if not math.isfinite(x) else round(float(x), 6)
+
+    per_trial = [{
+        "trial": i, "prop": f.prop, "kind": f.kind, "fault_onset_s": round(onset_us[i] * 1e-6, 6),
+        "fault_detected_s": None if detected[i] < 0 else round(detected[i] * 1e-6, 6),
+        "detection_delay_s": num(delay[i]),
+        "isolated_prop": int(o["prop"][i]) if o["status"][i] == STATUS_ISOLATED else None,
+        "estimated_angle_rad": num(o["c_hat_rad"][i]) if o["status"][i] == STATUS_ISOLATED
+        else None, "true_angle_rad": num(truth[i]), "false_alarms": int(false_alarms[i]),
+    } for i, (f, _) in enumerate(faults)]
     return {
+        "per_trial": per_trial,
         "detected": int(np.isfinite(delay).sum()),
         "detection_delay_p50_s": pct(delay, 50), "detection_delay_p90_s": pct(delay, 90),
         "detection_delay_p99_s": pct(delay, 99),
