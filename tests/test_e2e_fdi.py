@@ -1,9 +1,10 @@
 """End to end: a pymavlink script sees the onboard detector find a fault injected over MAVLink.
 
-The script arms, flies the 10 m square in AUTO with the paper's 20 dB noise, injects a stuck or
-a runaway pitch servo at a random moment of the legs (MAV_CMD_INJECT_FAILURE, the default
-fault knowledge ``detect``), and reads STATUSTEXT and CVPP_STATUS: it must see the right
-propeller isolated at a plausible angle, and the mission completed.
+The script arms, flies the 10 m square in AUTO, injects a stuck or a runaway pitch servo at a
+random moment of the legs (MAV_CMD_INJECT_FAILURE, the default fault knowledge ``detect``), and
+reads STATUSTEXT and CVPP_STATUS: it must see the right propeller isolated at a plausible angle,
+and the mission completed. Two worlds: the default (the flight controller's IMU, GPS, baro and
+magnetometer with the EKF) and the paper's 20 dB full-state noise (the issue's figures).
 """
 
 import re
@@ -12,7 +13,7 @@ import time
 import numpy as np
 import pytest
 from pymavlink import mavutil
-from test_e2e_pymavlink import command, connect, upload
+from test_e2e_pymavlink import arm, command, connect, upload
 
 from cvpp_sitl.autopilot.mission import load_mission
 from cvpp_sitl.link.dialect import mavlink as cvpp_mavlink
@@ -21,22 +22,24 @@ from cvpp_sitl.testing import sitl, wait_until
 pytestmark = pytest.mark.e2e
 
 
-@pytest.mark.parametrize("seed", [1, 2])
-def test_a_ground_script_sees_the_fault_isolated_and_the_mission_completed(seed):
+@pytest.mark.parametrize("seed,world", [(1, "state"), (2, "state"), (3, "default")])
+def test_a_ground_script_sees_the_fault_isolated_and_the_mission_completed(seed, world):
     rng = np.random.default_rng(seed)
     prop = int(rng.integers(1, 5))
     failure = (mavutil.mavlink.FAILURE_TYPE_WRONG if rng.integers(2)
                else mavutil.mavlink.FAILURE_TYPE_STUCK)  # runaway, or jam-at with an angle
     angle = float(rng.uniform(0.08, 0.26))
     legs_s = float(rng.uniform(1.0, 20.0))  # simulated seconds into the legs
-    with sitl(speedup=20, args=["--param", "SYS_FAILURE_EN=1", "--param", "SIM_NOISE_SNR=20",
-                                "--param", "DISARM_DELAY=60"]) as vehicle:
+    args = ["--param", "SYS_FAILURE_EN=1", "--param", "DISARM_DELAY=60"]
+    if world == "state":
+        args += ["--param", "SIM_NOISE_SNR=20", "--param", "SIM_SENSORS=1"]
+    with sitl(speedup=20, args=args) as vehicle:
         gcs = connect(vehicle)
         gcs.mav = cvpp_mavlink.MAVLink(gcs, srcSystem=255, srcComponent=190)  # CVPP_STATUS too
         gcs.mav.robust_parsing = True
         rt = vehicle.runtime
         assert upload(gcs, load_mission("missions/square.plan").to_wire_items()) == 0
-        assert command(gcs, 400, 1) == 0  # arm: the pre-flight sweep runs on the ground
+        assert arm(gcs) == 0  # once aligned; the pre-flight sweep then runs on the ground
         assert command(gcs, 300) == 0  # MISSION_START
         assert wait_until(lambda: rt.vehicle.commander.mission_seq >= 3, 60)
         t0 = rt.vehicle.now_us

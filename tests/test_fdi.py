@@ -44,10 +44,15 @@ def gains():
     return default_gains(V)
 
 
-def flight(gains, fault, *, leg_s=12.0, sim=NOISY, seed=3, knowledge="detect", **kw):
+def flight(gains, fault, *, leg_s=12.0, sim=NOISY, seed=3, knowledge="detect", sensors="state",
+           **kw):
+    # The paper's noisy full-state sensors (20 dB) unless told: the detector's figures in
+    # docs/fdi.md are measured on them; test_detection_with_the_flight_controllers_sensors flies
+    # the avionics.
     return fly(SQUARE, vehicle=V, sim=sim, gains=gains,
                options=FlightOptions(fault=fault, fault_at_leg_s=leg_s, hover_s=0.0, seed=seed,
-                                     fault_knowledge=knowledge, max_time_s=90.0), **kw)
+                                     fault_knowledge=knowledge, max_time_s=90.0,
+                                     sensors=sensors), **kw)
 
 
 # --- the thresholds come from the declared noise -------------------------------------------------
@@ -147,12 +152,84 @@ def test_oracle_is_told_at_once_and_runs_no_detector(gains):
 
 def test_healthy_noisy_flight_raises_nothing(gains):
     s = fly(SQUARE, vehicle=V, sim=NOISY, gains=gains,
-            options=FlightOptions(hover_s=20.0, seed=11)).summary()
+            options=FlightOptions(hover_s=20.0, seed=11, sensors="state")).summary()
+    assert s["false_alarms"] == 0 and s["fault_onset_s"] is None
+    assert s["mission_complete"] and s["stuck_prop"] is None
+
+
+# --- the flight controller's own sensors (the default world: IMU, GPS, baro, mag and the EKF) --
+#
+# The detector reads the mean of the IMU's gyro samples over each control period and the EKF's
+# state; its thresholds follow from the IMU's declared noise density (FdiNoise), not from a
+# figure tuned for the paper's state sensors.
+
+AVIONICS = SimParams(control_hz=250)
+
+
+@pytest.mark.parametrize("fault", [
+    FaultSpec(2, 0.15, "jam-at"),
+    FaultSpec(3, kind="jam"),
+    FaultSpec(4, 0.06, "runaway"),
+])
+def test_detection_with_the_flight_controllers_sensors(gains, fault):
+    res = flight(gains, fault, sim=AVIONICS, sensors="avionics")
+    s = res.summary()
+    assert s["sensors"] == "avionics" and s["false_alarms"] == 0
+    assert s["isolated_prop"] == fault.prop
+    assert abs(s["angle_error_rad"]) <= 0.01
+    assert s["detection_delay_s"] <= 0.25 and s["isolation_delay_s"] <= 0.3
+    assert res.mission_complete and not res.crashed
+
+
+def test_the_avionics_thresholds_follow_the_imu_noise_density(gains):
+    from dataclasses import replace
+
+    from cvpp_sitl.autopilot.vehicle import SimVehicle, VehicleOptions
+    from cvpp_sitl.model.avionics import AvionicsParams
+
+    def detector(scale):
+        imu = AvionicsParams().imu
+        av = AvionicsParams(imu=replace(imu, gyro_noise_density_rad_s_rt_hz=scale
+                                        * imu.gyro_noise_density_rad_s_rt_hz))
+        veh = SimVehicle(V, AVIONICS, gains=gains, avionics=av,
+                         options=VehicleOptions(sensors="avionics"))
+        return veh.fdi
+
+    one, noisy = detector(1.0), detector(40.0)
+    # the declared density over the IMU's bandwidth, averaged over the 4 samples of a period
+    density = AvionicsParams().imu.gyro_noise_density_rad_s_rt_hz
+    assert one.noise.gyro_std_rad_s == pytest.approx(density * math.sqrt(1000 / 2) / 2)
+    assert noisy.noise.gyro_std_rad_s == pytest.approx(40.0 * one.noise.gyro_std_rad_s)
+    # below the model-error floor the floor sets the thresholds; above it the noise does
+    floor = FdiConfig().gyro_sigma_floor_rad_s
+    assert one.noise.gyro_std_rad_s < floor < noisy.noise.gyro_std_rad_s
+    assert noisy.residual_sigma_rad_s2 / one.residual_sigma_rad_s2 == pytest.approx(
+        math.hypot(noisy.noise.gyro_std_rad_s, floor)
+        / math.hypot(one.noise.gyro_std_rad_s, floor))
+
+
+def test_healthy_default_flight_in_turbulence_raises_nothing(gains):
+    from cvpp_sitl.model.params import TURBULENCE_W20_M_S, WindParams
+
+    sim = SimParams(control_hz=250, wind=WindParams(
+        mean_east_m_s=4.0, turbulence_w20_m_s=TURBULENCE_W20_M_S["moderate"]))
+    s = fly(SQUARE, vehicle=V, sim=sim, gains=gains,
+            options=FlightOptions(hover_s=10.0, seed=5)).summary()
+    assert s["sensors"] == "avionics"
     assert s["false_alarms"] == 0 and s["fault_onset_s"] is None
     assert s["mission_complete"] and s["stuck_prop"] is None
 
 
 # --- before flight -------------------------------------------------------------------------------
+
+def aligned(veh):
+    """Step a vehicle on the ground until its estimator has aligned (it arms only then)."""
+    for _ in range(5 * veh.sim.control_hz):
+        if veh.est.aligned:
+            return veh
+        veh.control_step()
+    raise AssertionError("the estimator did not align in 5 s")
+
 
 @pytest.mark.parametrize("feedback", [False, True])
 def test_a_servo_stuck_before_take_off_fails_the_preflight_sweep(gains, feedback):
@@ -160,14 +237,14 @@ def test_a_servo_stuck_before_take_off_fails_the_preflight_sweep(gains, feedback
                     actuator_sensors=ActuatorSensorParams(servo_feedback=feedback))
     with pytest.raises(ValueError, match="PreArm: propeller 3 pitch servo does not follow"):
         fly(SQUARE, vehicle=V, sim=sim, gains=gains,
-            options=FlightOptions(fault=FaultSpec(3, 0.1), hover_s=0.0))
+            options=FlightOptions(fault=FaultSpec(3, 0.1), hover_s=0.0, sensors="state"))
 
 
 def test_the_sweep_passes_a_healthy_vehicle_and_holds_it_on_the_ground(gains):
     from cvpp_sitl.autopilot import commands as lc
-    from cvpp_sitl.autopilot.vehicle import SimVehicle
+    from cvpp_sitl.autopilot.vehicle import SimVehicle, VehicleOptions
 
-    veh = SimVehicle(V, NOISY, gains=gains)
+    veh = aligned(SimVehicle(V, NOISY, gains=gains, options=VehicleOptions(sensors="state")))
     origin = lc.Origin(link_id=0, sysid=255, compid=190)
     assert veh.handle(lc.Arm(origin=origin)).result == 0
     assert veh.sweep.active
@@ -185,9 +262,9 @@ def test_the_sweep_passes_a_healthy_vehicle_and_holds_it_on_the_ground(gains):
 
 def test_a_failed_sweep_refuses_the_next_arming_at_once_naming_the_propeller(gains):
     from cvpp_sitl.autopilot import commands as lc
-    from cvpp_sitl.autopilot.vehicle import SimVehicle
+    from cvpp_sitl.autopilot.vehicle import SimVehicle, VehicleOptions
 
-    veh = SimVehicle(V, NOISY, gains=gains)
+    veh = aligned(SimVehicle(V, NOISY, gains=gains, options=VehicleOptions(sensors="state")))
     veh.set_fault(FaultSpec(4, kind="jam"), settle=True)
     origin = lc.Origin(link_id=0, sysid=255, compid=190)
     assert veh.handle(lc.Arm(origin=origin)).result == 0  # accepted: the sweep runs armed
@@ -265,7 +342,10 @@ def test_fault_options_that_do_not_go_together_are_one_line_errors():
 def test_batch_detector_on_experiment_2_side_by_side_with_oracle():
     from cvpp_sitl.apps import montecarlo as mc
 
-    opt = mc.MonteCarloOptions(trials=24, seed=5, random_faults=True, max_onset_s=2.0)
+    # the paper's set-up (no initial rates or speeds): the harder default of issue 10 is
+    # measured in docs/fdi.md
+    opt = mc.MonteCarloOptions(trials=24, seed=5, random_faults=True, max_onset_s=2.0,
+                               max_rate_rad_s=0.0, max_speed_m_s=0.0)
     res = mc.run(opt, noise=NoiseParams(snr_db=20.0), knowledge="detect", compare=True)
     s = res.summary()
     d = s["detector"]

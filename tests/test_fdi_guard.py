@@ -1,10 +1,12 @@
 """Guard: the onboard side never reads the plant's truth or the injected fault (issue 9).
 
 Structural: nothing reachable from the estimator, controller, detector, sweep or commander is
-the plant, its state or input arrays, the sensors or the plant's FaultSpec. Behavioural: two
-identical vehicles, one of them given a fault and a perturbed true state while its sensors
-return the other's readings, must make exactly the same onboard decisions; a deliberate leak
-(the pre-arm facts read from the plant, as they once were) is caught by the same comparison.
+the plant, its state or input arrays, the sensors (and their noise, biases and errors) or the
+plant's FaultSpec. Behavioural: two identical vehicles, one of them given a fault and a
+perturbed true state while its sensors return the other's readings, must make exactly the same
+onboard decisions; a deliberate leak (the pre-arm facts read from the plant, as they once were)
+is caught by the same comparison. Both sensor worlds: the paper's state sensors and the default
+avionics with the EKF.
 """
 
 import dataclasses
@@ -30,11 +32,17 @@ def gains():
     return default_gains(V)
 
 
-def vehicle(gains, knowledge="detect"):
-    veh = SimVehicle(V, SIM, gains=gains, options=VehicleOptions(seed=4,
-                                                                 fault_knowledge=knowledge))
+def vehicle(gains, knowledge="detect", sensors="state"):
+    """Armed and starting the square: on the paper's 20 dB state sensors, or on the default
+    avionics (IMU, GPS, baro, mag) with the EKF, aligned on the ground first."""
+    veh = SimVehicle(V, SIM if sensors == "state" else SimParams(control_hz=250), gains=gains,
+                     options=VehicleOptions(seed=4, sensors=sensors, fault_knowledge=knowledge))
     veh.handle(lc.MissionUploaded(items=load_mission("missions/square.plan").items,
                                   origin=ORIGIN))
+    for _ in range(5 * 250):
+        if veh.est.aligned:
+            break
+        veh.control_step()
     for cmd in (lc.Arm(origin=ORIGIN), lc.MissionStart(origin=ORIGIN)):
         assert veh.handle(cmd).result == 0
     return veh
@@ -73,8 +81,9 @@ def reachable(root, limit=20000):
     return out
 
 
-def test_onboard_objects_hold_no_reference_to_the_plant_or_its_fault(gains):
-    veh = vehicle(gains)
+@pytest.mark.parametrize("sensors", ["state", "avionics"])
+def test_onboard_objects_hold_no_reference_to_the_plant_or_its_fault(gains, sensors):
+    veh = vehicle(gains, sensors=sensors)
     for _ in range(2000):
         veh.control_step()
     veh.set_fault(FaultSpec(2, 0.1))
@@ -84,8 +93,10 @@ def test_onboard_objects_hold_no_reference_to_the_plant_or_its_fault(gains):
     forbidden = {id(o): name for name, o in (
         ("plant", p), ("plant.state", p.state), ("plant._next", p._next),
         ("plant.inputs", p.inputs), ("plant.fault", p.fault), ("sensors", veh.sensors),
-        ("actuator sensors", veh.actuators), ("sensor noise", veh.sensors._normals),
-        ("wind", veh.wind))}
+        ("actuator sensors", veh.actuators), ("wind", veh.wind), *(
+            (f"sensors.{name}", getattr(veh.sensors, name)) for name in (
+                "_normals", "imu_bias", "_imu_noise", "_gps_err", "_mag_offset")
+            if hasattr(veh.sensors, name)))}
     for name, root in onboard(veh).items():
         for obj in reachable(root):
             assert id(obj) not in forbidden, f"{name} reaches {forbidden[id(obj)]}"
@@ -114,9 +125,9 @@ def _same(a, b):
     return True
 
 
-def twin_run(gains, steps=400):
+def twin_run(gains, steps=400, sensors="state"):
     """A flies healthy; B gets a fault and a perturbed true state but A's readings."""
-    a, b = vehicle(gains), vehicle(gains)
+    a, b = vehicle(gains, sensors=sensors), vehicle(gains, sensors=sensors)
     for _ in range(2500):  # 10 s: airborne, on the first leg
         a.control_step()
         b.control_step()
@@ -124,7 +135,20 @@ def twin_run(gains, steps=400):
     b.set_fault(FaultSpec(1, 0.3, "runaway"))
     b.plant.state[3:6] += (0.5, -0.3, 0.2)  # the truth moves, the readings do not
     b.plant.state[10:13] += (0.1, 0.0, -0.1)
-    b.sensors.sample = lambda states: a.sensors.meas.copy()
+    if sensors == "state":
+        b.sensors.sample = lambda states: a.sensors.meas.copy()
+    else:  # B's IMU takes no samples of its own; its frames are A's, copied as A reads them
+        frames = []
+        a_frame = a.sensors.frame
+
+        def record(now_us, states):
+            imu, frame = a_frame(now_us, states)
+            frames.append((imu.copy(), frame.copy()))
+            return imu, frame
+
+        a.sensors.frame = record
+        b.sensors.imu_step = lambda prev, nxt: None
+        b.sensors.frame = lambda now_us, states: frames.pop()
     b.actuators.sample = lambda states: a.actuators.meas.copy()
     differ = compared = 0
     for _ in range(steps):
@@ -138,8 +162,9 @@ def twin_run(gains, steps=400):
     return differ, a, b
 
 
-def test_perturbing_the_truth_without_the_readings_changes_no_onboard_output(gains):
-    differ, a, b = twin_run(gains)
+@pytest.mark.parametrize("sensors", ["state", "avionics"])
+def test_perturbing_the_truth_without_the_readings_changes_no_onboard_output(gains, sensors):
+    differ, a, b = twin_run(gains, sensors=sensors)
     assert differ == 0
     assert b.plant.fault is not None and a.plant.fault is None
     assert not np.allclose(a.plant.state, b.plant.state)  # the truths did part

@@ -76,7 +76,8 @@ def cmd_long(command, *p):
 
 def test_with_detect_an_injection_changes_only_the_plant_until_the_detector_finds_it():
     rt = Runtime(RunConfig(links=("udpin:127.0.0.1:0",), speedup=0.0,
-                           params={"SYS_FAILURE_EN": 1, "SIM_NOISE_SNR": 20.0}))
+                           params={"SYS_FAILURE_EN": 1, "SIM_NOISE_SNR": 20.0,
+                                   "SIM_SENSORS": 1}))
     sent = []
     rt._send = lambda out: sent.extend(out)
 
@@ -84,6 +85,8 @@ def test_with_detect_an_injection_changes_only_the_plant_until_the_detector_find
         rt.feed(GCS.pack(msg), link_id=0)
 
     feed(cmd_long(mav.MAV_CMD_DO_SET_MODE, 1, 4))  # GUIDED
+    while not rt.vehicle.est.aligned:  # the estimator converges before the vehicle arms
+        rt.step()
     feed(cmd_long(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1))
     for _ in range(600):  # spin-up and the pre-flight sweep
         rt.step()

@@ -312,6 +312,105 @@ def batch_onboard_vehicle_s_per_s(n: int = 1000, sim_s: float = 0.5, repeats: in
     return _best_rate(repeats, lambda: n * sim_s / mc_run(opt, knowledge="detect").wall_time_s)
 
 
+# --- issue 13: many vehicles, one loop or one process each -----------------------------------
+def _swarm_runtime(instance: int):
+    from cvpp_sitl.sim.runtime import RunConfig, Runtime
+
+    return Runtime(RunConfig(speedup=0.0, links=("udpin:127.0.0.1:0",), sysid=1 + instance))
+
+
+def _swarm_child(instance: int, sim_s: float, ready, start, results) -> None:
+    rt = _swarm_runtime(instance)  # no sockets: the loop's own work only
+    end_us = round(sim_s * 1e6)
+    ready.put(instance)
+    start.wait()
+    t0 = time.perf_counter()
+    while rt.vehicle.now_us < end_us:
+        rt.step()
+    results.put(time.perf_counter() - t0)
+
+
+def swarm_vehicle_s_per_s(n: int = 2, sim_s: float = 20.0) -> dict:
+    """N vehicles (idle on the ground, no sockets): simulated vehicle-seconds per wall second
+    when one loop steps them all in turn, and when each runs in its own process (as
+    ``cvpp-sitl swarm`` does), side by side. Set-up (the H∞ design, compiling) not timed."""
+    import multiprocessing as mp
+
+    runtimes = [_swarm_runtime(i) for i in range(n)]
+    end_us = round(sim_s * 1e6)
+    t0 = time.perf_counter()
+    while runtimes[-1].vehicle.now_us < end_us:
+        for rt in runtimes:
+            rt.step()
+    one_loop = n * sim_s / (time.perf_counter() - t0)
+    ctx = mp.get_context("fork")
+    ready, start, results = ctx.Queue(), ctx.Event(), ctx.Queue()
+    procs = [ctx.Process(target=_swarm_child, args=(i, sim_s, ready, start, results))
+             for i in range(n)]
+    for p in procs:
+        p.start()
+    for _ in procs:  # every child has built its vehicle
+        ready.get(timeout=600)
+    start.set()
+    walls = [results.get(timeout=600) for _ in procs]
+    for p in procs:
+        p.join()
+    return {"n": n, "one_loop": one_loop, "processes": n * sim_s / max(walls)}
+
+
+# --- campaign throughput (issue 15) ---------------------------------------------------------
+
+#: The bench campaign: hover recovery, experiment 2's conditions, 16 cells of 50 trials.
+BENCH_CAMPAIGN = {
+    "campaign": {"name": "bench", "scenario": "hover", "trials_per_cell": 50, "seed": 0,
+                 "chunk_trials": 50},
+    "factors": {"prop": [1, 2, 3, 4], "c_rad": [0.05, 0.1, 0.15, 0.2],
+                "roll0_rad": {"uniform": [-1.57, 1.57]}, "pitch0_rad": {"uniform": [-1.57, 1.57]},
+                "snr_db": 20},
+    "hover": {"duration_s": 5.0},
+}
+
+
+def _warm_worker(spec, gains) -> None:
+    """Load the kernels (numba cache) and run a 1-trial chunk, outside the timing."""
+    from .campaign.trials import run_chunk
+
+    run_chunk(spec, [0], gains)
+
+
+def campaign_throughput(workers=(1, 2)) -> dict:
+    """Hover-recovery trials per wall second on a local Dask cluster of 1 and 2 processes.
+
+    800 trials of 5 s (16 cells x 50) per measurement; the cluster's start and each worker's
+    first chunk (kernel loading) are outside the timing. ``scaling_efficiency`` is
+    rate(2) / (2 rate(1)).
+    """
+    import logging
+    import tempfile
+
+    from distributed import Client, LocalCluster
+
+    from .campaign.runner import Campaign
+    from .campaign.spec import parse_spec
+    from .campaign.trials import design_gains
+
+    spec = parse_spec(BENCH_CAMPAIGN)
+    gains = design_gains(spec)
+    rates = {}
+    for n in workers:
+        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                          dashboard_address="127.0.0.1:0",
+                          silence_logs=logging.ERROR) as cluster, \
+                Client(cluster) as client, tempfile.TemporaryDirectory() as tmp:
+            client.run(_warm_worker, spec, gains)
+            summary = Campaign(spec, tmp).run(client=client, progress=False)
+            rates[str(n)] = summary["trials"] / summary["wall_time_s"]
+    out = {"trials_per_s": rates}
+    if "1" in rates and "2" in rates:
+        out["scaling_efficiency"] = rates["2"] / (2.0 * rates["1"])
+    return out
+
+
 def machine() -> dict:
     return {
         "python": platform.python_version(),
@@ -348,6 +447,11 @@ def run_all(sections: list[tuple[str, Callable[[], object]]] | None = None) -> d
         ack = report.pop("command_ack_ms")
         report["command_ack_p50_ms"], report["command_ack_p99_ms"] = ack["p50"], ack["p99"]
         report["command_ack_samples"], report["command_ack_lost"] = ack["n"], ack["lost"]
+    if "campaign_throughput" in report:  # issue 15's keys
+        ct = report.pop("campaign_throughput")
+        report["campaign_trials_per_s"] = ct["trials_per_s"]
+        if "scaling_efficiency" in ct:
+            report["campaign_scaling_efficiency"] = ct["scaling_efficiency"]
     report["targets"] = check_targets(report)
     report["machine"] = machine()
     return report
@@ -365,4 +469,6 @@ def default_sections() -> list[tuple[str, Callable[[], object]]]:
         ("square_speedup20_wall_fraction", square_speedup20_wall_fraction),
         ("fdi_us_per_vehicle_update", fdi_us_per_vehicle_update),
         ("batch_onboard_vehicle_s_per_s", batch_onboard_vehicle_s_per_s),
+        ("swarm_vehicle_s_per_s", swarm_vehicle_s_per_s),
+        ("campaign_throughput", campaign_throughput),  # issue 15
     ]

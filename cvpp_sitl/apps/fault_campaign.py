@@ -47,6 +47,7 @@ class CampaignOptions:
     kinds: tuple[str, ...] = ("jam", "jam-at", "runaway")
     omega0_rad_s: float = 707.7
     snr_db: float = 20.0  # the paper's 20 dB; inf = no noise
+    sensors: str = "state"  # the paper's full-state sensors; "avionics": IMU, GPS, baro, EKF
     servo_feedback: bool = False
     knowledge: tuple[str, ...] = ("detect", "oracle")
     jobs: int = 2
@@ -65,6 +66,11 @@ class CampaignOptions:
                              f"{self.knowledge!r}")
         if not (isinstance(self.jobs, int) and self.jobs >= 1):
             raise ValueError(f"jobs must be a positive integer, got {self.jobs!r}")
+        if self.sensors not in ("state", "avionics"):
+            raise ValueError(f"sensors must be 'state' or 'avionics', got {self.sensors!r}")
+        if self.sensors == "avionics" and math.isfinite(self.snr_db):
+            raise ValueError("the SNR noise is the full-state sensor model's: snr_db must be "
+                             "inf with sensors='avionics'")
 
 
 @dataclass(frozen=True)
@@ -88,7 +94,8 @@ def leg_time_s(options: CampaignOptions, vehicle: VehicleParams, gains=None) -> 
     res = fly(load_mission(options.mission), vehicle=vehicle, gains=gains,
               sim=SimParams(control_hz=250, noise=NoiseParams(snr_db=options.snr_db)),
               options=FlightOptions(omega0=options.omega0_rad_s, hover_s=0.0,
-                                    fault_knowledge="oracle", seed=options.seed))
+                                    sensors=options.sensors, fault_knowledge="oracle",
+                                    seed=options.seed))
     phase = res.trace["phase"]
     dt = float(np.median(np.diff(res.trace["t_s"])))
     return float(np.sum(phase == "waypoint") * dt)
@@ -132,7 +139,7 @@ def _run_trial(trial: Trial) -> dict:
                   options=FlightOptions(omega0=opt.omega0_rad_s, fault=trial.fault,
                                         fault_at_leg_s=trial.leg_s, hover_s=0.0,
                                         max_time_s=opt.max_time_s, seed=trial.seed,
-                                        fault_knowledge=knowledge))
+                                        sensors=opt.sensors, fault_knowledge=knowledge))
         s = res.summary()
         out[knowledge] = {k: s[k] for k in (
             "mission_complete", "crashed", "fault_onset_s", "fault_detected_s",

@@ -33,6 +33,7 @@ class SoakOptions:
     seed: int = 0
     jobs: int = 2
     snr_db: float = 20.0
+    sensors: str = "state"  # the paper's full-state sensors; "avionics": IMU, GPS, baro, EKF
     wind_m_s: float = 3.0  # mean wind, random direction per segment
     gust_std_m_s: float = 1.5
     gust_time_constant_s: float = 2.0
@@ -51,6 +52,11 @@ class SoakOptions:
             raise ValueError(f"segment_s must be at least 20 s, got {self.segment_s!r}")
         if not (isinstance(self.jobs, int) and self.jobs >= 1):
             raise ValueError(f"jobs must be a positive integer, got {self.jobs!r}")
+        if self.sensors not in ("state", "avionics"):
+            raise ValueError(f"sensors must be 'state' or 'avionics', got {self.sensors!r}")
+        if self.sensors == "avionics" and math.isfinite(self.snr_db):
+            raise ValueError("the SNR noise is the full-state sensor model's: snr_db must be "
+                             "inf with sensors='avionics'")
 
     @property
     def segments(self) -> int:
@@ -97,9 +103,13 @@ def fly_segment(index: int) -> dict:
     sim = SimParams(control_hz=250, noise=NoiseParams(snr_db=opt.snr_db), wind=wind)
     veh = SimVehicle(w["vehicle"], sim, gains=w["gains"], kicks=random_kicks(opt, rng),
                      fdi_config=w.get("fdi_config"),
-                     options=VehicleOptions(omega0=opt.omega0_rad_s,
+                     options=VehicleOptions(omega0=opt.omega0_rad_s, sensors=opt.sensors,
                                             seed=int(rng.integers(2**31))))
     origin = lc.Origin(link_id=0, sysid=255, compid=190)
+    for _ in range(round(5.0 * sim.control_hz)):  # the estimator aligns before it will arm
+        if veh.est.aligned:
+            break
+        veh.control_step()
     for cmd in (lc.SetMode(custom_mode=CopterMode.GUIDED, origin=origin), lc.Arm(origin=origin),
                 lc.Takeoff(alt_m=8.0, origin=origin)):
         d = veh.handle(cmd)

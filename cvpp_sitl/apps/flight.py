@@ -10,16 +10,18 @@ commands, and the plant runs the physics steps of the period. The recorder gets 
 actuator state every physics step, every controller output, estimate and setpoint, the mission
 events and the fault; the caller adds the run's options as metadata.
 
-The vehicle starts disarmed at rest on the ground at home; ``fly`` uploads the mission, arms and
-starts it at t = 0, as a ground station would; the commander disarms after the landing. A fault
-is present from the start (the paper's experiments) or injected at ``fault_at_s``. With
+The vehicle starts disarmed at rest on the ground at home; ``fly`` uploads the mission, waits for
+the pre-arm checks (the estimator converging from its first measurements: 0.8 s with the paper's
+20 dB noise, none without noise), then arms and starts it, as a ground station would; the
+commander disarms after the landing. A fault is present from the start (the paper's
+experiments) or injected at ``fault_at_s`` (or ``fault_at_leg_s`` into the mission's legs). With
 ``fault_knowledge="detect"`` (the default) the onboard fault detector has to find it (a fault
 present from the start fails the pre-flight sweep: the vehicle refuses to arm); ``"oracle"``
 tells the controller at once, as the paper assumes. The figures of the detector (onset,
-detection, delay, isolated propeller, estimated angle, false alarms) come with the result.
-``hover_s`` > 0 inserts a hover hold of that length after the take-off (a LOITER_TIME item):
-the hover yaw rate is measured there (mean of the true body rate r over the last
-``yaw_window_s`` of the hold) and compared with r* of eq. (14).
+detection, delay, isolated propeller, estimated angle, false alarms) come with the result
+(:class:`FdiTracker`). ``hover_s`` > 0 inserts a hover hold of that length
+after the take-off (a LOITER_TIME item): the hover yaw rate is measured there (mean of the true
+body rate r over the last ``yaw_window_s`` of the hold) and compared with r* of eq. (14).
 """
 
 from __future__ import annotations
@@ -41,15 +43,15 @@ from cvpp_sitl.autopilot.mission import (
     MissionItem,
     Phase,
     path_distance_m,
-    planned_path_enu_m,
 )
+from cvpp_sitl.autopilot.tracking import phase_code, tracking_figures
 from cvpp_sitl.autopilot.vehicle import SimVehicle, VehicleOptions, r_star_for
 from cvpp_sitl.control.controller import ControllerConfig, ControllerGains
 from cvpp_sitl.control.estimator import EstimatorConfig
 from cvpp_sitl.control.fdi import FdiConfig
 from cvpp_sitl.model import plant as pl
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home
-from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams
+from cvpp_sitl.model.params import FaultSpec, ModelMismatch, SimParams, VehicleParams
 
 #: The paper's 10 m square (experiment 1), in the repository's missions/ folder.
 SQUARE_PLAN = Path(__file__).resolve().parents[2] / "missions" / "square.plan"
@@ -70,6 +72,9 @@ class FlightOptions:
     fault_window_s: float = 5.0  # altitude loss measured over this long after injection
     executor_hz: int = 50
     max_time_s: float = 600.0
+    align_timeout_s: float = 60.0  # wait at most this long on the ground for the pre-arm checks
+    sensors: str = "avionics"  # or "state": the paper's full-state model (VehicleOptions)
+    mismatch: ModelMismatch = ModelMismatch()  # the plant's parameters / the nominal ones
     seed: int = 0
     fault_knowledge: str = "detect"  # "detect" (onboard detector) or "oracle" (told at once)
 
@@ -80,6 +85,9 @@ class FlightOptions:
                                                     and self.fault_at_leg_s >= 0.0):
             raise ValueError(f"fault_at_leg_s must be a finite time >= 0 s, got "
                              f"{self.fault_at_leg_s!r}")
+        if self.fault_knowledge not in ("detect", "oracle"):
+            raise ValueError(f"fault knowledge must be 'detect' or 'oracle', got "
+                             f"{self.fault_knowledge!r}")
         if (self.fault is not None and self.fault.angle_rad is None and self.fault_at_s is None
                 and self.fault_at_leg_s is None):
             raise ValueError(
@@ -95,9 +103,6 @@ class FlightOptions:
             raise ValueError(f"fault_at_s must be a finite time >= 0 s, got {self.fault_at_s!r}")
         if not (isinstance(self.executor_hz, int) and self.executor_hz > 0):
             raise ValueError(f"executor_hz must be a positive integer, got {self.executor_hz!r}")
-        if self.fault_knowledge not in ("detect", "oracle"):
-            raise ValueError(f"fault knowledge must be 'detect' or 'oracle', got "
-                             f"{self.fault_knowledge!r}")
 
 
 @dataclass
@@ -109,9 +114,7 @@ class FlightResult:
     crashed: bool
     sim_time_s: float
     wall_time_s: float
-    tracking_rmse_m: float
-    max_tracking_error_m: float
-    max_path_deviation_m: float
+    tracking: dict  # autopilot.tracking.tracking_figures: horizontal and 3-D, legs and flight
     landing_error_m: float
     hover_yaw_rate_rad_s: float | None
     r_star_rad_s: float | None
@@ -120,7 +123,20 @@ class FlightResult:
     trace: dict[str, np.ndarray] = field(repr=False)
     path_enu_m: np.ndarray = field(repr=False)
     log_path: str | None = None
+    impact: dict | None = None  # how it hit the ground, when crashed (vehicle.Impact)
     fdi: dict = field(default_factory=dict)  # FdiTracker.summary()
+
+    @property
+    def tracking_rmse_m(self) -> float:
+        return self.tracking["tracking_rmse_m"]
+
+    @property
+    def max_tracking_error_m(self) -> float:
+        return self.tracking["max_tracking_error_m"]
+
+    @property
+    def max_path_deviation_m(self) -> float:
+        return self.tracking["max_path_deviation_m"]
 
     @property
     def realtime_factor(self) -> float:
@@ -134,12 +150,11 @@ class FlightResult:
             "mission_complete": self.mission_complete,
             "landed": self.landed,
             "crashed": self.crashed,
+            "impact": self.impact,
             "sim_time_s": num(self.sim_time_s),
             "wall_time_s": num(self.wall_time_s),
             "realtime_factor": num(self.realtime_factor),
-            "tracking_rmse_m": num(self.tracking_rmse_m),
-            "max_tracking_error_m": num(self.max_tracking_error_m),
-            "max_path_deviation_m": num(self.max_path_deviation_m),
+            **{k: (v if isinstance(v, int) else num(v)) for k, v in self.tracking.items()},
             "landing_error_m": num(self.landing_error_m),
             "hover_yaw_rate_rad_s": num(self.hover_yaw_rate_rad_s),
             "r_star_rad_s": num(self.r_star_rad_s),
@@ -281,21 +296,30 @@ def fly(
     home = home or mission.home or PX4_DEFAULT_HOME
     items, hold_seq = with_hover_hold(mission.items, opt.hover_s)
     exec_cfg = executor_config or ExecutorConfig()
-    path = planned_path_enu_m(items, home, (0.0, 0.0, 0.0), exec_cfg.rtl_altitude_m)
     veh = SimVehicle(
         vehicle, sim, home=home,
         options=VehicleOptions(omega0=opt.omega0, reference_hz=opt.executor_hz, seed=opt.seed,
-                               fault_knowledge=opt.fault_knowledge),
+                               sensors=opt.sensors, fault_knowledge=opt.fault_knowledge),
         gains=gains, controller_config=controller_config, estimator_config=estimator_config,
         executor_config=exec_cfg, fdi_config=fdi_config, recorder=recorder,
+        mismatch=opt.mismatch,
     )
     origin = lc.Origin(link_id=0, sysid=255, compid=190)
-    veh.handle(lc.MissionUploaded(items=items, origin=origin), source="fly")
     tracker = FdiTracker()
     mid_flight = opt.fault_at_s is not None or opt.fault_at_leg_s is not None
-    if opt.fault is not None and not mid_flight:
+    if opt.fault is not None and not mid_flight:  # present from power-up: the servo is there
         veh.set_fault(opt.fault, source="fly", settle=True)
         tracker.onset(veh)
+    # As a ground station would: wait (disarmed, on the ground) until the pre-arm checks pass,
+    # i.e. the estimator has converged from its first measurements.
+    wait_steps = round(opt.align_timeout_s * sim.control_hz)
+    for _ in range(wait_steps):
+        if veh.prearm_failure() is None:
+            break
+        veh.control_step()
+    # The ground station uploads the mission once the vehicle knows where it is.
+    veh.handle(lc.MissionUploaded(items=items, origin=origin), source="fly")
+    path = veh.planned_path_enu_m  # the same path log info reads from /mission/items
     for cmd in (lc.Arm(origin=origin), lc.MissionStart(origin=origin)):
         decision = veh.handle(cmd)
         if decision is None or decision.result != 0:  # MAV_RESULT_ACCEPTED
@@ -315,6 +339,10 @@ def fly(
     fault_zmin = math.inf
     next_progress_us = 1_000_000
     t_wall0 = time.perf_counter()
+    track_pos = np.empty((max_steps, 3))  # true position at the start of each period
+    track_phase = np.empty(max_steps, dtype=np.int64)  # and the phase of that period
+    track_est = np.empty((max_steps, 3))  # the onboard estimate of the position then
+    n_track = 0
     for k in range(max_steps):
         now_us = plant.now_us
         if fault_at_leg_us is not None and fault_z0 is None and leg_us >= fault_at_leg_us:
@@ -323,12 +351,16 @@ def fly(
             veh.set_fault(opt.fault, source="fly")
             tracker.onset(veh)
             fault_z0 = float(plant.state[2])
+        track_pos[n_track] = plant.state[0:3]
         veh.control_step()
         if veh.setpoint is not None and veh.setpoint.phase == Phase.WAYPOINT:
             leg_us += plant.now_us - now_us
         tracker.update(veh)
         if veh.preflight_failure is not None:
             raise ValueError(f"the vehicle refused to arm: PreArm: {veh.sweep.failure}")
+        track_est[n_track] = veh.est.est[0, 0:3]  # what it believed at that moment (t_k)
+        track_phase[n_track] = phase_code(None if veh.setpoint is None else veh.setpoint.phase)
+        n_track += 1
         for ev in veh.pop_events():
             if ev.kind == EventKind.MISSION_COMPLETE:
                 mission_complete = True
@@ -361,14 +393,17 @@ def fly(
     phase = np.array([str(p) for p in tr_phase])
     seq = np.array([-1 if q is None else q for q in tr_seq])
     dist = path_distance_m(pos, path)
-    on_square = phase == str(Phase.WAYPOINT)
-    airborne = pos[:, 2] > 0.3
-    tracking_rmse = float(np.sqrt(np.mean(dist[on_square] ** 2))) if on_square.any() else math.nan
-    max_track = float(np.max(dist[on_square])) if on_square.any() else math.nan
-    max_dev = float(np.max(dist[airborne])) if airborne.any() else math.nan
+    figures = tracking_figures(track_pos[:n_track], track_phase[:n_track], path)
+    # The same on the onboard estimate: what the controller achieved in its own frame; the
+    # difference to the figures above is the navigation error (GPS, EKF).
+    believed = tracking_figures(track_est[:n_track], track_phase[:n_track], path)
+    figures["estimate_tracking_rmse_3d_m"] = believed["tracking_rmse_3d_m"]
+    figures["navigation_error_rms_m"] = float(np.sqrt(np.mean(np.sum(
+        (track_est[:n_track] - track_pos[:n_track]) ** 2, axis=1)))) if n_track else math.nan
     landing_error = float(np.linalg.norm(plant.state[0:2] - path[-1, 0:2]))
     hover_r = None
     hover_w0 = None
+    window_start_s = None
     if hold_seq is not None:
         in_hold = (seq == hold_seq) & (phase == str(Phase.LOITER))
         if in_hold.any():
@@ -376,9 +411,12 @@ def fly(
             window = in_hold & (t >= t_end - opt.yaw_window_s)
             hover_r = float(np.mean(rates[window, 2]))
             hover_w0 = float(np.mean(states[window, pl.OMEGA0]))
+            window_start_s = float(t[window][0])
     ctl = veh.ctl
     w0_final = ctl.omega0_target_rad_s
     r_star = None if ctl.fault is None else r_star_for(vehicle, ctl.fault, w0_final)
+    spin = spin_up_check(vehicle, r_star, t, pos[:, 2], opt.fault_at_s, window_start_s,
+                         opt.hover_s)
     fault_loss = None if fault_z0 is None else max(0.0, fault_z0 - fault_zmin)
     f = ctl.fault
     options = {
@@ -392,6 +430,10 @@ def fly(
         "stuck_angle_rad": None if f is None else round(float(f.angle_rad), 9),
         "fault_at_s": opt.fault_at_s,
         "fault_at_leg_s": opt.fault_at_leg_s,
+        "fault_knowledge": opt.fault_knowledge,
+        "sensors": opt.sensors,
+        "mismatch": None if opt.mismatch.is_nominal else dataclasses.asdict(opt.mismatch),
+        "wind": {k: v for k, v in dataclasses.asdict(sim.wind).items() if v} or None,
         "noise_snr_db": sim.noise.snr_db if sim.noise.enabled else None,
         "noise_sigma": sim.noise.sigma() if sim.noise.enabled else None,
         "servo_cutoff_hz": vehicle.servo_cutoff_hz,
@@ -399,7 +441,7 @@ def fly(
         "physics_hz": sim.physics_hz,
         "hover_s": opt.hover_s,
         "seed": opt.seed,
-        "fault_knowledge": opt.fault_knowledge,
+        **spin,
     }
     trace = {
         "t_s": t, "pos_enu_m": pos, "ref_enu_m": np.array(tr_ref),
@@ -411,22 +453,59 @@ def fly(
         mission_complete=mission_complete and not plant.crashed,
         landed=bool(plant.on_ground and not veh.commander.armed and not plant.crashed),
         crashed=plant.crashed,
+        impact=None if veh.impact is None else {
+            k: round(v, 4) for k, v in dataclasses.asdict(veh.impact).items()},
         sim_time_s=plant.now_us * 1e-6,
         wall_time_s=wall,
-        tracking_rmse_m=tracking_rmse,
-        max_tracking_error_m=max_track,
-        max_path_deviation_m=max_dev,
+        tracking=figures,
         landing_error_m=landing_error,
         hover_yaw_rate_rad_s=hover_r,
         r_star_rad_s=r_star,
         fault_altitude_loss_m=fault_loss,
         options=options,
-        fdi=tracker.summary(veh),
         trace=trace,
         path_enu_m=path,
         log_path=None if recorder is None or getattr(recorder, "path", None) is None
         else str(recorder.path),
+        fdi=tracker.summary(veh),
     )
+
+
+#: The hover yaw rate counts as converged when the tanh spin-up law leaves it within this share
+#: of r* at the start of the measuring window.
+SPIN_UP_TOLERANCE = 0.02
+
+
+def spin_up_check(vehicle: VehicleParams, r_star: float | None, t_s: np.ndarray,
+                  z_m: np.ndarray, fault_at_s: float | None, window_start_s: float | None,
+                  hover_s: float) -> dict:
+    """Has the yaw rate had time to reach r* before the hover window? (docs/controller.md §4)
+
+    Without feedback on yaw, r obeys Iz ṙ = u4* − k_γ r|r|: from r = 0 it follows
+    r* tanh(t/τ) with τ = Iz/(k_γ |r*|) (21 s for experiment 1). The spin starts when the
+    vehicle leaves the ground with the fault in force (friction holds it on the ground). Returns
+    ``spin_up_time_constant_s``, ``hover_yaw_rate_converged`` (None when not applicable) and
+    ``hover_s_needed`` (the hold that would leave it within ``SPIN_UP_TOLERANCE`` of r*).
+    """
+    out = {"spin_up_time_constant_s": None, "hover_yaw_rate_converged": None,
+           "hover_s_needed": None}
+    if r_star is None or not math.isfinite(r_star) or r_star == 0.0:
+        return out
+    kg = vehicle.drag_rotational_n_m_s2
+    if kg <= 0.0:
+        return out
+    tau = vehicle.inertia_z_kg_m2 / (kg * abs(r_star))
+    out["spin_up_time_constant_s"] = round(tau, 3)
+    if window_start_s is None:
+        return out
+    start = fault_at_s or 0.0
+    airborne = (t_s >= start) & (z_m > 0.05)
+    spin_start = float(t_s[airborne][0]) if airborne.any() else start
+    need = math.atanh(1.0 - SPIN_UP_TOLERANCE) * tau  # time the spin needs before the window
+    elapsed = window_start_s - spin_start
+    out["hover_yaw_rate_converged"] = bool(elapsed >= need)
+    out["hover_s_needed"] = round(hover_s + max(0.0, need - elapsed), 1)
+    return out
 
 
 def square_realtime_factor(recorder: bool = True, path: str | None = None) -> float:
@@ -440,7 +519,7 @@ def square_realtime_factor(recorder: bool = True, path: str | None = None) -> fl
     from cvpp_sitl.logs.recorder import Recorder
 
     mission = load_mission(SQUARE_PLAN)
-    opt = FlightOptions(fault=FaultSpec(1, 0.18), hover_s=0.0)
+    opt = FlightOptions(fault=FaultSpec(1, 0.18), hover_s=0.0, fault_knowledge="oracle")
     if not recorder:
         return fly(mission, options=opt).realtime_factor
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,9 +1,15 @@
 """Experiment 2 of the paper: recovery from random initial attitudes, all trials in one batch.
 
-Each trial starts in free air at the target (0, 0, 0) at rest, yaw 0, with roll φ0 and pitch θ0
-drawn uniformly from ±``max_angle_rad`` (1.57 rad), propeller ``prop`` stuck at ``c`` (0.05 rad),
-the motor at ω0 (996.9 rad/s) and the other servos at the trim u_F* of §3.1. The N trials run
-through :class:`~cvpp_sitl.model.plant.BatchPlant`, one
+Each trial starts in free air at the target (0, 0, 0), yaw 0, with roll φ0 and pitch θ0 drawn
+uniformly from ±``max_angle_rad`` (1.57 rad), propeller ``prop`` stuck at ``c`` (0.05 rad), the
+motor at ω0 (996.9 rad/s) and the other servos at the trim u_F* of §3.1. Harder than the paper by
+default: the paper's 20 dB noise on every state, the estimator started from its first
+(noisy) measurement, and the initial body rates and velocity drawn too (uniform in
+±``max_rate_rad_s`` per axis and ±``max_speed_m_s`` per axis). Optional: a mean wind per trial
+(speed uniform in [0, ``max_wind_m_s``], direction uniform) with Dryden turbulence, the servo
+bandwidth drawn per trial, and model mismatch (mass, inertia, k1..k4 each uniform within
+±``mismatch``) in the plant only. The N trials run through
+:class:`~cvpp_sitl.model.plant.BatchPlant` (one parameter row per trial), one
 :class:`~cvpp_sitl.control.estimator.Estimator` and one
 :class:`~cvpp_sitl.control.controller.BatchController` for all N at once, in simulated time.
 
@@ -15,10 +21,12 @@ The fault is present from the start (the paper), or injected at ``onset_s``; wit
 over the admissible range at ω0) and onset (uniform over [0, ``max_onset_s``]).
 
 The paper's criterion ("sufficiently close to the target after 5 s", paper-notes item 6) is made
-numeric by :class:`SuccessCriterion`: at t = ``settle_s`` the tilt (angle between body z and world
-z), the roll/pitch rates and the distance to the target must all be below their bounds. The yaw
-angle and yaw rate are not part of it: they are the uncontrollable modes (r tends to r*, which is
-not 0 for c = 0.05 rad < c†).
+numeric by :class:`SuccessCriterion`: at t = ``settle_s`` the tilt, the roll/pitch rates and the
+distance to the target must all be below their bounds. The tilt is measured from the trim
+attitude for the trial's mean wind (the thrust must lean into the drag), so a steady wind tilt
+is not a failure. The yaw angle and yaw rate are not part of it: they are the uncontrollable
+modes (r tends to r*, which is not 0 for c = 0.05 rad < c†). The success rate comes with its 95 %
+confidence interval (Wilson score and Clopper-Pearson, scipy's ``binomtest``).
 """
 
 from __future__ import annotations
@@ -41,7 +49,15 @@ from cvpp_sitl.control.controller import (
 from cvpp_sitl.control.estimator import Estimator
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
-from cvpp_sitl.model.params import FaultSpec, NoiseParams, SimParams, VehicleParams
+from cvpp_sitl.model.disturbance import WindField
+from cvpp_sitl.model.params import (
+    FaultSpec,
+    ModelMismatch,
+    NoiseParams,
+    SimParams,
+    VehicleParams,
+    WindParams,
+)
 from cvpp_sitl.model.sensors import StateSensors
 
 
@@ -50,7 +66,7 @@ class SuccessCriterion:
     """A trial succeeds when, at t = ``settle_s``, every figure is within its bound."""
 
     settle_s: float = 5.0  # evaluated this long after the start [s]
-    tilt_rad: float = 0.05  # angle between body z and world z [rad]
+    tilt_rad: float = 0.05  # angle between body z and the trim thrust direction [rad]
     rate_rad_s: float = 0.1  # |p| and |q| [rad/s]
     position_m: float = 0.5  # distance to the target [m]
 
@@ -60,7 +76,8 @@ class SuccessCriterion:
                 raise ValueError(f"criterion {name} must be a finite number > 0, got {v!r}")
 
     def text(self) -> str:
-        return (f"at t = {self.settle_s:g} s: tilt < {self.tilt_rad:g} rad, |p|, |q| < "
+        return (f"at t = {self.settle_s:g} s: tilt from the trim for the mean wind < "
+                f"{self.tilt_rad:g} rad, |p|, |q| < "
                 f"{self.rate_rad_s:g} rad/s, distance to target < {self.position_m:g} m")
 
 
@@ -72,13 +89,38 @@ class MonteCarloOptions:
     stuck_angle_rad: float = 0.05
     omega0_rad_s: float = 996.9
     max_angle_rad: float = 1.57
+    max_rate_rad_s: float = 0.5  # initial p, q, r uniform in ± this (the paper: 0)
+    max_speed_m_s: float = 1.0  # initial velocity uniform in ± this per axis (the paper: 0)
+    max_wind_m_s: float = 0.0  # mean wind per trial uniform in [0, this], direction uniform
+    turbulence_w20_m_s: float = 0.0  # Dryden turbulence on top (MIL-F-8785C W20)
+    gust_m_s: float = 0.0  # a 1-cosine gust along each trial's mean wind, peak [m/s] ...
+    gust_s: float = 1.0  # ... lasting this long, starting at gust_start_s
+    gust_start_s: float = 1.0
+    servo_hz_range: tuple[float, float] | None = None  # servo cut-off per trial, uniform
+    mismatch: float = 0.0  # plant mass, inertia, k1..k4 each uniform in (1 ± this) x nominal
     criterion: SuccessCriterion = SuccessCriterion()
+    # --- fault kinds, onset and random faults (issue 9) ------------------------------------
     fault_kind: str = "jam-at"  # of the fault at stuck_angle_rad (jam: frozen where it is)
     onset_s: float = 0.0  # 0: the fault is there from the start (the paper)
     random_faults: bool = False  # draw prop, kind, angle and onset per trial
     max_onset_s: float = 2.0  # ... the onset uniform over [0, this]
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.trials, int) and 1 <= self.trials <= 100_000):
+            raise ValueError(f"trials must be an integer in 1..100000, got {self.trials!r}")
+        if not (math.isfinite(self.max_angle_rad) and 0.0 <= self.max_angle_rad < math.pi):
+            raise ValueError(f"max_angle_rad must be in [0, pi), got {self.max_angle_rad!r}")
+        for name in ("max_rate_rad_s", "max_speed_m_s", "max_wind_m_s", "turbulence_w20_m_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not (math.isfinite(self.mismatch) and 0.0 <= self.mismatch < 1.0):
+            raise ValueError(f"mismatch must be in [0, 1), got {self.mismatch!r}")
+        if self.servo_hz_range is not None:
+            lo, hi = self.servo_hz_range
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo <= hi):
+                raise ValueError(f"servo_hz_range must be 0 < lo <= hi, got "
+                                 f"{self.servo_hz_range!r}")
         if not (math.isfinite(self.onset_s) and 0.0 <= self.onset_s < self.criterion.settle_s):
             raise ValueError(f"onset_s must lie in [0, {self.criterion.settle_s:g}) s, got "
                              f"{self.onset_s!r}")
@@ -86,10 +128,6 @@ class MonteCarloOptions:
                                        and 0.0 <= self.max_onset_s < self.criterion.settle_s):
             raise ValueError(f"max_onset_s must lie in [0, {self.criterion.settle_s:g}) s, got "
                              f"{self.max_onset_s!r}")
-        if not (isinstance(self.trials, int) and 1 <= self.trials <= 100_000):
-            raise ValueError(f"trials must be an integer in 1..100000, got {self.trials!r}")
-        if not (math.isfinite(self.max_angle_rad) and 0.0 <= self.max_angle_rad < math.pi):
-            raise ValueError(f"max_angle_rad must be in [0, pi), got {self.max_angle_rad!r}")
         FaultSpec(self.prop, None if self.fault_kind in ("jam", "intermittent")
                   else self.stuck_angle_rad, self.fault_kind)
 
@@ -111,14 +149,26 @@ class MonteCarloResult:
     noise_snr_db: float | None
     r_star_rad_s: float
     noise_sigma: dict | None = None  # σ per state group (NoiseParams.sigma), None without noise
+    draws: dict | None = None  # per-trial draws beyond the attitude (arrays (N,) or (N, 3))
     knowledge: str = "oracle"
     faults: list | None = None  # per trial (FaultSpec, onset_s)
-    detector: dict | None = None  # detect: per trial onset, detection, isolation (FdiTracker-like)
+    detector: dict | None = None  # detect: per trial onset, detection, isolation, and totals
     compared: MonteCarloResult | None = None  # the same trials with the other knowledge
 
     @property
     def success_rate(self) -> float:
         return self.successes / self.trials
+
+    def confidence_interval(self, level: float = 0.95) -> dict[str, tuple[float, float]]:
+        """The success rate's confidence interval: Wilson score and Clopper-Pearson (exact)."""
+        from scipy.stats import binomtest
+
+        test = binomtest(self.successes, self.trials)
+        out = {}
+        for name, method in (("wilson", "wilson"), ("clopper_pearson", "exact")):
+            ci = test.proportion_ci(confidence_level=level, method=method)
+            out[name] = (float(ci.low), float(ci.high))
+        return out
 
     def summary(self) -> dict:
         o = self.options
@@ -129,10 +179,13 @@ class MonteCarloResult:
                                       self.final_distance_m, self.success, strict=True)
             if not ok
         ]
+        ci = self.confidence_interval()
         return {
             "trials": self.trials,
             "successes": self.successes,
             "success_rate": self.success_rate,
+            "success_rate_ci95_wilson": [round(v, 4) for v in ci["wilson"]],
+            "success_rate_ci95_clopper_pearson": [round(v, 4) for v in ci["clopper_pearson"]],
             "criterion": {**asdict(o.criterion), "text": o.criterion.text()},
             "wall_time_s": round(self.wall_time_s, 4),
             "setup_wall_time_s": round(self.setup_wall_time_s, 4),
@@ -142,6 +195,15 @@ class MonteCarloResult:
             "stuck_angle_rad": o.stuck_angle_rad,
             "omega0_rad_s": o.omega0_rad_s,
             "max_angle_rad": o.max_angle_rad,
+            "max_rate_rad_s": o.max_rate_rad_s,
+            "max_speed_m_s": o.max_speed_m_s,
+            "max_wind_m_s": o.max_wind_m_s,
+            "turbulence_w20_m_s": o.turbulence_w20_m_s,
+            "gust": None if o.gust_m_s == 0.0 else {"peak_m_s": o.gust_m_s, "duration_s": o.gust_s,
+                                                    "start_s": o.gust_start_s},
+            "servo_hz_range": None if o.servo_hz_range is None else list(o.servo_hz_range),
+            "mismatch": o.mismatch,
+            "estimator_start": "first measurement",
             "noise_snr_db": self.noise_snr_db,
             "noise_sigma": self.noise_sigma,
             "r_star_rad_s": round(self.r_star_rad_s, 6),
@@ -162,17 +224,72 @@ class MonteCarloResult:
 
 def initial_states(vehicle: VehicleParams, opt: MonteCarloOptions,
                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(states (N, NX), roll0 (N,), pitch0 (N,)) of the trials."""
+    """(states (N, NX), roll0 (N,), pitch0 (N,)) of the trials (rates and velocity drawn too).
+
+    The attitudes are drawn first, so a seed gives the paper-style attitudes whatever else is
+    drawn after them (see :func:`draw_world`).
+    """
     n = opt.trials
     roll = rng.uniform(-opt.max_angle_rad, opt.max_angle_rad, n)
     pitch = rng.uniform(-opt.max_angle_rad, opt.max_angle_rad, n)
+    rates = rng.uniform(-opt.max_rate_rad_s, opt.max_rate_rad_s, (n, 3))
+    vel = rng.uniform(-opt.max_speed_m_s, opt.max_speed_m_s, (n, 3))
     eq = analysis.equilibrium(vehicle, opt.prop, opt.stuck_angle_rad, opt.omega0_rad_s)
     states = np.empty((n, pl.NX))
     for i in range(n):
         states[i] = pl.initial_state(vehicle, euler_rad=(roll[i], pitch[i], 0.0),
+                                     rates_rad_s=rates[i], vel_m_s=vel[i],
                                      pitch_rad=eq.alpha_star_rad,
                                      omega0_rad_s=opt.omega0_rad_s)
     return states, roll, pitch
+
+
+def draw_world(vehicle: VehicleParams, opt: MonteCarloOptions, rng: np.random.Generator):
+    """(plant per trial, mean wind per trial (N, 3), draws for the summary)."""
+    n = opt.trials
+    draws: dict = {}
+    wind = np.zeros((n, 3))
+    if opt.max_wind_m_s > 0.0:
+        speed = rng.uniform(0.0, opt.max_wind_m_s, n)
+        heading = rng.uniform(0.0, 2.0 * math.pi, n)
+        wind[:, 0] = speed * np.cos(heading)
+        wind[:, 1] = speed * np.sin(heading)
+        draws["wind_speed_m_s"] = speed
+    servo = None
+    if opt.servo_hz_range is not None:
+        servo = rng.uniform(*opt.servo_hz_range, n)
+        draws["servo_cutoff_hz"] = servo
+    plants = []
+    keys = ("mass", "inertia_x", "inertia_y", "inertia_z", "k1", "k2", "k3", "k4")
+    factors = (rng.uniform(1.0 - opt.mismatch, 1.0 + opt.mismatch, (n, len(keys)))
+               if opt.mismatch > 0.0 else np.ones((n, len(keys))))
+    if opt.mismatch > 0.0:
+        draws["mismatch"] = {k: factors[:, j] for j, k in enumerate(keys)}
+    for i in range(n):
+        m = ModelMismatch(**dict(zip(keys, factors[i], strict=True)),
+                          servo_cutoff=1.0 if servo is None or vehicle.servo_cutoff_hz == 0
+                          else servo[i] / vehicle.servo_cutoff_hz)
+        plants.append(m.apply(vehicle))
+    return plants, wind, draws
+
+
+def trim_tilt_rad(states: np.ndarray, plants: list[VehicleParams],
+                  wind_enu_m_s: np.ndarray) -> np.ndarray:
+    """Angle (N,) between body z and the trim thrust direction for each trial's mean wind.
+
+    Hovering in a steady wind w the thrust balances gravity and the drag k_β w|w| (eq. (1) at
+    v = 0): it leans along m g ẑ − k_β w|w|. The tilt from that is what the criterion bounds.
+    """
+    q = states[:, pl.QUAT]
+    bz = np.stack([2 * (q[:, 1] * q[:, 3] + q[:, 0] * q[:, 2]),
+                   2 * (q[:, 2] * q[:, 3] - q[:, 0] * q[:, 1]),
+                   1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2)], axis=1)
+    kb = np.array([v.drag_linear_n_s2_m2 for v in plants])[:, None]
+    mg = np.array([v.weight_n for v in plants])
+    trim = -kb * wind_enu_m_s * np.abs(wind_enu_m_s)
+    trim[:, 2] += mg
+    trim /= np.linalg.norm(trim, axis=1, keepdims=True)
+    return np.arccos(np.clip(np.sum(bz * trim, axis=1), -1.0, 1.0))
 
 
 def draw_faults(vehicle: VehicleParams, opt: MonteCarloOptions,
@@ -212,11 +329,12 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
         from cvpp_sitl.control.synthesis import default_gains  # offline, before the loop
 
         gains = default_gains(vehicle)
-    res = _run(options or MonteCarloOptions(), vehicle, noise or NoiseParams(), control_hz,
-               gains, controller_config, progress, knowledge)
+    noise = noise if noise is not None else NoiseParams(snr_db=20.0)  # the paper's, by default
+    res = _run(options or MonteCarloOptions(), vehicle, noise, control_hz, gains,
+               controller_config, progress, knowledge)
     if compare:
-        res.compared = _run(options or MonteCarloOptions(), vehicle, noise or NoiseParams(),
-                            control_hz, gains, controller_config, progress,
+        res.compared = _run(options or MonteCarloOptions(), vehicle, noise, control_hz, gains,
+                            controller_config, progress,
                             "oracle" if knowledge == "detect" else "detect")
     return res
 
@@ -230,11 +348,19 @@ def _run(opt, vehicle, noise, control_hz, gains, controller_config, progress, kn
     sim = SimParams(control_hz=control_hz, ground_enabled=False, noise=noise)
     rng = np.random.default_rng(opt.seed)
     states, roll0, pitch0 = initial_states(vehicle, opt, rng)
-    faults = draw_faults(vehicle, opt, np.random.default_rng([opt.seed, 7]))
+    plants, mean_wind, draws = draw_world(vehicle, opt, rng)
     n = opt.trials
+    # each trial's fault and onset (a generator of their own: the other draws stay as they were)
+    faults = draw_faults(vehicle, opt, np.random.default_rng([opt.seed, 7]))
     onset_us = np.array([round(t * 1e6) for _, t in faults])
     pending = onset_us > 0  # not injected yet
-    plant = pl.BatchPlant(states, vehicle, sim)
+    plant = pl.BatchPlant(states, vehicle, sim, vehicles=plants)  # the onboard side: nominal
+    wind = None
+    if opt.max_wind_m_s > 0.0 or opt.turbulence_w20_m_s > 0.0 or opt.gust_m_s != 0.0:
+        wind = WindField(WindParams(turbulence_w20_m_s=opt.turbulence_w20_m_s,
+                                    discrete_gust_m_s=opt.gust_m_s, discrete_gust_s=opt.gust_s,
+                                    discrete_gust_start_s=opt.gust_start_s), sim.dt_s, n=n)
+        wind.mean_m_s = mean_wind
     ctl = BatchController(vehicle, gains, controller_config, n=n, omega0=opt.omega0_rad_s,
                           control_hz=control_hz)
     sensors = StateSensors(noise, n=n, rng=rng)
@@ -245,7 +371,9 @@ def _run(opt, vehicle, noise, control_hz, gains, controller_config, progress, kn
             if knowledge == "oracle":
                 ctl.set_fault(plant.faults[i], index=i)
                 est.set_fault(plant.faults[i], index=i)
-    est.reset(plant.states)
+    # The estimator starts from its first measurement (not the true state), its servo model at
+    # the trim the servos were last commanded to.
+    est.command(states[:, pl.PITCH])
     fdi = None
     if knowledge == "detect":
         act_sensors = ActuatorSensors(vehicle, ActuatorSensorParams(), noise.enabled, n=n,
@@ -253,16 +381,16 @@ def _run(opt, vehicle, noise, control_hz, gains, controller_config, progress, kn
         # free air at z = 0 (no ground): the detector works at any altitude, from the start
         fdi = FaultDetector(vehicle, FdiNoise.of(noise), n=n, control_hz=control_hz,
                             config=FdiConfig(airborne_altitude_m=-1e9))
-        fdi.seed_servo_model(plant.states[:, pl.PITCH])
+        fdi.seed_servo_model(states[:, pl.PITCH])  # what the servos were last commanded to
         detected = np.full(n, -1, dtype=np.int64)
         isolated = np.full(n, -1, dtype=np.int64)
         false_alarms = np.zeros(n, dtype=np.int64)
         was = np.zeros(n, dtype=np.int64)
+    pitch = np.zeros((n, 4))
     target = np.zeros((n, 3))
     zero = np.zeros((n, 3))
     yaw = np.full(n, math.nan)
     armed = np.ones(n, dtype=np.bool_)
-    pitch = np.zeros((n, 4))
     div = sim.control_divider
     ticks = round(opt.criterion.settle_s * control_hz)
     t0 = time.perf_counter()
@@ -301,14 +429,15 @@ def _run(opt, vehicle, noise, control_hz, gains, controller_config, progress, kn
         plant.inputs[:, pl.U_PITCH_CMD] = pitch
         plant.inputs[:, pl.U_OMEGA0_CMD] = out[:, O_W0]
         for _ in range(div):
+            if wind is not None:
+                plant.inputs[:, pl.U_WIND] = wind.step(rng, plant.states[:, pl.POS],
+                                                       plant.states[:, pl.VEL], plant.now_us)
             plant.step()
         if progress is not None and (k % 25 == 0 or k == ticks - 1):
             progress(k + 1, ticks)
     wall = time.perf_counter() - t0
     s = plant.states
-    q = s[:, pl.QUAT]
-    cos_tilt = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)
-    tilt = np.arccos(np.clip(cos_tilt, -1.0, 1.0))
+    tilt = trim_tilt_rad(s, plants, mean_wind)  # from the trim attitude for the mean wind
     rate = np.max(np.abs(s[:, 10:12]), axis=1)
     dist = np.linalg.norm(s[:, pl.POS], axis=1)
     c = opt.criterion
@@ -325,8 +454,8 @@ def _run(opt, vehicle, noise, control_hz, gains, controller_config, progress, kn
         final_tilt_rad=tilt, final_rate_rad_s=rate, final_distance_m=dist, wall_time_s=wall,
         sim_time_s=plant.now_us * 1e-6, setup_wall_time_s=setup, options=opt,
         noise_snr_db=noise.snr_db if noise.enabled else None, r_star_rad_s=r_star,
-        noise_sigma=noise.sigma() if noise.enabled else None, knowledge=knowledge,
-        faults=faults, detector=detector,
+        noise_sigma=noise.sigma() if noise.enabled else None, draws=draws or None,
+        knowledge=knowledge, faults=faults, detector=detector,
     )
 
 

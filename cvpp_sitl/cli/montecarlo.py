@@ -1,10 +1,11 @@
 """``cvpp-sitl montecarlo``: the paper's experiment 2 in one batch, or random faults on a mission.
 
 Experiment 2 (default): 100 trials, roll and pitch uniform in ±1.57 rad, propeller 1 stuck at
-0.05 rad, ω0 = 996.9 rad/s, free air, 10 Hz servo lag, no noise. The success criterion is numeric
-(paper-notes item 6), printed with every result and set by the ``--*-bound`` options. With
-``--fault-knowledge detect`` (the default) the onboard detector has to find the fault, and the
-same trials also run with ``oracle`` (the paper's assumption), side by side.
+0.05 rad, ω0 = 996.9 rad/s, free air, 10 Hz servo lag, the paper's 20 dB noise (``--snr-db inf``:
+none). The success criterion is numeric (paper-notes item 6), printed with every result and set
+by the ``--*-bound`` options. With ``--fault-knowledge detect`` (the default) the onboard
+detector has to find the fault, and the same trials also run with ``oracle`` (the paper's
+assumption), side by side.
 
 ``--mission FILE``: each trial flies the mission and one random fault strikes at a random point
 of its legs (``apps/fault_campaign.py``), with ``detect`` and ``oracle`` on the same trials,
@@ -18,6 +19,7 @@ import json
 
 from . import UsageError, add_fault_options, finite_float, prop_arg
 from .fly import add_common_vehicle_options, build_vehicle_and_noise
+from .world import gust_arg, turbulence_arg
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -35,6 +37,23 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="central motor speed [rad/s] (default 996.9; 707.7 with --mission)")
     p.add_argument("--max-angle", type=finite_float, default=1.57, metavar="RAD",
                    help="initial roll and pitch are uniform in ±this (default 1.57)")
+    p.add_argument("--max-rate", type=finite_float, default=0.5, metavar="RAD_S",
+                   help="initial p, q, r uniform in ±this (default 0.5; the paper: 0)")
+    p.add_argument("--max-speed", type=finite_float, default=1.0, metavar="M_S",
+                   help="initial velocity uniform in ±this per axis (default 1; the paper: 0)")
+    p.add_argument("--max-wind", type=finite_float, default=0.0, metavar="M_S",
+                   help="mean wind per trial, speed uniform in [0, this], direction uniform "
+                        "(default 0)")
+    p.add_argument("--turbulence", type=turbulence_arg, default=0.0, metavar="LEVEL|W20",
+                   help="Dryden turbulence on every trial: light, moderate, severe or W20 [m/s]")
+    p.add_argument("--gust", type=gust_arg, metavar="PEAK[,DUR_S[,START_S]]",
+                   help="a 1-cosine gust along each trial's mean wind (east without one): peak "
+                        "[m/s], duration (1 s), start (1 s)")
+    p.add_argument("--servo-hz-range", type=_range_arg, metavar="LO,HI",
+                   help="servo cut-off per trial, uniform in [LO, HI] Hz (the plant only)")
+    p.add_argument("--mismatch", type=finite_float, default=0.0, metavar="FRAC",
+                   help="plant mass, inertia, k1..k4 each uniform in (1 ± FRAC) x nominal; the "
+                        "onboard side keeps the nominal values (default 0)")
     p.add_argument("--settle-s", type=finite_float, default=5.0, metavar="S",
                    help="criterion: evaluated at this time (default 5)")
     p.add_argument("--tilt-bound", type=finite_float, default=0.05, metavar="RAD",
@@ -43,7 +62,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="criterion: |p| and |q| below this (default 0.1)")
     p.add_argument("--position-bound", type=finite_float, default=0.5, metavar="M",
                    help="criterion: distance to the target below this (default 0.5)")
-    add_common_vehicle_options(p)
+    add_common_vehicle_options(p, sensors="state", snr_db=20.0, wind=False)
     p.add_argument("--plot", metavar="PNG", help="draw Fig. 7")
     p.add_argument("--log", metavar="PATH",
                    help="write an MCAP log: the options and criterion as metadata, one "
@@ -90,10 +109,18 @@ def run(args: argparse.Namespace) -> int:
     opt = mc.MonteCarloOptions(trials=args.trials, seed=args.seed, prop=args.stuck_prop,
                                stuck_angle_rad=args.stuck_angle,
                                omega0_rad_s=996.9 if args.omega0 is None else args.omega0,
-                               max_angle_rad=args.max_angle, criterion=criterion,
+                               max_angle_rad=args.max_angle, max_rate_rad_s=args.max_rate,
+                               max_speed_m_s=args.max_speed, max_wind_m_s=args.max_wind,
+                               turbulence_w20_m_s=args.turbulence,
+                               servo_hz_range=args.servo_hz_range, mismatch=args.mismatch,
+                               **_gust(args.gust), criterion=criterion,
                                fault_kind=kind, onset_s=args.onset_s,
                                random_faults=args.random_faults, max_onset_s=args.max_onset_s)
     vehicle, noise = build_vehicle_and_noise(args)
+    if args.sensors_resolved != "state":
+        raise UsageError("montecarlo starts every trial in free air, tumbling: the avionics "
+                         "suite needs a ground alignment; it runs the paper's full-state sensors "
+                         "(--sensors state, 20 dB by default)")
     FaultSpec(opt.prop, opt.stuck_angle_rad).check_angle(vehicle)
     progress, close = mc.tqdm_progress()
     try:
@@ -115,20 +142,47 @@ def run(args: argparse.Namespace) -> int:
           f"{s['stuck_angle_rad']:g} rad, omega0 {s['omega0_rad_s']:g} rad/s, initial roll and "
           f"pitch uniform in +-{s['max_angle_rad']:g} rad, free air, {noise_text}")
     print(f"criterion: {s['criterion']['text']}")
-    print(f"success {s['successes']}/{s['trials']} = {100 * s['success_rate']:.1f} %   "
-          f"(paper: 95 %) with fault knowledge {s['fault_knowledge']}")
+    lo, hi = s["success_rate_ci95_wilson"]
+    print(f"success {s['successes']}/{s['trials']} = {100 * s['success_rate']:.1f} % "
+          f"(95 % confidence interval {100 * lo:.1f}..{100 * hi:.1f} %, Wilson)   (paper: 95 %) "
+          f"with fault knowledge {s['fault_knowledge']}")
     if "oracle" in s and s["fault_knowledge"] == "detect":
         d = s["detector"]
         print(f"  same trials with oracle: {s['oracle']['successes']}/{s['trials']}; detector: "
               f"delay p50 {d['detection_delay_p50_s']} s, p99 {d['detection_delay_p99_s']} s, "
               f"isolation right {100 * d['isolation_accuracy']:.1f} %, false alarms "
               f"{d['false_alarms']}")
+    print(f"harder than the paper: initial rates ±{s['max_rate_rad_s']:g} rad/s, velocity "
+          f"±{s['max_speed_m_s']:g} m/s, estimator from its first measurement"
+          + (f", wind up to {s['max_wind_m_s']:g} m/s" if s["max_wind_m_s"] else "")
+          + (f", turbulence W20 {s['turbulence_w20_m_s']:g} m/s" if s["turbulence_w20_m_s"]
+             else "")
+          + (f", servo {s['servo_hz_range'][0]:g}..{s['servo_hz_range'][1]:g} Hz"
+             if s["servo_hz_range"] else "")
+          + (f", plant mismatch ±{100 * s['mismatch']:g} %" if s["mismatch"] else "")
+          + (f", a {s['gust']['peak_m_s']:g} m/s gust" if s["gust"] else ""))
     for fail in s["failures"][:10]:
         print(f"  not recovered: roll0 {fail['roll0_rad']:+.3f} pitch0 {fail['pitch0_rad']:+.3f}"
               f" -> tilt {fail['tilt_rad']:.3f} rad, {fail['distance_m']:.3f} m")
     print(f"wall time {s['wall_time_s']:.2f} s for all trials in one batch "
           f"(+{s['setup_wall_time_s']:.2f} s setup: gains, kernels)")
     return 0
+
+
+def _gust(values) -> dict:
+    if not values:
+        return {}
+    if len(values) > 3:
+        raise UsageError("montecarlo --gust takes PEAK[,DURATION_S[,START_S]]")
+    return dict(zip(("gust_m_s", "gust_s", "gust_start_s"), values, strict=False))
+
+
+def _range_arg(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO,HI, got {text!r}") from None
+    return lo, hi
 
 
 def _write_log(path: str, result, summary: dict) -> None:
@@ -169,7 +223,8 @@ def run_campaign(args: argparse.Namespace) -> int:
     knowledge = ("detect", "oracle") if args.fault_knowledge == "detect" else ("oracle",)
     opt = fc.CampaignOptions(trials=args.trials, seed=args.seed, kinds=kinds,
                              omega0_rad_s=707.7 if args.omega0 is None else args.omega0,
-                             snr_db=noise.snr_db, servo_feedback=args.servo_feedback,
+                             snr_db=noise.snr_db, sensors=args.sensors_resolved,
+                             servo_feedback=args.servo_feedback,
                              knowledge=knowledge, jobs=args.jobs, mission=args.mission)
     progress, close = tqdm_progress("flights")
     try:
@@ -183,7 +238,8 @@ def run_campaign(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(s, indent=2))
         return 0
-    noise_text = ("no noise" if not math.isfinite(opt.snr_db) else f"{opt.snr_db:g} dB noise")
+    noise_text = ("the flight controller's sensors and EKF" if opt.sensors == "avionics" else
+                  "no noise" if not math.isfinite(opt.snr_db) else f"{opt.snr_db:g} dB noise")
     print(f"{s['trials']} random faults on {s['mission']} ({', '.join(kinds)}; onset uniform "
           f"over {s['legs_s']:g} s of legs), omega0 {opt.omega0_rad_s:g} rad/s, {noise_text}"
           + (", servo feedback" if opt.servo_feedback else ""))
@@ -210,7 +266,7 @@ def run_soak(args: argparse.Namespace) -> int:
 
     vehicle, noise = build_vehicle_and_noise(args)
     opt = fdi_soak.SoakOptions(hours=args.healthy_hours, seed=args.seed, jobs=args.jobs,
-                               snr_db=noise.snr_db,
+                               snr_db=noise.snr_db, sensors=args.sensors_resolved,
                                omega0_rad_s=707.7 if args.omega0 is None else args.omega0)
     progress, close = tqdm_progress("segments")
     try:
@@ -220,7 +276,8 @@ def run_soak(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(s, indent=2))
         return 0
-    noise_text = "no noise" if not math.isfinite(opt.snr_db) else f"{opt.snr_db:g} dB noise"
+    noise_text = ("the flight controller's sensors and EKF" if opt.sensors == "avionics" else
+                  "no noise" if not math.isfinite(opt.snr_db) else f"{opt.snr_db:g} dB noise")
     print(f"{s['flying_hours']:.2f} h of healthy flight ({s['segments']} segments, {noise_text}, "
           f"wind {opt.wind_m_s:g} m/s, gusts {opt.gust_std_m_s:g} m/s, {s['kicks']} kicks): "
           f"{s['false_alarms']} false alarms, {s['false_isolations']} false isolations, "

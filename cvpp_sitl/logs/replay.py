@@ -544,7 +544,7 @@ def run_config_from_metadata(meta: dict[str, str]):
     caller sets the recorded initial values). ValueError naming the key if one is unreadable.
     """
     from cvpp_sitl.model.frames import Home
-    from cvpp_sitl.model.params import FaultSpec
+    from cvpp_sitl.model.params import FaultSpec, ModelMismatch
     from cvpp_sitl.sim.runtime import DEFAULT_LINKS, RunConfig
 
     def get(key: str, conv, default=None):
@@ -565,6 +565,10 @@ def run_config_from_metadata(meta: dict[str, str]):
     def omega0(text: str) -> float | str:
         return "auto" if text == "auto" else float(text)
 
+    def mismatch(text: str) -> ModelMismatch:
+        return ModelMismatch(**{k: float(v) for k, v in
+                                (item.split("=") for item in text.split(","))})
+
     prop = get("stuck_prop", int)
     fault = None if prop is None else FaultSpec(prop, get("stuck_angle_rad", float),
                                                  meta.get("fault_kind") or None)  # issue 9
@@ -584,6 +588,7 @@ def run_config_from_metadata(meta: dict[str, str]):
         mission=meta.get("mission") or None,
         auto_start_s=get("auto_start_s", float),
         fault_knowledge=meta.get("fault_knowledge") or None,  # issue 9
+        mismatch=get("mismatch", mismatch, ModelMismatch()),
     )
 
 

@@ -51,8 +51,18 @@ class VehicleParams:
     # Beyond Table 1:
     servo_cutoff_hz: float = 10.0  # first-order pitch-servo lag of the paper's §5; 0 = ideal servo
     ground_friction: float = 0.6  # Coulomb friction coefficient of the landing gear on the ground
-    crash_speed_m_s: float = 3.0  # touching down faster than this is a crash (landing: 0.5)
-    crash_tilt_rad: float = 1.0  # touching down tilted more than this (57°) is a crash
+    # Crashes (ArduCopter-like limits, docs/design.md "Ground contact and crashes"): touching
+    # down faster than this vertically (2x ArduCopter's WPNAV_SPEED_DN of 1.5 m/s; LAND_SPEED is
+    # 0.5 m/s) ...
+    crash_speed_m_s: float = 3.0
+    # ... or horizontally (a skid faster than this catches a foot and flips the vehicle) ...
+    crash_horizontal_speed_m_s: float = 2.0
+    # ... or tilted more than this (30°: ArduCopter's default ANGLE_MAX, and the attitude error
+    # its crash check disarms on) is a crash.
+    crash_tilt_rad: float = 0.5236
+    # The yaw row of eq. (2) (paper-notes item 2): False (default) Iz·ṙ = u4 + ..., u4 the torque
+    # [N·m] of eq. (3); True the paper's printed l·u4 (an extra metre), for reproducing it.
+    yaw_moment_paper_form: bool = False
 
     def __post_init__(self) -> None:
         _check_finite(self)
@@ -60,7 +70,7 @@ class VehicleParams:
             self, "mass_kg", "gravity_m_s2", "inertia_x_kg_m2", "inertia_y_kg_m2",
             "inertia_z_kg_m2", "arm_length_m", "k1_force", "pitch_limit_rad",
             "pitch_rate_limit_rad_s", "omega_max_rad_s", "omega_rate_limit_rad_s2",
-            "crash_speed_m_s", "crash_tilt_rad",
+            "crash_speed_m_s", "crash_horizontal_speed_m_s", "crash_tilt_rad",
         )
         for name in ("k2_torque", "k3_torque", "k4_torque", "drag_linear_n_s2_m2",
                      "drag_rotational_n_m_s2", "servo_cutoff_hz", "ground_friction"):
@@ -68,6 +78,14 @@ class VehicleParams:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.pitch_limit_rad >= math.pi / 2:
             raise ValueError(f"pitch_limit_rad must be < pi/2, got {self.pitch_limit_rad!r}")
+        if not isinstance(self.yaw_moment_paper_form, bool):
+            raise ValueError(f"yaw_moment_paper_form must be true or false, got "
+                             f"{self.yaw_moment_paper_form!r}")
+
+    @property
+    def yaw_moment_factor(self) -> float:
+        """What multiplies u4 [N·m] in the yaw balance: 1, or l [m] in the paper's printed form."""
+        return self.arm_length_m if self.yaw_moment_paper_form else 1.0
 
     @property
     def weight_n(self) -> float:
@@ -239,6 +257,11 @@ class NoiseParams:
         }
 
 
+#: MIL-F-8785C low-altitude turbulence intensities: the wind speed at 20 ft, W20 [m/s]
+#: (light 15 kt, moderate 30 kt, severe 45 kt).
+TURBULENCE_W20_M_S = {"light": 7.717, "moderate": 15.433, "severe": 23.150}
+
+
 @dataclass(frozen=True)
 class ActuatorSensorParams:
     """What the flight controller measures of its actuators (``model/sensors.py``).
@@ -265,25 +288,43 @@ class ActuatorSensorParams:
 
 @dataclass(frozen=True)
 class WindParams:
-    """Mean wind plus gusts (a first-order Gauss-Markov process per world axis), z-up world."""
+    """The wind at the vehicle, z-up world (``model/disturbance.py`` says how each part is made).
+
+    Mean wind; Dryden turbulence (MIL-F-8785C low-altitude form: intensity from W20, the wind
+    speed at 20 ft, and the vehicle's altitude); discrete 1-cosine gusts along the mean wind;
+    and the older Gauss-Markov gusts per world axis.
+    """
 
     mean_east_m_s: float = 0.0  # world x
     mean_north_m_s: float = 0.0  # world y
     mean_up_m_s: float = 0.0  # world z
-    gust_std_m_s: float = 0.0
-    gust_time_constant_s: float = 2.0
+    gust_std_m_s: float = 0.0  # Gauss-Markov gusts per axis: σ ...
+    gust_time_constant_s: float = 2.0  # ... and correlation time
+    turbulence_w20_m_s: float = 0.0  # Dryden intensity (TURBULENCE_W20_M_S); 0 = none
+    discrete_gust_m_s: float = 0.0  # 1-cosine gust peak speed along the mean wind; 0 = none
+    discrete_gust_s: float = 2.0  # its duration (0 → peak → 0)
+    discrete_gust_start_s: float = 10.0  # the first one starts at this simulated time
+    discrete_gust_period_s: float = 0.0  # and repeats every this long (0 = once)
 
     def __post_init__(self) -> None:
         _check_finite(self)
-        if self.gust_std_m_s < 0.0:
-            raise ValueError(f"gust_std_m_s must be >= 0, got {self.gust_std_m_s!r}")
-        _check_positive(self, "gust_time_constant_s")
+        for name in ("gust_std_m_s", "turbulence_w20_m_s", "discrete_gust_start_s",
+                     "discrete_gust_period_s"):
+            if getattr(self, name) < 0.0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        _check_positive(self, "gust_time_constant_s", "discrete_gust_s")
+        if 0.0 < self.discrete_gust_period_s < self.discrete_gust_s:
+            raise ValueError("discrete_gust_period_s must be 0 (once) or at least "
+                             "discrete_gust_s")
+
+    @property
+    def mean_enu_m_s(self) -> tuple[float, float, float]:
+        return (self.mean_east_m_s, self.mean_north_m_s, self.mean_up_m_s)
 
     @property
     def enabled(self) -> bool:
-        return self.gust_std_m_s > 0.0 or any(
-            v != 0.0 for v in (self.mean_east_m_s, self.mean_north_m_s, self.mean_up_m_s)
-        )
+        return (self.gust_std_m_s > 0.0 or self.turbulence_w20_m_s > 0.0
+                or self.discrete_gust_m_s != 0.0 or any(v != 0.0 for v in self.mean_enu_m_s))
 
 
 @dataclass(frozen=True)
@@ -323,6 +364,45 @@ class SimParams:
         return self.physics_hz // self.control_hz
 
 
+@dataclass(frozen=True)
+class ModelMismatch:
+    """The plant's parameters as factors of the nominal ones the onboard side keeps (1 = same).
+
+    Only the simulated vehicle changes: the estimator, the controller and its synthesis keep the
+    nominal :class:`VehicleParams` (a real vehicle differs from its model).
+    """
+
+    mass: float = 1.0
+    inertia_x: float = 1.0
+    inertia_y: float = 1.0
+    inertia_z: float = 1.0
+    k1: float = 1.0
+    k2: float = 1.0
+    k3: float = 1.0
+    k4: float = 1.0
+    servo_cutoff: float = 1.0
+
+    _FIELDS = {"mass": "mass_kg", "inertia_x": "inertia_x_kg_m2", "inertia_y": "inertia_y_kg_m2",
+               "inertia_z": "inertia_z_kg_m2", "k1": "k1_force", "k2": "k2_torque",
+               "k3": "k3_torque", "k4": "k4_torque", "servo_cutoff": "servo_cutoff_hz"}
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
+                raise ValueError(f"mismatch factor {f.name} must be a finite number > 0, "
+                                 f"got {v!r}")
+
+    @property
+    def is_nominal(self) -> bool:
+        return all(getattr(self, f.name) == 1.0 for f in fields(self))
+
+    def apply(self, vehicle: VehicleParams) -> VehicleParams:
+        """The perturbed plant."""
+        return replace(vehicle, **{field_name: getattr(vehicle, field_name) * getattr(self, name)
+                                   for name, field_name in self._FIELDS.items()})
+
+
 def replace(obj, **changes):
     """dataclasses.replace, re-validated (frozen dataclasses validate in __post_init__)."""
     return dataclasses.replace(obj, **changes)
@@ -342,4 +422,8 @@ def load_toml(path: str | Path) -> VehicleParams:
     unknown = set(table) - names
     if unknown:
         raise ValueError(f"{path}: unknown vehicle key(s) {sorted(unknown)}")
-    return VehicleParams(**{k: float(v) for k, v in table.items()})
+    bools = {f.name for f in fields(VehicleParams) if f.type in ("bool", bool)}
+    for k in bools & set(table):
+        if not isinstance(table[k], bool):
+            raise ValueError(f"{path}: vehicle key {k} must be true or false")
+    return VehicleParams(**{k: (v if k in bools else float(v)) for k, v in table.items()})
