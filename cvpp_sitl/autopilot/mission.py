@@ -36,6 +36,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from cvpp_sitl.model.frames import Home, geodetic_to_enu
 
 from .rtl import ReturnPlan
+from .yaw import condition_yaw_args
 
 __all__ = [
     "MissionItem",
@@ -55,6 +56,7 @@ __all__ = [
     "Phase",
     "EventKind",
     "MissionEvent",
+    "DoRequest",
     "MissionExecutor",
     "planned_path_enu_m",
     "path_distance_m",
@@ -75,8 +77,22 @@ _POSITION_COMMANDS = frozenset(
     }
 )
 _NAV_COMMANDS = _POSITION_COMMANDS | {mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH}
+# DO items the executor hands to the commander (heading and home: issue 12); the ROI and home
+# ones carry a location in x, y, z (lat = lon = 0: none / the current position).
+_HANDED_OVER = frozenset(
+    {
+        mavlink.MAV_CMD_CONDITION_YAW,
+        mavlink.MAV_CMD_DO_SET_ROI,
+        mavlink.MAV_CMD_DO_SET_ROI_LOCATION,
+        mavlink.MAV_CMD_DO_SET_ROI_NONE,
+        mavlink.MAV_CMD_DO_SET_HOME,
+    }
+)
+_LOCATION_DO_COMMANDS = frozenset(
+    {mavlink.MAV_CMD_DO_SET_ROI, mavlink.MAV_CMD_DO_SET_ROI_LOCATION, mavlink.MAV_CMD_DO_SET_HOME}
+)
 POSITION_COMMANDS = _POSITION_COMMANDS  # x, y, z are a position (finite); others may be NaN
-SUPPORTED_COMMANDS = _NAV_COMMANDS | {mavlink.MAV_CMD_DO_CHANGE_SPEED}
+SUPPORTED_COMMANDS = _NAV_COMMANDS | {mavlink.MAV_CMD_DO_CHANGE_SPEED} | _HANDED_OVER
 
 _GLOBAL_FRAMES = frozenset(
     {
@@ -140,7 +156,10 @@ class MissionItem:
     param1 hold [s], param2 acceptance radius [m], 0 = default), NAV_LOITER_UNLIM (17),
     NAV_LOITER_TIME (19: param1 [s]), NAV_RETURN_TO_LAUNCH (20), NAV_LAND (21: lat = lon = 0 lands
     where the vehicle is), NAV_TAKEOFF (22: z = altitude), DO_CHANGE_SPEED (178: param1 speed
-    type, param2 speed [m/s], -1 no change, -2 default). Unsupported commands (DO_JUMP included)
+    type, param2 speed [m/s], -1 no change, -2 default), and the heading and home items the
+    commander applies: CONDITION_YAW (115: param1..4 as the command), DO_SET_ROI (201) and
+    DO_SET_ROI_LOCATION (195: x, y, z the point; lat = lon = 0 stops), DO_SET_ROI_NONE (197),
+    DO_SET_HOME (179: param1 1 = here, else x, y, z). Unsupported commands (DO_JUMP included)
     raise ``ValueError`` naming the command.
     """
 
@@ -205,11 +224,24 @@ class MissionItem:
             raise ValueError(f"acceptance radius param2 must be >= 0 m, got {self.param2!r}")
         if cmd == mavlink.MAV_CMD_DO_CHANGE_SPEED:
             _check_speed_change(_param_or(self.param1, _SPEED_TYPE_GROUNDSPEED), self.param2)
+        if cmd == mavlink.MAV_CMD_CONDITION_YAW:
+            condition_yaw_args(self.param1, self.param2, self.param3, self.param4)
+        if cmd in _LOCATION_DO_COMMANDS and self.has_location:
+            if self.frame not in _GLOBAL_FRAMES:
+                raise ValueError(f"{self.command_name} with a location needs a global frame, "
+                                 f"got {self.frame} ({_enum_name('MAV_FRAME', self.frame)})")
+            if not (-90.0 <= self.x <= 90.0 and -180.0 <= self.y <= 180.0):
+                raise ValueError(f"latitude/longitude {self.x!r}, {self.y!r} out of range")
 
     @property
     def numbers(self) -> tuple[float, ...]:
         """(param1, param2, param3, param4, x, y, z): the seven numbers of the item."""
         return tuple(getattr(self, name) for name in _NUMBER_FIELDS)
+
+    @property
+    def has_location(self) -> bool:
+        """A DO item's x, y give a location (lat = lon = 0 means none, as in ArduPilot)."""
+        return not (self.x == 0.0 and self.y == 0.0)
 
     @property
     def is_nav(self) -> bool:
@@ -547,15 +579,23 @@ class Phase(StrEnum):
     LAND = "land"
     RTL = "rtl"
     IDLE = "idle"
+    PILOT = "pilot"  # a stick mode: the pilot flies it
+    CIRCLE = "circle"
 
 
 @dataclass(frozen=True)
 class Setpoint:
-    """Reference for the position controller, local ENU around home.
+    """Reference for the controller, local ENU around the frame's origin (home at boot).
 
-    ``yaw_rad`` is None: the mission leaves the heading to the controller (ArduCopter ignores the
-    yaw params of these items too, and a vehicle with a stuck propeller cannot hold a heading).
-    ``landed_request_disarm`` is True once a LAND or RTL has ended on the ground.
+    ``yaw_rad`` None holds the heading (the executor leaves it to the commander's auto-yaw; a
+    vehicle with a stuck propeller cannot hold one anyway). ``landed_request_disarm`` is True
+    once a LAND or RTL has ended on the ground.
+
+    The stick modes fly an axis by something other than position: ``lean_enu_rad`` (2,) [rad]
+    replaces the horizontal position by the lean of the thrust axis toward East and North,
+    ``thrust_to_weight`` replaces the altitude by the collective as a multiple of the weight
+    (controller REF_LEAN / REF_THRUST). ``motors_stopped``: armed, but the motor must not turn
+    (THROW before the throw).
     """
 
     pos_enu_m: np.ndarray  # (3,) [m]
@@ -564,6 +604,18 @@ class Setpoint:
     phase: Phase
     seq: int | None  # the item being flown, None when the mission is complete
     landed_request_disarm: bool = False
+    lean_enu_rad: np.ndarray | None = None
+    thrust_to_weight: float | None = None
+    motors_stopped: bool = False
+
+
+@dataclass(frozen=True)
+class DoRequest:
+    """A DO item for the commander (CONDITION_YAW, DO_SET_ROI*, DO_SET_HOME) and its location
+    in ENU [m] (None: no location given)."""
+
+    item: MissionItem
+    pos_enu_m: np.ndarray | None
 
 
 class EventKind(StrEnum):
@@ -812,6 +864,7 @@ class MissionExecutor:
         config: ExecutorConfig | None = None,
         *,
         start_seq: int | None = None,
+        home_enu_m=None,
         return_planner: Callable[[np.ndarray, float], ReturnPlan] | None = None,
     ) -> None:
         self.items: tuple[MissionItem, ...] = tuple(items)
@@ -826,10 +879,14 @@ class MissionExecutor:
                     f"mission items must have consecutive seq, got {a.seq} then {b.seq}"
                 )
         self.home = home
+        #: Home in the frame around ``home`` (DO_SET_HOME moves it away from the origin): the
+        #: reference of relative altitudes and of the default RTL.
+        self.home_enu_m = np.zeros(3) if home_enu_m is None else _vec3("home_enu_m", home_enu_m)
         self.config = config or ExecutorConfig()
         # (reference position, RTL_ALT [m]) -> where an RTL goes; default home (rally points
         # and ArduCopter's return altitude: autopilot/rtl.py through the commander)
-        self._return_planner = return_planner or ReturnPlan.home
+        self._return_planner = return_planner or (
+            lambda pos, rtl_alt: ReturnPlan.home(pos, rtl_alt, self.home_enu_m))
         self._speeds = {
             "cruise": self.config.cruise_speed_m_s,
             "climb": self.config.climb_speed_m_s,
@@ -846,6 +903,7 @@ class MissionExecutor:
         self._landed = False
         self._last_now_us: int | None = None
         self._events: list[MissionEvent] = []
+        self._handed: list[DoRequest] = []
         if start_seq is not None:
             self._index = self._index_of(start_seq)
 
@@ -861,6 +919,20 @@ class MissionExecutor:
         return self._complete
 
     @property
+    def target_enu_m(self) -> np.ndarray | None:
+        """Where the leg being flown ends (None while holding, descending or done): what
+        auto-yaw's "face the next waypoint" faces."""
+        if self._complete or self._stages is None or self._stage_index >= len(self._stages):
+            return None
+        stage = self._stages[self._stage_index]
+        return stage.target_enu_m.copy() if isinstance(stage, _Move) else None
+
+    @property
+    def current_command(self) -> int | None:
+        """MAV_CMD of the item being flown (None when complete)."""
+        return None if self._complete else self.items[self._index].command
+
+    @property
     def cruise_speed_m_s(self) -> float:
         return self._speeds["cruise"]
 
@@ -868,6 +940,11 @@ class MissionExecutor:
         """Events since the last call, oldest first."""
         events, self._events = self._events, []
         return events
+
+    def pop_do_requests(self) -> list[DoRequest]:
+        """The heading and home DO items reached since the last call, for the commander."""
+        handed, self._handed = self._handed, []
+        return handed
 
     def planned_path_enu_m(self, start_enu_m=(0.0, 0.0, 0.0)) -> np.ndarray:
         """The planned path as a polyline (M, 3) in ENU [m]; see :func:`planned_path_enu_m`."""
@@ -986,28 +1063,35 @@ class MissionExecutor:
         if item.command == mavlink.MAV_CMD_NAV_WAYPOINT and _param_or(item.param2, 0.0) > 0.0:
             radius = item.param2
         hold_us = round(max(0.0, _param_or(item.param1, 0.0)) * 1e6)
+        hz = float(self.home_enu_m[2])
         cmd = item.command
         if cmd == mavlink.MAV_CMD_DO_CHANGE_SPEED:
             self.change_speed(int(_param_or(item.param1, _SPEED_TYPE_GROUNDSPEED)), item.param2)
             return [], []
+        if cmd in _HANDED_OVER:  # the commander applies it (heading, home)
+            pos = None
+            if cmd in _LOCATION_DO_COMMANDS and item.has_location:
+                pos = _item_position_enu(item, self.home, ref, hz)
+            self._handed.append(DoRequest(item, pos))
+            return [], []
         if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
-            target = np.array([ref[0], ref[1], _altitude_above_home(item, self.home)])
+            target = np.array([ref[0], ref[1], _altitude_above_home(item, self.home, hz)])
             if view.pos_enu_m[2] >= target[2] - radius:
                 return [], []  # already there: completes at once, as in ArduCopter
             return [_Move(target, Phase.TAKEOFF, radius, vertical_check=True)], []
         if cmd == mavlink.MAV_CMD_NAV_WAYPOINT:
-            target = _item_position_enu(item, self.home, ref)
+            target = _item_position_enu(item, self.home, ref, hz)
             return [_Move(target, Phase.WAYPOINT, radius)], [_Hold(hold_us, Phase.WAYPOINT)]
         if cmd == mavlink.MAV_CMD_NAV_LOITER_TIME:
-            target = _item_position_enu(item, self.home, ref)
+            target = _item_position_enu(item, self.home, ref, hz)
             return [_Move(target, Phase.LOITER, radius)], [_Hold(hold_us, Phase.LOITER)]
         if cmd == mavlink.MAV_CMD_NAV_LOITER_UNLIM:
-            target = _item_position_enu(item, self.home, ref)
+            target = _item_position_enu(item, self.home, ref, hz)
             return [_Move(target, Phase.LOITER, radius)], [_Hold(None, Phase.LOITER)]
         if cmd == mavlink.MAV_CMD_NAV_LAND:
             stages = []
             if item.x != 0.0 or item.y != 0.0:
-                xy = _item_position_enu(item, self.home, ref)[:2]
+                xy = _item_position_enu(item, self.home, ref, hz)[:2]
                 if math.hypot(*(xy - ref[:2])) > 1e-6:
                     stages.append(_Move(np.array([xy[0], xy[1], ref[2]]), Phase.LAND, radius))
             return [*stages, _Descend()], []
@@ -1029,18 +1113,22 @@ class MissionExecutor:
         raise ValueError(f"{item.command_name} cannot be executed")  # unreachable: validated
 
 
-def _altitude_above_home(item: MissionItem, home: Home) -> float:
-    """The item's altitude as height above home [m]."""
-    return item.z if item.frame in _RELATIVE_ALT_FRAMES else item.z - home.alt_amsl_m
+def _altitude_above_home(item: MissionItem, home: Home, home_z_m: float = 0.0) -> float:
+    """The item's altitude as the ENU z [m] of the frame whose origin is ``home``: above home
+    (ENU ``home_z_m``, moved by DO_SET_HOME) in the relative frames, AMSL otherwise."""
+    if item.frame in _RELATIVE_ALT_FRAMES:
+        return home_z_m + item.z
+    return item.z - home.alt_amsl_m
 
 
-def _item_position_enu(item: MissionItem, home: Home, fallback_enu_m: np.ndarray) -> np.ndarray:
+def _item_position_enu(item: MissionItem, home: Home, fallback_enu_m: np.ndarray,
+                       home_z_m: float = 0.0) -> np.ndarray:
     """ENU position [m] of a positional item; lat = lon = 0 and alt = 0 take the fallback's."""
     if item.x == 0.0 and item.y == 0.0:
         pos = fallback_enu_m.copy()
-        pos[2] = _altitude_above_home(item, home)
+        pos[2] = _altitude_above_home(item, home, home_z_m)
     else:
-        alt_amsl = home.alt_amsl_m + _altitude_above_home(item, home)
+        alt_amsl = home.alt_amsl_m + _altitude_above_home(item, home, home_z_m)
         pos = geodetic_to_enu(home, item.x, item.y, alt_amsl)
     if item.z == 0.0 and item.command != mavlink.MAV_CMD_NAV_LAND:
         pos[2] = fallback_enu_m[2]

@@ -11,7 +11,9 @@ telemetry; the headless tools drive it with the same commands. Per control perio
    (healthy, or propeller i stuck at ĉ) is what the controller and the estimator assume; with
    ``"oracle"`` (the paper's assumption) they are told the plant's fault when it is injected;
 2. the commander (at ``reference_hz``; its setpoint extrapolated along its velocity between
-   updates) gives the reference from the flight mode: mission executor, GUIDED target, hold;
+   updates) gives the reference from the flight mode: mission executor, GUIDED target, the
+   pilot's sticks, hold; it learns the fault from the controller's law in force (onboard
+   knowledge, never the plant's);
 3. the controller computes the pitch and motor commands (plus the detector's probe, or the
    pre-flight servo sweep while it runs on the ground after arming);
 4. the plant runs the physics steps of the period, with wind and kicks.
@@ -21,7 +23,8 @@ What the onboard side knows never comes from the plant: with ``detect``, injecti
 law in force), and that is what the snapshot (the ground's view) reports.
 
 The recorder gets the plant and actuator state every physics step, every controller output,
-estimate and setpoint, the pose, mission events, faults and texts.
+estimate and setpoint, the pose, the flight mode with the pilot's sticks and the stick modes'
+lean and collective references (/pilot, every reference step), mission events, faults and texts.
 
 The battery (issue 13): after the physics steps the pack (world side, ``model/battery.py``)
 supplies the motor's shaft power, the servos and the avionics, and the onboard monitor
@@ -41,7 +44,15 @@ from dataclasses import asdict, dataclass, replace
 import numba
 import numpy as np
 
-from cvpp_sitl.control.controller import O_LAW, O_PITCH, O_W0, BatchController, ControllerConfig
+from cvpp_sitl.control.controller import (
+    O_LAW,
+    O_PITCH,
+    O_W0,
+    REF_LEAN,
+    REF_THRUST,
+    BatchController,
+    ControllerConfig,
+)
 from cvpp_sitl.control.ekf import Ekf, EkfConfig
 from cvpp_sitl.control.estimator import (
     E_OMEGA0,
@@ -86,6 +97,7 @@ from cvpp_sitl.model.sensors import M_RATES, M_VEL, ActuatorSensors, StateSensor
 
 from . import commands as lc
 from .battery import BatteryConfig
+from .circle import CircleConfig
 from .commander import Commander, CommanderConfig, Decision
 from .mission import (
     ExecutorConfig,
@@ -95,9 +107,13 @@ from .mission import (
     VehicleView,
     planned_path_enu_m,
 )
+from .pilot import PilotConfig
+from .rc import RcConfig
+from .smart_rtl import SmartRtlConfig
 from .snapshot import EKF_GOOD_FLAGS, SensorReport, VehicleSnapshot
+from .throw import ThrowConfig
 from .tracking import phase_code
-from .vocabulary import FdiState, LandedState, Severity
+from .vocabulary import CopterMode, FdiState, LandedState, Severity
 
 FAULT_KNOWLEDGE = ("detect", "oracle")
 
@@ -191,6 +207,11 @@ class SimVehicle:
         commander_config: CommanderConfig | None = None,
         executor_config: ExecutorConfig | None = None,
         fdi_config: FdiConfig | None = None,
+        pilot_config: PilotConfig | None = None,
+        rc_config: RcConfig | None = None,
+        circle_config: CircleConfig | None = None,
+        smart_rtl_config: SmartRtlConfig | None = None,
+        throw_config: ThrowConfig | None = None,
         kicks: tuple[Kick, ...] = (),
         recorder=None,
         mismatch: ModelMismatch | None = None,
@@ -239,7 +260,11 @@ class SimVehicle:
         self._init_fdi(fdi_config)
         # Boot: the flight controller samples its sensors once and starts its estimate there.
         self._estimate(self.plant.now_us)
-        self.commander = Commander(home, commander_config, executor_config)
+        self.commander = Commander(
+            home, commander_config, executor_config,
+            pilot_config=self._pilot_limits(pilot_config or PilotConfig()), rc_config=rc_config,
+            circle_config=circle_config, smart_rtl_config=smart_rtl_config,
+            throw_config=throw_config)
         # the battery: the pack and its loads (world), the monitor (onboard, in the commander)
         self.battery = BatteryPack(battery)
         self.power = power or PowerParams()
@@ -266,6 +291,9 @@ class SimVehicle:
         self._pos_ref = np.zeros((1, 3))
         self._vel_ref = np.zeros((1, 3))
         self._yaw_ref = np.full(1, math.nan)
+        self._ref_mode = np.zeros(1, dtype=np.int64)
+        self._lean_ref = np.zeros((1, 2))
+        self._thrust_ref = np.ones(1)
         self._armed = np.zeros(1, dtype=np.bool_)
         self._row = np.zeros(23)
         self._events: list[MissionEvent] = []
@@ -282,10 +310,32 @@ class SimVehicle:
             self._t_rstar = recorder.topic("/analysis/r_star")
             self._t_event = recorder.topic("/mission/event")
             self._t_fault = recorder.topic("/fault")
+            self._t_pilot = recorder.topic("/pilot")
             self._t_battery = recorder.topic("/battery")
             if self.fdi is not None:
                 self._t_fdi = recorder.topic("/fdi/residual")
                 self._t_fdi_event = recorder.topic("/fdi/event")
+
+    def _pilot_limits(self, pilot: PilotConfig) -> PilotConfig:
+        """The stick modes' settings with the controller's own limits filled in."""
+        c = self.ctl.config
+        w0 = self.ctl.config.healthy_omega0_rad_s
+        ttw = 4.0 * self.vehicle.b1(w0) * self.vehicle.pitch_limit_rad / self.vehicle.weight_n
+        return replace(pilot, max_speed_xy_m_s=c.max_speed_xy_m_s,
+                       max_speed_z_m_s=c.max_speed_z_m_s, max_accel_xy_m_s2=c.max_accel_xy_m_s2,
+                       max_accel_z_m_s2=c.max_accel_z_m_s2,
+                       yaw_rate_limit_rad_s=c.yaw_rate_limit_rad_s,
+                       lean_limit_rad=c.lean_limit_rad, max_thrust_to_weight=max(ttw, 1.01))
+
+    def set_pilot_config(self, pilot: PilotConfig) -> None:
+        """New stick-mode settings (parameters changed), with the controller's limits."""
+        self.commander.pilot_config = self._pilot_limits(pilot)
+
+    def shove(self, accel_enu_m_s2, duration_us: int) -> None:
+        """Push the vehicle with ``accel_enu_m_s2`` [m/s², world] from now for ``duration_us``
+        (ArduPilot SITL's SIM_SHOVE: how a simulated vehicle is thrown)."""
+        force = tuple(float(a) * self.vehicle.mass_kg for a in accel_enu_m_s2)
+        self.kicks = (*self.kicks, Kick(self.now_us, int(duration_us), force))
 
     # --- time and state ----------------------------------------------------------------------
     @property
@@ -348,8 +398,11 @@ class SimVehicle:
         """
         was_armed = self.commander.armed
         decision = self.commander.handle(cmd, self.now_us, self.view(), self.prearm_failure())
+        # The pre-flight servo sweep runs once armed on the ground with the rotor spinning; THROW
+        # arms with the motor stopped (no rotor, no load to read): no sweep there.
         if (isinstance(cmd, lc.Arm) and not was_armed and self.commander.armed
                 and self.sweep is not None and not cmd.force
+                and self.commander.mode != CopterMode.THROW
                 and not self.commander.flying(self.view())):
             self.sweep.start()
         if (isinstance(cmd, lc.MissionUploaded) and decision is not None
@@ -438,11 +491,18 @@ class SimVehicle:
         elif self.options.fault_knowledge == "oracle":
             self._oracle_sync()
         if self._k % self._ref_div == 0:
-            self.commander.yaw_rad = float(self.est.euler[0, 2])
+            euler = self.est.euler[0]
+            self.commander.yaw_rad = float(euler[2])
+            self.commander.tilt_rad = math.acos(max(-1.0, min(1.0, math.cos(euler[0])
+                                                              * math.cos(euler[1]))))
+            # Onboard knowledge of the fault: the law the controller has in force.
+            self.commander.stuck_prop = 0 if self.ctl.fault is None else self.ctl.fault.prop
             sp = self.commander.update(now_us, self.view(), self.last_gcs_heartbeat_us)
-            self._armed[0] = sp is not None
+            self._armed[0] = sp is not None and not sp.motors_stopped
             self.setpoint = sp
             self._sp_us = now_us
+            if rec is not None:
+                self._record_pilot(now_us, sp)
             for ev in self.commander.pop_events():
                 self._events.append(ev)
                 if rec is not None:
@@ -458,9 +518,18 @@ class SimVehicle:
             self._pos_ref[0] = sp.pos_enu_m + age_s * sp.vel_enu_m_s
             self._vel_ref[0] = sp.vel_enu_m_s
             self._yaw_ref[0] = math.nan if sp.yaw_rad is None else sp.yaw_rad
+        mode = 0
+        if sp is not None and sp.lean_enu_rad is not None:
+            mode |= REF_LEAN
+            self._lean_ref[0] = sp.lean_enu_rad
+        if sp is not None and sp.thrust_to_weight is not None:
+            mode |= REF_THRUST
+            self._thrust_ref[0] = sp.thrust_to_weight
+        self._ref_mode[0] = mode
         sweep_cmd = self._sweep_step(e)
         o = self.ctl.update(now_us, e, self._pos_ref, self._vel_ref, self._yaw_ref, self._armed,
-                            self._hold)
+                            self._hold, ref_mode=self._ref_mode, lean_ref=self._lean_ref,
+                            thrust_ref=self._thrust_ref)
         pitch_cmd = self._pitch_cmd
         pitch_cmd[0] = o[0, O_PITCH:O_PITCH + 4]
         if sweep_cmd is not None:
@@ -701,6 +770,20 @@ class SimVehicle:
                 vals.append(stuck_prop)
                 rec.write(self._t_state, plant.now_us, vals)
 
+    def _record_pilot(self, now_us: int, sp: Setpoint | None) -> None:
+        c = self.commander
+        sticks = c.rc.sticks(now_us)
+        lean = (math.nan, math.nan) if sp is None or sp.lean_enu_rad is None else tuple(
+            float(v) for v in sp.lean_enu_rad)
+        thrust = math.nan if sp is None or sp.thrust_to_weight is None else sp.thrust_to_weight
+        flags = 0 if sp is None else ((REF_LEAN if sp.lean_enu_rad is not None else 0)
+                                      | (REF_THRUST if sp.thrust_to_weight is not None else 0))
+        stick_values = ((math.nan,) * 4 if sticks is None else
+                        (sticks.right, sticks.forward, sticks.yaw_right, sticks.throttle))
+        self.recorder.write(self._t_pilot, now_us, (int(c.mode), flags, *lean, float(thrust),
+                                                    *stick_values, sticks is not None,
+                                                    c.radio_failsafe))
+
     def _record_control(self, now_us: int, o: np.ndarray, e: np.ndarray) -> None:
         rec = self.recorder
         vals = o[0, 0:12].tolist()
@@ -749,10 +832,17 @@ class SimVehicle:
         w0_target = self.ctl.omega0_target_rad_s
         cmd = self.plant.inputs[pl.U_PITCH_CMD]
         facts = self._fault_facts()
+        c = self.commander
+        now = self.now_us
         e = self.est.est[0]
         return VehicleSnapshot(
-            now_us=self.now_us,
-            home=self.home,
+            now_us=now,
+            home=c.home,
+            origin=self.home,
+            home_enu_m=tuple(c.home_enu_m),
+            rc_channels_pwm=c.rc.channels_pwm(now),
+            rc_present=c.rc.present(now),
+            pilot_frame_yaw_rad=c.simple_frame_yaw_rad,
             armed=self.commander.armed,
             custom_mode=self.commander.mode,
             failsafe=self.commander.failsafe,

@@ -13,7 +13,8 @@ the simulated time, and polls for what is due with a :class:`VehicleSnapshot`::
 What the endpoint answers by itself (no completion needed): HEARTBEAT stream, telemetry streams
 and their rates (SET_MESSAGE_INTERVAL 511, GET_MESSAGE_INTERVAL 510, REQUEST_DATA_STREAM),
 REQUEST_MESSAGE 512 and REQUEST_AUTOPILOT_CAPABILITIES 520 (AUTOPILOT_VERSION), GET_HOME_POSITION
-410, DO_SET_MISSION_CURRENT 224, DO_CHANGE_SPEED with "no change", the parameter protocol
+410, DO_SET_MISSION_CURRENT 224, DO_CHANGE_SPEED with "no change", DO_FLIGHTTERMINATION with
+param1 0, the parameter protocol
 (:mod:`.param_service`), the mission protocol (:mod:`.mission_service`: mission, fence, rally),
 TIMESYNC, MAVLink FTP read-only (:mod:`.ftp_service`: the parameter metadata named by
 COMPONENT_METADATA, :mod:`.param_metadata`; ``@PARAM/param.pck`` is NAKed at once, so
@@ -28,7 +29,9 @@ a command answered within ``command_retry_window_us`` gets the same ACK again.
 
 Messages addressed to another system (``target_system`` not ours and not 0), or to another
 component of ours (except mission messages, which old GCSs address to component 190), are
-ignored, as are our own messages looped back. Each datagram is parsed with a fresh parser
+ignored, as are our own messages looped back. Pilot input (RC_CHANNELS_OVERRIDE, MANUAL_CONTROL),
+attitude targets, CONDITION_YAW, DO_SET_ROI* and DO_SET_HOME are decoded by
+:mod:`.pilot_decode`. Each datagram is parsed with a fresh parser
 (:func:`cvpp_sitl.link.dialect.parse_datagram`): a bad datagram costs only itself. A handler that
 raises (a bug) is counted in ``stats.handler_errors`` and logged, never propagated.
 
@@ -74,7 +77,7 @@ from cvpp_sitl.autopilot.commands import (
 )
 from cvpp_sitl.autopilot.paramstore import ParamStore
 from cvpp_sitl.autopilot.snapshot import VehicleSnapshot
-from cvpp_sitl.autopilot.vocabulary import Severity
+from cvpp_sitl.autopilot.vocabulary import CopterMode, Severity
 from cvpp_sitl.model import frames
 
 from . import telemetry
@@ -98,6 +101,14 @@ from .ftp_service import FtpService
 from .mission_service import MissionService, MissionTimeouts
 from .param_metadata import GENERAL_PATH, metadata_files
 from .param_service import ParamService
+from .pilot_decode import (
+    decode_attitude_target,
+    decode_condition_yaw,
+    decode_manual_control,
+    decode_rc_override,
+    decode_set_home,
+    decode_set_roi,
+)
 from .setpoints import SetpointError, decode_global_int, decode_local_ned, geodetic_target
 
 __all__ = ["MavlinkEndpoint", "EndpointStats", "CAPABILITIES", "FLIGHT_SW_VERSION"]
@@ -256,6 +267,10 @@ class MavlinkEndpoint:
             "REQUEST_DATA_STREAM": self._on_request_data_stream,
             "TIMESYNC": self._on_timesync,
             "FILE_TRANSFER_PROTOCOL": self._on_ftp,
+            # pilot input (issue 12)
+            "RC_CHANNELS_OVERRIDE": self._on_rc_override,
+            "MANUAL_CONTROL": self._on_manual_control,
+            "SET_ATTITUDE_TARGET": self._on_attitude_target,
         }
         self._commands: dict[int, Callable[[CommandArgs, Origin], object]] = {
             mav.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
@@ -276,6 +291,15 @@ class MavlinkEndpoint:
             mav.MAV_CMD_PREFLIGHT_STORAGE: self._cmd_preflight_storage,
             mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: self._cmd_reboot,
             mav.MAV_CMD_DO_FENCE_ENABLE: self._cmd_fence_enable,
+            # heading and home (issue 12)
+            mav.MAV_CMD_CONDITION_YAW: lambda a, o: decode_condition_yaw(a, o),
+            mav.MAV_CMD_DO_SET_ROI: lambda a, o: decode_set_roi(a, self._snap, o),
+            mav.MAV_CMD_DO_SET_ROI_LOCATION: lambda a, o: decode_set_roi(a, self._snap, o),
+            mav.MAV_CMD_DO_SET_ROI_NONE: lambda a, o: decode_set_roi(a, self._snap, o),
+            mav.MAV_CMD_DO_SET_HOME: lambda a, o: decode_set_home(a, self._snap, o),
+            mav.MAV_CMD_NAV_LOITER_UNLIM: lambda a, o: SetMode(custom_mode=CopterMode.LOITER,
+                                                               origin=o),  # ArduCopter's
+            mav.MAV_CMD_DO_FLIGHTTERMINATION: self._cmd_flight_termination,
         }
 
     # ======================================================================================
@@ -398,6 +422,10 @@ class MavlinkEndpoint:
     def set_mission_current(self, seq: int) -> None:
         """Queue MISSION_CURRENT(seq) now (the executor moved on), besides the stream."""
         self._send(None, telemetry.mission_current(self._snapshot_or_default(), seq=seq))
+
+    def send_home_position(self) -> None:
+        """Queue HOME_POSITION for the next poll (home moved: clients learn it at once)."""
+        self._one_shots[mav.MAVLINK_MSG_ID_HOME_POSITION] = None
 
     def announce_param(self, name: str) -> None:
         """Queue PARAM_VALUE of ``name`` to every link (after the runtime changed it)."""
@@ -631,6 +659,30 @@ class MavlinkEndpoint:
             )
         ]
 
+    def _on_rc_override(self, msg, link_id: int, now_us: int):
+        return [decode_rc_override(msg, self._origin(msg, link_id, now_us))]
+
+    def _on_manual_control(self, msg, link_id: int, now_us: int):
+        cmd = decode_manual_control(msg, self.sysid, self._origin(msg, link_id, now_us))
+        if cmd is None:
+            return []
+        # ArduPilot counts MANUAL_CONTROL as the ground station's heartbeat (GCS failsafe).
+        self.last_gcs_heartbeat_us = now_us
+        return [cmd]
+
+    def _on_attitude_target(self, msg, link_id: int, now_us: int):
+        def param(name: str, default: float) -> float:
+            return float(self.params.get(name)) if name in self.params else default
+
+        try:
+            cmd = decode_attitude_target(
+                msg, int(param("GUID_OPTIONS", 0)), param("WPNAV_SPEED_UP", 250.0) / 100.0,
+                param("WPNAV_SPEED_DN", 150.0) / 100.0, self._origin(msg, link_id, now_us))
+        except Refused as refusal:
+            self._warn_limited(f"att:{refusal}", link_id, f"Attitude target refused: {refusal}")
+            return []
+        return [cmd]
+
     def _on_request_data_stream(self, msg, link_id: int, now_us: int):
         rate = msg.req_message_rate if msg.start_stop else 0
         self.streams.set_group_rate(msg.req_stream_id, rate)
@@ -653,6 +705,12 @@ class MavlinkEndpoint:
         if p1 == 0.0:
             return Disarm(force=force_code == FORCE_DISARM_MAGIC, origin=o)
         raise Refused(MavResult.DENIED, f"param1 must be 1 (arm) or 0 (disarm), got {p1:g}")
+
+    def _cmd_flight_termination(self, a: CommandArgs, o: Origin):
+        """ArduCopter without advanced failsafe: param1 > 0.5 disarms at once, even flying."""
+        if finite("terminate param1", a.p[0]) > 0.5:
+            return Disarm(force=True, origin=o)
+        return MavResult.ACCEPTED
 
     def _cmd_set_mode(self, a: CommandArgs, o: Origin):
         return SetMode(custom_mode=decode_do_set_mode(a.p[0], a.p[1], a.p[2]), origin=o)
@@ -729,7 +787,8 @@ class MavlinkEndpoint:
         if math.isnan(alt):
             alt, relative = snap.alt_rel_m, True
         try:
-            pos, alt_rel = geodetic_target(snap.home, lat, lon, alt, relative)
+            pos, alt_rel = geodetic_target(snap.frame_origin, lat, lon, alt, relative,
+                                           snap.home.alt_amsl_m)
         except SetpointError as err:
             raise Refused(MavResult.DENIED, str(err)) from None
         return Reposition(
