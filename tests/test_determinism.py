@@ -68,7 +68,7 @@ def write_mission(path):
 def run_args(mission):
     return [
         "--seed", "7", "--mission", str(mission), "--auto-start-s", repr(START_S),
-        "--duration-s", repr(DURATION_S), "--param", "FS_GCS_ENABLE=0",
+        "--duration-s", repr(DURATION_S), "--param", "FS_GCS_ENABLE=0", "--params", "none",
         "--param", "SIM_WIND_SPD=2", "--param", "SIM_GUST_STD=0.5", "--turbulence", "light",
         "--param", "SIM_GPS_ERR_H=0",  # the end point is checked on the true track
     ]  # fmt: skip  (the default sensors: every IMU, GPS, baro and mag sample is random too)

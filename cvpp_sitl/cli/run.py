@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import sys
+from pathlib import Path
 
 from . import UsageError, add_fault_options, fault_spec, finite_float, omega0_arg, prop_arg
 
@@ -15,8 +16,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--link", action="append", metavar="URL",
                    help="udpout:HOST:PORT, udpin:HOST:PORT or tcpin:HOST:PORT (repeatable; "
                         "default: udpout:127.0.0.1:14550 and udpout:127.0.0.1:14540)")
-    p.add_argument("--speedup", type=finite_float, default=1.0,
-                   help="simulated seconds per wall second; 0 = as fast as possible (default 1)")
+    p.add_argument("--speedup", type=finite_float, default=None,
+                   help="simulated seconds per wall second: 0 = as fast as possible, else "
+                        "0.02..1000 (default: the parameter SIM_SPEEDUP, 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of noise and gusts (default 0)")
     p.add_argument("--log", metavar="PATH",
                    help="MCAP flight log (default: a new file under logs/; 'none' for no log)")
@@ -31,13 +33,24 @@ def add_parser(subparsers) -> None:
                         "707.7 rad/s)")
     p.add_argument("--duration-s", type=finite_float, metavar="S",
                    help="stop after this much simulated time")
-    p.add_argument("--params", metavar="FILE",
-                   help="parameter file: loaded at start if it exists, written on "
-                        "MAV_CMD_PREFLIGHT_STORAGE (MAVProxy: param save)")
+    p.add_argument("--params", metavar="FILE|none",
+                   help="parameter file, read at start; every accepted PARAM_SET is written to "
+                        "it, as ArduPilot stores parameters (default: cvpp-sitl-N.parm of this "
+                        "instance, N = 0 without --instance, in the working directory, created "
+                        "when first needed; 'none': nothing stored)")
+    p.add_argument("--params-create", action="store_true",
+                   help="create the --params FILE if it does not exist (else a missing file is "
+                        "an error: a typo must not run on defaults)")
     p.add_argument("--param", action="append", metavar="NAME=VALUE", default=[],
                    help="set a parameter at start (repeatable), e.g. SYS_FAILURE_EN=1")
     p.add_argument("--sysid", type=int, default=None,
-                   help="MAVLink system id (default 1, or 1 + N with --instance N)")
+                   help="MAVLink system id 1..255 (default: the parameter file's SYSID_THISMAV, "
+                        "else 1, or 1 + N with --instance N)")
+    p.add_argument("--signing-key", metavar="HEX64|PASSPHRASE",
+                   help="MAVLink 2 signing: a 32-byte key as 64 hex digits, or a passphrase "
+                        "(its SHA-256, as MAVProxy's 'signing setup PASSPHRASE'); unsigned and "
+                        "wrongly signed messages are then refused (RADIO_STATUS excepted) and "
+                        "every message sent is signed. Never logged")
     # issue 13: several vehicles, and the terminal
     p.add_argument("--instance", type=_instance_arg, default=None, metavar="N",
                    help="vehicle instance N (ArduPilot's -I N): system id 1 + N, default links "
@@ -102,11 +115,64 @@ def instance_links(links: tuple[str, ...] | None, instance: int | None) -> tuple
     return tuple(out)
 
 
-def instance_sysid(args) -> int:
-    """--sysid, or 1 + N for --instance N, or 1."""
+def instance_sysid(args) -> int | None:
+    """The system id the command line sets for this run: --sysid; else, for --instance N, 1 + N
+    unless the instance's parameter file sets SYSID_THISMAV; else None (the parameter file's
+    SYSID_THISMAV decides, or 1)."""
     if args.sysid is not None:
         return args.sysid
-    return 1 + (args.instance or 0)
+    if args.instance is None:
+        return None
+    from cvpp_sitl.sim.runtime import boot_sysid
+
+    path = params_file(args)
+    if path is not None and boot_sysid(None, path, default=None) is not None:
+        return None
+    return 1 + args.instance
+
+
+def params_file(args) -> str | None:
+    """The parameter file of this run: ``--params FILE``, none for ``--params none``, else the
+    instance's default file in the working directory (as ArduPilot SITL's eeprom.bin)."""
+    from cvpp_sitl.autopilot.paramstore import default_params_path
+
+    if args.params is None:
+        return str(default_params_path(args.instance or 0))
+    return None if args.params.strip().lower() == "none" else args.params
+
+
+def check_new_log(path) -> None:
+    """UsageError if ``path`` names an existing file or a folder: flight logs are never
+    overwritten (a device such as /dev/null is fine)."""
+    p = Path(path)
+    if p.is_dir():
+        raise UsageError(f"--log {p} is a directory; name a new file")
+    if p.is_file():
+        raise UsageError(f"--log {p} exists: flight logs are never overwritten; name a new "
+                         "file (or leave --log out for a new one under logs/)")
+    from cvpp_sitl.logs.tlog import tlog_path_for
+
+    if p.suffix != ".tlog" and tlog_path_for(p).is_file():
+        raise UsageError(f"--log {p}: its telemetry log {tlog_path_for(p)} exists and is never "
+                         "overwritten; name a new file")
+
+
+def redacted_argv(argv) -> list[str]:
+    """``argv`` with the value of ``--signing-key`` (or an abbreviation argparse accepts)
+    replaced: logs must not hold the key."""
+    out, hide = [], False
+    for a in argv:
+        name, eq, _ = a.partition("=")
+        is_key = len(name) >= 4 and "--signing-key".startswith(name)
+        if hide:
+            out.append("***")
+            hide = False
+        elif is_key and eq:
+            out.append(f"{name}=***")
+        else:
+            out.append(a)
+            hide = is_key
+    return out
 
 
 def _parse_param(text: str) -> tuple[str, float]:
@@ -127,20 +193,17 @@ def build_runtime(args, transport=None):
 
     ``transport``: sockets already open (see :func:`run`), else the runtime opens its own.
     """
-    from cvpp_sitl.autopilot.paramstore import default_params_path
+    from cvpp_sitl.link.signing import parse_key
     from cvpp_sitl.logs.recorder import Recorder, default_log_path
     from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, parse_home
-    from cvpp_sitl.sim.runtime import RunConfig, Runtime
+    from cvpp_sitl.sim.runtime import RunConfig, Runtime, initial_params
 
     from .world import mismatch_params
 
     sysid = instance_sysid(args)
-    if not 1 <= sysid <= 255:
+    if sysid is not None and not 1 <= sysid <= 255:
         raise UsageError(f"--sysid must be 1..255, got {sysid}")
     links = instance_links(tuple(args.link or ()), args.instance)
-    params_file = args.params
-    if params_file is None and args.instance is not None:
-        params_file = str(default_params_path(args.instance))
     home = parse_home(args.home) if args.home else PX4_DEFAULT_HOME
     fault = fault_spec(args, from_start=True)
     params = dict(_parse_param(t) for t in args.param)
@@ -165,19 +228,25 @@ def build_runtime(args, transport=None):
         from cvpp_sitl.autopilot.mission import load_mission
 
         load_mission(args.mission)  # a bad file is a one-line error before anything starts
+    signing_key = None if args.signing_key is None else parse_key(args.signing_key)
+    argv = redacted_argv(sys.argv)
     config = RunConfig(links=links, speedup=args.speedup, seed=args.seed, home=home,
                        fault=fault, omega0=args.omega0, duration_s=args.duration_s,
-                       params_file=params_file, sysid=sysid, params=params,
-                       command_line=tuple(sys.argv), mission=args.mission,
-                       auto_start_s=args.auto_start_s, mismatch=mismatch_params(args),
+                       params_file=params_file(args),
+                       params_create=args.params_create or args.params is None,
+                       sysid=sysid, params=params, command_line=tuple(argv),
+                       mission=args.mission, auto_start_s=args.auto_start_s,
+                       mismatch=mismatch_params(args), signing_key=signing_key,
                        fault_knowledge=args.fault_knowledge)
+    initial_params(config)  # a bad parameter file or value: one line, before any log exists
     prefix = "cvpp-sitl" if args.instance is None else f"cvpp-sitl-i{args.instance}"
     log_path = (None if (args.log or "").lower() == "none"
                 else (args.log or default_log_path(prefix=prefix)))
     recorder = None
     if log_path is not None:
+        check_new_log(log_path)
         recorder = Recorder(log_path, tlog=True, metadata={
-            "command": "run", "command_line": " ".join(sys.argv), "seed": str(args.seed),
+            "command": "run", "command_line": " ".join(argv), "seed": str(args.seed),
             "speedup": str(args.speedup), "links": ",".join(links), "home": str(home),
         })
     try:
@@ -193,18 +262,21 @@ def build_runtime(args, transport=None):
 def run(args) -> int:
     # Open the links first and heartbeat while the vehicle is built (the H∞ design and the
     # compiled kernels take a second or more): ground stations see the vehicle at once.
+    from cvpp_sitl.autopilot.paramstore import check_speedup
     from cvpp_sitl.logs.tlog import tlog_path_for
     from cvpp_sitl.sim.boot import BootHeartbeat
+    from cvpp_sitl.sim.runtime import boot_sysid
     from cvpp_sitl.sim.transport import Transport
 
+    if args.speedup is not None:
+        check_speedup(args.speedup)  # ValueError: one line, before any socket opens
     links = instance_links(tuple(args.link or ()), args.instance)
     try:
         transport = Transport(links)
     except OSError as err:
         raise UsageError(str(err)) from None
-    sysid = instance_sysid(args)
     try:
-        with BootHeartbeat(transport, sysid=sysid if 1 <= sysid <= 255 else 1):
+        with BootHeartbeat(transport, sysid=boot_sysid(instance_sysid(args), params_file(args))):
             runtime = build_runtime(args, transport=transport)
     except BaseException:
         transport.close()

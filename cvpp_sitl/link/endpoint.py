@@ -86,6 +86,8 @@ from .command_decode import (
     FORCE_DISARM_MAGIC,
     MAX_SPEED_M_S,
     MAX_TAKEOFF_ALT_M,
+    MAX_YAW_DEG,
+    MIN_SPEED_M_S,
     CommandArgs,
     Refused,
     decode_do_set_mode,
@@ -109,7 +111,9 @@ from .pilot_decode import (
     decode_set_home,
     decode_set_roi,
 )
+from .ratelimit import RateLimiter
 from .setpoints import SetpointError, decode_global_int, decode_local_ned, geodetic_target
+from .signing import Signing, Verdict, log_safe
 
 __all__ = ["MavlinkEndpoint", "EndpointStats", "CAPABILITIES", "FLIGHT_SW_VERSION"]
 
@@ -161,7 +165,6 @@ _MISSION_MESSAGES = frozenset(
 )
 _STATUSTEXT_LEN = 50
 _INT32_MAX = 2**31 - 1
-_WARN_INTERVAL_US = 1_000_000  # rate limit of repeated warnings (e.g. bad setpoints at 20 Hz)
 
 
 
@@ -175,6 +178,8 @@ class EndpointStats:
     rx_ignored: int = 0  # not addressed to us, or our own
     handler_errors: int = 0  # exceptions inside a handler (bugs), logged
     nonfinite_dropped: int = 0  # commands dropped by the last-line finite check (bugs)
+    texts_suppressed: int = 0  # refusal STATUSTEXTs not sent (rate limit per peer and kind)
+    rx_unauthenticated: int = 0  # refused by signing (unsigned, bad signature, old timestamp)
     hook_errors: int = 0  # exceptions raised by the on_message hook
     tx_messages: int = 0
     commands_out: int = 0
@@ -215,10 +220,13 @@ class MavlinkEndpoint:
         param_burst: int = 5,
         command_retry_window_us: int = 5_000_000,
         on_message: MessageHook | None = None,
+        signing: Signing | None = None,
     ) -> None:
         if not 1 <= sysid <= 255 or not 1 <= compid <= 255:
             raise ValueError(f"sysid and compid must be in 1..255, got {sysid}, {compid}")
         self.params = params
+        #: MAVLink 2 signing (:mod:`.signing`): off unless given a key
+        self.signing = signing if signing is not None else Signing()
         self.sysid = sysid
         self.compid = compid
         self.on_message = on_message
@@ -236,17 +244,25 @@ class MavlinkEndpoint:
         self._pending: dict[int, tuple[int, int, int, int]] = {}  # token -> command key
         self._recent: dict[tuple[int, int, int, int], tuple[MavResult, int]] = {}
         self._one_shots: dict[int, None] = {}  # msg ids to send at the next poll (ordered)
-        self._warned: dict[str, int] = {}
+        #: refusal STATUSTEXTs per (peer, kind): one a second per kind, five per peer
+        self.refusal_limits = RateLimiter()
         self._statustext_id = 0
         self.last_gcs_heartbeat_us: int | None = None
+        #: True when the last datagram given to receive() held a frame valid for this vehicle
+        #: (decoded, not our own echo; signed if signing is on): the transport then confirms
+        #: its sender as a peer that gets telemetry
+        self.last_datagram_valid = False
         self.gcs_heartbeats: dict[tuple[int, int, int], int] = {}  # (link, sys, comp) -> now_us
-        self.param_service = ParamService(params, self._send, self._text, burst=param_burst)
-        self.mission = MissionService(self._send, self._text, mission_capacity, mission_timeouts)
+        self.param_service = ParamService(params, self._send, self._limited_text("PARAM"),
+                                          burst=param_burst)
+        self.mission = MissionService(self._send, self._limited_text("MISSION"),
+                                      mission_capacity, mission_timeouts)
         # MAVLink FTP, read-only: the component metadata (parameter units, ranges, labels)
         self.ftp = FtpService(self._send, metadata_files(params.definitions))
         self._general_metadata_crc = zlib.crc32(self.ftp.files[GENERAL_PATH])
         self._handlers: dict[str, Callable] = {
             "HEARTBEAT": self._on_heartbeat,
+            "SETUP_SIGNING": self._on_setup_signing,
             "COMMAND_LONG": self._on_command,
             "COMMAND_INT": self._on_command,
             "SET_MODE": self._on_set_mode,
@@ -314,6 +330,11 @@ class MavlinkEndpoint:
     def last_snapshot(self) -> VehicleSnapshot | None:
         return self._snap
 
+    def observe(self, snapshot: VehicleSnapshot) -> None:
+        """Remember the vehicle's state (home, position) without polling: for the checks of
+        requests that come before the first :meth:`poll` (a mission preloaded at start)."""
+        self._snap = snapshot
+
     @property
     def pending_count(self) -> int:
         """Commands handed out that still wait for complete()."""
@@ -327,13 +348,25 @@ class MavlinkEndpoint:
         """
         self._now_us = max(self._now_us, now_us)
         self.stats.rx_datagrams += 1
+        self.last_datagram_valid = False
         messages, errors = parse_datagram(bytes(datagram))
         self.stats.rx_errors += errors
         out: list[Command] = []
         for msg in messages:
             self.stats.rx_messages += 1
+            # link_id < 0: the runtime itself (a --mission preloaded at start), no peer
+            verdict = self.signing.check(msg) if link_id >= 0 else Verdict.ACCEPTED
+            if verdict not in (Verdict.ACCEPTED, Verdict.UNSIGNED_ALLOWED):
+                # never reaches the vehicle, nor the log's /mavlink/in (what the vehicle heard)
+                self.stats.rx_unauthenticated += 1
+                self.refusal(link_id, "SIGNING", f"{msg.get_type()} refused: {verdict.value} "
+                                                 "(signing is on)")
+                continue
             if self.on_message is not None:
-                self._hook("in", link_id, now_us, bytes(msg.get_msgbuf()), msg)
+                self._hook("in", link_id, now_us, log_safe(bytes(msg.get_msgbuf())),
+                           _redacted(msg))
+            if not self._is_own(msg):
+                self.last_datagram_valid = True
             if not self._accepts(msg):
                 self.stats.rx_ignored += 1
                 continue
@@ -377,8 +410,10 @@ class MavlinkEndpoint:
                 ),
             )
         if text:
-            sev = Severity.INFO if result == MavResult.ACCEPTED else Severity.WARNING
-            self._text(None, sev, text)
+            if result == MavResult.ACCEPTED:
+                self._text(None, Severity.INFO, text)
+            else:  # to everyone, as ArduPilot's PreArm texts, but limited per requester
+                self.refusal(origin.link_id, ("COMMAND", origin.command), text, to_all=True)
         return True
 
     def poll(
@@ -439,9 +474,9 @@ class MavlinkEndpoint:
 
     def _send(self, link_id: int | None, msg: mav.MAVLink_message) -> None:
         data = self._packer.pack(msg)
-        self._outbox.append((link_id, data))
+        self._outbox.append((link_id, self.signing.sign(data)))
         self.stats.tx_messages += 1
-        if self.on_message is not None:
+        if self.on_message is not None:  # logged without the signature (signing.log_safe)
             self._hook("out", link_id, self._now_us, data, msg)
 
     def _hook(self, direction: str, link_id: int | None, now_us: int, raw: bytes, msg) -> None:
@@ -473,15 +508,33 @@ class MavlinkEndpoint:
                 ),
             )
 
-    def _warn_limited(self, key: str, link_id: int | None, text: str) -> None:
-        last = self._warned.get(key)
-        if last is not None and self._now_us - last < _WARN_INTERVAL_US:
-            return
-        self._warned[key] = self._now_us
-        self._text(link_id, Severity.WARNING, text)
+    def refusal(self, link_id: int | None, kind, text: str, to_all: bool = False,
+                severity: Severity = Severity.WARNING) -> bool:
+        """A STATUSTEXT explaining a refusal to ``link_id`` (or to every link), unless that
+        peer had one of this ``kind`` within the last second, or five of any kind
+        (:class:`~.ratelimit.RateLimiter`). True if it was sent."""
+        if not self.refusal_limits.allow(link_id, kind, self._now_us):
+            self.stats.texts_suppressed += 1
+            return False
+        self._text(None if to_all else link_id, severity, text)
+        return True
+
+    def _limited_text(self, kind: str):
+        """A service's text function whose texts to one link are limited as refusals."""
+
+        def text(link_id: int | None, severity: Severity, message: str) -> None:
+            if link_id is None:
+                self._text(None, severity, message)
+            else:
+                self.refusal(link_id, kind, message, severity=severity)
+
+        return text
+
+    def _is_own(self, msg) -> bool:
+        return msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == self.compid
 
     def _accepts(self, msg) -> bool:
-        if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == self.compid:
+        if self._is_own(msg):
             return False  # our own message looped back
         target_system = getattr(msg, "target_system", None)
         if target_system is not None and target_system not in (0, self.sysid):
@@ -550,6 +603,25 @@ class MavlinkEndpoint:
             self.last_gcs_heartbeat_us = now_us
             self.gcs_heartbeats[(link_id, msg.get_srcSystem(), msg.get_srcComponent())] = now_us
 
+    def _on_setup_signing(self, msg, link_id: int, now_us: int):
+        """SETUP_SIGNING: accepted only while signing is on (the message then passed the
+        signature check: a holder of the key changes it, or an all-zero key and timestamp turn
+        signing off); with signing off it is refused, since anyone could send it (the key comes
+        from ``--signing-key``). Addressed to this system only, never broadcast."""
+        if msg.target_system != self.sysid:
+            return
+        if not self.signing.enabled:
+            self.refusal(link_id, "SETUP_SIGNING", "SETUP_SIGNING refused: signing is off; "
+                                                   "start the vehicle with --signing-key")
+            return
+        key = bytes(msg.secret_key)
+        if not any(key) and msg.initial_timestamp == 0:
+            self.signing.set_key(None)
+            self._text(link_id, Severity.NOTICE, "Signing disabled")
+            return
+        self.signing.set_key(key, msg.initial_timestamp)
+        self._text(link_id, Severity.NOTICE, "Signing key changed")
+
     def _on_command(self, msg, link_id: int, now_us: int):
         args = CommandArgs.from_msg(msg)
         origin = self._origin(msg, link_id, now_us, ReplyKind.COMMAND_ACK, args.command)
@@ -573,11 +645,8 @@ class MavlinkEndpoint:
             self._remember(key, refusal.result)
             if refusal.quiet:
                 return []
-            self._warn_limited(
-                f"cmd{args.command}:{refusal}",
-                link_id,
-                f"Command {args.command} refused: {refusal}",
-            )
+            self.refusal(link_id, ("COMMAND", args.command),
+                         f"Command {args.command} refused: {refusal}")
             return []
         if isinstance(reply, Command):
             return [reply]
@@ -597,12 +666,12 @@ class MavlinkEndpoint:
             mode = decode_set_mode_message(msg.base_mode, msg.custom_mode)
         except Refused as refusal:
             self._command_ack(origin, refusal.result)
-            self._text(link_id, Severity.WARNING, f"SET_MODE refused: {refusal}")
+            self.refusal(link_id, "SET_MODE", f"SET_MODE refused: {refusal}")
             return []
         return [SetMode(custom_mode=mode, origin=origin)]
 
     def _on_param_request_list(self, msg, link_id: int, now_us: int):
-        self.param_service.request_list(link_id)
+        self.param_service.request_list(link_id, now_us)
 
     def _on_param_request_read(self, msg, link_id: int, now_us: int):
         self.param_service.request_read(msg, link_id)
@@ -639,7 +708,7 @@ class MavlinkEndpoint:
         snap = self._snap
         kind = msg.get_type()
         if snap is None:
-            self._warn_limited(kind, link_id, "Setpoint refused: no vehicle state yet")
+            self.refusal(link_id, kind, "Setpoint refused: no vehicle state yet")
             return []
         try:
             decode = (
@@ -647,7 +716,7 @@ class MavlinkEndpoint:
             )
             sp = decode(msg, snap)
         except SetpointError as err:
-            self._warn_limited(f"{kind}:{err}", link_id, f"Setpoint refused: {err}")
+            self.refusal(link_id, kind, f"Setpoint refused: {err}")
             return []
         return [
             PositionTarget(
@@ -679,7 +748,7 @@ class MavlinkEndpoint:
                 msg, int(param("GUID_OPTIONS", 0)), param("WPNAV_SPEED_UP", 250.0) / 100.0,
                 param("WPNAV_SPEED_DN", 150.0) / 100.0, self._origin(msg, link_id, now_us))
         except Refused as refusal:
-            self._warn_limited(f"att:{refusal}", link_id, f"Attitude target refused: {refusal}")
+            self.refusal(link_id, "SET_ATTITUDE_TARGET", f"Attitude target refused: {refusal}")
             return []
         return [cmd]
 
@@ -755,13 +824,17 @@ class MavlinkEndpoint:
     def _cmd_reposition(self, a: CommandArgs, o: Origin):
         snap = self._need_snapshot()
         p = a.p
-        speed = None if math.isnan(p[0]) or p[0] < 0 else p[0]
-        if speed is not None and speed > MAX_SPEED_M_S:
-            raise Refused(MavResult.DENIED, f"speed {speed:g} m/s is above {MAX_SPEED_M_S:g}")
+        speed = None if math.isnan(p[0]) or p[0] <= 0 else p[0]  # <= 0: default (ArduPilot)
+        if speed is not None and not MIN_SPEED_M_S <= speed <= MAX_SPEED_M_S:
+            raise Refused(MavResult.DENIED, f"speed {speed:g} m/s is outside "
+                                            f"[{MIN_SPEED_M_S:g}, {MAX_SPEED_M_S:g}]")
         flags = 0 if math.isnan(p[1]) else integer("flags param2", p[1], 0, 255)
         yaw = None
         if not math.isnan(p[3]):
             heading = finite("yaw param4", p[3])
+            if abs(heading) > MAX_YAW_DEG:
+                raise Refused(MavResult.DENIED,
+                              f"yaw param4 must be within +-{MAX_YAW_DEG:g} deg, got {heading:g}")
             if flags & mav.MAV_DO_REPOSITION_FLAGS_RELATIVE_YAW:
                 if not math.isfinite(snap.yaw_rad):
                     raise Refused(MavResult.TEMPORARILY_REJECTED, "vehicle yaw is not valid")
@@ -901,6 +974,14 @@ class MavlinkEndpoint:
 
     def _encode_one_shot(self, msg_id: int, snap: VehicleSnapshot):
         return telemetry.encode(msg_id, snap)
+
+
+def _redacted(msg):
+    """``msg`` as a log may keep it: a SETUP_SIGNING's key blanked to 32 x 0xFF."""
+    if msg.get_type() != "SETUP_SIGNING":
+        return msg
+    return mav.MAVLink_setup_signing_message(msg.target_system, msg.target_component,
+                                             [0xFF] * 32, msg.initial_timestamp)
 
 
 class _AlreadyAcked:
