@@ -102,6 +102,8 @@ def test_mavsdk_manual_control_position_control_flies_a_box_with_and_without_the
             assert 3.5 < probe.latest()[1][2] < 4.8
             healthy = stick_box(sticks, 4.0)
             gcs.failure.inject(FailureUnit.SYSTEM_SERVO, FailureType.STUCK, 1)
+            # the onboard detector (the default, detect) finds the jam while the sticks hold
+            sticks.fly(1.5, lambda s: (0.0, 0.0, 0.5, 0.0))
             assert rt.vehicle.ctl.fault is not None and rt.vehicle.ctl.fault.prop == 1
             sticks.fly(2.0, lean_toward((0.0, 0.0), 4.0))
             faulted = stick_box(sticks, 4.0)
