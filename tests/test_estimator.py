@@ -92,7 +92,7 @@ def _fly(sim, sensors):
 
     res = fly(load_mission(SQUARE_PLAN), sim=sim,
               options=FlightOptions(fault=FaultSpec(1, 0.18), hover_s=0.0, max_time_s=12.0,
-                                    sensors=sensors))
+                                    sensors=sensors, fault_knowledge="oracle"))
     return res.trace["pos_enu_m"], res.trace["euler_rad"]
 
 

@@ -277,7 +277,8 @@ def run_flights(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.nda
                                                                 float(r["c_rad"])),
                             fault_at_s=onset if onset > 0.0 else None, hover_s=fs.hover_s,
                             max_time_s=fs.max_time_s, seed=seed,
-                            sensors="state")  # the campaign's `sensors` factor: state only
+                            sensors="state",  # the campaign's `sensors` factor: state only
+                            fault_knowledge="oracle")  # the spec's fault_knowledge factor
         res = fly(mission, vehicle=vehicle, sim=sim, options=opt, gains=gains)
         w0 = float(res.options["omega0_rad_s"])
         th = theory(vehicle, int(r["prop"]), float(r["c_rad"]), w0)
