@@ -1,8 +1,9 @@
 """Fly the cases of docs/controller.md §4 and print their figures (one line per case).
 
 Run from the repository: ``.venv/bin/python scripts/measure_flights.py``. Each line shows the
-``cvpp-sitl fly missions/square.plan --no-log --json ARGS`` arguments it ran, so any row can be
-rerun alone.
+``cvpp-sitl fly missions/square.plan --no-log --json --fault-knowledge oracle ARGS`` arguments
+it ran, so any row can be rerun alone (the fault known from the start, as the paper assumes;
+docs/fdi.md for the onboard detector).
 """
 
 import json
@@ -40,7 +41,8 @@ CASES = {
 
 def fly(args):
     out = subprocess.run([".venv/bin/cvpp-sitl", "fly", "missions/square.plan", "--no-log",
-                          "--json", *args], capture_output=True, text=True)
+                          "--json", "--fault-knowledge", "oracle", *args],
+                         capture_output=True, text=True)
     if out.returncode:
         return {"error": out.stderr.strip()}
     d = json.loads(out.stdout)

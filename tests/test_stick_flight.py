@@ -160,8 +160,9 @@ def test_stabilize_flies_collective_and_yaw_rate():
 def test_the_controller_holds_a_lean_given_on_the_ground_in_both_laws(fault):
     # The law's REF_LEAN: a world lean of 0.1 rad toward North at hover collective; with the
     # fault the body spins and the thrust axis must still lean North (T(psi)).
-    # the law alone on the paper's full-state measurement (noise-free: the truth)
-    v = SimVehicle(options=VehicleOptions(sensors="state"))
+    # the law alone on the paper's full-state measurement (noise-free: the truth), told the
+    # fault at once (oracle: no detector runs here, the controller is driven directly)
+    v = SimVehicle(options=VehicleOptions(sensors="state", fault_knowledge="oracle"))
     v.plant.state[2] = 5.0
     v.plant.state[pl.OMEGA0] = 707.7
     v.est.reset()  # starts from its next (exact) measurement of the lifted state

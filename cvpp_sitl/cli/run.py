@@ -6,7 +6,7 @@ import math
 import sys
 from pathlib import Path
 
-from . import UsageError, finite_float, omega0_arg, prop_arg
+from . import UsageError, add_fault_options, fault_spec, finite_float, omega0_arg, prop_arg
 
 
 def add_parser(subparsers) -> None:
@@ -75,6 +75,7 @@ def add_parser(subparsers) -> None:
 
     add_wind_options(p)
     add_mismatch_option(p)
+    add_fault_options(p, knowledge_default=None)
     p.set_defaults(func=run)
 
 
@@ -195,19 +196,16 @@ def build_runtime(args, transport=None):
     from cvpp_sitl.link.signing import parse_key
     from cvpp_sitl.logs.recorder import Recorder, default_log_path
     from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, parse_home
-    from cvpp_sitl.model.params import FaultSpec
     from cvpp_sitl.sim.runtime import RunConfig, Runtime, initial_params
 
     from .world import mismatch_params
 
-    if (args.stuck_prop is None) != (args.stuck_angle is None):
-        raise UsageError("--stuck-prop and --stuck-angle go together")
     sysid = instance_sysid(args)
     if sysid is not None and not 1 <= sysid <= 255:
         raise UsageError(f"--sysid must be 1..255, got {sysid}")
     links = instance_links(tuple(args.link or ()), args.instance)
     home = parse_home(args.home) if args.home else PX4_DEFAULT_HOME
-    fault = None if args.stuck_prop is None else FaultSpec(args.stuck_prop, args.stuck_angle)
+    fault = fault_spec(args, from_start=True)
     params = dict(_parse_param(t) for t in args.param)
     if args.noise and args.sensors == "avionics":
         raise UsageError("--noise is the paper's full-state noise: it goes with --sensors state")
@@ -238,7 +236,8 @@ def build_runtime(args, transport=None):
                        params_create=args.params_create or args.params is None,
                        sysid=sysid, params=params, command_line=tuple(argv),
                        mission=args.mission, auto_start_s=args.auto_start_s,
-                       mismatch=mismatch_params(args), signing_key=signing_key)
+                       mismatch=mismatch_params(args), signing_key=signing_key,
+                       fault_knowledge=args.fault_knowledge)
     initial_params(config)  # a bad parameter file or value: one line, before any log exists
     prefix = "cvpp-sitl" if args.instance is None else f"cvpp-sitl-i{args.instance}"
     log_path = (None if (args.log or "").lower() == "none"

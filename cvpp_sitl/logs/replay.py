@@ -640,7 +640,8 @@ def run_config_from_metadata(meta: dict[str, str]):
                                 (item.split("=") for item in text.split(","))})
 
     prop = get("stuck_prop", int)
-    fault = None if prop is None else FaultSpec(prop, get("stuck_angle_rad", float))
+    fault = None if prop is None else FaultSpec(prop, get("stuck_angle_rad", float),
+                                                 meta.get("fault_kind") or None)  # issue 9
     links = tuple(u for u in meta.get("links", "").split(",") if u) or DEFAULT_LINKS
     return RunConfig(
         links=links,
@@ -656,6 +657,7 @@ def run_config_from_metadata(meta: dict[str, str]):
         command_line=tuple(meta.get("command_line", "").split()),
         mission=meta.get("mission") or None,
         auto_start_s=get("auto_start_s", float),
+        fault_knowledge=meta.get("fault_knowledge") or None,  # issue 9
         mismatch=get("mismatch", mismatch, ModelMismatch()),
     )
 
