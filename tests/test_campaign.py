@@ -90,11 +90,12 @@ def test_cells_and_trial_layout():
     ({"factors": {"wind_speed": 3}}, "unknown factor"),
     ({"factors": {"c_rad": 0.5}}, "outside ±0.3142"),
     ({"factors": {"omega0": 2000}}, "ω_max"),
-    ({"factors": {"fault_onset_s": 1.0}}, "fault_onset_s: a fault after the start"),
+    ({"factors": {"fault_onset_s": 1.0}}, "fault_onset_s: the fault must appear before"),
     ({"factors": {"vel0_up_m_s": 1.0}, "campaign": {"scenario": "square"}},
      "does not apply to scenario 'square'"),
-    ({"factors": {"fault_kind": "runaway"}}, "needs the fault kinds of issue 9"),
-    ({"factors": {"fault_knowledge": "detect"}}, "needs the onboard fault detector of issue 9"),
+    ({"factors": {"fault_kind": "wobble"}}, "fault_kind must be one of"),
+    ({"factors": {"fault_knowledge": {"choice": ["oracle", "detect"]}}},
+     "shares fault_knowledge"),
     ({"factors": {"turbulence_w20_m_s": "gale"}}, "none, light, moderate, severe"),
     ({"factors": {"turbulence_w20_m_s": {"choice": ["light", "severe"]}}},
      "shares turbulence_w20_m_s"),
@@ -103,7 +104,7 @@ def test_cells_and_trial_layout():
     ({"factors": {"mismatch_mass_frac": [-1.0, 0.1]}}, "must be > -1"),
     ({"factors": {"mismatch_k4_frac": {"normal": [0.0, 0.1]}}}, "use uniform or choice"),
     ({"factors": {"gust_duration_s": 0.0}}, "gust_duration_s: must be > 0"),
-    ({"campaign": {"metrics": ["survived", "detection_delay_s"]}}, "detection_delay_s needs"),
+    ({"campaign": {"metrics": ["survived", "detecton_delay_s"]}}, "'detecton_delay_s' is not a"),
     ({"campaign": {"metrics": ["tracking_rmse_m"]}}, "not a metric of scenario 'hover'"),
     ({"campaign": {"trials": 7, "trials_per_cell": None}}, "not a multiple of the 4 grid"),
     ({"hover": {"duration_s": 0.5}}, "shorter than criterion.settle_s"),
@@ -123,12 +124,43 @@ def test_bad_specs_are_refused_naming_the_key(patch, message):
         parse_spec(data)
 
 
+def test_an_intermittent_fault_in_a_flight_needs_an_onset():
+    data = {"campaign": {"scenario": "square", "trials_per_cell": 1},
+            "factors": {"fault_kind": "intermittent"}}
+    with pytest.raises(SpecError, match="intermittent fault in a flight starts at its onset"):
+        parse_spec(data)
+    data["factors"]["fault_onset_s"] = {"uniform": [0.0, 5.0]}
+    with pytest.raises(SpecError, match="give fault_onset_s > 0"):
+        parse_spec(data)
+    data["factors"]["fault_onset_s"] = {"uniform": [1.0, 5.0]}
+    assert parse_spec(data).factors["fault_kind"].value == "intermittent"
+
+
 def test_pending_factors_at_todays_value_are_accepted():
     """fault_knowledge = 'oracle' is what this build does: accepted, not silently ignored."""
     data = small()
     data["factors"]["fault_knowledge"] = "oracle"
     data["factors"]["sensors"] = "state"
     assert parse_spec(data).factors["fault_knowledge"].value == "oracle"
+
+
+def test_the_specs_the_docs_name_are_in_the_tree_and_parse():
+    """README and docs/campaign.md point at docs/campaigns/*.toml: each exists, parses, and is
+    not git-ignored (a `campaigns/` pattern once hid them all from the repository)."""
+    import re
+    import shutil
+
+    root = Path(__file__).resolve().parents[1]
+    named = set()
+    for doc in ("README.md", "docs/campaign.md"):
+        named |= set(re.findall(r"docs/campaigns/[\w.-]+\.toml", (root / doc).read_text()))
+    assert {"docs/campaigns/envelope-100k.toml", "docs/campaigns/faults-hover.toml"} <= named
+    for name in sorted(named):
+        assert load_spec(root / name).trials > 0, name
+    if shutil.which("git") and (root / ".git").exists():
+        ignored = subprocess.run(["git", "-C", str(root), "check-ignore", *sorted(named)],
+                                 capture_output=True, text=True)
+        assert ignored.stdout == "", f"git-ignored: {ignored.stdout}"
 
 
 def test_yaml_and_toml_specs_are_the_same_campaign(tmp_path):
@@ -452,6 +484,82 @@ def test_a_mission_on_the_avionics_sensors_in_turbulence_with_mismatch(tmp_path)
 
 def load_spec_text(folder: Path, data: dict):
     return parse_spec(data, source=str(folder / "spec.toml"), base_dir=folder)
+
+
+# --- the faults of issue 9: kinds, onset, the onboard detector ---------------------------------
+
+def test_fault_kinds_onsets_and_the_detector_in_the_hover_batch():
+    """jam-at, jam and runaway from a random onset, the law told at once (oracle) or finding it
+    itself (detect, control/fdi.py) with the paper's 20 dB noise: the detector's figures per row;
+    a jam freezes where the servo was at the onset and the vehicle spins at r* of that angle."""
+    spec = parse_spec({"campaign": {"trials_per_cell": 3, "seed": 5},
+                       "factors": {"c_rad": 0.2, "snr_db": 20,
+                                   "fault_knowledge": ["oracle", "detect"],
+                                   "fault_kind": ["jam-at", "jam", "runaway"],
+                                   "fault_onset_s": {"uniform": [0.2, 0.8]}},
+                       "hover": {"duration_s": 3.0}, "criterion": {"settle_s": 3.0}})
+    ref = run_cells(spec)
+    rows = ref.to_pydict()
+    v = VehicleParams()
+    for i in range(18):
+        detect = rows["fault_knowledge"][i] == "detect"
+        assert rows["survived"][i] and rows["false_alarms"][i] == 0
+        if detect:  # found within half a second, the right propeller, its angle to 0.01 rad
+            assert 0.0 < rows["detection_delay_s"][i] <= rows["isolation_delay_s"][i] < 0.5
+            assert rows["isolated_prop"][i] == 1 and abs(rows["angle_error_rad"][i]) < 0.01
+        else:
+            assert math.isnan(rows["detection_delay_s"][i]) and rows["isolated_prop"][i] == 0
+        if rows["fault_kind"][i] == "jam":  # frozen near the healthy trim (0.088 rad), not at c
+            r_star = rows["r_star_rad_s"][i]
+            assert abs(r_star - analysis.equilibrium(v, 1, 0.2, 996.9).r_star_rad_s) > 0.05
+        else:
+            r_star = analysis.equilibrium(v, 1, 0.2, 996.9).r_star_rad_s
+            assert rows["r_star_rad_s"][i] == pytest.approx(r_star, rel=1e-12)
+        assert rows["spin_balance_r_rad_s"][i] == pytest.approx(r_star, abs=0.02)
+    # the detector's rows do not depend on the chunking either
+    assert_same_rows(run_cells(spec, [[9], [10, 11], [12, 13, 14]]), ref.slice(9, 6))
+
+
+def test_a_mission_with_a_mid_flight_fault_the_detector_finds(tmp_path):
+    """Flights take the fault kind, the onset and fault_knowledge = detect (the default
+    avionics sensors here): the detector isolates the jammed propeller 4 s into the hop."""
+    (tmp_path / "hop.waypoints").write_text(SHORT_HOP)
+    spec = load_spec_text(tmp_path, {
+        "campaign": {"scenario": "mission", "trials_per_cell": 1, "seed": 2},
+        "factors": {"c_rad": 0.18, "omega0": 707.7, "sensors": "avionics",
+                    "fault_knowledge": "detect", "fault_kind": "jam", "fault_onset_s": 4.0},
+        "flight": {"mission": "hop.waypoints", "hover_s": 0.0}})
+    rows = run_chunk(spec, [0]).to_pydict()
+    assert rows["survived"] == [True] and rows["false_alarms"] == [0]
+    assert 0.0 < rows["detection_delay_s"][0] < 0.5 and rows["isolated_prop"] == [1]
+    assert abs(rows["angle_error_rad"][0]) < 0.01
+
+
+def test_actuator_sensors_per_vehicle_streams_do_not_depend_on_the_batch():
+    from cvpp_sitl.model.sensors import ActuatorSensors
+
+    v = VehicleParams()
+    truth = np.zeros((3, 20))
+    truth[:, 6] = 1.0
+    truth[:, 13:17] = 0.1
+    truth[:, 17] = 900.0
+    batch = ActuatorSensors(v, noise_on=True, n=3, rngs=[np.random.default_rng(i)
+                                                         for i in range(3)])
+    alone = [ActuatorSensors(v, noise_on=True, n=1, rngs=[np.random.default_rng(i)])
+             for i in range(3)]
+    for _ in range(300):
+        m = batch.sample(truth).copy()
+        for i in range(3):
+            np.testing.assert_array_equal(m[i], alone[i].sample(truth[i:i + 1])[0])
+    assert np.std(m[:, 0]) > 0.0
+    # the single-stream path (rng=) draws as before: one block (256, N, 5) from it
+    one = ActuatorSensors(v, noise_on=True, n=2, rng=np.random.default_rng(4))
+    ref = np.random.default_rng(4).standard_normal((256, 2, 5))
+    quiet = ActuatorSensors(v, noise_on=False, n=2).sample(truth[:2]).copy()
+    load = one.sample(truth[:2])[:, 0] - quiet[:, 0]
+    np.testing.assert_allclose(load, one.params.motor_load_std_n_m * ref[0, :, 0], rtol=1e-6)
+    with pytest.raises(ValueError, match="one generator per vehicle"):
+        ActuatorSensors(v, n=2, rngs=[np.random.default_rng(0)])
 
 
 # --- the pieces it adds below apps/ ------------------------------------------------------------

@@ -131,10 +131,16 @@ class ActuatorSensors:
 
     def __init__(self, vehicle: VehicleParams, params: ActuatorSensorParams | None = None,
                  noise_on: bool = False, *, n: int = 1,
-                 rng: np.random.Generator | None = None, block: int = 256):
+                 rng: np.random.Generator | None = None, block: int = 256,
+                 rngs: list[np.random.Generator] | None = None):
         self.params = params or ActuatorSensorParams()
         self.n = n
         self.rng = rng if rng is not None else np.random.default_rng(0)
+        # ``rngs``: one generator per vehicle (a campaign's per-trial streams: a vehicle's
+        # readings then do not depend on the others in the batch); else ``rng`` for all
+        if rngs is not None and len(rngs) != n:
+            raise ValueError(f"rngs: need one generator per vehicle ({n}), got {len(rngs)}")
+        self.rngs = rngs
         self.noise_on = bool(noise_on)
         self._k = np.array([vehicle.k2_torque, vehicle.k3_torque, vehicle.k4_torque])
         self._sig = (np.array([self.params.motor_load_std_n_m, self.params.servo_feedback_std_rad])
@@ -149,7 +155,10 @@ class ActuatorSensors:
     def sample(self, plant_states: np.ndarray) -> np.ndarray:
         """One reading of each vehicle (N, NA) from the true states (N, NX)."""
         if self._i >= self._block:
-            if self.noise_on:
+            if self.noise_on and self.rngs is not None:
+                for i, r in enumerate(self.rngs):
+                    self._normals[:, i, :] = r.standard_normal(self._normals.shape[::2])
+            elif self.noise_on:
                 self.rng.standard_normal(out=self._normals)
             self._i = 0
         z = self._normals[self._i]

@@ -423,21 +423,46 @@ def _cell_rates(cell: np.ndarray, ok: np.ndarray) -> np.ndarray:
 
 
 def _detection(cols, out: Path):
+    """Detection delay distributions (fault_knowledge = detect), one per fault kind."""
     import matplotlib.pyplot as plt
 
     if "detection_delay_s" not in cols:
         return None
     d = cols["detection_delay_s"].astype(float)
-    d = d[np.isfinite(d)]
-    if not len(d):
+    if "fault_knowledge" in cols:
+        tried = cols["fault_knowledge"] == "detect"
+    else:
+        tried = np.isfinite(d)
+    if not np.isfinite(d[tried]).any():
         return None
-    fig, ax = plt.subplots(figsize=(6.4, 4))
-    ax.hist(d, bins=50)
-    ax.set_xlabel("detection delay [s]")
+    kinds = cols["fault_kind"] if "fault_kind" in cols else np.full(len(d), "fault")
+    fig, ax = plt.subplots(figsize=(6.8, 4.2))
+    finite = d[tried & np.isfinite(d)]
+    bins = np.linspace(0.0, max(float(np.percentile(finite, 99.5)), 1e-3) * 1.05, 40)
+    notes = []
+    for kind in sorted(set(kinds[tried])):
+        sel = tried & (kinds == kind)
+        dk = d[sel & np.isfinite(d)]
+        n = int(sel.sum())
+        notes.append(f"{kind}: {len(dk)}/{n} detected"
+                     + (f", p50 {np.percentile(dk, 50):.3f} s, p99 {np.percentile(dk, 99):.3f} s"
+                        if len(dk) else ""))
+        if len(dk):
+            ax.hist(np.clip(dk, 0.0, bins[-1]), bins=bins, histtype="step", lw=1.5,
+                    label=f"{kind} ({len(dk)})")
+    ax.set_xlabel("detection delay: first departure from healthy after the onset [s]")
     ax.set_ylabel("trials")
-    p50, p99 = np.percentile(d, [50, 99])
-    ax.set_title(f"Detection delay: p50 {p50:.3f} s, p99 {p99:.3f} s")
-    return (_save(fig, out, "detection_delay.png"), "Detection delay", "")
+    ax.legend(fontsize=8)
+    p50, p99 = np.percentile(finite, [50, 99])
+    ax.set_title(f"Detection delay (fault_knowledge = detect): p50 {p50:.3f} s, "
+                 f"p99 {p99:.3f} s", fontsize=9)
+    caption = "; ".join(notes)
+    if "isolated_prop" in cols and "prop" in cols:
+        right = int(np.sum(tried & (cols["isolated_prop"] == cols["prop"])))
+        caption += f". Right propeller isolated at the end: {right}/{int(tried.sum())}"
+    if "false_alarms" in cols:
+        caption += f"; false alarms before the onset: {int(np.sum(cols['false_alarms'][tried]))}"
+    return (_save(fig, out, "detection_delay.png"), "Detection delay", caption)
 
 
 # --- HTML ---------------------------------------------------------------------------------------
@@ -458,10 +483,11 @@ def _html(manifest, cols, cells, figures, findings, clusters) -> str:
         f"cvpp-sitl {e(manifest.get('cvpp_sitl', '?'))}.</p>",
         "<h2>Findings</h2><ul>", *[f"<li>{e(x)}</li>" for x in findings], "</ul>",
     ]
-    if "detection_delay_s" not in cols:
-        parts.append("<p><i>Detection delay: not in these results (fault_knowledge = oracle: "
-                     "the controller knows the fault at onset, as in the paper; the onboard "
-                     "detector is issue 9's).</i></p>")
+    if "detection_delay_s" not in cols or not np.isfinite(
+            cols["detection_delay_s"].astype(float)).any():
+        parts.append("<p><i>Detection delay: none in these results (fault_knowledge = oracle: "
+                     "the controller knows the fault at onset, as in the paper; "
+                     "fault_knowledge = 'detect' runs the onboard detector).</i></p>")
     parts.append(_survival_table(cols))
     for name, title, caption in figures:
         parts.append(f"<h2>{e(title)}</h2><p>{e(caption)}</p><img src='{{{name}}}'>")

@@ -94,14 +94,16 @@ FACTORS: tuple[Factor, ...] = (
     Factor("mismatch_k2_frac", 0.0, "plant k2 (torque) / nominal − 1"),
     Factor("mismatch_k3_frac", 0.0, "plant k3 (torque) / nominal − 1"),
     Factor("mismatch_k4_frac", 0.0, "plant k4 (torque) / nominal − 1"),
-    Factor("fault_onset_s", 0.0, "time the propeller sticks [s] (0 = from the start)",
-           scenarios=FLIGHT_SCENARIOS),
-    # -- factors whose models other issues are adding (refused until they are on main) ---------
-    Factor("fault_kind", "stuck", "jam | jam-at | runaway | intermittent", group=True,
-           kind="str", needs="the fault kinds of issue 9 (jam, jam-at, runaway, intermittent)"),
-    Factor("fault_knowledge", "oracle", "oracle (the paper: the fault is known at once) | detect",
-           group=True, kind="str", choices=("oracle",),
-           needs="the onboard fault detector of issue 9 (fault_knowledge = 'detect')"),
+    # -- the faults of issue 9: kinds, onset, the onboard detector ---------------------------
+    Factor("fault_kind", "jam-at", "jam-at (slews at d_α to c and stays: the paper's stuck "
+           "pitch; 'stuck' is the same) | jam (freezes where it is) | runaway (drives to c) | "
+           "intermittent (freezes, frees, freezes again, 1 s mean each)", group=True,
+           kind="str", choices=("jam-at", "jam", "runaway", "intermittent")),
+    Factor("fault_onset_s", 0.0, "time the fault appears [s] (0 = from power-up, the servo "
+           "already there)"),
+    Factor("fault_knowledge", "oracle", "oracle (the paper: the law is told the fault at once) "
+           "| detect (the onboard fault detector of control/fdi.py finds it)", group=True,
+           kind="str", choices=("oracle", "detect")),
 )
 #: The mismatch factors and the ModelMismatch fields each scales (factor = 1 + value).
 MISMATCH_FIELDS = {
@@ -111,6 +113,7 @@ MISMATCH_FIELDS = {
     "mismatch_k4_frac": ("k4",),
 }
 SENSOR_ALIASES = {"fc": "avionics"}
+FAULT_KIND_ALIASES = {"stuck": "jam-at"}
 FACTOR_BY_NAME = {f.name: f for f in FACTORS}
 
 #: Metrics per scenario, in column order. ``needs`` as for factors.
@@ -131,17 +134,26 @@ METRICS: dict[str, str] = {
     "final_distance_m": "distance to the target (hover) or the landing error (flights) at the end",
     "mission_complete": "the mission finished (flights)",
     "tracking_rmse_m": "RMS distance to the planned path on the legs (flights)",
-    "detection_delay_s": "fault detected minus fault onset",
+    "detection_delay_s": "the detector's first departure from healthy at or after the onset, "
+                         "minus the onset [s] (nan: oracle, or never detected)",
+    "isolation_delay_s": "its first isolation after the onset, minus the onset [s]",
+    "isolated_prop": "the propeller the detector holds stuck at the end (0: none)",
+    "angle_error_rad": "its estimated angle minus the true one at the end (nan: none)",
+    "false_alarms": "departures from healthy before the onset",
 }
+#: The detector's metrics (nan / 0 when fault_knowledge is oracle).
+FDI_METRICS = ("detection_delay_s", "isolation_delay_s", "isolated_prop", "angle_error_rad",
+               "false_alarms")
 SCENARIO_METRICS = {
     "hover": ("survived", "recovered", "crashed", "max_deviation_m", "settle_time_s",
               "mean_r_rad_s", "spin_balance_r_rad_s", "r_star_rad_s", "final_omega0_rad_s",
-              "final_tilt_rad", "final_rate_rad_s", "final_distance_m"),
+              "final_tilt_rad", "final_rate_rad_s", "final_distance_m", *FDI_METRICS),
     "square": ("survived", "crashed", "mission_complete", "max_deviation_m", "tracking_rmse_m",
-               "mean_r_rad_s", "r_star_rad_s", "final_omega0_rad_s", "final_distance_m"),
+               "mean_r_rad_s", "r_star_rad_s", "final_omega0_rad_s", "final_distance_m",
+               *FDI_METRICS),
 }
 SCENARIO_METRICS["mission"] = SCENARIO_METRICS["square"]
-METRIC_NEEDS = {"detection_delay_s": "the onboard fault detector of issue 9"}
+METRIC_NEEDS: dict[str, str] = {}  # metrics whose model is not in this build
 
 
 class SpecError(ValueError):
@@ -193,6 +205,8 @@ def _check_value(f: Factor, v: Any, where: str) -> Any:
         return v
     if f.name == "sensors" and isinstance(v, str):
         v = SENSOR_ALIASES.get(v.strip().lower(), v)
+    if f.name == "fault_kind" and isinstance(v, str):
+        v = FAULT_KIND_ALIASES.get(v.strip().lower(), v)
     if f.kind == "int":
         if isinstance(v, bool) or not isinstance(v, int):
             raise SpecError(f"{where}: {f.name} must be an integer, got {v!r}")
@@ -498,10 +512,6 @@ def parse_spec(data: dict, *, source: str = "<spec>", base_dir: Path | None = No
         if f is None:
             raise SpecError(f"factors.{name}: unknown factor; known: "
                             f"{[x.name for x in FACTORS]}")
-        if name == "fault_onset_s" and scenario == "hover":
-            raise SpecError("factors.fault_onset_s: a fault after the start of a hover batch "
-                            "needs the fault kinds of issue 9 (the servo slewing to c, the law "
-                            "switching on detection), not in this build yet; flights take it")
         if scenario not in f.scenarios:
             raise SpecError(f"factors.{name}: does not apply to scenario {scenario!r} "
                             f"(only {list(f.scenarios)})")
@@ -577,6 +587,17 @@ def parse_spec(data: dict, *, source: str = "<spec>", base_dir: Path | None = No
     if scenario == "hover" and hover.duration_s < crit.settle_s:
         raise SpecError(f"hover.duration_s = {hover.duration_s:g} is shorter than "
                         f"criterion.settle_s = {crit.settle_s:g}")
+    if scenario in FLIGHT_SCENARIOS and "intermittent" in _values(factors["fault_kind"]) and (
+            0.0 in _values(factors["fault_onset_s"])
+            or isinstance(factors["fault_onset_s"], Draw)
+            and factors["fault_onset_s"].dist != "choice"
+            and min(factors["fault_onset_s"].args, default=1.0) <= 0.0):
+        raise SpecError("factors.fault_kind: an intermittent fault in a flight starts at its "
+                        "onset (it freezes the servo where it is then); give fault_onset_s > 0")
+    if scenario == "hover" and any(
+            v >= hover.duration_s for v in _values(factors["fault_onset_s"])):
+        raise SpecError(f"factors.fault_onset_s: the fault must appear before the trial ends "
+                        f"(hover.duration_s = {hover.duration_s:g} s)")
     if scenario == "hover" and not hover.r_window_s <= hover.duration_s:
         raise SpecError("hover.r_window_s must not exceed hover.duration_s")
     if scenario == "hover" and hover.control_hz % hover.metrics_hz:

@@ -40,7 +40,14 @@ from cvpp_sitl.model.params import (
 from cvpp_sitl.model.sensors import StateSensors
 from cvpp_sitl.model.wind_batch import BatchWindModel
 
-from .spec import FACTORS, MISMATCH_FIELDS, CampaignSpec, trial_inputs, trial_rng
+from .spec import (
+    FACTORS,
+    FDI_METRICS,
+    MISMATCH_FIELDS,
+    CampaignSpec,
+    trial_inputs,
+    trial_rng,
+)
 
 #: Input columns kept beside the factors (identity of the row).
 ID_COLUMNS = ("trial", "cell", "rep")
@@ -116,7 +123,7 @@ def run_chunk(spec: CampaignSpec, trials: list[int], gains=None):
 def _arrow(name: str, values):
     import pyarrow as pa
 
-    if name in ID_COLUMNS or name == "prop":
+    if name in ID_COLUMNS or name in ("prop", "isolated_prop", "false_alarms"):
         return pa.array(np.asarray(values, dtype=np.int64))
     v0 = values[0] if len(values) else 0.0
     if isinstance(v0, (bool, np.bool_)):
@@ -141,11 +148,15 @@ def run_hover(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.ndarr
     noise = NoiseParams(snr_db=float(first["snr_db"]))
     free_air = math.isinf(h.altitude_m)
     sim = SimParams(control_hz=h.control_hz, ground_enabled=not free_air, noise=noise)
-    fault = FaultSpec(int(first["prop"]), float(first["c_rad"]))
+    fault = FaultSpec(int(first["prop"]), float(first["c_rad"]))  # the cell's (c, ω0)
     ctl = BatchController(vehicle, gains, None, n=n, fault=fault,
                           omega0=first["omega0"], control_hz=h.control_hz)
-    w0 = ctl.omega0_target_rad_s
+    w0 = ctl.omega0_target_rad_s  # the ω0 flown knowing the fault (theory's ω0)
     alpha0 = trim_pitch_rad(vehicle, fault.prop, fault.angle_rad, w0)
+    # before a later onset the vehicle is healthy: all four at the healthy hover pitch
+    alpha_healthy = np.full(4, vehicle.hover_pitch_rad(w0))
+    faults = [trial_fault(spec, r) for r in rows]
+    onset_us = np.array([round(float(r["fault_onset_s"]) * 1e6) for r in rows], dtype=np.int64)
     z0 = 0.0 if free_air else h.altitude_m
     states = np.empty((n, pl.NX))
     for i, r in enumerate(rows):
@@ -154,17 +165,27 @@ def run_hover(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.ndarr
             vel_m_s=(r["vel0_east_m_s"], r["vel0_north_m_s"], r["vel0_up_m_s"]),
             euler_rad=(r["roll0_rad"], r["pitch0_rad"], r["yaw0_rad"]),
             rates_rad_s=(r["p0_rad_s"], r["q0_rad_s"], r["r0_rad_s"]),
-            pitch_rad=alpha0, omega0_rad_s=w0)
+            pitch_rad=alpha0 if onset_us[i] == 0 else alpha_healthy, omega0_rad_s=w0)
     plants = [plant_vehicle(vehicle, r) for r in rows]
     mismatched = any(p is not vehicle for p in plants)
     plant = pl.BatchPlant(states, vehicle, sim, vehicles=plants if mismatched else None)
-    plant.set_fault(fault)
     sensors = StateSensors(noise, n=n, rngs=[trial_rng(spec.seed, r["trial"], 1) for r in rows])
     est = Estimator(vehicle, noise, n=n, control_hz=h.control_hz)
-    est.set_fault(fault)
+    oracle = first["fault_knowledge"] == "oracle"
+    pending = onset_us > 0  # not injected yet
+    for i in range(n):
+        if not pending[i]:  # there from power-up: the servo is at its angle already
+            plant.set_fault_at(i, faults[i], settle=True)
+        if oracle and not pending[i]:
+            ctl.set_fault(plant.faults[i], index=i)
+            est.set_fault(plant.faults[i], index=i)
+        else:  # the law believes the vehicle healthy (until the onset, or the detection)
+            ctl.set_fault(None, index=i)
+            est.set_fault(None, index=i)
     # the estimator starts from its first measurement (never the plant's state), its servo
     # model at the trim the servos were last commanded to
     est.command(states[:, pl.PITCH])
+    fdi = None if oracle else _Detection(vehicle, noise, spec, rows, h.control_hz, states)
     wind = _hover_wind(spec, rows, sim.dt_s)
     target = np.zeros((n, 3))
     target[:, 2] = z0
@@ -190,9 +211,24 @@ def run_hover(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.ndarr
     ok = np.zeros(n, dtype=bool)
     for k in range(ticks):
         now_us = plant.now_us
-        e = est.update(now_us, sensors.sample(plant.states))
+        if pending.any():
+            for i in np.flatnonzero(pending & (onset_us <= now_us)):
+                i = int(i)
+                plant.set_fault_at(i, faults[i])  # the servo slews there at d_α
+                pending[i] = False
+                if oracle:
+                    ctl.set_fault(plant.faults[i], index=i)
+                    est.set_fault(plant.faults[i], index=i)
+        meas = sensors.sample(plant.states)
+        e = est.update(now_us, meas)
+        if fdi is not None:
+            props, angles = fdi.update(now_us, meas, e, plant.states, ~pending)
+            ctl.set_beliefs(props, angles)
+            est.set_beliefs(props, angles)
         out = ctl.update(now_us, e, target, zero, yaw, armed)
-        pitch = out[:, O_PITCH:O_PITCH + 4]
+        pitch = out[:, O_PITCH:O_PITCH + 4].copy()
+        if fdi is not None:
+            fdi.command(pitch)  # adds its probe (in place), records the commands
         est.command(pitch)
         plant.inputs[:, pl.U_PITCH_CMD] = pitch
         plant.inputs[:, pl.U_OMEGA0_CMD] = out[:, O_W0]
@@ -221,8 +257,10 @@ def run_hover(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.ndarr
     crashed = (s[:, pl.CRASHED] > 0.5) | ~finite
     tilt, rate, dist = _figures(s, target, trim_z)
     # the theory of the simulated vehicle (with a mismatch, not the one the controller knows)
-    if mismatched:
-        ths = [theory(p, fault.prop, fault.angle_rad, w0) for p in plants]
+    # at the angle its servo is stuck at (a jam: where it froze; pending: the cell's c)
+    angles = [fault.angle_rad if f is None else float(f.angle_rad) for f in plant.faults]
+    if mismatched or any(a != fault.angle_rad for a in angles):
+        ths = [theory(p, fault.prop, a, w0) for p, a in zip(plants, angles, strict=True)]
         admissible = np.array([t["admissible"] for t in ths])
         r_star = np.array([t["r_star_rad_s"] for t in ths])
     else:
@@ -252,7 +290,88 @@ def run_hover(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.ndarr
         "final_tilt_rad": tilt,
         "final_rate_rad_s": rate,
         "final_distance_m": dist,
+        **(_no_detection(n) if fdi is None else fdi.metrics(onset_us, plant.faults)),
     }
+
+
+def trial_fault(spec: CampaignSpec, inputs: dict) -> FaultSpec:
+    """The plant's fault of a trial: its kind on its propeller at c (a jam from power-up
+    freezes where the servo is: at c, the trim it starts at); an intermittent fault draws its
+    episodes from the trial's stream 5."""
+    prop, c, kind = int(inputs["prop"]), float(inputs["c_rad"]), inputs["fault_kind"]
+    onset = float(inputs["fault_onset_s"])
+    if kind == "jam-at" or (kind == "jam" and onset == 0.0):
+        return FaultSpec(prop, c, "jam-at")
+    if kind == "runaway":
+        return FaultSpec(prop, c, "runaway")
+    seed = int(trial_rng(spec.seed, inputs["trial"], 5).integers(2**31))
+    return FaultSpec(prop, None, kind, seed=seed)
+
+
+def _no_detection(n: int) -> dict:
+    nan = np.full(n, math.nan)
+    return {"detection_delay_s": nan, "isolation_delay_s": nan.copy(),
+            "isolated_prop": np.zeros(n, dtype=np.int64), "angle_error_rad": nan.copy(),
+            "false_alarms": np.zeros(n, dtype=np.int64)}
+
+
+class _Detection:
+    """The onboard fault detector of a hover chunk (``fault_knowledge = "detect"``), as
+    ``montecarlo``'s batch runs it, and its figures from outside (onset, truth)."""
+
+    def __init__(self, vehicle, noise, spec, rows, control_hz, states):
+        from cvpp_sitl.control.fdi import FaultDetector, FdiConfig, FdiNoise
+        from cvpp_sitl.model.params import ActuatorSensorParams
+        from cvpp_sitl.model.sensors import ActuatorSensors
+
+        n = len(rows)
+        self.actuators = ActuatorSensors(
+            vehicle, ActuatorSensorParams(), noise.enabled, n=n,
+            rngs=[trial_rng(spec.seed, r["trial"], 6) for r in rows])
+        # the trials start airborne: the detector runs from the first update
+        self.fdi = FaultDetector(vehicle, FdiNoise.of(noise), n=n, control_hz=control_hz,
+                                 config=FdiConfig(airborne_altitude_m=-1e9))
+        self.fdi.seed_servo_model(states[:, pl.PITCH])  # what the servos were last told
+        self.detected_us = np.full(n, -1, dtype=np.int64)
+        self.isolated_us = np.full(n, -1, dtype=np.int64)
+        self.false_alarms = np.zeros(n, dtype=np.int64)
+        self._was = np.zeros(n, dtype=np.int64)
+
+    def update(self, now_us, meas, est, plant_states, injected):
+        from cvpp_sitl.control.fdi import STATUS_ISOLATED
+        from cvpp_sitl.model.sensors import M_RATES, M_VEL
+
+        o = self.fdi.update(now_us, meas[:, M_RATES], meas[:, M_VEL.start + 2], est,
+                            self.actuators.sample(plant_states))
+        status = o["status"]
+        started = (status != 0) & (self._was == 0)
+        self.false_alarms += started & ~injected
+        new = started & injected & (self.detected_us < 0)
+        self.detected_us[new] = o["t_detect_us"][new]  # the update that decided
+        iso = (status == STATUS_ISOLATED) & injected & (self.isolated_us < 0)
+        self.isolated_us[iso] = o["t_isolate_us"][iso]
+        self._was = status.copy()
+        return np.where(status == STATUS_ISOLATED, o["prop"], 0), o["c_hat_rad"]
+
+    def command(self, pitch):
+        self.fdi.probe(pitch)
+        self.fdi.command(pitch)
+
+    def metrics(self, onset_us, faults) -> dict:
+        from cvpp_sitl.control.fdi import STATUS_ISOLATED
+
+        o = self.fdi.out
+        held = o["status"] == STATUS_ISOLATED
+        true = np.array([math.nan if f is None else float(f.angle_rad) for f in faults])
+
+        def delay(t):
+            return np.where(t >= 0, (t - onset_us) * 1e-6, math.nan)
+
+        return {"detection_delay_s": delay(self.detected_us),
+                "isolation_delay_s": delay(self.isolated_us),
+                "isolated_prop": np.where(held, o["prop"], 0).astype(np.int64),
+                "angle_error_rad": np.where(held, o["c_hat_rad"] - true, math.nan),
+                "false_alarms": self.false_alarms.copy()}
 
 
 def _trim_direction(plants: list[VehicleParams], mean_wind_m_s: np.ndarray) -> np.ndarray | None:
@@ -319,7 +438,8 @@ def run_flights(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.nda
     out: dict[str, list] = {k: [] for k in ("omega0_rad_s", "admissible", "survived", "crashed",
                                            "mission_complete", "max_deviation_m",
                                            "tracking_rmse_m", "mean_r_rad_s", "r_star_rad_s",
-                                           "final_omega0_rad_s", "final_distance_m")}
+                                           "final_omega0_rad_s", "final_distance_m",
+                                           *FDI_METRICS)}
     fs = spec.flight
     for r in rows:
         vehicle = cell_vehicle(spec, r)
@@ -335,15 +455,21 @@ def run_flights(spec: CampaignSpec, rows: list[dict], gains) -> dict[str, np.nda
                         wind=wind)
         seed = int(trial_rng(spec.seed, r["trial"], 3).integers(2**62))
         onset = float(r["fault_onset_s"])
-        opt = FlightOptions(omega0=r["omega0"], fault=FaultSpec(int(r["prop"]),
-                                                                float(r["c_rad"])),
+        opt = FlightOptions(omega0=r["omega0"], fault=trial_fault(spec, r),
                             fault_at_s=onset if onset > 0.0 else None, hover_s=fs.hover_s,
                             max_time_s=fs.max_time_s, seed=seed, sensors=r["sensors"],
-                            mismatch=_mismatch(r),
-                            fault_knowledge="oracle")  # the spec's fault_knowledge factor
+                            mismatch=_mismatch(r), fault_knowledge=r["fault_knowledge"])
         res = fly(mission, vehicle=vehicle, sim=sim, options=opt, gains=gains)
         w0 = float(res.options["omega0_rad_s"])
-        th = theory(plant, int(r["prop"]), float(r["c_rad"]), w0)
+        fd = res.fdi
+        angle = fd.get("true_angle_rad")  # where the servo stuck (a jam: where it froze)
+        th = theory(plant, int(r["prop"]), float(r["c_rad"]) if angle is None else angle, w0)
+        detect = r["fault_knowledge"] == "detect"
+        out["detection_delay_s"].append(_num(fd.get("detection_delay_s")))
+        out["isolation_delay_s"].append(_num(fd.get("isolation_delay_s")))
+        out["isolated_prop"].append(int(fd.get("isolated_prop") or 0) if detect else 0)
+        out["angle_error_rad"].append(_num(fd.get("angle_error_rad")) if detect else math.nan)
+        out["false_alarms"].append(int(fd.get("false_alarms") or 0))
         out["omega0_rad_s"].append(w0)
         out["admissible"].append(th["admissible"])
         out["survived"].append(bool(res.mission_complete and not res.crashed))
