@@ -47,8 +47,14 @@ def fly_guided(log_path):
         rt = vehicle.runtime
         assert command(gcs, mav.MAV_CMD_DO_SET_MODE, 1, 4) == 0  # GUIDED
         assert arm(gcs) == 0
+        sweep = rt.vehicle.sweep  # the pre-flight servo sweep holds the vehicle on the ground
+        assert wait_until(lambda: sweep is None or not sweep.active, 30)
         assert command(gcs, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, TAKEOFF_ALT_M) == 0
-        assert wait_until(lambda: rt.vehicle.plant.state[2] > TAKEOFF_ALT_M - 0.3, 30)
+        # the take-off reaches its altitude before the setpoint: a tampered take-off altitude must
+        # matter (test_resimulate_of_a_tampered_command_diverges_where_it_should)
+        assert wait_until(lambda: rt.vehicle.plant.state[2] > TAKEOFF_ALT_M - 0.05, 30)
+        reached_us = rt.vehicle.now_us  # and one simulated second more: its reference is done
+        assert wait_until(lambda: rt.vehicle.now_us > reached_us + 1_000_000, 30)
         mask = 0b0000_1111_1111_1000  # position only
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and abs(rt.vehicle.plant.state[1] - 2.0) > 0.2:
