@@ -446,10 +446,12 @@ def test_byte_flips_anywhere_give_a_problem_or_a_one_line_error(tmp_path, run_lo
 
 
 @pytest.mark.parametrize("world", [
-    ["--noise"],  # the paper's sensors
+    ["--noise", "--fault-knowledge", "oracle"],  # the paper's sensors and instant knowledge
     # the default world (IMU, GPS, baro, mag, EKF) with issue 10's wind and mismatch: the log
-    # records them too (the sensors name once failed as "could not convert string to float")
-    ["--wind", "3,90", "--turbulence", "light", "--mismatch", "mass=1.05"],
+    # records them too (the sensors name once failed as "could not convert string to float");
+    # the fault mid-flight, for the onboard detector to find (from the start, the pre-flight
+    # sweep would refuse to arm)
+    ["--wind", "3,90", "--turbulence", "light", "--mismatch", "mass=1.05", "--fault-at-s", "10"],
 ], ids=["paper", "default-world-wind-mismatch"])
 def test_replay_resimulate_works_on_fly_logs(tmp_path, world):
     # Found: only `run` logs carried what a resimulation needs.
