@@ -26,6 +26,7 @@ except Exception as exc:  # noqa: BLE001 - ImportError, or the C library failing
     pytest.skip(f"MAVSDK 4 native binding not importable: {exc!r}", allow_module_level=True)
 
 from cvpp_sitl.autopilot.vocabulary import CopterMode
+from cvpp_sitl.control.fdi import STATUS_HEALTHY
 from cvpp_sitl.testing import sitl, wait_until
 
 pytestmark = pytest.mark.e2e
@@ -101,6 +102,14 @@ def test_mavsdk_manual_control_position_control_flies_a_box_with_and_without_the
             sticks.fly(8.0, lambda s: (0.0, 0.0, 0.8 if s[2] < 3.8 else 0.5, 0.0))
             assert 3.5 < probe.latest()[1][2] < 4.8
             healthy = stick_box(sticks, 4.0)
+            # The detector raises false suspicions in healthy stick flight (a known defect:
+            # test_stick_flight's strict xfail); a jam that lands in one was once isolated on
+            # the wrong propeller. The jam goes in once it believes the vehicle healthy again.
+            for _ in range(20):
+                sticks.fly(0.5, lean_toward((0.0, 0.0), 4.0))
+                if rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY:
+                    break
+            assert rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY
             gcs.failure.inject(FailureUnit.SYSTEM_SERVO, FailureType.STUCK, 1)
             # the onboard detector (the default, detect) finds the jam while the sticks hold
             sticks.fly(1.5, lambda s: (0.0, 0.0, 0.5, 0.0))

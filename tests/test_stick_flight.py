@@ -208,3 +208,15 @@ def test_the_attitude_block_of_the_gains_is_stable_alone():
         assert np.all(poles.real < -10.0)
         assert np.allclose(sorted(poles.real), -15.94, atol=0.05)
         assert np.allclose(sorted(abs(poles.imag)), 6.58, atol=0.05)
+
+
+@pytest.mark.xfail(strict=True, reason="known defect: the onboard detector's residuals pass its "
+                   "suspicion threshold in healthy stick flight with the default sensors "
+                   "(cleared again, no propeller isolated); remove this marker when fixed")
+@pytest.mark.parametrize("mode", [CopterMode.POSHOLD])
+def test_a_healthy_box_by_the_sticks_raises_no_fault_suspicion(mode):
+    """Found after issues 9 and 12 met on main: POSHOLD, ALT_HOLD and LOITER boxes at 2 m/s
+    each say "FDI: fault detected" several times (0.004-0.016 s after a first residual) and
+    clear it; a jam injected during one was isolated on propeller 3 instead of 1 (MAVSDK)."""
+    _, texts = fly(mode, box(mode), 44.0, fault=False)
+    assert not [t for t in texts if t.startswith("FDI: fault detected")], texts
