@@ -31,6 +31,7 @@ def test_status_line_shows_time_factor_mode_altitude_fault_r_and_clients():
     text = line.sample(rt)
     assert text.startswith("t     5.0 s  x  5.0  GUIDED armed  alt    3.0 m")
     assert "fault none" in text and "r* +0.00" in text and text.endswith("clients 1")
+    assert "fdi off" in text  # FDI_MODE 1: the fault is given, no detector runs
     rt.vehicle.set_fault(FaultSpec(1, 0.18))
     assert "fault P1 stuck 0.180 rad (fault law)" in StatusLine.describe(rt, 1.0)
 
@@ -42,3 +43,9 @@ def test_statustext_lines_and_listeners():
     rt.text_listeners.append(lambda now_us, sev, text: heard.append((sev, text)))
     rt.endpoint.statustext(Severity.CRITICAL, "y" * 80)  # chunked on the wire, whole here
     assert heard == [(Severity.CRITICAL, "y" * 80)]
+
+
+def test_status_line_shows_the_detectors_state():
+    """Issue 13 asks for the detector's state on the line; it was missing after issue 9 landed."""
+    rt = Runtime(RunConfig(speedup=0.0, params={"SIM_SENSORS": 1}), clock=lambda: 0.0)
+    assert "fdi healthy" in StatusLine.describe(rt, 1.0)  # detect, the default

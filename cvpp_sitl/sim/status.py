@@ -4,10 +4,11 @@
 (the loop's thread) and, about once a second of wall time, gives the line::
 
     t 12.3 s  x19.8  GUIDED armed  alt 5.0 m  fault P1 stuck 0.180 rad (fault law)
-    r -0.24 / r* -0.24 rad/s  clients 2                                   (one line)
+    fdi isolated  r -0.24 / r* -0.24 rad/s  clients 2                     (one line)
 
 simulated time, realtime factor over the last second, mode, armed, altitude above home, the
-fault the onboard controller knows (the fault detector's state will join it), the measured yaw
+fault the onboard controller knows and the onboard fault detector's state (healthy, suspected,
+isolated; off when the fault is given, ``FDI_MODE`` oracle), the measured yaw
 rate against the predicted r*, and the ground stations heard in the last 5 s (of wall time,
 scaled to simulated time by the speedup). :func:`format_text` gives the line of one STATUSTEXT
 as it is sent. Writing them is the caller's (``cli/run.py``): on a terminal the status line is
@@ -71,6 +72,7 @@ class StatusLine:
             fault_text = "fault none"
         else:
             fault_text = f"fault P{fault.prop} stuck {fault.angle_rad:.3f} rad (fault law)"
+        fdi_text = f"fdi {v.fdi_state.name.lower()}"
         r_est = float(v.est.est[0, 12])  # estimated yaw rate [rad/s]
         r_star = v.fault_facts()["r_star_rad_s"]
         r_text = (f"r {r_est:+.2f} / r* {r_star:+.2f} rad/s" if math.isfinite(r_star)
@@ -81,4 +83,4 @@ class StatusLine:
                       if v.now_us - t <= window_us)
         return (f"t {v.now_us * 1e-6:7.1f} s  x{factor:5.1f}  {c.mode.name} "
                 f"{'armed' if c.armed else 'disarmed'}  alt {float(s[2]):6.1f} m  {fault_text}"
-                f"  {r_text}  clients {clients}")
+                f"  {fdi_text}  {r_text}  clients {clients}")
