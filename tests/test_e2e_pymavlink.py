@@ -6,6 +6,7 @@ mid-flight, landing and disarm. The vehicle runs at speedup 20 in-process (the p
 """
 
 import math
+import socket
 import time
 
 import numpy as np
@@ -19,6 +20,10 @@ pytestmark = pytest.mark.e2e
 
 def connect(vehicle, timeout_s=10.0):
     gcs = mavutil.mavlink_connection(vehicle.connection, source_system=255, source_component=190)
+    if hasattr(gcs, "port"):  # UDP: room for the streams while a loaded machine starves this
+        # thread (the kernel's default 208 KB is ~200 datagrams, 0.2 s at 20x; STATUSTEXTs were
+        # lost so in a loaded suite run)
+        gcs.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         gcs.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID,
