@@ -106,7 +106,8 @@ def test_manual_control_at_10_hz_flies_stabilize_a_box_healthy_and_with_the_pitc
         p.fly(1.0, lambda p: (0, 0, 0, 0))  # sticks centred, throttle down
         assert rt.vehicle.commander.mode == CopterMode.STABILIZE
         assert arm(gcs) == 0  # once the pre-arm checks pass (the EKF aligned)
-        p.fly(8.0, lambda p: (0, 0, hover_throttle(p, min(4.0, 1.0 + p.pos[2])), 0))
+        # 10 s: the pre-flight servo sweep (issue 9) keeps it on the ground for the first 1.7 s
+        p.fly(10.0, lambda p: (0, 0, hover_throttle(p, min(4.0, 1.0 + p.pos[2])), 0))
         assert abs(p.pos[2] - 4.0) < 0.5, p.pos
         healthy = fly_box(p, 4.0)
         assert command(gcs, mav.MAV_CMD_INJECT_FAILURE, 102, 2, 1, 0.18) == 0  # c = 0.18 rad
