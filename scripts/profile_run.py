@@ -1,0 +1,106 @@
+"""Where the time of ``cvpp-sitl run`` goes: CPU time per simulated millisecond, and a profile.
+
+Builds the vehicle exactly as ``cvpp-sitl run`` does (the CLI's own parser and build_runtime)
+with the 10 m square preloaded and started at 1 s, then steps the loop as fast as possible for
+``--sim-s`` simulated seconds (no pacing waits) and prints the process CPU time per simulated
+millisecond (time.process_time: less disturbed by other processes' load than wall time).
+
+    .venv/bin/python scripts/profile_run.py                # log on (MCAP + .tlog)
+    .venv/bin/python scripts/profile_run.py --log none     # no log
+    .venv/bin/python scripts/profile_run.py --profile out.prof   # cProfile of the timed part
+    .venv/bin/python scripts/profile_run.py --client        # a pymavlink client asks for streams
+
+The client (``--client``) is a socket in this process that sends a GCS heartbeat once per
+simulated second and reads every datagram (no decoding): the vehicle then sends its default
+streams to it, as to a ground station.
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sim-s", type=float, default=30.0)
+    ap.add_argument("--log", default=None, help="'none', or a path (default: a temporary file)")
+    ap.add_argument("--profile", default=None, help="write a cProfile of the timed loop here")
+    ap.add_argument("--client", action="store_true", help="a socket client reading the streams")
+    ap.add_argument("--warm-s", type=float, default=2.0, help="simulated seconds before timing")
+    opt = ap.parse_args()
+
+    from cvpp_sitl.cli import build_parser
+    from cvpp_sitl.cli.run import build_runtime
+
+    tmp = tempfile.TemporaryDirectory()
+    log = opt.log or str(Path(tmp.name) / "profile.mcap")
+    argv = ["run", "--speedup", "0", "--link", "udpin:127.0.0.1:0", "--log", log,
+            "--mission", str(ROOT / "missions" / "square.plan"), "--auto-start-s", "1", "--quiet"]
+    args = build_parser(only="run").parse_args(argv)
+    t0 = time.perf_counter()
+    rt = build_runtime(args)
+    rt.open()
+    build_s = time.perf_counter() - t0
+    client = None
+    if opt.client:
+        from cvpp_sitl.link.dialect import Packer
+        from cvpp_sitl.link.dialect import mavlink as mav
+
+        client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        client.bind(("127.0.0.1", 0))
+        client.setblocking(False)
+        port = int(rt.bound_links()[0].rsplit(":", 1)[1])
+        hb = Packer(255, 190).pack(mav.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
+
+    def run_until(end_us: int) -> int:
+        got = 0
+        next_hb = rt.vehicle.now_us
+        while rt.vehicle.now_us < end_us:
+            if client is not None:
+                if rt.vehicle.now_us >= next_hb:
+                    client.sendto(hb, ("127.0.0.1", port))
+                    next_hb += 1_000_000
+                while True:
+                    try:
+                        got += len(client.recv(65535))
+                    except BlockingIOError:
+                        break
+            rt.step()
+        return got
+
+    run_until(round(opt.warm_s * 1e6))
+    start_us = rt.vehicle.now_us
+    end_us = start_us + round(opt.sim_s * 1e6)
+    prof = None
+    if opt.profile:
+        import cProfile
+
+        prof = cProfile.Profile()
+        prof.enable()
+    c0, w0 = time.process_time(), time.perf_counter()
+    got = run_until(end_us)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    if prof is not None:
+        prof.disable()
+        prof.dump_stats(opt.profile)
+    rt.close()
+    sim_ms = (rt.vehicle.now_us - start_us) / 1000
+    print(f"build {build_s:.2f} s wall; {sim_ms / 1000:.1f} s simulated: "
+          f"{cpu / sim_ms * 1e6:.2f} us CPU per simulated ms (x{sim_ms / 1000 / cpu:.1f} "
+          f"realtime on CPU time; wall x{sim_ms / 1000 / wall:.1f})"
+          + (f"; client read {got / 1e6:.2f} MB" if client is not None else ""))
+    if log != "none" and Path(log).exists():
+        print(f"log {Path(log).stat().st_size / 1e6:.1f} MB")
+    tmp.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

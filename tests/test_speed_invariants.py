@@ -1,0 +1,89 @@
+"""Issue 14's invariant: speeding up the loop must not change what the vehicle computes.
+
+A short seeded `cvpp-sitl run` (the default avionics sensors and EKF, wind with gusts and
+turbulence, a preloaded mission started at 1 s) is recorded, and the SHA-256 of each state topic
+(every message's log time and bytes, in order) is compared with the digest the code before
+issue 14's changes produced (main at 413d435, recorded on the machine named below).
+
+Floating point may differ on another CPU, NumPy or numba build (tests/test_determinism.py says
+so too), so the pinned digests apply where they were recorded: on another platform the test
+checks only that two runs agree. ``/gps`` (the 5 Hz geodetic position for Foxglove's map) is
+left out: the geodetic conversion became a closed form (tests/test_frames.py checks it against
+pymap3d to well under a micrometre), so its last digits moved; every other state topic is byte
+for byte what it was.
+"""
+
+import hashlib
+import platform
+
+import numba
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from test_determinism import write_mission
+
+from cvpp_sitl.cli import build_parser
+from cvpp_sitl.cli.run import build_runtime
+from cvpp_sitl.logs import replay as rp
+
+SIM_S = 3.0
+
+#: digests recorded with main at 413d435 (before issue 14), on the platform below
+PINNED_PLATFORM = {"machine": "x86_64", "numpy": "2.4.6", "numba": "0.68.1",
+                   "python": "3.11.7", "avx512f": True}
+PINNED = {
+    "/analysis/r_star": "30:5498ec42d9cd43e3e68a55c32ea4c10d",
+    "/controller/output": "750:8750e6edbfbc94496efb7cba2577841d",
+    "/estimator/state": "750:91d41ea01f661860a04e2195fba0cc4e",
+    "/plant/state": "3000:5a3f1be345155101f06ba7b560b47d03",
+    "/pose": "150:4846a06b46e9f3d9290865225a016194",
+    "/setpoint": "750:e0f152c5d2abce08e919f9c691ecf092",
+    "/tf": "150:3841bdc67126e16a22485d37d4feaefd",
+}
+
+
+def _platform() -> dict:
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            avx512 = " avx512f" in f.read()
+    except OSError:
+        avx512 = None
+    return {"machine": platform.machine(), "numpy": np.__version__, "numba": numba.__version__,
+            "python": platform.python_version(), "avx512f": avx512}
+
+
+def state_digests(path) -> dict[str, str]:
+    """SHA-256 of each state topic's (log_time, bytes) sequence, and its message count."""
+    hashes, counts = {}, {}
+    with open(path, "rb") as f:
+        for _schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+            if channel.topic in rp.STATE_TOPICS and channel.topic != "/gps":
+                h = hashes.setdefault(channel.topic, hashlib.sha256())
+                h.update(msg.log_time.to_bytes(8, "little"))
+                h.update(len(msg.data).to_bytes(4, "little"))
+                h.update(msg.data)
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return {t: f"{counts[t]}:{h.hexdigest()[:32]}" for t, h in sorted(hashes.items())}
+
+
+def seeded_run(tmp_path, name: str) -> dict[str, str]:
+    mission = tmp_path / "hop.plan"
+    write_mission(mission)
+    log = tmp_path / f"{name}.mcap"
+    args = build_parser().parse_args([
+        "run", "--seed", "7", "--mission", str(mission), "--auto-start-s", "1.0",
+        "--duration-s", repr(SIM_S), "--param", "FS_GCS_ENABLE=0",
+        "--param", "SIM_WIND_SPD=2", "--param", "SIM_GUST_STD=0.5", "--turbulence", "light",
+        "--speedup", "0", "--link", "udpin:127.0.0.1:0", "--log", str(log), "--quiet",
+    ])  # fmt: skip
+    build_runtime(args).run(install_signals=False)
+    return state_digests(log)
+
+
+def test_state_topics_match_the_code_before_the_speed_work(tmp_path):
+    digests = seeded_run(tmp_path, "a")
+    assert digests["/plant/state"].startswith(f"{round(SIM_S * 1000)}:")
+    assert seeded_run(tmp_path, "b") == digests  # two runs agree, anywhere
+    if _platform() != PINNED_PLATFORM:
+        pytest.skip(f"digests pinned on {PINNED_PLATFORM}, this is {_platform()}")
+    assert digests == PINNED
