@@ -8,7 +8,9 @@ millisecond (time.process_time: less disturbed by other processes' load than wal
     .venv/bin/python scripts/profile_run.py                # log on (MCAP + .tlog)
     .venv/bin/python scripts/profile_run.py --log none     # no log
     .venv/bin/python scripts/profile_run.py --profile out.prof   # cProfile of the timed part
-    .venv/bin/python scripts/profile_run.py --client        # a pymavlink client asks for streams
+    .venv/bin/python scripts/profile_run.py --client        # a client asks for the streams
+    valgrind --tool=callgrind --instr-atstart=no .venv/bin/python scripts/profile_run.py \
+        --callgrind --sim-s 2     # instructions of the timed loop only (repeatable under load)
 
 The client (``--client``) is a socket in this process that sends a GCS heartbeat once per
 simulated second and reads every datagram (no decoding): the vehicle then sends its default
@@ -33,6 +35,9 @@ def main() -> int:
     ap.add_argument("--log", default=None, help="'none', or a path (default: a temporary file)")
     ap.add_argument("--profile", default=None, help="write a cProfile of the timed loop here")
     ap.add_argument("--client", action="store_true", help="a socket client reading the streams")
+    ap.add_argument("--callgrind", action="store_true",
+                    help="instrument only the timed loop (run under valgrind --tool=callgrind "
+                         "--instr-atstart=no); needs gcc and valgrind's callgrind.h")
     ap.add_argument("--warm-s", type=float, default=2.0, help="simulated seconds before timing")
     opt = ap.parse_args()
 
@@ -84,9 +89,14 @@ def main() -> int:
 
         prof = cProfile.Profile()
         prof.enable()
+    grind = _callgrind_switch() if opt.callgrind else None
+    if grind is not None:
+        grind.start()
     c0, w0 = time.process_time(), time.perf_counter()
     got = run_until(end_us)
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    if grind is not None:
+        grind.stop()
     if prof is not None:
         prof.disable()
         prof.dump_stats(opt.profile)
@@ -100,6 +110,25 @@ def main() -> int:
         print(f"log {Path(log).stat().st_size / 1e6:.1f} MB")
     tmp.cleanup()
     return 0
+
+
+_CALLGRIND_C = r"""
+#include <valgrind/callgrind.h>
+void start(void) { CALLGRIND_START_INSTRUMENTATION; CALLGRIND_ZERO_STATS; }
+void stop(void) { CALLGRIND_DUMP_STATS_AT("timed loop"); CALLGRIND_STOP_INSTRUMENTATION; }
+"""
+
+
+def _callgrind_switch():
+    """start()/stop() of callgrind's instrumentation from Python (a tiny C library, built now)."""
+    import ctypes
+    import subprocess
+
+    d = Path(tempfile.mkdtemp())
+    (d / "cg.c").write_text(_CALLGRIND_C)
+    subprocess.run(["gcc", "-shared", "-fPIC", "-O1", "-o", str(d / "cg.so"), str(d / "cg.c")],
+                   check=True)
+    return ctypes.CDLL(str(d / "cg.so"))
 
 
 if __name__ == "__main__":

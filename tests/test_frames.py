@@ -351,3 +351,26 @@ def test_heading_ranges_and_inverse(psi):
         abs(frames.wrap_pi(math.radians(frames.heading_deg(psi)) - frames.psi_to_yaw_ned(psi)))
         < 1e-9
     )
+
+
+# --- issue 14: the closed-form ENU -> geodetic conversion against pymap3d ----------------------
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-89.99, 89.99), st.floats(-180.0, 180.0), st.floats(-500.0, 5000.0),
+       st.tuples(*[st.floats(-1e5, 1e5)] * 3))
+def test_closed_form_geodetic_matches_pymap3d(lat0, lon0, alt0, pos):
+    import pymap3d
+
+    home = Home(lat0, lon0, alt0)
+    lat, lon, alt = frames.enu_to_geodetic(home, pos)
+    ref = pymap3d.enu2geodetic(*pos, lat0, lon0, alt0)
+    assert abs(lat - float(ref[0])) < 1e-8  # degrees: about a millimetre
+    assert abs((lon - float(ref[1]) + 180.0) % 360.0 - 180.0) < 1e-8 / max(
+        1e-3, math.cos(math.radians(lat)))
+    assert abs(alt - float(ref[2])) < 1e-5  # metres
+    # the array form gives the same numbers
+    arr = frames.enu_to_geodetic(home, np.array([pos, pos]))
+    assert_allclose(np.array(arr)[:, 0], (lat, lon, alt), rtol=0, atol=1e-9)
+
+
+def test_closed_form_geodetic_non_finite_is_nan():
+    assert all(math.isnan(v) for v in frames.enu_to_geodetic(PX4_DEFAULT_HOME, (math.nan, 0, 0)))

@@ -12,6 +12,7 @@ sanitise, so a bad state never crashes the link.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import cached_property
@@ -169,6 +170,18 @@ class VehicleSnapshot:
         object.__setattr__(self, "custom_mode", CopterMode(self.custom_mode))
         object.__setattr__(self, "landed_state", LandedState(self.landed_state))
 
+    @classmethod
+    def trusted(cls, **values) -> VehicleSnapshot:
+        """A snapshot from values already in their final types (vectors as tuples of Python
+        floats, ``custom_mode`` a CopterMode, ``landed_state`` a LandedState, ``home`` a Home),
+        without the checks of ``__post_init__``: the vehicle builds one per telemetry poll
+        (issue 14). Fields not given take their defaults."""
+        snap = object.__new__(cls)
+        d = snap.__dict__
+        d.update(_SNAPSHOT_DEFAULTS)
+        d.update(values)
+        return snap
+
     # --- derived quantities (frames does the geodesy) -------------------------------------
     @cached_property
     def geodetic(self) -> tuple[float, float, float]:
@@ -211,3 +224,8 @@ class VehicleSnapshot:
     def yaw_rad(self) -> float:
         """The paper's yaw psi [rad]."""
         return self.euler_rad[2]
+
+
+#: field -> default of VehicleSnapshot (every field has one but ``now_us``)
+_SNAPSHOT_DEFAULTS = {f.name: f.default for f in dataclasses.fields(VehicleSnapshot)
+                      if f.default is not dataclasses.MISSING}

@@ -33,12 +33,10 @@ import numba
 import numpy as np
 
 from cvpp_sitl.control.controller import O_LAW, O_PITCH, O_W0, BatchController, ControllerConfig
-from cvpp_sitl.control.ekf import Ekf, EkfConfig
+from cvpp_sitl.control.ekf import D_P, D_V, Ekf, EkfConfig
 from cvpp_sitl.control.estimator import (
     E_ON_GROUND,
     E_POS,
-    E_QUAT,
-    E_RATES,
     E_VEL,
     Estimator,
     EstimatorConfig,
@@ -78,7 +76,7 @@ from .mission import (
 )
 from .snapshot import EKF_GOOD_FLAGS, SensorReport, VehicleSnapshot
 from .tracking import phase_code
-from .vocabulary import LandedState
+from .vocabulary import CopterMode, LandedState
 
 SENSOR_MODELS = ("avionics", "state")
 
@@ -266,9 +264,9 @@ class SimVehicle:
     # --- commands ----------------------------------------------------------------------------
     def prearm_failure(self) -> str | None:
         """The first failed pre-arm check, or None."""
-        if not np.all(np.isfinite(self.plant.state)):
+        if not all(map(math.isfinite, self.plant.state.tolist())):
             return "plant state is not finite"
-        if not np.all(np.isfinite(self.est.est)):
+        if not all(map(math.isfinite, self.est.est.ravel().tolist())):
             return "estimator not healthy"
         if not self.est.aligned:
             why = (self.est.alignment_failure() if self.sensor_model == "avionics"
@@ -497,30 +495,35 @@ class SimVehicle:
         return LandedState.IN_AIR
 
     def snapshot(self, **extra) -> VehicleSnapshot:
-        """The vehicle now, for the MAVLink endpoint (paper frame, SI units)."""
-        s = self.plant.state
+        """The vehicle now, for the MAVLink endpoint (paper frame, SI units).
+
+        Built from plain floats (``tolist``) without re-validation (issue 14: one per
+        telemetry poll, 50 a second of simulated time)."""
+        s = self.plant.state.tolist()
         f = self.ctl.fault
         w0_target = self.ctl.omega0_target_rad_s
-        cmd = self.plant.inputs[pl.U_PITCH_CMD]
+        cmd = self.plant.inputs[pl.U_PITCH_CMD].tolist()
         facts = self._fault_facts()
-        e = self.est.est[0]
-        return VehicleSnapshot(
+        e = self.est.est[0].tolist()
+        limit = self.vehicle.pitch_limit_rad
+        throttle = 100.0 * (sum(abs(c) for c in cmd) / 4.0) / limit
+        return VehicleSnapshot.trusted(
             now_us=self.now_us,
             home=self.home,
             armed=self.commander.armed,
-            custom_mode=self.commander.mode,
+            custom_mode=CopterMode(self.commander.mode),
             failsafe=self.commander.failsafe,
             landed_state=self.landed_state(),
             # the onboard estimate, as a flight controller reports it (truth: sensor_fields)
-            pos_enu_m=tuple(e[E_POS]),
-            vel_enu_m_s=tuple(e[E_VEL]),
-            euler_rad=tuple(self.est.euler[0]),
-            quat_wxyz=tuple(e[E_QUAT]),
-            body_rates_flu_rad_s=tuple(e[E_RATES]),
-            pitch_rad=tuple(s[pl.PITCH]),
+            pos_enu_m=(e[0], e[1], e[2]),
+            vel_enu_m_s=(e[3], e[4], e[5]),
+            euler_rad=tuple(self.est.euler[0].tolist()),
+            quat_wxyz=(e[6], e[7], e[8], e[9]),
+            body_rates_flu_rad_s=(e[10], e[11], e[12]),
+            pitch_rad=(s[13], s[14], s[15], s[16]),
             pitch_cmd_rad=tuple(cmd),
-            pitch_limit_rad=self.vehicle.pitch_limit_rad,
-            omega0_rad_s=float(s[pl.OMEGA0]),
+            pitch_limit_rad=limit,
+            omega0_rad_s=s[pl.OMEGA0],
             omega0_target_rad_s=w0_target,
             stuck_prop=0 if f is None else f.prop,
             stuck_angle_rad=0.0 if f is None else float(f.angle_rad),
@@ -534,43 +537,62 @@ class SimVehicle:
             mission_active=self.commander.mission_active,
             mission_finished=self.commander.mission_finished,
             prearm_ok=self.prearm_failure() is None,
-            throttle_pct=float(np.clip(100.0 * np.mean(np.abs(cmd))
-                                       / self.vehicle.pitch_limit_rad, 0.0, 100.0)),
-            **self.sensor_fields(),
+            throttle_pct=min(100.0, max(0.0, throttle)),
+            **self.sensor_fields(s),
             **self._battery_and_fence(),
             sensors=self.sensor_report(),
             **extra,
         )
 
-    def sensor_fields(self) -> dict:
-        """Truth (for SIMSTATE), the latest sensor samples and the filter's health."""
-        s = self.plant.state
+    def sensor_fields(self, s: list | None = None) -> dict:
+        """Truth (for SIMSTATE), the latest sensor samples and the filter's health.
+
+        ``s``: the plant state as a list (``plant.state.tolist()``), if the caller has it."""
+        s = self.plant.state.tolist() if s is None else s
         prev = self.plant._next  # the state before the last physics step
-        R = pl.rotation_from_quat(s[pl.QUAT])
-        acc_world = ((s[pl.VEL] - prev[pl.VEL]) / self.sim.dt_s
-                     + (0.0, 0.0, self.vehicle.gravity_m_s2))
+        vx0, vy0, vz0 = prev[3:6].tolist()
+        qw, qx, qy, qz = s[6:10]
+        dt, g = self.sim.dt_s, self.vehicle.gravity_m_s2
+        fx, fy, fz = (s[3] - vx0) / dt, (s[4] - vy0) / dt, (s[5] - vz0) / dt + g
+        # specific force in the body: Rᵀ f_world, R of the unit quaternion (body -> world)
+        bx = ((1 - 2 * (qy * qy + qz * qz)) * fx + 2 * (qx * qy + qw * qz) * fy
+              + 2 * (qx * qz - qw * qy) * fz)
+        by = (2 * (qx * qy - qw * qz) * fx + (1 - 2 * (qx * qx + qz * qz)) * fy
+              + 2 * (qy * qz + qw * qx) * fz)
+        bz = (2 * (qx * qz + qw * qy) * fx + 2 * (qy * qz - qw * qx) * fy
+              + (1 - 2 * (qx * qx + qy * qy)) * fz)
+        sin_pitch = 2.0 * (qw * qy - qz * qx)
         out = {
-            "true_pos_enu_m": tuple(s[pl.POS]),
-            "true_euler_rad": tuple(pl.euler_from_quat(s[pl.QUAT])),
-            "true_body_rates_flu_rad_s": tuple(s[pl.RATES]),
-            "true_accel_flu_m_s2": tuple(R.T @ acc_world),
-            "true_wind_enu_m_s": tuple(self.plant.inputs[pl.U_WIND]),
+            "true_pos_enu_m": (s[0], s[1], s[2]),
+            "true_euler_rad": (
+                math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy)),
+                math.asin(min(1.0, max(-1.0, sin_pitch))) if sin_pitch == sin_pitch
+                else math.nan,
+                math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))),
+            "true_body_rates_flu_rad_s": (s[10], s[11], s[12]),
+            "true_accel_flu_m_s2": (bx, by, bz),
+            "true_wind_enu_m_s": tuple(self.plant.inputs[pl.U_WIND].tolist()),
         }
         if self.sensor_model == "avionics":
             sen, est = self.sensors, self.est
-            last = sen.imu[max(0, sen._k_imu - 1)] if sen._k_imu else sen.imu[-1]
+            last = (sen.imu[max(0, sen._k_imu - 1)] if sen._k_imu else sen.imu[-1])[0].tolist()
+            frame = sen.frame_out[0].tolist()
+            P = est.P[0]
             out.update(
                 gps_ok=bool(sen.gps_fix),
-                imu_gyro_flu_rad_s=tuple(last[0, 0:3]),
-                imu_accel_flu_m_s2=tuple(last[0, 3:6]),
-                mag_flu_gauss=tuple(sen.frame_out[0, A_MAG]),
-                baro_alt_m=float(sen.frame_out[0, A_BARO_ALT]),
-                ekf_aligned=bool(est.aligned),
-                ekf_test_ratios=tuple(est.ratios[0]),
-                ekf_position_std_m=tuple(est.position_std_m()[0]),
-                ekf_velocity_std_m_s=tuple(est.velocity_std_m_s()[0]),
-                wind_estimate_enu_m_s=(tuple(est.wind_enu_m_s[0]) if est._wind_valid[0]
-                                       else None),
+                imu_gyro_flu_rad_s=(last[0], last[1], last[2]),
+                imu_accel_flu_m_s2=(last[3], last[4], last[5]),
+                mag_flu_gauss=tuple(frame[A_MAG]),
+                baro_alt_m=frame[A_BARO_ALT],
+                ekf_aligned=est.aligned,
+                ekf_test_ratios=tuple(est.ratios[0].tolist()),
+                ekf_position_std_m=tuple(math.sqrt(max(v, 0.0)) for v in
+                                         (P[D_P, D_P], P[D_P + 1, D_P + 1], P[D_P + 2, D_P + 2])),
+                ekf_velocity_std_m_s=tuple(math.sqrt(max(v, 0.0)) for v in
+                                           (P[D_V, D_V], P[D_V + 1, D_V + 1],
+                                            P[D_V + 2, D_V + 2])),
+                wind_estimate_enu_m_s=(tuple(est.wind_enu_m_s[0].tolist())
+                                       if est._wind_valid[0] else None),
             )
         else:
             out["ekf_aligned"] = bool(self.est.aligned)
@@ -642,29 +664,30 @@ class SimVehicle:
         """SensorReport from model/avionics.py's samples and control/ekf.py's state."""
         sen, est = self.sensors, self.est
         f = self._sensor_filters
-        last = sen.imu[sen._k_imu - 1] if sen._k_imu else sen.imu[-1]
-        baro_alt_m = float(sen.frame_out[0, A_BARO_ALT])
+        last = (sen.imu[sen._k_imu - 1] if sen._k_imu else sen.imu[-1])[0].tolist()
+        frame = sen.frame_out[0].tolist()
+        baro_alt_m = frame[A_BARO_ALT]
         pressure_pa, temperature_c = isa_static(self.home.alt_amsl_m + baro_alt_m)
-        ratios = est.ratios[0]
-        ok = bool(est.aligned) and bool(np.all(np.isfinite(est.est)))
+        ratios = est.ratios[0].tolist()
+        ok = est.aligned and all(map(math.isfinite, est.est.ravel().tolist()))
         flags = EKF_GOOD_FLAGS if ok else (1024 if est.status[0, 0] < 1.0 else 0)
         if ok and not sen.gps_fix:
             flags &= ~(8 | 16)  # no absolute horizontal position (EKF_POS_HORIZ_ABS, _REL)
-        wind = est.wind_enu_m_s[0] if est._wind_valid[0] else np.zeros(3)
+        wind = est.wind_enu_m_s[0].tolist() if est._wind_valid[0] else [0.0, 0.0, 0.0]
         return SensorReport(
-            accel_flu_m_s2=tuple(float(v) for v in last[0, 3:6]),
-            gyro_flu_rad_s=tuple(float(v) for v in last[0, 0:3]),
-            mag_flu_gauss=tuple(float(v) for v in sen.frame_out[0, A_MAG]),
+            accel_flu_m_s2=(last[3], last[4], last[5]),
+            gyro_flu_rad_s=(last[0], last[1], last[2]),
+            mag_flu_gauss=tuple(frame[A_MAG]),
             pressure_pa=pressure_pa,
             temperature_c=temperature_c,
             vibration_m_s2=tuple(math.sqrt(v) for v in f.vibration_var),
             clipping=tuple(f.clipping),
             ekf_flags=flags,
-            ekf_velocity_ratio=float(ratios[0]),
-            ekf_pos_horiz_ratio=float(ratios[1]),
-            ekf_pos_vert_ratio=float(ratios[2]),
-            ekf_compass_ratio=float(ratios[3]),
-            wind_enu_m_s=tuple(float(w) for w in wind),
+            ekf_velocity_ratio=ratios[0],
+            ekf_pos_horiz_ratio=ratios[1],
+            ekf_pos_vert_ratio=ratios[2],
+            ekf_compass_ratio=ratios[3],
+            wind_enu_m_s=tuple(wind),
         )
 
 

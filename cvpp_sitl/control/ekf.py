@@ -563,6 +563,9 @@ class Ekf:
         self._hist_v = np.zeros((n, hist, 3))
         self._k_hist = 0
         self.status = np.zeros((n, NS))
+        self._updates = 0  # update() and reset() calls (the alignment verdict's key)
+        self._alignment_key: tuple | None = None
+        self._alignment: str | None = None
         self.ratios = np.zeros((n, NT))
         self.rates = np.zeros((n, 3))
         self._scratch = np.zeros((n, ND, 51))
@@ -623,6 +626,7 @@ class Ekf:
         """Forget the estimate: the next updates align again from the sensors."""
         self.status[:] = 0.0
         self._align[:] = 0.0
+        self._updates += 1
 
     def command(self, pitch_cmd_rad: np.ndarray) -> None:
         self._cmd[:] = pitch_cmd_rad
@@ -634,6 +638,15 @@ class Ekf:
         return self.alignment_failure() is None
 
     def alignment_failure(self) -> str | None:
+        # The verdict changes only with update() and reset(): telemetry asks several times per
+        # period (issue 14), so it is remembered until the next one.
+        key = self._alignment_key
+        if key is None or key[0] != self._updates or key[1] is not self.config:
+            self._alignment = self._alignment_failure()
+            self._alignment_key = (self._updates, self.config)
+        return self._alignment
+
+    def _alignment_failure(self) -> str | None:
         c = self.config
         if np.any(self.status[:, S_PHASE] < 1.0):
             return "waiting for the IMU"
@@ -663,6 +676,7 @@ class Ekf:
 
     def update(self, now_us: int, imu: np.ndarray, frame: np.ndarray) -> np.ndarray:
         """Filter the IMU samples (k, N, 6) and the frame (N, NA); returns est (N, NE)."""
+        self._updates += 1
         ekf_kernel(imu, frame, self.xs, self.P, self._hist_p, self._hist_v, self._k_hist,
                    self.dt_imu_s, self._cfg, self._qd, self._mag_ref, self.status, self.ratios,
                    self.rates, self._scratch, self._align)
