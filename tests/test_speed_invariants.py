@@ -1,9 +1,9 @@
 """Issue 14's invariant: speeding up the loop must not change what the vehicle computes.
 
-A short seeded `cvpp-sitl run` (the default avionics sensors and EKF, wind with gusts and
-turbulence, a preloaded mission started at 1 s) is recorded, and the SHA-256 of each state topic
-(every message's log time and bytes, in order) is compared with the digest the code before
-issue 14's changes produced (main at 413d435, recorded on the machine named below).
+A short seeded `cvpp-sitl run` (the default avionics sensors and EKF, a preloaded mission
+started at 1 s), in calm air and in wind with gusts and turbulence, is recorded, and the SHA-256
+of each state topic (every message's log time and bytes, in order) is compared with the digest
+the code before issue 14's changes produced (main at 413d435, on the machine named below).
 
 Floating point may differ on another CPU, NumPy or numba build (tests/test_determinism.py says
 so too), so the pinned digests apply where they were recorded: on another platform the test
@@ -32,13 +32,24 @@ SIM_S = 3.0
 PINNED_PLATFORM = {"machine": "x86_64", "numpy": "2.4.6", "numba": "0.68.1",
                    "python": "3.11.7", "avx512f": True}
 PINNED = {
-    "/analysis/r_star": "30:5498ec42d9cd43e3e68a55c32ea4c10d",
-    "/controller/output": "750:8750e6edbfbc94496efb7cba2577841d",
-    "/estimator/state": "750:91d41ea01f661860a04e2195fba0cc4e",
-    "/plant/state": "3000:5a3f1be345155101f06ba7b560b47d03",
-    "/pose": "150:4846a06b46e9f3d9290865225a016194",
-    "/setpoint": "750:e0f152c5d2abce08e919f9c691ecf092",
-    "/tf": "150:3841bdc67126e16a22485d37d4feaefd",
+    "wind": {
+        "/analysis/r_star": "30:5498ec42d9cd43e3e68a55c32ea4c10d",
+        "/controller/output": "750:8750e6edbfbc94496efb7cba2577841d",
+        "/estimator/state": "750:91d41ea01f661860a04e2195fba0cc4e",
+        "/plant/state": "3000:5a3f1be345155101f06ba7b560b47d03",
+        "/pose": "150:4846a06b46e9f3d9290865225a016194",
+        "/setpoint": "750:e0f152c5d2abce08e919f9c691ecf092",
+        "/tf": "150:3841bdc67126e16a22485d37d4feaefd",
+    },
+    "calm": {
+        "/analysis/r_star": "30:ce27f61e849155bf4baa69adcd8ca687",
+        "/controller/output": "750:01c7aaa7a0a0fc1fd4948859adc077dc",
+        "/estimator/state": "750:4fe2850b01d0d97142da4afe9561062e",
+        "/plant/state": "3000:880215278a97abd3b9c5d075288baa80",
+        "/pose": "150:434b0640eac9db4c3b3f7928c80d6762",
+        "/setpoint": "750:31221b1cf8969879d5adc493fc0ef7bf",
+        "/tf": "150:ab19e78f95b524c86fee90f157217481",
+    },
 }
 
 
@@ -66,24 +77,32 @@ def state_digests(path) -> dict[str, str]:
     return {t: f"{counts[t]}:{h.hexdigest()[:32]}" for t, h in sorted(hashes.items())}
 
 
-def seeded_run(tmp_path, name: str) -> dict[str, str]:
+#: the two worlds: wind with gusts and turbulence (the physics steps one by one, the wind model
+#: between them), and calm air (one compiled call per control period)
+WORLDS = {
+    "wind": ["--param", "SIM_WIND_SPD=2", "--param", "SIM_GUST_STD=0.5", "--turbulence", "light"],
+    "calm": [],
+}
+
+
+def seeded_run(tmp_path, name: str, world: str = "wind") -> dict[str, str]:
     mission = tmp_path / "hop.plan"
     write_mission(mission)
     log = tmp_path / f"{name}.mcap"
     args = build_parser().parse_args([
         "run", "--seed", "7", "--mission", str(mission), "--auto-start-s", "1.0",
-        "--duration-s", repr(SIM_S), "--param", "FS_GCS_ENABLE=0",
-        "--param", "SIM_WIND_SPD=2", "--param", "SIM_GUST_STD=0.5", "--turbulence", "light",
+        "--duration-s", repr(SIM_S), "--param", "FS_GCS_ENABLE=0", *WORLDS[world],
         "--speedup", "0", "--link", "udpin:127.0.0.1:0", "--log", str(log), "--quiet",
     ])  # fmt: skip
     build_runtime(args).run(install_signals=False)
     return state_digests(log)
 
 
-def test_state_topics_match_the_code_before_the_speed_work(tmp_path):
-    digests = seeded_run(tmp_path, "a")
+@pytest.mark.parametrize("world", sorted(WORLDS))
+def test_state_topics_match_the_code_before_the_speed_work(tmp_path, world):
+    digests = seeded_run(tmp_path, "a", world)
     assert digests["/plant/state"].startswith(f"{round(SIM_S * 1000)}:")
-    assert seeded_run(tmp_path, "b") == digests  # two runs agree, anywhere
+    assert seeded_run(tmp_path, "b", world) == digests  # two runs agree, anywhere
     if _platform() != PINNED_PLATFORM:
         pytest.skip(f"digests pinned on {PINNED_PLATFORM}, this is {_platform()}")
-    assert digests == PINNED
+    assert digests == PINNED[world]

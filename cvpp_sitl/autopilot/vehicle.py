@@ -43,7 +43,7 @@ from cvpp_sitl.control.estimator import (
 )
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
-from cvpp_sitl.model.avionics import A_BARO_ALT, A_MAG, Avionics, AvionicsParams
+from cvpp_sitl.model.avionics import A_BARO_ALT, A_MAG, Avionics, AvionicsParams, imu_kernel
 from cvpp_sitl.model.battery import (
     BatteryPack,
     BatteryParams,
@@ -236,6 +236,10 @@ class SimVehicle:
         self._yaw_ref = np.full(1, math.nan)
         self._armed = np.zeros(1, dtype=np.bool_)
         self._row = np.zeros(23)
+        self._rows = np.zeros((self.sim.control_divider, 23))  # /plant/state of a period
+        self._before = np.zeros(pl.NX)
+        self._no_imu = (np.zeros((1, 1, 12)), 0, np.zeros((1, 6)), np.zeros(2), np.zeros(6),
+                        np.zeros((1, 1, 6)), 0)  # (period_kernel's IMU arguments, unused)
         self._events: list[MissionEvent] = []
         self.last_gcs_heartbeat_us: int | None = None
         self._crash_reported = False
@@ -441,6 +445,9 @@ class SimVehicle:
         f = plant.fault
         stuck_prop = 0 if f is None else f.prop
         stuck_angle = math.nan if f is None else float(f.angle_rad)
+        if self.wind is None and not self.kicks and self._physics_period(rec, stuck_prop,
+                                                                         stuck_angle):
+            return
         for _ in range(self.sim.control_divider):
             if self.wind is not None or self.kicks:
                 wind = ((0.0, 0.0, 0.0) if self.wind is None else self.wind.step(
@@ -459,6 +466,47 @@ class SimVehicle:
                 vals = self._row.tolist()
                 vals.append(stuck_prop)
                 rec.write(self._t_state, plant.now_us, vals)
+
+    def _physics_period(self, rec, stuck_prop: int, stuck_angle: float) -> bool:
+        """The physics steps of one control period in one compiled call (issue 14): plant
+        steps, the IMU sample of each and the /plant/state rows, the same arithmetic and the
+        same random draws as the step-by-step loop of :meth:`_physics` (which runs with wind or
+        kicks, whose models step in Python between physics steps). False: not possible here
+        (the IMU's noise block would run out inside the period), take the loop."""
+        plant = self.plant
+        n = self.sim.control_divider
+        imu = self.sensor_model == "avionics"
+        sen = self.sensors
+        if imu:
+            if sen._k_noise >= sen._block:  # what imu_step does before a sample
+                sen.rng.standard_normal(out=sen._imu_noise)
+                sen._k_noise = 0
+            if sen._k_noise + n > sen._block or sen._k_imu + n > sen.div:
+                return False
+            noise, k_noise, bias, sigma, walk, out, k_imu = (
+                sen._imu_noise, sen._k_noise, sen.imu_bias, sen._imu_sigma, sen._bias_walk,
+                sen.imu, sen._k_imu)
+        else:
+            noise, k_noise, bias, sigma, walk, out, k_imu = self._no_imu
+        crash_k = period_kernel(plant.state, plant._next, plant.inputs, plant.params,
+                                plant.dt_s, plant._work, n, imu, sen.dt_s if imu else 0.0,
+                                sen.g if imu else 0.0, bias, noise, k_noise, sigma, walk, out,
+                                k_imu, stuck_angle, self._rows, self._before)
+        if n % 2:  # the steps alternate between the two buffers (see period_kernel)
+            plant.state, plant._next = plant._next, plant.state
+        t0_us = plant.now_us
+        plant.now_us += n * plant.dt_us
+        if imu:
+            sen._k_noise += n
+            sen._k_imu += n
+        if crash_k >= 0:
+            self.impact = Impact.of(self._before.copy())
+        if rec is not None:
+            t_state, dt_us = self._t_state, plant.dt_us
+            for k, vals in enumerate(self._rows[:n].tolist(), 1):
+                vals.append(stuck_prop)
+                rec.write(t_state, t0_us + k * dt_us, vals)
+        return True
 
     def _record_control(self, now_us: int, o: np.ndarray, e: np.ndarray) -> None:
         rec = self.recorder
@@ -689,6 +737,32 @@ class SimVehicle:
             ekf_compass_ratio=ratios[3],
             wind_enu_m_s=tuple(wind),
         )
+
+
+@numba.njit(cache=True)
+def period_kernel(state, nxt, inputs, params, dt, work, n, imu, imu_dt, g, bias, noise, k_noise,
+                  sigma, walk, imu_out, k_imu, stuck_angle, rows, before):
+    """``n`` physics steps of one vehicle (the plant's RK4 step), alternating between the
+    buffers ``state`` and ``nxt`` (after an odd ``n`` the latest state is in ``nxt``), with the
+    IMU sample of each step (``imu``: model/avionics.py's imu_kernel on the noise block from row
+    ``k_noise``, into ``imu_out`` from row ``k_imu``) and each new state's /plant/state row into
+    ``rows``. Returns the step at which the vehicle crashed (its state before that step in
+    ``before``), or -1."""
+    a, b = state, nxt
+    nx = state.shape[0]
+    crash_k = -1
+    for k in range(n):
+        watch = a[2] < 1.0 and not a[pl.CRASHED] > 0.5
+        pl._step_one(a, inputs, params, dt, b, work)
+        if imu:
+            imu_kernel(a.reshape((1, nx)), b.reshape((1, nx)), imu_dt, g, bias,
+                       noise[k_noise + k], sigma, walk, imu_out[k_imu + k])
+        if watch and b[pl.CRASHED] > 0.5:
+            before[:] = a
+            crash_k = k
+        state_row(b, stuck_angle, rows[k])
+        a, b = b, a
+    return crash_k
 
 
 @numba.njit(cache=True)
