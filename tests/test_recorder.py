@@ -712,3 +712,40 @@ def test_every_compression_reads_back_in_mcap(tmp_path: Path, compression: str) 
             "" if compression == "none" else compression
         }
     assert times == [k * 1_000_000 for k in range(400)]
+
+
+def test_mavlink_recorded_as_bytes_is_decoded_by_the_log_tools(tmp_path: Path) -> None:
+    """Issue 14: the vehicle's outbound MAVLink goes in as its bytes and name only (no
+    pymavlink decode in the loop); the log tools decode the fields from the bytes on reading,
+    in the decoded form's JSON (NaN as null, bytes as base64), the CSV export too. The values
+    are the wire's (float32 where the message has float fields)."""
+    from cvpp_sitl.link.dialect import Packer, parse_datagram
+    from cvpp_sitl.link.dialect import mavlink as mav
+
+    packer = Packer(1, 1)
+    msgs = [mav.MAVLink_attitude_message(1000, 0.1, -0.2, float("nan"), 0.0, 1.5, -2.5),
+            mav.MAVLink_statustext_message(4, b"Fault: propeller 1"),
+            mav.MAVLink_heartbeat_message(2, 3, 81, 4, 4, 3)]
+    path = tmp_path / "raw.mcap"
+    rec = Recorder(path)
+    frames = []
+    for k, m in enumerate(msgs):
+        raw = packer.pack(m)
+        frames.append(raw)
+        rec.write_raw_mavlink("out", "udpout:127.0.0.1:14550", 1000 * k, raw, name=m.get_type())
+    rec.close()
+    with open(path, "rb") as f:  # in the file: the bytes and the name, no fields
+        stored = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages()]
+    assert [s["fields"] for s in stored] == [{}, {}, {}]
+    assert [s["name"] for s in stored] == ["ATTITUDE", "STATUSTEXT", "HEARTBEAT"]
+    got = [m.data for m in logtools.read_log(path, ["/mavlink/out"])]
+    for value, raw in zip(got, frames, strict=True):
+        assert recmod.base64.b64decode(value["raw"]) == raw
+        wire = parse_datagram(raw)[0][0]  # the values as sent (float32 on the wire)
+        want = json.loads(recmod.encode_json(
+            {k: v for k, v in wire.to_dict().items() if k != "mavpackettype"}))
+        assert value["fields"] == want
+    assert got[0]["fields"]["yaw"] is None and got[1]["fields"]["text"] == "Fault: propeller 1"
+    out = logtools.export_csv(path, tmp_path / "csv")
+    text = next(p for p in out if "mavlink" in p.name).read_text()
+    assert "Fault: propeller 1" in text

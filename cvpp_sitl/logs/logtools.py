@@ -406,7 +406,10 @@ class Log:
         for cid, t, data in self.scan.messages:
             topic = names.get(cid, f"<channel {cid}>")
             if want is None or topic in want:
-                yield LogMessage(topic, t // 1000, self.decode(cid, data))
+                value = self.decode(cid, data)
+                if topic in _MAVLINK_TOPICS:
+                    value = decode_mavlink_fields(value)
+                yield LogMessage(topic, t // 1000, value)
 
     def arrays(self, topic: str) -> dict[str, np.ndarray] | None:
         """Columns of a CDR topic: ``now_us`` (int64) plus one array per field ((n,) or
@@ -426,6 +429,32 @@ class Log:
     def json_messages(self, topic: str) -> list[tuple[int, Any]]:
         """``(now_us, value)`` of a JSON topic, in file order."""
         return [(m.now_us, m.data) for m in self.messages([topic])]
+
+
+_MAVLINK_TOPICS = frozenset({"/mavlink/in", "/mavlink/out"})
+
+
+def decode_mavlink_fields(value: Any) -> Any:
+    """A /mavlink/* message recorded as its bytes only (empty ``fields``, the vehicle's
+    outbound messages since issue 14) with its fields decoded from ``raw``, in the form the
+    recorder writes decoded ones (pymavlink's ``to_dict`` through the recorder's JSON: NaN as
+    null, bytes as base64). Anything else is returned as it is."""
+    if not (isinstance(value, dict) and value.get("fields") == {} and value.get("name")
+            and isinstance(value.get("raw"), str)):
+        return value
+    import base64
+
+    from cvpp_sitl.link.dialect import parse_datagram
+
+    try:
+        msgs, _ = parse_datagram(base64.b64decode(value["raw"]))
+        fields = msgs[0].to_dict() if len(msgs) == 1 else None
+    except Exception:  # noqa: BLE001 - undecodable bytes stay as they are
+        fields = None
+    if fields is None:
+        return value
+    fields.pop("mavpackettype", None)
+    return {**value, "fields": json.loads(rec.encode_json(fields))}
 
 
 def open_log(path: str | os.PathLike, topics: Iterable[str] | None = None) -> Log:
@@ -724,6 +753,8 @@ def _cell(v: Any) -> Any:
 
 def _write_json_csv(w: Any, log: Log, cid: int, rows: list[tuple[int, bytes]]) -> None:
     values = [(t // 1000, log.decode(cid, d)) for t, d in rows]
+    if log.scan.channels[cid].topic in _MAVLINK_TOPICS:
+        values = [(t, decode_mavlink_fields(v)) for t, v in values]
     keys: dict[str, None] = {}
     for _, v in values:
         if isinstance(v, dict):

@@ -936,6 +936,11 @@ _POSE = (
     '{"timestamp":%s,"frame_id":"world","pose":{"position":{"x":%r,"y":%r,"z":%r},'
     '"orientation":{"x":%r,"y":%r,"z":%r,"w":%r}}}'
 )
+#: /mavlink/* of a message recorded as its bytes (write_raw_mavlink with ``name``): link (JSON),
+#: msg_id, name (JSON), sysid, compid, seq, len, raw (base64); the same keys as the dict form
+_RAW_MAVLINK = ('{"link":%s,"msg_id":%d,"name":%s,"sysid":%d,"compid":%d,"seq":%d,"len":%d,'
+                '"raw":"%s","fields":{}}')
+
 _GPS = (
     '{"timestamp":%s,"frame_id":"base_link","latitude":%r,"longitude":%r,"altitude":%r,'
     '"position_covariance":[0,0,0,0,0,0,0,0,0],"position_covariance_type":0}'
@@ -1003,6 +1008,7 @@ class Recorder:
         self._next_flush_us = -(1 << 62)
         self._buf = bytearray()
         self._tlog_wanted = tlog
+        self._link_json: dict[str, str] = {}  # link name -> its JSON string (raw MAVLink)
         self.tlog: TlogWriter | None = None  # created with the first MAVLink frame
         self._start_unix_us = time.time_ns() // 1000
         meta = {
@@ -1173,11 +1179,16 @@ class Recorder:
         now_us: int,
         raw_bytes: bytes,
         decoded: Mapping[str, Any] | None = None,
+        name: str | None = None,
     ) -> None:
         """Log one MAVLink message (or an undecodable datagram) on /mavlink/in or /mavlink/out.
 
         ``decoded`` is pymavlink's ``msg.to_dict()`` (its ``mavpackettype`` gives the name) or
         None. Header fields (id, sysid, compid, seq) are read from ``raw_bytes``.
+
+        ``name`` without ``decoded`` (issue 14: what the vehicle sends, 5-30 µs a message less):
+        only the raw bytes and the name are written, ``fields`` stays empty, and the log tools
+        (:mod:`cvpp_sitl.logs.logtools`) decode the fields from the bytes when they read them.
         """
         if self._closed:
             return
@@ -1187,6 +1198,16 @@ class Recorder:
             if self.tlog is None:
                 self.tlog = TlogWriter(tlog_path_for(self.path), self._start_unix_us)
             self.tlog.write(now_us, raw_bytes)
+        if decoded is None and name is not None:
+            raw = bytes(raw_bytes)
+            link = self._link_json.get(link_name)
+            if link is None:
+                link = self._link_json[link_name] = json.dumps(str(link_name))
+            msg_id, sysid, compid, seq = _mavlink_header(raw)
+            self._write_json_text(self.topic("/mavlink/" + direction), now_us, _RAW_MAVLINK % (
+                link, msg_id, json.dumps(str(name)), sysid, compid, seq, len(raw),
+                base64.b64encode(raw).decode()))
+            return
         fields = dict(decoded) if decoded else {}
         name = str(fields.pop("mavpackettype", ""))
         raw = bytes(raw_bytes)

@@ -758,12 +758,15 @@ class Runtime:
 
     # --- recorder ----------------------------------------------------------------------------
     def _on_message(self, direction, link_id, now_us, raw, msg) -> None:
+        link = "all" if link_id is None else str(link_id)
+        if direction == "out":  # the bytes only: the log tools decode them (issue 14)
+            self.recorder.write_raw_mavlink(direction, link, now_us, raw, name=msg.get_type())
+            return
         try:
             decoded = msg.to_dict()
         except Exception:  # noqa: BLE001 - a message pymavlink cannot render is still logged
             decoded = None
-        self.recorder.write_raw_mavlink(direction, "all" if link_id is None else str(link_id),
-                                        now_us, raw, decoded)
+        self.recorder.write_raw_mavlink(direction, link, now_us, raw, decoded)
         if direction == "in" and decoded is not None and decoded.get("mavpackettype") == (
                 "STATUSTEXT"):  # a ground station's text goes to /log too
             text = str(decoded.get("text", ""))
