@@ -197,3 +197,45 @@ def test_the_servo_lag_margin_of_the_design():
     assert sy.servo_loop_margin(V, gains, 1, 0.18, 707.7, 1.01 * limit)[0] < 0.0
     damping = [sy.servo_loop_margin(V, gains, 1, 0.18, 707.7, f)[1] for f in (2, 3, 5, 10)]
     assert damping == sorted(damping) and damping[0] < 0.1 < 0.6 < damping[-1]
+
+
+# --- issue 14: the gains cached on disk --------------------------------------------------------
+def test_cached_gains_are_the_fresh_design_and_follow_the_parameters(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from cvpp_sitl.control import gain_cache
+
+    monkeypatch.setenv("CVPP_SITL_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(sy, "_DEFAULT_CACHE", {})
+    vehicle = VehicleParams()
+    designs = []
+
+    def counted(v):
+        designs.append(v)
+        return sy.design(v).gains
+
+    def gains(v):
+        sy._DEFAULT_CACHE.clear()  # the process memo: every call below goes to the disk cache
+        return gain_cache.load_or_design(v, sy.DesignWeights(), lambda: counted(v))
+
+    first = gains(vehicle)  # designed and stored
+    again = gains(vehicle)  # loaded
+    fresh = sy.design(vehicle).gains
+    assert len(designs) == 1 and len(list(tmp_path.glob("gains-*.npz"))) == 1
+    for g in (first, again):
+        assert np.array_equal(g.k_healthy, fresh.k_healthy)  # bit for bit
+        assert np.array_equal(g.k_fault, fresh.k_fault)
+        assert (g.gamma_healthy, g.gamma_fault) == (fresh.gamma_healthy, fresh.gamma_fault)
+    heavier = replace(vehicle, mass_kg=vehicle.mass_kg * 1.1)  # a parameter the design reads
+    assert gain_cache.gains_key(heavier, sy.DesignWeights()) != gain_cache.gains_key(
+        vehicle, sy.DesignWeights())
+    other = gains(heavier)
+    assert len(designs) == 2 and not np.array_equal(other.k_healthy, fresh.k_healthy)
+    assert np.array_equal(other.k_healthy, sy.design(heavier).gains.k_healthy)
+    # a truncated file is designed again, not trusted
+    for path in tmp_path.glob("gains-*.npz"):
+        path.write_bytes(path.read_bytes()[:50])
+    assert np.array_equal(gains(vehicle).k_healthy, fresh.k_healthy) and len(designs) == 3
+    # default_gains goes through the same cache
+    sy._DEFAULT_CACHE.clear()
+    assert np.array_equal(sy.default_gains(vehicle).k_healthy, fresh.k_healthy)

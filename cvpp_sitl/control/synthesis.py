@@ -52,7 +52,6 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field, fields
 
-import control
 import numpy as np
 import scipy.linalg as sla
 
@@ -67,6 +66,14 @@ from .controller import (
     ControllerGains,
     allocation_matrix,
 )
+
+def _control():
+    """python-control, imported when a design runs (it pulls in matplotlib and scipy.signal,
+    a second or more of start-up that ``cvpp-sitl run`` does not need with cached gains)."""
+    import control
+
+    return control
+
 
 # --------------------------------------------------------------------------------------------
 # Weights
@@ -201,7 +208,7 @@ def _riccati(model: DesignModel, gamma: float) -> np.ndarray | None:
     nw = model.B1.shape[1]
     Rg = sla.block_diag(R, -(gamma**2) * np.eye(nw))
     try:
-        X, _, _ = control.care(model.A, np.hstack([model.B2, model.B1]), Q, Rg)
+        X, _, _ = _control().care(model.A, np.hstack([model.B2, model.B1]), Q, Rg)
     except Exception:  # slycot raises when the Hamiltonian has imaginary-axis eigenvalues
         return None
     X = 0.5 * (X + X.T)
@@ -236,8 +243,8 @@ def hinf_state_feedback(model: DesignModel, gamma_margin: float = 1.2,
     poles = np.linalg.eigvals(Acl)
     if np.max(poles.real) >= 0.0:
         raise ValueError("H∞ design gave an unstable closed loop (a bug or degenerate weights)")
-    tzw = control.ss(Acl, model.B1, model.C1 - model.D12 @ K, 0.0)
-    norm = float(control.norm(tzw, p="inf"))
+    tzw = _control().ss(Acl, model.B1, model.C1 - model.D12 @ K, 0.0)
+    norm = float(_control().norm(tzw, p="inf"))
     return HinfResult(K=K, gamma_min=gamma_min, gamma=gamma, hinf_norm=norm,
                       poles=poles[np.argsort(poles.real)], X=X)
 
@@ -257,8 +264,8 @@ def hinfsyn_cross_check(model: DesignModel, noise: float = 1e-3) -> tuple[float,
     D = np.zeros((nz + nx, nw + nx + nu))
     D[:nz, nw + nx:] = model.D12
     D[nz:, nw:nw + nx] = noise * np.eye(nx)
-    P = control.ss(model.A, B, C, D)
-    _, cl, gam, _ = control.hinfsyn(P, nx, nu)
+    P = _control().ss(model.A, B, C, D)
+    _, cl, gam, _ = _control().hinfsyn(P, nx, nu)
     return float(gam), np.linalg.eigvals(cl.A)
 
 
@@ -303,12 +310,23 @@ def design(vehicle: VehicleParams | None = None,
 _DEFAULT_CACHE: dict[tuple, ControllerGains] = {}
 
 
-def default_gains(vehicle: VehicleParams | None = None) -> ControllerGains:
-    """:func:`design` with default weights, memoised per vehicle (the synthesis takes ~0.1 s)."""
+def default_gains(vehicle: VehicleParams | None = None, *,
+                  disk_cache: bool = True) -> ControllerGains:
+    """:func:`design` with default weights, memoised per vehicle in the process and (with
+    ``disk_cache``) on disk, keyed by everything that determines the gains
+    (:mod:`cvpp_sitl.control.gain_cache`): a run starts without the 0.2-0.3 s synthesis and
+    without importing python-control; a changed parameter, weight or design code designs anew."""
+    from . import gain_cache
+
     vehicle = vehicle or VehicleParams()
     key = tuple(asdict(vehicle).items())
     if key not in _DEFAULT_CACHE:
-        _DEFAULT_CACHE[key] = design(vehicle).gains
+        weights = DesignWeights()
+        if disk_cache:
+            _DEFAULT_CACHE[key] = gain_cache.load_or_design(
+                vehicle, weights, lambda: design(vehicle, weights).gains)
+        else:
+            _DEFAULT_CACHE[key] = design(vehicle, weights).gains
     return _DEFAULT_CACHE[key]
 
 
@@ -475,7 +493,7 @@ def controllable_rank(vehicle: VehicleParams, prop: int, c_rad: float,
                       omega0_rad_s: float) -> int:
     """Rank of the controllability matrix of the plant's linearisation (the paper's 10, §4.2)."""
     lin = linearise_plant(vehicle, prop, c_rad, omega0_rad_s)
-    ctrb = control.ctrb(lin.A, lin.B)
+    ctrb = _control().ctrb(lin.A, lin.B)
     sv = np.linalg.svd(ctrb, compute_uv=False)
     return int(np.sum(sv > 1e-9 * sv[0]))
 
