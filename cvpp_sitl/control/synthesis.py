@@ -53,7 +53,6 @@ import math
 from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
-import scipy.linalg as sla
 
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
@@ -66,6 +65,7 @@ from .controller import (
     ControllerGains,
     allocation_matrix,
 )
+
 
 def _control():
     """python-control, imported when a design runs (it pulls in matplotlib and scipy.signal,
@@ -206,6 +206,8 @@ def _riccati(model: DesignModel, gamma: float) -> np.ndarray | None:
     R = model.D12.T @ model.D12
     Q = model.C1.T @ model.C1
     nw = model.B1.shape[1]
+    import scipy.linalg as sla  # with the design only (start-up and memory of `run`)
+
     Rg = sla.block_diag(R, -(gamma**2) * np.eye(nw))
     try:
         X, _, _ = _control().care(model.A, np.hstack([model.B2, model.B1]), Q, Rg)
