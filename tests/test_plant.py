@@ -2,6 +2,7 @@
 
 import math
 
+import numba
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -366,6 +367,34 @@ def test_batch_rows_are_independent_vehicles():
     single.command([0, 0, 0, 0], 700.0)
     run(single, 0.1)
     assert_array_equal(b.states[1], single.state)
+
+
+@pytest.mark.parametrize("threads", ["1", "2"])
+def test_parallel_batch_kernel_agrees_exactly_with_the_scalar_step(monkeypatch, threads):
+    """Issue 14: from PARALLEL_MIN_VEHICLES on, BatchPlant steps with the prange kernel (on
+    $CVPP_SITL_THREADS threads); every vehicle is still the scalar step bit for bit, airborne,
+    on the ground, hitting it and crashed."""
+    monkeypatch.setenv("CVPP_SITL_THREADS", threads)
+    rng = np.random.default_rng(3)
+    n = pl.PARALLEL_MIN_VEHICLES + 5
+    s = np.stack([pl.initial_state(V, pos_m=(0, 0, rng.uniform(0, 3)),
+                                   euler_rad=rng.uniform(-0.8, 0.8, 3),
+                                   vel_m_s=(0, 0, rng.uniform(-6, 1)),
+                                   rates_rad_s=rng.uniform(-1, 1, 3), omega0_rad_s=800.0)
+                  for _ in range(n)])
+    batch = pl.BatchPlant(s, V, SimParams())
+    assert batch.threads == min(int(threads), numba.config.NUMBA_NUM_THREADS)
+    singles = [pl.Plant(V, SimParams(), row) for row in s]
+    for _ in range(300):
+        cmd = rng.uniform(-0.3, 0.3, (n, 4))
+        batch.inputs[:, pl.U_PITCH_CMD] = cmd
+        batch.inputs[:, pl.U_OMEGA0_CMD] = 900.0
+        batch.step()
+        for i, p in enumerate(singles):
+            p.command(cmd[i], 900.0)
+            p.step()
+    assert_array_equal(batch.states, np.stack([p.state for p in singles]))
+    assert batch.states[:, pl.CRASHED].any() and batch.states[:, pl.ON_GROUND].any()
 
 
 # --- disturbances --------------------------------------------------------------------------

@@ -32,6 +32,11 @@ TARGETS = {
     "first_heartbeat_s": ("<=", 1.0),
     "command_ack_p99_ms": ("<=", 10.0),
     "square_speedup20_wall_fraction": ("<=", 1.0 / 15.0),
+    # issue 14
+    "run_realtime_factor": (">=", 100.0),
+    "ready_heartbeat_s": ("<", 1.0),
+    "batch_closed_loop_vehicle_s_per_s.1000": (">=", 10_000.0),
+    "run_rss_mb": ("<=", 150.0),
 }
 
 
@@ -305,6 +310,192 @@ def swarm_vehicle_s_per_s(n: int = 2, sim_s: float = 20.0) -> dict:
     return {"n": n, "one_loop": one_loop, "processes": n * sim_s / max(walls)}
 
 
+# --- issue 14: the full stack as `cvpp-sitl run` runs it ------------------------------------
+def _rss_kb(pid: int) -> tuple[int, int]:
+    """(VmRSS, VmHWM) of a process [kB], (0, 0) if unreadable (not Linux, already gone)."""
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii") as f:
+            text = f.read()
+    except OSError:
+        return 0, 0
+    fields = dict(line.split(":", 1) for line in text.splitlines() if ":" in line)
+
+    def kb(name: str) -> int:
+        return int(fields.get(name, "0 kB").split()[0])
+
+    return kb("VmRSS"), kb("VmHWM")
+
+
+def run_full_stack(log: bool = True, clients: int = 1, sim_s: float = 60.0,
+                   start_s: float = 3.0) -> dict:
+    """``cvpp-sitl run --speedup 0`` (a new process) flying the 10 m square (``--mission``,
+    ``--auto-start-s 1``) for ``sim_s`` simulated seconds with the MCAP log (and .tlog) on or
+    off, while ``clients`` ground stations on loopback UDP heartbeat (20 Hz of wall time) and
+    read every datagram the vehicle sends them (its default streams; the first client decodes
+    them). Returns ``realtime_factor`` (simulated over wall time between the first SYSTEM_TIME
+    after ``start_s`` of simulated time and the last one, from the vehicle's own
+    time_boot_ms), ``rss_mb`` (the process's peak resident memory while flying),
+    ``log_bytes`` and ``log_mb_per_sim_hour`` (the .mcap file), ``bytes_read`` by the clients.
+
+    The GCS failsafe is off (a wall-clock heartbeat is seconds of simulated time apart at this
+    speed); up to 16 clients share one udpin link, so 20 get two.
+    """
+    import re
+    import select as _select
+    import tempfile
+    import threading
+
+    from cvpp_sitl.link.dialect import Packer, parse_datagram
+    from cvpp_sitl.link.dialect import mavlink as mav
+
+    from .flight import SQUARE_PLAN
+    from .process import stop_process
+
+    links = max(1, math.ceil(clients / 16))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "bench.mcap")
+        cmd = [sys.executable, "-m", "cvpp_sitl", "run", "--speedup", "0", "--quiet",
+               "--log", path if log else "none", "--mission", str(SQUARE_PLAN),
+               "--auto-start-s", "1", "--duration-s", repr(float(sim_s)),
+               "--param", "FS_GCS_ENABLE=0"]
+        for _ in range(links):
+            cmd += ["--link", "udpin:127.0.0.1:0"]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                text=True, bufsize=1)
+        ports: list[int] = []
+        try:
+            for line in proc.stdout:  # the banner names the bound ports
+                ports += [int(p) for p in re.findall(r"^  udpin:127\.0\.0\.1:(\d+):", line)]
+                if len(ports) == links:
+                    break
+            if len(ports) < links:
+                raise RuntimeError("cvpp-sitl run did not start")
+            threading.Thread(target=proc.stdout.read, daemon=True).start()  # drain
+            socks = []
+            for i in range(clients):
+                sk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                sk.bind(("127.0.0.1", 0))
+                sk.setblocking(False)
+                socks.append((sk, ("127.0.0.1", ports[i // 16])))
+            hb = Packer(255, 190).pack(mav.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
+            samples: list[tuple[float, int]] = []  # (wall, time_boot_ms)
+            got, rss, hwm = 0, 0, 0
+            next_hb = 0.0
+            while proc.poll() is None:
+                now = time.perf_counter()
+                if now >= next_hb:
+                    for sk, addr in socks:
+                        sk.sendto(hb, addr)
+                    next_hb = now + 0.05
+                    r, h = _rss_kb(proc.pid)
+                    rss, hwm = max(rss, r), max(hwm, h)
+                ready, _, _ = _select.select([sk for sk, _ in socks], [], [], 0.05)
+                for sk in ready:
+                    while True:
+                        try:
+                            data = sk.recv(65535)
+                        except (BlockingIOError, ConnectionRefusedError):
+                            break
+                        got += len(data)
+                        if sk is socks[0][0]:
+                            t = time.perf_counter()
+                            for m in parse_datagram(data)[0]:
+                                if m.get_type() == "SYSTEM_TIME":
+                                    samples.append((t, m.time_boot_ms))
+            for sk, _ in socks:
+                sk.close()
+            log_bytes = os.path.getsize(path) if log and os.path.exists(path) else 0
+        finally:
+            stop_process(proc)
+    window = [(t, ms) for t, ms in samples if ms >= start_s * 1000]
+    if len(window) < 2 or window[-1][0] <= window[0][0]:
+        factor = math.nan
+    else:
+        factor = (window[-1][1] - window[0][1]) * 1e-3 / (window[-1][0] - window[0][0])
+    return {"realtime_factor": factor, "rss_mb": max(rss, hwm) / 1024.0, "log_bytes": log_bytes,
+            "log_mb_per_sim_hour": log_bytes / 1e6 * 3600.0 / sim_s, "bytes_read": got,
+            "clients": clients, "sim_s": sim_s}
+
+
+def run_realtime_factor(log: bool = True, repeats: int = 3) -> float:
+    """Largest realtime factor of :func:`run_full_stack` with one client over ``repeats``."""
+    return _best_rate(repeats, lambda: run_full_stack(log=log)["realtime_factor"])
+
+
+def run_rss_mb() -> float:
+    """Peak resident memory of ``cvpp-sitl run`` flying with the log and one client [MB]."""
+    return run_full_stack(log=True)["rss_mb"]
+
+
+def run_client_scaling(counts=(1, 5, 20)) -> dict:
+    """Realtime factor of the full stack with the log on and 1, 5, 20 reading clients."""
+    return {str(n): run_full_stack(log=True, clients=n)["realtime_factor"] for n in counts}
+
+
+def run_log_size_mb_per_hour(sim_s: float = 60.0) -> dict:
+    """MCAP log size per hour [MB]: ``flying`` (the square mission, airborne from about 1.3 s
+    of the ``sim_s``) and ``simulated`` (the vehicle idle on the ground, no mission), at the
+    default full rate."""
+    import tempfile
+
+    flying = run_full_stack(log=True, sim_s=sim_s)["log_mb_per_sim_hour"]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "idle.mcap")
+        subprocess.run([sys.executable, "-m", "cvpp_sitl", "run", "--speedup", "0", "--quiet",
+                        "--log", path, "--link", "udpin:127.0.0.1:0",
+                        "--duration-s", repr(float(sim_s))], check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        idle = os.path.getsize(path) / 1e6 * 3600.0 / sim_s
+    return {"flying": flying, "simulated": idle}
+
+
+def batch_closed_loop_vehicle_s_per_s(sizes=(100, 1000), repeats: int = 2,
+                                      threads: int | None = None) -> dict:
+    """The batch closed loop (``montecarlo``: plant, sensors, estimator and controller of
+    every vehicle, the hover-recovery trials of 5 s) in simulated vehicle-seconds per wall
+    second, keyed by N (as str); set-up (gains, kernels) not timed. ``threads``: of the
+    parallel plant kernel ($CVPP_SITL_THREADS for the measurement; None = as set, default 1)."""
+    from .montecarlo import MonteCarloOptions
+    from .montecarlo import run as mc_run
+
+    old = os.environ.get("CVPP_SITL_THREADS")
+    if threads is not None:
+        os.environ["CVPP_SITL_THREADS"] = str(threads)
+    try:
+        out = {}
+        for n in sizes:
+            def once(n=n) -> float:
+                r = mc_run(MonteCarloOptions(trials=n))
+                return n * r.sim_time_s / r.wall_time_s
+
+            out[str(n)] = _best_rate(repeats, once)
+    finally:
+        if threads is not None:
+            if old is None:
+                os.environ.pop("CVPP_SITL_THREADS", None)
+            else:
+                os.environ["CVPP_SITL_THREADS"] = old
+    return out
+
+
+#: the figures issue 14 is judged on (``cvpp-sitl bench --judged``)
+JUDGED = ("run_realtime_factor", "run_realtime_factor_no_log", "ready_heartbeat_s",
+          "batch_closed_loop_vehicle_s_per_s", "run_rss_mb")
+
+
+def judged_sections() -> list[tuple[str, Callable[[], object]]]:
+    """Only what issue 14 is judged on, side by side."""
+    return [
+        ("run_realtime_factor", run_realtime_factor),
+        ("run_realtime_factor_no_log", lambda: run_realtime_factor(log=False)),
+        ("heartbeat_after_launch_s", heartbeat_after_launch_s),
+        ("batch_closed_loop_vehicle_s_per_s", batch_closed_loop_vehicle_s_per_s),
+        ("batch_closed_loop_vehicle_s_per_s_2_threads",
+         lambda: batch_closed_loop_vehicle_s_per_s(sizes=(1000,), threads=2)),
+        ("run_rss_mb", run_rss_mb),
+    ]
+
+
 # --- campaign throughput (issue 15) ---------------------------------------------------------
 
 #: The bench campaign: hover recovery, experiment 2's conditions, 16 cells of 50 trials.
@@ -376,7 +567,7 @@ def check_targets(report: dict) -> dict:
             value = value.get(part) if isinstance(value, dict) else None
         if value is None:
             continue
-        met = value <= target if op == "<=" else value >= target
+        met = {"<=": value <= target, ">=": value >= target, "<": value < target}[op]
         out[key] = {"value": value, "target": f"{op} {target:g}", "met": bool(met)}
     return out
 
@@ -416,4 +607,13 @@ def default_sections() -> list[tuple[str, Callable[[], object]]]:
         ("square_speedup20_wall_fraction", square_speedup20_wall_fraction),
         ("swarm_vehicle_s_per_s", swarm_vehicle_s_per_s),
         ("campaign_throughput", campaign_throughput),  # issue 15
+        # issue 14: the full stack of `run`, the batch closed loop
+        ("run_realtime_factor", run_realtime_factor),
+        ("run_realtime_factor_no_log", lambda: run_realtime_factor(log=False)),
+        ("run_rss_mb", run_rss_mb),
+        ("run_realtime_factor_by_clients", run_client_scaling),
+        ("run_log_mb_per_hour", run_log_size_mb_per_hour),
+        ("batch_closed_loop_vehicle_s_per_s", batch_closed_loop_vehicle_s_per_s),
+        ("batch_closed_loop_vehicle_s_per_s_2_threads",
+         lambda: batch_closed_loop_vehicle_s_per_s(sizes=(1000,), threads=2)),
     ]

@@ -10,6 +10,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--only", action="append", metavar="KEY",
                    help="run only these figures (repeatable), e.g. --only plant_step_us")
+    p.add_argument("--judged", action="store_true",
+                   help="only the figures issue 14 is judged on (run_realtime_factor, "
+                        "run_realtime_factor_no_log, ready_heartbeat_s, "
+                        "batch_closed_loop_vehicle_s_per_s, run_rss_mb)")
     p.set_defaults(func=run)
 
 
@@ -18,7 +22,7 @@ def run(args) -> int:
 
     from . import UsageError
 
-    sections = bench.default_sections()
+    sections = bench.judged_sections() if args.judged else bench.default_sections()
     if args.only:
         known = {key for key, _ in sections}
         unknown = sorted(set(args.only) - known)

@@ -40,6 +40,7 @@ batch step run the same compiled function per vehicle, so they agree bit for bit
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numba
@@ -314,6 +315,34 @@ def step_batch_kernel(states, inputs, p, dt, out, work):
         _step_one(states[n], inputs[n], p[n], dt, out[n], work)
 
 
+@numba.njit(cache=True, parallel=True)
+def step_batch_parallel_kernel(states, inputs, p, dt, out, work):
+    """:func:`step_batch_kernel` with the vehicles shared among numba's threads (issue 14):
+    ``work`` (N, NWORK), a scratch row per vehicle. Each vehicle's arithmetic is the scalar
+    step's, so the results are the same bit for bit."""
+    for n in numba.prange(states.shape[0]):
+        _step_one(states[n], inputs[n], p[n], dt, out[n], work[n])
+
+
+#: from this many vehicles on, BatchPlant steps them with the parallel kernel
+PARALLEL_MIN_VEHICLES = 64
+
+
+def batch_threads() -> int:
+    """Threads of the parallel batch kernel: ``$CVPP_SITL_THREADS``, default 1.
+
+    The kernel compiled for prange is about 3x faster than the serial loop even on one thread
+    (measured by ``cvpp-sitl bench``). More threads help on an idle machine only: each physics
+    step is a parallel region of well under a millisecond, and when other processes load the
+    cores every region waits for a descheduled thread (2 threads at load 7 on 2 cores ran the
+    closed-loop batch 15x slower than 1), so they are asked for, not assumed."""
+    try:
+        n = int(os.environ.get("CVPP_SITL_THREADS", "1"))
+    except ValueError:
+        n = 1
+    return max(1, min(n, numba.config.NUMBA_NUM_THREADS))
+
+
 @numba.njit(cache=True)
 def rigid_derivative(x, alpha, omega0, u, p):
     """Derivative of the 13 rigid states, returned as a new array (for analysis and tests)."""
@@ -492,6 +521,7 @@ class BatchPlant:
         self.inputs[:, U_STUCK] = -1.0
         self._next = np.empty_like(self.states)
         self._work = np.empty(NWORK)
+        self.threads = batch_threads()  # of the parallel kernel (N >= PARALLEL_MIN_VEHICLES)
 
     def set_fault(self, fault: FaultSpec | None) -> None:
         """The same fault on every vehicle (see :meth:`Plant.set_fault`)."""
@@ -505,8 +535,15 @@ class BatchPlant:
         self.inputs[:, U_STUCK] = float(i)
 
     def step(self) -> np.ndarray:
-        step_batch_kernel(self.states, self.inputs, self.params, self.dt_s, self._next,
-                          self._work)
+        if self.states.shape[0] >= PARALLEL_MIN_VEHICLES:
+            if self._work.ndim == 1:
+                self._work = np.empty((self.states.shape[0], NWORK))
+            numba.set_num_threads(self.threads)
+            step_batch_parallel_kernel(self.states, self.inputs, self.params, self.dt_s,
+                                       self._next, self._work)
+        else:
+            step_batch_kernel(self.states, self.inputs, self.params, self.dt_s, self._next,
+                              self._work)
         self.states, self._next = self._next, self.states
         self.now_us += self.dt_us
         return self.states
