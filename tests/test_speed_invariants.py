@@ -106,3 +106,37 @@ def test_state_topics_match_the_code_before_the_speed_work(tmp_path, world):
     if _platform() != PINNED_PLATFORM:
         pytest.skip(f"digests pinned on {PINNED_PLATFORM}, this is {_platform()}")
     assert digests == PINNED[world]
+
+
+def test_decimated_log_holds_the_full_rate_rows_and_resimulates(tmp_path):
+    """LOG_FILE_RATEMAX=10 (the decimated profile of long runs): /plant/state and the control
+    topics at 10 Hz, each message byte for byte the full-rate log's at that time (decimating
+    the log does not change the flight), and `replay --resimulate` of it confirms."""
+    from cvpp_sitl.logs import logtools as lt
+
+    mission = tmp_path / "hop.plan"
+    write_mission(mission)
+
+    def run(name, *extra):
+        log = tmp_path / f"{name}.mcap"
+        args = build_parser().parse_args([
+            "run", "--seed", "7", "--mission", str(mission), "--auto-start-s", "1.0",
+            "--duration-s", repr(SIM_S), "--param", "FS_GCS_ENABLE=0", *extra,
+            "--speedup", "0", "--link", "udpin:127.0.0.1:0", "--log", str(log), "--quiet",
+        ])  # fmt: skip
+        build_runtime(args).run(install_signals=False)
+        return log
+
+    full = run("full")
+    deci = run("deci", "--param", "LOG_FILE_RATEMAX=10")
+    a = lt.open_log(full, rp.STATE_TOPICS)
+    b = lt.open_log(deci, rp.STATE_TOPICS)
+    for topic, hz in (("/plant/state", 10), ("/controller/output", 10),
+                      ("/estimator/state", 10), ("/setpoint", 10), ("/pose", 10)):
+        rows_a = dict(a.rows(a.scan.topic_channels()[topic]))
+        rows_b = b.rows(b.scan.topic_channels()[topic])
+        assert len(rows_b) == round(SIM_S * hz), topic
+        assert all(rows_a[t] == d for t, d in rows_b), topic
+    assert deci.stat().st_size < full.stat().st_size / 5
+    result = rp.resimulate(deci, topics=rp.STATE_TOPICS)
+    assert result.identical, result.describe()

@@ -560,6 +560,10 @@ PARAM_TABLE: tuple[ParamDef, ...] = (
         reboot_required=True,
         choices=(50, 100, 200, 250, 500, 1000),  # divisors of 1000 Hz that 50 Hz divides
     ),
+    # --- issue 14: the flight log's rate (ArduPilot's LOG_FILE_RATEMAX) ---------------------
+    ParamDef("LOG_FILE_RATEMAX", _R, 0.0, 0.0, 1000.0, "Hz",
+             "Maximum rate of the flight log's state topics (plant state, controller output, "
+             "estimate, setpoint, pose); 0 = every step (full rate, the default)"),
     # --- vehicle (Table 1) -----------------------------------------------------------------
     _veh("VEH_MASS", 0.05, 100.0, "kg", "Vehicle mass m"),
     _veh("VEH_GRAVITY", 1.0, 20.0, "m/s/s", "Gravitational acceleration g"),

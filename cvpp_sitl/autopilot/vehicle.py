@@ -230,6 +230,9 @@ class SimVehicle:
         self._k = 0  # control steps done
         self._ref_div = hz // self.options.reference_hz
         self._pose_div = max(1, hz // self.options.pose_hz)
+        self._pose_rec_div = self._pose_div
+        self._state_rec_div = 1  # /plant/state every this many physics steps (set_log_rate)
+        self._ctl_rec_div = 1  # control topics every this many control periods
         self._rstar_div = max(1, hz // self.options.r_star_hz)
         self._pos_ref = np.zeros((1, 3))
         self._vel_ref = np.zeros((1, 3))
@@ -360,6 +363,19 @@ class SimVehicle:
         if self.wind is None:
             self.plant.disturb()
 
+    def set_log_rate(self, max_hz: float) -> None:
+        """Cap the recorded state topics at ``max_hz`` (0 = full rate: /plant/state every
+        physics step, the control topics every period): the decimated log of long runs
+        (LOG_FILE_RATEMAX). The vehicle's computation does not change."""
+        if not (math.isfinite(max_hz) and max_hz >= 0.0):
+            raise ValueError(f"log rate must be a finite number >= 0, got {max_hz!r}")
+        if max_hz == 0.0:
+            self._state_rec_div = self._ctl_rec_div = 1
+        else:
+            self._state_rec_div = max(1, math.ceil(self.sim.physics_hz / max_hz))
+            self._ctl_rec_div = max(1, math.ceil(self.sim.control_hz / max_hz))
+        self._pose_rec_div = max(self._pose_div, self._ctl_rec_div)
+
     def pop_events(self) -> list[MissionEvent]:
         events, self._events = self._events, []
         return events
@@ -461,7 +477,7 @@ class SimVehicle:
                 self.sensors.imu_step(plant._next.reshape(1, pl.NX), s.reshape(1, pl.NX))
             if before is not None and plant.crashed:
                 self.impact = Impact.of(before)
-            if rec is not None:
+            if rec is not None and (plant.now_us // plant.dt_us) % self._state_rec_div == 0:
                 state_row(s, stuck_angle, self._row)
                 vals = self._row.tolist()
                 vals.append(stuck_prop)
@@ -502,14 +518,19 @@ class SimVehicle:
         if crash_k >= 0:
             self.impact = Impact.of(self._before.copy())
         if rec is not None:
-            t_state, dt_us = self._t_state, plant.dt_us
+            t_state, dt_us, div = self._t_state, plant.dt_us, self._state_rec_div
+            k0 = t0_us // dt_us
             for k, vals in enumerate(self._rows[:n].tolist(), 1):
-                vals.append(stuck_prop)
-                rec.write(t_state, t0_us + k * dt_us, vals)
+                if div == 1 or (k0 + k) % div == 0:
+                    vals.append(stuck_prop)
+                    rec.write(t_state, t0_us + k * dt_us, vals)
         return True
 
     def _record_control(self, now_us: int, o: np.ndarray, e: np.ndarray) -> None:
         rec = self.recorder
+        if self._ctl_rec_div > 1 and self._k % self._ctl_rec_div:
+            self._record_slow(now_us, rec, self.plant.state)
+            return
         vals = o[0, 0:12].tolist()
         vals.append(int(o[0, O_LAW]))
         rec.write(self._t_ctl, now_us, vals)
@@ -520,14 +541,19 @@ class SimVehicle:
         rec.write(self._t_sp, now_us, (*self._pos_ref[0].tolist(), *self._vel_ref[0].tolist(),
                                        float(yaw), phase_code(None if sp is None else sp.phase),
                                        -1 if sp is None or sp.seq is None else int(sp.seq)))
-        s = self.plant.state
+        self._record_slow(now_us, rec, self.plant.state)
+
+    def _record_slow(self, now_us: int, rec, s: np.ndarray) -> None:
+        """/analysis/r_star (10 Hz) and the pose topics (50 Hz, /gps 5 Hz; at most the log
+        rate of :meth:`set_log_rate`)."""
         if self._k % self._rstar_div == 0:
             f = self.ctl.fault
             w0 = self.ctl.omega0_target_rad_s
             rec.write(self._t_rstar, now_us, (r_star_for(self.vehicle, f, w0), float(s[12]),
                                               math.nan if f is None else float(f.angle_rad), w0))
-        if self._k % self._pose_div == 0:
-            geo = (enu_to_geodetic(self.home, s[0:3]) if self._k % (10 * self._pose_div) == 0
+        div = self._pose_rec_div
+        if self._k % div == 0:
+            geo = (enu_to_geodetic(self.home, s[0:3]) if self._k % (10 * div) == 0
                    else (None, None, None))
             rec.write_pose(now_us, s[0:3], s[6:10], *geo)
 

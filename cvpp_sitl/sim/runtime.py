@@ -352,6 +352,7 @@ class Runtime:
         if sensors == "avionics" and int(p.get("SIM_GPS_DISABLE")):
             vehicle.sensors.set_fix(False)
         vehicle.plant.now_us = start_us
+        vehicle.set_log_rate(float(p.get("LOG_FILE_RATEMAX")))  # issue 14: decimated log
         prop = int(p.get("SIM_STUCK_PROP"))
         if prop:
             vehicle.set_fault(FaultSpec(prop, float(p.get("SIM_STUCK_ANGLE"))), source="params")
@@ -730,6 +731,8 @@ class Runtime:
         if names & {"SIM_WIND_SPD", "SIM_WIND_DIR", "SIM_GUST_STD", "SIM_GUST_TAU",
                     "SIM_WIND_TURB", "SIM_WIND_GUST", "SIM_WIND_GUST_S", "SIM_WIND_GUST_T"}:
             v.set_wind(_sim_params(self.params).wind)
+        if "LOG_FILE_RATEMAX" in names:  # issue 14
+            v.set_log_rate(float(self.params.get("LOG_FILE_RATEMAX")))
         if "SIM_SPEEDUP" in names:
             speedup = float(self.params.get("SIM_SPEEDUP"))
             self.pacer = Pacer(speedup, clock=self.clock)
