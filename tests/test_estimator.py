@@ -131,3 +131,27 @@ def test_the_monte_carlo_estimator_never_reads_the_plant_state(monkeypatch):
     assert poison.plants
     np.testing.assert_array_equal(clean.final_tilt_rad, dirty.final_tilt_rad)
     np.testing.assert_array_equal(clean.final_distance_m, dirty.final_distance_m)
+
+
+def test_alignment_kernel_gives_the_numpy_checks_verdict():
+    """Issue 14: the EKF's alignment verdict (a pre-arm check, asked at every telemetry poll)
+    in one compiled call, the same text as the numpy checks from boot to aligned and for
+    disturbed states (uncertain position, heading, not finite)."""
+    from cvpp_sitl.autopilot.vehicle import SimVehicle
+    from cvpp_sitl.control import ekf as E
+
+    v = SimVehicle()
+    est = v.est
+    seen = set()
+    for _ in range(2000):  # boot: IMU, GPS fix, fusing, aligned
+        v.control_step()
+        verdict = est._alignment_failure()
+        assert verdict == est._alignment_failure_numpy()
+        seen.add(None if verdict is None else verdict.split(" (")[0])
+    assert None in seen and "fusing GPS" in seen
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        est.P[0, E.D_P, E.D_P] = rng.uniform(0.0, 40.0)
+        est.P[0, E.D_TH + 2, E.D_TH + 2] = rng.uniform(0.0, 0.2)
+        est.xs[0, 0] = np.nan if rng.random() < 0.2 else 0.0
+        assert est._alignment_failure() == est._alignment_failure_numpy()

@@ -266,7 +266,13 @@ class SimVehicle:
 
     def view(self) -> VehicleView:
         e = self.est.est[0]
-        return VehicleView(e[E_POS], e[E_VEL], bool(e[E_ON_GROUND] > 0.5))
+        if not all(map(math.isfinite, e[0:6].tolist())):  # VehicleView says what is wrong
+            return VehicleView(e[E_POS], e[E_VEL], bool(e[E_ON_GROUND] > 0.5))
+        view = object.__new__(VehicleView)  # checked above: skip its validation (issue 14)
+        object.__setattr__(view, "pos_enu_m", e[E_POS].copy())
+        object.__setattr__(view, "vel_enu_m_s", e[E_VEL].copy())
+        object.__setattr__(view, "on_ground", bool(e[E_ON_GROUND] > 0.5))
+        return view
 
     # --- commands ----------------------------------------------------------------------------
     def prearm_failure(self) -> str | None:

@@ -449,6 +449,55 @@ def ekf_kernel(imu, frame, xs, Ps, hist_p, hist_v, k_hist, dt_imu, cfg, qd, mag_
             hist_v[n, kh, j] = x[X_V + j]
 
 
+#: alignment_kernel's verdicts (0 = aligned)
+_ALIGNMENT_TEXT = ("", "waiting for the IMU", "waiting for a GPS fix", "fusing GPS",
+                   "position uncertain ({:.1f} m)", "heading uncertain ({:.2f} rad)",
+                   "not finite")
+
+
+@numba.njit(cache=True)
+def alignment_kernel(status, P, xs, gps_s, pos_std_max, head_std_max):
+    """The first failed alignment check over every vehicle, as Ekf._alignment_failure_numpy
+    makes it: (code into _ALIGNMENT_TEXT, the worst σ for codes 4 and 5). One compiled call:
+    telemetry asks each poll (issue 14)."""
+    n = status.shape[0]
+    for i in range(n):
+        if status[i, S_PHASE] < 1.0:
+            return 1, 0.0
+    for i in range(n):
+        if status[i, S_PHASE] < 2.0:
+            return 2, 0.0
+    for i in range(n):
+        if status[i, S_GPS_TIME] < gps_s:
+            return 3, 0.0
+    worst, bad = -np.inf, False
+    for i in range(n):
+        v = np.sqrt(max(P[i, D_P, D_P], P[i, D_P + 1, D_P + 1]))
+        bad |= v > pos_std_max
+        worst = max(worst, v)
+    if bad:
+        return 4, worst
+    R = np.empty((3, 3))
+    worst, bad = -np.inf, False
+    for i in range(n):
+        _rot(xs[i, X_Q], xs[i, X_Q + 1], xs[i, X_Q + 2], xs[i, X_Q + 3], R)
+        h = R[2]
+        ph = np.zeros(3)
+        for a in range(3):
+            for b in range(3):
+                ph[b] += h[a] * P[i, D_TH + a, D_TH + b]
+        v = math.sqrt(max(0.0, ph[0] * h[0] + ph[1] * h[1] + ph[2] * h[2]))
+        bad |= v > head_std_max
+        worst = max(worst, v)
+    if bad:
+        return 5, worst
+    for i in range(n):
+        for j in range(xs.shape[1]):
+            if not np.isfinite(xs[i, j]):
+                return 6, 0.0
+    return 0, 0.0
+
+
 @numba.njit(cache=True)
 def servo_kernel(cmd, pitch, asat, decay, dmax, stuck, c_stuck, limited):
     """The onboard servo model over one period: pitch (N, 4) updated in place; limited (N,).
@@ -647,6 +696,13 @@ class Ekf:
         return self._alignment
 
     def _alignment_failure(self) -> str | None:
+        c = self.config
+        code, worst = alignment_kernel(self.status, self.P, self.xs, c.align_gps_s,
+                                       c.align_position_std_m, c.align_heading_std_rad)
+        return _ALIGNMENT_TEXT[code].format(worst) if code else None
+
+    def _alignment_failure_numpy(self) -> str | None:
+        """:meth:`_alignment_failure` in numpy, the reference its kernel is tested against."""
         c = self.config
         if np.any(self.status[:, S_PHASE] < 1.0):
             return "waiting for the IMU"
