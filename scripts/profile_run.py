@@ -35,6 +35,9 @@ def main() -> int:
     ap.add_argument("--log", default=None, help="'none', or a path (default: a temporary file)")
     ap.add_argument("--profile", default=None, help="write a cProfile of the timed loop here")
     ap.add_argument("--client", action="store_true", help="a socket client reading the streams")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="print the share of the loop's time per part (from a cProfile; the "
+                         "profiler's own overhead inflates the many small calls)")
     ap.add_argument("--callgrind", action="store_true",
                     help="instrument only the timed loop (run under valgrind --tool=callgrind "
                          "--instr-atstart=no); needs gcc and valgrind's callgrind.h")
@@ -84,7 +87,7 @@ def main() -> int:
     start_us = rt.vehicle.now_us
     end_us = start_us + round(opt.sim_s * 1e6)
     prof = None
-    if opt.profile:
+    if opt.profile or opt.breakdown:
         import cProfile
 
         prof = cProfile.Profile()
@@ -99,7 +102,10 @@ def main() -> int:
         grind.stop()
     if prof is not None:
         prof.disable()
-        prof.dump_stats(opt.profile)
+        if opt.profile:
+            prof.dump_stats(opt.profile)
+        if opt.breakdown:
+            _breakdown(prof)
     rt.close()
     sim_ms = (rt.vehicle.now_us - start_us) / 1000
     print(f"build {build_s:.2f} s wall; {sim_ms / 1000:.1f} s simulated: "
@@ -110,6 +116,41 @@ def main() -> int:
         print(f"log {Path(log).stat().st_size / 1e6:.1f} MB")
     tmp.cleanup()
     return 0
+
+
+#: (label, (file suffix, function name)) of the parts of one loop iteration, inclusive times
+PARTS = (
+    ("the loop (Runtime.step)", ("sim/runtime.py", "step")),
+    ("  vehicle control period (SimVehicle.control_step)", ("autopilot/vehicle.py",
+                                                           "control_step")),
+    ("    sensors sampled + estimator (EKF)", ("autopilot/vehicle.py", "_estimate")),
+    ("    physics steps, IMU, /plant/state rows", ("autopilot/vehicle.py", "_physics")),
+    ("    control-rate log topics", ("autopilot/vehicle.py", "_record_control")),
+    ("    commander and mission (reference rate)", ("autopilot/commander.py", "update")),
+    ("    battery (reference rate)", ("autopilot/vehicle.py", "_battery_step")),
+    ("    controller", ("control/controller.py", "update")),
+    ("  telemetry snapshot (SimVehicle.snapshot)", ("autopilot/vehicle.py", "snapshot")),
+    ("  telemetry streams (MavlinkEndpoint.poll)", ("link/endpoint.py", "poll")),
+    ("    MAVLink to the log (bytes)", ("logs/recorder.py", "write_raw_mavlink")),
+    ("  network receive", ("sim/runtime.py", "_serve_network")),
+    ("recorder: chunk flush (compress, index, write)", ("logs/recorder.py", "flush_chunk")),
+    ("recorder: every CDR/JSON write", ("logs/recorder.py", "write")),
+)
+
+
+def _breakdown(prof) -> None:
+    import pstats
+
+    stats = pstats.Stats(prof).stats
+    total = sum(tt for (_, _, tt, _, _) in stats.values())
+
+    def inclusive(suffix: str, name: str) -> float:
+        return sum(ct for (f, _, fn), (_, _, _, ct, _) in stats.items()
+                   if fn == name and f.endswith(suffix))
+
+    print(f"share of the profiled loop ({total:.2f} s of profiled CPU time):")
+    for label, (suffix, name) in PARTS:
+        print(f"  {100 * inclusive(suffix, name) / total:5.1f} %  {label}")
 
 
 _CALLGRIND_C = r"""

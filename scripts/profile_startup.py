@@ -1,0 +1,49 @@
+"""Where the start-up of ``cvpp-sitl run`` goes, in a fresh process: wall time of each stage.
+
+    .venv/bin/python scripts/profile_startup.py
+
+Stages, as ``cvpp-sitl run`` meets them: the interpreter and NumPy, numba, the rest of the
+imports of ``run`` (the MAVLink dialect, the stack), building the vehicle (gains from the cache,
+numba's cached kernels loaded), and the first step of the loop. ``bench``'s ``ready_heartbeat_s``
+measures the whole from outside (process launch to the loop's first HEARTBEAT).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+CHILD = r"""
+import time
+t0 = time.perf_counter()
+import numpy
+t1 = time.perf_counter()
+import numba
+t2 = time.perf_counter()
+from cvpp_sitl.cli import build_parser
+from cvpp_sitl.cli.run import build_runtime
+import cvpp_sitl.sim.runtime
+t3 = time.perf_counter()
+args = build_parser(only="run").parse_args(
+    ["run", "--speedup", "0", "--link", "udpin:127.0.0.1:0", "--log", "none", "--quiet"])
+rt = build_runtime(args)
+t4 = time.perf_counter()
+rt.open()
+rt.step()
+t5 = time.perf_counter()
+rss = int(open("/proc/self/status").read().split("VmRSS:")[1].split()[0]) / 1024
+print(f"numpy {t1 - t0:.3f} s, numba {t2 - t1:.3f} s, the rest of the imports {t3 - t2:.3f} s, "
+      f"building the vehicle {t4 - t3:.3f} s, first loop step {t5 - t4:.3f} s; "
+      f"total after the interpreter {t5 - t0:.3f} s; RSS {rss:.0f} MB")
+rt.close()
+"""
+
+
+def main() -> int:
+    for _ in range(3):
+        subprocess.run([sys.executable, "-c", CHILD], check=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
