@@ -74,7 +74,8 @@ PANEL_PARAMS: dict[str, tuple[str, ...]] = {
                           *(f"RC{n}_{k}" for n in range(1, 5) for k in ("MIN", "MAX", "TRIM"))),
     "APMFlightModesComponent": ("FLTMODE1", "FLTMODE6", "FLTMODE_CH", "SIMPLE", "SUPER_SIMPLE"),
 }
-#: Pilot input, flight modes and RC: issue 12 adds these (and gives them their effect).
+#: Pilot input, flight modes and RC: issue 12's (SIMPLE, SUPER_SIMPLE, FLTMODE*, RC* have their
+#: effect; RCn_OPTION is fixed at 0, no auxiliary functions).
 PILOT_INPUT_PARAMS = frozenset({
     *(f"FLTMODE{n}" for n in range(1, 7)), "FLTMODE_CH", "SIMPLE", "SUPER_SIMPLE",
     "FS_THR_ENABLE", "FS_THR_VALUE", "WP_YAW_BEHAVIOR", "RCMAP_ROLL", "RCMAP_PITCH",
@@ -358,16 +359,13 @@ def test_the_parameters_qgroundcontrols_panels_read_exist(connected):
     have = set(seen["params"])
     missing = {name: panel for panel, names in PANEL_PARAMS.items() for name in names
                if name not in have}
-    assert set(missing) <= PILOT_INPUT_PARAMS, (
-        f"missing from firmware: {sorted(set(missing) - PILOT_INPUT_PARAMS)}")
+    assert not missing, f"missing from firmware: {sorted(missing)}"
     for name in ("FENCE_ENABLE", "BATT_FS_LOW_ACT", "FRAME_CLASS"):
         assert seen["params"][name].param_type == mavlink.MAV_PARAM_TYPE_INT32
     assert seen["params"]["FRAME_CLASS"].param_value == 1  # QGroundControl: airframe set up
     assert math.isclose(seen["params"]["INS_ACCOFFS_X"].param_value, 0.001, rel_tol=1e-6)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 adds the pilot-input parameters; remove this "
-                                       "marker when it merges")
 def test_the_pilot_input_parameters_qgroundcontrol_reads_exist(connected):
     seen, rt = connected
     assert PILOT_INPUT_PARAMS <= set(seen["params"])

@@ -3,7 +3,9 @@
 A short seeded `cvpp-sitl run` (the default avionics sensors and EKF, a preloaded mission
 started at 1 s), in calm air and in wind with gusts and turbulence, is recorded, and the SHA-256
 of each state topic (every message's log time and bytes, in order) is compared with the digest
-the code before issue 14's changes produced (main at 413d435, on the machine named below).
+the code before issue 14's changes produced (main at 413d435, on the machine named below;
+/controller/output and /setpoint re-pinned from main at f5e6eed, where issue 12 added fields to
+them: the other digests are 413d435's, unchanged by that merge).
 
 Floating point may differ on another CPU, NumPy or numba build (tests/test_determinism.py says
 so too), so the pinned digests apply where they were recorded: on another platform the test
@@ -28,26 +30,26 @@ from cvpp_sitl.logs import replay as rp
 
 SIM_S = 3.0
 
-#: digests recorded with main at 413d435 (before issue 14), on the platform below
+#: digests recorded with main at 413d435 / f5e6eed (before issue 14), on the platform below
 PINNED_PLATFORM = {"machine": "x86_64", "numpy": "2.4.6", "numba": "0.68.1",
                    "python": "3.11.7", "avx512f": True}
 PINNED = {
     "wind": {
         "/analysis/r_star": "30:5498ec42d9cd43e3e68a55c32ea4c10d",
-        "/controller/output": "750:8750e6edbfbc94496efb7cba2577841d",
+        "/controller/output": "750:bbecc67ecf94c85bc8b2445db0999db2",
         "/estimator/state": "750:91d41ea01f661860a04e2195fba0cc4e",
         "/plant/state": "3000:5a3f1be345155101f06ba7b560b47d03",
         "/pose": "150:4846a06b46e9f3d9290865225a016194",
-        "/setpoint": "750:e0f152c5d2abce08e919f9c691ecf092",
+        "/setpoint": "750:a2ac5891e1a3e6303dc20f66d8b7a832",
         "/tf": "150:3841bdc67126e16a22485d37d4feaefd",
     },
     "calm": {
         "/analysis/r_star": "30:ce27f61e849155bf4baa69adcd8ca687",
-        "/controller/output": "750:01c7aaa7a0a0fc1fd4948859adc077dc",
+        "/controller/output": "750:ac735507fa7bb12eb14daacaa724bc67",
         "/estimator/state": "750:4fe2850b01d0d97142da4afe9561062e",
         "/plant/state": "3000:880215278a97abd3b9c5d075288baa80",
         "/pose": "150:434b0640eac9db4c3b3f7928c80d6762",
-        "/setpoint": "750:31221b1cf8969879d5adc493fc0ef7bf",
+        "/setpoint": "750:c778011fecbf4d42afc8a2e0be6ad1df",
         "/tf": "150:ab19e78f95b524c86fee90f157217481",
     },
 }

@@ -4,16 +4,18 @@ The commander owns the modes; :class:`Safety` owns the state behind three of Ard
 safety features and tells the commander what to do, as :class:`SafetyAction` s:
 
 - the geofence (:mod:`.fence`): on a new breach while armed, ``FENCE_ACTION`` (1 RTL, 2 LAND,
-  3 RTL (no SmartRTL here), 4 BRAKE, 5 LAND; 0 only reports); farther than 100 m beyond the
-  fence, LAND; on the ground, disarm. In LAND the vehicle keeps landing;
+  3 SMART_RTL else RTL, 4 BRAKE, 5 SMART_RTL else LAND; 0 only reports); farther than 100 m
+  beyond the fence, LAND; on the ground, disarm. In LAND the vehicle keeps landing;
 - the battery failsafe (:mod:`.battery`): on a new level, ``BATT_FS_LOW_ACT`` or
-  ``BATT_FS_CRT_ACT`` (1 LAND, 2 RTL, 3 RTL, 4 LAND, 5 terminate: motor off, 6 RTL, 7 BRAKE);
+  ``BATT_FS_CRT_ACT`` (1 LAND, 2 RTL, 3 SMART_RTL else RTL, 4 SMART_RTL else LAND, 5
+  terminate: motor off, 6 RTL, 7 BRAKE);
   on the ground, disarm. ``FS_OPTIONS`` bit 3 keeps a landing landing;
 - the RTL target (:mod:`.rtl`): nearest rally point or home, at ArduCopter's return altitude,
   given to the mission executor (:meth:`Safety.return_plan`).
 
 Each action names the mode (or a disarm) and the sentence for the ground station. ArduPilot's
-"SmartRTL" actions fall back to RTL or LAND as ArduCopter does without a SmartRTL path; a
+"SmartRTL" actions name SMART_RTL with the fallback (RTL or LAND) the commander takes when there
+is no SmartRTL path to retrace (:attr:`SafetyAction.fallback`), as ArduCopter does; a
 "Terminate" stops the motor in the air, as ArduCopter's does.
 
 Pure: time and the vehicle state come in as arguments; only onboard knowledge (the estimate,
@@ -52,11 +54,14 @@ class FailsafeOptions(IntFlag):
 
 
 # ArduCopter's FENCE_ACTION and BATT_FS_*_ACT numbers -> the mode this vehicle enters.
-_FENCE_ACTION_MODES = {1: CopterMode.RTL, 2: CopterMode.LAND, 3: CopterMode.RTL,
-                       4: CopterMode.BRAKE, 5: CopterMode.LAND}
-_BATTERY_ACTION_MODES = {1: CopterMode.LAND, 2: CopterMode.RTL, 3: CopterMode.RTL,
-                         4: CopterMode.LAND, 5: TERMINATE, 6: CopterMode.RTL,
+_FENCE_ACTION_MODES = {1: CopterMode.RTL, 2: CopterMode.LAND, 3: CopterMode.SMART_RTL,
+                       4: CopterMode.BRAKE, 5: CopterMode.SMART_RTL}
+_BATTERY_ACTION_MODES = {1: CopterMode.LAND, 2: CopterMode.RTL, 3: CopterMode.SMART_RTL,
+                         4: CopterMode.SMART_RTL, 5: TERMINATE, 6: CopterMode.RTL,
                          7: CopterMode.BRAKE}
+#: the mode a SMART_RTL action falls back to without a path: by action number
+_FENCE_FALLBACKS = {3: CopterMode.RTL, 5: CopterMode.LAND}
+_BATTERY_FALLBACKS = {3: CopterMode.RTL, 4: CopterMode.LAND}
 _FENCE_NAMES = {FenceType.ALT_MAX: "max altitude", FenceType.CIRCLE: "circle",
                 FenceType.POLYGON: "polygon", FenceType.ALT_MIN: "min altitude"}
 
@@ -64,11 +69,17 @@ _FENCE_NAMES = {FenceType.ALT_MAX: "max altitude", FenceType.CIRCLE: "circle",
 @dataclass(frozen=True)
 class SafetyAction:
     """What the commander should do: enter ``mode`` (a CopterMode, DISARM or TERMINATE, or
-    None: only say ``text``), and announce ``text`` at ``severity``."""
+    None: only say ``text``), and announce ``text`` at ``severity``. ``fallback``: the mode to
+    enter instead when ``mode`` (SMART_RTL) cannot be entered; ``text`` names both then."""
 
     mode: CopterMode | str | None
     text: str
     severity: int = Severity.CRITICAL
+    fallback: CopterMode | None = None
+
+
+def _names(mode: CopterMode, fallback: CopterMode | None) -> str:
+    return mode.name if fallback is None else f"{mode.name} or {fallback.name}"
 
 
 def fence_names(types: FenceType) -> str:
@@ -120,9 +131,12 @@ class Safety:
         """The first failed fence or battery arming check, or None."""
         return self.fence.prearm_failure(view.pos_enu_m) or self.battery.prearm_failure()
 
-    def return_plan(self, pos_enu_m, rtl_alt_m: float) -> ReturnPlan:
-        """Where an RTL from ``pos_enu_m`` goes (rally point or home) and at what altitude."""
-        return plan_return(pos_enu_m, rtl_alt_m, self.return_config, self.rally, self.fence)
+    def return_plan(self, pos_enu_m, rtl_alt_m: float, home_enu_m=(0.0, 0.0, 0.0)
+                    ) -> ReturnPlan:
+        """Where an RTL from ``pos_enu_m`` goes (rally point or home, at ``home_enu_m`` in the
+        frame: DO_SET_HOME moves it) and at what altitude."""
+        return plan_return(pos_enu_m, rtl_alt_m, self.return_config, self.rally, self.fence,
+                           home_enu_m)
 
     # --- every update ------------------------------------------------------------------------
     def update(self, now_us: int, view: VehicleView, armed: bool, flying: bool,
@@ -150,9 +164,10 @@ class Safety:
         if mode == CopterMode.LAND:
             return SafetyAction(None, f"{what}; landing", Severity.CRITICAL)
         target = _FENCE_ACTION_MODES.get(action, CopterMode.RTL)
+        fallback = _FENCE_FALLBACKS.get(action)
         if self.fence.breach_distance_m(new) > GIVE_UP_DISTANCE_M:
-            target = CopterMode.LAND
-        return SafetyAction(target, f"{what}; {target.name}")
+            target, fallback = CopterMode.LAND, None
+        return SafetyAction(target, f"{what}; {_names(target, fallback)}", fallback=fallback)
 
     def _battery_action(self, level: BatteryLevel, armed: bool, flying: bool,
                         landing: bool) -> SafetyAction:
@@ -167,5 +182,6 @@ class Safety:
         if landing and self.continues(FailsafeOptions.CONTINUE_LANDING):
             return SafetyAction(None, f"{text}; continuing to land", severity)
         target = _BATTERY_ACTION_MODES.get(number)
-        name = "motor off" if target == TERMINATE else target.name
-        return SafetyAction(target, f"{text}; {name}", severity)
+        fallback = _BATTERY_FALLBACKS.get(number)
+        name = "motor off" if target == TERMINATE else _names(target, fallback)
+        return SafetyAction(target, f"{text}; {name}", severity, fallback)
