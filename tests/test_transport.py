@@ -222,3 +222,21 @@ def test_stream_framer_resyncs_and_bounds_its_buffer():
     assert f.feed(bytes(bad) + frames[0]) == [frames[0]]
     assert f.feed(b"\xfd\xff" + b"\x00" * 2000) == []  # a huge bogus frame: dropped
     assert f.feed(frames[1]) == [frames[1]]
+
+
+def test_pending_tells_when_a_receive_has_something_to_do():
+    """Issue 14: the loop asks pending() (one select) before recv_all, instead of a recvfrom
+    raising BlockingIOError per socket per period; a TCP link always has work (its backlog)."""
+    with Transport(["udpin:127.0.0.1:0"]) as t:
+        port = t.local_addresses()[0][1][1]
+        assert not t.pending() and t.recv_all() == []
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+            peer.sendto(b"\xfd\x00", ("127.0.0.1", port))
+            deadline = time.monotonic() + 5.0
+            while not t.pending() and time.monotonic() < deadline:
+                time.sleep(0.001)
+            assert t.pending()
+            assert [d for _, d in t.recv_all()] == [b"\xfd\x00"]
+        assert not t.pending()
+    with Transport(["tcpin:127.0.0.1:0"]) as t:
+        assert t.pending()

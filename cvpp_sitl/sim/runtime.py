@@ -592,7 +592,7 @@ class Runtime:
         self._wall_heartbeat()  # a long wait (a small speedup) still heartbeats each wall second
 
     def _serve_network(self) -> None:
-        if self.transport is None:
+        if self.transport is None or not self.transport.pending():
             return
         for link_id, data in self.transport.recv_all():
             self.feed(data, link_id)

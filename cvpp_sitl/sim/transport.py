@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import errno
 import ipaddress
+import select
 import socket
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -364,6 +365,19 @@ class Transport:
             if isinstance(ep, _TcpServer):
                 fds.extend(c.sock.fileno() for c in ep.clients.values())
         return fds
+
+    def pending(self) -> bool:
+        """Whether :meth:`recv_all` has anything to do: a UDP socket is readable, or there is a
+        TCP link (whose accepts, reads and output backlog recv_all serves each call). One
+        ``select`` with no timeout instead of a ``recvfrom`` raising BlockingIOError per socket
+        per loop iteration (issue 14)."""
+        udp = [ep.sock for ep in self._endpoints if isinstance(ep, _Udp)]
+        if len(udp) != len(self._endpoints):
+            return True
+        try:
+            return bool(select.select(udp, [], [], 0.0)[0])
+        except (OSError, ValueError):  # a closed socket: let recv_all count it
+            return True
 
     def recv_all(self) -> list[tuple[int, bytes]]:
         """Everything that arrived since the last call: (link_id, datagram or TCP frame)."""
