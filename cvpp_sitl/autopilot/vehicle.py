@@ -534,8 +534,9 @@ class SimVehicle:
         f = plant.fault
         stuck_prop = 0 if f is None else f.prop
         stuck_angle = math.nan if f is None else float(f.angle_rad)
-        if self.wind is None and not self.kicks and self._physics_period(rec, stuck_prop,
-                                                                         stuck_angle):
+        if (self.wind is None and not self.kicks
+                and getattr(plant, "_intermittent", None) is None  # (its schedule per step)
+                and self._physics_period(rec, stuck_prop, stuck_angle)):
             return
         for _ in range(self.sim.control_divider):
             if self.wind is not None or self.kicks:
