@@ -382,6 +382,12 @@ def test_dask_scheduler_and_two_workers_on_loopback(tmp_path):
                                "127.0.0.1", "--nworkers", "1", "--nthreads", "1",
                                "--no-dashboard", "--name", f"w{i}",
                                log=tmp_path / f"worker{i}.log"))
+        from distributed import Client
+
+        # both workers registered before the campaign counts them (it waits for one: a
+        # campaign that starts quickly, without python-control's import, met only one)
+        with Client(address, timeout="30s") as c:
+            c.wait_for_workers(2, timeout=120)
         out = subprocess.run(
             [sys.executable, "-m", "cvpp_sitl", "campaign", str(spec), "--scheduler", address,
              "--out", str(tmp_path / "cluster"), "--json", "--no-progress"],
