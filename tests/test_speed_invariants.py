@@ -1,7 +1,8 @@
 """Issue 14's invariant: speeding up the loop must not change what the vehicle computes.
 
-A short seeded `cvpp-sitl run` (the default avionics sensors and EKF, a preloaded mission
-started at 1 s), in calm air and in wind with gusts and turbulence, is recorded, and the SHA-256
+A short seeded `cvpp-sitl run` (a preloaded mission started at 1 s; the default avionics
+sensors and EKF in calm air and in wind with gusts and turbulence, and the paper's noisy
+full-state sensors) is recorded, and the SHA-256
 of each state topic (every message's log time and bytes, in order) is compared with the digest
 the code before issue 14's changes produced (main at 413d435, on the machine named below;
 /controller/output and /setpoint re-pinned from main at f5e6eed, where issue 12 added fields to
@@ -52,6 +53,15 @@ PINNED = {
         "/setpoint": "750:c778011fecbf4d42afc8a2e0be6ad1df",
         "/tf": "150:ab19e78f95b524c86fee90f157217481",
     },
+    "paper": {  # from main at f5e6eed
+        "/analysis/r_star": "30:ba1cbacbb43718986e9b0ee84a31d5b4",
+        "/controller/output": "750:2313c1d1a20ecb9cd1a1151135765ff0",
+        "/estimator/state": "750:201c5675753f382f1772121bb9fa1538",
+        "/plant/state": "3000:30e9c30cadeed9cc1f8a8352f5f6f151",
+        "/pose": "150:458d51ed6b6969ea6ccd7e5e5082eabd",
+        "/setpoint": "750:0017c9a21b63881a3de369d52a128daf",
+        "/tf": "150:af18a219be83f30955f9c9650c6c67ae",
+    },
 }
 
 
@@ -84,6 +94,8 @@ def state_digests(path) -> dict[str, str]:
 WORLDS = {
     "wind": ["--param", "SIM_WIND_SPD=2", "--param", "SIM_GUST_STD=0.5", "--turbulence", "light"],
     "calm": [],
+    # the paper's full-state sensors with 20 dB noise (no IMU in the compiled period)
+    "paper": ["--sensors", "state", "--noise"],
 }
 
 
