@@ -11,9 +11,7 @@ them: the other digests are 413d435's, unchanged by that merge).
 Floating point may differ on another CPU, NumPy or numba build (tests/test_determinism.py says
 so too), so the pinned digests apply where they were recorded: on another platform the test
 checks only that two runs agree. ``/gps`` (the 5 Hz geodetic position for Foxglove's map) is
-left out: the geodetic conversion became a closed form (tests/test_frames.py checks it against
-pymap3d to well under a micrometre), so its last digits moved; every other state topic is byte
-for byte what it was.
+pinned from main at 7abeb30, where issue 11 replaced the geodesy with ArduPilot's local frame.
 """
 
 import hashlib
@@ -39,6 +37,7 @@ PINNED = {
         "/analysis/r_star": "30:5498ec42d9cd43e3e68a55c32ea4c10d",
         "/controller/output": "750:bbecc67ecf94c85bc8b2445db0999db2",
         "/estimator/state": "750:91d41ea01f661860a04e2195fba0cc4e",
+        "/gps": "15:a6ec446fe0f26132ea7321177db89a5a",  # main at 7abeb30
         "/plant/state": "3000:5a3f1be345155101f06ba7b560b47d03",
         "/pose": "150:4846a06b46e9f3d9290865225a016194",
         "/setpoint": "750:a2ac5891e1a3e6303dc20f66d8b7a832",
@@ -48,6 +47,7 @@ PINNED = {
         "/analysis/r_star": "30:ce27f61e849155bf4baa69adcd8ca687",
         "/controller/output": "750:ac735507fa7bb12eb14daacaa724bc67",
         "/estimator/state": "750:4fe2850b01d0d97142da4afe9561062e",
+        "/gps": "15:960db4c02459fe223039428b857849a3",  # main at 7abeb30
         "/plant/state": "3000:880215278a97abd3b9c5d075288baa80",
         "/pose": "150:434b0640eac9db4c3b3f7928c80d6762",
         "/setpoint": "750:c778011fecbf4d42afc8a2e0be6ad1df",
@@ -57,6 +57,7 @@ PINNED = {
         "/analysis/r_star": "30:ba1cbacbb43718986e9b0ee84a31d5b4",
         "/controller/output": "750:2313c1d1a20ecb9cd1a1151135765ff0",
         "/estimator/state": "750:201c5675753f382f1772121bb9fa1538",
+        "/gps": "15:776d831278c126f6c392720be7548828",  # main at 7abeb30
         "/plant/state": "3000:30e9c30cadeed9cc1f8a8352f5f6f151",
         "/pose": "150:458d51ed6b6969ea6ccd7e5e5082eabd",
         "/setpoint": "750:0017c9a21b63881a3de369d52a128daf",
@@ -80,7 +81,7 @@ def state_digests(path) -> dict[str, str]:
     hashes, counts = {}, {}
     with open(path, "rb") as f:
         for _schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
-            if channel.topic in rp.STATE_TOPICS and channel.topic != "/gps":
+            if channel.topic in rp.STATE_TOPICS:
                 h = hashes.setdefault(channel.topic, hashlib.sha256())
                 h.update(msg.log_time.to_bytes(8, "little"))
                 h.update(len(msg.data).to_bytes(4, "little"))

@@ -30,6 +30,7 @@ from the seeded generator given at construction.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 
 import numba
@@ -277,6 +278,9 @@ class SimVehicle:
         self.impact: Impact | None = None  # how the plant hit the ground, once it crashed
         self._facts_key: tuple | None = None
         self._facts: dict = {}
+        #: pre-arm checks of the system around the vehicle (the runtime's "Logging failed"):
+        #: each returns the failure's text or None; they run after the vehicle's own
+        self.extra_prearm_checks: list[Callable[[], str | None]] = []
         if recorder is not None:
             self._t_state = recorder.topic("/plant/state")
             self._t_ctl = recorder.topic("/controller/output")
@@ -335,7 +339,14 @@ class SimVehicle:
             why = (self.est.alignment_failure() if self.sensor_model == "avionics"
                    else "converging from its first measurements")
             return f"estimator still aligning ({why})"
-        return self._fault_facts()["prearm"] or self.commander.safety.prearm_failure(self.view())
+        failure = (self._fault_facts()["prearm"]
+                   or self.commander.safety.prearm_failure(self.view()))
+        if failure is None:
+            for check in self.extra_prearm_checks:
+                failure = check()
+                if failure is not None:
+                    break
+        return failure
 
     def fault_facts(self) -> dict:
         """r*, c†, zero spin and the pre-arm verdict for the fault the controller knows."""
@@ -422,9 +433,11 @@ class SimVehicle:
     def set_log_rate(self, max_hz: float) -> None:
         """Cap the recorded state topics at ``max_hz`` (0 = full rate: /plant/state every
         physics step, the control topics every period): the decimated log of long runs
-        (LOG_FILE_RATEMAX). The vehicle's computation does not change."""
+        (LOG_FILE_RATEMAX; rates below 1 Hz are 1 Hz). The vehicle's computation does not
+        change."""
         if not (math.isfinite(max_hz) and max_hz >= 0.0):
             raise ValueError(f"log rate must be a finite number >= 0, got {max_hz!r}")
+        max_hz = max_hz if max_hz == 0.0 else max(1.0, max_hz)
         if max_hz == 0.0:
             self._state_rec_div = self._ctl_rec_div = 1
         else:

@@ -24,10 +24,18 @@ Since ``P @ F = Rz(pi/2)`` and ``Rx(pi) Rz(a) Ry(b) Rx(c) Rx(pi) = Rz(-a) Ry(-b)
 ``R_ned_frd = Rz(pi/2 - psi) Ry(-theta) Rx(phi)``: roll unchanged, pitch negated,
 yaw_ned = pi/2 - psi. The tests check this against the matrices.
 
-Geodesy: a WGS-84 local tangent plane around :class:`Home` (ENU -> geodetic in closed form,
-geodetic -> ENU with pymap3d). Altitudes called ``amsl``
-are used as heights above the ellipsoid in that plane (the geoid undulation is a constant offset
-that cancels in local coordinates); this is consistent in both directions.
+Geodesy: one local frame around :class:`Home`, as ArduPilot's: a local tangent plane whose
+horizontal axes are North and East at home, scaled by the WGS-84 radii of curvature there
+(north = dlat * M(lat_home); east = dlon * N(lat_home) * cos(mean latitude), ArduPilot's
+``longitude_scale`` at the mean latitude), and whose z is the altitude above home exactly
+(``z = alt_amsl - home.alt_amsl_m``), the way ArduPilot measures altitude. So the ground
+(z = 0, home's altitude) never rises above a target far away: on a true tangent plane a point
+20 km away at home's altitude lies 31 m below it (d^2 / 2R), and a DO_REPOSITION there at +5 m
+once sent the vehicle into the ground. Horizontal distances stay within 0.32 m of the WGS-84
+geodesic at 20 km and 7.9 m at 100 km (:data:`MAX_LOCAL_DISTANCE_M`, the farthest a target may
+lie; ``tests/test_frames.py`` checks it against Vincenty's formula). Both directions are exact
+inverses of each other. Longitudes wrap at +-180; the east scale is held at 1/100 of the
+equator's near the poles, as ArduPilot does.
 
 Array shapes: vector functions accept ``(3,)`` or ``(N, 3)`` (quaternions ``(4,)`` or ``(N, 4)``,
 scalar-first ``(w, x, y, z)``), angle functions accept floats or arrays of any shape.
@@ -40,7 +48,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pymap3d
 
 __all__ = [
     "Home",
@@ -71,6 +78,8 @@ __all__ = [
     "FRD_TO_FLU",
     "enu_to_geodetic",
     "geodetic_to_enu",
+    "MAX_LOCAL_DISTANCE_M",
+    "MAX_LOCAL_ALTITUDE_M",
     "deg_to_e7",
     "e7_to_deg",
     "m_to_mm",
@@ -353,93 +362,68 @@ def quat_mavlink_to_paper(q_ned_frd) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-# WGS-84: semi-major axis a [m], flattening f; b, e² and e'² follow.
-_WGS84_A = 6378137.0
+#: The farthest from home [m] a target, waypoint or setpoint may lie: where the local frame's
+#: horizontal distances are still within 8 m of the WGS-84 geodesic (0.32 m at 20 km).
+MAX_LOCAL_DISTANCE_M = 100_000.0
+#: The largest |altitude above home| [m] of a target, waypoint or setpoint.
+MAX_LOCAL_ALTITUDE_M = 10_000.0
+
+_WGS84_A = 6378137.0  # semi-major axis [m]
 _WGS84_F = 1.0 / 298.257223563
-_WGS84_B = _WGS84_A * (1.0 - _WGS84_F)
-_WGS84_E2 = 1.0 - (_WGS84_B / _WGS84_A) ** 2
-_WGS84_EP2 = (_WGS84_A / _WGS84_B) ** 2 - 1.0
+_WGS84_E2 = _WGS84_F * (2.0 - _WGS84_F)  # first eccentricity squared
+_MIN_LON_SCALE = 0.01  # cos(latitude) floor near the poles (ArduPilot's longitude_scale)
 
 
 @functools.lru_cache(maxsize=64)
-def _tangent_plane(lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, ...]:
-    """Home's ECEF position and the ENU -> ECEF rotation (sines and cosines of lat and lon)."""
-    phi, lam = math.radians(lat_deg), math.radians(lon_deg)
-    sp, cp, sl, cl = math.sin(phi), math.cos(phi), math.sin(lam), math.cos(lam)
-    n = _WGS84_A / math.sqrt(1.0 - _WGS84_E2 * sp * sp)  # prime-vertical radius of curvature
-    return ((n + alt_m) * cp * cl, (n + alt_m) * cp * sl, (n * (1.0 - _WGS84_E2) + alt_m) * sp,
-            sp, cp, sl, cl)
+def _radii_m(lat_deg: float) -> tuple[float, float]:
+    """WGS-84 meridian radius M and prime-vertical radius N [m] at ``lat_deg``."""
+    s = math.sin(math.radians(lat_deg))
+    w = math.sqrt(1.0 - _WGS84_E2 * s * s)
+    return _WGS84_A * (1.0 - _WGS84_E2) / w**3, _WGS84_A / w
 
 
-def _ecef_to_geodetic(x, y, z, sqrt, cbrt, atan2):
-    """ECEF [m] -> (lat_deg, lon_deg, height_m), Heikkinen's exact closed form (no iteration;
-    J. Zhu, "Conversion of Earth-centered Earth-fixed coordinates to geodetic coordinates",
-    IEEE Trans. Aerospace and Electronic Systems 30(3), 1994). ``sqrt``/``cbrt``/``atan2`` are
-    math's (floats) or numpy's (arrays)."""
-    a, b, e2 = _WGS84_A, _WGS84_B, _WGS84_E2
-    p2 = x * x + y * y
-    p = sqrt(p2)
-    f = 54.0 * b * b * z * z
-    g = p2 + (1.0 - e2) * z * z - e2 * (a * a - b * b)
-    c = e2 * e2 * f * p2 / (g * g * g)
-    s = cbrt(1.0 + c + sqrt(c * c + 2.0 * c))
-    k = s + 1.0 + 1.0 / s
-    pp = f / (3.0 * k * k * g * g)
-    q = sqrt(1.0 + 2.0 * e2 * e2 * pp)
-    r0 = (-pp * e2 * p / (1.0 + q)
-          + sqrt(0.5 * a * a * (1.0 + 1.0 / q) - pp * (1.0 - e2) * z * z / (q * (1.0 + q))
-                 - 0.5 * pp * p2))
-    t = p - e2 * r0
-    u = sqrt(t * t + z * z)
-    v = sqrt(t * t + (1.0 - e2) * z * z)
-    z0 = b * b * z / (a * v)
-    h = u * (1.0 - b * b / (a * v))
-    lat = atan2(z + _WGS84_EP2 * z0, p)
-    lon = atan2(y, x)
-    return lat * (180.0 / math.pi), lon * (180.0 / math.pi), h
+def _wrap180(angle_deg):
+    """Wrap degrees to [-180, 180)."""
+    return (np.asarray(angle_deg, dtype=float) + 180.0) % 360.0 - 180.0
+
+
+def _lon_scale(lat0_deg: float, lat_deg):
+    """cos of the mean latitude, held at _MIN_LON_SCALE near the poles."""
+    mean = np.radians((lat0_deg + np.asarray(lat_deg, dtype=float)) / 2.0)
+    return np.maximum(np.cos(mean), _MIN_LON_SCALE)
 
 
 def enu_to_geodetic(home: Home, pos_enu_m):
     """Local ENU position [m] around ``home`` -> (lat_deg, lon_deg, alt_amsl_m).
 
     ``pos_enu_m`` of shape (3,) gives three floats; (N, 3) gives three arrays of shape (N,).
-    Exact on the WGS-84 ellipsoid (the tangent plane rotated to ECEF, then a closed form back to
-    geodetic; tests/test_frames.py checks it against pymap3d), and cheap: about 2 µs a call in
-    plain floats against pymap3d's 87 µs (issue 14: telemetry converts ~13 times a second).
+    The local frame is the module docstring's: z is the altitude above home.
     """
-    x0, y0, z0, sp, cp, sl, cl = _tangent_plane(home.lat_deg, home.lon_deg, home.alt_amsl_m)
-    if isinstance(pos_enu_m, (tuple, list)) and len(pos_enu_m) == 3:
-        e, n, u = (float(v) for v in pos_enu_m)
-        scalar = True
-    else:
-        p = _vec3(pos_enu_m)
-        scalar = p.ndim == 1
-        e, n, u = ((float(v) for v in p) if scalar else (p[:, 0], p[:, 1], p[:, 2]))
-    x = x0 - sl * e - sp * cl * n + cp * cl * u
-    y = y0 + cl * e - sp * sl * n + cp * sl * u
-    z = z0 + cp * n + sp * u
-    if scalar:
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-            return math.nan, math.nan, math.nan
-        return _ecef_to_geodetic(x, y, z, math.sqrt, _cbrt, math.atan2)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        lat, lon, alt = _ecef_to_geodetic(x, y, z, np.sqrt, np.cbrt, np.arctan2)
+    p = _vec3(pos_enu_m)
+    m0, n0 = _radii_m(home.lat_deg)
+    lat = home.lat_deg + np.degrees(p[..., 1] / m0)
+    lon = home.lon_deg + np.degrees(p[..., 0] / (n0 * _lon_scale(home.lat_deg, lat)))
+    lon = np.where((lon >= -180.0) & (lon <= 180.0), lon, _wrap180(lon))
+    alt = home.alt_amsl_m + p[..., 2]
+    if p.ndim == 1:
+        return float(lat), float(lon), float(alt)
     return np.asarray(lat, dtype=float), np.asarray(lon, dtype=float), np.asarray(alt, dtype=float)
-
-
-def _cbrt(v: float) -> float:
-    return math.copysign(abs(v) ** (1.0 / 3.0), v)
 
 
 def geodetic_to_enu(home: Home, lat_deg, lon_deg, alt_amsl_m) -> np.ndarray:
     """(lat_deg, lon_deg, alt_amsl_m) -> local ENU position [m] around ``home``.
 
-    Scalars give shape (3,); arrays of shape (N,) give (N, 3).
+    Scalars give shape (3,); arrays of shape (N,) give (N, 3). The inverse of
+    :func:`enu_to_geodetic`; z is the altitude above home.
     """
-    e, n, u = pymap3d.geodetic2enu(
-        lat_deg, lon_deg, alt_amsl_m, home.lat_deg, home.lon_deg, home.alt_amsl_m
-    )
-    return np.stack([np.asarray(e, float), np.asarray(n, float), np.asarray(u, float)], axis=-1)
+    lat = np.asarray(lat_deg, dtype=float)
+    m0, n0 = _radii_m(home.lat_deg)
+    north = np.radians(lat - home.lat_deg) * m0
+    east = (np.radians(_wrap180(np.asarray(lon_deg, dtype=float) - home.lon_deg)) * n0
+            * _lon_scale(home.lat_deg, lat))
+    up = np.asarray(alt_amsl_m, dtype=float) - home.alt_amsl_m
+    return np.stack([np.asarray(east, float), np.asarray(north, float), np.asarray(up, float)],
+                    axis=-1)
 
 
 # --------------------------------------------------------------------------------------------
