@@ -122,7 +122,7 @@ def instance_sysid(args) -> int | None:
         return args.sysid
     if args.instance is None:
         return None
-    from cvpp_sitl.sim.runtime import boot_sysid
+    from cvpp_sitl.sim.boot import boot_sysid
 
     path = params_file(args)
     if path is not None and boot_sysid(None, path, default=None) is not None:
@@ -265,8 +265,7 @@ def run(args) -> int:
     # compiled kernels take a second or more): ground stations see the vehicle at once.
     from cvpp_sitl.autopilot.paramstore import check_speedup
     from cvpp_sitl.logs.tlog import tlog_path_for
-    from cvpp_sitl.sim.boot import BootHeartbeat
-    from cvpp_sitl.sim.runtime import boot_sysid
+    from cvpp_sitl.sim.boot import BootHeartbeat, boot_sysid
     from cvpp_sitl.sim.transport import Transport
 
     if args.speedup is not None:

@@ -45,3 +45,23 @@ class BootHeartbeat:
     def __exit__(self, *exc) -> None:
         self._stop.set()
         self._thread.join()
+
+
+def boot_sysid(sysid: int | None, params_file: str | None, default: int | None = 1):
+    """The system id to heartbeat with while booting: ``sysid``, else the parameter file's
+    SYSID_THISMAV, else ``default`` (a bad file is reported by the runtime itself, later).
+
+    Here, not in sim/runtime.py, so that `cvpp-sitl run` heartbeats before it imports the
+    stack (numba, NumPy, the dialect: 0.7 s; issue 14)."""
+    from cvpp_sitl.autopilot.paramstore import ParamFile
+
+    if sysid is not None:
+        return sysid if 1 <= sysid <= 255 else 1
+    if params_file:
+        try:
+            value = ParamFile.open(params_file).values().get("SYSID_THISMAV")
+        except ValueError:
+            return default
+        if value is not None and value == int(value) and 1 <= value <= 255:
+            return int(value)
+    return default

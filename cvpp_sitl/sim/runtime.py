@@ -69,6 +69,7 @@ from cvpp_sitl.model.battery import BatteryParams, PowerParams
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, Home
 from cvpp_sitl.model.params import FaultSpec, ModelMismatch, NoiseParams, SimParams, WindParams
 
+from .boot import boot_sysid  # noqa: F401 - re-exported (it lived here)
 from .pacing import Pacer
 from .transport import DEFAULT_LINKS, Transport
 
@@ -309,21 +310,6 @@ def initial_params(config: RunConfig) -> tuple[ParamStore, ParamFile | None]:
         store.set("SIM_SPEEDUP", config.speedup)
     store.drain_changes()  # start-up values, not changes
     return store, pfile
-
-
-def boot_sysid(sysid: int | None, params_file: str | None, default: int | None = 1):
-    """The system id to heartbeat with while booting: ``sysid``, else the parameter file's
-    SYSID_THISMAV, else ``default`` (a bad file is reported by the runtime itself, later)."""
-    if sysid is not None:
-        return sysid if 1 <= sysid <= 255 else 1
-    if params_file:
-        try:
-            value = ParamFile.open(params_file).values().get("SYSID_THISMAV")
-        except ValueError:
-            return default
-        if value is not None and value == int(value) and 1 <= value <= 255:
-            return int(value)
-    return default
 
 
 # --- issue 13: geofence, rally/RTL, battery parameters -> their configurations ---------------
