@@ -452,12 +452,18 @@ def run_log_size_mb_per_hour(sim_s: float = 60.0) -> dict:
 
 def batch_closed_loop_vehicle_s_per_s(sizes=(100, 1000), repeats: int = 2,
                                       threads: int | None = None) -> dict:
-    """The batch closed loop (``montecarlo``: plant, sensors, estimator and controller of
-    every vehicle, the hover-recovery trials of 5 s) in simulated vehicle-seconds per wall
-    second, keyed by N (as str); set-up (gains, kernels) not timed. ``threads``: of the
-    parallel plant kernel ($CVPP_SITL_THREADS for the measurement; None = as set, default 1)."""
+    """The batch closed loop (``montecarlo``: plant, sensors, estimator, controller and, where
+    the montecarlo has it (issue 9), the fault detector of every vehicle, the hover-recovery
+    trials of 5 s) in simulated vehicle-seconds per wall second, keyed by N (as str); set-up
+    (gains, kernels) not timed. ``threads``: of the parallel plant kernel ($CVPP_SITL_THREADS
+    for the measurement; None = as set, default 1)."""
+    import inspect
+
     from .montecarlo import MonteCarloOptions
     from .montecarlo import run as mc_run
+
+    detect = {"knowledge": "detect"} if "knowledge" in inspect.signature(mc_run).parameters \
+        else {}
 
     old = os.environ.get("CVPP_SITL_THREADS")
     if threads is not None:
@@ -466,7 +472,7 @@ def batch_closed_loop_vehicle_s_per_s(sizes=(100, 1000), repeats: int = 2,
         out = {}
         for n in sizes:
             def once(n=n) -> float:
-                r = mc_run(MonteCarloOptions(trials=n))
+                r = mc_run(MonteCarloOptions(trials=n), **detect)
                 return n * r.sim_time_s / r.wall_time_s
 
             out[str(n)] = _best_rate(repeats, once)
