@@ -4,14 +4,14 @@ A short seeded `cvpp-sitl run` (a preloaded mission started at 1 s; the default 
 sensors and EKF in calm air and in wind with gusts and turbulence, and the paper's noisy
 full-state sensors) is recorded, and the SHA-256
 of each state topic (every message's log time and bytes, in order) is compared with the digest
-the code before issue 14's changes produced (main at 413d435, on the machine named below;
-/controller/output and /setpoint re-pinned from main at f5e6eed, where issue 12 added fields to
-them: the other digests are 413d435's, unchanged by that merge).
+the code without issue 14's changes produced: main at f54a43d, the last main this branch
+merged (at each earlier merge, 413d435, f5e6eed and 7abeb30, the merged branch matched that
+main likewise), on the machine named below. The fault detector's /fdi/residual and /fdi/event
+(issue 9) are digested too.
 
 Floating point may differ on another CPU, NumPy or numba build (tests/test_determinism.py says
 so too), so the pinned digests apply where they were recorded: on another platform the test
-checks only that two runs agree. ``/gps`` (the 5 Hz geodetic position for Foxglove's map) is
-pinned from main at 7abeb30, where issue 11 replaced the geodesy with ArduPilot's local frame.
+checks only that two runs agree.
 """
 
 import hashlib
@@ -29,39 +29,45 @@ from cvpp_sitl.logs import replay as rp
 
 SIM_S = 3.0
 
-#: digests recorded with main at 413d435 / f5e6eed (before issue 14), on the platform below
+#: digests recorded with main at f54a43d (without issue 14's changes), on the platform below
 PINNED_PLATFORM = {"machine": "x86_64", "numpy": "2.4.6", "numba": "0.68.1",
                    "python": "3.11.7", "avx512f": True}
 PINNED = {
     "wind": {
-        "/analysis/r_star": "30:5498ec42d9cd43e3e68a55c32ea4c10d",
-        "/controller/output": "750:bbecc67ecf94c85bc8b2445db0999db2",
-        "/estimator/state": "750:91d41ea01f661860a04e2195fba0cc4e",
-        "/gps": "15:a6ec446fe0f26132ea7321177db89a5a",  # main at 7abeb30
-        "/plant/state": "3000:5a3f1be345155101f06ba7b560b47d03",
-        "/pose": "150:4846a06b46e9f3d9290865225a016194",
+        "/analysis/r_star": "30:1db7c6103692656295fca8db17bc251d",
+        "/controller/output": "750:acd7464f29ac7679626b81b136eb638a",
+        "/estimator/state": "750:4e39ab5be35aa9fbee6f275fb05dc10f",
+        "/fdi/event": "1:b1492ce21a1ce7885c1a661e34f1449f",
+        "/fdi/residual": "750:b5e29c6b05fbb27d284ae794abbb794d",
+        "/gps": "15:1fe1402f456503d5d1f2419015aa3172",
+        "/plant/state": "3000:0d71f573ea0536da91173802595f10da",
+        "/pose": "150:1ee4a8e11d7890be8f472c04c3bedb7d",
         "/setpoint": "750:a2ac5891e1a3e6303dc20f66d8b7a832",
-        "/tf": "150:3841bdc67126e16a22485d37d4feaefd",
+        "/tf": "150:a7ecef937356460bbc09c765a8abec2b",
     },
     "calm": {
-        "/analysis/r_star": "30:ce27f61e849155bf4baa69adcd8ca687",
-        "/controller/output": "750:ac735507fa7bb12eb14daacaa724bc67",
-        "/estimator/state": "750:4fe2850b01d0d97142da4afe9561062e",
-        "/gps": "15:960db4c02459fe223039428b857849a3",  # main at 7abeb30
-        "/plant/state": "3000:880215278a97abd3b9c5d075288baa80",
-        "/pose": "150:434b0640eac9db4c3b3f7928c80d6762",
+        "/analysis/r_star": "30:1db7c6103692656295fca8db17bc251d",
+        "/controller/output": "750:beddbdda59acad70f342d4970b6cf6b9",
+        "/estimator/state": "750:c2663d4fd95ae05a62b6872fe4100d65",
+        "/fdi/event": "1:b1492ce21a1ce7885c1a661e34f1449f",
+        "/fdi/residual": "750:b5e29c6b05fbb27d284ae794abbb794d",
+        "/gps": "15:4ac4352dabffb1fc63d801a6b244d96c",
+        "/plant/state": "3000:d527b8e6096b2c9b29eecbd0684a5d24",
+        "/pose": "150:853bfe0110b3def6ff7ba991e3abc686",
         "/setpoint": "750:c778011fecbf4d42afc8a2e0be6ad1df",
-        "/tf": "150:ab19e78f95b524c86fee90f157217481",
+        "/tf": "150:d22f93c2eadf5564ffbfcaae40c596b8",
     },
-    "paper": {  # from main at f5e6eed
-        "/analysis/r_star": "30:ba1cbacbb43718986e9b0ee84a31d5b4",
-        "/controller/output": "750:2313c1d1a20ecb9cd1a1151135765ff0",
-        "/estimator/state": "750:201c5675753f382f1772121bb9fa1538",
-        "/gps": "15:776d831278c126f6c392720be7548828",  # main at 7abeb30
-        "/plant/state": "3000:30e9c30cadeed9cc1f8a8352f5f6f151",
-        "/pose": "150:458d51ed6b6969ea6ccd7e5e5082eabd",
+    "paper": {
+        "/analysis/r_star": "30:65d95eeeba6b0d4d1b9489388f670e1a",
+        "/controller/output": "750:e7f8b6a4e32c3cbce8309aaf88635469",
+        "/estimator/state": "750:6e36c3fffea34ae47bb60bfbee62cc49",
+        "/fdi/event": "1:06356f2d90fe10fe42e24384ae854a3c",
+        "/fdi/residual": "750:b0c4272b28ac76b2e47e55176be58aa8",
+        "/gps": "15:469e460152abae0598d181195b1beb28",
+        "/plant/state": "3000:eb17f6a36610bc690a3cf9b22b2c5fa7",
+        "/pose": "150:5907fa29868159d4f027fa9f943abcab",
         "/setpoint": "750:0017c9a21b63881a3de369d52a128daf",
-        "/tf": "150:af18a219be83f30955f9c9650c6c67ae",
+        "/tf": "150:94d30dc0e5ce46b0da324a66d31beffe",
     },
 }
 
@@ -76,12 +82,16 @@ def _platform() -> dict:
             "python": platform.python_version(), "avx512f": avx512}
 
 
+#: the state topics, and the fault detector's (issue 9)
+DIGESTED = frozenset({*rp.STATE_TOPICS, "/fdi/residual", "/fdi/event"})
+
+
 def state_digests(path) -> dict[str, str]:
     """SHA-256 of each state topic's (log_time, bytes) sequence, and its message count."""
     hashes, counts = {}, {}
     with open(path, "rb") as f:
         for _schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
-            if channel.topic in rp.STATE_TOPICS:
+            if channel.topic in DIGESTED:
                 h = hashes.setdefault(channel.topic, hashlib.sha256())
                 h.update(msg.log_time.to_bytes(8, "little"))
                 h.update(len(msg.data).to_bytes(4, "little"))
