@@ -686,9 +686,10 @@ def _first_pass(path: Path) -> tuple[lt.Scan, dict | None]:
 _STEPS_PER_STATE, _STEPS_SLACK = 1.01, 1000
 
 
-def end_of_topic(scan: lt.Scan, topic: str, path: Path) -> int:
+def end_of_topic(scan: lt.Scan, topic: str, path: Path, steps_per_state: int = 1) -> int:
     """The simulated time [us] of the last ``topic`` message, checked against the number of
-    /plant/state messages (one per 1 ms physics step): bounded work for any log."""
+    /plant/state messages (one per 1 ms physics step, or per ``steps_per_state`` steps in a
+    decimated log, LOG_FILE_RATEMAX): bounded work for any log."""
     channels = scan.topic_channels()
     cid = channels.get(topic)
     if cid is None or not scan.counts.get(cid):
@@ -696,13 +697,25 @@ def end_of_topic(scan: lt.Scan, topic: str, path: Path) -> int:
     end_us = scan.time_range_ns[cid][1] // 1000
     state = channels.get("/plant/state")
     n_state = scan.counts.get(state, 0) if state is not None else 0
-    bound_us = (n_state * _STEPS_PER_STATE + _STEPS_SLACK) * 1000
+    bound_us = (n_state * steps_per_state * _STEPS_PER_STATE + _STEPS_SLACK) * 1000
     if end_us > bound_us:
         raise lt.LogError(
             f"{path}: its last {topic} message is at {end_us * 1e-6:.6g} s but it holds "
             f"{n_state} /plant/state messages (one per millisecond): a damaged or crafted log, "
             "not resimulated")
     return end_us
+
+
+def log_steps_per_state(params: dict) -> int:
+    """Physics steps per recorded /plant/state message under the parameters' LOG_FILE_RATEMAX
+    (issue 14's decimated log; at most 1000, the 1 Hz floor of SimVehicle.set_log_rate)."""
+    try:
+        hz = float(params.get("LOG_FILE_RATEMAX", 0.0) or 0.0)
+    except (TypeError, ValueError):
+        return 1
+    if not (math.isfinite(hz) and hz > 0.0):
+        return 1
+    return max(1, min(1000, math.ceil(1000.0 / max(hz, 1.0))))
 
 
 class _Inbound:
@@ -768,7 +781,7 @@ def resimulate(
         )
     if initial is None:
         raise lt.LogError(f"{path} has no initial parameters (first /params message)")
-    end_us = end_of_topic(scan, topics[0], path)
+    end_us = end_of_topic(scan, topics[0], path, log_steps_per_state(initial))
     inbound = _inbound(path, end_us)
 
     result = ResimResult(path=path, comparisons=[], original_complete=scan.complete)
