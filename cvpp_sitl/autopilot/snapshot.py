@@ -12,6 +12,7 @@ sanitise, so a bad state never crashes the link.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import cached_property
@@ -191,6 +192,18 @@ class VehicleSnapshot:
         if self.fdi_prop not in (0, 1, 2, 3, 4):
             raise ValueError(f"fdi_prop must be 0..4, got {self.fdi_prop!r}")
 
+    @classmethod
+    def trusted(cls, **values) -> VehicleSnapshot:
+        """A snapshot from values already in their final types (vectors as tuples of Python
+        floats, ``custom_mode`` a CopterMode, ``landed_state`` a LandedState, ``home`` a Home),
+        without the checks of ``__post_init__``: the vehicle builds one per telemetry poll
+        (issue 14). Fields not given take their defaults."""
+        snap = object.__new__(cls)
+        d = snap.__dict__
+        d.update(_SNAPSHOT_DEFAULTS)
+        d.update(values)
+        return snap
+
     # --- derived quantities (frames does the geodesy) -------------------------------------
     @property
     def frame_origin(self) -> Home:
@@ -243,3 +256,8 @@ class VehicleSnapshot:
     def yaw_rad(self) -> float:
         """The paper's yaw psi [rad]."""
         return self.euler_rad[2]
+
+
+#: field -> default of VehicleSnapshot (every field has one but ``now_us``)
+_SNAPSHOT_DEFAULTS = {f.name: f.default for f in dataclasses.fields(VehicleSnapshot)
+                      if f.default is not dataclasses.MISSING}

@@ -54,13 +54,11 @@ from cvpp_sitl.control.controller import (
     BatchController,
     ControllerConfig,
 )
-from cvpp_sitl.control.ekf import Ekf, EkfConfig
+from cvpp_sitl.control.ekf import D_P, D_V, Ekf, EkfConfig
 from cvpp_sitl.control.estimator import (
     E_OMEGA0,
     E_ON_GROUND,
     E_POS,
-    E_QUAT,
-    E_RATES,
     E_VEL,
     Estimator,
     EstimatorConfig,
@@ -76,7 +74,7 @@ from cvpp_sitl.control.fdi import (
 )
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
-from cvpp_sitl.model.avionics import A_BARO_ALT, A_MAG, Avionics, AvionicsParams
+from cvpp_sitl.model.avionics import A_BARO_ALT, A_MAG, Avionics, AvionicsParams, imu_kernel
 from cvpp_sitl.model.battery import (
     BatteryPack,
     BatteryParams,
@@ -288,6 +286,9 @@ class SimVehicle:
         self._k = 0  # control steps done
         self._ref_div = hz // self.options.reference_hz
         self._pose_div = max(1, hz // self.options.pose_hz)
+        self._pose_rec_div = self._pose_div
+        self._state_rec_div = 1  # /plant/state every this many physics steps (set_log_rate)
+        self._ctl_rec_div = 1  # control topics every this many control periods
         self._rstar_div = max(1, hz // self.options.r_star_hz)
         self._pos_ref = np.zeros((1, 3))
         self._vel_ref = np.zeros((1, 3))
@@ -297,6 +298,10 @@ class SimVehicle:
         self._thrust_ref = np.ones(1)
         self._armed = np.zeros(1, dtype=np.bool_)
         self._row = np.zeros(23)
+        self._rows = np.zeros((self.sim.control_divider, 23))  # /plant/state of a period
+        self._before = np.zeros(pl.NX)
+        self._no_imu = (np.zeros((1, 1, 12)), 0, np.zeros((1, 6)), np.zeros(2), np.zeros(6),
+                        np.zeros((1, 1, 6)), 0)  # (period_kernel's IMU arguments, unused)
         self._events: list[MissionEvent] = []
         self.last_gcs_heartbeat_us: int | None = None
         self._crash_reported = False
@@ -348,12 +353,19 @@ class SimVehicle:
 
     def view(self) -> VehicleView:
         e = self.est.est[0]
-        return VehicleView(e[E_POS], e[E_VEL], bool(e[E_ON_GROUND] > 0.5))
+        if not all(map(math.isfinite, e[0:6].tolist())):  # VehicleView says what is wrong
+            return VehicleView(e[E_POS], e[E_VEL], bool(e[E_ON_GROUND] > 0.5))
+        view = object.__new__(VehicleView)  # checked above: skip its validation (issue 14)
+        object.__setattr__(view, "pos_enu_m", e[E_POS].copy())
+        object.__setattr__(view, "vel_enu_m_s", e[E_VEL].copy())
+        object.__setattr__(view, "on_ground", bool(e[E_ON_GROUND] > 0.5))
+        return view
 
     # --- commands ----------------------------------------------------------------------------
     def prearm_failure(self) -> str | None:
         """The first failed pre-arm check, or None."""
-        if not np.all(np.isfinite(self.est.est)):  # what the estimate says, not the truth
+        # what the estimate says, not the truth
+        if not all(map(math.isfinite, self.est.est.ravel().tolist())):
             return "estimator not healthy"
         if self.preflight_failure is not None:
             return self.preflight_failure
@@ -479,6 +491,21 @@ class SimVehicle:
         self.wind = WindModel(wind, self.sim.dt_s) if wind.enabled else None
         if self.wind is None:
             self.plant.disturb()
+
+    def set_log_rate(self, max_hz: float) -> None:
+        """Cap the recorded state topics at ``max_hz`` (0 = full rate: /plant/state every
+        physics step, the control topics every period): the decimated log of long runs
+        (LOG_FILE_RATEMAX; rates below 1 Hz are 1 Hz). The vehicle's computation does not
+        change."""
+        if not (math.isfinite(max_hz) and max_hz >= 0.0):
+            raise ValueError(f"log rate must be a finite number >= 0, got {max_hz!r}")
+        max_hz = max_hz if max_hz == 0.0 else max(1.0, max_hz)
+        if max_hz == 0.0:
+            self._state_rec_div = self._ctl_rec_div = 1
+        else:
+            self._state_rec_div = max(1, math.ceil(self.sim.physics_hz / max_hz))
+            self._ctl_rec_div = max(1, math.ceil(self.sim.control_hz / max_hz))
+        self._pose_rec_div = max(self._pose_div, self._ctl_rec_div)
 
     def pop_events(self) -> list[MissionEvent]:
         events, self._events = self._events, []
@@ -682,7 +709,8 @@ class SimVehicle:
             self._fdi_seen = (status, prop)
         if status == STATUS_ISOLATED and not self._fdi_recovered:
             self._check_recovered(now_us, o)
-        if self.recorder is not None:
+        if self.recorder is not None and (self._ctl_rec_div == 1
+                                          or self._k % self._ctl_rec_div == 0):  # issue 14
             self.recorder.write(self._t_fdi, now_us, (
                 status, prop, float(o["c_hat_rad"]), *o["residual_rad_s2"].tolist(),
                 self.fdi.residual_sigma_rad_s2, *o["llr"].tolist(), *o["onset_llr"].tolist(),
@@ -762,6 +790,10 @@ class SimVehicle:
         f = plant.fault if plant.servo_stuck else None
         stuck_prop = 0 if f is None else f.prop
         stuck_angle = math.nan if f is None else float(f.angle_rad)
+        if (self.wind is None and not self.kicks
+                and getattr(plant, "_intermittent", None) is None  # (its schedule per step)
+                and self._physics_period(rec, stuck_prop, stuck_angle)):
+            return
         for _ in range(self.sim.control_divider):
             if self.wind is not None or self.kicks:
                 wind = ((0.0, 0.0, 0.0) if self.wind is None else self.wind.step(
@@ -775,11 +807,54 @@ class SimVehicle:
                 self.sensors.imu_step(plant._next.reshape(1, pl.NX), s.reshape(1, pl.NX))
             if before is not None and plant.crashed:
                 self.impact = Impact.of(before)
-            if rec is not None:
+            if rec is not None and (plant.now_us // plant.dt_us) % self._state_rec_div == 0:
                 state_row(s, stuck_angle, self._row)
                 vals = self._row.tolist()
                 vals.append(stuck_prop)
                 rec.write(self._t_state, plant.now_us, vals)
+
+    def _physics_period(self, rec, stuck_prop: int, stuck_angle: float) -> bool:
+        """The physics steps of one control period in one compiled call (issue 14): plant
+        steps, the IMU sample of each and the /plant/state rows, the same arithmetic and the
+        same random draws as the step-by-step loop of :meth:`_physics` (which runs with wind or
+        kicks, whose models step in Python between physics steps). False: not possible here
+        (the IMU's noise block would run out inside the period), take the loop."""
+        plant = self.plant
+        n = self.sim.control_divider
+        imu = self.sensor_model == "avionics"
+        sen = self.sensors
+        if imu:
+            if sen._k_noise >= sen._block:  # what imu_step does before a sample
+                sen.rng.standard_normal(out=sen._imu_noise)
+                sen._k_noise = 0
+            if sen._k_noise + n > sen._block or sen._k_imu + n > sen.div:
+                return False
+            noise, k_noise, bias, sigma, walk, out, k_imu = (
+                sen._imu_noise, sen._k_noise, sen.imu_bias, sen._imu_sigma, sen._bias_walk,
+                sen.imu, sen._k_imu)
+        else:
+            noise, k_noise, bias, sigma, walk, out, k_imu = self._no_imu
+        crash_k = period_kernel(plant.state, plant._next, plant.inputs, plant.params,
+                                plant.dt_s, plant._work, n, imu, sen.dt_s if imu else 0.0,
+                                sen.g if imu else 0.0, bias, noise, k_noise, sigma, walk, out,
+                                k_imu, stuck_angle, self._rows, self._before)
+        if n % 2:  # the steps alternate between the two buffers (see period_kernel)
+            plant.state, plant._next = plant._next, plant.state
+        t0_us = plant.now_us
+        plant.now_us += n * plant.dt_us
+        if imu:
+            sen._k_noise += n
+            sen._k_imu += n
+        if crash_k >= 0:
+            self.impact = Impact.of(self._before.copy())
+        if rec is not None:
+            t_state, dt_us, div = self._t_state, plant.dt_us, self._state_rec_div
+            k0 = t0_us // dt_us
+            for k, vals in enumerate(self._rows[:n].tolist(), 1):
+                if div == 1 or (k0 + k) % div == 0:
+                    vals.append(stuck_prop)
+                    rec.write(t_state, t0_us + k * dt_us, vals)
+        return True
 
     def _record_pilot(self, now_us: int, sp: Setpoint | None) -> None:
         c = self.commander
@@ -797,6 +872,9 @@ class SimVehicle:
 
     def _record_control(self, now_us: int, o: np.ndarray, e: np.ndarray) -> None:
         rec = self.recorder
+        if self._ctl_rec_div > 1 and self._k % self._ctl_rec_div:
+            self._record_slow(now_us, rec, self.plant.state)
+            return
         vals = o[0, 0:12].tolist()
         vals.append(int(o[0, O_LAW]))
         rec.write(self._t_ctl, now_us, vals)
@@ -807,14 +885,19 @@ class SimVehicle:
         rec.write(self._t_sp, now_us, (*self._pos_ref[0].tolist(), *self._vel_ref[0].tolist(),
                                        float(yaw), phase_code(None if sp is None else sp.phase),
                                        -1 if sp is None or sp.seq is None else int(sp.seq)))
-        s = self.plant.state
+        self._record_slow(now_us, rec, self.plant.state)
+
+    def _record_slow(self, now_us: int, rec, s: np.ndarray) -> None:
+        """/analysis/r_star (10 Hz) and the pose topics (50 Hz, /gps 5 Hz; at most the log
+        rate of :meth:`set_log_rate`)."""
         if self._k % self._rstar_div == 0:
             f = self.ctl.fault
             w0 = self.ctl.omega0_target_rad_s
             rec.write(self._t_rstar, now_us, (r_star_for(self.vehicle, f, w0), float(s[12]),
                                               math.nan if f is None else float(f.angle_rad), w0))
-        if self._k % self._pose_div == 0:
-            geo = (enu_to_geodetic(self.home, s[0:3]) if self._k % (10 * self._pose_div) == 0
+        div = self._pose_rec_div
+        if self._k % div == 0:
+            geo = (enu_to_geodetic(self.home, s[0:3]) if self._k % (10 * div) == 0
                    else (None, None, None))
             rec.write_pose(now_us, s[0:3], s[6:10], *geo)
 
@@ -837,37 +920,42 @@ class SimVehicle:
                 "fdi_angle_rad": float(o["c_hat_rad"]), "fdi_detect_us": int(o["t_detect_us"])}
 
     def snapshot(self, **extra) -> VehicleSnapshot:
-        """The vehicle now, for the MAVLink endpoint (paper frame, SI units)."""
-        s = self.plant.state
+        """The vehicle now, for the MAVLink endpoint (paper frame, SI units).
+
+        Built from plain floats (``tolist``) without re-validation (issue 14: one per
+        telemetry poll, 50 a second of simulated time)."""
+        s = self.plant.state.tolist()
         f = self.ctl.fault
         w0_target = self.ctl.omega0_target_rad_s
-        cmd = self.plant.inputs[pl.U_PITCH_CMD]
+        cmd = self.plant.inputs[pl.U_PITCH_CMD].tolist()
         facts = self._fault_facts()
         c = self.commander
         now = self.now_us
-        e = self.est.est[0]
-        return VehicleSnapshot(
+        e = self.est.est[0].tolist()
+        limit = self.vehicle.pitch_limit_rad
+        throttle = 100.0 * (sum(abs(v) for v in cmd) / 4.0) / limit
+        return VehicleSnapshot.trusted(
             now_us=now,
             home=c.home,
             origin=self.home,
-            home_enu_m=tuple(c.home_enu_m),
-            rc_channels_pwm=c.rc.channels_pwm(now),
+            home_enu_m=tuple(float(v) for v in c.home_enu_m),
+            rc_channels_pwm=tuple(int(v) for v in c.rc.channels_pwm(now)),
             rc_present=c.rc.present(now),
             pilot_frame_yaw_rad=c.simple_frame_yaw_rad,
             armed=self.commander.armed,
-            custom_mode=self.commander.mode,
+            custom_mode=CopterMode(self.commander.mode),
             failsafe=self.commander.failsafe,
             landed_state=self.landed_state(),
             # the onboard estimate, as a flight controller reports it (truth: sensor_fields)
-            pos_enu_m=tuple(e[E_POS]),
-            vel_enu_m_s=tuple(e[E_VEL]),
-            euler_rad=tuple(self.est.euler[0]),
-            quat_wxyz=tuple(e[E_QUAT]),
-            body_rates_flu_rad_s=tuple(e[E_RATES]),
-            pitch_rad=tuple(s[pl.PITCH]),
+            pos_enu_m=(e[0], e[1], e[2]),
+            vel_enu_m_s=(e[3], e[4], e[5]),
+            euler_rad=tuple(self.est.euler[0].tolist()),
+            quat_wxyz=(e[6], e[7], e[8], e[9]),
+            body_rates_flu_rad_s=(e[10], e[11], e[12]),
+            pitch_rad=(s[13], s[14], s[15], s[16]),
             pitch_cmd_rad=tuple(cmd),
-            pitch_limit_rad=self.vehicle.pitch_limit_rad,
-            omega0_rad_s=float(s[pl.OMEGA0]),
+            pitch_limit_rad=limit,
+            omega0_rad_s=s[pl.OMEGA0],
             omega0_target_rad_s=w0_target,
             stuck_prop=0 if f is None else f.prop,
             stuck_angle_rad=0.0 if f is None else float(f.angle_rad),
@@ -882,43 +970,62 @@ class SimVehicle:
             mission_active=self.commander.mission_active,
             mission_finished=self.commander.mission_finished,
             prearm_ok=self.prearm_failure() is None,
-            throttle_pct=float(np.clip(100.0 * np.mean(np.abs(cmd))
-                                       / self.vehicle.pitch_limit_rad, 0.0, 100.0)),
-            **self.sensor_fields(),
+            throttle_pct=min(100.0, max(0.0, throttle)),
+            **self.sensor_fields(s),
             **self._battery_and_fence(),
             sensors=self.sensor_report(),
             **extra,
         )
 
-    def sensor_fields(self) -> dict:
-        """Truth (for SIMSTATE), the latest sensor samples and the filter's health."""
-        s = self.plant.state
+    def sensor_fields(self, s: list | None = None) -> dict:
+        """Truth (for SIMSTATE), the latest sensor samples and the filter's health.
+
+        ``s``: the plant state as a list (``plant.state.tolist()``), if the caller has it."""
+        s = self.plant.state.tolist() if s is None else s
         prev = self.plant._next  # the state before the last physics step
-        R = pl.rotation_from_quat(s[pl.QUAT])
-        acc_world = ((s[pl.VEL] - prev[pl.VEL]) / self.sim.dt_s
-                     + (0.0, 0.0, self.vehicle.gravity_m_s2))
+        vx0, vy0, vz0 = prev[3:6].tolist()
+        qw, qx, qy, qz = s[6:10]
+        dt, g = self.sim.dt_s, self.vehicle.gravity_m_s2
+        fx, fy, fz = (s[3] - vx0) / dt, (s[4] - vy0) / dt, (s[5] - vz0) / dt + g
+        # specific force in the body: Rᵀ f_world, R of the unit quaternion (body -> world)
+        bx = ((1 - 2 * (qy * qy + qz * qz)) * fx + 2 * (qx * qy + qw * qz) * fy
+              + 2 * (qx * qz - qw * qy) * fz)
+        by = (2 * (qx * qy - qw * qz) * fx + (1 - 2 * (qx * qx + qz * qz)) * fy
+              + 2 * (qy * qz + qw * qx) * fz)
+        bz = (2 * (qx * qz + qw * qy) * fx + 2 * (qy * qz - qw * qx) * fy
+              + (1 - 2 * (qx * qx + qy * qy)) * fz)
+        sin_pitch = 2.0 * (qw * qy - qz * qx)
         out = {
-            "true_pos_enu_m": tuple(s[pl.POS]),
-            "true_euler_rad": tuple(pl.euler_from_quat(s[pl.QUAT])),
-            "true_body_rates_flu_rad_s": tuple(s[pl.RATES]),
-            "true_accel_flu_m_s2": tuple(R.T @ acc_world),
-            "true_wind_enu_m_s": tuple(self.plant.inputs[pl.U_WIND]),
+            "true_pos_enu_m": (s[0], s[1], s[2]),
+            "true_euler_rad": (
+                math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy)),
+                math.asin(min(1.0, max(-1.0, sin_pitch))) if sin_pitch == sin_pitch
+                else math.nan,
+                math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))),
+            "true_body_rates_flu_rad_s": (s[10], s[11], s[12]),
+            "true_accel_flu_m_s2": (bx, by, bz),
+            "true_wind_enu_m_s": tuple(self.plant.inputs[pl.U_WIND].tolist()),
         }
         if self.sensor_model == "avionics":
             sen, est = self.sensors, self.est
-            last = sen.imu[max(0, sen._k_imu - 1)] if sen._k_imu else sen.imu[-1]
+            last = (sen.imu[max(0, sen._k_imu - 1)] if sen._k_imu else sen.imu[-1])[0].tolist()
+            frame = sen.frame_out[0].tolist()
+            P = est.P[0]
             out.update(
                 gps_ok=bool(sen.gps_fix),
-                imu_gyro_flu_rad_s=tuple(last[0, 0:3]),
-                imu_accel_flu_m_s2=tuple(last[0, 3:6]),
-                mag_flu_gauss=tuple(sen.frame_out[0, A_MAG]),
-                baro_alt_m=float(sen.frame_out[0, A_BARO_ALT]),
-                ekf_aligned=bool(est.aligned),
-                ekf_test_ratios=tuple(est.ratios[0]),
-                ekf_position_std_m=tuple(est.position_std_m()[0]),
-                ekf_velocity_std_m_s=tuple(est.velocity_std_m_s()[0]),
-                wind_estimate_enu_m_s=(tuple(est.wind_enu_m_s[0]) if est._wind_valid[0]
-                                       else None),
+                imu_gyro_flu_rad_s=(last[0], last[1], last[2]),
+                imu_accel_flu_m_s2=(last[3], last[4], last[5]),
+                mag_flu_gauss=tuple(frame[A_MAG]),
+                baro_alt_m=frame[A_BARO_ALT],
+                ekf_aligned=est.aligned,
+                ekf_test_ratios=tuple(est.ratios[0].tolist()),
+                ekf_position_std_m=tuple(math.sqrt(max(v, 0.0)) for v in
+                                         (P[D_P, D_P], P[D_P + 1, D_P + 1], P[D_P + 2, D_P + 2])),
+                ekf_velocity_std_m_s=tuple(math.sqrt(max(v, 0.0)) for v in
+                                           (P[D_V, D_V], P[D_V + 1, D_V + 1],
+                                            P[D_V + 2, D_V + 2])),
+                wind_estimate_enu_m_s=(tuple(est.wind_enu_m_s[0].tolist())
+                                       if est._wind_valid[0] else None),
             )
         else:
             out["ekf_aligned"] = bool(self.est.aligned)
@@ -990,30 +1097,57 @@ class SimVehicle:
         """SensorReport from model/avionics.py's samples and control/ekf.py's state."""
         sen, est = self.sensors, self.est
         f = self._sensor_filters
-        last = sen.imu[sen._k_imu - 1] if sen._k_imu else sen.imu[-1]
-        baro_alt_m = float(sen.frame_out[0, A_BARO_ALT])
+        last = (sen.imu[sen._k_imu - 1] if sen._k_imu else sen.imu[-1])[0].tolist()
+        frame = sen.frame_out[0].tolist()
+        baro_alt_m = frame[A_BARO_ALT]
         pressure_pa, temperature_c = isa_static(self.home.alt_amsl_m + baro_alt_m)
-        ratios = est.ratios[0]
-        ok = bool(est.aligned) and bool(np.all(np.isfinite(est.est)))
+        ratios = est.ratios[0].tolist()
+        ok = est.aligned and all(map(math.isfinite, est.est.ravel().tolist()))
         flags = EKF_GOOD_FLAGS if ok else (1024 if est.status[0, 0] < 1.0 else 0)
         if ok and not sen.gps_fix:
             flags &= ~(8 | 16)  # no absolute horizontal position (EKF_POS_HORIZ_ABS, _REL)
-        wind = est.wind_enu_m_s[0] if est._wind_valid[0] else np.zeros(3)
+        wind = est.wind_enu_m_s[0].tolist() if est._wind_valid[0] else [0.0, 0.0, 0.0]
         return SensorReport(
-            accel_flu_m_s2=tuple(float(v) for v in last[0, 3:6]),
-            gyro_flu_rad_s=tuple(float(v) for v in last[0, 0:3]),
-            mag_flu_gauss=tuple(float(v) for v in sen.frame_out[0, A_MAG]),
+            accel_flu_m_s2=(last[3], last[4], last[5]),
+            gyro_flu_rad_s=(last[0], last[1], last[2]),
+            mag_flu_gauss=tuple(frame[A_MAG]),
             pressure_pa=pressure_pa,
             temperature_c=temperature_c,
             vibration_m_s2=tuple(math.sqrt(v) for v in f.vibration_var),
             clipping=tuple(f.clipping),
             ekf_flags=flags,
-            ekf_velocity_ratio=float(ratios[0]),
-            ekf_pos_horiz_ratio=float(ratios[1]),
-            ekf_pos_vert_ratio=float(ratios[2]),
-            ekf_compass_ratio=float(ratios[3]),
-            wind_enu_m_s=tuple(float(w) for w in wind),
+            ekf_velocity_ratio=ratios[0],
+            ekf_pos_horiz_ratio=ratios[1],
+            ekf_pos_vert_ratio=ratios[2],
+            ekf_compass_ratio=ratios[3],
+            wind_enu_m_s=tuple(wind),
         )
+
+
+@numba.njit(cache=True)
+def period_kernel(state, nxt, inputs, params, dt, work, n, imu, imu_dt, g, bias, noise, k_noise,
+                  sigma, walk, imu_out, k_imu, stuck_angle, rows, before):
+    """``n`` physics steps of one vehicle (the plant's RK4 step), alternating between the
+    buffers ``state`` and ``nxt`` (after an odd ``n`` the latest state is in ``nxt``), with the
+    IMU sample of each step (``imu``: model/avionics.py's imu_kernel on the noise block from row
+    ``k_noise``, into ``imu_out`` from row ``k_imu``) and each new state's /plant/state row into
+    ``rows``. Returns the step at which the vehicle crashed (its state before that step in
+    ``before``), or -1."""
+    a, b = state, nxt
+    nx = state.shape[0]
+    crash_k = -1
+    for k in range(n):
+        watch = a[2] < 1.0 and not a[pl.CRASHED] > 0.5
+        pl._step_one(a, inputs, params, dt, b, work)
+        if imu:
+            imu_kernel(a.reshape((1, nx)), b.reshape((1, nx)), imu_dt, g, bias,
+                       noise[k_noise + k], sigma, walk, imu_out[k_imu + k])
+        if watch and b[pl.CRASHED] > 0.5:
+            before[:] = a
+            crash_k = k
+        state_row(b, stuck_angle, rows[k])
+        a, b = b, a
+    return crash_k
 
 
 @numba.njit(cache=True)

@@ -78,6 +78,7 @@ from cvpp_sitl.model.params import (
     WindParams,
 )
 
+from .boot import boot_sysid  # noqa: F401 - re-exported (it lived here)
 from .pacing import Pacer
 from .transport import DEFAULT_LINKS, Transport
 
@@ -358,21 +359,6 @@ def initial_params(config: RunConfig) -> tuple[ParamStore, ParamFile | None]:
     return store, pfile
 
 
-def boot_sysid(sysid: int | None, params_file: str | None, default: int | None = 1):
-    """The system id to heartbeat with while booting: ``sysid``, else the parameter file's
-    SYSID_THISMAV, else ``default`` (a bad file is reported by the runtime itself, later)."""
-    if sysid is not None:
-        return sysid if 1 <= sysid <= 255 else 1
-    if params_file:
-        try:
-            value = ParamFile.open(params_file).values().get("SYSID_THISMAV")
-        except ValueError:
-            return default
-        if value is not None and value == int(value) and 1 <= value <= 255:
-            return int(value)
-    return default
-
-
 # --- issue 13: geofence, rally/RTL, battery parameters -> their configurations ---------------
 FENCE_PARAMS = frozenset({"FENCE_ENABLE", "FENCE_TYPE", "FENCE_ACTION", "FENCE_ALT_MAX",
                           "FENCE_ALT_MIN", "FENCE_RADIUS", "FENCE_MARGIN"})
@@ -557,6 +543,7 @@ class Runtime:
         if sensors == "avionics" and int(p.get("SIM_GPS_DISABLE")):
             vehicle.sensors.set_fix(False)
         vehicle.plant.now_us = start_us
+        vehicle.set_log_rate(float(p.get("LOG_FILE_RATEMAX")))  # issue 14: decimated log
         vehicle.extra_prearm_checks.append(self._logging_prearm)
         fault = _fault_from_params(p)
         if fault is not None:  # present from power-up: the servo is there already
@@ -1019,6 +1006,8 @@ class Runtime:
         if names & {"SIM_WIND_SPD", "SIM_WIND_DIR", "SIM_GUST_STD", "SIM_GUST_TAU",
                     "SIM_WIND_TURB", "SIM_WIND_GUST", "SIM_WIND_GUST_S", "SIM_WIND_GUST_T"}:
             v.set_wind(_sim_params(self.params).wind)
+        if "LOG_FILE_RATEMAX" in names:  # issue 14
+            v.set_log_rate(float(self.params.get("LOG_FILE_RATEMAX")))
         if names & {"NET_PEER_MAX", "NET_PEER_TIMEOUT", "NET_TCP_MAX"}:
             self._apply_net_limits()
         if "SIM_SPEEDUP" in names:
@@ -1090,12 +1079,15 @@ class Runtime:
         self._send(self.endpoint.flush())
 
     def _on_message(self, direction, link_id, now_us, raw, msg) -> None:
+        link = "all" if link_id is None else str(link_id)
+        if direction == "out":  # the bytes only: the log tools decode them (issue 14)
+            self.recorder.write_raw_mavlink(direction, link, now_us, raw, name=msg.get_type())
+            return
         try:
             decoded = msg.to_dict()
         except Exception:  # noqa: BLE001 - a message pymavlink cannot render is still logged
             decoded = None
-        self.recorder.write_raw_mavlink(direction, "all" if link_id is None else str(link_id),
-                                        now_us, raw, decoded)
+        self.recorder.write_raw_mavlink(direction, link, now_us, raw, decoded)
         if direction == "in" and decoded is not None and decoded.get("mavpackettype") == (
                 "STATUSTEXT"):  # a ground station's text goes to /log too
             text = str(decoded.get("text", ""))

@@ -1,0 +1,170 @@
+"""Issue 14's invariant: speeding up the loop must not change what the vehicle computes.
+
+A short seeded `cvpp-sitl run` (a preloaded mission started at 1 s; the default avionics
+sensors and EKF in calm air and in wind with gusts and turbulence, and the paper's noisy
+full-state sensors) is recorded, and the SHA-256
+of each state topic (every message's log time and bytes, in order) is compared with the digest
+the code without issue 14's changes produced: main at f54a43d, the last main this branch
+merged (at each earlier merge, 413d435, f5e6eed and 7abeb30, the merged branch matched that
+main likewise), on the machine named below. The fault detector's /fdi/residual and /fdi/event
+(issue 9) are digested too.
+
+Floating point may differ on another CPU, NumPy or numba build (tests/test_determinism.py says
+so too), so the pinned digests apply where they were recorded: on another platform the test
+checks only that two runs agree.
+"""
+
+import hashlib
+import platform
+
+import numba
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from test_determinism import write_mission
+
+from cvpp_sitl.cli import build_parser
+from cvpp_sitl.cli.run import build_runtime
+from cvpp_sitl.logs import replay as rp
+
+SIM_S = 3.0
+
+#: digests recorded with main at f54a43d (without issue 14's changes), on the platform below
+PINNED_PLATFORM = {"machine": "x86_64", "numpy": "2.4.6", "numba": "0.68.1",
+                   "python": "3.11.7", "avx512f": True}
+PINNED = {
+    "wind": {
+        "/analysis/r_star": "30:1db7c6103692656295fca8db17bc251d",
+        "/controller/output": "750:acd7464f29ac7679626b81b136eb638a",
+        "/estimator/state": "750:4e39ab5be35aa9fbee6f275fb05dc10f",
+        "/fdi/event": "1:b1492ce21a1ce7885c1a661e34f1449f",
+        "/fdi/residual": "750:b5e29c6b05fbb27d284ae794abbb794d",
+        "/gps": "15:1fe1402f456503d5d1f2419015aa3172",
+        "/plant/state": "3000:0d71f573ea0536da91173802595f10da",
+        "/pose": "150:1ee4a8e11d7890be8f472c04c3bedb7d",
+        "/setpoint": "750:a2ac5891e1a3e6303dc20f66d8b7a832",
+        "/tf": "150:a7ecef937356460bbc09c765a8abec2b",
+    },
+    "calm": {
+        "/analysis/r_star": "30:1db7c6103692656295fca8db17bc251d",
+        "/controller/output": "750:beddbdda59acad70f342d4970b6cf6b9",
+        "/estimator/state": "750:c2663d4fd95ae05a62b6872fe4100d65",
+        "/fdi/event": "1:b1492ce21a1ce7885c1a661e34f1449f",
+        "/fdi/residual": "750:b5e29c6b05fbb27d284ae794abbb794d",
+        "/gps": "15:4ac4352dabffb1fc63d801a6b244d96c",
+        "/plant/state": "3000:d527b8e6096b2c9b29eecbd0684a5d24",
+        "/pose": "150:853bfe0110b3def6ff7ba991e3abc686",
+        "/setpoint": "750:c778011fecbf4d42afc8a2e0be6ad1df",
+        "/tf": "150:d22f93c2eadf5564ffbfcaae40c596b8",
+    },
+    "paper": {
+        "/analysis/r_star": "30:65d95eeeba6b0d4d1b9489388f670e1a",
+        "/controller/output": "750:e7f8b6a4e32c3cbce8309aaf88635469",
+        "/estimator/state": "750:6e36c3fffea34ae47bb60bfbee62cc49",
+        "/fdi/event": "1:06356f2d90fe10fe42e24384ae854a3c",
+        "/fdi/residual": "750:b0c4272b28ac76b2e47e55176be58aa8",
+        "/gps": "15:469e460152abae0598d181195b1beb28",
+        "/plant/state": "3000:eb17f6a36610bc690a3cf9b22b2c5fa7",
+        "/pose": "150:5907fa29868159d4f027fa9f943abcab",
+        "/setpoint": "750:0017c9a21b63881a3de369d52a128daf",
+        "/tf": "150:94d30dc0e5ce46b0da324a66d31beffe",
+    },
+}
+
+
+def _platform() -> dict:
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            avx512 = " avx512f" in f.read()
+    except OSError:
+        avx512 = None
+    return {"machine": platform.machine(), "numpy": np.__version__, "numba": numba.__version__,
+            "python": platform.python_version(), "avx512f": avx512}
+
+
+#: the state topics, and the fault detector's (issue 9)
+DIGESTED = frozenset({*rp.STATE_TOPICS, "/fdi/residual", "/fdi/event"})
+
+
+def state_digests(path) -> dict[str, str]:
+    """SHA-256 of each state topic's (log_time, bytes) sequence, and its message count."""
+    hashes, counts = {}, {}
+    with open(path, "rb") as f:
+        for _schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+            if channel.topic in DIGESTED:
+                h = hashes.setdefault(channel.topic, hashlib.sha256())
+                h.update(msg.log_time.to_bytes(8, "little"))
+                h.update(len(msg.data).to_bytes(4, "little"))
+                h.update(msg.data)
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return {t: f"{counts[t]}:{h.hexdigest()[:32]}" for t, h in sorted(hashes.items())}
+
+
+#: the two worlds: wind with gusts and turbulence (the physics steps one by one, the wind model
+#: between them), and calm air (one compiled call per control period)
+WORLDS = {
+    "wind": ["--param", "SIM_WIND_SPD=2", "--param", "SIM_GUST_STD=0.5", "--turbulence", "light"],
+    "calm": [],
+    # the paper's full-state sensors with 20 dB noise (no IMU in the compiled period)
+    "paper": ["--sensors", "state", "--noise"],
+}
+
+
+def seeded_run(tmp_path, name: str, world: str = "wind") -> dict[str, str]:
+    mission = tmp_path / "hop.plan"
+    write_mission(mission)
+    log = tmp_path / f"{name}.mcap"
+    args = build_parser().parse_args([
+        "run", "--seed", "7", "--mission", str(mission), "--auto-start-s", "1.0",
+        "--duration-s", repr(SIM_S), "--param", "FS_GCS_ENABLE=0", *WORLDS[world],
+        "--speedup", "0", "--link", "udpin:127.0.0.1:0", "--log", str(log), "--quiet",
+    ])  # fmt: skip
+    build_runtime(args).run(install_signals=False)
+    return state_digests(log)
+
+
+@pytest.mark.parametrize("world", sorted(WORLDS))
+def test_state_topics_match_the_code_before_the_speed_work(tmp_path, world):
+    digests = seeded_run(tmp_path, "a", world)
+    assert digests["/plant/state"].startswith(f"{round(SIM_S * 1000)}:")
+    assert seeded_run(tmp_path, "b", world) == digests  # two runs agree, anywhere
+    if _platform() != PINNED_PLATFORM:
+        pytest.skip(f"digests pinned on {PINNED_PLATFORM}, this is {_platform()}")
+    assert digests == PINNED[world]
+
+
+def test_decimated_log_holds_the_full_rate_rows_and_resimulates(tmp_path):
+    """LOG_FILE_RATEMAX=10 (the decimated profile of long runs): /plant/state and the control
+    topics at 10 Hz, each message byte for byte the full-rate log's at that time (decimating
+    the log does not change the flight), and `replay --resimulate` of it confirms."""
+    from cvpp_sitl.logs import logtools as lt
+
+    mission = tmp_path / "hop.plan"
+    write_mission(mission)
+
+    def run(name, *extra):
+        log = tmp_path / f"{name}.mcap"
+        args = build_parser().parse_args([
+            "run", "--seed", "7", "--mission", str(mission), "--auto-start-s", "1.0",
+            "--duration-s", repr(SIM_S), "--param", "FS_GCS_ENABLE=0", *extra,
+            "--speedup", "0", "--link", "udpin:127.0.0.1:0", "--log", str(log), "--quiet",
+        ])  # fmt: skip
+        build_runtime(args).run(install_signals=False)
+        return log
+
+    full = run("full")
+    deci = run("deci", "--param", "LOG_FILE_RATEMAX=10")
+    decimated = ["/plant/state", "/controller/output", "/estimator/state", "/setpoint", "/pose",
+                 "/fdi/residual"]  # (the detector's residuals: issue 9)
+    a = lt.open_log(full, decimated)
+    b = lt.open_log(deci, decimated)
+    for topic in decimated:
+        if topic not in a.scan.topic_channels():
+            continue
+        rows_a = dict(a.rows(a.scan.topic_channels()[topic]))
+        rows_b = b.rows(b.scan.topic_channels()[topic])
+        assert len(rows_b) == round(SIM_S * 10), topic
+        assert all(rows_a[t] == d for t, d in rows_b), topic
+    assert deci.stat().st_size < full.stat().st_size / 4  # 3 s: schemas, parameters, mission
+    result = rp.resimulate(deci, topics=rp.STATE_TOPICS)
+    assert result.identical, result.describe()
