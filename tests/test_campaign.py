@@ -27,7 +27,8 @@ from cvpp_sitl.apps.campaign.spec import SpecError, load_spec, parse_spec, trial
 from cvpp_sitl.apps.campaign.trials import run_chunk
 from cvpp_sitl.cli import main
 from cvpp_sitl.model import analysis
-from cvpp_sitl.model.params import NoiseParams, VehicleParams
+from cvpp_sitl.model.disturbance import WindModel
+from cvpp_sitl.model.params import ModelMismatch, NoiseParams, VehicleParams, WindParams
 from cvpp_sitl.model.sensors import StateSensors, measure_kernel
 from cvpp_sitl.model.wind_batch import BatchWindModel
 
@@ -89,15 +90,21 @@ def test_cells_and_trial_layout():
     ({"factors": {"wind_speed": 3}}, "unknown factor"),
     ({"factors": {"c_rad": 0.5}}, "outside ±0.3142"),
     ({"factors": {"omega0": 2000}}, "ω_max"),
-    ({"factors": {"fault_onset_s": 1.0}}, "fault_onset_s: a fault after the start"),
+    ({"factors": {"fault_onset_s": 1.0}}, "fault_onset_s: the fault must appear before"),
     ({"factors": {"vel0_up_m_s": 1.0}, "campaign": {"scenario": "square"}},
      "does not apply to scenario 'square'"),
-    ({"factors": {"fault_kind": "runaway"}}, "needs the fault kinds of issue 9"),
-    ({"factors": {"fault_knowledge": "detect"}}, "needs the onboard fault detector of issue 9"),
-    ({"factors": {"turbulence": "light"}}, "needs the Dryden turbulence model of issue 10"),
-    ({"factors": {"sensors": "fc"}}, "needs the flight-controller sensor models"),
-    ({"factors": {"mismatch_mass_frac": {"linspace": [-0.1, 0.1, 3]}}}, "mismatch of issue 10"),
-    ({"campaign": {"metrics": ["survived", "detection_delay_s"]}}, "detection_delay_s needs"),
+    ({"factors": {"fault_kind": "wobble"}}, "fault_kind must be one of"),
+    ({"factors": {"fault_knowledge": {"choice": ["oracle", "detect"]}}},
+     "shares fault_knowledge"),
+    ({"factors": {"turbulence_w20_m_s": "gale"}}, "none, light, moderate, severe"),
+    ({"factors": {"turbulence_w20_m_s": {"choice": ["light", "severe"]}}},
+     "shares turbulence_w20_m_s"),
+    ({"factors": {"sensors": "fc"}}, "'avionics' cannot fly the hover-recovery batch"),
+    ({"factors": {"sensors": "gps"}}, "must be one of \\['state', 'avionics'\\]"),
+    ({"factors": {"mismatch_mass_frac": [-1.0, 0.1]}}, "must be > -1"),
+    ({"factors": {"mismatch_k4_frac": {"normal": [0.0, 0.1]}}}, "use uniform or choice"),
+    ({"factors": {"gust_duration_s": 0.0}}, "gust_duration_s: must be > 0"),
+    ({"campaign": {"metrics": ["survived", "detecton_delay_s"]}}, "'detecton_delay_s' is not a"),
     ({"campaign": {"metrics": ["tracking_rmse_m"]}}, "not a metric of scenario 'hover'"),
     ({"campaign": {"trials": 7, "trials_per_cell": None}}, "not a multiple of the 4 grid"),
     ({"hover": {"duration_s": 0.5}}, "shorter than criterion.settle_s"),
@@ -117,12 +124,43 @@ def test_bad_specs_are_refused_naming_the_key(patch, message):
         parse_spec(data)
 
 
+def test_an_intermittent_fault_in_a_flight_needs_an_onset():
+    data = {"campaign": {"scenario": "square", "trials_per_cell": 1},
+            "factors": {"fault_kind": "intermittent"}}
+    with pytest.raises(SpecError, match="intermittent fault in a flight starts at its onset"):
+        parse_spec(data)
+    data["factors"]["fault_onset_s"] = {"uniform": [0.0, 5.0]}
+    with pytest.raises(SpecError, match="give fault_onset_s > 0"):
+        parse_spec(data)
+    data["factors"]["fault_onset_s"] = {"uniform": [1.0, 5.0]}
+    assert parse_spec(data).factors["fault_kind"].value == "intermittent"
+
+
 def test_pending_factors_at_todays_value_are_accepted():
     """fault_knowledge = 'oracle' is what this build does: accepted, not silently ignored."""
     data = small()
     data["factors"]["fault_knowledge"] = "oracle"
     data["factors"]["sensors"] = "state"
     assert parse_spec(data).factors["fault_knowledge"].value == "oracle"
+
+
+def test_the_specs_the_docs_name_are_in_the_tree_and_parse():
+    """README and docs/campaign.md point at docs/campaigns/*.toml: each exists, parses, and is
+    not git-ignored (a `campaigns/` pattern once hid them all from the repository)."""
+    import re
+    import shutil
+
+    root = Path(__file__).resolve().parents[1]
+    named = set()
+    for doc in ("README.md", "docs/campaign.md"):
+        named |= set(re.findall(r"docs/campaigns/[\w.-]+\.toml", (root / doc).read_text()))
+    assert {"docs/campaigns/envelope-100k.toml", "docs/campaigns/faults-hover.toml"} <= named
+    for name in sorted(named):
+        assert load_spec(root / name).trials > 0, name
+    if shutil.which("git") and (root / ".git").exists():
+        ignored = subprocess.run(["git", "-C", str(root), "check-ignore", *sorted(named)],
+                                 capture_output=True, text=True)
+        assert ignored.stdout == "", f"git-ignored: {ignored.stdout}"
 
 
 def test_yaml_and_toml_specs_are_the_same_campaign(tmp_path):
@@ -189,6 +227,44 @@ def test_local_dask_cluster_gives_identical_rows(tmp_path, reference):
     assert_same_rows(ResultsDir(tmp_path).read(), reference)
 
 
+def test_tasks_the_cluster_drops_end_the_run_cleanly_and_resume(tmp_path, reference):
+    """A scheduler that loses the client (starved of CPU past its timeouts) cancels its tasks:
+    the run stops with ClusterLost (not a crash on the cancelled task's exception), the chunks
+    already written stay, and the same campaign resumes to the same rows."""
+    from distributed import Client, Future, LocalCluster
+
+    from cvpp_sitl.apps.campaign.runner import ClusterLost
+
+    spec = parse_spec(small())
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        def drop_the_rest(a, b):  # after the first chunk, the scheduler forgets everything
+            client.cancel([Future(k, client) for k in list(client.futures)])
+
+        with pytest.raises(ClusterLost, match="dropped the task of trials"):
+            Campaign(spec, tmp_path).run(client=client, progress=False, on_chunk=drop_the_rest)
+    assert 1 <= len(ResultsDir(tmp_path).done()) < 4
+    summary = Campaign(spec, tmp_path).run(in_process=True, progress=False)
+    assert summary["resumed"] and summary["complete"]
+    assert_same_rows(ResultsDir(tmp_path).read(), reference)
+
+
+
+def test_cli_says_how_to_resume_after_the_cluster_dropped_tasks(tmp_path, capsys, monkeypatch):
+    from cvpp_sitl.apps.campaign import runner
+
+    def lost(self, **kwargs):
+        raise runner.ClusterLost("the Dask scheduler dropped the task of trials 5..9")
+
+    monkeypatch.setattr(runner.Campaign, "run", lost)
+    spec = tmp_path / "s.toml"
+    spec.write_text("[campaign]\ntrials_per_cell = 2\n")
+    assert main(["campaign", str(spec), "--out", str(tmp_path / "res")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "dropped the task of trials 5..9" in err
+    assert "run the same command again to resume" in err
+
+
 # --- the hover scenario against the theory -----------------------------------------------------
 
 def test_hover_rows_agree_with_the_theory(reference):
@@ -229,6 +305,261 @@ def test_square_flight_trials(tmp_path):
     assert rows["survived"] == [True] and rows["crashed"] == [False]
     assert 0.0 < rows["tracking_rmse_m"][0] < 0.5
     assert rows["r_star_rad_s"][0] == pytest.approx(-0.239, abs=1e-3)
+
+
+# --- the world of issue 10: turbulence, 1-cosine gusts, the sensor suite, mismatch -------------
+
+def world(**campaign) -> dict:
+    """Every issue-10 factor at once: Dryden turbulence (a grid: the batch shares W20), a
+    1-cosine gust, a mean wind and mismatch drawn per trial, the paper's 20 dB noise."""
+    return {
+        "campaign": {"scenario": "hover", "trials_per_cell": 4, "seed": 11, **campaign},
+        "factors": {"prop": 2, "c_rad": 0.1, "turbulence_w20_m_s": ["light", "severe"],
+                    "roll0_rad": {"uniform": [-0.8, 0.8]}, "snr_db": 20,
+                    "wind_east_m_s": {"uniform": [0.0, 5.0]},
+                    "gust_peak_m_s": {"uniform": [0.0, 3.0]}, "gust_start_s": 0.2,
+                    "gust_duration_s": 0.5,
+                    "mismatch_mass_frac": {"uniform": [-0.1, 0.1]},
+                    "mismatch_inertia_frac": {"choice": [-0.05, 0.05]},
+                    "mismatch_k1_frac": {"uniform": [-0.1, 0.1]},
+                    "mismatch_k4_frac": {"uniform": [-0.2, 0.2]}},
+        "hover": {"duration_s": 1.0, "r_window_s": 0.5},
+        "criterion": {"settle_s": 1.0},
+    }
+
+
+def run_cells(spec, pieces=None) -> pa.Table:
+    """All trials, one chunk per cell (or the given pieces)."""
+    per = spec.trials_per_cell
+    pieces = pieces or [list(range(c * per, (c + 1) * per)) for c in range(spec.n_cells)]
+    return pa.concat_tables([run_chunk(spec, p) for p in pieces])
+
+
+def test_world_factors_are_per_trial_and_do_not_depend_on_chunking():
+    spec = parse_spec(world())
+    ref = run_cells(spec)
+    assert_same_rows(run_cells(spec, [[0, 1], [2], [3], [4], [5, 6, 7]]), ref)
+    assert_same_rows(run_cells(parse_spec(world())), ref)  # a seed gives the same rows
+    rows = ref.to_pydict()
+    assert rows["turbulence_w20_m_s"] == [7.717] * 4 + [23.15] * 4  # MIL-F-8785C W20 by name
+    assert len(set(rows["mismatch_mass_frac"])) == 8 and len(set(rows["max_deviation_m"])) == 8
+    assert set(rows["mismatch_inertia_frac"]) == {-0.05, 0.05}
+    other = run_cells(parse_spec(world(seed=12))).to_pydict()
+    assert other["max_deviation_m"] != rows["max_deviation_m"]
+    # the theory columns are the simulated (mismatched) vehicle's, not the nominal one's
+    for i in range(8):
+        plant = ModelMismatch(mass=1 + rows["mismatch_mass_frac"][i],
+                              k1=1 + rows["mismatch_k1_frac"][i],
+                              k4=1 + rows["mismatch_k4_frac"][i],
+                              **{f"inertia_{a}": 1 + rows["mismatch_inertia_frac"][i]
+                                 for a in "xyz"}).apply(VehicleParams())
+        r_star = analysis.equilibrium(plant, 2, 0.1, 996.9).r_star_rad_s
+        assert rows["r_star_rad_s"][i] == pytest.approx(r_star, rel=1e-12)
+
+
+def test_batch_dryden_and_cosine_gust_are_the_wind_fields():
+    """BatchWindModel's turbulence and 1-cosine gust are issue 10's WindField, bit for bit, and
+    one vehicle's wind does not depend on the others in the batch."""
+    dt = 1e-3
+    alone = WindModel(WindParams(mean_east_m_s=3.0, turbulence_w20_m_s=15.433,
+                                 discrete_gust_m_s=4.0, discrete_gust_s=1.0,
+                                 discrete_gust_start_s=0.5), dt)
+    rng = np.random.default_rng(5)
+    batch = BatchWindModel(np.array([[3.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), 0.0, 2.0, dt,
+                           [None, None], turbulence_w20_m_s=15.433,
+                           turbulence_rngs=[np.random.default_rng(5), np.random.default_rng(6)],
+                           gust_peak_m_s=4.0, gust_start_s=0.5, gust_duration_s=1.0)
+    pos = np.array([[0.0, 0.0, 20.0], [0.0, 0.0, 5.0]])
+    vel = np.array([[0.3, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    for k in range(3000):
+        a = alone.step(rng, pos[0], vel[0], k * 1000)
+        np.testing.assert_array_equal(batch.step(pos, vel)[0], a)
+    with pytest.raises(ValueError, match="positions and velocities"):
+        batch.step()
+
+
+def test_turbulence_widens_the_deviation_and_narrows_survival():
+    """From the vehicle's trim at rest (no noise): calm air keeps it exactly at the target;
+    light, moderate, severe Dryden turbulence push it away more and more."""
+    spec = parse_spec({"campaign": {"trials_per_cell": 6, "seed": 1},
+                       "factors": {"c_rad": 0.05, "turbulence_w20_m_s": [
+                           "none", "light", "moderate", "severe"]},
+                       "hover": {"duration_s": 5.0}})
+    rows = run_cells(spec).to_pydict()
+    dev = np.array(rows["max_deviation_m"]).reshape(4, 6)
+    ok = np.array(rows["survived"]).reshape(4, 6)
+    assert np.all(dev[0] == 0.0) and ok[0].all()
+    med = np.median(dev, axis=1)
+    assert med[0] < med[1] < med[2] < med[3]
+    assert ok.sum(axis=1)[3] <= ok.sum(axis=1)[1]
+
+
+def test_mismatch_moves_spin_and_boundary_where_the_theory_says():
+    """The onboard side keeps the nominal vehicle; the simulated one is scaled. The measured
+    spin balance follows r* of eq. (14) for the simulated vehicle; ω0 'auto' (the zero-spin ω0*
+    of eq. (20), ω0*² = m g / (4 k1 c): mass and k1 only) spins when m/k1 is off and does not
+    when both are off alike; a heavier plant moves the lower ω0 bound of eq. (16) past ω0."""
+    v = VehicleParams()
+    # k3, k4 at a fixed ω0: r* moves with the plant's torque coefficients
+    spec = parse_spec({"campaign": {"trials_per_cell": 1, "seed": 1},
+                       "factors": {"c_rad": 0.2, "mismatch_k3_frac": [0.0, 0.3],
+                                   "mismatch_k4_frac": [0.0, 0.3]},
+                       "hover": {"duration_s": 3.0}, "criterion": {"settle_s": 3.0}})
+    rows = run_cells(spec).to_pydict()
+    nominal = analysis.equilibrium(v, 1, 0.2, 996.9).r_star_rad_s
+    for i in range(4):
+        plant = ModelMismatch(k3=1 + rows["mismatch_k3_frac"][i],
+                              k4=1 + rows["mismatch_k4_frac"][i]).apply(v)
+        r_star = analysis.equilibrium(plant, 1, 0.2, 996.9).r_star_rad_s
+        assert rows["survived"][i] and rows["r_star_rad_s"][i] == pytest.approx(r_star)
+        assert rows["spin_balance_r_rad_s"][i] == pytest.approx(r_star, abs=2e-3)
+        if i:
+            assert abs(r_star - nominal) > 0.02
+    # ω0 auto: residual spin of the sign of the m/k1 error, none when m and k1 move together
+    spec = parse_spec({"campaign": {"trials_per_cell": 1, "seed": 1},
+                       "factors": {"c_rad": 0.2, "omega0": "auto",
+                                   "mismatch_mass_frac": [-0.1, 0.0, 0.1],
+                                   "mismatch_k1_frac": [0.0, 0.1]},
+                       "hover": {"duration_s": 3.0}, "criterion": {"settle_s": 3.0}})
+    rows = run_cells(spec).to_pydict()
+    w0 = analysis.omega0_zero_spin_rad_s(v, 0.2)
+    spin = {}
+    for i in range(6):
+        m, k1 = rows["mismatch_mass_frac"][i], rows["mismatch_k1_frac"][i]
+        plant = ModelMismatch(mass=1 + m, k1=1 + k1).apply(v)
+        r_star = analysis.equilibrium(plant, 1, 0.2, w0).r_star_rad_s
+        assert rows["omega0_rad_s"][i] == pytest.approx(w0) and rows["survived"][i]
+        assert rows["spin_balance_r_rad_s"][i] == pytest.approx(r_star, abs=2e-3)
+        spin[(m, k1)] = r_star
+    assert spin[(0.0, 0.0)] == spin[(0.1, 0.1)] == pytest.approx(0.0, abs=1e-9)
+    assert spin[(0.1, 0.0)] > 0.3 and spin[(-0.1, 0.0)] < -0.3 and spin[(0.0, 0.1)] < -0.3
+    # the admissible interval: lower bound ∝ √m (eq. (16)); ω0 = 700 rad/s at c = 0.1
+    spec = parse_spec({"campaign": {"trials_per_cell": 2, "seed": 1},
+                       "factors": {"c_rad": 0.1, "omega0": 700.0, "snr_db": 20,
+                                   "mismatch_mass_frac": [0.0, 0.1, 0.3]}})
+    rows = run_cells(spec).to_pydict()
+    for i, m in enumerate((0.0, 0.0, 0.1, 0.1, 0.3, 0.3)):
+        lo, _ = analysis.omega0_interval_rad_s(ModelMismatch(mass=1 + m).apply(v), 0.1)
+        assert rows["admissible"][i] == (lo < 700.0)
+        assert rows["survived"][i] == (lo < 700.0), (m, lo)
+    assert analysis.omega0_interval_rad_s(v, 0.1)[0] < 700.0  # nominally inside
+
+
+def test_steady_wind_tilt_is_measured_from_the_trim():
+    """In a steady wind the thrust leans into the drag (8 m/s: 0.064 rad, more than the 0.05
+    rad bound): the trials hold the target and are counted as survivors."""
+    spec = parse_spec({"campaign": {"trials_per_cell": 1, "seed": 1},
+                       "factors": {"c_rad": 0.05, "wind_east_m_s": [8.0, 15.0]}})
+    rows = run_cells(spec).to_pydict()
+    assert rows["survived"] == [True, True]
+    assert max(rows["final_tilt_rad"]) < 1e-3 and max(rows["final_distance_m"]) < 0.5
+
+
+SHORT_HOP = """QGC WPL 110
+0\t1\t0\t16\t0\t0\t0\t0\t47.397742\t8.545594\t488.0\t1
+1\t0\t3\t22\t0\t0\t0\t0\t47.397742\t8.545594\t3.0\t1
+2\t0\t3\t16\t0\t0\t0\t0\t47.397778\t8.545594\t3.0\t1
+3\t0\t3\t21\t0\t0\t0\t0\t47.397778\t8.545594\t0.0\t1
+"""
+
+
+def test_a_mission_on_the_avionics_sensors_in_turbulence_with_mismatch(tmp_path):
+    """The flight scenarios fly the flight controller's sensors and EKF ('fc' = 'avionics'),
+    Dryden turbulence and a plant unlike the onboard model (a 4 m hop, to keep it short)."""
+    (tmp_path / "hop.waypoints").write_text(SHORT_HOP)
+    spec = load_spec_text(tmp_path, {
+        "campaign": {"scenario": "mission", "trials_per_cell": 1, "seed": 2},
+        "factors": {"c_rad": 0.18, "omega0": 707.7, "sensors": "fc",
+                    "turbulence_w20_m_s": "light", "wind_east_m_s": 3.0,
+                    "mismatch_mass_frac": 0.05},
+        "flight": {"mission": "hop.waypoints", "hover_s": 0.0}})
+    rows = run_chunk(spec, [0]).to_pydict()
+    assert rows["sensors"] == ["avionics"] and rows["turbulence_w20_m_s"] == [7.717]
+    assert rows["survived"] == [True] and rows["crashed"] == [False]
+    assert 0.0 < rows["tracking_rmse_m"][0] < 3.0
+    plant = ModelMismatch(mass=1.05).apply(VehicleParams())
+    assert rows["r_star_rad_s"][0] == pytest.approx(
+        analysis.equilibrium(plant, 1, 0.18, 707.7).r_star_rad_s, rel=1e-12)
+
+
+def load_spec_text(folder: Path, data: dict):
+    return parse_spec(data, source=str(folder / "spec.toml"), base_dir=folder)
+
+
+# --- the faults of issue 9: kinds, onset, the onboard detector ---------------------------------
+
+def test_fault_kinds_onsets_and_the_detector_in_the_hover_batch():
+    """jam-at, jam and runaway from a random onset, the law told at once (oracle) or finding it
+    itself (detect, control/fdi.py) with the paper's 20 dB noise: the detector's figures per row;
+    a jam freezes where the servo was at the onset and the vehicle spins at r* of that angle."""
+    spec = parse_spec({"campaign": {"trials_per_cell": 3, "seed": 5},
+                       "factors": {"c_rad": 0.2, "snr_db": 20,
+                                   "fault_knowledge": ["oracle", "detect"],
+                                   "fault_kind": ["jam-at", "jam", "runaway"],
+                                   "fault_onset_s": {"uniform": [0.2, 0.8]}},
+                       "hover": {"duration_s": 3.0}, "criterion": {"settle_s": 3.0}})
+    ref = run_cells(spec)
+    rows = ref.to_pydict()
+    v = VehicleParams()
+    for i in range(18):
+        detect = rows["fault_knowledge"][i] == "detect"
+        assert rows["survived"][i] and rows["false_alarms"][i] == 0
+        if detect:  # found within half a second, the right propeller, its angle to 0.01 rad
+            assert 0.0 < rows["detection_delay_s"][i] <= rows["isolation_delay_s"][i] < 0.5
+            assert rows["isolated_prop"][i] == 1 and abs(rows["angle_error_rad"][i]) < 0.01
+        else:
+            assert math.isnan(rows["detection_delay_s"][i]) and rows["isolated_prop"][i] == 0
+        if rows["fault_kind"][i] == "jam":  # frozen near the healthy trim (0.088 rad), not at c
+            r_star = rows["r_star_rad_s"][i]
+            assert abs(r_star - analysis.equilibrium(v, 1, 0.2, 996.9).r_star_rad_s) > 0.05
+        else:
+            r_star = analysis.equilibrium(v, 1, 0.2, 996.9).r_star_rad_s
+            assert rows["r_star_rad_s"][i] == pytest.approx(r_star, rel=1e-12)
+        assert rows["spin_balance_r_rad_s"][i] == pytest.approx(r_star, abs=0.02)
+    # the detector's rows do not depend on the chunking either
+    assert_same_rows(run_cells(spec, [[9], [10, 11], [12, 13, 14]]), ref.slice(9, 6))
+
+
+def test_a_mission_with_a_mid_flight_fault_the_detector_finds(tmp_path):
+    """Flights take the fault kind, the onset and fault_knowledge = detect (the default
+    avionics sensors here): the detector isolates the jammed propeller 4 s into the hop."""
+    (tmp_path / "hop.waypoints").write_text(SHORT_HOP)
+    spec = load_spec_text(tmp_path, {
+        "campaign": {"scenario": "mission", "trials_per_cell": 1, "seed": 2},
+        "factors": {"c_rad": 0.18, "omega0": 707.7, "sensors": "avionics",
+                    "fault_knowledge": "detect", "fault_kind": "jam", "fault_onset_s": 4.0},
+        "flight": {"mission": "hop.waypoints", "hover_s": 0.0}})
+    rows = run_chunk(spec, [0]).to_pydict()
+    assert rows["survived"] == [True] and rows["false_alarms"] == [0]
+    assert 0.0 < rows["detection_delay_s"][0] < 0.5 and rows["isolated_prop"] == [1]
+    assert abs(rows["angle_error_rad"][0]) < 0.01
+
+
+def test_actuator_sensors_per_vehicle_streams_do_not_depend_on_the_batch():
+    from cvpp_sitl.model.sensors import ActuatorSensors
+
+    v = VehicleParams()
+    truth = np.zeros((3, 20))
+    truth[:, 6] = 1.0
+    truth[:, 13:17] = 0.1
+    truth[:, 17] = 900.0
+    batch = ActuatorSensors(v, noise_on=True, n=3, rngs=[np.random.default_rng(i)
+                                                         for i in range(3)])
+    alone = [ActuatorSensors(v, noise_on=True, n=1, rngs=[np.random.default_rng(i)])
+             for i in range(3)]
+    for _ in range(300):
+        m = batch.sample(truth).copy()
+        for i in range(3):
+            np.testing.assert_array_equal(m[i], alone[i].sample(truth[i:i + 1])[0])
+    assert np.std(m[:, 0]) > 0.0
+    # the single-stream path (rng=) draws as before: one block (256, N, 5) from it
+    one = ActuatorSensors(v, noise_on=True, n=2, rng=np.random.default_rng(4))
+    ref = np.random.default_rng(4).standard_normal((256, 2, 5))
+    quiet = ActuatorSensors(v, noise_on=False, n=2).sample(truth[:2]).copy()
+    load = one.sample(truth[:2])[:, 0] - quiet[:, 0]
+    np.testing.assert_allclose(load, one.params.motor_load_std_n_m * ref[0, :, 0], rtol=1e-6)
+    with pytest.raises(ValueError, match="one generator per vehicle"):
+        ActuatorSensors(v, n=2, rngs=[np.random.default_rng(0)])
 
 
 # --- the pieces it adds below apps/ ------------------------------------------------------------
@@ -315,7 +646,7 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     spec.write_text('[campaign]\ntrials_per_cell = 2\n[factors]\nturbulence = "light"\n')
     assert main(["campaign", str(spec), "--in-process"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "issue 10" in err
+    assert err.count("\n") == 0 and "factors.turbulence: unknown factor" in err
     assert main(["campaign", "report"]) == 2
     assert "needs the results folder" in capsys.readouterr().err
     assert main(["campaign", str(spec), "--scheduler", "localhost:1"]) == 2
@@ -406,6 +737,10 @@ def test_dask_scheduler_and_two_workers_on_loopback(tmp_path):
     assert cluster.differing_columns(ResultsDir(tmp_path / "here")) == []
 
 
+def _sigint_default() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 # no slow marker: a plain pytest leaves slow tests out, and this is the only Ctrl-C test
 def test_sigint_interrupts_the_cli_and_the_same_command_resumes(tmp_path):
     """Ctrl-C (SIGINT) on `cvpp-sitl campaign` on a local cluster: exit 130 with the finished
@@ -416,7 +751,11 @@ def test_sigint_interrupts_the_cli_and_the_same_command_resumes(tmp_path):
     out = tmp_path / "res"
     cmd = [sys.executable, "-m", "cvpp_sitl", "campaign", str(spec), "--out", str(out),
            "--workers", "2", "--no-progress", "--json"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # A shell starts background jobs with SIGINT ignored, and children inherit that (pytest run
+    # as `pytest &` would send its Ctrl-C to a CLI that cannot hear it): the CLI gets the
+    # default disposition, as in a terminal.
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_sigint_default)
     chunks = out / "chunks"
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline and proc.poll() is None:

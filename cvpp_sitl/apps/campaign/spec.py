@@ -13,9 +13,11 @@ that trial's own random stream (:func:`trial_rng`), so a trial's inputs and resu
 the spec and its index: not on chunking, worker count or machine.
 
 In the hover scenario, the trials of one batch chunk share the vehicle, the fault, ω0 and the
-noise figures (the batch controller and estimator hold them once for all N vehicles): those
-*group* factors must be fixed or grids there; per-trial factors (initial state, wind) may be
-drawn. In the flight scenarios every trial is its own vehicle and any factor may be drawn.
+noise figures (the batch controller and estimator hold them once for all N vehicles) and the
+turbulence intensity (one W20 for the Dryden kernel): those *group* factors must be fixed or
+grids there; per-trial factors (initial state, wind, gusts, the plant's parameter mismatch: the
+batch plant has a parameter row per vehicle) may be drawn. In the flight scenarios every trial
+is its own vehicle and any factor may be drawn.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from cvpp_sitl.model.params import VehicleParams
+from cvpp_sitl.model.params import TURBULENCE_W20_M_S, VehicleParams
 
 SCENARIOS = ("hover", "square", "mission")
 FLIGHT_SCENARIOS = ("square", "mission")
@@ -74,30 +76,44 @@ FACTORS: tuple[Factor, ...] = (
     Factor("wind_up_m_s", 0.0, "mean wind toward world z Up [m/s]"),
     Factor("gust_std_m_s", 0.0, "gust standard deviation per axis [m/s] (Gauss-Markov)"),
     Factor("gust_time_constant_s", 2.0, "gust correlation time [s]"),
-    Factor("fault_onset_s", 0.0, "time the propeller sticks [s] (0 = from the start)",
-           scenarios=FLIGHT_SCENARIOS),
-    # -- factors whose models other issues are adding (refused until they are on main) ---------
-    Factor("fault_kind", "stuck", "jam | jam-at | runaway | intermittent", group=True,
-           kind="str", needs="the fault kinds of issue 9 (jam, jam-at, runaway, intermittent)"),
-    Factor("fault_knowledge", "oracle", "oracle (the paper: the fault is known at once) | detect",
-           group=True, kind="str", choices=("oracle",),
-           needs="the onboard fault detector of issue 9 (fault_knowledge = 'detect')"),
-    Factor("turbulence", "none", "Dryden turbulence intensity: none | light | moderate | severe",
-           kind="str", choices=("none",), needs="the Dryden turbulence model of issue 10"),
-    Factor("sensors", "state", "sensor model: state (the paper's full-state noise) | fc",
-           group=True, kind="str", choices=("state",),
-           needs="the flight-controller sensor models (IMU, GPS, baro, mag) of issue 10"),
-    Factor("mismatch_mass_frac", 0.0, "plant mass / nominal − 1", group=True,
-           needs="the plant/onboard parameter mismatch of issue 10"),
-    Factor("mismatch_inertia_frac", 0.0, "plant inertia / nominal − 1", group=True,
-           needs="the plant/onboard parameter mismatch of issue 10"),
-    Factor("mismatch_k1_frac", 0.0, "plant k1 / nominal − 1", group=True,
-           needs="the plant/onboard parameter mismatch of issue 10"),
-    Factor("mismatch_k3_frac", 0.0, "plant k3 / nominal − 1", group=True,
-           needs="the plant/onboard parameter mismatch of issue 10"),
-    Factor("mismatch_k4_frac", 0.0, "plant k4 / nominal − 1", group=True,
-           needs="the plant/onboard parameter mismatch of issue 10"),
+    # -- the world of issue 10: Dryden turbulence, 1-cosine gusts, sensor suite, mismatch ---------
+    Factor("turbulence_w20_m_s", 0.0, "Dryden turbulence (MIL-F-8785C low altitude) intensity as "
+           "W20, the wind at 20 ft [m/s]: a number, or none | light | moderate | severe",
+           group=True, kind="w20"),
+    Factor("gust_peak_m_s", 0.0, "1-cosine gust along the mean wind (east without one): peak "
+           "[m/s]; 0 = none"),
+    Factor("gust_start_s", 1.0, "1-cosine gust: start [s]"),
+    Factor("gust_duration_s", 1.0, "1-cosine gust: duration [s]"),
+    Factor("sensors", "state", "sensor model: state (the paper's full-state noise, snr_db) | "
+           "avionics (IMU, GPS, baro, mag and the EKF; 'fc' is the same; flights only)",
+           group=True, kind="str", choices=("state", "avionics")),
+    Factor("mismatch_mass_frac", 0.0, "plant mass / nominal − 1 (the onboard model keeps the "
+           "nominal vehicle)"),
+    Factor("mismatch_inertia_frac", 0.0, "plant Ix, Iy, Iz / nominal − 1"),
+    Factor("mismatch_k1_frac", 0.0, "plant k1 (thrust) / nominal − 1"),
+    Factor("mismatch_k2_frac", 0.0, "plant k2 (torque) / nominal − 1"),
+    Factor("mismatch_k3_frac", 0.0, "plant k3 (torque) / nominal − 1"),
+    Factor("mismatch_k4_frac", 0.0, "plant k4 (torque) / nominal − 1"),
+    # -- the faults of issue 9: kinds, onset, the onboard detector ---------------------------
+    Factor("fault_kind", "jam-at", "jam-at (slews at d_α to c and stays: the paper's stuck "
+           "pitch; 'stuck' is the same) | jam (freezes where it is) | runaway (drives to c) | "
+           "intermittent (freezes, frees, freezes again, 1 s mean each)", group=True,
+           kind="str", choices=("jam-at", "jam", "runaway", "intermittent")),
+    Factor("fault_onset_s", 0.0, "time the fault appears [s] (0 = from power-up, the servo "
+           "already there)"),
+    Factor("fault_knowledge", "oracle", "oracle (the paper: the law is told the fault at once) "
+           "| detect (the onboard fault detector of control/fdi.py finds it)", group=True,
+           kind="str", choices=("oracle", "detect")),
 )
+#: The mismatch factors and the ModelMismatch fields each scales (factor = 1 + value).
+MISMATCH_FIELDS = {
+    "mismatch_mass_frac": ("mass",),
+    "mismatch_inertia_frac": ("inertia_x", "inertia_y", "inertia_z"),
+    "mismatch_k1_frac": ("k1",), "mismatch_k2_frac": ("k2",), "mismatch_k3_frac": ("k3",),
+    "mismatch_k4_frac": ("k4",),
+}
+SENSOR_ALIASES = {"fc": "avionics"}
+FAULT_KIND_ALIASES = {"stuck": "jam-at"}
 FACTOR_BY_NAME = {f.name: f for f in FACTORS}
 
 #: Metrics per scenario, in column order. ``needs`` as for factors.
@@ -118,17 +134,26 @@ METRICS: dict[str, str] = {
     "final_distance_m": "distance to the target (hover) or the landing error (flights) at the end",
     "mission_complete": "the mission finished (flights)",
     "tracking_rmse_m": "RMS distance to the planned path on the legs (flights)",
-    "detection_delay_s": "fault detected minus fault onset",
+    "detection_delay_s": "the detector's first departure from healthy at or after the onset, "
+                         "minus the onset [s] (nan: oracle, or never detected)",
+    "isolation_delay_s": "its first isolation after the onset, minus the onset [s]",
+    "isolated_prop": "the propeller the detector holds stuck at the end (0: none)",
+    "angle_error_rad": "its estimated angle minus the true one at the end (nan: none)",
+    "false_alarms": "departures from healthy before the onset",
 }
+#: The detector's metrics (nan / 0 when fault_knowledge is oracle).
+FDI_METRICS = ("detection_delay_s", "isolation_delay_s", "isolated_prop", "angle_error_rad",
+               "false_alarms")
 SCENARIO_METRICS = {
     "hover": ("survived", "recovered", "crashed", "max_deviation_m", "settle_time_s",
               "mean_r_rad_s", "spin_balance_r_rad_s", "r_star_rad_s", "final_omega0_rad_s",
-              "final_tilt_rad", "final_rate_rad_s", "final_distance_m"),
+              "final_tilt_rad", "final_rate_rad_s", "final_distance_m", *FDI_METRICS),
     "square": ("survived", "crashed", "mission_complete", "max_deviation_m", "tracking_rmse_m",
-               "mean_r_rad_s", "r_star_rad_s", "final_omega0_rad_s", "final_distance_m"),
+               "mean_r_rad_s", "r_star_rad_s", "final_omega0_rad_s", "final_distance_m",
+               *FDI_METRICS),
 }
 SCENARIO_METRICS["mission"] = SCENARIO_METRICS["square"]
-METRIC_NEEDS = {"detection_delay_s": "the onboard fault detector of issue 9"}
+METRIC_NEEDS: dict[str, str] = {}  # metrics whose model is not in this build
 
 
 class SpecError(ValueError):
@@ -165,6 +190,23 @@ def _check_value(f: Factor, v: Any, where: str) -> Any:
         if not v > 0.0:
             raise SpecError(f"{where}: omega0 must be > 0 rad/s, got {v!r}")
         return v
+    if f.kind == "w20":
+        if isinstance(v, str):
+            key = v.strip().lower()
+            if key == "none":
+                return 0.0
+            if key not in TURBULENCE_W20_M_S:
+                raise SpecError(f"{where}: {f.name} must be W20 in m/s or one of none, "
+                                f"{', '.join(TURBULENCE_W20_M_S)}; got {v!r}")
+            return TURBULENCE_W20_M_S[key]
+        v = _number(v, where)
+        if v < 0.0:
+            raise SpecError(f"{where}: {f.name} must be >= 0 m/s, got {v!r}")
+        return v
+    if f.name == "sensors" and isinstance(v, str):
+        v = SENSOR_ALIASES.get(v.strip().lower(), v)
+    if f.name == "fault_kind" and isinstance(v, str):
+        v = FAULT_KIND_ALIASES.get(v.strip().lower(), v)
     if f.kind == "int":
         if isinstance(v, bool) or not isinstance(v, int):
             raise SpecError(f"{where}: {f.name} must be an integer, got {v!r}")
@@ -208,7 +250,7 @@ def parse_factor(f: Factor, raw: Any) -> Fixed | Grid | Draw:
             if not isinstance(args, list) or not args:
                 raise SpecError(f"{where}.choice: expected a non-empty list of values")
             return Draw("choice", tuple(_check_value(f, v, f"{where}.choice") for v in args))
-        if f.kind not in ("float", "omega0"):
+        if f.kind not in ("float", "omega0", "w20"):
             raise SpecError(f"{where}: {key} needs a numeric factor; {f.name} takes a value, a "
                             f"list or {{choice = [...]}}")
         if not isinstance(args, list):
@@ -356,7 +398,8 @@ def _json_dict(obj) -> dict:
 
 def trial_rng(seed: int, trial: int, stream: int = 0) -> np.random.Generator:
     """Trial ``trial``'s own random stream ``stream`` (0: factor draws, 1: sensor noise,
-    2: gusts, 3: the flight's vehicle seed): SeedSequence(seed) spawned by the index."""
+    2: gusts, 3: the flight's vehicle seed, 4: Dryden turbulence): SeedSequence(seed) spawned
+    by the index."""
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(trial, stream)))
 
 
@@ -469,10 +512,6 @@ def parse_spec(data: dict, *, source: str = "<spec>", base_dir: Path | None = No
         if f is None:
             raise SpecError(f"factors.{name}: unknown factor; known: "
                             f"{[x.name for x in FACTORS]}")
-        if name == "fault_onset_s" and scenario == "hover":
-            raise SpecError("factors.fault_onset_s: a fault after the start of a hover batch "
-                            "needs the fault kinds of issue 9 (the servo slewing to c, the law "
-                            "switching on detection), not in this build yet; flights take it")
         if scenario not in f.scenarios:
             raise SpecError(f"factors.{name}: does not apply to scenario {scenario!r} "
                             f"(only {list(f.scenarios)})")
@@ -485,6 +524,12 @@ def parse_spec(data: dict, *, source: str = "<spec>", base_dir: Path | None = No
         value = parse_factor(f, table[f.name])
         if f.needs is not None and _differs_from_today(f, value):
             raise SpecError(f"factors.{f.name}: needs {f.needs}, which is not in this build yet")
+        if scenario == "hover" and f.name == "sensors" and "avionics" in _values(value):
+            raise SpecError(
+                "factors.sensors: 'avionics' cannot fly the hover-recovery batch: its EKF "
+                "calibrates its gyros and levels itself on the ground before take-off, and "
+                "these trials start tumbling in free air; use 'state' (the paper's model, "
+                "snr_db) for hover, 'avionics' in the square and mission scenarios")
         if scenario == "hover" and f.group and isinstance(value, Draw):
             raise SpecError(
                 f"factors.{f.name}: in the hover scenario every trial of a batch chunk shares "
@@ -542,6 +587,17 @@ def parse_spec(data: dict, *, source: str = "<spec>", base_dir: Path | None = No
     if scenario == "hover" and hover.duration_s < crit.settle_s:
         raise SpecError(f"hover.duration_s = {hover.duration_s:g} is shorter than "
                         f"criterion.settle_s = {crit.settle_s:g}")
+    if scenario in FLIGHT_SCENARIOS and "intermittent" in _values(factors["fault_kind"]) and (
+            0.0 in _values(factors["fault_onset_s"])
+            or isinstance(factors["fault_onset_s"], Draw)
+            and factors["fault_onset_s"].dist != "choice"
+            and min(factors["fault_onset_s"].args, default=1.0) <= 0.0):
+        raise SpecError("factors.fault_kind: an intermittent fault in a flight starts at its "
+                        "onset (it freezes the servo where it is then); give fault_onset_s > 0")
+    if scenario == "hover" and any(
+            v >= hover.duration_s for v in _values(factors["fault_onset_s"])):
+        raise SpecError(f"factors.fault_onset_s: the fault must appear before the trial ends "
+                        f"(hover.duration_s = {hover.duration_s:g} s)")
     if scenario == "hover" and not hover.r_window_s <= hover.duration_s:
         raise SpecError("hover.r_window_s must not exceed hover.duration_s")
     if scenario == "hover" and hover.control_hz % hover.metrics_hz:
@@ -604,6 +660,19 @@ def _check_factor_ranges(factors: dict, vp: VehicleParams) -> None:
         raise SpecError("factors.gust_time_constant_s: must be > 0")
     if "fault_onset_s" in factors and any(v < 0.0 for v in _values(factors["fault_onset_s"])):
         raise SpecError("factors.fault_onset_s: must be >= 0")
+    for name in MISMATCH_FIELDS:
+        if name in factors and any(v <= -1.0 for v in _values(factors[name])):
+            raise SpecError(f"factors.{name}: must be > -1 (the plant's value is nominal x "
+                            "(1 + it))")
+        if name in factors and isinstance(factors[name], Draw) and \
+                factors[name].dist == "normal":
+            raise SpecError(f"factors.{name}: a normal draw can reach -1 (a massless plant); "
+                            "use uniform or choice")
+    if "gust_start_s" in factors and any(v < 0.0 for v in _values(factors["gust_start_s"])):
+        raise SpecError("factors.gust_start_s: must be >= 0")
+    if "gust_duration_s" in factors and any(
+            v <= 0.0 for v in _values(factors["gust_duration_s"])):
+        raise SpecError("factors.gust_duration_s: must be > 0")
     if any(v < -60.0 for v in _values(factors["snr_db"])):
         raise SpecError("factors.snr_db: must be above -60 dB (or inf)")
 
