@@ -164,9 +164,12 @@ def test_mavsdk_offboard_flies_ned_and_body_velocity_boxes_the_second_with_the_p
         offboard.start()
         assert rt.vehicle.commander.mode == CopterMode.GUIDED
         ned = velocity_box(offboard, rt, body=False)
+        # as in the stick box: the jam goes in once the detector believes the vehicle healthy
+        assert wait_until(lambda: rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY, WALL_S)
         gcs.param.set_param_float("SIM_STUCK_ANGLE", 0.18)
         gcs.param.set_param_int("SIM_STUCK_PROP", 1)  # the pitch sticks at 0.18 rad, mid-flight
         assert wait_until(lambda: rt.vehicle.ctl.fault is not None, WALL_S)
+        assert rt.vehicle.ctl.fault.prop == 1  # isolated on the right propeller
         body = velocity_box(offboard, rt, body=True)
         offboard.stop()  # MAVSDK's "hold": BRAKE (MAVSDK 4.1) or LOITER on an ArduCopter
         assert rt.vehicle.commander.mode in (CopterMode.BRAKE, CopterMode.LOITER)
