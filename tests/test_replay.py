@@ -275,12 +275,13 @@ def test_resimulate_of_a_tampered_command_diverges_where_it_should(flown_log, tm
     result = json.loads(out)
     assert result["identical"] is False
     # GUIDED climbs with a reference point at the takeoff speed (1 m/s): both references rise
-    # alike until the original one stops at its altitude, where they part
+    # alike until the original one slows to stop at its altitude, where they part (within the
+    # last centimetres: it decelerates ahead of its target; 2.981 m seen on an idle machine)
     # (the original's executor phase ends the take-off in that same update: /setpoint.phase)
     sp = result["topics"]["/setpoint"]["divergence"]
     assert sp["field"] in ("pos_enu_m[2]", "phase")
     if sp["field"] == "pos_enu_m[2]":
-        assert sp["original"] == pytest.approx(TAKEOFF_ALT_M, abs=1e-6)
+        assert sp["original"] == pytest.approx(TAKEOFF_ALT_M, abs=0.05)
         assert sp["other"] >= sp["original"]
     assert t_cmd_us <= sp["now_us"] < t_cmd_us + round((TAKEOFF_ALT_M + 1.0) * 1e6)
     # the vehicle's state parts right after its references do (within a control period or two)
