@@ -16,6 +16,7 @@ from pymavlink import mavutil
 from test_e2e_pymavlink import arm, command, connect
 
 from cvpp_sitl.autopilot.vocabulary import CopterMode
+from cvpp_sitl.control.fdi import STATUS_HEALTHY
 from cvpp_sitl.testing import sitl, wait_until
 
 pytestmark = pytest.mark.e2e
@@ -159,6 +160,13 @@ def test_the_flight_mode_switch_on_channel_5_picks_fltmode_with_and_without_the_
         switch(1685)  # position 5: FLIP, refused with the reason
         assert rt.vehicle.commander.mode == CopterMode.LOITER
         assert any(t.startswith("Mode switch position 5: FLIP:") for t in texts), texts
+        # the jam goes in once the detector believes the vehicle healthy (its false suspicions
+        # in stick flight: test_stick_flight's strict xfail; 1.4 m of drift once)
+        for _ in range(20):
+            if rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY:
+                break
+            switch(1425, seconds=0.5)  # LOITER
+        assert rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY
         assert command(gcs, mav.MAV_CMD_INJECT_FAILURE, 102, 2, 1, 0.18) == 0  # c = 0.18 rad
         switch(1555)  # position 4: POSHOLD, with the pitch stuck
         assert rt.vehicle.commander.mode == CopterMode.POSHOLD
