@@ -8,6 +8,7 @@ the sticks fly the pilot frame held since the fault (simple mode, through the la
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -102,10 +103,16 @@ def box(mode: CopterMode):
     return script
 
 
+@functools.cache
+def box_flight(mode: CopterMode, fault: bool):
+    """The box of :func:`box` flown once per module run (two tests read each healthy flight)."""
+    return fly(mode, box(mode), 44.0, fault)
+
+
 @pytest.mark.parametrize("fault", [False, True])
 @pytest.mark.parametrize("mode", [CopterMode.ALT_HOLD, CopterMode.LOITER, CopterMode.POSHOLD])
 def test_a_box_by_the_sticks_goes_the_same_way_on_the_ground_with_the_pitch_stuck(mode, fault):
-    samples, texts = fly(mode, box(mode), 44.0, fault)
+    samples, texts = box_flight(mode, fault)
     z_cruise = at(samples, 9.0)[2]
     assert 1.5 < z_cruise < 4.5, z_cruise  # climbed at the pilot's climb rate, then held
     corners = [at(samples, t)[:2] for t in (9.5, 17.5, 25.5, 33.5, 43.5)]
@@ -210,13 +217,13 @@ def test_the_attitude_block_of_the_gains_is_stable_alone():
         assert np.allclose(sorted(abs(poles.imag)), 6.58, atol=0.05)
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: the onboard detector's residuals pass its "
-                   "suspicion threshold in healthy stick flight with the default sensors "
-                   "(cleared again, no propeller isolated); remove this marker when fixed")
-@pytest.mark.parametrize("mode", [CopterMode.POSHOLD])
+@pytest.mark.parametrize("mode", [CopterMode.ALT_HOLD, CopterMode.LOITER, CopterMode.POSHOLD])
 def test_a_healthy_box_by_the_sticks_raises_no_fault_suspicion(mode):
     """Found after issues 9 and 12 met on main: POSHOLD, ALT_HOLD and LOITER boxes at 2 m/s
-    each say "FDI: fault detected" several times (0.004-0.016 s after a first residual) and
-    clear it; a jam injected during one was isolated on propeller 3 instead of 1 (MAVSDK)."""
-    _, texts = fly(mode, box(mode), 44.0, fault=False)
+    each said "FDI: fault detected" several times (0.004-0.016 s after a first residual) and
+    cleared it; a jam injected during one was isolated on propeller 3 instead of 1 (MAVSDK).
+    The cause: the detector took the mean of the IMU's gyro samples over a control period for
+    the rate at the period's end, 2 ms late, so each commanded change of angular acceleration
+    (up to 1000 rad/s³ at a lean step) left a residual of 24σ (tests/test_fdi_manoeuvres.py)."""
+    _, texts = box_flight(mode, False)
     assert not [t for t in texts if t.startswith("FDI: fault detected")], texts

@@ -58,9 +58,11 @@ def plot_fdi(log_path: str | os.PathLike, png: str | os.PathLike,
     sigma = res["residual_sigma_rad_s2"][m]
     k = detect_sigma or FdiConfig().detect_sigma
     for j, name in enumerate(("roll ṗ", "pitch q̇")):
-        axes[1].plot(t, res["residual_rad_s2"][m, j], label=name)
-    axes[1].plot(t, k * sigma, "k:", lw=0.8, label=f"±{k:g}σ")
-    axes[1].plot(t, -k * sigma, "k:", lw=0.8)
+        axes[1].plot(t, res["residual_rad_s2"][m, j], color=f"C{j}", label=name)
+        # the threshold of each axis (the noise's σ and the model error of the manoeuvre)
+        axes[1].plot(t, k * sigma[:, j], ":", color=f"C{j}", lw=0.8,
+                     label=f"±{k:g}σ" if j == 0 else None)
+        axes[1].plot(t, -k * sigma[:, j], ":", color=f"C{j}", lw=0.8)
     axes[1].set_ylabel("residual [rad/s²]")
     axes[2].plot(t, res["load_residual_n_m"][m], color="C3", label="motor load (eq. (4))")
     axes[2].set_ylabel("load residual [N·m]")

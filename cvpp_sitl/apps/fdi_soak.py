@@ -116,7 +116,6 @@ def fly_segment(index: int) -> dict:
         if d is None or d.result != 0:
             raise RuntimeError(f"soak segment {index}: {type(cmd).__name__} refused: {d}")
     fdi = veh.fdi
-    sigma = fdi.residual_sigma_rad_s2
     lam = fdi.params.lam_q
     lq_sigma = math.sqrt((1.0 - lam) / (1.0 + lam))  # the windowed load residual's σ
     steps = round(opt.segment_s * sim.control_hz)
@@ -140,7 +139,8 @@ def fly_segment(index: int) -> dict:
         was = status
         if veh.plant.state[2] > 0.5:
             flying_s += 1.0 / sim.control_hz
-            max_res = max(max_res, float(np.max(np.abs(o["residual_rad_s2"][:2]))) / sigma)
+            max_res = max(max_res, float(np.max(np.abs(o["residual_rad_s2"][:2])
+                                                / o["residual_sigma_rad_s2"])))
             max_load = max(max_load, abs(float(fdi.state["lq"][0])) / lq_sigma)
             max_llr = max(max_llr, float(np.max(o["llr"])))
             on = o["onset_llr"]

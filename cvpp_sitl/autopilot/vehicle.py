@@ -629,7 +629,8 @@ class SimVehicle:
                 div = self.sim.physics_hz // hz
                 noise = FdiNoise(imu.gyro_noise_density_rad_s_rt_hz
                                  * math.sqrt(self.sim.physics_hz / 2.0) / math.sqrt(div),
-                                 0.0, act.motor_load_std_n_m, act.servo_feedback_std_rad)
+                                 0.0, act.motor_load_std_n_m, act.servo_feedback_std_rad,
+                                 gyro_window_s=1.0 / hz)
             self.fdi = FaultDetector(self.vehicle, noise, n=1, control_hz=hz, config=fdi_config,
                                      servo_feedback=act.servo_feedback)
             if self.options.preflight_sweep:
@@ -713,7 +714,8 @@ class SimVehicle:
                                           or self._k % self._ctl_rec_div == 0):  # issue 14
             self.recorder.write(self._t_fdi, now_us, (
                 status, prop, float(o["c_hat_rad"]), *o["residual_rad_s2"].tolist(),
-                self.fdi.residual_sigma_rad_s2, *o["llr"].tolist(), *o["onset_llr"].tolist(),
+                *o["residual_sigma_rad_s2"].tolist(), *o["llr"].tolist(),
+                *o["onset_llr"].tolist(),
                 *o["onset_llr_torque"].tolist(), float(o["load_residual_n_m"]),
                 *o["c_est_rad"].tolist(), *o["servo_residual"].tolist(),
                 float(o["probe_rad"])))

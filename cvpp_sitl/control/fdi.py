@@ -18,7 +18,13 @@ Method, per vehicle and control update (all of it one numba kernel over the N ve
    angular accelerations of eq. (2) from the modelled pitches (moments l·(f4 − f2), l·(f3 − f1),
    l·u4 of eqs (3)-(5), gyroscopic terms, rotational drag): the *fast* one (``fast_bandwidth_hz``)
    gives the residual d̂ [rad/s²] (zero in healthy flight up to noise), the *slow* one
-   (``slow_bandwidth_hz``) gives innovations that are white under the healthy model.
+   (``slow_bandwidth_hz``) gives innovations that are white under the healthy model. A gyro
+   reading that is the mean rate over a window W (:attr:`FdiNoise.gyro_window_s`: the IMU's
+   samples averaged over a control period) is predicted as such: it changed since the last one
+   by this interval's moments and, with weight W / (2 dt), the previous interval's. The
+   residual's σ is the noise's ⊕ ``moment_model_error`` times the fast observer's response to
+   the model's own angular accelerations (what a gain error of eq. (2) would leave): the
+   thresholds grow with what the vehicle is commanded to do.
 3. **Hypotheses.** Propeller i stuck at c makes d on its axis (q for 1, 3; p for 2, 4) equal to
    s_i·(l/I)·b1·(c − α_i): a constant (from c) minus what its commands should have done. The
    constant is indistinguishable from a torque disturbance (a gust on an arm, a kick), but the
@@ -106,6 +112,7 @@ class FdiConfig:
     suspect_timeout_s: float = 2.0  # a suspicion without isolation ends after this long quiet
     refine_time_s: float = 0.1  # time constant of the refinement of ĉ after isolation
     gyro_sigma_floor_rad_s: float = 0.005  # floor on the gyro σ: model error, noise-free runs
+    moment_model_error: float = 0.02  # the angular accelerations of eq. (2) trusted to this share
     velocity_sigma_floor_m_s: float = 0.01  # ... on the vertical velocity σ (wind, drag)
     load_floor_n_m: float = 1e-4  # ... on the motor load σ
     load_model_error: float = 0.02  # the load model (eq. (4)) trusted to this share of the load
@@ -144,6 +151,15 @@ class FdiNoise:
     velocity_std_m_s: float = 0.0  # the vertical velocity reading
     motor_load_std_n_m: float = 0.0
     servo_feedback_std_rad: float = 0.0
+    #: the gyro reading is the mean rate over this window up to its time (0: a sample at its
+    #: time, as the paper's state sensors; one control period: the mean of the IMU's samples)
+    gyro_window_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"fdi noise {f.name} must be a finite number >= 0, got {v!r}")
 
     @classmethod
     def of(cls, noise: NoiseParams, actuators: ActuatorSensorParams | None = None) -> FdiNoise:
@@ -203,6 +219,7 @@ class FdiParams(NamedTuple):
     lam: float  # window factor of Λ
     s_slow: float  # innovation variance of the slow observer [(rad/s)²]
     sigma_res: float  # std of the fast residual d̂ [rad/s²]
+    moment_rel: float  # the model's angular accelerations trusted to this share
     first_sigma: float
     detect_sigma: float
     first_llr: float
@@ -213,6 +230,7 @@ class FdiParams(NamedTuple):
     blip_us: float  # a first residual with no more evidence for this long was a blip
     min_samples: float  # the onset regression decides after this many samples ...
     c_sigma_max: float  # ... once the best hypothesis' c is known to this standard error [rad]
+    gyro_lag: float  # W / (2 dt): the gyro reading is the mean rate over W before its time
     gyro_var: float  # variance of one gyro reading [(rad/s)²], floor included
     w_rot: float  # 1/gyro_var: weight of the rate channels in the onset regression
     w_vert: float  # 1/σ² of a vertical velocity reading, floor included
@@ -251,6 +269,7 @@ def _pack(params: FdiParams) -> np.ndarray:
 #: Per-vehicle detector state (a numpy record array, one record per vehicle).
 STATE_DTYPE = np.dtype([
     ("alpha", np.float64, 4),  # servo model: pitches at the end of the last interval [rad]
+    ("abar_prev", np.float64, 4),  # ... their mean over the interval before it
     ("status", np.int64), ("prop", np.int64), ("c_hat", np.float64),
     ("t_first_us", np.int64), ("t_detect_us", np.int64), ("t_isolate_us", np.int64),
     ("t_active_us", np.int64), ("t_evidence_us", np.int64),
@@ -260,6 +279,7 @@ STATE_DTYPE = np.dtype([
     ("hp_x", np.float64, 4), ("hp_y", np.float64, 4),  # high-pass of b1·α_i
     ("ss_e", np.float64, 4), ("ss_d", np.float64, 4),  # slow shadows of the signatures
     ("fs_e", np.float64, 4), ("fs_d", np.float64, 4),  # fast shadows of α_i
+    ("ms_e", np.float64, 3), ("ms_d", np.float64, 3),  # fast shadows of the model's f per axis
     ("glr_c", np.float64, 4), ("glr_e", np.float64, 4),
     ("probe_k", np.int64), ("probe_sign", np.float64),
     ("fb_g", np.float64, 4), ("fb_c", np.float64, 4),
@@ -287,6 +307,7 @@ OUT_DTYPE = np.dtype([
     ("c_hat_rad", np.float64),  # estimated stuck angle (nan until isolated)
     ("t_first_us", np.int64), ("t_detect_us", np.int64), ("t_isolate_us", np.int64),  # −1 none
     ("residual_rad_s2", np.float64, 3),  # unexplained angular acceleration p, q, r (fast d̂)
+    ("residual_sigma_rad_s2", np.float64, 2),  # its σ on p, q now: noise ⊕ the model's error
     ("load_residual_n_m", np.float64),  # motor load reading − the model's Σ τ_i, eq. (4)
     ("llr", np.float64, 4),  # Λ_i: evidence that propeller i does not follow its command
     ("onset_llr", np.float64, 4),  # L_i of the onset regression (0 when not running)
@@ -304,7 +325,7 @@ def _clip(v, lo, hi):
 
 
 @numba.njit(cache=True)
-def _rest(s, o, z, now_us):
+def _rest(s, o, p, z, now_us):
     """On the ground or below the airborne altitude: observers at the measurement, nothing
     accumulated; a suspicion ends, an isolation stays (the belief latches)."""
     for j in range(3):
@@ -313,6 +334,10 @@ def _rest(s, o, z, now_us):
         s.sw[j] = z[j]
         s.fd[j] = 0.0
         s.sd[j] = 0.0
+        s.ms_e[j] = 0.0
+        s.ms_d[j] = 0.0
+        if j < 2:
+            o.residual_sigma_rad_s2[j] = p.sigma_res
         o.residual_rad_s2[j] = 0.0
     for i in range(4):
         s.hp_x[i] = 0.0
@@ -363,7 +388,7 @@ def _isolate(s, i, c, p, b1, now_us):
 
 
 @numba.njit(cache=True)
-def _onset_step(s, meas, fa, abar, p, b1, r33, dt, load_r, load_w, alpha, b3, b4):
+def _onset_step(s, meas, fa, abar, ag, p, b1, r33, dt, load_r, load_w, alpha, b3, b4):
     """One sample of the onset regression (started when the fault is suspected, at k0).
 
     Channels: the body rates p, q (gyro) and the vertical velocity (``meas`` (3,)); ``fa`` (3,)
@@ -408,7 +433,7 @@ def _onset_step(s, meas, fa, abar, p, b1, r33, dt, load_r, load_w, alpha, b3, b4
         for i in range(4):
             g = _gain(p, i, b1)
             s.rg_p[i, 0] += g * dt
-            s.rg_q[i, 0] += g * abar[i] * dt
+            s.rg_q[i, 0] += g * ag[i] * dt
             s.rg_p[i, 1] += gz * dt
             s.rg_q[i, 1] += gz * abar[i] * dt
     s.rg_n += 1.0
@@ -505,6 +530,7 @@ def fdi_kernel(gyro, vel_up, est, act, cmd, st, out, params, now_us, dt):
     st (N,) STATE_DTYPE, out (N,) OUT_DTYPE, params (1,) PARAMS_DTYPE, now_us, dt [s]."""
     p = params[0]
     abar = np.empty(4)
+    ag = np.empty(4)
     nu = np.empty(3)
     fa = np.empty(3)
     meas = np.empty(3)
@@ -529,13 +555,19 @@ def fdi_kernel(gyro, vel_up, est, act, cmd, st, out, params, now_us, dt):
                 a_new = a_old + _clip(lagged - a_old, -p.dmax_rad, p.dmax_rad)
             s.alpha[i] = a_new
             abar[i] = 0.5 * (a_old + a_new)
+            # ... and the pitches behind the gyro reading's change: a reading that is the mean
+            # rate over a window W before its time changed since the last one by what the
+            # interval's and, with weight W / (2 dt), the previous interval's moments did
+            ag[i] = abar[i] + p.gyro_lag * (s.abar_prev[i] - abar[i])
+            s.abar_prev[i] = abar[i]
         flying = e[E_ON_GROUND] < 0.5 and e[2] > p.airborne_m and b1 > 0.0
         if not flying:
-            _rest(s, o, z, now_us)
+            _rest(s, o, p, z, now_us)
             _report(s, o, p, False)
             continue
         # 2. model angular accelerations over the interval, eqs (2)-(5), with the estimated rates
-        # at its middle (the mean of its ends: the drag and gyroscopic terms are quadratic).
+        # at its middle (the mean of its ends: the drag and gyroscopic terms are quadratic) and
+        # the pitches ag behind the gyro reading.
         pr = 0.5 * (e[_E_P] + s.w_prev[0])
         qr = 0.5 * (e[_E_P + 1] + s.w_prev[1])
         rr = 0.5 * (e[_E_P + 2] + s.w_prev[2])
@@ -543,11 +575,11 @@ def fdi_kernel(gyro, vel_up, est, act, cmd, st, out, params, now_us, dt):
             s.w_prev[j] = e[_E_P + j]
         u4 = 0.0
         for i in range(4):
-            t = b3 * abar[i] * abar[i] + b4 * abar[i]
+            t = b3 * ag[i] * ag[i] + b4 * ag[i]
             u4 += t if (i == 1 or i == 3) else -t
-        fa[0] = ((p.iy - p.iz) * qr * rr + p.arm_m * b1 * (abar[3] - abar[1])
+        fa[0] = ((p.iy - p.iz) * qr * rr + p.arm_m * b1 * (ag[3] - ag[1])
                  - p.kg * pr * abs(pr)) / p.ix
-        fa[1] = ((p.iz - p.ix) * rr * pr + p.arm_m * b1 * (abar[2] - abar[0])
+        fa[1] = ((p.iz - p.ix) * rr * pr + p.arm_m * b1 * (ag[2] - ag[0])
                  - p.kg * qr * abs(qr)) / p.iy
         fa[2] = ((p.ix - p.iy) * pr * qr + p.yaw_arm_m * u4 - p.kg * rr * abs(rr)) / p.iz
         qx = e[_E_Q + 1]
@@ -568,6 +600,15 @@ def fdi_kernel(gyro, vel_up, est, act, cmd, st, out, params, now_us, dt):
             s.sd[j] += p.ks_d * v
             nu[j] = v
             o.residual_rad_s2[j] = s.fd[j]
+            # what d̂ would read if the model's f were wrong by 100 %: its share moment_rel is
+            # the residual's model error now (a gain error of eq. (2) shows through the same
+            # observer), added to the noise's σ in the decision
+            ev = s.ms_e[j] + (fa[j] - s.ms_d[j]) * dt
+            s.ms_e[j] = (1.0 - p.kf_w) * ev
+            s.ms_d[j] += p.kf_d * ev
+            if j < 2:
+                m = p.moment_rel * s.ms_d[j]
+                o.residual_sigma_rad_s2[j] = math.sqrt(p.sigma_res * p.sigma_res + m * m)
         # 3. hypotheses: shadows and windowed likelihood ratios (the cheap, always-on test).
         # The windowed ratios wait for the slow observer to settle; the residuals, the load and
         # the onset regression only for the fast one.
@@ -575,14 +616,14 @@ def fdi_kernel(gyro, vel_up, est, act, cmd, st, out, params, now_us, dt):
         awake = now_us - s.t_active_us >= p.settle_fast_us
         for i in range(4):
             g = _gain(p, i, 1.0)
-            x = b1 * abar[i]
+            x = b1 * ag[i]
             s.hp_y[i] = p.hp * (s.hp_y[i] + x - s.hp_x[i])
             s.hp_x[i] = x
             sig = -g * s.hp_y[i]  # what d would gain from this propeller not following
             ev = s.ss_e[i] + (sig - s.ss_d[i]) * dt
             s.ss_e[i] = (1.0 - p.ks_w) * ev
             s.ss_d[i] += p.ks_d * ev
-            ev2 = s.fs_e[i] + (abar[i] - s.fs_d[i]) * dt
+            ev2 = s.fs_e[i] + (ag[i] - s.fs_d[i]) * dt
             s.fs_e[i] = (1.0 - p.kf_w) * ev2
             s.fs_d[i] += p.kf_d * ev2
             if settled:
@@ -612,7 +653,7 @@ def fdi_kernel(gyro, vel_up, est, act, cmd, st, out, params, now_us, dt):
             o.load_residual_n_m = load_r
             s.lq = p.lam_q * s.lq + (1.0 - p.lam_q) * load_r * math.sqrt(load_w)
             zq = abs(s.lq) / math.sqrt((1.0 - p.lam_q) / (1.0 + p.lam_q))
-            _decide(s, o, p, now_us, dt, b1, b3, b4, r33, meas, fa, abar, fb, load_r, load_w,
+            _decide(s, o, p, now_us, dt, b1, b3, b4, r33, meas, fa, abar, ag, fb, load_r, load_w,
                     zq)
         else:
             for i in range(4):
@@ -639,7 +680,7 @@ def _feedback(s, o, a, p):
 
 
 @numba.njit(cache=True)
-def _decide(s, o, p, now_us, dt, b1, b3, b4, r33, meas, fa, abar, fb_worst, load_r, load_w,
+def _decide(s, o, p, now_us, dt, b1, b3, b4, r33, meas, fa, abar, ag, fb_worst, load_r, load_w,
             zq):
     """Steps 5-7 of the module docstring: suspicion, isolation, refinement."""
     if s.status == 2:
@@ -654,7 +695,8 @@ def _decide(s, o, p, now_us, dt, b1, b3, b4, r33, meas, fa, abar, fb_worst, load
             o.onset_llr[i] = 0.0
             o.c_est_rad[i] = np.nan
         return
-    res = max(max(abs(s.fd[0]), abs(s.fd[1])) / p.sigma_res, zq)
+    res = max(max(abs(s.fd[0]) / o.residual_sigma_rad_s2[0],
+                  abs(s.fd[1]) / o.residual_sigma_rad_s2[1]), zq)
     top = max(max(o.llr[0], o.llr[1]), max(o.llr[2], o.llr[3]))
     if res >= p.first_sigma or top >= p.first_llr:
         s.t_evidence_us = now_us
@@ -677,7 +719,7 @@ def _decide(s, o, p, now_us, dt, b1, b3, b4, r33, meas, fa, abar, fb_worst, load
         # regression's window, where it cannot pass for a change of c
         s.probe_k = p.probe_half_suspect - p.probe_flip_updates
     if s.status == 1:
-        _onset_step(s, meas, fa, abar, p, b1, r33, dt, load_r, load_w, s.alpha, b3, b4)
+        _onset_step(s, meas, fa, abar, ag, p, b1, r33, dt, load_r, load_w, s.alpha, b3, b4)
         _onset_llr(s, o, p, b3, b4)
         best = 0
         for i in range(1, 4):
@@ -778,10 +820,12 @@ class FaultDetector:
             kf_w=kf[0], kf_d=kf[1], ks_w=ks[0], ks_d=ks[1],
             hp=1.0 / (1.0 + 2.0 * math.pi * cfg.highpass_hz * dt),
             lam=math.exp(-dt / cfg.window_s),
-            s_slow=s_slow, sigma_res=sigma_res, first_sigma=cfg.first_sigma,
+            s_slow=s_slow, sigma_res=sigma_res, moment_rel=cfg.moment_model_error,
+            first_sigma=cfg.first_sigma,
             detect_sigma=cfg.detect_sigma, first_llr=cfg.first_llr,
             suspect_llr=cfg.suspect_llr, isolate_llr=cfg.isolate_llr,
             separation_llr=cfg.separation_llr, timeout_us=cfg.suspect_timeout_s * 1e6,
+            gyro_lag=min(max(noise.gyro_window_s, 0.0), dt) / (2.0 * dt),
             blip_us=0.1e6, min_samples=5.0, c_sigma_max=cfg.c_sigma_max_rad, gyro_var=sigma * sigma,
             w_rot=1.0 / (sigma * sigma), w_vert=1.0 / sigma_v**2,
             load_var=noise.motor_load_std_n_m**2 + cfg.load_floor_n_m**2,
@@ -822,6 +866,7 @@ class FaultDetector:
         self.out[:] = 0
         for name in ("t_first_us", "t_detect_us", "t_isolate_us"):
             self.out[name] = -1
+        self.out["residual_sigma_rad_s2"] = self.residual_sigma_rad_s2
         self.out["c_hat_rad"] = np.nan
         self._last_us = None
 
@@ -851,6 +896,7 @@ class FaultDetector:
     def seed_servo_model(self, pitch_rad: np.ndarray) -> None:
         """Start the servo model at these pitches (N, 4), e.g. a vehicle started in the air."""
         self.state["alpha"][:] = pitch_rad
+        self.state["abar_prev"][:] = pitch_rad
         self._cmd[:] = pitch_rad
 
     def isolated(self, index: int = 0) -> tuple[int, float] | None:
