@@ -93,6 +93,7 @@ class FdiConfig:
     """Tuning of the detector (see the module docstring; docs/fdi.md says why each value)."""
 
     probe_amplitude_rad: float = 0.01  # δ of the pure-yaw probe; 0 = no probe
+    probe_amplitude_feedback_rad: float = 0.02  # ... on a vehicle with servo feedback
     probe_hz: float = 6.25  # square-wave frequency (half period: a whole number of updates)
     probe_hz_feedback: float = 25.0  # ... on a vehicle with servo feedback (jams show sooner)
     probe_boost: float = 3.0  # probe amplitude factor while a fault is suspected ...
@@ -123,6 +124,7 @@ class FdiConfig:
     settle_fast_s: float = 0.1  # ... its residuals, load check and onset regression this long
     feedback_window_s: float = 0.012  # servo feedback: window of the normalised energy
     feedback_sigma: float = 4.0  # ... isolation when its RMS exceeds this many σ
+    feedback_first_sigma: float = 2.0  # ... a first residual (the probe grows) at this many σ
     feedback_floor_rad: float = 2e-4  # floor on the servo reading σ (model error)
 
     def __post_init__(self) -> None:
@@ -139,6 +141,8 @@ class FdiConfig:
                 raise ValueError(f"fdi {name} must be > 0, got {getattr(self, name)!r}")
         if not self.first_sigma <= self.detect_sigma:
             raise ValueError("fdi first_sigma must not exceed detect_sigma")
+        if not self.feedback_first_sigma <= self.feedback_sigma:
+            raise ValueError("fdi feedback_first_sigma must not exceed feedback_sigma")
         if not self.first_llr <= self.suspect_llr <= self.isolate_llr:
             raise ValueError("fdi thresholds must satisfy first_llr <= suspect_llr <= isolate_llr")
 
@@ -250,6 +254,7 @@ class FdiParams(NamedTuple):
     fb_sigma_rad: float
     lam_fb: float
     fb_threshold: float  # on the windowed mean of z² (σ² units)
+    fb_first: float  # ... of a first residual
 
 
 #: FdiParams as the kernel gets it: a one-record array (cheap to pass, fields by name).
@@ -698,10 +703,14 @@ def _decide(s, o, p, now_us, dt, b1, b3, b4, r33, meas, fa, abar, ag, fb_worst, 
     res = max(max(abs(s.fd[0]) / o.residual_sigma_rad_s2[0],
                   abs(s.fd[1]) / o.residual_sigma_rad_s2[1]), zq)
     top = max(max(o.llr[0], o.llr[1]), max(o.llr[2], o.llr[3]))
-    if res >= p.first_sigma or top >= p.first_llr:
+    if res >= p.first_sigma or top >= p.first_llr or fb_worst >= p.fb_first:
         s.t_evidence_us = now_us
         if s.t_first_us < 0:
             s.t_first_us = now_us
+            if s.status == 0:  # the probe grows, its first flip soon (see the suspicion below;
+                # with servo feedback at the next update: one flip shows a jam there)
+                s.probe_k = (p.probe_half - 1 if p.feedback
+                             else p.probe_half_suspect - p.probe_flip_updates)
     elif s.status == 0 and s.t_first_us >= 0 and now_us - s.t_evidence_us > p.blip_us:
         s.t_first_us = -1  # a blip: not an episode
     if p.feedback and fb_worst >= p.fb_threshold:
@@ -757,11 +766,13 @@ def _report(s, o, p, settled):
     if s.status == 2 or not settled or p.probe_rad == 0.0:
         o.probe_rad = 0.0
         return
+    # boosted from the first residual of an episode on (a suspicion, or the 3σ before one)
+    boost = s.status == 1 or s.t_first_us >= 0
     s.probe_k += 1
-    if s.probe_k >= (p.probe_half if s.status == 0 else p.probe_half_suspect):
+    if s.probe_k >= (p.probe_half_suspect if boost and not p.feedback else p.probe_half):
         s.probe_k = 0
         s.probe_sign = -s.probe_sign
-    amp = p.probe_rad * (p.probe_boost if s.status == 1 else 1.0)
+    amp = p.probe_rad * (p.probe_boost if boost else 1.0)
     o.probe_rad = amp * s.probe_sign
 
 
@@ -833,7 +844,8 @@ class FaultDetector:
             refine=min(1.0, dt / cfg.refine_time_s), airborne_m=cfg.airborne_altitude_m,
             settle_us=cfg.settle_s * 1e6,
             settle_fast_us=min(cfg.settle_fast_s, cfg.settle_s) * 1e6,
-            probe_rad=cfg.probe_amplitude_rad,
+            probe_rad=cfg.probe_amplitude_feedback_rad if servo_feedback
+            else cfg.probe_amplitude_rad,
             probe_boost=cfg.probe_boost, probe_half=int(round(half)),
             probe_half_suspect=max(1, round(cfg.probe_suspect_half_s * control_hz)),
             probe_flip_updates=max(1, min(round(cfg.probe_first_flip_s * control_hz),
@@ -841,6 +853,7 @@ class FaultDetector:
             feedback=self.servo_feedback,
             fb_sigma_rad=math.hypot(noise.servo_feedback_std_rad, cfg.feedback_floor_rad),
             lam_fb=lam_fb, fb_threshold=cfg.feedback_sigma**2,
+            fb_first=cfg.feedback_first_sigma**2 if servo_feedback else math.inf,
         )
         self._params = _pack(self.params)
         self.state = np.zeros(n, dtype=STATE_DTYPE)
