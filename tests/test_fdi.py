@@ -357,6 +357,21 @@ def test_batch_detector_on_experiment_2_side_by_side_with_oracle():
     assert kinds == {"jam", "jam-at", "runaway"} and len({f.prop for f, _ in res.faults}) == 4
 
 
+def test_recoveries_from_near_inverted_attitudes_raise_few_false_alarms():
+    # issue 10's harder experiment 2 (tilts up to 1.57 rad, initial rates and speeds), random
+    # faults in the first 2 s: the windowed ratios started 0.5 s into the recovery, while the
+    # slow observer still carried half of its start-up error, and 12 of these 200 recoveries
+    # raised a suspicion before their fault (all of them at 0.50-0.56 s, all by a ratio), and
+    # isolation was right in 97 %. Started at 1 s: 2 (measured) and 99 %.
+    from cvpp_sitl.apps import montecarlo as mc
+
+    res = mc.run(mc.MonteCarloOptions(trials=200, random_faults=True),
+                 noise=NoiseParams(snr_db=20.0), knowledge="detect")
+    d = res.summary()["detector"]
+    assert d["false_alarms"] <= 3 and d["isolation_accuracy"] >= 0.98, d
+    assert res.successes >= 188
+
+
 def test_experiment_2_with_oracle_is_the_paper_setting_unchanged():
     from cvpp_sitl.apps import montecarlo as mc
 

@@ -120,7 +120,10 @@ class FdiConfig:
     load_window_s: float = 0.012  # window of the load residual's detection
     airborne_altitude_m: float = 0.3  # below (or touching the ground) the detector rests ...
     # (a large negative value: it works at any altitude, e.g. in free air without a ground)
-    settle_s: float = 0.5  # ... and runs its windowed ratios this long after leaving the ground,
+    # ... and runs its windowed ratios this long after leaving the ground (the slow observer's
+    # start-up error decays as (1 + ωt) e^(−ωt) at ω = 2π·0.5 Hz: 53 % left at 0.5 s, 18 % at
+    # 1 s; the ratios take what is left for a servo not following its commands),
+    settle_s: float = 1.0
     settle_fast_s: float = 0.1  # ... its residuals, load check and onset regression this long
     feedback_window_s: float = 0.012  # servo feedback: window of the normalised energy
     feedback_sigma: float = 4.0  # ... isolation when its RMS exceeds this many σ
