@@ -713,7 +713,7 @@ def _decide(s, o, p, now_us, dt, b1, b3, b4, r33, meas, fa, abar, ag, fb_worst, 
             if s.status == 0:  # the probe grows, its first flip soon (see the suspicion below;
                 # with servo feedback at the next update: one flip shows a jam there)
                 s.probe_k = (p.probe_half - 1 if p.feedback
-                             else p.probe_half_suspect - p.probe_flip_updates)
+                             else p.probe_half - p.probe_flip_updates)
     elif s.status == 0 and s.t_first_us >= 0 and now_us - s.t_evidence_us > p.blip_us:
         s.t_first_us = -1  # a blip: not an episode
     if p.feedback and fb_worst >= p.fb_threshold:
@@ -772,7 +772,10 @@ def _report(s, o, p, settled):
     # boosted from the first residual of an episode on (a suspicion, or the 3σ before one)
     boost = s.status == 1 or s.t_first_us >= 0
     s.probe_k += 1
-    if s.probe_k >= (p.probe_half_suspect if boost and not p.feedback else p.probe_half):
+    # (flipping faster once suspected, for the onset regression; before that at its own pace:
+    # a 12.5 Hz square wave is more than the 8 Hz residual observer follows)
+    if s.probe_k >= (p.probe_half_suspect if s.status == 1 and not p.feedback
+                     else p.probe_half):
         s.probe_k = 0
         s.probe_sign = -s.probe_sign
     amp = p.probe_rad * (p.probe_boost if boost else 1.0)
