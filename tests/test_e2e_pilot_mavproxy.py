@@ -6,9 +6,11 @@ MAVProxy (headless, through its stdin: tests/mavproxy_driver.py) sends RC_CHANNE
 ``rc set override_hz 50`` of wall time. The test types ``rc N PWM`` lines at fixed steps of the
 vehicle's simulated time, as a pilot moving sticks: in LOITER the stick is the wanted speed, in
 ALT_HOLD a lean, so the pilot watches the vehicle's speed (the true state, as one watches the
-vehicle) and closes the loop. At speedup 8 MAVProxy's frames are 0.16 s of simulated time apart
-when the machine keeps up; RC_FS_TIMEOUT=5 keeps a loaded machine from tripping the radio
-failsafe (docs/modes.md: timeouts at a speedup).
+vehicle) and closes the loop. At speedup 4 MAVProxy's frames are 0.08 s of simulated time apart
+when the machine keeps up; RC_FS_TIMEOUT=10 (its maximum) lets MAVProxy stall 2.5 s of wall time
+on a loaded machine before the radio failsafe trips (docs/modes.md: timeouts at a speedup; at
+speedup 8 and RC_FS_TIMEOUT=5 a CI run once lost a box). Every STATUSTEXT the vehicle sent is
+printed, so a failed run says what the vehicle did.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from e2e_pilot import BOX, LEG_S, PAUSE_S, TrackProbe, check_box, spin_rad
 from mavproxy_driver import MavProxy, find_mavproxy
 
 from cvpp_sitl.autopilot.vocabulary import CopterMode
+from cvpp_sitl.control.fdi import STATUS_HEALTHY
 from cvpp_sitl.testing import sitl, wait_until
 
 pytestmark = pytest.mark.e2e
@@ -94,11 +97,14 @@ def _ack(mp: MavProxy, line: str, name: str) -> None:
 
 @pytest.mark.skipif(MAVPROXY is None, reason="mavproxy.py (a test dependency) is not installed")
 def test_mavproxy_rc_overrides_fly_boxes_in_alt_hold_and_loiter_with_the_pitch_stuck(tmp_path):
-    args = ["--param", "SYS_FAILURE_EN=1", "--param", "RC_FS_TIMEOUT=5",
+    args = ["--param", "SYS_FAILURE_EN=1", "--param", "RC_FS_TIMEOUT=10",
             "--param", "DISARM_DELAY=5"]
-    with sitl(speedup=8, args=args) as vehicle:
+    with sitl(speedup=4, args=args) as vehicle:
         rt = vehicle.runtime
         probe = TrackProbe(rt)
+        texts: list[str] = []
+        rt.text_listeners.append(lambda now_us, severity, text: texts.append(
+            f"{now_us / 1e6:8.2f} s {text}"))
         with MavProxy.start(vehicle.connection, tmp_path / "mavproxy") as mp:
             mp.wait_for(r"Received \d+ parameters", 60.0)
             mp.send("rc set override_hz 50")
@@ -107,11 +113,20 @@ def test_mavproxy_rc_overrides_fly_boxes_in_alt_hold_and_loiter_with_the_pitch_s
                 pilot.rc(ch, pwm)
             _ack(mp, "mode ALT_HOLD", "DO_SET_MODE")
             _ack(mp, "arm throttle", "COMPONENT_ARM_DISARM")
-            pilot.fly(30.0, lambda s: {3: 1800 if s[2] < 3.5 else 1500})  # climb, then hold
-            assert 3.3 < probe.latest()[1][2] < 4.5
+            # climb to 4 m: throttle toward the altitude, easing off as it nears (a pilot's
+            # hand, which a machine that delays the frames does not throw past the band)
+            pilot.fly(30.0, lambda s: {3: int(np.clip(1500 + 150 * (4.0 - s[2]), 1500, 1800))})
+            assert 3.3 < probe.latest()[1][2] < 4.5, texts
             alt_hold = fly_box(pilot, althold_leg)
             _ack(mp, "mode LOITER", "DO_SET_MODE")
             loiter = fly_box(pilot, loiter_leg)
+            # the jam goes in once the detector believes the vehicle healthy (its false
+            # suspicions in stick flight: test_stick_flight's strict xfail)
+            for _ in range(40):
+                if rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY:
+                    break
+                pilot.fly(0.5, loiter_leg(0.0, 0.0))
+            assert rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY, texts
             _ack(mp, "long INJECT_FAILURE 102 2 1 0.18", "INJECT_FAILURE")
             t_fault = pilot.now_us
             pilot.fly(3.0, loiter_leg(0.0, 0.0))
@@ -124,6 +139,7 @@ def test_mavproxy_rc_overrides_fly_boxes_in_alt_hold_and_loiter_with_the_pitch_s
             assert wait_until(lambda: not rt.vehicle.commander.armed, WALL_S)
             mp.wait_for(r"DISARMED", 20.0)
             output = "\n".join(mp.snapshot())
+        print("\n".join(texts))
         assert rt.vehicle.commander.mode == CopterMode.ALT_HOLD
         summaries = {name: check_box(probe, legs) for name, legs in (
             ("ALT_HOLD", alt_hold), ("LOITER", loiter), ("LOITER stuck", loiter_f),

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from e2e_pilot import BOX, LEG_S, PAUSE_S, TrackProbe, check_box, spin_rad
 from pymavlink import mavutil
-from test_e2e_pymavlink import arm, command, connect
+from test_e2e_pymavlink import command, connect
 
 from cvpp_sitl.autopilot.vocabulary import CopterMode
 from cvpp_sitl.control.fdi import STATUS_HEALTHY
@@ -33,17 +33,20 @@ class JoystickPilot:
         self.vel = np.zeros(3)
         self.texts: list[str] = []
         self.rc_channels = None
+        self.acks: dict[int, int] = {}  # the last COMMAND_ACK result of each command
         self._next_ms = 0
         assert command(gcs, mav.MAV_CMD_SET_MESSAGE_INTERVAL,
                        mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50_000) == 0
 
     def _see(self, timeout_s: float = 2.0) -> bool:
-        msg = self.gcs.recv_match(type=["LOCAL_POSITION_NED", "STATUSTEXT", "RC_CHANNELS"],
-                                  blocking=True, timeout=timeout_s)
+        msg = self.gcs.recv_match(type=["LOCAL_POSITION_NED", "STATUSTEXT", "RC_CHANNELS",
+                                        "COMMAND_ACK"], blocking=True, timeout=timeout_s)
         if msg is None:
             return False
         if msg.get_type() == "STATUSTEXT":
             self.texts.append(msg.text)
+        elif msg.get_type() == "COMMAND_ACK":
+            self.acks[msg.command] = msg.result
         elif msg.get_type() == "RC_CHANNELS":
             self.rc_channels = msg
         else:
@@ -55,10 +58,51 @@ class JoystickPilot:
     def fly(self, seconds: float, law) -> None:
         """Send ``law(self) -> (x, y, z, r)`` at 10 Hz for ``seconds`` of simulated time (a law
         returning None sends something else itself)."""
+        self._first_sight()
+        end_ms = self.t_ms + seconds * 1000
+        self._fly_until(law, lambda: self.t_ms >= end_ms)
+
+    def command(self, cmd: int, *params: float, law, timeout_s: float = 10.0) -> int:
+        """COMMAND_LONG while the sticks keep flying ``law``, as a pilot holds the sticks while
+        pressing a button: retransmitted every simulated second (confirmation 0, 1, ...) until
+        its COMMAND_ACK; returns the result. A script that stopped its sticks to wait for an
+        answer would let RC_FS_TIMEOUT lapse on a machine that starves its thread."""
+        p = list(params) + [0.0] * (7 - len(params))
+        self.acks.pop(cmd, None)
+        self._first_sight()
+        give_up_ms = self.t_ms + timeout_s * 1000
+        sent = {"next_ms": self.t_ms, "confirmation": 0}
+
+        def answered() -> bool:
+            if cmd in self.acks:
+                return True
+            assert self.t_ms < give_up_ms, f"no COMMAND_ACK for {cmd} in {timeout_s} s"
+            if self.t_ms >= sent["next_ms"]:
+                self.gcs.mav.command_long_send(1, 1, cmd, sent["confirmation"], *p)
+                sent["confirmation"] += 1
+                sent["next_ms"] = self.t_ms + 1000
+            return False
+
+        self._fly_until(law, answered)
+        return self.acks[cmd]
+
+    def arm(self, law, timeout_s: float = 30.0) -> int:
+        """Arm once the pre-arm checks pass (the EKF aligns a couple of simulated seconds after
+        boot), retrying every half second while flying ``law``; the last result."""
+        self._first_sight()
+        give_up_ms = self.t_ms + timeout_s * 1000
+        while True:
+            result = self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, law=law)
+            if result == 0 or self.t_ms >= give_up_ms:
+                return result
+            self.fly(0.5, law)
+
+    def _first_sight(self) -> None:
         while not self._see() or self.t_ms == 0:
             pass
-        end_ms = self.t_ms + seconds * 1000
-        while self.t_ms < end_ms:
+
+    def _fly_until(self, law, done) -> None:
+        while not done():
             if self.t_ms >= self._next_ms:
                 sticks = law(self)
                 if sticks is not None:
@@ -106,19 +150,21 @@ def test_manual_control_at_10_hz_flies_stabilize_a_box_healthy_and_with_the_pitc
         p = JoystickPilot(gcs)
         p.fly(1.0, lambda p: (0, 0, 0, 0))  # sticks centred, throttle down
         assert rt.vehicle.commander.mode == CopterMode.STABILIZE
-        assert arm(gcs) == 0  # once the pre-arm checks pass (the EKF aligned)
+        assert p.arm(lambda p: (0, 0, 0, 0)) == 0  # once the pre-arm checks pass (EKF aligned)
         # 10 s: the pre-flight servo sweep (issue 9) keeps it on the ground for the first 1.7 s
         p.fly(10.0, lambda p: (0, 0, hover_throttle(p, min(4.0, 1.0 + p.pos[2])), 0))
         assert abs(p.pos[2] - 4.0) < 0.5, p.pos
         healthy = fly_box(p, 4.0)
-        assert command(gcs, mav.MAV_CMD_INJECT_FAILURE, 102, 2, 1, 0.18) == 0  # c = 0.18 rad
+        def hold(p):
+            return (*stick_for(p, (0.0, 0.0)), hover_throttle(p, 4.0), 0)
+        assert p.command(mav.MAV_CMD_INJECT_FAILURE, 102, 2, 1, 0.18, law=hold) == 0  # c 0.18 rad
         t_fault = p.now_us
-        p.fly(3.0, lambda p: (*stick_for(p, (0.0, 0.0)), hover_throttle(p, 4.0), 0))
+        p.fly(3.0, hold)
         faulted = fly_box(p, 4.0)
         p.fly(12.0, lambda p: (*stick_for(p, (0.0, 0.0)),
                                0 if p.pos[2] < 0.1 else hover_throttle(p, p.pos[2] - 1.0), 0))
         assert rt.vehicle.plant.on_ground
-        assert command(gcs, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == 0
+        assert p.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, law=lambda p: (0, 0, 0, 0)) == 0
         assert wait_until(lambda: not rt.vehicle.commander.armed, 10)
         summary_h = check_box(probe, healthy)
         summary_f = check_box(probe, faulted)
@@ -143,17 +189,20 @@ def test_the_flight_mode_switch_on_channel_5_picks_fltmode_with_and_without_the_
         p = JoystickPilot(gcs)
         texts = p.texts
 
-        def switch(pwm, throttle=1500, seconds=1.0):
+        def override(pwm, throttle=1500):
             def law(p):
                 # RC_CHANNELS_OVERRIDE: sticks centred, throttle, the mode switch on channel 5
                 gcs.mav.rc_channels_override_send(1, 1, 1500, 1500, throttle, 1500, pwm,
                                                   0, 0, 0, *([0] * 10))
                 return None  # no MANUAL_CONTROL: the override holds every channel
-            p.fly(seconds, law)
+            return law
+
+        def switch(pwm, throttle=1500, seconds=1.0):
+            p.fly(seconds, override(pwm, throttle))
 
         switch(1295)  # position 2: ALT_HOLD
         assert rt.vehicle.commander.mode == CopterMode.ALT_HOLD
-        assert arm(gcs) == 0  # once the pre-arm checks pass (the EKF aligned)
+        assert p.arm(override(1295)) == 0  # once the pre-arm checks pass (the EKF aligned)
         switch(1295, throttle=1800, seconds=5.0)  # climb in ALT_HOLD
         switch(1425, seconds=1.0)  # position 3: LOITER
         assert rt.vehicle.commander.mode == CopterMode.LOITER
@@ -167,7 +216,8 @@ def test_the_flight_mode_switch_on_channel_5_picks_fltmode_with_and_without_the_
                 break
             switch(1425, seconds=0.5)  # LOITER
         assert rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY
-        assert command(gcs, mav.MAV_CMD_INJECT_FAILURE, 102, 2, 1, 0.18) == 0  # c = 0.18 rad
+        assert p.command(mav.MAV_CMD_INJECT_FAILURE, 102, 2, 1, 0.18,
+                         law=override(1425)) == 0  # c = 0.18 rad
         switch(1555)  # position 4: POSHOLD, with the pitch stuck
         assert rt.vehicle.commander.mode == CopterMode.POSHOLD
         t0 = p.now_us
@@ -196,7 +246,7 @@ def test_a_stick_flight_is_logged_and_resimulates_identically(tmp_path):
         p = JoystickPilot(gcs)
         assert command(gcs, mav.MAV_CMD_DO_SET_MODE, 1, CopterMode.ALT_HOLD) == 0
         p.fly(0.5, lambda p: (0, 0, 500, 0))
-        assert arm(gcs) == 0  # once the pre-arm checks pass (the EKF aligned)
+        assert p.arm(lambda p: (0, 0, 500, 0)) == 0  # once the pre-arm checks pass
         p.fly(4.0, lambda p: (0, 0, 900, 0))  # climb
         p.fly(4.0, lambda p: (600, -300, 500, 400))  # forward and left, yawing right
     pilot = lt.open_log(log, ["/pilot"]).arrays("/pilot")
