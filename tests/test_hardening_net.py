@@ -14,6 +14,7 @@ import threading
 import time
 
 import pytest
+from test_transport import _recv_until
 
 from cvpp_sitl.link.dialect import Packer, parse_datagram
 from cvpp_sitl.link.dialect import mavlink as mav
@@ -40,16 +41,6 @@ def _client() -> socket.socket:
     s.bind(("127.0.0.1", 0))
     s.setblocking(False)
     return s
-
-
-def _recv_all_until(t: Transport, n: int) -> list[tuple[int, bytes]]:
-    got: list[tuple[int, bytes]] = []
-    end = time.monotonic() + DEADLINE_S
-    while len(got) < n and time.monotonic() < end:
-        got.extend(t.recv_all())
-        if len(got) < n:
-            time.sleep(0.002)
-    return got
 
 
 def _drain(sock: socket.socket) -> list[bytes]:
@@ -161,7 +152,7 @@ def test_peers_expire_after_net_peer_timeout_of_silence():
         c = _client()
         try:
             c.sendto(_heartbeat(), ("127.0.0.1", port))
-            ((link, _),) = _recv_all_until(t, 1)
+            ((link, _),) = _recv_until(t, 1)
             t.confirm(link)
             t.send(None, b"telemetry")
             assert _wait_readable(c) and _drain(c) == [b"telemetry"]
@@ -171,7 +162,7 @@ def test_peers_expire_after_net_peer_timeout_of_silence():
             t.send(None, b"telemetry")
             assert not _wait_readable(c, 0.2)  # forgotten: no more telemetry
             c.sendto(_heartbeat(), ("127.0.0.1", port))  # back: a new link
-            ((again, _),) = _recv_all_until(t, 1)
+            ((again, _),) = _recv_until(t, 1)
             assert again != link
         finally:
             c.close()
@@ -266,7 +257,7 @@ def test_one_flooding_udp_peer_is_read_within_a_budget_and_others_still_get_thro
         try:
             flood.sendto(_heartbeat(1), ("127.0.0.1", port))
             other.sendto(_heartbeat(2), ("127.0.0.1", port))
-            first = _recv_all_until(t, 2)
+            first = _recv_until(t, 2)
             links = {d: lk for lk, d in first}
             flood_link, other_link = links[_heartbeat(1)], links[_heartbeat(2)]
             n = 200  # below READ_PER_SOCKET: a flood the kernel buffer holds whole

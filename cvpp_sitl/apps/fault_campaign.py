@@ -38,6 +38,7 @@ from cvpp_sitl.model.params import (
 )
 
 from .flight import SQUARE_PLAN, FlightOptions, fly
+from .options import check_jobs_and_sensors
 
 
 @dataclass(frozen=True)
@@ -64,13 +65,7 @@ class CampaignOptions:
         if not set(self.knowledge) <= {"detect", "oracle"} or not self.knowledge:
             raise ValueError(f"fault knowledge must be detect and/or oracle, got "
                              f"{self.knowledge!r}")
-        if not (isinstance(self.jobs, int) and self.jobs >= 1):
-            raise ValueError(f"jobs must be a positive integer, got {self.jobs!r}")
-        if self.sensors not in ("state", "avionics"):
-            raise ValueError(f"sensors must be 'state' or 'avionics', got {self.sensors!r}")
-        if self.sensors == "avionics" and math.isfinite(self.snr_db):
-            raise ValueError("the SNR noise is the full-state sensor model's: snr_db must be "
-                             "inf with sensors='avionics'")
+        check_jobs_and_sensors(self.jobs, self.sensors, self.snr_db)
 
 
 @dataclass(frozen=True)

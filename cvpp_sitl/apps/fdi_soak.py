@@ -25,6 +25,8 @@ import numpy as np
 from cvpp_sitl.model.disturbance import Kick
 from cvpp_sitl.model.params import NoiseParams, SimParams, VehicleParams, WindParams
 
+from .options import check_jobs_and_sensors
+
 
 @dataclass(frozen=True)
 class SoakOptions:
@@ -50,13 +52,7 @@ class SoakOptions:
             raise ValueError(f"hours must be a finite number > 0, got {self.hours!r}")
         if not (math.isfinite(self.segment_s) and self.segment_s >= 20.0):
             raise ValueError(f"segment_s must be at least 20 s, got {self.segment_s!r}")
-        if not (isinstance(self.jobs, int) and self.jobs >= 1):
-            raise ValueError(f"jobs must be a positive integer, got {self.jobs!r}")
-        if self.sensors not in ("state", "avionics"):
-            raise ValueError(f"sensors must be 'state' or 'avionics', got {self.sensors!r}")
-        if self.sensors == "avionics" and math.isfinite(self.snr_db):
-            raise ValueError("the SNR noise is the full-state sensor model's: snr_db must be "
-                             "inf with sensors='avionics'")
+        check_jobs_and_sensors(self.jobs, self.sensors, self.snr_db)
 
     @property
     def segments(self) -> int:
