@@ -211,7 +211,6 @@ def _write_log(path: str, result, summary: dict) -> None:
 def run_campaign(args: argparse.Namespace) -> int:
     """``--mission``: random mid-flight faults, detect and oracle side by side."""
     import json
-    import math
 
     from cvpp_sitl.apps import fault_campaign as fc
     from cvpp_sitl.apps.montecarlo import tqdm_progress
@@ -238,8 +237,7 @@ def run_campaign(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(s, indent=2))
         return 0
-    noise_text = ("the flight controller's sensors and EKF" if opt.sensors == "avionics" else
-                  "no noise" if not math.isfinite(opt.snr_db) else f"{opt.snr_db:g} dB noise")
+    noise_text = _sensors_text(opt.sensors, opt.snr_db)
     print(f"{s['trials']} random faults on {s['mission']} ({', '.join(kinds)}; onset uniform "
           f"over {s['legs_s']:g} s of legs), omega0 {opt.omega0_rad_s:g} rad/s, {noise_text}"
           + (", servo feedback" if opt.servo_feedback else ""))
@@ -256,10 +254,18 @@ def run_campaign(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sensors_text(sensors: str, snr_db: float) -> str:
+    """What the flight controller measures, for a summary line."""
+    import math
+
+    if sensors == "avionics":
+        return "the flight controller's sensors and EKF"
+    return "no noise" if not math.isfinite(snr_db) else f"{snr_db:g} dB noise"
+
+
 def run_soak(args: argparse.Namespace) -> int:
     """``--healthy-hours``: the detector's false alarms over hours of healthy flight."""
     import json
-    import math
 
     from cvpp_sitl.apps import fdi_soak
     from cvpp_sitl.apps.montecarlo import tqdm_progress
@@ -276,8 +282,7 @@ def run_soak(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(s, indent=2))
         return 0
-    noise_text = ("the flight controller's sensors and EKF" if opt.sensors == "avionics" else
-                  "no noise" if not math.isfinite(opt.snr_db) else f"{opt.snr_db:g} dB noise")
+    noise_text = _sensors_text(opt.sensors, opt.snr_db)
     print(f"{s['flying_hours']:.2f} h of healthy flight ({s['segments']} segments, {noise_text}, "
           f"wind {opt.wind_m_s:g} m/s, gusts {opt.gust_std_m_s:g} m/s, {s['kicks']} kicks): "
           f"{s['false_alarms']} false alarms, {s['false_isolations']} false isolations, "
