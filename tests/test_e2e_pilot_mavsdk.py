@@ -31,7 +31,9 @@ from cvpp_sitl.testing import sitl, wait_until
 
 pytestmark = pytest.mark.e2e
 WALL_S = 60.0
-ARGS = ["--param", "SYS_FAILURE_EN=1", "--param", "DISARM_DELAY=0", "--param", "RC_FS_TIMEOUT=3"]
+# RC_FS_TIMEOUT 10 s (its maximum): the sticks thread may starve 1.25 s of wall time at speedup 8
+# on a loaded machine before the radio failsafe trips (nothing here tests the failsafe)
+ARGS = ["--param", "SYS_FAILURE_EN=1", "--param", "DISARM_DELAY=0", "--param", "RC_FS_TIMEOUT=10"]
 
 
 class Sticks:

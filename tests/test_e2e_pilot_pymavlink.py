@@ -142,7 +142,7 @@ def fly_box(p: JoystickPilot, z_want: float) -> list[tuple[str, int, int]]:
 
 def test_manual_control_at_10_hz_flies_stabilize_a_box_healthy_and_with_the_pitch_stuck():
     args = ["--param", "SYS_FAILURE_EN=1", "--param", "DISARM_DELAY=0",
-            "--param", "RC_FS_TIMEOUT=3"]
+            "--param", "RC_FS_TIMEOUT=10"]
     with sitl(speedup=8, args=args) as vehicle:
         rt = vehicle.runtime
         probe = TrackProbe(rt)
@@ -241,7 +241,7 @@ def test_a_stick_flight_is_logged_and_resimulates_identically(tmp_path):
     from cvpp_sitl.logs import logtools as lt
 
     log = tmp_path / "sticks.mcap"
-    with sitl(speedup=20, log_path=log, args=["--param", "RC_FS_TIMEOUT=5"]) as vehicle:
+    with sitl(speedup=20, log_path=log, args=["--param", "RC_FS_TIMEOUT=10"]) as vehicle:
         gcs = connect(vehicle)
         p = JoystickPilot(gcs)
         assert command(gcs, mav.MAV_CMD_DO_SET_MODE, 1, CopterMode.ALT_HOLD) == 0
