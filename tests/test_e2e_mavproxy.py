@@ -261,8 +261,12 @@ def test_mavproxy_loads_a_fence_and_rally_points_with_the_mission_protocol(tmp_p
             start = len(mp.snapshot())
             mp.send("fence list")
             mp.wait_for(r"(Saved|Requesting|Fence) ", UPLOAD_WALL_S, start=start)
-        text = "\n".join(mp.snapshot())
+            # what MAVProxy printed while it worked with the vehicle, as the other tests read
+            # it: once stdin closes, MAVProxy's main thread unloads its modules while its daemon
+            # main_loop thread may still be handling a message (a traceback of its own shutdown,
+            # seen once in a loaded suite run)
+            text = "\n".join(mp.snapshot())
     zone_in, zone_out = safety.fence.zones
     assert zone_in.inclusion and not zone_out.inclusion and zone_out.radius_m == 6.0
     assert [round(p[2], 3) for p in safety.rally.enu_m] == [12.0, 8.0]
-    assert "Traceback" not in text
+    assert "Traceback" not in text, text[max(0, text.find("Traceback") - 500):][:4000]
