@@ -39,7 +39,10 @@ Method, per vehicle and control update (all of it one numba kernel over the N ve
    alike). A small square wave in the pure-yaw direction (−δ, +δ, −δ, +δ) gives exactly that:
    it changes neither thrust nor roll/pitch moments and only a yaw moment that this vehicle
    barely feels (the reason it spins when a servo sticks), but a stuck servo does not follow
-   its share and so leaves a roll or pitch residual with the tell-tale sign.
+   its share and so leaves a roll or pitch residual with the tell-tale sign. It grows
+   (``probe_boost``) from the first residual of an episode on, so that a jam where the servo
+   already is (about 5σ per flip of the small probe) shows at the next flip; once suspected it
+   also flips faster, for the onset regression.
 5. **Decision.** ``suspected`` when the residual exceeds ``detect_sigma`` of its noise or a Λ
    exceeds ``suspect_llr``; ``isolated`` (propeller i) when Λ_i exceeds ``isolate_llr`` and every
    other Λ by ``separation_llr``; a suspicion that finds no propeller and fades for
