@@ -72,8 +72,12 @@ def test_observer_gains_place_a_double_pole_and_noise_follows_the_gyro_sigma():
 def test_thresholds_scale_with_the_declared_sensor_noise():
     quiet = FaultDetector(V, FdiNoise.of(NoiseParams(snr_db=40.0)))
     loud = FaultDetector(V, FdiNoise.of(NoiseParams(snr_db=20.0)))
-    # 20 dB is ten times the gyro σ of 40 dB; the floor (model error) keeps 40 dB from going to 0
-    assert loud.residual_sigma_rad_s2 > 3 * quiet.residual_sigma_rad_s2
+    # 20 dB is ten times the gyro σ of 40 dB; the floor (model error, disturbance torques)
+    # keeps 40 dB from going to 0: the residual's σ follows the gyro σ ⊕ the floor
+    floor = FdiConfig().gyro_sigma_floor_rad_s
+    assert loud.residual_sigma_rad_s2 / quiet.residual_sigma_rad_s2 == pytest.approx(
+        math.hypot(0.02, floor) / math.hypot(0.002, floor))
+    assert loud.residual_sigma_rad_s2 > 2.5 * quiet.residual_sigma_rad_s2
     sim = [FdiNoise.of(NoiseParams(snr_db=20.0), ActuatorSensorParams()).gyro_std_rad_s,
            NoiseParams(snr_db=20.0).sigma()["rate_rad_s"]]
     assert sim[0] == sim[1]

@@ -153,3 +153,28 @@ def test_a_jam_during_a_guided_step_is_isolated_on_its_propeller(prop):
     # with the oracle's knowledge too)
     v, texts = guided_steps(1, fault=FaultSpec(prop, kind="jam"), fault_at_s=12.1, steps=2)
     check_isolated(v, texts, prop)
+
+
+@pytest.mark.parametrize("torque", [(0.0, 0.05, 0.0), (-0.05, 0.0, 0.0)])
+def test_a_kick_of_the_soaks_largest_torque_raises_no_suspicion(torque):
+    # The false-alarm soak's kicks reach 0.05 N·m (0.4 rad/s² on roll or pitch): a torque the
+    # detector must not take for a fault. With the 0.005 rad/s floor two such kicks in an hour
+    # of the default world's soak reached 7.1σ (cvpp-sitl montecarlo --healthy-hours 1
+    # --sensors avionics); at 0.007 rad/s the soak peaks at 5.3σ.
+    from cvpp_sitl.model.disturbance import Kick
+
+    v = ready_vehicle(kicks=(Kick(round(20e6), round(0.15e6), (0.0, 0.0, 0.0), torque),))
+    for cmd in (lc.SetMode(custom_mode=CopterMode.GUIDED, origin=ORIGIN), lc.Arm(origin=ORIGIN),
+                lc.Takeoff(alt_m=5.0, origin=ORIGIN)):
+        assert v.handle(cmd).result == 0, cmd
+    texts, worst = [], 0.0
+    while v.now_us < 23e6:
+        v.control_step()
+        o = v.fdi.out[0]
+        if v.now_us > 19e6:
+            worst = max(worst, float(np.max(np.abs(o["residual_rad_s2"][:2])
+                                            / o["residual_sigma_rad_s2"])))
+        texts += [text for _, text in v.pop_texts()]
+    print(f"largest residual around the kick {worst:.2f} sigma")
+    assert not [t for t in texts if t.startswith("FDI: fault detected")], texts
+    assert worst < FdiConfig().detect_sigma - 1.0

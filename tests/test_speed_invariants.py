@@ -34,13 +34,14 @@ PINNED_PLATFORM = {"machine": "x86_64", "numpy": "2.4.6", "numba": "0.68.1",
                    "python": "3.11.7", "avx512f": True}
 PINNED = {
     # /fdi/residual re-pinned by issue 9's fix of the detector's gyro timing (its σ per axis
-    # joined the topic, its residuals in the avionics worlds changed); nothing else moved
+    # joined the topic, its residuals in the avionics worlds changed) and its 0.007 rad/s
+    # floor; nothing else moved
     "wind": {
         "/analysis/r_star": "30:1db7c6103692656295fca8db17bc251d",
         "/controller/output": "750:acd7464f29ac7679626b81b136eb638a",
         "/estimator/state": "750:4e39ab5be35aa9fbee6f275fb05dc10f",
         "/fdi/event": "1:b1492ce21a1ce7885c1a661e34f1449f",
-        "/fdi/residual": "750:6c331794125d4ebd969a8c7ebfdc574d",
+        "/fdi/residual": "750:5462159478096eb134e7786fff3cc34a",
         "/gps": "15:1fe1402f456503d5d1f2419015aa3172",
         "/plant/state": "3000:0d71f573ea0536da91173802595f10da",
         "/pose": "150:1ee4a8e11d7890be8f472c04c3bedb7d",
@@ -52,7 +53,7 @@ PINNED = {
         "/controller/output": "750:beddbdda59acad70f342d4970b6cf6b9",
         "/estimator/state": "750:c2663d4fd95ae05a62b6872fe4100d65",
         "/fdi/event": "1:b1492ce21a1ce7885c1a661e34f1449f",
-        "/fdi/residual": "750:6c331794125d4ebd969a8c7ebfdc574d",
+        "/fdi/residual": "750:5462159478096eb134e7786fff3cc34a",
         "/gps": "15:4ac4352dabffb1fc63d801a6b244d96c",
         "/plant/state": "3000:d527b8e6096b2c9b29eecbd0684a5d24",
         "/pose": "150:853bfe0110b3def6ff7ba991e3abc686",
@@ -64,7 +65,7 @@ PINNED = {
         "/controller/output": "750:e7f8b6a4e32c3cbce8309aaf88635469",
         "/estimator/state": "750:6e36c3fffea34ae47bb60bfbee62cc49",
         "/fdi/event": "1:06356f2d90fe10fe42e24384ae854a3c",
-        "/fdi/residual": "750:67506a95475447d71d3fe2e8e1f7f89b",
+        "/fdi/residual": "750:d4abc2a2eacfa145298bc87a516b7114",
         "/gps": "15:469e460152abae0598d181195b1beb28",
         "/plant/state": "3000:eb17f6a36610bc690a3cf9b22b2c5fa7",
         "/pose": "150:5907fa29868159d4f027fa9f943abcab",

@@ -115,7 +115,10 @@ class FdiConfig:
     c_sigma_max_rad: float = 0.01  # ... and its angle's standard error below this
     suspect_timeout_s: float = 2.0  # a suspicion without isolation ends after this long quiet
     refine_time_s: float = 0.1  # time constant of the refinement of ĉ after isolation
-    gyro_sigma_floor_rad_s: float = 0.005  # floor on the gyro σ: model error, noise-free runs
+    # floor on the gyro σ: the torques the detector must not take for a fault (the soak's kicks,
+    # up to 0.05 N·m: 0.4 rad/s², about 5σ of the residual with this floor; 0.005 let them reach
+    # 7.4σ in the default world) and the model error of noise-free runs
+    gyro_sigma_floor_rad_s: float = 0.007
     moment_model_error: float = 0.02  # the angular accelerations of eq. (2) trusted to this share
     velocity_sigma_floor_m_s: float = 0.01  # ... on the vertical velocity σ (wind, drag)
     load_floor_n_m: float = 1e-4  # ... on the motor load σ
