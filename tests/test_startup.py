@@ -52,3 +52,87 @@ def test_run_imports_no_design_tools(tmp_path):
     _imports(RUN, env)  # an empty cache: this run designs the gains (python-control) and keeps them
     assert list(tmp_path.glob("gains-*.npz"))
     assert _imports(RUN, env) == ""  # the next one loads them
+
+
+DIALECT = """
+import builtins, sys
+compiled = []
+_compile = builtins.compile
+def counting_compile(source, filename, *args, **kwargs):
+    if str(filename).endswith("_mavlink_cvpp.py"):
+        compiled.append(filename)
+    return _compile(source, filename, *args, **kwargs)
+builtins.compile = counting_compile
+from cvpp_sitl.link.dialect import mavlink
+m = mavlink.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3)
+print(len(compiled), mavlink.__name__, mavlink.__file__.endswith("_mavlink_cvpp.py"),
+      sys.modules["cvpp_sitl.link"]._mavlink_cvpp is mavlink, m.get_type())
+"""
+
+
+def test_the_dialect_is_compiled_at_most_once_where_python_writes_no_bytecode(tmp_path):
+    """Issue 14: with PYTHONDONTWRITEBYTECODE (or a __pycache__ older than the source) every run
+    compiled the 25,000-line dialect anew: 0.35 s and ~65 MB of resident memory. Now the first
+    run at most compiles it (and keeps its code in the cache directory), the next ones do not."""
+    env = {**os.environ, "CVPP_SITL_CACHE_DIR": str(tmp_path), "PYTHONDONTWRITEBYTECODE": "1"}
+    ok = "cvpp_sitl.link._mavlink_cvpp True True HEARTBEAT"
+    assert _imports(DIALECT, env)[1:] == f" {ok}"
+    assert _imports(DIALECT, env) == f"0 {ok}"
+
+
+def test_import_cached_keeps_the_code_and_compiles_a_changed_or_damaged_one(tmp_path,
+                                                                            monkeypatch):
+    import builtins
+
+    from cvpp_sitl.link import codecache
+
+    cache, src = tmp_path / "cache", tmp_path / "src"
+    (src / "ccprobe").mkdir(parents=True)
+    (src / "ccprobe" / "__init__.py").write_text("")
+    module = src / "ccprobe" / "gen.py"
+    module.write_text("VALUE = 1\n")
+    monkeypatch.setenv("CVPP_SITL_CACHE_DIR", str(cache))
+    monkeypatch.setattr(sys, "dont_write_bytecode", True)
+    monkeypatch.syspath_prepend(str(src))
+    compiled = []
+    real_compile = builtins.compile
+
+    def counting(source, filename, *args, **kwargs):
+        if str(filename).endswith("gen.py"):
+            compiled.append(filename)
+        return real_compile(source, filename, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "compile", counting)
+
+    def load():
+        sys.modules.pop("ccprobe.gen", None)
+        m = codecache.import_cached("ccprobe.gen")
+        assert sys.modules["ccprobe"].gen is m and m.__file__ == str(module)
+        return m.VALUE
+
+    try:
+        assert (load(), len(compiled)) == (1, 1)
+        assert (load(), len(compiled)) == (1, 1)  # from the cache
+        (files,) = [list(cache.glob("code-gen-*.marshal"))]
+        assert len(files) == 1
+        files[0].write_bytes(files[0].read_bytes()[:5])  # truncated: compiled again
+        assert (load(), len(compiled)) == (1, 2)
+        assert (load(), len(compiled)) == (1, 2)
+        module.write_text("VALUE = 2\n")  # a changed source: compiled again
+        assert (load(), len(compiled)) == (2, 3)
+        assert len(list(cache.glob("code-gen-*.marshal"))) == 2
+    finally:
+        sys.modules.pop("ccprobe.gen", None)
+        sys.modules.pop("ccprobe", None)
+
+
+def test_the_code_cache_directory_is_the_gains_one(tmp_path, monkeypatch):
+    from cvpp_sitl.control import gain_cache
+    from cvpp_sitl.link import codecache
+
+    for env in ({"CVPP_SITL_CACHE_DIR": str(tmp_path)}, {"XDG_CACHE_HOME": str(tmp_path)}, {}):
+        monkeypatch.delenv("CVPP_SITL_CACHE_DIR", raising=False)
+        monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+        for k, v in env.items():
+            monkeypatch.setenv(k, v)
+        assert codecache.cache_dir() == gain_cache.cache_dir()
