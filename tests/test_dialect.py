@@ -117,6 +117,23 @@ def test_autopilot_vocabulary_maps_onto_mavlink_numbers(enum, prefix):
         assert getattr(mavlink, prefix + member.name) == member.value, member
 
 
+def test_the_autopilots_mavlink_numbers_are_common_xmls():
+    # Issue 14: the autopilot holds its own MAV_CMD / MAV_FRAME numbers instead of importing
+    # pymavlink's common dialect; each is common.xml's, under its name.
+    from pymavlink.dialects.v20 import common
+
+    from cvpp_sitl.autopilot.vocabulary import MavNumbers, mav_enum_name
+
+    names = [n for n in vars(MavNumbers) if n.startswith("MAV_")]
+    assert len(names) >= 25
+    for name in names:
+        assert getattr(MavNumbers, name) == getattr(common, name), name
+    for enum in ("MAV_CMD", "MAV_FRAME"):
+        for value, entry in common.enums[enum].items():
+            assert mav_enum_name(enum, value) == entry.name, (enum, value)
+    assert mav_enum_name("MAV_CMD", 65000) == "unknown"
+
+
 def _f32(x: float) -> float:
     return struct.unpack("<f", struct.pack("<f", x))[0]
 

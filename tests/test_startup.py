@@ -3,7 +3,8 @@
 The first HEARTBEAT goes out while the vehicle is built; everything `run` imports before it
 opens the links delays it. numba and NumPy alone are 0.7 s or more of that on this machine.
 python-control (and matplotlib, scipy.signal) are for designing gains, which come from the
-cache: `run` never imports them.
+cache: `run` never imports them. Nor pymavlink's common dialect (the autopilot holds its own
+MAVLink numbers, the link has the generated dialect).
 """
 
 import os
@@ -32,7 +33,8 @@ rt = build_runtime(args)
 rt.open()
 rt.step()
 rt.close()
-print(",".join(sorted(m for m in ("control", "matplotlib", "scipy.signal") if m in sys.modules)))
+print(",".join(sorted(m for m in ("control", "matplotlib", "scipy.signal",
+                                   "pymavlink.dialects.v20.common") if m in sys.modules)))
 """
 
 

@@ -8,7 +8,8 @@ together), and the vocabulary the link speaks to it: :mod:`.commands` (decoded c
 :mod:`.snapshot` (the vehicle state for telemetry) and :mod:`.vocabulary` (modes, landed
 states, results, severities; the link maps them to MAVLink numbers).
 
-May import: ``model``, ``control``; pymavlink's enum numbers for mission items (MAV_CMD,
-MAV_FRAME), which the mission file formats store. Must not import: ``link``, ``sim``, ``logs``,
-``apps``, ``cli``, ``testing``; must not know MAVLink bytes or sockets.
+May import: ``model``, ``control``. The MAV_CMD and MAV_FRAME numbers of mission items (which
+the mission file formats store) are its own, in :mod:`.vocabulary`; pymavlink's common dialect
+is imported only to name an unsupported number in an error. Must not import: ``link``,
+``sim``, ``logs``, ``apps``, ``cli``, ``testing``; must not know MAVLink bytes or sockets.
 """

@@ -57,7 +57,6 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from cvpp_sitl.model.frames import Home, enu_to_geodetic, heading_deg
 
@@ -92,6 +91,7 @@ from .safety import DISARM, TERMINATE, FailsafeOptions, Safety, SafetyAction
 from .smart_rtl import PathRecorder, SmartRtlConfig
 from .throw import ThrowConfig, ThrowMode
 from .vocabulary import CopterMode, Result, Severity
+from .vocabulary import MavNumbers as mav
 from .yaw import AutoYaw, condition_yaw_args
 
 __all__ = ["Commander", "CommanderConfig", "Decision", "GROUND_IDLE_DEPTH_M", "ACCEPTED", "DENIED",
@@ -608,9 +608,9 @@ class Commander:
         if mode == CopterMode.AUTO and self.flying(view) and start_mission:
             self._start_mission(now_us)
         elif mode == CopterMode.RTL:
-            self._run_items((MissionItem(seq=1, command=mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH),))
+            self._run_items((MissionItem(seq=1, command=mav.MAV_CMD_NAV_RETURN_TO_LAUNCH),))
         elif mode == CopterMode.LAND:
-            self._run_items((MissionItem(seq=1, command=mavlink.MAV_CMD_NAV_LAND),))
+            self._run_items((MissionItem(seq=1, command=mav.MAV_CMD_NAV_LAND),))
         elif mode == CopterMode.SMART_RTL:
             self._run_items(self._smart_rtl_items(view))
         elif mode == CopterMode.GUIDED_NOGPS:
@@ -654,10 +654,10 @@ class Commander:
         items = []
         for p in points:
             lat, lon, alt = enu_to_geodetic(self.origin, p)
-            items.append(MissionItem(seq=len(items) + 1, frame=mavlink.MAV_FRAME_GLOBAL,
-                                     command=mavlink.MAV_CMD_NAV_WAYPOINT, param2=radius,
+            items.append(MissionItem(seq=len(items) + 1, frame=mav.MAV_FRAME_GLOBAL,
+                                     command=mav.MAV_CMD_NAV_WAYPOINT, param2=radius,
                                      x=float(lat), y=float(lon), z=float(alt)))
-        items.append(MissionItem(seq=len(items) + 1, command=mavlink.MAV_CMD_NAV_LAND))
+        items.append(MissionItem(seq=len(items) + 1, command=mav.MAV_CMD_NAV_LAND))
         return tuple(items)
 
     def _start_mission(self, now_us: int) -> None:
@@ -791,7 +791,7 @@ class Commander:
                 self.mission_seq = self._executor.current_seq
             if MODES[mode].auto_yaw:
                 rtl = (mode in (CopterMode.RTL, CopterMode.SMART_RTL)
-                       or self._executor.current_command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+                       or self._executor.current_command == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
                 yaw = self.autoyaw.update(dt, view.pos_enu_m, view.vel_enu_m_s,
                                           self._executor.target_enu_m, rtl)
                 sp = replace(sp, yaw_rad=yaw)
@@ -815,19 +815,19 @@ class Commander:
         (ArduCopter runs it alongside the waypoint before it)."""
         item, cmd = request.item, request.item.command
         what = f"Mission item {item.seq} {item.command_name.removeprefix('MAV_CMD_')}"
-        if cmd == mavlink.MAV_CMD_DO_SET_HOME:
+        if cmd == mav.MAV_CMD_DO_SET_HOME:
             here = _param_or_zero(item.param1) == 1.0 or request.pos_enu_m is None
             self._set_home(view.pos_enu_m if here else request.pos_enu_m, lock=False)
             return
-        clears = cmd == mavlink.MAV_CMD_DO_SET_ROI_NONE or (
-            cmd != mavlink.MAV_CMD_CONDITION_YAW and request.pos_enu_m is None)
+        clears = cmd == mav.MAV_CMD_DO_SET_ROI_NONE or (
+            cmd != mav.MAV_CMD_CONDITION_YAW and request.pos_enu_m is None)
         if clears:
             self.autoyaw.set_roi(None)
         elif not self.yaw_controllable:
             self._say_once(f"mission:{item.seq}", Severity.WARNING,
                            f"{what} skipped: propeller {self.stuck_prop} is stuck, the heading "
                            "cannot be controlled")
-        elif cmd == mavlink.MAV_CMD_CONDITION_YAW:
+        elif cmd == mav.MAV_CMD_CONDITION_YAW:
             self.autoyaw.set_fixed(self.yaw_rad, **condition_yaw_args(
                 item.param1, item.param2, item.param3, item.param4))
         else:

@@ -32,9 +32,10 @@ from dataclasses import dataclass, replace
 from enum import IntFlag
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from cvpp_sitl.model.frames import Home, geodetic_to_enu
+
+from .vocabulary import MavNumbers as mav
 
 __all__ = [
     "FenceType",
@@ -57,11 +58,11 @@ BACKUP_DISTANCE_M = 20.0
 #: Farther than this outside the fence, the action is LAND whatever FENCE_ACTION says.
 GIVE_UP_DISTANCE_M = 100.0
 
-_POLY_INCL = mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION  # 5001
-_POLY_EXCL = mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION  # 5002
-_CIRCLE_INCL = mavlink.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION  # 5003
-_CIRCLE_EXCL = mavlink.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION  # 5004
-_RETURN_POINT = mavlink.MAV_CMD_NAV_FENCE_RETURN_POINT  # 5000
+_POLY_INCL = mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION  # 5001
+_POLY_EXCL = mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION  # 5002
+_CIRCLE_INCL = mav.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION  # 5003
+_CIRCLE_EXCL = mav.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION  # 5004
+_RETURN_POINT = mav.MAV_CMD_NAV_FENCE_RETURN_POINT  # 5000
 #: Mission commands a fence upload may hold.
 FENCE_COMMANDS = frozenset({_POLY_INCL, _POLY_EXCL, _CIRCLE_INCL, _CIRCLE_EXCL, _RETURN_POINT})
 _MAX_VERTICES = 100

@@ -31,11 +31,12 @@ from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from cvpp_sitl.model.frames import Home, geodetic_to_enu
 
 from .rtl import ReturnPlan
+from .vocabulary import MavNumbers as mav
+from .vocabulary import mav_enum_name
 from .yaw import condition_yaw_args
 
 __all__ = [
@@ -71,44 +72,44 @@ __all__ = [
 # Commands with a position in x, y, z.
 _POSITION_COMMANDS = frozenset(
     {
-        mavlink.MAV_CMD_NAV_WAYPOINT,
-        mavlink.MAV_CMD_NAV_LOITER_UNLIM,
-        mavlink.MAV_CMD_NAV_LOITER_TIME,
-        mavlink.MAV_CMD_NAV_LAND,
-        mavlink.MAV_CMD_NAV_TAKEOFF,
+        mav.MAV_CMD_NAV_WAYPOINT,
+        mav.MAV_CMD_NAV_LOITER_UNLIM,
+        mav.MAV_CMD_NAV_LOITER_TIME,
+        mav.MAV_CMD_NAV_LAND,
+        mav.MAV_CMD_NAV_TAKEOFF,
     }
 )
-_NAV_COMMANDS = _POSITION_COMMANDS | {mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH}
+_NAV_COMMANDS = _POSITION_COMMANDS | {mav.MAV_CMD_NAV_RETURN_TO_LAUNCH}
 # DO items the executor hands to the commander (heading and home: issue 12); the ROI and home
 # ones carry a location in x, y, z (lat = lon = 0: none / the current position).
 _HANDED_OVER = frozenset(
     {
-        mavlink.MAV_CMD_CONDITION_YAW,
-        mavlink.MAV_CMD_DO_SET_ROI,
-        mavlink.MAV_CMD_DO_SET_ROI_LOCATION,
-        mavlink.MAV_CMD_DO_SET_ROI_NONE,
-        mavlink.MAV_CMD_DO_SET_HOME,
+        mav.MAV_CMD_CONDITION_YAW,
+        mav.MAV_CMD_DO_SET_ROI,
+        mav.MAV_CMD_DO_SET_ROI_LOCATION,
+        mav.MAV_CMD_DO_SET_ROI_NONE,
+        mav.MAV_CMD_DO_SET_HOME,
     }
 )
 _LOCATION_DO_COMMANDS = frozenset(
-    {mavlink.MAV_CMD_DO_SET_ROI, mavlink.MAV_CMD_DO_SET_ROI_LOCATION, mavlink.MAV_CMD_DO_SET_HOME}
+    {mav.MAV_CMD_DO_SET_ROI, mav.MAV_CMD_DO_SET_ROI_LOCATION, mav.MAV_CMD_DO_SET_HOME}
 )
 POSITION_COMMANDS = _POSITION_COMMANDS  # x, y, z are a position (finite); others may be NaN
-SUPPORTED_COMMANDS = _NAV_COMMANDS | {mavlink.MAV_CMD_DO_CHANGE_SPEED} | _HANDED_OVER
+SUPPORTED_COMMANDS = _NAV_COMMANDS | {mav.MAV_CMD_DO_CHANGE_SPEED} | _HANDED_OVER
 
 _GLOBAL_FRAMES = frozenset(
     {
-        mavlink.MAV_FRAME_GLOBAL,
-        mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-        mavlink.MAV_FRAME_GLOBAL_INT,
-        mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        mav.MAV_FRAME_GLOBAL,
+        mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+        mav.MAV_FRAME_GLOBAL_INT,
+        mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
     }
 )
 _RELATIVE_ALT_FRAMES = frozenset(
-    {mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
+    {mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
 )
 # Commands without a position (RTL, DO_*) also accept MAV_FRAME_MISSION, as QGC writes them.
-_NO_POSITION_FRAMES = _GLOBAL_FRAMES | {mavlink.MAV_FRAME_MISSION}
+_NO_POSITION_FRAMES = _GLOBAL_FRAMES | {mav.MAV_FRAME_MISSION}
 # |z| of a positional item [m]: AMSL in the GLOBAL frames, so home's altitude range (10 km)
 # plus the local frame's altitude range (MAX_LOCAL_ALTITUDE_M); the link checks the altitude
 # above the actual home.
@@ -138,8 +139,7 @@ _NUMBER_FIELDS = ("param1", "param2", "param3", "param4", "x", "y", "z")
 
 
 def _enum_name(enum: str, value: int) -> str:
-    entry = mavlink.enums[enum].get(value)
-    return entry.name if entry is not None else "unknown"
+    return mav_enum_name(enum, value)
 
 
 def _finite_or_nan(name: str, value: object) -> float:
@@ -188,7 +188,7 @@ class MissionItem:
     """
 
     seq: int
-    frame: int = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
+    frame: int = mav.MAV_FRAME_GLOBAL_RELATIVE_ALT
     command: int
     current: bool = False
     autocontinue: bool = True
@@ -242,11 +242,11 @@ class MissionItem:
             if not -180.0 <= self.y <= 180.0:
                 raise ItemFieldError("y",
                                      f"longitude y must be in [-180, 180] deg, got {self.y!r}")
-        if cmd in (mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_LOITER_TIME):
+        if cmd in (mav.MAV_CMD_NAV_WAYPOINT, mav.MAV_CMD_NAV_LOITER_TIME):
             if not 0.0 <= _param_or(self.param1, 0.0) <= MAX_HOLD_S:
                 raise ItemFieldError("param1", f"hold time param1 must be in [0, {MAX_HOLD_S:g}]"
                                                f" s, got {self.param1!r}")
-        if cmd == mavlink.MAV_CMD_NAV_WAYPOINT and not (
+        if cmd == mav.MAV_CMD_NAV_WAYPOINT and not (
                 0.0 <= _param_or(self.param2, 0.0) <= MAX_ACCEPTANCE_RADIUS_M):
             raise ItemFieldError("param2", f"acceptance radius param2 must be in [0, "
                                            f"{MAX_ACCEPTANCE_RADIUS_M:g}] m, got {self.param2!r}")
@@ -256,13 +256,13 @@ class MissionItem:
         if cmd in _POSITION_COMMANDS and abs(self.z) > MAX_ITEM_ALTITUDE_M:
             raise ItemFieldError("z", f"altitude z must be within +-{MAX_ITEM_ALTITUDE_M:g} m, "
                                       f"got {self.z!r}")
-        if cmd == mavlink.MAV_CMD_DO_CHANGE_SPEED:
+        if cmd == mav.MAV_CMD_DO_CHANGE_SPEED:
             try:
                 _check_speed_change(_param_or(self.param1, _SPEED_TYPE_GROUNDSPEED), self.param2)
             except ValueError as err:
                 raise ItemFieldError("param2" if "param2" in str(err) else "param1",
                                      str(err)) from None
-        if cmd == mavlink.MAV_CMD_CONDITION_YAW:
+        if cmd == mav.MAV_CMD_CONDITION_YAW:
             condition_yaw_args(self.param1, self.param2, self.param3, self.param4)
         if cmd in _LOCATION_DO_COMMANDS and self.has_location:
             if self.frame not in _GLOBAL_FRAMES:
@@ -332,8 +332,8 @@ class Mission:
         home = self.home or Home(0.0, 0.0, 0.0)
         home_item = MissionItem(
             seq=0,
-            frame=mavlink.MAV_FRAME_GLOBAL,
-            command=mavlink.MAV_CMD_NAV_WAYPOINT,
+            frame=mav.MAV_FRAME_GLOBAL,
+            command=mav.MAV_CMD_NAV_WAYPOINT,
             current=False,
             x=home.lat_deg,
             y=home.lon_deg,
@@ -445,11 +445,11 @@ def format_plan(mission: Mission) -> str:
         "groundStation": "cvpp-sitl",
         "mission": {
             "cruiseSpeed": _PLAN_HOVER_SPEED_M_S,
-            "firmwareType": mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+            "firmwareType": mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
             "hoverSpeed": _PLAN_HOVER_SPEED_M_S,
             "items": items,
             "plannedHomePosition": [home.lat_deg, home.lon_deg, home.alt_amsl_m],
-            "vehicleType": mavlink.MAV_TYPE_QUADROTOR,
+            "vehicleType": mav.MAV_TYPE_QUADROTOR,
             "version": 2,
         },
         "rallyPoints": {"points": [], "version": 2},
@@ -1098,12 +1098,12 @@ class MissionExecutor:
         cfg = self.config
         ref = self._ref_pos
         radius = cfg.acceptance_radius_m
-        if item.command == mavlink.MAV_CMD_NAV_WAYPOINT and _param_or(item.param2, 0.0) > 0.0:
+        if item.command == mav.MAV_CMD_NAV_WAYPOINT and _param_or(item.param2, 0.0) > 0.0:
             radius = item.param2
         hold_us = round(max(0.0, _param_or(item.param1, 0.0)) * 1e6)
         hz = float(self.home_enu_m[2])
         cmd = item.command
-        if cmd == mavlink.MAV_CMD_DO_CHANGE_SPEED:
+        if cmd == mav.MAV_CMD_DO_CHANGE_SPEED:
             self.change_speed(int(_param_or(item.param1, _SPEED_TYPE_GROUNDSPEED)), item.param2)
             return [], []
         if cmd in _HANDED_OVER:  # the commander applies it (heading, home)
@@ -1112,28 +1112,28 @@ class MissionExecutor:
                 pos = _item_position_enu(item, self.home, ref, hz)
             self._handed.append(DoRequest(item, pos))
             return [], []
-        if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+        if cmd == mav.MAV_CMD_NAV_TAKEOFF:
             target = np.array([ref[0], ref[1], _altitude_above_home(item, self.home, hz)])
             if view.pos_enu_m[2] >= target[2] - radius:
                 return [], []  # already there: completes at once, as in ArduCopter
             return [_Move(target, Phase.TAKEOFF, radius, vertical_check=True)], []
-        if cmd == mavlink.MAV_CMD_NAV_WAYPOINT:
+        if cmd == mav.MAV_CMD_NAV_WAYPOINT:
             target = _item_position_enu(item, self.home, ref, hz)
             return [_Move(target, Phase.WAYPOINT, radius)], [_Hold(hold_us, Phase.WAYPOINT)]
-        if cmd == mavlink.MAV_CMD_NAV_LOITER_TIME:
+        if cmd == mav.MAV_CMD_NAV_LOITER_TIME:
             target = _item_position_enu(item, self.home, ref, hz)
             return [_Move(target, Phase.LOITER, radius)], [_Hold(hold_us, Phase.LOITER)]
-        if cmd == mavlink.MAV_CMD_NAV_LOITER_UNLIM:
+        if cmd == mav.MAV_CMD_NAV_LOITER_UNLIM:
             target = _item_position_enu(item, self.home, ref, hz)
             return [_Move(target, Phase.LOITER, radius)], [_Hold(None, Phase.LOITER)]
-        if cmd == mavlink.MAV_CMD_NAV_LAND:
+        if cmd == mav.MAV_CMD_NAV_LAND:
             stages = []
             if item.x != 0.0 or item.y != 0.0:
                 xy = _item_position_enu(item, self.home, ref, hz)[:2]
                 if math.hypot(*(xy - ref[:2])) > 1e-6:
                     stages.append(_Move(np.array([xy[0], xy[1], ref[2]]), Phase.LAND, radius))
             return [*stages, _Descend()], []
-        if cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+        if cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             plan = self._return_planner(ref.copy(), cfg.rtl_altitude_m)
             z = plan.alt_m
             tx, ty = plan.target_en_m
@@ -1168,7 +1168,7 @@ def _item_position_enu(item: MissionItem, home: Home, fallback_enu_m: np.ndarray
     else:
         alt_amsl = home.alt_amsl_m + _altitude_above_home(item, home, home_z_m)
         pos = geodetic_to_enu(home, item.x, item.y, alt_amsl)
-    if item.z == 0.0 and item.command != mavlink.MAV_CMD_NAV_LAND:
+    if item.z == 0.0 and item.command != mav.MAV_CMD_NAV_LAND:
         pos[2] = fallback_enu_m[2]
     return pos
 
@@ -1201,20 +1201,20 @@ def planned_path_enu_m(
 
     for item in items:
         cmd = item.command
-        if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+        if cmd == mav.MAV_CMD_NAV_TAKEOFF:
             visit([cur[0], cur[1], max(cur[2], _altitude_above_home(item, home))])
         elif cmd in (
-            mavlink.MAV_CMD_NAV_WAYPOINT,
-            mavlink.MAV_CMD_NAV_LOITER_TIME,
-            mavlink.MAV_CMD_NAV_LOITER_UNLIM,
+            mav.MAV_CMD_NAV_WAYPOINT,
+            mav.MAV_CMD_NAV_LOITER_TIME,
+            mav.MAV_CMD_NAV_LOITER_UNLIM,
         ):
             visit(_item_position_enu(item, home, cur))
-        elif cmd == mavlink.MAV_CMD_NAV_LAND:
+        elif cmd == mav.MAV_CMD_NAV_LAND:
             if item.x != 0.0 or item.y != 0.0:
                 xy = _item_position_enu(item, home, cur)[:2]
                 visit([xy[0], xy[1], cur[2]])
             visit([cur[0], cur[1], 0.0])
-        elif cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+        elif cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             z = max(cur[2], rtl_altitude_m)
             visit([cur[0], cur[1], z])
             visit([0.0, 0.0, z])

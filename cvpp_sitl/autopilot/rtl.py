@@ -27,16 +27,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from cvpp_sitl.model.frames import Home, geodetic_to_enu
 
 from .fence import FenceType, Geofence
+from .vocabulary import MavNumbers as mav
 
 __all__ = ["RallyItem", "RallyPoints", "ReturnConfig", "ReturnPlan", "plan_return",
            "RTL_ALT_MIN_M", "RALLY_COMMAND"]
 
-RALLY_COMMAND = mavlink.MAV_CMD_NAV_RALLY_POINT  # 5100
+RALLY_COMMAND = mav.MAV_CMD_NAV_RALLY_POINT  # 5100
 #: ArduCopter's lowest return altitude (RTL_ALT_MIN, 200 cm).
 RTL_ALT_MIN_M = 2.0
 _MIN_CONE_SLOPE = 0.5  # below this RTL_CONE_SLOPE is off (ArduCopter's RTL_MIN_CONE_SLOPE)

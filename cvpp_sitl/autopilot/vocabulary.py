@@ -12,13 +12,18 @@ The autopilot owns these enums; the link layer maps them onto the wire (``link.d
 - :class:`Severity`: the syslog levels of RFC 5424, which MAV_SEVERITY uses as well.
 - :class:`FdiState`: the onboard fault detector's state, CVPP_STATUS.fdi_state of our dialect
   (the CVPP_FDI_STATE enum of ``mavlink/cvpp.xml``).
+- :class:`MavNumbers`: the MAV_CMD and MAV_FRAME numbers of the mission items the autopilot
+  flies (the mission file formats store them), under common.xml's names. The autopilot used to
+  import pymavlink's 10,000-line common dialect for them (issue 14: ~5 MB and ~30 ms of every
+  start-up); :func:`mav_enum_name` reads it only to name a number this table does not hold.
 """
 
 from __future__ import annotations
 
 from enum import IntEnum
 
-__all__ = ["CopterMode", "LandedState", "Result", "Severity", "FdiState"]
+__all__ = ["CopterMode", "LandedState", "Result", "Severity", "FdiState", "MavNumbers",
+           "mav_enum_name"]
 
 
 class CopterMode(IntEnum):
@@ -97,3 +102,51 @@ class FdiState(IntEnum):
     SUSPECTED = 1
     ISOLATED = 2
     OFF = 3
+
+
+class MavNumbers:
+    """MAVLink's numbers for what the autopilot's missions, fences and rally points hold, under
+    common.xml's names (plain ints; tests/test_dialect.py checks each against pymavlink)."""
+
+    MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+    MAV_TYPE_QUADROTOR = 2
+    MAV_FRAME_GLOBAL = 0
+    MAV_FRAME_MISSION = 2
+    MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
+    MAV_FRAME_GLOBAL_INT = 5
+    MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+    MAV_CMD_NAV_WAYPOINT = 16
+    MAV_CMD_NAV_LOITER_UNLIM = 17
+    MAV_CMD_NAV_LOITER_TIME = 19
+    MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
+    MAV_CMD_NAV_LAND = 21
+    MAV_CMD_NAV_TAKEOFF = 22
+    MAV_CMD_CONDITION_YAW = 115
+    MAV_CMD_DO_CHANGE_SPEED = 178
+    MAV_CMD_DO_SET_HOME = 179
+    MAV_CMD_DO_SET_ROI_LOCATION = 195
+    MAV_CMD_DO_SET_ROI_NONE = 197
+    MAV_CMD_DO_SET_ROI = 201
+    MAV_CMD_NAV_FENCE_RETURN_POINT = 5000
+    MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION = 5001
+    MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION = 5002
+    MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION = 5003
+    MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION = 5004
+    MAV_CMD_NAV_RALLY_POINT = 5100
+
+
+_NAMES = {(enum, value): name for name, value in vars(MavNumbers).items()
+          for enum in ("MAV_CMD", "MAV_FRAME") if name.startswith(enum + "_")}
+
+
+def mav_enum_name(enum: str, value: int) -> str:
+    """common.xml's name of ``value`` in ``enum`` ("MAV_CMD", "MAV_FRAME"), "unknown" if none.
+    A number outside :class:`MavNumbers` (an unsupported item, named in its error) is looked
+    up in pymavlink's common dialect, imported then."""
+    name = _NAMES.get((enum, value))
+    if name is not None:
+        return name
+    from pymavlink.dialects.v20 import common
+
+    entry = common.enums[enum].get(value)
+    return entry.name if entry is not None else "unknown"
