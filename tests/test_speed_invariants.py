@@ -168,3 +168,38 @@ def test_decimated_log_holds_the_full_rate_rows_and_resimulates(tmp_path):
     assert deci.stat().st_size < full.stat().st_size / 4  # 3 s: schemas, parameters, mission
     result = rp.resimulate(deci, topics=rp.STATE_TOPICS)
     assert result.identical, result.describe()
+
+
+def test_the_mean_gyro_and_the_detector_row_are_numpys_to_the_bit():
+    """Issue 14's plain-float shortcuts in the vehicle's period: the mean of the period's gyro
+    samples equals numpy's ``mean(axis=0)`` bit for bit (signed zeros, tiny and huge values
+    included), and the /fdi/residual row read through a float64 view is the row read field by
+    field."""
+    from cvpp_sitl.autopilot.vehicle import fdi_record_offsets, mean_gyro
+    from cvpp_sitl.control.fdi import OUT_DTYPE
+
+    rng = np.random.default_rng(3)
+    for k in range(1, 9):
+        for scale in (1e-300, 1e-3, 1.0, 1e300):
+            imu = rng.standard_normal((k, 2, 6)) * scale
+            imu[0, 0, 1] = -0.0
+            if k > 1:
+                imu[1, 0, 1] = -0.0
+            want = imu[:, 0, 0:3].mean(axis=0).tolist()
+            got = mean_gyro(imu)
+            assert [v.hex() for v in got] == [v.hex() for v in want], (k, scale)
+    out = np.zeros(1, dtype=OUT_DTYPE)
+    for name in OUT_DTYPE.names:
+        if out[name].dtype.kind == "f":
+            out[name] = rng.standard_normal(out[name].shape)
+    out["c_hat_rad"] = np.nan
+    o = out[0]
+    by_field = [float(o["c_hat_rad"]), *o["residual_rad_s2"].tolist(), *o["llr"].tolist(),
+                *o["onset_llr"].tolist(), *o["onset_llr_torque"].tolist(),
+                float(o["load_residual_n_m"]), *o["c_est_rad"].tolist(),
+                *o["servo_residual"].tolist(), float(o["probe_rad"])]
+    f = out.view(np.float64).tolist()
+    c_hat, res, llr, load, c_est, servo, probe = fdi_record_offsets(OUT_DTYPE)
+    by_view = [f[c_hat], *f[res:res + 3], *f[llr:llr + 10], f[load], *f[c_est:c_est + 4],
+               *f[servo:servo + 4], f[probe]]
+    assert [v.hex() for v in by_view] == [v.hex() for v in by_field]

@@ -603,7 +603,8 @@ class SimVehicle:
             self._fdi_vz[:] = meas[:, M_VEL.start + 2]
             return self.est.update(now_us, meas)
         imu, frame = self.sensors.frame(now_us, states)
-        self._fdi_gyro[0] = imu[:, 0, 0:3].mean(axis=0) if len(imu) else self._fdi_gyro[0]
+        if len(imu):
+            self._fdi_gyro[0] = mean_gyro(imu)
         return self.est.update(now_us, imu, frame)
 
     # --- fault detection (fault_knowledge="detect") ------------------------------------------
@@ -711,12 +712,21 @@ class SimVehicle:
             self._check_recovered(now_us, o)
         if self.recorder is not None and (self._ctl_rec_div == 1
                                           or self._k % self._ctl_rec_div == 0):  # issue 14
-            self.recorder.write(self._t_fdi, now_us, (
-                status, prop, float(o["c_hat_rad"]), *o["residual_rad_s2"].tolist(),
-                self.fdi.residual_sigma_rad_s2, *o["llr"].tolist(), *o["onset_llr"].tolist(),
-                *o["onset_llr_torque"].tolist(), float(o["load_residual_n_m"]),
-                *o["c_est_rad"].tolist(), *o["servo_residual"].tolist(),
-                float(o["probe_rad"])))
+            self.recorder.write(self._t_fdi, now_us, self._fdi_record(status, prop))
+
+    def _fdi_record(self, status: int, prop: int) -> list:
+        """The /fdi/residual row of the detector's output now: its float fields read with one
+        ``tolist`` of a float64 view (issue 14: 8 µs a period by field, 2 µs so); the same
+        Python floats as ``float(out[0][name])``."""
+        out = self.fdi.out
+        if getattr(self, "_fdi_out_seen", None) is not out:
+            self._fdi_out_seen = out
+            self._fdi_flat = out.reshape(1).view(np.float64)
+            self._fdi_offsets = fdi_record_offsets(out.dtype)
+        f = self._fdi_flat.tolist()
+        c_hat, res, llr, load, c_est, servo, probe = self._fdi_offsets
+        return [status, prop, f[c_hat], *f[res:res + 3], self.fdi.residual_sigma_rad_s2,
+                *f[llr:llr + 10], f[load], *f[c_est:c_est + 4], *f[servo:servo + 4], f[probe]]
 
     def _announce_fdi(self, now_us: int, o, was: int) -> None:
         """STATUSTEXT and /fdi/event at each change of the detector's belief."""
@@ -1123,6 +1133,33 @@ class SimVehicle:
             wind_enu_m_s=tuple(wind),
         )
 
+
+
+def mean_gyro(imu: np.ndarray) -> tuple[float, float, float]:
+    """The mean gyro reading (rad/s) of vehicle 0 over the IMU samples (k ≥ 1, N, 6) of a
+    period: ``imu[:, 0, 0:3].mean(axis=0)`` to the last bit (the same sums in the same order,
+    one division), in plain floats (issue 14: 1.5 µs against numpy's 8 µs)."""
+    rows = imu[:, 0, 0:3].tolist()
+    x = y = z = 0.0  # numpy's reduction starts from its identity (0.0 + -0.0 is 0.0)
+    for r in rows:
+        x += r[0]
+        y += r[1]
+        z += r[2]
+    k = len(rows)
+    return x / k, y / k, z / k
+
+
+def fdi_record_offsets(dtype: np.dtype) -> tuple[int, ...]:
+    """Where the /fdi/residual fields sit in a float64 view of one detector output record
+    (c_hat, residual[3], llr[4] + onset_llr[4] + onset_llr_torque[2], load, c_est[4],
+    servo_residual[4], probe), in float64 words; checked against the layout it assumes."""
+    if dtype.itemsize % 8 or any(dtype.fields[n][0].base.itemsize != 8 for n in dtype.names):
+        raise ValueError("the detector's output is not all 8-byte fields")
+    at = {name: dtype.fields[name][1] // 8 for name in dtype.names}
+    if not (at["onset_llr"] == at["llr"] + 4 and at["onset_llr_torque"] == at["llr"] + 8):
+        raise ValueError("the detector's llr, onset_llr, onset_llr_torque are not contiguous")
+    return (at["c_hat_rad"], at["residual_rad_s2"], at["llr"], at["load_residual_n_m"],
+            at["c_est_rad"], at["servo_residual"], at["probe_rad"])
 
 @numba.njit(cache=True)
 def period_kernel(state, nxt, inputs, params, dt, work, n, imu, imu_dt, g, bias, noise, k_noise,
