@@ -74,19 +74,20 @@ print(len(compiled), mavlink.__name__, mavlink.__file__.endswith("_mavlink_cvpp.
 
 def test_the_dialect_is_compiled_at_most_once_where_python_writes_no_bytecode(tmp_path):
     """Issue 14: with PYTHONDONTWRITEBYTECODE (or a __pycache__ older than the source) every run
-    compiled the 25,000-line dialect anew: 0.35 s and ~65 MB of resident memory. Now the first
-    run at most compiles it (and keeps its code in the cache directory), the next ones do not."""
+    compiled the package anew, the 25,000-line dialect alone 0.35 s and ~65 MB of resident
+    memory. Now the first run at most compiles it (and keeps its code in the cache directory),
+    the next ones do not."""
     env = {**os.environ, "CVPP_SITL_CACHE_DIR": str(tmp_path), "PYTHONDONTWRITEBYTECODE": "1"}
     ok = "cvpp_sitl.link._mavlink_cvpp True True HEARTBEAT"
     assert _imports(DIALECT, env)[1:] == f" {ok}"
     assert _imports(DIALECT, env) == f"0 {ok}"
 
 
-def test_import_cached_keeps_the_code_and_compiles_a_changed_or_damaged_one(tmp_path,
-                                                                            monkeypatch):
+def test_the_code_cache_keeps_the_code_and_compiles_a_changed_or_damaged_one(tmp_path,
+                                                                             monkeypatch):
     import builtins
 
-    from cvpp_sitl.link import codecache
+    from cvpp_sitl import _codecache
 
     cache, src = tmp_path / "cache", tmp_path / "src"
     (src / "ccprobe").mkdir(parents=True)
@@ -96,6 +97,8 @@ def test_import_cached_keeps_the_code_and_compiles_a_changed_or_damaged_one(tmp_
     monkeypatch.setenv("CVPP_SITL_CACHE_DIR", str(cache))
     monkeypatch.setattr(sys, "dont_write_bytecode", True)
     monkeypatch.syspath_prepend(str(src))
+    finder = _codecache.install("ccprobe")
+    assert isinstance(finder, _codecache.CachedCodeFinder)
     compiled = []
     real_compile = builtins.compile
 
@@ -107,30 +110,36 @@ def test_import_cached_keeps_the_code_and_compiles_a_changed_or_damaged_one(tmp_
     monkeypatch.setattr(builtins, "compile", counting)
 
     def load():
+        import importlib
+
         sys.modules.pop("ccprobe.gen", None)
-        m = codecache.import_cached("ccprobe.gen")
+        m = importlib.import_module("ccprobe.gen")
+        assert isinstance(m.__loader__, _codecache.CachedCodeLoader)
         assert sys.modules["ccprobe"].gen is m and m.__file__ == str(module)
         return m.VALUE
 
     try:
         assert (load(), len(compiled)) == (1, 1)
         assert (load(), len(compiled)) == (1, 1)  # from the cache
-        (files,) = [list(cache.glob("code-gen-*.marshal"))]
-        assert len(files) == 1
-        files[0].write_bytes(files[0].read_bytes()[:5])  # truncated: compiled again
+        (file,) = cache.glob("code-ccprobe.gen-*.marshal")
+        file.write_bytes(file.read_bytes()[:5])  # truncated: compiled again
         assert (load(), len(compiled)) == (1, 2)
         assert (load(), len(compiled)) == (1, 2)
-        module.write_text("VALUE = 2\n")  # a changed source: compiled again
-        assert (load(), len(compiled)) == (2, 3)
-        assert len(list(cache.glob("code-gen-*.marshal"))) == 2
+        module.write_text("VALUE = 22\n")  # a changed source: compiled again, the old file gone
+        assert (load(), len(compiled)) == (22, 3)
+        assert (load(), len(compiled)) == (22, 3)
+        assert len(list(cache.glob("code-ccprobe.gen-*.marshal"))) == 1
     finally:
+        sys.meta_path.remove(finder)
         sys.modules.pop("ccprobe.gen", None)
         sys.modules.pop("ccprobe", None)
+    monkeypatch.setattr(sys, "dont_write_bytecode", False)
+    assert _codecache.install("ccprobe") is None  # Python's own cache serves
 
 
 def test_the_code_cache_directory_is_the_gains_one(tmp_path, monkeypatch):
+    from cvpp_sitl import _codecache as codecache
     from cvpp_sitl.control import gain_cache
-    from cvpp_sitl.link import codecache
 
     for env in ({"CVPP_SITL_CACHE_DIR": str(tmp_path)}, {"XDG_CACHE_HOME": str(tmp_path)}, {}):
         monkeypatch.delenv("CVPP_SITL_CACHE_DIR", raising=False)

@@ -14,10 +14,7 @@ from __future__ import annotations
 
 from enum import IntEnum, IntFlag
 
-from .codecache import import_cached
-
-# compiled once and cached even where Python writes no bytecode (issue 14: 0.35 s, 65 MB)
-mavlink = import_cached("cvpp_sitl.link._mavlink_cvpp")
+from . import _mavlink_cvpp as mavlink
 
 __all__ = [
     "mavlink",
