@@ -751,3 +751,42 @@ def test_mavlink_recorded_as_bytes_is_decoded_by_the_log_tools(tmp_path: Path) -
     out = logtools.export_csv(path, tmp_path / "csv")
     text = next(p for p in out if "mavlink" in p.name).read_text()
     assert "Fault: propeller 1" in text
+
+
+def test_write_rows_is_write_row_by_row(tmp_path):
+    """Issue 14: a control period's /plant/state rows go into the log with one ``struct`` call
+    (``write_rows``); the log holds the same messages at the same times, and its chunks end
+    where row-by-row writes end them (a chunk boundary inside a block falls back to them)."""
+    rng = np.random.default_rng(5)
+    spec = CATALOGUE["/plant/state"]
+    blocks = []
+    t = 0
+    for _ in range(200):
+        n = int(rng.integers(1, 6))
+        times = [t + 1000 * (k + 1) for k in range(n)]
+        t = times[-1]
+        blocks.append((times, [list(sample(spec, rng)) for _ in range(n)]))
+    blocks.append(([t + 1000, t + 2000], [[1.5] * 23 + [1], [2.5] * 23 + [2]]))  # bool as float
+
+    def log(path, batched):
+        rec = Recorder(path, flush_interval_us=7_000)
+        topic = rec.topic("/plant/state")
+        for times, rows in blocks:
+            if batched:
+                rec.write_rows(topic, times, [list(r) for r in rows])
+            else:
+                for t_us, r in zip(times, rows, strict=True):
+                    rec.write(topic, t_us, r)
+        rec.close()
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            msgs = [(m.log_time, m.data) for _s, _c, m in reader.iter_messages()]
+            chunks = [(c.message_start_time, c.message_end_time, c.chunk_length)
+                      for c in reader.get_summary().chunk_indexes]
+        return msgs, chunks
+
+    one_by_one, batched = log(tmp_path / "a.mcap", False), log(tmp_path / "b.mcap", True)
+    assert len(one_by_one[0]) == sum(len(b[0]) for b in blocks)
+    assert len(one_by_one[1]) > 50  # many chunk boundaries, some inside a block
+    assert batched == one_by_one
+    NullRecorder().write_rows(NullRecorder().topic("/plant/state"), [1], [[0.0] * 24])

@@ -859,9 +859,15 @@ class SimVehicle:
             self.impact = Impact.of(self._before.copy())
         if rec is not None:
             t_state, dt_us, div = self._t_state, plant.dt_us, self._state_rec_div
+            rows = self._rows[:n].tolist()
+            if div == 1:  # full rate: the period's rows in one write (issue 14)
+                for vals in rows:
+                    vals.append(stuck_prop)
+                rec.write_rows(t_state, [t0_us + k * dt_us for k in range(1, n + 1)], rows)
+                return True
             k0 = t0_us // dt_us
-            for k, vals in enumerate(self._rows[:n].tolist(), 1):
-                if div == 1 or (k0 + k) % div == 0:
+            for k, vals in enumerate(rows, 1):
+                if (k0 + k) % div == 0:
                     vals.append(stuck_prop)
                     rec.write(t_state, t0_us + k * dt_us, vals)
         return True

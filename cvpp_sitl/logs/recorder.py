@@ -938,7 +938,7 @@ def default_log_path(directory: str | os.PathLike = "logs", prefix: str = "cvpp-
 class Topic:
     """Handle of a registered topic, returned by :meth:`Recorder.topic`; pass it to ``write``."""
 
-    __slots__ = ("name", "spec", "channel_id", "_pack", "_entries")
+    __slots__ = ("name", "spec", "channel_id", "_pack", "_entries", "_packs_of_n")
 
     def __init__(self, spec: TopicSpec, channel_id: int) -> None:
         self.name = spec.name
@@ -946,6 +946,7 @@ class Topic:
         self.channel_id = channel_id
         self._pack: Callable[..., bytes] | None = None
         self._entries: list[tuple[int, int]] = []  # the file's message index of this channel
+        self._packs_of_n: dict[int, tuple[struct.Struct, int, int]] = {}  # write_rows
         if spec.encoding == "cdr":
             layout = spec.layout
             st = struct.Struct(_MSG_HEADER.format + "I" + layout.fmt[1:])
@@ -954,6 +955,18 @@ class Topic:
             self._pack = functools.partial(
                 st.pack, OP_MESSAGE, _MSG_FIXED + 4 + layout.size, channel_id, 0
             )
+
+    def pack_of_n(self, n: int) -> tuple[struct.Struct, int, int]:
+        """(struct of ``n`` whole message records back to back, one record's size, its length
+        field) of this CDR topic: :meth:`Recorder.write_rows` packs a period's rows at once."""
+        got = self._packs_of_n.get(n)
+        if got is None:
+            layout = self.spec.layout
+            one = struct.Struct(_MSG_HEADER.format + "I" + layout.fmt[1:])
+            got = (struct.Struct("<" + one.format[1:] * n), one.size,
+                   _MSG_FIXED + 4 + layout.size)
+            self._packs_of_n[n] = got
+        return got
 
     @property
     def field_names(self) -> tuple[str, ...]:
@@ -1193,6 +1206,39 @@ class Recorder:
         topic._entries.append((t, offset))
         if now_us >= self._next_flush_us:
             self._flush(now_us)
+
+    def write_rows(self, topic: Topic, times_us: list[int], rows: list[list]) -> None:
+        """:meth:`write` of each row at its time, in order (a CDR topic; rows of plain numbers
+        in ``topic.field_names`` order), the same bytes, index and chunk boundaries, with one
+        ``struct`` call for them all (issue 14: the four /plant/state rows of a control period).
+        """
+        n = len(rows)
+        if (self._closed or topic._pack is None or n < 2
+                or times_us[-2] >= self._next_flush_us):  # a chunk would end inside: one by one
+            for t_us, vals in zip(times_us, rows, strict=True):
+                self.write(topic, t_us, vals)
+            return
+        st, size, length = topic.pack_of_n(n)
+        args = []
+        channel = topic.channel_id
+        for t_us, vals in zip(times_us, rows, strict=True):
+            t = t_us * 1000
+            args += (OP_MESSAGE, length, channel, 0, t, t, _CDR_LE)
+            args += vals
+        try:
+            data = st.pack(*args)
+        except (struct.error, TypeError):  # values write() would coerce or refuse
+            for t_us, vals in zip(times_us, rows, strict=True):
+                self.write(topic, t_us, vals)
+            return
+        buf = self._buf
+        offset = len(buf)
+        buf += data
+        entries = topic._entries
+        for k, t_us in enumerate(times_us):
+            entries.append((t_us * 1000, offset + k * size))
+        if times_us[-1] >= self._next_flush_us:
+            self._flush(times_us[-1])
 
     def _coerce(self, topic: Topic, values: Any) -> list:
         """Values as ``pack`` wants them: integer fields given as floats (a numpy array) become
@@ -1442,6 +1488,9 @@ class NullRecorder:
         return self._topics.setdefault(spec.name, Topic(spec, 0))
 
     def write(self, topic: Topic, now_us: int, values: Any) -> None:
+        pass
+
+    def write_rows(self, topic: Topic, times_us: list[int], rows: list[list]) -> None:
         pass
 
     def write_raw_mavlink(
