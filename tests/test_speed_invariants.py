@@ -175,7 +175,7 @@ def test_the_mean_gyro_and_the_detector_row_are_numpys_to_the_bit():
     samples equals numpy's ``mean(axis=0)`` bit for bit (signed zeros, tiny and huge values
     included), and the /fdi/residual row read through a float64 view is the row read field by
     field."""
-    from cvpp_sitl.autopilot.vehicle import fdi_record_offsets, mean_gyro
+    from cvpp_sitl.autopilot.vehicle import fdi_offsets, mean_gyro
     from cvpp_sitl.control.fdi import OUT_DTYPE
 
     rng = np.random.default_rng(3)
@@ -198,8 +198,9 @@ def test_the_mean_gyro_and_the_detector_row_are_numpys_to_the_bit():
                 *o["onset_llr"].tolist(), *o["onset_llr_torque"].tolist(),
                 float(o["load_residual_n_m"]), *o["c_est_rad"].tolist(),
                 *o["servo_residual"].tolist(), float(o["probe_rad"])]
-    f = out.view(np.float64).tolist()
-    c_hat, res, llr, load, c_est, servo, probe = fdi_record_offsets(OUT_DTYPE)
-    by_view = [f[c_hat], *f[res:res + 3], *f[llr:llr + 10], f[load], *f[c_est:c_est + 4],
-               *f[servo:servo + 4], f[probe]]
+    out["status"], out["prop"], out["t_detect_us"] = 2, 3, 123_456_789
+    f, i, at = out.view(np.float64).tolist(), out.view(np.int64).tolist(), fdi_offsets(OUT_DTYPE)
+    by_view = [f[at.c_hat], *f[at.residual:at.residual + 3], *f[at.llr:at.llr + 10], f[at.load],
+               *f[at.c_est:at.c_est + 4], *f[at.servo:at.servo + 4], f[at.probe]]
     assert [v.hex() for v in by_view] == [v.hex() for v in by_field]
+    assert (i[at.status], i[at.prop], i[at.t_detect]) == (2, 3, 123_456_789)

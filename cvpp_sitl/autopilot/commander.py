@@ -210,7 +210,7 @@ class Commander:
         self.origin = home
         self.home_enu_m = np.zeros(3)  # home in that frame
         self.home_locked = False  # set by DO_SET_HOME: arming no longer moves home
-        self._home_cache: tuple[tuple, Home] | None = None
+        self._home_cache: tuple[list, Home] | None = None
         self.config = config or CommanderConfig()
         #: speeds from the parameters; ``executor_config`` is what flies now (DO_CHANGE_SPEED)
         self.default_executor_config = executor_config or ExecutorConfig()
@@ -283,7 +283,7 @@ class Commander:
     @property
     def home(self) -> Home:
         """Home as latitude, longitude, altitude AMSL (what HOME_POSITION reports)."""
-        key = tuple(self.home_enu_m)
+        key = self.home_enu_m.tolist()  # (plain floats: issue 14, telemetry asks at 50 Hz)
         if self._home_cache is None or self._home_cache[0] != key:
             lat, lon, alt = enu_to_geodetic(self.origin, self.home_enu_m)
             self._home_cache = (key, Home(float(lat), float(lon), float(alt)))

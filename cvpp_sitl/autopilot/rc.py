@@ -45,6 +45,7 @@ __all__ = [
 ]
 
 NUM_CHANNELS = 18  # RC_CHANNELS_OVERRIDE / RC_CHANNELS carry 18 channels
+_NO_CHANNELS = (0,) * NUM_CHANNELS
 NUM_CALIBRATED = 16  # RC1_* .. RC16_* parameters (ArduPilot's NUM_RC_CHANNELS)
 _PWM_VALID = (800, 2200)  # a mode-switch pulse outside this is ignored (ArduPilot: 900..2200)
 _SWITCH_DEBOUNCE_US = 200_000  # ArduPilot's SWITCH_DEBOUNCE_TIME_MS
@@ -239,6 +240,8 @@ class RcInput:
 
     def channels_pwm(self, now_us: int) -> tuple[int, ...]:
         """Channels 1..18 as RC_CHANNELS reports them: the PWM in force, 0 where none."""
+        if self._set_us.count(None) == NUM_CHANNELS:  # no value anywhere (issue 14: 50 Hz)
+            return _NO_CHANNELS
         return tuple(self.pwm(ch, now_us) or 0 for ch in range(1, NUM_CHANNELS + 1))
 
     def _stick_channels(self) -> tuple[int, int, int, int]:

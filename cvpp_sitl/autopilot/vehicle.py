@@ -41,6 +41,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -698,9 +699,10 @@ class SimVehicle:
         self._act = self._actuator_readings(self.plant.state.reshape(1, pl.NX))
         out = self.fdi.update(now_us, self._fdi_gyro, self._fdi_vz, e, self._act)
         o = out[0]
-        status, prop = int(o["status"]), int(o["prop"])
+        ints, floats, at = self._fdi_views()
+        status, prop = int(ints[at.status]), int(ints[at.prop])
         if status == STATUS_ISOLATED or self._fdi_seen[0] == STATUS_ISOLATED:
-            c = float(o["c_hat_rad"])
+            c = float(floats[at.c_hat])
             # a refined angle reaches the law once it moved 0.1 mrad (the law does not notice less)
             if (status, prop) != self._fdi_seen or abs(c - self._fdi_c_applied) > 1e-4:
                 self._apply_fdi_beliefs()
@@ -718,15 +720,12 @@ class SimVehicle:
         """The /fdi/residual row of the detector's output now: its float fields read with one
         ``tolist`` of a float64 view (issue 14: 8 µs a period by field, 2 µs so); the same
         Python floats as ``float(out[0][name])``."""
-        out = self.fdi.out
-        if getattr(self, "_fdi_out_seen", None) is not out:
-            self._fdi_out_seen = out
-            self._fdi_flat = out.reshape(1).view(np.float64)
-            self._fdi_offsets = fdi_record_offsets(out.dtype)
-        f = self._fdi_flat.tolist()
-        c_hat, res, llr, load, c_est, servo, probe = self._fdi_offsets
-        return [status, prop, f[c_hat], *f[res:res + 3], self.fdi.residual_sigma_rad_s2,
-                *f[llr:llr + 10], f[load], *f[c_est:c_est + 4], *f[servo:servo + 4], f[probe]]
+        _, floats, at = self._fdi_views()
+        f = floats.tolist()
+        llr = at.llr
+        return [status, prop, f[at.c_hat], *f[at.residual:at.residual + 3],
+                self.fdi.residual_sigma_rad_s2, *f[llr:llr + 10], f[at.load],
+                *f[at.c_est:at.c_est + 4], *f[at.servo:at.servo + 4], f[at.probe]]
 
     def _announce_fdi(self, now_us: int, o, was: int) -> None:
         """STATUSTEXT and /fdi/event at each change of the detector's belief."""
@@ -931,9 +930,21 @@ class SimVehicle:
     def _fdi_snapshot(self) -> dict:
         if self.fdi is None:
             return {}
-        o = self.fdi.out[0]
-        return {"fdi_state": FdiState(int(o["status"])), "fdi_prop": int(o["prop"]),
-                "fdi_angle_rad": float(o["c_hat_rad"]), "fdi_detect_us": int(o["t_detect_us"])}
+        ints, floats, at = self._fdi_views()
+        return {"fdi_state": FdiState(int(ints[at.status])), "fdi_prop": int(ints[at.prop]),
+                "fdi_angle_rad": float(floats[at.c_hat]),
+                "fdi_detect_us": int(ints[at.t_detect])}
+
+    def _fdi_views(self) -> tuple[np.ndarray, np.ndarray, FdiOffsets]:
+        """int64 and float64 views of the detector's output record (vehicle 0) and where its
+        fields sit in them (issue 14: a structured field read costs ~1 µs, a view's ~0.1)."""
+        out = self.fdi.out
+        if getattr(self, "_fdi_views_of", None) is not out:
+            flat = out.reshape(1)
+            self._fdi_views_of = out
+            self._fdi_view_cache = (flat.view(np.int64), flat.view(np.float64),
+                                    fdi_offsets(out.dtype))
+        return self._fdi_view_cache
 
     def snapshot(self, **extra) -> VehicleSnapshot:
         """The vehicle now, for the MAVLink endpoint (paper frame, SI units).
@@ -954,8 +965,8 @@ class SimVehicle:
             now_us=now,
             home=c.home,
             origin=self.home,
-            home_enu_m=tuple(float(v) for v in c.home_enu_m),
-            rc_channels_pwm=tuple(int(v) for v in c.rc.channels_pwm(now)),
+            home_enu_m=tuple(c.home_enu_m.tolist()),
+            rc_channels_pwm=c.rc.channels_pwm(now),
             rc_present=c.rc.present(now),
             pilot_frame_yaw_rad=c.simple_frame_yaw_rad,
             armed=self.commander.armed,
@@ -1155,17 +1166,33 @@ def mean_gyro(imu: np.ndarray) -> tuple[float, float, float]:
     return x / k, y / k, z / k
 
 
-def fdi_record_offsets(dtype: np.dtype) -> tuple[int, ...]:
-    """Where the /fdi/residual fields sit in a float64 view of one detector output record
-    (c_hat, residual[3], llr[4] + onset_llr[4] + onset_llr_torque[2], load, c_est[4],
-    servo_residual[4], probe), in float64 words; checked against the layout it assumes."""
+class FdiOffsets(NamedTuple):
+    """Where the detector's output fields sit in an int64 / float64 view of one record, in
+    8-byte words (llr: llr[4], onset_llr[4], onset_llr_torque[2] back to back)."""
+
+    status: int
+    prop: int
+    c_hat: int
+    t_detect: int
+    residual: int
+    llr: int
+    load: int
+    c_est: int
+    servo: int
+    probe: int
+
+
+def fdi_offsets(dtype: np.dtype) -> FdiOffsets:
+    """:class:`FdiOffsets` of the detector's output dtype, checked against what it assumes."""
     if dtype.itemsize % 8 or any(dtype.fields[n][0].base.itemsize != 8 for n in dtype.names):
         raise ValueError("the detector's output is not all 8-byte fields")
     at = {name: dtype.fields[name][1] // 8 for name in dtype.names}
     if not (at["onset_llr"] == at["llr"] + 4 and at["onset_llr_torque"] == at["llr"] + 8):
         raise ValueError("the detector's llr, onset_llr, onset_llr_torque are not contiguous")
-    return (at["c_hat_rad"], at["residual_rad_s2"], at["llr"], at["load_residual_n_m"],
-            at["c_est_rad"], at["servo_residual"], at["probe_rad"])
+    return FdiOffsets(at["status"], at["prop"], at["c_hat_rad"], at["t_detect_us"],
+                      at["residual_rad_s2"], at["llr"], at["load_residual_n_m"],
+                      at["c_est_rad"], at["servo_residual"], at["probe_rad"])
+
 
 @numba.njit(cache=True)
 def period_kernel(state, nxt, inputs, params, dt, work, n, imu, imu_dt, g, bias, noise, k_noise,
