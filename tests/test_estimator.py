@@ -155,3 +155,40 @@ def test_alignment_kernel_gives_the_numpy_checks_verdict():
         est.P[0, E.D_TH + 2, E.D_TH + 2] = rng.uniform(0.0, 0.2)
         est.xs[0, 0] = np.nan if rng.random() < 0.2 else 0.0
         assert est._alignment_failure() == est._alignment_failure_numpy()
+
+
+def test_the_ekf_update_in_one_call_is_the_kernel_by_kernel_update():
+    """Issue 14: Ekf.update runs the filter, the servo model, the output and the wind estimate
+    in one compiled call; two vehicles in wind, one updating kernel by kernel, take off and fly
+    with identical estimates (state, covariance, output, Euler angles, wind) to the bit."""
+    from cvpp_sitl.autopilot import commands as lc
+    from cvpp_sitl.autopilot.vehicle import SimVehicle
+    from cvpp_sitl.autopilot.vocabulary import CopterMode
+    from cvpp_sitl.model.params import SimParams, WindParams
+
+    sim = SimParams(control_hz=250, wind=WindParams(mean_east_m_s=-3.0, mean_north_m_s=2.0))
+    fused, by_kernel = SimVehicle(sim=sim), SimVehicle(sim=sim)
+    by_kernel.est.update = by_kernel.est._update_by_kernel
+
+    def same():
+        for name in ("xs", "P", "est", "euler", "wind_enu_m_s", "_wind_valid", "status"):
+            a, b = getattr(fused.est, name), getattr(by_kernel.est, name)
+            assert a.tobytes() == b.tobytes(), name
+        assert fused.est._k_hist == by_kernel.est._k_hist
+
+    while fused.prearm_failure() is not None:
+        fused.control_step()
+        by_kernel.control_step()
+    same()
+    o = lc.Origin(0, 255, 190)
+    for cmd in (lc.SetMode(custom_mode=CopterMode.GUIDED, origin=o), lc.Arm(origin=o),
+                lc.Takeoff(alt_m=5.0, origin=o)):
+        assert fused.handle(cmd).result == 0
+        assert by_kernel.handle(cmd).result == 0
+    for k in range(12 * 250):
+        fused.control_step()
+        by_kernel.control_step()
+        if k % 250 == 0:
+            same()
+    same()
+    assert fused.est._wind_valid[0] and fused.plant.state[2] > 3.0

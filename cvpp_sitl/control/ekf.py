@@ -557,6 +557,23 @@ def wind_kernel(xs, status, frame, mass, kb, k, drag_lp, wind, valid):
         valid[n] = True
 
 
+@numba.njit(cache=True)
+def update_kernel(imu, frame, k_hist, k_wind, xs, Ps, hist_p, hist_v, dt_imu, cfg, qd, mag_ref,
+                  status, ratios, rates, scratch, align, cmd, pitch, asat, decay, dmax, stuck,
+                  c_stuck, limited, est, euler, wind_on, mass, kb, drag_lp, wind, valid):
+    """One :meth:`Ekf.update` in one call: ekf_kernel, the history ring's index (returned),
+    servo_kernel, output_kernel and (``wind_on``) wind_kernel with gain ``k_wind``."""
+    ekf_kernel(imu, frame, xs, Ps, hist_p, hist_v, k_hist, dt_imu, cfg, qd, mag_ref, status,
+               ratios, rates, scratch, align)
+    if imu.shape[0] > 0:  # the ring of past estimates advances once per period
+        k_hist = (k_hist + 1) % hist_p.shape[1]
+    servo_kernel(cmd, pitch, asat, decay, dmax, stuck, c_stuck, limited)
+    output_kernel(xs, rates, frame, limited, est, euler)
+    if wind_on:
+        wind_kernel(xs, status, frame, mass, kb, k_wind, drag_lp, wind, valid)
+    return k_hist
+
+
 class Ekf:
     """The navigation filter for N vehicles (same interface as :class:`Estimator`).
 
@@ -636,6 +653,15 @@ class Ekf:
         self._dmax = v.pitch_rate_limit_rad_s * self.dt_s
         self._stuck = np.full(n, -1, dtype=np.int64)  # the servo model's belief per vehicle
         self._c = np.zeros(n)
+        # update()'s arguments of update_kernel after (imu, frame, k_hist, k_wind): the arrays
+        # are only ever changed in place (issue 14: one compiled call per update, its
+        # arguments not looked up one by one)
+        self._update_args = (
+            self.xs, self.P, self._hist_p, self._hist_v, self.dt_imu_s, self._cfg, self._qd,
+            self._mag_ref, self.status, self.ratios, self.rates, self._scratch, self._align,
+            self._cmd, self._pitch, self._asat, self._decay, self._dmax, self._stuck, self._c,
+            self._limited, self.est, self.euler, v.drag_linear_n_s2_m2 > 0.0, v.mass_kg,
+            v.drag_linear_n_s2_m2, self._drag_lp, self.wind_enu_m_s, self._wind_valid)
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -654,6 +680,10 @@ class Ekf:
                     0.01, 0.1, np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, dtype=np.bool_))
         servo_kernel(np.zeros((1, 4)), np.zeros((1, 4)), 0.3, 0.5, 0.1,
                      np.full(1, -1, dtype=np.int64), np.zeros(1), np.zeros(1))
+        for k in range(2):  # update_kernel on copies (this filter's state stays as it is)
+            a = tuple(x.copy() if isinstance(x, np.ndarray) else x for x in self._update_args)
+            imu = np.zeros((k, self.n, 6)) + np.array([0, 0, 0, 0, 0, 10.0])
+            update_kernel(imu, np.zeros((self.n, NA)), 0, 0.1, *a)
 
     # --- the estimator's interface ---------------------------------------------------------
     def set_fault(self, fault: FaultSpec | None, index: int | None = None) -> None:
@@ -731,7 +761,19 @@ class Ekf:
         return out
 
     def update(self, now_us: int, imu: np.ndarray, frame: np.ndarray) -> np.ndarray:
-        """Filter the IMU samples (k, N, 6) and the frame (N, NA); returns est (N, NE)."""
+        """Filter the IMU samples (k, N, 6) and the frame (N, NA); returns est (N, NE).
+
+        One compiled call (issue 14): the filter (ekf_kernel), the ring of past estimates, the
+        servo model (servo_kernel), the output (output_kernel) and the wind estimate
+        (wind_kernel, see :meth:`_estimate_wind`), as :meth:`_update_by_kernel` calls them."""
+        self._updates += 1
+        self._k_hist = update_kernel(imu, frame, self._k_hist,
+                                     min(1.0, self.dt_s / self.config.wind_filter_s),
+                                     *self._update_args)
+        return self.est
+
+    def _update_by_kernel(self, now_us: int, imu: np.ndarray, frame: np.ndarray) -> np.ndarray:
+        """:meth:`update` kernel by kernel (the reference tests/test_estimator.py compares)."""
         self._updates += 1
         ekf_kernel(imu, frame, self.xs, self.P, self._hist_p, self._hist_v, self._k_hist,
                    self.dt_imu_s, self._cfg, self._qd, self._mag_ref, self.status, self.ratios,
