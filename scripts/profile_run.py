@@ -20,6 +20,7 @@ streams to it, as to a ground station.
 from __future__ import annotations
 
 import argparse
+import gc
 import socket
 import sys
 import tempfile
@@ -84,6 +85,7 @@ def main() -> int:
         return got
 
     run_until(round(opt.warm_s * 1e6))
+    gc.collect()  # start-up's garbage (numba's compilations) is not the loop's to collect
     start_us = rt.vehicle.now_us
     end_us = start_us + round(opt.sim_s * 1e6)
     prof = None

@@ -751,7 +751,10 @@ class BatchController:
         self._w0_target = np.zeros(n)
         self._w0_trim = np.zeros((n, 3))
         self._reset_yaw = np.zeros(n, dtype=np.bool_)
+        self._reset_yaw_pending = False  # any of _reset_yaw (a flag: issue 14)
         self._no_hold = np.zeros(n, dtype=np.bool_)
+        # control_kernel's arguments after the gains (changed in place only: issue 14)
+        self._kernel_args = (self._alloc, self._stuck, self._c, self._w0_target, self._w0_trim)
         self.omega0_mode: float | str = "auto"
         self.set_omega0(omega0)
         self.set_fault(fault)
@@ -803,6 +806,7 @@ class BatchController:
                 self._c[i] = 0.0
                 # The healthy law holds the heading the vehicle has when it takes over.
                 self._reset_yaw[i] = True
+                self._reset_yaw_pending = True
             else:
                 self._stuck[i] = fault.prop - 1
                 self._c[i] = float(fault.angle_rad)
@@ -890,18 +894,19 @@ class BatchController:
         else:
             dt = min(max((now_us - self._last_us) * 1e-6, 0.0), 0.1)
         self._last_us = now_us
-        if self._reset_yaw.any():
+        if self._reset_yaw_pending:
             q = est[self._reset_yaw, E_QUAT0:E_QUAT0 + 4]
             self.state[self._reset_yaw, S_YAW] = 2.0 * np.arctan2(q[:, 3], q[:, 0])
             self._reset_yaw[:] = False
+            self._reset_yaw_pending = False
         if hold is None:
             hold = self._no_hold
+        g = self.gains
         control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, hold,
                        self._ref_mode if ref_mode is None else ref_mode,
                        self._lean_ref if lean_ref is None else lean_ref,
                        self._thrust_ref if thrust_ref is None else thrust_ref,
-                       self.state, self._cfg, self.gains.k_healthy, self.gains.k_fault,
-                       self._alloc, self._stuck, self._c, self._w0_target, self._w0_trim, dt,
+                       self.state, self._cfg, g.k_healthy, g.k_fault, *self._kernel_args, dt,
                        self.out, self._x)
         return self.out
 
