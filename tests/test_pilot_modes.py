@@ -247,3 +247,23 @@ def test_pilot_takeoff_climbs_to_pilot_tkoff_alt_then_the_stick_has_the_altitude
     for _ in range(200):
         sp = m.update(ctx(Sticks(throttle=0.5), v=view(z=float(sp.pos_enu_m[2]))))
     assert sp.pos_enu_m[2] == pytest.approx(2.0) and m.alt.takeoff_to_m is None
+
+
+def test_smart_rtl_distance_checks_decide_as_numpy():
+    """Issue 14: the breadcrumb recorder's distance checks (50 Hz, and one per recorded point
+    when a point is added) in plain floats, numpy deciding within 1e-9 of the limit: the same
+    verdict as ``np.linalg.norm(p - q) <= d`` everywhere, on the boundary too."""
+    import numpy as np
+
+    from cvpp_sitl.autopilot.smart_rtl import _within
+
+    rng = np.random.default_rng(11)
+    for _ in range(20_000):
+        q = rng.normal(0.0, 50.0, 3)
+        u = rng.normal(size=3)
+        d = float(rng.uniform(0.1, 5.0))
+        r = d * (1.0 + float(rng.choice([0.0, 1e-16, -1e-16, 1e-10, -1e-10, 1e-3, -0.5])))
+        p = q + u / np.linalg.norm(u) * r
+        assert _within(p.tolist(), q, p, d) == bool(np.linalg.norm(p - q) <= d)
+    p = np.array([np.nan, 0.0, 0.0])
+    assert _within(p.tolist(), np.zeros(3), p, 1.0) is False

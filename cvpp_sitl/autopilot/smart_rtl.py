@@ -62,6 +62,20 @@ def simplify(points: list[np.ndarray], tolerance_m: float) -> list[np.ndarray]:
     return [p for p, k in zip(points, keep, strict=True) if k]
 
 
+def _within(p: list[float], q: np.ndarray, p_array: np.ndarray, dist_m: float) -> bool:
+    """``np.linalg.norm(p_array - q) <= dist_m`` (``p`` the same point as floats), decided in
+    plain floats unless the distance lies within 1e-9 of ``dist_m``, where numpy decides
+    (issue 14: 50 times a second, and for every recorded point when one is added)."""
+    x, y, z = q.tolist()
+    d2 = (p[0] - x) ** 2 + (p[1] - y) ** 2 + (p[2] - z) ** 2
+    lim2 = dist_m * dist_m
+    if d2 > lim2 * (1.0 + 1e-9):
+        return False
+    if d2 < lim2 * (1.0 - 1e-9):
+        return True
+    return bool(np.linalg.norm(p_array - q) <= dist_m)
+
+
 class PathRecorder:
     """The path since arming; see the module docstring."""
 
@@ -95,10 +109,11 @@ class PathRecorder:
         if not self.active:
             return None
         p = np.array(pos_enu_m, float)
-        if not np.all(np.isfinite(p)):
+        xyz = p.tolist()
+        if not all(map(math.isfinite, xyz)):
             return None
         acc = self.config.accuracy_m
-        if np.linalg.norm(p - self.points[-1]) <= acc:
+        if _within(xyz, self.points[-1], p, acc):
             return None
         self._cut_loop(p)
         self.points.append(p)
@@ -114,8 +129,9 @@ class PathRecorder:
         """Drop the points of a loop that ``p`` closes (within the accuracy of an older point,
         not the last two)."""
         acc = self.config.accuracy_m
+        xyz = p.tolist()
         for i in range(len(self.points) - 2):
-            if np.linalg.norm(p - self.points[i]) <= acc:
+            if _within(xyz, self.points[i], p, acc):
                 del self.points[i + 1:]
                 return
 
