@@ -1029,6 +1029,9 @@ _POSE = (
     '{"timestamp":%s,"frame_id":"world","pose":{"position":{"x":%r,"y":%r,"z":%r},'
     '"orientation":{"x":%r,"y":%r,"z":%r,"w":%r}}}'
 )
+#: _TF and _POSE taking each float's repr as a string (the same text)
+_TF_S = _TF.replace("%r", "%s")
+_POSE_S = _POSE.replace("%r", "%s")
 #: /mavlink/* of a message recorded as its bytes (write_raw_mavlink with ``name``): link (JSON),
 #: msg_id, name (JSON), sysid, compid, seq, len, raw (base64); the same keys as the dict form
 _RAW_MAVLINK = ('{"link":%s,"msg_id":%d,"name":%s,"sysid":%d,"compid":%d,"seq":%d,"len":%d,'
@@ -1372,10 +1375,10 @@ class Recorder:
         qw, qx, qy, qz = (float(v) for v in quat_wxyz)
         stamp = _stamp(now_us)
         if all(map(math.isfinite, (x, y, z, qw, qx, qy, qz))):
-            self._write_json_text(self.topic("/tf"), now_us, _TF % (stamp, x, y, z, qx, qy, qz, qw))
-            self._write_json_text(
-                self.topic("/pose"), now_us, _POSE % (stamp, x, y, z, qx, qy, qz, qw)
-            )
+            # each float's repr once for both texts (issue 14: a repr is ~7,000 instructions)
+            r = (stamp, *map(repr, (x, y, z, qx, qy, qz, qw)))
+            self._write_json_text(self.topic("/tf"), now_us, _TF_S % r)
+            self._write_json_text(self.topic("/pose"), now_us, _POSE_S % r)
         if lat_deg is not None and lon_deg is not None and alt_m is not None:
             geo = (float(lat_deg), float(lon_deg), float(alt_m))
             if all(map(math.isfinite, geo)):

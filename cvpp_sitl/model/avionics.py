@@ -334,8 +334,13 @@ class Avionics:
         head = self._gps_queue[0][0] if self._gps_queue else now_us + 1
         if (now_us < self._gps_next_us and now_us < self._baro_next_us
                 and now_us < self._mag_next_us and now_us < head and self._baro_z0 is not None):
-            out[:, A_OMEGA0] = states[:, pl.OMEGA0]  # nothing due: the RPM and the gear switch
-            out[:, A_ON_GROUND] = states[:, pl.ON_GROUND]
+            # nothing due: the RPM and the gear switch (one vehicle by scalar: issue 14)
+            if self.n == 1:
+                out[0, A_OMEGA0] = states[0, pl.OMEGA0]
+                out[0, A_ON_GROUND] = states[0, pl.ON_GROUND]
+            else:
+                out[:, A_OMEGA0] = states[:, pl.OMEGA0]
+                out[:, A_ON_GROUND] = states[:, pl.ON_GROUND]
             return imu, out
         self._flags_set = True
         # GPS: fixes computed on schedule, delivered lag_ms later
