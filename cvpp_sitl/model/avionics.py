@@ -326,16 +326,22 @@ class Avionics:
         out = self.frame_out
         imu = self.imu[:self._k_imu]
         self._k_imu = 0
+        # one vehicle: its cells by scalar (issue 14: a column assignment costs ~2,500
+        # instructions, a scalar's ~300); the arithmetic and the random draws are the same
+        one = self.n == 1
         if self._flags_set:
-            out[:, A_GPS_NEW] = 0.0
-            out[:, A_BARO_NEW] = 0.0
-            out[:, A_MAG_NEW] = 0.0
+            if one:
+                out[0, A_GPS_NEW] = out[0, A_BARO_NEW] = out[0, A_MAG_NEW] = 0.0
+            else:
+                out[:, A_GPS_NEW] = 0.0
+                out[:, A_BARO_NEW] = 0.0
+                out[:, A_MAG_NEW] = 0.0
             self._flags_set = False
         head = self._gps_queue[0][0] if self._gps_queue else now_us + 1
         if (now_us < self._gps_next_us and now_us < self._baro_next_us
                 and now_us < self._mag_next_us and now_us < head and self._baro_z0 is not None):
-            # nothing due: the RPM and the gear switch (one vehicle by scalar: issue 14)
-            if self.n == 1:
+            # nothing due: the RPM and the gear switch
+            if one:
                 out[0, A_OMEGA0] = states[0, pl.OMEGA0]
                 out[0, A_ON_GROUND] = states[0, pl.ON_GROUND]
             else:
@@ -368,13 +374,23 @@ class Avionics:
             out[:, A_GPS_VEL] = fix[:, 3:6]
             out[:, A_GPS_AGE_S] = (now_us - t_fix) * 1e-6
             out[:, A_GPS_NEW] = 1.0
-        out[:, A_GPS_FIX] = 1.0 if self.gps_fix else 0.0
+        if one:
+            out[0, A_GPS_FIX] = 1.0 if self.gps_fix else 0.0
+        else:
+            out[:, A_GPS_FIX] = 1.0 if self.gps_fix else 0.0
         # barometer
         if self._baro_z0 is None:
             self._baro_z0 = states[:, 2].copy()  # zeroed at boot
         while now_us >= self._baro_next_us:
             self._baro_next_us += self._baro_period_us
             b = p.baro
+            if one:
+                self.baro_drift_m[0] += b.drift_m_rt_s * math.sqrt(
+                    self._baro_period_us * 1e-6) * self.rng.standard_normal(1)[0]
+                out[0, A_BARO_ALT] = (states[0, 2] - self._baro_z0[0] + self.baro_drift_m[0]
+                                      + b.noise_m * self.rng.standard_normal(1)[0])
+                out[0, A_BARO_NEW] = 1.0
+                continue
             self.baro_drift_m += b.drift_m_rt_s * math.sqrt(self._baro_period_us * 1e-6) * (
                 self.rng.standard_normal(self.n))
             out[:, A_BARO_ALT] = (states[:, 2] - self._baro_z0 + self.baro_drift_m
@@ -386,7 +402,14 @@ class Avionics:
             mag_kernel(states, self._mag_field, self._mag_offset,
                        self.rng.standard_normal((self.n, 3)), p.mag.noise_gauss, self._mag_tmp)
             out[:, A_MAG] = self._mag_tmp
-            out[:, A_MAG_NEW] = 1.0
-        out[:, A_OMEGA0] = states[:, pl.OMEGA0]
-        out[:, A_ON_GROUND] = states[:, pl.ON_GROUND]
+            if one:
+                out[0, A_MAG_NEW] = 1.0
+            else:
+                out[:, A_MAG_NEW] = 1.0
+        if one:
+            out[0, A_OMEGA0] = states[0, pl.OMEGA0]
+            out[0, A_ON_GROUND] = states[0, pl.ON_GROUND]
+        else:
+            out[:, A_OMEGA0] = states[:, pl.OMEGA0]
+            out[:, A_ON_GROUND] = states[:, pl.ON_GROUND]
         return imu, out
