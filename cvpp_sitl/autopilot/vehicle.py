@@ -293,6 +293,7 @@ class SimVehicle:
         self._rstar_div = max(1, hz // self.options.r_star_hz)
         self._pos_ref = np.zeros((1, 3))
         self._vel_ref = np.zeros((1, 3))
+        self._pos_ref0, self._vel_ref0 = self._pos_ref[0], self._vel_ref[0]  # (row views)
         self._yaw_ref = np.full(1, math.nan)
         self._ref_mode = np.zeros(1, dtype=np.int64)
         self._lean_ref = np.zeros((1, 2))
@@ -553,9 +554,16 @@ class SimVehicle:
             self._vel_ref[0] = 0.0
             self._yaw_ref[0] = math.nan
         else:
+            # in plain floats, the same sums as numpy's (issue 14: 4 array operations a period)
             age_s = (now_us - self._sp_us) * 1e-6
-            self._pos_ref[0] = sp.pos_enu_m + age_s * sp.vel_enu_m_s
-            self._vel_ref[0] = sp.vel_enu_m_s
+            (px, py, pz), (vx, vy, vz) = _floats(sp.pos_enu_m), _floats(sp.vel_enu_m_s)
+            pos, vel = self._pos_ref0, self._vel_ref0
+            pos[0] = px + age_s * vx
+            pos[1] = py + age_s * vy
+            pos[2] = pz + age_s * vz
+            vel[0] = vx
+            vel[1] = vy
+            vel[2] = vz
             self._yaw_ref[0] = math.nan if sp.yaw_rad is None else sp.yaw_rad
         mode = 0
         if sp is not None and sp.lean_enu_rad is not None:
@@ -1150,6 +1158,11 @@ class SimVehicle:
             wind_enu_m_s=tuple(wind),
         )
 
+
+
+def _floats(v) -> list[float]:
+    """A vector's values as Python floats (what numpy computes with)."""
+    return v.tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
 
 
 def mean_gyro(imu: np.ndarray) -> tuple[float, float, float]:
