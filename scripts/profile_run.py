@@ -126,6 +126,7 @@ PARTS = (
     ("  vehicle control period (SimVehicle.control_step)", ("autopilot/vehicle.py",
                                                            "control_step")),
     ("    sensors sampled + estimator (EKF)", ("autopilot/vehicle.py", "_estimate")),
+    ("    fault detector + its /fdi/residual row", ("autopilot/vehicle.py", "_fdi_step")),
     ("    physics steps, IMU, /plant/state rows", ("autopilot/vehicle.py", "_physics")),
     ("    control-rate log topics", ("autopilot/vehicle.py", "_record_control")),
     ("    commander and mission (reference rate)", ("autopilot/commander.py", "update")),
@@ -137,6 +138,7 @@ PARTS = (
     ("  network receive", ("sim/runtime.py", "_serve_network")),
     ("recorder: chunk flush (compress, index, write)", ("logs/recorder.py", "flush_chunk")),
     ("recorder: every CDR/JSON write", ("logs/recorder.py", "write")),
+    ("recorder: the period's /plant/state rows at once", ("logs/recorder.py", "write_rows")),
 )
 
 
