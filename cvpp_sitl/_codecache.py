@@ -13,7 +13,8 @@ rewrites) are loaded by :class:`CachedCodeLoader`: Python's ``__pycache__`` file
 fresh, else a copy of the code object (``marshal``) in the cache directory of the gains
 (``$CVPP_SITL_CACHE_DIR``, else ``$XDG_CACHE_HOME/cvpp-sitl``, else ``~/.cache/cvpp-sitl``),
 keyed by a SHA-256 of the source, its path and the interpreter's bytecode magic number: a
-changed source or another Python compiles anew (and replaces the module's older file). An
+changed source or another Python compiles anew (and replaces that checkout's older file of the
+module; two checkouts keep a file each). An
 unreadable or foreign file is compiled again; a directory that cannot be written only costs the
 compilation. This is package bootstrap, not a layer: ``cvpp_sitl/__init__.py`` installs it
 before any layer is imported.
@@ -72,7 +73,9 @@ class CachedCodeLoader(importlib.machinery.SourceFileLoader):
         key = hashlib.sha256(FORMAT.to_bytes(2, "little") + importlib.util.MAGIC_NUMBER
                              + path.encode() + b"\0" + source).hexdigest()
         where = cache_dir()
-        file = where / f"code-{fullname}-{key[:32]}.marshal"
+        # one file per module and checkout: a newer source replaces only its own older file
+        stem = f"code-{fullname}-{hashlib.sha256(path.encode()).hexdigest()[:8]}-"
+        file = where / f"{stem}{key[:32]}.marshal"
         try:
             code = marshal.loads(file.read_bytes())
             if hasattr(code, "co_code") and code.co_filename == path:
@@ -80,7 +83,7 @@ class CachedCodeLoader(importlib.machinery.SourceFileLoader):
         except (OSError, EOFError, ValueError, TypeError):
             pass  # absent, truncated or foreign: compile anew
         code = self.source_to_code(source, path)
-        _store(where, f"code-{fullname}-", file, marshal.dumps(code))
+        _store(where, stem, file, marshal.dumps(code))
         return code
 
 

@@ -129,6 +129,16 @@ def test_the_code_cache_keeps_the_code_and_compiles_a_changed_or_damaged_one(tmp
         assert (load(), len(compiled)) == (22, 3)
         assert (load(), len(compiled)) == (22, 3)
         assert len(list(cache.glob("code-ccprobe.gen-*.marshal"))) == 1
+        other = tmp_path / "other"  # a second checkout of the same package keeps its own file
+        (other / "ccprobe").mkdir(parents=True)
+        (other / "ccprobe" / "__init__.py").write_text("")
+        (other / "ccprobe" / "gen.py").write_text("VALUE = 3\n")
+        sys.path.insert(0, str(other))
+        sys.modules.pop("ccprobe", None)
+        module = other / "ccprobe" / "gen.py"
+        assert (load(), len(compiled)) == (3, 4)
+        assert len(list(cache.glob("code-ccprobe.gen-*.marshal"))) == 2
+        sys.path.remove(str(other))
     finally:
         sys.meta_path.remove(finder)
         sys.modules.pop("ccprobe.gen", None)
