@@ -1,6 +1,8 @@
-"""Where the start-up of ``cvpp-sitl run`` goes, in a fresh process: wall time of each stage.
+"""Where the start-up of ``cvpp-sitl run`` goes, in a fresh process: wall time of each stage,
+and the process's CPU time and peak memory (less disturbed by other processes than wall time).
 
     .venv/bin/python scripts/profile_startup.py
+    cd /tmp && PYTHONPATH=/path/to/other/checkout .venv/bin/python .../profile_startup.py
 
 Stages, as ``cvpp-sitl run`` meets them: the interpreter and NumPy, numba, the rest of the
 imports of ``run`` (the MAVLink dialect, the stack), building the vehicle (gains from the cache,
@@ -32,9 +34,12 @@ rt.open()
 rt.step()
 t5 = time.perf_counter()
 rss = int(open("/proc/self/status").read().split("VmRSS:")[1].split()[0]) / 1024
+import resource
+use = resource.getrusage(resource.RUSAGE_SELF)
 print(f"numpy {t1 - t0:.3f} s, numba {t2 - t1:.3f} s, the rest of the imports {t3 - t2:.3f} s, "
       f"building the vehicle {t4 - t3:.3f} s, first loop step {t5 - t4:.3f} s; "
-      f"total after the interpreter {t5 - t0:.3f} s; RSS {rss:.0f} MB")
+      f"total after the interpreter {t5 - t0:.3f} s; process CPU "
+      f"{use.ru_utime + use.ru_stime:.3f} s; RSS {rss:.0f} MB, peak {use.ru_maxrss / 1024:.0f} MB")
 rt.close()
 """
 
