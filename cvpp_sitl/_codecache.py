@@ -67,12 +67,15 @@ class CachedCodeLoader(importlib.machinery.SourceFileLoader):
 
     def get_code(self, fullname: str):
         path = self.get_filename(fullname)
-        if _pycache_fresh(path):
+        try:
+            where = cache_dir()
+        except (RuntimeError, KeyError, OSError):  # no home directory: Python's own way
+            where = None
+        if where is None or _pycache_fresh(path):
             return super().get_code(fullname)
         source = self.get_data(path)
         key = hashlib.sha256(FORMAT.to_bytes(2, "little") + importlib.util.MAGIC_NUMBER
                              + path.encode() + b"\0" + source).hexdigest()
-        where = cache_dir()
         # one file per module and checkout: a newer source replaces only its own older file
         stem = f"code-{fullname}-{hashlib.sha256(path.encode()).hexdigest()[:8]}-"
         file = where / f"{stem}{key[:32]}.marshal"

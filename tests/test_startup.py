@@ -157,3 +157,27 @@ def test_the_code_cache_directory_is_the_gains_one(tmp_path, monkeypatch):
         for k, v in env.items():
             monkeypatch.setenv(k, v)
         assert codecache.cache_dir() == gain_cache.cache_dir()
+
+
+def test_the_code_cache_steps_aside_without_a_cache_directory(tmp_path, monkeypatch):
+    import importlib
+
+    from cvpp_sitl import _codecache
+
+    (tmp_path / "ccprobe3").mkdir()
+    (tmp_path / "ccprobe3" / "__init__.py").write_text("")
+    (tmp_path / "ccprobe3" / "gen.py").write_text("VALUE = 7\n")
+    monkeypatch.setattr(sys, "dont_write_bytecode", True)
+    monkeypatch.syspath_prepend(str(tmp_path))
+
+    def no_home():
+        raise RuntimeError("Could not determine home directory.")
+
+    monkeypatch.setattr(_codecache, "cache_dir", no_home)
+    finder = _codecache.install("ccprobe3")
+    try:
+        assert importlib.import_module("ccprobe3.gen").VALUE == 7  # compiled as Python would
+    finally:
+        sys.meta_path.remove(finder)
+        sys.modules.pop("ccprobe3.gen", None)
+        sys.modules.pop("ccprobe3", None)
