@@ -41,6 +41,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -292,6 +293,7 @@ class SimVehicle:
         self._rstar_div = max(1, hz // self.options.r_star_hz)
         self._pos_ref = np.zeros((1, 3))
         self._vel_ref = np.zeros((1, 3))
+        self._pos_ref0, self._vel_ref0 = self._pos_ref[0], self._vel_ref[0]  # (row views)
         self._yaw_ref = np.full(1, math.nan)
         self._ref_mode = np.zeros(1, dtype=np.int64)
         self._lean_ref = np.zeros((1, 2))
@@ -552,9 +554,16 @@ class SimVehicle:
             self._vel_ref[0] = 0.0
             self._yaw_ref[0] = math.nan
         else:
+            # in plain floats, the same sums as numpy's (issue 14: 4 array operations a period)
             age_s = (now_us - self._sp_us) * 1e-6
-            self._pos_ref[0] = sp.pos_enu_m + age_s * sp.vel_enu_m_s
-            self._vel_ref[0] = sp.vel_enu_m_s
+            (px, py, pz), (vx, vy, vz) = _floats(sp.pos_enu_m), _floats(sp.vel_enu_m_s)
+            pos, vel = self._pos_ref0, self._vel_ref0
+            pos[0] = px + age_s * vx
+            pos[1] = py + age_s * vy
+            pos[2] = pz + age_s * vz
+            vel[0] = vx
+            vel[1] = vy
+            vel[2] = vz
             self._yaw_ref[0] = math.nan if sp.yaw_rad is None else sp.yaw_rad
         mode = 0
         if sp is not None and sp.lean_enu_rad is not None:
@@ -603,7 +612,8 @@ class SimVehicle:
             self._fdi_vz[:] = meas[:, M_VEL.start + 2]
             return self.est.update(now_us, meas)
         imu, frame = self.sensors.frame(now_us, states)
-        self._fdi_gyro[0] = imu[:, 0, 0:3].mean(axis=0) if len(imu) else self._fdi_gyro[0]
+        if len(imu):
+            self._fdi_gyro[0] = mean_gyro(imu)
         return self.est.update(now_us, imu, frame)
 
     # --- fault detection (fault_knowledge="detect") ------------------------------------------
@@ -697,9 +707,10 @@ class SimVehicle:
         self._act = self._actuator_readings(self.plant.state.reshape(1, pl.NX))
         out = self.fdi.update(now_us, self._fdi_gyro, self._fdi_vz, e, self._act)
         o = out[0]
-        status, prop = int(o["status"]), int(o["prop"])
+        ints, floats, at = self._fdi_views()
+        status, prop = int(ints[at.status]), int(ints[at.prop])
         if status == STATUS_ISOLATED or self._fdi_seen[0] == STATUS_ISOLATED:
-            c = float(o["c_hat_rad"])
+            c = float(floats[at.c_hat])
             # a refined angle reaches the law once it moved 0.1 mrad (the law does not notice less)
             if (status, prop) != self._fdi_seen or abs(c - self._fdi_c_applied) > 1e-4:
                 self._apply_fdi_beliefs()
@@ -711,12 +722,18 @@ class SimVehicle:
             self._check_recovered(now_us, o)
         if self.recorder is not None and (self._ctl_rec_div == 1
                                           or self._k % self._ctl_rec_div == 0):  # issue 14
-            self.recorder.write(self._t_fdi, now_us, (
-                status, prop, float(o["c_hat_rad"]), *o["residual_rad_s2"].tolist(),
-                self.fdi.residual_sigma_rad_s2, *o["llr"].tolist(), *o["onset_llr"].tolist(),
-                *o["onset_llr_torque"].tolist(), float(o["load_residual_n_m"]),
-                *o["c_est_rad"].tolist(), *o["servo_residual"].tolist(),
-                float(o["probe_rad"])))
+            self.recorder.write(self._t_fdi, now_us, self._fdi_record(status, prop))
+
+    def _fdi_record(self, status: int, prop: int) -> list:
+        """The /fdi/residual row of the detector's output now: its float fields read with one
+        ``tolist`` of a float64 view (issue 14: 8 µs a period by field, 2 µs so); the same
+        Python floats as ``float(out[0][name])``."""
+        _, floats, at = self._fdi_views()
+        f = floats.tolist()
+        llr = at.llr
+        return [status, prop, f[at.c_hat], *f[at.residual:at.residual + 3],
+                self.fdi.residual_sigma_rad_s2, *f[llr:llr + 10], f[at.load],
+                *f[at.c_est:at.c_est + 4], *f[at.servo:at.servo + 4], f[at.probe]]
 
     def _announce_fdi(self, now_us: int, o, was: int) -> None:
         """STATUSTEXT and /fdi/event at each change of the detector's belief."""
@@ -849,9 +866,15 @@ class SimVehicle:
             self.impact = Impact.of(self._before.copy())
         if rec is not None:
             t_state, dt_us, div = self._t_state, plant.dt_us, self._state_rec_div
+            rows = self._rows[:n].tolist()
+            if div == 1:  # full rate: the period's rows in one write (issue 14)
+                for vals in rows:
+                    vals.append(stuck_prop)
+                rec.write_rows(t_state, [t0_us + k * dt_us for k in range(1, n + 1)], rows)
+                return True
             k0 = t0_us // dt_us
-            for k, vals in enumerate(self._rows[:n].tolist(), 1):
-                if div == 1 or (k0 + k) % div == 0:
+            for k, vals in enumerate(rows, 1):
+                if (k0 + k) % div == 0:
                     vals.append(stuck_prop)
                     rec.write(t_state, t0_us + k * dt_us, vals)
         return True
@@ -915,9 +938,21 @@ class SimVehicle:
     def _fdi_snapshot(self) -> dict:
         if self.fdi is None:
             return {}
-        o = self.fdi.out[0]
-        return {"fdi_state": FdiState(int(o["status"])), "fdi_prop": int(o["prop"]),
-                "fdi_angle_rad": float(o["c_hat_rad"]), "fdi_detect_us": int(o["t_detect_us"])}
+        ints, floats, at = self._fdi_views()
+        return {"fdi_state": FdiState(int(ints[at.status])), "fdi_prop": int(ints[at.prop]),
+                "fdi_angle_rad": float(floats[at.c_hat]),
+                "fdi_detect_us": int(ints[at.t_detect])}
+
+    def _fdi_views(self) -> tuple[np.ndarray, np.ndarray, FdiOffsets]:
+        """int64 and float64 views of the detector's output record (vehicle 0) and where its
+        fields sit in them (issue 14: a structured field read costs ~1 µs, a view's ~0.1)."""
+        out = self.fdi.out
+        if getattr(self, "_fdi_views_of", None) is not out:
+            flat = out.reshape(1)
+            self._fdi_views_of = out
+            self._fdi_view_cache = (flat.view(np.int64), flat.view(np.float64),
+                                    fdi_offsets(out.dtype))
+        return self._fdi_view_cache
 
     def snapshot(self, **extra) -> VehicleSnapshot:
         """The vehicle now, for the MAVLink endpoint (paper frame, SI units).
@@ -938,8 +973,8 @@ class SimVehicle:
             now_us=now,
             home=c.home,
             origin=self.home,
-            home_enu_m=tuple(float(v) for v in c.home_enu_m),
-            rc_channels_pwm=tuple(int(v) for v in c.rc.channels_pwm(now)),
+            home_enu_m=tuple(c.home_enu_m.tolist()),
+            rc_channels_pwm=c.rc.channels_pwm(now),
             rc_present=c.rc.present(now),
             pilot_frame_yaw_rad=c.simple_frame_yaw_rad,
             armed=self.commander.armed,
@@ -1122,6 +1157,54 @@ class SimVehicle:
             ekf_compass_ratio=ratios[3],
             wind_enu_m_s=tuple(wind),
         )
+
+
+
+def _floats(v) -> list[float]:
+    """A vector's values as Python floats (what numpy computes with)."""
+    return v.tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
+
+
+def mean_gyro(imu: np.ndarray) -> tuple[float, float, float]:
+    """The mean gyro reading (rad/s) of vehicle 0 over the IMU samples (k ≥ 1, N, 6) of a
+    period: ``imu[:, 0, 0:3].mean(axis=0)`` to the last bit (the same sums in the same order,
+    one division), in plain floats (issue 14: 1.5 µs against numpy's 8 µs)."""
+    rows = imu[:, 0, 0:3].tolist()
+    x = y = z = 0.0  # numpy's reduction starts from its identity (0.0 + -0.0 is 0.0)
+    for r in rows:
+        x += r[0]
+        y += r[1]
+        z += r[2]
+    k = len(rows)
+    return x / k, y / k, z / k
+
+
+class FdiOffsets(NamedTuple):
+    """Where the detector's output fields sit in an int64 / float64 view of one record, in
+    8-byte words (llr: llr[4], onset_llr[4], onset_llr_torque[2] back to back)."""
+
+    status: int
+    prop: int
+    c_hat: int
+    t_detect: int
+    residual: int
+    llr: int
+    load: int
+    c_est: int
+    servo: int
+    probe: int
+
+
+def fdi_offsets(dtype: np.dtype) -> FdiOffsets:
+    """:class:`FdiOffsets` of the detector's output dtype, checked against what it assumes."""
+    if dtype.itemsize % 8 or any(dtype.fields[n][0].base.itemsize != 8 for n in dtype.names):
+        raise ValueError("the detector's output is not all 8-byte fields")
+    at = {name: dtype.fields[name][1] // 8 for name in dtype.names}
+    if not (at["onset_llr"] == at["llr"] + 4 and at["onset_llr_torque"] == at["llr"] + 8):
+        raise ValueError("the detector's llr, onset_llr, onset_llr_torque are not contiguous")
+    return FdiOffsets(at["status"], at["prop"], at["c_hat_rad"], at["t_detect_us"],
+                      at["residual_rad_s2"], at["llr"], at["load_residual_n_m"],
+                      at["c_est_rad"], at["servo_residual"], at["probe_rad"])
 
 
 @numba.njit(cache=True)
