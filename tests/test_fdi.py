@@ -72,8 +72,12 @@ def test_observer_gains_place_a_double_pole_and_noise_follows_the_gyro_sigma():
 def test_thresholds_scale_with_the_declared_sensor_noise():
     quiet = FaultDetector(V, FdiNoise.of(NoiseParams(snr_db=40.0)))
     loud = FaultDetector(V, FdiNoise.of(NoiseParams(snr_db=20.0)))
-    # 20 dB is ten times the gyro σ of 40 dB; the floor (model error) keeps 40 dB from going to 0
-    assert loud.residual_sigma_rad_s2 > 3 * quiet.residual_sigma_rad_s2
+    # 20 dB is ten times the gyro σ of 40 dB; the floor (model error, disturbance torques)
+    # keeps 40 dB from going to 0: the residual's σ follows the gyro σ ⊕ the floor
+    floor = FdiConfig().gyro_sigma_floor_rad_s
+    assert loud.residual_sigma_rad_s2 / quiet.residual_sigma_rad_s2 == pytest.approx(
+        math.hypot(0.02, floor) / math.hypot(0.002, floor))
+    assert loud.residual_sigma_rad_s2 > 2.5 * quiet.residual_sigma_rad_s2
     sim = [FdiNoise.of(NoiseParams(snr_db=20.0), ActuatorSensorParams()).gyro_std_rad_s,
            NoiseParams(snr_db=20.0).sigma()["rate_rad_s"]]
     assert sim[0] == sim[1]
@@ -355,6 +359,21 @@ def test_batch_detector_on_experiment_2_side_by_side_with_oracle():
     assert s["successes"] >= s["oracle"]["successes"] - 1
     kinds = {f.kind for f, _ in res.faults}
     assert kinds == {"jam", "jam-at", "runaway"} and len({f.prop for f, _ in res.faults}) == 4
+
+
+def test_recoveries_from_near_inverted_attitudes_raise_few_false_alarms():
+    # issue 10's harder experiment 2 (tilts up to 1.57 rad, initial rates and speeds), random
+    # faults in the first 2 s: the windowed ratios started 0.5 s into the recovery, while the
+    # slow observer still carried half of its start-up error, and 12 of these 200 recoveries
+    # raised a suspicion before their fault (all of them at 0.50-0.56 s, all by a ratio), and
+    # isolation was right in 97 %. Started at 1 s: 2 (measured) and 99 %.
+    from cvpp_sitl.apps import montecarlo as mc
+
+    res = mc.run(mc.MonteCarloOptions(trials=200, random_faults=True),
+                 noise=NoiseParams(snr_db=20.0), knowledge="detect")
+    d = res.summary()["detector"]
+    assert d["false_alarms"] <= 3 and d["isolation_accuracy"] >= 0.98, d
+    assert res.successes >= 188
 
 
 def test_experiment_2_with_oracle_is_the_paper_setting_unchanged():

@@ -639,7 +639,8 @@ class SimVehicle:
                 div = self.sim.physics_hz // hz
                 noise = FdiNoise(imu.gyro_noise_density_rad_s_rt_hz
                                  * math.sqrt(self.sim.physics_hz / 2.0) / math.sqrt(div),
-                                 0.0, act.motor_load_std_n_m, act.servo_feedback_std_rad)
+                                 0.0, act.motor_load_std_n_m, act.servo_feedback_std_rad,
+                                 gyro_window_s=1.0 / hz)
             self.fdi = FaultDetector(self.vehicle, noise, n=1, control_hz=hz, config=fdi_config,
                                      servo_feedback=act.servo_feedback)
             if self.options.preflight_sweep:
@@ -732,7 +733,7 @@ class SimVehicle:
         f = floats.tolist()
         llr = at.llr
         return [status, prop, f[at.c_hat], *f[at.residual:at.residual + 3],
-                self.fdi.residual_sigma_rad_s2, *f[llr:llr + 10], f[at.load],
+                *f[at.sigma:at.sigma + 2], *f[llr:llr + 10], f[at.load],
                 *f[at.c_est:at.c_est + 4], *f[at.servo:at.servo + 4], f[at.probe]]
 
     def _announce_fdi(self, now_us: int, o, was: int) -> None:
@@ -1188,6 +1189,7 @@ class FdiOffsets(NamedTuple):
     c_hat: int
     t_detect: int
     residual: int
+    sigma: int  # the residual's σ on p, q (2 words)
     llr: int
     load: int
     c_est: int
@@ -1203,7 +1205,8 @@ def fdi_offsets(dtype: np.dtype) -> FdiOffsets:
     if not (at["onset_llr"] == at["llr"] + 4 and at["onset_llr_torque"] == at["llr"] + 8):
         raise ValueError("the detector's llr, onset_llr, onset_llr_torque are not contiguous")
     return FdiOffsets(at["status"], at["prop"], at["c_hat_rad"], at["t_detect_us"],
-                      at["residual_rad_s2"], at["llr"], at["load_residual_n_m"],
+                      at["residual_rad_s2"], at["residual_sigma_rad_s2"], at["llr"],
+                      at["load_residual_n_m"],
                       at["c_est_rad"], at["servo_residual"], at["probe_rad"])
 
 
