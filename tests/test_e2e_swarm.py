@@ -137,7 +137,10 @@ def test_swarm_of_two_flies_both_on_one_gcs_link(tmp_path):
             return None if pos is None else pos.relative_alt / 1000.0
 
         assert gcs.wait(lambda: (altitude(1) or 0) > 3.8 and (altitude(2) or 0) > 5.8, 90)
-        assert altitude(1) < 4.5  # each flew its own command
+        # each flew its own command: vehicle 1 nearer its 4 m than vehicle 2's 6 m (its EKF
+        # altitude read 4.58 m once in a loaded suite run: baro and GPS noise, the climb's
+        # overshoot)
+        assert altitude(1) < 5.0
         p1 = gcs.latest[(1, "GLOBAL_POSITION_INT")]
         p2 = gcs.latest[(2, "GLOBAL_POSITION_INT")]
         east_m = (p2.lon - p1.lon) * 1e-7 * 111_320.0 * 0.6767  # cos(47.4 deg)
