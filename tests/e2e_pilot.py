@@ -17,7 +17,8 @@ import numpy as np
 
 from cvpp_sitl.model import plant as pl
 
-__all__ = ["TrackProbe", "BOX", "LEG_S", "PAUSE_S", "check_box", "heading", "spin_rad"]
+__all__ = ["TrackProbe", "BOX", "LEG_S", "PAUSE_S", "check_box", "heading", "spin_rad",
+           "watch_suspicions"]
 
 LEG_S = 4.0  # simulated seconds per leg
 PAUSE_S = 2.0  # stop between legs
@@ -60,6 +61,19 @@ class TrackProbe:
     def between(self, t0_us: int, t1_us: int) -> list[np.ndarray]:
         with self._lock:
             return [s for t, s in self.samples if t0_us <= t <= t1_us]
+
+
+def watch_suspicions(runtime) -> list[int]:
+    """The simulated times [us] of every "FDI: fault detected" the vehicle says, from now on (a
+    list the loop's thread fills): healthy flight must leave it empty (issue 9: false alarms)."""
+    times: list[int] = []
+
+    def listen(now_us: int, severity: int, text: str) -> None:
+        if text.startswith("FDI: fault detected"):
+            times.append(now_us)
+
+    runtime.text_listeners.append(listen)
+    return times
 
 
 def spin_rad(states) -> float:

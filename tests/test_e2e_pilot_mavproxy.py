@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from e2e_pilot import BOX, LEG_S, PAUSE_S, TrackProbe, check_box, spin_rad
+from e2e_pilot import BOX, LEG_S, PAUSE_S, TrackProbe, check_box, spin_rad, watch_suspicions
 from mavproxy_driver import MavProxy, find_mavproxy
 
 from cvpp_sitl.autopilot.vocabulary import CopterMode
@@ -105,6 +105,7 @@ def test_mavproxy_rc_overrides_fly_boxes_in_alt_hold_and_loiter_with_the_pitch_s
         texts: list[str] = []
         rt.text_listeners.append(lambda now_us, severity, text: texts.append(
             f"{now_us / 1e6:8.2f} s {text}"))
+        suspected = watch_suspicions(rt)
         with MavProxy.start(vehicle.connection, tmp_path / "mavproxy") as mp:
             mp.wait_for(r"Received \d+ parameters", 60.0)
             mp.send("rc set override_hz 50")
@@ -120,13 +121,8 @@ def test_mavproxy_rc_overrides_fly_boxes_in_alt_hold_and_loiter_with_the_pitch_s
             alt_hold = fly_box(pilot, althold_leg)
             _ack(mp, "mode LOITER", "DO_SET_MODE")
             loiter = fly_box(pilot, loiter_leg)
-            # the jam goes in once the detector believes the vehicle healthy (its false
-            # suspicions in stick flight: test_stick_flight's strict xfail)
-            for _ in range(40):
-                if rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY:
-                    break
-                pilot.fly(0.5, loiter_leg(0.0, 0.0))
-            assert rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY, texts
+            # the healthy boxes raised no suspicion: the jam goes in mid-flight, whenever
+            assert not suspected and rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY, texts
             _ack(mp, "long INJECT_FAILURE 102 2 1 0.18", "INJECT_FAILURE")
             t_fault = pilot.now_us
             pilot.fly(3.0, loiter_leg(0.0, 0.0))

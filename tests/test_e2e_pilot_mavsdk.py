@@ -15,7 +15,7 @@ import threading
 
 import numpy as np
 import pytest
-from e2e_pilot import BOX, LEG_S, PAUSE_S, TrackProbe, check_box, spin_rad
+from e2e_pilot import BOX, LEG_S, PAUSE_S, TrackProbe, check_box, spin_rad, watch_suspicions
 
 try:  # the native binding (MAVSDK >= 4)
     from mavsdk.plugins.failure import FailureType, FailureUnit
@@ -93,6 +93,7 @@ def test_mavsdk_manual_control_position_control_flies_a_box_with_and_without_the
     with sitl(speedup=8, args=ARGS) as vehicle, ground_station(vehicle) as gcs:
         rt = vehicle.runtime
         probe = TrackProbe(rt)
+        suspected = watch_suspicions(rt)
         manual = ManualControl(gcs.system)
         sticks = Sticks(manual, rt, probe)
         try:
@@ -104,14 +105,9 @@ def test_mavsdk_manual_control_position_control_flies_a_box_with_and_without_the
             sticks.fly(8.0, lambda s: (0.0, 0.0, 0.8 if s[2] < 3.8 else 0.5, 0.0))
             assert 3.5 < probe.latest()[1][2] < 4.8
             healthy = stick_box(sticks, 4.0)
-            # The detector raises false suspicions in healthy stick flight (a known defect:
-            # test_stick_flight's strict xfail); a jam that lands in one was once isolated on
-            # the wrong propeller. The jam goes in once it believes the vehicle healthy again.
-            for _ in range(20):
-                sticks.fly(0.5, lean_toward((0.0, 0.0), 4.0))
-                if rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY:
-                    break
-            assert rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY
+            # the healthy box raised no suspicion (a jam that once landed in a false one was
+            # isolated on the wrong propeller): the jam goes in mid-flight, whenever
+            assert not suspected and rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY
             gcs.failure.inject(FailureUnit.SYSTEM_SERVO, FailureType.STUCK, 1)
             # the onboard detector (the default, detect) finds the jam while the sticks hold
             sticks.fly(1.5, lambda s: (0.0, 0.0, 0.5, 0.0))
@@ -156,6 +152,7 @@ def test_mavsdk_offboard_flies_ned_and_body_velocity_boxes_the_second_with_the_p
     with sitl(speedup=8, args=ARGS) as vehicle, ground_station(vehicle) as gcs:
         rt = vehicle.runtime
         probe = TrackProbe(rt)
+        suspected = watch_suspicions(rt)
         offboard = Offboard(gcs.system)
         wait_ready(gcs)
         gcs.action.set_takeoff_altitude(4.0)
@@ -166,8 +163,8 @@ def test_mavsdk_offboard_flies_ned_and_body_velocity_boxes_the_second_with_the_p
         offboard.start()
         assert rt.vehicle.commander.mode == CopterMode.GUIDED
         ned = velocity_box(offboard, rt, body=False)
-        # as in the stick box: the jam goes in once the detector believes the vehicle healthy
-        assert wait_until(lambda: rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY, WALL_S)
+        # as in the stick box: no suspicion in the healthy box, the jam goes in whenever
+        assert not suspected and rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY
         gcs.param.set_param_float("SIM_STUCK_ANGLE", 0.18)
         gcs.param.set_param_int("SIM_STUCK_PROP", 1)  # the pitch sticks at 0.18 rad, mid-flight
         assert wait_until(lambda: rt.vehicle.ctl.fault is not None, WALL_S)

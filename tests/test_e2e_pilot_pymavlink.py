@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from e2e_pilot import BOX, LEG_S, PAUSE_S, TrackProbe, check_box, spin_rad
+from e2e_pilot import BOX, LEG_S, PAUSE_S, TrackProbe, check_box, spin_rad, watch_suspicions
 from pymavlink import mavutil
 from test_e2e_pymavlink import command, connect
 
@@ -146,6 +146,7 @@ def test_manual_control_at_10_hz_flies_stabilize_a_box_healthy_and_with_the_pitc
     with sitl(speedup=8, args=args) as vehicle:
         rt = vehicle.runtime
         probe = TrackProbe(rt)
+        suspected = watch_suspicions(rt)
         gcs = connect(vehicle)
         p = JoystickPilot(gcs)
         p.fly(1.0, lambda p: (0, 0, 0, 0))  # sticks centred, throttle down
@@ -157,6 +158,7 @@ def test_manual_control_at_10_hz_flies_stabilize_a_box_healthy_and_with_the_pitc
         healthy = fly_box(p, 4.0)
         def hold(p):
             return (*stick_for(p, (0.0, 0.0)), hover_throttle(p, 4.0), 0)
+        assert not suspected, p.texts  # the healthy box raised no suspicion
         assert p.command(mav.MAV_CMD_INJECT_FAILURE, 102, 2, 1, 0.18, law=hold) == 0  # c 0.18 rad
         t_fault = p.now_us
         p.fly(3.0, hold)
@@ -188,6 +190,7 @@ def test_the_flight_mode_switch_on_channel_5_picks_fltmode_with_and_without_the_
         gcs = connect(vehicle)
         p = JoystickPilot(gcs)
         texts = p.texts
+        suspected = watch_suspicions(rt)
 
         def override(pwm, throttle=1500):
             def law(p):
@@ -209,13 +212,8 @@ def test_the_flight_mode_switch_on_channel_5_picks_fltmode_with_and_without_the_
         switch(1685)  # position 5: FLIP, refused with the reason
         assert rt.vehicle.commander.mode == CopterMode.LOITER
         assert any(t.startswith("Mode switch position 5: FLIP:") for t in texts), texts
-        # the jam goes in once the detector believes the vehicle healthy (its false suspicions
-        # in stick flight: test_stick_flight's strict xfail; 1.4 m of drift once)
-        for _ in range(20):
-            if rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY:
-                break
-            switch(1425, seconds=0.5)  # LOITER
-        assert rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY
+        # the healthy flight raised no suspicion: the jam goes in mid-flight, whenever
+        assert not suspected and rt.vehicle.fdi.out["status"][0] == STATUS_HEALTHY, texts
         assert p.command(mav.MAV_CMD_INJECT_FAILURE, 102, 2, 1, 0.18,
                          law=override(1425)) == 0  # c = 0.18 rad
         switch(1555)  # position 4: POSHOLD, with the pitch stuck
