@@ -510,13 +510,8 @@ def batch_closed_loop_vehicle_s_per_s(sizes=(100, 1000), repeats: int = 2,
     trials of 5 s) in simulated vehicle-seconds per wall second, keyed by N (as str); set-up
     (gains, kernels) not timed. ``threads``: of the parallel plant kernel ($CVPP_SITL_THREADS
     for the measurement; None = as set, default 1)."""
-    import inspect
-
     from .montecarlo import MonteCarloOptions
     from .montecarlo import run as mc_run
-
-    detect = {"knowledge": "detect"} if "knowledge" in inspect.signature(mc_run).parameters \
-        else {}
 
     old = os.environ.get("CVPP_SITL_THREADS")
     if threads is not None:
@@ -525,7 +520,7 @@ def batch_closed_loop_vehicle_s_per_s(sizes=(100, 1000), repeats: int = 2,
         out = {}
         for n in sizes:
             def once(n=n) -> float:
-                r = mc_run(MonteCarloOptions(trials=n), **detect)
+                r = mc_run(MonteCarloOptions(trials=n), knowledge="detect")
                 return n * r.sim_time_s / r.wall_time_s
 
             out[str(n)] = _best_rate(repeats, once)
