@@ -38,8 +38,9 @@ FORMAT = 1
 
 
 def cache_dir() -> Path:
-    """The gains' cache directory (the rule of :func:`cvpp_sitl.control.gain_cache.cache_dir`,
-    repeated here: this runs before any layer is imported)."""
+    """The package's cache directory, of the compiled code and of the H∞ gains
+    (:mod:`cvpp_sitl.control.gain_cache`): ``$CVPP_SITL_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/cvpp-sitl``, else ``~/.cache/cvpp-sitl``."""
     env = os.environ.get("CVPP_SITL_CACHE_DIR")
     if env:
         return Path(env)

@@ -30,6 +30,7 @@ from dataclasses import asdict
 from importlib import metadata
 from pathlib import Path
 
+from cvpp_sitl._codecache import cache_dir  # the package's one cache directory
 from cvpp_sitl.model.params import VehicleParams
 
 from .controller import ControllerGains
@@ -39,15 +40,6 @@ __all__ = ["cache_dir", "gains_key", "load_or_design"]
 #: bump when the file layout changes
 FORMAT = 1
 _LIBRARIES = ("control", "slycot", "scipy", "numpy")
-
-
-def cache_dir() -> Path:
-    """Where cached gains live (see the module docstring)."""
-    env = os.environ.get("CVPP_SITL_CACHE_DIR")
-    if env:
-        return Path(env)
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    return (Path(xdg) if xdg else Path.home() / ".cache") / "cvpp-sitl"
 
 
 def _version(name: str) -> str:
