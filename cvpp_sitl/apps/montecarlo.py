@@ -37,8 +37,10 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
+import numba
 import numpy as np
 
+from cvpp_sitl.autopilot import batch_loop as fused_batch
 from cvpp_sitl.control.controller import (
     O_PITCH,
     O_W0,
@@ -316,12 +318,17 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
         noise: NoiseParams | None = None, control_hz: int = 250,
         gains: ControllerGains | None = None, controller_config: ControllerConfig | None = None,
         progress: Callable[[int, int], None] | None = None, knowledge: str = "oracle",
-        compare: bool = False) -> MonteCarloResult:
+        compare: bool = False, loop: str = "auto") -> MonteCarloResult:
     """Run all trials at once; ``progress(done_steps, total_steps)`` is called now and then.
 
     ``knowledge`` "oracle" or "detect"; ``compare``: also run the other one on the same trials
-    (the result's ``compared``).
+    (the result's ``compared``). ``loop``: ``"fused"`` runs the closed loop as one compiled call
+    per chunk of control periods (:mod:`cvpp_sitl.autopilot.batch_loop`: the same numbers bit
+    for bit), ``"python"`` steps it from Python period by period, ``"auto"`` (the default) the
+    fused loop wherever it applies (not with wind, intermittent faults or the ``auto`` ω0).
     """
+    if loop not in ("auto", "fused", "python"):
+        raise ValueError(f"loop must be 'auto', 'fused' or 'python', got {loop!r}")
     if knowledge not in ("oracle", "detect"):
         raise ValueError(f"fault knowledge must be 'detect' or 'oracle', got {knowledge!r}")
     vehicle = vehicle or VehicleParams()
@@ -331,15 +338,16 @@ def run(options: MonteCarloOptions | None = None, *, vehicle: VehicleParams | No
         gains = default_gains(vehicle)
     noise = noise if noise is not None else NoiseParams(snr_db=20.0)  # the paper's, by default
     res = _run(options or MonteCarloOptions(), vehicle, noise, control_hz, gains,
-               controller_config, progress, knowledge)
+               controller_config, progress, knowledge, loop)
     if compare:
         res.compared = _run(options or MonteCarloOptions(), vehicle, noise, control_hz, gains,
                             controller_config, progress,
-                            "oracle" if knowledge == "detect" else "detect")
+                            "oracle" if knowledge == "detect" else "detect", loop)
     return res
 
 
-def _run(opt, vehicle, noise, control_hz, gains, controller_config, progress, knowledge):
+def _run(opt, vehicle, noise, control_hz, gains, controller_config, progress, knowledge,
+         loop="auto"):
     from cvpp_sitl.control.fdi import STATUS_ISOLATED, FaultDetector, FdiConfig, FdiNoise
     from cvpp_sitl.model.params import ActuatorSensorParams
     from cvpp_sitl.model.sensors import M_RATES, M_VEL, ActuatorSensors
@@ -386,6 +394,8 @@ def _run(opt, vehicle, noise, control_hz, gains, controller_config, progress, kn
         isolated = np.full(n, -1, dtype=np.int64)
         false_alarms = np.zeros(n, dtype=np.int64)
         was = np.zeros(n, dtype=np.int64)
+    else:
+        act_sensors = detected = isolated = false_alarms = was = None
     pitch = np.zeros((n, 4))
     target = np.zeros((n, 3))
     zero = np.zeros((n, 3))
@@ -395,7 +405,8 @@ def _run(opt, vehicle, noise, control_hz, gains, controller_config, progress, kn
     ticks = round(opt.criterion.settle_s * control_hz)
     t0 = time.perf_counter()
     setup = t0 - t_setup
-    for k in range(ticks):
+    def period() -> None:
+        """One control period of every vehicle, stepped from Python."""
         now_us = plant.now_us
         if pending.any():
             for i in np.flatnonzero(pending & (onset_us <= now_us)):
@@ -415,11 +426,11 @@ def _run(opt, vehicle, noise, control_hz, gains, controller_config, progress, kn
             est.set_beliefs(props, o["c_hat_rad"])
             started = (status != 0) & (was == 0)
             injected = ~pending
-            false_alarms += started & ~injected
+            false_alarms[:] += started & ~injected
             detected[started & injected & (detected < 0)] = now_us
             newly = (status == STATUS_ISOLATED) & (isolated < 0) & injected
             isolated[newly] = now_us
-            was = status.copy()
+            was[:] = status
         out = ctl.update(now_us, e, target, zero, yaw, armed)
         pitch[:] = out[:, O_PITCH:O_PITCH + 4]
         if fdi is not None:
@@ -433,8 +444,36 @@ def _run(opt, vehicle, noise, control_hz, gains, controller_config, progress, kn
                 plant.inputs[:, pl.U_WIND] = wind.step(rng, plant.states[:, pl.POS],
                                                        plant.states[:, pl.VEL], plant.now_us)
             plant.step()
-        if progress is not None and (k % 25 == 0 or k == ticks - 1):
-            progress(k + 1, ticks)
+
+    fused = None
+    why = fused_batch.supported(plant, sensors, ctl, wind, act_sensors if fdi else None)
+    if loop == "fused" and why is not None:
+        raise ValueError(f"the fused batch loop cannot run this batch: {why}")
+    if loop != "python" and why is None:
+        fused = fused_batch.FusedBatchLoop(
+            plant, sensors, est, ctl, faults=faults, onset_us=onset_us, pending=pending,
+            knowledge=knowledge, fdi=fdi, act_sensors=act_sensors if fdi else None,
+            bookkeeping=(detected, isolated, false_alarms, was) if fdi else None)
+    threads = fused_batch.threads() if fused is not None else None
+    saved_threads = numba.get_num_threads()
+    k = 0
+    try:
+        if threads is not None:
+            numba.set_num_threads(threads)
+        while k < ticks:
+            # the first period in Python: the estimator starts from its measurement and the
+            # controller resets its heading there (NumPy's arithmetic, kept bit for bit)
+            if fused is None or k == 0:
+                period()
+                k += 1
+                if progress is not None and (k % 25 == 1 or k == ticks):
+                    progress(k, ticks)
+            else:
+                k += fused.run(ticks - k)
+                if progress is not None:
+                    progress(k, ticks)
+    finally:
+        numba.set_num_threads(saved_threads)
     wall = time.perf_counter() - t0
     s = plant.states
     tilt = trim_tilt_rad(s, plants, mean_wind)  # from the trim attitude for the mean wind

@@ -332,6 +332,219 @@ def step_batch_parallel_kernel(states, inputs, p, dt, out, work):
         _step_one(states[n], inputs[n], p[n], dt, out[n], work[n])
 
 
+# --- structure of arrays: a block of LANES vehicles, for the fused batch loop (issue 14) ----
+#: vehicles per block of the structure-of-arrays step: a compile-time constant, so that every
+#: state variable's row of the block lies at a known offset and LLVM vectorises the lanes
+LANES = 32
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _lane_derivative(x, alpha, omega0, c, ext):
+    """:func:`_rigid_derivative` in free air (no ground), on tuples: x the 13 rigid states,
+    alpha the 4 pitches, c = (m, Ix, Iy, Iz, l, k1, k3, k4, k_β, k_γ, g, yaw factor), ext =
+    (wind, force, torque); the same arithmetic in the same order, so the same bits (the landing
+    gear's moments gx = gy = 0.0 are added as there: x + 0.0 is not x when x is −0.0). Inlined
+    (numba's IR), so the lanes' loop has no call in it and vectorises."""
+    x0, x1, x2, x3, x4, x5, qw, qx, qy, qz, pr, qr, rr = x
+    a0, a1, a2, a3 = alpha
+    m, ix, iy, iz, arm, k1, k3, k4, kb, kg, g, yawf = c
+    w0, w1, w2, f0, f1, f2, t0, t1, t2 = ext
+    gx = 0.0
+    gy = 0.0
+    w2o = omega0 * omega0
+    b1 = k1 * w2o  # eq. (5)
+    b3 = k3 * w2o
+    b4 = k4 * omega0
+    fa = b1 * a0
+    fb = b1 * a1
+    fc = b1 * a2
+    fd = b1 * a3
+    ta = b3 * a0 * a0 + b4 * a0
+    tb = b3 * a1 * a1 + b4 * a1
+    tc = b3 * a2 * a2 + b4 * a2
+    td = b3 * a3 * a3 + b4 * a3
+    u1 = fa + fb + fc + fd  # eq. (3)
+    u2 = fc - fa
+    u3 = fd - fb
+    u4 = -ta + tb - tc + td
+    r13 = 2.0 * (qx * qz + qw * qy)
+    r23 = 2.0 * (qy * qz - qw * qx)
+    r33 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    ax = x3 - w0
+    ay = x4 - w1
+    az = x5 - w2
+    d3 = (r13 * u1 - kb * ax * abs(ax) + f0) / m  # eq. (1)
+    d4 = (r23 * u1 - kb * ay * abs(ay) + f1) / m
+    d5 = (r33 * u1 - kb * az * abs(az) + f2) / m - g
+    d6 = 0.5 * (-qx * pr - qy * qr - qz * rr)  # q̇ = ½ q ⊗ (0, ω)
+    d7 = 0.5 * (qw * pr + qy * rr - qz * qr)
+    d8 = 0.5 * (qw * qr + qz * pr - qx * rr)
+    d9 = 0.5 * (qw * rr + qx * qr - qy * pr)
+    d10 = ((iy - iz) * qr * rr + arm * u3 - kg * pr * abs(pr) + t0 + gx) / ix  # eq. (2)
+    d11 = ((iz - ix) * rr * pr + arm * u2 - kg * qr * abs(qr) + t1 + gy) / iy
+    d12 = ((ix - iy) * pr * qr + yawf * u4 - kg * rr * abs(rr) + t2) / iz
+    return x3, x4, x5, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12
+
+
+@numba.njit(cache=True)
+def lane_decay(p, dt, decay):
+    """The servo lag's decay over ``dt`` per lane (as :func:`_step_one` computes it), from the
+    lanes' parameters ``p`` (NP * LANES,) into ``decay`` (LANES,)."""
+    for j in range(LANES):
+        fc = p[P_FC * LANES + j]
+        decay[j] = math.exp(-2.0 * math.pi * fc * dt) if fc > 0.0 else 0.0
+
+
+@numba.njit(cache=True, error_model="numpy")
+def step_lanes_kernel(s, u, p, decay, dt, out):
+    """One physics step of LANES vehicles in free air, structure of arrays: ``s``/``out``
+    (NX * LANES,), ``u`` (NU * LANES,), ``p`` (NP * LANES,), entry [k * LANES + j] the k-th
+    state (input, parameter) of lane j; ``decay`` from :func:`lane_decay`.
+
+    The arithmetic of :func:`_step_one` lane by lane, in the same order (bit for bit the same
+    results, tests/test_batch_loop.py), without the ground (the caller steps a block with the
+    ground on by :func:`_step_one`): the branches are selects, so the lanes vectorise. A
+    crashed lane keeps its state.
+    """
+    L = LANES
+    for j in range(L):
+        asat = p[P_ASAT * L + j]
+        da_max = p[P_DA * L + j] * dt
+        dec = decay[j]
+        stuck = int(u[U_STUCK * L + j])
+        tgt = u[U_STUCK_TARGET * L + j]
+        a00 = s[13 * L + j]
+        a01 = s[14 * L + j]
+        a02 = s[15 * L + j]
+        a03 = s[16 * L + j]
+        # 1. actuators (as _step_one): the stuck servo holds or slews to its target
+        held = tgt != tgt
+        ts = _clip(tgt, -asat, asat)
+        c0 = _clip(u[0 * L + j], -asat, asat)
+        c1 = _clip(u[1 * L + j], -asat, asat)
+        c2 = _clip(u[2 * L + j], -asat, asat)
+        c3 = _clip(u[3 * L + j], -asat, asat)
+        f0 = a00 + _clip(c0 + (a00 - c0) * dec - a00, -da_max, da_max)
+        f1 = a01 + _clip(c1 + (a01 - c1) * dec - a01, -da_max, da_max)
+        f2 = a02 + _clip(c2 + (a02 - c2) * dec - a02, -da_max, da_max)
+        f3 = a03 + _clip(c3 + (a03 - c3) * dec - a03, -da_max, da_max)
+        h0 = a00 if held else a00 + _clip(ts - a00, -da_max, da_max)
+        h1 = a01 if held else a01 + _clip(ts - a01, -da_max, da_max)
+        h2 = a02 if held else a02 + _clip(ts - a02, -da_max, da_max)
+        h3 = a03 if held else a03 + _clip(ts - a03, -da_max, da_max)
+        a10 = h0 if stuck == 0 else f0
+        a11 = h1 if stuck == 1 else f1
+        a12 = h2 if stuck == 2 else f2
+        a13 = h3 if stuck == 3 else f3
+        w0 = s[OMEGA0 * L + j]
+        w_target = _clip(u[U_OMEGA0_CMD * L + j], 0.0, p[P_WMAX * L + j])
+        w1 = w0 + _clip(w_target - w0, -p[P_DW * L + j] * dt, p[P_DW * L + j] * dt)
+        # 2. rigid body, RK4 with the actuator outputs interpolated across the step
+        m = p[P_M * L + j]
+        ix = p[P_IX * L + j]
+        iy = p[P_IY * L + j]
+        iz = p[P_IZ * L + j]
+        arm = p[P_L * L + j]
+        k1c = p[P_K1 * L + j]
+        k3c = p[P_K3 * L + j]
+        k4c = p[P_K4 * L + j]
+        kb = p[P_KB * L + j]
+        kg = p[P_KG * L + j]
+        g = p[P_G * L + j]
+        yawf = p[P_YAWF * L + j]
+        uw0 = u[5 * L + j]
+        uw1 = u[6 * L + j]
+        uw2 = u[7 * L + j]
+        uf0 = u[8 * L + j]
+        uf1 = u[9 * L + j]
+        uf2 = u[10 * L + j]
+        ut0 = u[11 * L + j]
+        ut1 = u[12 * L + j]
+        ut2 = u[13 * L + j]
+        m0 = 0.5 * (a00 + a10)
+        m1 = 0.5 * (a01 + a11)
+        m2 = 0.5 * (a02 + a12)
+        m3 = 0.5 * (a03 + a13)
+        wmid = 0.5 * (w0 + w1)
+        x0 = s[0 * L + j]
+        x1 = s[1 * L + j]
+        x2 = s[2 * L + j]
+        x3 = s[3 * L + j]
+        x4 = s[4 * L + j]
+        x5 = s[5 * L + j]
+        x6 = s[6 * L + j]
+        x7 = s[7 * L + j]
+        x8 = s[8 * L + j]
+        x9 = s[9 * L + j]
+        x10 = s[10 * L + j]
+        x11 = s[11 * L + j]
+        x12 = s[12 * L + j]
+        c = (m, ix, iy, iz, arm, k1c, k3c, k4c, kb, kg, g, yawf)
+        ext = (uw0, uw1, uw2, uf0, uf1, uf2, ut0, ut1, ut2)
+        (k1_0, k1_1, k1_2, k1_3, k1_4, k1_5, k1_6, k1_7, k1_8, k1_9, k1_10, k1_11,
+         k1_12) = _lane_derivative((x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11, x12),
+                                   (a00, a01, a02, a03), w0, c, ext)
+        hd = 0.5 * dt
+        (k2_0, k2_1, k2_2, k2_3, k2_4, k2_5, k2_6, k2_7, k2_8, k2_9, k2_10, k2_11,
+         k2_12) = _lane_derivative(
+            (x0 + hd * k1_0, x1 + hd * k1_1, x2 + hd * k1_2, x3 + hd * k1_3, x4 + hd * k1_4,
+             x5 + hd * k1_5, x6 + hd * k1_6, x7 + hd * k1_7, x8 + hd * k1_8, x9 + hd * k1_9,
+             x10 + hd * k1_10, x11 + hd * k1_11, x12 + hd * k1_12),
+            (m0, m1, m2, m3), wmid, c, ext)
+        (k3_0, k3_1, k3_2, k3_3, k3_4, k3_5, k3_6, k3_7, k3_8, k3_9, k3_10, k3_11,
+         k3_12) = _lane_derivative(
+            (x0 + hd * k2_0, x1 + hd * k2_1, x2 + hd * k2_2, x3 + hd * k2_3, x4 + hd * k2_4,
+             x5 + hd * k2_5, x6 + hd * k2_6, x7 + hd * k2_7, x8 + hd * k2_8, x9 + hd * k2_9,
+             x10 + hd * k2_10, x11 + hd * k2_11, x12 + hd * k2_12),
+            (m0, m1, m2, m3), wmid, c, ext)
+        (k4_0, k4_1, k4_2, k4_3, k4_4, k4_5, k4_6, k4_7, k4_8, k4_9, k4_10, k4_11,
+         k4_12) = _lane_derivative(
+            (x0 + dt * k3_0, x1 + dt * k3_1, x2 + dt * k3_2, x3 + dt * k3_3, x4 + dt * k3_4,
+             x5 + dt * k3_5, x6 + dt * k3_6, x7 + dt * k3_7, x8 + dt * k3_8, x9 + dt * k3_9,
+             x10 + dt * k3_10, x11 + dt * k3_11, x12 + dt * k3_12),
+            (a10, a11, a12, a13), w1, c, ext)
+        h6 = dt / 6.0
+        y0 = x0 + h6 * (k1_0 + 2.0 * k2_0 + 2.0 * k3_0 + k4_0)
+        y1 = x1 + h6 * (k1_1 + 2.0 * k2_1 + 2.0 * k3_1 + k4_1)
+        y2 = x2 + h6 * (k1_2 + 2.0 * k2_2 + 2.0 * k3_2 + k4_2)
+        y3 = x3 + h6 * (k1_3 + 2.0 * k2_3 + 2.0 * k3_3 + k4_3)
+        y4 = x4 + h6 * (k1_4 + 2.0 * k2_4 + 2.0 * k3_4 + k4_4)
+        y5 = x5 + h6 * (k1_5 + 2.0 * k2_5 + 2.0 * k3_5 + k4_5)
+        y6 = x6 + h6 * (k1_6 + 2.0 * k2_6 + 2.0 * k3_6 + k4_6)
+        y7 = x7 + h6 * (k1_7 + 2.0 * k2_7 + 2.0 * k3_7 + k4_7)
+        y8 = x8 + h6 * (k1_8 + 2.0 * k2_8 + 2.0 * k3_8 + k4_8)
+        y9 = x9 + h6 * (k1_9 + 2.0 * k2_9 + 2.0 * k3_9 + k4_9)
+        y10 = x10 + h6 * (k1_10 + 2.0 * k2_10 + 2.0 * k3_10 + k4_10)
+        y11 = x11 + h6 * (k1_11 + 2.0 * k2_11 + 2.0 * k3_11 + k4_11)
+        y12 = x12 + h6 * (k1_12 + 2.0 * k2_12 + 2.0 * k3_12 + k4_12)
+        qn = math.sqrt(y6 ** 2 + y7 ** 2 + y8 ** 2 + y9 ** 2)
+        y6 /= qn
+        y7 /= qn
+        y8 /= qn
+        y9 /= qn
+        wreck = s[CRASHED * L + j] > 0.5  # a wreck keeps its state
+        out[0 * L + j] = x0 if wreck else y0
+        out[1 * L + j] = x1 if wreck else y1
+        out[2 * L + j] = x2 if wreck else y2
+        out[3 * L + j] = x3 if wreck else y3
+        out[4 * L + j] = x4 if wreck else y4
+        out[5 * L + j] = x5 if wreck else y5
+        out[6 * L + j] = x6 if wreck else y6
+        out[7 * L + j] = x7 if wreck else y7
+        out[8 * L + j] = x8 if wreck else y8
+        out[9 * L + j] = x9 if wreck else y9
+        out[10 * L + j] = x10 if wreck else y10
+        out[11 * L + j] = x11 if wreck else y11
+        out[12 * L + j] = x12 if wreck else y12
+        out[13 * L + j] = a00 if wreck else a10
+        out[14 * L + j] = a01 if wreck else a11
+        out[15 * L + j] = a02 if wreck else a12
+        out[16 * L + j] = a03 if wreck else a13
+        out[OMEGA0 * L + j] = w0 if wreck else w1
+        out[ON_GROUND * L + j] = s[ON_GROUND * L + j] if wreck else 0.0
+        out[CRASHED * L + j] = s[CRASHED * L + j] if wreck else 0.0
+
+
 #: from this many vehicles on, BatchPlant steps them with the parallel kernel
 PARALLEL_MIN_VEHICLES = 64
 
