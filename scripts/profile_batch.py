@@ -6,7 +6,10 @@
 Prints vehicle-seconds per second on wall time and on the process's CPU time
 (``time.process_time``: all threads' CPU, so on 2 threads it is the work, not the latency),
 best of ``--repeats`` runs each, set-up (draws, gains, objects) not counted; the kernels are
-loaded before the timing.
+loaded before the timing. Instructions, which load does not change: the difference of two
+``perf stat -e instructions:u`` counts of ``--repeats 1`` runs with ``--settle-s 5`` and
+``--settle-s 1``, over 4,000 vehicle-seconds (N = 1,000), is the loop's count per
+vehicle-second (the set-up, the imports and the summary cancel).
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0, help="0: the loop's default")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--knowledge", choices=("detect", "oracle"), default="detect")
+    ap.add_argument("--settle-s", type=float, default=5.0,
+                    help="simulated seconds per trial (bench: 5)")
     args = ap.parse_args()
     if args.threads:
         os.environ["CVPP_SITL_THREADS"] = str(args.threads)
@@ -37,7 +42,9 @@ def main() -> None:
     walls, cpus = [], []
     for _ in range(args.repeats):
         c0 = time.process_time()
-        r = mc.run(mc.MonteCarloOptions(trials=args.trials), gains=gains,
+        r = mc.run(mc.MonteCarloOptions(
+            trials=args.trials, criterion=mc.SuccessCriterion(settle_s=args.settle_s)),
+                   gains=gains,
                    knowledge=args.knowledge, loop=args.loop)
         cpu = time.process_time() - c0
         walls.append(r.wall_time_s)

@@ -508,8 +508,9 @@ def batch_closed_loop_vehicle_s_per_s(sizes=(100, 1000), repeats: int = 2,
     """The batch closed loop (``montecarlo``: plant, sensors, estimator, controller and, where
     the montecarlo has it (issue 9), the fault detector of every vehicle, the hover-recovery
     trials of 5 s) in simulated vehicle-seconds per wall second, keyed by N (as str); set-up
-    (gains, kernels) not timed. ``threads``: of the parallel plant kernel ($CVPP_SITL_THREADS
-    for the measurement; None = as set, default 1)."""
+    (gains, kernels) not timed. It runs as the montecarlo does, the fused loop of
+    :mod:`cvpp_sitl.autopilot.batch_loop`. ``threads``: of that loop ($CVPP_SITL_THREADS for
+    the measurement; None = as set, by default every core: see ``batch_loop.threads``)."""
     from .montecarlo import MonteCarloOptions
     from .montecarlo import run as mc_run
 
@@ -547,6 +548,8 @@ def judged_sections() -> list[tuple[str, Callable[[], object]]]:
         ("batch_closed_loop_vehicle_s_per_s", batch_closed_loop_vehicle_s_per_s),
         ("batch_closed_loop_vehicle_s_per_s_2_threads",
          lambda: batch_closed_loop_vehicle_s_per_s(sizes=(1000,), threads=2)),
+        ("batch_closed_loop_vehicle_s_per_s_1_thread",
+         lambda: batch_closed_loop_vehicle_s_per_s(sizes=(1000,), threads=1)),
         ("run_rss_mb", run_rss_mb),
     ]
 
@@ -673,4 +676,6 @@ def default_sections() -> list[tuple[str, Callable[[], object]]]:
         ("batch_closed_loop_vehicle_s_per_s", batch_closed_loop_vehicle_s_per_s),
         ("batch_closed_loop_vehicle_s_per_s_2_threads",
          lambda: batch_closed_loop_vehicle_s_per_s(sizes=(1000,), threads=2)),
+        ("batch_closed_loop_vehicle_s_per_s_1_thread",
+         lambda: batch_closed_loop_vehicle_s_per_s(sizes=(1000,), threads=1)),
     ]

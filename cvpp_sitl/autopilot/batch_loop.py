@@ -137,10 +137,12 @@ def closed_loop_kernel(
         for k in range(periods):
             now = now0_us + k * period_us
             # -- world: fault onsets (BatchPlant.set_fault_at), then the sensors
+            inputs_moved = k == 0  # beyond the commands, which move every period
             for j in range(m):
                 n = b0 + j
                 if pending[n] and onset_us[n] <= now:
                     pending[n] = False
+                    inputs_moved = True
                     i = fault_prop[n] - 1
                     tgt = fault_target[n]
                     angle = truth[j, 13 + i] if tgt != tgt else tgt  # a jam: where it is now
@@ -231,7 +233,7 @@ def closed_loop_kernel(
                 u[j, pl.U_OMEGA0_CMD] = c_out[j, O_W0]
             # -- world: the plant's physics steps over the period
             if free_air:
-                for q in range(pl.NU):
+                for q in range(pl.NU if inputs_moved else pl.U_OMEGA0_CMD + 1):
                     for j in range(L):
                         uin[q * L + j] = u[j if j < m else 0, q]
                 for step in range(div):
@@ -402,22 +404,26 @@ class FusedBatchLoop:
             fdi_params = np.zeros(1, dtype=PARAMS_DTYPE)
         g = ctl.gains
         fetched = self._prefetch(ahead)
-        closed_loop_kernel(
-            todo, plant.now_us, div, plant.dt_us, plant.dt_s, est.dt_s, self.oracle, has_fdi,
-            float(ctl.omega0_mode), plant.vehicle.pitch_limit_rad,
-            plant.states, plant.inputs, plant.params, normals, self.sensors._sigma, act_normals,
-            act_k, act_sig, act_fb, self.onset_us, self.pending, self._prop, self._target,
-            self.injected_angle,
-            self.sensors.meas, est._fs, est._cmd, est._p, est._gains_translation,
-            est._gains_rotation, est._k, -1 if est._last_us is None else est._last_us,
-            est._stuck, est._c, est.est, est.euler,
-            act_meas, fdi_cmd, fdi_state, fdi_out, fdi_params,
-            -1 if not has_fdi or fdi._last_us is None else fdi._last_us,
-            self.detected, self.isolated, self.false_alarms, self.was,
-            self._target_pos, self._zero3, self._yaw, self._armed, ctl._no_hold, ctl._ref_mode,
-            ctl._lean_ref, ctl._thrust_ref, ctl.state, ctl._cfg, g.k_healthy, g.k_fault,
-            ctl._alloc, ctl._stuck, ctl._c, ctl._c_basis, ctl._w0_target, ctl._w0_trim,
-            -1 if ctl._last_us is None else ctl._last_us, ctl.out, ctl._x)
+        chunksize = numba.set_parallel_chunksize(1)  # blocks handed out one at a time
+        try:
+            closed_loop_kernel(
+                todo, plant.now_us, div, plant.dt_us, plant.dt_s, est.dt_s, self.oracle, has_fdi,
+                float(ctl.omega0_mode), plant.vehicle.pitch_limit_rad,
+                plant.states, plant.inputs, plant.params, normals, self.sensors._sigma, act_normals,
+                act_k, act_sig, act_fb, self.onset_us, self.pending, self._prop, self._target,
+                self.injected_angle,
+                self.sensors.meas, est._fs, est._cmd, est._p, est._gains_translation,
+                est._gains_rotation, est._k, -1 if est._last_us is None else est._last_us,
+                est._stuck, est._c, est.est, est.euler,
+                act_meas, fdi_cmd, fdi_state, fdi_out, fdi_params,
+                -1 if not has_fdi or fdi._last_us is None else fdi._last_us,
+                self.detected, self.isolated, self.false_alarms, self.was,
+                self._target_pos, self._zero3, self._yaw, self._armed, ctl._no_hold, ctl._ref_mode,
+                ctl._lean_ref, ctl._thrust_ref, ctl.state, ctl._cfg, g.k_healthy, g.k_fault,
+                ctl._alloc, ctl._stuck, ctl._c, ctl._c_basis, ctl._w0_target, ctl._w0_trim,
+                -1 if ctl._last_us is None else ctl._last_us, ctl.out, ctl._x)
+        finally:
+            numba.set_parallel_chunksize(chunksize)
         self._swap(fetched)
         # the objects' clocks and counters, as the Python loop leaves them
         last = plant.now_us + (todo - 1) * div * plant.dt_us
