@@ -1,21 +1,24 @@
 """Time the Monte Carlo's closed loop (bench's batch_closed_loop_vehicle_s_per_s), best of N.
 
     .venv/bin/python scripts/profile_batch.py [--trials 1000] [--loop fused|python]
-        [--threads 1] [--repeats 3] [--knowledge detect]
+        [--threads 1] [--repeats 3] [--knowledge detect] [--settle-s 5] [--parts]
 
 Prints vehicle-seconds per second on wall time and on the process's CPU time
 (``time.process_time``: all threads' CPU, so on 2 threads it is the work, not the latency),
 best of ``--repeats`` runs each, set-up (draws, gains, objects) not counted; the kernels are
-loaded before the timing. Instructions, which load does not change: the difference of two
-``perf stat -e instructions:u`` counts of ``--repeats 1`` runs with ``--settle-s 5`` and
-``--settle-s 1``, over 4,000 vehicle-seconds (N = 1,000), is the loop's count per
-vehicle-second (the set-up, the imports and the summary cancel).
+loaded before the timing. ``--parts``: the CPU time of each kernel the fused loop calls, one
+thread, each on all N vehicles for 250 updates (one simulated second; the plant's 4 steps per
+update in structure of arrays), from the vehicles' state after 1 s of the default trials, in
+µs per vehicle-second: where the loop's time goes. (This VM has no hardware counters for
+``perf stat``; the figures are CPU time, best of ``--repeats``, and other processes on the
+cores inflated them by up to ~30 % here.)
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import time
 
@@ -29,6 +32,7 @@ def main() -> None:
     ap.add_argument("--knowledge", choices=("detect", "oracle"), default="detect")
     ap.add_argument("--settle-s", type=float, default=5.0,
                     help="simulated seconds per trial (bench: 5)")
+    ap.add_argument("--parts", action="store_true", help="time each kernel of the loop alone")
     args = ap.parse_args()
     if args.threads:
         os.environ["CVPP_SITL_THREADS"] = str(args.threads)
@@ -37,6 +41,8 @@ def main() -> None:
     from cvpp_sitl.model.params import VehicleParams
 
     gains = default_gains(VehicleParams())
+    if args.parts:
+        return parts(args.trials, gains, args.repeats)
     mc.run(mc.MonteCarloOptions(trials=2, criterion=mc.SuccessCriterion(settle_s=2.0)),
            gains=gains, knowledge=args.knowledge, loop=args.loop)  # kernels loaded
     walls, cpus = [], []
@@ -59,6 +65,101 @@ def main() -> None:
         "cpu_us_per_vehicle_s": round(min(cpus) / vs * 1e6, 1),
         "load": os.getloadavg()[0],
     }))
+
+
+def parts(n: int, gains, repeats: int) -> None:
+    """Each kernel of the fused loop alone (see the module docstring)."""
+    import numba
+    import numpy as np
+
+    from cvpp_sitl.apps import montecarlo as mc
+    from cvpp_sitl.control import controller as co
+    from cvpp_sitl.control import estimator as es
+    from cvpp_sitl.control import fdi as fd
+    from cvpp_sitl.model import plant as pl
+    from cvpp_sitl.model import sensors as se
+
+    numba.set_num_threads(1)
+    got = {}
+    init = mc.fused_batch.FusedBatchLoop.__init__
+
+    def grab(self, plant, sensors, est, ctl, **kw):  # the loop's objects, after the run
+        got.update(plant=plant, sensors=sensors, est=est, ctl=ctl, **kw)
+        init(self, plant, sensors, est, ctl, **kw)
+
+    mc.fused_batch.FusedBatchLoop.__init__ = grab
+    mc.run(mc.MonteCarloOptions(trials=n, criterion=mc.SuccessCriterion(settle_s=1.0)),
+           gains=gains, knowledge="detect", loop="fused")
+    mc.fused_batch.FusedBatchLoop.__init__ = init
+    P, S, E, C = got["plant"], got["sensors"], got["est"], got["ctl"]
+    F, A = got["fdi"], got["act_sensors"]
+    updates = 250
+    out = {}
+
+    def timed(name, fn):
+        best = math.inf
+        for _ in range(repeats):
+            c0 = time.process_time()
+            for _ in range(updates):
+                fn()
+            best = min(best, time.process_time() - c0)
+        out[name] = round(best / n * 1e6 * 250 / updates, 1)
+
+    rng = np.random.default_rng(0)
+    z, za = rng.standard_normal((n, 12)), rng.standard_normal((n, 5))
+    kt, ka = E._gains_translation[-1], E._gains_rotation[-1]
+    gyro, vz = S.meas[:, 10:13], S.meas[:, 5]
+    pos, yaw, armed = np.zeros((n, 3)), np.full(n, np.nan), np.ones(n, dtype=np.bool_)
+    ctl_args = (E.est, pos, pos, yaw, armed, C._no_hold, C._ref_mode, C._lean_ref,
+                C._thrust_ref, C.state, C._cfg, gains.k_healthy, gains.k_fault, C._alloc,
+                C._stuck, C._c, C._w0_target, C._w0_trim, 0.004, C.out, C._x)
+    lanes = pl.LANES
+    nb = n // lanes
+    sa = np.empty((nb, pl.NX * lanes))
+    uu = np.empty((nb, pl.NU * lanes))
+    pp = np.empty((nb, pl.NP * lanes))
+    dec = np.empty((nb, lanes))
+    for b in range(nb):
+        rows = slice(b * lanes, (b + 1) * lanes)
+        sa[b] = P.states[rows].T.ravel()
+        uu[b] = P.inputs[rows].T.ravel()
+        pp[b] = P.params[rows].T.ravel()
+        pl.lane_decay(pp[b], 0.001, dec[b])
+    sb = np.empty_like(sa)
+
+    @numba.njit
+    def plant_period(sa, sb, uu, pp, dec):
+        for b in range(sa.shape[0]):
+            for _ in range(2):
+                pl.step_lanes_kernel(sa[b], uu[b], pp[b], dec[b], 0.001, sb[b])
+                pl.step_lanes_kernel(sb[b], uu[b], pp[b], dec[b], 0.001, sa[b])
+
+    plant_period(sa, sb, uu, pp, dec)
+    normals = np.empty((n, 17))
+    timed("noise draws (numpy, 12 + 5 per update)", lambda: rng.standard_normal(out=normals))
+    timed("state sensors", lambda: se.measure_kernel(P.states, z, S._sigma, S.meas))
+    timed("actuator sensors", lambda: se.actuator_kernel(P.states, za, A._k, A._sig, False,
+                                                          A.meas))
+    timed("estimator", lambda: es.filter_kernel(S.meas, E._fs, E._cmd, E._p, kt, ka, E._stuck,
+                                                E._c, 0.004, E.est, E.euler))
+    timed("fault detector", lambda: fd.fdi_kernel(gyro, vz, E.est, A.meas, F._cmd, F.state,
+                                                  F.out, F._params, 2_000_000, 0.004))
+    timed("controller", lambda: co.control_kernel(*ctl_args))
+    timed("plant, 4 steps (structure of arrays)", lambda: plant_period(sa, sb, uu, pp, dec))
+    out["sum"] = round(sum(out.values()), 1)
+    # the Python loop's plant for comparison: BatchPlant's prange kernel, the scalar step per
+    # vehicle on its rows
+    s0, s1 = P.states.copy(), np.empty_like(P.states)
+    work = np.empty((n, pl.NWORK))
+
+    def scalar_period():
+        for _ in range(2):
+            pl.step_batch_parallel_kernel(s0, P.inputs, P.params, 0.001, s1, work)
+            pl.step_batch_parallel_kernel(s1, P.inputs, P.params, 0.001, s0, work)
+
+    timed("(the Python loop's plant, 4 scalar steps: not in the sum)", scalar_period)
+    print(json.dumps({"trials": n, "us_per_vehicle_s_one_thread": out,
+                      "load": os.getloadavg()[0]}, ensure_ascii=False))
 
 
 if __name__ == "__main__":
