@@ -57,6 +57,19 @@ def test_the_fused_loop_gives_the_python_loops_numbers(gains, knowledge, options
         assert any(t["isolated_prop"] for t in b.detector["per_trial"])
 
 
+def test_with_the_ground_on_the_fused_loop_steps_the_scalar_step(gains, monkeypatch):
+    # the Monte Carlo flies in free air; with the ground on (the trials start at z = 0, so
+    # they touch down, some crash) the fused loop steps each block by the scalar step
+    def grounded(**kw):
+        return SimParams(**{**kw, "ground_enabled": True})
+
+    monkeypatch.setattr(mc, "SimParams", grounded)
+    opt = mc.MonteCarloOptions(trials=10, seed=2, criterion=mc.SuccessCriterion(settle_s=1.2))
+    a = mc.run(opt, gains=gains, knowledge="detect", loop="python")
+    b = mc.run(opt, gains=gains, knowledge="detect", loop="fused")
+    _same_result(a, b)
+
+
 def test_what_the_fused_loop_does_not_cover_runs_on_the_python_loop(gains):
     windy = mc.MonteCarloOptions(trials=3, max_wind_m_s=5.0,
                                  criterion=mc.SuccessCriterion(settle_s=0.2))

@@ -460,6 +460,7 @@ def _run(opt, vehicle, noise, control_hz, gains, controller_config, progress, kn
     try:
         if threads is not None:
             numba.set_num_threads(threads)
+            fused.draw_first_blocks()
         while k < ticks:
             # the first period in Python: the estimator starts from its measurement and the
             # controller resets its heading there (NumPy's arithmetic, kept bit for bit)

@@ -358,6 +358,21 @@ class FusedBatchLoop:
             out.append((sensor, attr_k, t, spare))
         return out
 
+    def draw_first_blocks(self) -> None:
+        """Draw the state and actuator sensors' first blocks of normals side by side (the
+        actuators' on a thread), before the first period (run by the Python loop) would draw
+        them one after the other: the same generators and blocks, so the same numbers."""
+        act = self.act
+        if not (self.sensors._k >= self.sensors._block and self.sensors.noise.enabled
+                and act is not None and act.noise_on and act._i >= act._block):
+            return
+        t = threading.Thread(target=act.rng.standard_normal, kwargs={"out": act._normals})
+        t.start()
+        self.sensors.rng.standard_normal(out=self.sensors._normals)
+        t.join()
+        self.sensors._k = 0
+        act._i = 0
+
     def _swap(self, fetched: list) -> None:
         for sensor, attr_k, t, spare in fetched:
             t.join()
