@@ -183,3 +183,25 @@ def test_the_fused_loop_threads_default_to_every_core(monkeypatch):
     assert batch_loop.threads() == 1
     monkeypatch.setenv("CVPP_SITL_THREADS", "junk")
     assert batch_loop.threads() == numba.config.NUMBA_NUM_THREADS
+
+
+def test_the_fused_kernel_runs_on_its_threads_after_the_python_first_period(gains, monkeypatch):
+    # the first period runs in Python, where BatchPlant.step (N >= 64: its prange kernel) sets
+    # numba's threads to its own default (1); the fused kernel must still get batch_loop.threads()
+    import numba
+
+    monkeypatch.delenv("CVPP_SITL_THREADS", raising=False)
+    seen = []
+    kernel = batch_loop.closed_loop_kernel
+
+    def spy(*args):
+        seen.append(numba.get_num_threads())
+        return kernel(*args)
+
+    monkeypatch.setattr(batch_loop, "closed_loop_kernel", spy)
+    before = numba.get_num_threads()
+    mc.run(mc.MonteCarloOptions(trials=pl.PARALLEL_MIN_VEHICLES,
+                                criterion=mc.SuccessCriterion(settle_s=0.1)),
+           gains=gains, knowledge="oracle", loop="fused")
+    assert seen and set(seen) == {batch_loop.threads()}
+    assert numba.get_num_threads() == before  # restored

@@ -454,12 +454,10 @@ def _run(opt, vehicle, noise, control_hz, gains, controller_config, progress, kn
             plant, sensors, est, ctl, faults=faults, onset_us=onset_us, pending=pending,
             knowledge=knowledge, fdi=fdi, act_sensors=act_sensors if fdi else None,
             bookkeeping=(detected, isolated, false_alarms, was) if fdi else None)
-    threads = fused_batch.threads() if fused is not None else None
-    saved_threads = numba.get_num_threads()
+    saved_threads = numba.get_num_threads()  # the fused loop sets its own (batch_loop.threads)
     k = 0
     try:
-        if threads is not None:
-            numba.set_num_threads(threads)
+        if fused is not None:
             fused.draw_first_blocks()
         while k < ticks:
             # the first period in Python: the estimator starts from its measurement and the

@@ -319,6 +319,7 @@ class FusedBatchLoop:
         self.injected_angle = np.full(n, math.nan)
         self._pending_before = pending.copy()
         self._spare: dict = {}  # a second buffer of normals per sensor (see _prefetch)
+        self.threads = threads()  # of the kernel (numba's threads; see threads())
         self._zeros5 = np.zeros((1, n, 5))
         if bookkeeping is None:
             bookkeeping = (np.full(n, -1, dtype=np.int64), np.full(n, -1, dtype=np.int64),
@@ -419,6 +420,8 @@ class FusedBatchLoop:
             fdi_params = np.zeros(1, dtype=PARAMS_DTYPE)
         g = ctl.gains
         fetched = self._prefetch(ahead)
+        # (set here, at every call: BatchPlant.step, which the first period runs, sets its own)
+        numba.set_num_threads(self.threads)
         chunksize = numba.set_parallel_chunksize(1)  # blocks handed out one at a time
         try:
             closed_loop_kernel(
