@@ -790,3 +790,79 @@ def test_write_rows_is_write_row_by_row(tmp_path):
     assert len(one_by_one[1]) > 50  # many chunk boundaries, some inside a block
     assert batched == one_by_one
     NullRecorder().write_rows(NullRecorder().topic("/plant/state"), [1], [[0.0] * 24])
+
+
+def test_deferred_rows_are_write_in_order(tmp_path, monkeypatch):
+    """Issue 14: the control period's CDR rows of several topics go into the log with one
+    ``struct`` call (``defer`` ... ``commit``); the file holds the same records at the same
+    places as ``write`` of each in the same order: the same bytes, index and chunk boundaries,
+    also when a chunk ends inside a commit, a JSON message or a plain write comes in between
+    (they commit first), or a value needs write()'s coercion (an integer field given as a
+    float)."""
+    rng = np.random.default_rng(11)
+    names = ("/fdi/residual", "/controller/output", "/estimator/state", "/setpoint",
+             "/analysis/r_star", "/plant/state")
+    script = []  # (kind, topic name, time, values)
+    t = 0
+    for period in range(300):
+        for name in names[:int(rng.integers(2, len(names)))]:
+            script.append(("defer", name, t, sample(CATALOGUE[name], rng)))
+        if period % 7 == 0:
+            script.append(("json", "/mission/event", t, {"event": "started"}))
+        if period % 11 == 0:
+            script.append(("write", "/battery", t, sample(CATALOGUE["/battery"], rng)))
+        for k in range(1, 5):
+            script.append(("defer", "/plant/state", t + 1000 * k,
+                           sample(CATALOGUE["/plant/state"], rng)))
+        if period % 13 == 0:  # an integer field as a float: write() coerces it
+            vals = list(sample(CATALOGUE["/controller/output"], rng))
+            vals[-1] = float(vals[-1])
+            script.append(("defer", "/controller/output", t + 4000, vals))
+        script.append(("commit", "", t, None))
+        t += 4000
+
+    def log(path, deferred):
+        rec = Recorder(path, flush_interval_us=9_000)
+        for name in (*names, "/mission/event", "/battery"):  # registered first, as the vehicle
+            rec.topic(name)
+        for kind, name, t_us, vals in script:
+            if kind == "commit":
+                if deferred:
+                    rec.commit()
+            elif kind == "defer" and deferred:
+                rec.defer(rec.topic(name), t_us, vals)
+            else:
+                rec.write(rec.topic(name), t_us, vals)
+        rec.close()
+        raw = path.read_bytes()
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            msgs = [(c.topic, m.log_time, m.data) for _s, c, m in reader.iter_messages()]
+            chunks = [(c.message_start_time, c.message_end_time, c.chunk_start_offset,
+                       c.chunk_length) for c in reader.get_summary().chunk_indexes]
+        return raw, msgs, chunks
+
+    real = recmod._dt
+
+    class FixedClock:  # the metadata's wall-clock start: the same in both files
+        UTC = real.UTC
+
+        class datetime:
+            @staticmethod
+            def now(tz):
+                return real.datetime(2026, 12, 18, tzinfo=tz)
+
+    monkeypatch.setattr(recmod, "_dt", FixedClock)
+    (raw_a, msgs_a, chunks_a) = log(tmp_path / "a.mcap", False)
+    (raw_b, msgs_b, chunks_b) = log(tmp_path / "b.mcap", True)
+    assert len(msgs_a) == sum(kind != "commit" for kind, *_ in script)
+    assert len(chunks_a) > 100  # many chunk boundaries, most inside a commit
+    assert (msgs_b, chunks_b) == (msgs_a, chunks_a)
+    assert raw_b == raw_a  # byte for byte
+    rec = Recorder(tmp_path / "c.mcap")
+    rec.defer(rec.topic("/setpoint"), 0, (1.0, "x"))
+    with pytest.raises(ValueError):
+        rec.commit()
+    rec.close()
+    NullRecorder().defer(NullRecorder().topic("/plant/state"), 1, [0.0] * 24)
+    NullRecorder().commit()
