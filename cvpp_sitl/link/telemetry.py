@@ -128,6 +128,47 @@ def _int(x: float, lo: int, hi: int, default: int = 0) -> int:
     return int(min(max(round(x), lo), hi))
 
 
+# --- frame conversions of one vector in plain floats (issue 14) ------------------------------
+# model/frames.py's numpy functions on a single vector cost 5-40 µs each (small-array
+# overhead). These do the same float operations in the same order, so every value is bit for
+# bit the same (tests/test_link.py checks them against frames' functions, NaN and -0.0 too).
+_RZ90_W = _RZ90_Z = math.sqrt(0.5)  # frames._Q_RZ_90 = (w, 0, 0, z)
+
+
+def _ned(v) -> tuple[float, float, float]:
+    """:func:`frames.enu_to_ned` of one world vector (E, N, U) -> (N, E, D)."""
+    x, y, z = v
+    return (float(y), float(x), -float(z))
+
+
+def _frd(v) -> tuple[float, float, float]:
+    """:func:`frames.flu_to_frd` of one body vector (a product by (1, -1, -1), as numpy's)."""
+    x, y, z = v
+    return (float(x) * 1.0, float(y) * -1.0, float(z) * -1.0)
+
+
+def _quat_ned(q) -> tuple[float, float, float, float]:
+    """:func:`frames.quat_paper_to_mavlink` of one quaternion: Rz(pi/2) * (w, x, -y, -z)."""
+    w, x, y, z = q
+    bw, bx, by, bz = float(w) * 1.0, float(x) * 1.0, float(y) * -1.0, float(z) * -1.0
+    aw, ax, ay, az = _RZ90_W, 0.0, 0.0, _RZ90_Z
+    return (aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw)
+
+
+def _yaw_ned(psi_rad: float) -> float:
+    """:func:`frames.psi_to_yaw_ned` of one angle (Python's float % is numpy's np.mod)."""
+    return math.pi - (math.pi - (math.pi / 2 - float(psi_rad))) % (2.0 * math.pi)
+
+
+def _attitude_ned_angles(roll_rad: float, pitch_rad: float, psi_rad: float
+                         ) -> tuple[float, float, float]:
+    """:func:`frames.euler_paper_to_mavlink` of one attitude, as floats."""
+    return float(roll_rad), float(-pitch_rad), _yaw_ned(psi_rad)
+
+
 def _time_boot_ms(now_us: int) -> int:
     return (now_us // 1000) % 2**32
 
@@ -247,7 +288,7 @@ def _gps_raw_int(snap: VehicleSnapshot) -> mav.MAVLink_message:
 
 def _global_position_int(snap: VehicleSnapshot) -> mav.MAVLink_message:
     lat, lon, alt = snap.geodetic
-    vel_ned = frames.enu_to_ned([_fin(v) for v in snap.vel_enu_m_s])
+    vel_ned = _ned([_fin(v) for v in snap.vel_enu_m_s])
     return mav.MAVLink_global_position_int_message(
         time_boot_ms=_time_boot_ms(snap.now_us),
         lat=_e7(lat),
@@ -262,8 +303,8 @@ def _global_position_int(snap: VehicleSnapshot) -> mav.MAVLink_message:
 
 
 def _local_position_ned(snap: VehicleSnapshot) -> mav.MAVLink_message:
-    pos = frames.enu_to_ned([_f32(v) for v in snap.pos_enu_m])
-    vel = frames.enu_to_ned([_f32(v) for v in snap.vel_enu_m_s])
+    pos = _ned([_f32(v) for v in snap.pos_enu_m])
+    vel = _ned([_f32(v) for v in snap.vel_enu_m_s])
     return mav.MAVLink_local_position_ned_message(
         time_boot_ms=_time_boot_ms(snap.now_us),
         x=_f32(pos[0]),
@@ -276,9 +317,9 @@ def _local_position_ned(snap: VehicleSnapshot) -> mav.MAVLink_message:
 
 
 def _attitude_ned(snap: VehicleSnapshot) -> tuple[tuple[float, float, float], list[float]]:
-    roll, pitch, yaw = frames.euler_paper_to_mavlink(*(_fin(v) for v in snap.euler_rad))
-    rates = frames.body_rates_flu_to_frd([_f32(v) for v in snap.body_rates_flu_rad_s])
-    return (float(roll), float(pitch), float(yaw)), [_f32(v) for v in rates]
+    angles = _attitude_ned_angles(*(_fin(v) for v in snap.euler_rad))
+    rates = _frd([_f32(v) for v in snap.body_rates_flu_rad_s])
+    return angles, [_f32(v) for v in rates]
 
 
 def _attitude(snap: VehicleSnapshot) -> mav.MAVLink_message:
@@ -298,7 +339,7 @@ def _attitude_quaternion(snap: VehicleSnapshot) -> mav.MAVLink_message:
     q = [_fin(v) for v in snap.quat_wxyz]
     if math.fsum(v * v for v in q) == 0.0:
         q = [1.0, 0.0, 0.0, 0.0]
-    q_ned = frames.quat_paper_to_mavlink(q)
+    q_ned = _quat_ned(q)
     _, rates = _attitude_ned(snap)
     return mav.MAVLink_attitude_quaternion_message(
         time_boot_ms=_time_boot_ms(snap.now_us),
@@ -492,9 +533,9 @@ def _simstate(snap: VehicleSnapshot) -> mav.MAVLink_message | None:
     """
     if snap.true_pos_enu_m is None or snap.true_euler_rad is None:
         return None
-    roll, pitch, yaw = frames.euler_paper_to_mavlink(*(_fin(v) for v in snap.true_euler_rad))
-    rates = frames.body_rates_flu_to_frd([_f32(v) for v in snap.true_body_rates_flu_rad_s])
-    acc = frames.body_rates_flu_to_frd([_f32(v) for v in (snap.true_accel_flu_m_s2 or (0, 0, 0))])
+    roll, pitch, yaw = _attitude_ned_angles(*(_fin(v) for v in snap.true_euler_rad))
+    rates = _frd([_f32(v) for v in snap.true_body_rates_flu_rad_s])
+    acc = _frd([_f32(v) for v in (snap.true_accel_flu_m_s2 or (0, 0, 0))])
     if all(math.isfinite(v) for v in snap.true_pos_enu_m):
         lat, lon, _ = frames.enu_to_geodetic(snap.frame_origin, snap.true_pos_enu_m)
     else:
@@ -536,9 +577,9 @@ _G = 9.80665  # m/s² per g (ArduPilot's GRAVITY_MSS) for the milli-g fields
 def _imu_fields(snap: VehicleSnapshot) -> dict:
     """Body FRD: accelerometer [mG], gyro [mrad/s], magnetometer [mgauss] (SCALED_IMU units)."""
     sens = snap.sensors
-    acc = frames.body_rates_flu_to_frd([_fin(v) for v in sens.accel_flu_m_s2])  # FLU -> FRD
-    gyro = frames.body_rates_flu_to_frd([_fin(v) for v in sens.gyro_flu_rad_s])
-    mag = frames.body_rates_flu_to_frd([_fin(v) for v in sens.mag_flu_gauss])
+    acc = _frd([_fin(v) for v in sens.accel_flu_m_s2])  # FLU -> FRD
+    gyro = _frd([_fin(v) for v in sens.gyro_flu_rad_s])
+    mag = _frd([_fin(v) for v in sens.mag_flu_gauss])
     out = {}
     for name, vec, scale in (("acc", acc, 1000.0 / _G), ("gyro", gyro, 1000.0),
                              ("mag", mag, 1000.0)):
