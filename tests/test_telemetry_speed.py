@@ -1,7 +1,8 @@
-"""Issue 14: telemetry converts one vector at a time in plain floats (link/telemetry.py's
-``_ned``, ``_frd``, ``_quat_ned``, ``_yaw_ned``); each gives bit for bit what model/frames.py's
-numpy function gives, NaN, infinities and signed zeros included (the quaternion, which
-telemetry makes finite first, on finite values)."""
+"""Issue 14, telemetry's cost per message: it converts one vector at a time in plain floats
+(link/telemetry.py's ``_ned``, ``_frd``, ``_quat_ned``, ``_yaw_ned``), each bit for bit what
+model/frames.py's numpy function gives, NaN, infinities and signed zeros included (the
+quaternion, which telemetry makes finite first, on finite values); MAVLink's frame CRC is
+fastcrc's, the same checksum as pymavlink's Python loop."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import struct
 
 import numpy as np
 
+from cvpp_sitl.link import _mavlink_cvpp as dialect
 from cvpp_sitl.link import telemetry as tm
 from cvpp_sitl.model import frames
 
@@ -49,3 +51,15 @@ def test_yaw_matches_frames_bit_for_bit():
         assert bits([tm._yaw_ned(psi)]) == bits([frames.psi_to_yaw_ned(psi)])
         assert bits(tm._attitude_ned_angles(0.1, -0.2, psi)) == bits(
             frames.euler_paper_to_mavlink(0.1, -0.2, psi))
+
+
+def test_frame_crc_is_compiled_and_the_same_checksum():
+    assert dialect.x25crc is dialect._x25crc_fast  # fastcrc is installed (pyproject.toml)
+    rng = np.random.default_rng(5)
+    for n in range(600):
+        buf = rng.integers(0, 256, size=n % 290, dtype=np.uint8).tobytes()
+        fast, slow = dialect._x25crc_fast(buf), dialect._x25crc_slow(buf)
+        assert fast.crc == slow.crc
+        fast.accumulate(bytes([n % 256]))
+        slow.accumulate(bytes([n % 256]))
+        assert fast.crc == slow.crc
