@@ -591,8 +591,6 @@ class SimVehicle:
         if rec is not None:
             self._record_control(now_us, o, e)
         self._physics(rec)
-        if rec is not None:
-            rec.commit()  # the period's deferred rows (issue 14)
         if self._k % self._battery_steps == self._battery_steps - 1:  # the reference rate
             self._battery_step(rec)
             self._sensor_filters.update(self.plant.state, self._battery_steps / self.sim.control_hz)
@@ -725,7 +723,7 @@ class SimVehicle:
             self._check_recovered(now_us, o)
         if self.recorder is not None and (self._ctl_rec_div == 1
                                           or self._k % self._ctl_rec_div == 0):  # issue 14
-            self.recorder.defer(self._t_fdi, now_us, self._fdi_record(status, prop))
+            self.recorder.write(self._t_fdi, now_us, self._fdi_record(status, prop))
 
     def _fdi_record(self, status: int, prop: int) -> list:
         """The /fdi/residual row of the detector's output now: its float fields read with one
@@ -870,13 +868,10 @@ class SimVehicle:
         if rec is not None:
             t_state, dt_us, div = self._t_state, plant.dt_us, self._state_rec_div
             rows = self._rows[:n].tolist()
-            if div == 1:  # full rate: with the period's other rows in one write (issue 14)
-                defer = rec.defer
-                t_us = t0_us
+            if div == 1:  # full rate: the period's rows in one write (issue 14)
                 for vals in rows:
                     vals.append(stuck_prop)
-                    t_us += dt_us
-                    defer(t_state, t_us, vals)
+                rec.write_rows(t_state, [t0_us + k * dt_us for k in range(1, n + 1)], rows)
                 return True
             k0 = t0_us // dt_us
             for k, vals in enumerate(rows, 1):
@@ -895,7 +890,7 @@ class SimVehicle:
                                       | (REF_THRUST if sp.thrust_to_weight is not None else 0))
         stick_values = ((math.nan,) * 4 if sticks is None else
                         (sticks.right, sticks.forward, sticks.yaw_right, sticks.throttle))
-        self.recorder.defer(self._t_pilot, now_us, (int(c.mode), flags, *lean, float(thrust),
+        self.recorder.write(self._t_pilot, now_us, (int(c.mode), flags, *lean, float(thrust),
                                                     *stick_values, sticks is not None,
                                                     c.radio_failsafe))
 
@@ -904,16 +899,14 @@ class SimVehicle:
         if self._ctl_rec_div > 1 and self._k % self._ctl_rec_div:
             self._record_slow(now_us, rec, self.plant.state)
             return
-        # deferred (issue 14): the period's CDR rows go into the log with one struct call,
-        # after the physics steps' /plant/state rows (Recorder.defer and commit)
         vals = o[0, 0:12].tolist()
         vals.append(int(o[0, O_LAW]))
-        rec.defer(self._t_ctl, now_us, vals)
-        rec.defer(self._t_est, now_us, (*e[0, 0:6].tolist(), *self.est.euler[0].tolist(),
+        rec.write(self._t_ctl, now_us, vals)
+        rec.write(self._t_est, now_us, (*e[0, 0:6].tolist(), *self.est.euler[0].tolist(),
                                         *e[0, 10:13].tolist()))
         yaw = self._yaw_ref[0]
         sp = self.setpoint
-        rec.defer(self._t_sp, now_us, (*self._pos_ref[0].tolist(), *self._vel_ref[0].tolist(),
+        rec.write(self._t_sp, now_us, (*self._pos_ref[0].tolist(), *self._vel_ref[0].tolist(),
                                        float(yaw), phase_code(None if sp is None else sp.phase),
                                        -1 if sp is None or sp.seq is None else int(sp.seq)))
         self._record_slow(now_us, rec, self.plant.state)
@@ -924,7 +917,7 @@ class SimVehicle:
         if self._k % self._rstar_div == 0:
             f = self.ctl.fault
             w0 = self.ctl.omega0_target_rad_s
-            rec.defer(self._t_rstar, now_us, (r_star_for(self.vehicle, f, w0), float(s[12]),
+            rec.write(self._t_rstar, now_us, (r_star_for(self.vehicle, f, w0), float(s[12]),
                                               math.nan if f is None else float(f.angle_rad), w0))
         div = self._pose_rec_div
         if self._k % div == 0:

@@ -939,8 +939,7 @@ def default_log_path(directory: str | os.PathLike = "logs", prefix: str = "cvpp-
 class Topic:
     """Handle of a registered topic, returned by :meth:`Recorder.topic`; pass it to ``write``."""
 
-    __slots__ = ("name", "spec", "channel_id", "_pack", "_entries", "_packs_of_n", "_head",
-                 "_record_size")
+    __slots__ = ("name", "spec", "channel_id", "_pack", "_entries", "_packs_of_n")
 
     def __init__(self, spec: TopicSpec, channel_id: int) -> None:
         self.name = spec.name
@@ -949,13 +948,9 @@ class Topic:
         self._pack: Callable[..., bytes] | None = None
         self._entries: list[tuple[int, int]] = []  # the file's message index of this channel
         self._packs_of_n: dict[int, tuple[struct.Struct, int, int]] = {}  # write_rows
-        self._head: tuple = ()  # a CDR record's leading fields (Recorder.commit)
-        self._record_size = 0  # a CDR record's size in bytes
         if spec.encoding == "cdr":
             layout = spec.layout
             st = struct.Struct(_MSG_HEADER.format + "I" + layout.fmt[1:])
-            self._head = (OP_MESSAGE, _MSG_FIXED + 4 + layout.size, channel_id, 0)
-            self._record_size = st.size
             # one pack emits: record opcode and length, channel, sequence, log and publish
             # time, the CDR header, the payload (with CDR padding)
             self._pack = functools.partial(
@@ -1109,11 +1104,6 @@ class Recorder:
         self._topics: dict[str, Topic] = {}
         self._next_flush_us = -(1 << 62)
         self._buf = bytearray()
-        # messages deferred to the next commit() (defer), and the struct of each sequence
-        self._dq_topics: list[Topic] = []
-        self._dq_times: list[int] = []
-        self._dq_values: list = []
-        self._deferred_structs: dict[tuple, tuple[struct.Struct, list[int]]] = {}
         self._tlog_wanted = tlog
         self._link_json: dict[str, str] = {}  # link name -> its JSON string (raw MAVLink)
         self.tlog: TlogWriter | None = None  # created with the first MAVLink frame
@@ -1197,8 +1187,6 @@ class Recorder:
         Python floats is fastest; a dict keyed by field name also works, more slowly). JSON
         topics take a dict matching the topic's JSON Schema.
         """
-        if self._dq_topics:
-            self.commit()
         if self._closed:
             return
         t = now_us * 1000
@@ -1228,8 +1216,6 @@ class Recorder:
         in ``topic.field_names`` order), the same bytes, index and chunk boundaries, with one
         ``struct`` call for them all (issue 14: the four /plant/state rows of a control period).
         """
-        if self._dq_topics:
-            self.commit()
         n = len(rows)
         if (self._closed or topic._pack is None or n < 2
                 or times_us[-2] >= self._next_flush_us):  # a chunk would end inside: one by one
@@ -1257,73 +1243,6 @@ class Recorder:
             entries.append((t_us * 1000, offset + k * size))
         if times_us[-1] >= self._next_flush_us:
             self._flush(times_us[-1])
-
-    def defer(self, topic: Topic, now_us: int, values: list | tuple) -> None:
-        """:meth:`write` of a CDR topic's message later, at the next :meth:`commit`, which packs
-        every deferred message with one ``struct`` call (issue 14: the control-rate topics and
-        the /plant/state rows of a control period). Every other write, flush or close commits
-        first, so the log holds what ``write`` in the same order gives: the same bytes, index
-        and chunk boundaries. ``values``: plain numbers in ``topic.field_names`` order; values
-        that do not fit are refused (ValueError) at the commit."""
-        self._dq_topics.append(topic)
-        self._dq_times.append(now_us)
-        self._dq_values.append(values)
-
-    def commit(self) -> None:
-        """Write the deferred messages (:meth:`defer`), in order."""
-        topics, times, values = self._dq_topics, self._dq_times, self._dq_values
-        if not topics:
-            return
-        self._dq_topics, self._dq_times, self._dq_values = [], [], []
-        n, i = len(topics), 0
-        while i < n and not self._closed:
-            # the messages up to the first one at or after the flush time: write() flushes there
-            nf, j = self._next_flush_us, i
-            while j < n and times[j] < nf:
-                j += 1
-            end = min(j + 1, n)
-            if i == 0 and end == n:
-                packed = self._pack_deferred(topics, times, values)
-            else:
-                packed = self._pack_deferred(topics[i:end], times[i:end], values[i:end])
-            if not packed:  # values write() would coerce or refuse: one by one, as write() does
-                for k in range(i, end):
-                    self.write(topics[k], times[k], values[k])
-            elif j < n:
-                self._flush(times[j])
-            i = end
-
-    def _pack_deferred(self, topics: list, times: list, values: list) -> bool:
-        key = tuple(topics)
-        got = self._deferred_structs.get(key)
-        if got is None:
-            if any(t._pack is None for t in topics):
-                raise ValueError("defer() takes CDR topics only: "
-                                 + ", ".join(t.name for t in topics if t._pack is None))
-            fmt = "".join(struct.Struct(_MSG_HEADER.format + "I" + t.spec.layout.fmt[1:])
-                          .format[1:] for t in topics)
-            offsets, at = [], 0
-            for t in topics:
-                offsets.append(at)
-                at += t._record_size
-            got = self._deferred_structs[key] = (struct.Struct("<" + fmt), offsets)
-        st, offsets = got
-        args: list = []
-        for topic, t_us, vals in zip(topics, times, values, strict=True):
-            t = t_us * 1000
-            args += topic._head
-            args += (t, t, _CDR_LE)
-            args += vals
-        try:
-            data = st.pack(*args)
-        except (struct.error, TypeError):
-            return False
-        buf = self._buf
-        offset = len(buf)
-        buf += data
-        for topic, t_us, rel in zip(topics, times, offsets, strict=True):
-            topic._entries.append((t_us * 1000, offset + rel))
-        return True
 
     def _coerce(self, topic: Topic, values: Any) -> list:
         """Values as ``pack`` wants them: integer fields given as floats (a numpy array) become
@@ -1467,8 +1386,6 @@ class Recorder:
                 self._write_json_text(self.topic("/gps"), now_us, _GPS % (stamp, *geo))
 
     def _write_json_text(self, topic: Topic, now_us: int, text: str) -> None:
-        if self._dq_topics:
-            self.commit()
         if self._closed:
             return
         data, t, buf = text.encode(), now_us * 1000, self._buf
@@ -1502,8 +1419,6 @@ class Recorder:
         self, name: str, data: bytes, media_type: str = "application/octet-stream", now_us: int = 0
     ) -> None:
         """Store a file (e.g. the mission) as an MCAP attachment; written immediately."""
-        if self._dq_topics:
-            self.commit()
         if self._closed or self._file is None:
             return
         try:
@@ -1514,8 +1429,6 @@ class Recorder:
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Add another metadata record (e.g. results at the end of a run); written at once."""
-        if self._dq_topics:
-            self.commit()
         if self._closed or self._file is None:
             return
         meta = {
@@ -1529,8 +1442,6 @@ class Recorder:
 
     def flush(self) -> None:
         """Write the current chunk now (normally done every ``flush_interval_us``)."""
-        if self._dq_topics:
-            self.commit()
         if self._closed or self._file is None:
             return
         try:
@@ -1541,8 +1452,6 @@ class Recorder:
 
     def close(self) -> None:
         """Write the summary and footer and close the file. Idempotent; never raises OSError."""
-        if self._dq_topics:
-            self.commit()
         if self.tlog is not None:
             self.tlog.close()
         if self._closed:
@@ -1586,12 +1495,6 @@ class NullRecorder:
         pass
 
     def write_rows(self, topic: Topic, times_us: list[int], rows: list[list]) -> None:
-        pass
-
-    def defer(self, topic: Topic, now_us: int, values: list | tuple) -> None:
-        pass
-
-    def commit(self) -> None:
         pass
 
     def write_raw_mavlink(
