@@ -57,6 +57,18 @@ def main() -> int:
     rt = build_runtime(args)
     rt.open()
     build_s = time.perf_counter() - t0
+    if opt.callgrind:
+        # Under valgrind the loop runs ~50x slower than natively, below real time: the runtime
+        # would then send a HEARTBEAT per wall second and the transport expire the client
+        # after 60 wall seconds of silence, and how many of each would depend on the machine's
+        # load. A clock that follows simulated time at 30x (what the loop runs at natively)
+        # keeps the instruction count the native loop's, and the same from run to run.
+        def clock() -> float:
+            return rt.vehicle.now_us * 1e-6 / 30.0
+
+        rt.clock = clock
+        if rt.transport is not None:
+            rt.transport.clock = clock
     client = None
     if opt.client:
         from cvpp_sitl.link.dialect import Packer
