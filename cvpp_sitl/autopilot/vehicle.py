@@ -72,6 +72,7 @@ from cvpp_sitl.control.fdi import (
     FdiConfig,
     FdiNoise,
     PreflightSweep,
+    probe_kernel,
 )
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
@@ -578,16 +579,19 @@ class SimVehicle:
                             self._hold, ref_mode=self._ref_mode, lean_ref=self._lean_ref,
                             thrust_ref=self._thrust_ref)
         pitch_cmd = self._pitch_cmd
-        pitch_cmd[0] = o[0, O_PITCH:O_PITCH + 4]
-        if sweep_cmd is not None:
-            pitch_cmd[0] = sweep_cmd
-        elif self.fdi is not None:
-            self.fdi.probe(pitch_cmd)
-        self.est.command(pitch_cmd)
-        if self.fdi is not None:
-            self.fdi.command(pitch_cmd)
+        fdi = self.fdi
         # A depleted pack cannot turn the central motor (world physics, model/battery.py).
-        self.plant.command(pitch_cmd[0], 0.0 if self.battery.depleted else o[0, O_W0])
+        depleted = self.battery.depleted
+        if sweep_cmd is None:  # issue 14: the commands to the probe, estimator, detector, plant
+            command_kernel(o, pitch_cmd, fdi is not None, self._probe_amp, self._pitch_limit,
+                           self.est._cmd, self._fdi_cmd, self.plant.inputs, depleted)
+        else:  # the pre-flight sweep moves the servos itself
+            pitch_cmd[0] = o[0, O_PITCH:O_PITCH + 4]
+            pitch_cmd[0] = sweep_cmd
+            self.est.command(pitch_cmd)
+            if fdi is not None:
+                fdi.command(pitch_cmd)
+            self.plant.command(pitch_cmd[0], 0.0 if depleted else o[0, O_W0])
         if rec is not None:
             self._record_control(now_us, o, e)
         self._physics(rec)
@@ -655,6 +659,11 @@ class SimVehicle:
         self._texts: list[tuple[int, str]] = []
         self._hold = np.zeros(1, dtype=np.bool_)
         self._pitch_cmd = np.zeros((1, 4))
+        # command_kernel's arguments: the detector's probe amplitude and command record (the
+        # probe's amplitudes and a scratch record without a detector)
+        self._probe_amp = np.zeros(1) if self.fdi is None else self.fdi._probe
+        self._fdi_cmd = np.zeros((1, 4)) if self.fdi is None else self.fdi._cmd
+        self._pitch_limit = float(self.vehicle.pitch_limit_rad)
 
     def _actuator_readings(self, states: np.ndarray) -> np.ndarray:
         """The actuator sensors, sampled when something onboard reads them (the detector and its
@@ -1234,6 +1243,28 @@ def period_kernel(state, nxt, inputs, params, dt, work, n, imu, imu_dt, g, bias,
         state_row(b, stuck_angle, rows[k])
         a, b = b, a
     return crash_k
+
+
+_U_PITCH0 = pl.U_PITCH_CMD.start  # the plant inputs' first pitch command
+
+
+@numba.njit(cache=True)
+def command_kernel(o, pitch_cmd, probe, probe_amp, limit, est_cmd, fdi_cmd, inputs, depleted):
+    """The controller's output ``o`` (1, NO) to the servos and the motor (issue 14: one call
+    for what took seven numpy assignments and calls): its pitch commands into ``pitch_cmd``
+    (1, 4), with the detector's probe (``probe``: control/fdi.py's probe_kernel), then into the
+    estimator's and the detector's command records (1, 4) and the plant's inputs (its pitch
+    commands and the ω0 command, 0 when the pack is ``depleted``)."""
+    for i in range(4):
+        pitch_cmd[0, i] = o[0, O_PITCH + i]
+    if probe:
+        probe_kernel(pitch_cmd, probe_amp, limit)
+    for i in range(4):
+        v = pitch_cmd[0, i]
+        est_cmd[0, i] = v
+        fdi_cmd[0, i] = v
+        inputs[_U_PITCH0 + i] = v
+    inputs[pl.U_OMEGA0_CMD] = 0.0 if depleted else o[0, O_W0]
 
 
 @numba.njit(cache=True)
