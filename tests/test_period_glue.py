@@ -4,10 +4,18 @@ numpy code it replaces gives, bit for bit."""
 from __future__ import annotations
 
 import numpy as np
+from mcap.reader import make_reader
 
-from cvpp_sitl.autopilot.vehicle import command_kernel
+from cvpp_sitl.autopilot.vehicle import (
+    STATE_RECORD_SIZE,
+    command_kernel,
+    state_record_template,
+    state_records,
+)
 from cvpp_sitl.control.controller import O_PITCH, O_W0
 from cvpp_sitl.control.fdi import probe_kernel
+from cvpp_sitl.logs import recorder as recmod
+from cvpp_sitl.logs.recorder import CATALOGUE, NullRecorder, Recorder, Topic
 from cvpp_sitl.model import plant as pl
 
 
@@ -32,3 +40,68 @@ def test_command_kernel_is_the_numpy_sequence():
         assert cmd.tobytes() == want_cmd.tobytes()
         assert est_cmd.tobytes() == want_cmd.tobytes() == fdi_cmd.tobytes()
         assert got_inputs.tobytes() == want_inputs.tobytes()
+
+
+def test_state_records_are_struct_pack_of_the_rows():
+    """period_kernel's /plant/state records (state_records) are the bytes the recorder's
+    struct packs for the same rows and times, NaN, infinities, signed zeros included."""
+    rng = np.random.default_rng(8)
+    rec = NullRecorder()
+    topic = Topic(CATALOGUE["/plant/state"], 3)
+    template = state_record_template(topic)
+    assert template is not None
+    assert state_record_template(rec.topic("/plant/state")) is None  # no channel: no records
+    special = [0.0, -0.0, np.nan, np.inf, -np.inf, 5e-324]
+    for k in range(300):
+        n = int(rng.integers(1, 5))
+        rows = rng.normal(scale=10.0, size=(n, 23))
+        rows[:, 22] = rng.choice([0.0, 1.0, np.nan, -0.0], size=n)
+        if k % 2:
+            rows[rng.random((n, 23)) < 0.2] = special[k % len(special)]
+        t0_ns, dt_ns, stuck = int(rng.integers(0, 2**50)), 1_000_000, int(rng.integers(0, 5))
+        out = np.zeros(4 * STATE_RECORD_SIZE, np.uint8)
+        state_records(rows, n, template, t0_ns, dt_ns, stuck, out)
+        want = b"".join(topic._pack(t0_ns + (i + 1) * dt_ns, t0_ns + (i + 1) * dt_ns, 0x100,
+                                    *rows[i].tolist(), stuck) for i in range(n))
+        assert out[:n * STATE_RECORD_SIZE].tobytes() == want
+
+
+def test_write_records_is_write_one_by_one(tmp_path, monkeypatch):
+    """Recorder.write_records of packed records: the same file, byte for byte, as write() of
+    each row, with chunk boundaries inside the periods."""
+    rng = np.random.default_rng(9)
+    real = recmod._dt
+
+    class FixedClock:  # the metadata's wall-clock start: the same in both files
+        UTC = real.UTC
+
+        class datetime:
+            @staticmethod
+            def now(tz):
+                return real.datetime(2026, 12, 18, tzinfo=tz)
+
+    monkeypatch.setattr(recmod, "_dt", FixedClock)
+    periods = [rng.normal(size=(4, 23)) for _ in range(300)]
+
+    def log(path, packed):
+        rec = Recorder(path, flush_interval_us=7_000)
+        topic, other = rec.topic("/plant/state"), rec.topic("/setpoint")
+        template = state_record_template(topic)
+        out = np.zeros(4 * STATE_RECORD_SIZE, np.uint8)
+        for p, rows in enumerate(periods):
+            t0 = 4000 * p
+            rec.write(other, t0, (1.0,) * 7 + (0, -1))
+            if packed:
+                state_records(rows, 4, template, t0 * 1000, 1_000_000, 2, out)
+                rec.write_records(topic, t0, 1000, memoryview(out), STATE_RECORD_SIZE)
+            else:
+                for k in range(4):
+                    rec.write(topic, t0 + 1000 * (k + 1), [*rows[k].tolist(), 2])
+        rec.close()
+        with open(path, "rb") as f:
+            chunks = len(make_reader(f).get_summary().chunk_indexes)
+        return path.read_bytes(), chunks
+
+    (a, chunks), (b, _) = log(tmp_path / "a.mcap", False), log(tmp_path / "b.mcap", True)
+    assert chunks > 100  # chunk boundaries, many of them inside a period's records
+    assert a == b

@@ -39,6 +39,7 @@ from the seeded generator given at construction.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from typing import NamedTuple
@@ -314,8 +315,14 @@ class SimVehicle:
         #: pre-arm checks of the system around the vehicle (the runtime's "Logging failed"):
         #: each returns the failure's text or None; they run after the vehicle's own
         self.extra_prearm_checks: list[Callable[[], str | None]] = []
+        # /plant/state message records packed by period_kernel (issue 14), when the recorder's
+        # layout of the topic is the one the kernel writes
+        self._state_template: np.ndarray | None = None
+        self._state_records = np.zeros(self.sim.control_divider * STATE_RECORD_SIZE, np.uint8)
+        self._state_records_view = memoryview(self._state_records)
         if recorder is not None:
             self._t_state = recorder.topic("/plant/state")
+            self._state_template = state_record_template(self._t_state)
             self._t_ctl = recorder.topic("/controller/output")
             self._t_est = recorder.topic("/estimator/state")
             self._t_sp = recorder.topic("/setpoint")
@@ -861,19 +868,27 @@ class SimVehicle:
                 sen.imu, sen._k_imu)
         else:
             noise, k_noise, bias, sigma, walk, out, k_imu = self._no_imu
+        t0_us = plant.now_us
+        pack = rec is not None and self._state_rec_div == 1 and self._state_template is not None
         crash_k = period_kernel(plant.state, plant._next, plant.inputs, plant.params,
                                 plant.dt_s, plant._work, n, imu, sen.dt_s if imu else 0.0,
                                 sen.g if imu else 0.0, bias, noise, k_noise, sigma, walk, out,
-                                k_imu, stuck_angle, self._rows, self._before)
+                                k_imu, stuck_angle, self._rows, self._before, pack,
+                                self._state_template, t0_us * 1000, plant.dt_us * 1000,
+                                stuck_prop, self._state_records)
         if n % 2:  # the steps alternate between the two buffers (see period_kernel)
             plant.state, plant._next = plant._next, plant.state
-        t0_us = plant.now_us
         plant.now_us += n * plant.dt_us
         if imu:
             sen._k_noise += n
             sen._k_imu += n
         if crash_k >= 0:
             self.impact = Impact.of(self._before.copy())
+        if pack:  # full rate: the period's records packed by the kernel (issue 14)
+            rec.write_records(self._t_state, t0_us, plant.dt_us,
+                              self._state_records_view[:n * STATE_RECORD_SIZE],
+                              STATE_RECORD_SIZE)
+            return True
         if rec is not None:
             t_state, dt_us, div = self._t_state, plant.dt_us, self._state_rec_div
             rows = self._rows[:n].tolist()
@@ -1221,13 +1236,15 @@ def fdi_offsets(dtype: np.dtype) -> FdiOffsets:
 
 @numba.njit(cache=True)
 def period_kernel(state, nxt, inputs, params, dt, work, n, imu, imu_dt, g, bias, noise, k_noise,
-                  sigma, walk, imu_out, k_imu, stuck_angle, rows, before):
+                  sigma, walk, imu_out, k_imu, stuck_angle, rows, before, pack, template, t0_ns,
+                  dt_ns, stuck_prop, records):
     """``n`` physics steps of one vehicle (the plant's RK4 step), alternating between the
     buffers ``state`` and ``nxt`` (after an odd ``n`` the latest state is in ``nxt``), with the
     IMU sample of each step (``imu``: model/avionics.py's imu_kernel on the noise block from row
     ``k_noise``, into ``imu_out`` from row ``k_imu``) and each new state's /plant/state row into
-    ``rows``. Returns the step at which the vehicle crashed (its state before that step in
-    ``before``), or -1."""
+    ``rows`` (and, with ``pack``, its MCAP message record into ``records``: see
+    :func:`state_records`). Returns the step at which the vehicle crashed (its state before
+    that step in ``before``), or -1."""
     a, b = state, nxt
     nx = state.shape[0]
     crash_k = -1
@@ -1242,10 +1259,65 @@ def period_kernel(state, nxt, inputs, params, dt, work, n, imu, imu_dt, g, bias,
             crash_k = k
         state_row(b, stuck_angle, rows[k])
         a, b = b, a
+    if pack:
+        state_records(rows, n, template, t0_ns, dt_ns, stuck_prop, records)
     return crash_k
 
 
+#: The byte layout of one /plant/state message record that :func:`state_records` writes
+#: (logs/recorder.py's, which SimVehicle checks before it uses the kernel): the MCAP message
+#: header (opcode, record length, channel, sequence, log and publish time: "<BQHIQQ"), the CDR
+#: encapsulation header, 22 float64 fields, on_ground (bool) and stuck_prop (uint8).
+STATE_RECORD_FORMAT = "<BQHIQQI3d3d4d3d3d4d1d1d1?1B"
+STATE_RECORD_SIZE = 213
+
+
+@numba.njit(cache=True)
+def state_records(rows, n, template, t0_ns, dt_ns, stuck_prop, records):
+    """The MCAP message records of the /plant/state rows ``rows[:n]`` (23 values each, as
+    :func:`state_row` writes them) into ``records[: n * 213]``, record k at log time
+    ``t0_ns + (k + 1) * dt_ns``: the bytes ``struct.pack`` gives for them with
+    :data:`STATE_RECORD_FORMAT` (``template``: a record with zero times, for the header)."""
+    size = template.shape[0]
+    word = np.zeros(1)
+    wbytes = word.view(np.uint8)
+    for k in range(n):
+        at = k * size
+        for j in range(35):  # opcode, length, channel, sequence, (times), CDR header
+            records[at + j] = template[j]
+        t = t0_ns + (k + 1) * dt_ns
+        for j in range(8):
+            byte = (t >> (8 * j)) & 0xFF
+            records[at + 15 + j] = byte  # log time
+            records[at + 23 + j] = byte  # publish time
+        for i in range(22):
+            word[0] = rows[k, i]
+            for j in range(8):
+                records[at + 35 + 8 * i + j] = wbytes[j]
+        records[at + 211] = 1 if rows[k, 22] != 0.0 else 0  # struct's "?": the value's truth
+        records[at + 212] = stuck_prop
+
+
 _U_PITCH0 = pl.U_PITCH_CMD.start  # the plant inputs' first pitch command
+
+
+def state_record_template(topic) -> np.ndarray | None:
+    """A /plant/state message record with zero times and values (the header the kernel
+    copies), or None when ``topic`` does not pack :data:`STATE_RECORD_FORMAT` (another
+    recorder: the rows then go through its ``write_rows``)."""
+    pack = getattr(topic, "_pack", None)
+    if pack is None or getattr(topic, "channel_id", 0) <= 0:
+        return None
+    zeros = [0.0] * 22 + [False, 0]
+    try:
+        record = pack(0, 0, 0x00000100, *zeros)
+    except Exception:  # noqa: BLE001 - not the recorder's CDR topic: no template
+        return None
+    if len(record) != STATE_RECORD_SIZE or record != struct.pack(
+            STATE_RECORD_FORMAT, record[0], struct.unpack_from("<Q", record, 1)[0],
+            topic.channel_id, 0, 0, 0, 0x00000100, *zeros):
+        return None
+    return np.frombuffer(record, dtype=np.uint8).copy()
 
 
 @numba.njit(cache=True)

@@ -1244,6 +1244,35 @@ class Recorder:
         if times_us[-1] >= self._next_flush_us:
             self._flush(times_us[-1])
 
+    def write_records(self, topic: Topic, t0_us: int, dt_us: int, data, size: int) -> None:
+        """:meth:`write` of ``len(data) // size`` messages of a CDR topic given as their
+        MCAP message records already packed (``data``, bytes-like: each ``size`` bytes, what
+        ``write`` packs, with the log and publish times of record k (from 0) at
+        ``t0_us + (k + 1) * dt_us``): the same bytes, index and chunk boundaries (issue 14: the
+        /plant/state rows of a control period come packed from the physics kernel). The
+        records are not checked."""
+        if self._closed:
+            return
+        n = len(data) // size
+        buf, entries = self._buf, topic._entries
+        k = 0
+        while k < n:
+            nf, j, flush = self._next_flush_us, k, False
+            while j < n:
+                j += 1
+                if t0_us + j * dt_us >= nf:  # write() flushes after this record
+                    flush = True
+                    break
+            offset = len(buf)
+            buf += data[k * size:j * size]
+            for m in range(k, j):
+                entries.append(((t0_us + (m + 1) * dt_us) * 1000, offset + (m - k) * size))
+            if flush:
+                self._flush(t0_us + j * dt_us)
+                if self._closed:
+                    return
+            k = j
+
     def _coerce(self, topic: Topic, values: Any) -> list:
         """Values as ``pack`` wants them: integer fields given as floats (a numpy array) become
         ints (a couple of microseconds); dicts by field name are flattened (slow)."""
@@ -1495,6 +1524,9 @@ class NullRecorder:
         pass
 
     def write_rows(self, topic: Topic, times_us: list[int], rows: list[list]) -> None:
+        pass
+
+    def write_records(self, topic: Topic, t0_us: int, dt_us: int, data, size: int) -> None:
         pass
 
     def write_raw_mavlink(
