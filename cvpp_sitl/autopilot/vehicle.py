@@ -923,15 +923,17 @@ class SimVehicle:
         if self._ctl_rec_div > 1 and self._k % self._ctl_rec_div:
             self._record_slow(now_us, rec, self.plant.state)
             return
-        vals = o[0, 0:12].tolist()
-        vals.append(int(o[0, O_LAW]))
+        # each row from one tolist and list slices (issue 14: numpy slices cost more)
+        out = o[0].tolist()
+        vals = out[0:12]
+        vals.append(int(out[O_LAW]))
         rec.write(self._t_ctl, now_us, vals)
-        rec.write(self._t_est, now_us, (*e[0, 0:6].tolist(), *self.est.euler[0].tolist(),
-                                        *e[0, 10:13].tolist()))
-        yaw = self._yaw_ref[0]
+        est = e[0].tolist()
+        rec.write(self._t_est, now_us, (*est[0:6], *self.est.euler[0].tolist(), *est[10:13]))
         sp = self.setpoint
-        rec.write(self._t_sp, now_us, (*self._pos_ref[0].tolist(), *self._vel_ref[0].tolist(),
-                                       float(yaw), phase_code(None if sp is None else sp.phase),
+        rec.write(self._t_sp, now_us, (*self._pos_ref0.tolist(), *self._vel_ref0.tolist(),
+                                       self._yaw_ref.item(0),
+                                       phase_code(None if sp is None else sp.phase),
                                        -1 if sp is None or sp.seq is None else int(sp.seq)))
         self._record_slow(now_us, rec, self.plant.state)
 
