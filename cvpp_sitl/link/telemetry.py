@@ -131,7 +131,7 @@ def _int(x: float, lo: int, hi: int, default: int = 0) -> int:
 # --- frame conversions of one vector in plain floats (issue 14) ------------------------------
 # model/frames.py's numpy functions on a single vector cost 5-40 µs each (small-array
 # overhead). These do the same float operations in the same order, so every value is bit for
-# bit the same (tests/test_link.py checks them against frames' functions, NaN and -0.0 too).
+# bit the same (tests/test_telemetry_speed.py checks them against frames' functions).
 _RZ90_W = _RZ90_Z = math.sqrt(0.5)  # frames._Q_RZ_90 = (w, 0, 0, z)
 
 
