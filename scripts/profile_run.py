@@ -150,7 +150,10 @@ PARTS = (
     ("  network receive", ("sim/runtime.py", "_serve_network")),
     ("recorder: chunk flush (compress, index, write)", ("logs/recorder.py", "flush_chunk")),
     ("recorder: every CDR/JSON write", ("logs/recorder.py", "write")),
-    ("recorder: the period's /plant/state rows at once", ("logs/recorder.py", "write_rows")),
+    ("recorder: the period's /plant/state records, packed by the kernel",
+     ("logs/recorder.py", "write_records")),
+    ("recorder: /plant/state rows at once (with wind: step by step)",
+     ("logs/recorder.py", "write_rows")),
 )
 
 
