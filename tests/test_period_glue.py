@@ -105,3 +105,17 @@ def test_write_records_is_write_one_by_one(tmp_path, monkeypatch):
     (a, chunks), (b, _) = log(tmp_path / "a.mcap", False), log(tmp_path / "b.mcap", True)
     assert chunks > 100  # chunk boundaries, many of them inside a period's records
     assert a == b
+
+
+def test_vehicle_steps_without_a_log_and_with_a_null_recorder():
+    """The compiled period without a recorder (``--log none``) and with the NullRecorder: no
+    records to pack (the first version of state_records' packing passed None to the kernel
+    there, a typing error at the first period)."""
+    from cvpp_sitl.autopilot.vehicle import SimVehicle
+
+    for recorder in (None, NullRecorder()):
+        v = SimVehicle(recorder=recorder)
+        for _ in range(5):
+            v.control_step()
+        assert v.now_us == 5 * 4000
+        assert not v._state_pack

@@ -317,12 +317,16 @@ class SimVehicle:
         self.extra_prearm_checks: list[Callable[[], str | None]] = []
         # /plant/state message records packed by period_kernel (issue 14), when the recorder's
         # layout of the topic is the one the kernel writes
-        self._state_template: np.ndarray | None = None
+        # (without a recorder, or another layout: a zero template, never packed)
+        self._state_template = np.zeros(STATE_RECORD_SIZE, np.uint8)
+        self._state_pack = False
         self._state_records = np.zeros(self.sim.control_divider * STATE_RECORD_SIZE, np.uint8)
         self._state_records_view = memoryview(self._state_records)
         if recorder is not None:
             self._t_state = recorder.topic("/plant/state")
-            self._state_template = state_record_template(self._t_state)
+            template = state_record_template(self._t_state)
+            if template is not None:
+                self._state_template, self._state_pack = template, True
             self._t_ctl = recorder.topic("/controller/output")
             self._t_est = recorder.topic("/estimator/state")
             self._t_sp = recorder.topic("/setpoint")
@@ -869,7 +873,7 @@ class SimVehicle:
         else:
             noise, k_noise, bias, sigma, walk, out, k_imu = self._no_imu
         t0_us = plant.now_us
-        pack = rec is not None and self._state_rec_div == 1 and self._state_template is not None
+        pack = rec is not None and self._state_rec_div == 1 and self._state_pack
         crash_k = period_kernel(plant.state, plant._next, plant.inputs, plant.params,
                                 plant.dt_s, plant._work, n, imu, sen.dt_s if imu else 0.0,
                                 sen.g if imu else 0.0, bias, noise, k_noise, sigma, walk, out,
