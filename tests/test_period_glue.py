@@ -119,3 +119,68 @@ def test_vehicle_steps_without_a_log_and_with_a_null_recorder():
             v.control_step()
         assert v.now_us == 5 * 4000
         assert not v._state_pack
+
+
+def test_control_records_are_struct_pack_of_the_rows(tmp_path, monkeypatch):
+    """control_records' /controller/output, /estimator/state and /setpoint records are the
+    bytes write() packs for the values the vehicle logs (NaN yaw, no seq, signed zeros), and
+    Recorder.write_packed of them gives the same file as write() of each, byte for byte, with
+    chunk boundaries among them."""
+    from cvpp_sitl.autopilot.vehicle import (
+        CONTROL_RECORD_SIZES,
+        control_record_templates,
+        control_records,
+    )
+
+    rng = np.random.default_rng(12)
+    real = recmod._dt
+
+    class FixedClock:  # the metadata's wall-clock start: the same in both files
+        UTC = real.UTC
+
+        class datetime:
+            @staticmethod
+            def now(tz):
+                return real.datetime(2026, 12, 18, tzinfo=tz)
+
+    monkeypatch.setattr(recmod, "_dt", FixedClock)
+    assert control_record_templates([NullRecorder().topic(n) for n in (
+        "/controller/output", "/estimator/state", "/setpoint")]) is None
+    periods = []
+    for k in range(400):
+        o = rng.normal(size=(1, 16))
+        o[0, 12] = float(k % 2)  # the law
+        e = rng.normal(size=(1, 16))
+        euler = rng.normal(size=(1, 3))
+        pos, vel = rng.normal(size=3), rng.normal(size=3)
+        if k % 5 == 0:
+            pos[1], vel[2], e[0, 3] = -0.0, np.nan, np.inf
+        yaw = np.array([np.nan if k % 3 else rng.normal()])
+        periods.append((o, e, euler, pos, vel, yaw, k % 7, -1 if k % 4 else k))
+
+    def log(path, packed):
+        rec = Recorder(path, flush_interval_us=9_000)
+        topics = [rec.topic(n) for n in ("/controller/output", "/estimator/state", "/setpoint")]
+        templates = control_record_templates(topics)
+        out = np.zeros(sum(CONTROL_RECORD_SIZES), np.uint8)
+        for p, (o, e, euler, pos, vel, yaw, phase, seq) in enumerate(periods):
+            t = 4000 * p
+            if packed:
+                control_records(o, e, euler, pos, vel, yaw, phase, seq, t * 1000, templates, out)
+                rec.write_packed(topics, t, memoryview(out), CONTROL_RECORD_SIZES)
+            else:  # what _record_control writes without the kernel
+                row = o[0].tolist()
+                vals = row[0:12]
+                vals.append(int(row[12]))
+                rec.write(topics[0], t, vals)
+                est = e[0].tolist()
+                rec.write(topics[1], t, (*est[0:6], *euler[0].tolist(), *est[10:13]))
+                rec.write(topics[2], t, (*pos.tolist(), *vel.tolist(), yaw.item(0), phase, seq))
+        rec.close()
+        with open(path, "rb") as f:
+            chunks = len(make_reader(f).get_summary().chunk_indexes)
+        return path.read_bytes(), chunks
+
+    (a, chunks), (b, _) = log(tmp_path / "a.mcap", False), log(tmp_path / "b.mcap", True)
+    assert chunks > 100
+    assert a == b

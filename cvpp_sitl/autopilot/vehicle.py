@@ -322,6 +322,10 @@ class SimVehicle:
         self._state_pack = False
         self._state_records = np.zeros(self.sim.control_divider * STATE_RECORD_SIZE, np.uint8)
         self._state_records_view = memoryview(self._state_records)
+        # the control-rate records packed by control_records (issue 14), likewise
+        self._ctl_templates: np.ndarray | None = None
+        self._ctl_records = np.zeros(sum(CONTROL_RECORD_SIZES), np.uint8)
+        self._ctl_records_view = memoryview(self._ctl_records)
         if recorder is not None:
             self._t_state = recorder.topic("/plant/state")
             template = state_record_template(self._t_state)
@@ -330,6 +334,8 @@ class SimVehicle:
             self._t_ctl = recorder.topic("/controller/output")
             self._t_est = recorder.topic("/estimator/state")
             self._t_sp = recorder.topic("/setpoint")
+            self._ctl_topics = (self._t_ctl, self._t_est, self._t_sp)
+            self._ctl_templates = control_record_templates(self._ctl_topics)
             self._t_rstar = recorder.topic("/analysis/r_star")
             self._t_event = recorder.topic("/mission/event")
             self._t_fault = recorder.topic("/fault")
@@ -927,6 +933,16 @@ class SimVehicle:
         if self._ctl_rec_div > 1 and self._k % self._ctl_rec_div:
             self._record_slow(now_us, rec, self.plant.state)
             return
+        sp = self.setpoint
+        if self._ctl_templates is not None:  # the three records packed at once (issue 14)
+            control_records(o, e, self.est.euler, self._pos_ref0, self._vel_ref0,
+                            self._yaw_ref, phase_code(None if sp is None else sp.phase),
+                            -1 if sp is None or sp.seq is None else int(sp.seq),
+                            now_us * 1000, self._ctl_templates, self._ctl_records)
+            rec.write_packed(self._ctl_topics, now_us, self._ctl_records_view,
+                             CONTROL_RECORD_SIZES)
+            self._record_slow(now_us, rec, self.plant.state)
+            return
         # each row from one tolist and list slices (issue 14: numpy slices cost more)
         out = o[0].tolist()
         vals = out[0:12]
@@ -1305,6 +1321,76 @@ def state_records(rows, n, template, t0_ns, dt_ns, stuck_prop, records):
 
 
 _U_PITCH0 = pl.U_PITCH_CMD.start  # the plant inputs' first pitch command
+
+
+#: The byte layouts of the /controller/output, /estimator/state and /setpoint message records
+#: that :func:`control_records` writes (logs/recorder.py's, checked before use): the MCAP
+#: message header and the CDR header as in :data:`STATE_RECORD_FORMAT`, then the topics' fields.
+CONTROL_RECORD_FORMATS = ("<BQHIQQI4d1d4d3d1B", "<BQHIQQI3d3d3d3d", "<BQHIQQI3d3d1d1B3x1i")
+CONTROL_RECORD_SIZES = (132, 131, 99)
+
+
+@numba.njit(cache=True)
+def _put_f64(out, at, v, word, wbytes):
+    word[0] = v
+    for j in range(8):
+        out[at + j] = wbytes[j]
+
+
+@numba.njit(cache=True)
+def control_records(o, e, euler, pos_ref, vel_ref, yaw_ref, phase, seq, t_ns, templates, out):
+    """The /controller/output, /estimator/state and /setpoint message records of one control
+    period at log time ``t_ns`` into ``out[:362]``, back to back (issue 14): the bytes
+    ``struct.pack`` gives with :data:`CONTROL_RECORD_FORMATS` for the values the vehicle logs
+    (``templates``: the three records with zero times and values, for their headers)."""
+    word = np.zeros(1)
+    wbytes = word.view(np.uint8)
+    for j in range(362):
+        out[j] = templates[j]
+    for base in (0, 132, 263):
+        for j in range(8):
+            byte = (t_ns >> (8 * j)) & 0xFF
+            out[base + 15 + j] = byte
+            out[base + 23 + j] = byte
+    for i in range(12):  # /controller/output: pitch commands, ω0, u, tracking error, law
+        _put_f64(out, 35 + 8 * i, o[0, i], word, wbytes)
+    out[131] = np.uint8(int(o[0, 12]))
+    for i in range(6):  # /estimator/state: position, velocity, Euler angles, rates
+        _put_f64(out, 132 + 35 + 8 * i, e[0, i], word, wbytes)
+    for i in range(3):
+        _put_f64(out, 132 + 35 + 48 + 8 * i, euler[0, i], word, wbytes)
+        _put_f64(out, 132 + 35 + 72 + 8 * i, e[0, 10 + i], word, wbytes)
+    at = 263 + 35  # /setpoint: position, velocity, yaw, phase, (3 pad bytes), seq
+    for i in range(3):
+        _put_f64(out, at + 8 * i, pos_ref[i], word, wbytes)
+        _put_f64(out, at + 24 + 8 * i, vel_ref[i], word, wbytes)
+    _put_f64(out, at + 48, yaw_ref[0], word, wbytes)
+    out[at + 56] = phase
+    for j in range(4):
+        out[at + 60 + j] = (seq >> (8 * j)) & 0xFF
+
+
+def control_record_templates(topics) -> np.ndarray | None:
+    """The three control-rate records with zero times and values, back to back (the headers
+    :func:`control_records` copies), or None when the topics do not pack
+    :data:`CONTROL_RECORD_FORMATS` (another recorder: the rows then go through ``write``)."""
+    zeros = ([0.0] * 12 + [0], [0.0] * 12, [0.0] * 7 + [0, 0])
+    parts = []
+    for topic, fmt, size, vals in zip(topics, CONTROL_RECORD_FORMATS, CONTROL_RECORD_SIZES,
+                                      zeros, strict=True):
+        pack = getattr(topic, "_pack", None)
+        if pack is None or getattr(topic, "channel_id", 0) <= 0:
+            return None
+        try:
+            record = pack(0, 0, 0x00000100, *vals)
+        except Exception:  # noqa: BLE001 - not the recorder's CDR topic: no template
+            return None
+        if len(record) != size or record != struct.pack(
+                fmt, record[0], struct.unpack_from("<Q", record, 1)[0], topic.channel_id, 0,
+                0, 0, 0x00000100, *vals):
+            return None
+        parts.append(record)
+    return np.frombuffer(b"".join(parts), dtype=np.uint8).copy()
 
 
 def state_record_template(topic) -> np.ndarray | None:

@@ -1273,6 +1273,24 @@ class Recorder:
                     return
             k = j
 
+    def write_packed(self, topics: Sequence[Topic], now_us: int, data, sizes: Sequence[int]
+                     ) -> None:
+        """:meth:`write` of one message of each CDR topic of ``topics`` at ``now_us``, in order,
+        given as their MCAP message records already packed back to back in ``data`` (each
+        ``sizes[k]`` bytes, what ``write`` packs; issue 14: the control-rate records packed by
+        the vehicle's kernel): the same bytes, index and chunk boundaries. Not checked."""
+        if self._closed:
+            return
+        buf, t, at = self._buf, now_us * 1000, 0
+        for topic, size in zip(topics, sizes, strict=True):
+            topic._entries.append((t, len(buf)))
+            buf += data[at:at + size]
+            at += size
+            if now_us >= self._next_flush_us:
+                self._flush(now_us)
+                if self._closed:
+                    return
+
     def _coerce(self, topic: Topic, values: Any) -> list:
         """Values as ``pack`` wants them: integer fields given as floats (a numpy array) become
         ints (a couple of microseconds); dicts by field name are flattened (slow)."""
@@ -1527,6 +1545,10 @@ class NullRecorder:
         pass
 
     def write_records(self, topic: Topic, t0_us: int, dt_us: int, data, size: int) -> None:
+        pass
+
+    def write_packed(self, topics: Sequence[Topic], now_us: int, data, sizes: Sequence[int]
+                     ) -> None:
         pass
 
     def write_raw_mavlink(
