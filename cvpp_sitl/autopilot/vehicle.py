@@ -39,6 +39,7 @@ from the seeded generator given at construction.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from typing import NamedTuple
@@ -72,6 +73,7 @@ from cvpp_sitl.control.fdi import (
     FdiConfig,
     FdiNoise,
     PreflightSweep,
+    probe_kernel,
 )
 from cvpp_sitl.model import analysis
 from cvpp_sitl.model import plant as pl
@@ -313,11 +315,27 @@ class SimVehicle:
         #: pre-arm checks of the system around the vehicle (the runtime's "Logging failed"):
         #: each returns the failure's text or None; they run after the vehicle's own
         self.extra_prearm_checks: list[Callable[[], str | None]] = []
+        # /plant/state message records packed by period_kernel (issue 14), when the recorder's
+        # layout of the topic is the one the kernel writes
+        # (without a recorder, or another layout: a zero template, never packed)
+        self._state_template = np.zeros(STATE_RECORD_SIZE, np.uint8)
+        self._state_pack = False
+        self._state_records = np.zeros(self.sim.control_divider * STATE_RECORD_SIZE, np.uint8)
+        self._state_records_view = memoryview(self._state_records)
+        # the control-rate records packed by control_records (issue 14), likewise
+        self._ctl_templates: np.ndarray | None = None
+        self._ctl_records = np.zeros(sum(CONTROL_RECORD_SIZES), np.uint8)
+        self._ctl_records_view = memoryview(self._ctl_records)
         if recorder is not None:
             self._t_state = recorder.topic("/plant/state")
+            template = state_record_template(self._t_state)
+            if template is not None:
+                self._state_template, self._state_pack = template, True
             self._t_ctl = recorder.topic("/controller/output")
             self._t_est = recorder.topic("/estimator/state")
             self._t_sp = recorder.topic("/setpoint")
+            self._ctl_topics = (self._t_ctl, self._t_est, self._t_sp)
+            self._ctl_templates = control_record_templates(self._ctl_topics)
             self._t_rstar = recorder.topic("/analysis/r_star")
             self._t_event = recorder.topic("/mission/event")
             self._t_fault = recorder.topic("/fault")
@@ -578,16 +596,19 @@ class SimVehicle:
                             self._hold, ref_mode=self._ref_mode, lean_ref=self._lean_ref,
                             thrust_ref=self._thrust_ref)
         pitch_cmd = self._pitch_cmd
-        pitch_cmd[0] = o[0, O_PITCH:O_PITCH + 4]
-        if sweep_cmd is not None:
-            pitch_cmd[0] = sweep_cmd
-        elif self.fdi is not None:
-            self.fdi.probe(pitch_cmd)
-        self.est.command(pitch_cmd)
-        if self.fdi is not None:
-            self.fdi.command(pitch_cmd)
+        fdi = self.fdi
         # A depleted pack cannot turn the central motor (world physics, model/battery.py).
-        self.plant.command(pitch_cmd[0], 0.0 if self.battery.depleted else o[0, O_W0])
+        depleted = self.battery.depleted
+        if sweep_cmd is None:  # issue 14: the commands to the probe, estimator, detector, plant
+            command_kernel(o, pitch_cmd, fdi is not None, self._probe_amp, self._pitch_limit,
+                           self.est._cmd, self._fdi_cmd, self.plant.inputs, depleted)
+        else:  # the pre-flight sweep moves the servos itself
+            pitch_cmd[0] = o[0, O_PITCH:O_PITCH + 4]
+            pitch_cmd[0] = sweep_cmd
+            self.est.command(pitch_cmd)
+            if fdi is not None:
+                fdi.command(pitch_cmd)
+            self.plant.command(pitch_cmd[0], 0.0 if depleted else o[0, O_W0])
         if rec is not None:
             self._record_control(now_us, o, e)
         self._physics(rec)
@@ -655,6 +676,11 @@ class SimVehicle:
         self._texts: list[tuple[int, str]] = []
         self._hold = np.zeros(1, dtype=np.bool_)
         self._pitch_cmd = np.zeros((1, 4))
+        # command_kernel's arguments: the detector's probe amplitude and command record (the
+        # probe's amplitudes and a scratch record without a detector)
+        self._probe_amp = np.zeros(1) if self.fdi is None else self.fdi._probe
+        self._fdi_cmd = np.zeros((1, 4)) if self.fdi is None else self.fdi._cmd
+        self._pitch_limit = float(self.vehicle.pitch_limit_rad)
 
     def _actuator_readings(self, states: np.ndarray) -> np.ndarray:
         """The actuator sensors, sampled when something onboard reads them (the detector and its
@@ -852,19 +878,27 @@ class SimVehicle:
                 sen.imu, sen._k_imu)
         else:
             noise, k_noise, bias, sigma, walk, out, k_imu = self._no_imu
+        t0_us = plant.now_us
+        pack = rec is not None and self._state_rec_div == 1 and self._state_pack
         crash_k = period_kernel(plant.state, plant._next, plant.inputs, plant.params,
                                 plant.dt_s, plant._work, n, imu, sen.dt_s if imu else 0.0,
                                 sen.g if imu else 0.0, bias, noise, k_noise, sigma, walk, out,
-                                k_imu, stuck_angle, self._rows, self._before)
+                                k_imu, stuck_angle, self._rows, self._before, pack,
+                                self._state_template, t0_us * 1000, plant.dt_us * 1000,
+                                stuck_prop, self._state_records)
         if n % 2:  # the steps alternate between the two buffers (see period_kernel)
             plant.state, plant._next = plant._next, plant.state
-        t0_us = plant.now_us
         plant.now_us += n * plant.dt_us
         if imu:
             sen._k_noise += n
             sen._k_imu += n
         if crash_k >= 0:
             self.impact = Impact.of(self._before.copy())
+        if pack:  # full rate: the period's records packed by the kernel (issue 14)
+            rec.write_records(self._t_state, t0_us, plant.dt_us,
+                              self._state_records_view[:n * STATE_RECORD_SIZE],
+                              STATE_RECORD_SIZE)
+            return True
         if rec is not None:
             t_state, dt_us, div = self._t_state, plant.dt_us, self._state_rec_div
             rows = self._rows[:n].tolist()
@@ -899,15 +933,27 @@ class SimVehicle:
         if self._ctl_rec_div > 1 and self._k % self._ctl_rec_div:
             self._record_slow(now_us, rec, self.plant.state)
             return
-        vals = o[0, 0:12].tolist()
-        vals.append(int(o[0, O_LAW]))
-        rec.write(self._t_ctl, now_us, vals)
-        rec.write(self._t_est, now_us, (*e[0, 0:6].tolist(), *self.est.euler[0].tolist(),
-                                        *e[0, 10:13].tolist()))
-        yaw = self._yaw_ref[0]
         sp = self.setpoint
-        rec.write(self._t_sp, now_us, (*self._pos_ref[0].tolist(), *self._vel_ref[0].tolist(),
-                                       float(yaw), phase_code(None if sp is None else sp.phase),
+        if self._ctl_templates is not None:  # the three records packed at once (issue 14)
+            control_records(o, e, self.est.euler, self._pos_ref0, self._vel_ref0,
+                            self._yaw_ref, phase_code(None if sp is None else sp.phase),
+                            -1 if sp is None or sp.seq is None else int(sp.seq),
+                            now_us * 1000, self._ctl_templates, self._ctl_records)
+            rec.write_packed(self._ctl_topics, now_us, self._ctl_records_view,
+                             CONTROL_RECORD_SIZES)
+            self._record_slow(now_us, rec, self.plant.state)
+            return
+        # each row from one tolist and list slices (issue 14: numpy slices cost more)
+        out = o[0].tolist()
+        vals = out[0:12]
+        vals.append(int(out[O_LAW]))
+        rec.write(self._t_ctl, now_us, vals)
+        est = e[0].tolist()
+        rec.write(self._t_est, now_us, (*est[0:6], *self.est.euler[0].tolist(), *est[10:13]))
+        sp = self.setpoint
+        rec.write(self._t_sp, now_us, (*self._pos_ref0.tolist(), *self._vel_ref0.tolist(),
+                                       self._yaw_ref.item(0),
+                                       phase_code(None if sp is None else sp.phase),
                                        -1 if sp is None or sp.seq is None else int(sp.seq)))
         self._record_slow(now_us, rec, self.plant.state)
 
@@ -1212,13 +1258,15 @@ def fdi_offsets(dtype: np.dtype) -> FdiOffsets:
 
 @numba.njit(cache=True)
 def period_kernel(state, nxt, inputs, params, dt, work, n, imu, imu_dt, g, bias, noise, k_noise,
-                  sigma, walk, imu_out, k_imu, stuck_angle, rows, before):
+                  sigma, walk, imu_out, k_imu, stuck_angle, rows, before, pack, template, t0_ns,
+                  dt_ns, stuck_prop, records):
     """``n`` physics steps of one vehicle (the plant's RK4 step), alternating between the
     buffers ``state`` and ``nxt`` (after an odd ``n`` the latest state is in ``nxt``), with the
     IMU sample of each step (``imu``: model/avionics.py's imu_kernel on the noise block from row
     ``k_noise``, into ``imu_out`` from row ``k_imu``) and each new state's /plant/state row into
-    ``rows``. Returns the step at which the vehicle crashed (its state before that step in
-    ``before``), or -1."""
+    ``rows`` (and, with ``pack``, its MCAP message record into ``records``: see
+    :func:`state_records`). Returns the step at which the vehicle crashed (its state before
+    that step in ``before``), or -1."""
     a, b = state, nxt
     nx = state.shape[0]
     crash_k = -1
@@ -1233,7 +1281,154 @@ def period_kernel(state, nxt, inputs, params, dt, work, n, imu, imu_dt, g, bias,
             crash_k = k
         state_row(b, stuck_angle, rows[k])
         a, b = b, a
+    if pack:
+        state_records(rows, n, template, t0_ns, dt_ns, stuck_prop, records)
     return crash_k
+
+
+#: The byte layout of one /plant/state message record that :func:`state_records` writes
+#: (logs/recorder.py's, which SimVehicle checks before it uses the kernel): the MCAP message
+#: header (opcode, record length, channel, sequence, log and publish time: "<BQHIQQ"), the CDR
+#: encapsulation header, 22 float64 fields, on_ground (bool) and stuck_prop (uint8).
+STATE_RECORD_FORMAT = "<BQHIQQI3d3d4d3d3d4d1d1d1?1B"
+STATE_RECORD_SIZE = 213
+
+
+@numba.njit(cache=True)
+def state_records(rows, n, template, t0_ns, dt_ns, stuck_prop, records):
+    """The MCAP message records of the /plant/state rows ``rows[:n]`` (23 values each, as
+    :func:`state_row` writes them) into ``records[: n * 213]``, record k at log time
+    ``t0_ns + (k + 1) * dt_ns``: the bytes ``struct.pack`` gives for them with
+    :data:`STATE_RECORD_FORMAT` (``template``: a record with zero times, for the header)."""
+    size = template.shape[0]
+    word = np.zeros(1)
+    wbytes = word.view(np.uint8)
+    for k in range(n):
+        at = k * size
+        for j in range(35):  # opcode, length, channel, sequence, (times), CDR header
+            records[at + j] = template[j]
+        t = t0_ns + (k + 1) * dt_ns
+        for j in range(8):
+            byte = (t >> (8 * j)) & 0xFF
+            records[at + 15 + j] = byte  # log time
+            records[at + 23 + j] = byte  # publish time
+        for i in range(22):
+            word[0] = rows[k, i]
+            for j in range(8):
+                records[at + 35 + 8 * i + j] = wbytes[j]
+        records[at + 211] = 1 if rows[k, 22] != 0.0 else 0  # struct's "?": the value's truth
+        records[at + 212] = stuck_prop
+
+
+_U_PITCH0 = pl.U_PITCH_CMD.start  # the plant inputs' first pitch command
+
+
+#: The byte layouts of the /controller/output, /estimator/state and /setpoint message records
+#: that :func:`control_records` writes (logs/recorder.py's, checked before use): the MCAP
+#: message header and the CDR header as in :data:`STATE_RECORD_FORMAT`, then the topics' fields.
+CONTROL_RECORD_FORMATS = ("<BQHIQQI4d1d4d3d1B", "<BQHIQQI3d3d3d3d", "<BQHIQQI3d3d1d1B3x1i")
+CONTROL_RECORD_SIZES = (132, 131, 99)
+
+
+@numba.njit(cache=True)
+def _put_f64(out, at, v, word, wbytes):
+    word[0] = v
+    for j in range(8):
+        out[at + j] = wbytes[j]
+
+
+@numba.njit(cache=True)
+def control_records(o, e, euler, pos_ref, vel_ref, yaw_ref, phase, seq, t_ns, templates, out):
+    """The /controller/output, /estimator/state and /setpoint message records of one control
+    period at log time ``t_ns`` into ``out[:362]``, back to back (issue 14): the bytes
+    ``struct.pack`` gives with :data:`CONTROL_RECORD_FORMATS` for the values the vehicle logs
+    (``templates``: the three records with zero times and values, for their headers)."""
+    word = np.zeros(1)
+    wbytes = word.view(np.uint8)
+    for j in range(362):
+        out[j] = templates[j]
+    for base in (0, 132, 263):
+        for j in range(8):
+            byte = (t_ns >> (8 * j)) & 0xFF
+            out[base + 15 + j] = byte
+            out[base + 23 + j] = byte
+    for i in range(12):  # /controller/output: pitch commands, ω0, u, tracking error, law
+        _put_f64(out, 35 + 8 * i, o[0, i], word, wbytes)
+    out[131] = np.uint8(int(o[0, 12]))
+    for i in range(6):  # /estimator/state: position, velocity, Euler angles, rates
+        _put_f64(out, 132 + 35 + 8 * i, e[0, i], word, wbytes)
+    for i in range(3):
+        _put_f64(out, 132 + 35 + 48 + 8 * i, euler[0, i], word, wbytes)
+        _put_f64(out, 132 + 35 + 72 + 8 * i, e[0, 10 + i], word, wbytes)
+    at = 263 + 35  # /setpoint: position, velocity, yaw, phase, (3 pad bytes), seq
+    for i in range(3):
+        _put_f64(out, at + 8 * i, pos_ref[i], word, wbytes)
+        _put_f64(out, at + 24 + 8 * i, vel_ref[i], word, wbytes)
+    _put_f64(out, at + 48, yaw_ref[0], word, wbytes)
+    out[at + 56] = phase
+    for j in range(4):
+        out[at + 60 + j] = (seq >> (8 * j)) & 0xFF
+
+
+def control_record_templates(topics) -> np.ndarray | None:
+    """The three control-rate records with zero times and values, back to back (the headers
+    :func:`control_records` copies), or None when the topics do not pack
+    :data:`CONTROL_RECORD_FORMATS` (another recorder: the rows then go through ``write``)."""
+    zeros = ([0.0] * 12 + [0], [0.0] * 12, [0.0] * 7 + [0, 0])
+    parts = []
+    for topic, fmt, size, vals in zip(topics, CONTROL_RECORD_FORMATS, CONTROL_RECORD_SIZES,
+                                      zeros, strict=True):
+        pack = getattr(topic, "_pack", None)
+        if pack is None or getattr(topic, "channel_id", 0) <= 0:
+            return None
+        try:
+            record = pack(0, 0, 0x00000100, *vals)
+        except Exception:  # noqa: BLE001 - not the recorder's CDR topic: no template
+            return None
+        if len(record) != size or record != struct.pack(
+                fmt, record[0], struct.unpack_from("<Q", record, 1)[0], topic.channel_id, 0,
+                0, 0, 0x00000100, *vals):
+            return None
+        parts.append(record)
+    return np.frombuffer(b"".join(parts), dtype=np.uint8).copy()
+
+
+def state_record_template(topic) -> np.ndarray | None:
+    """A /plant/state message record with zero times and values (the header the kernel
+    copies), or None when ``topic`` does not pack :data:`STATE_RECORD_FORMAT` (another
+    recorder: the rows then go through its ``write_rows``)."""
+    pack = getattr(topic, "_pack", None)
+    if pack is None or getattr(topic, "channel_id", 0) <= 0:
+        return None
+    zeros = [0.0] * 22 + [False, 0]
+    try:
+        record = pack(0, 0, 0x00000100, *zeros)
+    except Exception:  # noqa: BLE001 - not the recorder's CDR topic: no template
+        return None
+    if len(record) != STATE_RECORD_SIZE or record != struct.pack(
+            STATE_RECORD_FORMAT, record[0], struct.unpack_from("<Q", record, 1)[0],
+            topic.channel_id, 0, 0, 0, 0x00000100, *zeros):
+        return None
+    return np.frombuffer(record, dtype=np.uint8).copy()
+
+
+@numba.njit(cache=True)
+def command_kernel(o, pitch_cmd, probe, probe_amp, limit, est_cmd, fdi_cmd, inputs, depleted):
+    """The controller's output ``o`` (1, NO) to the servos and the motor (issue 14: one call
+    for what took seven numpy assignments and calls): its pitch commands into ``pitch_cmd``
+    (1, 4), with the detector's probe (``probe``: control/fdi.py's probe_kernel), then into the
+    estimator's and the detector's command records (1, 4) and the plant's inputs (its pitch
+    commands and the ω0 command, 0 when the pack is ``depleted``)."""
+    for i in range(4):
+        pitch_cmd[0, i] = o[0, O_PITCH + i]
+    if probe:
+        probe_kernel(pitch_cmd, probe_amp, limit)
+    for i in range(4):
+        v = pitch_cmd[0, i]
+        est_cmd[0, i] = v
+        fdi_cmd[0, i] = v
+        inputs[_U_PITCH0 + i] = v
+    inputs[pl.U_OMEGA0_CMD] = 0.0 if depleted else o[0, O_W0]
 
 
 @numba.njit(cache=True)
