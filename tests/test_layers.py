@@ -116,9 +116,10 @@ def test_every_layer_is_a_package_with_a_docstring():
 
 def test_no_module_outside_the_layers():
     # _codecache.py: the package's bootstrap (its compiled-code cache, installed by __init__.py
-    # before any layer is imported), not a layer
+    # before any layer is imported), not a layer; _kernels.py: the kernels' decorator (a build
+    # ahead of time or numba's JIT), which every layer with kernels uses
     loose = [str(r) for r in _modules() if len(r.parts) == 1
-             and r.name not in ("__init__.py", "__main__.py", "_codecache.py")]
+             and r.name not in ("__init__.py", "__main__.py", "_codecache.py", "_kernels.py")]
     assert not loose, f"modules at the package root belong in a layer folder: {loose}"
 
 

@@ -15,9 +15,14 @@ checks only that two runs agree.
 """
 
 import hashlib
+import json
+import os
 import platform
+import subprocess
+import sys
+from importlib import metadata
+from pathlib import Path
 
-import numba
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -28,6 +33,8 @@ from cvpp_sitl.cli.run import build_runtime
 from cvpp_sitl.logs import replay as rp
 
 SIM_S = 3.0
+#: the "jam" flight of the tests below: prop 3's servo jammed at 4 s of 7
+JAM_S, JAM_AT_US = 7.0, 4_000_000
 
 #: digests recorded with main at f54a43d (without issue 14's changes), on the platform below
 PINNED_PLATFORM = {"machine": "x86_64", "numpy": "2.4.6", "numba": "0.68.1",
@@ -81,7 +88,8 @@ def _platform() -> dict:
             avx512 = " avx512f" in f.read()
     except OSError:
         avx512 = None
-    return {"machine": platform.machine(), "numpy": np.__version__, "numba": numba.__version__,
+    return {"machine": platform.machine(), "numpy": np.__version__,
+            "numba": metadata.version("numba"),
             "python": platform.python_version(), "avx512f": avx512}
 
 
@@ -119,10 +127,22 @@ def seeded_run(tmp_path, name: str, world: str = "wind") -> dict[str, str]:
     log = tmp_path / f"{name}.mcap"
     args = build_parser().parse_args([
         "run", "--seed", "7", "--mission", str(mission), "--auto-start-s", "1.0",
-        "--duration-s", repr(SIM_S), "--param", "FS_GCS_ENABLE=0", *WORLDS[world],
+        "--duration-s", repr(JAM_S if world == "jam" else SIM_S), "--param", "FS_GCS_ENABLE=0",
+        *WORLDS.get(world, []),
         "--speedup", "0", "--link", "udpin:127.0.0.1:0", "--log", str(log), "--quiet",
     ])  # fmt: skip
-    build_runtime(args).run(install_signals=False)
+    rt = build_runtime(args)
+    if world == "jam":
+        from cvpp_sitl.model.params import FaultSpec
+
+        done: list = []
+
+        def jam(rt):  # prop 3 jammed at JAM_AT_US, once
+            if not done and rt.vehicle.now_us >= JAM_AT_US:
+                done.append(rt.vehicle.set_fault(FaultSpec(2, 0.08), "test"))
+
+        rt.step_hooks.append(jam)
+    rt.run(install_signals=False)
     return state_digests(log)
 
 
@@ -134,6 +154,55 @@ def test_state_topics_match_the_code_before_the_speed_work(tmp_path, world):
     if _platform() != PINNED_PLATFORM:
         pytest.skip(f"digests pinned on {PINNED_PLATFORM}, this is {_platform()}")
     assert digests == PINNED[world]
+
+
+#: a child process flying :func:`seeded_run` in the given worlds (argv[2:]; "jam": calm air
+#: with prop 3 jammed, see JAM_S), printing the digests, how the kernels served and whether
+#: numba or SciPy was imported
+CHILD = """
+import json, sys
+from pathlib import Path
+sys.path.insert(0, {tests!r})
+import test_speed_invariants as t
+from cvpp_sitl import _kernels
+out = {{w: t.seeded_run(Path(sys.argv[1]), w, w) for w in sys.argv[2:]}}
+print(json.dumps({{"digests": out, "kernels": _kernels.status(),
+                  "imported": sorted(m for m in ("numba", "scipy") if m in sys.modules)}}))
+"""
+
+
+def _child_run(tmp_path, worlds, aot: bool) -> dict:
+    env = {**os.environ, "CVPP_SITL_AOT": "1" if aot else "0"}
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    out = subprocess.run([sys.executable, "-c", CHILD.format(tests=str(Path(__file__).parent)),
+                          str(tmp_path), *worlds], capture_output=True, text=True, env=env,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_state_topics_with_the_kernels_built_ahead_of_time(tmp_path, kernels_built):
+    """The same digests from the kernels built ahead of time (numba.pycc, behind the type
+    guard), in a process that never imports numba, in every world."""
+    built = _child_run(tmp_path, sorted(WORLDS), aot=True)
+    assert built["kernels"].startswith("built ahead of time"), built["kernels"]
+    assert built["imported"] == []
+    if _platform() == PINNED_PLATFORM:
+        assert built["digests"] == PINNED
+    else:
+        assert built["digests"] == {w: seeded_run(tmp_path, w, w) for w in sorted(WORLDS)}
+
+
+def test_the_built_kernels_and_numbas_jit_give_the_same_bytes(tmp_path, kernels_built):
+    """A jammed servo (the detector's suspicion, isolation and the fault law: kernels the
+    healthy flights do not reach) flown on the build and on numba's JIT: every state topic and
+    /fdi/* byte for byte the same."""
+    built = _child_run(tmp_path / "aot", ["jam"], aot=True)
+    jit = _child_run(tmp_path / "jit", ["jam"], aot=False)
+    assert built["kernels"].startswith("built ahead of time") and jit["kernels"].startswith("JIT")
+    assert "numba" in jit["imported"]
+    assert built["digests"] == jit["digests"]
+    assert int(built["digests"]["jam"]["/fdi/event"].split(":")[0]) >= 3  # suspected, isolated
 
 
 def test_decimated_log_holds_the_full_rate_rows_and_resimulates(tmp_path):

@@ -20,6 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from cvpp_sitl import _kernels
 from cvpp_sitl.model import plant as pl
 from cvpp_sitl.model.params import FaultSpec, SimParams, VehicleParams
 
@@ -610,6 +611,7 @@ def machine() -> dict:
         "machine": platform.machine(),
         "cpus": os.cpu_count(),
         "numpy": np.__version__,
+        "kernels": _kernels.status(),  # built ahead of time, or numba's JIT (issue 14)
     }
 
 

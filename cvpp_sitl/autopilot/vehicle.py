@@ -43,9 +43,9 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from typing import NamedTuple
 
-import numba
 import numpy as np
 
+from cvpp_sitl._kernels import njit
 from cvpp_sitl.control.controller import (
     O_LAW,
     O_PITCH,
@@ -1210,7 +1210,7 @@ def fdi_offsets(dtype: np.dtype) -> FdiOffsets:
                       at["c_est_rad"], at["servo_residual"], at["probe_rad"])
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def period_kernel(state, nxt, inputs, params, dt, work, n, imu, imu_dt, g, bias, noise, k_noise,
                   sigma, walk, imu_out, k_imu, stuck_angle, rows, before):
     """``n`` physics steps of one vehicle (the plant's RK4 step), alternating between the
@@ -1236,7 +1236,7 @@ def period_kernel(state, nxt, inputs, params, dt, work, n, imu, imu_dt, g, bias,
     return crash_k
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def state_row(s, stuck_angle, row):
     """/plant/state values (all but the trailing stuck_prop) of one plant state into ``row``."""
     for j in range(10):

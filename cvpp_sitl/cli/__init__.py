@@ -96,7 +96,8 @@ class _Parser(argparse.ArgumentParser):
 
 # Subcommand modules, in the order `--help` lists them.
 SUBCOMMANDS = ("run", "swarm", "replay", "fly", "analyze", "design", "montecarlo", "campaign",
-               "log", "params", "bench")
+               "log", "params", "bench",
+               "kernels")  # issue 14: the kernels built ahead of time
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:

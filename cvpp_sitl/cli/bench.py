@@ -18,6 +18,13 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
+    import sys
+
+    from cvpp_sitl.apps.kernels import ensure_built
+
+    # the judged figures are the built kernels' steady state: build them first if none match
+    # (before this process imports a kernel: its in-process figures use the build too)
+    ensure_built(say=lambda line: print(line, file=sys.stderr, flush=True))
     from cvpp_sitl.apps import bench
 
     from . import UsageError

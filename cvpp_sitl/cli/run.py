@@ -281,6 +281,11 @@ def run(args) -> int:
         transport.close()
         raise
     print(runtime.connection_help(), flush=True)
+    from cvpp_sitl.apps.kernels import after_launch
+
+    kernels_line = after_launch()  # no build of the kernels yet: one starts in the background
+    if kernels_line:
+        print(kernels_line, flush=True)
     if runtime.recorder is not None:
         if runtime.recorder.error is None:
             print(f"  flight log: {runtime.recorder.path} (MAVLink telemetry log: "

@@ -70,9 +70,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
-import numba
 import numpy as np
 
+from cvpp_sitl._kernels import njit
 from cvpp_sitl.model.params import FaultSpec, VehicleParams
 
 from .estimator import E_OMEGA0, E_ON_GROUND, E_QUAT, E_RATES, E_SERVO_LIMITED, NE
@@ -269,17 +269,17 @@ def pack_config(vehicle: VehicleParams, config: ControllerConfig) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _clip(v, lo, hi):
     return lo if v < lo else (hi if v > hi else v)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _wrap(a):
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _shape_axis2(pr0, pr1, vr0, vr1, s, i, vmax, amax, ks, kv, dt):
     """Shape the 2-D reference (horizontal) in place in s[i:i+2] (pos) and s[i+3:i+5] (vel)."""
     e0 = pr0 - s[i]
@@ -307,7 +307,7 @@ def _shape_axis2(pr0, pr1, vr0, vr1, s, i, vmax, amax, ks, kv, dt):
     return a0, a1
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _shape_axis1(pr, vr, s, i, vmax, amax, ks, kv, dt):
     e = pr - s[i]
     en = abs(e)
@@ -321,7 +321,7 @@ def _shape_axis1(pr, vr, s, i, vmax, amax, ks, kv, dt):
     return a
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _clip_norm2(a, b, lim):
     n = math.sqrt(a * a + b * b)
     if n > lim:
@@ -329,7 +329,7 @@ def _clip_norm2(a, b, lim):
     return a, b, False
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def control_kernel(est, pos_ref, vel_ref, yaw_ref, armed, hold, ref_mode, lean_ref, thrust_ref,
                    st, cfg, kh, kf, alloc_table, stuck_n, c_n, w0_target_n, w0_trim_n, dt, out,
                    x):

@@ -39,9 +39,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
-import numba
 import numpy as np
 
+from cvpp_sitl._kernels import njit
 from cvpp_sitl.model.avionics import (
     A_BARO_ALT,
     A_BARO_NEW,
@@ -100,7 +100,7 @@ class EkfConfig:
                 raise ValueError(f"ekf {f.name} must be a finite number > 0, got {v!r}")
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _rot(q0, q1, q2, q3, R):
     R[0, 0] = 1 - 2 * (q2 * q2 + q3 * q3)
     R[0, 1] = 2 * (q1 * q2 - q0 * q3)
@@ -113,7 +113,7 @@ def _rot(q0, q1, q2, q3, R):
     R[2, 2] = 1 - 2 * (q1 * q1 + q2 * q2)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _inject(x, dx):
     """Add the error state dx (16,) to the nominal state x (17,) (ESKF reset)."""
     for j in range(3):
@@ -131,7 +131,7 @@ def _inject(x, dx):
     x[9] = a3 / qn
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _scalar_update(x, P, h, y, r, gate, ph, dx):
     """Fuse one scalar measurement: innovation y, row h (16,), variance r. Returns the test ratio
     y²/(gate² s); the update is skipped when it exceeds 1."""
@@ -162,12 +162,12 @@ def _scalar_update(x, P, h, y, r, gate, ph, dx):
     return ratio
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _clip(v, lo, hi):
     return lo if v < lo else (hi if v > hi else v)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def ekf_kernel(imu, frame, xs, Ps, hist_p, hist_v, k_hist, dt_imu, cfg, qd, mag_ref,
                status, ratios, rates, scratch, align):
     """One control update for N vehicles: predict with the IMU samples (k, N, 6), correct with
@@ -455,7 +455,7 @@ _ALIGNMENT_TEXT = ("", "waiting for the IMU", "waiting for a GPS fix", "fusing G
                    "not finite")
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def alignment_kernel(status, P, xs, gps_s, pos_std_max, head_std_max):
     """The first failed alignment check over every vehicle, as Ekf._alignment_failure_numpy
     makes it: (code into _ALIGNMENT_TEXT, the worst σ for codes 4 and 5). One compiled call:
@@ -498,7 +498,7 @@ def alignment_kernel(status, P, xs, gps_s, pos_std_max, head_std_max):
     return 0, 0.0
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def servo_kernel(cmd, pitch, asat, decay, dmax, stuck, c_stuck, limited):
     """The onboard servo model over one period: pitch (N, 4) updated in place; limited (N,).
 
@@ -518,7 +518,7 @@ def servo_kernel(cmd, pitch, asat, decay, dmax, stuck, c_stuck, limited):
         limited[n] = lim
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def output_kernel(xs, rates, frame, limited, est, euler):
     """The estimate in the estimator's layout (E_*) and its Euler angles (logs, telemetry)."""
     for n in range(xs.shape[0]):
@@ -537,7 +537,7 @@ def output_kernel(xs, rates, frame, limited, est, euler):
         euler[n, 2] = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def wind_kernel(xs, status, frame, mass, kb, k, drag_lp, wind, valid):
     """The onboard wind estimate of N vehicles (see :meth:`Ekf._estimate_wind`)."""
     R = np.empty((3, 3))
@@ -557,7 +557,7 @@ def wind_kernel(xs, status, frame, mass, kb, k, drag_lp, wind, valid):
         valid[n] = True
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def update_kernel(imu, frame, k_hist, k_wind, xs, Ps, hist_p, hist_v, dt_imu, cfg, qd, mag_ref,
                   status, ratios, rates, scratch, align, cmd, pitch, asat, decay, dmax, stuck,
                   c_stuck, limited, est, euler, wind_on, mass, kb, drag_lp, wind, valid):

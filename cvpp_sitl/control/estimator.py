@@ -23,9 +23,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
-import numba
 import numpy as np
 
+from cvpp_sitl._kernels import njit
 from cvpp_sitl.model.params import FaultSpec, NoiseParams, VehicleParams
 from cvpp_sitl.model.quaternion import qexp, qlog, qmul
 from cvpp_sitl.model.sensors import M_OMEGA0, M_ON_GROUND, NM
@@ -109,12 +109,12 @@ def steady_state_gain(dt_s: float, accel_std: float, pos_std: float,
 NPE = 15
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _clip(v, lo, hi):
     return lo if v < lo else (hi if v > hi else v)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def filter_kernel(meas, fs, cmd, p, kt, ka, stuck_n, c_n, dt, est, euler):
     """Predict with the model over ``dt``, correct with ``meas``; writes est (N, NE), euler (N, 3).
 

@@ -62,18 +62,20 @@ ground and checks the central motor's load (eq. (4)) follows (or the servo's rea
 
 from __future__ import annotations
 
+import hashlib
+import marshal
 import math
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
-import numba
 import numpy as np
-from scipy.linalg import solve_discrete_lyapunov
 
+from cvpp_sitl._kernels import njit
 from cvpp_sitl.model.params import ActuatorSensorParams, NoiseParams, VehicleParams
 from cvpp_sitl.model.sensors import A_MOTOR_LOAD, A_SERVO
 
 from .estimator import E_OMEGA0, E_ON_GROUND, E_QUAT, E_RATES, E_VEL
+from .gain_cache import cached_floats
 
 STATUS_HEALTHY, STATUS_SUSPECTED, STATUS_ISOLATED = 0, 1, 2
 STATUS_NAMES = ("healthy", "suspected", "isolated")
@@ -195,7 +197,21 @@ def observer_gains(bandwidth_hz: float, dt_s: float) -> tuple[float, float]:
 
 
 def observer_noise(k_w: float, k_d: float, dt_s: float, sigma: float) -> tuple[float, float]:
-    """(innovation variance, std of d̂) of the observer under white gyro noise ``sigma``."""
+    """(innovation variance, std of d̂) of the observer under white gyro noise ``sigma``:
+    :func:`_observer_noise`, computed once per argument set and kept on disk (``run`` then
+    imports no SciPy: issue 14)."""
+    from importlib import metadata
+
+    code = hashlib.sha256(marshal.dumps(_observer_noise.__code__)).hexdigest()
+    what = {"args": [float(k_w), float(k_d), float(dt_s), float(sigma)], "code": code,
+            "libraries": [metadata.version("scipy"), np.__version__]}
+    s, std = cached_floats("fdi-noise", what, lambda: _observer_noise(k_w, k_d, dt_s, sigma))
+    return s, std
+
+
+def _observer_noise(k_w: float, k_d: float, dt_s: float, sigma: float) -> tuple[float, float]:
+    from scipy.linalg import solve_discrete_lyapunov
+
     F = np.array([[1.0, dt_s], [0.0, 1.0]])
     K = np.array([[k_w], [k_d]])
     H = np.array([[1.0, 0.0]])
@@ -333,12 +349,12 @@ OUT_DTYPE = np.dtype([
 ])
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _clip(v, lo, hi):
     return lo if v < lo else (hi if v > hi else v)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _rest(s, o, p, z, now_us):
     """On the ground or below the airborne altitude: observers at the measurement, nothing
     accumulated; a suspicion ends, an isolation stays (the belief latches)."""
@@ -375,14 +391,14 @@ def _rest(s, o, p, z, now_us):
         s.t_detect_us = -1
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _gain(p, i, b1):
     """d on propeller i's axis per radian of its pitch: s_i (l/I) b1 [rad/s² per rad]."""
     inertia = p.iy if PROP_AXIS[i] == 1 else p.ix
     return PROP_SIGN[i] * p.arm_m / inertia * b1
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _isolate(s, i, c, p, b1, now_us):
     """Isolate propeller i (0-based) at angle c. The fast observer's d̂ on its axis restarts at
     0: the new model (the stuck propeller held at c) explains what it was tracking, and its
@@ -401,7 +417,7 @@ def _isolate(s, i, c, p, b1, now_us):
         s.t_first_us = now_us
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _onset_step(s, meas, fa, abar, ag, p, b1, r33, dt, load_r, load_w, alpha, b3, b4):
     """One sample of the onset regression (started when the fault is suspected, at k0).
 
@@ -477,7 +493,7 @@ def _onset_step(s, meas, fa, abar, ag, p, b1, r33, dt, load_r, load_w, alpha, b3
             s.rg_spy[i, k] += x * y
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _line_rss(n, sx, sxx, sy, syy, sxy):
     """(residual sum of squares, slope) of the least-squares line y = a + b x."""
     vx = sxx - sx * sx / n
@@ -488,7 +504,7 @@ def _line_rss(n, sx, sxx, sy, syy, sxy):
     return max(vy - cxy * cxy / vx, 0.0), cxy / vx
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _onset_llr(s, o, p, b3, b4):
     """L_i (propeller i stuck) and L_d (an unknown torque and vertical force, per axis: the load
     says "healthy" then) against "healthy", as log-likelihood ratios (×2) of the weighted fits;
@@ -535,7 +551,7 @@ def _onset_llr(s, o, p, b3, b4):
         o.c_sigma_rad[i] = 1.0 / math.sqrt(info)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def fdi_kernel(gyro, vel_up, est, act, cmd, st, out, params, now_us, dt):
     """One detector update for N vehicles (module docstring). gyro (N, 3) body rates [rad/s],
     vel_up (N,) measured vertical velocity, world up [m/s] (nan: none this update; the
@@ -676,7 +692,7 @@ def fdi_kernel(gyro, vel_up, est, act, cmd, st, out, params, now_us, dt):
         _report(s, o, p, awake)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _feedback(s, o, a, p):
     """Servo readings against the model: windowed mean of z² per servo; nan without feedback."""
     if not p.feedback:
@@ -693,7 +709,7 @@ def _feedback(s, o, a, p):
     return worst
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _decide(s, o, p, now_us, dt, b1, b3, b4, r33, meas, fa, abar, ag, fb_worst, load_r, load_w,
             zq):
     """Steps 5-7 of the module docstring: suspicion, isolation, refinement."""
@@ -763,7 +779,7 @@ def _decide(s, o, p, now_us, dt, b1, b3, b4, r33, meas, fa, abar, ag, fb_worst, 
         s.rg_n = 0.0
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _report(s, o, p, settled):
     o.status = s.status
     o.prop = s.prop if s.status == 2 else 0
@@ -788,7 +804,7 @@ def _report(s, o, p, settled):
     o.probe_rad = amp * s.probe_sign
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def probe_kernel(cmd, amp, lim):
     """cmd (N, 4) += amp (N,) × PROBE_PATTERN, within ±lim (in place)."""
     for n in range(cmd.shape[0]):

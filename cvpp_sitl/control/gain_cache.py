@@ -84,3 +84,38 @@ def load_or_design(vehicle: VehicleParams, weights,
     except OSError:
         pass  # a read-only home: design each run
     return gains
+
+
+def cached_floats(kind: str, what: dict, compute: Callable[[], tuple[float, ...]]
+                  ) -> tuple[float, ...]:
+    """Floats computed once and kept in the cache directory under a SHA-256 of ``what`` (all
+    that determines them: the arguments, the code, the libraries), e.g. the detector's observer
+    noise figures, whose discrete Lyapunov solve would bring SciPy's linear algebra (13 MB,
+    ~0.1 s) into every ``run`` (issue 14). Stored as JSON, whose float reprs read back to the
+    same bits; an absent, unreadable or foreign file is computed again."""
+    what = {"format": FORMAT, "kind": kind, **what}
+    key = hashlib.sha256(json.dumps(what, sort_keys=True, default=repr).encode()).hexdigest()
+    try:
+        path = cache_dir() / f"{kind}-{key[:32]}.json"
+    except RuntimeError:  # no home directory: compute each time
+        return tuple(float(v) for v in compute())
+    try:
+        stored = json.loads(path.read_text())
+        if isinstance(stored, list) and all(isinstance(v, float) for v in stored):
+            return tuple(stored)
+    except (OSError, ValueError):
+        pass
+    values = tuple(float(v) for v in compute())
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{kind}-", suffix=".json")
+        try:
+            with os.fdopen(fd, "w") as f:
+                json.dump(list(values), f)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+    except OSError:
+        pass
+    return values

@@ -35,8 +35,9 @@ import math
 from collections import deque
 from dataclasses import dataclass, field, fields
 
-import numba
 import numpy as np
+
+from cvpp_sitl._kernels import njit
 
 from . import plant as pl
 
@@ -172,7 +173,7 @@ I_GYRO = slice(0, 3)
 I_ACCEL = slice(3, 6)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def imu_kernel(prev, nxt, dt, g, bias, noise, sigma, walk, out):
     """IMU samples (N, 6) over one physics step from the states before/after it (N, NX).
 
@@ -215,7 +216,7 @@ def imu_kernel(prev, nxt, dt, g, bias, noise, sigma, walk, out):
         o[5] = r13 * fx + r23 * fy + r33 * fz + bias[n, 5] + sigma[1] * noise[n, 5]
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def mag_kernel(states, field_enu, offset, noise, sigma, out):
     """Magnetometer (N, 3) in the body frame: Rᵀ m_world + offset + noise."""
     for n in range(states.shape[0]):

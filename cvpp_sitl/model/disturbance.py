@@ -9,15 +9,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
+
+from cvpp_sitl._kernels import njit
 
 from .params import WindParams
 
 FT = 0.3048  # m per ft
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def dryden_kernel(state, pos, vel, mean, w20, dt, noise, out):
     """Advance the Dryden turbulence of N vehicles one step; writes the gust velocity (N, 3).
 

@@ -46,8 +46,9 @@ import math
 import os
 from dataclasses import dataclass, replace
 
-import numba
 import numpy as np
+
+from cvpp_sitl._kernels import njit, numba  # numba: imported when a batch needs threads
 
 from .params import FaultSpec, SimParams, VehicleParams
 
@@ -103,7 +104,7 @@ def pack_params(vehicle: VehicleParams, sim: SimParams | None = None) -> np.ndar
     return np.array([*values, 1.0 if ground else 0.0, vehicle.yaw_moment_factor])
 
 
-@numba.njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False)
 def _rigid_derivative(x, alpha, omega0, u, p, out):
     """Derivative of the 13 rigid-body states x = (pos, vel, quat, rates) into ``out``.
 
@@ -185,12 +186,12 @@ def _rigid_derivative(x, alpha, omega0, u, p, out):
     out[12] = ((ix - iy) * pr * qr + p[P_YAWF] * u4 - kg * rr * abs(rr) + u[13]) / iz
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _clip(v, lo, hi):
     return lo if v < lo else (hi if v > hi else v)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _step_one(s, u, p, dt, out, work):
     """Advance one vehicle's state ``s`` (NX,) by ``dt`` seconds under inputs ``u`` (NU,).
 
@@ -262,7 +263,7 @@ def _step_one(s, u, p, dt, out, work):
         _ground_contact(out, a1, w1, u, p, dt)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _ground_contact(out, alpha, omega0, u, p, dt):
     """Keep the state on or above the ground z = 0, with Coulomb friction (module docstring).
 
@@ -309,13 +310,13 @@ def _ground_contact(out, alpha, omega0, u, p, dt):
         out[12] -= math.copysign(dr, out[12])
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def step_kernel(s, u, p, dt, out, work):
     """Scalar step: one vehicle, ``s`` and ``out`` of shape (NX,), ``u`` of shape (NU,)."""
     _step_one(s, u, p, dt, out, work)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def step_batch_kernel(states, inputs, p, dt, out, work):
     """Batch step: N vehicles, ``states``/``out`` (N, NX), ``inputs`` (N, NU), params (N, NP)
     (one row per vehicle: the plants may differ, e.g. Monte Carlo draws of model mismatch)."""
@@ -323,7 +324,7 @@ def step_batch_kernel(states, inputs, p, dt, out, work):
         _step_one(states[n], inputs[n], p[n], dt, out[n], work)
 
 
-@numba.njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True)
 def step_batch_parallel_kernel(states, inputs, p, dt, out, work):
     """:func:`step_batch_kernel` with the vehicles shared among numba's threads (issue 14):
     ``work`` (N, NWORK), a scratch row per vehicle. Each vehicle's arithmetic is the scalar
@@ -351,7 +352,7 @@ def batch_threads() -> int:
     return max(1, min(n, numba.config.NUMBA_NUM_THREADS))
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def rigid_derivative(x, alpha, omega0, u, p):
     """Derivative of the 13 rigid states, returned as a new array (for analysis and tests)."""
     out = np.empty(13)

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import math
 
-import numba
+from cvpp_sitl._kernels import njit
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def qmul(a0, a1, a2, a3, b0, b1, b2, b3):
     """The Hamilton product a ⊗ b."""
     return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
@@ -20,7 +20,7 @@ def qmul(a0, a1, a2, a3, b0, b1, b2, b3):
             a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def qexp(r0, r1, r2):
     """exp(½ ρ): the unit quaternion of rotation vector ρ."""
     ang = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
@@ -30,7 +30,7 @@ def qexp(r0, r1, r2):
     return math.cos(0.5 * ang), s * r0, s * r1, s * r2
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def qlog(q0, q1, q2, q3):
     """Rotation vector of a unit quaternion (the shortest rotation)."""
     if q0 < 0.0:

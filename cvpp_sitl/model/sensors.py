@@ -24,8 +24,9 @@ actual pitch angles; NaN where the vehicle has no such sensor.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
+
+from cvpp_sitl._kernels import njit
 
 from . import plant as pl
 from .params import ActuatorSensorParams, NoiseParams, VehicleParams
@@ -44,7 +45,7 @@ NM = 15
 S_POS, S_VEL, S_ANGLE, S_RATE = range(4)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def measure_kernel(truth, noise, sigma, meas):
     """Noisy measurements (N, NM) from the plant states (N, NX) and unit normals (N, 12)."""
     for n in range(truth.shape[0]):
@@ -109,7 +110,7 @@ A_SERVO = slice(1, 5)  # pitch servo positions α1..α4 [rad]; nan without servo
 NA = 5
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def actuator_kernel(truth, noise, k, sig, feedback, meas):
     """Actuator measurements (N, NA) from plant states (N, NX), unit normals (N, 5).
 
