@@ -10,6 +10,7 @@ MAVLink numbers, the link has the generated dialect).
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 BOOT = """
 import sys
@@ -54,6 +55,28 @@ def test_run_imports_no_design_tools(tmp_path):
     _imports(RUN, env)  # an empty cache: this run designs the gains (python-control) and keeps them
     assert list(tmp_path.glob("gains-*.npz"))
     assert _imports(RUN, env) == ""  # the next one loads them
+
+
+FLIGHT = """
+import sys
+from cvpp_sitl import _kernels
+from cvpp_sitl.cli import main
+rc = main(["run", "--speedup", "0", "--duration-s", "4", "--link", "udpin:127.0.0.1:0",
+           "--log", sys.argv[1], "--quiet", "--params", "none", "--mission", sys.argv[2],
+           "--auto-start-s", "0.5"])
+print(rc, _kernels.status().split(" (")[0], ",".join(
+    sorted(m for m in ("numba", "scipy", "llvmlite") if m in sys.modules)), sep="|")
+"""
+
+
+def test_run_on_the_built_kernels_imports_neither_numba_nor_scipy(tmp_path, kernels_built):
+    """Issue 14's 150 MB and 1 s: numba (90 MB, ~0.5 s with its first kernel) and SciPy's
+    linear algebra are not in a `run` that takes off and flies, logging, on the build."""
+    mission = Path(__file__).resolve().parents[1] / "missions" / "square.plan"
+    out = subprocess.run([sys.executable, "-c", FLIGHT, str(tmp_path / "f.mcap"), str(mission)],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "0|built ahead of time|"
 
 
 DIALECT = """
