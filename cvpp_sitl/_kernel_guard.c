@@ -22,6 +22,8 @@ when none does. So a call the build did not foresee is slower, never wrong.
 typedef struct {
     char kind;               /* 'a' array, 'f' float64, 'i' int64, 'b' boolean */
     PyArray_Descr *descr;    /* arrays: the dtype */
+    PyArray_Descr *seen;     /* ... and the last equivalent dtype object met (a record dtype is
+                                its module's own object, compared field by field only once) */
     int ndim;
     char layout;             /* 'C', 'F' or 'A', as numba's typeof names it */
     int writeable;
@@ -42,7 +44,7 @@ typedef struct {
     Overload *overloads;
 } Guard;
 
-static int matches(const Spec *s, PyObject *o) {
+static int matches(Spec *s, PyObject *o) {
     switch (s->kind) {
     case 'f':
         return PyFloat_Check(o);  /* float and numpy.float64 */
@@ -60,7 +62,11 @@ static int matches(const Spec *s, PyObject *o) {
         PyArrayObject *a = (PyArrayObject *)o;
         if (PyArray_NDIM(a) != s->ndim) return 0;
         PyArray_Descr *d = PyArray_DESCR(a);
-        if (d != s->descr && !PyArray_EquivTypes(d, s->descr)) return 0;
+        if (d != s->descr && d != s->seen) {
+            if (!PyArray_EquivTypes(d, s->descr)) return 0;
+            Py_INCREF(d);
+            Py_XSETREF(s->seen, d);
+        }
         char layout = PyArray_IS_C_CONTIGUOUS(a) ? 'C' : (PyArray_IS_F_CONTIGUOUS(a) ? 'F' : 'A');
         if (layout != s->layout) return 0;
         return (PyArray_ISWRITEABLE(a) != 0) == s->writeable;
@@ -88,7 +94,10 @@ static PyObject *guard_call(PyObject *self, PyObject *const *args, size_t nargsf
 static void guard_dealloc(Guard *g) {
     for (Py_ssize_t k = 0; k < g->n; k++) {
         Overload *ov = &g->overloads[k];
-        for (Py_ssize_t i = 0; i < ov->nargs; i++) Py_XDECREF(ov->specs[i].descr);
+        for (Py_ssize_t i = 0; i < ov->nargs; i++) {
+            Py_XDECREF(ov->specs[i].descr);
+            Py_XDECREF(ov->specs[i].seen);
+        }
         PyMem_Free(ov->specs);
         Py_XDECREF(ov->function);
     }
@@ -111,6 +120,7 @@ static int parse_spec(PyObject *t, Spec *s) {
         return -1;
     s->kind = kind[0];
     s->descr = NULL;
+    s->seen = NULL;
     if (s->kind == 'a') {
         if (dtype == NULL || !PyArray_DescrConverter(dtype, &s->descr)) {
             PyErr_SetString(PyExc_TypeError, "an array spec needs a dtype");
