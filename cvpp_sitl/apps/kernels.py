@@ -11,7 +11,8 @@ numba.pycc (the same code generator, into one extension module), a small C type 
 (``_kernel_guard.c``) is compiled with the system's C compiler, and both land, with a manifest
 of the signatures, in ``kernels-<key>/`` of the cache directory (atomically: a directory
 appears complete or not at all). Parallel (prange) kernels and kernels no flight called stay
-numba's JIT. A build takes ~20-40 s of CPU.
+numba's JIT. A build takes ~25 s of CPU (45-105 s of wall time on this project's 2 shared
+cores).
 
 When, for each kind of user:
 
@@ -20,8 +21,9 @@ When, for each kind of user:
   saying so in one line; the next ``run`` starts on the build. Building in the foreground would
   delay the first flight by the build's half minute, and a build at install time is not
   possible with an editable install (no install hook runs code). If the build fails (no C
-  compiler, say), ``run`` says so in one line, once per source version (a marker file), and
-  keeps flying on the JIT.
+  compiler, say), each ``run`` says so in one line and flies on the JIT; the failure is kept
+  per source version (a marker file), so ``run`` does not retry until the sources change or
+  ``cvpp-sitl kernels --build`` is asked to.
 - ``cvpp-sitl bench`` builds first, in the foreground, when no build matches (its judged
   figures are those of the built steady state, and it says which it measured).
 - CI and the tests: ``CVPP_SITL_AOT_BUILD=0`` (tests/conftest.py sets it) starts no background
@@ -32,7 +34,6 @@ When, for each kind of user:
 
 from __future__ import annotations
 
-import fcntl
 import os
 import pickle
 import shlex
@@ -88,7 +89,7 @@ def ensure_built(say=print) -> Path | None:
     if where is not None:
         return where
     t0 = time.monotonic()
-    say("kernels: compiling them ahead of time (once per source version; ~30 s) ...")
+    say("kernels: compiling them ahead of time (once per source version; ~25 s of CPU) ...")
     proc = subprocess.run(_CHILD, env=_child_env(), capture_output=True, text=True)
     where = built()
     if where is None:
@@ -107,7 +108,8 @@ def after_launch() -> str | None:
         return None
     why = failure()
     if why is not None:
-        return f"  kernels: numba's JIT (the ahead-of-time build failed: {why})"
+        return (f"  kernels: numba's JIT (the ahead-of-time build failed: {why}; "
+                f"`cvpp-sitl kernels --build` retries)")
     if os.environ.get("CVPP_SITL_AOT_BUILD", "1") == "0":
         return None
     try:
@@ -131,6 +133,8 @@ def build_here(warm_up: Callable[[], None], background: bool = False) -> int:
         print("run with CVPP_SITL_AOT=0 (the build needs numba's JIT of every kernel)",
               file=sys.stderr)
         return 2
+    import fcntl  # POSIX: where gcc and numba.pycc's toolchain are at home
+
     where = cache_dir()
     where.mkdir(parents=True, exist_ok=True)
     with open(where / "kernels.lock", "w") as lock:
