@@ -73,8 +73,9 @@ def test_run_on_the_built_kernels_imports_neither_numba_nor_scipy(tmp_path, kern
     """Issue 14's 150 MB and 1 s: numba (90 MB, ~0.5 s with its first kernel) and SciPy's
     linear algebra are not in a `run` that takes off and flies, logging, on the build."""
     mission = Path(__file__).resolve().parents[1] / "missions" / "square.plan"
+    env = {**os.environ, "CVPP_SITL_AOT": "1"}
     out = subprocess.run([sys.executable, "-c", FLIGHT, str(tmp_path / "f.mcap"), str(mission)],
-                         capture_output=True, text=True, timeout=300)
+                         capture_output=True, text=True, timeout=300, env=env)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] == "0|built ahead of time|"
 
