@@ -19,8 +19,9 @@ Every kernel module decorates its kernels with this module's :func:`njit` (the o
 A build is keyed by whole source files, so any change to a kernel, to a kernel's callee or to a
 module constant a kernel reads (kernels live in model/, control/ and autopilot/ and read only
 what those layers define: the layers import one way) makes it stale: the JIT serves until the
-next build, never stale code. A kernel the build did not compile (a new one, a parallel one:
-those stay JIT-only) or a call with other argument types goes to numba's JIT, imported then.
+next build, never stale code. A kernel the build did not compile (a new one, a parallel one, one
+outside those layers: those stay JIT-only) or a call with other argument types goes to numba's
+JIT, imported then.
 
 This is package bootstrap, not a layer (like ``_codecache``): it imports nothing of the package
 but the cache directory's rule.
@@ -175,7 +176,7 @@ def _serve(fn, options: dict):
     if _build is None:
         k.served = k.jit = _numba_jit(fn, options)
     else:
-        built = [] if not _aot_options(options) else [
+        built = [] if not servable(k) else [
             (getattr(_build.module, symbol), specs) for symbol, specs in
             _build.kernels.get(k.name, ())]
         k.served = _build.guard.Guard(k.name, k.call_jit, built)
@@ -184,8 +185,13 @@ def _serve(fn, options: dict):
     return k.served
 
 
-def _aot_options(options: dict) -> bool:
-    return all(v in AOT_OPTIONS.get(o, ()) for o, v in options.items())
+def servable(k: Kernel) -> bool:
+    """Whether a build may serve ``k``: options pycc compiles alike (not ``parallel``), and a
+    module in :data:`KERNEL_LAYERS`, whose sources key the build (a kernel elsewhere could
+    change without the key noticing: it stays numba's JIT)."""
+    parts = k.py_func.__module__.split(".")
+    return (len(parts) > 2 and parts[0] == "cvpp_sitl" and parts[1] in KERNEL_LAYERS
+            and all(v in AOT_OPTIONS.get(o, ()) for o, v in k.options.items()))
 
 
 def _numba_jit(fn, options: dict):

@@ -74,6 +74,22 @@ def test_a_build_is_keyed_by_every_source_of_the_kernel_layers(tmp_path, monkeyp
     assert _kernels.build_key() != key
 
 
+def test_only_kernels_of_the_keyed_layers_with_pycc_options_may_be_served():
+    def k(module, **options):
+        def f():
+            pass
+        f.__module__ = module
+        return _kernels.Kernel(f, options)
+
+    assert _kernels.servable(k("cvpp_sitl.model.plant", cache=True))
+    assert _kernels.servable(k("cvpp_sitl.autopilot.vehicle", cache=True, fastmath=False))
+    assert not _kernels.servable(k("cvpp_sitl.model.plant", cache=True, parallel=True))
+    assert not _kernels.servable(k("cvpp_sitl.model.plant", fastmath=True))
+    assert not _kernels.servable(k("cvpp_sitl.apps.montecarlo", cache=True))  # not in the key
+    assert not _kernels.servable(k("cvpp_sitl._kernels"))
+    assert not _kernels.servable(k("other.model.plant"))
+
+
 def test_the_served_kernels_say_where_they_come_from():
     from cvpp_sitl.model import plant
 

@@ -201,7 +201,7 @@ def signatures() -> list:
     kernel a build may serve."""
     out = []
     for name, k in _kernels.KERNELS.items():
-        if k.jit is None or not _kernels._aot_options(k.options):
+        if k.jit is None or not _kernels.servable(k):
             continue
         for cres in list(k.jit.overloads.values()):
             specs = [_spec(t) for t in cres.signature.args]
