@@ -42,9 +42,9 @@ import math
 import os
 import threading
 
-import numba
 import numpy as np
 
+from cvpp_sitl._kernels import njit, numba
 from cvpp_sitl.control.controller import O_PITCH, O_W0, S_YAW, control_kernel
 from cvpp_sitl.control.estimator import filter_kernel
 from cvpp_sitl.control.fdi import STATUS_ISOLATED, fdi_kernel, probe_kernel
@@ -59,12 +59,12 @@ _M_VZ = M_VEL.start + 2
 BLOCK = pl.LANES
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _clip(v, lo, hi):
     return lo if v < lo else (hi if v > hi else v)
 
 
-@numba.njit(cache=True, parallel=True, nogil=True)
+@njit(cache=True, parallel=True, nogil=True)
 def closed_loop_kernel(
         periods, now0_us, div, dt_us, dt_s, dt_ctl_s, oracle, has_fdi, omega0_rad_s, asat,
         # world: plant, sensors, faults

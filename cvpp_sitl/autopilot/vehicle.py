@@ -44,9 +44,9 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from typing import NamedTuple
 
-import numba
 import numpy as np
 
+from cvpp_sitl._kernels import njit
 from cvpp_sitl.control.controller import (
     O_LAW,
     O_PITCH,
@@ -1256,7 +1256,7 @@ def fdi_offsets(dtype: np.dtype) -> FdiOffsets:
                       at["c_est_rad"], at["servo_residual"], at["probe_rad"])
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def period_kernel(state, nxt, inputs, params, dt, work, n, imu, imu_dt, g, bias, noise, k_noise,
                   sigma, walk, imu_out, k_imu, stuck_angle, rows, before, pack, template, t0_ns,
                   dt_ns, stuck_prop, records):
@@ -1294,7 +1294,7 @@ STATE_RECORD_FORMAT = "<BQHIQQI3d3d4d3d3d4d1d1d1?1B"
 STATE_RECORD_SIZE = 213
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def state_records(rows, n, template, t0_ns, dt_ns, stuck_prop, records):
     """The MCAP message records of the /plant/state rows ``rows[:n]`` (23 values each, as
     :func:`state_row` writes them) into ``records[: n * 213]``, record k at log time
@@ -1330,14 +1330,14 @@ CONTROL_RECORD_FORMATS = ("<BQHIQQI4d1d4d3d1B", "<BQHIQQI3d3d3d3d", "<BQHIQQI3d3
 CONTROL_RECORD_SIZES = (132, 131, 99)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _put_f64(out, at, v, word, wbytes):
     word[0] = v
     for j in range(8):
         out[at + j] = wbytes[j]
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def control_records(o, e, euler, pos_ref, vel_ref, yaw_ref, phase, seq, t_ns, templates, out):
     """The /controller/output, /estimator/state and /setpoint message records of one control
     period at log time ``t_ns`` into ``out[:362]``, back to back (issue 14): the bytes
@@ -1412,7 +1412,7 @@ def state_record_template(topic) -> np.ndarray | None:
     return np.frombuffer(record, dtype=np.uint8).copy()
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def command_kernel(o, pitch_cmd, probe, probe_amp, limit, est_cmd, fdi_cmd, inputs, depleted):
     """The controller's output ``o`` (1, NO) to the servos and the motor (issue 14: one call
     for what took seven numpy assignments and calls): its pitch commands into ``pitch_cmd``
@@ -1431,7 +1431,7 @@ def command_kernel(o, pitch_cmd, probe, probe_amp, limit, est_cmd, fdi_cmd, inpu
     inputs[pl.U_OMEGA0_CMD] = 0.0 if depleted else o[0, O_W0]
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def state_row(s, stuck_angle, row):
     """/plant/state values (all but the trailing stuck_prop) of one plant state into ``row``."""
     for j in range(10):
