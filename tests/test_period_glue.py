@@ -66,13 +66,12 @@ def test_state_records_are_struct_pack_of_the_rows():
         assert out[:n * STATE_RECORD_SIZE].tobytes() == want
 
 
-def test_write_records_is_write_one_by_one(tmp_path, monkeypatch):
-    """Recorder.write_records of packed records: the same file, byte for byte, as write() of
-    each row, with chunk boundaries inside the periods."""
-    rng = np.random.default_rng(9)
+
+def fix_log_start(monkeypatch) -> None:
+    """The recorder's wall-clock start (in the log's metadata) fixed, so two logs compare."""
     real = recmod._dt
 
-    class FixedClock:  # the metadata's wall-clock start: the same in both files
+    class FixedClock:
         UTC = real.UTC
 
         class datetime:
@@ -81,6 +80,12 @@ def test_write_records_is_write_one_by_one(tmp_path, monkeypatch):
                 return real.datetime(2026, 12, 18, tzinfo=tz)
 
     monkeypatch.setattr(recmod, "_dt", FixedClock)
+
+def test_write_records_is_write_one_by_one(tmp_path, monkeypatch):
+    """Recorder.write_records of packed records: the same file, byte for byte, as write() of
+    each row, with chunk boundaries inside the periods."""
+    rng = np.random.default_rng(9)
+    fix_log_start(monkeypatch)
     periods = [rng.normal(size=(4, 23)) for _ in range(300)]
 
     def log(path, packed):
@@ -133,17 +138,7 @@ def test_control_records_are_struct_pack_of_the_rows(tmp_path, monkeypatch):
     )
 
     rng = np.random.default_rng(12)
-    real = recmod._dt
-
-    class FixedClock:  # the metadata's wall-clock start: the same in both files
-        UTC = real.UTC
-
-        class datetime:
-            @staticmethod
-            def now(tz):
-                return real.datetime(2026, 12, 18, tzinfo=tz)
-
-    monkeypatch.setattr(recmod, "_dt", FixedClock)
+    fix_log_start(monkeypatch)
     assert control_record_templates([NullRecorder().topic(n) for n in (
         "/controller/output", "/estimator/state", "/setpoint")]) is None
     periods = []
