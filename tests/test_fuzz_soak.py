@@ -16,7 +16,7 @@ for it), lands, and sits on the ground for the rest, while a ground station feed
 every simulated second and a request every ten. Every simulated minute: RSS, log size and the
 CPU time of a control step (the minimum over one-second windows; CPU time, not wall time, so the
 machine's load does not count). Flat RSS and step cost, linear log size in each phase. Bounded
-form: 20 simulated minutes (about 100 s of CPU: its print says); slow form: 24 hours (48
+form: 20 simulated minutes (about 40 s of CPU: its print says); slow form: 24 hours (72
 times that, and about 20 GB of log in the temporary folder while it runs: 17 MB a minute in
 flight, 6 on the ground).
 """
