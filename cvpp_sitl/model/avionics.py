@@ -341,13 +341,7 @@ class Avionics:
         head = self._gps_queue[0][0] if self._gps_queue else now_us + 1
         if (now_us < self._gps_next_us and now_us < self._baro_next_us
                 and now_us < self._mag_next_us and now_us < head and self._baro_z0 is not None):
-            # nothing due: the RPM and the gear switch
-            if one:
-                out[0, A_OMEGA0] = states[0, pl.OMEGA0]
-                out[0, A_ON_GROUND] = states[0, pl.ON_GROUND]
-            else:
-                out[:, A_OMEGA0] = states[:, pl.OMEGA0]
-                out[:, A_ON_GROUND] = states[:, pl.ON_GROUND]
+            _rpm_and_gear(states, out, one)  # nothing else due
             return imu, out
         self._flags_set = True
         # GPS: fixes computed on schedule, delivered lag_ms later
@@ -407,10 +401,16 @@ class Avionics:
                 out[0, A_MAG_NEW] = 1.0
             else:
                 out[:, A_MAG_NEW] = 1.0
-        if one:
-            out[0, A_OMEGA0] = states[0, pl.OMEGA0]
-            out[0, A_ON_GROUND] = states[0, pl.ON_GROUND]
-        else:
-            out[:, A_OMEGA0] = states[:, pl.OMEGA0]
-            out[:, A_ON_GROUND] = states[:, pl.ON_GROUND]
+        _rpm_and_gear(states, out, one)
         return imu, out
+
+
+def _rpm_and_gear(states: np.ndarray, out: np.ndarray, one: bool) -> None:
+    """The frame's RPM and gear switch, every period (by scalar cells for one vehicle: a
+    column assignment costs ~8x as much)."""
+    if one:
+        out[0, A_OMEGA0] = states[0, pl.OMEGA0]
+        out[0, A_ON_GROUND] = states[0, pl.ON_GROUND]
+    else:
+        out[:, A_OMEGA0] = states[:, pl.OMEGA0]
+        out[:, A_ON_GROUND] = states[:, pl.ON_GROUND]
