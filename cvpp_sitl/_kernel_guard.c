@@ -9,7 +9,7 @@ number of dimensions, the layout and writeable; float, int, bool scalars), calls
 first compiled function that matches, and calls `fallback` (numba's JIT of the same kernel)
 when none does. So a call the build did not foresee is slower, never wrong.
 
-    Guard(name, fallback, [(function, [spec, ...]), ...])
+    Guard(name, fallback, [(function, [spec, ...]), ...], py_func=None)
     spec: ("a", dtype, ndim, layout "C"/"F"/"A", writeable) | ("f",) | ("i",) | ("b",)
 */
 #define PY_SSIZE_T_CLEAN
@@ -40,6 +40,7 @@ typedef struct {
     vectorcallfunc vectorcall;
     PyObject *name;
     PyObject *fallback;
+    PyObject *py_func;       /* the kernel's Python function, as numba's dispatcher gives it */
     Py_ssize_t n;
     Overload *overloads;
 } Guard;
@@ -104,6 +105,7 @@ static void guard_dealloc(Guard *g) {
     PyMem_Free(g->overloads);
     Py_XDECREF(g->name);
     Py_XDECREF(g->fallback);
+    Py_XDECREF(g->py_func);
     Py_TYPE(g)->tp_free((PyObject *)g);
 }
 
@@ -137,8 +139,9 @@ static int parse_spec(PyObject *t, Spec *s) {
 }
 
 static PyObject *guard_new(PyTypeObject *type, PyObject *args, PyObject *kwds) {
-    PyObject *name, *fallback, *overloads;
-    if (!PyArg_ParseTuple(args, "UOO!", &name, &fallback, &PyList_Type, &overloads)) return NULL;
+    PyObject *name, *fallback, *overloads, *py_func = Py_None;
+    if (!PyArg_ParseTuple(args, "UOO!|O", &name, &fallback, &PyList_Type, &overloads, &py_func))
+        return NULL;
     Guard *g = (Guard *)type->tp_alloc(type, 0);
     if (g == NULL) return NULL;
     g->vectorcall = guard_call;
@@ -146,6 +149,8 @@ static PyObject *guard_new(PyTypeObject *type, PyObject *args, PyObject *kwds) {
     g->name = name;
     Py_INCREF(fallback);
     g->fallback = fallback;
+    Py_INCREF(py_func);
+    g->py_func = py_func;
     Py_ssize_t n = PyList_GET_SIZE(overloads);
     g->overloads = PyMem_Calloc(n ? n : 1, sizeof(Overload));
     if (g->overloads == NULL) goto fail;
@@ -184,6 +189,7 @@ static PyObject *guard_repr(Guard *g) {
 static PyMemberDef guard_members[] = {
     {"__name__", T_OBJECT, offsetof(Guard, name), READONLY, "the kernel's name"},
     {"fallback", T_OBJECT, offsetof(Guard, fallback), READONLY, "called when no signature fits"},
+    {"py_func", T_OBJECT, offsetof(Guard, py_func), READONLY, "the kernel's Python function"},
     {NULL},
 };
 

@@ -179,7 +179,7 @@ def _serve(fn, options: dict):
         built = [] if not servable(k) else [
             (getattr(_build.module, symbol), specs) for symbol, specs in
             _build.kernels.get(k.name, ())]
-        k.served = _build.guard.Guard(k.name, k.call_jit, built)
+        k.served = _build.guard.Guard(k.name, k.call_jit, built, fn)
     KERNELS[k.name] = k
     _SERVED[id(k.served)] = k
     return k.served

@@ -49,7 +49,7 @@ def test_the_guard_calls_the_build_only_with_the_types_it_was_built_for(kernels_
     ):
         assert g(*args) == "jit", args
     assert g(x, 1.0, 2, b=True) == "jit"  # keywords: numba's dispatcher
-    assert g.compiled == 1 and "k" in repr(g)
+    assert g.compiled == 1 and "k" in repr(g) and g.py_func is None
 
 
 def test_a_build_is_keyed_by_every_source_of_the_kernel_layers(tmp_path, monkeypatch):
@@ -100,6 +100,38 @@ def test_the_served_kernels_say_where_they_come_from():
         assert k.served.compiled == 0
     else:
         assert type(plant.step_kernel).__name__ == "CPUDispatcher"  # numba's, as before
+
+
+
+#: a child process (the build in the cache directory serving) importing every kernel module:
+#: does each served kernel give its Python function, as numba's dispatcher does, and can the
+#: onboard-isolation check of the fused loop read its source?
+PY_FUNC_CHILD = """
+import inspect, json
+from cvpp_sitl import _kernels
+from cvpp_sitl.autopilot import batch_loop, vehicle
+from cvpp_sitl.control import controller, estimator, fdi
+out = {"status": _kernels.status(),
+       "wrong": [n for n, k in _kernels.KERNELS.items() if k.served.py_func is not k.py_func],
+       "source": "closed_loop_kernel" in inspect.getsource(batch_loop.closed_loop_kernel.py_func)}
+print(json.dumps(out))
+"""
+
+
+def test_a_served_kernel_gives_its_python_function_as_numba_does(kernels_built):
+    """Regression (CI, stop 17): with a build in the cache directory at import, the guard had
+    no ``py_func`` and the fused loop's onboard-isolation test failed on an AttributeError
+    (tests/test_batch_loop.py reads the kernel's source through it)."""
+    import json
+
+    env = {**os.environ, "CVPP_SITL_CACHE_DIR": str(kernels_built.parent)}
+    env.pop("CVPP_SITL_AOT", None)
+    out = subprocess.run([sys.executable, "-c", PY_FUNC_CHILD], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["status"].startswith("built ahead of time"), got["status"]
+    assert got["wrong"] == [] and got["source"]
 
 
 RUN = ["run", "--speedup", "0", "--duration-s", "0.3", "--link", "udpin:127.0.0.1:0",
