@@ -69,14 +69,66 @@ def test_guided_takeoff_needs_arming_and_guided():
     c = armed_in(CopterMode.GUIDED)
     assert c.update(0, GROUND).pos_enu_m[2] == -GROUND_IDLE_DEPTH_M  # idle, pressed down
     assert c.handle(cmd(lc.Takeoff, 5.0), 0, GROUND).result == ACCEPTED
-    c.update(0, GROUND)
-    sp = c.update(1_000_000, GROUND)  # climbs at the takeoff speed, 1 m/s
-    assert_allclose(sp.pos_enu_m, [0, 0, 1.0])
-    assert_allclose(sp.vel_enu_m_s, [0, 0, 1.0])
+    sp = c.update(0, GROUND)
     assert sp.phase == Phase.TAKEOFF
-    for t in range(2, 8):
-        sp = c.update(t * 1_000_000, air(z=sp.pos_enu_m[2]))
+    for t in range(1, 201):  # 2 s on the ground, 10 ms steps
+        sp = c.update(t * 10_000, GROUND)
+    # still on the ground: the reference waits at the vehicle, asking to climb at the takeoff
+    # speed (1 m/s, reached at the legs' acceleration, 1 m/s^2)
+    assert_allclose(sp.pos_enu_m, [0, 0, 0.0])
+    assert_allclose(sp.vel_enu_m_s, [0, 0, 1.0])
+    z = 0.0
+    for t in range(201, 1001):  # off the ground: flying its reference
+        sp = c.update(t * 10_000, air(z=z))
+        z = sp.pos_enu_m[2]
     assert_allclose(sp.pos_enu_m, [0, 0, 5.0])
+    assert_allclose(sp.vel_enu_m_s, [0, 0, 0.0])
+
+
+def _guided_reference(c, view, t0_us, seconds, dt_us=10_000):
+    """The references ``c`` gives at every 10 ms for ``seconds`` from ``t0_us``, the vehicle
+    on its reference (after ``view`` at first)."""
+    refs = []
+    for k in range(round(seconds * 1e6 / dt_us)):
+        sp = c.update(t0_us + k * dt_us, view)
+        refs.append((sp.pos_enu_m.copy(), sp.vel_enu_m_s.copy()))
+        view = VehicleView(sp.pos_enu_m, sp.vel_enu_m_s, False)
+    return refs
+
+
+def test_a_guided_takeoff_climbs_from_where_the_vehicle_leaves_the_ground():
+    """Regression (CI, stop 17): the takeoff reference climbed at 1 m/s from the command's
+    time while the vehicle still sat on the ground spooling up, and the catch-up overshot 5 m
+    by 0.6 m (takeoff 0.3 s after arming). The climb starts at lift-off, however late."""
+    for wait_us in (300_000, 1_500_000):
+        c = armed_in(CopterMode.GUIDED)
+        c.handle(cmd(lc.Takeoff, 5.0), 0, GROUND)
+        for t in range(0, wait_us, 10_000):
+            sp = c.update(t, GROUND)
+            assert sp.pos_enu_m[2] <= 0.0, (wait_us, t)
+        refs = _guided_reference(c, VehicleView(np.zeros(3), np.zeros(3), False), wait_us, 8.0)
+        z = [p[2] for p, _ in refs]
+        assert z[0] < 0.05 and abs(z[-1] - 5.0) < 1e-9 and max(z) <= 5.0
+
+
+def test_a_guided_reference_speeds_up_and_brakes_at_the_legs_acceleration():
+    """Regression (CI, stop 17): the carrot moved at full speed from the first step and stopped
+    dead at the target, so the vehicle overshot a takeoff by its lag (0.45 m at 1 m/s). It
+    changes speed at the mission legs' acceleration (1 m/s^2) and arrives at rest."""
+    c = armed_in(CopterMode.GUIDED)
+    c.handle(cmd(lc.Takeoff, 2.0), 0, GROUND)
+    c.update(0, GROUND)
+    here = air(z=2.0)
+    c.update(10_000, here)
+    target = cmd(lc.PositionTarget, (20.0, 0.0, 2.0))
+    assert c.handle(target, 10_000, here).result == ACCEPTED
+    refs = _guided_reference(c, here, 10_000, 16.0)
+    x = np.array([p[0] for p, _ in refs])
+    v = np.array([ff[0] for _, ff in refs])
+    speed = np.diff(x) / 0.01
+    assert np.all(np.abs(np.diff(speed)) <= 1.0 * 0.01 * 1.001 + 1e-9)  # |accel| <= 1 m/s^2
+    assert max(speed) == pytest.approx(2.0)  # WPNAV_SPEED 2 m/s between
+    assert x[-1] == pytest.approx(20.0) and v[-1] == 0.0 and np.all(x <= 20.0)
 
 
 def test_disarm_in_the_air_needs_force():

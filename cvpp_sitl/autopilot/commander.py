@@ -193,6 +193,25 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def _speed_toward(delta: np.ndarray, vel: np.ndarray) -> float:
+    """The part of velocity ``vel`` along ``delta`` (1 or 2 axes), >= 0."""
+    dist = float(np.linalg.norm(delta))
+    return max(0.0, float(vel @ delta) / dist) if dist > 0.0 else 0.0
+
+
+def _shaped_speed(speed: float, dist_m: float, v_max: float, accel: float, dt: float) -> float:
+    """The reference's speed after ``speed`` for ``dt`` s with ``dist_m`` to go: up or down to
+    ``v_max`` at most ``accel``, and no faster than stopping at ``accel`` within ``dist_m``
+    in steps of ``dt`` (v dt + (v - a dt) dt + ... = d: the continuous sqrt(2 a d) brakes
+    harder than ``accel`` over the last steps)."""
+    if speed <= v_max:
+        speed = min(speed + accel * dt, v_max)
+    else:  # faster than this target's speed (a new target): slow down at accel
+        speed = max(speed - accel * dt, v_max)
+    half = 0.5 * accel * dt
+    return max(0.0, min(speed, math.sqrt(half * half + 2.0 * accel * dist_m) - half))
+
+
 def _param_or_zero(value: float) -> float:
     return 0.0 if math.isnan(value) else value
 
@@ -259,6 +278,7 @@ class Commander:
         # them at the mission speeds, as ArduCopter's guided mode flies at WPNAV_SPEED.
         self._carrot: np.ndarray | None = None
         self._carrot_us = 0
+        self._carrot_speed: tuple[float, float] | None = None  # its (horizontal, vertical) speed
         # Geofence, rally points, battery failsafe (issue 13): autopilot/safety.py
         self.safety = Safety(home)
         self._phase: Phase | None = None  # phase of the last reference (landing or not)
@@ -491,6 +511,7 @@ class Commander:
         if velocity_only or self._carrot is None:  # a position target flies from here
             self._carrot = np.array(prev_pos, float)
             self._carrot_us = now_us
+            self._carrot_speed = None
         self._guided = _GuidedTarget(pos, vel, yaw, yaw_rate, now_us, velocity_only)
         if pos[2] > self.config.airborne_altitude_m or vel[2] > 0.0:
             self._took_off = True
@@ -935,26 +956,48 @@ class Commander:
 
     def _advance_carrot(self, g: _GuidedTarget, now_us: int, view: VehicleView):
         """Move the reference point toward a position target at the target's (or the mission)
-        speeds; returns (reference position, velocity feed-forward)."""
+        speeds, speeding up and braking at the acceleration of the mission's legs
+        (``accel_m_s2``); returns (reference position, velocity feed-forward).
+
+        A reference that stops dead at the target leaves the vehicle, which lags it, to
+        overshoot by its lag (0.45 m on a 1 m/s takeoff to 5 m); one that climbs while the
+        vehicle still sits on the ground (spooling up, breaking free) runs ahead and the
+        catch-up overshoots more (0.5 m 0.3 s after arming): so the climb starts where the
+        vehicle leaves the ground, as ArduCopter's takeoff holds its target until the vehicle
+        flies (tests/test_takeoff.py)."""
         if self._carrot is None:
             self._carrot = view.pos_enu_m.copy()
             self._carrot_us = now_us
+            self._carrot_speed = None
+        if self._carrot_speed is None:  # from the vehicle's speed toward the target
+            to_go = g.pos_enu_m - self._carrot
+            self._carrot_speed = (_speed_toward(to_go[:2], view.vel_enu_m_s[:2]),
+                                  _speed_toward(to_go[2:], view.vel_enu_m_s[2:]))
         dt = max(0.0, (now_us - self._carrot_us) * 1e-6)
         self._carrot_us = now_us
         cfg = self.executor_config
-        v_xy = g.speed_m_s or cfg.cruise_speed_m_s
+        accel = cfg.accel_m_s2
         delta = g.pos_enu_m - self._carrot
         vel = np.zeros(3)
         dist = float(np.hypot(delta[0], delta[1]))
+        speed_xy = _shaped_speed(self._carrot_speed[0], dist, g.speed_m_s or cfg.cruise_speed_m_s,
+                                 accel, dt)
         if dist > 0.0:
-            step = min(dist, v_xy * dt)
+            step = min(dist, speed_xy * dt)
             self._carrot[:2] += delta[:2] / dist * step
-            if dist > v_xy * dt:
-                vel[:2] = delta[:2] / dist * v_xy
+            if step < dist:
+                vel[:2] = delta[:2] / dist * speed_xy
         v_z = g.speed_z_m_s or (cfg.climb_speed_m_s if delta[2] > 0 else cfg.descent_speed_m_s)
-        self._carrot[2] += float(np.clip(delta[2], -v_z * dt, v_z * dt))
-        if abs(delta[2]) > v_z * dt:
-            vel[2] = np.sign(delta[2]) * v_z
+        dist_z = abs(float(delta[2]))
+        speed_z = _shaped_speed(self._carrot_speed[1], dist_z, v_z, accel, dt)
+        step_z = min(dist_z, speed_z * dt)
+        if view.on_ground and delta[2] > 0.0:
+            self._carrot[2] = min(self._carrot[2], view.pos_enu_m[2])  # not yet off the ground
+        else:
+            self._carrot[2] += math.copysign(step_z, delta[2])
+        if step_z < dist_z:
+            vel[2] = math.copysign(speed_z, delta[2])
+        self._carrot_speed = (speed_xy, speed_z)
         return self._carrot.copy(), vel
 
     # --- the fault, the pilot's radio and the ground station ----------------------------------
