@@ -275,15 +275,20 @@ def test_resimulate_of_a_tampered_command_diverges_where_it_should(flown_log, tm
     result = json.loads(out)
     assert result["identical"] is False
     # GUIDED climbs with a reference point at the takeoff speed (1 m/s): both references rise
-    # alike until the original one slows to stop at its altitude, where they part (within the
-    # last centimetres: it decelerates ahead of its target; 2.981 m seen on an idle machine)
-    # (the original's executor phase ends the take-off in that same update: /setpoint.phase)
+    # alike until the original one brakes to stop at its altitude (at 1 m/s^2, the mission
+    # legs' acceleration: from v^2 / 2a = 0.5 m below it), where they part: in its position
+    # or its velocity feed-forward, whichever a message shows first (or the phase, where the
+    # take-off ends in that same update: /setpoint.phase)
     sp = result["topics"]["/setpoint"]["divergence"]
-    assert sp["field"] in ("pos_enu_m[2]", "phase")
+    assert sp["field"] in ("pos_enu_m[2]", "vel_ff_enu_m_s[2]", "phase")
     if sp["field"] == "pos_enu_m[2]":
-        assert sp["original"] == pytest.approx(TAKEOFF_ALT_M, abs=0.05)
+        assert sp["original"] == pytest.approx(TAKEOFF_ALT_M - 0.5, abs=0.05)
         assert sp["other"] >= sp["original"]
-    assert t_cmd_us <= sp["now_us"] < t_cmd_us + round((TAKEOFF_ALT_M + 1.0) * 1e6)
+    elif sp["field"] == "vel_ff_enu_m_s[2]":  # the first braking update
+        assert sp["original"] < sp["other"] == pytest.approx(1.0)
+    # after the command: lift-off (the reference waits for it: spool-up, up to ~2 s), the
+    # speed-up (0.5 s) and the climb to the braking point (2.5 s)
+    assert t_cmd_us <= sp["now_us"] < t_cmd_us + round((TAKEOFF_ALT_M + 2.0) * 1e6)
     # the vehicle's state parts right after its references do (within a control period or two)
     d = result["divergence"]
     assert d == result["topics"]["/plant/state"]["divergence"]

@@ -194,9 +194,11 @@ def _wrap(a: float) -> float:
 
 
 def _speed_toward(delta: np.ndarray, vel: np.ndarray) -> float:
-    """The part of velocity ``vel`` along ``delta`` (1 or 2 axes), >= 0."""
-    dist = float(np.linalg.norm(delta))
-    return max(0.0, float(vel @ delta) / dist) if dist > 0.0 else 0.0
+    """The horizontal velocity ``vel`` along the horizontal ``delta``, >= 0."""
+    dist = math.hypot(delta[0], delta[1])
+    if dist == 0.0:
+        return 0.0
+    return max(0.0, (float(vel[0]) * delta[0] + float(vel[1]) * delta[1]) / dist)
 
 
 def _shaped_speed(speed: float, dist_m: float, v_max: float, accel: float, dt: float) -> float:
@@ -971,8 +973,9 @@ class Commander:
             self._carrot_speed = None
         if self._carrot_speed is None:  # from the vehicle's speed toward the target
             to_go = g.pos_enu_m - self._carrot
-            self._carrot_speed = (_speed_toward(to_go[:2], view.vel_enu_m_s[:2]),
-                                  _speed_toward(to_go[2:], view.vel_enu_m_s[2:]))
+            vz = float(view.vel_enu_m_s[2])  # (exactly: not through the distance to go)
+            self._carrot_speed = (_speed_toward(to_go, view.vel_enu_m_s),
+                                  max(0.0, vz if to_go[2] > 0.0 else -vz))
         dt = max(0.0, (now_us - self._carrot_us) * 1e-6)
         self._carrot_us = now_us
         cfg = self.executor_config
