@@ -904,3 +904,52 @@ def test_benign_refusals_at_connect_send_no_warning():
     assert gcs.texts() == []
     gcs.command_long(mav.MAV_CMD_REQUEST_MESSAGE, math.nan)  # a bad argument still says why
     assert gcs.acks()[0].result == MavResult.DENIED and gcs.texts()
+
+
+# --------------------------------------------------------------------------------------------
+# the vehicle's snapshot on demand (issue 14)
+# --------------------------------------------------------------------------------------------
+
+
+class _Source:
+    """A vehicle's snapshot source that counts its calls; its home moves on request."""
+
+    def __init__(self):
+        self.now_us = 0
+        self.calls = 0
+        self.home = HOME
+
+    def __call__(self) -> VehicleSnapshot:
+        self.calls += 1
+        return VehicleSnapshot(now_us=self.now_us, home=self.home)
+
+
+def test_a_snapshot_source_is_called_only_when_something_needs_the_vehicle():
+    ep = MavlinkEndpoint(ParamStore())
+    src = _Source()
+    polls = 0
+    for t in range(0, 10 * SECOND, 20_000):  # 10 s polled at 50 Hz, the runtime's rate
+        src.now_us = t
+        ep.poll(src, t)
+        polls += 1
+    # the default streams (the fastest at 10 Hz) need ~a fifth of the polls, never two calls
+    # at one time
+    assert 0 < src.calls <= polls // 4, (src.calls, polls)
+    before = src.calls
+    ep.poll(src, src.now_us)
+    ep.heartbeat()  # the vehicle at the same time: built already
+    assert src.calls <= before + 1
+
+
+def test_a_command_between_polls_sees_the_vehicle_as_it_is_now():
+    """A GLOBAL-frame takeoff is checked against the vehicle at the command's time, not the
+    snapshot of the last stream (which may be a second old at low rates)."""
+    ep = MavlinkEndpoint(ParamStore())
+    gcs = FakeGcs(ep)
+    src = _Source()
+    ep.poll(src, 0)
+    moved = frames.Home(HOME.lat_deg, HOME.lon_deg, HOME.alt_amsl_m + 100.0)
+    src.now_us, src.home = 40_000, moved  # no poll since: the vehicle moved its home
+    gcs.now_us = 40_000
+    (cmd,) = gcs.command_int(mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_FRAME_GLOBAL, z=moved.alt_amsl_m + 7)
+    assert cmd.alt_m == pytest.approx(7.0)  # above the home of now, not 107 m

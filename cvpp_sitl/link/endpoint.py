@@ -240,6 +240,8 @@ class MavlinkEndpoint:
         self._outbox: list[tuple[int | None, bytes]] = []
         self._now_us = 0
         self._snap: VehicleSnapshot | None = None
+        # where poll() was given a source: the vehicle's snapshot on demand (see _snapshot)
+        self._snap_source: Callable[[], VehicleSnapshot] | None = None
         self._tokens = itertools.count(1)
         self._pending: dict[int, tuple[int, int, int, int]] = {}  # token -> command key
         self._recent: dict[tuple[int, int, int, int], tuple[MavResult, int]] = {}
@@ -309,10 +311,10 @@ class MavlinkEndpoint:
             mav.MAV_CMD_DO_FENCE_ENABLE: self._cmd_fence_enable,
             # heading and home (issue 12)
             mav.MAV_CMD_CONDITION_YAW: lambda a, o: decode_condition_yaw(a, o),
-            mav.MAV_CMD_DO_SET_ROI: lambda a, o: decode_set_roi(a, self._snap, o),
-            mav.MAV_CMD_DO_SET_ROI_LOCATION: lambda a, o: decode_set_roi(a, self._snap, o),
-            mav.MAV_CMD_DO_SET_ROI_NONE: lambda a, o: decode_set_roi(a, self._snap, o),
-            mav.MAV_CMD_DO_SET_HOME: lambda a, o: decode_set_home(a, self._snap, o),
+            mav.MAV_CMD_DO_SET_ROI: lambda a, o: decode_set_roi(a, self._snapshot(), o),
+            mav.MAV_CMD_DO_SET_ROI_LOCATION: lambda a, o: decode_set_roi(a, self._snapshot(), o),
+            mav.MAV_CMD_DO_SET_ROI_NONE: lambda a, o: decode_set_roi(a, self._snapshot(), o),
+            mav.MAV_CMD_DO_SET_HOME: lambda a, o: decode_set_home(a, self._snapshot(), o),
             mav.MAV_CMD_NAV_LOITER_UNLIM: lambda a, o: SetMode(custom_mode=CopterMode.LOITER,
                                                                origin=o),  # ArduCopter's
             mav.MAV_CMD_DO_FLIGHTTERMINATION: self._cmd_flight_termination,
@@ -328,11 +330,13 @@ class MavlinkEndpoint:
 
     @property
     def last_snapshot(self) -> VehicleSnapshot | None:
-        return self._snap
+        """The vehicle's state the endpoint works from now (None: none yet)."""
+        return self._snapshot()
 
     def observe(self, snapshot: VehicleSnapshot) -> None:
         """Remember the vehicle's state (home, position) without polling: for the checks of
         requests that come before the first :meth:`poll` (a mission preloaded at start)."""
+        self._snap_source = None
         self._snap = snapshot
 
     @property
@@ -417,24 +421,42 @@ class MavlinkEndpoint:
         return True
 
     def poll(
-        self, snapshot: VehicleSnapshot, now_us: int | None = None
+        self, snapshot: VehicleSnapshot | Callable[[], VehicleSnapshot],
+        now_us: int | None = None,
     ) -> list[tuple[int | None, bytes]]:
         """Everything due at ``now_us`` (default ``snapshot.now_us``): queued replies, one-shot
-        requests, telemetry streams, parameter lists, mission retries. Clears the queue."""
-        now = snapshot.now_us if now_us is None else now_us
+        requests, telemetry streams, parameter lists, mission retries. Clears the queue.
+
+        ``snapshot``: the vehicle now, or a function that gives it (then ``now_us`` is
+        needed). A function is called only when something needs the vehicle's state (a stream
+        due, a request's check), at most once per simulated time: most polls send nothing and
+        building a snapshot is a sixth of a period's work (issue 14), and a command arriving
+        between polls is checked against the vehicle as it is, not as it was at the last
+        stream."""
+        if callable(snapshot):
+            if now_us is None:
+                raise TypeError("poll(source) needs now_us")
+            self._snap_source = snapshot
+            now = now_us
+        else:
+            self._snap_source = None
+            self._snap = snapshot
+            now = snapshot.now_us if now_us is None else now_us
         self._now_us = max(self._now_us, now)
-        self._snap = snapshot
         self.mission.poll(now)
         self.param_service.poll()
         for msg_id in list(self._one_shots):
-            msg = self._encode_one_shot(msg_id, snapshot)
+            msg = self._encode_one_shot(msg_id, self._snapshot())
             if msg is not None:
                 self._send(None, msg)
         self._one_shots.clear()
-        for msg_id in self.streams.due(now):
-            msg = telemetry.encode(msg_id, snapshot)
-            if msg is not None:
-                self._send(None, msg)
+        due = self.streams.due(now)
+        if due:
+            snap = self._snapshot()
+            for msg_id in due:
+                msg = telemetry.encode(msg_id, snap)
+                if msg is not None:
+                    self._send(None, msg)
         return self.flush()
 
     def flush(self) -> list[tuple[int | None, bytes]]:
@@ -469,8 +491,17 @@ class MavlinkEndpoint:
     # ======================================================================================
     # plumbing
     # ======================================================================================
+    def _snapshot(self) -> VehicleSnapshot | None:
+        """The vehicle at the latest simulated time seen: from the source :meth:`poll` was
+        given, built once per simulated time; else the last snapshot given (None: none yet)."""
+        src = self._snap_source
+        if src is not None and (self._snap is None or self._snap.now_us != self._now_us):
+            self._snap = src()
+        return self._snap
+
     def _snapshot_or_default(self) -> VehicleSnapshot:
-        return self._snap if self._snap is not None else VehicleSnapshot(now_us=self._now_us)
+        snap = self._snapshot()
+        return snap if snap is not None else VehicleSnapshot(now_us=self._now_us)
 
     def _send(self, link_id: int | None, msg: mav.MAVLink_message) -> None:
         data = self._packer.pack(msg)
@@ -681,13 +712,13 @@ class MavlinkEndpoint:
         return [changed] if changed is not None else []
 
     def _on_mission_count(self, msg, link_id: int, now_us: int):
-        return self.mission.on_count(msg, self._origin(msg, link_id, now_us), now_us, self._snap)
+        return self.mission.on_count(msg, self._origin(msg, link_id, now_us), now_us, self._snapshot())
 
     def _on_mission_item(self, msg, link_id: int, now_us: int):
-        return self.mission.on_item(msg, self._origin(msg, link_id, now_us), now_us, self._snap)
+        return self.mission.on_item(msg, self._origin(msg, link_id, now_us), now_us, self._snapshot())
 
     def _on_mission_request(self, msg, link_id: int, now_us: int):
-        self.mission.on_request(msg, self._origin(msg, link_id, now_us), self._snap)
+        self.mission.on_request(msg, self._origin(msg, link_id, now_us), self._snapshot())
 
     def _on_mission_request_list(self, msg, link_id: int, now_us: int):
         self.mission.on_request_list(msg, self._origin(msg, link_id, now_us))
@@ -696,7 +727,7 @@ class MavlinkEndpoint:
         self.mission.on_ack(msg, self._origin(msg, link_id, now_us))
 
     def _on_mission_clear_all(self, msg, link_id: int, now_us: int):
-        return self.mission.on_clear_all(msg, self._origin(msg, link_id, now_us), self._snap)
+        return self.mission.on_clear_all(msg, self._origin(msg, link_id, now_us), self._snapshot())
 
     def _on_mission_set_current(self, msg, link_id: int, now_us: int):
         cmds = self.mission.on_set_current(msg, self._origin(msg, link_id, now_us))
@@ -705,7 +736,7 @@ class MavlinkEndpoint:
         return cmds
 
     def _on_position_target(self, msg, link_id: int, now_us: int):
-        snap = self._snap
+        snap = self._snapshot()
         kind = msg.get_type()
         if snap is None:
             self.refusal(link_id, kind, "Setpoint refused: no vehicle state yet")
@@ -785,9 +816,10 @@ class MavlinkEndpoint:
         return SetMode(custom_mode=decode_do_set_mode(a.p[0], a.p[1], a.p[2]), origin=o)
 
     def _need_snapshot(self) -> VehicleSnapshot:
-        if self._snap is None:
+        snap = self._snapshot()
+        if snap is None:
             raise Refused(MavResult.TEMPORARILY_REJECTED, "no vehicle state yet")
-        return self._snap
+        return snap
 
     def _relative_alt(self, a: CommandArgs, alt: float) -> float:
         """An altitude of a command as metres above home, by COMMAND_INT frame."""
@@ -933,7 +965,8 @@ class MavlinkEndpoint:
         return MavResult.ACCEPTED
 
     def _cmd_get_home_position(self, a: CommandArgs, o: Origin):
-        if self._snap is not None and not self._snap.home_set:
+        snap = self._snapshot()
+        if snap is not None and not snap.home_set:
             return MavResult.TEMPORARILY_REJECTED
         self._one_shots[mav.MAVLINK_MSG_ID_HOME_POSITION] = None
         return MavResult.ACCEPTED

@@ -662,8 +662,7 @@ class Runtime:
         for severity, text in v.pop_texts():
             ep.statustext(severity, text)
         if self._k % self._poll_div == 0:
-            self._send(ep.poll(v.snapshot(time_unix_us=self._unix_start_us + v.now_us),
-                               v.now_us))
+            self._send(ep.poll(self._snapshot, v.now_us))  # built if something needs it
         else:
             self._send(ep.flush())
         self._wall_heartbeat()
@@ -678,6 +677,11 @@ class Runtime:
             self._record_timing()
         for hook in self.step_hooks:
             hook(self)
+
+    def _snapshot(self):
+        """The vehicle now, as the endpoint sees it (its source: built on demand)."""
+        v = self.vehicle
+        return v.snapshot(time_unix_us=self._unix_start_us + v.now_us)
 
     def _record_timing(self) -> None:
         """/loop/timing once per simulated second: the mean wall cost of one control period's
