@@ -139,8 +139,10 @@ static int parse_spec(PyObject *t, Spec *s) {
 }
 
 static PyObject *guard_new(PyTypeObject *type, PyObject *args, PyObject *kwds) {
+    static char *kwlist[] = {"name", "fallback", "overloads", "py_func", NULL};
     PyObject *name, *fallback, *overloads, *py_func = Py_None;
-    if (!PyArg_ParseTuple(args, "UOO!|O", &name, &fallback, &PyList_Type, &overloads, &py_func))
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "UOO!|O", kwlist, &name, &fallback,
+                                     &PyList_Type, &overloads, &py_func))
         return NULL;
     Guard *g = (Guard *)type->tp_alloc(type, 0);
     if (g == NULL) return NULL;

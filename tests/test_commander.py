@@ -131,6 +131,55 @@ def test_a_guided_reference_speeds_up_and_brakes_at_the_legs_acceleration():
     assert x[-1] == pytest.approx(20.0) and v[-1] == 0.0 and np.all(x <= 20.0)
 
 
+def test_a_guided_target_away_and_above_waits_at_the_vehicle_until_lift_off():
+    """Review of b9ff679: only the altitude waited; a "go to" 20 m away and 5 m up from the
+    ground slid the reference along the ground while the vehicle spooled up."""
+    c = armed_in(CopterMode.GUIDED)
+    c.handle(cmd(lc.Takeoff, 5.0), 0, GROUND)
+    c.update(0, GROUND)
+    assert c.handle(cmd(lc.PositionTarget, (20.0, 0.0, 5.0)), 10_000, GROUND).result == ACCEPTED
+    for t in range(1, 150):
+        sp = c.update(t * 10_000, GROUND)
+        assert_allclose(sp.pos_enu_m, [0.0, 0.0, 0.0])
+    assert sp.vel_enu_m_s[0] == 0.0 and sp.vel_enu_m_s[2] == pytest.approx(1.0)  # the pull up
+
+
+def test_a_new_guided_target_behind_does_not_reverse_the_reference_at_full_speed():
+    """Review of b9ff679: the carrot kept its speed as a magnitude, so a target behind a
+    vehicle flying at 2 m/s sent the reference back at 2 m/s on the next update. Its speed
+    along the new direction starts from its velocity projected on it (0 here)."""
+    c = armed_in(CopterMode.GUIDED)
+    c.handle(cmd(lc.Takeoff, 2.0), 0, GROUND)
+    c.update(0, GROUND)
+    here = air(z=2.0)
+    c.update(10_000, here)
+    c.handle(cmd(lc.PositionTarget, (40.0, 0.0, 2.0)), 10_000, here)
+    refs = _guided_reference(c, here, 10_000, 6.0)
+    assert refs[-1][1][0] == pytest.approx(2.0)  # cruising at WPNAV_SPEED
+    pos, vel = refs[-1]
+    moving = VehicleView(pos, vel, False)
+    c.handle(cmd(lc.PositionTarget, (-20.0, 0.0, 2.0)), 6_010_000, moving)
+    sp = c.update(6_020_000, moving)
+    assert -0.05 <= sp.vel_enu_m_s[0] <= 0.0, sp.vel_enu_m_s
+
+
+def test_a_position_target_after_attitude_targets_starts_at_the_vehicle():
+    """Review of b9ff679: the carrot left behind when attitude targets took over was flown
+    on from where it was 30 s before (with dt = 30 s: onto the target in one step)."""
+    c = armed_in(CopterMode.GUIDED)
+    c.handle(cmd(lc.Takeoff, 2.0), 0, GROUND)
+    c.update(0, GROUND)
+    c.update(10_000, air(z=2.0))
+    c.update(20_000, air(z=2.0))  # the carrot at (0, 0, 2)
+    att = cmd(lc.AttitudeTarget, (0.0, 0.0), climb_rate_m_s=0.0)
+    assert c.handle(att, 30_000, air(z=2.0)).result == ACCEPTED
+    c.update(40_000, air(z=2.0))
+    far = air(x=30.0, z=2.0)  # the vehicle flew 30 m on attitude targets
+    assert c.handle(cmd(lc.PositionTarget, (40.0, 0.0, 2.0)), 30_000_000, far).result == ACCEPTED
+    sp = c.update(30_010_000, far)
+    assert 30.0 <= sp.pos_enu_m[0] < 30.05, sp.pos_enu_m
+
+
 def test_disarm_in_the_air_needs_force():
     c = armed_in(CopterMode.GUIDED)
     assert c.handle(cmd(lc.Disarm), 0, air()).result == DENIED and c.armed

@@ -50,6 +50,9 @@ def test_the_guard_calls_the_build_only_with_the_types_it_was_built_for(kernels_
         assert g(*args) == "jit", args
     assert g(x, 1.0, 2, b=True) == "jit"  # keywords: numba's dispatcher
     assert g.compiled == 1 and "k" in repr(g) and g.py_func is None
+    # the Python function, positional or by keyword (review of 9874170: the keyword was ignored)
+    for made in (guard.Guard("k", len, [], len), guard.Guard("k", len, [], py_func=len)):
+        assert made.py_func is len
 
 
 def test_a_build_is_keyed_by_every_source_of_the_kernel_layers(tmp_path, monkeypatch):

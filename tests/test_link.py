@@ -953,3 +953,21 @@ def test_a_command_between_polls_sees_the_vehicle_as_it_is_now():
     gcs.now_us = 40_000
     (cmd,) = gcs.command_int(mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_FRAME_GLOBAL, z=moved.alt_amsl_m + 7)
     assert cmd.alt_m == pytest.approx(7.0)  # above the home of now, not 107 m
+
+
+def test_an_invalidated_snapshot_is_built_again_at_the_same_time():
+    """Review of 384fe42: the snapshot was cached by simulated time alone, so a second
+    datagram decided at the same time as a first that moved the home was checked against the
+    old home. The runtime invalidates it after each command and each control period."""
+    ep = MavlinkEndpoint(ParamStore())
+    gcs = FakeGcs(ep)
+    src = _Source()
+    ep.poll(src, 0)
+    gcs.now_us = 0
+    src.home = frames.Home(HOME.lat_deg, HOME.lon_deg, HOME.alt_amsl_m + 100.0)
+    (cmd,) = gcs.command_int(mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_FRAME_GLOBAL, z=HOME.alt_amsl_m + 7)
+    assert cmd.alt_m == pytest.approx(7.0)  # the same time, not invalidated: built once
+    ep.invalidate_snapshot()
+    (cmd,) = gcs.command_int(mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_FRAME_GLOBAL,
+                             z=src.home.alt_amsl_m + 7)
+    assert cmd.alt_m == pytest.approx(7.0)  # against the new home

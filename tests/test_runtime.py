@@ -163,3 +163,23 @@ def test_gcs_failsafe_through_the_runtime_on_simulated_time():
     texts = [m.text for _l, d in sent for m in (mav.MAVLink(None).parse_buffer(d) or [])
              if m.get_type() == "STATUSTEXT"]
     assert any("GCS failsafe" in t for t in texts)
+
+
+def test_a_command_is_checked_against_what_the_datagram_before_it_changed(runtime):
+    """Review of 384fe42 (the snapshot built on demand, cached per simulated time): DO_SET_HOME
+    moving home 50 m up, then in the next datagram at the same simulated time a takeoff to an
+    altitude above sea level: the takeoff's height is above the new home."""
+    rt = ready(runtime)
+    decided = []
+    decide = rt._decide
+    rt._decide = lambda cmd: decided.append(cmd) or decide(cmd)
+    home = rt.vehicle.commander.home
+    new_alt = home.alt_amsl_m + 50.0
+    lat, lon = round(home.lat_deg * 1e7), round(home.lon_deg * 1e7)
+    feed(rt, mav.MAVLink_command_int_message(1, 1, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_DO_SET_HOME,
+                                             0, 0, 0, 0, 0, 0, lat, lon, new_alt))
+    assert rt.vehicle.commander.home.alt_amsl_m == pytest.approx(new_alt, abs=0.01)
+    feed(rt, mav.MAVLink_command_int_message(1, 1, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_TAKEOFF,
+                                             0, 0, 0, 0, 0, 0, 0, 0, new_alt + 7.0))
+    takeoff = [c for c in decided if type(c).__name__ == "Takeoff"]
+    assert len(takeoff) == 1 and takeoff[0].alt_m == pytest.approx(7.0, abs=0.01), takeoff

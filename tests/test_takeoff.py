@@ -1,5 +1,6 @@
-"""GUIDED takeoff as a ground station flies it (arm, then "takeoff 5"): the full runtime in
-simulated time, whatever the wait between arming and the takeoff command."""
+"""GUIDED takeoff as a ground station asks for it (GUIDED, arm, then "takeoff 5", handed to
+the vehicle directly; tests/test_e2e_mavproxy.py flies the same through MAVProxy): the full
+runtime in simulated time, whatever the wait between arming and the takeoff command."""
 
 import pytest
 

@@ -193,12 +193,9 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def _speed_toward(delta: np.ndarray, vel: np.ndarray) -> float:
-    """The horizontal velocity ``vel`` along the horizontal ``delta``, >= 0."""
-    dist = math.hypot(delta[0], delta[1])
-    if dist == 0.0:
-        return 0.0
-    return max(0.0, (float(vel[0]) * delta[0] + float(vel[1]) * delta[1]) / dist)
+#: a GUIDED reference point not moved for this long (attitude or velocity targets flew
+#: meanwhile) starts again from the vehicle
+_CARROT_STALE_US = 100_000
 
 
 def _shaped_speed(speed: float, dist_m: float, v_max: float, accel: float, dt: float) -> float:
@@ -280,7 +277,7 @@ class Commander:
         # them at the mission speeds, as ArduCopter's guided mode flies at WPNAV_SPEED.
         self._carrot: np.ndarray | None = None
         self._carrot_us = 0
-        self._carrot_speed: tuple[float, float] | None = None  # its (horizontal, vertical) speed
+        self._carrot_vel: np.ndarray | None = None  # its velocity (None: the vehicle's)
         # Geofence, rally points, battery failsafe (issue 13): autopilot/safety.py
         self.safety = Safety(home)
         self._phase: Phase | None = None  # phase of the last reference (landing or not)
@@ -513,7 +510,7 @@ class Commander:
         if velocity_only or self._carrot is None:  # a position target flies from here
             self._carrot = np.array(prev_pos, float)
             self._carrot_us = now_us
-            self._carrot_speed = None
+            self._carrot_vel = None
         self._guided = _GuidedTarget(pos, vel, yaw, yaw_rate, now_us, velocity_only)
         if pos[2] > self.config.airborne_altitude_m or vel[2] > 0.0:
             self._took_off = True
@@ -964,44 +961,53 @@ class Commander:
         A reference that stops dead at the target leaves the vehicle, which lags it, to
         overshoot by its lag (0.45 m on a 1 m/s takeoff to 5 m); one that climbs while the
         vehicle still sits on the ground (spooling up, breaking free) runs ahead and the
-        catch-up overshoots more (0.5 m 0.3 s after arming): so the climb starts where the
-        vehicle leaves the ground, as ArduCopter's takeoff holds its target until the vehicle
-        flies (tests/test_takeoff.py)."""
-        if self._carrot is None:
+        catch-up overshoots more (0.5 m 0.3 s after arming): so the reference stays at the
+        vehicle until it leaves the ground, asking to climb at the speed it would climb at (the
+        feed-forward that lifts it), as ArduCopter's takeoff holds its target until the vehicle
+        flies (tests/test_takeoff.py). Like ArduCopter's position controller it brakes toward
+        every target, so a stream of position targets moving at u is followed u^2 / 2a behind
+        (0.5 m at 1 m/s): a point to fly to, not a trajectory."""
+        if self._carrot is None or now_us - self._carrot_us > _CARROT_STALE_US:
+            # a new target, or one after a spell without (attitude or velocity targets)
             self._carrot = view.pos_enu_m.copy()
             self._carrot_us = now_us
-            self._carrot_speed = None
-        if self._carrot_speed is None:  # from the vehicle's speed toward the target
-            to_go = g.pos_enu_m - self._carrot
-            vz = float(view.vel_enu_m_s[2])  # (exactly: not through the distance to go)
-            self._carrot_speed = (_speed_toward(to_go, view.vel_enu_m_s),
-                                  max(0.0, vz if to_go[2] > 0.0 else -vz))
+            self._carrot_vel = None
+        if self._carrot_vel is None:
+            self._carrot_vel = view.vel_enu_m_s.copy()  # from the vehicle's velocity
         dt = max(0.0, (now_us - self._carrot_us) * 1e-6)
         self._carrot_us = now_us
         cfg = self.executor_config
         accel = cfg.accel_m_s2
-        delta = g.pos_enu_m - self._carrot
+        carrot, was = self._carrot, self._carrot_vel
+        delta = g.pos_enu_m - carrot
         vel = np.zeros(3)
-        dist = float(np.hypot(delta[0], delta[1]))
-        speed_xy = _shaped_speed(self._carrot_speed[0], dist, g.speed_m_s or cfg.cruise_speed_m_s,
-                                 accel, dt)
-        if dist > 0.0:
-            step = min(dist, speed_xy * dt)
-            self._carrot[:2] += delta[:2] / dist * step
+        lift_off = view.on_ground and delta[2] > 0.0  # not yet off the ground: hold
+        dist = math.hypot(delta[0], delta[1])
+        if dist > 0.0 and not lift_off:
+            ux, uy = delta[0] / dist, delta[1] / dist
+            # the carrot's speed along the new direction (a turn does not keep its speed)
+            speed = _shaped_speed(max(0.0, float(was[0]) * ux + float(was[1]) * uy), dist,
+                                  g.speed_m_s or cfg.cruise_speed_m_s, accel, dt)
+            step = min(dist, speed * dt)
+            carrot[0] += ux * step
+            carrot[1] += uy * step
             if step < dist:
-                vel[:2] = delta[:2] / dist * speed_xy
-        v_z = g.speed_z_m_s or (cfg.climb_speed_m_s if delta[2] > 0 else cfg.descent_speed_m_s)
+                vel[0], vel[1] = ux * speed, uy * speed
+        up = delta[2] > 0.0
+        v_z = g.speed_z_m_s or (cfg.climb_speed_m_s if up else cfg.descent_speed_m_s)
         dist_z = abs(float(delta[2]))
-        speed_z = _shaped_speed(self._carrot_speed[1], dist_z, v_z, accel, dt)
+        vz = float(was[2])
+        speed_z = _shaped_speed(max(0.0, vz if up else -vz), dist_z, v_z, accel, dt)
         step_z = min(dist_z, speed_z * dt)
-        if view.on_ground and delta[2] > 0.0:
-            self._carrot[2] = min(self._carrot[2], view.pos_enu_m[2])  # not yet off the ground
+        if lift_off:
+            carrot[:2] = view.pos_enu_m[:2]
+            carrot[2] = min(carrot[2], view.pos_enu_m[2])
         else:
-            self._carrot[2] += math.copysign(step_z, delta[2])
+            carrot[2] += step_z if up else -step_z
         if step_z < dist_z:
-            vel[2] = math.copysign(speed_z, delta[2])
-        self._carrot_speed = (speed_xy, speed_z)
-        return self._carrot.copy(), vel
+            vel[2] = speed_z if up else -speed_z
+        self._carrot_vel = vel
+        return carrot.copy(), vel
 
     # --- the fault, the pilot's radio and the ground station ----------------------------------
     def _track_fault(self) -> None:

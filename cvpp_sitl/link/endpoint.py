@@ -242,6 +242,7 @@ class MavlinkEndpoint:
         self._snap: VehicleSnapshot | None = None
         # where poll() was given a source: the vehicle's snapshot on demand (see _snapshot)
         self._snap_source: Callable[[], VehicleSnapshot] | None = None
+        self._snap_stale = False  # the vehicle changed since the source's last snapshot
         self._tokens = itertools.count(1)
         self._pending: dict[int, tuple[int, int, int, int]] = {}  # token -> command key
         self._recent: dict[tuple[int, int, int, int], tuple[MavResult, int]] = {}
@@ -429,10 +430,10 @@ class MavlinkEndpoint:
 
         ``snapshot``: the vehicle now, or a function that gives it (then ``now_us`` is
         needed). A function is called only when something needs the vehicle's state (a stream
-        due, a request's check), at most once per simulated time: most polls send nothing and
-        building a snapshot is a sixth of a period's work (issue 14), and a command arriving
-        between polls is checked against the vehicle as it is, not as it was at the last
-        stream."""
+        due, a request's check), at most once per simulated time or :meth:`invalidate_snapshot`:
+        most polls send nothing and building a snapshot is a sixth of a period's work (issue
+        14), and a command arriving between polls is checked against the vehicle as its last
+        change left it, not as it was at the last stream."""
         if callable(snapshot):
             if now_us is None:
                 raise TypeError("poll(source) needs now_us")
@@ -491,12 +492,20 @@ class MavlinkEndpoint:
     # ======================================================================================
     # plumbing
     # ======================================================================================
+    def invalidate_snapshot(self) -> None:
+        """The vehicle changed (a command decided, a control period run): the next need of its
+        state asks the source :meth:`poll` was given again."""
+        self._snap_stale = True
+
     def _snapshot(self) -> VehicleSnapshot | None:
-        """The vehicle at the latest simulated time seen: from the source :meth:`poll` was
-        given, built once per simulated time; else the last snapshot given (None: none yet)."""
+        """The vehicle now: from the source :meth:`poll` was given, built when first needed
+        after a change (:meth:`invalidate_snapshot`) or a later simulated time; else the last
+        snapshot given (None: none yet)."""
         src = self._snap_source
-        if src is not None and (self._snap is None or self._snap.now_us != self._now_us):
+        if src is not None and (self._snap_stale or self._snap is None
+                                or self._snap.now_us < self._now_us):
             self._snap = src()
+            self._snap_stale = False
         return self._snap
 
     def _snapshot_or_default(self) -> VehicleSnapshot:

@@ -654,6 +654,7 @@ class Runtime:
         v.control_step()
         self._apply_param_changes()
         ep = self.endpoint
+        ep.invalidate_snapshot()  # the vehicle moved on: its events below see it as it is
         for event in v.pop_events():
             if event.kind == EventKind.ITEM_REACHED and event.seq is not None:
                 ep.mission_item_reached(event.seq)
@@ -748,6 +749,7 @@ class Runtime:
                 self.stats["command_errors"] = self.stats.get("command_errors", 0) + 1
                 log.exception("deciding on %s failed", type(cmd).__name__)
                 decision = Decision(FAILED, f"{type(cmd).__name__} failed: {exc}")
+            ep.invalidate_snapshot()  # the next datagram's checks see what this one changed
             if cmd.needs_completion:
                 if decision is None:
                     decision = Decision(MavResult.UNSUPPORTED)
