@@ -721,10 +721,12 @@ class MavlinkEndpoint:
         return [changed] if changed is not None else []
 
     def _on_mission_count(self, msg, link_id: int, now_us: int):
-        return self.mission.on_count(msg, self._origin(msg, link_id, now_us), now_us, self._snapshot())
+        return self.mission.on_count(msg, self._origin(msg, link_id, now_us), now_us,
+                                     self._snapshot())
 
     def _on_mission_item(self, msg, link_id: int, now_us: int):
-        return self.mission.on_item(msg, self._origin(msg, link_id, now_us), now_us, self._snapshot())
+        return self.mission.on_item(msg, self._origin(msg, link_id, now_us), now_us,
+                                    self._snapshot())
 
     def _on_mission_request(self, msg, link_id: int, now_us: int):
         self.mission.on_request(msg, self._origin(msg, link_id, now_us), self._snapshot())
