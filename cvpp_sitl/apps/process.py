@@ -61,14 +61,26 @@ def vehicle_process(args: Sequence[str], startup_timeout_s: float = 30.0
         stop_process(proc)
 
 
-def stop_process(proc: subprocess.Popen, grace_s: float = 10.0) -> int:
-    """Stop a vehicle subprocess: SIGINT, then SIGTERM, then SIGKILL; returns its exit code."""
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+def stop_process(proc: subprocess.Popen, grace_s: float = 10.0, *,
+                 sigint_sent: bool = False) -> int:
+    """Stop a vehicle subprocess: SIGINT, then SIGTERM, then SIGKILL, each after ``grace_s``
+    without an exit; returns its exit code. ``sigint_sent``: the caller has sent the SIGINT
+    already (to many processes at once), only the wait and the escalation remain."""
+    signals = [signal.SIGINT, signal.SIGTERM, signal.SIGKILL]
+    if sigint_sent:
+        signals.pop(0)
+        _exited_within(proc, grace_s)
+    for sig in signals:
         if proc.poll() is not None:
             break
         proc.send_signal(sig)
-        try:
-            proc.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            continue
+        _exited_within(proc, grace_s)
     return proc.wait()
+
+
+def _exited_within(proc: subprocess.Popen, timeout_s: float) -> bool:
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return False
+    return True

@@ -11,13 +11,16 @@ One process per vehicle, not one loop for all: the loop of one vehicle is single
 Python, so N vehicles in one loop share one core, while N processes use all of them.
 ``cvpp-sitl bench --only swarm_vehicle_s_per_s`` measures both (README, "Speed").
 
-Stopping: SIGINT or SIGTERM to the swarm stops every vehicle (SIGINT, then SIGTERM, then
-SIGKILL, as the test harness does); a vehicle that ends by itself (``--duration-s``) ends the
-swarm once all have ended. The exit code is the largest of the vehicles'.
+Stopping: SIGINT, SIGTERM or SIGHUP to the swarm stops every vehicle (one SIGINT each, then
+SIGTERM, then SIGKILL to one that has not ended 10 s later, as the test harness does; each
+vehicle runs in its own process group, so a Ctrl-C at the terminal reaches the swarm alone); a
+vehicle that ends by itself (``--duration-s``) ends the swarm once all have ended. The exit
+code is the largest of the vehicles'.
 """
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
 import sys
@@ -30,6 +33,10 @@ from cvpp_sitl.model.frames import Home, enu_to_geodetic
 from .process import stop_process
 
 __all__ = ["swarm_homes", "vehicle_command", "run_swarm"]
+
+# what stops the swarm: Ctrl-C, kill, the terminal closed (the vehicles, in their own process
+# groups, hear none of them from the terminal)
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 def swarm_homes(n: int, home: Home, spacing_m: float) -> list[Home]:
@@ -48,8 +55,10 @@ def vehicle_command(instance: int, home: Home, run_args: Sequence[str]) -> list[
 
 
 def _pump(index: int, proc: subprocess.Popen, out: TextIO, lock: threading.Lock) -> None:
+    # read to the end even once the output is gone (a closed terminal): a vehicle whose pipe
+    # filled up would block in a print and never stop
     for line in proc.stdout:
-        with lock:
+        with lock, contextlib.suppress(OSError, ValueError):
             out.write(f"[vehicle {index}] {line}")
             out.flush()
 
@@ -61,16 +70,18 @@ def run_swarm(n: int, home: Home, spacing_m: float, run_args: Sequence[str],
     stop = threading.Event()
     procs: list[subprocess.Popen] = []
     pumps: list[threading.Thread] = []
-    old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT,
-                                                                      signal.SIGTERM)}
+    old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in _STOP_SIGNALS}
     try:
         with lock:
             out.write(f"cvpp-sitl swarm: {n} vehicles, system ids 1..{n}; QGroundControl "
                       "shows them all on UDP 14550 (unless --link says otherwise)\n")
             out.flush()
         for i, h in enumerate(swarm_homes(n, home, spacing_m)):
+            # its own process group: a Ctrl-C at the terminal reaches the swarm alone, which
+            # passes one SIGINT on to each vehicle (a second one would cut its shutdown short)
             proc = subprocess.Popen(vehicle_command(i, h, run_args), stdout=subprocess.PIPE,
-                                    stderr=subprocess.STDOUT, text=True, bufsize=1)
+                                    stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                    process_group=0)
             procs.append(proc)
             t = threading.Thread(target=_pump, args=(i, proc, out, lock), daemon=True)
             t.start()
@@ -78,11 +89,13 @@ def run_swarm(n: int, home: Home, spacing_m: float, run_args: Sequence[str],
         while not stop.is_set() and any(p.poll() is None for p in procs):
             stop.wait(0.2)
     finally:
-        for proc in procs:  # all at once, then wait for each
-            if proc.poll() is None:
+        signalled = []
+        for proc in procs:  # all at once, then wait for each (one SIGINT each: tests/
+            if proc.poll() is None:  # test_stop_signals.py)
                 proc.send_signal(signal.SIGINT)
-        for proc in procs:
-            stop_process(proc)
+                signalled.append(proc)
+        for proc in signalled:
+            stop_process(proc, sigint_sent=True)
         for t in pumps:
             t.join(timeout=5)
         for sig, handler in old.items():

@@ -638,9 +638,11 @@ class Runtime:
                 pacer.wait(self.vehicle.now_us, self._serve_while_waiting,
                            stop=lambda p=pacer: self.stop_requested or self.pacer is not p)
         finally:
-            for sig, handler in old.items():
-                signal.signal(sig, handler)
-            self.close()
+            try:
+                self.close()  # a stop asked for again meanwhile is the same stop: the log closes
+            finally:
+                for sig, handler in old.items():
+                    signal.signal(sig, handler)
         return self.summary()
 
     def step(self) -> None:

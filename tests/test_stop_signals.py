@@ -1,0 +1,112 @@
+"""Stopping is one request, however many times it is asked for: no exit code, client or log lost.
+
+A user presses Ctrl-C twice; a supervisor (``cvpp-sitl swarm``, a test harness, systemd) sends
+SIGINT and then SIGTERM; a terminal sends SIGINT to the whole process group while the swarm
+passes one on too. Each case ends as one clean stop: the flight log complete and indexed, the
+exit code 0. Both checks run in a child process: a signal that escaped there must not
+interrupt pytest itself.
+
+The defects these guard (CI, stop 17): the swarm sent each vehicle SIGINT twice (once to all,
+then again from :func:`stop_process`), and the runtime gave SIGINT back to Python's default
+handler before closing the log, so the second one raised KeyboardInterrupt in the middle of the
+close: the vehicle exited 130 (or died of the signal) and the swarm with it.
+"""
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+from mcap.reader import make_reader
+
+_RUNTIME_SCRIPT = textwrap.dedent("""
+    import os, signal, sys
+    from cvpp_sitl.logs.recorder import Recorder
+    from cvpp_sitl.sim.runtime import RunConfig, Runtime
+
+    rt = Runtime(RunConfig(links=("udpin:127.0.0.1:0",), speedup=0.0, duration_s=0.5),
+                 recorder=Recorder(sys.argv[1], {"test": "stop_signals"}))
+    real_close = rt.close
+
+    def close():
+        for sig in (signal.SIGINT, signal.SIGTERM):  # asked again while the log closes
+            os.kill(os.getpid(), sig)
+        real_close()
+
+    rt.close = close
+    summary = rt.run()
+    print("stopped", summary["sim_time_s"])
+""")
+
+
+def test_a_second_stop_signal_while_the_log_closes_costs_nothing(tmp_path):
+    log = tmp_path / "flight.mcap"
+    proc = subprocess.run([sys.executable, "-c", _RUNTIME_SCRIPT, str(log)], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("stopped 0.5"), proc.stdout
+    with log.open("rb") as f:
+        summary = make_reader(f).get_summary()  # complete and indexed
+    assert summary is not None and summary.statistics.message_count > 0
+
+
+_SWARM_SCRIPT = textwrap.dedent("""
+    import json, os, signal, subprocess, sys
+    from cvpp_sitl.apps import swarm
+    from cvpp_sitl.model.frames import Home
+
+    # What the swarm sends, counted where it is sent: two signals sent a microsecond apart
+    # reach a Python child as one call of its handler, so the child alone cannot tell.
+    sent = []
+    real_send = subprocess.Popen.send_signal
+    def send_signal(proc, sig):
+        sent.append((proc.args[-1][-1], signal.Signals(sig).name))
+        real_send(proc, sig)
+    subprocess.Popen.send_signal = send_signal
+
+    # Each stand-in vehicle shuts down in 0.5 s after a stop signal (as a vehicle closes its
+    # log) and writes its process group to a file.
+    CHILD = '''
+    import os, pathlib, signal, sys, time
+    got = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda s, _f: got.append(s))
+    print("ready", flush=True)
+    while not got:
+        time.sleep(0.01)
+    time.sleep(0.5)
+    pathlib.Path(sys.argv[1]).write_text(f"{os.getpgrp()}")
+    '''
+    out_dir = sys.argv[1]
+    swarm.vehicle_command = lambda i, home, run_args: [sys.executable, "-c", CHILD,
+                                                       f"{out_dir}/{i}"]
+
+    # the swarm's stdout: once both stand-ins are up, the terminal's signal to its process group
+    class Output:
+        def __init__(self):
+            self.ready = 0
+        def write(self, text):
+            if text.endswith("ready\\n"):
+                self.ready += 1
+                if self.ready == 2:
+                    os.killpg(os.getpgrp(), getattr(signal, sys.argv[2]))
+        def flush(self):
+            pass
+
+    rc = swarm.run_swarm(2, Home(47.4, 8.5, 400.0), 8.0, [], out=Output())
+    print(json.dumps({"exit": rc, "sent": sorted(sent), "group": os.getpgrp()}))
+""")
+
+
+@pytest.mark.parametrize("terminal_signal", ["SIGINT", "SIGTERM", "SIGHUP"])  # Ctrl-C, kill,
+def test_the_swarm_stops_each_vehicle_with_one_signal(tmp_path, terminal_signal):  # closed
+    # the swarm leads its own process group here, as a command started from a shell does
+    proc = subprocess.run([sys.executable, "-c", _SWARM_SCRIPT, str(tmp_path), terminal_signal],
+                          capture_output=True, text=True, timeout=120, start_new_session=True)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["exit"] == 0
+    assert result["sent"] == [["0", "SIGINT"], ["1", "SIGINT"]]  # one SIGINT each, from the swarm
+    # the terminal's signal (to the swarm's process group) did not reach the vehicles
+    assert all(int((tmp_path / str(i)).read_text()) != result["group"] for i in (0, 1))
