@@ -72,6 +72,7 @@ def parts(n: int, gains, repeats: int) -> None:
     import numba
     import numpy as np
 
+    from cvpp_sitl._kernels import KERNELS, jit_of
     from cvpp_sitl.apps import montecarlo as mc
     from cvpp_sitl.control import controller as co
     from cvpp_sitl.control import estimator as es
@@ -127,12 +128,16 @@ def parts(n: int, gains, repeats: int) -> None:
         pl.lane_decay(pp[b], 0.001, dec[b])
     sb = np.empty_like(sa)
 
+    # numba's own dispatcher of the lane kernel: a kernel the build serves (a guard) cannot be
+    # called from this function's JIT
+    step_lanes = jit_of(KERNELS["cvpp_sitl.model.plant.step_lanes_kernel"])
+
     @numba.njit
     def plant_period(sa, sb, uu, pp, dec):
         for b in range(sa.shape[0]):
             for _ in range(2):
-                pl.step_lanes_kernel(sa[b], uu[b], pp[b], dec[b], 0.001, sb[b])
-                pl.step_lanes_kernel(sb[b], uu[b], pp[b], dec[b], 0.001, sa[b])
+                step_lanes(sa[b], uu[b], pp[b], dec[b], 0.001, sb[b])
+                step_lanes(sb[b], uu[b], pp[b], dec[b], 0.001, sa[b])
 
     plant_period(sa, sb, uu, pp, dec)
     normals = np.empty((n, 17))

@@ -137,6 +137,23 @@ def test_a_served_kernel_gives_its_python_function_as_numba_does(kernels_built):
     assert got["wrong"] == [] and got["source"]
 
 
+def test_the_batch_profile_times_its_parts_where_a_build_serves(kernels_built):
+    """Regression: ``scripts/profile_batch.py --parts`` (docs/performance.md's parts table)
+    called the plant's lane kernel from a function of its own JIT, which cannot type the
+    build's guard: with a build in the cache directory it failed before timing anything."""
+    import json
+
+    env = {**os.environ, "CVPP_SITL_CACHE_DIR": str(kernels_built.parent)}
+    env.pop("CVPP_SITL_AOT", None)
+    script = Path(__file__).resolve().parents[1] / "scripts" / "profile_batch.py"
+    out = subprocess.run([sys.executable, str(script), "--parts", "--trials", "32",
+                          "--repeats", "1"], capture_output=True, text=True, env=env,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    parts = json.loads(out.stdout.strip().splitlines()[-1])["us_per_vehicle_s_one_thread"]
+    assert all(v > 0 for v in parts.values()) and len(parts) == 9, parts
+
+
 RUN = ["run", "--speedup", "0", "--duration-s", "0.3", "--link", "udpin:127.0.0.1:0",
        "--log", "none", "--quiet", "--params", "none"]
 
