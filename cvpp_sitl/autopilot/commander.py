@@ -262,7 +262,8 @@ class Commander:
         #: the stuck propeller of the law in force (0: healthy), kept current by the caller
         self.stuck_prop = 0
         self._fault_frame_yaw: float | None = None  # the pilot frame while yaw is lost
-        self._said: set[str] = set()  # what was said once for the fault in force
+        # what was said once for the fault in force (and "guided_on_ground": once per arming)
+        self._said: set[str] = set()
         self.crashed = False  # set by crash(): a wreck does not arm (reboot to start over)
         self._setpoint_warned = False
         self._no_input_warned = False
@@ -372,6 +373,7 @@ class Commander:
                 return Decision(DENIED, f"PreArm: {prearm_failure}")
         self.armed = True
         self._took_off = self.flying(view)
+        self._said.discard("guided_on_ground")  # said once per arming
         self._armed_on_ground_since_us = now_us if view.on_ground else None
         if not self.home_locked:  # ArduCopter: home is where the vehicle arms
             self._move_home(view.pos_enu_m)
@@ -477,7 +479,7 @@ class Commander:
         self._attitude = None
         self._guided = _GuidedTarget(np.array(cmd.pos_enu_m, float), np.zeros(3), cmd.yaw_rad,
                                      None, now_us, velocity_only=False, speed_m_s=cmd.speed_m_s)
-        self._took_off = True
+        self._wait_for_takeoff(view)
         return Decision(ACCEPTED)
 
     def _on_PositionTarget(self, cmd: lc.PositionTarget, now_us, view, prearm_failure):
@@ -512,9 +514,18 @@ class Commander:
             self._carrot_us = now_us
             self._carrot_vel = None
         self._guided = _GuidedTarget(pos, vel, yaw, yaw_rate, now_us, velocity_only)
-        if pos[2] > self.config.airborne_altitude_m or vel[2] > 0.0:
-            self._took_off = True
+        self._wait_for_takeoff(view)
         return Decision(ACCEPTED)
+
+    def _wait_for_takeoff(self, view: VehicleView) -> None:
+        """A position or velocity target before any takeoff: kept, and flown once the vehicle
+        has taken off; until then it stays at ground idle (ArduCopter's GUIDED runs its
+        position and velocity control only once the vehicle is no longer landed: a takeoff
+        command lifts it, a target does not). Said once per arming."""
+        if not self._took_off and view.on_ground:
+            self._say_once("guided_on_ground", Severity.NOTICE,
+                           "GUIDED: on the ground: take off first (MAV_CMD_NAV_TAKEOFF); "
+                           "targets wait")
 
     def _on_AttitudeTarget(self, cmd: lc.AttitudeTarget, now_us, view, prearm_failure):
         if self.mode not in (CopterMode.GUIDED, CopterMode.GUIDED_NOGPS) or not self.armed:
@@ -818,7 +829,7 @@ class Commander:
             return sp
         if mode in (CopterMode.GUIDED, CopterMode.GUIDED_NOGPS) and self._attitude is not None:
             return self._attitude_reference(now_us, view, dt)
-        if mode == CopterMode.GUIDED and self._guided is not None:
+        if mode == CopterMode.GUIDED and self._guided is not None and self._took_off:
             return self._guided_reference(now_us, view, dt)
         if self._stick is not None:
             return self._stick.update(self._context(now_us, view, dt))
