@@ -9,7 +9,8 @@ interrupt pytest itself.
 The defects these guard (CI, stop 17): the swarm sent each vehicle SIGINT twice (once to all,
 then again from :func:`stop_process`), and the runtime gave SIGINT back to Python's default
 handler before closing the log, so the second one raised KeyboardInterrupt in the middle of the
-close: the vehicle exited 130 (or died of the signal) and the swarm with it.
+close: the vehicle exited 130 (or died of the signal) and the swarm with it. ``replay`` did the
+same before closing its sockets.
 """
 
 import json
@@ -49,6 +50,34 @@ def test_a_second_stop_signal_while_the_log_closes_costs_nothing(tmp_path):
     with log.open("rb") as f:
         summary = make_reader(f).get_summary()  # complete and indexed
     assert summary is not None and summary.statistics.message_count > 0
+
+
+_REPLAY_SCRIPT = textwrap.dedent("""
+    import os, signal
+    from cvpp_sitl.link.dialect import Packer
+    from cvpp_sitl.link.dialect import mavlink as mav
+    from cvpp_sitl.logs.replay import ReplayMessage, TelemetryReplay
+
+    beat = Packer(1, 1).pack(mav.MAVLink_heartbeat_message(2, 3, 0, 0, 0, 3))
+    frames = [ReplayMessage(k * 20_000, "all", 0, beat) for k in range(10)]
+    replay = TelemetryReplay(frames, ["udpin:127.0.0.1:0"], speedup=0.0)
+    real_close = replay.close
+
+    def close():
+        for sig in (signal.SIGINT, signal.SIGTERM):  # asked again while the sockets close
+            os.kill(os.getpid(), sig)
+        real_close()
+
+    replay.close = close
+    print("replayed", replay.run().messages)
+""")
+
+
+def test_a_second_stop_signal_while_a_replay_closes_costs_nothing():
+    proc = subprocess.run([sys.executable, "-c", _REPLAY_SCRIPT], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "replayed 10"
 
 
 _SWARM_SCRIPT = textwrap.dedent("""

@@ -308,10 +308,12 @@ class TelemetryReplay:
                     self._last_heartbeat_wall = self.clock()
             st.stopped = self.stop_requested
         finally:
-            for sig, handler in old.items():
-                signal.signal(sig, handler)
             st.overruns = self.pacer.stats.overruns
-            self.close()
+            try:
+                self.close()  # a stop asked for again meanwhile is the same stop
+            finally:
+                for sig, handler in old.items():
+                    signal.signal(sig, handler)
         return st
 
     def _send(self, raw: bytes) -> None:
