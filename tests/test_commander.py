@@ -144,10 +144,12 @@ def test_a_guided_target_away_and_above_waits_at_the_vehicle_until_lift_off():
     assert sp.vel_enu_m_s[0] == 0.0 and sp.vel_enu_m_s[2] == pytest.approx(1.0)  # the pull up
 
 
-def test_a_new_guided_target_behind_does_not_reverse_the_reference_at_full_speed():
+def test_a_new_guided_target_behind_is_reached_by_slowing_down_and_turning_back():
     """Review of b9ff679: the carrot kept its speed as a magnitude, so a target behind a
-    vehicle flying at 2 m/s sent the reference back at 2 m/s on the next update. Its speed
-    along the new direction starts from its velocity projected on it (0 here)."""
+    vehicle flying at 2 m/s sent the reference back at 2 m/s on the next update (and then, as
+    fixed, stopped it dead: a step of 2 m/s all the same). Its speed toward the new point
+    starts from its velocity projected on the way there (-2 m/s: moving away) and changes at
+    the legs' acceleration: it slows down, turns back and brakes onto the point."""
     c = armed_in(CopterMode.GUIDED)
     c.handle(cmd(lc.Takeoff, 2.0), 0, GROUND)
     c.update(0, GROUND)
@@ -159,8 +161,16 @@ def test_a_new_guided_target_behind_does_not_reverse_the_reference_at_full_speed
     pos, vel = refs[-1]
     moving = VehicleView(pos, vel, False)
     c.handle(cmd(lc.PositionTarget, (-20.0, 0.0, 2.0)), 6_010_000, moving)
-    sp = c.update(6_020_000, moving)
-    assert -0.05 <= sp.vel_enu_m_s[0] <= 0.0, sp.vel_enu_m_s
+    refs = _guided_reference(c, moving, 6_020_000, 40.0)
+    x = np.array([pos[0]] + [p[0] for p, _ in refs])
+    v = np.array([vel[0]] + [ff[0] for _, ff in refs])
+    speed = np.diff(x[1:]) / 0.01  # the reference's own speed, every 10 ms
+    # |accel| <= 1 m/s^2 (within 1 %: the discrete braking's last step onto the point)
+    assert np.all(np.abs(np.diff(speed)) <= 1.0 * 0.01 * 1.01)
+    assert abs(v[1] - v[0]) <= 0.02 * 1.001  # (20 ms from the last cruising reference)
+    assert v[1] == pytest.approx(2.0 - 0.02) and x.max() == pytest.approx(pos[0] + 2.0, abs=0.05)
+    assert v.min() == pytest.approx(-2.0)  # back at WPNAV_SPEED
+    assert x[-1] == pytest.approx(-20.0) and v[-1] == 0.0 and x.min() >= -20.0
 
 
 def test_a_position_target_after_attitude_targets_starts_at_the_vehicle():
@@ -277,6 +287,40 @@ def test_streamed_velocity_targets_keep_moving_the_reference():
     c.handle(cmd(lc.PositionTarget, vel_enu_m_s=(0.0, 0.0, 0.0)), t, air())  # stop: hold here
     sp = c.update(t + 1_000_000, air())
     assert sp.pos_enu_m[1] == pytest.approx(10.0, abs=0.06)
+    assert_allclose(sp.vel_enu_m_s, 0.0)
+
+
+def test_streamed_position_and_velocity_targets_are_flown_as_a_trajectory():
+    """MAVSDK offboard's ``set_position_velocity_ned``, a script streaming a trajectory: a
+    position target with a velocity is a moving point, as ArduCopter's GUIDED flies it (the
+    position advanced along the velocity, the velocity fed forward to the controller).
+    Regression: the velocity was ignored and the reference braked toward each target in turn,
+    trailing a 2 m/s stream by u^2 / 2a = 2 m at 10 Hz."""
+    c = armed_in(CopterMode.GUIDED, view=air())
+    view, t = air(), 0
+    refs = []
+    for _ in range(200):  # 20 s at 10 Hz: 2 m/s east along y = 0, z = 5, from x = 0
+        c.handle(cmd(lc.PositionTarget, (2.0 * t * 1e-6, 0.0, 5.0), (2.0, 0.0, 0.0)), t, view)
+        for _ in range(10):
+            sp = c.update(t, view)
+            refs.append((t, sp.pos_enu_m.copy(), sp.vel_enu_m_s.copy()))
+            view = VehicleView(sp.pos_enu_m, sp.vel_enu_m_s, False)
+            t += 10_000
+    late = [(t, p, v) for t, p, v in refs if t >= 8_000_000]  # caught up by then
+    assert max(abs(p[0] - 2.0 * t * 1e-6) for t, p, _ in late) < 0.02
+    assert all(v[0] == pytest.approx(2.0) and abs(p[1]) < 1e-9 for _, p, v in late)
+    x = np.array([p[0] for _, p, _ in refs])
+    accel = np.diff(np.diff(x)) / 0.01**2  # the catch-up from rest: at the legs' 1 m/s^2
+    assert np.all(np.abs(accel) <= 1.0 * 1.001 + 1e-6), np.abs(accel).max()
+    assert max(p[0] - 2.0 * t * 1e-6 for t, p, _ in refs) < 0.02  # no overshoot of the point
+    # the stream stops: the point stops where the last target's velocity led it, 3 s on
+    # (GUID_TIMEOUT), and the reference comes to rest there
+    last_x = 2.0 * (t - 10_000) * 1e-6 - 0.18  # the last target: 0.18 s before the end
+    for _ in range(1000):
+        sp = c.update(t, view)
+        view = VehicleView(sp.pos_enu_m, sp.vel_enu_m_s, False)
+        t += 10_000
+    assert sp.pos_enu_m[0] == pytest.approx(last_x + 2.0 * 3.0, abs=0.02)
     assert_allclose(sp.vel_enu_m_s, 0.0)
 
 

@@ -12,9 +12,10 @@ it; which modes it flies and why it refuses the others is :mod:`cvpp_sitl.autopi
   (RC_CHANNELS_OVERRIDE, MANUAL_CONTROL). Without any pilot input the sticks read centred (the
   throttle at mid stick, or at the bottom on the ground), so a mode selected from a ground
   station holds rather than drops.
-- GUIDED flies TAKEOFF, position / velocity / yaw targets, DO_REPOSITION and attitude targets
-  (SET_ATTITUDE_TARGET, also GUIDED_NOGPS); a velocity or attitude target not refreshed for
-  ``guided_timeout_s`` stops the vehicle (levels it).
+- GUIDED flies TAKEOFF, position / velocity / yaw targets (a position with a velocity: a moving
+  point), DO_REPOSITION and attitude targets (SET_ATTITUDE_TARGET, also GUIDED_NOGPS); a
+  target's velocity or attitude not refreshed for ``guided_timeout_s`` stops the vehicle
+  (levels it). Armed on the ground, position and velocity targets wait for a takeoff.
 - AUTO flies the uploaded mission; on the ground it waits for MAV_CMD_MISSION_START (which also
   switches to AUTO), in the air it starts at once from the current item.
 - RTL, LAND and SMART_RTL run the mission executor on a short generated mission (RTL to
@@ -119,7 +120,7 @@ class CommanderConfig:
     """Settings of the mode logic (mirrored by parameters of the same meaning)."""
 
     disarm_delay_s: float = 10.0  # DISARM_DELAY: armed on the ground without takeoff; 0 = never
-    guided_timeout_s: float = 3.0  # GUID_TIMEOUT: a GUIDED velocity / attitude target expires
+    guided_timeout_s: float = 3.0  # GUID_TIMEOUT: a GUIDED target's velocity / attitude expires
     takeoff_speed_m_s: float = 1.0  # GUIDED takeoff climb rate
     fs_gcs_enable: int = 0  # FS_GCS_ENABLE: 0 off, 1 RTL, 5 LAND
     fs_gcs_timeout_s: float = 5.0  # FS_GCS_TIMEOUT
@@ -199,16 +200,17 @@ _CARROT_STALE_US = 100_000
 
 
 def _shaped_speed(speed: float, dist_m: float, v_max: float, accel: float, dt: float) -> float:
-    """The reference's speed after ``speed`` for ``dt`` s with ``dist_m`` to go: up or down to
-    ``v_max`` at most ``accel``, and no faster than stopping at ``accel`` within ``dist_m``
-    in steps of ``dt`` (v dt + (v - a dt) dt + ... = d: the continuous sqrt(2 a d) brakes
-    harder than ``accel`` over the last steps)."""
+    """The reference's speed toward its point after ``speed`` for ``dt`` s with ``dist_m``
+    to go: up or down to ``v_max`` at most ``accel`` (a negative speed, moving away, rises at
+    ``accel``), and no faster than stopping at ``accel`` within ``dist_m`` in steps of ``dt``
+    (v dt + (v - a dt) dt + ... = d: the continuous sqrt(2 a d) brakes harder than ``accel``
+    over the last steps)."""
     if speed <= v_max:
         speed = min(speed + accel * dt, v_max)
     else:  # faster than this target's speed (a new target): slow down at accel
         speed = max(speed - accel * dt, v_max)
     half = 0.5 * accel * dt
-    return max(0.0, min(speed, math.sqrt(half * half + 2.0 * accel * dist_m) - half))
+    return min(speed, math.sqrt(half * half + 2.0 * accel * dist_m) - half)
 
 
 def _param_or_zero(value: float) -> float:
@@ -891,10 +893,12 @@ class Commander:
             self._say(Severity.WARNING, f"Throw: {decision.text}; holding")
 
     def _extrapolate(self, g: _GuidedTarget, now_us: int) -> tuple[np.ndarray, float | None]:
-        """Where a GUIDED target's reference is at ``now_us``: position moved along a velocity
-        target (for at most ``guided_timeout_s``), heading turned by a yaw-rate target."""
+        """Where a GUIDED target's point is at ``now_us``: moved along its velocity (a velocity
+        target, or a position target given with one; for at most ``guided_timeout_s``),
+        heading turned by a yaw-rate target."""
         dt_s = min((now_us - g.updated_us) * 1e-6, self.config.guided_timeout_s)
-        pos = g.pos_enu_m + g.vel_enu_m_s * dt_s if g.velocity_only else g.pos_enu_m
+        moves = g.velocity_only or g.vel_enu_m_s.any()
+        pos = g.pos_enu_m + g.vel_enu_m_s * dt_s if moves else g.pos_enu_m
         yaw = g.yaw_rad
         if g.yaw_rate_rad_s is not None:
             yaw = (self.yaw_rad if yaw is None else yaw) + g.yaw_rate_rad_s * dt_s
@@ -902,9 +906,9 @@ class Commander:
 
     def _guided_reference(self, now_us: int, view: VehicleView, dt: float) -> Setpoint:
         g = self._guided
-        if (g.velocity_only and np.any(g.vel_enu_m_s)
+        if (np.any(g.vel_enu_m_s)
                 and now_us - g.updated_us > self.config.guided_timeout_s * 1e6):
-            # A velocity target not refreshed: stop where it led, as ArduCopter does.
+            # A target's velocity not refreshed: stop where it led, as ArduCopter does.
             g.pos_enu_m, g.yaw_rad = self._extrapolate(g, now_us)
             g.vel_enu_m_s = np.zeros(3)
             g.yaw_rate_rad_s = None
@@ -915,12 +919,12 @@ class Commander:
         pos, yaw = self._extrapolate(g, now_us)
         if yaw is None and g.yaw_rate_rad_s is None:  # no heading given: auto-yaw
             yaw = self.autoyaw.update(dt, view.pos_enu_m, view.vel_enu_m_s,
-                                      None if g.velocity_only else g.pos_enu_m)
+                                      None if g.velocity_only else pos)
         climbing = view.on_ground or pos[2] > view.pos_enu_m[2] + 0.5
         phase = Phase.TAKEOFF if climbing else Phase.WAYPOINT
         if g.velocity_only:
             return Setpoint(np.array(pos, float), g.vel_enu_m_s.copy(), yaw, phase, None)
-        ref, vel = self._advance_carrot(g, now_us, view)
+        ref, vel = self._advance_carrot(g, pos, now_us, view)
         return Setpoint(ref, vel, yaw, phase, None)
 
     def _attitude_reference(self, now_us: int, view: VehicleView, dt: float) -> Setpoint:
@@ -964,10 +968,20 @@ class Commander:
         return Setpoint(pos, np.array([0.0, 0.0, vz]), yaw, Phase.PILOT, None,
                         lean_enu_rad=lean, thrust_to_weight=thrust)
 
-    def _advance_carrot(self, g: _GuidedTarget, now_us: int, view: VehicleView):
+    def _advance_carrot(self, g: _GuidedTarget, point: np.ndarray, now_us: int,
+                        view: VehicleView):
         """Move the reference point toward a position target at the target's (or the mission)
         speeds, speeding up and braking at the acceleration of the mission's legs
         (``accel_m_s2``); returns (reference position, velocity feed-forward).
+
+        The target is a point, at rest or moving at the target's velocity (``point`` is where
+        it is now: a position target given with a velocity, as ArduCopter's GUIDED PosVel and
+        MAVSDK's ``set_position_velocity_ned`` stream a trajectory). The reference moves with
+        the point and closes on it in the point's frame: its speed toward the point (signed:
+        a reference moving away, or left behind by a point that moves on, first slows down)
+        changes at ``accel_m_s2`` and brakes to arrive on the point with its velocity, which
+        is fed forward. A point at rest is the case of a zero velocity: a target behind the
+        reference is reached by slowing down, turning back and braking onto it.
 
         A reference that stops dead at the target leaves the vehicle, which lags it, to
         overshoot by its lag (0.45 m on a 1 m/s takeoff to 5 m); one that climbs while the
@@ -976,8 +990,8 @@ class Commander:
         vehicle until it leaves the ground, asking to climb at the speed it would climb at (the
         feed-forward that lifts it), as ArduCopter's takeoff holds its target until the vehicle
         flies (tests/test_takeoff.py). Like ArduCopter's position controller it brakes toward
-        every target, so a stream of position targets moving at u is followed u^2 / 2a behind
-        (0.5 m at 1 m/s): a point to fly to, not a trajectory."""
+        every point at rest, so a stream of position-only targets moving at u is followed
+        u^2 / 2a behind (0.5 m at 1 m/s): give their velocity for a trajectory."""
         if self._carrot is None or now_us - self._carrot_us > _CARROT_STALE_US:
             # a new target, or one after a spell without (attitude or velocity targets)
             self._carrot = view.pos_enu_m.copy()
@@ -989,34 +1003,46 @@ class Commander:
         self._carrot_us = now_us
         cfg = self.executor_config
         accel = cfg.accel_m_s2
-        carrot, was = self._carrot, self._carrot_vel
-        delta = g.pos_enu_m - carrot
-        vel = np.zeros(3)
-        lift_off = view.on_ground and delta[2] > 0.0  # not yet off the ground: hold
+        carrot = self._carrot
+        v_pt = g.vel_enu_m_s  # the point's velocity (zero: a point at rest)
+        lift_off = view.on_ground and point[2] > carrot[2]  # not yet off the ground: hold
+        moving = bool(v_pt.any()) and not lift_off
+        if moving:
+            carrot += v_pt * dt  # the reference moves with the point's frame
+        rel = self._carrot_vel - v_pt  # the reference's velocity in the point's frame
+        delta = point - carrot
+        vel = np.zeros(3)  # in the point's frame, until the end
         dist = math.hypot(delta[0], delta[1])
-        if dist > 0.0 and not lift_off:
+        if dist > 0.0:
             ux, uy = delta[0] / dist, delta[1] / dist
-            # the carrot's speed along the new direction (a turn does not keep its speed)
-            speed = _shaped_speed(max(0.0, float(was[0]) * ux + float(was[1]) * uy), dist,
+        else:  # on the point: the way the point leaves the reference
+            w = math.hypot(rel[0], rel[1])
+            ux, uy = (-rel[0] / w, -rel[1] / w) if w > 0.0 else (0.0, 0.0)
+        if (ux or uy) and not lift_off:
+            # the speed toward the point (a turn does not keep the speed across)
+            speed = _shaped_speed(float(rel[0]) * ux + float(rel[1]) * uy, dist,
                                   g.speed_m_s or cfg.cruise_speed_m_s, accel, dt)
             step = min(dist, speed * dt)
             carrot[0] += ux * step
             carrot[1] += uy * step
-            if step < dist:
+            if step < dist and (carrot[0] != point[0] or carrot[1] != point[1]):  # not there
                 vel[0], vel[1] = ux * speed, uy * speed
-        up = delta[2] > 0.0
+        dz = float(delta[2])
+        up = dz > 0.0 or (dz == 0.0 and rel[2] < 0.0)  # toward the point, or the way it leaves
         v_z = g.speed_z_m_s or (cfg.climb_speed_m_s if up else cfg.descent_speed_m_s)
-        dist_z = abs(float(delta[2]))
-        vz = float(was[2])
-        speed_z = _shaped_speed(max(0.0, vz if up else -vz), dist_z, v_z, accel, dt)
+        dist_z = abs(dz)
+        speed_z = _shaped_speed(float(rel[2]) if up else -float(rel[2]), dist_z, v_z, accel,
+                                dt)
         step_z = min(dist_z, speed_z * dt)
         if lift_off:
             carrot[:2] = view.pos_enu_m[:2]
             carrot[2] = min(carrot[2], view.pos_enu_m[2])
         else:
             carrot[2] += step_z if up else -step_z
-        if step_z < dist_z:
+        if step_z < dist_z and carrot[2] != point[2]:
             vel[2] = speed_z if up else -speed_z
+        if moving:
+            vel += v_pt
         self._carrot_vel = vel
         return carrot.copy(), vel
 
