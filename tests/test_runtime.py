@@ -183,3 +183,20 @@ def test_a_command_is_checked_against_what_the_datagram_before_it_changed(runtim
                                              0, 0, 0, 0, 0, 0, 0, 0, new_alt + 7.0))
     takeoff = [c for c in decided if type(c).__name__ == "Takeoff"]
     assert len(takeoff) == 1 and takeoff[0].alt_m == pytest.approx(7.0, abs=0.01), takeoff
+
+
+def test_wpnav_accel_sets_the_acceleration_of_legs_and_guided_targets():
+    """ArduCopter's WPNAV_ACCEL (cm/s^2): the acceleration of the mission legs' and GUIDED
+    targets' reference, 100 by default here (1 m/s^2, the paper's square). It was missing:
+    QGroundControl's parameter editor had nothing to set."""
+    rt = Runtime(RunConfig(links=("udpin:127.0.0.1:0",), speedup=0.0))
+    sent = capture(rt)
+    assert rt.params.get("WPNAV_ACCEL") == 100.0
+    assert rt.vehicle.commander.executor_config.accel_m_s2 == pytest.approx(1.0)
+    feed(rt, mav.MAVLink_param_set_message(1, 1, b"WPNAV_ACCEL", 250.0,
+                                           mav.MAV_PARAM_TYPE_REAL32))
+    assert rt.params.get("WPNAV_ACCEL") == 250.0
+    assert rt.vehicle.commander.executor_config.accel_m_s2 == pytest.approx(2.5)
+    echoed = [m for _link, data in sent for m in mav.MAVLink(None).parse_buffer(data) or []
+              if m.get_type() == "PARAM_VALUE" and m.param_id == "WPNAV_ACCEL"]
+    assert echoed and echoed[-1].param_value == 250.0

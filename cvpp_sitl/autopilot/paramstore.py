@@ -572,6 +572,15 @@ PARAM_TABLE: tuple[ParamDef, ...] = (
     ParamDef("WPNAV_SPEED_UP", _R, 250.0, 10.0, 1000.0, "cm/s", "Climb speed in missions/guided"),
     ParamDef("WPNAV_SPEED_DN", _R, 150.0, 10.0, 500.0, "cm/s", "Descent speed in missions/guided"),
     ParamDef(
+        "WPNAV_ACCEL",
+        _R,
+        100.0,
+        50.0,
+        500.0,
+        "cm/s/s",
+        "Acceleration and braking of the reference on mission legs and toward GUIDED targets",
+    ),
+    ParamDef(
         "WPNAV_RADIUS",
         _R,
         100.0,

@@ -235,6 +235,7 @@ def _executor_config(store: ParamStore) -> ExecutorConfig:
         cruise_speed_m_s=cm_to_m(store.get("WPNAV_SPEED")),
         climb_speed_m_s=cm_to_m(store.get("WPNAV_SPEED_UP")),
         descent_speed_m_s=cm_to_m(store.get("WPNAV_SPEED_DN")),
+        accel_m_s2=cm_to_m(store.get("WPNAV_ACCEL")),
         land_speed_m_s=cm_to_m(store.get("LAND_SPEED")),
         acceptance_radius_m=cm_to_m(store.get("WPNAV_RADIUS")),
         rtl_altitude_m=cm_to_m(store.get("RTL_ALT")),
@@ -994,8 +995,8 @@ class Runtime:
                 self.endpoint.statustext(Severity.WARNING, f"Fault not applied: {err}")
         if "SIM_OMEGA0" in names:
             v.set_omega0(_omega0_setting(self.params))
-        if names & {"WPNAV_SPEED", "WPNAV_SPEED_UP", "WPNAV_SPEED_DN", "LAND_SPEED",
-                    "WPNAV_RADIUS", "RTL_ALT"}:
+        if names & {"WPNAV_SPEED", "WPNAV_SPEED_UP", "WPNAV_SPEED_DN", "WPNAV_ACCEL",
+                    "LAND_SPEED", "WPNAV_RADIUS", "RTL_ALT"}:
             v.commander.default_executor_config = v.commander.executor_config = _executor_config(
                 self.params)
         if names & {"DISARM_DELAY", "FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "GUID_TIMEOUT",
