@@ -131,17 +131,61 @@ def test_a_guided_reference_speeds_up_and_brakes_at_the_legs_acceleration():
     assert x[-1] == pytest.approx(20.0) and v[-1] == 0.0 and np.all(x <= 20.0)
 
 
-def test_a_guided_target_away_and_above_waits_at_the_vehicle_until_lift_off():
-    """Review of b9ff679: only the altitude waited; a "go to" 20 m away and 5 m up from the
-    ground slid the reference along the ground while the vehicle spooled up."""
+def test_a_target_while_the_takeoff_is_still_on_the_ground_replaces_it():
+    """As ArduCopter's GUIDED (a target leaves the TakeOff sub mode; position control waits
+    while the vehicle is landed): a "go to" sent before the vehicle has left the ground keeps
+    it at ground idle, where it took off toward the target before (review of cd2da68: to 6.1 m
+    with a target 0.2 s after the takeoff)."""
     c = armed_in(CopterMode.GUIDED)
     c.handle(cmd(lc.Takeoff, 5.0), 0, GROUND)
     c.update(0, GROUND)
     assert c.handle(cmd(lc.PositionTarget, (20.0, 0.0, 5.0)), 10_000, GROUND).result == ACCEPTED
     for t in range(1, 150):
         sp = c.update(t * 10_000, GROUND)
-        assert_allclose(sp.pos_enu_m, [0.0, 0.0, 0.0])
-    assert sp.vel_enu_m_s[0] == 0.0 and sp.vel_enu_m_s[2] == pytest.approx(1.0)  # the pull up
+        assert sp.phase == Phase.IDLE and sp.pos_enu_m[2] < 0.0, sp
+    assert any("take off first" in text for _, text in c.pop_texts())
+    c.handle(cmd(lc.Takeoff, 5.0), 1_500_000, GROUND)  # a takeoff lifts it
+    assert c.update(1_510_000, GROUND).phase == Phase.TAKEOFF
+
+
+def test_a_touchdown_under_a_target_away_and_above_holds_at_the_vehicle_until_lift_off():
+    """Review of b9ff679: a "go to" 20 m away and 5 m up from the ground slid the reference
+    along the ground; the reference waits at the vehicle, pulling up, until it leaves the
+    ground (here a touchdown in flight, shorter than the land detector's 1 s). Review of
+    cd2da68: a climbing trajectory target (position with its velocity) there pulled the
+    feed-forward down by 1 m/s every step (-386 m/s in 4 s): it keeps the climb speed."""
+    for target in (cmd(lc.PositionTarget, (20.0, 0.0, 5.0)),
+                   cmd(lc.PositionTarget, (0.0, 0.0, 2.0), (0.0, 0.0, 1.0))):
+        c = armed_in(CopterMode.GUIDED, view=air(z=2.0))
+        c.handle(target, 0, air(z=2.0))
+        c.update(0, air(z=2.0))
+        down = VehicleView(np.array([1.0, 2.0, 0.0]), np.zeros(3), True)
+        for t in range(1, 80):  # 0.8 s on the ground
+            sp = c.update(t * 10_000, down)
+            assert_allclose(sp.pos_enu_m, [1.0, 2.0, 0.0])
+            assert sp.vel_enu_m_s[0] == 0.0 and 0.0 <= sp.vel_enu_m_s[2] <= 1.0 + 1e-9
+        assert sp.vel_enu_m_s[2] == pytest.approx(0.79)  # the pull up, at 1 m/s^2 from 0
+
+
+def test_landed_again_in_guided_targets_wait_and_the_vehicle_disarms():
+    """Review of cd2da68: only the first takeoff of an arming counted; landed again (a target
+    at ground level, on the ground for the land detector's 1 s), a target 5 m up flew it off
+    again and DISARM_DELAY never ran. As ArduCopter's land_complete: landed, the targets wait
+    for a takeoff and the vehicle disarms after DISARM_DELAY, saying it landed."""
+    c = armed_in(CopterMode.GUIDED, view=air(z=2.0), disarm_delay_s=5.0)
+    c.handle(cmd(lc.PositionTarget, (0.0, 0.0, 0.0)), 0, air(z=2.0))
+    c.update(0, air(z=2.0))
+    down = VehicleView(np.zeros(3), np.zeros(3), True)
+    for t in range(1, 150):  # 1.5 s on the ground
+        c.update(t * 10_000, down)
+    assert c.handle(cmd(lc.PositionTarget, (0.0, 0.0, 5.0)), 1_500_000, down).result == ACCEPTED
+    for t in range(150, 700):
+        sp = c.update(t * 10_000, down)
+        if sp is None:
+            break
+        assert sp.phase == Phase.IDLE and sp.pos_enu_m[2] < 0.0, (t, sp)
+    assert sp is None and not c.armed  # disarmed 5 s after landing
+    assert any(text == "Disarming: landed" for _, text in c.pop_texts())
 
 
 def test_a_new_guided_target_behind_is_reached_by_slowing_down_and_turning_back():
@@ -310,8 +354,12 @@ def test_streamed_position_and_velocity_targets_are_flown_as_a_trajectory():
     assert max(abs(p[0] - 2.0 * t * 1e-6) for t, p, _ in late) < 0.02
     assert all(v[0] == pytest.approx(2.0) and abs(p[1]) < 1e-9 for _, p, v in late)
     x = np.array([p[0] for _, p, _ in refs])
-    accel = np.diff(np.diff(x)) / 0.01**2  # the catch-up from rest: at the legs' 1 m/s^2
-    assert np.all(np.abs(accel) <= 1.0 * 1.001 + 1e-6), np.abs(accel).max()
+    # the catch-up from rest at the legs' 1 m/s^2: no jump in the feed-forward at the first
+    # update (at the target's time: review of cd2da68, it read 2 m/s there), and no faster
+    # after (within 6 %: the discrete braking's last 10 ms step onto the point)
+    assert [v[0] for _, _, v in refs[:3]] == pytest.approx([0.0, 0.01, 0.02])
+    accel = np.diff(np.diff(x)) / 0.01**2
+    assert np.all(np.abs(accel) <= 1.0 * 1.06), np.abs(accel).max()
     assert max(p[0] - 2.0 * t * 1e-6 for t, p, _ in refs) < 0.02  # no overshoot of the point
     # the stream stops: the point stops where the last target's velocity led it, 3 s on
     # (GUID_TIMEOUT), and the reference comes to rest there

@@ -15,7 +15,7 @@ it; which modes it flies and why it refuses the others is :mod:`cvpp_sitl.autopi
 - GUIDED flies TAKEOFF, position / velocity / yaw targets (a position with a velocity: a moving
   point), DO_REPOSITION and attitude targets (SET_ATTITUDE_TARGET, also GUIDED_NOGPS); a
   target's velocity or attitude not refreshed for ``guided_timeout_s`` stops the vehicle
-  (levels it). Armed on the ground, position and velocity targets wait for a takeoff.
+  (levels it). Landed, position and velocity targets are not flown: a takeoff lifts it.
 - AUTO flies the uploaded mission; on the ground it waits for MAV_CMD_MISSION_START (which also
   switches to AUTO), in the air it starts at once from the current item.
 - RTL, LAND and SMART_RTL run the mission executor on a short generated mission (RTL to
@@ -256,6 +256,11 @@ class Commander:
         self._throw: ThrowMode | None = None
         self.autoyaw = AutoYaw(self.config.wp_yaw_behavior, self.pilot_config.yaw_rate_limit_rad_s)
         self._took_off = False  # a takeoff was commanded since arming (or the vehicle flew)
+        # GUIDED's land detector: airborne since arming or the last landing; on the ground
+        # since; landed after a flight (the auto-disarm's message)
+        self._flew = False
+        self._ground_since_us: int | None = None
+        self._landed = False
         self._armed_on_ground_since_us: int | None = None
         self._events: list[MissionEvent] = []
         self._texts: list[tuple[int, str]] = []
@@ -374,8 +379,9 @@ class Commander:
             if prearm_failure:
                 return Decision(DENIED, f"PreArm: {prearm_failure}")
         self.armed = True
-        self._took_off = self.flying(view)
-        self._said.discard("guided_on_ground")  # said once per arming
+        self._took_off = self._flew = self.flying(view)
+        self._ground_since_us, self._landed = None, False
+        self._said.discard("guided_on_ground")  # said once per arming (and landing)
         self._armed_on_ground_since_us = now_us if view.on_ground else None
         if not self.home_locked:  # ArduCopter: home is where the vehicle arms
             self._move_home(view.pos_enu_m)
@@ -428,7 +434,7 @@ class Commander:
         self._guided = _GuidedTarget(pos, np.zeros(3), None, None, now_us, velocity_only=False,
                                      speed_z_m_s=self.config.takeoff_speed_m_s)
         self._carrot = None  # climb from where the vehicle is
-        self._took_off = True
+        self._took_off, self._landed = True, False
         self._armed_on_ground_since_us = None
         self._say(Severity.INFO, f"Takeoff to {cmd.alt_m:.1f} m")
         return Decision(ACCEPTED)
@@ -520,14 +526,33 @@ class Commander:
         return Decision(ACCEPTED)
 
     def _wait_for_takeoff(self, view: VehicleView) -> None:
-        """A position or velocity target before any takeoff: kept, and flown once the vehicle
-        has taken off; until then it stays at ground idle (ArduCopter's GUIDED runs its
-        position and velocity control only once the vehicle is no longer landed: a takeoff
-        command lifts it, a target does not). Said once per arming."""
-        if not self._took_off and view.on_ground:
+        """A position or velocity target while landed (on the ground, not airborne since
+        arming or the last landing) is not flown: the vehicle stays at ground idle until a
+        takeoff command, which replaces the target, and DISARM_DELAY runs. ArduCopter's GUIDED
+        runs its position and velocity control only once the vehicle is no longer landed, and a
+        target replaces a takeoff still on the ground (its TakeOff sub mode) as it does here.
+        Said once per arming or landing."""
+        if view.on_ground and not self._flew:
+            self._took_off = False
             self._say_once("guided_on_ground", Severity.NOTICE,
-                           "GUIDED: on the ground: take off first (MAV_CMD_NAV_TAKEOFF); "
-                           "targets wait")
+                           "GUIDED: landed: take off first (MAV_CMD_NAV_TAKEOFF); targets are "
+                           "not flown on the ground")
+
+    def _detect_guided_landing(self, now_us: int, view: VehicleView) -> None:
+        """GUIDED's land detector: on the ground for ``landed_confirm_s`` after a flight (a
+        position target at ground level, a touchdown), the vehicle is landed again, as
+        ArduCopter's land_complete: targets wait for a takeoff, DISARM_DELAY runs."""
+        if not (self._flew and view.on_ground):
+            self._ground_since_us = None
+            return
+        if self._ground_since_us is None:
+            self._ground_since_us = now_us
+        elif now_us - self._ground_since_us >= round(
+                self.executor_config.landed_confirm_s * 1e6):
+            self._flew = self._took_off = False
+            self._landed = True
+            self._ground_since_us = None
+            self._said.discard("guided_on_ground")
 
     def _on_AttitudeTarget(self, cmd: lc.AttitudeTarget, now_us, view, prearm_failure):
         if self.mode not in (CopterMode.GUIDED, CopterMode.GUIDED_NOGPS) or not self.armed:
@@ -744,10 +769,12 @@ class Commander:
         if not self.armed:
             return None
         if self.flying(view):
-            self._took_off = True
+            self._took_off = self._flew = True
             message = self.path.update(view.pos_enu_m)
             if message:
                 self._say(Severity.WARNING, message)
+        if self.mode == CopterMode.GUIDED:
+            self._detect_guided_landing(now_us, view)
         sp = self._reference(now_us, view, dt)
         self._phase = sp.phase
         if sp.landed_request_disarm:
@@ -761,7 +788,7 @@ class Commander:
             if self._armed_on_ground_since_us is None:
                 self._armed_on_ground_since_us = now_us
             elif now_us - self._armed_on_ground_since_us >= self.config.disarm_delay_s * 1e6:
-                self._disarm("Disarming: no takeoff" if not self._took_off
+                self._disarm("Disarming: no takeoff" if not (self._took_off or self._landed)
                              else "Disarming: landed")
                 return None
         else:
@@ -1000,16 +1027,19 @@ class Commander:
         if self._carrot_vel is None:
             self._carrot_vel = view.vel_enu_m_s.copy()  # from the vehicle's velocity
         dt = max(0.0, (now_us - self._carrot_us) * 1e-6)
+        if dt == 0.0:  # no time has passed (a target and an update at the same time)
+            return self._carrot.copy(), self._carrot_vel.copy()
         self._carrot_us = now_us
         cfg = self.executor_config
         accel = cfg.accel_m_s2
         carrot = self._carrot
         v_pt = g.vel_enu_m_s  # the point's velocity (zero: a point at rest)
         lift_off = view.on_ground and point[2] > carrot[2]  # not yet off the ground: hold
-        moving = bool(v_pt.any()) and not lift_off
+        moving = bool(v_pt.any()) and not lift_off  # (held at the vehicle: not with the point)
         if moving:
             carrot += v_pt * dt  # the reference moves with the point's frame
-        rel = self._carrot_vel - v_pt  # the reference's velocity in the point's frame
+        # the reference's velocity in the point's frame (held: the ground's)
+        rel = self._carrot_vel - v_pt if moving else self._carrot_vel
         delta = point - carrot
         vel = np.zeros(3)  # in the point's frame, until the end
         dist = math.hypot(delta[0], delta[1])
