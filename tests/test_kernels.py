@@ -143,9 +143,11 @@ def test_the_batch_profile_times_its_parts_where_a_build_serves(kernels_built):
     build's guard: with a build in the cache directory it failed before timing anything."""
     import json
 
-    env = {**os.environ, "CVPP_SITL_CACHE_DIR": str(kernels_built.parent)}
+    root = Path(__file__).resolve().parents[1]  # the script and the package of this tree
+    env = {**os.environ, "CVPP_SITL_CACHE_DIR": str(kernels_built.parent),
+           "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
     env.pop("CVPP_SITL_AOT", None)
-    script = Path(__file__).resolve().parents[1] / "scripts" / "profile_batch.py"
+    script = root / "scripts" / "profile_batch.py"
     out = subprocess.run([sys.executable, str(script), "--parts", "--trials", "32",
                           "--repeats", "1"], capture_output=True, text=True, env=env,
                          timeout=600)

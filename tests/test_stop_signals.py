@@ -90,52 +90,110 @@ _SWARM_SCRIPT = textwrap.dedent("""
     sent = []
     real_send = subprocess.Popen.send_signal
     def send_signal(proc, sig):
-        sent.append((proc.args[-1][-1], signal.Signals(sig).name))
+        sent.append((proc.args[-1], signal.Signals(sig).name))
         real_send(proc, sig)
     subprocess.Popen.send_signal = send_signal
 
-    # Each stand-in vehicle shuts down in 0.5 s after a stop signal (as a vehicle closes its
-    # log) and writes its process group to a file.
-    CHILD = '''
-    import os, pathlib, signal, sys, time
-    got = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda s, _f: got.append(s))
-    print("ready", flush=True)
-    while not got:
-        time.sleep(0.01)
-    time.sleep(0.5)
-    pathlib.Path(sys.argv[1]).write_text(f"{os.getpgrp()}")
-    '''
-    out_dir = sys.argv[1]
-    swarm.vehicle_command = lambda i, home, run_args: [sys.executable, "-c", CHILD,
-                                                       f"{out_dir}/{i}"]
+    # Each stand-in vehicle takes any stop signal as one stop, as `cvpp-sitl run` does, and
+    # shuts down in 0.5 s (as a vehicle closes its log); "killed" dies of SIGKILL instead,
+    # "done" ends at once (exit 0)
+    CHILD = "\\n".join([
+        "import os, signal, sys, time",
+        "if sys.argv[1] == 'killed':",
+        "    os.kill(os.getpid(), signal.SIGKILL)",
+        "if sys.argv[1] == 'done':",
+        "    sys.exit(0)",
+        "got = []",
+        "for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):",
+        "    signal.signal(sig, lambda s, _f: got.append(s))",
+        "print('ready', flush=True)",
+        "while not got:",
+        "    time.sleep(0.01)",
+        "time.sleep(0.5)",
+    ])
+    kinds = sys.argv[2].split(",")
+    swarm.vehicle_command = lambda i, home, run_args: [sys.executable, "-c", CHILD, kinds[i],
+                                                       str(i)]
 
-    # the swarm's stdout: once both stand-ins are up, the terminal's signal to its process group
+    # the swarm's stdout: once the stand-ins are up, the terminal's signal to the process group
     class Output:
         def __init__(self):
             self.ready = 0
         def write(self, text):
             if text.endswith("ready\\n"):
                 self.ready += 1
-                if self.ready == 2:
-                    os.killpg(os.getpgrp(), getattr(signal, sys.argv[2]))
+                if self.ready == kinds.count("stops"):
+                    os.killpg(os.getpgrp(), getattr(signal, sys.argv[1]))
         def flush(self):
             pass
 
-    rc = swarm.run_swarm(2, Home(47.4, 8.5, 400.0), 8.0, [], out=Output())
-    print(json.dumps({"exit": rc, "sent": sorted(sent), "group": os.getpgrp()}))
+    rc = swarm.run_swarm(len(kinds), Home(47.4, 8.5, 400.0), 8.0, [], out=Output())
+    print(json.dumps({"exit": rc, "sent": sorted(sent)}))
 """)
 
 
-@pytest.mark.parametrize("terminal_signal", ["SIGINT", "SIGTERM", "SIGHUP"])  # Ctrl-C, kill,
-def test_the_swarm_stops_each_vehicle_with_one_signal(tmp_path, terminal_signal):  # closed
+def _swarm(terminal_signal: str, kinds: str) -> dict:
     # the swarm leads its own process group here, as a command started from a shell does
-    proc = subprocess.run([sys.executable, "-c", _SWARM_SCRIPT, str(tmp_path), terminal_signal],
+    proc = subprocess.run([sys.executable, "-c", _SWARM_SCRIPT, terminal_signal, kinds],
                           capture_output=True, text=True, timeout=120, start_new_session=True)
     assert proc.returncode == 0, proc.stderr
-    result = json.loads(proc.stdout)
+    return json.loads(proc.stdout)
+
+
+@pytest.mark.parametrize("terminal_signal", ["SIGINT", "SIGTERM", "SIGHUP"])  # Ctrl-C, kill,
+def test_the_swarm_stops_each_vehicle_with_one_signal(terminal_signal):  # the terminal closed
+    """The terminal's signal reaches the swarm's whole process group, vehicles included; the
+    swarm passes one SIGINT on to each vehicle still running, and ends with their exit 0."""
+    result = _swarm(terminal_signal, "stops,stops")
     assert result["exit"] == 0
     assert result["sent"] == [["0", "SIGINT"], ["1", "SIGINT"]]  # one SIGINT each, from the swarm
-    # the terminal's signal (to the swarm's process group) did not reach the vehicles
-    assert all(int((tmp_path / str(i)).read_text()) != result["group"] for i in (0, 1))
+
+
+def test_a_vehicle_killed_by_a_signal_makes_the_swarm_fail():
+    """Regression (review of d66e644): the swarm returned the largest exit code with a
+    vehicle's -9 (killed by SIGKILL) read as 0: it exited 0. Now 128 + 9, as a shell says."""
+    assert _swarm("SIGINT", "done,killed") == {"exit": 137, "sent": []}
+
+
+_RUN_SCRIPT = textwrap.dedent("""
+    import os, signal, sys
+    from cvpp_sitl.cli import main, run as run_cli
+    from cvpp_sitl.sim.runtime import Runtime
+
+    when, log = sys.argv[1], sys.argv[2]
+
+    def stop_now():
+        for sig in (signal.SIGINT, signal.SIGHUP, signal.SIGINT):  # and again, and again
+            os.kill(os.getpid(), sig)
+
+    if when == "build":  # Ctrl-C while the vehicle is built (the first second of a run)
+        real_build = run_cli.build_runtime
+        def build(*args, **kw):
+            stop_now()
+            return real_build(*args, **kw)
+        run_cli.build_runtime = build
+    elif when == "end":  # asked again once the loop has ended (a supervisor's second signal)
+        real_summary = Runtime.summary
+        def summary(self):
+            stop_now()
+            return real_summary(self)
+        Runtime.summary = summary
+    sys.exit(main(["run", "--speedup", "0", "--duration-s", "0.5", "--link",
+                   "udpin:127.0.0.1:0", "--log", log, "--quiet", "--params", "none"]))
+""")
+
+
+@pytest.mark.parametrize("when", ["build", "end"])
+def test_run_takes_stop_signals_at_any_time_as_one_clean_stop(tmp_path, when):
+    """Regression (review of d66e644): a Ctrl-C while ``cvpp-sitl run`` built its vehicle
+    raised KeyboardInterrupt (exit 130, the flight log left unfinished), and so did a stop
+    signal after the loop had ended; SIGHUP (the terminal closed) killed the vehicle outright.
+    Now every one of them is the same stop: exit 0, the log complete and indexed."""
+    log = tmp_path / "flight.mcap"
+    proc = subprocess.run([sys.executable, "-c", _RUN_SCRIPT, when, str(log)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "stopped at" in proc.stdout
+    with log.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count > 0

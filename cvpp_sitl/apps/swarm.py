@@ -12,10 +12,11 @@ Python, so N vehicles in one loop share one core, while N processes use all of t
 ``cvpp-sitl bench --only swarm_vehicle_s_per_s`` measures both (README, "Speed").
 
 Stopping: SIGINT, SIGTERM or SIGHUP to the swarm stops every vehicle (one SIGINT each, then
-SIGTERM, then SIGKILL to one that has not ended 10 s later, as the test harness does; each
-vehicle runs in its own process group, so a Ctrl-C at the terminal reaches the swarm alone); a
-vehicle that ends by itself (``--duration-s``) ends the swarm once all have ended. The exit
-code is the largest of the vehicles'.
+SIGTERM, then SIGKILL to one that has not ended 10 s later, as the test harness does); a
+vehicle that ends by itself (``--duration-s``) ends the swarm once all have ended. The vehicles
+share the swarm's process group, so a Ctrl-C at the terminal or a kill of the group reaches
+them too: a vehicle takes any number of stop signals as one stop (``cvpp-sitl run``). The exit
+code is the largest of the vehicles' (128 + N for one killed by signal N).
 """
 
 from __future__ import annotations
@@ -29,14 +30,11 @@ from collections.abc import Sequence
 from typing import TextIO
 
 from cvpp_sitl.model.frames import Home, enu_to_geodetic
+from cvpp_sitl.sim.pacing import STOP_SIGNALS
 
 from .process import stop_process
 
 __all__ = ["swarm_homes", "vehicle_command", "run_swarm"]
-
-# what stops the swarm: Ctrl-C, kill, the terminal closed (the vehicles, in their own process
-# groups, hear none of them from the terminal)
-_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 def swarm_homes(n: int, home: Home, spacing_m: float) -> list[Home]:
@@ -70,18 +68,15 @@ def run_swarm(n: int, home: Home, spacing_m: float, run_args: Sequence[str],
     stop = threading.Event()
     procs: list[subprocess.Popen] = []
     pumps: list[threading.Thread] = []
-    old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in _STOP_SIGNALS}
+    old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in STOP_SIGNALS}
     try:
         with lock:
             out.write(f"cvpp-sitl swarm: {n} vehicles, system ids 1..{n}; QGroundControl "
                       "shows them all on UDP 14550 (unless --link says otherwise)\n")
             out.flush()
         for i, h in enumerate(swarm_homes(n, home, spacing_m)):
-            # its own process group: a Ctrl-C at the terminal reaches the swarm alone, which
-            # passes one SIGINT on to each vehicle (a second one would cut its shutdown short)
             proc = subprocess.Popen(vehicle_command(i, h, run_args), stdout=subprocess.PIPE,
-                                    stderr=subprocess.STDOUT, text=True, bufsize=1,
-                                    process_group=0)
+                                    stderr=subprocess.STDOUT, text=True, bufsize=1)
             procs.append(proc)
             t = threading.Thread(target=_pump, args=(i, proc, out, lock), daemon=True)
             t.start()
@@ -100,4 +95,11 @@ def run_swarm(n: int, home: Home, spacing_m: float, run_args: Sequence[str],
             t.join(timeout=5)
         for sig, handler in old.items():
             signal.signal(sig, handler)
-    return max((p.returncode or 0 for p in procs), default=0)
+    return max((_exit_status(p.returncode) for p in procs), default=0)
+
+
+def _exit_status(returncode: int | None) -> int:
+    """A vehicle's exit code as a shell reports it: 128 + N for one killed by signal N."""
+    if returncode is None:
+        return 0
+    return 128 - returncode if returncode < 0 else returncode

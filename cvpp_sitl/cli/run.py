@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import signal
 import sys
 from pathlib import Path
 
@@ -263,7 +264,6 @@ def run(args) -> int:
     # Open the links first and heartbeat while the vehicle is built (the H∞ design and the
     # compiled kernels take a second or more): ground stations see the vehicle at once.
     from cvpp_sitl.autopilot.paramstore import check_speedup
-    from cvpp_sitl.logs.tlog import tlog_path_for
     from cvpp_sitl.sim.boot import BootHeartbeat, boot_sysid
     from cvpp_sitl.sim.transport import Transport
 
@@ -274,14 +274,51 @@ def run(args) -> int:
         transport = Transport(links)
     except OSError as err:
         raise UsageError(str(err)) from None
+    # A stop signal at any time from here is one clean stop (a Ctrl-C while the vehicle is
+    # built, a second one from a supervisor or a terminal's process group: the log closes
+    # complete and the exit code is 0; tests/test_stop_signals.py).
+    box: list = []
+    stop = _StopSignals(lambda: box[0].request_stop() if box else None)
     try:
         with BootHeartbeat(transport, sysid=boot_sysid(instance_sysid(args), params_file(args))):
             runtime = build_runtime(args, transport=transport)
     except BaseException:
+        stop.restore()
         transport.close()
         raise
-    print(runtime.connection_help(), flush=True)
+    box.append(runtime)
+    runtime.stop_requested = runtime.stop_requested or stop.asked
+    try:
+        return _fly(runtime, args)
+    finally:
+        stop.restore()
+
+
+class _StopSignals:
+    """SIGINT, SIGTERM and SIGHUP call ``on_stop`` (and set ``asked``) until :meth:`restore`."""
+
+    def __init__(self, on_stop) -> None:
+        from cvpp_sitl.sim.pacing import STOP_SIGNALS
+
+        self.asked = False
+        self._on_stop = on_stop
+        self._old = {sig: signal.signal(sig, self._handle) for sig in STOP_SIGNALS}
+
+    def _handle(self, *_args) -> None:
+        self.asked = True
+        self._on_stop()
+
+    def restore(self) -> None:
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+        self._old = {}
+
+
+def _fly(runtime, args) -> int:
     from cvpp_sitl.apps.kernels import after_launch
+    from cvpp_sitl.logs.tlog import tlog_path_for
+
+    print(runtime.connection_help(), flush=True)
 
     kernels_line = after_launch()  # no build of the kernels yet: one starts in the background
     if kernels_line:
@@ -294,7 +331,7 @@ def run(args) -> int:
             print(f"  no flight log: {runtime.recorder.error}", flush=True)
     terminal = None if args.quiet else _Terminal(runtime)
     try:
-        summary = runtime.run()
+        summary = runtime.run(install_signals=False)  # the command handles them (run)
     finally:
         if terminal is not None:
             terminal.finish()

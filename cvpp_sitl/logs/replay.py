@@ -57,7 +57,7 @@ from pymavlink.generator.mavcrc import x25crc
 
 from cvpp_sitl import __version__
 from cvpp_sitl.link.dialect import mavlink as mav
-from cvpp_sitl.sim.pacing import Pacer
+from cvpp_sitl.sim.pacing import STOP_SIGNALS, Pacer
 from cvpp_sitl.sim.transport import Transport
 
 from . import logtools as lt
@@ -228,7 +228,7 @@ class TelemetryReplay:
     """Send recorded frames over MAVLink links at ``speedup`` x the recorded simulated time.
 
     Lifecycle: construct -> :meth:`open` (binds the sockets; :meth:`bound_links` then gives the
-    ports) -> :meth:`run` (until the end of the log, SIGINT/SIGTERM or :meth:`request_stop`;
+    ports) -> :meth:`run` (until the end of the log, a stop signal or :meth:`request_stop`;
     closes the sockets). ``speedup`` 0 sends as fast as possible. ``heartbeat_period_s`` is the
     wall-clock period of the repeated HEARTBEAT.
     """
@@ -286,7 +286,7 @@ class TelemetryReplay:
             self.open()
         old = {}
         if install_signals:
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in STOP_SIGNALS:
                 old[sig] = signal.signal(sig, self.request_stop)
         st = self.stats
         try:

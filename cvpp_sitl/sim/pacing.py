@@ -9,17 +9,21 @@ instead of racing to catch up. ``speedup = 0`` means as fast as possible: never 
 The clock and the wait are arguments, so tests can drive a Pacer with a fake clock. However
 far the deadline (a tiny speedup), the waiter is never asked to wait longer than
 ``MAX_WAIT_S`` at a time, and a ``stop`` predicate ends the wait: the loop keeps serving its
-links, heartbeating and answering Ctrl-C.
+links, heartbeating and answering Ctrl-C. :data:`STOP_SIGNALS` are what end a paced loop
+(the vehicle's, a replay's) cleanly.
 """
 
 from __future__ import annotations
 
+import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 #: The longest single wait handed to the waiter [s]: well under the 1 s wall-clock heartbeat.
 MAX_WAIT_S = 0.25
+#: what stops a vehicle or a replay cleanly: Ctrl-C, kill, the terminal closed
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 @dataclass

@@ -17,7 +17,7 @@ Every protocol timer runs on simulated time inside the endpoint and the commande
 clock appears only in pacing, in the wall-clock heartbeat (which also keeps MAVLink signing
 timestamps up with it), in peer expiry (the transport), in the recorder's metadata and in
 SYSTEM_TIME's Unix time (the wall clock at start plus the simulated time since).
-SIGINT and SIGTERM end the loop cleanly: the recorder finishes a complete, indexed file.
+SIGINT, SIGTERM and SIGHUP end the loop cleanly: the recorder finishes a complete, indexed file.
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ from cvpp_sitl.model.params import (
 )
 
 from .boot import boot_sysid  # noqa: F401 - re-exported (it lived here)
-from .pacing import Pacer
+from .pacing import STOP_SIGNALS, Pacer
 from .transport import DEFAULT_LINKS, Transport
 
 log = logging.getLogger(__name__)
@@ -90,6 +90,7 @@ _ARMING_CHECK_ALL, _ARMING_CHECK_LOGGING = 1, 1024  # ArduPilot's ARMING_CHECK b
 #: microsecond counts stay exact integers.
 MAX_SIM_TIME_S = 1e9
 _TELEMETRY_RATES = (1, 2, 5, 10, 25, 50)  # divide every CTL_RATE_HZ choice
+
 
 
 @dataclass(frozen=True)
@@ -615,12 +616,13 @@ class Runtime:
         self.stop_requested = True
 
     def run(self, install_signals: bool = True) -> dict:
-        """Run until SIGINT/SIGTERM, :meth:`request_stop` or the configured duration."""
+        """Run until a stop signal (:data:`STOP_SIGNALS`), :meth:`request_stop` or the
+        configured duration."""
         if self.transport is None:
             self.open()
         old = {}
         if install_signals:
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in STOP_SIGNALS:
                 old[sig] = signal.signal(sig, self.request_stop)
         try:
             self.endpoint.heartbeat()
