@@ -1,5 +1,7 @@
 """Commander: flight modes, arming rules, GUIDED/AUTO/RTL/LAND references, auto-disarm, failsafe."""
 
+import math
+
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
@@ -217,6 +219,35 @@ def test_a_new_guided_target_behind_is_reached_by_slowing_down_and_turning_back(
     assert x[-1] == pytest.approx(-20.0) and v[-1] == 0.0 and x.min() >= -20.0
 
 
+@pytest.mark.parametrize("turn_deg", [45, 90, 135])
+def test_a_new_guided_target_off_the_track_is_turned_to_at_the_legs_acceleration(turn_deg):
+    """Review of cd2da68: the reference's velocity across the way to a new point was dropped
+    in one step (a target 90 degrees off a 2 m/s track: 200 m/s^2). It slows down across the
+    way at the legs' 1 m/s^2 (the speed toward the point waits its turn, unless it brakes) and
+    arrives on the point at rest."""
+    c = armed_in(CopterMode.GUIDED, view=air())
+    c.handle(cmd(lc.PositionTarget, (200.0, 0.0, 5.0)), 0, air())
+    refs = _guided_reference(c, air(), 0, 6.0)
+    pos, vel = refs[-1]
+    assert vel[0] == pytest.approx(2.0)
+    a = math.radians(turn_deg)
+    target = pos + 20.0 * np.array([math.cos(a), math.sin(a), 0.0])
+    here = VehicleView(pos, vel, False)
+    c.handle(cmd(lc.PositionTarget, tuple(target)), 6_000_000, here)
+    refs = _guided_reference(c, here, 6_010_000, 40.0)
+    p = np.array([pos] + [r for r, _ in refs])
+    v = np.array([vel] + [ff for _, ff in refs])
+    # (the first step: 20 ms; the last 2 cm: the discrete braking's final step onto the
+    # point, at under 2 cm/s, takes up to 1.3 m/s^2 for 10 ms)
+    away = np.linalg.norm(p - target, axis=1) > 0.02
+    accel = np.linalg.norm(np.diff(v, axis=0), axis=1) / 0.01
+    assert accel[0] <= 2.0 * 1.01 and accel[1:][away[2:]].max() <= 1.0 * 1.01, accel.max()
+    step_accel = np.linalg.norm(np.diff(p[1:], 2, axis=0), axis=1) / 0.01**2
+    assert step_accel[away[3:]].max() <= 1.0 * 1.01, step_accel.max()
+    assert_allclose(p[-1], target, atol=1e-9)
+    assert_allclose(v[-1], 0.0)
+
+
 def test_a_position_target_after_attitude_targets_starts_at_the_vehicle():
     """Review of b9ff679: the carrot left behind when attitude targets took over was flown
     on from where it was 30 s before (with dt = 30 s: onto the target in one step)."""
@@ -270,6 +301,20 @@ def test_guided_velocity_target_integrates_and_times_out():
     assert_allclose(sp.vel_enu_m_s, 0.0)
     assert_allclose(sp.pos_enu_m, [3.0, 0, 5.0])
     assert any("timed out" in t for _, t in c.pop_texts())
+
+
+def test_a_velocity_target_after_a_position_target_starts_where_the_reference_is():
+    """Review of cd2da68: a zero-velocity "stop" while flying toward a position target 100 m
+    away put the reference on that target (from 2 m along the way to 100 m in one step). A
+    velocity target continues from the reference as it is."""
+    c = armed_in(CopterMode.GUIDED, view=air())
+    c.handle(cmd(lc.PositionTarget, (100.0, 0.0, 5.0)), 0, air())
+    refs = _guided_reference(c, air(), 0, 2.0)
+    pos, vel = refs[-1]
+    here = VehicleView(pos, vel, False)
+    c.handle(cmd(lc.PositionTarget, vel_enu_m_s=(0.0, 0.0, 0.0)), 2_000_000, here)
+    sp = c.update(2_000_000, here)
+    assert_allclose(sp.pos_enu_m, pos)
 
 
 def test_setpoints_outside_guided_are_refused():

@@ -506,6 +506,9 @@ class Commander:
         vel = np.zeros(3) if cmd.vel_enu_m_s is None else np.array(cmd.vel_enu_m_s, float)
         prev_pos, prev_yaw = (self._extrapolate(self._guided, now_us) if self._guided is not None
                               else (view.pos_enu_m, None))
+        if (self._guided is not None and not self._guided.velocity_only
+                and self._carrot is not None):
+            prev_pos = self._carrot.copy()  # a position target's reference is its carrot
         # A streamed velocity target continues from where the reference has got to.
         pos = np.array(prev_pos if velocity_only else cmd.pos_enu_m, float)
         if cmd.yaw_rad is None and cmd.yaw_rate_rad_s is None and self._guided is not None:
@@ -1007,8 +1010,10 @@ class Commander:
         the point and closes on it in the point's frame: its speed toward the point (signed:
         a reference moving away, or left behind by a point that moves on, first slows down)
         changes at ``accel_m_s2`` and brakes to arrive on the point with its velocity, which
-        is fed forward. A point at rest is the case of a zero velocity: a target behind the
-        reference is reached by slowing down, turning back and braking onto it.
+        is fed forward; its velocity across the way to the point slows at the same
+        acceleration, first (unless the way brakes), so a turn keeps within it. A point at rest
+        is the case of a zero velocity: a target behind the reference is reached by slowing
+        down, turning back and braking onto it.
 
         A reference that stops dead at the target leaves the vehicle, which lags it, to
         overshoot by its lag (0.45 m on a 1 m/s takeoff to 5 m); one that climbs while the
@@ -1049,14 +1054,27 @@ class Commander:
             w = math.hypot(rel[0], rel[1])
             ux, uy = (-rel[0] / w, -rel[1] / w) if w > 0.0 else (0.0, 0.0)
         if (ux or uy) and not lift_off:
-            # the speed toward the point (a turn does not keep the speed across)
-            speed = _shaped_speed(float(rel[0]) * ux + float(rel[1]) * uy, dist,
-                                  g.speed_m_s or cfg.cruise_speed_m_s, accel, dt)
+            # the speed toward the point, and the velocity across the way to it (a turn)
+            along = float(rel[0]) * ux + float(rel[1]) * uy
+            cx, cy = float(rel[0]) - along * ux, float(rel[1]) - along * uy
+            speed = _shaped_speed(along, dist, g.speed_m_s or cfg.cruise_speed_m_s, accel, dt)
+            if cx or cy:  # one acceleration for both: the velocity across goes first, unless
+                # the way to the point brakes (it must, to arrive)
+                across = math.hypot(cx, cy)
+                budget = accel * dt
+                if speed >= along:  # not braking: the speed toward the point waits its turn
+                    cut = min(across, budget)
+                    speed = min(speed, along + math.sqrt(max(0.0, budget * budget - cut * cut)))
+                else:
+                    d = along - speed
+                    cut = min(across, math.sqrt(max(0.0, budget * budget - d * d)))
+                keep = (across - cut) / across
+                cx, cy = cx * keep, cy * keep
             step = min(dist, speed * dt)
-            carrot[0] += ux * step
-            carrot[1] += uy * step
-            if step < dist and (carrot[0] != point[0] or carrot[1] != point[1]):  # not there
-                vel[0], vel[1] = ux * speed, uy * speed
+            carrot[0] += ux * step + cx * dt
+            carrot[1] += uy * step + cy * dt
+            if (cx or cy) or (step < dist and (carrot[0] != point[0] or carrot[1] != point[1])):
+                vel[0], vel[1] = ux * speed + cx, uy * speed + cy
         dz = float(delta[2])
         up = dz > 0.0 or (dz == 0.0 and rel[2] < 0.0)  # toward the point, or the way it leaves
         v_z = g.speed_z_m_s or (cfg.climb_speed_m_s if up else cfg.descent_speed_m_s)
