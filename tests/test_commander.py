@@ -190,6 +190,60 @@ def test_landed_again_in_guided_targets_wait_and_the_vehicle_disarms():
     assert any(text == "Disarming: landed" for _, text in c.pop_texts())
 
 
+def test_a_takeoff_soon_after_a_touchdown_is_not_cancelled_by_the_land_detector():
+    """Review of 7fcad56: the land detector kept counting from the touchdown through a
+    takeoff sent 0.1-0.8 s after it, declared the vehicle landed at 1 s and dropped the
+    takeoff (peak 0.0 m, then "Disarming: landed"). A takeoff starts the count again from its
+    lift-off, and time asking to climb does not count."""
+    c = armed_in(CopterMode.GUIDED, view=air())
+    c.handle(cmd(lc.PositionTarget, (0.0, 0.0, 0.0)), 0, air())
+    t = 0
+    for _ in range(50):
+        t += 10_000
+        c.update(t, air())
+    for _ in range(80):  # touched down 0.8 s ago
+        t += 10_000
+        c.update(t, GROUND)
+    assert c.handle(cmd(lc.Takeoff, 5.0), t, GROUND).result == ACCEPTED
+    for k in range(300):  # 3 s spooling up on the ground: still taking off
+        t += 10_000
+        sp = c.update(t, GROUND)
+        assert sp.phase == Phase.TAKEOFF and sp.vel_enu_m_s[2] > 0.0 or k == 0, (k, sp)
+    assert c.armed and not c.landed
+
+
+def test_landed_in_another_mode_guided_targets_wait_and_both_guided_modes_disarm():
+    """Review of 7fcad56: the land detector ran in GUIDED only, so a vehicle landed in LOITER
+    flew a GUIDED target 5 m up within its first second in GUIDED (5.41 m), and GUIDED_NOGPS
+    never disarmed after landing. The detector runs in every mode (ArduCopter's
+    land_complete)."""
+    c = armed_in(CopterMode.GUIDED, view=air())
+    c.handle(cmd(lc.SetMode, CopterMode.LOITER), 0, air())
+    t = 0
+    for _ in range(100):
+        t += 10_000
+        c.update(t, air())
+    for _ in range(300):  # landed in LOITER, 3 s
+        t += 10_000
+        c.update(t, GROUND)
+    c.handle(cmd(lc.SetMode, CopterMode.GUIDED), t, GROUND)
+    c.handle(cmd(lc.PositionTarget, (0.0, 0.0, 5.0)), t, GROUND)
+    sp = c.update(t + 10_000, GROUND)
+    assert sp.phase == Phase.IDLE and sp.pos_enu_m[2] < 0.0
+    assert any("take off first" in text for _, text in c.pop_texts())
+    for mode in (CopterMode.GUIDED, CopterMode.GUIDED_NOGPS):
+        c = armed_in(mode, view=air(), disarm_delay_s=5.0)
+        t = 0
+        for _ in range(100):
+            t += 10_000
+            c.update(t, air())
+        for _ in range(700):  # 7 s on the ground: landed at 1 s, disarmed 5 s later
+            t += 10_000
+            c.update(t, GROUND)
+        assert not c.armed, mode
+        assert [text for _, text in c.pop_texts()][-1] == "Disarming: landed"
+
+
 def test_a_new_guided_target_behind_is_reached_by_slowing_down_and_turning_back():
     """Review of b9ff679: the carrot kept its speed as a magnitude, so a target behind a
     vehicle flying at 2 m/s sent the reference back at 2 m/s on the next update (and then, as
@@ -246,6 +300,9 @@ def test_a_new_guided_target_off_the_track_is_turned_to_at_the_legs_acceleration
     assert step_accel[away[3:]].max() <= 1.0 * 1.01, step_accel.max()
     assert_allclose(p[-1], target, atol=1e-9)
     assert_allclose(v[-1], 0.0)
+    # review of af551c7: it turned away from a target behind (y down to -1.26 m for 135
+    # degrees, the target 3.5 m to the north): the velocity changes straight toward the way
+    assert p[:, 1].min() >= pos[1] - 1e-9, p[:, 1].min()
 
 
 def test_a_position_target_after_attitude_targets_starts_at_the_vehicle():

@@ -197,3 +197,32 @@ def test_run_takes_stop_signals_at_any_time_as_one_clean_stop(tmp_path, when):
     with log.open("rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics.message_count > 0
+
+
+_THREAD_SCRIPT = textwrap.dedent("""
+    import gc, threading, warnings
+    from cvpp_sitl.cli import main
+
+    got = {}
+    def call():
+        got["exit"] = main(["run", "--link", "udpin:127.0.0.1:0", "--log", "none", "--params",
+                            "none", "--quiet", "--duration-s", "0.1"])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ResourceWarning)
+        thread = threading.Thread(target=call)
+        thread.start()
+        thread.join()
+        gc.collect()
+    unclosed = [str(w.message) for w in caught if issubclass(w.category, ResourceWarning)]
+    print(got["exit"], len(unclosed))
+""")
+
+
+def test_run_off_the_main_thread_fails_with_its_sockets_closed():
+    """Regression (review of c7e46ff): ``main(["run", ...])`` called from a thread (signal
+    handlers can be set only in the main thread) failed after opening its links and left its
+    socket unclosed (a ResourceWarning). It fails with a one-line error and closes them."""
+    proc = subprocess.run([sys.executable, "-c", _THREAD_SCRIPT], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.stdout.split() == ["2", "0"], (proc.stdout, proc.stderr)
+    assert "error:" in proc.stderr and "main thread" in proc.stderr

@@ -256,11 +256,14 @@ class Commander:
         self._throw: ThrowMode | None = None
         self.autoyaw = AutoYaw(self.config.wp_yaw_behavior, self.pilot_config.yaw_rate_limit_rad_s)
         self._took_off = False  # a takeoff was commanded since arming (or the vehicle flew)
-        # GUIDED's land detector: airborne since arming or the last landing; on the ground
-        # since; landed after a flight (the auto-disarm's message)
+        # ArduCopter's land_complete, in every mode: ``landed``; airborne since arming, the last
+        # takeoff command or the last landing; on the ground since (while not asked to climb);
+        # landed after a flight (the auto-disarm's message); the last reference asked to climb
+        self.landed = True
         self._flew = False
         self._ground_since_us: int | None = None
-        self._landed = False
+        self._landed_after_flight = False
+        self._climb_asked = False
         self._armed_on_ground_since_us: int | None = None
         self._events: list[MissionEvent] = []
         self._texts: list[tuple[int, str]] = []
@@ -380,7 +383,8 @@ class Commander:
                 return Decision(DENIED, f"PreArm: {prearm_failure}")
         self.armed = True
         self._took_off = self._flew = self.flying(view)
-        self._ground_since_us, self._landed = None, False
+        self.landed = not self._flew
+        self._ground_since_us, self._landed_after_flight = None, False
         self._said.discard("guided_on_ground")  # said once per arming (and landing)
         self._armed_on_ground_since_us = now_us if view.on_ground else None
         if not self.home_locked:  # ArduCopter: home is where the vehicle arms
@@ -434,8 +438,11 @@ class Commander:
         self._guided = _GuidedTarget(pos, np.zeros(3), None, None, now_us, velocity_only=False,
                                      speed_z_m_s=self.config.takeoff_speed_m_s)
         self._carrot = None  # climb from where the vehicle is
-        self._took_off, self._landed = True, False
+        self._took_off = True
         self._armed_on_ground_since_us = None
+        # a new takeoff: no longer landed, the land detector counts from its lift-off
+        self.landed = self._landed_after_flight = self._flew = False
+        self._ground_since_us = None
         self._say(Severity.INFO, f"Takeoff to {cmd.alt_m:.1f} m")
         return Decision(ACCEPTED)
 
@@ -529,31 +536,35 @@ class Commander:
         return Decision(ACCEPTED)
 
     def _wait_for_takeoff(self, view: VehicleView) -> None:
-        """A position or velocity target while landed (on the ground, not airborne since
-        arming or the last landing) is not flown: the vehicle stays at ground idle until a
-        takeoff command, which replaces the target, and DISARM_DELAY runs. ArduCopter's GUIDED
-        runs its position and velocity control only once the vehicle is no longer landed, and a
-        target replaces a takeoff still on the ground (its TakeOff sub mode) as it does here.
-        Said once per arming or landing."""
+        """A position or velocity target while landed is not flown: the vehicle stays at
+        ground idle until a takeoff command, which replaces the target, and DISARM_DELAY runs.
+        ArduCopter's GUIDED runs its position and velocity control only once the vehicle is no
+        longer landed (land_complete), and a target replaces a takeoff that has not left the
+        ground yet (its TakeOff sub mode; land_complete clears only once the vehicle moves), as
+        it does here. Said once per arming or landing."""
         if view.on_ground and not self._flew:
-            self._took_off = False
+            self.landed = True
+        if self.landed:
             self._say_once("guided_on_ground", Severity.NOTICE,
                            "GUIDED: landed: take off first (MAV_CMD_NAV_TAKEOFF); targets are "
                            "not flown on the ground")
 
-    def _detect_guided_landing(self, now_us: int, view: VehicleView) -> None:
-        """GUIDED's land detector: on the ground for ``landed_confirm_s`` after a flight (a
-        position target at ground level, a touchdown), the vehicle is landed again, as
-        ArduCopter's land_complete: targets wait for a takeoff, DISARM_DELAY runs."""
-        if not (self._flew and view.on_ground):
+    def _detect_landing(self, now_us: int, view: VehicleView) -> None:
+        """The land detector, in every mode (ArduCopter's land_complete): on the ground for
+        ``landed_confirm_s`` after a flight, while the reference does not ask to climb (a
+        takeoff spooling up, a climb from a touchdown), the vehicle is landed again. Landed,
+        GUIDED flies no position or velocity target and DISARM_DELAY runs there."""
+        if self.flying(view):
+            self.landed, self._flew = False, True
+        if not (self._flew and view.on_ground) or self._climb_asked:
             self._ground_since_us = None
             return
         if self._ground_since_us is None:
             self._ground_since_us = now_us
         elif now_us - self._ground_since_us >= round(
                 self.executor_config.landed_confirm_s * 1e6):
-            self._flew = self._took_off = False
-            self._landed = True
+            self.landed, self._flew = True, False
+            self._landed_after_flight = True
             self._ground_since_us = None
             self._said.discard("guided_on_ground")
 
@@ -573,7 +584,8 @@ class Commander:
         self._guided = None
         climb = cmd.climb_rate_m_s
         if (climb is not None and climb > 0.0) or (cmd.thrust_fraction or 0.0) > 0.5:
-            self._took_off = True
+            self._took_off = True  # a climb takes off (ArduCopter's angle control clears
+            self.landed = False  # land_complete for a climb)
         return Decision(ACCEPTED)
 
     def _on_RcOverride(self, cmd: lc.RcOverride, now_us, view, prearm_failure):
@@ -772,14 +784,14 @@ class Commander:
         if not self.armed:
             return None
         if self.flying(view):
-            self._took_off = self._flew = True
+            self._took_off = True
             message = self.path.update(view.pos_enu_m)
             if message:
                 self._say(Severity.WARNING, message)
-        if self.mode == CopterMode.GUIDED:
-            self._detect_guided_landing(now_us, view)
+        self._detect_landing(now_us, view)
         sp = self._reference(now_us, view, dt)
         self._phase = sp.phase
+        self._climb_asked = sp.vel_enu_m_s[2] > 0.0  # (a takeoff's pull up, a climb)
         if sp.landed_request_disarm:
             self._disarm("Landed: disarming")
             return None
@@ -791,7 +803,8 @@ class Commander:
             if self._armed_on_ground_since_us is None:
                 self._armed_on_ground_since_us = now_us
             elif now_us - self._armed_on_ground_since_us >= self.config.disarm_delay_s * 1e6:
-                self._disarm("Disarming: no takeoff" if not (self._took_off or self._landed)
+                self._disarm("Disarming: no takeoff"
+                             if not (self._took_off or self._landed_after_flight)
                              else "Disarming: landed")
                 return None
         else:
@@ -803,6 +816,8 @@ class Commander:
             return False
         if not self._took_off:
             return True
+        if self.mode in (CopterMode.GUIDED, CopterMode.GUIDED_NOGPS) and self.landed:
+            return True  # landed in GUIDED: the auto-disarm runs (ArduCopter's land_complete)
         if self.mode in STICK_MODES or self.mode == CopterMode.CIRCLE:
             thr = self.rc.throttle_pwm(now_us)
             return thr is None or self.rc.config.cal(self.rc.config.throttle_channel).range(
@@ -861,13 +876,14 @@ class Commander:
             return sp
         if mode in (CopterMode.GUIDED, CopterMode.GUIDED_NOGPS) and self._attitude is not None:
             return self._attitude_reference(now_us, view, dt)
-        if mode == CopterMode.GUIDED and self._guided is not None and self._took_off:
+        guided_landed = mode == CopterMode.GUIDED and self.landed
+        if mode == CopterMode.GUIDED and self._guided is not None and not guided_landed:
             return self._guided_reference(now_us, view, dt)
         if self._stick is not None:
             return self._stick.update(self._context(now_us, view, dt))
         if self._throw is not None:
             return self._throw.update(now_us, view, dt, self.tilt_rad)
-        if mode == CopterMode.AUTO or not self._took_off:
+        if mode == CopterMode.AUTO or not self._took_off or guided_landed:
             return self._ground_idle(view)  # AUTO on the ground waits for MISSION_START
         hold = self._hold_enu_m if self._hold_enu_m is not None else view.pos_enu_m
         return Setpoint(hold.copy(), np.zeros(3), None, Phase.LOITER, None)
@@ -1010,8 +1026,9 @@ class Commander:
         the point and closes on it in the point's frame: its speed toward the point (signed:
         a reference moving away, or left behind by a point that moves on, first slows down)
         changes at ``accel_m_s2`` and brakes to arrive on the point with its velocity, which
-        is fed forward; its velocity across the way to the point slows at the same
-        acceleration, first (unless the way brakes), so a turn keeps within it. A point at rest
+        is fed forward; with a velocity across the way to the point (a turn), the velocity
+        changes straight toward the point's way at the speed it may have there, within the
+        same acceleration (braking toward the point first, when it must). A point at rest
         is the case of a zero velocity: a target behind the reference is reached by slowing
         down, turning back and braking onto it.
 
@@ -1057,15 +1074,20 @@ class Commander:
             # the speed toward the point, and the velocity across the way to it (a turn)
             along = float(rel[0]) * ux + float(rel[1]) * uy
             cx, cy = float(rel[0]) - along * ux, float(rel[1]) - along * uy
-            speed = _shaped_speed(along, dist, g.speed_m_s or cfg.cruise_speed_m_s, accel, dt)
-            if cx or cy:  # one acceleration for both: the velocity across goes first, unless
-                # the way to the point brakes (it must, to arrive)
+            v_max = g.speed_m_s or cfg.cruise_speed_m_s
+            speed = _shaped_speed(along, dist, v_max, accel, dt)
+            if cx or cy:  # one acceleration for the speed toward the point and across
                 across = math.hypot(cx, cy)
                 budget = accel * dt
-                if speed >= along:  # not braking: the speed toward the point waits its turn
-                    cut = min(across, budget)
-                    speed = min(speed, along + math.sqrt(max(0.0, budget * budget - cut * cut)))
-                else:
+                if speed >= along:  # not braking: straight (in velocity) toward the wanted
+                    # velocity, the point's way at the speed the braking allows
+                    half = 0.5 * budget
+                    want = min(v_max, math.sqrt(half * half + 2.0 * accel * dist) - half)
+                    d_along = max(0.0, want - along)
+                    f = min(1.0, budget / math.hypot(d_along, across))
+                    speed = min(speed, along + d_along * f)
+                    cut = across * f
+                else:  # braking toward the point (it must, to arrive) comes first
                     d = along - speed
                     cut = min(across, math.sqrt(max(0.0, budget * budget - d * d)))
                 keep = (across - cut) / across

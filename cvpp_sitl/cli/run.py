@@ -278,13 +278,15 @@ def run(args) -> int:
     # built, a second one from a supervisor or a terminal's process group: the log closes
     # complete and the exit code is 0; tests/test_stop_signals.py).
     box: list = []
-    stop = _StopSignals(lambda: box[0].request_stop() if box else None)
+    stop = None
     try:
+        stop = _StopSignals(lambda: box[0].request_stop() if box else None)
         with BootHeartbeat(transport, sysid=boot_sysid(instance_sysid(args), params_file(args))):
             runtime = build_runtime(args, transport=transport)
     except BaseException:
-        stop.restore()
-        transport.close()
+        if stop is not None:
+            stop.restore()
+        transport.close()  # (also when called off the main thread: no signal handlers there)
         raise
     box.append(runtime)
     runtime.stop_requested = runtime.stop_requested or stop.asked

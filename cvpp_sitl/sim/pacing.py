@@ -23,7 +23,8 @@ from dataclasses import dataclass
 #: The longest single wait handed to the waiter [s]: well under the 1 s wall-clock heartbeat.
 MAX_WAIT_S = 0.25
 #: what stops a vehicle or a replay cleanly: Ctrl-C, kill, the terminal closed
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+STOP_SIGNALS = tuple(s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None))
+                     if s is not None)  # (no SIGHUP on Windows)
 
 
 @dataclass
