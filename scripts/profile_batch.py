@@ -5,6 +5,7 @@
 
 Prints vehicle-seconds per second on wall time and on the process's CPU time
 (``time.process_time``: all threads' CPU, so on 2 threads it is the work, not the latency),
+and the wall time inside the fused loop's compiled call (``fused_kernel_wall_us_per_vehicle_s``),
 best of ``--repeats`` runs each, set-up (draws, gains, objects) not counted; the kernels are
 loaded before the timing. ``--parts``: the CPU time of each kernel the fused loop calls, one
 thread, each on all N vehicles for 250 updates (one simulated second; the plant's 4 steps per
@@ -45,8 +46,10 @@ def main() -> None:
         return parts(args.trials, gains, args.repeats)
     mc.run(mc.MonteCarloOptions(trials=2, criterion=mc.SuccessCriterion(settle_s=2.0)),
            gains=gains, knowledge=args.knowledge, loop=args.loop)  # kernels loaded
-    walls, cpus = [], []
+    kernel = _time_the_fused_kernel()
+    walls, cpus, kernels = [], [], []
     for _ in range(args.repeats):
+        kernel["wall_s"] = 0.0
         c0 = time.process_time()
         r = mc.run(mc.MonteCarloOptions(
             trials=args.trials, criterion=mc.SuccessCriterion(settle_s=args.settle_s)),
@@ -55,6 +58,7 @@ def main() -> None:
         cpu = time.process_time() - c0
         walls.append(r.wall_time_s)
         cpus.append(cpu - r.setup_wall_time_s)  # (set-up is single-threaded: wall ≈ CPU)
+        kernels.append(kernel["wall_s"])
     vs = args.trials * r.sim_time_s
     print(json.dumps({
         "trials": args.trials, "loop": args.loop, "knowledge": args.knowledge,
@@ -63,8 +67,28 @@ def main() -> None:
         "cpu_vehicle_s_per_s": round(vs / min(cpus)),
         "wall_us_per_vehicle_s": round(min(walls) / vs * 1e6, 1),
         "cpu_us_per_vehicle_s": round(min(cpus) / vs * 1e6, 1),
+        "fused_kernel_wall_us_per_vehicle_s": (round(min(kernels) / vs * 1e6, 1)
+                                               if args.loop == "fused" else None),
         "load": os.getloadavg()[0],
     }))
+
+
+def _time_the_fused_kernel() -> dict:
+    """Wrap the fused loop's kernel so that its calls' wall time adds up in the returned dict
+    (``wall_s``): what the loop spends inside its one compiled call, against the whole loop
+    (the first period in Python, the first blocks of normals, the glue between chunks)."""
+    from cvpp_sitl.autopilot import batch_loop
+
+    kernel = batch_loop.closed_loop_kernel
+    spent = {"wall_s": 0.0}
+
+    def timed(*args):
+        t0 = time.perf_counter()
+        kernel(*args)
+        spent["wall_s"] += time.perf_counter() - t0
+
+    batch_loop.closed_loop_kernel = timed
+    return spent
 
 
 def parts(n: int, gains, repeats: int) -> None:
