@@ -123,14 +123,18 @@ def test_battery_failsafe_rtl_goes_to_the_nearest_rally_point_and_battery_status
         take_off(gcs, rt, alt_m=4.0)
         reposition(gcs, 8.0, 3.0, 4.0, 3.0)  # nearer the first rally point than home
         assert wait_until(lambda: rt.vehicle.commander.mode.name == "RTL", 60)
-        rtl_us = rt.vehicle.now_us
         assert wait_until(lambda: not rt.vehicle.commander.armed, 60)
         final = rt.vehicle.plant.state[0:2].copy()
     np.testing.assert_allclose(final, points[0], atol=0.6)  # landed at the nearest rally point
     assert any(t.startswith("Battery 1 is low") and t.endswith("RTL") for t in texts(log))
+    # the failsafe's time from the log, not from when this thread saw the mode change (a wall
+    # clock poll: the first status after it read 30 mAh or more by chance, and "> 30" failed
+    # when the poll was prompt: BATT_LOW_MAH 70 of 100 is crossed at 30 mAh used, sent whole)
+    rtl_us = next(t for t, _, f in sent(log, "STATUSTEXT")
+                  if f["text"].startswith("Battery 1 is low"))
     status = [(t, f) for t, _, f in sent(log, "BATTERY_STATUS")]
     first, at_rtl = status[0][1], [f for t, f in status if t >= rtl_us][0]
-    assert at_rtl["current_consumed"] > 30 > first["current_consumed"]
+    assert at_rtl["current_consumed"] >= 30 > first["current_consumed"]
     assert at_rtl["battery_remaining"] < first["battery_remaining"]
     assert at_rtl["voltages"][0] < first["voltages"][0]  # discharged and under load
     assert at_rtl["charge_state"] == mavlink.MAV_BATTERY_CHARGE_STATE_LOW
