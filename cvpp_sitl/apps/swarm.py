@@ -84,9 +84,10 @@ def run_swarm(n: int, home: Home, spacing_m: float, run_args: Sequence[str],
         while not stop.is_set() and any(p.poll() is None for p in procs):
             stop.wait(0.2)
     finally:
+        # one SIGINT each, to all at once, then wait for each (tests/test_stop_signals.py)
         signalled = []
-        for proc in procs:  # all at once, then wait for each (one SIGINT each: tests/
-            if proc.poll() is None:  # test_stop_signals.py)
+        for proc in procs:
+            if proc.poll() is None:
                 proc.send_signal(signal.SIGINT)
                 signalled.append(proc)
         for proc in signalled:
