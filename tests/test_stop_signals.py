@@ -21,21 +21,30 @@ import textwrap
 import pytest
 from mcap.reader import make_reader
 
-_RUNTIME_SCRIPT = textwrap.dedent("""
-    import os, signal, sys
+#: the child programs' shared part: a stop asked for again (SIGINT, SIGTERM) while ``obj``
+#: closes (its log, its sockets)
+_ASK_AGAIN_ON_CLOSE = textwrap.dedent("""
+    import os, signal
+
+    def ask_again_on_close(obj):
+        real_close = obj.close
+
+        def close():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                os.kill(os.getpid(), sig)
+            real_close()
+
+        obj.close = close
+""")
+
+_RUNTIME_SCRIPT = _ASK_AGAIN_ON_CLOSE + textwrap.dedent("""
+    import sys
     from cvpp_sitl.logs.recorder import Recorder
     from cvpp_sitl.sim.runtime import RunConfig, Runtime
 
     rt = Runtime(RunConfig(links=("udpin:127.0.0.1:0",), speedup=0.0, duration_s=0.5),
                  recorder=Recorder(sys.argv[1], {"test": "stop_signals"}))
-    real_close = rt.close
-
-    def close():
-        for sig in (signal.SIGINT, signal.SIGTERM):  # asked again while the log closes
-            os.kill(os.getpid(), sig)
-        real_close()
-
-    rt.close = close
+    ask_again_on_close(rt)  # while the log closes
     summary = rt.run()
     print("stopped", summary["sim_time_s"])
 """)
@@ -52,8 +61,7 @@ def test_a_second_stop_signal_while_the_log_closes_costs_nothing(tmp_path):
     assert summary is not None and summary.statistics.message_count > 0
 
 
-_REPLAY_SCRIPT = textwrap.dedent("""
-    import os, signal
+_REPLAY_SCRIPT = _ASK_AGAIN_ON_CLOSE + textwrap.dedent("""
     from cvpp_sitl.link.dialect import Packer
     from cvpp_sitl.link.dialect import mavlink as mav
     from cvpp_sitl.logs.replay import ReplayMessage, TelemetryReplay
@@ -61,14 +69,7 @@ _REPLAY_SCRIPT = textwrap.dedent("""
     beat = Packer(1, 1).pack(mav.MAVLink_heartbeat_message(2, 3, 0, 0, 0, 3))
     frames = [ReplayMessage(k * 20_000, "all", 0, beat) for k in range(10)]
     replay = TelemetryReplay(frames, ["udpin:127.0.0.1:0"], speedup=0.0)
-    real_close = replay.close
-
-    def close():
-        for sig in (signal.SIGINT, signal.SIGTERM):  # asked again while the sockets close
-            os.kill(os.getpid(), sig)
-        real_close()
-
-    replay.close = close
+    ask_again_on_close(replay)  # while the sockets close
     print("replayed", replay.run().messages)
 """)
 
