@@ -17,7 +17,7 @@ from cvpp_sitl.autopilot.commander import (
     CommanderConfig,
 )
 from cvpp_sitl.autopilot.mission import MissionItem, Phase, VehicleView
-from cvpp_sitl.autopilot.vocabulary import CopterMode
+from cvpp_sitl.autopilot.vocabulary import CopterMode, Severity
 from cvpp_sitl.model.frames import PX4_DEFAULT_HOME
 
 ORIGIN = lc.Origin(link_id=0, sysid=255, compid=190)
@@ -194,17 +194,18 @@ def test_a_takeoff_soon_after_a_touchdown_is_not_cancelled_by_the_land_detector(
     """Review of 7fcad56: the land detector kept counting from the touchdown through a
     takeoff sent 0.1-0.8 s after it, declared the vehicle landed at 1 s and dropped the
     takeoff (peak 0.0 m, then "Disarming: landed"). A takeoff starts the count again from its
-    lift-off, and time asking to climb does not count."""
+    lift-off, and time asking to climb does not count. (A takeoff is taken only once landed,
+    as ArduCopter's: here the first one the land detector's second allows.)"""
     c = armed_in(CopterMode.GUIDED, view=air())
     c.handle(cmd(lc.PositionTarget, (0.0, 0.0, 0.0)), 0, air())
     t = 0
     for _ in range(50):
         t += 10_000
         c.update(t, air())
-    for _ in range(80):  # touched down 0.8 s ago
+    while c.handle(cmd(lc.Takeoff, 5.0), t, GROUND).result != ACCEPTED:
         t += 10_000
         c.update(t, GROUND)
-    assert c.handle(cmd(lc.Takeoff, 5.0), t, GROUND).result == ACCEPTED
+    assert c.landed is False and t == 1_510_000  # 1 s after the touchdown at 0.51 s
     for k in range(300):  # 3 s spooling up on the ground: still taking off
         t += 10_000
         sp = c.update(t, GROUND)
@@ -404,6 +405,62 @@ def test_landing_disarms_and_idle_arming_times_out():
     c = armed_in(CopterMode.GUIDED, disarm_delay_s=2.0)
     assert c.update(1_000_000, GROUND) is not None
     assert c.update(2_100_000, GROUND) is None and not c.armed
+
+
+def test_a_takeoff_is_taken_only_from_landed_and_never_downwards():
+    """ArduCopter's do_user_takeoff refuses a takeoff unless landed (land_complete: "can't
+    takeoff again") and one below the vehicle ("can't takeoff downwards"). One in the air
+    was accepted here (and climbed to the altitude if higher), one while a takeoff spooled
+    up restarted it, one 0.5 s after a touchdown took off from the ground again, and one
+    below a vehicle landed above it aimed the reference into the ground under it."""
+    c = armed_in(CopterMode.GUIDED, view=air(z=3.0))  # armed in the air: flying
+    c.update(0, air(z=3.0))
+    d = c.handle(cmd(lc.Takeoff, 10.0), 10_000, air(z=3.0))
+    assert d.result == FAILED and "can't take off again" in d.text
+    c = armed_in(CopterMode.GUIDED)
+    c.update(0, GROUND)
+    assert c.handle(cmd(lc.Takeoff, 5.0), 10_000, GROUND).result == ACCEPTED
+    c.update(20_000, GROUND)
+    assert c.handle(cmd(lc.Takeoff, 8.0), 30_000, GROUND).result == FAILED  # spooling up
+    view, t = GROUND, 30_000
+    for target in (None, (0.0, 0.0, 10.0)):  # up to 5 m, then onto a roof 10 m above home
+        if target is not None:
+            c.handle(cmd(lc.PositionTarget, target), t, view)
+        for _ in range(2000):  # the vehicle on its reference
+            t += 10_000
+            sp = c.update(t, view)
+            view = VehicleView(sp.pos_enu_m, sp.vel_enu_m_s, False)
+    assert_allclose(view.pos_enu_m, [0.0, 0.0, 10.0])
+    roof = VehicleView(np.array([0.0, 0.0, 10.0]), np.zeros(3), True)
+    for _ in range(50):  # 0.5 s on the roof: not landed yet
+        t += 10_000
+        c.update(t, roof)
+    assert c.handle(cmd(lc.Takeoff, 15.0), t, roof).result == FAILED
+    for _ in range(60):  # landed
+        t += 10_000
+        c.update(t, roof)
+    assert c.landed
+    d = c.handle(cmd(lc.Takeoff, 5.0), t, roof)
+    assert d.result == FAILED and "already at or above 5 m" in d.text
+    assert c.handle(cmd(lc.Takeoff, 15.0), t, roof).result == ACCEPTED
+    assert c.update(t + 10_000, roof).phase == Phase.TAKEOFF
+
+
+def test_the_gcs_failsafe_disarms_a_landed_vehicle():
+    """ArduCopter's failsafe_gcs_on_event disarms at once when landed
+    (should_disarm_on_failsafe: land_complete; in AUTO before its mission started). Here it
+    only said "GCS failsafe" and the vehicle stayed armed on the ground."""
+    c = armed_in(CopterMode.GUIDED, fs_gcs_enable=1, fs_gcs_timeout_s=5.0)
+    assert c.update(4_000_000, GROUND, last_gcs_heartbeat_us=0) is not None
+    assert c.update(5_100_000, GROUND, last_gcs_heartbeat_us=0) is None
+    assert not c.armed and c.failsafe
+    assert (Severity.CRITICAL, "GCS failsafe: disarming (landed)") in c.pop_texts()
+    auto = armed_in(CopterMode.GUIDED, fs_gcs_enable=1, fs_gcs_timeout_s=5.0)
+    auto.mission = square_items()
+    auto.handle(cmd(lc.SetMode, CopterMode.AUTO), 0, GROUND)
+    assert auto.handle(cmd(lc.MissionStart, 0, 0), 0, GROUND).result == ACCEPTED
+    auto.update(5_100_000, GROUND, last_gcs_heartbeat_us=0)  # spooling up: the mission goes on
+    assert auto.armed and auto.failsafe and auto.mode == CopterMode.AUTO
 
 
 def test_gcs_failsafe_switches_to_rtl_in_simulated_time():

@@ -41,7 +41,8 @@ it; which modes it flies and why it refuses the others is :mod:`cvpp_sitl.autopi
   on the ground without taking off, or landed in a stick mode with the throttle at the bottom, it
   disarms after ``disarm_delay_s`` (DISARM_DELAY).
 - Failsafes: GCS (``fs_gcs_enable``, off by default as in ArduPilot): no GCS heartbeat for
-  ``fs_gcs_timeout_s`` while flying switches to RTL (1) or LAND (5). Radio (``fs_thr_enable``,
+  ``fs_gcs_timeout_s`` while flying switches to RTL (1) or LAND (5); landed (AUTO: before its
+  mission started) it disarms at once, as ArduCopter's. Radio (``fs_thr_enable``,
   FS_THR_ENABLE, on by default as in ArduCopter): pilot input that was present stops (RC_FS_TIMEOUT)
   or its throttle drops below FS_THR_VALUE; in a stick mode the vehicle acts (RTL, LAND, SMART_RTL,
   BRAKE as FS_THR_ENABLE says), in an automatic mode it carries on (ArduCopter's FS_OPTIONS
@@ -431,9 +432,16 @@ class Commander:
             return Decision(FAILED, f"Takeoff: switch to GUIDED first (mode is {self.mode.name})")
         if not (cmd.alt_m > 0.0):
             return Decision(DENIED, f"Takeoff: altitude must be > 0 m, got {cmd.alt_m:g}")
+        # As ArduCopter's do_user_takeoff: only from landed (land_complete: not once a takeoff
+        # has started, nor in the air, nor in the land detector's second after a touchdown),
+        # and never downwards (a vehicle landed above the altitude).
+        if not self.landed:
+            return Decision(FAILED, "Takeoff: not landed (can't take off again)")
         pos = view.pos_enu_m.copy()
         alt = self.home_enu_m[2] + cmd.alt_m  # above home
-        pos[2] = max(alt, pos[2]) if self.flying(view) else alt
+        if alt <= pos[2]:
+            return Decision(FAILED, f"Takeoff: already at or above {cmd.alt_m:g} m above home")
+        pos[2] = alt
         self._attitude = None
         self._guided = _GuidedTarget(pos, np.zeros(3), None, None, now_us, velocity_only=False,
                                      speed_z_m_s=self.config.takeoff_speed_m_s)
@@ -757,7 +765,7 @@ class Commander:
         self._disarm(text)
         self._texts[-1] = (Severity.CRITICAL, text)
 
-    def _disarm(self, text: str) -> None:
+    def _disarm(self, text: str, severity: int = Severity.INFO) -> None:
         self.armed = False
         self._executor = None
         self._executor_is_mission = False
@@ -767,7 +775,7 @@ class Commander:
         self.path.stop()
         if self._throw is not None:
             self._throw = ThrowMode(self.throw_config)
-        self._say(Severity.INFO, text)
+        self._say(severity, text)
 
     # --- every reference step ----------------------------------------------------------------
     def update(self, now_us: int, view: VehicleView,
@@ -1183,7 +1191,9 @@ class Commander:
         lost = now_us - last_gcs_heartbeat_us > self.config.fs_gcs_timeout_s * 1e6
         if lost and not self.gcs_failsafe:
             self.gcs_failsafe = True
-            if self.armed and self.flying(view) and self._gcs_failsafe_continues():
+            if self.armed and self._should_disarm_on_failsafe():
+                self._disarm("GCS failsafe: disarming (landed)", Severity.CRITICAL)
+            elif self.armed and self.flying(view) and self._gcs_failsafe_continues():
                 self._say(Severity.CRITICAL, f"GCS failsafe: continuing in {self.mode.name} "
                                              "(FS_OPTIONS)")
             elif self.armed and self.flying(view) and self.mode not in (CopterMode.RTL,
@@ -1200,6 +1210,13 @@ class Commander:
     # --- geofence, rally, battery failsafe (issue 13; the state is autopilot/safety.py) -------
     def _landing(self) -> bool:
         return self.mode == CopterMode.LAND or self._phase == Phase.LAND
+
+    def _should_disarm_on_failsafe(self) -> bool:
+        """ArduCopter's should_disarm_on_failsafe: landed (land_complete), in AUTO only before
+        its mission started (a mission spooling up on the ground goes on)."""
+        if self.mode == CopterMode.AUTO:
+            return self.landed and not self.mission_active
+        return self.landed
 
     def _gcs_failsafe_continues(self) -> bool:
         """FS_OPTIONS exceptions of the GCS failsafe."""
