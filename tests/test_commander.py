@@ -350,21 +350,33 @@ def test_mission_start_switches_to_auto_and_needs_arming():
 
 
 def test_guided_velocity_target_integrates_and_times_out():
+    """A velocity target is flown as ArduCopter's GUIDED velocity control: the reference's
+    velocity changes toward it at WPNAV_ACCEL (1 m/s^2) and, once the target is 3 s old
+    (GUID_TIMEOUT), toward rest; its position integrates the velocity. Regression: the
+    reference's velocity stepped to the target's, and the timeout stopped it dead at where
+    the target would have led (a step of 1 m/s in one control period)."""
     c = armed_in(CopterMode.GUIDED, view=air())
     c.handle(cmd(lc.PositionTarget, vel_enu_m_s=(1.0, 0.0, 0.0)), 0, air())
-    sp = c.update(1_000_000, air())
-    assert_allclose(sp.pos_enu_m, [1.0, 0, 5.0])
-    assert_allclose(sp.vel_enu_m_s, [1.0, 0, 0])
-    sp = c.update(4_000_000, air())  # 4 s without a refresh: stop where 3 s would have led
-    assert_allclose(sp.vel_enu_m_s, 0.0)
-    assert_allclose(sp.pos_enu_m, [3.0, 0, 5.0])
+    view, refs = air(), []
+    for k in range(501):  # 5 s, 10 ms steps, the vehicle on its reference
+        sp = c.update(k * 10_000, view)
+        refs.append((sp.pos_enu_m.copy(), sp.vel_enu_m_s.copy()))
+        view = VehicleView(sp.pos_enu_m, sp.vel_enu_m_s, False)
+    vx = np.array([v[0] for _, v in refs])
+    assert vx[100] == pytest.approx(1.0) and refs[100][0][0] == pytest.approx(0.5)
+    assert np.all(np.abs(np.diff(vx)) <= 0.01 + 1e-12)  # 1 m/s^2 at every step
+    assert vx[300] == pytest.approx(1.0) and vx[400] == pytest.approx(0.0, abs=1e-12)
+    # on at 1 m/s to 3 s (2.5 m), then 1 s slowing down (0.5 m): at rest at 3 m
+    assert_allclose(refs[-1][0], [3.0, 0.0, 5.0], atol=0.006)
+    assert_allclose(refs[-1][1], 0.0)
     assert any("timed out" in t for _, t in c.pop_texts())
 
 
 def test_a_velocity_target_after_a_position_target_starts_where_the_reference_is():
     """Review of cd2da68: a zero-velocity "stop" while flying toward a position target 100 m
     away put the reference on that target (from 2 m along the way to 100 m in one step). A
-    velocity target continues from the reference as it is."""
+    velocity target continues from the reference as it is (10 ms on from the last
+    reference at 1.99 s: 2 cm at 2 m/s), and slows down at WPNAV_ACCEL."""
     c = armed_in(CopterMode.GUIDED, view=air())
     c.handle(cmd(lc.PositionTarget, (100.0, 0.0, 5.0)), 0, air())
     refs = _guided_reference(c, air(), 0, 2.0)
@@ -372,7 +384,8 @@ def test_a_velocity_target_after_a_position_target_starts_where_the_reference_is
     here = VehicleView(pos, vel, False)
     c.handle(cmd(lc.PositionTarget, vel_enu_m_s=(0.0, 0.0, 0.0)), 2_000_000, here)
     sp = c.update(2_000_000, here)
-    assert_allclose(sp.pos_enu_m, pos)
+    assert_allclose(sp.pos_enu_m, pos + 0.01 * (vel - [0.005, 0.0, 0.0]))
+    assert_allclose(sp.vel_enu_m_s, vel - [0.01, 0.0, 0.0])
 
 
 def test_setpoints_outside_guided_are_refused():
@@ -481,15 +494,18 @@ def test_gcs_failsafe_switches_to_rtl_in_simulated_time():
 def test_streamed_velocity_targets_keep_moving_the_reference():
     # MAVSDK offboard and MAVProxy `velocity` stream velocity targets at 20 Hz.
     c = armed_in(CopterMode.GUIDED, view=air())
-    t = 0
-    for _ in range(200):  # 10 s at 20 Hz, 1 m/s north
-        c.handle(cmd(lc.PositionTarget, vel_enu_m_s=(0.0, 1.0, 0.0)), t, air())
-        t += 50_000
-    sp = c.update(t, air())
-    assert sp.pos_enu_m[1] == pytest.approx(10.0, abs=0.06)
-    c.handle(cmd(lc.PositionTarget, vel_enu_m_s=(0.0, 0.0, 0.0)), t, air())  # stop: hold here
-    sp = c.update(t + 1_000_000, air())
-    assert sp.pos_enu_m[1] == pytest.approx(10.0, abs=0.06)
+    view, t = air(), 0
+    for k in range(1500):  # 10 s streaming 1 m/s north at 20 Hz, then "stop" for 5 s
+        if k % 5 == 0:
+            c.handle(cmd(lc.PositionTarget, vel_enu_m_s=(0.0, 1.0 if k < 1000 else 0.0, 0.0)),
+                     t, view)
+        sp = c.update(t, view)
+        view = VehicleView(sp.pos_enu_m, sp.vel_enu_m_s, False)
+        t += 10_000
+        if k == 999:  # at 9.99 s: 1 s speeding up (0.5 m), 8.99 s at 1 m/s
+            assert sp.pos_enu_m[1] == pytest.approx(9.49, abs=1e-6)
+            assert sp.vel_enu_m_s[1] == pytest.approx(1.0)
+    assert sp.pos_enu_m[1] == pytest.approx(10.0, abs=0.02)  # 1 s slowing down (0.5 m)
     assert_allclose(sp.vel_enu_m_s, 0.0)
 
 

@@ -13,7 +13,8 @@ it; which modes it flies and why it refuses the others is :mod:`cvpp_sitl.autopi
   throttle at mid stick, or at the bottom on the ground), so a mode selected from a ground
   station holds rather than drops.
 - GUIDED flies TAKEOFF, position / velocity / yaw targets (a position with a velocity: a moving
-  point), DO_REPOSITION and attitude targets (SET_ATTITUDE_TARGET, also GUIDED_NOGPS); a
+  point; a velocity alone: the reference's velocity changes toward it at the legs'
+  acceleration), DO_REPOSITION and attitude targets (SET_ATTITUDE_TARGET, also GUIDED_NOGPS); a
   target's velocity or attitude not refreshed for ``guided_timeout_s`` stops the vehicle
   (levels it). Landed, position and velocity targets are not flown: a takeoff lifts it.
 - AUTO flies the uploaded mission; on the ground it waits for MAV_CMD_MISSION_START (which also
@@ -521,9 +522,8 @@ class Commander:
         vel = np.zeros(3) if cmd.vel_enu_m_s is None else np.array(cmd.vel_enu_m_s, float)
         prev_pos, prev_yaw = (self._extrapolate(self._guided, now_us) if self._guided is not None
                               else (view.pos_enu_m, None))
-        if (self._guided is not None and not self._guided.velocity_only
-                and self._carrot is not None):
-            prev_pos = self._carrot.copy()  # a position target's reference is its carrot
+        if self._guided is not None and self._carrot is not None:
+            prev_pos = self._carrot.copy()  # a target's reference is its carrot
         # A streamed velocity target continues from where the reference has got to.
         pos = np.array(prev_pos if velocity_only else cmd.pos_enu_m, float)
         if cmd.yaw_rad is None and cmd.yaw_rate_rad_s is None and self._guided is not None:
@@ -535,7 +535,7 @@ class Commander:
         limit = self.config.yaw_rate_max_rad_s
         if yaw_rate is not None and limit > 0.0:  # ATC_RATE_Y_MAX
             yaw_rate = float(np.clip(yaw_rate, -limit, limit))
-        if velocity_only or self._carrot is None:  # a position target flies from here
+        if not velocity_only and self._carrot is None:  # a position target flies from here
             self._carrot = np.array(prev_pos, float)
             self._carrot_us = now_us
             self._carrot_vel = None
@@ -974,12 +974,40 @@ class Commander:
         if yaw is None and g.yaw_rate_rad_s is None:  # no heading given: auto-yaw
             yaw = self.autoyaw.update(dt, view.pos_enu_m, view.vel_enu_m_s,
                                       None if g.velocity_only else pos)
+        if g.velocity_only:
+            ref, vel = self._shape_velocity(g.vel_enu_m_s, now_us, view)
+            pos = ref
+        else:
+            ref, vel = self._advance_carrot(g, pos, now_us, view)
         climbing = view.on_ground or pos[2] > view.pos_enu_m[2] + 0.5
         phase = Phase.TAKEOFF if climbing else Phase.WAYPOINT
-        if g.velocity_only:
-            return Setpoint(np.array(pos, float), g.vel_enu_m_s.copy(), yaw, phase, None)
-        ref, vel = self._advance_carrot(g, pos, now_us, view)
         return Setpoint(ref, vel, yaw, phase, None)
+
+    def _shape_velocity(self, target: np.ndarray, now_us: int, view: VehicleView):
+        """A velocity target flown as ArduCopter's GUIDED velocity control: the reference's
+        velocity changes toward the target's by at most ``accel_m_s2`` (WPNAV_ACCEL) and its
+        position integrates it; returns (reference position, velocity feed-forward). A target
+        that starts, changes or times out (to zero) is so reached smoothly: the reference's
+        velocity stepped to it before, and a timed-out target stopped it dead. The reference
+        continues from the carrot of the target before (a position or velocity target), or
+        starts at the vehicle."""
+        if self._carrot is None or now_us - self._carrot_us > _CARROT_STALE_US:
+            self._carrot = view.pos_enu_m.copy()
+            self._carrot_us = now_us
+            self._carrot_vel = None
+        if self._carrot_vel is None:
+            self._carrot_vel = view.vel_enu_m_s.copy()
+        dt = (now_us - self._carrot_us) * 1e-6
+        if dt > 0.0:
+            self._carrot_us = now_us
+            old = self._carrot_vel
+            change = target - old
+            n = math.sqrt(float(change @ change))
+            budget = self.executor_config.accel_m_s2 * dt
+            new = target.copy() if n <= budget else old + change * (budget / n)
+            self._carrot += 0.5 * (old + new) * dt
+            self._carrot_vel = new
+        return self._carrot.copy(), self._carrot_vel.copy()
 
     def _attitude_reference(self, now_us: int, view: VehicleView, dt: float) -> Setpoint:
         """SET_ATTITUDE_TARGET flown: the lean and a climb rate (or the collective); level and
