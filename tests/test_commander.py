@@ -372,6 +372,36 @@ def test_guided_velocity_target_integrates_and_times_out():
     assert any("timed out" in t for _, t in c.pop_texts())
 
 
+def test_a_velocity_target_is_limited_to_what_the_vehicle_flies_and_leashed_to_it():
+    """Review of cfc4ebb: the shaped reference integrated any target velocity (the link takes
+    up to 50 m/s) however far the vehicle fell behind: 5 m/s for 10 s put it 13 m ahead of a
+    vehicle flying the controller's 3 m/s, and after a stop the vehicle flew on that far; a
+    descending target at touchdown put it 5.5 m underground. The target's speed is limited
+    to the controller's (3 m/s across, the climb and descent speeds within its 1.5 m/s) and
+    the reference kept within the stopping distance from it of the vehicle (4.5 m across at
+    1 m/s^2, 0.5 m up and down at the default 1 m/s), as ArduCopter limits its position
+    error."""
+    c = armed_in(CopterMode.GUIDED, view=air())
+    x, t = 0.0, 0
+    for k in range(1000):  # 10 s of 5 m/s east; the vehicle, in a headwind, makes 1 m/s
+        t = k * 10_000
+        view = VehicleView(np.array([x, 0.0, 5.0]), np.array([1.0, 0.0, 0.0]), False)
+        if k % 5 == 0:
+            c.handle(cmd(lc.PositionTarget, vel_enu_m_s=(5.0, 0.0, 0.0)), t, view)
+        sp = c.update(t, view)
+        assert sp.vel_enu_m_s[0] <= 3.0 + 1e-12
+        assert sp.pos_enu_m[0] - x <= 4.5 + 1e-9
+        x += 0.01
+    assert sp.vel_enu_m_s[0] == pytest.approx(3.0)
+    down = armed_in(CopterMode.GUIDED, view=air(z=1.0))
+    down.handle(cmd(lc.PositionTarget, vel_enu_m_s=(0.0, 0.0, -3.0)), 0, air(z=1.0))
+    for k in range(300):  # 3 s on the ground under a descending target (landed after 1 s)
+        sp = down.update(k * 10_000, GROUND)
+        if sp.phase != Phase.IDLE:
+            assert sp.vel_enu_m_s[2] >= -1.0 - 1e-12 and sp.pos_enu_m[2] >= -0.5 - 1e-9
+    assert down.landed and sp.phase == Phase.IDLE
+
+
 def test_a_velocity_target_after_a_position_target_starts_where_the_reference_is():
     """Review of cd2da68: a zero-velocity "stop" while flying toward a position target 100 m
     away put the reference on that target (from 2 m along the way to 100 m in one step). A
@@ -423,9 +453,11 @@ def test_landing_disarms_and_idle_arming_times_out():
 def test_a_takeoff_is_taken_only_from_landed_and_never_downwards():
     """ArduCopter's do_user_takeoff refuses a takeoff unless landed (land_complete: "can't
     takeoff again") and one below the vehicle ("can't takeoff downwards"). One in the air
-    was accepted here (and climbed to the altitude if higher), one while a takeoff spooled
-    up restarted it, one 0.5 s after a touchdown took off from the ground again, and one
-    below a vehicle landed above it aimed the reference into the ground under it."""
+    was accepted here (and climbed to the altitude if higher), one 0.5 s after a touchdown
+    took off from the ground again, and one below a vehicle landed above it aimed the
+    reference into the ground under it. A repeat while the first is still on the ground is
+    taken (GUIDED's takeoff keeps land_complete until the rotor has run up; review of
+    bf45348, which refused it)."""
     c = armed_in(CopterMode.GUIDED, view=air(z=3.0))  # armed in the air: flying
     c.update(0, air(z=3.0))
     d = c.handle(cmd(lc.Takeoff, 10.0), 10_000, air(z=3.0))
@@ -434,9 +466,9 @@ def test_a_takeoff_is_taken_only_from_landed_and_never_downwards():
     c.update(0, GROUND)
     assert c.handle(cmd(lc.Takeoff, 5.0), 10_000, GROUND).result == ACCEPTED
     c.update(20_000, GROUND)
-    assert c.handle(cmd(lc.Takeoff, 8.0), 30_000, GROUND).result == FAILED  # spooling up
+    assert c.handle(cmd(lc.Takeoff, 8.0), 30_000, GROUND).result == ACCEPTED  # spooling up
     view, t = GROUND, 30_000
-    for target in (None, (0.0, 0.0, 10.0)):  # up to 5 m, then onto a roof 10 m above home
+    for target in (None, (0.0, 0.0, 10.0)):  # up to 8 m, then onto a roof 10 m above home
         if target is not None:
             c.handle(cmd(lc.PositionTarget, target), t, view)
         for _ in range(2000):  # the vehicle on its reference
@@ -459,21 +491,57 @@ def test_a_takeoff_is_taken_only_from_landed_and_never_downwards():
     assert c.update(t + 10_000, roof).phase == Phase.TAKEOFF
 
 
-def test_the_gcs_failsafe_disarms_a_landed_vehicle():
-    """ArduCopter's failsafe_gcs_on_event disarms at once when landed
-    (should_disarm_on_failsafe: land_complete; in AUTO before its mission started). Here it
-    only said "GCS failsafe" and the vehicle stayed armed on the ground."""
-    c = armed_in(CopterMode.GUIDED, fs_gcs_enable=1, fs_gcs_timeout_s=5.0)
+def _lose_the_gcs(c, view, t_us=5_100_000):
+    """The commander ``c`` (FS_GCS_TIMEOUT 5 s, the GCS's last heartbeat at 0) at ``t_us``."""
+    return c.update(t_us, view, last_gcs_heartbeat_us=0)
+
+
+def test_the_gcs_failsafe_disarms_a_landed_vehicle_and_acts_whether_flying_or_not():
+    """As ArduCopter's failsafe_gcs_on_event: disarm at once where should_disarm_on_failsafe
+    says (landed, a GUIDED takeoff still on the ground, STABILIZE or ACRO with the throttle at
+    the bottom, AUTO before its mission started), else RTL (or LAND) whether flying or not.
+    Here a landed vehicle only heard "GCS failsafe" and stayed armed; and a vehicle neither
+    landed nor above 0.3 m (a takeoff or a mission spooling up, a hover below 0.3 m, the
+    second after a touchdown) got no action at all, and the failsafe, latched, never acted
+    after: it climbed to its altitude and hovered there without a ground station (review of
+    bf45348)."""
+    gcs = {"fs_gcs_enable": 1, "fs_gcs_timeout_s": 5.0}
+    c = armed_in(CopterMode.GUIDED, **gcs)
     assert c.update(4_000_000, GROUND, last_gcs_heartbeat_us=0) is not None
-    assert c.update(5_100_000, GROUND, last_gcs_heartbeat_us=0) is None
-    assert not c.armed and c.failsafe
-    assert (Severity.CRITICAL, "GCS failsafe: disarming (landed)") in c.pop_texts()
-    auto = armed_in(CopterMode.GUIDED, fs_gcs_enable=1, fs_gcs_timeout_s=5.0)
+    assert _lose_the_gcs(c, GROUND) is None and not c.armed and c.failsafe
+    assert (Severity.CRITICAL, "GCS failsafe: disarming") in c.pop_texts()
+    c = armed_in(CopterMode.GUIDED, **gcs)  # a takeoff spooling up
+    c.update(0, GROUND)
+    c.handle(cmd(lc.Takeoff, 5.0), 4_900_000, GROUND)
+    assert _lose_the_gcs(c, GROUND) is None and not c.armed
+    auto = armed_in(CopterMode.GUIDED, **gcs)  # a mission spooling up: home
     auto.mission = square_items()
     auto.handle(cmd(lc.SetMode, CopterMode.AUTO), 0, GROUND)
     assert auto.handle(cmd(lc.MissionStart, 0, 0), 0, GROUND).result == ACCEPTED
-    auto.update(5_100_000, GROUND, last_gcs_heartbeat_us=0)  # spooling up: the mission goes on
-    assert auto.armed and auto.failsafe and auto.mode == CopterMode.AUTO
+    _lose_the_gcs(auto, GROUND)
+    assert auto.armed and auto.mode == CopterMode.RTL
+    low = armed_in(CopterMode.GUIDED, **gcs)  # after a flight, hovering below 0.3 m
+    low.handle(cmd(lc.Takeoff, 5.0), 0, GROUND)
+    low.update(1_000_000, air(z=5.0))
+    low.handle(cmd(lc.PositionTarget, (0.0, 0.0, 0.2)), 1_000_000, air(z=5.0))
+    low.update(5_000_000, air(z=0.2))
+    _lose_the_gcs(low, air(z=0.2))
+    assert low.armed and low.mode == CopterMode.RTL
+    stab = armed_in(CopterMode.STABILIZE, view=air(), **gcs)  # the throttle at the bottom
+    stab.rc.override([1500, 1500, 1000, 1500], 5_000_000)
+    assert _lose_the_gcs(stab, air()) is None and not stab.armed
+
+
+def test_no_arming_while_the_gcs_failsafe_is_on():
+    """ArduCopter's arming check "GCS failsafe on": here a failsafe latched while disarmed
+    let the vehicle arm and fly, and it never acted (review of bf45348)."""
+    c = Commander(PX4_DEFAULT_HOME, CommanderConfig(fs_gcs_enable=1, fs_gcs_timeout_s=5.0))
+    c.handle(cmd(lc.SetMode, CopterMode.GUIDED), 0, GROUND)
+    _lose_the_gcs(c, GROUND)
+    d = c.handle(cmd(lc.Arm), 5_200_000, GROUND)
+    assert d.result == DENIED and d.text == "PreArm: GCS failsafe on"
+    c.update(5_300_000, GROUND, last_gcs_heartbeat_us=5_250_000)  # heartbeats again
+    assert c.handle(cmd(lc.Arm), 5_300_000, GROUND).result == ACCEPTED
 
 
 def test_gcs_failsafe_switches_to_rtl_in_simulated_time():

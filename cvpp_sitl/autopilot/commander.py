@@ -42,12 +42,12 @@ it; which modes it flies and why it refuses the others is :mod:`cvpp_sitl.autopi
   on the ground without taking off, or landed in a stick mode with the throttle at the bottom, it
   disarms after ``disarm_delay_s`` (DISARM_DELAY).
 - Failsafes: GCS (``fs_gcs_enable``, off by default as in ArduPilot): no GCS heartbeat for
-  ``fs_gcs_timeout_s`` while flying switches to RTL (1) or LAND (5); landed (AUTO: before its
-  mission started) it disarms at once, as ArduCopter's. Radio (``fs_thr_enable``,
-  FS_THR_ENABLE, on by default as in ArduCopter): pilot input that was present stops (RC_FS_TIMEOUT)
-  or its throttle drops below FS_THR_VALUE; in a stick mode the vehicle acts (RTL, LAND, SMART_RTL,
-  BRAKE as FS_THR_ENABLE says), in an automatic mode it carries on (ArduCopter's FS_OPTIONS
-  "continue in AUTO / GUIDED"), on the ground it disarms.
+  ``fs_gcs_timeout_s`` disarms a landed vehicle at once (AUTO: before its mission started),
+  else switches to RTL (1) or LAND (5), and refuses arming, as ArduCopter's. Radio
+  (``fs_thr_enable``, FS_THR_ENABLE, on by default as in ArduCopter): pilot input that was
+  present stops (RC_FS_TIMEOUT) or its throttle drops below FS_THR_VALUE; in a stick mode the
+  vehicle acts (RTL, LAND, SMART_RTL, BRAKE as FS_THR_ENABLE says), in an automatic mode it
+  carries on (ArduCopter's FS_OPTIONS "continue in AUTO / GUIDED"), on the ground it disarms.
 
 Pure: time (``now_us``) and the vehicle state (:class:`cvpp_sitl.autopilot.mission.VehicleView`)
 come in as arguments. Frames: the paper's local ENU around the frame's origin (the boot home),
@@ -380,7 +380,8 @@ class Commander:
         if not cmd.force:
             if not MODES[self.mode].armable:
                 return Decision(DENIED, f"Arm: Mode not armable ({self.mode.name})")
-            prearm_failure = prearm_failure or self.safety.prearm_failure(view)
+            prearm_failure = (prearm_failure or self.safety.prearm_failure(view)
+                              or ("GCS failsafe on" if self.gcs_failsafe else None))
             if prearm_failure:
                 return Decision(DENIED, f"PreArm: {prearm_failure}")
         self.armed = True
@@ -433,10 +434,11 @@ class Commander:
             return Decision(FAILED, f"Takeoff: switch to GUIDED first (mode is {self.mode.name})")
         if not (cmd.alt_m > 0.0):
             return Decision(DENIED, f"Takeoff: altitude must be > 0 m, got {cmd.alt_m:g}")
-        # As ArduCopter's do_user_takeoff: only from landed (land_complete: not once a takeoff
-        # has started, nor in the air, nor in the land detector's second after a touchdown),
-        # and never downwards (a vehicle landed above the altitude).
-        if not self.landed:
+        # As ArduCopter's do_user_takeoff: only from landed (land_complete: not in the air, nor
+        # in the land detector's second after a touchdown; GUIDED's takeoff keeps it until the
+        # rotor has run up, so a repeat while the vehicle is still on the ground is taken), and
+        # never downwards (a vehicle landed above the altitude).
+        if not (self.landed or self._taking_off_on_ground(view)):
             return Decision(FAILED, "Takeoff: not landed (can't take off again)")
         pos = view.pos_enu_m.copy()
         alt = self.home_enu_m[2] + cmd.alt_m  # above home
@@ -454,6 +456,12 @@ class Commander:
         self._ground_since_us = None
         self._say(Severity.INFO, f"Takeoff to {cmd.alt_m:.1f} m")
         return Decision(ACCEPTED)
+
+    def _taking_off_on_ground(self, view: VehicleView) -> bool:
+        """A GUIDED takeoff that has not left the ground yet (spooling up, breaking free)."""
+        g = self._guided
+        return (view.on_ground and not self._flew and g is not None
+                and g.speed_z_m_s is not None)
 
     def _on_Land(self, cmd, now_us, view, prearm_failure):
         self._enter_mode(CopterMode.LAND, now_us, view)
@@ -990,7 +998,14 @@ class Commander:
         that starts, changes or times out (to zero) is so reached smoothly: the reference's
         velocity stepped to it before, and a timed-out target stopped it dead. The reference
         continues from the carrot of the target before (a position or velocity target), or
-        starts at the vehicle."""
+        starts at the vehicle.
+
+        The target's speed is limited to what the controller flies (its shaped reference's
+        3 m/s across, and WPNAV_SPEED_UP / _DN within its 1.5 m/s up and down), and the
+        reference is kept within the distance it takes to stop from that speed of the vehicle
+        (ArduCopter's position controller limits its position error likewise): a target the
+        vehicle cannot follow ran the reference ahead of it (13 m after 10 s at 5 m/s), and the
+        vehicle flew on that far after a stop."""
         if self._carrot is None or now_us - self._carrot_us > _CARROT_STALE_US:
             self._carrot = view.pos_enu_m.copy()
             self._carrot_us = now_us
@@ -998,16 +1013,37 @@ class Commander:
         if self._carrot_vel is None:
             self._carrot_vel = view.vel_enu_m_s.copy()
         dt = (now_us - self._carrot_us) * 1e-6
-        if dt > 0.0:
-            self._carrot_us = now_us
-            old = self._carrot_vel
-            change = target - old
-            n = math.sqrt(float(change @ change))
-            budget = self.executor_config.accel_m_s2 * dt
-            new = target.copy() if n <= budget else old + change * (budget / n)
-            self._carrot += 0.5 * (old + new) * dt
-            self._carrot_vel = new
-        return self._carrot.copy(), self._carrot_vel.copy()
+        if dt <= 0.0:
+            return self._carrot.copy(), self._carrot_vel.copy()
+        self._carrot_us = now_us
+        pc, cfg = self.pilot_config, self.executor_config
+        accel = cfg.accel_m_s2
+        v_xy = pc.max_speed_xy_m_s
+        up = min(cfg.climb_speed_m_s, pc.max_speed_z_m_s)
+        down = min(cfg.descent_speed_m_s, pc.max_speed_z_m_s)
+        want = target.astype(float)
+        h = math.hypot(want[0], want[1])
+        if h > v_xy:
+            want[:2] *= v_xy / h
+        want[2] = min(max(want[2], -down), up)
+        old = self._carrot_vel
+        change = want - old
+        n = math.sqrt(float(change @ change))
+        budget = accel * dt
+        new = want if n <= budget else old + change * (budget / n)
+        carrot = self._carrot
+        carrot += 0.5 * (old + new) * dt
+        # the leash: within the stopping distance of the vehicle, across and along z
+        ahead = carrot - view.pos_enu_m
+        leash_xy = v_xy * v_xy / (2.0 * accel)
+        d = math.hypot(ahead[0], ahead[1])
+        if d > leash_xy:
+            carrot[:2] = view.pos_enu_m[:2] + ahead[:2] * (leash_xy / d)
+        leash_z = max(up, down) ** 2 / (2.0 * accel)
+        if abs(ahead[2]) > leash_z:
+            carrot[2] = view.pos_enu_m[2] + math.copysign(leash_z, ahead[2])
+        self._carrot_vel = new
+        return carrot.copy(), new.copy()
 
     def _attitude_reference(self, now_us: int, view: VehicleView, dt: float) -> Setpoint:
         """SET_ATTITUDE_TARGET flown: the lean and a climb rate (or the collective); level and
@@ -1218,19 +1254,20 @@ class Commander:
             return
         lost = now_us - last_gcs_heartbeat_us > self.config.fs_gcs_timeout_s * 1e6
         if lost and not self.gcs_failsafe:
+            # ArduCopter's failsafe_gcs_on_event: disarm where it should, else RTL or LAND
+            # unless FS_OPTIONS carries on; whether flying or not (a takeoff spooling up)
             self.gcs_failsafe = True
-            if self.armed and self._should_disarm_on_failsafe():
-                self._disarm("GCS failsafe: disarming (landed)", Severity.CRITICAL)
-            elif self.armed and self.flying(view) and self._gcs_failsafe_continues():
+            if self.armed and self._should_disarm_on_failsafe(now_us, view):
+                self._disarm("GCS failsafe: disarming", Severity.CRITICAL)
+            elif not self.armed or self.mode in (CopterMode.RTL, CopterMode.LAND):
+                self._say(Severity.CRITICAL, "GCS failsafe")  # (already going home or down)
+            elif self._gcs_failsafe_continues():
                 self._say(Severity.CRITICAL, f"GCS failsafe: continuing in {self.mode.name} "
                                              "(FS_OPTIONS)")
-            elif self.armed and self.flying(view) and self.mode not in (CopterMode.RTL,
-                                                                        CopterMode.LAND):
+            else:
                 mode = CopterMode.RTL if self.config.fs_gcs_enable == 1 else CopterMode.LAND
                 self._say(Severity.CRITICAL, f"GCS failsafe: {mode.name}")
                 self._enter_mode(mode, now_us, view)
-            else:
-                self._say(Severity.CRITICAL, "GCS failsafe")
         elif not lost and self.gcs_failsafe:
             self.gcs_failsafe = False
             self._say(Severity.INFO, "GCS failsafe cleared")
@@ -1239,12 +1276,18 @@ class Commander:
     def _landing(self) -> bool:
         return self.mode == CopterMode.LAND or self._phase == Phase.LAND
 
-    def _should_disarm_on_failsafe(self) -> bool:
-        """ArduCopter's should_disarm_on_failsafe: landed (land_complete), in AUTO only before
-        its mission started (a mission spooling up on the ground goes on)."""
+    def _should_disarm_on_failsafe(self, now_us: int, view: VehicleView) -> bool:
+        """ArduCopter's should_disarm_on_failsafe: landed (land_complete) or a takeoff still
+        on the ground; in STABILIZE and ACRO also with the throttle at the bottom; in AUTO only
+        before its mission started."""
+        landed = self.landed or self._taking_off_on_ground(view)
+        if self.mode in (CopterMode.STABILIZE, CopterMode.ACRO):
+            thr = self.rc.throttle_pwm(now_us)
+            return landed or (thr is not None and self.rc.config.cal(
+                self.rc.config.throttle_channel).range(thr) == 0.0)
         if self.mode == CopterMode.AUTO:
-            return self.landed and not self.mission_active
-        return self.landed
+            return landed and not self.mission_active
+        return landed
 
     def _gcs_failsafe_continues(self) -> bool:
         """FS_OPTIONS exceptions of the GCS failsafe."""
