@@ -532,6 +532,67 @@ def test_the_gcs_failsafe_disarms_a_landed_vehicle_and_acts_whether_flying_or_no
     assert _lose_the_gcs(stab, air()) is None and not stab.armed
 
 
+def test_the_radio_and_gcs_failsafes_decide_alike_and_rtl_on_the_ground_stays_there():
+    """Review of 64eb1a4: the radio failsafe disarmed below 0.3 m in the air and an AUTO
+    mission spooling up, and did not disarm STABILIZE with the throttle at the bottom, where
+    the GCS failsafe (and ArduCopter's should_disarm_on_failsafe, which both use) decide the
+    other way; and the RTL a failsafe picks on the ground took off (to 2.2 m, home, landed),
+    where ArduCopter's RTL holds a landed vehicle at ground idle until DISARM_DELAY."""
+    from cvpp_sitl.autopilot.safety import FailsafeOptions
+
+    def radio_lost(c, view, t_us=2_000_000):
+        c.handle(cmd(lc.RcOverride, (1500, 1500, 1300, 1500) + (None,) * 14), 0, view)
+        c.update(10_000, view)
+        c.update(t_us, view)  # RC_FS_TIMEOUT (1 s) later
+
+    low = armed_in(CopterMode.GUIDED)  # after a flight, hovering at 0.2 m in LOITER
+    low.handle(cmd(lc.Takeoff, 5.0), 0, GROUND)
+    low.update(1_000, air(z=5.0))
+    low.handle(cmd(lc.SetMode, CopterMode.LOITER), 2_000, air(z=0.2))
+    radio_lost(low, air(z=0.2))
+    assert low.armed and low.mode == CopterMode.RTL
+    stab = armed_in(CopterMode.STABILIZE, view=air())
+    stab.handle(cmd(lc.RcOverride, (1500, 1500, 1000, 1500) + (None,) * 14), 0, air())
+    stab.update(10_000, air())
+    stab.update(2_000_000, air())  # the stick at the bottom, then no input
+    assert not stab.armed
+    for options, mode in ((int(FailsafeOptions.CONTINUE_AUTO_ON_RC), CopterMode.AUTO),
+                          (0, CopterMode.RTL)):
+        auto = armed_in(CopterMode.GUIDED, disarm_delay_s=10.0)  # a mission spooling up
+        auto.safety.configure(options=options)
+        auto.mission = square_items()
+        auto.handle(cmd(lc.SetMode, CopterMode.AUTO), 0, GROUND)
+        auto.handle(cmd(lc.MissionStart, 0, 0), 0, GROUND)
+        radio_lost(auto, GROUND)
+        assert auto.armed and auto.mode == mode
+    t = 2_000_000
+    while auto.armed and t < 20_000_000:  # RTL on the ground: ground idle, then disarmed
+        t += 10_000
+        sp = auto.update(t, GROUND)
+        assert sp is None or (sp.phase == Phase.IDLE and sp.pos_enu_m[2] < 0.0), sp
+    assert not auto.armed and t == pytest.approx(12_000_000, abs=20_000)
+
+
+def test_the_gcs_failsafe_switches_rtl_to_land_and_land_to_rtl_as_fs_gcs_enable_says():
+    """ArduCopter's failsafe_gcs_on_event has no "already going home or down" exception: with
+    FS_GCS_ENABLE 5 an RTL becomes LAND, with 1 a LAND becomes RTL unless FS_OPTIONS bit 3
+    continues a landing (review of 64eb1a4: both carried on). FS_OPTIONS bit 4 continues the
+    modes whose is_autopilot() is false (BRAKE too, not CIRCLE)."""
+    from cvpp_sitl.autopilot.safety import FailsafeOptions
+
+    for enable, start, end, options in (
+            (5, CopterMode.RTL, CopterMode.LAND, 0), (1, CopterMode.LAND, CopterMode.RTL, 0),
+            (1, CopterMode.LAND, CopterMode.LAND, int(FailsafeOptions.CONTINUE_LANDING)),
+            (1, CopterMode.BRAKE, CopterMode.BRAKE, int(FailsafeOptions.CONTINUE_PILOT_ON_GCS)),
+            (1, CopterMode.CIRCLE, CopterMode.RTL, int(FailsafeOptions.CONTINUE_PILOT_ON_GCS))):
+        c = armed_in(CopterMode.GUIDED, view=air(), fs_gcs_enable=enable, fs_gcs_timeout_s=5.0)
+        c.safety.configure(options=options)
+        c.update(0, air(), last_gcs_heartbeat_us=0)
+        assert c.handle(cmd(lc.SetMode, start), 0, air()).result == ACCEPTED
+        _lose_the_gcs(c, air())
+        assert c.mode == end, (enable, start, options)
+
+
 def test_no_arming_while_the_gcs_failsafe_is_on():
     """ArduCopter's arming check "GCS failsafe on": here a failsafe latched while disarmed
     let the vehicle arm and fly, and it never acted (review of bf45348)."""

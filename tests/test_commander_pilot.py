@@ -103,16 +103,24 @@ def test_radio_failsafe_actions(fs, mode):
     assert c.mode == mode  # 4: SMART_RTL (its path is the arming point), else RTL
 
 
-def test_radio_failsafe_on_low_throttle_pwm_and_in_auto_modes_carries_on():
+def test_radio_failsafe_on_low_throttle_pwm_and_in_auto_modes_as_fs_options_say():
+    """As ArduCopter's failsafe_radio_on_event: GUIDED and AUTO carry on only with FS_OPTIONS
+    bits 2 and 0 (or FS_THR_ENABLE 2 for AUTO); by default (FS_OPTIONS 0) they RTL too. Here
+    every automatic mode carried on (review of 64eb1a4)."""
+    from cvpp_sitl.autopilot.safety import FailsafeOptions
+
     c = flying(M.ALT_HOLD)
     c.handle(cmd(lc.RcOverride, (1500, 1500, 900, 1500) + (None,) * 14), 0, air())
     c.update(STEP, air())
     assert c.mode == M.RTL and any("throttle low" in t for t in texts(c))
-    g = flying(M.GUIDED)
-    sticks(g, 0)
-    g.update(STEP, air())
-    g.update(2_000_000, air())
-    assert g.mode == M.GUIDED and any("continuing in GUIDED" in t for t in texts(g))
+    for options, mode in ((0, M.RTL), (int(FailsafeOptions.CONTINUE_GUIDED_ON_RC), M.GUIDED)):
+        g = flying(M.GUIDED)
+        g.safety.configure(options=options)
+        sticks(g, 0)
+        g.update(STEP, air())
+        g.update(2_000_000, air())
+        assert g.mode == mode, options
+    assert any("continuing in GUIDED" in t for t in texts(g))
     landed = flying(M.STABILIZE, view=GROUND)
     sticks(landed, 0, z=0, view=GROUND)
     landed.update(STEP, GROUND)

@@ -45,9 +45,10 @@ it; which modes it flies and why it refuses the others is :mod:`cvpp_sitl.autopi
   ``fs_gcs_timeout_s`` disarms a landed vehicle at once (AUTO: before its mission started),
   else switches to RTL (1) or LAND (5), and refuses arming, as ArduCopter's. Radio
   (``fs_thr_enable``, FS_THR_ENABLE, on by default as in ArduCopter): pilot input that was
-  present stops (RC_FS_TIMEOUT) or its throttle drops below FS_THR_VALUE; in a stick mode the
-  vehicle acts (RTL, LAND, SMART_RTL, BRAKE as FS_THR_ENABLE says), in an automatic mode it
-  carries on (ArduCopter's FS_OPTIONS "continue in AUTO / GUIDED"), on the ground it disarms.
+  present stops (RC_FS_TIMEOUT) or its throttle drops below FS_THR_VALUE; landed it disarms,
+  else the vehicle acts (RTL, LAND, SMART_RTL, BRAKE as FS_THR_ENABLE says) unless FS_OPTIONS
+  carries on in AUTO, GUIDED or a landing. RTL and SMART_RTL hold a landed vehicle on the
+  ground.
 
 Pure: time (``now_us``) and the vehicle state (:class:`cvpp_sitl.autopilot.mission.VehicleView`)
 come in as arguments. Frames: the paper's local ENU around the frame's origin (the boot home),
@@ -106,6 +107,12 @@ _MAX_STEP_S = 0.1  # the stick modes integrate at most this much time per update
 _HOME_MAX_DISTANCE_M = 50_000.0  # a home farther from the frame's origin is refused
 _SUPER_SIMPLE_RADIUS_M = 10.0  # super simple follows the bearing from home beyond this
 # FS_THR_ENABLE actions: the mode to switch to, and the fallback when it cannot be entered.
+#: ArduCopter's modes whose is_autopilot() is true (FS_OPTIONS "continue in pilot control"
+#: holds in the others, BRAKE and THROW among them)
+_AUTOPILOT_MODES = frozenset({CopterMode.AUTO, CopterMode.GUIDED, CopterMode.GUIDED_NOGPS,
+                              CopterMode.RTL, CopterMode.SMART_RTL, CopterMode.LAND,
+                              CopterMode.CIRCLE})
+
 _FS_THR_ACTIONS = {
     1: (CopterMode.RTL, CopterMode.LAND),
     2: (CopterMode.RTL, CopterMode.LAND),  # continue a mission in AUTO, else RTL
@@ -696,6 +703,8 @@ class Commander:
             return
         if mode == CopterMode.AUTO and self.flying(view) and start_mission:
             self._start_mission(now_us)
+        elif self._home_modes_hold():
+            pass  # ArduCopter's RTL and SmartRTL keep a landed vehicle at ground idle
         elif mode == CopterMode.RTL:
             self._run_items((MissionItem(seq=1, command=mav.MAV_CMD_NAV_RETURN_TO_LAUNCH),))
         elif mode == CopterMode.LAND:
@@ -827,10 +836,17 @@ class Commander:
             self._armed_on_ground_since_us = None
         return sp
 
+    def _home_modes_hold(self) -> bool:
+        """RTL or SMART_RTL entered landed (a failsafe's, or the pilot's, on the ground): held
+        at ground idle until DISARM_DELAY, as ArduCopter's (is_disarmed_or_landed: ground
+        handling); they took off before, and flew home from the ground."""
+        return (self.mode in (CopterMode.RTL, CopterMode.SMART_RTL) and self.landed
+                and self._executor is None)
+
     def _idle_on_ground(self, now_us: int, view: VehicleView) -> bool:
         if not view.on_ground or self.mode == CopterMode.THROW:
             return False
-        if not self._took_off:
+        if not self._took_off or self._home_modes_hold():
             return True
         if self.mode in (CopterMode.GUIDED, CopterMode.GUIDED_NOGPS) and self.landed:
             return True  # landed in GUIDED: the auto-disarm runs (ArduCopter's land_complete)
@@ -899,7 +915,8 @@ class Commander:
             return self._stick.update(self._context(now_us, view, dt))
         if self._throw is not None:
             return self._throw.update(now_us, view, dt, self.tilt_rad)
-        if mode == CopterMode.AUTO or not self._took_off or guided_landed:
+        if (mode == CopterMode.AUTO or not self._took_off or guided_landed
+                or self._home_modes_hold()):
             return self._ground_idle(view)  # AUTO on the ground waits for MISSION_START
         hold = self._hold_enu_m if self._hold_enu_m is not None else view.pos_enu_m
         return Setpoint(hold.copy(), np.zeros(3), None, Phase.LOITER, None)
@@ -1233,20 +1250,32 @@ class Commander:
             self._say(Severity.INFO, "Radio failsafe cleared")
 
     def _radio_failsafe_action(self, now_us: int, view: VehicleView, why: str) -> None:
+        """ArduCopter's failsafe_radio_on_event: disarm where it should, carry on where
+        FS_OPTIONS says (AUTO: bit 0 or FS_THR_ENABLE 2, GUIDED: bit 2, a landing: bit 3),
+        else FS_THR_ENABLE's mode, whether flying or not."""
         if not self.armed:
             self._say(Severity.WARNING, f"Radio failsafe ({why})")
-            return
-        if not self.flying(view) and self.mode != CopterMode.THROW:
+        elif self._should_disarm_on_failsafe(now_us, view):
             self._disarm(f"Radio failsafe ({why}): disarming")
-            return
-        if self.mode not in STICK_MODES and self.mode != CopterMode.CIRCLE:
+        elif self._radio_failsafe_continues():
             self._say(Severity.WARNING, f"Radio failsafe ({why}): continuing in {self.mode.name}")
-            return
-        first, fallback = _FS_THR_ACTIONS[self.config.fs_thr_enable]
-        for mode in (first, fallback):
-            if self._set_mode(mode, now_us, view).result == ACCEPTED:
-                self._say(Severity.CRITICAL, f"Radio failsafe ({why}): {mode.name}")
-                return
+        else:
+            first, fallback = _FS_THR_ACTIONS[self.config.fs_thr_enable]
+            for mode in (first, fallback):
+                if self._set_mode(mode, now_us, view).result == ACCEPTED:
+                    self._say(Severity.CRITICAL, f"Radio failsafe ({why}): {mode.name}")
+                    return
+
+    def _radio_failsafe_continues(self) -> bool:
+        """FS_OPTIONS exceptions of the radio failsafe (FS_THR_ENABLE 2: bit 0's)."""
+        if self._landing() and self.safety.continues(FailsafeOptions.CONTINUE_LANDING):
+            return True
+        if self.mode == CopterMode.AUTO:
+            return (self.safety.continues(FailsafeOptions.CONTINUE_AUTO_ON_RC)
+                    or self.config.fs_thr_enable == 2)
+        if self.mode in (CopterMode.GUIDED, CopterMode.GUIDED_NOGPS):
+            return self.safety.continues(FailsafeOptions.CONTINUE_GUIDED_ON_RC)
+        return False
 
     def _check_gcs_failsafe(self, now_us: int, view: VehicleView,
                             last_gcs_heartbeat_us: int | None) -> None:
@@ -1257,15 +1286,17 @@ class Commander:
             # ArduCopter's failsafe_gcs_on_event: disarm where it should, else RTL or LAND
             # unless FS_OPTIONS carries on; whether flying or not (a takeoff spooling up)
             self.gcs_failsafe = True
-            if self.armed and self._should_disarm_on_failsafe(now_us, view):
+            mode = CopterMode.RTL if self.config.fs_gcs_enable == 1 else CopterMode.LAND
+            if not self.armed:
+                self._say(Severity.CRITICAL, "GCS failsafe")
+            elif self._should_disarm_on_failsafe(now_us, view):
                 self._disarm("GCS failsafe: disarming", Severity.CRITICAL)
-            elif not self.armed or self.mode in (CopterMode.RTL, CopterMode.LAND):
-                self._say(Severity.CRITICAL, "GCS failsafe")  # (already going home or down)
             elif self._gcs_failsafe_continues():
                 self._say(Severity.CRITICAL, f"GCS failsafe: continuing in {self.mode.name} "
                                              "(FS_OPTIONS)")
+            elif self.mode == mode:
+                self._say(Severity.CRITICAL, f"GCS failsafe: {mode.name}")  # (already)
             else:
-                mode = CopterMode.RTL if self.config.fs_gcs_enable == 1 else CopterMode.LAND
                 self._say(Severity.CRITICAL, f"GCS failsafe: {mode.name}")
                 self._enter_mode(mode, now_us, view)
         elif not lost and self.gcs_failsafe:
@@ -1278,13 +1309,15 @@ class Commander:
 
     def _should_disarm_on_failsafe(self, now_us: int, view: VehicleView) -> bool:
         """ArduCopter's should_disarm_on_failsafe: landed (land_complete) or a takeoff still
-        on the ground; in STABILIZE and ACRO also with the throttle at the bottom; in AUTO only
-        before its mission started."""
+        on the ground; in STABILIZE and ACRO also with the throttle stick at the bottom (a
+        PWM below FS_THR_VALUE is a receiver's failsafe, not the stick: ArduCopter ignores
+        it); in AUTO only before its mission started."""
         landed = self.landed or self._taking_off_on_ground(view)
         if self.mode in (CopterMode.STABILIZE, CopterMode.ACRO):
-            thr = self.rc.throttle_pwm(now_us)
-            return landed or (thr is not None and self.rc.config.cal(
-                self.rc.config.throttle_channel).range(thr) == 0.0)
+            rc = self.rc
+            thr = rc.throttle_pwm(now_us)
+            return landed or (thr is not None and thr >= rc.config.fs_throttle_pwm
+                              and rc.config.cal(rc.config.throttle_channel).range(thr) == 0.0)
         if self.mode == CopterMode.AUTO:
             return landed and not self.mission_active
         return landed
@@ -1295,7 +1328,7 @@ class Commander:
             return True
         if self.mode == CopterMode.AUTO:
             return self.safety.continues(FailsafeOptions.CONTINUE_AUTO_ON_GCS)
-        if self.mode in STICK_MODES or self.mode == CopterMode.CIRCLE:  # the pilot flies it
+        if self.mode not in _AUTOPILOT_MODES:  # the pilot flies it
             return self.safety.continues(FailsafeOptions.CONTINUE_PILOT_ON_GCS)
         return False
 

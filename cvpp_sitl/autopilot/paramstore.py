@@ -229,8 +229,9 @@ def _rc_channel_params(n: int) -> tuple[ParamDef, ...]:
 PILOT_PARAMS: tuple[ParamDef, ...] = (
     ParamDef("FS_THR_ENABLE", _I, 1, 0, 7, "",
              "Radio failsafe when pilot input that was present stops or its throttle falls "
-             "below FS_THR_VALUE, in a stick mode: 0 off, 1 RTL, 2 continue AUTO else RTL, 3 "
-             "LAND, 4 SMART_RTL else RTL, 5 SMART_RTL else LAND, 6 RTL, 7 BRAKE else LAND"),
+             "below FS_THR_VALUE (landed: disarm; FS_OPTIONS may continue): 0 off, 1 RTL, 2 "
+             "continue AUTO else RTL, 3 LAND, 4 SMART_RTL else RTL, 5 SMART_RTL else LAND, 6 "
+             "RTL, 7 BRAKE else LAND"),
     ParamDef("FS_THR_VALUE", _I, 975, 910, 1100, "PWM",
              "Throttle PWM below which the radio failsafe triggers"),
     ParamDef("RC_OVERRIDE_TIME", _R, 3.0, -1.0, 120.0, "s",
@@ -446,7 +447,8 @@ QGC_PARAMS: tuple[ParamDef, ...] = (
     # failsafe options and pilot limits (ArduCopter)
     ParamDef("FS_OPTIONS", _I, 0, 0, 63, "", "Failsafe exceptions: bit 1 continue the mission "
              "in AUTO on GCS failsafe, 3 continue landing on any failsafe, 4 continue in "
-             "pilot-controlled modes on GCS failsafe (bits 0, 2: RC failsafe; 5: no gripper)",
+             "pilot-controlled modes on GCS failsafe, 0 / 2 continue AUTO / GUIDED on RC "
+             "failsafe (5: no gripper)",
              bitmask=((0, "Continue if in Auto on RC failsafe"),
                       (1, "Continue if in Auto on GCS failsafe"),
                       (2, "Continue if in Guided on RC failsafe"),
