@@ -593,6 +593,72 @@ def test_the_gcs_failsafe_switches_rtl_to_land_and_land_to_rtl_as_fs_gcs_enable_
         assert c.mode == end, (enable, start, options)
 
 
+def test_a_landing_goes_on_through_the_radio_and_gcs_failsafes_as_arducopter_says():
+    """Review of ea67412: a LAND forced by a critical battery (BATT_FS_CRT_ACT 1) became an RTL
+    when the radio or the GCS failsafe followed (climbing to RTL_ALT and home on a critical
+    pack); ArduCopter keeps landing then, whatever FS_OPTIONS says. FS_OPTIONS bit 3 keeps a
+    landing too, in LAND (ArduCopter's action: an RTL's landing becomes LAND)."""
+    from cvpp_sitl.autopilot.battery import BatteryConfig
+    from cvpp_sitl.autopilot.safety import FailsafeOptions
+    from cvpp_sitl.model.battery import power_module_pins
+
+    high = air(x=30.0, z=10.0)
+    for which in ("radio", "gcs"):
+        c = armed_in(CopterMode.GUIDED, view=high, fs_gcs_enable=1, fs_gcs_timeout_s=5.0)
+        c.safety.battery.config = BatteryConfig(critical_volt=10.5, low_timer_s=0.0,
+                                                critical_action=1)
+        c.safety.battery.measure(0, *power_module_pins(12.4, 1.0))
+        c.handle(cmd(lc.RcOverride, (1500, 1500, 1500, 1500) + (None,) * 14), 0, high)
+        c.update(10_000, high, last_gcs_heartbeat_us=10_000)
+        c.safety.battery.measure(20_000, *power_module_pins(10.0, 6.0))
+        c.update(20_000, high, last_gcs_heartbeat_us=20_000)
+        assert c.mode == CopterMode.LAND
+        t = 20_000
+        while t < 7_000_000:  # the radio's input stops, or the GCS's heartbeats
+            t += 20_000
+            if which == "gcs":
+                c.handle(cmd(lc.RcOverride, (1500, 1500, 1500, 1500) + (None,) * 14), t, high)
+            c.update(t, high, last_gcs_heartbeat_us=20_000 if which == "gcs" else t)
+        assert c.failsafe and c.mode == CopterMode.LAND, which
+        assert any("continuing to land" in text for _, text in c.pop_texts())
+    auto = armed_in(CopterMode.GUIDED, view=high, fs_gcs_enable=1, fs_gcs_timeout_s=5.0)
+    auto.safety.configure(options=int(FailsafeOptions.CONTINUE_LANDING))
+    auto.mission = (MissionItem(seq=1, command=mavlink.MAV_CMD_NAV_LAND),)
+    auto.handle(cmd(lc.SetMode, CopterMode.AUTO), 0, high)  # in the air: its landing starts
+    assert auto.update(0, high, last_gcs_heartbeat_us=0).phase == Phase.LAND
+    _lose_the_gcs(auto, high)
+    assert auto.mode == CopterMode.LAND  # (not AUTO's landing carried on, nor RTL)
+
+
+def test_fs_options_defaults_to_arducopters_continue_in_pilot_modes():
+    """ArduCopter's FS_OPTIONS default is 16 (continue in pilot controlled modes on a GCS
+    failsafe): a pilot flying LOITER keeps it when the ground station goes; it was 0 here, and
+    since ea67412 (bit 4 acted) the vehicle switched to RTL under the pilot."""
+    from cvpp_sitl.autopilot.paramstore import ParamStore
+
+    c = armed_in(CopterMode.LOITER, view=air(), fs_gcs_enable=1, fs_gcs_timeout_s=5.0)
+    c.update(0, air(), last_gcs_heartbeat_us=0)
+    _lose_the_gcs(c, air())
+    assert c.failsafe and c.mode == CopterMode.LOITER
+    assert ParamStore().get("FS_OPTIONS") == 16
+
+
+def test_an_rtl_held_on_the_ground_stays_held_when_the_land_detector_clears():
+    """Review of ea67412: an RTL entered landed held ground idle only while ``landed`` held; a
+    bounce that cleared it left RTL flying a LOITER hold at the ground point, with no return.
+    The hold lasts until the next mode (or DISARM_DELAY), as ArduCopter's ground handling."""
+    c = armed_in(CopterMode.GUIDED, disarm_delay_s=10.0)
+    c.mission = square_items()
+    c.handle(cmd(lc.SetMode, CopterMode.AUTO), 0, GROUND)
+    c.handle(cmd(lc.MissionStart, 0, 0), 0, GROUND)
+    c.update(0, GROUND)
+    assert c.handle(cmd(lc.SetMode, CopterMode.RTL), 10_000, GROUND).result == ACCEPTED
+    c.update(20_000, air(z=0.8))  # a bounce: flying for the land detector
+    for k in range(3, 300):
+        sp = c.update(k * 10_000, GROUND)
+        assert sp.phase == Phase.IDLE and sp.pos_enu_m[2] < 0.0, (k, sp)
+
+
 def test_no_arming_while_the_gcs_failsafe_is_on():
     """ArduCopter's arming check "GCS failsafe on": here a failsafe latched while disarmed
     let the vehicle arm and fly, and it never acted (review of bf45348)."""

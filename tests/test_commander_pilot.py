@@ -113,13 +113,15 @@ def test_radio_failsafe_on_low_throttle_pwm_and_in_auto_modes_as_fs_options_say(
     c.handle(cmd(lc.RcOverride, (1500, 1500, 900, 1500) + (None,) * 14), 0, air())
     c.update(STEP, air())
     assert c.mode == M.RTL and any("throttle low" in t for t in texts(c))
-    for options, mode in ((0, M.RTL), (int(FailsafeOptions.CONTINUE_GUIDED_ON_RC), M.GUIDED)):
-        g = flying(M.GUIDED)
+    guided = int(FailsafeOptions.CONTINUE_GUIDED_ON_RC)
+    # ArduCopter carries on in GUIDED only while the GCS failsafe watches the ground station
+    for options, gcs, mode in ((0, 1, M.RTL), (guided, 0, M.RTL), (guided, 1, M.GUIDED)):
+        g = flying(M.GUIDED, fs_gcs_enable=gcs)
         g.safety.configure(options=options)
         sticks(g, 0)
         g.update(STEP, air())
         g.update(2_000_000, air())
-        assert g.mode == mode, options
+        assert g.mode == mode, (options, gcs)
     assert any("continuing in GUIDED" in t for t in texts(g))
     landed = flying(M.STABILIZE, view=GROUND)
     sticks(landed, 0, z=0, view=GROUND)

@@ -263,6 +263,9 @@ class Commander:
         self._hold_enu_m: np.ndarray | None = None
         self._stick = None  # the stick mode's reference (pilot.py / circle.py)
         self._throw: ThrowMode | None = None
+        #: RTL or SMART_RTL entered landed (a failsafe's on the ground): held at ground idle
+        #: until DISARM_DELAY or the next mode, as ArduCopter's (is_disarmed_or_landed)
+        self._home_hold = False
         self.autoyaw = AutoYaw(self.config.wp_yaw_behavior, self.pilot_config.yaw_rate_limit_rad_s)
         self._took_off = False  # a takeoff was commanded since arming (or the vehicle flew)
         # ArduCopter's land_complete, in every mode: ``landed``; airborne since arming, the last
@@ -693,6 +696,7 @@ class Commander:
         self._attitude = None
         self._stick = None
         self._throw = None
+        self._home_hold = False
         self.autoyaw.reset()
         p = self.pilot_config
         self._hold_enu_m = (stopping_point(view, p.max_accel_xy_m_s2, p.max_accel_z_m_s2)
@@ -703,8 +707,8 @@ class Commander:
             return
         if mode == CopterMode.AUTO and self.flying(view) and start_mission:
             self._start_mission(now_us)
-        elif self._home_modes_hold():
-            pass  # ArduCopter's RTL and SmartRTL keep a landed vehicle at ground idle
+        elif mode in (CopterMode.RTL, CopterMode.SMART_RTL) and self.landed:
+            self._home_hold = True  # ArduCopter's RTL and SmartRTL keep it at ground idle
         elif mode == CopterMode.RTL:
             self._run_items((MissionItem(seq=1, command=mav.MAV_CMD_NAV_RETURN_TO_LAUNCH),))
         elif mode == CopterMode.LAND:
@@ -789,6 +793,7 @@ class Commander:
         self._guided = None
         self._attitude = None
         self._armed_on_ground_since_us = None
+        self._home_hold = False
         self.path.stop()
         if self._throw is not None:
             self._throw = ThrowMode(self.throw_config)
@@ -836,17 +841,10 @@ class Commander:
             self._armed_on_ground_since_us = None
         return sp
 
-    def _home_modes_hold(self) -> bool:
-        """RTL or SMART_RTL entered landed (a failsafe's, or the pilot's, on the ground): held
-        at ground idle until DISARM_DELAY, as ArduCopter's (is_disarmed_or_landed: ground
-        handling); they took off before, and flew home from the ground."""
-        return (self.mode in (CopterMode.RTL, CopterMode.SMART_RTL) and self.landed
-                and self._executor is None)
-
     def _idle_on_ground(self, now_us: int, view: VehicleView) -> bool:
         if not view.on_ground or self.mode == CopterMode.THROW:
             return False
-        if not self._took_off or self._home_modes_hold():
+        if not self._took_off or self._home_hold:
             return True
         if self.mode in (CopterMode.GUIDED, CopterMode.GUIDED_NOGPS) and self.landed:
             return True  # landed in GUIDED: the auto-disarm runs (ArduCopter's land_complete)
@@ -916,7 +914,7 @@ class Commander:
         if self._throw is not None:
             return self._throw.update(now_us, view, dt, self.tilt_rad)
         if (mode == CopterMode.AUTO or not self._took_off or guided_landed
-                or self._home_modes_hold()):
+                or self._home_hold):
             return self._ground_idle(view)  # AUTO on the ground waits for MISSION_START
         hold = self._hold_enu_m if self._hold_enu_m is not None else view.pos_enu_m
         return Setpoint(hold.copy(), np.zeros(3), None, Phase.LOITER, None)
@@ -1257,6 +1255,8 @@ class Commander:
             self._say(Severity.WARNING, f"Radio failsafe ({why})")
         elif self._should_disarm_on_failsafe(now_us, view):
             self._disarm(f"Radio failsafe ({why}): disarming")
+        elif self._failsafe_keeps_landing():
+            self._keep_landing(f"Radio failsafe ({why})", now_us, view)
         elif self._radio_failsafe_continues():
             self._say(Severity.WARNING, f"Radio failsafe ({why}): continuing in {self.mode.name}")
         else:
@@ -1267,15 +1267,28 @@ class Commander:
                     return
 
     def _radio_failsafe_continues(self) -> bool:
-        """FS_OPTIONS exceptions of the radio failsafe (FS_THR_ENABLE 2: bit 0's)."""
-        if self._landing() and self.safety.continues(FailsafeOptions.CONTINUE_LANDING):
-            return True
+        """FS_OPTIONS exceptions of the radio failsafe (FS_THR_ENABLE 2: bit 0's; GUIDED's
+        only while the GCS failsafe watches the ground station, as ArduCopter's)."""
         if self.mode == CopterMode.AUTO:
             return (self.safety.continues(FailsafeOptions.CONTINUE_AUTO_ON_RC)
                     or self.config.fs_thr_enable == 2)
         if self.mode in (CopterMode.GUIDED, CopterMode.GUIDED_NOGPS):
-            return self.safety.continues(FailsafeOptions.CONTINUE_GUIDED_ON_RC)
+            return (self.safety.continues(FailsafeOptions.CONTINUE_GUIDED_ON_RC)
+                    and self.config.fs_gcs_enable != 0)
         return False
+
+    def _failsafe_keeps_landing(self) -> bool:
+        """A landing under way goes on through a radio or GCS failsafe: one a battery
+        failsafe forced (whatever FS_OPTIONS says), or with FS_OPTIONS bit 3."""
+        return self._landing() and (self.safety.battery_forces_landing()
+                                    or self.safety.continues(FailsafeOptions.CONTINUE_LANDING))
+
+    def _keep_landing(self, what: str, now_us: int, view: VehicleView) -> None:
+        """Go on landing, in LAND (ArduCopter's action: an RTL's or a mission's landing
+        becomes LAND there)."""
+        self._say(Severity.CRITICAL, f"{what}: continuing to land")
+        if self.mode != CopterMode.LAND:
+            self._enter_mode(CopterMode.LAND, now_us, view)
 
     def _check_gcs_failsafe(self, now_us: int, view: VehicleView,
                             last_gcs_heartbeat_us: int | None) -> None:
@@ -1291,6 +1304,8 @@ class Commander:
                 self._say(Severity.CRITICAL, "GCS failsafe")
             elif self._should_disarm_on_failsafe(now_us, view):
                 self._disarm("GCS failsafe: disarming", Severity.CRITICAL)
+            elif self._failsafe_keeps_landing():
+                self._keep_landing("GCS failsafe", now_us, view)
             elif self._gcs_failsafe_continues():
                 self._say(Severity.CRITICAL, f"GCS failsafe: continuing in {self.mode.name} "
                                              "(FS_OPTIONS)")
@@ -1323,9 +1338,7 @@ class Commander:
         return landed
 
     def _gcs_failsafe_continues(self) -> bool:
-        """FS_OPTIONS exceptions of the GCS failsafe."""
-        if self._landing() and self.safety.continues(FailsafeOptions.CONTINUE_LANDING):
-            return True
+        """FS_OPTIONS exceptions of the GCS failsafe (a landing's: _failsafe_keeps_landing)."""
         if self.mode == CopterMode.AUTO:
             return self.safety.continues(FailsafeOptions.CONTINUE_AUTO_ON_GCS)
         if self.mode not in _AUTOPILOT_MODES:  # the pilot flies it

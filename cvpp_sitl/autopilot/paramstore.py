@@ -445,10 +445,10 @@ QGC_PARAMS: tuple[ParamDef, ...] = (
     ParamDef("SIM_SERVO_WRAD", _R, 1.0, 0.0, 100.0, "W.s/rad", "Extra servo power per rad/s of "
              "pitch slew"),
     # failsafe options and pilot limits (ArduCopter)
-    ParamDef("FS_OPTIONS", _I, 0, 0, 63, "", "Failsafe exceptions: bit 1 continue the mission "
+    ParamDef("FS_OPTIONS", _I, 16, 0, 63, "", "Failsafe exceptions: bit 1 continue the mission "
              "in AUTO on GCS failsafe, 3 continue landing on any failsafe, 4 continue in "
-             "pilot-controlled modes on GCS failsafe, 0 / 2 continue AUTO / GUIDED on RC "
-             "failsafe (5: no gripper)",
+             "pilot-controlled modes on GCS failsafe (ArduCopter's default), 0 / 2 continue "
+             "AUTO / GUIDED (with FS_GCS_ENABLE on) on RC failsafe (5: no gripper)",
              bitmask=((0, "Continue if in Auto on RC failsafe"),
                       (1, "Continue if in Auto on GCS failsafe"),
                       (2, "Continue if in Guided on RC failsafe"),

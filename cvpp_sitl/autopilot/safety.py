@@ -97,7 +97,7 @@ class Safety:
     # no monitor until a vehicle with a battery configures one (SimVehicle does)
     battery: BatteryMonitor = field(
         default_factory=lambda: BatteryMonitor(BatteryConfig(monitor=MONITOR_OFF)))
-    options: int = 0  # FS_OPTIONS
+    options: int = 16  # FS_OPTIONS (ArduCopter's default: continue pilot control on GCS loss)
 
     # --- configuration -----------------------------------------------------------------------
     def configure(self, fence: FenceConfig | None = None, battery: BatteryConfig | None = None,
@@ -126,6 +126,18 @@ class Safety:
     # --- queries -----------------------------------------------------------------------------
     def continues(self, option: FailsafeOptions) -> bool:
         return bool(self.options & option)
+
+    def battery_forces_landing(self) -> bool:
+        """A battery failsafe whose action lands (LAND) or stops the motor (TERMINATE) has
+        happened: ArduCopter's radio and GCS failsafes then let a landing go on (its
+        failsafe priorities: get_highest_failsafe_priority() <= FAILSAFE_LAND_PRIORITY)."""
+        b = self.battery
+        if b.level == BatteryLevel.NONE:
+            return False
+        actions = [b.config.low_action]
+        if b.level == BatteryLevel.CRITICAL:
+            actions.append(b.config.critical_action)
+        return any(_BATTERY_ACTION_MODES.get(a) in (CopterMode.LAND, TERMINATE) for a in actions)
 
     def prearm_failure(self, view: VehicleView) -> str | None:
         """The first failed fence or battery arming check, or None."""
