@@ -106,13 +106,12 @@ ACCEPTED, DENIED, FAILED = Result.ACCEPTED, Result.DENIED, Result.FAILED
 _MAX_STEP_S = 0.1  # the stick modes integrate at most this much time per update
 _HOME_MAX_DISTANCE_M = 50_000.0  # a home farther from the frame's origin is refused
 _SUPER_SIMPLE_RADIUS_M = 10.0  # super simple follows the bearing from home beyond this
-# FS_THR_ENABLE actions: the mode to switch to, and the fallback when it cannot be entered.
 #: ArduCopter's modes whose is_autopilot() is true (FS_OPTIONS "continue in pilot control"
 #: holds in the others, BRAKE and THROW among them)
 _AUTOPILOT_MODES = frozenset({CopterMode.AUTO, CopterMode.GUIDED, CopterMode.GUIDED_NOGPS,
                               CopterMode.RTL, CopterMode.SMART_RTL, CopterMode.LAND,
                               CopterMode.CIRCLE})
-
+# FS_THR_ENABLE actions: the mode to switch to, and the fallback when it cannot be entered.
 _FS_THR_ACTIONS = {
     1: (CopterMode.RTL, CopterMode.LAND),
     2: (CopterMode.RTL, CopterMode.LAND),  # continue a mission in AUTO, else RTL
@@ -1309,11 +1308,10 @@ class Commander:
             elif self._gcs_failsafe_continues():
                 self._say(Severity.CRITICAL, f"GCS failsafe: continuing in {self.mode.name} "
                                              "(FS_OPTIONS)")
-            elif self.mode == mode:
-                self._say(Severity.CRITICAL, f"GCS failsafe: {mode.name}")  # (already)
             else:
                 self._say(Severity.CRITICAL, f"GCS failsafe: {mode.name}")
-                self._enter_mode(mode, now_us, view)
+                if self.mode != mode:
+                    self._enter_mode(mode, now_us, view)
         elif not lost and self.gcs_failsafe:
             self.gcs_failsafe = False
             self._say(Severity.INFO, "GCS failsafe cleared")
