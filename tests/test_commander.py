@@ -630,6 +630,75 @@ def test_a_landing_goes_on_through_the_radio_and_gcs_failsafes_as_arducopter_say
     assert auto.mode == CopterMode.LAND  # (not AUTO's landing carried on, nor RTL)
 
 
+def test_the_leg_to_a_land_points_position_is_not_a_landing_for_the_failsafes():
+    """Review of 3a01b45: a NAV_LAND with a location first flies to it (in the LAND phase), and
+    a failsafe on that leg with FS_OPTIONS bit 3 landed the vehicle where it was, 76 m short
+    of the point. ArduCopter's is_landing() is the descent only: on the leg, AUTO carries on
+    with bit 1 and else RTLs."""
+    from cvpp_sitl.autopilot.safety import FailsafeOptions
+
+    far = MissionItem(seq=1, command=mavlink.MAV_CMD_NAV_LAND, x=47.3985, y=8.5456, z=0.0)
+    high = air(z=10.0)
+    for options, mode in ((int(FailsafeOptions.CONTINUE_LANDING), CopterMode.RTL),
+                          (int(FailsafeOptions.CONTINUE_LANDING
+                               | FailsafeOptions.CONTINUE_AUTO_ON_GCS), CopterMode.AUTO)):
+        c = armed_in(CopterMode.GUIDED, view=high, fs_gcs_enable=1, fs_gcs_timeout_s=5.0)
+        c.safety.configure(options=options)
+        c.mission = (far,)
+        c.handle(cmd(lc.SetMode, CopterMode.AUTO), 0, high)
+        assert c.update(0, high, last_gcs_heartbeat_us=0).phase == Phase.LAND  # (the leg)
+        _lose_the_gcs(c, high)
+        assert c.mode == mode, options
+
+
+def test_a_battery_failsafe_keeps_to_the_highest_priority_action_taken():
+    """Review of 3a01b45: BATT_FS_LOW_ACT 1 (LAND) and BATT_FS_CRT_ACT 2 (RTL): the low level
+    landed the vehicle and the critical one then flew it up and home. ArduCopter takes a later
+    level's action only if its priority is as high or higher (terminate, land, RTL, SmartRTL
+    or land, SmartRTL, none), and what a radio or GCS failsafe lets go on is the action taken,
+    not the parameters as they are now."""
+    from cvpp_sitl.autopilot.battery import BatteryConfig
+    from cvpp_sitl.model.battery import power_module_pins
+
+    high = air(x=30.0, z=10.0)
+    c = armed_in(CopterMode.GUIDED, view=high)
+    c.safety.battery.config = BatteryConfig(low_volt=11.0, critical_volt=10.5, low_timer_s=0.0,
+                                            low_action=1, critical_action=2)
+    c.safety.battery.measure(0, *power_module_pins(12.4, 1.0))
+    c.update(0, high)
+    c.safety.battery.measure(10_000, *power_module_pins(10.8, 6.0))  # low: LAND
+    c.update(10_000, high)
+    assert c.mode == CopterMode.LAND
+    c.safety.battery.measure(20_000, *power_module_pins(10.2, 6.0))  # critical: RTL's lower
+    c.update(20_000, high)
+    assert c.mode == CopterMode.LAND
+    assert any("critical" in text for _, text in c.pop_texts())
+    c.safety.battery.config = BatteryConfig(low_action=2, critical_action=2)
+    assert c.safety.battery_forces_landing()  # the LAND taken, whatever the numbers now
+
+
+def test_a_battery_failsafe_with_fs_options_bit_3_lands_a_descent_in_land():
+    """Review of 3a01b45: a battery failsafe during a mission's (or an RTL's) descent with
+    FS_OPTIONS bit 3 stayed in that mode; ArduCopter's action is LAND (handle_battery_failsafe),
+    as its radio and GCS failsafes do."""
+    from cvpp_sitl.autopilot.battery import BatteryConfig
+    from cvpp_sitl.autopilot.safety import FailsafeOptions
+    from cvpp_sitl.model.battery import power_module_pins
+
+    high = air(z=10.0)
+    c = armed_in(CopterMode.GUIDED, view=high)
+    c.safety.configure(options=int(FailsafeOptions.CONTINUE_LANDING))
+    c.safety.battery.config = BatteryConfig(low_volt=11.0, low_timer_s=0.0, low_action=2)
+    c.safety.battery.measure(0, *power_module_pins(12.4, 1.0))
+    c.mission = (MissionItem(seq=1, command=mavlink.MAV_CMD_NAV_LAND),)
+    c.handle(cmd(lc.SetMode, CopterMode.AUTO), 0, high)  # its descent, at once
+    c.update(0, high)
+    c.safety.battery.measure(10_000, *power_module_pins(10.8, 6.0))
+    c.update(10_000, high)
+    assert c.mode == CopterMode.LAND
+    assert any("continuing to land" in text for _, text in c.pop_texts())
+
+
 def test_fs_options_defaults_to_arducopters_continue_in_pilot_modes():
     """ArduCopter's FS_OPTIONS default is 16 (continue in pilot controlled modes on a GCS
     failsafe): a pilot flying LOITER keeps it when the ground station goes; it was 0 here, and

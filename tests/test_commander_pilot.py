@@ -105,7 +105,7 @@ def test_radio_failsafe_actions(fs, mode):
 
 def test_radio_failsafe_on_low_throttle_pwm_and_in_auto_modes_as_fs_options_say():
     """As ArduCopter's failsafe_radio_on_event: GUIDED and AUTO carry on only with FS_OPTIONS
-    bits 2 and 0 (or FS_THR_ENABLE 2 for AUTO); by default (FS_OPTIONS 0) they RTL too. Here
+    bits 2 and 0 (or FS_THR_ENABLE 2 for AUTO); without them they RTL too. Here
     every automatic mode carried on (review of 64eb1a4)."""
     from cvpp_sitl.autopilot.safety import FailsafeOptions
 

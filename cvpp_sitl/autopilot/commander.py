@@ -302,7 +302,6 @@ class Commander:
         self._carrot_vel: np.ndarray | None = None  # its velocity (None: the vehicle's)
         # Geofence, rally points, battery failsafe (issue 13): autopilot/safety.py
         self.safety = Safety(home)
-        self._phase: Phase | None = None  # phase of the last reference (landing or not)
 
     # --- queries -----------------------------------------------------------------------------
     def flying(self, view: VehicleView) -> bool:
@@ -819,7 +818,6 @@ class Commander:
                 self._say(Severity.WARNING, message)
         self._detect_landing(now_us, view)
         sp = self._reference(now_us, view, dt)
-        self._phase = sp.phase
         self._climb_asked = sp.vel_enu_m_s[2] > 0.0  # (a takeoff's pull up, a climb)
         if sp.landed_request_disarm:
             self._disarm("Landed: disarming")
@@ -1318,7 +1316,10 @@ class Commander:
 
     # --- geofence, rally, battery failsafe (issue 13; the state is autopilot/safety.py) -------
     def _landing(self) -> bool:
-        return self.mode == CopterMode.LAND or self._phase == Phase.LAND
+        """ArduCopter's is_landing(): LAND, or the descent of an RTL's or a mission's landing
+        (not the leg to a NAV_LAND's point: a failsafe landed the vehicle short of it)."""
+        return self.mode == CopterMode.LAND or (self._executor is not None
+                                                and self._executor.descending)
 
     def _should_disarm_on_failsafe(self, now_us: int, view: VehicleView) -> bool:
         """ArduCopter's should_disarm_on_failsafe: landed (land_complete) or a takeoff still

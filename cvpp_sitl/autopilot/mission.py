@@ -966,6 +966,14 @@ class MissionExecutor:
         return stage.target_enu_m.copy() if isinstance(stage, _Move) else None
 
     @property
+    def descending(self) -> bool:
+        """A landing's descent is being flown (not the leg to its point, which flies in the
+        LAND phase too): ArduCopter's is_landing()."""
+        if self._complete or self._stages is None or self._stage_index >= len(self._stages):
+            return False
+        return isinstance(self._stages[self._stage_index], _Descend)
+
+    @property
     def current_command(self) -> int | None:
         """MAV_CMD of the item being flown (None when complete)."""
         return None if self._complete else self.items[self._index].command

@@ -8,8 +8,10 @@ safety features and tells the commander what to do, as :class:`SafetyAction` s:
   beyond the fence, LAND; on the ground, disarm. In LAND the vehicle keeps landing;
 - the battery failsafe (:mod:`.battery`): on a new level, ``BATT_FS_LOW_ACT`` or
   ``BATT_FS_CRT_ACT`` (1 LAND, 2 RTL, 3 SMART_RTL else RTL, 4 SMART_RTL else LAND, 5
-  terminate: motor off, 6 RTL, 7 BRAKE);
-  on the ground, disarm. ``FS_OPTIONS`` bit 3 keeps a landing landing;
+  terminate: motor off, 6 RTL, 7 BRAKE), unless a higher-priority action was taken before
+  (ArduCopter's order: terminate, land, RTL, SmartRTL or land, SmartRTL, none: a critical
+  pack's RTL after a low pack's LAND keeps landing); on the ground, disarm. ``FS_OPTIONS``
+  bit 3 keeps a landing landing, in LAND;
 - the RTL target (:mod:`.rtl`): nearest rally point or home, at ArduCopter's return altitude,
   given to the mission executor (:meth:`Safety.return_plan`).
 
@@ -62,6 +64,12 @@ _BATTERY_ACTION_MODES = {1: CopterMode.LAND, 2: CopterMode.RTL, 3: CopterMode.SM
 #: the mode a SMART_RTL action falls back to without a path: by action number
 _FENCE_FALLBACKS = {3: CopterMode.RTL, 5: CopterMode.LAND}
 _BATTERY_FALLBACKS = {3: CopterMode.RTL, 4: CopterMode.LAND}
+#: ArduCopter's battery failsafe priorities by action number (0 highest: terminate, land, RTL,
+#: SmartRTL or land, SmartRTL, none; the others last): a later level's action is taken only if
+#: its priority is as high or higher than the highest taken (AP_BattMonitor::check_failsafes)
+_BATTERY_PRIORITIES = {5: 0, 1: 1, 2: 2, 4: 3, 3: 4, 0: 5}
+_BATTERY_PRIORITY_LAST = 6
+_BATTERY_LAND_PRIORITY = _BATTERY_PRIORITIES[1]  # FAILSAFE_LAND_PRIORITY
 _FENCE_NAMES = {FenceType.ALT_MAX: "max altitude", FenceType.CIRCLE: "circle",
                 FenceType.POLYGON: "polygon", FenceType.ALT_MIN: "min altitude"}
 
@@ -98,6 +106,8 @@ class Safety:
     battery: BatteryMonitor = field(
         default_factory=lambda: BatteryMonitor(BatteryConfig(monitor=MONITOR_OFF)))
     options: int = 16  # FS_OPTIONS (ArduCopter's default: continue pilot control on GCS loss)
+    #: the highest priority of a battery failsafe action taken (None: none yet)
+    battery_priority: int | None = None
 
     # --- configuration -----------------------------------------------------------------------
     def configure(self, fence: FenceConfig | None = None, battery: BatteryConfig | None = None,
@@ -128,16 +138,10 @@ class Safety:
         return bool(self.options & option)
 
     def battery_forces_landing(self) -> bool:
-        """A battery failsafe whose action lands (LAND) or stops the motor (TERMINATE) has
-        happened: ArduCopter's radio and GCS failsafes then let a landing go on (its
-        failsafe priorities: get_highest_failsafe_priority() <= FAILSAFE_LAND_PRIORITY)."""
-        b = self.battery
-        if b.level == BatteryLevel.NONE:
-            return False
-        actions = [b.config.low_action]
-        if b.level == BatteryLevel.CRITICAL:
-            actions.append(b.config.critical_action)
-        return any(_BATTERY_ACTION_MODES.get(a) in (CopterMode.LAND, TERMINATE) for a in actions)
+        """A battery failsafe action that lands (LAND) or stops the motor (TERMINATE) was taken:
+        ArduCopter's radio and GCS failsafes then let a landing go on
+        (get_highest_failsafe_priority() <= FAILSAFE_LAND_PRIORITY)."""
+        return self.battery_priority is not None and self.battery_priority <= _BATTERY_LAND_PRIORITY
 
     def prearm_failure(self, view: VehicleView) -> str | None:
         """The first failed fence or battery arming check, or None."""
@@ -163,7 +167,7 @@ class Safety:
             actions.append(SafetyAction(None, "Fence breach cleared", Severity.INFO))
         level = self.battery.pop_new_level()
         if level is not None and self.battery.enabled:
-            actions.append(self._battery_action(level, armed, flying, landing))
+            actions.append(self._battery_action(level, armed, flying, landing, mode))
         return actions
 
     def _fence_action(self, new: FenceType, flying: bool, mode: CopterMode) -> SafetyAction:
@@ -182,17 +186,27 @@ class Safety:
         return SafetyAction(target, f"{what}; {_names(target, fallback)}", fallback=fallback)
 
     def _battery_action(self, level: BatteryLevel, armed: bool, flying: bool,
-                        landing: bool) -> SafetyAction:
+                        landing: bool, mode: CopterMode) -> SafetyAction:
         cfg = self.battery.config
         text = self.battery.announcement()
         number = cfg.critical_action if level == BatteryLevel.CRITICAL else cfg.low_action
         severity = Severity.CRITICAL if level == BatteryLevel.CRITICAL else Severity.WARNING
-        if not armed or number == 0:
+        if not armed:
+            return SafetyAction(None, text, severity)
+        priority = _BATTERY_PRIORITIES.get(number, _BATTERY_PRIORITY_LAST)
+        if self.battery_priority is not None and priority > self.battery_priority:
+            # a lower-priority action after a higher one (a critical pack's RTL after a low
+            # pack's LAND): ArduCopter keeps to the action taken
+            return SafetyAction(None, text, severity)
+        self.battery_priority = priority
+        if number == 0:
             return SafetyAction(None, text, severity)
         if not flying:
             return SafetyAction(DISARM, f"{text}; disarming", severity)
         if landing and self.continues(FailsafeOptions.CONTINUE_LANDING):
-            return SafetyAction(None, f"{text}; continuing to land", severity)
+            # in LAND, as ArduCopter's action (an RTL's or a mission's descent becomes LAND)
+            return SafetyAction(None if mode == CopterMode.LAND else CopterMode.LAND,
+                                f"{text}; continuing to land", severity)
         target = _BATTERY_ACTION_MODES.get(number)
         fallback = _BATTERY_FALLBACKS.get(number)
         name = "motor off" if target == TERMINATE else _names(target, fallback)
