@@ -699,6 +699,41 @@ def test_a_battery_failsafe_with_fs_options_bit_3_lands_a_descent_in_land():
     assert any("continuing to land" in text for _, text in c.pop_texts())
 
 
+def test_the_battery_failsafe_disarms_when_landed_only_and_acts_once_armed():
+    """Review of c40fd93, as ArduCopter's handle_battery_failsafe and check_failsafes: the
+    battery failsafe disarmed whenever the vehicle was below 0.3 m (in the air, at 0.25 m in a
+    LAND), where ArduCopter's should_disarm_on_failsafe (landed) decides, as the radio and GCS
+    failsafes here; with action 0 on the ground it did not disarm; and a level reached while
+    disarmed was only announced, so a forced arm flew on a low pack with no failsafe at all
+    (ArduCopter checks the battery only while armed: the level acts at arming)."""
+    from cvpp_sitl.autopilot.battery import BatteryConfig
+    from cvpp_sitl.model.battery import power_module_pins
+
+    def low_pack(c, action, t_us=10_000, view=GROUND):
+        c.safety.battery.config = BatteryConfig(low_volt=11.0, low_timer_s=0.0,
+                                                low_action=action)
+        c.safety.battery.measure(0, *power_module_pins(12.4, 1.0))
+        c.update(0, view)
+        c.safety.battery.measure(t_us, *power_module_pins(10.8, 6.0))
+        return c.update(t_us, view)
+
+    low = armed_in(CopterMode.GUIDED)  # a flight, then LAND at 0.25 m
+    low.handle(cmd(lc.Takeoff, 5.0), 0, GROUND)
+    low.update(1_000, air(z=5.0))
+    low.handle(cmd(lc.SetMode, CopterMode.LAND), 2_000, air(z=0.25))
+    low_pack(low, 2, view=air(z=0.25))
+    assert low.armed and low.mode == CopterMode.RTL
+    ground = armed_in(CopterMode.GUIDED)
+    low_pack(ground, 0)  # report only, but landed: disarm
+    assert not ground.armed
+    forced = Commander(PX4_DEFAULT_HOME)
+    forced.handle(cmd(lc.SetMode, CopterMode.GUIDED), 0, air())
+    low_pack(forced, 2, view=air())  # disarmed: the level waits
+    assert forced.handle(cmd(lc.Arm, force=True), 20_000, air()).result == ACCEPTED
+    forced.update(30_000, air())
+    assert forced.armed and forced.mode == CopterMode.RTL
+
+
 def test_fs_options_defaults_to_arducopters_continue_in_pilot_modes():
     """ArduCopter's FS_OPTIONS default is 16 (continue in pilot controlled modes on a GCS
     failsafe): a pilot flying LOITER keeps it when the ground station goes; it was 0 here, and

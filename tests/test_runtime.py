@@ -200,3 +200,42 @@ def test_wpnav_accel_sets_the_acceleration_of_legs_and_guided_targets():
     echoed = [m for _link, data in sent for m in mav.MAVLink(None).parse_buffer(data) or []
               if m.get_type() == "PARAM_VALUE" and m.param_id == "WPNAV_ACCEL"]
     assert echoed and echoed[-1].param_value == 250.0
+
+
+def test_extended_sys_state_says_landing_on_the_descent_only_and_on_the_ground_when_landed(
+        tmp_path):
+    """Review of c40fd93: the landed state (EXTENDED_SYS_STATE) read the plant's ground
+    contact and the setpoint's LAND phase, so the leg flown to a NAV_LAND's point said
+    "landing". As ArduCopter's landed_state(): on the ground when disarmed or landed
+    (land_complete), landing during the descent (is_landing), else in the air."""
+    from cvpp_sitl.autopilot.mission import Mission, MissionItem, save_plan
+    from cvpp_sitl.autopilot.vocabulary import LandedState
+    from cvpp_sitl.cli import build_parser
+    from cvpp_sitl.cli.run import build_runtime
+    from cvpp_sitl.model.frames import PX4_DEFAULT_HOME, enu_to_geodetic
+
+    home = PX4_DEFAULT_HOME
+    lat, lon, _ = enu_to_geodetic(home, (0.0, 15.0, 0.0))
+    rel = mav.MAV_FRAME_GLOBAL_RELATIVE_ALT
+    save_plan(Mission((
+        MissionItem(seq=1, frame=rel, command=mav.MAV_CMD_NAV_TAKEOFF, x=home.lat_deg,
+                    y=home.lon_deg, z=3.0),
+        MissionItem(seq=2, frame=rel, command=mav.MAV_CMD_NAV_LAND, x=float(lat), y=float(lon)),
+    ), home=home), tmp_path / "land-there.plan")
+    rt = build_runtime(build_parser().parse_args([
+        "run", "--seed", "3", "--mission", str(tmp_path / "land-there.plan"), "--auto-start-s",
+        "1", "--params", "none", "--speedup", "0", "--link", "udpin:127.0.0.1:0", "--log",
+        "none", "--quiet"]))
+    v = rt.vehicle
+    seen = []
+    while v.now_us < 60_000_000 and not (seen and seen[-1][1] == LandedState.ON_GROUND
+                                        and v.commander.mission_finished):
+        rt.step()
+        ex = v.commander._executor
+        leg = ex is not None and ex.current_command == mav.MAV_CMD_NAV_LAND
+        state = v.landed_state()
+        if not seen or seen[-1][1] != state or seen[-1][0] != (leg and not ex.descending):
+            seen.append((leg and not ex.descending, state))
+    assert (True, LandedState.IN_AIR) in seen  # the leg to the point
+    assert (False, LandedState.LANDING) in seen and seen[-1][1] == LandedState.ON_GROUND
+    assert all(state != LandedState.LANDING for leg, state in seen if leg)

@@ -1277,7 +1277,7 @@ class Commander:
     def _failsafe_keeps_landing(self) -> bool:
         """A landing under way goes on through a radio or GCS failsafe: one a battery
         failsafe forced (whatever FS_OPTIONS says), or with FS_OPTIONS bit 3."""
-        return self._landing() and (self.safety.battery_forces_landing()
+        return self.landing and (self.safety.battery_forces_landing()
                                     or self.safety.continues(FailsafeOptions.CONTINUE_LANDING))
 
     def _keep_landing(self, what: str, now_us: int, view: VehicleView) -> None:
@@ -1315,7 +1315,8 @@ class Commander:
             self._say(Severity.INFO, "GCS failsafe cleared")
 
     # --- geofence, rally, battery failsafe (issue 13; the state is autopilot/safety.py) -------
-    def _landing(self) -> bool:
+    @property
+    def landing(self) -> bool:
         """ArduCopter's is_landing(): LAND, or the descent of an RTL's or a mission's landing
         (not the leg to a NAV_LAND's point: a failsafe landed the vehicle short of it)."""
         return self.mode == CopterMode.LAND or (self._executor is not None
@@ -1345,8 +1346,9 @@ class Commander:
         return False
 
     def _check_safety(self, now_us: int, view: VehicleView) -> None:
-        for action in self.safety.update(now_us, view, self.armed, self.flying(view),
-                                         self.mode, self._landing()):
+        for action in self.safety.update(now_us, view, self.armed,
+                                         self._should_disarm_on_failsafe(now_us, view),
+                                         self.mode, self.landing):
             self._apply_safety(action, now_us, view)
 
     def _apply_safety(self, action: SafetyAction, now_us: int, view: VehicleView) -> None:

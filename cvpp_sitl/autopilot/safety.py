@@ -155,27 +155,31 @@ class Safety:
                            home_enu_m)
 
     # --- every update ------------------------------------------------------------------------
-    def update(self, now_us: int, view: VehicleView, armed: bool, flying: bool,
+    def update(self, now_us: int, view: VehicleView, armed: bool, landed: bool,
                mode: CopterMode, landing: bool) -> list[SafetyAction]:
-        """Check the fence and the battery; the actions to take now, in order."""
+        """Check the fence and the battery; the actions to take now, in order. ``landed``:
+        a failsafe disarms rather than acts (the commander's should_disarm_on_failsafe);
+        ``landing``: a landing's descent is under way (ArduCopter's is_landing). The battery
+        acts only while armed, as ArduCopter's check_failsafes: a level reached disarmed acts
+        at arming (a forced one: the arming check refuses the others)."""
         actions: list[SafetyAction] = []
         orig_breaches = self.fence.breaches
         new = self.fence.check(now_us, view.pos_enu_m, armed)
         if armed and new:
-            actions.append(self._fence_action(new, flying, mode))
+            actions.append(self._fence_action(new, landed, mode))
         elif orig_breaches and not self.fence.breaches:
             actions.append(SafetyAction(None, "Fence breach cleared", Severity.INFO))
-        level = self.battery.pop_new_level()
+        level = self.battery.pop_new_level() if armed else None
         if level is not None and self.battery.enabled:
-            actions.append(self._battery_action(level, armed, flying, landing, mode))
+            actions.append(self._battery_action(level, landed, landing, mode))
         return actions
 
-    def _fence_action(self, new: FenceType, flying: bool, mode: CopterMode) -> SafetyAction:
+    def _fence_action(self, new: FenceType, landed: bool, mode: CopterMode) -> SafetyAction:
         what = f"Fence breached: {fence_names(new)}"
         action = self.fence.config.action
         if action == 0:
             return SafetyAction(None, f"{what} (report only)", Severity.WARNING)
-        if not flying:
+        if landed:
             return SafetyAction(DISARM, f"{what}; disarming")
         if mode == CopterMode.LAND:
             return SafetyAction(None, f"{what}; landing", Severity.CRITICAL)
@@ -185,24 +189,24 @@ class Safety:
             target, fallback = CopterMode.LAND, None
         return SafetyAction(target, f"{what}; {_names(target, fallback)}", fallback=fallback)
 
-    def _battery_action(self, level: BatteryLevel, armed: bool, flying: bool,
-                        landing: bool, mode: CopterMode) -> SafetyAction:
+    def _battery_action(self, level: BatteryLevel, landed: bool, landing: bool,
+                        mode: CopterMode) -> SafetyAction:
+        """As ArduCopter's handle_battery_failsafe, armed: landed it disarms (whatever the
+        action, 0 too); a landing goes on with FS_OPTIONS bit 3; else the action."""
         cfg = self.battery.config
         text = self.battery.announcement()
         number = cfg.critical_action if level == BatteryLevel.CRITICAL else cfg.low_action
         severity = Severity.CRITICAL if level == BatteryLevel.CRITICAL else Severity.WARNING
-        if not armed:
-            return SafetyAction(None, text, severity)
         priority = _BATTERY_PRIORITIES.get(number, _BATTERY_PRIORITY_LAST)
         if self.battery_priority is not None and priority > self.battery_priority:
             # a lower-priority action after a higher one (a critical pack's RTL after a low
             # pack's LAND): ArduCopter keeps to the action taken
             return SafetyAction(None, text, severity)
         self.battery_priority = priority
+        if landed:
+            return SafetyAction(DISARM, f"{text}; disarming", severity)
         if number == 0:
             return SafetyAction(None, text, severity)
-        if not flying:
-            return SafetyAction(DISARM, f"{text}; disarming", severity)
         if landing and self.continues(FailsafeOptions.CONTINUE_LANDING):
             # in LAND, as ArduCopter's action (an RTL's or a mission's descent becomes LAND)
             return SafetyAction(None if mode == CopterMode.LAND else CopterMode.LAND,

@@ -973,13 +973,17 @@ class SimVehicle:
 
     # --- telemetry ---------------------------------------------------------------------------
     def landed_state(self) -> LandedState:
-        if self.plant.on_ground:
+        """EXTENDED_SYS_STATE's landed state from the onboard side's knowledge, as
+        ArduCopter's: on the ground when disarmed or landed (land_complete), landing during a
+        landing's descent (is_landing), taking off on a takeoff's climb. (It read the plant's
+        ground contact, and said "landing" on the leg to a NAV_LAND's point.)"""
+        c = self.commander
+        if not c.armed or c.landed:
             return LandedState.ON_GROUND
-        phase = None if self.setpoint is None else self.setpoint.phase
-        if phase == Phase.TAKEOFF:
-            return LandedState.TAKEOFF
-        if phase == Phase.LAND:
+        if c.landing:
             return LandedState.LANDING
+        if self.setpoint is not None and self.setpoint.phase == Phase.TAKEOFF:
+            return LandedState.TAKEOFF
         return LandedState.IN_AIR
 
     def _fdi_snapshot(self) -> dict:
