@@ -1278,7 +1278,7 @@ class Commander:
         """A landing under way goes on through a radio or GCS failsafe: one a battery
         failsafe forced (whatever FS_OPTIONS says), or with FS_OPTIONS bit 3."""
         return self.landing and (self.safety.battery_forces_landing()
-                                    or self.safety.continues(FailsafeOptions.CONTINUE_LANDING))
+                                 or self.safety.continues(FailsafeOptions.CONTINUE_LANDING))
 
     def _keep_landing(self, what: str, now_us: int, view: VehicleView) -> None:
         """Go on landing, in LAND (ArduCopter's action: an RTL's or a mission's landing
