@@ -734,6 +734,29 @@ def test_the_battery_failsafe_disarms_when_landed_only_and_acts_once_armed():
     assert forced.armed and forced.mode == CopterMode.RTL
 
 
+def test_land_complete_for_the_landed_state_holds_through_a_spool_up_and_not_after_lift_off():
+    """Review of 86a00d8 (the landed state from the onboard side): a GUIDED takeoff said
+    TAKEOFF (MAVSDK: in the air) for the 1.6 s it sat spooling up on the ground, and an AUTO
+    takeoff said ON_GROUND for 0.65 s in the air, up to the land detector's 0.3 m. ArduCopter's
+    land_complete holds until the rotor has run up and the takeoff starts."""
+    c = armed_in(CopterMode.GUIDED)
+    c.update(0, GROUND)
+    assert c.land_complete(GROUND)
+    c.handle(cmd(lc.Takeoff, 5.0), 10_000, GROUND)
+    for k in range(2, 170):  # 1.7 s spooling up
+        c.update(k * 10_000, GROUND)
+        assert c.land_complete(GROUND)
+    auto = armed_in(CopterMode.GUIDED)
+    auto.mission = square_items()
+    auto.handle(cmd(lc.SetMode, CopterMode.AUTO), 0, GROUND)
+    auto.handle(cmd(lc.MissionStart, 0, 0), 0, GROUND)
+    auto.update(10_000, GROUND)
+    assert auto.land_complete(GROUND)
+    just_off = VehicleView(np.array([0.0, 0.0, 0.1]), np.array([0.0, 0.0, 0.5]), False)
+    auto.update(20_000, just_off)
+    assert auto.landed and not auto.land_complete(just_off)  # (detector: not yet 0.3 m)
+
+
 def test_fs_options_defaults_to_arducopters_continue_in_pilot_modes():
     """ArduCopter's FS_OPTIONS default is 16 (continue in pilot controlled modes on a GCS
     failsafe): a pilot flying LOITER keeps it when the ground station goes; it was 0 here, and

@@ -227,10 +227,12 @@ def test_extended_sys_state_says_landing_on_the_descent_only_and_on_the_ground_w
         "1", "--params", "none", "--speedup", "0", "--link", "udpin:127.0.0.1:0", "--log",
         "none", "--quiet"]))
     v = rt.vehicle
-    seen = []
+    seen, lift_off = [], []
     while v.now_us < 60_000_000 and not (seen and seen[-1][1] == LandedState.ON_GROUND
                                         and v.commander.mission_finished):
         rt.step()
+        if v.commander.armed and not v.commander.mission_finished:
+            lift_off.append((not v.plant.on_ground, v.landed_state()))
         ex = v.commander._executor
         leg = ex is not None and ex.current_command == mav.MAV_CMD_NAV_LAND
         state = v.landed_state()
@@ -239,3 +241,11 @@ def test_extended_sys_state_says_landing_on_the_descent_only_and_on_the_ground_w
     assert (True, LandedState.IN_AIR) in seen  # the leg to the point
     assert (False, LandedState.LANDING) in seen and seen[-1][1] == LandedState.ON_GROUND
     assert all(state != LandedState.LANDING for leg, state in seen if leg)
+    # the takeoff (review of 86a00d8): on the ground until lift-off, never on the ground off
+    # it before the landing (it said so up to the land detector's 0.3 m), but for the one
+    # control period the onboard side takes to read the touchdown switch
+    first_up = next(k for k, (up, _) in enumerate(lift_off) if up)
+    assert all(state == LandedState.ON_GROUND for _, state in lift_off[:first_up])
+    landing = next(k for k, (_, state) in enumerate(lift_off) if state == LandedState.LANDING)
+    assert all(state != LandedState.ON_GROUND
+               for up, state in lift_off[first_up + 1:landing] if up)

@@ -465,6 +465,13 @@ class Commander:
         self._say(Severity.INFO, f"Takeoff to {cmd.alt_m:.1f} m")
         return Decision(ACCEPTED)
 
+    def land_complete(self, view: VehicleView) -> bool:
+        """ArduCopter's land_complete as its landed state (EXTENDED_SYS_STATE) reads it:
+        disarmed; landed and on the ground (a takeoff that has left the ground is not, before
+        the land detector's 0.3 m); or a GUIDED takeoff still on the ground (spooling up)."""
+        return (not self.armed or (self.landed and view.on_ground)
+                or self._taking_off_on_ground(view))
+
     def _taking_off_on_ground(self, view: VehicleView) -> bool:
         """A GUIDED takeoff that has not left the ground yet (spooling up, breaking free)."""
         g = self._guided

@@ -978,7 +978,7 @@ class SimVehicle:
         landing's descent (is_landing), taking off on a takeoff's climb. (It read the plant's
         ground contact, and said "landing" on the leg to a NAV_LAND's point.)"""
         c = self.commander
-        if not c.armed or c.landed:
+        if c.land_complete(self.view()):
             return LandedState.ON_GROUND
         if c.landing:
             return LandedState.LANDING
