@@ -5,13 +5,14 @@ safety features and tells the commander what to do, as :class:`SafetyAction` s:
 
 - the geofence (:mod:`.fence`): on a new breach while armed, ``FENCE_ACTION`` (1 RTL, 2 LAND,
   3 SMART_RTL else RTL, 4 BRAKE, 5 SMART_RTL else LAND; 0 only reports); farther than 100 m
-  beyond the fence, LAND; on the ground, disarm. In LAND the vehicle keeps landing;
+  beyond the fence, LAND; landed (the commander's should_disarm_on_failsafe), disarm. In LAND
+  the vehicle keeps landing;
 - the battery failsafe (:mod:`.battery`): on a new level, ``BATT_FS_LOW_ACT`` or
   ``BATT_FS_CRT_ACT`` (1 LAND, 2 RTL, 3 SMART_RTL else RTL, 4 SMART_RTL else LAND, 5
   terminate: motor off, 6 RTL, 7 BRAKE), unless a higher-priority action was taken before
   (ArduCopter's order: terminate, land, RTL, SmartRTL or land, SmartRTL, none: a critical
-  pack's RTL after a low pack's LAND keeps landing); on the ground, disarm. ``FS_OPTIONS``
-  bit 3 keeps a landing landing, in LAND;
+  pack's RTL after a low pack's LAND keeps landing), only while armed; landed, disarm.
+  ``FS_OPTIONS`` bit 3 keeps a landing landing, in LAND;
 - the RTL target (:mod:`.rtl`): nearest rally point or home, at ArduCopter's return altitude,
   given to the mission executor (:meth:`Safety.return_plan`).
 
